@@ -1,0 +1,34 @@
+# Two commands set everything up on a fresh machine: `make demo` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: install demo test bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	# Keep a torch that is already there (a GPU user's CUDA build); otherwise take 2.13.0,
+	# which pip resolves to the CPU wheel on this machine's disk and to the stock wheel elsewhere.
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install "torch==2.13.0"
+	$(PY) -m pip install -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m mirage_gsd demo --config configs/quickstart.yaml
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+bench: $(STAMP)
+	$(PY) bench/score.py
+	$(PY) bench/train_step.py
+	$(PY) bench/export_latency.py
+
+lint: $(STAMP)
+	$(PY) -m pyflakes mirage_gsd backbones tests bench 2>/dev/null || $(PY) -m compileall -q mirage_gsd backbones tests bench
+
+clean:
+	rm -rf $(VENV) build *.egg-info

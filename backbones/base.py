@@ -1,0 +1,62 @@
+"""The contract every depth backbone adapter fulfils.
+
+An adapter owns a model (``self.model``, in the model library's own class so it can be saved with
+``save_pretrained``) and turns images ``(B, 3, H, W)`` in ``[0, 1]`` into a prediction
+``(B, 1, h, w)``. Preprocessing (resize, normalization) happens on tensors inside the adapter so
+that it runs batched on whatever device the images are on.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar, Iterator, Literal
+
+import torch
+from torch import nn
+
+
+class DepthBackbone(nn.Module):
+    """Base class of backbone adapters.
+
+    Subclasses set the class attributes and implement :meth:`forward`,
+    :meth:`encoder_parameters` and :meth:`decoder_parameters`.
+
+    Args (convention every adapter follows):
+        pretrained: local folder or hub id for ``from_pretrained``; ``None`` builds the model
+            from ``config`` (small random models for tests and Mirage World).
+        config: overrides of the model config when ``pretrained`` is ``None``.
+    """
+
+    #: what the prediction is: ``"disparity"`` (larger = closer) or ``"depth"``.
+    output: ClassVar[Literal["disparity", "depth"]] = "disparity"
+    #: default LoRA target module names (regex or suffix list in peft's ``target_modules`` form).
+    lora_targets: ClassVar[list[str] | str] = []
+
+    model: nn.Module
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
+        """``images`` (B, 3, H, W) in [0, 1] -> prediction (B, 1, h, w)."""
+        raise NotImplementedError
+
+    def encoder_parameters(self) -> Iterator[nn.Parameter]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def decoder_parameters(self) -> Iterator[nn.Parameter]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def lora_target_modules(self, include_attention: bool = False) -> list[str] | str:
+        """Module names LoRA attaches to; adapters may widen the set with ``include_attention``."""
+        return self.lora_targets
+
+    @property
+    def prediction_size(self) -> tuple[int, int] | None:
+        """Fixed output size if the adapter has one, else ``None`` (follows the input)."""
+        return None
+
+    def save_pretrained(self, path: str) -> None:
+        """Save the wrapped model in its library's own format."""
+        self.model.save_pretrained(path)
+
+    @staticmethod
+    def check_images(images: torch.Tensor) -> None:
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"expected images of shape (B, 3, H, W), got {tuple(images.shape)}")

@@ -1,0 +1,4 @@
+from mirage_gsd.cli import main
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,142 @@
+"""``python -m mirage_gsd``: one CLI for the whole loop.
+
+``fit``, ``validate``, ``test`` and ``predict`` are LightningCLI subcommands (configs, class_path
+injection, ``--trainer.*``); the others are tools around the benchmark. Each tool's heavy imports
+happen inside its handler so ``--help`` and ``score`` start fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+LIGHTNING_COMMANDS = {
+    "fit": "train the LoRA student with Grounded Self-Distillation (LightningCLI)",
+    "validate": "run the validation loop: DCS/CCS/BG R^2 for student and teacher (LightningCLI)",
+    "test": "run the test loop and write Table 1 (student vs teacher) as JSON (LightningCLI)",
+    "predict": "write depth maps, previews and second-order maps for a folder of images (LightningCLI)",
+}
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+# --- instances -------------------------------------------------------------------------------
+
+
+def _add_instances(sub) -> None:
+    p = sub.add_parser(
+        "instances",
+        help="make the benchmark manifest: 4 context-restricted crops per scene + the scene-level split",
+        description="Read a folder of 3D-Mirage scenes (LabelMe JSON + images) and write instances.jsonl.",
+    )
+    p.add_argument("--root", required=True, type=Path, help="folder of <name>.json + <name>.jpg|png")
+    p.add_argument("--out", type=Path, default=None, help="manifest path (default: ROOT/instances.jsonl)")
+    p.add_argument("--seed", type=int, default=1337, help="split and crop seed (1337 = released protocol)")
+    p.add_argument("--crops", type=int, default=4, help="crops per scene")
+    p.add_argument("--min-coverage", type=float, default=0.4, help="minimum ROI share of each crop's area")
+    p.add_argument("--test-share", type=float, default=0.10, help="share of scenes in the test split")
+    p.add_argument("--val-share", type=float, default=0.0, help="share of scenes in the val split (after test)")
+    p.set_defaults(handler=_run_instances)
+
+
+def _run_instances(args) -> int:
+    from mirage_gsd.data.instances import instances_main
+
+    return instances_main(args)
+
+
+# --- score -----------------------------------------------------------------------------------
+
+
+def _add_score(sub) -> None:
+    p = sub.add_parser(
+        "score",
+        help="score saved predictions (full/<scene>.npy, crop/<id>.npy) against a manifest: DCS, CCS",
+        description=(
+            "Score a model that is not a plugin from saved predictions. Scores depend on the "
+            "prediction resolution (t is a sum over pixels): the JSON records each crop size."
+        ),
+    )
+    p.add_argument("--manifest", required=True, type=Path, help="instances.jsonl")
+    p.add_argument("--predictions", required=True, type=Path, help="folder with full/ and crop/ .npy files")
+    p.add_argument("--split", default="test", help="train | val | test | all (default: test)")
+    p.add_argument("--out", type=Path, default=None, help="write the scores as JSON here")
+    p.set_defaults(handler=_run_score)
+
+
+def _run_score(args) -> int:
+    from rich.progress import track
+    from rich.table import Table
+
+    from mirage_gsd.data.instances import read_manifest
+    from mirage_gsd.scoring import SCORE_KEYS, score_predictions, write_report
+
+    console = _console()
+    try:
+        records = read_manifest(args.manifest)
+    except (OSError, ValueError) as err:
+        console.print(f"[red]error[/red] {err}")
+        return 2
+    report = score_predictions(
+        records,
+        args.predictions,
+        split=args.split,
+        on_skip=lambda _id, reason: console.print(f"[yellow]skipped[/yellow] {_id}: {reason}", highlight=False),
+        progress=lambda items: track(items, description="scoring", console=console, transient=True),
+    )
+    table = Table(title=f"3D-Mirage scores ({args.split}, {report.n} instances, {len(report.skipped)} skipped)")
+    for key in SCORE_KEYS:
+        table.add_column(key, justify="right")
+    table.add_row(*(f"{report.scores[k]:.4f}" for k in SCORE_KEYS))
+    from rich.console import Console
+
+    Console().print(table)
+    if args.out is not None:
+        write_report(report, args.out)
+        console.print(f"wrote {args.out}")
+    if report.n == 0:
+        console.print("[red]error[/red] no valid instance to score")
+        return 1
+    return 0
+
+
+# --- dispatch --------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m mirage_gsd",
+        description="Probe, score and tame 3D hallucinations of monocular depth models.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Run `python -m mirage_gsd <command> --help` for a command's options.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="<command>")
+    for name, help_text in LIGHTNING_COMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    _add_instances(sub)
+    _add_score(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in LIGHTNING_COMMANDS:
+        from mirage_gsd.lightning_cli import run_lightning_cli
+
+        run_lightning_cli(argv)
+        return
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        sys.exit(0)
+    sys.exit(args.handler(args))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
