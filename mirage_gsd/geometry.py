@@ -8,6 +8,7 @@ per-sample Python loop and no host sync.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from kornia.filters import filter2d
@@ -75,18 +76,31 @@ def _sorted_masked(x: torch.Tensor, mask: torch.Tensor, descending: bool = False
     check_map(x, "x")
     check_map(mask, "mask")
     keep = _as_bool(mask).flatten(1)
+    count = keep.sum(1)
     fill = -torch.inf if descending else torch.inf
+    if x.device.type == "cpu" and not x.requires_grad:
+        # numpy's SIMD sort is an order of magnitude faster than torch's on the CPU, and sorting
+        # only the masked pixels halves the work; reading the counts costs no device sync there.
+        flat, keep_np = x.detach().flatten(1).numpy(), keep.numpy()
+        width = max(int(count.max()), 1) if flat.shape[0] else 1
+        values = np.full((flat.shape[0], width), fill, dtype=flat.dtype)
+        for i in range(flat.shape[0]):
+            row = np.sort(flat[i][keep_np[i]])
+            values[i, : row.size] = row[::-1] if descending else row
+        return torch.from_numpy(values), count
     values = torch.where(keep, x.flatten(1), torch.full_like(x.flatten(1), fill))
-    return values.sort(dim=1, descending=descending).values, keep.sum(1)
+    return values.sort(dim=1, descending=descending).values, count
 
 
-def _quantiles_of_sorted(values: torch.Tensor, count: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+def _quantiles_of_sorted(values: torch.Tensor, count: torch.Tensor, q: list[float]) -> torch.Tensor:
     """Linear-interpolation quantiles (numpy's default) of ascending ``values`` (B, N) -> (B, Q)."""
-    last = (count - 1).clamp_min(0).to(values.dtype)
-    pos = q.to(values.dtype)[None, :] * last[:, None]
+    last = (count - 1).clamp_min(0).to(torch.float64)
+    # Positions in float64 whatever the data: a float32 q = 0.1 puts 10% of 5041 just past an
+    # element and drops it from ">= quantile" sets.
+    pos = torch.tensor(q, dtype=torch.float64, device=values.device)[None, :] * last[:, None]
     lo = pos.floor().long()
     hi = pos.ceil().long()
-    frac = pos - lo.to(values.dtype)
+    frac = (pos - lo.to(torch.float64)).to(values.dtype)
     v_lo = values.gather(1, lo)
     v_hi = values.gather(1, hi)
     out = v_lo + (v_hi - v_lo) * frac
@@ -99,8 +113,7 @@ def masked_quantile(x: torch.Tensor, mask: torch.Tensor, q: float | list[float])
     Samples with an empty mask get zeros.
     """
     values, count = _sorted_masked(x, mask)
-    q_t = torch.as_tensor(q if isinstance(q, (list, tuple)) else [q], device=x.device)
-    return _quantiles_of_sorted(values, count, q_t)
+    return _quantiles_of_sorted(values, count, q if isinstance(q, (list, tuple)) else [q])
 
 
 def top_share_sum(x: torch.Tensor, mask: torch.Tensor, share: float = 0.1) -> torch.Tensor:
@@ -130,7 +143,7 @@ def top_sum_and_upper_mean(
         k = torch.ceil(count.to(torch.float64) * share).long()
         top = total - csum.gather(1, (count - k)[:, None])[:, 0]
     if q is not None:
-        threshold = _quantiles_of_sorted(values, count, torch.tensor([q], device=x.device))
+        threshold = _quantiles_of_sorted(values, count, [q])
         first = torch.searchsorted(values, threshold.contiguous(), right=False)[:, 0].clamp_max(count)
         upper = total - csum.gather(1, first[:, None])[:, 0]
         upper_mean = upper / (count - first).clamp_min(1).to(x.dtype)
