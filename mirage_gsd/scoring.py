@@ -31,7 +31,7 @@ class PredictionError(ValueError):
 
 
 def load_prediction(path: Path | str) -> np.ndarray:
-    """A saved prediction as float32 (H, W); singleton leading/trailing axes are dropped."""
+    """A saved prediction as float64 (H, W); singleton leading/trailing axes are dropped."""
     path = Path(path)
     if not path.exists():
         raise PredictionError(path, "prediction file not found")
@@ -55,7 +55,7 @@ def load_prediction(path: Path | str) -> np.ndarray:
     bad = ~np.isfinite(squeezed)
     if bad.any():
         raise PredictionError(path, f"holds {int(bad.sum())} NaN/inf values")
-    return squeezed.astype(np.float32)
+    return squeezed.astype(np.float64)
 
 
 def check_crop_box(scene: Scene, crop_box: list[float]) -> None:
