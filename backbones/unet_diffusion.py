@@ -1,0 +1,465 @@
+"""Marigold-style diffusion adapter: diffusers VAE + UNet, one denoising step, affine-invariant depth.
+
+The forward pass is the single-step Marigold recipe, batched on the images' device:
+
+1. images [0, 1] -> [-1, 1], resized so the longer side equals ``processing_resolution``
+   (bilinear, antialiased; ``0`` keeps the input size), replicate-padded on the bottom/right to a
+   multiple of the VAE's downscaling factor (what diffusers' ``MarigoldDepthPipeline`` does);
+2. image latent = mean of the VAE posterior times ``scaling_factor`` (the VAE encoder runs without
+   gradients: it is frozen and nothing upstream of it trains);
+3. depth latent = zeros, or seeded Gaussian noise (``depth_latent_init="noise"``): the same field
+   for every image of a given size, so a batch, a crop view and a full view are comparable;
+4. one UNet call at the last training timestep ``t = T - 1`` (what ``timestep_spacing="trailing"``
+   with one step gives) on the concatenation ``[image latent, depth latent]`` (8 channels),
+   conditioned on the empty-prompt text embedding;
+5. predicted ``x0`` from the model output following the scheduler's ``prediction_type``
+   (``v_prediction``, ``epsilon`` or ``sample``); the scheduler's ``clip_sample`` /
+   thresholding and LCM's boundary scalings (``c_skip ~ 0``, ``c_out ~ 1`` at ``T - 1``) are not applied;
+6. VAE decode, mean over the 3 channels, clip to [-1, 1] (``clip_prediction``, as the pipeline),
+   affine to [0, 1], padding cut, resized (bilinear) to ``output_size``, the input size by default.
+
+``output == "depth"``: Marigold predicts affine-invariant depth in [0, 1] (0 near, 1 far), not
+disparity; scale and shift are unknown.
+
+The empty-text conditioning is the registered buffer ``empty_text_embedding`` of shape
+``(1, sequence, cross_attention_dim)`` (``(1, 2, 1024)`` for Marigold), broadcast over the batch, so
+no text encoder is needed at run time. Loading a folder takes it, in this order, from the
+``empty_text_embedding`` argument (a ``.pt`` file), ``empty_text_embedding.pt`` in the folder
+(written by :meth:`UNetDiffusion.save_pretrained`), or the folder's ``text_encoder/`` + ``tokenizer/``
+run once on ``""`` (what the pipeline computes) and then dropped.
+
+Parameter groups: ``self.model`` is the UNet, the part LoRA adapts. ``encoder_parameters()`` is
+the UNet's contracting half (``conv_in``, time embedding, down blocks, mid block) and
+``decoder_parameters()`` its expanding half (up blocks, output norm and conv): a partition of the
+UNet. The VAE is the fixed latent codec: frozen (``requires_grad=False``) and in neither group.
+
+LoRA targets: every ``nn.Linear`` and ``nn.Conv2d`` of the UNet except the timestep-embedding
+layers (``time_embedding.*`` and each resnet's ``time_emb_proj``). With a single fixed timestep
+those layers see a constant input, so an adapter on them is only a bias change; leaving them out
+is also what reproduces the 3D-Mirage paper's count for Marigold (16.2M parameters, 1.87%, at
+r=16; see :func:`marigold_lora_parameter_count`). ``include_time_embedding=True`` adds them.
+"""
+
+from __future__ import annotations
+
+import json
+from copy import deepcopy
+from pathlib import Path
+from typing import Any, Iterator, Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from backbones.base import DepthBackbone
+
+EMPTY_TEXT_FILE = "empty_text_embedding.pt"
+MODEL_INDEX = "model_index.json"
+DEFAULT_PROCESSING_RESOLUTION = 768  # Marigold's recommended value
+TIME_EMBEDDING_NAMES = ("time_embedding.", "time_emb_proj")
+ENCODER_CHILDREN = (
+    "conv_in", "time_proj", "time_embedding", "class_embedding", "add_embedding", "down_blocks", "mid_block"
+)
+
+TINY_VAE: dict[str, Any] = {
+    "in_channels": 3,
+    "out_channels": 3,
+    "down_block_types": ["DownEncoderBlock2D", "DownEncoderBlock2D"],
+    "up_block_types": ["UpDecoderBlock2D", "UpDecoderBlock2D"],
+    "block_out_channels": [8, 16],
+    "layers_per_block": 1,
+    "latent_channels": 4,
+    "norm_num_groups": 4,
+    "sample_size": 64,
+}
+TINY_UNET: dict[str, Any] = {
+    "sample_size": 32,
+    "in_channels": 8,  # image latent + depth latent
+    "out_channels": 4,
+    "down_block_types": ["DownBlock2D", "CrossAttnDownBlock2D"],
+    "up_block_types": ["CrossAttnUpBlock2D", "UpBlock2D"],
+    "block_out_channels": [16, 32],
+    "layers_per_block": 1,
+    "cross_attention_dim": 16,
+    "attention_head_dim": 4,
+    "norm_num_groups": 8,
+    "use_linear_projection": True,
+}
+# Marigold v1-1's scheduler, with set_alpha_to_one so that diffusers' one-step DDIM lands on x0.
+TINY_SCHEDULER: dict[str, Any] = {
+    "num_train_timesteps": 1000,
+    "beta_schedule": "scaled_linear",
+    "beta_start": 0.00085,
+    "beta_end": 0.012,
+    "prediction_type": "v_prediction",
+    "timestep_spacing": "trailing",
+    "rescale_betas_zero_snr": True,
+    "clip_sample": False,
+    "set_alpha_to_one": True,
+}
+TINY_TEXT_SEQUENCE = 2  # Marigold's empty prompt is [BOS, EOS]
+TINY_PROCESSING_RESOLUTION = 64
+
+# Marigold's UNet: Stable Diffusion 2 with an 8-channel input.
+MARIGOLD_UNET: dict[str, Any] = {
+    "sample_size": 96,
+    "in_channels": 8,
+    "out_channels": 4,
+    "down_block_types": ["CrossAttnDownBlock2D"] * 3 + ["DownBlock2D"],
+    "up_block_types": ["UpBlock2D"] + ["CrossAttnUpBlock2D"] * 3,
+    "block_out_channels": [320, 640, 1280, 1280],
+    "layers_per_block": 2,
+    "cross_attention_dim": 1024,
+    "attention_head_dim": [5, 10, 20, 20],
+    "use_linear_projection": True,
+    "norm_num_groups": 32,
+}
+
+OutputSize = Literal["input", "native"] | tuple[int, int]
+
+
+def unwrap(model: nn.Module) -> nn.Module:
+    """The library model inside a peft wrapper (``PeftModel``), or ``model`` itself."""
+    return model.get_base_model() if hasattr(model, "get_base_model") else model
+
+
+def lora_target_names(unet: nn.Module, include_time_embedding: bool = False) -> list[str]:
+    """Names of the UNet's ``nn.Linear`` / ``nn.Conv2d`` modules LoRA attaches to (see module doc).
+
+    Layers already wrapped by peft are named as before wrapping (``.base_layer`` dropped, the
+    adapters' own ``lora_*`` layers skipped).
+    """
+    names = []
+    for name, module in unwrap(unet).named_modules():
+        if not isinstance(module, (nn.Linear, nn.Conv2d)) or "lora_" in name:
+            continue
+        if not include_time_embedding and any(part in name for part in TIME_EMBEDDING_NAMES):
+            continue
+        names.append(name.removesuffix(".base_layer"))
+    return names
+
+
+def lora_parameter_count(model: nn.Module, target_names: list[str], rank: int) -> int:
+    """LoRA parameters for ``target_names`` at ``rank``: r(in + out) per Linear, r(in k k + out) per Conv2d."""
+    modules = dict(model.named_modules())
+    count = 0
+    for name in target_names:
+        module = modules[name]
+        if isinstance(module, nn.Linear):
+            count += rank * (module.in_features + module.out_features)
+        elif isinstance(module, nn.Conv2d):
+            kernel_height, kernel_width = module.kernel_size
+            count += rank * (module.in_channels // module.groups * kernel_height * kernel_width + module.out_channels)
+        else:
+            raise TypeError(f"backbones/unet_diffusion.py: {name} is a {type(module).__name__}, not Linear/Conv2d")
+    return count
+
+
+def marigold_lora_parameter_count(rank: int = 16, include_time_embedding: bool = False) -> tuple[int, int]:
+    """(LoRA parameters, UNet parameters) of Marigold's UNet, built on the meta device (no memory)."""
+    from diffusers import UNet2DConditionModel
+
+    with torch.device("meta"):
+        unet = UNet2DConditionModel(**MARIGOLD_UNET)
+    targets = lora_target_names(unet, include_time_embedding)
+    return lora_parameter_count(unet, targets, rank), sum(p.numel() for p in unet.parameters())
+
+
+def _merge(base: dict[str, Any], overrides: dict[str, Any] | None) -> dict[str, Any]:
+    merged = deepcopy(base)
+    merged.update(deepcopy(overrides or {}))
+    return merged
+
+
+def _resolve_file(pretrained: str, filename: str) -> Path | None:
+    """``filename`` inside a local folder or a hub repo, ``None`` when it is not there."""
+    local = Path(pretrained) / filename
+    if local.is_file():
+        return local
+    if Path(pretrained).is_dir():
+        return None
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+
+    try:
+        return Path(hf_hub_download(pretrained, filename))
+    except (EntryNotFoundError, LocalEntryNotFoundError, OSError):
+        return None
+
+
+def _scheduler_from_pretrained(pretrained: str):
+    import diffusers
+
+    config_file = _resolve_file(pretrained, "scheduler/scheduler_config.json")
+    class_name = "DDIMScheduler"
+    if config_file is not None:
+        class_name = json.loads(config_file.read_text()).get("_class_name", class_name)
+    scheduler_class = getattr(diffusers, class_name, None)
+    if scheduler_class is None:
+        raise ValueError(f"backbones/unet_diffusion.py: unknown scheduler class {class_name!r} in {pretrained}/scheduler")
+    return scheduler_class.from_pretrained(pretrained, subfolder="scheduler")
+
+
+def _empty_text_from_encoder(pretrained: str) -> torch.Tensor | None:
+    """The pipeline's empty-prompt embedding, from ``text_encoder/`` + ``tokenizer/`` if present."""
+    if _resolve_file(pretrained, "text_encoder/config.json") is None:
+        return None
+    from transformers import AutoTokenizer, CLIPTextModel
+
+    tokenizer = AutoTokenizer.from_pretrained(pretrained, subfolder="tokenizer")
+    text_encoder = CLIPTextModel.from_pretrained(pretrained, subfolder="text_encoder").eval()
+    tokens = tokenizer("", padding="do_not_pad", return_tensors="pt")  # [BOS, EOS]: nothing to truncate
+    with torch.no_grad():
+        return text_encoder(tokens.input_ids)[0].float()
+
+
+def _load_embedding(path: str | Path) -> torch.Tensor:
+    embedding = torch.load(path, map_location="cpu", weights_only=True)
+    if not torch.is_tensor(embedding):
+        raise ValueError(f"backbones/unet_diffusion.py: {path} holds a {type(embedding).__name__}, not a tensor")
+    return embedding
+
+
+class UNetDiffusion(DepthBackbone):
+    """Single-step Marigold: VAE + 8-channel UNet, predicting affine-invariant depth in [0, 1].
+
+    Args:
+        pretrained: local folder or hub id in diffusers layout (``unet/``, ``vae/``, ``scheduler/``,
+            optional ``text_encoder/`` + ``tokenizer/``); a local folder loads offline. ``None``
+            builds a tiny random model.
+        config: overrides of the tiny model, ``{"unet": {...}, "vae": {...}, "scheduler": {...},
+            "text_sequence": int}`` (``None`` for ``pretrained``).
+        processing_resolution: longer side of the processed image; ``0`` = input size. Default:
+            ``default_processing_resolution`` of the folder's ``model_index.json``, else 768; 64 when tiny.
+        output_size: ``"input"`` (default), a fixed ``(h, w)``, or ``"native"`` (processing size).
+        depth_latent_init: ``"zeros"`` or ``"noise"`` (Gaussian drawn from ``noise_seed``).
+        noise_seed: seed of the noise depth latent.
+        clip_prediction: clip the decoded depth to [-1, 1] before the affine map (as the pipeline).
+        empty_text_embedding: path of a ``.pt`` tensor overriding the folder's empty-text embedding.
+        seed: seed of the tiny random model (the global RNG is left untouched).
+    """
+
+    output = "depth"
+
+    def __init__(
+        self,
+        pretrained: str | None = None,
+        config: dict[str, Any] | None = None,
+        processing_resolution: int | None = None,
+        output_size: OutputSize = "input",
+        depth_latent_init: Literal["zeros", "noise"] = "zeros",
+        noise_seed: int = 0,
+        clip_prediction: bool = True,
+        empty_text_embedding: str | None = None,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+
+        if pretrained is not None:
+            if config:
+                raise ValueError("backbones/unet_diffusion.py: pass either `pretrained` or `config` overrides, not both")
+            self.model = UNet2DConditionModel.from_pretrained(pretrained, subfolder="unet")
+            self.vae = AutoencoderKL.from_pretrained(pretrained, subfolder="vae")
+            self.scheduler = _scheduler_from_pretrained(pretrained)
+            embedding = self._pretrained_empty_text(pretrained, empty_text_embedding)
+            index_file = _resolve_file(pretrained, MODEL_INDEX)
+            index = json.loads(index_file.read_text()) if index_file else {}
+            default_resolution = index.get("default_processing_resolution") or DEFAULT_PROCESSING_RESOLUTION
+        else:
+            config = config or {}
+            unknown = set(config) - {"unet", "vae", "scheduler", "text_sequence"}
+            if unknown:
+                raise ValueError(f"backbones/unet_diffusion.py: unknown config keys {sorted(unknown)}")
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                self.vae = AutoencoderKL(**_merge(TINY_VAE, config.get("vae")))
+                self.model = UNet2DConditionModel(**_merge(TINY_UNET, config.get("unet")))
+                text_shape = (1, config.get("text_sequence", TINY_TEXT_SEQUENCE), self.model.config.cross_attention_dim)
+                embedding = torch.randn(text_shape)
+            if empty_text_embedding is not None:
+                embedding = _load_embedding(empty_text_embedding)
+            self.scheduler = DDIMScheduler(**_merge(TINY_SCHEDULER, config.get("scheduler")))
+            default_resolution = TINY_PROCESSING_RESOLUTION
+
+        if embedding.ndim == 2:
+            embedding = embedding.unsqueeze(0)
+        cross_dim = self.model.config.cross_attention_dim
+        if embedding.ndim != 3 or embedding.shape[0] != 1 or embedding.shape[-1] != cross_dim:
+            raise ValueError(
+                f"backbones/unet_diffusion.py: empty-text embedding must be (1, sequence, {cross_dim}), "
+                f"got {tuple(embedding.shape)}"
+            )
+        self.register_buffer("empty_text_embedding", embedding.to(self.model.dtype))
+
+        self.vae.requires_grad_(False)  # the latent codec stays fixed; only the UNet is adapted
+        self.vae.eval()
+        self.model.eval()
+        # Cached so forward keeps working when a LoRA wrapper replaces self.model.
+        self.latent_channels = self.vae.config.latent_channels
+        self.scaling_factor = self.vae.config.scaling_factor
+        self.vae_scale_factor = 2 ** (len(self.vae.config.block_out_channels) - 1)
+        if self.model.config.in_channels != 2 * self.latent_channels:
+            raise ValueError(
+                f"backbones/unet_diffusion.py: the UNet takes {self.model.config.in_channels} channels; "
+                f"image + depth latents need {2 * self.latent_channels}"
+            )
+
+        self.timestep = self.scheduler.config.num_train_timesteps - 1
+        self.prediction_type = self.scheduler.config.prediction_type
+        alpha_bar = float(self.scheduler.alphas_cumprod[self.timestep])
+        if self.prediction_type not in ("v_prediction", "epsilon", "sample"):
+            raise ValueError(f"backbones/unet_diffusion.py: unsupported prediction_type {self.prediction_type!r}")
+        if self.prediction_type == "epsilon" and alpha_bar <= 1e-8:
+            raise ValueError(
+                "backbones/unet_diffusion.py: an epsilon-prediction UNet cannot give x0 at a zero-SNR last timestep"
+            )
+        self.signal_scale, self.noise_scale = alpha_bar**0.5, (1.0 - alpha_bar) ** 0.5
+
+        self.processing_resolution = default_resolution if processing_resolution is None else int(processing_resolution)
+        if self.processing_resolution < 0:
+            raise ValueError("backbones/unet_diffusion.py: processing_resolution must be >= 0 (0 = input size)")
+        if depth_latent_init not in ("zeros", "noise"):
+            raise ValueError(
+                f"backbones/unet_diffusion.py: depth_latent_init must be 'zeros' or 'noise', got {depth_latent_init!r}"
+            )
+        if output_size in ("input", "native"):
+            self.output_size = output_size
+        elif isinstance(output_size, (tuple, list)) and len(output_size) == 2:
+            self.output_size = (int(output_size[0]), int(output_size[1]))
+        else:
+            raise ValueError(
+                f"backbones/unet_diffusion.py: output_size must be 'input', 'native' or (h, w), got {output_size!r}"
+            )
+        self.depth_latent_init = depth_latent_init
+        self.noise_seed = noise_seed
+        self.clip_prediction = clip_prediction
+
+    @staticmethod
+    def _pretrained_empty_text(pretrained: str, override: str | None) -> torch.Tensor:
+        if override is not None:
+            return _load_embedding(override)
+        saved = _resolve_file(pretrained, EMPTY_TEXT_FILE)
+        if saved is not None:
+            return _load_embedding(saved)
+        encoded = _empty_text_from_encoder(pretrained)
+        if encoded is None:
+            raise FileNotFoundError(
+                f"backbones/unet_diffusion.py: {pretrained} has neither {EMPTY_TEXT_FILE} nor text_encoder/ + "
+                "tokenizer/; pass empty_text_embedding='path/to/embedding.pt' (a (1, sequence, dim) tensor)"
+            )
+        return encoded
+
+    @property
+    def unet(self) -> nn.Module:
+        return self.model
+
+    # ---------------------------------------------------------------- forward
+    def processing_shape(self, height: int, width: int) -> tuple[int, int]:
+        """Size the images are resized to before padding: longer side = ``processing_resolution``."""
+        if self.processing_resolution == 0:
+            return height, width
+        longer = max(height, width)
+        new_height = height * self.processing_resolution // longer
+        new_width = width * self.processing_resolution // longer
+        if new_height == 0 or new_width == 0:
+            raise ValueError(f"backbones/unet_diffusion.py: extreme aspect ratio {height} x {width}")
+        return new_height, new_width
+
+    def initial_depth_latent(self, image_latent: torch.Tensor) -> torch.Tensor:
+        """Depth latent (B, C, h, w) the single step starts from: zeros or one seeded noise field."""
+        if self.depth_latent_init == "zeros":
+            return torch.zeros_like(image_latent)
+        generator = torch.Generator().manual_seed(self.noise_seed)  # on CPU: the same field on every device
+        noise = torch.randn((1, *image_latent.shape[1:]), generator=generator)
+        return noise.to(image_latent).expand_as(image_latent)
+
+    def predicted_original(self, model_output: torch.Tensor, depth_latent: torch.Tensor) -> torch.Tensor:
+        """x0 from the UNet output at ``t = T - 1`` by the scheduler's ``prediction_type``."""
+        if self.prediction_type == "v_prediction":
+            return self.signal_scale * depth_latent - self.noise_scale * model_output
+        if self.prediction_type == "epsilon":
+            return (depth_latent - self.noise_scale * model_output) / self.signal_scale
+        return model_output
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """``images`` (B, 3, H, W) in [0, 1] -> affine-invariant depth (B, 1, *output size) in [0, 1]."""
+        self.check_images(images)
+        batch, _, height, width = images.shape
+        dtype = self.empty_text_embedding.dtype
+        pixels = images.to(dtype) * 2.0 - 1.0
+        processed = self.processing_shape(height, width)
+        if processed != (height, width):
+            pixels = F.interpolate(pixels, size=processed, mode="bilinear", antialias=True)
+        pad_height, pad_width = -processed[0] % self.vae_scale_factor, -processed[1] % self.vae_scale_factor
+        pixels = F.pad(pixels, (0, pad_width, 0, pad_height), mode="replicate")
+
+        with torch.no_grad():
+            image_latent = self.vae.encode(pixels).latent_dist.mean * self.scaling_factor
+        depth_latent = self.initial_depth_latent(image_latent)
+        timestep = torch.full((batch,), self.timestep, device=images.device, dtype=torch.long)
+        text = self.empty_text_embedding.expand(batch, -1, -1)
+        model_output = self.model(
+            torch.cat([image_latent, depth_latent], dim=1), timestep, encoder_hidden_states=text, return_dict=False
+        )[0]
+        depth_latent = self.predicted_original(model_output, depth_latent)
+        decoded = self.vae.decode(depth_latent / self.scaling_factor, return_dict=False)[0]
+        depth = decoded.mean(dim=1, keepdim=True)
+        if self.clip_prediction:
+            depth = depth.clamp(-1.0, 1.0)
+        depth = (depth + 1.0) / 2.0
+        depth = depth[..., : processed[0], : processed[1]]
+
+        target = {"input": (height, width), "native": processed}.get(self.output_size, self.output_size)
+        if tuple(depth.shape[-2:]) != tuple(target):
+            depth = F.interpolate(depth, size=target, mode="bilinear", align_corners=False)
+        return depth
+
+    # ---------------------------------------------------------------- contract
+    @property
+    def prediction_size(self) -> tuple[int, int] | None:
+        return self.output_size if isinstance(self.output_size, tuple) else None
+
+    def lora_target_modules(self, include_attention: bool = False, include_time_embedding: bool = False) -> list[str]:
+        """Every Linear / Conv2d of the UNet (attention included anyway), timestep embedding on request."""
+        return lora_target_names(self.model, include_time_embedding)
+
+    def _unet_halves(self, encoder: bool) -> Iterator[nn.Parameter]:
+        for name, child in unwrap(self.model).named_children():
+            if (name in ENCODER_CHILDREN) == encoder:
+                yield from child.parameters()
+
+    def encoder_parameters(self) -> Iterator[nn.Parameter]:
+        """The UNet's contracting half: ``conv_in``, time embedding, down blocks, mid block."""
+        return self._unet_halves(encoder=True)
+
+    def decoder_parameters(self) -> Iterator[nn.Parameter]:
+        """The UNet's expanding half: up blocks, ``conv_norm_out``, ``conv_out`` (the VAE is in neither)."""
+        return self._unet_halves(encoder=False)
+
+    def save_pretrained(self, path: str) -> None:
+        """Write the diffusers layout: ``unet/``, ``vae/``, ``scheduler/``, ``empty_text_embedding.pt``,
+        and a ``model_index.json`` (MarigoldDepthPipeline, no text encoder) with the processing resolution."""
+        import diffusers
+
+        root = Path(path)
+        root.mkdir(parents=True, exist_ok=True)
+        self.model.save_pretrained(root / "unet")
+        self.vae.save_pretrained(root / "vae")
+        self.scheduler.save_pretrained(root / "scheduler")
+        torch.save(self.empty_text_embedding.detach().cpu().clone(), root / EMPTY_TEXT_FILE)
+        index = {
+            "_class_name": "MarigoldDepthPipeline",
+            "_diffusers_version": diffusers.__version__,
+            "unet": ["diffusers", type(self.model).__name__],
+            "vae": ["diffusers", type(self.vae).__name__],
+            "scheduler": ["diffusers", type(self.scheduler).__name__],
+            "text_encoder": [None, None],
+            "tokenizer": [None, None],
+            "prediction_type": "depth",
+            "scale_invariant": True,
+            "shift_invariant": True,
+            "default_denoising_steps": 1,
+            "default_processing_resolution": self.processing_resolution,
+        }
+        (root / MODEL_INDEX).write_text(json.dumps(index, indent=2) + "\n")

@@ -1,0 +1,214 @@
+"""Marigold-style adapter: equality with diffusers' MarigoldDepthPipeline, save/reload, determinism,
+the empty-text buffer, x0 by prediction type, LoRA targets and the Marigold LoRA count."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from backbones.unet_diffusion import (
+    EMPTY_TEXT_FILE,
+    UNetDiffusion,
+    lora_parameter_count,
+    marigold_lora_parameter_count,
+)
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def adapter() -> UNetDiffusion:
+    return UNetDiffusion()
+
+
+@pytest.fixture(scope="module")
+def saved(adapter: UNetDiffusion, tmp_path_factory) -> str:
+    folder = tmp_path_factory.mktemp("marigold")
+    adapter.save_pretrained(str(folder))
+    return str(folder)
+
+
+def _images(batch: int, height: int, width: int, seed: int = 0) -> torch.Tensor:
+    return torch.rand(batch, 3, height, width, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize("depth_latent_init", ["zeros", "noise"])
+def test_matches_diffusers_marigold_pipeline(adapter, saved, depth_latent_init):
+    from diffusers import MarigoldDepthPipeline
+
+    pipe = MarigoldDepthPipeline.from_pretrained(saved, text_encoder=None, tokenizer=None)
+    pipe.set_progress_bar_config(disable=True)
+    pipe.empty_text_embedding = torch.load(f"{saved}/{EMPTY_TEXT_FILE}")
+    ours = copy.copy(adapter)
+    ours.depth_latent_init = depth_latent_init
+    images = _images(1, 56, 70)
+    # 56 x 70 -> 51 x 64 at resolution 64 -> padded 52 x 64 -> latent 26 x 32 (VAE factor 2).
+    start = ours.initial_depth_latent(torch.zeros(1, 4, 26, 32))
+    reference = pipe(
+        images,
+        num_inference_steps=1,
+        ensemble_size=1,
+        processing_resolution=64,
+        latents=start,
+        output_type="pt",
+    ).prediction
+    with torch.no_grad():
+        prediction = ours(images)
+    assert reference.shape == prediction.shape == (1, 1, 56, 70)
+    torch.testing.assert_close(prediction, reference, atol=1e-5, rtol=0)
+
+
+def test_save_and_reload_with_adapter(adapter, saved):
+    reloaded = UNetDiffusion(pretrained=saved)
+    assert reloaded.processing_resolution == adapter.processing_resolution  # from model_index.json
+    torch.testing.assert_close(reloaded.empty_text_embedding, adapter.empty_text_embedding, atol=0, rtol=0)
+    images = _images(2, 64, 48)
+    with torch.no_grad():
+        torch.testing.assert_close(reloaded(images), adapter(images), atol=1e-6, rtol=0)
+
+
+def test_plain_diffusers_loads_the_components(adapter, saved):
+    from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+
+    unet = UNet2DConditionModel.from_pretrained(saved, subfolder="unet")
+    vae = AutoencoderKL.from_pretrained(saved, subfolder="vae")
+    scheduler = DDIMScheduler.from_pretrained(saved, subfolder="scheduler")
+    assert scheduler.config.timestep_spacing == "trailing"
+    for loaded, ours in ((unet, adapter.unet), (vae, adapter.vae)):
+        theirs, mine = loaded.state_dict(), ours.state_dict()
+        assert theirs.keys() == mine.keys()
+        assert all(torch.equal(theirs[key], mine[key]) for key in mine)
+    assert json.loads(Path(saved, "model_index.json").read_text())["default_processing_resolution"] == 64
+
+
+def test_deterministic_and_batch_invariant(adapter):
+    images = _images(2, 56, 70, seed=4)
+    noisy = copy.copy(adapter)
+    noisy.depth_latent_init = "noise"
+    with torch.no_grad():
+        for model in (adapter, noisy):
+            first, second = model(images), model(images)
+            assert torch.equal(first, second)
+            torch.testing.assert_close(model(images[1:]), first[1:], atol=1e-5, rtol=0)
+        assert (adapter(images) - noisy(images)).abs().max() > 1e-4  # the noise start is used
+
+
+def test_prediction_is_affine_depth_and_varies(adapter):
+    with torch.no_grad():
+        depth = adapter(_images(2, 64, 48, seed=5))
+    assert adapter.output == "depth"
+    assert depth.shape == (2, 1, 64, 48) and torch.isfinite(depth).all()
+    assert depth.min() >= 0 and depth.max() <= 1
+    assert (depth.flatten(1).std(dim=1) > 1e-2).all()
+
+
+def test_empty_text_buffer(adapter):
+    assert adapter.empty_text_embedding.shape == (1, 2, 16)
+    assert "empty_text_embedding" in dict(adapter.named_buffers())
+    assert "empty_text_embedding" in adapter.state_dict()
+    with torch.no_grad():
+        assert adapter(_images(3, 32, 40)).shape == (3, 1, 32, 40)  # broadcast over the batch
+
+
+def test_empty_text_from_text_encoder_and_missing(adapter, saved, tmp_path):
+    import shutil
+
+    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+
+    folder = tmp_path / "with_text_encoder"
+    shutil.copytree(saved, folder)
+    (folder / EMPTY_TEXT_FILE).unlink()
+    with pytest.raises(FileNotFoundError, match="empty_text_embedding"):
+        UNetDiffusion(pretrained=str(folder))
+
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1, "a</w>": 2, "a": 3}
+    (tmp_path / "vocab.json").write_text(json.dumps(vocab))
+    (tmp_path / "merges.txt").write_text("#version: 0.2\n")
+    tokenizer = CLIPTokenizer(str(tmp_path / "vocab.json"), str(tmp_path / "merges.txt"), model_max_length=77)
+    tokenizer.save_pretrained(str(folder / "tokenizer"))
+    text_config = CLIPTextConfig(
+        vocab_size=4, hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
+        max_position_embeddings=77, bos_token_id=0, eos_token_id=1, pad_token_id=1,
+    )
+    torch.manual_seed(0)
+    text_encoder = CLIPTextModel(text_config).eval()
+    text_encoder.save_pretrained(str(folder / "text_encoder"))
+    with torch.no_grad():
+        expected = text_encoder(torch.tensor([[0, 1]]))[0]  # "" -> [BOS, EOS]
+    loaded = UNetDiffusion(pretrained=str(folder))
+    assert loaded.empty_text_embedding.shape == (1, 2, 16)
+    torch.testing.assert_close(loaded.empty_text_embedding, expected, atol=1e-6, rtol=0)
+
+
+def test_output_size_option(adapter):
+    images = _images(1, 56, 70)
+    fixed, native = copy.copy(adapter), copy.copy(adapter)
+    fixed.output_size, native.output_size = (20, 30), "native"
+    with torch.no_grad():
+        assert fixed(images).shape == (1, 1, 20, 30)
+        assert native(images).shape == (1, 1, 51, 64)  # longer side 64: 56 * 64 / 70 = 51.2
+    assert fixed.prediction_size == (20, 30) and adapter.prediction_size is None
+    with pytest.raises(ValueError, match="output_size"):
+        UNetDiffusion(output_size="full")
+
+
+@pytest.mark.parametrize("prediction_type", ["v_prediction", "epsilon", "sample"])
+def test_predicted_x0_agrees_with_ddim_step(prediction_type):
+    model = UNetDiffusion(
+        config={"scheduler": {"prediction_type": prediction_type, "rescale_betas_zero_snr": False}}
+    )
+    scheduler = copy.deepcopy(model.scheduler)
+    scheduler.set_timesteps(1)
+    assert int(scheduler.timesteps[0]) == model.timestep == 999
+    generator = torch.Generator().manual_seed(6)
+    output, sample = torch.randn(2, 4, 8, 8, generator=generator), torch.randn(2, 4, 8, 8, generator=generator)
+    expected = scheduler.step(output, 999, sample).pred_original_sample
+    torch.testing.assert_close(model.predicted_original(output, sample), expected, atol=1e-4, rtol=1e-4)
+
+
+def test_epsilon_at_zero_snr_is_an_error():
+    with pytest.raises(ValueError, match="zero-SNR"):
+        UNetDiffusion(config={"scheduler": {"prediction_type": "epsilon", "rescale_betas_zero_snr": True}})
+
+
+def test_lora_targets_groups_and_gradients(adapter):
+    from peft import LoraConfig, inject_adapter_in_model
+
+    layers = {name: m for name, m in adapter.unet.named_modules() if isinstance(m, (nn.Linear, nn.Conv2d))}
+    time_layers = {name for name in layers if "time_emb" in name}
+    targets = adapter.lora_target_modules()
+    assert set(targets) == set(layers) - time_layers and time_layers
+    assert set(adapter.lora_target_modules(include_time_embedding=True)) == set(layers)
+
+    encoder = {id(p) for p in adapter.encoder_parameters()}
+    decoder = {id(p) for p in adapter.decoder_parameters()}
+    assert encoder and decoder and not encoder & decoder
+    assert encoder | decoder == {id(p) for p in adapter.unet.parameters()}
+    assert not {id(p) for p in adapter.vae.parameters()} & (encoder | decoder)
+    assert not any(p.requires_grad for p in adapter.vae.parameters())
+
+    student = copy.deepcopy(adapter)
+    inject_adapter_in_model(LoraConfig(r=4, lora_alpha=8, target_modules=targets), student.model)
+    lora_count = sum(p.numel() for name, p in student.named_parameters() if "lora_" in name)
+    assert lora_count == lora_parameter_count(adapter.unet, targets, rank=4)
+    student(_images(2, 32, 40)).mean().backward()
+    with_grad = [name for name, p in student.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0]
+    assert with_grad and all("lora_" in name for name in with_grad)
+
+
+def test_marigold_lora_count_matches_the_paper():
+    # 3D-Mirage paper: LoRA r=16 on Marigold's UNet = 16.2M parameters, about 1.87% of the UNet.
+    lora, total = marigold_lora_parameter_count(rank=16)
+    assert abs(total / 1e6 - 865.9) < 0.1  # Stable Diffusion 2's UNet with an 8-channel conv_in
+    assert abs(lora / 1e6 - 16.2) < 0.05
+    assert abs(100 * lora / total - 1.87) < 0.01
+
+
+def test_pretrained_and_config_together_is_an_error(saved):
+    with pytest.raises(ValueError, match="unet_diffusion.py"):
+        UNetDiffusion(pretrained=saved, config={"unet": {}})
