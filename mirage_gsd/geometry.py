@@ -11,8 +11,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 import torch.nn.functional as F
-from kornia.filters import filter2d
-from kornia.morphology import dilation
 
 EPS_L = 1e-12
 
@@ -169,11 +167,18 @@ def quantile_normalize(
 
 
 def dilate(mask: torch.Tensor, size: int) -> torch.Tensor:
-    """Binary dilation of ``mask`` (B, 1, H, W) by a ``size x size`` square -> float {0, 1}."""
+    """Binary dilation of ``mask`` (B, 1, H, W) by a ``size x size`` square -> float {0, 1}.
+
+    Equal to ``kornia.morphology.dilation`` with a flat square kernel (a test checks it), computed
+    as a stride-1 max-pool, which is about 100x faster at 518x686 on the CPU. ``size`` is odd.
+    """
     check_map(mask, "mask")
+    if size % 2 != 1:
+        raise ValueError(f"dilation size must be odd, got {size}")
     m = _as_bool(mask).to(torch.float32)
-    kernel = torch.ones(size, size, device=m.device, dtype=m.dtype)
-    return dilation(m, kernel, engine="convolution")
+    # a square is separable: a row max then a column max (2k compares a pixel instead of k^2)
+    rows = F.max_pool2d(m, (1, size), stride=1, padding=(0, size // 2))
+    return F.max_pool2d(rows, (size, 1), stride=1, padding=(size // 2, 0))
 
 
 def background_mask(roi: torch.Tensor, margin: int = 4) -> torch.Tensor:
@@ -225,9 +230,11 @@ def masked_smooth(x: torch.Tensor, mask: torch.Tensor, sigma: float = 4.0, size:
     size = size or 4 * 3 + 1
     m = _as_bool(mask).to(x.dtype)
     k = gaussian_kernel1d(sigma, size, x.device, x.dtype)
-    kernel = (k[:, None] * k[None, :])[None]
-    num = filter2d(x * m, kernel, border_type="constant")
-    den = filter2d(m, kernel, border_type="constant")
+    # separable, zero-padded; numerator and denominator share one pass as a batch of 2B maps
+    both = torch.cat([x * m, m], 0)
+    both = F.conv2d(both, k.view(1, 1, 1, -1), padding=(0, size // 2))
+    both = F.conv2d(both, k.view(1, 1, -1, 1), padding=(size // 2, 0))
+    num, den = both[: x.shape[0]], both[x.shape[0] :]
     return torch.where(den > 1e-6, num / den.clamp_min(1e-6), x)
 
 
@@ -302,10 +309,14 @@ def fit_planes(z: torch.Tensor, weights: torch.Tensor, ridge: float = 1e-3) -> t
     if weights.ndim != 4 or weights.shape[0] != z.shape[0] or weights.shape[2:] != z.shape[2:]:
         raise ValueError(f"weights must be (B, K, H, W) matching z {tuple(z.shape)}, got {tuple(weights.shape)}")
     gx, gy = pixel_coords(z.shape[2], z.shape[3], z.device, z.dtype)
-    basis = torch.stack([gx, gy, torch.ones_like(gx)], dim=-1).flatten(1, 3)[0]  # (HW, 3)
-    w = weights.flatten(2)  # (B, K, HW)
-    gram = torch.einsum("bkn,ni,nj->bkij", w, basis, basis)
-    rhs = torch.einsum("bkn,ni,bn->bki", w, basis, z.flatten(1))
+    basis = torch.stack([gx, gy, torch.ones_like(gx)], dim=-1).flatten(0, 3)  # (HW, 3)
+    b, k = weights.shape[:2]
+    w = weights.reshape(b * k, -1).to(z.dtype)
+    # moments by one matmul each: sum_n w_n [x y 1]^T [x y 1] and sum_n w_n z_n [x y 1]
+    outer = (basis[:, :, None] * basis[:, None, :]).flatten(1)  # (HW, 9)
+    gram = (w @ outer).view(b, k, 3, 3)
+    zw = (w.view(b, k, -1) * z.flatten(1)[:, None, :]).reshape(b * k, -1)
+    rhs = (zw @ basis).view(b, k, 3)
     gram = gram + ridge * torch.eye(3, device=z.device, dtype=z.dtype)
     return torch.linalg.solve(gram, rhs)
 
