@@ -1,0 +1,164 @@
+"""Rank-aware batch sampler interleaving illusion and negative batches ``ratio``:1 (DESIGN.md, GSD).
+
+Index space (what the train dataset concatenates): illusion items ``[0, n_illusion)`` then
+negatives ``[n_illusion, n_illusion + n_negative)``. Every batch is homogeneous, so a loss can
+branch per batch: ``ratio`` illusion batches, one negative batch, repeated. Illusions define the
+epoch; negatives cycle (reshuffled on every pass) as often as the pattern needs them.
+
+Under DDP each rank takes a disjoint strided shard of the shuffled illusion indices and of the
+negative indices (the permutation is seeded by ``(seed, epoch)``, identical on every rank), pads
+its illusion shard with its own items up to the common length, and therefore yields the same
+number of batches with the same illusion/negative pattern as every other rank: collectives line up.
+
+Lightning: pass it as ``DataLoader(batch_sampler=...)`` and build the Trainer with
+``use_distributed_sampler=False``, or Lightning tries to re-instantiate it around a
+``DistributedSampler`` (it shards itself). Lightning calls ``set_epoch`` only on
+``dataloader.sampler`` and ``dataloader.batch_sampler.sampler``, so :attr:`sampler` is the sampler
+itself and ``set_epoch`` arrives here at every epoch start (it also reaches ``on_set_epoch``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Iterator
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import Sampler
+
+
+def _replicas_and_rank(num_replicas: int | None, rank: int | None) -> tuple[int, int]:
+    distributed = dist.is_available() and dist.is_initialized()
+    if num_replicas is None:
+        num_replicas = dist.get_world_size() if distributed else 1
+    if rank is None:
+        rank = dist.get_rank() if distributed else 0
+    if num_replicas < 1:
+        raise ValueError(f"num_replicas must be >= 1, got {num_replicas}")
+    if not 0 <= rank < num_replicas:
+        raise ValueError(f"rank must lie in [0, {num_replicas}), got {rank}")
+    return num_replicas, rank
+
+
+class InterleavedBatchSampler(Sampler[list[int]]):
+    """Yields homogeneous index batches: ``ratio`` illusion batches, then one negative batch.
+
+    ``drop_last`` drops the incomplete last illusion batch (and, as ``DistributedSampler`` does,
+    the illusion tail that does not split evenly across ranks); negative batches are always full.
+    ``on_set_epoch(epoch)`` is called by :meth:`set_epoch` (the datamodule points it at the train
+    dataset so fresh crops follow the epoch).
+    """
+
+    def __init__(
+        self,
+        n_illusion: int,
+        n_negative: int,
+        batch_size: int,
+        ratio: int = 4,
+        shuffle: bool = True,
+        seed: int = 1337,
+        drop_last: bool = False,
+        num_replicas: int | None = None,
+        rank: int | None = None,
+        on_set_epoch: Callable[[int], None] | None = None,
+    ):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if ratio < 1:
+            raise ValueError(f"ratio (illusion batches per negative batch) must be >= 1, got {ratio}")
+        if n_illusion < 0 or n_negative < 0:
+            raise ValueError(f"item counts must be >= 0, got n_illusion={n_illusion}, n_negative={n_negative}")
+        self.num_replicas, self.rank = _replicas_and_rank(num_replicas, rank)
+        if n_illusion < self.num_replicas:
+            raise ValueError(f"{n_illusion} illusion item(s) cannot be shared by {self.num_replicas} ranks")
+        self.n_illusion, self.n_negative = n_illusion, n_negative
+        self.batch_size, self.ratio = batch_size, ratio
+        self.shuffle, self.seed, self.drop_last = shuffle, seed, drop_last
+        self.on_set_epoch = on_set_epoch
+        self.epoch = 0
+
+    @property
+    def sampler(self) -> "InterleavedBatchSampler":
+        """Where Lightning looks for ``set_epoch`` on a batch sampler; this one is its own index source."""
+        return self
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+        if self.on_set_epoch is not None:
+            self.on_set_epoch(self.epoch)
+
+    # ----------------------------------------------------------------------------------- counts
+
+    @property
+    def illusions_per_rank(self) -> int:
+        if self.drop_last:
+            return self.n_illusion // self.num_replicas
+        return math.ceil(self.n_illusion / self.num_replicas)
+
+    @property
+    def illusion_batches(self) -> int:
+        per_rank = self.illusions_per_rank
+        return per_rank // self.batch_size if self.drop_last else math.ceil(per_rank / self.batch_size)
+
+    @property
+    def negative_batches(self) -> int:
+        return self.illusion_batches // self.ratio if self.n_negative else 0
+
+    def __len__(self) -> int:
+        return self.illusion_batches + self.negative_batches
+
+    # ----------------------------------------------------------------------------------- order
+
+    def _order(self, n: int, stream: int, rounds: int = 0) -> np.ndarray:
+        """Permutation of ``range(n)`` shared by all ranks: seeded by (seed, epoch, stream, round)."""
+        if not self.shuffle:
+            return np.arange(n)
+        return np.random.default_rng([self.seed, self.epoch, stream, rounds]).permutation(n)
+
+    def _illusion_shard(self) -> np.ndarray:
+        order = self._order(self.n_illusion, stream=0)
+        if self.drop_last:
+            order = order[: self.illusions_per_rank * self.num_replicas]
+        shard = order[self.rank :: self.num_replicas]
+        # pad with this rank's own items so shards stay disjoint as sets yet equally long
+        return np.resize(shard, self.illusions_per_rank)
+
+    def _negative_stream(self, count: int) -> np.ndarray:
+        """``count`` negative indices for this rank: its shard, reshuffled on every pass."""
+        if count == 0:
+            return np.zeros(0, dtype=np.int64)
+        order = self._order(self.n_negative, stream=1)
+        # the partition is fixed for the epoch (shards stay disjoint); fewer negatives than ranks: all share
+        shard = order[self.rank :: self.num_replicas] if self.n_negative >= self.num_replicas else order
+        passes = [shard]
+        while len(passes) * len(shard) < count:
+            passes.append(shard[self._order(len(shard), stream=2, rounds=len(passes))])
+        return np.concatenate(passes)[:count] + self.n_illusion
+
+    def __iter__(self) -> Iterator[list[int]]:
+        illusions = self._illusion_shard()
+        negatives = self._negative_stream(self.negative_batches * self.batch_size)
+        for index in range(self.illusion_batches):
+            yield illusions[index * self.batch_size : (index + 1) * self.batch_size].tolist()
+            if (index + 1) % self.ratio == 0 and (index + 1) // self.ratio <= self.negative_batches:
+                k = (index + 1) // self.ratio - 1
+                yield negatives[k * self.batch_size : (k + 1) * self.batch_size].tolist()
+
+
+class SharedEpoch:
+    """An epoch number DataLoader workers read from shared memory (forked, spawned or persistent).
+
+    A dataset copied into a worker keeps this tensor's shared storage, so ``set`` in the main
+    process (from the sampler's ``set_epoch``, before the epoch's iterator is created) is seen
+    by every worker without recreating it.
+    """
+
+    def __init__(self, epoch: int = 0):
+        self._value = torch.full((), int(epoch), dtype=torch.int64).share_memory_()
+
+    def set(self, epoch: int) -> None:
+        self._value.fill_(int(epoch))
+
+    def get(self) -> int:
+        return int(self._value)
