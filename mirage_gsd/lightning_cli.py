@@ -1,0 +1,68 @@
+"""LightningCLI for ``fit``, ``validate``, ``test`` and ``predict``.
+
+Configs inject the backbone, LoRA settings, loss weights, optimizer and data (``class_path`` /
+``init_args``); an ablation is a YAML file. Defaults that reproduce the paper: AdamW 1e-4 with
+weight decay 0.01 (the module's default optimizer), gradient clipping at 1.0, one epoch, a rich
+progress bar and the best checkpoint chosen on the validation split's student DCS.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint, RichProgressBar
+from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.utilities import rank_zero_info
+
+from mirage_gsd.data.datamodule import MirageDataModule
+from mirage_gsd.module import GSDModule
+
+
+class FinalCheckpoint(Callback):
+    """Write ``<default_root_dir>/checkpoints/final.ckpt`` when fit ends or is interrupted.
+
+    ModelCheckpoint keeps the best validation adapter; this keeps the last state too, also under
+    ``fast_dev_run`` (where Lightning writes nothing) and after a crash or Ctrl-C.
+    """
+
+    def _save(self, trainer) -> None:
+        path = Path(trainer.default_root_dir) / "checkpoints" / "final.ckpt"
+        trainer.save_checkpoint(path)
+        rank_zero_info(f"saved {path}")
+
+    def on_fit_end(self, trainer, pl_module) -> None:
+        self._save(trainer)
+
+    def on_exception(self, trainer, pl_module, exception) -> None:
+        if trainer.state.fn == "fit" and trainer.global_step > 0:
+            self._save(trainer)
+
+
+class MirageCLI(LightningCLI):
+    def add_arguments_to_parser(self, parser) -> None:
+        # the best adapter is chosen on the validation split, never on a training batch
+        parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
+        parser.set_defaults(
+            {
+                "checkpoint.monitor": "val/student/dcs",
+                "checkpoint.mode": "min",
+                "checkpoint.filename": "gsd-{epoch}-{step}",
+                "checkpoint.save_last": True,
+                "checkpoint.save_top_k": 1,
+                "trainer.max_epochs": 1,
+                "trainer.gradient_clip_val": 1.0,
+                # the 4:1 batch sampler shards by rank itself
+                "trainer.use_distributed_sampler": False,
+            }
+        )
+
+
+def run_lightning_cli(argv: list[str]) -> MirageCLI:
+    return MirageCLI(
+        GSDModule,
+        MirageDataModule,
+        args=argv,
+        trainer_defaults={"callbacks": [RichProgressBar(), FinalCheckpoint()]},
+        save_config_kwargs={"overwrite": True},
+        auto_configure_optimizers=False,
+    )

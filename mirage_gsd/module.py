@@ -1,0 +1,239 @@
+"""``GSDModule``: Grounded Self-Distillation of a depth backbone, as a LightningModule.
+
+The student is a registered backbone with LoRA on its encoder (or a finetuned encoder/decoder for
+the ablations); the teacher is the same weights with the adapters disabled (or a frozen copy).
+Each training batch is dual-view (full image and crop); validation and test compute DCS, CCS and
+BG R^2 for student and teacher on the benchmark's fixed instances and report the relative change
+(the paper's Table 1). Checkpoints carry only what training changed: the adapters and the gate.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Callable, Iterable, Literal
+
+import torch
+from lightning.pytorch import LightningModule
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_only
+
+from mirage_gsd import geometry as G
+from mirage_gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
+from mirage_gsd.losses import GSDLoss
+from mirage_gsd.metrics.mirage import BackgroundPreservation, DCSCCS
+from mirage_gsd.registry import create_backbone
+
+TABLE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
+OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimizer]
+
+
+def default_optimizer(params: Iterable[torch.nn.Parameter]) -> torch.optim.Optimizer:
+    """The paper's optimizer: AdamW, lr 1e-4, weight decay 0.01."""
+    return torch.optim.AdamW(params, lr=1e-4, weight_decay=0.01)
+
+
+def relative_change(student: float, teacher: float) -> float:
+    """Percent change of the student against the teacher (negative = lower)."""
+    if not math.isfinite(student) or not math.isfinite(teacher) or teacher == 0:
+        return float("nan")
+    return 100.0 * (student - teacher) / abs(teacher)
+
+
+class GSDModule(LightningModule):
+    """Teacher/student self-distillation with a pluggable backbone.
+
+    Args:
+        backbone: registered backbone name (``python -m mirage_gsd backbones`` lists them).
+        backbone_args: keyword arguments of the backbone adapter (e.g. ``pretrained: <folder>``).
+        finetune: ``"lora"`` (the paper), ``"encoder"`` or ``"decoder"`` (ablations).
+        lora: LoRA hyper-parameters (r 16, alpha 32, dropout 0.05, bias none).
+        separate_teacher: keep a frozen copy of the weights as teacher even with LoRA.
+        loss: the objective with its weights (:class:`GSDLoss`); ablations change it by config.
+        optimizer: a callable ``params -> Optimizer`` (LightningCLI: ``class_path`` + ``init_args``).
+        loss_space: ``"disparity"`` turns depth outputs into disparity before the loss (planes are
+            affine in disparity); ``"native"`` uses the backbone's output as it is.
+        results_dir: where the validation/test tables are written (default: the logger's folder).
+    """
+
+    def __init__(
+        self,
+        backbone: str = "dpt_dinov2",
+        backbone_args: dict[str, Any] | None = None,
+        finetune: Literal["lora", "encoder", "decoder"] = "lora",
+        lora: LoRASettings | None = None,
+        separate_teacher: bool = False,
+        loss: GSDLoss | None = None,
+        optimizer: OptimizerFactory = default_optimizer,
+        loss_space: Literal["disparity", "native"] = "disparity",
+        results_dir: str | None = None,
+    ):
+        super().__init__()
+        self.save_hyperparameters(ignore=["loss", "optimizer"])
+        self.backbone_name = backbone
+        self.student = create_backbone(backbone, **(backbone_args or {}))
+        teacher_mode = "encoder" if separate_teacher and finetune == "lora" else finetune
+        if teacher_mode != "lora":
+            self.teacher = make_teacher(self.student, "encoder")  # a frozen copy, taken before any change
+        configure_finetuning(self.student, finetune, lora or LoRASettings())
+        if teacher_mode == "lora":
+            self.teacher = make_teacher(self.student, "lora")
+        self.finetune = finetune
+        self.loss = loss or GSDLoss()
+        self.optimizer_factory = optimizer
+        self.loss_space = loss_space
+        self.results_dir = results_dir
+        # adapters and gate are all a checkpoint needs; the frozen base comes from the backbone args
+        self.strict_loading = False
+        self._metrics: dict[str, torch.nn.Module] = torch.nn.ModuleDict()
+        for stage in ("val", "test"):
+            for who in ("student", "teacher"):
+                self._metrics[f"{stage}_{who}_dcs"] = DCSCCS()
+                self._metrics[f"{stage}_{who}_bg"] = BackgroundPreservation()
+        self.last_results: dict[str, dict] = {}
+
+    # --- predictions -------------------------------------------------------------------------
+
+    def _to_loss_space(self, prediction: torch.Tensor) -> torch.Tensor:
+        if self.loss_space == "disparity" and self.student.output == "depth":
+            return 1.0 / prediction.clamp_min(1e-3)
+        return prediction
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """The student's prediction for images (B, 3, H, W) in [0, 1]."""
+        return self.student(images)
+
+    def predict_pair(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(student, teacher)`` predictions, in the loss space."""
+        teacher = self.teacher(images)
+        return self._to_loss_space(self.student(images)), self._to_loss_space(teacher)
+
+    # --- training ----------------------------------------------------------------------------
+
+    def on_fit_start(self) -> None:
+        label = "LoRA" if self.finetune == "lora" else f"{self.finetune} finetune"
+        rank_zero_info(trainable_summary(self.student, f"{self.backbone_name} {label}"))
+        gate = sum(p.numel() for p in self.loss.parameters())
+        rank_zero_info(f"plane gate: {gate:,} parameters")
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        views = {}
+        for view in ("crop", "full"):
+            student, teacher = self.predict_pair(batch[view])
+            views[view] = {
+                "student": student,
+                "teacher": teacher,
+                "roi": batch[f"{view}_roi"],
+                "instances": batch[f"{view}_instances"],
+            }
+        out = self.loss(views["crop"], views["full"], batch["is_negative"])
+        batch_size = batch["crop"].shape[0]
+        self.log("train/loss", out["loss"], prog_bar=True, batch_size=batch_size)
+        for name in ("crop/hkr", "crop/nkp", "full/hkr", "full/nkp"):
+            self.log(f"train/{name}", out[name], batch_size=batch_size)
+        return out["loss"]
+
+    def configure_optimizers(self):
+        params = [p for p in self.parameters() if p.requires_grad]
+        return self.optimizer_factory(params)
+
+    # --- evaluation --------------------------------------------------------------------------
+
+    def _eval_step(self, batch: dict, stage: str) -> None:
+        crop_size = tuple(batch["crop"].shape[-2:])
+        roi = batch["crop_roi"]
+        preds = {}
+        for who, net in (("student", self.student), ("teacher", self.teacher)):
+            full = net(batch["full"])
+            crop = net(batch["crop"])
+            full_in_crop = G.resample_to_crop(full, batch["crop_box"], batch["image_size"], crop_size)
+            crop = crop if crop.shape[-2:] == crop_size else torch.nn.functional.interpolate(crop, crop_size, mode="bilinear")
+            preds[who] = (full_in_crop, crop)
+            self._metrics[f"{stage}_{who}_dcs"].update(full_in_crop, crop, roi)
+        # background preservation: the crop prediction against the teacher's full view
+        teacher_full = preds["teacher"][0]
+        for who in ("student", "teacher"):
+            self._metrics[f"{stage}_{who}_bg"].update(preds[who][1], teacher_full, roi)
+        self._last_prediction_size = crop_size
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def _finish(self, stage: str) -> dict:
+        table: dict[str, dict[str, float]] = {}
+        for who in ("student", "teacher"):
+            scores = self._metrics[f"{stage}_{who}_dcs"].compute()
+            background = self._metrics[f"{stage}_{who}_bg"].compute()
+            row = {k: float(scores[k]) for k in TABLE_KEYS if k in scores}
+            row["bg_r2"] = float(background["bg_r2"])
+            row["n"] = int(scores["n"])
+            table[who] = row
+            self._metrics[f"{stage}_{who}_dcs"].reset()
+            self._metrics[f"{stage}_{who}_bg"].reset()
+        table["delta_pct"] = {k: relative_change(table["student"][k], table["teacher"][k]) for k in TABLE_KEYS}
+        size = getattr(self, "_last_prediction_size", None)
+        table["prediction_size"] = list(size) if size else None
+        for who in ("student", "teacher"):
+            for key in TABLE_KEYS:
+                value = table[who][key]
+                if math.isfinite(value):
+                    self.log(f"{stage}/{who}/{key}", value, sync_dist=False, prog_bar=(who == "student" and key in ("dcs", "ccs")))
+        self.last_results[stage] = table
+        self._write_table(stage, table)
+        return table
+
+    def on_validation_epoch_end(self) -> None:
+        if self.trainer.sanity_checking:
+            for key, metric in self._metrics.items():
+                if key.startswith("val_"):
+                    metric.reset()
+            return
+        self._finish("val")
+
+    def on_test_epoch_end(self) -> None:
+        table = self._finish("test")
+        print_table(table, title=f"3D-Mirage test ({table['student']['n']} instances)")
+
+    @rank_zero_only
+    def _write_table(self, stage: str, table: dict) -> None:
+        folder = self.results_dir or (self.trainer.log_dir if self.trainer and self.trainer.log_dir else ".")
+        path = Path(folder) / f"mirage_{stage}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(table, indent=1))
+
+    # --- small checkpoints -------------------------------------------------------------------
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """Keep only trained tensors (adapters, gate, finetuned group); the base is in the config."""
+        trained = {name for name, p in self.named_parameters() if p.requires_grad}
+        checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items() if k in trained}
+        checkpoint["mirage_gsd"] = {"backbone": self.backbone_name, "finetune": self.finetune, "trained_keys": len(trained)}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        expected = {name for name, p in self.named_parameters() if p.requires_grad}
+        got = set(checkpoint.get("state_dict", {}))
+        missing = expected - got
+        if missing:
+            raise KeyError(
+                f"checkpoint does not fit this model: {len(missing)} trained tensors missing "
+                f"(e.g. {sorted(missing)[:2]}); was it written for backbone "
+                f"{checkpoint.get('mirage_gsd', {}).get('backbone')!r}?"
+            )
+
+
+def print_table(table: dict, title: str = "3D-Mirage") -> None:
+    """Teacher, student and relative change as a rich table (the paper's Table 1 layout)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    view = Table(title=title)
+    view.add_column("model")
+    for key in TABLE_KEYS:
+        view.add_column(key, justify="right")
+    for who in ("teacher", "student"):
+        view.add_row(who, *(f"{table[who][k]:.4g}" for k in TABLE_KEYS))
+    view.add_row("delta %", *(f"{table['delta_pct'][k]:+.1f}" for k in TABLE_KEYS))
+    Console().print(view)
