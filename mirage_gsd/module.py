@@ -199,7 +199,7 @@ class GSDModule(LightningModule):
 
     @rank_zero_only
     def _write_table(self, stage: str, table: dict) -> None:
-        folder = self.results_dir or (self.trainer.log_dir if self.trainer and self.trainer.log_dir else ".")
+        folder = self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir
         path = Path(folder) / f"mirage_{stage}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(table, indent=1))
