@@ -137,22 +137,28 @@ def _polygon_points(shape: dict, index: int, path: Path) -> np.ndarray:
     return array
 
 
-def _split_exclusions(polygons: list[np.ndarray]) -> tuple[Surface, ...]:
-    """Group polygons into surfaces: one covered by another's 2-px buffer is that one's exclusion."""
+def _split_exclusions(polygons: list[np.ndarray]) -> tuple[tuple[Surface, ...], list[int]]:
+    """Group polygons into surfaces: one covered by another's 2-px buffer is that one's exclusion.
+
+    Two polygons that cover each other are the same shape drawn twice (a common LabelMe slip):
+    the later one is dropped and its index returned, so the pair does not cancel out.
+    """
     shapes = [Polygon(p) for p in polygons]
     buffered = [s.buffer(EXCLUSION_BUFFER_PX) for s in shapes]
+    covers = [[j != i and buffered[j].covers(shapes[i]) for j in range(len(shapes))] for i in range(len(shapes))]
+    duplicates = {i for i in range(len(shapes)) for j in range(i) if covers[i][j] and covers[j][i]}
     parent: dict[int, int] = {}
-    for i, inner in enumerate(shapes):
-        hosts = [j for j in range(len(shapes)) if j != i and buffered[j].covers(inner)]
-        if hosts:
-            parent[i] = max(hosts, key=lambda j: -shapes[j].area)  # the tightest host
+    for i in range(len(shapes)):
+        hosts = [j for j in range(len(shapes)) if covers[i][j] and j not in duplicates and not covers[j][i]]
+        if i not in duplicates and hosts:
+            parent[i] = min(hosts, key=lambda j: shapes[j].area)  # the tightest host
     surfaces = []
     for i, points in enumerate(polygons):
-        if i in parent:
+        if i in parent or i in duplicates:
             continue
         holes = tuple(polygons[k] for k, host in parent.items() if host == i)
         surfaces.append(Surface(points, holes))
-    return tuple(surfaces)
+    return tuple(surfaces), sorted(duplicates)
 
 
 def load_scene(annotation_path: Path | str, check_image: bool = True) -> Scene:
@@ -192,7 +198,9 @@ def load_scene(annotation_path: Path | str, check_image: bool = True) -> Scene:
         polygons.append(points)
     if not polygons:
         raise NotAScene(path, "no 'illu' polygon: not a scene")
-    return Scene(path.stem, image_path, path, width, height, _split_exclusions(polygons), tuple(warnings))
+    surfaces, duplicates = _split_exclusions(polygons)
+    warnings += [f"{path}: 'illu' polygon {i} repeats another one; ignored" for i in duplicates]
+    return Scene(path.stem, image_path, path, width, height, surfaces, tuple(warnings))
 
 
 def find_annotations(root: Path | str) -> list[Path]:

@@ -57,12 +57,14 @@ def masked_count(mask: torch.Tensor) -> torch.Tensor:
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean of ``x`` over ``mask`` per sample, 0 where the mask is empty: (B, 1, H, W) -> (B,)."""
     check_map(x, "x")
+    check_map(mask, "mask")
     weight = _as_bool(mask).to(x.dtype).flatten(1)
     return (x.flatten(1) * weight).sum(1) / weight.sum(1).clamp_min(1.0)
 
 
 def masked_std(x: torch.Tensor, mask: torch.Tensor, mean: torch.Tensor | None = None) -> torch.Tensor:
     """Population std of ``x`` over ``mask`` per sample: (B, 1, H, W) -> (B,)."""
+    check_map(mask, "mask")
     mean = masked_mean(x, mask) if mean is None else mean
     weight = _as_bool(mask).to(x.dtype).flatten(1)
     var = ((x.flatten(1) - mean[:, None]).square() * weight).sum(1) / weight.sum(1).clamp_min(1.0)
@@ -227,6 +229,7 @@ def masked_smooth(x: torch.Tensor, mask: torch.Tensor, sigma: float = 4.0, size:
     Pixels with no mask support in reach keep ``x``.
     """
     check_map(x, "x")
+    check_map(mask, "mask")
     size = size or 4 * 3 + 1
     m = _as_bool(mask).to(x.dtype)
     k = gaussian_kernel1d(sigma, size, x.device, x.dtype)
