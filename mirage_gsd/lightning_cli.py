@@ -16,6 +16,7 @@ from lightning.pytorch.utilities import rank_zero_info
 
 from mirage_gsd.data.datamodule import MirageDataModule
 from mirage_gsd.module import GSDModule
+from mirage_gsd.predict import PredictionWriter
 
 
 class FinalCheckpoint(Callback):
@@ -42,6 +43,8 @@ class MirageCLI(LightningCLI):
     def add_arguments_to_parser(self, parser) -> None:
         # the best adapter is chosen on the validation split, never on a training batch
         parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
+        # --writer.out / --writer.who: inert outside `predict` (it only hooks prediction batches)
+        parser.add_lightning_class_args(PredictionWriter, "writer")
         parser.set_defaults(
             {
                 "checkpoint.monitor": "val/student/dcs",
@@ -55,6 +58,10 @@ class MirageCLI(LightningCLI):
                 "trainer.use_distributed_sampler": False,
             }
         )
+
+    def predict(self, model, datamodule=None, return_predictions=None, **kwargs):
+        """``trainer.predict`` keeping no predictions in memory unless asked: the writer has the files."""
+        return self.trainer.predict(model, datamodule=datamodule, return_predictions=bool(return_predictions), **kwargs)
 
 
 def run_lightning_cli(argv: list[str]) -> MirageCLI:

@@ -162,10 +162,29 @@ class GSDModule(LightningModule):
     def test_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step(batch, "test")
 
+    def predict_step(self, batch: dict, batch_idx: int) -> dict:
+        """Per image: ``prediction`` (1, H0, W0) resized to its original size, ``native`` (1, h, w) as
+        the network gave it (the backbone's own output, disparity or depth), and ``path``.
+
+        ``batch`` is :class:`mirage_gsd.predict.ImageFolderDataset`'s; ``self.predict_who``
+        (``"student"`` unless the prediction writer says ``"teacher"``) picks the network.
+        """
+        net = self.teacher if getattr(self, "predict_who", "student") == "teacher" else self.student
+        prediction = net(batch["image"])
+        resized = [
+            torch.nn.functional.interpolate(p[None], size=tuple(size), mode="bilinear", align_corners=False)[0]
+            for p, size in zip(prediction, batch["original_size"].tolist())
+        ]
+        return {"prediction": resized, "native": list(prediction), "path": batch["path"]}
+
     def _finish(self, stage: str) -> dict:
         table: dict[str, dict[str, float]] = {}
+        points: dict[str, list[dict]] = {}  # per-instance (full, crop) values for the second-order-space plot
         for who in ("student", "teacher"):
             scores = self._metrics[f"{stage}_{who}_dcs"].compute()
+            with self._metrics[f"{stage}_{who}_dcs"].sync_context():
+                top, mean, valid = self._metrics[f"{stage}_{who}_dcs"].per_instance()
+            points[who] = [{"top10sum": t, "mean10": m} for t, m in zip(top[valid].tolist(), mean[valid].tolist())]
             background = self._metrics[f"{stage}_{who}_bg"].compute()
             row = {k: float(scores[k]) for k in TABLE_KEYS if k in scores}
             row["bg_r2"] = float(background["bg_r2"])
@@ -182,7 +201,7 @@ class GSDModule(LightningModule):
                 if math.isfinite(value):
                     self.log(f"{stage}/{who}/{key}", value, sync_dist=False, prog_bar=(who == "student" and key in ("dcs", "ccs")))
         self.last_results[stage] = table
-        self._write_table(stage, table)
+        self._write_table(stage, table, points)
         return table
 
     def on_validation_epoch_end(self) -> None:
@@ -198,11 +217,16 @@ class GSDModule(LightningModule):
         print_table(table, title=f"3D-Mirage test ({table['student']['n']} instances)")
 
     @rank_zero_only
-    def _write_table(self, stage: str, table: dict) -> None:
+    def _write_table(self, stage: str, table: dict, points: dict | None = None) -> None:
         folder = self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir
         path = Path(folder) / f"mirage_{stage}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(table, indent=1))
+        if points and stage == "test":
+            from mirage_gsd.viz import plot_second_order_space  # matplotlib only once a test table is written
+
+            plot_second_order_space({who: points[who] for who in ("teacher", "student")},
+                                    path.with_name(f"mirage_{stage}_second_order.png"))
 
     # --- small checkpoints -------------------------------------------------------------------
 

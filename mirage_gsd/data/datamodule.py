@@ -449,10 +449,13 @@ class MirageDataModule(LightningDataModule):
         min_coverage: float = 0.4,
         crops_per_scene: int = 4,
         depth: str | Sequence[str] | Callable[[Path], Path | None] | None = DEFAULT_DEPTH_PATTERNS,
+        predict_root: str | None = None,
+        predict_annotations: str | None = None,
     ):
         super().__init__()
-        if root is None and manifest is None:
-            raise ValueError("MirageDataModule needs a 3D-Mirage folder (root) or an instances.jsonl (manifest)")
+        if root is None and manifest is None and predict_root is None:
+            raise ValueError("MirageDataModule needs a 3D-Mirage folder (root), an instances.jsonl (manifest) "
+                             "or, to predict only, a folder of images (predict_root)")
         if val_split == test_split:
             raise ValueError(f"val_split and test_split are both {val_split!r}: checkpoints must not be chosen on test")
         if batch_size < 1:
@@ -465,6 +468,8 @@ class MirageDataModule(LightningDataModule):
         self.val_split, self.test_split = val_split, test_split
         self.min_coverage, self.crops_per_scene = min_coverage, crops_per_scene
         self.depth_for = _depth_lookup(depth)
+        # predict: any folder of images (mirage_gsd/predict.py), LabelMe files optional
+        self.predict_root, self.predict_annotations = predict_root, predict_annotations
         self.train_views = ViewRenderer(full_size, crop_size, hflip=hflip, jitter=jitter)
         self.eval_views = ViewRenderer(full_size, crop_size)
         self.skipped: list[str] = []
@@ -507,8 +512,8 @@ class MirageDataModule(LightningDataModule):
         return scenes
 
     def setup(self, stage: str | None = None) -> None:
-        if self.train_dataset is not None:
-            return  # scenes and splits are fixed for the module's life
+        if stage == "predict" or self.train_dataset is not None:
+            return  # predict reads only predict_root; scenes and splits are fixed for the module's life
         records = self._records()
         scenes = self._load_scenes(records)
         by_split: dict[str, list[dict]] = defaultdict(list)
@@ -598,3 +603,17 @@ class MirageDataModule(LightningDataModule):
     def test_dataloader(self) -> DataLoader:
         self._require_setup()
         return self._eval_dataloader(self.test_dataset)
+
+    def predict_dataloader(self) -> DataLoader:
+        """``predict_root``'s images one at a time (sizes differ), resized to ``full_size``."""
+        from mirage_gsd.predict import ImageFolderDataset
+
+        if self.predict_root is None:
+            raise ValueError("MirageDataModule: set the images to predict with --data.predict_root FOLDER")
+        dataset = ImageFolderDataset(self.predict_root, self.eval_views.full_size, self.predict_annotations)
+        num_replicas, rank = self._replicas_and_rank()
+        sampler = None
+        if num_replicas is not None and num_replicas > 1 and not self._lightning_injects_sampler():
+            sampler = DistributedSampler(dataset, num_replicas=num_replicas, rank=rank, shuffle=False)
+        return DataLoader(dataset, batch_size=1, sampler=sampler, num_workers=self.num_workers,
+                          worker_init_fn=_init_worker if self.num_workers > 0 else None)

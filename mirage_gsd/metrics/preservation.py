@@ -23,6 +23,11 @@ Layouts (as published, as far as known; every assumption is written in the class
 * :class:`DIW`: Depth in the Wild's ``DIW_test.csv`` (two lines a record) + images.
 * :class:`DepthFolder`: ``rgb/<name>.png|jpg`` + ``depth/<name>.png|npy`` (NYUv2 / KITTI style).
 * :class:`IllusionDisparity`: ``images/``, ``disparity/``, ``masks/`` (the 3DVI protocol).
+
+In the Lightning test loop, :class:`PreservationCallback` runs the student and the teacher of a
+:class:`mirage_gsd.module.GSDModule` on benchmarks built from specs by :func:`build_benchmark`
+(``{name: da2k, root: /data/DA-2K}``) and adds them to the test table, so one ``test`` reports
+the 3D-Mirage scores and what the taming cost elsewhere.
 """
 
 from __future__ import annotations
@@ -36,7 +41,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torch.utils.data import DataLoader, Dataset
+from lightning.pytorch.callbacks import Callback
+from torch.utils.data import DataLoader, Dataset, Subset
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
@@ -44,6 +50,7 @@ from mirage_gsd.io import load_image, load_map, load_mask
 from mirage_gsd.metrics.depth import DepthMetrics
 
 __all__ = [
+    "BENCHMARKS",
     "DA2K",
     "DIW",
     "DepthFolder",
@@ -52,6 +59,8 @@ __all__ = [
     "IllusionDisparity",
     "OrdinalPairMetric",
     "PreservationBenchmark",
+    "PreservationCallback",
+    "build_benchmark",
     "ordinal_correct",
 ]
 
@@ -574,3 +583,117 @@ class IllusionDisparity(PreservationBenchmark):
             alignment=alignment,
             **kwargs,
         )
+
+
+# --------------------------------------------------------------------------- in the test loop
+BENCHMARKS: dict[str, Callable[..., PreservationBenchmark]] = {
+    "da2k": DA2K,
+    "diw": DIW,
+    "depth_folder": DepthFolder,
+    "nyuv2": DepthFolder.nyuv2,
+    "kitti": DepthFolder.kitti,
+    "illusion_disparity": IllusionDisparity,
+}
+# keys of a spec that say how to run a benchmark, not how to read it
+RUN_KEYS = ("label", "limit", "metric")
+
+
+def build_benchmark(spec: dict[str, Any]) -> PreservationBenchmark:
+    """A benchmark from ``{name, root, **reader options}``, e.g. ``{name: nyuv2, root: /data/nyu}``.
+
+    ``name`` is a key of :data:`BENCHMARKS`; ``root`` is the benchmark's folder (DIW: its CSV);
+    other keys go to the reader (``depth_scale``, ``eval_crop``, ``image_root``, ...), except the
+    run keys ``label``, ``limit`` and ``metric`` that :class:`PreservationCallback` reads.
+    """
+    if not isinstance(spec, dict):
+        raise ValueError(f"a preservation benchmark spec must be a mapping {{name, root, ...}}, got {spec!r}")
+    name = spec.get("name")
+    if name not in BENCHMARKS:
+        raise ValueError(f"unknown preservation benchmark {name!r}; expected one of {', '.join(BENCHMARKS)}")
+    if not spec.get("root"):
+        raise ValueError(f"preservation benchmark {name!r} needs 'root' (its folder; for diw the CSV file)")
+    options = {key: value for key, value in spec.items() if key not in ("name", "root", *RUN_KEYS)}
+    try:
+        return BENCHMARKS[name](spec["root"], **options)
+    except TypeError as error:
+        raise ValueError(f"{spec['root']}: preservation benchmark {name!r} does not take {sorted(options)} ({error})") from None
+
+
+class PreservationCallback(Callback):
+    """Score the student and the teacher on preservation benchmarks when the test loop ends.
+
+    Args:
+        benchmarks: specs for :func:`build_benchmark`, each optionally with ``label`` (the
+            table's name, default ``name``), ``limit`` (first N items) and ``metric`` (keyword
+            arguments of the benchmark's metric, e.g. ``{alignment: none}``).
+
+    The benchmarks are read when the callback is built, so a wrong folder fails before a run.
+    At ``on_test_end`` each one runs through ``pl_module.student`` and ``pl_module.teacher``
+    (items sharded over ranks, the metrics sync), the results go to :attr:`results` and into
+    ``pl_module.last_results["test"]["preservation"]``, which the module's table writer saves
+    again to ``mirage_test.json``, and a table is printed:
+    ``{label: {"teacher": {...}, "student": {...}, "delta_pct": {...}, "n": items}}``.
+    """
+
+    def __init__(self, benchmarks: list[dict[str, Any]]) -> None:
+        super().__init__()
+        self.specs = [dict(spec) for spec in benchmarks]
+        self.benchmarks = [build_benchmark(spec) for spec in self.specs]
+        self.labels = [str(spec.get("label") or spec["name"]) for spec in self.specs]
+        if len(set(self.labels)) != len(self.labels):
+            raise ValueError(f"preservation benchmark labels must differ, got {self.labels}; set 'label'")
+        self.results: dict[str, dict] = {}
+
+    def _evaluate(self, trainer, pl_module, benchmark: PreservationBenchmark, spec: dict) -> dict:
+        from mirage_gsd.module import relative_change
+
+        nets = {"teacher": pl_module.teacher, "student": pl_module.student}
+        output = getattr(pl_module.student, "output", "disparity")
+        limit = spec.get("limit")
+        count = len(benchmark) if limit is None else min(int(limit), len(benchmark))
+        shard = Subset(benchmark, range(trainer.global_rank, count, trainer.world_size))
+        metrics = {who: benchmark.metric(output=output, **dict(spec.get("metric") or {})).to(pl_module.device) for who in nets}
+        with torch.no_grad():
+            for batch in DataLoader(shard, batch_size=1, shuffle=False):
+                batch = {k: v.to(pl_module.device) if isinstance(v, Tensor) else v for k, v in batch.items()}
+                for who, net in nets.items():
+                    metrics[who].update(net(batch["image"]), batch)
+        values = {who: {key: float(value) for key, value in metric.compute().items()} for who, metric in metrics.items()}
+        delta = {key: relative_change(values["student"][key], values["teacher"][key]) for key in values["student"]}
+        return {**values, "delta_pct": delta, "n": count}
+
+    def on_test_end(self, trainer, pl_module) -> None:
+        self.results = {
+            label: self._evaluate(trainer, pl_module, benchmark, spec)
+            for label, benchmark, spec in zip(self.labels, self.benchmarks, self.specs)
+        }
+        table = getattr(pl_module, "last_results", {}).get("test")
+        if table is not None and hasattr(pl_module, "_write_table"):
+            table["preservation"] = self.results
+            pl_module._write_table("test", table)
+        flat = {
+            f"test/preservation/{label}/{who}/{key}": value
+            for label, result in self.results.items() for who in ("teacher", "student") for key, value in result[who].items()
+        }
+        for logger in trainer.loggers:
+            logger.log_metrics(flat, step=trainer.global_step)
+        if trainer.is_global_zero:
+            print_preservation(self.results)
+
+
+def print_preservation(results: dict[str, dict]) -> None:
+    """Teacher, student and relative change per benchmark metric as a rich table."""
+    from rich.console import Console
+    from rich.table import Table
+
+    view = Table(title="Preservation (teacher vs student)")
+    for column in ("benchmark", "metric"):
+        view.add_column(column)
+    for column in ("teacher", "student", "delta %"):
+        view.add_column(column, justify="right")
+    for label, result in results.items():
+        for key in result["student"]:
+            delta = result["delta_pct"][key]
+            view.add_row(f"{label} ({result['n']})", key, f"{result['teacher'][key]:.4g}", f"{result['student'][key]:.4g}",
+                         f"{delta:+.1f}" if delta == delta else "nan")
+    Console().print(view)

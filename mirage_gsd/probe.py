@@ -1,0 +1,685 @@
+"""Probe several models on the same 3D-Mirage instances in one run (the ``probe`` and ``plot`` commands).
+
+``models.yaml`` is a list of entries, each ``{name, kind, ...}``::
+
+    - {name: dav2-small, kind: plugin, backbone: dpt_dinov2, args: {pretrained: /weights/dav2-s}}
+    - {name: gsd-merged, kind: export, path: runs/export}           # backbone: dpt_dinov2 by default
+    - {name: gsd-lora, kind: checkpoint, path: runs/checkpoints/final.ckpt, who: student}
+    - {name: depthpro, kind: predictions, path: preds/depthpro}      # full/<scene>.npy, crop/<id>.npy
+
+Relative paths are read from the YAML's folder. Every model that is not ``predictions`` predicts
+the full view and the crop view of every instance, rendered like the datamodule renders them
+(:class:`mirage_gsd.data.datamodule.ViewRenderer`: the whole image and the ORIGINAL image's crop
+box, each resized to ``--size``), into ``OUT/cache/<name>/`` in the score layout. That folder is the
+cache: a file already there is not recomputed, and a model whose cache is complete is not even
+loaded, so an interrupted probe resumes. Then every model is scored with
+:func:`mirage_gsd.scoring.score_predictions` and the run writes
+
+- ``OUT/table.md`` / ``OUT/table.csv``: one row per model, the six scores, ``n`` and the relative
+  change (%) of each score against the ``--baseline`` row (default: the first model);
+- ``OUT/scores.json``: the same with every per-instance value and every skipped instance;
+- ``OUT/second_order_space.png`` and ``OUT/panels/<model>/<id>.png`` (baseline vs that model on the
+  first ``--panels`` instances of the split).
+
+Heavy imports (torch, the backbones, matplotlib) happen inside the functions that need them so
+that ``python -m mirage_gsd --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import csv
+import inspect
+import json
+import math
+import os
+import pickle
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+KINDS = ("plugin", "export", "checkpoint", "predictions")
+ENTRY_KEYS = {
+    "plugin": {"name", "kind", "backbone", "args"},
+    "export": {"name", "kind", "backbone", "args", "path"},
+    "checkpoint": {"name", "kind", "path", "who", "args"},
+    "predictions": {"name", "kind", "path"},
+}
+PROBE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs")
+COLUMN_LABELS = {"d_cluster": "d_cluster", "d_avg": "d_avg", "dcs": "DCS",
+                 "D_cluster": "D_cluster", "D_avg": "D_avg", "ccs": "CCS"}
+DEFAULT_SIZE = (480, 640)  # (H, W): the datamodule's processing size
+DEFAULT_EXPORT_BACKBONE = "dpt_dinov2"
+CACHE_META = "probe.json"
+MODEL_SEED = 0  # random-init weights are drawn from this seed (see load_model)
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+class ProbeError(ValueError):
+    """A probe input that cannot be used; ``str(err)`` is ``"<file>: <problem>"``."""
+
+    def __init__(self, path: Path | str, problem: str):
+        super().__init__(f"{path}: {problem}")
+
+
+# --- models.yaml -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ModelEntry:
+    """One row of the probe: how to get a model's predictions."""
+
+    name: str
+    kind: str
+    backbone: str | None = None
+    args: dict = field(default_factory=dict)
+    path: Path | None = None
+    who: str = "student"
+
+    def describe(self) -> dict:
+        """JSON-able description (kept in the cache to catch a changed entry under the same name)."""
+        out: dict[str, Any] = {"name": self.name, "kind": self.kind}
+        if self.backbone is not None:
+            out["backbone"] = self.backbone
+        if self.args:
+            out["args"] = {k: str(v) if isinstance(v, Path) else v for k, v in self.args.items()}
+        if self.path is not None:
+            out["path"] = str(self.path)
+        if self.kind == "checkpoint":
+            out["who"] = self.who
+        return out
+
+
+def _resolve(folder: Path, value: Any) -> Any:
+    """A relative path that exists beside the YAML, made absolute; anything else (a hub id) as is."""
+    if isinstance(value, str) and value and not Path(value).is_absolute() and (folder / value).exists():
+        return str((folder / value).resolve())
+    return value
+
+
+def read_models(path: Path | str) -> list[ModelEntry]:
+    """Parse ``models.yaml``: a list of entries (or ``{models: [...]}``); errors name the file and entry."""
+    import yaml
+
+    path = Path(path)
+    try:
+        document = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ProbeError(path, "models file not found") from None
+    except yaml.YAMLError as err:
+        raise ProbeError(path, f"not valid YAML ({err})") from None
+    if isinstance(document, dict) and "models" in document:
+        document = document["models"]
+    if not isinstance(document, list) or not document:
+        raise ProbeError(path, "expected a non-empty list of models ({name, kind, ...})")
+    folder = path.resolve().parent
+    entries: list[ModelEntry] = []
+    for index, raw in enumerate(document):
+        where = f"entry {index}"
+        if not isinstance(raw, dict):
+            raise ProbeError(path, f"{where}: expected a mapping, got {type(raw).__name__}")
+        name = raw.get("name")
+        if not isinstance(name, str) or not _SAFE_NAME.match(name):
+            raise ProbeError(path, f"{where}: 'name' must be a file-name-safe string (letters, digits, . _ -), got {name!r}")
+        where = f"entry {index} ({name})"
+        kind = raw.get("kind")
+        if kind not in KINDS:
+            raise ProbeError(path, f"{where}: unknown kind {kind!r}; expected one of {', '.join(KINDS)}")
+        unknown = set(raw) - ENTRY_KEYS[kind]
+        if unknown:
+            raise ProbeError(path, f"{where}: unknown key(s) {sorted(unknown)} for kind {kind!r}; "
+                                   f"allowed: {sorted(ENTRY_KEYS[kind])}")
+        args = raw.get("args") or {}
+        if not isinstance(args, dict):
+            raise ProbeError(path, f"{where}: 'args' must be a mapping, got {type(args).__name__}")
+        args = {key: _resolve(folder, value) if key == "pretrained" else value for key, value in args.items()}
+        model_path = raw.get("path")
+        if model_path is not None:
+            model_path = Path(model_path) if Path(model_path).is_absolute() else (folder / model_path).resolve()
+        backbone = raw.get("backbone")
+        who = raw.get("who", "student")
+        if kind == "plugin" and not backbone:
+            raise ProbeError(path, f"{where}: a plugin needs 'backbone' (a registered name)")
+        if kind == "export":
+            backbone = backbone or DEFAULT_EXPORT_BACKBONE
+            if model_path is not None:
+                args = {**args, "pretrained": str(model_path)}
+            if not args.get("pretrained"):
+                raise ProbeError(path, f"{where}: an export needs 'path' (the merged export folder)")
+        if kind in ("checkpoint", "predictions"):
+            if model_path is None:
+                raise ProbeError(path, f"{where}: kind {kind!r} needs 'path'")
+            if not model_path.exists():
+                raise ProbeError(path, f"{where}: {model_path} does not exist")
+        if kind == "checkpoint" and who not in ("student", "teacher"):
+            raise ProbeError(path, f"{where}: 'who' must be 'student' or 'teacher', got {who!r}")
+        if any(e.name == name for e in entries):
+            raise ProbeError(path, f"{where}: the name {name!r} is used twice (it names the cache folder)")
+        entries.append(ModelEntry(name, kind, backbone, args, model_path, who))
+    return entries
+
+
+# --- models ----------------------------------------------------------------------------------
+
+
+def _checkpoint_model(entry: ModelEntry, device: str):
+    """Rebuild a GSDModule from its checkpoint's hyper-parameters, load its trained tensors, pick one net."""
+    import torch
+
+    from mirage_gsd.module import GSDModule
+
+    try:
+        checkpoint = torch.load(entry.path, map_location="cpu", weights_only=False)
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
+        raise ProbeError(entry.path, f"cannot read the checkpoint ({err})") from None
+    hparams = checkpoint.get("hyper_parameters") if isinstance(checkpoint, dict) else None
+    if not isinstance(hparams, dict):
+        raise ProbeError(entry.path, "no 'hyper_parameters' in the checkpoint: was it written by GSDModule?")
+    # LightningCLI adds its own keys (e.g. _instantiator); keep what GSDModule takes
+    accepted = set(inspect.signature(GSDModule.__init__).parameters) - {"self"}
+    kwargs = {key: value for key, value in hparams.items() if key in accepted}
+    if entry.args:
+        kwargs["backbone_args"] = {**(kwargs.get("backbone_args") or {}), **entry.args}
+    module = GSDModule(**kwargs)
+    # the loss is not needed to predict, and its gate's shape follows a loss config the checkpoint does not keep
+    state = {key: value for key, value in checkpoint.get("state_dict", {}).items() if not key.startswith("loss.")}
+    trained = {name for name, p in module.named_parameters() if p.requires_grad and not name.startswith("loss.")}
+    missing = trained - set(state)
+    if missing:
+        raise ProbeError(entry.path, f"{len(missing)} trained tensors missing (e.g. {sorted(missing)[:2]}); "
+                                     f"does it belong to backbone {kwargs.get('backbone')!r}?")
+    result = module.load_state_dict(state, strict=False)
+    if result.unexpected_keys:
+        raise ProbeError(entry.path, f"{len(result.unexpected_keys)} tensors do not fit the rebuilt model "
+                                     f"(e.g. {result.unexpected_keys[:2]})")
+    # move the whole module: a LoRA teacher runs the student's weights without registering them
+    module.to(device).eval()
+    return module.student if entry.who == "student" else module.teacher
+
+
+def load_model(entry: ModelEntry, device: str = "cpu"):
+    """The entry's network on ``device`` in eval mode: ``images (B, 3, H, W) in [0, 1] -> (B, 1, h, w)``.
+
+    Built under ``torch.manual_seed(MODEL_SEED)`` inside a forked RNG: a randomly initialized
+    model (a tiny plugin, a checkpoint's random base) is the same on every load, so a resumed
+    cache stays consistent, and the caller's RNG state is left alone.
+    """
+    import torch
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(MODEL_SEED)
+        if entry.kind in ("plugin", "export"):
+            from mirage_gsd.registry import create_backbone
+
+            try:
+                net = create_backbone(entry.backbone, **entry.args)
+            except (OSError, KeyError, TypeError, ValueError) as err:
+                source = entry.args.get("pretrained") or entry.backbone
+                raise ProbeError(source, f"cannot build model {entry.name!r} ({type(err).__name__}: {err})") from None
+            return net.to(device).eval()
+        if entry.kind == "checkpoint":
+            return _checkpoint_model(entry, device)
+    raise ValueError(f"model {entry.name!r} of kind {entry.kind!r} has no network to load")
+
+
+# --- cache -----------------------------------------------------------------------------------
+
+
+def expected_files(records: Sequence[dict], folder: Path) -> list[Path]:
+    """Every prediction file the score layout needs for ``records``: full/<scene>.npy, crop/<id>.npy."""
+    scenes = dict.fromkeys(r["scene"] for r in records)
+    return [folder / "full" / f"{s}.npy" for s in scenes] + [folder / "crop" / f"{r['id']}.npy" for r in records]
+
+
+def _check_cache_meta(folder: Path, meta: dict) -> None:
+    path = folder / CACHE_META
+    if path.exists():
+        try:
+            saved = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            saved = None
+        if saved != meta:
+            raise ProbeError(path, f"this cache was made by {saved}, this run asks {meta}; "
+                                   f"delete {folder} or pick another --out")
+    else:
+        folder.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(meta, indent=1))
+
+
+def _save_atomic(path: Path, array: np.ndarray) -> None:
+    # write then rename, so an interrupted run never leaves half a file that counts as done
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    with open(partial, "wb") as handle:
+        np.save(handle, array)
+    os.replace(partial, path)
+
+
+def predict_missing(
+    net,
+    records: Sequence[dict],
+    folder: Path,
+    size: tuple[int, int],
+    device: str = "cpu",
+    batch_size: int = 8,
+    on_saved: Callable[[int], None] | None = None,
+    on_skip: Callable[[str, str], None] | None = None,
+) -> int:
+    """Predict and save every view of ``records`` whose file is missing under ``folder``; returns the count.
+
+    Views are rendered from the original pixels by the datamodule's :class:`ViewRenderer`
+    (``full_size = crop_size = size``); predictions are saved as float32 (h, w).
+    """
+    import torch
+
+    from mirage_gsd.annotations import AnnotationError, load_scene
+    from mirage_gsd.data.datamodule import ViewRenderer
+    from mirage_gsd.io import load_image
+
+    renderer = ViewRenderer(full_size=size, crop_size=size)
+    pending: list[tuple[Path, torch.Tensor]] = []  # (file, rendered view (3, H, W))
+    written = 0
+
+    def flush() -> None:
+        nonlocal written
+        if not pending:
+            return
+        with torch.inference_mode():
+            out = net(torch.stack([view for _, view in pending]).to(device))
+        if out.ndim != 4 or out.shape[1] != 1:
+            raise ValueError(f"model output must be (B, 1, h, w), got {tuple(out.shape)}")
+        for (path, _), prediction in zip(pending, out[:, 0].float().cpu().numpy()):
+            _save_atomic(path, prediction)
+        written += len(pending)
+        if on_saved is not None:
+            on_saved(len(pending))
+        pending.clear()
+
+    by_scene: dict[str, list[dict]] = {}
+    for record in records:
+        by_scene.setdefault(record["scene"], []).append(record)
+    for scene_key, group in by_scene.items():
+        full_path = folder / "full" / f"{scene_key}.npy"
+        crops = [r for r in group if not (folder / "crop" / f"{r['id']}.npy").exists()]
+        if full_path.exists() and not crops:
+            continue
+        try:
+            image = load_image(group[0]["image_path"])
+            scene = load_scene(group[0]["annotation_path"])
+        except (AnnotationError, ValueError) as err:
+            for record in group:
+                if on_skip is not None:
+                    on_skip(record["id"], str(err))
+            continue
+        # the full view comes with any rendered item; render the first record if no crop is missing
+        for record in crops or group[:1]:
+            try:
+                item = renderer.render(image, record["crop_box"], scene, item_id=record["id"], scene_key=scene_key)
+            except ValueError as err:
+                if on_skip is not None:
+                    on_skip(record["id"], str(err))
+                continue
+            if not full_path.exists() and all(path != full_path for path, _ in pending):
+                pending.append((full_path, item["full"]))
+            if record in crops:
+                pending.append((folder / "crop" / f"{record['id']}.npy", item["crop"]))
+            if len(pending) >= batch_size:
+                flush()
+    flush()
+    return written
+
+
+# --- tables ----------------------------------------------------------------------------------
+
+
+def _size_label(sizes: Iterable[Sequence[int]]) -> str:
+    unique = sorted({tuple(s) for s in sizes})
+    if not unique:
+        return "-"
+    return f"{unique[0][0]}x{unique[0][1]}" if len(unique) == 1 else "mixed"
+
+
+def _format(value: float) -> str:
+    return "nan" if not math.isfinite(value) else f"{value:.4g}"
+
+
+def _format_delta(value: float) -> str:
+    return "nan" if not math.isfinite(value) else f"{value:+.1f}"
+
+
+def write_tables(result: dict, out: Path) -> tuple[Path, Path]:
+    """``table.md`` and ``table.csv`` from the probe's result (see :func:`run_probe`)."""
+    models = result["models"]
+    header_md = ["model", "kind", "size", *(COLUMN_LABELS[k] for k in PROBE_KEYS), "n", "skipped",
+                 *(f"\u0394{COLUMN_LABELS[k]} %" for k in PROBE_KEYS)]
+    lines = [
+        f"# 3D-Mirage probe: {result['split']} split, {result['instances']} instances",
+        "",
+        f"Relative change (%) against **{result['baseline']}**. Views rendered at "
+        f"{result['size'][0]}x{result['size'][1]} (H x W); scores depend on the prediction size.",
+        "",
+        "| " + " | ".join(header_md) + " |",
+        "|" + "|".join(["---"] * 3 + ["---:"] * (len(header_md) - 3)) + "|",
+    ]
+    for model in models:
+        cells = [model["name"], model["kind"], model["prediction_size"],
+                 *(_format(model["scores"][k]) for k in PROBE_KEYS), str(model["n"]), str(model["skipped"]),
+                 *(_format_delta(model["delta_pct"][k]) for k in PROBE_KEYS)]
+        lines.append("| " + " | ".join(cells) + " |")
+    md_path = out / "table.md"
+    md_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    csv_path = out / "table.csv"
+    with open(csv_path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["model", "kind", "size", *PROBE_KEYS, "n", "skipped", *(f"delta_{k}_pct" for k in PROBE_KEYS)])
+        for model in models:
+            writer.writerow([model["name"], model["kind"], model["prediction_size"],
+                             *(repr(model["scores"][k]) for k in PROBE_KEYS), model["n"], model["skipped"],
+                             *(repr(model["delta_pct"][k]) for k in PROBE_KEYS)])
+    return md_path, csv_path
+
+
+def print_probe_table(result: dict, console=None) -> None:
+    """The headline columns (components are in table.md) as a rich table."""
+    from rich.console import Console
+    from rich.table import Table
+
+    view = Table(title=f"3D-Mirage probe ({result['split']}, {result['instances']} instances, "
+                       f"\u0394 % vs {result['baseline']}; components in table.md)")
+    for column in ("model", "size"):
+        view.add_column(column)
+    for column in ("DCS", "CCS", "n", "skipped", "\u0394DCS %", "\u0394CCS %"):
+        view.add_column(column, justify="right")
+    for model in result["models"]:
+        view.add_row(model["name"], model["prediction_size"], _format(model["scores"]["dcs"]), _format(model["scores"]["ccs"]),
+                     str(model["n"]), str(model["skipped"]),
+                     _format_delta(model["delta_pct"]["dcs"]), _format_delta(model["delta_pct"]["ccs"]))
+    (console or Console()).print(view)
+
+
+# --- the probe -------------------------------------------------------------------------------
+
+
+def _progress(console):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=console, transient=False)
+
+
+def run_probe(
+    manifest: Path | str,
+    models: Path | str,
+    out: Path | str,
+    split: str = "test",
+    baseline: str | None = None,
+    device: str = "cpu",
+    size: tuple[int, int] = DEFAULT_SIZE,
+    batch_size: int = 8,
+    panels: int = 3,
+    console=None,
+) -> dict:
+    """Predict (or reuse), score and tabulate every model of ``models`` on ``manifest``'s ``split``.
+
+    Returns the content of ``OUT/scores.json``: ``{"split", "size", "baseline", "instances",
+    "manifest", "models": [{"name", "kind", "spec", "folder", "prediction_size", "scores", "n",
+    "skipped", "delta_pct", "per_instance", "skipped_instances"}, ...]}`` in the YAML's order.
+    """
+    from rich.console import Console
+    from rich.markup import escape
+
+    from mirage_gsd.data.instances import read_manifest
+    from mirage_gsd.module import relative_change
+    from mirage_gsd.scoring import score_predictions
+
+    console = console or Console(stderr=True)
+    out = Path(out)
+    size = (int(size[0]), int(size[1]))
+    if min(size) < 1:
+        raise ValueError(f"--size must be two positive integers (H W), got {size}")
+    records = read_manifest(manifest)
+    chosen = [r for r in records if split in (None, "all") or r["split"] == split]
+    if not chosen:
+        raise ProbeError(manifest, f"no instance in split {split!r}")
+    entries = read_models(models)
+    baseline = baseline or entries[0].name
+    if baseline not in {e.name for e in entries}:
+        raise ProbeError(models, f"--baseline {baseline!r} is not one of the models ({', '.join(e.name for e in entries)})")
+
+    def warn(instance_id: str, reason: str) -> None:
+        console.print(f"[yellow]skipped[/yellow] {escape(instance_id)}: {escape(reason)}", highlight=False)
+
+    folders: dict[str, Path] = {}
+    with _progress(console) as progress:
+        for entry in entries:
+            if entry.kind == "predictions":
+                folders[entry.name] = entry.path
+                continue
+            folder = out / "cache" / entry.name
+            folders[entry.name] = folder
+            _check_cache_meta(folder, {"model": entry.describe(), "size": list(size)})
+            missing = [p for p in expected_files(chosen, folder) if not p.exists()]
+            task = progress.add_task(f"predict {entry.name}", total=len(expected_files(chosen, folder)),
+                                     completed=len(expected_files(chosen, folder)) - len(missing))
+            if not missing:
+                continue  # complete cache: the model is not even loaded
+            net = load_model(entry, device)
+            predict_missing(net, chosen, folder, size, device, batch_size,
+                            on_saved=lambda count, task=task: progress.advance(task, count), on_skip=warn)
+            del net
+
+        reports = {}
+        for entry in entries:
+            task = progress.add_task(f"score {entry.name}", total=len(chosen))
+            reports[entry.name] = score_predictions(
+                chosen, folders[entry.name], split=None, on_skip=warn,
+                progress=lambda items, task=task: _advancing(items, progress, task),
+            )
+
+    base_scores = reports[baseline].scores
+    result: dict[str, Any] = {
+        "split": split, "size": list(size), "baseline": baseline, "instances": len(chosen),
+        "manifest": str(Path(manifest).resolve()), "models": [],
+    }
+    for entry in entries:
+        report = reports[entry.name].to_json()
+        scores = {k: report[k] for k in PROBE_KEYS}
+        result["models"].append({
+            "name": entry.name,
+            "kind": entry.kind,
+            "spec": entry.describe(),
+            "folder": str(folders[entry.name]),
+            "prediction_size": _size_label(s["crop_size"] for s in report["per_instance"]),
+            "scores": scores,
+            "n": report["n"],
+            "skipped": report["skipped"],
+            "delta_pct": {k: relative_change(scores[k], base_scores[k]) for k in PROBE_KEYS},
+            "per_instance": report["per_instance"],
+            "skipped_instances": report["skipped_instances"],
+        })
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scores.json").write_text(json.dumps(result, indent=1))
+    write_tables(result, out)
+    print_probe_table(result, Console() if console.stderr else console)
+    draw_probe_plots(result, chosen, folders, out, panels, console)
+    return result
+
+
+def _advancing(items: list, progress, task) -> Iterable:
+    for item in items:
+        yield item
+        progress.advance(task)
+
+
+def draw_probe_plots(result: dict, records: Sequence[dict], folders: dict[str, Path], out: Path, panels: int = 3,
+                     console=None) -> list[Path]:
+    """The second-order-space plot of every model, and baseline-vs-model panels of the first instances."""
+    from mirage_gsd.annotations import AnnotationError, load_scene
+    from mirage_gsd.io import load_image
+    from mirage_gsd.scoring import PredictionError, load_prediction
+    from mirage_gsd.viz import plot_instance_panels, plot_second_order_space
+
+    written = [out / "second_order_space.png"]
+    plot_second_order_space({m["name"]: m["per_instance"] for m in result["models"]}, written[0])
+    baseline = result["baseline"]
+    others = [m["name"] for m in result["models"] if m["name"] != baseline]
+    for record in list(records)[: max(panels, 0)] if others else []:
+        try:
+            image = load_image(record["image_path"])
+            roi = load_scene(record["annotation_path"]).roi_mask()
+        except (AnnotationError, ValueError) as err:
+            if console is not None:
+                console.print(f"[yellow]no panel[/yellow] for {record['id']}: {err}", markup=False)
+            continue
+        for other in others:
+            try:
+                views = [load_prediction(folders[name] / view / f"{key}.npy")
+                         for name in (baseline, other) for view, key in (("full", record["scene"]), ("crop", record["id"]))]
+            except PredictionError as err:
+                if console is not None:
+                    console.print(f"[yellow]no panel[/yellow] for {record['id']}: {err}", markup=False)
+                continue
+            path = out / "panels" / other / f"{record['id']}.png"
+            plot_instance_panels(image, roi, *views, out_png=path, crop_box=record["crop_box"], names=(baseline, other),
+                                 title=f"{record['id']}: {baseline} (baseline) vs {other}")
+            written.append(path)
+    return written
+
+
+# --- plot command ----------------------------------------------------------------------------
+
+
+def scores_for_plot(path: Path | str) -> dict[str, list]:
+    """Per-instance values by model from a probe ``scores.json`` or a ``score --out`` JSON."""
+    path = Path(path)
+    try:
+        document = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ProbeError(path, "scores file not found") from None
+    except json.JSONDecodeError as err:
+        raise ProbeError(path, f"not valid JSON ({err})") from None
+    if isinstance(document, dict) and isinstance(document.get("models"), list):
+        return {m["name"]: m["per_instance"] for m in document["models"]}
+    if isinstance(document, dict) and isinstance(document.get("per_instance"), list):
+        return {path.stem: document["per_instance"]}
+    raise ProbeError(path, "no per-instance values: expected a probe scores.json or a `score --out` JSON")
+
+
+def draw_mask_figures(root: Path | str, out: Path | str, limit: int | None = None, size: tuple[int, int] | None = None,
+                      predictions: Path | str | None = None, console=None) -> list[Path]:
+    """Boundary-mask figures (ROI, ring, guard, edge, seam) of the scenes in ``root``, for annotation checks."""
+    from mirage_gsd.annotations import load_scenes
+    from mirage_gsd.data.datamodule import resize_image
+    from mirage_gsd.io import load_image
+    from mirage_gsd.scoring import load_prediction
+    from mirage_gsd.viz import plot_boundary_masks
+
+    def report(err) -> None:
+        if console is not None:
+            console.print(f"[yellow]skipped[/yellow] {err}", markup=False)
+
+    scenes = load_scenes(root, on_error=report)
+    if not scenes:
+        raise ProbeError(root, "no 3D-Mirage scene (LabelMe JSON with an 'illu' polygon) found")
+    written = []
+    for scene in scenes[: limit if limit is not None else len(scenes)]:
+        image = load_image(scene.image_path)
+        if size is not None:
+            image = resize_image(image, size)
+        roi = scene.roi_mask(None, tuple(image.shape[:2]))
+        prediction = None
+        if predictions is not None and (Path(predictions) / "full" / f"{scene.key}.npy").exists():
+            prediction = load_prediction(Path(predictions) / "full" / f"{scene.key}.npy")
+        path = Path(out) / f"{scene.key}_masks.png"
+        plot_boundary_masks(image, roi, path, prediction=prediction,
+                            title=f"{scene.key}: {image.shape[1]}x{image.shape[0]} px, {len(scene.surfaces)} surface(s)")
+        written.append(path)
+    return written
+
+
+# --- CLI -------------------------------------------------------------------------------------
+
+
+def add_probe_parser(sub) -> None:
+    p = sub.add_parser(
+        "probe",
+        help="evaluate a list of models (plugins, exports, checkpoints, saved predictions) on the same instances",
+        description=__doc__.split("\n\n")[0] + " Writes OUT/table.md, table.csv, scores.json and plots.",
+    )
+    p.add_argument("--manifest", required=True, type=Path, help="instances.jsonl")
+    p.add_argument("--models", required=True, type=Path, help="models.yaml: a list of {name, kind, ...}")
+    p.add_argument("--split", default="test", help="train | val | test | all (default: test)")
+    p.add_argument("--out", type=Path, default=Path("probe"), help="output folder (default: ./probe); holds the cache")
+    p.add_argument("--baseline", default=None, help="model the relative change is measured against (default: the first)")
+    p.add_argument("--device", default="cpu", help="torch device for the models (default: cpu)")
+    p.add_argument("--size", type=int, nargs=2, default=list(DEFAULT_SIZE), metavar=("H", "W"),
+                   help="processing size of both views (default: 480 640)")
+    p.add_argument("--batch-size", type=int, default=8, help="views per forward pass (default: 8)")
+    p.add_argument("--panels", type=int, default=3, help="instances drawn as baseline-vs-model panels (default: 3)")
+    p.set_defaults(handler=_run_probe_command)
+
+
+def _run_probe_command(args) -> int:
+    from rich.console import Console
+    from rich.markup import escape
+
+    console = Console(stderr=True)
+    try:
+        result = run_probe(args.manifest, args.models, args.out, split=args.split, baseline=args.baseline,
+                           device=args.device, size=tuple(args.size), batch_size=args.batch_size,
+                           panels=args.panels, console=console)
+    except (OSError, ValueError) as err:
+        console.print(f"[red]error[/red] {escape(str(err))}")
+        return 2
+    console.print(f"wrote {args.out / 'table.md'}, table.csv, scores.json and plots", highlight=False)
+    return 0 if all(m["n"] > 0 for m in result["models"]) else 1
+
+
+def add_plot_parser(sub) -> None:
+    p = sub.add_parser(
+        "plot",
+        help="redraw the second-order space from saved scores, or draw boundary-mask figures of scenes",
+        description=("`plot --scores scores.json --out DIR` redraws the second-order space of a probe (or a "
+                     "`score --out` JSON); `plot --masks --root SCENES --out DIR` draws ROI, ring, guard, edge "
+                     "and seam of each scene for checking annotations."),
+    )
+    p.add_argument("--scores", type=Path, default=None, help="a probe scores.json or a `score --out` JSON")
+    p.add_argument("--masks", action="store_true", help="draw boundary masks of the scenes in --root")
+    p.add_argument("--root", type=Path, default=None, help="folder of 3D-Mirage scenes (with --masks)")
+    p.add_argument("--limit", type=int, default=None, help="at most this many scenes (with --masks)")
+    p.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="resize images first, as the loss sees them (e.g. 480 640; default: the image's size)")
+    p.add_argument("--predictions", type=Path, default=None,
+                   help="a predictions folder: its full/<scene>.npy splits the ring into edge and seam "
+                        "(default: the image luminance)")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.set_defaults(handler=_run_plot_command)
+
+
+def _run_plot_command(args) -> int:
+    from rich.console import Console
+    from rich.markup import escape
+
+    console = Console(stderr=True)
+    try:
+        if args.masks:
+            if args.root is None:
+                console.print("[red]error[/red] --masks needs --root SCENES_DIR")
+                return 2
+            written = draw_mask_figures(args.root, args.out, args.limit, tuple(args.size) if args.size else None,
+                                        args.predictions, console)
+        else:
+            if args.scores is None:
+                console.print("[red]error[/red] give --scores scores.json, or --masks --root SCENES_DIR")
+                return 2
+            from mirage_gsd.viz import plot_second_order_space
+
+            written = [args.out / "second_order_space.png"]
+            plot_second_order_space(scores_for_plot(args.scores), written[0])
+    except (OSError, ValueError) as err:
+        console.print(f"[red]error[/red] {escape(str(err))}")
+        return 2
+    console.print(f"wrote {len(written)} figure(s) to {args.out}", highlight=False)
+    return 0

@@ -1,0 +1,207 @@
+"""``predict``: files per image at the original size, the module's own prediction, teacher-only, ROI outlines."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import yaml
+from lightning.pytorch import Trainer
+from shapely.geometry import Point, Polygon
+
+from mirage_gsd.cli import main
+from mirage_gsd.data.datamodule import resize_image
+from mirage_gsd.export import export_checkpoint
+from mirage_gsd.io import load_image
+from mirage_gsd.lora import LoRASettings
+from mirage_gsd.module import GSDModule
+from mirage_gsd.predict import ImageFolderDataset, PredictionWriter, find_images
+
+FULL_SIZE = (48, 64)
+# relative path -> (height, width, channels as stored)
+IMAGES = {"a_rgb.png": (50, 70, 3), "c_rgba.png": (64, 48, 4), "sub/b_gray.png": (37, 61, 1)}
+POLYGON = [[10.0, 8.0], [60.0, 12.0], [55.0, 40.0], [12.0, 38.0]]  # on a_rgb.png, 70 x 50
+
+
+def tiny_module() -> GSDModule:
+    # zoedepth's tiny random model is seeded by the adapter: the CLI rebuilds the same base
+    return GSDModule(backbone="zoedepth", lora=LoRASettings(r=4, alpha=8))
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("predict")
+    rng = np.random.default_rng(0)
+    for relative, (height, width, channels) in IMAGES.items():
+        path = root / "images" / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        ramp = np.linspace(0, 200, width)[None, :] + np.linspace(0, 50, height)[:, None]
+        pixels = (ramp[..., None] + rng.integers(0, 40, (height, width, channels))).clip(0, 255).astype(np.uint8)
+        cv2.imwrite(str(path), pixels[..., 0] if channels == 1 else pixels)
+    labelme = root / "labelme"
+    labelme.mkdir()
+    shapes = [{"label": "illu", "points": POLYGON, "shape_type": "polygon"}]
+    (labelme / "a_rgb.json").write_text(json.dumps({"shapes": shapes, "imageWidth": 70, "imageHeight": 50}))
+
+    module = tiny_module()
+    generator = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for name, parameter in module.named_parameters():
+            if ".lora_B." in name:  # zero at init: the student would equal the teacher
+                parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.2)
+    trainer = Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                      enable_model_summary=False)
+    trainer.strategy.connect(module)
+    ckpt = root / "adapter.ckpt"
+    trainer.save_checkpoint(ckpt)
+    # LightningCLI reads --ckpt_path's hyper-parameters with weights_only=True, which refuses the
+    # LoRASettings object a Python-built module stores; `fit` through the CLI stores a dict, as here
+    checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False)
+    checkpoint["hyper_parameters"]["lora"] = vars(checkpoint["hyper_parameters"]["lora"])
+    torch.save(checkpoint, ckpt)
+
+    config = {
+        "model": {"backbone": "zoedepth", "lora": {"r": 4, "alpha": 8}},
+        "data": {"full_size": list(FULL_SIZE), "crop_size": list(FULL_SIZE)},
+        "trainer": {"accelerator": "cpu", "default_root_dir": str(root / "runs"), "logger": False,
+                    "enable_model_summary": False},
+    }
+    config_path = root / "predict.yaml"
+    config_path.write_text(yaml.safe_dump(config))
+    return root, config_path, ckpt, module.eval()
+
+
+def run_predict(config: Path, out: Path, *extra: str) -> Path:
+    images = config.parent / "images"
+    try:
+        main(["predict", "--config", str(config), "--data.predict_root", str(images), "--writer.out", str(out), *extra])
+    except SystemExit as exit_:
+        assert exit_.code in (0, None)
+    return out
+
+
+@pytest.fixture(scope="module")
+def student_run(setup):
+    root, config, ckpt, _ = setup
+    return run_predict(config, root / "student", "--ckpt_path", str(ckpt), "--data.predict_annotations",
+                       str(root / "labelme"))
+
+
+def model_prediction(net, image_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(prediction at the original size, at the network's size), computed here without the writer."""
+    image = load_image(image_path)
+    pixels = torch.from_numpy(resize_image(image, FULL_SIZE).transpose(2, 0, 1).copy())[None]
+    with torch.no_grad():
+        native = net(pixels)
+    original = torch.nn.functional.interpolate(native, size=image.shape[:2], mode="bilinear", align_corners=False)
+    return original[0, 0].numpy(), native[0, 0].numpy()
+
+
+def numpy_second_order(values: np.ndarray) -> np.ndarray:
+    """L(QN(x)) by the scoring protocol, written out in numpy: 1..99% quantiles, [1, -2, 1], replicate."""
+    low, high = np.quantile(values, [0.01, 0.99])
+    normalized = np.clip((values - low) / (high - low + 1e-6), 0.0, 1.0)
+    padded = np.pad(normalized, 1, mode="edge")
+    dxx = padded[1:-1, 2:] - 2 * padded[1:-1, 1:-1] + padded[1:-1, :-2]
+    dyy = padded[2:, 1:-1] - 2 * padded[1:-1, 1:-1] + padded[:-2, 1:-1]
+    return np.sqrt(dxx**2 + dyy**2 + 1e-12)
+
+
+def test_image_folder_is_recursive_sorted_and_keeps_the_original_size(setup):
+    root = setup[0]
+    dataset = ImageFolderDataset(root / "images", FULL_SIZE, root / "labelme")
+    assert [dataset[i]["path"] for i in range(len(dataset))] == sorted(IMAGES)
+    for i in range(len(dataset)):
+        item = dataset[i]
+        height, width, _ = IMAGES[item["path"]]
+        assert tuple(item["image"].shape) == (3, *FULL_SIZE) and item["image"].dtype == torch.float32
+        assert item["original_size"].tolist() == [height, width]
+        assert item["annotation"] == (str(root / "labelme" / "a_rgb.json") if item["path"] == "a_rgb.png" else "")
+
+
+def test_clashing_stems_are_refused(tmp_path):
+    for name in ("x.png", "x.jpg"):
+        cv2.imwrite(str(tmp_path / name), np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(ValueError, match="same output files"):
+        find_images(tmp_path)
+
+
+def test_every_output_is_written_at_the_original_size(student_run):
+    for relative, (height, width, _) in IMAGES.items():
+        stem = relative.removesuffix(".png")
+        depth = cv2.imread(str(student_run / "depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        assert depth.dtype == np.uint16 and depth.shape == (height, width)
+        assert depth.min() == 0 and depth.max() == 65535  # min-max normalized per image
+        raw = np.load(student_run / "raw" / f"{stem}.npy")
+        assert raw.dtype == np.float32 and raw.shape == (height, width)
+        sidecar = json.loads((student_run / "depth" / f"{stem}.json").read_text())
+        assert sidecar["prediction_type"] == "depth" and sidecar["who"] == "student"
+        assert sidecar["second_order_size"] == list(FULL_SIZE)
+        decoded = sidecar["min"] + depth / 65535.0 * (sidecar["max"] - sidecar["min"])
+        assert np.abs(decoded - raw).max() <= (raw.max() - raw.min()) / 65535.0  # half a step, with margin
+        preview = cv2.imread(str(student_run / "preview" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        assert preview.shape == (height, width, 3) and preview.dtype == np.uint8
+        response = np.load(student_run / "second_order" / f"{stem}.npy")
+        assert response.shape == (height, width)
+        assert cv2.imread(str(student_run / "second_order" / f"{stem}.png")).shape == (height, width, 3)
+
+
+def test_npy_is_the_module_prediction_and_second_order_follows_the_protocol(setup, student_run):
+    root, _, _, module = setup
+    for relative in IMAGES:
+        stem = relative.removesuffix(".png")
+        original, native = model_prediction(module.student, root / "images" / relative)
+        np.testing.assert_allclose(np.load(student_run / "raw" / f"{stem}.npy"), original, rtol=1e-5, atol=1e-5)
+        height, width, _ = IMAGES[relative]
+        expected = cv2.resize(numpy_second_order(native).astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
+        np.testing.assert_allclose(np.load(student_run / "second_order" / f"{stem}.npy"), expected, atol=1e-4)
+
+
+@pytest.mark.parametrize("with_adapter", [False, True], ids=["no_checkpoint", "adapter_checkpoint"])
+def test_teacher_is_the_frozen_base_and_differs_from_the_student(setup, student_run, with_adapter):
+    root, config, ckpt, module = setup
+    extra = ["--ckpt_path", str(ckpt)] if with_adapter else []
+    out = run_predict(config, root / f"teacher_{with_adapter}", "--writer.who", "teacher", *extra)
+    for relative in IMAGES:
+        stem = relative.removesuffix(".png")
+        teacher = np.load(out / "raw" / f"{stem}.npy")
+        expected, _ = model_prediction(module.teacher, root / "images" / relative)
+        np.testing.assert_allclose(teacher, expected, rtol=1e-5, atol=1e-5)
+        assert np.abs(teacher - np.load(student_run / "raw" / f"{stem}.npy")).max() > 1e-2
+        assert json.loads((out / "depth" / f"{stem}.json").read_text())["who"] == "teacher"
+
+
+def test_merged_export_predicts_what_the_adapter_checkpoint_does(setup, student_run):
+    root, config, ckpt, _ = setup
+    record = export_checkpoint(ckpt, root / "export")
+    merged_config = yaml.safe_load(config.read_text())
+    merged_config["model"]["backbone_args"] = record["reload"]["backbone_args"]
+    merged_path = root / "merged.yaml"
+    merged_path.write_text(yaml.safe_dump(merged_config))
+    out = run_predict(merged_path, root / "merged")
+    for relative in IMAGES:
+        stem = relative.removesuffix(".png")
+        merged, adapted = np.load(out / "raw" / f"{stem}.npy"), np.load(student_run / "raw" / f"{stem}.npy")
+        assert np.abs(merged - adapted).max() < 1e-4 * max(1.0, np.abs(adapted).max())
+
+
+def test_roi_outline_is_drawn_on_the_polygon_edges_only(student_run, tmp_path):
+    # the same predictions written again without annotations
+    writer = PredictionWriter(out=str(tmp_path))
+    writer.prediction_type = "depth"
+    for stem in ("a_rgb", "c_rgba"):
+        writer.write_one(torch.from_numpy(np.load(student_run / "raw" / f"{stem}.npy"))[None], f"{stem}.png")
+    with_outline = cv2.imread(str(student_run / "preview" / "a_rgb.png"))
+    plain = cv2.imread(str(tmp_path / "preview" / "a_rgb.png"))
+    changed = np.argwhere((with_outline != plain).any(axis=2))
+    edge = Polygon(POLYGON).exterior
+    assert len(changed) >= 0.8 * edge.length  # the outline runs all around the polygon
+    distances = np.array([edge.distance(Point(x, y)) for y, x in changed])
+    assert distances.max() <= 2.5  # and nowhere else (1 px line with a 1 px rim)
+    # an image without a LabelMe file gets no outline
+    unannotated = cv2.imread(str(student_run / "preview" / "c_rgba.png"))
+    assert np.array_equal(unannotated, cv2.imread(str(tmp_path / "preview" / "c_rgba.png")))
