@@ -97,8 +97,11 @@ def _to_disparity(prediction: torch.Tensor, output: str) -> torch.Tensor:
 
 
 @torch.no_grad()
-def evaluate_world(models: dict, data: dict, batch_size: int = 16) -> dict[str, dict[str, float]]:
-    """Ground-truth report for each ``name -> (net, output)`` model on :func:`load_world_test_set` data."""
+def evaluate_world(models: dict, data: dict, batch_size: int = 16, predictions: dict | None = None) -> dict[str, dict[str, float]]:
+    """Ground-truth report for each ``name -> (net, output)`` model on :func:`load_world_test_set` data.
+
+    Pass a dict as ``predictions`` to get each model's disparity maps back (``name -> view -> (B, 1, H, W)``).
+    """
     report = {}
     roi, structure = data["roi"], data["structure"]
     valid = torch.ones_like(roi)
@@ -108,6 +111,8 @@ def evaluate_world(models: dict, data: dict, batch_size: int = 16) -> dict[str, 
             view: _to_disparity(_predict(net, data[view].to(device), batch_size).cpu().float(), output)
             for view in ("paint", "twin", "flat")
         }
+        if predictions is not None:
+            predictions[name] = preds
         energy = {view: roi_energy(preds[view], roi) for view in preds}
         paint_gt = depth_metrics(preds["paint"], data["paint_depth"], valid, roi=roi, alignment="lsq_disparity", fit_mask=~roi)
         twin_gt = depth_metrics(preds["twin"], data["twin_depth"], valid, roi=structure, alignment="lsq_disparity")
@@ -148,22 +153,62 @@ class WorldGroundTruth(Callback):
         keys = test_scene_keys(self.world)[: self.limit]
         data = load_world_test_set(self.world, keys)
         output = pl_module.student.output
+        predictions: dict = {}
         report = evaluate_world(
-            {"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)}, data, self.batch_size
+            {"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)}, data, self.batch_size, predictions
         )
         report["selectivity"] = selectivity(report)
         table = getattr(pl_module, "last_results", {}).get("test")
         if table is not None:
             report["mirage"] = table
         self.report = report
-        self._write(trainer, report)
+        self._write(trainer, report, data, predictions)
         print_world_table(report)
 
     @rank_zero_only
-    def _write(self, trainer, report: dict) -> None:
+    def _write(self, trainer, report: dict, data: dict, predictions: dict) -> None:
         folder = Path(trainer.log_dir or trainer.default_root_dir)
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "mirage_world_test.json").write_text(json.dumps(report, indent=1))
+        plot_world_examples(data, predictions, folder / "mirage_world_examples.png")
+
+
+def plot_world_examples(data: dict, predictions: dict, out_png: Path, count: int = 4) -> Path:
+    """Painting and twin rows: input, teacher and student disparity, their second-order maps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    count = min(count, len(data["keys"]))
+    columns = ["input", "teacher", "student", "teacher L", "student L"]
+    fig, axes = plt.subplots(2 * count, len(columns), figsize=(2.6 * len(columns), 2.0 * 2 * count), squeeze=False)
+    for i in range(count):
+        roi = data["roi"][i, 0].numpy()
+        for r, view in enumerate(("paint", "twin")):
+            row = axes[2 * i + r]
+            teacher, student = predictions["teacher"][view][i : i + 1], predictions["student"][view][i : i + 1]
+            low, high = float(teacher.quantile(0.01)), float(teacher.quantile(0.99))
+            # second-order maps on the teacher's background scale, one colour range per row
+            z = [(p - p.median()) / (p - p.median()).abs().mean().clamp_min(1e-6) for p in (teacher, student)]
+            response = [G.second_order(v)[0, 0].numpy() for v in z]
+            vmax = float(np.quantile(response[0], 0.995)) or 1.0
+            row[0].imshow(data[view][i].permute(1, 2, 0).numpy())
+            row[0].contour(roi, levels=[0.5], colors="yellow", linewidths=0.8)
+            row[1].imshow(teacher[0, 0].numpy(), cmap="Spectral_r", vmin=low, vmax=high)
+            row[2].imshow(student[0, 0].numpy(), cmap="Spectral_r", vmin=low, vmax=high)
+            row[3].imshow(response[0], cmap="magma", vmin=0, vmax=vmax)
+            row[4].imshow(response[1], cmap="magma", vmin=0, vmax=vmax)
+            row[0].set_ylabel(f"{data['keys'][i]} {'painting' if view == 'paint' else 'real twin'}", fontsize=8)
+    for ax, title in zip(axes[0], columns):
+        ax.set_title(title, fontsize=9)
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return Path(out_png)
 
 
 def print_world_table(report: dict) -> None:

@@ -35,9 +35,9 @@ WORLD_TEACHER_CONFIG = {
         "out_indices": [1, 2, 3, 4],
     },
     "reassemble_hidden_size": 96,
-    "neck_hidden_sizes": [24, 48, 96, 96],
-    "fusion_hidden_size": 48,
-    "head_hidden_size": 24,
+    "neck_hidden_sizes": [16, 32, 64, 96],
+    "fusion_hidden_size": 32,
+    "head_hidden_size": 16,
 }
 
 
@@ -107,7 +107,7 @@ def train_world_teacher(
     steps: int = 1500,
     batch_size: int = 16,
     lr: float = 5e-4,
-    input_size: int = 140,
+    input_size: int = 98,
     seed: int = 0,
     backbone_config: dict | None = None,
     progress: bool = True,

@@ -1,0 +1,42 @@
+# Quickstart on Mirage World (what `make demo` runs through `python -m mirage_gsd demo`).
+# The demo fills in the paths (world folder, teacher weights, run folder); to run it by hand:
+#   python -m mirage_gsd fit --config configs/quickstart.yaml \
+#     --model.backbone_args.pretrained=data/world_teacher --data.root=data/world/scenes \
+#     --data.manifest=data/world/instances.jsonl --data.negatives='[data/world/negatives, data/world/train_twins]'
+# It is the paper's recipe (LoRA r16/alpha32 on the encoder, the paper's loss weights, AdamW, clip
+# 1.0, batch 8, 4:1 negatives, hflip, jitter) scaled to a laptop CPU: 144x192 world images, a
+# small teacher processed at 98 px, one crop per scene and epoch, a higher learning rate.
+model:
+  backbone: dpt_dinov2
+  backbone_args:
+    pretrained: data/world_teacher
+    input_size: 98
+  finetune: lora
+  lora:
+    r: 16
+    alpha: 32
+    dropout: 0.05
+  optimizer:
+    class_path: torch.optim.AdamW
+    init_args:
+      lr: 1.0e-3
+      weight_decay: 0.01
+data:
+  root: data/world/scenes
+  manifest: data/world/instances.jsonl
+  negatives: [data/world/negatives, data/world/train_twins]
+  batch_size: 8
+  full_size: [144, 192]
+  crop_size: [144, 192]
+  crops_per_scene: 1
+  negative_ratio: 4
+  hflip: 0.5
+  jitter: 0.05
+trainer:
+  accelerator: cpu
+  max_epochs: 2
+  gradient_clip_val: 1.0
+  val_check_interval: 0.5
+  log_every_n_steps: 10
+  default_root_dir: runs/quickstart
+  enable_model_summary: false

@@ -1,0 +1,169 @@
+"""The quickstart: probe -> score -> tame on Mirage World, end to end, on a laptop CPU.
+
+``make demo`` runs ``python -m mirage_gsd demo --config configs/quickstart.yaml``:
+
+1. render Mirage World into ``data/world`` unless it is there (``world --scenes N``);
+2. write its manifest (scene-level split, 4 crops per scene) and a folder of the real twins of
+   the train scenes, which join the negatives (real objects the student must keep);
+3. get the world teacher: the shipped weights in ``mirage_gsd/assets/world_teacher`` when they
+   were made for this world, else train one (``world-teacher``);
+4. ``fit`` GSD with the quickstart config, then ``test`` the best checkpoint with the ground-truth
+   callback, printing one table (DCS, CCS, BG R^2, ROI ground-truth error, real-object AbsRel,
+   selectivity against the twins, the flat-ground control) and saving a picture.
+
+Every step reuses what an earlier run left, so an interrupted demo resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+ASSET_TEACHER = Path(__file__).resolve().parent / "assets" / "world_teacher"
+
+
+def add_demo_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="quickstart on Mirage World: world -> teacher -> GSD -> test table and picture",
+        description=__doc__.split("\n\n")[0],
+    )
+    p.add_argument("--config", type=Path, default=Path("configs/quickstart.yaml"), help="LightningCLI config of fit/test")
+    p.add_argument("--world", type=Path, default=Path("data/world"), help="where Mirage World lives (made if missing)")
+    p.add_argument("--scenes", type=int, default=600, help="painted scenes to render when the world is missing")
+    p.add_argument("--seed", type=int, default=0, help="world seed (the shipped teacher was trained on seed 0)")
+    p.add_argument("--teacher", type=Path, default=Path("data/world_teacher"), help="teacher folder (trained if missing)")
+    p.add_argument("--teacher-steps", type=int, default=1200, help="training steps when a teacher must be trained")
+    p.add_argument("--retrain-teacher", action="store_true", help="ignore the shipped teacher weights")
+    p.add_argument("--runs", type=Path, default=Path("runs/quickstart"), help="fit/test output folder")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="world rendering processes")
+    p.set_defaults(handler=run_demo)
+
+
+def _log(message: str) -> None:
+    from rich.console import Console
+
+    Console(stderr=True).print(f"[bold cyan]demo[/bold cyan] {message}", highlight=False)
+
+
+def ensure_world(world: Path, scenes: int, seed: int, workers: int) -> dict:
+    from mirage_gsd.data.world import generate_world
+
+    info = world / "world.json"
+    if info.exists():
+        summary = json.loads(info.read_text())
+        _log(f"world: reusing {world} ({summary['counts']['scenes']} scenes, seed {summary['seed']})")
+        return summary
+    _log(f"world: rendering {scenes} scenes into {world}")
+    return generate_world(world, scenes=scenes, seed=seed, workers=workers)
+
+
+def ensure_manifest(world: Path) -> Path:
+    from mirage_gsd.data.instances import make_instances, write_manifest
+
+    manifest = world / "instances.jsonl"
+    if not manifest.exists():
+        records = make_instances(world / "scenes", val_share=0.05, manifest_dir=world)
+        write_manifest(records, manifest)
+        _log(f"manifest: {len(records)} instances -> {manifest}")
+    return manifest
+
+
+def ensure_train_twins(world: Path) -> Path:
+    """Hard links (or copies) of the twins of non-test scenes: the test twins stay unseen."""
+    from mirage_gsd.world_eval import test_scene_keys
+
+    folder = world / "train_twins"
+    if folder.exists():
+        return folder
+    held_out = set(test_scene_keys(world))
+    partial = world / "train_twins.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir()
+    for twin in sorted((world / "twins").glob("*.png")):
+        if twin.stem in held_out:
+            continue
+        try:
+            os.link(twin, partial / twin.name)
+        except OSError:
+            shutil.copy2(twin, partial / twin.name)
+    partial.rename(folder)
+    return folder
+
+
+def shipped_teacher_fits(world_summary: dict) -> bool:
+    info = ASSET_TEACHER / "teacher.json"
+    if not info.exists():
+        return False
+    made_for = json.loads(info.read_text()).get("world_summary", {})
+    keys = ("seed", "size", "generator_version")
+    return all(made_for.get(k) == world_summary.get(k) for k in keys) and made_for.get("counts", {}).get(
+        "scenes"
+    ) == world_summary.get("counts", {}).get("scenes")
+
+
+def ensure_teacher(world: Path, world_summary: dict, teacher: Path, steps: int, retrain: bool) -> Path:
+    from mirage_gsd.world_teacher import train_world_teacher
+
+    if (teacher / "config.json").exists():
+        _log(f"teacher: reusing {teacher}")
+        return teacher
+    if not retrain and shipped_teacher_fits(world_summary):
+        _log(f"teacher: shipped weights {ASSET_TEACHER}")
+        return ASSET_TEACHER
+    _log(f"teacher: training on real objects only ({steps} steps) -> {teacher}")
+    summary = train_world_teacher(world, teacher, steps=steps)
+    summary["world_summary"] = {k: world_summary.get(k) for k in ("seed", "size", "generator_version", "counts")}
+    (teacher / "teacher.json").write_text(json.dumps(summary, indent=1))
+    return teacher
+
+
+def _paths_args(world: Path, manifest: Path, twins: Path, teacher: Path, runs: Path) -> list[str]:
+    return [
+        f"--model.backbone_args.pretrained={teacher}",
+        f"--data.root={world / 'scenes'}",
+        f"--data.manifest={manifest}",
+        f"--data.negatives=[{world / 'negatives'}, {twins}]",
+        f"--trainer.default_root_dir={runs}",
+    ]
+
+
+def best_checkpoint(runs: Path) -> Path:
+    candidates = sorted(runs.rglob("gsd-*.ckpt"), key=lambda p: p.stat().st_mtime)
+    if candidates:
+        return candidates[-1]
+    final = runs / "checkpoints" / "final.ckpt"
+    if final.exists():
+        return final
+    raise FileNotFoundError(f"{runs}: no checkpoint written by fit")
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    import torch
+
+    from mirage_gsd.lightning_cli import run_lightning_cli
+
+    start = time.perf_counter()
+    # oneDNN's kernels for these narrow convolutions are ~3x slower than ATen's on small CPUs
+    if not torch.cuda.is_available():
+        torch.backends.mkldnn.enabled = False
+    summary = ensure_world(args.world, args.scenes, args.seed, args.workers)
+    manifest = ensure_manifest(args.world)
+    twins = ensure_train_twins(args.world)
+    teacher = ensure_teacher(args.world, summary, args.teacher, args.teacher_steps, args.retrain_teacher)
+    paths = _paths_args(args.world, manifest, twins, teacher, args.runs)
+    world_callback = (
+        "--trainer.callbacks+={'class_path': 'mirage_gsd.world_eval.WorldGroundTruth', "
+        f"'init_args': {{'world': '{args.world}'}}}}"
+    )
+    _log("fit: Grounded Self-Distillation")
+    run_lightning_cli(["fit", "--config", str(args.config), *paths])
+    checkpoint = best_checkpoint(args.runs)
+    _log(f"test: {checkpoint}")
+    run_lightning_cli(["test", "--config", str(args.config), *paths, world_callback, f"--ckpt_path={checkpoint}"])
+    _log(f"done in {time.perf_counter() - start:.0f} s; tables and pictures under {args.runs}")
+    return 0
