@@ -21,7 +21,9 @@ Depth-Anything image processor (transformers ``DPTImageProcessor`` with ``size=5
 from __future__ import annotations
 
 import itertools
+import json
 import math
+from pathlib import Path
 from typing import Any, Iterator, Literal
 
 import torch
@@ -145,6 +147,15 @@ def tiny_config(overrides: dict[str, Any] | None = None) -> DepthAnythingConfig:
     return DepthAnythingConfig(backbone_config=backbone, **fields)
 
 
+def _saved_input_size(pretrained: str) -> int | None:
+    """The processing size in a local folder's ``preprocessor_config.json``, if there is one."""
+    config = Path(pretrained) / "preprocessor_config.json"
+    if not config.is_file():
+        return None
+    size = json.loads(config.read_text()).get("size") or {}
+    return size.get("height") or size.get("shortest_edge")
+
+
 class DPTDinoV2(DepthBackbone):
     """Depth-Anything (v1/v2, relative or metric) as a :class:`DepthBackbone`.
 
@@ -185,20 +196,27 @@ class DPTDinoV2(DepthBackbone):
         resize_output: bool = True,
         local_files_only: bool = False,
         head_init_std: float | None = None,
+        seed: int = 0,
     ) -> None:
         super().__init__()
         if resize_rule not in ("processor", "lower_bound"):
             raise ValueError(f"DPTDinoV2: unknown resize_rule {resize_rule!r}; use 'processor' or 'lower_bound'")
+        saved_size = None
         if pretrained is None:
-            self.model = DepthAnythingForDepthEstimation(tiny_config(config))
-            self._reinit_decoder()
+            # a forked RNG: the same random model every time (checkpoints of it can be rebuilt)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                self.model = DepthAnythingForDepthEstimation(tiny_config(config))
+                self._reinit_decoder()
         else:
             self.model = DepthAnythingForDepthEstimation.from_pretrained(
                 pretrained, local_files_only=local_files_only, **dict(config or {})
             )
+            saved_size = _saved_input_size(pretrained)
         if head_init_std is not None:
             self._reinit_head_output(head_init_std)
-        self.input_size = input_size or (TINY_INPUT_SIZE if pretrained is None else PRETRAINED_INPUT_SIZE)
+        default = TINY_INPUT_SIZE if pretrained is None else (saved_size or PRETRAINED_INPUT_SIZE)
+        self.input_size = input_size or default
         self.keep_aspect = keep_aspect
         self.resize_rule = resize_rule
         self.resize_output = resize_output
@@ -246,6 +264,23 @@ class DPTDinoV2(DepthBackbone):
         if self.resize_output and prediction.shape[-2:] != images.shape[-2:]:
             prediction = F.interpolate(prediction, size=images.shape[-2:], mode="bilinear", align_corners=False)
         return prediction
+
+    def save_pretrained(self, path: str) -> None:
+        """The transformers folder plus ``preprocessor_config.json`` with this adapter's input size,
+        so ``AutoImageProcessor`` loads it and a reload processes at the same size."""
+        from transformers import DPTImageProcessor
+
+        self.model.save_pretrained(path)
+        DPTImageProcessor(
+            do_resize=True,
+            size={"height": self.input_size, "width": self.input_size},
+            keep_aspect_ratio=self.keep_aspect,
+            ensure_multiple_of=self.model.config.patch_size,
+            resample=3,  # bicubic
+            image_mean=list(IMAGENET_MEAN),
+            image_std=list(IMAGENET_STD),
+            do_pad=False,
+        ).save_pretrained(path)
 
     def encoder_parameters(self) -> Iterator[nn.Parameter]:
         """The DINOv2 encoder (embeddings, transformer layers, final norm)."""

@@ -58,6 +58,11 @@ class LoRASettings:
         )
 
 
+# Checkpoints written from Python keep LoRASettings in their hyper-parameters; let
+# `torch.load(weights_only=True)` (LightningCLI's --ckpt_path) accept it.
+torch.serialization.add_safe_globals([LoRASettings])
+
+
 def is_lora_parameter(name: str) -> bool:
     """Whether a parameter name (from ``named_parameters``) belongs to a LoRA adapter."""
     return any(f".{marker}." in f".{name}" for marker in _LORA_MARKERS)

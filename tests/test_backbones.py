@@ -204,7 +204,30 @@ def test_dpt_reloads_offline_from_a_local_folder(tmp_path):
     images = random_images(56, 70)
     torch.testing.assert_close(_predict(reloaded, images), _predict(built, images), rtol=0, atol=0)
     assert reloaded.output == "disparity"
+    # the saved preprocessor config brings the processing size back; a folder without one gets 518
+    assert DPTDinoV2(pretrained=str(tmp_path), local_files_only=True).input_size == built.input_size == 56
+    (tmp_path / "preprocessor_config.json").unlink()
     assert DPTDinoV2(pretrained=str(tmp_path), local_files_only=True).input_size == 518
+
+
+def test_dpt_export_has_an_image_processor_transformers_can_load(tmp_path):
+    from transformers import AutoImageProcessor
+
+    _tiny_dpt(input_size=70).save_pretrained(str(tmp_path))
+    processor = AutoImageProcessor.from_pretrained(str(tmp_path))
+    assert processor.size == {"height": 70, "width": 70} and processor.ensure_multiple_of == 14
+
+
+def test_tiny_dpt_is_the_same_model_every_time_and_leaves_the_global_rng_alone():
+    torch.manual_seed(123)
+    expected_next = torch.rand(1)
+    torch.manual_seed(123)
+    first = DPTDinoV2()
+    assert torch.equal(torch.rand(1), expected_next)
+    second = DPTDinoV2()
+    for (name, a), (_, b) in zip(first.state_dict().items(), second.state_dict().items()):
+        assert torch.equal(a, b), name
+    assert not torch.equal(DPTDinoV2(seed=1).model.head.conv1.weight, first.model.head.conv1.weight)
 
 
 @pytest.mark.parametrize(
