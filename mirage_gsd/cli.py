@@ -105,6 +105,58 @@ def _run_score(args) -> int:
     return 0
 
 
+# --- Mirage World ----------------------------------------------------------------------------
+
+
+def _add_world(sub) -> None:
+    from mirage_gsd.data.world import add_world_arguments
+
+    p = sub.add_parser(
+        "world",
+        help="render Mirage World: painted illusions, real twins, flat controls, negatives, ground truth",
+        description="Procedural street scenes where monocular depth hallucinates, in the 3D-Mirage layout.",
+    )
+    add_world_arguments(p)
+    p.set_defaults(handler=_run_world)
+
+
+def _run_world(args) -> int:
+    from mirage_gsd.data.world import run_world
+
+    run_world(args)
+    return 0
+
+
+def _add_world_teacher(sub) -> None:
+    p = sub.add_parser(
+        "world-teacher",
+        help="train the small world teacher on real objects only (it then hallucinates on paint)",
+        description="Depth-supervised DPT-DINOv2 on Mirage World's negatives and train twins; saves a transformers folder.",
+    )
+    p.add_argument("--world", type=Path, required=True, help="a folder written by `world`")
+    p.add_argument("--out", type=Path, required=True, help="where to save the teacher (save_pretrained layout)")
+    p.add_argument("--steps", type=int, default=1200)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--input-size", type=int, default=98, help="processing size (multiple of 14)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(handler=_run_world_teacher)
+
+
+def _run_world_teacher(args) -> int:
+    import torch
+
+    from mirage_gsd.world_teacher import train_world_teacher
+
+    if not torch.cuda.is_available():
+        torch.backends.mkldnn.enabled = False  # ATen's convs are ~3x faster for these narrow layers on CPU
+    summary = train_world_teacher(
+        args.world, args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr, input_size=args.input_size, seed=args.seed
+    )
+    _console().print(f"teacher: {summary['pairs']} real-object images, final SSI loss {summary['final_loss']:.3f} -> {args.out}")
+    return 0
+
+
 # --- dispatch --------------------------------------------------------------------------------
 
 
@@ -120,6 +172,18 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_parser(name, help=help_text, add_help=False)
     _add_instances(sub)
     _add_score(sub)
+    from mirage_gsd.probe import add_plot_parser, add_probe_parser
+
+    add_probe_parser(sub)
+    add_plot_parser(sub)
+    from mirage_gsd.export import add_export_parser
+
+    add_export_parser(sub)
+    _add_world(sub)
+    _add_world_teacher(sub)
+    from mirage_gsd.demo import add_demo_parser
+
+    add_demo_parser(sub)
     return parser
 
 
