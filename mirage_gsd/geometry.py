@@ -23,7 +23,31 @@ def check_map(x: torch.Tensor, name: str = "input") -> None:
 
 
 def _as_bool(mask: torch.Tensor) -> torch.Tensor:
-    return mask if mask.dtype == torch.bool else mask > 0.5
+    if mask.dtype == torch.bool:
+        return mask
+    if mask.is_contiguous():  # the same comparison, about twice as fast on a flat view
+        return (mask.view(-1) > 0.5).view(mask.shape)
+    return mask > 0.5
+
+
+def mask_to_bool(mask: torch.Tensor) -> torch.Tensor:
+    """A mask as bool (nonzero = ``> 0.5`` for float masks), any shape."""
+    return _as_bool(mask)
+
+
+def mask_to_float(mask: torch.Tensor, dtype=torch.float32) -> torch.Tensor:
+    """A mask (bool, or > 0.5) as {0, 1} ``dtype``, any shape; through a uint8 view, which converts
+    about 3x faster than a bool tensor's ``.to``."""
+    return _as_bool(mask).view(torch.uint8).to(dtype)
+
+
+def _host_reads_are_free(x: torch.Tensor) -> bool:
+    """True on the CPU, where reading a count or compacting a mask costs no device sync.
+
+    Elsewhere every function keeps static shapes and never reads a value back; tests patch this to
+    run that path on the CPU.
+    """
+    return x.device.type == "cpu"
 
 
 # --- second-order response -------------------------------------------------------------------
@@ -34,15 +58,53 @@ def second_differences(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     # Shifted slices of one replicate-padded copy: the same as a 3-tap filter2d, several times faster.
     padded = F.pad(x, (1, 1, 1, 1), mode="replicate")
     center = padded[..., 1:-1, 1:-1]
-    dxx = padded[..., 1:-1, 2:] - 2 * center + padded[..., 1:-1, :-2]
-    dyy = padded[..., 2:, 1:-1] - 2 * center + padded[..., :-2, 1:-1]
+    # (next - 2 center) + previous, in place and with one doubled centre: each full-size pass counts
+    doubled = 2 * center
+    dxx = torch.sub(padded[..., 1:-1, 2:], doubled)
+    dxx.add_(padded[..., 1:-1, :-2])
+    dyy = doubled.neg_().add_(padded[..., 2:, 1:-1])
+    dyy.add_(padded[..., :-2, 1:-1])
     return dxx, dyy
+
+
+def _magnitude(dxx: torch.Tensor, dyy: torch.Tensor) -> torch.Tensor:
+    magnitude = dxx.square()
+    return magnitude.add_(dyy.square()).add_(EPS_L).sqrt_()
+
+
+def _second_difference_adjoint(u: torch.Tensor, dim: int) -> torch.Tensor:
+    """The replicate-padded [1, -2, 1] operator along ``dim`` (-1 or -2) is symmetric: apply it to ``u``."""
+    padded = torch.cat([u.narrow(dim, 0, 1), u, u.narrow(dim, u.shape[dim] - 1, 1)], dim)
+    n = u.shape[dim]
+    out = torch.add(padded.narrow(dim, 2, n), padded.narrow(dim, 0, n))
+    return out.sub_(u, alpha=2)
+
+
+class _SecondOrder(torch.autograd.Function):
+    """``second_order`` with a hand-written backward: autograd through the padded slices costs a
+    zero-filled padded copy per slice, about three times the arithmetic below."""
+
+    @staticmethod
+    def forward(ctx, x):
+        dxx, dyy = second_differences(x)
+        magnitude = _magnitude(dxx, dyy)
+        ctx.save_for_backward(dxx, dyy, magnitude)
+        return magnitude
+
+    @staticmethod
+    def backward(ctx, grad):
+        dxx, dyy, magnitude = ctx.saved_tensors
+        scale = grad / magnitude
+        grad_x = _second_difference_adjoint(scale * dxx, -1)
+        return grad_x.add_(_second_difference_adjoint(scale.mul_(dyy), -2))
 
 
 def second_order(x: torch.Tensor) -> torch.Tensor:
     """Second-order magnitude ``sqrt(dxx^2 + dyy^2 + 1e-12)`` of ``x`` (B, 1, H, W) -> (B, 1, H, W)."""
-    dxx, dyy = second_differences(x)
-    return torch.sqrt(dxx.square() + dyy.square() + EPS_L)
+    if torch.is_grad_enabled() and x.requires_grad:
+        check_map(x, "x")
+        return _SecondOrder.apply(x)
+    return _magnitude(*second_differences(x))
 
 
 # --- masked reductions -----------------------------------------------------------------------
@@ -76,12 +138,12 @@ def _sorted_masked(x: torch.Tensor, mask: torch.Tensor, descending: bool = False
     check_map(x, "x")
     check_map(mask, "mask")
     keep = _as_bool(mask).flatten(1)
-    count = keep.sum(1)
     fill = -torch.inf if descending else torch.inf
-    if x.device.type == "cpu" and not x.requires_grad:
+    if _host_reads_are_free(x) and not x.requires_grad:
         # numpy's SIMD sort is an order of magnitude faster than torch's on the CPU, and sorting
         # only the masked pixels halves the work; reading the counts costs no device sync there.
         flat, keep_np = x.detach().flatten(1).numpy(), keep.numpy()
+        count = torch.from_numpy(np.count_nonzero(keep_np, axis=1).astype(np.int64))
         width = max(int(count.max()), 1) if flat.shape[0] else 1
         values = np.full((flat.shape[0], width), fill, dtype=flat.dtype)
         for i in range(flat.shape[0]):
@@ -89,7 +151,7 @@ def _sorted_masked(x: torch.Tensor, mask: torch.Tensor, descending: bool = False
             values[i, : row.size] = row[::-1] if descending else row
         return torch.from_numpy(values), count
     values = torch.where(keep, x.flatten(1), torch.full_like(x.flatten(1), fill))
-    return values.sort(dim=1, descending=descending).values, count
+    return values.sort(dim=1, descending=descending).values, keep.sum(1)
 
 
 def _quantiles_of_sorted(values: torch.Tensor, count: torch.Tensor, q: list[float]) -> torch.Tensor:
@@ -97,7 +159,8 @@ def _quantiles_of_sorted(values: torch.Tensor, count: torch.Tensor, q: list[floa
     last = (count - 1).clamp_min(0).to(torch.float64)
     # Positions in float64 whatever the data: a float32 q = 0.1 puts 10% of 5041 just past an
     # element and drops it from ">= quantile" sets.
-    pos = torch.tensor(q, dtype=torch.float64, device=values.device)[None, :] * last[:, None]
+    # products with Python floats, not a tensor made from the list: that would be a host-to-device copy
+    pos = torch.stack([last * share for share in q], 1)
     lo = pos.floor().long()
     hi = pos.ceil().long()
     frac = (pos - lo.to(torch.float64)).to(values.dtype)
@@ -105,6 +168,13 @@ def _quantiles_of_sorted(values: torch.Tensor, count: torch.Tensor, q: list[floa
     v_hi = values.gather(1, hi)
     out = v_lo + (v_hi - v_lo) * frac
     return torch.where(count[:, None] > 0, out, torch.zeros_like(out))
+
+
+def sample_quantiles(values: torch.Tensor, valid: torch.Tensor, q: list[float]) -> torch.Tensor:
+    """Per-row quantiles (linear interpolation) of list values (B, N) where ``valid`` -> (B, Q);
+    the :func:`masked_quantile` of a pixel list (:func:`mask_samples`), zeros for an empty row."""
+    ordered = torch.where(valid, values, torch.full_like(values, torch.inf)).sort(1).values
+    return _quantiles_of_sorted(ordered, valid.sum(1), q)
 
 
 def masked_quantile(x: torch.Tensor, mask: torch.Tensor, q: float | list[float]) -> torch.Tensor:
@@ -168,19 +238,49 @@ def quantile_normalize(
 # --- morphology and boundary masks -----------------------------------------------------------
 
 
-def dilate(mask: torch.Tensor, size: int) -> torch.Tensor:
-    """Binary dilation of ``mask`` (B, 1, H, W) by a ``size x size`` square -> float {0, 1}.
+def _running_or(mask: torch.Tensor, size: int, dim: int) -> torch.Tensor:
+    """OR over a centred window of ``size`` along ``dim`` with False beyond the border."""
+    n = mask.shape[dim]
+    pad_shape = list(mask.shape)
+    pad_shape[dim] = size // 2
+    pad = mask.new_zeros(pad_shape)
+    span = torch.cat([pad, mask, pad], dim)
+    # doubling windows: after the loop each entry holds the OR of the `width` entries from it on
+    width = 1
+    while 2 * width <= size:
+        length = span.shape[dim] - width
+        span = span.narrow(dim, 0, length) | span.narrow(dim, width, length)
+        width *= 2
+    if width < size:  # two overlapping windows of `width` cover `size`
+        length = span.shape[dim] - (size - width)
+        span = span.narrow(dim, 0, length) | span.narrow(dim, size - width, length)
+    return span.narrow(dim, 0, n)
 
-    Equal to ``kornia.morphology.dilation`` with a flat square kernel (a test checks it), computed
-    as a stride-1 max-pool, which is about 100x faster at 518x686 on the CPU. ``size`` is odd.
+
+def binary_dilate(mask: torch.Tensor, size: int) -> torch.Tensor:
+    """Binary dilation of ``mask`` (B, C, H, W) by a ``size x size`` square -> bool (B, C, H, W).
+
+    Equal to ``kornia.morphology.dilation`` with a flat square kernel (a test checks it against
+    OpenCV), computed on bool maps as a row OR then a column OR over doubling windows: each axis
+    costs about log2(size) byte-wide ORs, some 50x less than a max-pool at 518x686 on the CPU.
+    ``size`` is odd; every channel is dilated on its own.
+    """
+    if not isinstance(mask, torch.Tensor) or mask.ndim != 4:
+        shape = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
+        raise ValueError(f"mask must be a (B, C, H, W) tensor, got {shape}")
+    if size % 2 != 1 or size < 1:
+        raise ValueError(f"dilation size must be odd, got {size}")
+    rows = _running_or(_as_bool(mask), size, -1)
+    return _running_or(rows, size, -2)
+
+
+def dilate(mask: torch.Tensor, size: int) -> torch.Tensor:
+    """Binary dilation of ``mask`` (B, 1, H, W) by a ``size x size`` square -> float32 {0, 1}.
+
+    See :func:`binary_dilate`; ``size`` is odd.
     """
     check_map(mask, "mask")
-    if size % 2 != 1:
-        raise ValueError(f"dilation size must be odd, got {size}")
-    m = _as_bool(mask).to(torch.float32)
-    # a square is separable: a row max then a column max (2k compares a pixel instead of k^2)
-    rows = F.max_pool2d(m, (1, size), stride=1, padding=(0, size // 2))
-    return F.max_pool2d(rows, (size, 1), stride=1, padding=(size // 2, 0))
+    return binary_dilate(mask, size).to(torch.float32)
 
 
 def background_mask(roi: torch.Tensor, margin: int = 4) -> torch.Tensor:
@@ -188,19 +288,37 @@ def background_mask(roi: torch.Tensor, margin: int = 4) -> torch.Tensor:
     return dilate(roi, 2 * margin + 1) < 0.5
 
 
-def boundary_masks(roi: torch.Tensor, ring_size: int = 7, guard_size: int = 3) -> dict[str, torch.Tensor]:
-    """Ring, guard and background around ``roi`` (B, 1, H, W), each float {0, 1} (B, 1, H, W).
+def boundary_regions(roi: torch.Tensor, ring_size: int = 7, guard_size: int = 3) -> dict[str, torch.Tensor]:
+    """Bool ``roi``, ``grown`` (= roi + ring), ``ring``, ``guard`` and ``background``, each (B, 1, H, W).
 
     ring = dilate(m, 7x7) - m; guard = dilate(m + ring, 3x3) - (m + ring);
     background = (1 - m)(1 - ring)(1 - guard).
     """
-    m = _as_bool(roi).to(torch.float32)
-    grown = dilate(m, ring_size)
-    ring = grown - m
-    guarded = dilate(grown, guard_size)
-    guard = guarded - grown
-    background = 1.0 - guarded
-    return {"roi": m, "ring": ring, "guard": guard, "background": background}
+    check_map(roi, "roi")
+    m = _as_bool(roi)
+    grown = binary_dilate(m, ring_size)
+    guarded = binary_dilate(grown, guard_size)
+    return {"roi": m, "grown": grown, "ring": grown & ~m, "guard": guarded & ~grown, "background": ~guarded}
+
+
+def boundary_masks(roi: torch.Tensor, ring_size: int = 7, guard_size: int = 3) -> dict[str, torch.Tensor]:
+    """Ring, guard and background around ``roi`` (B, 1, H, W), each float {0, 1} (B, 1, H, W).
+
+    The regions of :func:`boundary_regions` (``roi``, ``ring``, ``guard``, ``background``) as floats.
+    """
+    regions = boundary_regions(roi, ring_size, guard_size)
+    return {name: regions[name].to(torch.float32) for name in ("roi", "ring", "guard", "background")}
+
+
+def edge_seam_regions(ring: torch.Tensor, teacher_response: torch.Tensor, q: float = 0.9) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`edge_seam` as two bool maps (B, 1, H, W)."""
+    check_map(ring, "ring")
+    check_map(teacher_response, "teacher_response")
+    ring_b = _as_bool(ring)
+    response = teacher_response.abs()
+    threshold = masked_quantile(response, ring_b, q).view(-1, 1, 1, 1)
+    edge = ring_b & (response >= threshold)
+    return edge, ring_b & ~edge
 
 
 def edge_seam(ring: torch.Tensor, teacher_response: torch.Tensor, q: float = 0.9) -> tuple[torch.Tensor, torch.Tensor]:
@@ -208,11 +326,8 @@ def edge_seam(ring: torch.Tensor, teacher_response: torch.Tensor, q: float = 0.9
 
     ``ring``, ``teacher_response``: (B, 1, H, W) -> two float {0, 1} maps (B, 1, H, W).
     """
-    ring_b = _as_bool(ring)
-    response = teacher_response.abs()
-    threshold = masked_quantile(response, ring_b, q).view(-1, 1, 1, 1)
-    edge = ring_b & (response >= threshold)
-    return edge.to(torch.float32), (ring_b & ~edge).to(torch.float32)
+    edge, seam = edge_seam_regions(ring, teacher_response, q)
+    return edge.to(torch.float32), seam.to(torch.float32)
 
 
 def gaussian_kernel1d(sigma: float, size: int, device=None, dtype=torch.float32) -> torch.Tensor:
@@ -239,6 +354,113 @@ def masked_smooth(x: torch.Tensor, mask: torch.Tensor, sigma: float = 4.0, size:
     both = F.conv2d(both, k.view(1, 1, -1, 1), padding=(size // 2, 0))
     num, den = both[: x.shape[0]], both[x.shape[0] :]
     return torch.where(den > 1e-6, num / den.clamp_min(1e-6), x)
+
+
+# --- pixel lists -----------------------------------------------------------------------------
+#
+# Quantities that live on a thin band (the ring around an ROI) are computed on a list of its pixels
+# per sample, (B, N). On the CPU the list is compacted to the band; elsewhere it is every pixel with
+# the mask as validity, so shapes stay static and nothing is read back from the device.
+
+
+def mask_samples(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat pixel indices of ``mask`` (B, 1, H, W) per sample, in raster order -> ((B, N), (B, N)).
+
+    Returns ``index`` (long) and ``valid`` (bool). On the CPU, N is the largest count (at least 1)
+    and rows are padded with index 0, invalid; elsewhere N = H * W and ``index`` is every pixel.
+    """
+    check_map(mask, "mask")
+    keep = _as_bool(mask).flatten(1)
+    b, hw = keep.shape
+    if not _host_reads_are_free(keep):
+        return torch.arange(hw, device=keep.device).expand(b, hw), keep
+    flat = np.flatnonzero(keep.numpy())  # raster order, grouped by sample; several times torch's nonzero
+    rows, cols = np.divmod(flat, hw)
+    count = np.bincount(rows, minlength=b)
+    width = max(int(count.max()), 1) if b else 1
+    rank = np.arange(flat.size) - np.repeat(np.cumsum(count) - count, count)
+    index = np.zeros((b, width), np.int64)
+    index[rows, rank] = cols
+    valid = np.arange(width)[None, :] < count[:, None]
+    return torch.from_numpy(index), torch.from_numpy(valid)
+
+
+def take_samples(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Values of ``x`` (B, C, H, W) at the pixels ``index`` (B, N) -> (B, C, N)."""
+    b, c = x.shape[:2]
+    flat = x.flatten(2)
+    if index.shape[1] == flat.shape[2]:  # every pixel in raster order (see mask_samples)
+        return flat
+    return flat.gather(2, index[:, None, :].expand(b, c, index.shape[1]))
+
+
+def sample_coords(index: torch.Tensor, height: int, width: int, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+    """The :func:`pixel_coords` (x, y) in [-1, 1] of the pixels ``index`` (B, N) -> two (B, N)."""
+    if _host_reads_are_free(index):  # numpy's integer division and take are several times torch's
+        rows, cols = np.divmod(index.numpy(), width)
+        xs = torch.linspace(-1, 1, width, dtype=dtype).numpy()
+        ys = torch.linspace(-1, 1, height, dtype=dtype).numpy()
+        return torch.from_numpy(xs.take(cols)), torch.from_numpy(ys.take(rows))
+    gx, gy = pixel_coords(height, width, index.device, dtype)
+    return gx.reshape(-1)[index], gy.reshape(-1)[index]
+
+
+def put_samples(values: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Scatter list values (B, N) back to maps (B, 1, H, W), zero (False) off the list."""
+    b, n = values.shape
+    if n == height * width:  # every pixel in raster order
+        return torch.where(valid, values, torch.zeros_like(values)).view(b, 1, height, width)
+    out = values.new_zeros(b, height * width + 1)
+    # padded entries go to a spare last slot, so they never overwrite a listed pixel
+    out.scatter_(1, torch.where(valid, index, height * width), values)
+    return out[:, :-1].reshape(b, 1, height, width)
+
+
+def masked_smooth_at(
+    x: torch.Tensor, mask: torch.Tensor, index: torch.Tensor, sigma: float = 4.0, size: int | None = None, tile: int = 16
+) -> torch.Tensor:
+    """:func:`masked_smooth` of ``x`` over ``mask`` (B, 1, H, W), only at the pixels ``index`` (B, N) -> (B, N).
+
+    With a list of every pixel this is the dense smoothing. With a compacted list (a thin band) the
+    same separable sums run only on the ``tile`` x ``tile`` tiles that hold a listed pixel, each
+    cut out with its kernel margin: a band of a few pixels costs a few percent of the image.
+    """
+    check_map(x, "x")
+    check_map(mask, "mask")
+    size = size or 4 * 3 + 1
+    b, _, h, w = x.shape
+    if index.shape[1] == h * w:
+        return masked_smooth(x, mask, sigma, size).flatten(1)
+    k = gaussian_kernel1d(sigma, size, x.device, x.dtype)
+    half, span = size // 2, tile + 2 * (size // 2)
+    tiles_y, tiles_x = -(-h // tile), -(-w // tile)
+    ys, xs = torch.div(index, w, rounding_mode="floor"), index % w
+    ty, tx = torch.div(ys, tile, rounding_mode="floor"), torch.div(xs, tile, rounding_mode="floor")
+    batch = torch.arange(b, device=x.device)[:, None].expand_as(index)
+    active = torch.zeros(b, tiles_y, tiles_x, dtype=torch.bool, device=x.device)
+    active[batch, ty, tx] = True
+    tile_b, tile_y, tile_x = active.nonzero(as_tuple=True)
+    slot = torch.zeros(b, tiles_y, tiles_x, dtype=torch.long, device=x.device)
+    slot[tile_b, tile_y, tile_x] = torch.arange(tile_b.numel(), device=x.device)
+    # each tile with its kernel margin, zero outside the image: (A, span, span)
+    offsets = torch.arange(span, device=x.device) - half
+    win_y = (tile_y * tile)[:, None, None] + offsets[None, :, None]
+    win_x = (tile_x * tile)[:, None, None] + offsets[None, None, :]
+    inside = (win_y >= 0) & (win_y < h) & (win_x >= 0) & (win_x < w)
+    flat = (tile_b * (h * w))[:, None, None] + win_y.clamp(0, h - 1) * w + win_x.clamp(0, w - 1)
+    support = _as_bool(mask).reshape(-1)[flat] & inside
+    weight = support.to(x.dtype)
+    cut = torch.stack([x.reshape(-1)[flat] * weight, weight], 1)  # (A, 2, span, span): numerator, denominator
+    rows = cut[..., 0:tile] * k[0]
+    for d in range(1, size):
+        rows.add_(cut[..., d : d + tile], alpha=float(k[d]))
+    sums = rows[..., 0:tile, :] * k[0]
+    for d in range(1, size):
+        sums.add_(rows[..., d : d + tile, :], alpha=float(k[d]))
+    at = sums[slot[batch, ty, tx], :, ys % tile, xs % tile]  # (B, N, 2)
+    num, den = at[..., 0], at[..., 1]
+    x_at = take_samples(x, index)[:, 0]
+    return torch.where(den > 1e-6, num / den.clamp_min(1e-6), x_at)
 
 
 # --- normalization ---------------------------------------------------------------------------
@@ -302,26 +524,42 @@ def pixel_coords(height: int, width: int, device=None, dtype=torch.float32) -> t
     return gx[None, None], gy[None, None]
 
 
+def fit_planes_at(
+    z: torch.Tensor, x: torch.Tensor, y: torch.Tensor, weights: torch.Tensor, ridge: float = 1e-3
+) -> torch.Tensor:
+    """Ridge least-squares planes ``z = a x + b y + c`` over lists of pixels.
+
+    ``z`` (B, N) values at coordinates ``x``, ``y`` ((B, N) or (1, N), in [-1, 1]); ``weights``
+    (B, K, N): K fits per sample. Returns coefficients (B, K, 3) = (a, b, c), solved batched through
+    the 3x3 normal equations without a host sync (``solve_ex``; the ridge keeps them regular).
+    """
+    if z.ndim != 2 or weights.ndim != 3 or weights.shape[0] != z.shape[0] or weights.shape[2] != z.shape[1]:
+        raise ValueError(f"fit_planes_at needs z (B, N) and weights (B, K, N), got {tuple(z.shape)} and {tuple(weights.shape)}")
+    b, k, n = weights.shape
+    w = weights.to(z.dtype)
+    basis = torch.stack(torch.broadcast_tensors(x, y, torch.ones_like(x)), -1).to(z.dtype)  # (B or 1, N, 3)
+    outer = (basis[..., :, None] * basis[..., None, :]).flatten(-2)  # (B or 1, N, 9)
+    # moments by one matmul each: sum_n w_n [x y 1]^T [x y 1] and sum_n w_n z_n [x y 1]
+    if outer.shape[0] == 1:
+        gram = (w.reshape(b * k, n) @ outer[0]).view(b, k, 3, 3)
+    else:
+        gram = torch.bmm(w, outer).view(b, k, 3, 3)
+    rhs = torch.bmm(w, z[..., None] * basis.expand(b, n, 3))
+    gram = gram + ridge * torch.eye(3, device=z.device, dtype=z.dtype)
+    return torch.linalg.solve_ex(gram, rhs[..., None])[0][..., 0]
+
+
 def fit_planes(z: torch.Tensor, weights: torch.Tensor, ridge: float = 1e-3) -> torch.Tensor:
     """Ridge least-squares planes ``z = a x + b y + c`` (x, y in [-1, 1]) per weight map.
 
     ``z`` (B, 1, H, W); ``weights`` (B, K, H, W): K fits per sample, each over its own pixels.
-    Returns coefficients (B, K, 3) = (a, b, c). Solved batched through the 3x3 normal equations.
+    Returns coefficients (B, K, 3) = (a, b, c); see :func:`fit_planes_at`.
     """
     check_map(z, "z")
     if weights.ndim != 4 or weights.shape[0] != z.shape[0] or weights.shape[2:] != z.shape[2:]:
         raise ValueError(f"weights must be (B, K, H, W) matching z {tuple(z.shape)}, got {tuple(weights.shape)}")
     gx, gy = pixel_coords(z.shape[2], z.shape[3], z.device, z.dtype)
-    basis = torch.stack([gx, gy, torch.ones_like(gx)], dim=-1).flatten(0, 3)  # (HW, 3)
-    b, k = weights.shape[:2]
-    w = weights.reshape(b * k, -1).to(z.dtype)
-    # moments by one matmul each: sum_n w_n [x y 1]^T [x y 1] and sum_n w_n z_n [x y 1]
-    outer = (basis[:, :, None] * basis[:, None, :]).flatten(1)  # (HW, 9)
-    gram = (w @ outer).view(b, k, 3, 3)
-    zw = (w.view(b, k, -1) * z.flatten(1)[:, None, :]).reshape(b * k, -1)
-    rhs = (zw @ basis).view(b, k, 3)
-    gram = gram + ridge * torch.eye(3, device=z.device, dtype=z.dtype)
-    return torch.linalg.solve(gram, rhs)
+    return fit_planes_at(z.flatten(1), gx.flatten(1), gy.flatten(1), weights.flatten(2), ridge)
 
 
 def eval_planes(coeffs: torch.Tensor, height: int, width: int) -> torch.Tensor:

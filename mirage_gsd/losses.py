@@ -14,6 +14,13 @@ Per branch (the crop view and the full view), with student ``s``, frozen teacher
 
 Everything is batched: ROI instances are padded into ``(B, J, H, W)`` masks, plane fits are solved
 as batched 3x3 systems, and empty masks give zero terms, so the step holds no ``.item()``.
+
+Cost: full-size maps are touched only by the terms that live on them (normalization, L(z),
+background and guard terms, each a matmul with a stack of at most two region masks: larger stacks
+exceed glibc's mmap threshold and page-fault on every call). The thin ring (edge threshold, seam
+smoothing, plane fits, residuals) and each instance's own pixels (plane gaps) are pixel lists:
+compacted on the CPU, where reading a count is free, and every pixel elsewhere, so shapes stay
+static and the device path reads nothing back (tests run it on the CPU and on the meta device).
 """
 
 from __future__ import annotations
@@ -62,14 +69,90 @@ class PlaneGate(nn.Module):
         return self.net(features)
 
 
-def _masked_mean_maps(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of ``x`` over ``mask`` along the last two axes; 0 for an empty mask: (..., H, W) -> (...)."""
-    return (x * mask).sum((-2, -1)) / mask.sum((-2, -1)).clamp_min(1.0)
+def _region_sums(values: torch.Tensor, regions: torch.Tensor) -> torch.Tensor:
+    """Sums of a value map over each region: (B, 1, N) x (B, R, N) -> (B, R), one matmul: no
+    ``values * mask`` temporary forward, one fused pass backward."""
+    return torch.bmm(values, regions.transpose(1, 2))[:, 0]
 
 
-def _masked_std_maps(x: torch.Tensor, mask: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
-    var = ((x - mean[..., None, None]).square() * mask).sum((-2, -1)) / mask.sum((-2, -1)).clamp_min(1.0)
-    return (var + 1e-12).sqrt()
+def _background_zstats(x: torch.Tensor, background: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`mirage_gsd.geometry.background_zstats` of ``x`` (B, 1, H, W) over a float
+    ``background`` (B, HW) by dot products: (B, 1, 1, 1) each; whole-image statistics where the
+    background is empty."""
+    flat = x.flatten(1)
+    count = background.sum(1)
+    empty = count == 0
+    count = count.clamp_min(1.0)
+    mu = torch.where(empty, flat.mean(1), torch.linalg.vecdot(flat, background) / count)
+    deviation = (flat - mu[:, None]).square_()
+    var = torch.where(empty, deviation.mean(1), torch.linalg.vecdot(deviation, background) / count)
+    return mu.view(-1, 1, 1, 1), var.sqrt().clamp_min(eps).view(-1, 1, 1, 1)
+
+
+def _normalize(x: torch.Tensor, mu: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """``(x - mu) / sigma`` as one fused pass ``x * (1 / sigma) - mu / sigma``, for student and teacher alike."""
+    scale = 1.0 / sigma
+    return torch.addcmul(-mu * scale, x, scale)
+
+
+class _PixelList:
+    """Pixels of a mask per sample, (B, N), with their [-1, 1] coordinates: a compacted list on the
+    CPU, every pixel elsewhere (see :func:`mirage_gsd.geometry.mask_samples`)."""
+
+    def __init__(self, mask: torch.Tensor, dtype: torch.dtype):
+        h, w = mask.shape[-2:]
+        self.index, self.valid = G.mask_samples(mask)
+        self.x, self.y = G.sample_coords(self.index, h, w, dtype)
+
+    def take(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W) -> (B, C, N); differentiable."""
+        return G.take_samples(x, self.index)
+
+    def take_mask(self, mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """A bool mask (B, C, H, W) on the list as {0, 1} ``dtype`` (B, C, N), zero on padding."""
+        return G.mask_to_float(G.take_samples(mask, self.index) & self.valid[:, None], dtype)
+
+
+class _InstanceRows:
+    """One row of pixels per ROI instance, (B, J, M), padded to the largest: the plane terms of an
+    instance touch only its own pixels (M is the largest instance on the CPU, H * W elsewhere)."""
+
+    def __init__(self, instances: torch.Tensor, dtype: torch.dtype):
+        b, j, h, w = instances.shape
+        index, valid = G.mask_samples(instances.reshape(b * j, 1, h, w))
+        self.shape = (b, j, index.shape[1])
+        self.index = index.reshape(b, -1)
+        self.valid = G.mask_to_float(valid, dtype).view(self.shape)
+        x, y = G.sample_coords(index, h, w, dtype)
+        self.x, self.y = x.view(self.shape), y.view(self.shape)
+
+    def take(self, x: torch.Tensor) -> torch.Tensor:
+        """A map (B, 1, H, W) on the rows: (B, J, M); differentiable."""
+        return G.take_samples(x, self.index).view(self.shape)
+
+
+class _RingSide:
+    """Teacher-side data on the ring list: z_T (B, 1, N), each instance's own ring (B, J, N) and
+    the seam (B, N), as {0, 1} floats that are zero on padding."""
+
+    def __init__(self, pixels, z_t, instance_rings, seam):
+        self.pixels, self.z_t, self.instance_rings, self.seam = pixels, z_t, instance_rings, seam
+
+
+def _edge_seam_on(ring: "_PixelList", teacher_response: torch.Tensor, q: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`mirage_gsd.geometry.edge_seam` on the ring list: bool edge and seam (B, N)."""
+    response = G.take_samples(teacher_response, ring.index)[:, 0].abs()
+    threshold = G.sample_quantiles(response, ring.valid, [q])
+    edge = ring.valid & (response >= threshold)
+    return edge, ring.valid & ~edge
+
+
+def _mean_std(values: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted mean and std (eps 1e-12 under the root) of ``values`` (B, 1, N) per weight row (B, J, N)."""
+    count = weights.sum(-1).clamp_min(1.0)
+    mean = (values * weights).sum(-1) / count
+    var = ((values - mean[..., None]).square() * weights).sum(-1) / count
+    return mean, (var + 1e-12).sqrt()
 
 
 class GSDLoss(nn.Module):
@@ -122,50 +205,6 @@ class GSDLoss(nn.Module):
         """roi / ring / guard / background, each float (B, 1, H, W)."""
         return G.boundary_masks(roi, self.ring_size, self.guard_size)
 
-    # --- plane hypotheses --------------------------------------------------------------------
-
-    def _instance_rings(self, instances: torch.Tensor, roi: torch.Tensor) -> torch.Tensor:
-        """Each instance's own ring (B, J, H, W), never inside any ROI."""
-        b, j, h, w = instances.shape
-        grown = G.dilate(instances.reshape(b * j, 1, h, w), self.ring_size).reshape(b, j, h, w)
-        return grown * (1.0 - instances) * (1.0 - roi)
-
-    def _hypothesis_weights(self, rings: torch.Tensor, instances: torch.Tensor) -> torch.Tensor:
-        """Fit supports (B, J, K, H, W): the whole ring, then complementary random halves."""
-        b, j, h, w = rings.shape
-        if self.planes == 1:
-            return rings[:, :, None]
-        gx, gy = G.pixel_coords(h, w, rings.device, rings.dtype)
-        area = instances.sum((-2, -1)).clamp_min(1.0)
-        cx = (instances * gx[0]).sum((-2, -1)) / area
-        cy = (instances * gy[0]).sum((-2, -1)) / area
-        supports = [rings]
-        for _ in range((self.planes - 1 + 1) // 2):
-            angle = torch.rand(b, j, device=rings.device, dtype=rings.dtype) * (2 * math.pi)
-            side = (gx[0] - cx[..., None, None]) * angle.cos()[..., None, None] + (gy[0] - cy[..., None, None]) * angle.sin()[..., None, None]
-            supports += [rings * (side >= 0), rings * (side < 0)]
-        return torch.stack(supports[: self.planes], dim=2)
-
-    def _gate_features(self, z_t, instances, rings, seam, residuals) -> torch.Tensor:
-        """Per-instance statistics for the gate: (B, J, GATE_FEATURES + K)."""
-        hw = instances.shape[-1] * instances.shape[-2]
-        roi_mean = _masked_mean_maps(z_t, instances)
-        ring_mean = _masked_mean_maps(z_t, rings)
-        seam_j = rings * seam
-        feats = [
-            instances.sum((-2, -1)) / hw,
-            rings.sum((-2, -1)) / hw,
-            roi_mean,
-            _masked_std_maps(z_t, instances, roi_mean),
-            ring_mean,
-            _masked_std_maps(z_t, rings, ring_mean),
-            (_masked_mean_maps(z_t, seam_j) - roi_mean).abs(),  # seam gap: ring level vs ROI level
-            residuals.min(-1).values,
-            residuals.max(-1).values,
-            residuals.mean(-1),
-        ]
-        return torch.cat([torch.stack(feats, -1), residuals], -1)
-
     # --- one branch --------------------------------------------------------------------------
 
     def branch(
@@ -181,35 +220,61 @@ class GSDLoss(nn.Module):
 
         Args:
             student, teacher: (B, 1, H, W) predictions (teacher without gradient).
-            roi: (B, 1, H, W) ROI mask; instances: (B, J, H, W) one mask per ROI instance.
+            roi: (B, 1, H, W) ROI mask; instances: (B, J, H, W) one mask per ROI instance (masks
+                are binary, > 0.5; instances are disjoint surfaces: a pixel in several counts
+                for the first).
             is_negative: (B,) bool; negatives get NKP only.
             roi_is_illusion: (B, J) bool; where False the gate may "keep the teacher".
+
+        Full-size maps are touched only by the terms that need them; teacher-side statistics of
+        the thin ring (edge threshold, seam smoothing, plane fits, residuals) run on a list of ring
+        pixels (:func:`mirage_gsd.geometry.mask_samples`), and masked means are one matmul of the
+        value maps with a stack of region masks.
         """
         G.check_map(student, "student")
         G.check_map(teacher, "teacher")
+        if instances.ndim != 4 or instances.shape[0] != student.shape[0] or instances.shape[2:] != student.shape[2:]:
+            raise ValueError(f"instances must be (B, J, H, W) matching student {tuple(student.shape)}, got {tuple(instances.shape)}")
         w = self.weights
+        dtype = student.dtype
+        b, _, h, wd = student.shape
         teacher = teacher.detach()
-        roi = roi.to(student.dtype) * (~is_negative).to(student.dtype).view(-1, 1, 1, 1)
-        instances = instances.to(student.dtype) * roi
-        masks = self.masks(roi)
-        mu, sigma = G.background_zstats(teacher, masks["background"])
-        z = G.zscore(student, mu, sigma)
-        z_t = G.zscore(teacher, mu, sigma)
-        resp = G.second_order(z)
-        resp_t = G.second_order(z_t)
-        edge, seam = G.edge_seam(masks["ring"], resp_t, self.edge_quantile)
-        smooth_t = G.masked_smooth(z_t, seam, self.seam_sigma, self.seam_size)
-        curvature_gap = (resp - resp_t).abs()
+        with torch.no_grad():
+            positive = ~is_negative.view(-1, 1, 1, 1)
+            regions = G.boundary_regions(G.mask_to_bool(roi) & positive, self.ring_size, self.guard_size)
+            roi_b = regions["roi"]
+            inst_b = G.mask_to_bool(instances) & roi_b
+            # guard and background as one stack of two maps (three or more cost page faults per call)
+            outer = torch.empty(b, 2, h * wd, dtype=dtype, device=student.device)
+            outer[:, 0] = G.mask_to_float(regions["guard"].flatten(1), dtype)
+            outer[:, 1] = G.mask_to_float(regions["background"].flatten(1), dtype)
+            mu, sigma = _background_zstats(teacher, outer[:, 1])
+            z_t = _normalize(teacher, mu, sigma)
+            resp_t = G.second_order(z_t)
+            ring = _PixelList(regions["ring"], dtype)
+            edge, seam = _edge_seam_on(ring, resp_t, self.edge_quantile)  # (B, N) bool each
+            # the curvature target: the teacher's outside the ROI, zero inside (|L(z)| there)
+            curvature_target = resp_t.masked_fill_(roi_b, 0.0)
+            roi_f = G.mask_to_float(roi_b.flatten(1), dtype)[:, None]
+        z = _normalize(student, mu, sigma)
+        curvature_gap = (G.second_order(z) - curvature_target).abs().flatten(1)[:, None]  # (B, 1, HW)
+        outer_means = _region_sums(curvature_gap, outer) / outer.sum(-1).clamp_min(1.0)  # guard, background
+        curvature = _region_sums(curvature_gap, roi_f)[:, 0] / roi_f.sum(-1)[:, 0].clamp_min(1.0)
+        background = outer[:, 1:]
+        bg_depth = _region_sums((z - z_t).abs().flatten(1)[:, None], background)[:, 0] / background.sum(-1)[:, 0].clamp_min(1.0)
 
-        def mean(x, mask):
-            return G.masked_mean(x, mask)
-
+        with torch.no_grad():
+            seam_map = G.put_samples(seam, ring.index, ring.valid, h, wd)
+            smooth_t = G.masked_smooth_at(z_t, seam_map, ring.index, self.seam_sigma, self.seam_size)
+            edge_f, seam_f = edge.to(dtype), seam.to(dtype)
+        seam_gap = (ring.take(z)[:, 0] - smooth_t).abs()
+        edge_gap = G.take_samples(curvature_gap, ring.index)[:, 0]
         terms = {
-            "bg_depth": mean((z - z_t).abs(), masks["background"]),
-            "bg_curvature": mean(curvature_gap, masks["background"]),
-            "seam": mean((z - smooth_t).abs(), seam),
-            "edge": mean(curvature_gap, edge),
-            "guard": mean(curvature_gap, masks["guard"]),
+            "bg_depth": bg_depth,
+            "bg_curvature": outer_means[:, 1],
+            "seam": (seam_gap * seam_f).sum(1) / seam_f.sum(1).clamp_min(1.0),
+            "edge": (edge_gap * edge_f).sum(1) / edge_f.sum(1).clamp_min(1.0),
+            "guard": outer_means[:, 0],
         }
         nkp = (
             w.bg_depth * terms["bg_depth"]
@@ -218,7 +283,11 @@ class GSDLoss(nn.Module):
             + w.edge * terms["edge"]
             + w.guard * terms["guard"]
         )
-        hkr_terms = self._hkr(z, z_t, resp, roi, instances, seam, roi_is_illusion)
+        with torch.no_grad():
+            own_rings = G.binary_dilate(inst_b, self.ring_size) & ~roi_b  # each instance's own ring
+            ring_sides = _RingSide(ring, ring.take(z_t), ring.take_mask(own_rings, dtype), seam_f)
+        hkr_terms = self._hkr(z, z_t, inst_b, ring_sides, roi_is_illusion)
+        hkr_terms["curvature"] = curvature if self.mode == "gsd" else torch.zeros_like(nkp)
         terms.update(hkr_terms)
         hkr = w.plane * (hkr_terms["plane"] + w.anchor * hkr_terms["anchor"]) + w.gate * hkr_terms["gate"]
         if self.mode == "gsd":
@@ -229,27 +298,55 @@ class GSDLoss(nn.Module):
         terms["total"] = hkr + nkp
         return terms
 
-    def _hkr(self, z, z_t, resp, roi, instances, seam, roi_is_illusion) -> dict[str, torch.Tensor]:
-        b, j, h, w = instances.shape
-        present = (instances.sum((-2, -1)) > 0).to(z.dtype)  # (B, J)
-        rings = self._instance_rings(instances, roi)
-        supports = self._hypothesis_weights(rings, instances)  # (B, J, K, H, W)
-        k = supports.shape[2]
-        coeffs = G.fit_planes(z_t, supports.reshape(b, j * k, h, w), self.ridge)
-        planes = G.eval_planes(coeffs, h, w).reshape(b, j, k, h, w)
-        inst = instances[:, :, None]
-        ring_k = rings[:, :, None]
-        # residual of each hypothesis on the instance's whole ring (comparable across k)
+    # --- plane hypotheses --------------------------------------------------------------------
+
+    def _hypothesis_weights(self, ring: "_RingSide", centroid: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """Fit supports on the ring list (B, J, K, N): each instance's whole ring, then random halves."""
+        rings = ring.instance_rings
+        b, j, _ = rings.shape
+        if self.planes == 1:
+            return rings[:, :, None]
+        cx, cy = centroid
+        x, y = ring.pixels.x[:, None], ring.pixels.y[:, None]
+        supports = [rings]
+        for _ in range((self.planes - 1 + 1) // 2):
+            angle = torch.rand(b, j, device=rings.device, dtype=rings.dtype) * (2 * math.pi)
+            side = (x - cx[..., None]) * angle.cos()[..., None] + (y - cy[..., None]) * angle.sin()[..., None]
+            supports += [rings * (side >= 0), rings * (side < 0)]
+        return torch.stack(supports[: self.planes], dim=2)
+
+    def _hkr(self, z, z_t, instances, ring, roi_is_illusion) -> dict[str, torch.Tensor]:
+        """Plane terms, on one row of pixels per instance: ``instances`` bool (B, J, H, W)."""
+        b, j = instances.shape[:2]
+        dtype = z.dtype
+        rows = _InstanceRows(instances, dtype)
         with torch.no_grad():
-            residuals = _masked_mean_maps((z_t[:, :, None] - planes).abs(), ring_k)  # (B, J, K)
-        plane_gaps = _masked_mean_maps((z[:, :, None] - planes).abs(), inst)  # l_jk
-        zeros = torch.zeros(b, device=z.device, dtype=z.dtype)
+            members = rows.valid  # (B, J, M)
+            area = members.sum(-1)
+            present = (area > 0).to(dtype)  # (B, J)
+            area = area.clamp_min(1.0)
+            z_t_in = rows.take(z_t)
+            centroid = ((members * rows.x).sum(-1) / area, (members * rows.y).sum(-1) / area)
+            supports = self._hypothesis_weights(ring, centroid)  # (B, J, K, N_ring)
+            k = supports.shape[2]
+            coeffs = G.fit_planes_at(ring.z_t[:, 0], ring.pixels.x, ring.pixels.y, supports.reshape(b, j * k, -1), self.ridge)
+            a, slope_y, c = (coeffs.view(b, j, k, 3)[..., i, None] for i in range(3))
+            planes = torch.addcmul(torch.addcmul(c, a, rows.x[:, :, None]), slope_y, rows.y[:, :, None])  # (B, J, K, M)
+        z_in = rows.take(z)
+        plane_gaps = torch.linalg.vecdot((z_in[:, :, None] - planes).abs(), members[:, :, None]) / area[..., None]  # l_jk
+        zeros = torch.zeros(b, device=z.device, dtype=dtype)
         if self.mode == "simple_l1":
             plane = (plane_gaps[..., 0] * present).sum(1)
-            return {"curvature": zeros, "plane": plane, "anchor": zeros, "gate": zeros}
+            return {"plane": plane, "anchor": zeros, "gate": zeros}
 
-        keep_gap = _masked_mean_maps((z - z_t).abs(), instances)  # "keep the teacher" hypothesis
-        features = self._gate_features(z_t.detach(), instances, rings, seam, residuals.detach())
+        keep_gap = torch.linalg.vecdot((z_in - z_t_in).abs(), members) / area  # the "keep the teacher" hypothesis
+        with torch.no_grad():
+            a, slope_y, c = (coeffs.view(b, j, k, 3)[..., i, None] for i in range(3))
+            on_ring = a * ring.pixels.x[:, None, None] + slope_y * ring.pixels.y[:, None, None] + c  # (B, J, K, N_ring)
+            ring_weight = ring.instance_rings[:, :, None]
+            # residual of each hypothesis on the instance's whole ring (comparable across k)
+            residuals = ((ring.z_t[:, None] - on_ring).abs() * ring_weight).sum(-1) / ring_weight.sum(-1).clamp_min(1.0)
+            features = self._gate_features(z_t_in, members, ring, residuals, z.shape[-1] * z.shape[-2])
         logits = self.gate(features)  # (B, J, K + 1)
         if roi_is_illusion is None:
             roi_is_illusion = torch.ones(b, j, dtype=torch.bool, device=z.device)
@@ -260,22 +357,41 @@ class GSDLoss(nn.Module):
         gaps = torch.cat([plane_gaps, keep_gap[..., None]], -1)
         mixture = (gate_w * gaps).sum(-1)
         # targets: planes that explain the teacher's ring best; keep-teacher only where allowed
-        target_logits = torch.cat([-residuals.detach() / self.temperature, torch.zeros_like(keep_gap)[..., None]], -1)
+        target_logits = torch.cat([-residuals / self.temperature, torch.zeros_like(keep_gap)[..., None]], -1)
         target_logits = torch.cat(
             [target_logits[..., :k], torch.where(keep_allowed, target_logits[..., k], torch.full_like(keep_gap, -1e4))[..., None]], -1
         )
         q = target_logits.softmax(-1)
-        choices = 1.0 + keep_allowed.to(z.dtype) + (k - 1)
+        choices = 1.0 + keep_allowed.to(dtype) + (k - 1)
         q = (1 - self.label_smoothing) * q + self.label_smoothing / choices[..., None]
         q = torch.where(torch.cat([torch.ones_like(plane_gaps, dtype=torch.bool), keep_allowed[..., None]], -1), q, torch.zeros_like(q))
         gate_ce = -(q * logits.log_softmax(-1)).sum(-1)
         anchor = plane_gaps.min(-1).values
         return {
-            "curvature": G.masked_mean(resp.abs(), roi),
             "plane": (mixture * present).sum(1),
             "anchor": (anchor * present).sum(1),
             "gate": (gate_ce * present).sum(1),
         }
+
+    def _gate_features(self, z_t_in, members, ring, residuals, pixels: int) -> torch.Tensor:
+        """Per-instance statistics for the gate: (B, J, GATE_FEATURES + K)."""
+        roi_mean, roi_std = _mean_std(z_t_in, members)  # on each instance's row
+        rings = ring.instance_rings
+        ring_mean, ring_std = _mean_std(ring.z_t, rings)
+        seam_mean, _ = _mean_std(ring.z_t, rings * ring.seam[:, None])
+        feats = [
+            members.sum(-1) / pixels,
+            rings.sum(-1) / pixels,
+            roi_mean,
+            roi_std,
+            ring_mean,
+            ring_std,
+            (seam_mean - roi_mean).abs(),  # seam gap: ring level vs ROI level
+            residuals.min(-1).values,
+            residuals.max(-1).values,
+            residuals.mean(-1),
+        ]
+        return torch.cat([torch.stack(feats, -1), residuals], -1)
 
     # --- both branches -----------------------------------------------------------------------
 
