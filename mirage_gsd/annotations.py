@@ -78,25 +78,40 @@ class Scene:
             roi = roi.union(part)
         return roi.intersection(box(0, 0, self.width, self.height))
 
+    def _to_frame(self, crop_box: Iterable[float] | None, size: tuple[int, int] | None):
+        """``(h, w)`` and a function mapping image points into the crop frame (int32-truncated)."""
+        x1, y1, x2, y2 = (0, 0, self.width, self.height) if crop_box is None else crop_box
+        h, w = (int(y2 - y1), int(x2 - x1)) if size is None else size
+        scale = np.array([w / (x2 - x1), h / (y2 - y1)])
+        offset = np.array([x1, y1], dtype=np.float64)
+
+        def to_frame(points: np.ndarray) -> np.ndarray:
+            return ((points - offset) * scale).astype(np.int32)
+
+        return (h, w), to_frame
+
     def roi_mask(self, crop_box: Iterable[float] | None = None, size: tuple[int, int] | None = None) -> np.ndarray:
         """ROI mask (h, w) uint8 in the frame of ``crop_box`` resampled to ``size`` = (h, w).
 
         Reference-compatible: polygons scaled into the crop frame, truncated to int32, filled with
         OpenCV, then the exclusions cleared. ``crop_box=None`` is the full image.
         """
-        x1, y1, x2, y2 = (0, 0, self.width, self.height) if crop_box is None else crop_box
-        h, w = (int(y2 - y1), int(x2 - x1)) if size is None else size
-        scale = np.array([w / (x2 - x1), h / (y2 - y1)])
-        offset = np.array([x1, y1], dtype=np.float64)
-
-        def to_crop(points: np.ndarray) -> np.ndarray:
-            return ((points - offset) * scale).astype(np.int32)
-
+        (h, w), to_frame = self._to_frame(crop_box, size)
         mask = np.zeros((h, w), np.uint8)
-        cv2.fillPoly(mask, [to_crop(p) for p in self.polygons], 1)
+        cv2.fillPoly(mask, [to_frame(p) for p in self.polygons], 1)
         if self.exclusions:
-            cv2.fillPoly(mask, [to_crop(p) for p in self.exclusions], 0)
+            cv2.fillPoly(mask, [to_frame(p) for p in self.exclusions], 0)
         return mask
+
+    def surface_masks(self, crop_box: Iterable[float] | None = None, size: tuple[int, int] | None = None) -> np.ndarray:
+        """One mask per surface (J, h, w) uint8, by the rule of :meth:`roi_mask` (own exclusions cleared)."""
+        (h, w), to_frame = self._to_frame(crop_box, size)
+        masks = np.zeros((len(self.surfaces), h, w), np.uint8)
+        for mask, surface in zip(masks, self.surfaces):
+            cv2.fillPoly(mask, [to_frame(surface.polygon)], 1)
+            if surface.exclusions:
+                cv2.fillPoly(mask, [to_frame(p) for p in surface.exclusions], 0)
+        return masks
 
 
 def image_for(annotation_path: Path, image_field: str | None) -> Path:

@@ -110,28 +110,8 @@ def _load_depth(depth_for: Callable[[Path], Path | None] | None, image_path: Pat
 
 
 def surface_masks(scene: Scene, crop_box: Sequence[float] | None = None, size: tuple[int, int] | None = None) -> np.ndarray:
-    """One mask per illusion surface, (J, h, w) uint8, in the frame of ``crop_box`` at ``size`` = (h, w).
-
-    The rule of ``Scene.roi_mask``: points scaled into the frame and truncated to int32, the
-    surface's polygon filled with OpenCV, then its own exclusions cleared. ``crop_box=None`` is
-    the full image.
-    """
-    x1, y1, x2, y2 = (0, 0, scene.width, scene.height) if crop_box is None else crop_box
-    h, w = (int(y2 - y1), int(x2 - x1)) if size is None else size
-    scale = np.array([w / (x2 - x1), h / (y2 - y1)])
-    offset = np.array([x1, y1], dtype=np.float64)
-
-    def to_frame(points: np.ndarray) -> np.ndarray:
-        return ((points - offset) * scale).astype(np.int32)
-
-    masks = []
-    for surface in scene.surfaces:
-        mask = np.zeros((h, w), np.uint8)
-        cv2.fillPoly(mask, [to_frame(surface.polygon)], 1)
-        if surface.exclusions:
-            cv2.fillPoly(mask, [to_frame(p) for p in surface.exclusions], 0)
-        masks.append(mask)
-    return np.stack(masks) if masks else np.zeros((0, h, w), np.uint8)
+    """One mask per illusion surface, (J, h, w) uint8: :meth:`Scene.surface_masks`."""
+    return scene.surface_masks(crop_box, size)
 
 
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
