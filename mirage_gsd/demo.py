@@ -67,20 +67,21 @@ def ensure_manifest(world: Path) -> Path:
 
     manifest = world / "instances.jsonl"
     if not manifest.exists():
-        records = make_instances(world / "scenes", val_share=0.05, manifest_dir=world)
+        skipped = []
+        records = make_instances(world / "scenes", val_share=0.05, manifest_dir=world, on_error=skipped.append)
         write_manifest(records, manifest)
-        _log(f"manifest: {len(records)} instances -> {manifest}")
+        _log(f"manifest: {len(records)} instances -> {manifest} ({len(skipped)} scenes without a valid crop skipped)")
     return manifest
 
 
 def ensure_train_twins(world: Path) -> Path:
     """Hard links (or copies) of the twins of non-test scenes: the test twins stay unseen."""
-    from mirage_gsd.world_eval import test_scene_keys
+    from mirage_gsd.world_eval import held_out_scene_keys
 
     folder = world / "train_twins"
     if folder.exists():
         return folder
-    held_out = set(test_scene_keys(world))
+    held_out = set(held_out_scene_keys(world))
     partial = world / "train_twins.partial"
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir()

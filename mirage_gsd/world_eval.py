@@ -40,7 +40,7 @@ from mirage_gsd.metrics.depth import depth_metrics
 WORLD_KEYS = ("roi_energy", "flat_energy", "twin_energy", "flat_ratio", "roi_gt_absrel", "real_absrel")
 
 
-def test_scene_keys(world: Path, split_seed: int = 1337) -> list[str]:
+def held_out_scene_keys(world: Path, split_seed: int = 1337) -> list[str]:
     keys = sorted(p.stem for p in (Path(world) / "scenes").glob("*.json"))
     splits = split_scenes(keys, seed=split_seed)
     return [k for k in keys if splits[k] == "test"]
@@ -53,7 +53,7 @@ def _tensor_image(path: Path) -> torch.Tensor:
 def load_world_test_set(world: Path, keys: list[str] | None = None) -> dict[str, torch.Tensor]:
     """Stacked painted / twin / flat images, GT depths, ROI and real-structure masks of test scenes."""
     world = Path(world)
-    keys = keys if keys is not None else test_scene_keys(world)
+    keys = keys if keys is not None else held_out_scene_keys(world)
     if not keys:
         raise FileNotFoundError(f"{world}: no held-out test scene (scenes/*.json)")
     out: dict[str, list] = {k: [] for k in ("paint", "twin", "flat", "paint_depth", "twin_depth", "roi", "structure")}
@@ -150,7 +150,7 @@ class WorldGroundTruth(Callback):
         self.report: dict | None = None
 
     def on_test_epoch_end(self, trainer, pl_module) -> None:
-        keys = test_scene_keys(self.world)[: self.limit]
+        keys = held_out_scene_keys(self.world)[: self.limit]
         data = load_world_test_set(self.world, keys)
         output = pl_module.student.output
         predictions: dict = {}

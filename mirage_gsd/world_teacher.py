@@ -142,7 +142,7 @@ def train_world_teacher(
                 schedule.step()
                 losses.append(loss.detach())
                 step += 1
-                bar.update(task, advance=1, description=f"world teacher  loss {float(loss):.3f}")
+                bar.update(task, advance=1, description=f"world teacher  loss {float(loss.detach()):.3f}")
                 if step >= steps:
                     break
     model.eval()
