@@ -143,6 +143,8 @@ def train_world_teacher(
                 losses.append(loss.detach())
                 step += 1
                 bar.update(task, advance=1, description=f"world teacher  loss {float(loss.detach()):.3f}")
+                if progress and not bar.console.is_terminal and step % 100 == 0:
+                    bar.console.print(f"world teacher: step {step}/{steps}, loss {float(loss.detach()):.3f}, {time.perf_counter() - start:.0f} s")
                 if step >= steps:
                     break
     model.eval()
