@@ -117,9 +117,7 @@ def ensure_teacher(world: Path, world_summary: dict, teacher: Path, steps: int, 
         _log(f"teacher: shipped weights {ASSET_TEACHER}")
         return ASSET_TEACHER
     _log(f"teacher: training on real objects only ({steps} steps) -> {teacher}")
-    summary = train_world_teacher(world, teacher, steps=steps)
-    summary["world_summary"] = {k: world_summary.get(k) for k in ("seed", "size", "generator_version", "counts")}
-    (teacher / "teacher.json").write_text(json.dumps(summary, indent=1))
+    train_world_teacher(world, teacher, steps=steps)
     return teacher
 
 

@@ -101,6 +101,13 @@ def ssi_loss(prediction: torch.Tensor, target: torch.Tensor, gradient_weight: fl
     return loss
 
 
+def _world_summary(world: Path) -> dict:
+    """What identifies the world a teacher was trained on (the demo reuses shipped weights only there)."""
+    info = Path(world) / "world.json"
+    summary = json.loads(info.read_text()) if info.exists() else {}
+    return {k: summary.get(k) for k in ("seed", "size", "generator_version", "counts")}
+
+
 def train_world_teacher(
     world: Path,
     out: Path,
@@ -162,6 +169,7 @@ def train_world_teacher(
         "final_loss": float(torch.stack(losses[-50:]).mean()),
         "seconds": round(time.perf_counter() - start, 1),
         "backbone_config": config,
+        "world_summary": _world_summary(world),
     }
     (out / "teacher.json").write_text(json.dumps(summary, indent=1))
     return summary
