@@ -149,7 +149,8 @@ class WorldGroundTruth(Callback):
         self.limit = limit
         self.report: dict | None = None
 
-    def on_test_epoch_end(self, trainer, pl_module) -> None:
+    def on_test_end(self, trainer, pl_module) -> None:
+        # after the module's own epoch end, so its DCS/CCS table is there to join
         keys = held_out_scene_keys(self.world)[: self.limit]
         data = load_world_test_set(self.world, keys)
         output = pl_module.student.output
