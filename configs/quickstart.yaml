@@ -19,7 +19,7 @@ model:
   optimizer:
     class_path: torch.optim.AdamW
     init_args:
-      lr: 1.0e-3
+      lr: 3.0e-3
       weight_decay: 0.01
 data:
   root: data/world/scenes
@@ -34,7 +34,7 @@ data:
   jitter: 0.05
 trainer:
   accelerator: cpu
-  max_epochs: 2
+  max_epochs: 3
   gradient_clip_val: 1.0
   val_check_interval: 0.5
   log_every_n_steps: 10

@@ -140,6 +140,7 @@ def _add_world_teacher(sub) -> None:
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--input-size", type=int, default=98, help="processing size (multiple of 14)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--init", type=Path, default=None, help="continue training from this teacher folder")
     p.set_defaults(handler=_run_world_teacher)
 
 
@@ -151,7 +152,8 @@ def _run_world_teacher(args) -> int:
     if not torch.cuda.is_available():
         torch.backends.mkldnn.enabled = False  # ATen's convs are ~3x faster for these narrow layers on CPU
     summary = train_world_teacher(
-        args.world, args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr, input_size=args.input_size, seed=args.seed
+        args.world, args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr, input_size=args.input_size, seed=args.seed,
+        init=args.init,
     )
     _console().print(f"teacher: {summary['pairs']} real-object images, final SSI loss {summary['final_loss']:.3f} -> {args.out}")
     return 0

@@ -213,30 +213,34 @@ def plot_world_examples(data: dict, predictions: dict, out_png: Path, count: int
 
 
 def print_world_table(report: dict) -> None:
+    """Two tables: the reference-free scores and the ground-truth checks, teacher vs student."""
     from rich.console import Console
     from rich.table import Table
 
-    mirage = report.get("mirage") or {}
-    columns = ["dcs", "d_cluster", "d_avg", "ccs", "D_cluster", "D_avg", "bg_r2"]
-    table = Table(title=f"Mirage World, held-out scenes ({report['teacher']['n']} paintings + twins + flat controls)")
-    table.add_column("model")
-    for key in columns + list(WORLD_KEYS):
-        table.add_column(key, justify="right")
-    for who in ("teacher", "student"):
-        row = [f"{mirage[who][k]:.4g}" if who in mirage and k in mirage[who] else "-" for k in columns]
-        row += [f"{report[who][k]:.4g}" for k in WORLD_KEYS]
-        table.add_row(who, *row)
-
-    def change(key, source):
+    def change(source, key):
         t, s = source["teacher"].get(key), source["student"].get(key)
-        return f"{100 * (s - t) / abs(t):+.1f}%" if t and s is not None and math.isfinite(t) and math.isfinite(s) else "-"
+        ok = t is not None and s is not None and math.isfinite(t) and math.isfinite(s) and t != 0
+        return f"{100 * (s - t) / abs(t):+.1f}%" if ok else "-"
 
-    table.add_row("change", *([change(k, mirage) if mirage else "-" for k in columns] + [change(k, report) for k in WORLD_KEYS]))
+    def table(title: str, source: dict, columns: list[str]) -> Table:
+        view = Table(title=title)
+        view.add_column("model")
+        for key in columns:
+            view.add_column(key, justify="right")
+        for who in ("teacher", "student"):
+            view.add_row(who, *(f"{source[who][k]:.4g}" for k in columns))
+        view.add_row("change", *(change(source, k) for k in columns))
+        return view
+
     console = Console()
-    console.print(table)
+    mirage = report.get("mirage")
+    if mirage:
+        console.print(table("3D-Mirage scores on held-out world instances", mirage, ["dcs", "d_cluster", "d_avg", "ccs", "D_cluster", "D_avg", "bg_r2"]))
+    n = report["teacher"]["n"]
+    console.print(table(f"Ground truth on {n} held-out paintings, their real twins and flat controls", report, list(WORLD_KEYS)))
     sel = report["selectivity"]
     console.print(
         f"selectivity: ROI energy {sel['paint_energy_drop_pct']:+.1f}% lower on paintings, "
-        f"{sel['twin_energy_drop_pct']:+.1f}% lower on real twins -> {sel['selectivity_pp']:.1f} pp "
-        f"| teacher painting/flat energy {report['teacher']['flat_ratio']:.2f}x"
+        f"{sel['twin_energy_drop_pct']:+.1f}% lower on real twins -> {sel['selectivity_pp']:.1f} pp; "
+        f"teacher painting/flat energy {report['teacher']['flat_ratio']:.2f}x"
     )

@@ -118,11 +118,13 @@ def train_world_teacher(
     seed: int = 0,
     backbone_config: dict | None = None,
     progress: bool = True,
+    init: Path | None = None,
 ) -> dict:
     """Train the world teacher and save it with ``save_pretrained`` (a plain transformers folder).
 
     Writes ``out/`` (config.json + weights) and ``out/teacher.json`` (how it was made). Returns that
-    summary. ``input_size`` is the adapter's processing size (multiple of 14).
+    summary. ``input_size`` is the adapter's processing size (multiple of 14). ``init``: a teacher
+    folder to continue training from (its architecture wins over ``backbone_config``).
     """
     from rich.progress import Progress
 
@@ -132,7 +134,11 @@ def train_world_teacher(
     data = DisparityPairs(pairs)
     loader = DataLoader(data, batch_size=batch_size, shuffle=True, drop_last=len(data) > batch_size)
     config = backbone_config or WORLD_TEACHER_CONFIG
-    model = create_backbone("dpt_dinov2", config=config, input_size=input_size)
+    if init is not None:
+        model = create_backbone("dpt_dinov2", pretrained=str(init), input_size=input_size, local_files_only=True)
+        config = {"continued_from": str(init)}
+    else:
+        model = create_backbone("dpt_dinov2", config=config, input_size=input_size)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=lr, total_steps=steps, pct_start=0.1)
