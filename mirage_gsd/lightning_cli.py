@@ -8,6 +8,7 @@ progress bar and the best checkpoint chosen on the validation split's student DC
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint, RichProgressBar
@@ -65,11 +66,16 @@ class MirageCLI(LightningCLI):
 
 
 def run_lightning_cli(argv: list[str]) -> MirageCLI:
-    return MirageCLI(
-        GSDModule,
-        MirageDataModule,
-        args=argv,
-        trainer_defaults={"callbacks": [RichProgressBar(), FinalCheckpoint()]},
-        save_config_kwargs={"overwrite": True},
-        auto_configure_optimizers=False,
-    )
+    # LightningCLI warns when both `args` and sys.argv carry arguments; ours come only from `argv`
+    saved, sys.argv = sys.argv, sys.argv[:1]
+    try:
+        return MirageCLI(
+            GSDModule,
+            MirageDataModule,
+            args=argv,
+            trainer_defaults={"callbacks": [RichProgressBar(), FinalCheckpoint()]},
+            save_config_kwargs={"overwrite": True},
+            auto_configure_optimizers=False,
+        )
+    finally:
+        sys.argv = saved
