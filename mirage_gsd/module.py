@@ -61,7 +61,7 @@ class GSDModule(LightningModule):
         backbone: str = "dpt_dinov2",
         backbone_args: dict[str, Any] | None = None,
         finetune: Literal["lora", "encoder", "decoder"] = "lora",
-        lora: LoRASettings | None = None,
+        lora: LoRASettings | dict | None = None,
         separate_teacher: bool = False,
         loss: GSDLoss | None = None,
         optimizer: OptimizerFactory = default_optimizer,
@@ -75,6 +75,8 @@ class GSDModule(LightningModule):
         teacher_mode = "encoder" if separate_teacher and finetune == "lora" else finetune
         if teacher_mode != "lora":
             self.teacher = make_teacher(self.student, "encoder")  # a frozen copy, taken before any change
+        if isinstance(lora, dict):  # hyper-parameters of CLI-made checkpoints hold plain dicts
+            lora = LoRASettings(**lora)
         configure_finetuning(self.student, finetune, lora or LoRASettings())
         if teacher_mode == "lora":
             self.teacher = make_teacher(self.student, "lora")
@@ -143,10 +145,12 @@ class GSDModule(LightningModule):
         crop_size = tuple(batch["crop"].shape[-2:])
         roi = batch["crop_roi"]
         preds = {}
+        # score in float64 as `score` does: float32 resampling moved a world teacher's CCS by 4%
+        exact = torch.float32 if batch["crop"].device.type == "mps" else torch.float64
         for who, net in (("student", self.student), ("teacher", self.teacher)):
-            full = net(batch["full"])
-            crop = net(batch["crop"])
-            full_in_crop = G.resample_to_crop(full, batch["crop_box"], batch["image_size"], crop_size)
+            full = net(batch["full"]).to(exact)
+            crop = net(batch["crop"]).to(exact)
+            full_in_crop = G.resample_to_crop(full, batch["crop_box"].to(exact), batch["image_size"].to(exact), crop_size)
             crop = crop if crop.shape[-2:] == crop_size else torch.nn.functional.interpolate(crop, crop_size, mode="bilinear")
             preds[who] = (full_in_crop, crop)
             self._metrics[f"{stage}_{who}_dcs"].update(full_in_crop, crop, roi)

@@ -149,3 +149,27 @@ def test_gradients_reach_only_what_the_mode_trains(finetune):
             assert id(parameter) in decoder, name
     assert any(n.startswith("loss.gate.") for n in trained)
     assert not any(n.startswith("teacher.") for n in trained)
+
+
+def test_the_test_loop_and_probe_of_saved_predictions_agree(tiny_setup, tmp_path):
+    """The Lightning test loop and `probe` (predictions saved, then scored like `score`) give one number."""
+    from mirage_gsd.probe import run_probe
+
+    root, config = tiny_setup
+    final = root / "runs" / "checkpoints" / "final.ckpt"
+    if not final.exists():
+        run_cli(["fit", "--config", str(config), "--trainer.fast_dev_run=true"])
+    run_cli(["test", "--config", str(config), "--ckpt_path", str(final)])
+    newest = max((root / "runs").rglob("mirage_test.json"), key=lambda p: p.stat().st_mtime)
+    table = json.loads(newest.read_text())
+    models = tmp_path / "models.yaml"
+    models.write_text(yaml.safe_dump([
+        {"name": "teacher", "kind": "checkpoint", "path": str(final), "who": "teacher"},
+        {"name": "student", "kind": "checkpoint", "path": str(final), "who": "student"},
+    ]))
+    probe = run_probe(root / "instances.jsonl", models, tmp_path / "probe", size=(42, 56), panels=0)
+    by_name = {entry["name"]: entry for entry in probe["models"]}
+    for who in ("teacher", "student"):
+        scores = by_name[who]["scores"]
+        for key in ("dcs", "ccs"):
+            assert scores[key] == pytest.approx(table[who][key], rel=1e-6), (who, key)

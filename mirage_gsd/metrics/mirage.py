@@ -44,6 +44,10 @@ def _instance_dcs_ccs(full_in_crop: torch.Tensor, crop_pred: torch.Tensor, roi: 
     batch = crop_pred.shape[0]
     roi = roi > 0.5 if roi.dtype != torch.bool else roi
     views = torch.cat([full_in_crop, crop_pred])
+    # float64 like the reference protocol: CCS is a small full-minus-crop difference, sensitive to
+    # float32 rounding (resample in float64 too, see GSDModule._eval_step); MPS has no float64
+    if views.device.type != "mps":
+        views = views.double()
     masks = torch.cat([roi, roi])
     response = G.second_order(G.quantile_normalize(views, masks))
     top, mean = G.top_sum_and_upper_mean(response, masks, TOP_SHARE, MEAN_QUANTILE)
