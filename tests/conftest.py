@@ -12,9 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-FIXTURE_ROOT = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "mirage_small"
-if not FIXTURE_ROOT.is_dir():
-    FIXTURE_ROOT = Path("/work/shared/fixtures/mirage_small")
+from _paths import FIXTURE_ROOT
 
 IMAGE_MODES = ("rgb", "gray", "rgba", "16bit")
 
@@ -31,8 +29,6 @@ def _make_writable(root: Path) -> None:
 @pytest.fixture
 def mirage_small(tmp_path: Path) -> Path:
     """A writable copy of ``shared/fixtures/mirage_small`` (the original is read-only)."""
-    if not FIXTURE_ROOT.is_dir():
-        pytest.skip(f"{FIXTURE_ROOT}: benchmark fixture not found")
     copy = tmp_path / "mirage_small"
     shutil.copytree(FIXTURE_ROOT, copy)
     _make_writable(copy)

@@ -22,14 +22,12 @@ from mirage_gsd.data.negatives import NegativesDataset, find_images
 from mirage_gsd.data.sampler import InterleavedBatchSampler
 from mirage_gsd.io import load_image
 
-FIXTURE = Path("/work/shared/fixtures/mirage_small")
-if not FIXTURE.is_dir():  # a checkout beside shared/
-    FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "mirage_small"
+from _paths import FIXTURE_ROOT
+FIXTURE = FIXTURE_ROOT
 FULL, CROP = (48, 64), (32, 40)
 CONTRACT_KEYS = {"full", "crop", "full_roi", "crop_roi", "full_instances", "crop_instances",
                  "crop_box", "image_size", "is_negative", "id", "scene"}
 
-pytestmark = pytest.mark.skipif(not FIXTURE.is_dir(), reason="fixture mirage_small not found")
 
 
 def _write_png(path: Path, height: int, width: int, seed: int) -> None:

@@ -25,7 +25,8 @@ from mirage_gsd.export import EXPORT_RECORD, export_checkpoint, saved_tensor_nam
 from mirage_gsd.lora import LoRASettings
 from mirage_gsd.module import GSDModule
 
-FIXTURE = Path("/work/shared/fixtures/mirage_small")
+from _paths import FIXTURE_ROOT
+FIXTURE = FIXTURE_ROOT
 BUILT_INS = ("dpt_dinov2", "zoedepth", "unet_diffusion")
 # what each adapter predicts, from the models' definitions (relative Depth-Anything: disparity)
 PREDICTION_TYPE = {"dpt_dinov2": "disparity", "zoedepth": "depth", "unet_diffusion": "depth"}
@@ -185,8 +186,6 @@ def test_export_refuses_a_checkpoint_of_other_adapters(tmp_path):
 
 @pytest.fixture(scope="module")
 def benchmark(tmp_path_factory):
-    if not FIXTURE.is_dir():
-        pytest.skip(f"{FIXTURE}: benchmark fixture not found")
     root = tmp_path_factory.mktemp("cli")
     images = root / "images"
     shutil.copytree(FIXTURE / "images", images)

@@ -22,9 +22,8 @@ from mirage_gsd.data.instances import (
 )
 from mirage_gsd.data.split import split_scenes
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "mirage_small"
-if not FIXTURE.is_dir():
-    FIXTURE = Path("/work/shared/fixtures/mirage_small")
+from _paths import FIXTURE_ROOT
+FIXTURE = FIXTURE_ROOT
 SUPERSAMPLE = 4
 
 

@@ -412,7 +412,7 @@ def test_loss_runs_on_the_meta_device():
 
 @pytest.mark.parametrize("size", [3, 7, 9, 13])
 def test_binary_dilate_matches_kornia(size):
-    kornia = pytest.importorskip("kornia")
+    import kornia
     g = torch.Generator().manual_seed(size)
     masks = torch.rand(3, 2, 23, 31, generator=g) < 0.03
     masks[0, 0, 0, :3] = masks[0, 1, -1, -1] = masks[1, 0, 5:9, 0] = True  # on the borders

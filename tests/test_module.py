@@ -15,7 +15,8 @@ from mirage_gsd.data.instances import make_instances, write_manifest
 from mirage_gsd.lora import is_lora_parameter
 from mirage_gsd.module import GSDModule
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "mirage_small"
+from _paths import FIXTURE_ROOT
+FIXTURE = FIXTURE_ROOT
 REPO = Path(__file__).resolve().parents[1]
 ABLATIONS = sorted((REPO / "configs" / "ablations").glob("*.yaml"))
 

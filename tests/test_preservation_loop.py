@@ -16,9 +16,8 @@ from mirage_gsd.lora import LoRASettings, is_lora_parameter
 from mirage_gsd.metrics.preservation import DA2K, IllusionDisparity, PreservationCallback, build_benchmark
 from mirage_gsd.module import GSDModule
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "mirage_small"
-if not FIXTURE.is_dir():
-    FIXTURE = Path("/work/shared/fixtures/mirage_small")
+from _paths import FIXTURE_ROOT
+FIXTURE = FIXTURE_ROOT
 
 
 def _image(path, height, width, seed):
@@ -51,8 +50,6 @@ def _illusion(root):
 
 
 def test_one_test_run_reports_mirage_and_preservation(tmp_path, capsys):
-    if not FIXTURE.is_dir():
-        pytest.skip(f"{FIXTURE}: benchmark fixture not found")
     images = tmp_path / "images"
     shutil.copytree(FIXTURE / "images", images)
     manifest = tmp_path / "instances.jsonl"

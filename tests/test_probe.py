@@ -21,9 +21,8 @@ from mirage_gsd.data.instances import read_manifest
 from mirage_gsd.scoring import instance_views, load_prediction
 from mirage_gsd.viz import plot_second_order_space
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "mirage_small"
-if not FIXTURE.is_dir():
-    FIXTURE = Path("/work/shared/fixtures/mirage_small")
+from _paths import FIXTURE_ROOT
+FIXTURE = FIXTURE_ROOT
 SIZE = (42, 56)
 
 

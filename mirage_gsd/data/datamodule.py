@@ -32,6 +32,8 @@ duplicates; benchmark numbers come from one device or from saved predictions).
 
 from __future__ import annotations
 
+import multiprocessing as mp
+
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -386,6 +388,16 @@ class TrainDataset(ConcatDataset):
 # --------------------------------------------------------------------------------------------- datamodule
 
 
+def _worker_options(num_workers: int) -> dict:
+    """DataLoader worker settings. Workers start from a fork server, not a fork of this process:
+    a fork taken after OpenCV's or OpenMP's thread pools ran can deadlock in the worker (seen in
+    the test suite); the fork server has no threads of its own."""
+    if num_workers <= 0:
+        return {"num_workers": 0}
+    context = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    return {"num_workers": num_workers, "worker_init_fn": _init_worker, "multiprocessing_context": context}
+
+
 def _init_worker(worker_id: int) -> None:
     # torch already limits each worker to one thread; OpenCV would otherwise take every core per worker
     cv2.setNumThreads(1)
@@ -563,9 +575,8 @@ class MirageDataModule(LightningDataModule):
         )
         # Lightning creates the first epoch's iterator before its first set_epoch: start at the trainer's epoch
         batch_sampler.set_epoch(self.trainer.current_epoch if self.trainer is not None else 0)
-        return DataLoader(dataset, batch_sampler=batch_sampler, num_workers=self.num_workers,
-                          collate_fn=collate_views, persistent_workers=self.num_workers > 0,
-                          worker_init_fn=_init_worker if self.num_workers > 0 else None)
+        return DataLoader(dataset, batch_sampler=batch_sampler, collate_fn=collate_views,
+                          persistent_workers=self.num_workers > 0, **_worker_options(self.num_workers))
 
     def _eval_dataloader(self, dataset: InstanceDataset) -> DataLoader:
         sampler = None
@@ -573,8 +584,8 @@ class MirageDataModule(LightningDataModule):
         if num_replicas is not None and num_replicas > 1 and not self._lightning_injects_sampler():
             sampler = DistributedSampler(dataset, num_replicas=num_replicas, rank=rank, shuffle=False)
         return DataLoader(dataset, batch_size=self.batch_size, shuffle=False, sampler=sampler,
-                          num_workers=self.num_workers, collate_fn=collate_views,
-                          worker_init_fn=_init_worker if self.num_workers > 0 else None)
+                          collate_fn=collate_views,
+                          **_worker_options(self.num_workers))
 
     def val_dataloader(self) -> DataLoader:
         self._require_setup()
@@ -595,5 +606,4 @@ class MirageDataModule(LightningDataModule):
         sampler = None
         if num_replicas is not None and num_replicas > 1 and not self._lightning_injects_sampler():
             sampler = DistributedSampler(dataset, num_replicas=num_replicas, rank=rank, shuffle=False)
-        return DataLoader(dataset, batch_size=1, sampler=sampler, num_workers=self.num_workers,
-                          worker_init_fn=_init_worker if self.num_workers > 0 else None)
+        return DataLoader(dataset, batch_size=1, sampler=sampler, **_worker_options(self.num_workers))
