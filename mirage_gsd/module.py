@@ -252,16 +252,23 @@ class GSDModule(LightningModule):
             )
 
 
-def print_table(table: dict, title: str = "3D-Mirage") -> None:
-    """Teacher, student and relative change as a rich table (the paper's Table 1 layout)."""
-    from rich.console import Console
+def teacher_student_table(title: str, source: dict, columns, changes: list[str], change_label: str = "delta %"):
+    """A rich table: teacher and student rows of ``source[who][key]``, then a row of changes."""
     from rich.table import Table
 
     view = Table(title=title)
     view.add_column("model")
-    for key in TABLE_KEYS:
+    for key in columns:
         view.add_column(key, justify="right")
     for who in ("teacher", "student"):
-        view.add_row(who, *(f"{table[who][k]:.4g}" for k in TABLE_KEYS))
-    view.add_row("delta %", *(f"{table['delta_pct'][k]:+.1f}" for k in TABLE_KEYS))
-    Console().print(view)
+        view.add_row(who, *(f"{source[who][k]:.4g}" for k in columns))
+    view.add_row(change_label, *changes)
+    return view
+
+
+def print_table(table: dict, title: str = "3D-Mirage") -> None:
+    """Teacher, student and relative change as a rich table (the paper's Table 1 layout)."""
+    from rich.console import Console
+
+    changes = [f"{table['delta_pct'][k]:+.1f}" for k in TABLE_KEYS]
+    Console().print(teacher_student_table(title, table, TABLE_KEYS, changes))

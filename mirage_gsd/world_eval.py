@@ -215,22 +215,13 @@ def plot_world_examples(data: dict, predictions: dict, out_png: Path, count: int
 def print_world_table(report: dict) -> None:
     """Two tables: the reference-free scores and the ground-truth checks, teacher vs student."""
     from rich.console import Console
-    from rich.table import Table
 
-    def change(source, key):
-        t, s = source["teacher"].get(key), source["student"].get(key)
-        ok = t is not None and s is not None and math.isfinite(t) and math.isfinite(s) and t != 0
-        return f"{100 * (s - t) / abs(t):+.1f}%" if ok else "-"
+    from mirage_gsd.module import relative_change, teacher_student_table
 
-    def table(title: str, source: dict, columns: list[str]) -> Table:
-        view = Table(title=title)
-        view.add_column("model")
-        for key in columns:
-            view.add_column(key, justify="right")
-        for who in ("teacher", "student"):
-            view.add_row(who, *(f"{source[who][k]:.4g}" for k in columns))
-        view.add_row("change", *(change(source, k) for k in columns))
-        return view
+    def table(title: str, source: dict, columns: list[str]):
+        changes = [relative_change(source["student"][k], source["teacher"][k]) for k in columns]
+        cells = [f"{c:+.1f}%" if math.isfinite(c) else "-" for c in changes]
+        return teacher_student_table(title, source, columns, cells, "change")
 
     console = Console()
     mirage = report.get("mirage")
