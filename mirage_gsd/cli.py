@@ -105,6 +105,16 @@ def _run_score(args) -> int:
     return 0
 
 
+def _run_backbones(args) -> int:
+    from mirage_gsd.registry import ENTRY_POINT_GROUP, get_backbone_class, list_backbones
+
+    for name in list_backbones():
+        cls = get_backbone_class(name)
+        print(f"{name:<16} {cls.__module__}.{cls.__qualname__}  (default output: {getattr(cls, 'output', '?')})")
+    print(f"add one: an entry point in the '{ENTRY_POINT_GROUP}' group of your own distribution (docs/plugins.md)")
+    return 0
+
+
 # --- Mirage World ----------------------------------------------------------------------------
 
 
@@ -174,6 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_parser(name, help=help_text, add_help=False)
     _add_instances(sub)
     _add_score(sub)
+    p = sub.add_parser("backbones", help="list the registered backbone plugins (built-in and entry points)")
+    p.set_defaults(handler=_run_backbones)
     from mirage_gsd.probe import add_plot_parser, add_probe_parser
 
     add_probe_parser(sub)
