@@ -10,3 +10,26 @@ FIXTURE_ROOT = Path(
 
 if not FIXTURE_ROOT.is_dir():  # fail loudly: a missing fixture must not turn into skipped tests
     raise FileNotFoundError(f"{FIXTURE_ROOT}: shared benchmark fixture not found (set MIRAGE_FIXTURES)")
+
+
+def split_benchmark(root: Path) -> tuple[Path, Path]:
+    """A writable copy of the fixture's scenes under ``root`` with a train/val/test manifest."""
+    import shutil
+
+    from mirage_gsd.data.instances import make_instances, write_manifest
+
+    images = root / "images"
+    shutil.copytree(FIXTURE_ROOT / "images", images)
+    manifest = root / "instances.jsonl"
+    write_manifest(make_instances(images, val_share=0.2, manifest_dir=root), manifest)
+    return images, manifest
+
+
+def run_cli(args: list[str]) -> None:
+    """``python -m mirage_gsd ARGS`` in-process; LightningCLI and the tools exit after running."""
+    from mirage_gsd.cli import main
+
+    try:
+        main(args)
+    except SystemExit as exit_:
+        assert exit_.code in (0, None), f"{args[0]} exited with {exit_.code}"

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import textwrap
@@ -20,13 +19,11 @@ import yaml
 from lightning.pytorch import Trainer
 
 from mirage_gsd.cli import main
-from mirage_gsd.data.instances import make_instances, write_manifest
 from mirage_gsd.export import EXPORT_RECORD, export_checkpoint, saved_tensor_names
 from mirage_gsd.lora import LoRASettings
 from mirage_gsd.module import GSDModule
 
-from _paths import FIXTURE_ROOT
-FIXTURE = FIXTURE_ROOT
+from _paths import run_cli, split_benchmark
 BUILT_INS = ("dpt_dinov2", "zoedepth", "unet_diffusion")
 # what each adapter predicts, from the models' definitions (relative Depth-Anything: disparity)
 PREDICTION_TYPE = {"dpt_dinov2": "disparity", "zoedepth": "depth", "unet_diffusion": "depth"}
@@ -187,18 +184,8 @@ def test_export_refuses_a_checkpoint_of_other_adapters(tmp_path):
 @pytest.fixture(scope="module")
 def benchmark(tmp_path_factory):
     root = tmp_path_factory.mktemp("cli")
-    images = root / "images"
-    shutil.copytree(FIXTURE / "images", images)
-    manifest = root / "instances.jsonl"
-    write_manifest(make_instances(images, val_share=0.2, manifest_dir=root), manifest)
+    images, manifest = split_benchmark(root)
     return root, images, manifest
-
-
-def run_cli(args: list[str]) -> None:
-    try:
-        main(args)
-    except SystemExit as exit_:  # LightningCLI and the argparse tools exit after running
-        assert exit_.code in (0, None), f"{args[0]} exited with {exit_.code}"
 
 
 @pytest.mark.parametrize("backbone", BUILT_INS)

@@ -1,7 +1,6 @@
 """GSDModule through the LightningCLI: fit (fast_dev_run), test from its checkpoint, every ablation."""
 
 import json
-import shutil
 from pathlib import Path
 
 import cv2
@@ -10,13 +9,10 @@ import pytest
 import torch
 import yaml
 
-from mirage_gsd.cli import main
-from mirage_gsd.data.instances import make_instances, write_manifest
 from mirage_gsd.lora import is_lora_parameter
 from mirage_gsd.module import GSDModule
 
-from _paths import FIXTURE_ROOT
-FIXTURE = FIXTURE_ROOT
+from _paths import run_cli, split_benchmark
 REPO = Path(__file__).resolve().parents[1]
 ABLATIONS = sorted((REPO / "configs" / "ablations").glob("*.yaml"))
 
@@ -24,10 +20,7 @@ ABLATIONS = sorted((REPO / "configs" / "ablations").glob("*.yaml"))
 @pytest.fixture(scope="module")
 def tiny_setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("gsd")
-    images = root / "images"
-    shutil.copytree(FIXTURE / "images", images)
-    manifest = root / "instances.jsonl"
-    write_manifest(make_instances(images, val_share=0.2, manifest_dir=root), manifest)
+    images, manifest = split_benchmark(root)
     negatives = root / "negatives"
     negatives.mkdir()
     rng = np.random.default_rng(0)
@@ -48,13 +41,6 @@ def tiny_setup(tmp_path_factory):
     path = root / "tiny.yaml"
     path.write_text(yaml.safe_dump(config))
     return root, path
-
-
-def run_cli(args):
-    try:
-        main(args)
-    except SystemExit as exit_:  # LightningCLI exits 0 after some subcommands
-        assert exit_.code in (0, None)
 
 
 def test_fit_fast_dev_run_then_test_from_its_checkpoint(tiny_setup):
