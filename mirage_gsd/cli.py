@@ -8,6 +8,7 @@ happen inside its handler so ``--help`` and ``score`` start fast.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -179,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Run `python -m mirage_gsd <command> --help` for a command's options.",
     )
+    parser.add_argument("--verbose", action="store_true",
+                        help="show third-party messages and full tracebacks (sets MIRAGE_VERBOSE=1)")
     sub = parser.add_subparsers(dest="command", metavar="<command>")
     for name, help_text in LIGHTNING_COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
@@ -201,8 +204,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _take_verbose(argv: list[str]) -> list[str]:
+    """Strip the top-level ``--verbose`` (before the command) and publish it to every module and
+    to DDP child processes through the environment."""
+    while argv and argv[0] == "--verbose":
+        argv = argv[1:]
+        os.environ["MIRAGE_VERBOSE"] = "1"
+    return argv
+
+
 def main(argv: list[str] | None = None) -> None:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    argv = _take_verbose(list(sys.argv[1:] if argv is None else argv))
     if argv and argv[0] in LIGHTNING_COMMANDS:
         from mirage_gsd.lightning_cli import run_lightning_cli
 

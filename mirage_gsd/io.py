@@ -9,7 +9,11 @@ read, then converted here, once, to what the rest of the code expects:
   16-bit PNG divided by a scale (1000 for NYUv2 millimetres, 256 for KITTI).
 * :func:`load_mask`: bool ``(H, W)``, True where any colour channel is non-zero.
 
-Every failure is a ``ValueError`` whose message starts with the offending path.
+Every failure is a ``ValueError`` whose message starts with the offending path; a file that
+cannot be turned into pixels (missing, undecodable, truncated) raises its subclass
+:class:`ImageDecodeError`, so a loop over many images can skip that one and go on. OpenCV
+decodes a truncated JPEG into grey rows without an error, so JPEG and PNG files are checked for
+their end marker (EOI, IEND) before decoding.
 ``IMREAD_UNCHANGED`` ignores EXIF orientation: pixels come back as stored, which is what
 point annotations made on the stored pixels (DA-2K, DIW) expect.
 """
@@ -25,16 +29,93 @@ import numpy as np
 
 PathLike = str | os.PathLike
 
-__all__ = ["load_image", "load_map", "load_mask"]
+__all__ = ["ImageDecodeError", "check_complete", "load_image", "load_map", "load_mask"]
+
+_JPEG_START, _JPEG_SCAN, _JPEG_END = b"\xff\xd8", b"\xff\xda", b"\xff\xd9"
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+class ImageDecodeError(ValueError):
+    """An image file that cannot be read as pixels; ``path`` names it, the message starts with it."""
+
+    def __init__(self, path: PathLike, reason: str):
+        super().__init__(f"{path}: {reason}")
+        self.path = Path(path)
+        self.reason = reason
+
+
+def _jpeg_problem(data: bytes) -> str | None:
+    """Why a JPEG byte string is incomplete, or None.
+
+    Header segments are skipped by their lengths (an EXIF thumbnail carries its own EOI); after
+    the first scan, byte stuffing keeps ``FF D9`` out of the entropy-coded data, so the first one
+    found is the image's end (bytes appended after it, as in motion photos, are allowed).
+    """
+    position = 2
+    while True:
+        if position + 4 > len(data):
+            return "truncated JPEG (ends inside its header)"
+        if data[position] != 0xFF:
+            return f"malformed JPEG (no marker at byte {position})"
+        marker = data[position + 1]
+        if marker == 0xFF:  # fill bytes before a marker
+            position += 1
+            continue
+        if marker == 0xDA:
+            break
+        if marker == 0xD9:
+            return "malformed JPEG (ends before its first scan)"
+        position += 2 + int.from_bytes(data[position + 2 : position + 4], "big")
+    if data.find(_JPEG_END, position + 2) < 0:
+        return "truncated JPEG (no end-of-image marker after its scan data)"
+    return None
+
+
+def _png_problem(data: bytes) -> str | None:
+    """Why a PNG byte string is incomplete (chunks walked by their lengths up to IEND), or None."""
+    position = len(_PNG_SIGNATURE)
+    while position + 8 <= len(data):
+        length = int.from_bytes(data[position : position + 4], "big")
+        kind = data[position + 4 : position + 8]
+        end = position + 12 + length  # length, type, data, CRC
+        if end > len(data):
+            return f"truncated PNG (its {kind.decode('latin-1')!r} chunk runs past the end of the file)"
+        if kind == b"IEND":
+            return None
+        position = end
+    return "truncated PNG (no IEND chunk)"
+
+
+def check_complete(path: PathLike, data: bytes) -> None:
+    """Raise :class:`ImageDecodeError` if ``data`` (the bytes of ``path``) is a JPEG or PNG cut short.
+
+    Other formats pass: OpenCV refuses those it cannot decode itself.
+    """
+    if data.startswith(_JPEG_START):
+        problem = _jpeg_problem(data)
+    elif data.startswith(_PNG_SIGNATURE):
+        problem = _png_problem(data)
+    else:
+        problem = None
+    if problem is not None:
+        raise ImageDecodeError(path, problem)
 
 
 def _read_unchanged(path: PathLike) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: no such file")
-    pixels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        raise ImageDecodeError(path, "no such file")
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise ImageDecodeError(path, f"cannot be read ({error.strerror or error})") from None
+    if not data:
+        raise ImageDecodeError(path, "empty file")
+    check_complete(path, data)
+    # decode from the bytes already read: one read, and non-ASCII paths work on every platform
+    pixels = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if pixels is None:
-        raise ValueError(f"{path}: OpenCV cannot decode it as an image")
+        raise ImageDecodeError(path, "OpenCV cannot decode it as an image")
     return pixels
 
 
@@ -46,14 +127,15 @@ def _to_unit_range(path: PathLike, pixels: np.ndarray) -> np.ndarray:
     if pixels.dtype in (np.float32, np.float64):
         # float images (EXR/TIFF) are taken as already in [0, 1]; clip the overshoot of HDR files
         return np.clip(pixels.astype(np.float32), 0.0, 1.0)
-    raise ValueError(f"{path}: unsupported pixel type {pixels.dtype} (expected uint8, uint16 or float)")
+    raise ImageDecodeError(path, f"unsupported pixel type {pixels.dtype} (expected uint8, uint16 or float)")
 
 
 def load_image(path: PathLike) -> np.ndarray:
     """Read an image as float32 RGB in [0, 1], shape ``(H, W, 3)``.
 
     Grayscale is repeated to three channels, alpha is dropped (not composited), 16-bit files
-    are divided by 65535, 8-bit by 255.
+    are divided by 65535, 8-bit by 255. Raises :class:`ImageDecodeError` for a missing,
+    undecodable or truncated file.
     """
     pixels = _read_unchanged(path)
     if pixels.ndim == 3 and pixels.shape[2] == 1:
@@ -65,7 +147,7 @@ def load_image(path: PathLike) -> np.ndarray:
     elif pixels.ndim == 3 and pixels.shape[2] == 4:
         rgb = cv2.cvtColor(pixels, cv2.COLOR_BGRA2RGB)
     else:
-        raise ValueError(f"{path}: unsupported image layout {pixels.shape}")
+        raise ImageDecodeError(path, f"unsupported image layout {pixels.shape}")
     return np.ascontiguousarray(_to_unit_range(path, rgb))
 
 
