@@ -398,9 +398,11 @@ def sample_coords(index: torch.Tensor, height: int, width: int, dtype=torch.floa
     """The :func:`pixel_coords` (x, y) in [-1, 1] of the pixels ``index`` (B, N) -> two (B, N)."""
     if _host_reads_are_free(index):  # numpy's integer division and take are several times torch's
         rows, cols = np.divmod(index.numpy(), width)
-        xs = torch.linspace(-1, 1, width, dtype=dtype).numpy()
-        ys = torch.linspace(-1, 1, height, dtype=dtype).numpy()
-        return torch.from_numpy(xs.take(cols)), torch.from_numpy(ys.take(rows))
+        # numpy has no bfloat16: the grid in float32 (exact for these values), cast after the take
+        grid = dtype if dtype in (torch.float32, torch.float64) else torch.float32
+        xs = torch.linspace(-1, 1, width, dtype=grid).numpy()
+        ys = torch.linspace(-1, 1, height, dtype=grid).numpy()
+        return torch.from_numpy(xs.take(cols)).to(dtype), torch.from_numpy(ys.take(rows)).to(dtype)
     gx, gy = pixel_coords(height, width, index.device, dtype)
     return gx.reshape(-1)[index], gy.reshape(-1)[index]
 
@@ -546,7 +548,10 @@ def fit_planes_at(
         gram = torch.bmm(w, outer).view(b, k, 3, 3)
     rhs = torch.bmm(w, z[..., None] * basis.expand(b, n, 3))
     gram = gram + ridge * torch.eye(3, device=z.device, dtype=z.dtype)
-    return torch.linalg.solve_ex(gram, rhs[..., None])[0][..., 0]
+    # LU has no half-precision kernels (and bf16 normal equations lose the plane): solve in float32
+    solve_dtype = torch.promote_types(z.dtype, torch.float32)
+    solution = torch.linalg.solve_ex(gram.to(solve_dtype), rhs[..., None].to(solve_dtype))[0][..., 0]
+    return solution.to(z.dtype)
 
 
 def fit_planes(z: torch.Tensor, weights: torch.Tensor, ridge: float = 1e-3) -> torch.Tensor:

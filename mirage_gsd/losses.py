@@ -25,6 +25,7 @@ static and the device path reads nothing back (tests run it on the CPU and on th
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -155,6 +156,18 @@ def _mean_std(values: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor
     return mean, (var + 1e-12).sqrt()
 
 
+def _at_least_float32(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in float32 if it is in a lower precision (autocast outputs), else unchanged."""
+    return x.to(torch.promote_types(x.dtype, torch.float32))
+
+
+def autocast_disabled(device_type: str):
+    """A context with autocast disabled on ``device_type`` (a no-op where autocast does not exist, e.g. meta)."""
+    if torch.amp.is_autocast_available(device_type):
+        return torch.autocast(device_type, enabled=False)
+    return contextlib.nullcontext()
+
+
 class GSDLoss(nn.Module):
     """Grounded Self-Distillation objective; holds the plane gate (the only parameters here).
 
@@ -216,7 +229,8 @@ class GSDLoss(nn.Module):
         is_negative: torch.Tensor,
         roi_is_illusion: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
-        """Per-sample loss terms (B,) for one view.
+        """Per-sample loss terms (B,) for one view, computed in float32 (or float64 inputs' float64)
+        with autocast off, whatever precision the predictions come in.
 
         Args:
             student, teacher: (B, 1, H, W) predictions (teacher without gradient).
@@ -233,6 +247,12 @@ class GSDLoss(nn.Module):
         """
         G.check_map(student, "student")
         G.check_map(teacher, "teacher")
+        # bf16/fp16 maps lose the plane fits and the z-statistics, and autocast would run the
+        # matmuls below in half precision: upcast the predictions and keep autocast out
+        with autocast_disabled(student.device.type):
+            return self._branch(_at_least_float32(student), _at_least_float32(teacher), roi, instances, is_negative, roi_is_illusion)
+
+    def _branch(self, student, teacher, roi, instances, is_negative, roi_is_illusion) -> dict[str, torch.Tensor]:
         if instances.ndim != 4 or instances.shape[0] != student.shape[0] or instances.shape[2:] != student.shape[2:]:
             raise ValueError(f"instances must be (B, J, H, W) matching student {tuple(student.shape)}, got {tuple(instances.shape)}")
         w = self.weights
@@ -417,4 +437,4 @@ class GSDLoss(nn.Module):
         return out
 
 
-__all__ = ["GSDLoss", "GSDWeights", "PlaneGate", "F"]
+__all__ = ["GSDLoss", "GSDWeights", "PlaneGate", "F", "autocast_disabled"]
