@@ -20,7 +20,7 @@ from lightning.pytorch.utilities import rank_zero_info, rank_zero_only
 
 from mirage_gsd import geometry as G
 from mirage_gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
-from mirage_gsd.losses import GSDLoss
+from mirage_gsd.losses import GSDLoss, autocast_disabled
 from mirage_gsd.metrics.mirage import BackgroundPreservation, DCSCCS
 from mirage_gsd.registry import create_backbone
 
@@ -150,14 +150,17 @@ class GSDModule(LightningModule):
         for who, net in (("student", self.student), ("teacher", self.teacher)):
             full = net(batch["full"]).to(exact)
             crop = net(batch["crop"]).to(exact)
-            full_in_crop = G.resample_to_crop(full, batch["crop_box"].to(exact), batch["image_size"].to(exact), crop_size)
-            crop = crop if crop.shape[-2:] == crop_size else torch.nn.functional.interpolate(crop, crop_size, mode="bilinear")
-            preds[who] = (full_in_crop, crop)
-            self._metrics[f"{stage}_{who}_dcs"].update(full_in_crop, crop, roi)
+            # the networks run under the trainer's autocast; resampling and scores never do
+            with autocast_disabled(batch["crop"].device.type):
+                full_in_crop = G.resample_to_crop(full, batch["crop_box"].to(exact), batch["image_size"].to(exact), crop_size)
+                crop = crop if crop.shape[-2:] == crop_size else torch.nn.functional.interpolate(crop, crop_size, mode="bilinear")
+                preds[who] = (full_in_crop, crop)
+                self._metrics[f"{stage}_{who}_dcs"].update(full_in_crop, crop, roi)
         # background preservation: the crop prediction against the teacher's full view
         teacher_full = preds["teacher"][0]
-        for who in ("student", "teacher"):
-            self._metrics[f"{stage}_{who}_bg"].update(preds[who][1], teacher_full, roi)
+        with autocast_disabled(batch["crop"].device.type):
+            for who in ("student", "teacher"):
+                self._metrics[f"{stage}_{who}_bg"].update(preds[who][1], teacher_full, roi)
         self._last_prediction_size = crop_size
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
