@@ -51,6 +51,8 @@ class GSDWeights:
     anchor: float = 1.0  # anchor min_k l_jk, added inside the a2 term with this relative weight
     crop_view: float = 1.0  # lambda_C
     full_view: float = 1.0  # lambda_F
+    # beyond the paper (off by default): keep the teacher on real-object pixels (paired twins)
+    objects: float = 0.0  # mean_obj |z - z_T| + mean_obj |L(z) - L(z_T)|, inside NKP
 
 
 GATE_FEATURES = 10  # per-instance statistics, plus the K residuals (see _gate_features)
@@ -182,6 +184,11 @@ class GSDLoss(nn.Module):
         seam_sigma, seam_size: normalized Gaussian smoothing of the teacher on the seam.
         temperature, label_smoothing: gate targets ``q = softmax(-sigma / T)`` smoothed.
         ridge: ridge of the plane fits (x, y in [-1, 1]).
+        fit_margin: (off at 0, beyond the paper) the plane fits and the gate's residuals skip ring
+            pixels within this many px of the ROI, where a blurred teacher's hallucination leaks
+            into the ring; at most ``ring_size // 2 - 1``.
+        seam_margin: (off at 0, beyond the paper) the seam and edge terms skip ring pixels within
+            this many px of the ROI, so a flattened ROI is not tied to the teacher's step there.
     """
 
     def __init__(
@@ -198,6 +205,8 @@ class GSDLoss(nn.Module):
         label_smoothing: float = 0.05,
         ridge: float = 1e-3,
         gate_hidden: int = 32,
+        fit_margin: int = 0,
+        seam_margin: int = 0,
     ):
         super().__init__()
         if mode not in ("gsd", "simple_l1"):
@@ -210,6 +219,10 @@ class GSDLoss(nn.Module):
         self.seam_sigma, self.seam_size = seam_sigma, seam_size
         self.temperature, self.label_smoothing = temperature, label_smoothing
         self.ridge = ridge
+        for name, margin in (("fit_margin", fit_margin), ("seam_margin", seam_margin)):
+            if not 0 <= margin < ring_size // 2:
+                raise ValueError(f"{name} must lie in [0, {ring_size // 2}) for ring_size {ring_size}, got {margin}")
+        self.fit_margin, self.seam_margin = fit_margin, seam_margin
         self.gate = PlaneGate(self.planes, gate_hidden)
 
     # --- masks and normalization -------------------------------------------------------------
@@ -228,6 +241,7 @@ class GSDLoss(nn.Module):
         instances: torch.Tensor,
         is_negative: torch.Tensor,
         roi_is_illusion: torch.Tensor | None = None,
+        objects: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Per-sample loss terms (B,) for one view, computed in float32 (or float64 inputs' float64)
         with autocast off, whatever precision the predictions come in.
@@ -239,6 +253,8 @@ class GSDLoss(nn.Module):
                 for the first).
             is_negative: (B,) bool; negatives get NKP only.
             roi_is_illusion: (B, J) bool; where False the gate may "keep the teacher".
+            objects: (B, 1, H, W) real-object mask (a paired twin's), or None; its ``objects``
+                term enters NKP with ``weights.objects`` (0 by default).
 
         Full-size maps are touched only by the terms that need them; teacher-side statistics of
         the thin ring (edge threshold, seam smoothing, plane fits, residuals) run on a list of ring
@@ -250,9 +266,15 @@ class GSDLoss(nn.Module):
         # bf16/fp16 maps lose the plane fits and the z-statistics, and autocast would run the
         # matmuls below in half precision: upcast the predictions and keep autocast out
         with autocast_disabled(student.device.type):
-            return self._branch(_at_least_float32(student), _at_least_float32(teacher), roi, instances, is_negative, roi_is_illusion)
+            return self._branch(_at_least_float32(student), _at_least_float32(teacher), roi, instances, is_negative,
+                                roi_is_illusion, objects)
 
-    def _branch(self, student, teacher, roi, instances, is_negative, roi_is_illusion) -> dict[str, torch.Tensor]:
+    def _near_roi(self, roi: torch.Tensor, ring: "_PixelList", margin: int) -> torch.Tensor:
+        """Ring pixels within ``margin`` px of the bool ``roi`` (B, 1, H, W), as a {0, 1} float (B, N)."""
+        near = G.binary_dilate(roi, 2 * margin + 1)
+        return ring.take_mask(near, ring.x.dtype)[:, 0]
+
+    def _branch(self, student, teacher, roi, instances, is_negative, roi_is_illusion, objects=None) -> dict[str, torch.Tensor]:
         if instances.ndim != 4 or instances.shape[0] != student.shape[0] or instances.shape[2:] != student.shape[2:]:
             raise ValueError(f"instances must be (B, J, H, W) matching student {tuple(student.shape)}, got {tuple(instances.shape)}")
         w = self.weights
@@ -287,14 +309,17 @@ class GSDLoss(nn.Module):
             seam_map = G.put_samples(seam, ring.index, ring.valid, h, wd)
             smooth_t = G.masked_smooth_at(z_t, seam_map, ring.index, self.seam_sigma, self.seam_size)
             edge_f, seam_f = edge.to(dtype), seam.to(dtype)
+            kept_f = 1.0 - self._near_roi(roi_b, ring, self.seam_margin) if self.seam_margin else None
+            edge_w, seam_w = (edge_f, seam_f) if kept_f is None else (edge_f * kept_f, seam_f * kept_f)
         seam_gap = (ring.take(z)[:, 0] - smooth_t).abs()
         edge_gap = G.take_samples(curvature_gap, ring.index)[:, 0]
         terms = {
             "bg_depth": bg_depth,
             "bg_curvature": outer_means[:, 1],
-            "seam": (seam_gap * seam_f).sum(1) / seam_f.sum(1).clamp_min(1.0),
-            "edge": (edge_gap * edge_f).sum(1) / edge_f.sum(1).clamp_min(1.0),
+            "seam": (seam_gap * seam_w).sum(1) / seam_w.sum(1).clamp_min(1.0),
+            "edge": (edge_gap * edge_w).sum(1) / edge_w.sum(1).clamp_min(1.0),
             "guard": outer_means[:, 0],
+            "objects": self._object_term(z, z_t, curvature_gap, roi_b, objects),
         }
         nkp = (
             w.bg_depth * terms["bg_depth"]
@@ -303,9 +328,14 @@ class GSDLoss(nn.Module):
             + w.edge * terms["edge"]
             + w.guard * terms["guard"]
         )
+        if w.objects:
+            nkp = nkp + w.objects * terms["objects"]
         with torch.no_grad():
             own_rings = G.binary_dilate(inst_b, self.ring_size) & ~roi_b  # each instance's own ring
-            ring_sides = _RingSide(ring, ring.take(z_t), ring.take_mask(own_rings, dtype), seam_f)
+            own_rings_f = ring.take_mask(own_rings, dtype)
+            if self.fit_margin:  # fit the planes on the ring's outer band only
+                own_rings_f = own_rings_f * (1.0 - self._near_roi(roi_b, ring, self.fit_margin))[:, None]
+            ring_sides = _RingSide(ring, ring.take(z_t), own_rings_f, seam_f)
         hkr_terms = self._hkr(z, z_t, inst_b, ring_sides, roi_is_illusion)
         hkr_terms["curvature"] = curvature if self.mode == "gsd" else torch.zeros_like(nkp)
         terms.update(hkr_terms)
@@ -317,6 +347,18 @@ class GSDLoss(nn.Module):
         terms["nkp"] = nkp
         terms["total"] = hkr + nkp
         return terms
+
+    @staticmethod
+    def _object_term(z, z_t, curvature_gap, roi_b, objects) -> torch.Tensor:
+        """mean_obj |z - z_T| + mean_obj |L(z) - L(z_T)| on real-object pixels outside the ROI: (B,);
+        zeros without a mask."""
+        if objects is None:
+            return torch.zeros(z.shape[0], device=z.device, dtype=z.dtype)
+        with torch.no_grad():
+            on_object = G.mask_to_float((G.mask_to_bool(objects) & ~roi_b).flatten(1), z.dtype)[:, None]
+        count = on_object.sum(-1)[:, 0].clamp_min(1.0)
+        depth_gap = _region_sums((z - z_t).abs().flatten(1)[:, None], on_object)[:, 0]
+        return (depth_gap + _region_sums(curvature_gap, on_object)[:, 0]) / count
 
     # --- plane hypotheses --------------------------------------------------------------------
 
@@ -428,7 +470,8 @@ class GSDLoss(nn.Module):
             if view is None or weight == 0:
                 continue
             terms = self.branch(
-                view["student"], view["teacher"], view["roi"], view["instances"], is_negative, view.get("roi_is_illusion")
+                view["student"], view["teacher"], view["roi"], view["instances"], is_negative, view.get("roi_is_illusion"),
+                view.get("objects"),
             )
             total = total + weight * terms["total"].mean()
             for key, value in terms.items():
