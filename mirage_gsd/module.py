@@ -128,11 +128,15 @@ class GSDModule(LightningModule):
                 "roi": batch[f"{view}_roi"],
                 "instances": batch[f"{view}_instances"],
             }
+            if f"{view}_objects" in batch:  # paired batches: the twins' real-object masks
+                views[view]["objects"] = batch[f"{view}_objects"]
         out = self.loss(views["crop"], views["full"], batch["is_negative"])
         batch_size = batch["crop"].shape[0]
         self.log("train/loss", out["loss"], prog_bar=True, batch_size=batch_size)
-        for name in ("crop/hkr", "crop/nkp", "full/hkr", "full/nkp"):
-            self.log(f"train/{name}", out[name], batch_size=batch_size)
+        # every term of every view (train/crop/seam, train/full/gate, ...): what holds the student up
+        for name, value in out.items():
+            if name != "loss":
+                self.log(f"train/{name}", value, batch_size=batch_size)
         return out["loss"]
 
     def configure_optimizers(self):
