@@ -443,6 +443,7 @@ class MirageDataModule(LightningDataModule):
         depth: str | Sequence[str] | Callable[[Path], Path | None] | None = DEFAULT_DEPTH_PATTERNS,
         predict_root: str | None = None,
         predict_annotations: str | None = None,
+        paired_twins: bool = False,
     ):
         super().__init__()
         if root is None and manifest is None and predict_root is None:
@@ -452,6 +453,10 @@ class MirageDataModule(LightningDataModule):
             raise ValueError(f"val_split and test_split are both {val_split!r}: checkpoints must not be chosen on test")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if paired_twins and batch_size % 2:
+            raise ValueError(f"paired_twins needs an even batch_size (painting + twin), got {batch_size}")
+        # beyond the paper: a painting and its own real twin in every illusion batch (mirage_gsd/data/paired.py)
+        self.paired_twins = paired_twins
         self.root = None if root is None else Path(root)
         self.manifest = None if manifest is None else Path(manifest)
         self.negative_roots = [Path(p) for p in (negatives or [])]
@@ -568,14 +573,18 @@ class MirageDataModule(LightningDataModule):
                 "build the Trainer with use_distributed_sampler=False (--trainer.use_distributed_sampler false)"
             )
         num_replicas, rank = self._replicas_and_rank()
-        dataset = self.train_dataset
+        dataset, collate, batch_size = self.train_dataset, collate_views, self.batch_size
+        if self.paired_twins:
+            from mirage_gsd.data.paired import PairedTrainDataset, collate_pairs
+
+            dataset, collate, batch_size = PairedTrainDataset(dataset), collate_pairs, self.batch_size // 2
         batch_sampler = InterleavedBatchSampler(
-            dataset.n_illusion, dataset.n_negative, self.batch_size, ratio=self.negative_ratio, shuffle=True,
+            dataset.n_illusion, dataset.n_negative, batch_size, ratio=self.negative_ratio, shuffle=True,
             seed=self.seed, num_replicas=num_replicas, rank=rank, on_set_epoch=dataset.set_epoch,
         )
         # Lightning creates the first epoch's iterator before its first set_epoch: start at the trainer's epoch
         batch_sampler.set_epoch(self.trainer.current_epoch if self.trainer is not None else 0)
-        return DataLoader(dataset, batch_sampler=batch_sampler, collate_fn=collate_views,
+        return DataLoader(dataset, batch_sampler=batch_sampler, collate_fn=collate,
                           persistent_workers=self.num_workers > 0, **_worker_options(self.num_workers))
 
     def _eval_dataloader(self, dataset: InstanceDataset) -> DataLoader:
