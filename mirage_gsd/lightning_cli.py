@@ -17,7 +17,7 @@ from lightning.pytorch.utilities import rank_zero_info
 
 from mirage_gsd.data.datamodule import MirageDataModule
 from mirage_gsd.module import GSDModule
-from mirage_gsd.predict import PredictionWriter
+from mirage_gsd.predict import PredictionWriter, check_output_folder, resolve_images
 
 
 class FinalCheckpoint(Callback):
@@ -59,6 +59,17 @@ class MirageCLI(LightningCLI):
                 "trainer.use_distributed_sampler": False,
             }
         )
+
+    def before_instantiate_classes(self) -> None:
+        if self.subcommand == "predict":
+            config = self.config["predict"]
+            # a bad --writer.out or --data.predict_root fails before the model loads
+            check_output_folder(config["writer"]["out"])
+            if config["data"].get("predict_root") is not None:
+                resolve_images(config["data"]["predict_root"])
+            # predicting writes depth maps only: no lightning_logs/version_N, no config.yaml
+            config["trainer"]["logger"] = False
+            self.save_config_callback = None
 
     def predict(self, model, datamodule=None, return_predictions=None, **kwargs):
         """``trainer.predict`` keeping no predictions in memory unless asked: the writer has the files."""

@@ -174,19 +174,21 @@ class GSDModule(LightningModule):
         self._eval_step(batch, "test")
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
-        """Per image: ``prediction`` (1, H0, W0) resized to its original size, ``native`` (1, h, w) as
-        the network gave it (the backbone's own output, disparity or depth), and ``path``.
+        """Per photo: ``prediction`` (1, H, W) at the photo's size, ``native`` (1, h, w) as the
+        network gave it (the backbone's own output, disparity or depth), and ``path``.
 
-        ``batch`` is :class:`mirage_gsd.predict.ImageFolderDataset`'s; ``self.predict_who``
-        (``"student"`` unless the prediction writer says ``"teacher"``) picks the network.
+        ``batch`` holds photos of one size at their own resolution
+        (:func:`mirage_gsd.predict.photo_loader`); :func:`mirage_gsd.api.infer_batch` is the
+        inference path the Python API and the exports share. ``self.predict_who`` (``"student"``
+        unless the prediction writer says ``"teacher"``) picks the network.
         """
+        from mirage_gsd.api import infer_batch
+
+        if batch["image"].shape[0] == 0:  # every photo of the batch was undecodable
+            return {"prediction": [], "native": [], "path": []}
         net = self.teacher if getattr(self, "predict_who", "student") == "teacher" else self.student
-        prediction = net(batch["image"])
-        resized = [
-            torch.nn.functional.interpolate(p[None], size=tuple(size), mode="bilinear", align_corners=False)[0]
-            for p, size in zip(prediction, batch["original_size"].tolist())
-        ]
-        return {"prediction": resized, "native": list(prediction), "path": batch["path"]}
+        depth, native = infer_batch(net, batch["image"])
+        return {"prediction": list(depth), "native": list(native), "path": batch["path"]}
 
     def _finish(self, stage: str) -> dict:
         table: dict[str, dict[str, float]] = {}

@@ -1,7 +1,7 @@
-"""``python -m mirage_gsd predict``: depth maps, previews and second-order maps for a folder of images.
+"""``python -m mirage_gsd predict``: depth maps, previews and second-order maps for photos.
 
     python -m mirage_gsd predict --config CFG [--ckpt_path ADAPTER.ckpt] \\
-        --data.predict_root IMAGES [--data.predict_annotations LABELME_DIR] \\
+        --data.predict_root PHOTO|FOLDER|'GLOB' [--data.predict_annotations LABELME_DIR] \\
         --writer.out DIR [--writer.who student|teacher] [--writer.colormap Spectral_r]
 
 The model is whatever the config builds: an adapter checkpoint on top of it (``--ckpt_path``), a
@@ -9,13 +9,16 @@ merged export (``model.backbone_args.pretrained: EXPORT_DIR``, the ``reload.back
 ``mirage_export.json``), or the frozen teacher alone (``--writer.who teacher``, no checkpoint).
 With ``--ckpt_path`` LightningCLI takes the model's arguments from the checkpoint's
 hyper-parameters, so the backbone is the one the adapter was trained on whatever the config says.
-Images go through one at a time (``batch_size`` 1: sizes differ) and no prediction is kept in
-memory (``--return_predictions true`` keeps them).
 
-Images are found recursively under ``predict_root`` (sorted), resized to the datamodule's
-``full_size`` (the size the student was trained at), predicted one at a time, and the prediction
-is resized back (bilinear) to the image's original size. For an image ``<rel>.<ext>`` (path
-relative to ``predict_root``) the writer puts under ``DIR``:
+``predict_root`` is one photo, a folder (searched recursively, sorted; mask and label files left
+out as for negatives) or a glob (``'photos/*.jpg'``, ``**`` recursive). Each photo is read as a
+viewer shows it (EXIF orientation applied) and goes to the network at its own resolution through
+:func:`mirage_gsd.api.infer_batch`, the inference path the Python API and the merged exports
+share: the backbone's processor rule decides the processing size and the prediction comes back
+at the photo's size. Photos of equal size are batched (``data.batch_size``); an undecodable one
+is skipped, named, and the rest go on. The output folder is checked before a model is loaded and
+no training log folder is written. For a photo ``<rel>.<ext>`` (path relative to the folder, or
+to the glob's or file's folder) the writer puts under ``DIR``:
 
 - ``depth/<rel>.png``: 16-bit PNG, the prediction min-max normalized per image;
   ``depth/<rel>.json`` holds ``min``/``max`` (``value = min + png / 65535 * (max - min)``), the
@@ -34,7 +37,9 @@ relative to ``predict_root``) the writer puts under ``DIR``:
 
 from __future__ import annotations
 
+import glob
 import json
+import os
 from pathlib import Path
 from typing import Any, Literal, Sequence
 
@@ -42,54 +47,72 @@ import cv2
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
-from lightning.pytorch.utilities import rank_zero_warn
-from torch.utils.data import Dataset
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from mirage_gsd import geometry as G
-from mirage_gsd.annotations import ILLUSION_LABEL, IMAGE_SUFFIXES
-from mirage_gsd.data.datamodule import resize_image  # the training views' resize rule
-from mirage_gsd.io import load_image
+from mirage_gsd.annotations import ILLUSION_LABEL
+from mirage_gsd.api import load_photo, photo_size
+from mirage_gsd.data.negatives import find_images
+from mirage_gsd.io import ImageDecodeError
 
 UINT16_MAX = 65535
 Who = Literal["student", "teacher"]
+_GLOB_CHARACTERS = frozenset("*?[")
 
 
 # --- data ------------------------------------------------------------------------------------
 
 
-def find_images(root: Path) -> list[Path]:
-    """Image files under ``root``, recursively, as sorted paths relative to ``root``."""
-    if not root.is_dir():
-        raise FileNotFoundError(f"{root}: not a folder of images (data.predict_root)")
-    found = sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-    if not found:
-        raise ValueError(f"{root}: no image files ({', '.join(IMAGE_SUFFIXES)}) under it")
+def resolve_images(spec: str | Path) -> tuple[Path, list[Path]]:
+    """``(base folder, photos as sorted paths relative to it)`` for one photo, a folder or a glob.
+
+    Raises ``FileNotFoundError`` / ``ValueError`` naming ``spec`` and ``data.predict_root``; two
+    photos that would write the same output files (``x.png`` and ``x.jpg``) are refused.
+    """
+    text = str(spec)
+    path = Path(text).expanduser()
+    if path.is_file():
+        root, found = path.parent, [Path(path.name)]
+    elif path.is_dir():
+        root = path
+        found = [p.relative_to(root) for p in find_images(root)]
+    elif _GLOB_CHARACTERS & set(text):
+        matches = sorted(Path(p) for p in glob.glob(os.path.expanduser(text), recursive=True) if Path(p).is_file())
+        if not matches:
+            raise FileNotFoundError(f"{text}: the glob matches no file (data.predict_root)")
+        root = Path(os.path.commonpath([str(p.parent.absolute()) for p in matches]))
+        found = sorted(p.absolute().relative_to(root) for p in matches)
+    else:
+        raise FileNotFoundError(f"{text}: no such photo, folder or glob (data.predict_root)")
     stems: dict[Path, Path] = {}
-    for path in found:
-        clash = stems.setdefault(path.with_suffix(""), path)
-        if clash != path:
-            raise ValueError(f"{root}: {clash} and {path} would write the same output files; rename one")
-    return found
+    for relative in found:
+        clash = stems.setdefault(relative.with_suffix(""), relative)
+        if clash != relative:
+            raise ValueError(f"{text}: {clash} and {relative} would write the same output files; rename one")
+    return root, found
 
 
 class ImageFolderDataset(Dataset):
-    """Every image under ``root`` (recursive, sorted), resized to ``size`` = (H, W) for the model.
+    """The photos of ``spec`` (:func:`resolve_images`) at their own size, EXIF orientation applied.
 
-    Items: ``image`` (3, H, W) float32 in [0, 1]; ``original_size`` (2,) int64 ``(H0, W0)``;
-    ``path`` (str, relative to ``root``); ``annotation`` (str: the LabelMe JSON in
-    ``annotations`` for this image, ``""`` when there is none).
+    Items: ``image`` (3, H, W) float32 in [0, 1]; ``path`` (str, relative to the base folder);
+    ``annotation`` (str: the LabelMe JSON in ``annotations`` for it, ``""`` when there is none);
+    ``error`` (str: why the photo could not be decoded, ``""`` when it could).
     """
 
-    def __init__(self, root: str | Path, size: Sequence[int], annotations: str | Path | None = None):
-        self.root = Path(root)
-        self.size = (int(size[0]), int(size[1]))
+    def __init__(self, spec: str | Path, annotations: str | Path | None = None):
+        self.root, self.paths = resolve_images(spec)
         self.annotations = None if annotations is None else Path(annotations)
         if self.annotations is not None and not self.annotations.is_dir():
             raise FileNotFoundError(f"{self.annotations}: not a folder of LabelMe files (data.predict_annotations)")
-        self.paths = find_images(self.root)
 
     def __len__(self) -> int:
         return len(self.paths)
+
+    def sizes(self) -> list[tuple[int, int]]:
+        """(H, W) of every photo after orientation, from the headers (no decoding)."""
+        return [photo_size(self.root / relative) for relative in self.paths]
 
     def annotation_for(self, relative: Path) -> Path | None:
         """``<annotations>/<rel>.json``, else ``<annotations>/<stem>.json`` (a flat LabelMe folder)."""
@@ -102,15 +125,71 @@ class ImageFolderDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         relative = self.paths[index]
-        image = load_image(self.root / relative)
-        resized = resize_image(image, self.size)
         annotation = self.annotation_for(relative)
-        return {
-            "image": torch.from_numpy(np.ascontiguousarray(resized.transpose(2, 0, 1))),
-            "original_size": torch.tensor(image.shape[:2], dtype=torch.int64),
-            "path": relative.as_posix(),
-            "annotation": "" if annotation is None else str(annotation),
-        }
+        item = {"path": relative.as_posix(), "annotation": "" if annotation is None else str(annotation), "error": ""}
+        try:
+            photo = load_photo(self.root / relative)
+        except ImageDecodeError as err:
+            return {**item, "image": None, "error": err.reason}
+        return {**item, "image": torch.from_numpy(np.ascontiguousarray(photo.transpose(2, 0, 1)))}
+
+
+class SizeBatchSampler(Sampler[list[int]]):
+    """Batches of at most ``batch_size`` indices whose photos have the same size, in file order
+    (first appearance of each size); ``rank`` takes every ``num_replicas``-th batch."""
+
+    def __init__(self, sizes: Sequence[tuple[int, int]], batch_size: int, num_replicas: int = 1, rank: int = 0):
+        groups: dict[tuple[int, int], list[int]] = {}
+        for index, size in enumerate(sizes):
+            groups.setdefault(tuple(size), []).append(index)
+        batches = [group[i : i + batch_size] for group in groups.values() for i in range(0, len(group), batch_size)]
+        self.batches = batches[rank::num_replicas]
+
+    def __iter__(self):
+        return iter(self.batches)
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+
+def collate_photos(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack the decodable photos of a batch; the others go to ``skipped`` as ``(path, reason)``."""
+    good = [item for item in items if not item["error"]]
+    sizes = {tuple(item["image"].shape) for item in good}
+    if len(sizes) > 1:  # a header that lied about the size: fall back to the first size only
+        first = tuple(good[0]["image"].shape)
+        good = [item for item in good if tuple(item["image"].shape) == first]
+    kept = {item["path"] for item in good}
+    return {
+        "image": torch.stack([item["image"] for item in good]) if good else torch.zeros(0, 3, 1, 1),
+        "path": [item["path"] for item in good],
+        "annotation": [item["annotation"] for item in good],
+        "skipped": [(item["path"], item["error"] or "its size differs from its header's") for item in items
+                    if item["path"] not in kept],
+    }
+
+
+def photo_loader(spec: str | Path, batch_size: int = 1, annotations: str | Path | None = None,
+                 num_replicas: int = 1, rank: int = 0, **loader_options: Any) -> DataLoader:
+    """A DataLoader over :class:`ImageFolderDataset` batching photos of equal size."""
+    dataset = ImageFolderDataset(spec, annotations)
+    sampler = SizeBatchSampler(dataset.sizes(), batch_size, num_replicas, rank)
+    return DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_photos, **loader_options)
+
+
+def check_output_folder(out: str | Path | None) -> Path:
+    """Create ``out`` and prove it writable, before any model is loaded (``--writer.out``)."""
+    if out is None:
+        raise ValueError("predict: set the output folder with --writer.out DIR")
+    folder = Path(out).expanduser()
+    probe = folder / ".mirage_write_check"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(f"--writer.out {out}: cannot write there ({err.strerror or err})") from None
+    return folder
 
 
 # --- rendering -------------------------------------------------------------------------------
@@ -229,17 +308,25 @@ class PredictionWriter(BasePredictionWriter):
         super().setup(trainer, pl_module, stage)
         if stage != "predict":
             return
-        if self.out is None:
-            raise ValueError("mirage_gsd predict: set the output folder with --writer.out DIR")
+        self.out = check_output_folder(self.out)
         pl_module.predict_who = self.who  # read by GSDModule.predict_step
         network = getattr(pl_module, self.who, None)
         self.prediction_type = getattr(network, "output", "unknown")
+        self.written, self.skipped = 0, []
 
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx) -> None:
+        for relative, reason in batch.get("skipped", []):
+            self.skipped.append(relative)
+            rank_zero_info(f"predict: skipped {relative}: {reason}")
         annotations = batch.get("annotation") or [""] * len(prediction["path"])
         natives = prediction.get("native") or prediction["prediction"]
         for values, native, relative, annotation in zip(prediction["prediction"], natives, prediction["path"], annotations):
             self.write_one(values.detach().float().cpu(), relative, annotation, native.detach().float().cpu())
+            self.written += 1
+
+    def on_predict_end(self, trainer, pl_module) -> None:
+        skipped = f", {len(self.skipped)} skipped" if self.skipped else ""
+        rank_zero_info(f"predict: {self.written} depth maps ({self.who}) in {self.out}{skipped}")
 
     def write_one(
         self, prediction: torch.Tensor, relative: str, annotation: str = "", native: torch.Tensor | None = None

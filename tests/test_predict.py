@@ -1,4 +1,6 @@
-"""``predict``: files per image at the original size, the module's own prediction, teacher-only, ROI outlines."""
+"""``predict``: files per photo at its size, the module's own prediction, teacher-only, ROI outlines,
+one photo / folder / glob, batches of equal sizes, undecodable photos skipped, the output folder
+checked before the model loads, no log folders."""
 
 from __future__ import annotations
 
@@ -14,12 +16,11 @@ from lightning.pytorch import Trainer
 from shapely.geometry import Point, Polygon
 
 from mirage_gsd.cli import main
-from mirage_gsd.data.datamodule import resize_image
 from mirage_gsd.export import export_checkpoint
-from mirage_gsd.io import load_image
+from mirage_gsd.api import load_photo
 from mirage_gsd.lora import LoRASettings
 from mirage_gsd.module import GSDModule
-from mirage_gsd.predict import ImageFolderDataset, PredictionWriter, find_images
+from mirage_gsd.predict import ImageFolderDataset, PredictionWriter, SizeBatchSampler, photo_loader, resolve_images
 
 FULL_SIZE = (48, 64)
 # relative path -> (height, width, channels as stored)
@@ -67,16 +68,15 @@ def setup(tmp_path_factory):
     config = {
         "model": {"backbone": "zoedepth", "lora": {"r": 4, "alpha": 8}},
         "data": {"full_size": list(FULL_SIZE), "crop_size": list(FULL_SIZE)},
-        "trainer": {"accelerator": "cpu", "default_root_dir": str(root / "runs"), "logger": False,
-                    "enable_model_summary": False},
+        "trainer": {"accelerator": "cpu", "default_root_dir": str(root / "runs"), "enable_model_summary": False},
     }
     config_path = root / "predict.yaml"
     config_path.write_text(yaml.safe_dump(config))
     return root, config_path, ckpt, module.eval()
 
 
-def run_predict(config: Path, out: Path, *extra: str) -> Path:
-    images = config.parent / "images"
+def run_predict(config: Path, out: Path, *extra: str, images: Path | str | None = None) -> Path:
+    images = config.parent / "images" if images is None else images
     try:
         main(["predict", "--config", str(config), "--data.predict_root", str(images), "--writer.out", str(out), *extra])
     except SystemExit as exit_:
@@ -92,13 +92,12 @@ def student_run(setup):
 
 
 def model_prediction(net, image_path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(prediction at the original size, at the network's size), computed here without the writer."""
-    image = load_image(image_path)
-    pixels = torch.from_numpy(resize_image(image, FULL_SIZE).transpose(2, 0, 1).copy())[None]
+    """(prediction at the photo's size, at the network's size): the photo as it is to the network,
+    whose processor rule resizes it (zoedepth's adapter brings it back to the input size itself)."""
+    pixels = torch.from_numpy(load_photo(image_path).transpose(2, 0, 1).copy())[None]
     with torch.no_grad():
-        native = net(pixels)
-    original = torch.nn.functional.interpolate(native, size=image.shape[:2], mode="bilinear", align_corners=False)
-    return original[0, 0].numpy(), native[0, 0].numpy()
+        original = net(pixels)
+    return original[0, 0].numpy(), original[0, 0].numpy()
 
 
 def numpy_second_order(values: np.ndarray) -> np.ndarray:
@@ -113,21 +112,47 @@ def numpy_second_order(values: np.ndarray) -> np.ndarray:
 
 def test_image_folder_is_recursive_sorted_and_keeps_the_original_size(setup):
     root = setup[0]
-    dataset = ImageFolderDataset(root / "images", FULL_SIZE, root / "labelme")
+    dataset = ImageFolderDataset(root / "images", root / "labelme")
     assert [dataset[i]["path"] for i in range(len(dataset))] == sorted(IMAGES)
     for i in range(len(dataset)):
         item = dataset[i]
         height, width, _ = IMAGES[item["path"]]
-        assert tuple(item["image"].shape) == (3, *FULL_SIZE) and item["image"].dtype == torch.float32
-        assert item["original_size"].tolist() == [height, width]
+        assert tuple(item["image"].shape) == (3, height, width) and item["image"].dtype == torch.float32
         assert item["annotation"] == (str(root / "labelme" / "a_rgb.json") if item["path"] == "a_rgb.png" else "")
+    assert dataset.sizes() == [IMAGES[p][:2] for p in sorted(IMAGES)]
+
+
+def test_one_photo_a_folder_or_a_glob(setup, tmp_path):
+    images = setup[0] / "images"
+    assert resolve_images(images / "sub" / "b_gray.png") == (images / "sub", [Path("b_gray.png")])
+    root, found = resolve_images(str(images / "**" / "*_r*.png"))
+    assert root == images and found == [Path("a_rgb.png"), Path("c_rgba.png")]
+    root, found = resolve_images(str(images / "sub" / "*.png"))
+    assert root == images / "sub" and found == [Path("b_gray.png")]
+    with pytest.raises(FileNotFoundError, match="predict_root"):
+        resolve_images(tmp_path / "missing.jpg")
+    with pytest.raises(FileNotFoundError, match="glob"):
+        resolve_images(str(tmp_path / "*.jpg"))
 
 
 def test_clashing_stems_are_refused(tmp_path):
     for name in ("x.png", "x.jpg"):
         cv2.imwrite(str(tmp_path / name), np.zeros((4, 4, 3), np.uint8))
     with pytest.raises(ValueError, match="same output files"):
-        find_images(tmp_path)
+        resolve_images(tmp_path)
+
+
+def test_photos_of_equal_size_share_a_batch(tmp_path):
+    sizes = [(4, 6), (5, 5), (4, 6), (4, 6), (5, 5)]
+    assert list(SizeBatchSampler(sizes, batch_size=2)) == [[0, 2], [3], [1, 4]]
+    assert list(SizeBatchSampler(sizes, batch_size=2, num_replicas=2, rank=1)) == [[3]]
+    for index, (height, width) in enumerate(sizes):
+        cv2.imwrite(str(tmp_path / f"{index}.png"), np.full((height, width, 3), 40 * index, np.uint8))
+    (tmp_path / "9_broken.png").write_bytes(b"not an image")
+    batches = list(photo_loader(tmp_path, batch_size=8))
+    assert [tuple(b["image"].shape) for b in batches] == [(3, 3, 4, 6), (2, 3, 5, 5), (0, 3, 1, 1)]
+    assert batches[0]["path"] == ["0.png", "2.png", "3.png"]
+    assert batches[2]["skipped"][0][0] == "9_broken.png" and batches[2]["path"] == []
 
 
 def test_every_output_is_written_at_the_original_size(student_run):
@@ -140,7 +165,7 @@ def test_every_output_is_written_at_the_original_size(student_run):
         assert raw.dtype == np.float32 and raw.shape == (height, width)
         sidecar = json.loads((student_run / "depth" / f"{stem}.json").read_text())
         assert sidecar["prediction_type"] == "depth" and sidecar["who"] == "student"
-        assert sidecar["second_order_size"] == list(FULL_SIZE)
+        assert sidecar["second_order_size"] == [height, width]  # zoedepth: the adapter's own output size
         decoded = sidecar["min"] + depth / 65535.0 * (sidecar["max"] - sidecar["min"])
         assert np.abs(decoded - raw).max() <= (raw.max() - raw.min()) / 65535.0  # half a step, with margin
         preview = cv2.imread(str(student_run / "preview" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
@@ -205,3 +230,34 @@ def test_roi_outline_is_drawn_on_the_polygon_edges_only(student_run, tmp_path):
     # an image without a LabelMe file gets no outline
     unannotated = cv2.imread(str(student_run / "preview" / "c_rgba.png"))
     assert np.array_equal(unannotated, cv2.imread(str(tmp_path / "preview" / "c_rgba.png")))
+
+
+def test_an_undecodable_photo_is_skipped_and_named(setup, tmp_path, caplog):
+    root, config, _, _ = setup
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in ("good_a.png", "good_b.png"):
+        cv2.imwrite(str(photos / name), np.full((30, 40, 3), 90, np.uint8))
+    (photos / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 cut short")
+    with caplog.at_level("INFO"):
+        out = run_predict(config, tmp_path / "out", "--writer.who", "teacher", images=photos)
+    assert sorted(p.name for p in (out / "raw").iterdir()) == ["good_a.npy", "good_b.npy"]
+    assert any("broken.jpg" in record.getMessage() for record in caplog.records)
+
+
+def test_unwritable_output_fails_before_the_model_loads(setup, tmp_path):
+    root, config, _, _ = setup
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    broken = yaml.safe_load(config.read_text())
+    broken["model"]["backbone_args"] = {"pretrained": str(tmp_path / "no_such_weights")}  # loading would fail
+    broken_path = tmp_path / "broken.yaml"
+    broken_path.write_text(yaml.safe_dump(broken))
+    with pytest.raises(ValueError, match="writer.out"):
+        main(["predict", "--config", str(broken_path), "--data.predict_root", str(root / "images"),
+              "--writer.out", str(blocker / "out")])
+
+
+def test_predict_writes_no_log_folder(setup, student_run):
+    runs = setup[0] / "runs"
+    assert not (runs / "lightning_logs").exists() and not any(runs.rglob("config.yaml"))

@@ -605,14 +605,12 @@ class MirageDataModule(LightningDataModule):
         return self._eval_dataloader(self.test_dataset)
 
     def predict_dataloader(self) -> DataLoader:
-        """``predict_root``'s images one at a time (sizes differ), resized to ``full_size``."""
-        from mirage_gsd.predict import ImageFolderDataset
+        """``predict_root``'s photos (one, a folder or a glob) at their own size, ``batch_size``
+        photos of equal size a batch (:func:`mirage_gsd.predict.photo_loader`)."""
+        from mirage_gsd.predict import photo_loader
 
         if self.predict_root is None:
-            raise ValueError("MirageDataModule: set the images to predict with --data.predict_root FOLDER")
-        dataset = ImageFolderDataset(self.predict_root, self.eval_views.full_size, self.predict_annotations)
+            raise ValueError("MirageDataModule: set the photos to predict with --data.predict_root PHOTO|FOLDER|GLOB")
         num_replicas, rank = self._replicas_and_rank()
-        sampler = None
-        if num_replicas is not None and num_replicas > 1 and not self._lightning_injects_sampler():
-            sampler = DistributedSampler(dataset, num_replicas=num_replicas, rank=rank, shuffle=False)
-        return DataLoader(dataset, batch_size=1, sampler=sampler, **_worker_options(self.num_workers))
+        return photo_loader(self.predict_root, self.batch_size, self.predict_annotations,
+                            num_replicas=num_replicas or 1, rank=rank or 0, **_worker_options(self.num_workers))

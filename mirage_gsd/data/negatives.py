@@ -64,7 +64,7 @@ def find_images(root: Path | str) -> list[Path]:
     """
     root = Path(root)
     if not root.is_dir():
-        raise FileNotFoundError(f"{root}: negatives folder not found")
+        raise FileNotFoundError(f"{root}: not a folder of images")
     found = []
     for folder, subfolders, files in os.walk(root):
         # prune in place so os.walk never descends into annotation folders
@@ -72,7 +72,7 @@ def find_images(root: Path | str) -> list[Path]:
         found.extend(Path(folder) / name for name in files if _is_photo(Path(name)))
     if not found:
         raise ValueError(
-            f"{root}: no negative image found (searched recursively for {', '.join(IMAGE_SUFFIXES)}; "
+            f"{root}: no image found (searched recursively for {', '.join(IMAGE_SUFFIXES)}; "
             f"mask/label folders and *_L/*_mask files are skipped)"
         )
     return sorted(found, key=lambda p: p.relative_to(root).as_posix())
