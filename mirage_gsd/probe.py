@@ -40,6 +40,8 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from mirage_gsd.threads import add_threads_argument, set_threads
+
 KINDS = ("plugin", "export", "checkpoint", "predictions")
 ENTRY_KEYS = {
     "plugin": {"name", "kind", "backbone", "args"},
@@ -618,6 +620,7 @@ def add_probe_parser(sub) -> None:
                    help="processing size of both views (default: 480 640)")
     p.add_argument("--batch-size", type=int, default=8, help="views per forward pass (default: 8)")
     p.add_argument("--panels", type=int, default=3, help="instances drawn as baseline-vs-model panels (default: 3)")
+    add_threads_argument(p)
     p.set_defaults(handler=_run_probe_command)
 
 
@@ -627,6 +630,7 @@ def _run_probe_command(args) -> int:
 
     console = Console(stderr=True)
     try:
+        console.print(f"threads: {set_threads(args.threads)}", highlight=False)
         result = run_probe(args.manifest, args.models, args.out, split=args.split, baseline=args.baseline,
                            device=args.device, size=tuple(args.size), batch_size=args.batch_size,
                            panels=args.panels, console=console)

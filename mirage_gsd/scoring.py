@@ -18,7 +18,7 @@ import torch
 
 from mirage_gsd.annotations import AnnotationError, Scene, load_scene
 from mirage_gsd.geometry import resample_to_crop
-from mirage_gsd.metrics.mirage import DCSCCS, MIN_ROI_PIXELS
+from mirage_gsd.metrics.mirage import MIN_ROI_PIXELS, aggregate_dcs_ccs, instance_dcs_ccs
 
 SCORE_KEYS = ("dcs", "d_cluster", "d_avg", "ccs", "D_cluster", "D_avg")
 
@@ -122,7 +122,8 @@ def score_predictions(
     chosen = [r for r in records if split in (None, "all") or r.get("split") == split]
     scenes: dict[Path, Scene | AnnotationError] = {}
     full_cache: dict[str, np.ndarray | PredictionError] = {}
-    metric = DCSCCS()
+    # per-instance statistics, aggregated once: the functionals, so scoring never imports torchmetrics
+    per_instance: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
     report = ScoreReport(scores={}, n=0)
     scored: list[tuple[str, tuple[int, int]]] = []
 
@@ -158,13 +159,12 @@ def score_predictions(
         if int(views[2].sum()) < MIN_ROI_PIXELS:
             skip(record["id"], f"{annotation}: fewer than {MIN_ROI_PIXELS} ROI pixels in crop {record['crop_box']} at {crop.shape}")
             continue
-        metric.update(*views)
+        per_instance.append(instance_dcs_ccs(*views))
         scored.append((record["id"], tuple(crop.shape)))
-    tops, means, _ = metric.per_instance()
-    for (instance_id, size), top, mean in zip(scored, tops.tolist(), means.tolist()):
-        report.instances.append(InstanceScore(instance_id, tuple(top), tuple(mean), size))
+    for (instance_id, size), (top, mean, _) in zip(scored, per_instance):
+        report.instances.append(InstanceScore(instance_id, tuple(top[0].tolist()), tuple(mean[0].tolist()), size))
     if report.instances:
-        result = metric.compute()
+        result = aggregate_dcs_ccs(*(torch.cat(column) for column in zip(*per_instance)))
         report.scores = {k: float(result[k]) for k in SCORE_KEYS}
         report.n = int(result["n"])
     else:

@@ -11,6 +11,11 @@ and ``mu`` = mean of the ``L`` values >= their 10% quantile. Over instances:
 Each score is available as a functional (``dcs_ccs``, ``background_preservation``) and as a
 torchmetrics ``Metric`` that accumulates per-instance values (``dist_reduce_fx="cat"``) so it syncs
 across ranks. Both go through the same private ``_instance_*`` / ``_aggregate_*`` pair.
+
+The ``Metric`` classes (``DCSCCS``, ``BackgroundPreservation``) live in
+:mod:`mirage_gsd.metrics.mirage_metric` and are loaded from here on first access: importing
+torchmetrics pulls in its text, audio and plot modules (transformers, matplotlib), which made
+``import mirage_gsd.scoring`` 2-3x the cost of ``import torch`` (bench/import_time.py).
 """
 
 from __future__ import annotations
@@ -18,7 +23,6 @@ from __future__ import annotations
 import math
 
 import torch
-from torchmetrics import Metric
 
 from mirage_gsd import geometry as G
 
@@ -93,49 +97,15 @@ def dcs_ccs(full_in_crop: torch.Tensor, crop_pred: torch.Tensor, roi: torch.Tens
         roi: (B, 1, h, w) ROI mask in the crop frame.
     Instances with fewer than 16 ROI pixels are skipped; ``"skipped"`` counts them.
     """
-    top, mean, valid = _instance_dcs_ccs(full_in_crop, crop_pred, roi)
-    out = _aggregate_dcs_ccs(top[valid], mean[valid])
+    return aggregate_dcs_ccs(*_instance_dcs_ccs(full_in_crop, crop_pred, roi))
+
+
+def aggregate_dcs_ccs(top10sum: torch.Tensor, mean10: torch.Tensor, valid: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The :func:`dcs_ccs` dict from accumulated per-instance ``(top10sum, mean10, valid)``
+    ((N, 2), (N, 2), (N,), as :func:`instance_dcs_ccs` returns them); ``"skipped"`` counts the invalid."""
+    out = _aggregate_dcs_ccs(top10sum[valid], mean10[valid])
     out["skipped"] = (~valid).sum()
     return out
-
-
-class DCSCCS(Metric):
-    """DCS / CCS accumulated over instances; ``compute()`` returns the dict of :func:`dcs_ccs`."""
-
-    is_differentiable = False
-    higher_is_better = False
-    full_state_update = False
-
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self.add_state("top10sum", default=[], dist_reduce_fx="cat")
-        self.add_state("mean10", default=[], dist_reduce_fx="cat")
-        self.add_state("valid", default=[], dist_reduce_fx="cat")
-
-    def update(self, full_in_crop: torch.Tensor, crop_pred: torch.Tensor, roi: torch.Tensor) -> None:
-        top, mean, valid = _instance_dcs_ccs(full_in_crop, crop_pred, roi)
-        self.top10sum.append(top.detach())
-        self.mean10.append(mean.detach())
-        self.valid.append(valid.detach())
-
-    def _cat(self):
-        def cat(state):
-            return torch.cat(state) if isinstance(state, list) else state
-
-        if isinstance(self.top10sum, list) and not self.top10sum:
-            empty = torch.zeros(0, 2, device=self.device)
-            return empty, empty, torch.zeros(0, dtype=torch.bool, device=self.device)
-        return cat(self.top10sum), cat(self.mean10), cat(self.valid).bool()
-
-    def per_instance(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """All accumulated ``(top10sum, mean10, valid)`` in update order."""
-        return self._cat()
-
-    def compute(self) -> dict[str, torch.Tensor]:
-        top, mean, valid = self._cat()
-        out = _aggregate_dcs_ccs(top[valid], mean[valid])
-        out["skipped"] = (~valid).sum()
-        return out
 
 
 # --- background preservation -----------------------------------------------------------------
@@ -191,32 +161,13 @@ def background_preservation(student: torch.Tensor, teacher: torch.Tensor, roi: t
     return _aggregate_background(values, valid)
 
 
-class BackgroundPreservation(Metric):
-    """BG R^2 accumulated over instances (higher is better)."""
+_METRIC_CLASSES = ("DCSCCS", "BackgroundPreservation")
 
-    is_differentiable = False
-    higher_is_better = True
-    full_state_update = False
 
-    def __init__(self, margin: int = 4, **kwargs):
-        super().__init__(**kwargs)
-        self.margin = margin
-        for name in ("bg_r2", "bg_pearson", "bg_mae_iqr", "valid"):
-            self.add_state(name, default=[], dist_reduce_fx="cat")
+def __getattr__(name: str):
+    # the Metric classes on first use only: torchmetrics costs seconds to import (module docstring)
+    if name in _METRIC_CLASSES:
+        from mirage_gsd.metrics import mirage_metric
 
-    def update(self, student: torch.Tensor, teacher: torch.Tensor, roi: torch.Tensor) -> None:
-        values, valid = _instance_background(student, teacher, roi, self.margin)
-        for name, value in values.items():
-            getattr(self, name).append(value.detach())
-        self.valid.append(valid.detach())
-
-    def compute(self) -> dict[str, torch.Tensor]:
-        def cat(state):
-            return torch.cat(state) if isinstance(state, list) else state
-
-        if isinstance(self.valid, list) and not self.valid:
-            empty = torch.zeros(0, device=self.device)
-            names = ("bg_r2", "bg_pearson", "bg_mae_iqr")
-            return _aggregate_background({name: empty for name in names}, empty.bool())
-        values = {name: cat(getattr(self, name)) for name in ("bg_r2", "bg_pearson", "bg_mae_iqr")}
-        return _aggregate_background(values, cat(self.valid).bool())
+        return getattr(mirage_metric, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
