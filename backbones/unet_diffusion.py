@@ -9,12 +9,14 @@ The forward pass is the single-step Marigold recipe, batched on the images' devi
    gradients: it is frozen and nothing upstream of it trains);
 3. depth latent = zeros, or seeded Gaussian noise (``depth_latent_init="noise"``): the same field
    for every image of a given size, so a batch, a crop view and a full view are comparable;
-4. one UNet call at the last training timestep ``t = T - 1`` (what ``timestep_spacing="trailing"``
-   with one step gives) on the concatenation ``[image latent, depth latent]`` (8 channels),
-   conditioned on the empty-prompt text embedding;
-5. predicted ``x0`` from the model output following the scheduler's ``prediction_type``
-   (``v_prediction``, ``epsilon`` or ``sample``); the scheduler's ``clip_sample`` /
-   thresholding and LCM's boundary scalings (``c_skip ~ 0``, ``c_out ~ 1`` at ``T - 1``) are not applied;
+4. one UNet call at the scheduler's one-step timestep (``T - 1`` for Marigold's
+   ``timestep_spacing="trailing"``) on the concatenation ``[image latent, depth latent]``
+   (8 channels), conditioned on the empty-prompt text embedding;
+5. the scheduler's single step, in closed form so that gradients flow: ``x0`` from the model
+   output by ``prediction_type`` (``v_prediction``, ``epsilon`` or ``sample``), then DDIM's
+   ``sqrt(a_prev) x0 + sqrt(1 - a_prev) eps`` with ``a_prev`` its final alpha (1 with
+   ``set_alpha_to_one``; Marigold v1-1 ships ``false``, which adds 3% of ``eps``) or LCM's
+   ``c_out x0 + c_skip x_t``; ``clip_sample`` / thresholding are not applied;
 6. VAE decode, mean over the 3 channels, clip to [-1, 1] (``clip_prediction``, as the pipeline),
    affine to [0, 1], padding cut, resized (bilinear) to ``output_size``, the input size by default.
 
@@ -27,6 +29,21 @@ no text encoder is needed at run time. Loading a folder takes it, in this order,
 ``empty_text_embedding`` argument (a ``.pt`` file), ``empty_text_embedding.pt`` in the folder
 (written by :meth:`UNetDiffusion.save_pretrained`), or the folder's ``text_encoder/`` + ``tokenizer/``
 run once on ``""`` (what the pipeline computes) and then dropped.
+
+:meth:`UNetDiffusion.save_pretrained` writes a folder ``MarigoldDepthPipeline.from_pretrained``
+loads with no extra arguments. Its ``text_encoder/`` + ``tokenizer/`` are the base folder's own
+when the embedding came from them; otherwise (a tiny random model, an embedding file or override)
+they are an *empty-prompt encoder* (:func:`empty_prompt_encoder`): a 0-layer CLIP text model and a
+2-token tokenizer whose output for ``""`` is exactly the embedding, and meaningless for any other
+prompt (Marigold only ever encodes ``""``).
+
+Agreement with ``MarigoldDepthPipeline`` (same folder, ``num_inference_steps=1``,
+``ensemble_size=1``, the same ``processing_resolution``): equal to float rounding when the
+pipeline starts from the same depth latent: ``latents=torch.zeros(...)`` for
+``depth_latent_init="zeros"`` (this adapter's default), or
+``generator=torch.Generator().manual_seed(noise_seed)`` for ``depth_latent_init="noise"`` and one
+image a call. The pipeline's own default is fresh noise (``generator=None``): a different depth
+latent every call, so its prediction moves from call to call and away from the zeros start.
 
 Parameter groups: ``self.model`` is the UNet, the part LoRA adapts. ``encoder_parameters()`` is
 the UNet's contracting half (``conv_in``, time embedding, down blocks, mid block) and
@@ -213,6 +230,77 @@ def _empty_text_from_encoder(pretrained: str) -> torch.Tensor | None:
         return text_encoder(tokens.input_ids)[0].float()
 
 
+def _one_step_scales(scheduler, timestep: int) -> tuple[float, float, float]:
+    """``(x0, eps, x_t)`` weights of a one-step schedule's final latent (DDIM with eta 0, or LCM)."""
+    if hasattr(scheduler, "get_scalings_for_boundary_condition_discrete"):  # LCM: c_out x0 + c_skip x_t
+        c_skip, c_out = scheduler.get_scalings_for_boundary_condition_discrete(timestep)
+        return float(c_out), 0.0, float(c_skip)
+    final_alpha = float(getattr(scheduler, "final_alpha_cumprod", 1.0))
+    return final_alpha**0.5, (1.0 - final_alpha) ** 0.5, 0.0
+
+
+def _alternating_unit(size: int) -> torch.Tensor:
+    """A vector of ``size`` >= 2 with mean 0, variance 1 and no zero entry."""
+    pattern = [1.0, -1.0] * (size // 2) if size % 2 == 0 else [1.0, -1.0] * ((size - 3) // 2) + [2.0, -1.0, -1.0]
+    vector = torch.tensor(pattern, dtype=torch.float64)
+    return vector / vector.pow(2).mean().sqrt()
+
+
+def empty_prompt_encoder(embedding: torch.Tensor, folder: str | Path) -> None:
+    """Write ``folder/text_encoder`` + ``folder/tokenizer``: a CLIP text model whose output for the
+    empty prompt ``""`` (tokens [BOS, EOS]) is ``embedding`` (1, 2, D), to float32 rounding.
+
+    No transformer layer: the output is the final LayerNorm of the two token embeddings. With
+    them set to ``+c u`` and ``-c u`` (``u`` zero-mean, unit variance), LayerNorm gives ``w u + b``
+    and ``-w u + b``, so ``b`` = the mean of the two targets and ``w`` = half their difference / ``u``.
+    """
+    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+
+    if embedding.ndim != 3 or embedding.shape[:2] != (1, 2) or embedding.shape[-1] < 2:
+        raise ValueError(
+            f"backbones/unet_diffusion.py: an empty-prompt encoder needs a (1, 2, D) embedding, got {tuple(embedding.shape)}"
+        )
+    width = embedding.shape[-1]
+    first, second = embedding[0, 0].double(), embedding[0, 1].double()
+    unit = _alternating_unit(width)
+    config = CLIPTextConfig(
+        vocab_size=2, hidden_size=width, intermediate_size=width, num_hidden_layers=0, num_attention_heads=1,
+        max_position_embeddings=2, bos_token_id=0, eos_token_id=1, pad_token_id=1, layer_norm_eps=1e-12,
+    )
+    encoder = CLIPTextModel(config)
+    spread = 1e3  # token vectors of variance 1e6 make LayerNorm's epsilon vanish
+    text_model = getattr(encoder, "text_model", encoder)  # transformers 4.x nests the modules one level deeper
+    with torch.no_grad():
+        embeddings = text_model.embeddings
+        embeddings.position_embedding.weight.zero_()
+        embeddings.token_embedding.weight.copy_(torch.stack([spread * unit, -spread * unit]))
+        norm = text_model.final_layer_norm
+        norm.weight.copy_((first - second) / (2 * unit))
+        norm.bias.copy_((first + second) / 2)
+    root = Path(folder)
+    encoder.save_pretrained(root / "text_encoder")
+    vocabulary = root / "tokenizer"
+    vocabulary.mkdir(parents=True, exist_ok=True)
+    (vocabulary / "vocab.json").write_text(json.dumps({"<|startoftext|>": 0, "<|endoftext|>": 1}))
+    (vocabulary / "merges.txt").write_text("#version: 0.2\n")
+    tokenizer = CLIPTokenizer(str(vocabulary / "vocab.json"), str(vocabulary / "merges.txt"), model_max_length=2)
+    tokenizer.save_pretrained(vocabulary)
+
+
+def _copy_text_encoder(source: str, folder: Path) -> None:
+    """The base pipeline's own ``text_encoder/`` + ``tokenizer/`` into ``folder`` (copied, or loaded from the hub)."""
+    import shutil
+
+    if Path(source).is_dir():
+        for part in ("text_encoder", "tokenizer"):
+            shutil.copytree(Path(source) / part, folder / part, dirs_exist_ok=True)
+        return
+    from transformers import AutoTokenizer, CLIPTextModel
+
+    CLIPTextModel.from_pretrained(source, subfolder="text_encoder").save_pretrained(folder / "text_encoder")
+    AutoTokenizer.from_pretrained(source, subfolder="tokenizer").save_pretrained(folder / "tokenizer")
+
+
 def _load_embedding(path: str | Path) -> torch.Tensor:
     embedding = torch.load(path, map_location="cpu", weights_only=True)
     if not torch.is_tensor(embedding):
@@ -263,6 +351,11 @@ class UNetDiffusion(DepthBackbone):
             self.vae = AutoencoderKL.from_pretrained(pretrained, subfolder="vae")
             self.scheduler = _scheduler_from_pretrained(pretrained)
             embedding = self._pretrained_empty_text(pretrained, empty_text_embedding)
+            has_encoder = _resolve_file(pretrained, "tokenizer/tokenizer_config.json") is not None and (
+                _resolve_file(pretrained, "text_encoder/config.json") is not None
+            )
+            # exports carry the base's own text encoder when the embedding is what it computes
+            self.text_encoder_source = pretrained if has_encoder and empty_text_embedding is None else None
             index_file = _resolve_file(pretrained, MODEL_INDEX)
             index = json.loads(index_file.read_text()) if index_file else {}
             default_resolution = index.get("default_processing_resolution") or DEFAULT_PROCESSING_RESOLUTION
@@ -281,6 +374,7 @@ class UNetDiffusion(DepthBackbone):
                 embedding = _load_embedding(empty_text_embedding)
             self.scheduler = DDIMScheduler(**_merge(TINY_SCHEDULER, config.get("scheduler")))
             default_resolution = TINY_PROCESSING_RESOLUTION
+            self.text_encoder_source = None
 
         if embedding.ndim == 2:
             embedding = embedding.unsqueeze(0)
@@ -305,7 +399,8 @@ class UNetDiffusion(DepthBackbone):
                 f"image + depth latents need {2 * self.latent_channels}"
             )
 
-        self.timestep = self.scheduler.config.num_train_timesteps - 1
+        self.scheduler.set_timesteps(1)  # the pipeline's one-step schedule: T - 1 with "trailing" spacing
+        self.timestep = int(self.scheduler.timesteps[0])
         self.prediction_type = self.scheduler.config.prediction_type
         alpha_bar = float(self.scheduler.alphas_cumprod[self.timestep])
         if self.prediction_type not in ("v_prediction", "epsilon", "sample"):
@@ -315,6 +410,7 @@ class UNetDiffusion(DepthBackbone):
                 "backbones/unet_diffusion.py: an epsilon-prediction UNet cannot give x0 at a zero-SNR last timestep"
             )
         self.signal_scale, self.noise_scale = alpha_bar**0.5, (1.0 - alpha_bar) ** 0.5
+        self.step_scales = _one_step_scales(self.scheduler, self.timestep)
 
         self.processing_resolution = default_resolution if processing_resolution is None else int(processing_resolution)
         if self.processing_resolution < 0:
@@ -382,6 +478,18 @@ class UNetDiffusion(DepthBackbone):
             return (depth_latent - self.noise_scale * model_output) / self.signal_scale
         return model_output
 
+    def scheduler_step(self, model_output: torch.Tensor, depth_latent: torch.Tensor) -> torch.Tensor:
+        """The scheduler's single step from ``depth_latent`` (the start latent) to the final latent."""
+        original = self.predicted_original(model_output, depth_latent)
+        original_scale, noise_scale, sample_scale = self.step_scales
+        final = original_scale * original
+        if noise_scale:
+            noise = (depth_latent - self.signal_scale * original) / self.noise_scale  # the step's predicted eps
+            final = final + noise_scale * noise
+        if sample_scale:
+            final = final + sample_scale * depth_latent
+        return final
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """``images`` (B, 3, H, W) in [0, 1] -> affine-invariant depth (B, 1, *output size) in [0, 1]."""
         self.check_images(images)
@@ -402,7 +510,7 @@ class UNetDiffusion(DepthBackbone):
         model_output = self.model(
             torch.cat([image_latent, depth_latent], dim=1), timestep, encoder_hidden_states=text, return_dict=False
         )[0]
-        depth_latent = self.predicted_original(model_output, depth_latent)
+        depth_latent = self.scheduler_step(model_output, depth_latent)
         decoded = self.vae.decode(depth_latent / self.scaling_factor, return_dict=False)[0]
         depth = decoded.mean(dim=1, keepdim=True)
         if self.clip_prediction:
@@ -438,8 +546,9 @@ class UNetDiffusion(DepthBackbone):
         return self._unet_halves(encoder=False)
 
     def save_pretrained(self, path: str) -> None:
-        """Write the diffusers layout: ``unet/``, ``vae/``, ``scheduler/``, ``empty_text_embedding.pt``,
-        and a ``model_index.json`` (MarigoldDepthPipeline, no text encoder) with the processing resolution."""
+        """Write a ``MarigoldDepthPipeline`` folder: ``unet/``, ``vae/``, ``scheduler/``, ``text_encoder/`` +
+        ``tokenizer/`` (see the module doc), ``empty_text_embedding.pt`` and ``model_index.json`` with the
+        processing resolution and one denoising step."""
         import diffusers
 
         root = Path(path)
@@ -447,15 +556,20 @@ class UNetDiffusion(DepthBackbone):
         self.model.save_pretrained(root / "unet")
         self.vae.save_pretrained(root / "vae")
         self.scheduler.save_pretrained(root / "scheduler")
-        torch.save(self.empty_text_embedding.detach().cpu().clone(), root / EMPTY_TEXT_FILE)
+        embedding = self.empty_text_embedding.detach().cpu().clone()
+        torch.save(embedding, root / EMPTY_TEXT_FILE)
+        if self.text_encoder_source is not None:
+            _copy_text_encoder(self.text_encoder_source, root)
+        else:
+            empty_prompt_encoder(embedding.float(), root)
         index = {
             "_class_name": "MarigoldDepthPipeline",
             "_diffusers_version": diffusers.__version__,
             "unet": ["diffusers", type(self.model).__name__],
             "vae": ["diffusers", type(self.vae).__name__],
             "scheduler": ["diffusers", type(self.scheduler).__name__],
-            "text_encoder": [None, None],
-            "tokenizer": [None, None],
+            "text_encoder": ["transformers", "CLIPTextModel"],
+            "tokenizer": ["transformers", "CLIPTokenizer"],
             "prediction_type": "depth",
             "scale_invariant": True,
             "shift_invariant": True,

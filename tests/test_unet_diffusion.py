@@ -37,30 +37,71 @@ def _images(batch: int, height: int, width: int, seed: int = 0) -> torch.Tensor:
     return torch.rand(batch, 3, height, width, generator=torch.Generator().manual_seed(seed))
 
 
-@pytest.mark.parametrize("depth_latent_init", ["zeros", "noise"])
-def test_matches_diffusers_marigold_pipeline(adapter, saved, depth_latent_init):
+def _pipeline(folder: str):
     from diffusers import MarigoldDepthPipeline
 
-    pipe = MarigoldDepthPipeline.from_pretrained(saved, text_encoder=None, tokenizer=None)
+    pipe = MarigoldDepthPipeline.from_pretrained(folder)  # no extra arguments: the export is a complete pipeline
     pipe.set_progress_bar_config(disable=True)
-    pipe.empty_text_embedding = torch.load(f"{saved}/{EMPTY_TEXT_FILE}")
-    ours = copy.copy(adapter)
-    ours.depth_latent_init = depth_latent_init
+    return pipe
+
+
+def _one_step(pipe, images: torch.Tensor, **kwargs) -> torch.Tensor:
+    return pipe(images, num_inference_steps=1, ensemble_size=1, processing_resolution=64, output_type="pt",
+                **kwargs).prediction
+
+
+def test_matches_diffusers_marigold_pipeline_from_zeros(adapter, saved):
+    pipe = _pipeline(saved)
     images = _images(1, 56, 70)
     # 56 x 70 -> 51 x 64 at resolution 64 -> padded 52 x 64 -> latent 26 x 32 (VAE factor 2).
-    start = ours.initial_depth_latent(torch.zeros(1, 4, 26, 32))
-    reference = pipe(
-        images,
-        num_inference_steps=1,
-        ensemble_size=1,
-        processing_resolution=64,
-        latents=start,
-        output_type="pt",
-    ).prediction
+    reference = _one_step(pipe, images, latents=torch.zeros(1, 4, 26, 32))
     with torch.no_grad():
-        prediction = ours(images)
+        prediction = adapter(images)
     assert reference.shape == prediction.shape == (1, 1, 56, 70)
     torch.testing.assert_close(prediction, reference, atol=1e-5, rtol=0)
+    # the text embedding the pipeline computed from the exported text encoder is the adapter's own
+    torch.testing.assert_close(pipe.empty_text_embedding, adapter.empty_text_embedding, atol=1e-5, rtol=0)
+
+
+def test_noise_start_matches_the_pipeline_generator_and_explains_its_default(adapter, saved):
+    pipe = _pipeline(saved)
+    noisy = copy.copy(adapter)
+    noisy.depth_latent_init, noisy.noise_seed = "noise", 11
+    images = _images(1, 56, 70, seed=2)
+    with torch.no_grad():
+        prediction, from_zeros = noisy(images), adapter(images)
+    seeded = _one_step(pipe, images, generator=torch.Generator().manual_seed(11))
+    torch.testing.assert_close(prediction, seeded, atol=1e-5, rtol=0)
+    # the pipeline's default start is fresh noise: it differs from the zeros start and from call to call
+    first, second = _one_step(pipe, images), _one_step(pipe, images)
+    assert (first - from_zeros).abs().max() > 1e-3 and (first - second).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("scheduler", [
+    {"set_alpha_to_one": False, "steps_offset": 1},  # prs-eth/marigold-depth-v1-1's DDIM settings
+    {"_class_name": "LCMScheduler"},
+])
+def test_one_step_matches_the_pipeline_for_marigold_schedulers(tmp_path, scheduler):
+    import diffusers
+
+    settings = dict(scheduler)
+    model = UNetDiffusion(seed=3)
+    if settings.pop("_class_name", None) == "LCMScheduler":
+        model.scheduler.save_pretrained(tmp_path / "ddim")
+        lcm = diffusers.LCMScheduler.from_pretrained(tmp_path / "ddim")
+        model.save_pretrained(str(tmp_path / "export"))
+        lcm.save_pretrained(tmp_path / "export" / "scheduler")
+    else:
+        model = UNetDiffusion(seed=3, config={"scheduler": settings})
+        model.save_pretrained(str(tmp_path / "export"))
+    # a noise start: DDIM's final alpha below 1 then mixes 3% of that noise into the result
+    reloaded = UNetDiffusion(pretrained=str(tmp_path / "export"), depth_latent_init="noise", noise_seed=5)
+    assert type(reloaded.scheduler).__name__ == ("LCMScheduler" if "_class_name" in scheduler else "DDIMScheduler")
+    images = _images(1, 56, 70, seed=7)
+    start = torch.randn(1, 4, 26, 32, generator=torch.Generator().manual_seed(5))
+    reference = _one_step(_pipeline(str(tmp_path / "export")), images, latents=start)
+    with torch.no_grad():
+        torch.testing.assert_close(reloaded(images), reference, atol=1e-5, rtol=0)
 
 
 def test_save_and_reload_with_adapter(adapter, saved):
@@ -123,6 +164,11 @@ def test_empty_text_from_text_encoder_and_missing(adapter, saved, tmp_path):
     folder = tmp_path / "with_text_encoder"
     shutil.copytree(saved, folder)
     (folder / EMPTY_TEXT_FILE).unlink()
+    # the exported empty-prompt encoder alone gives back the embedding
+    from_encoder = UNetDiffusion(pretrained=str(folder))
+    torch.testing.assert_close(from_encoder.empty_text_embedding, adapter.empty_text_embedding, atol=1e-5, rtol=0)
+    for part in ("text_encoder", "tokenizer"):
+        shutil.rmtree(folder / part)
     with pytest.raises(FileNotFoundError, match="empty_text_embedding"):
         UNetDiffusion(pretrained=str(folder))
 
@@ -143,6 +189,29 @@ def test_empty_text_from_text_encoder_and_missing(adapter, saved, tmp_path):
     loaded = UNetDiffusion(pretrained=str(folder))
     assert loaded.empty_text_embedding.shape == (1, 2, 16)
     torch.testing.assert_close(loaded.empty_text_embedding, expected, atol=1e-6, rtol=0)
+    # a real text encoder travels into the next export as it is
+    loaded.save_pretrained(str(tmp_path / "again"))
+    copied = CLIPTextModel.from_pretrained(str(tmp_path / "again" / "text_encoder"))
+    assert copied.config.num_hidden_layers == 1
+    source, copy_ = folder / "tokenizer", tmp_path / "again" / "tokenizer"
+    assert sorted(f.name for f in copy_.iterdir()) == sorted(f.name for f in source.iterdir())
+    assert all((copy_ / f.name).read_bytes() == f.read_bytes() for f in source.iterdir())
+
+
+@pytest.mark.parametrize("width", [16, 7])
+def test_empty_prompt_encoder_reproduces_any_embedding(tmp_path, width):
+    from transformers import AutoTokenizer, CLIPTextModel
+
+    from backbones.unet_diffusion import empty_prompt_encoder
+
+    embedding = torch.randn(1, 2, width, generator=torch.Generator().manual_seed(width)) * 3
+    empty_prompt_encoder(embedding, tmp_path)
+    tokenizer = AutoTokenizer.from_pretrained(tmp_path / "tokenizer")
+    encoder = CLIPTextModel.from_pretrained(tmp_path / "text_encoder").eval()
+    tokens = tokenizer("", padding="do_not_pad", max_length=tokenizer.model_max_length, truncation=True,
+                       return_tensors="pt").input_ids
+    with torch.no_grad():
+        torch.testing.assert_close(encoder(tokens)[0], embedding, atol=1e-5, rtol=1e-5)
 
 
 def test_output_size_option(adapter):
