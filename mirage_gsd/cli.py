@@ -12,8 +12,6 @@ import os
 import sys
 from pathlib import Path
 
-from mirage_gsd.threads import add_threads_argument, set_threads
-
 LIGHTNING_COMMANDS = {
     "fit": "train the LoRA student with Grounded Self-Distillation (LightningCLI)",
     "validate": "run the validation loop: DCS/CCS/BG R^2 for student and teacher (LightningCLI)",
@@ -69,7 +67,6 @@ def _add_score(sub) -> None:
     p.add_argument("--predictions", required=True, type=Path, help="folder with full/ and crop/ .npy files")
     p.add_argument("--split", default="test", help="train | val | test | all (default: test)")
     p.add_argument("--out", type=Path, default=None, help="write the scores as JSON here")
-    add_threads_argument(p)
     p.set_defaults(handler=_run_score)
 
 
@@ -82,7 +79,6 @@ def _run_score(args) -> int:
 
     console = _console()
     try:
-        console.print(f"threads: {set_threads(args.threads)}", highlight=False)
         records = read_manifest(args.manifest)
     except (OSError, ValueError) as err:
         console.print(f"[red]error[/red] {err}")
@@ -143,33 +139,21 @@ def _run_world(args) -> int:
 
 
 def _add_world_teacher(sub) -> None:
+    from mirage_gsd.world.teacher import add_world_teacher_arguments
+
     p = sub.add_parser(
         "world-teacher",
         help="train the small world teacher on real objects only (it then hallucinates on paint)",
         description="Depth-supervised DPT-DINOv2 on Mirage World's negatives and train twins; saves a transformers folder.",
     )
-    p.add_argument("--world", type=Path, required=True, help="a folder written by `world`")
-    p.add_argument("--out", type=Path, required=True, help="where to save the teacher (save_pretrained layout)")
-    p.add_argument("--steps", type=int, default=1200)
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--lr", type=float, default=5e-4)
-    p.add_argument("--input-size", type=int, default=98, help="processing size (multiple of 14)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--init", type=Path, default=None, help="continue training from this teacher folder")
+    add_world_teacher_arguments(p)
     p.set_defaults(handler=_run_world_teacher)
 
 
 def _run_world_teacher(args) -> int:
-    import torch
+    from mirage_gsd.world.teacher import run_world_teacher
 
-    from mirage_gsd.world_teacher import train_world_teacher
-
-    if not torch.cuda.is_available():
-        torch.backends.mkldnn.enabled = False  # ATen's convs are ~3x faster for these narrow layers on CPU
-    summary = train_world_teacher(
-        args.world, args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr, input_size=args.input_size, seed=args.seed,
-        init=args.init,
-    )
+    summary = run_world_teacher(args)
     _console().print(f"teacher: {summary['pairs']} real-object images, final SSI loss {summary['final_loss']:.3f} -> {args.out}")
     return 0
 

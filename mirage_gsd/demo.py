@@ -76,7 +76,7 @@ def ensure_manifest(world: Path) -> Path:
 
 def ensure_train_twins(world: Path) -> Path:
     """Hard links (or copies) of the twins of non-test scenes: the test twins stay unseen."""
-    from mirage_gsd.world_eval import held_out_scene_keys
+    from mirage_gsd.world.report import held_out_scene_keys
 
     folder = world / "train_twins"
     if folder.exists():
@@ -108,7 +108,7 @@ def shipped_teacher_fits(world_summary: dict) -> bool:
 
 
 def ensure_teacher(world: Path, world_summary: dict, teacher: Path, steps: int, retrain: bool) -> Path:
-    from mirage_gsd.world_teacher import train_world_teacher
+    from mirage_gsd.world.teacher import train_world_teacher
 
     if (teacher / "config.json").exists():
         _log(f"teacher: reusing {teacher}")
@@ -156,7 +156,7 @@ def run_demo(args: argparse.Namespace) -> int:
     teacher = ensure_teacher(args.world, summary, args.teacher, args.teacher_steps, args.retrain_teacher)
     paths = _paths_args(args.world, manifest, twins, teacher, args.runs)
     world_callback = (
-        "--trainer.callbacks+={'class_path': 'mirage_gsd.world_eval.WorldGroundTruth', "
+        "--trainer.callbacks+={'class_path': 'mirage_gsd.world.report.WorldGroundTruth', "
         f"'init_args': {{'world': '{args.world}'}}}}"
     )
     _log("fit: Grounded Self-Distillation")

@@ -354,7 +354,7 @@ def test_bad_scene_is_reported_and_skipped(data, tmp_path):
     assert "broken" not in keys and len(keys) == 5  # 5 valid scenes: round(0.5) = 0 test scenes
 
 
-def test_depth_views_sample_the_ground_truth_by_nearest_pixel(data, tmp_path):
+def test_depth_views_resample_the_ground_truth_bilinearly(data, tmp_path):
     images = tmp_path / "world" / "scenes"
     images.mkdir(parents=True)
     (tmp_path / "world" / "depth" / "scenes").mkdir(parents=True)
@@ -371,26 +371,22 @@ def test_depth_views_sample_the_ground_truth_by_nearest_pixel(data, tmp_path):
     batch = next(iter(module.val_dataloader()))
     for index in range(2):
         x1, y1, x2, y2 = batch["crop_box"][index].tolist()
-        # nearest at pixel centres: output pixel j reads source x1 + floor((j + 0.5) * box_width / w);
-        # at an exact tie OpenCV's float scale may land one pixel lower, so both are accepted
+        # an affine field stays affine under bilinear resampling: no nearest-neighbour staircase
         assert batch["crop_depth"].shape == (2, 1, *CROP)
-        assert _nearest_match(batch["crop_depth"][index, 0].numpy(), [x1, y1, x2, y2], CROP)
+        assert _affine_match(batch["crop_depth"][index, 0].numpy(), [x1, y1, x2, y2], CROP)
         width, height = batch["image_size"][index].tolist()
-        assert _nearest_match(batch["full_depth"][index, 0].numpy(), [0, 0, width, height], FULL)
+        assert _affine_match(batch["full_depth"][index, 0].numpy(), [0, 0, width, height], FULL)
 
 
-def _nearest_match(actual: np.ndarray, box, size) -> bool:
-    """``actual`` (h, w) samples ``x + 1000 y`` at the nearest source pixel of each output pixel centre."""
+def _affine_match(actual: np.ndarray, box, size) -> bool:
+    """``actual`` (h, w) holds ``x + 1000 y`` at each output pixel centre mapped into ``box``
+    (source coordinate ``x1 + (j + 0.5) * box_width / w - 0.5``), border pixels aside (clamped)."""
     x1, y1, x2, y2 = box
-    centres_x = (np.arange(size[1]) + 0.5) * (x2 - x1) / size[1]
-    centres_y = (np.arange(size[0]) + 0.5) * (y2 - y1) / size[0]
-    ok = np.zeros(actual.shape, bool)
-    for low_x in (False, True):
-        for low_y in (False, True):
-            source_x = x1 + np.floor(centres_x - 1e-6 if low_x else centres_x)
-            source_y = y1 + np.floor(centres_y - 1e-6 if low_y else centres_y)
-            ok |= actual == source_x[None, :] + 1000.0 * source_y[:, None]
-    return bool(ok.all())
+    source_x = x1 + (np.arange(size[1]) + 0.5) * (x2 - x1) / size[1] - 0.5
+    source_y = y1 + (np.arange(size[0]) + 0.5) * (y2 - y1) / size[0] - 0.5
+    expected = source_x[None, :] + 1000.0 * source_y[:, None]
+    return bool(np.allclose(actual[1:-1, 1:-1], expected[1:-1, 1:-1], rtol=0, atol=0.05))
+
 
 # --------------------------------------------------------------------------------------------- Lightning
 

@@ -5,8 +5,8 @@ and the crop box region resized to ``crop_size`` (both ``(H, W)``, aspect not ke
 paper's 640x480 processing). Images are resized with ``cv2.INTER_AREA`` when both sides shrink,
 ``cv2.INTER_LINEAR`` otherwise; masks are never resized but rasterized at the target size
 (``Scene.roi_mask``'s int32-truncation + ``cv2.fillPoly`` rule); ground-truth depth is resampled
-with nearest neighbour (``INTER_NEAREST_EXACT``) so no view invents depths between an object and
-the ground behind it.
+bilinearly (``INTER_LINEAR``), which keeps a plane a plane (nearest neighbour left a staircase
+that scored DCS 94 on the ground truth itself; OpenCV's INTER_AREA steps at non-integer scales).
 
 The batch contract (a dict, see :func:`collate_views`):
 
@@ -124,9 +124,9 @@ def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(H, W) -> (h, w) by nearest neighbour at pixel centres: no depth mixed across an occlusion edge."""
+    """(H, W) -> (h, w) bilinearly at pixel centres: exact on planes, so a flat surface stays flat."""
     h, w = size
-    return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+    return cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def mirror_box(crop_box: Sequence[float], width: float) -> list[float]:

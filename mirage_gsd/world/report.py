@@ -139,7 +139,7 @@ def selectivity(report: dict, student: str = "student", teacher: str = "teacher"
 class WorldGroundTruth(Callback):
     """At the end of ``test``, add Mirage World's ground-truth report to the module's table.
 
-    Attach in a config: ``trainer.callbacks: [{class_path: mirage_gsd.world_eval.WorldGroundTruth,
+    Attach in a config: ``trainer.callbacks: [{class_path: mirage_gsd.world.report.WorldGroundTruth,
     init_args: {world: data/world}}]``. Writes ``mirage_world_test.json`` beside the test table.
     """
 
