@@ -1,0 +1,19 @@
+# Beyond the paper: free the ring pixel next to the ROI from the seam and edge terms, so the flattened ROI
+# is not tied to the teacher's step at the ROI edge (issue 11, candidate cause).
+# Overlay on a recipe: python -m mirage_gsd fit --config configs/quickstart.yaml --config configs/ablations/seam_margin.yaml
+model:
+  loss:
+    class_path: mirage_gsd.losses.GSDLoss
+    init_args:
+      mode: gsd
+      seam_margin: 1
+      weights:
+        curvature: 1.0
+        plane: 0.4
+        bg_depth: 1.0
+        bg_curvature: 0.5
+        seam: 0.3
+        edge: 0.8
+        guard: 0.3
+        gate: 0.1
+        anchor: 1.0

@@ -1,0 +1,202 @@
+"""``python -m mirage_gsd world-study``: GSD variants on one Mirage World and one teacher, side by side.
+
+A study file (``configs/world_study.yaml``) names a base config and the variants: the paper's
+recipe, its no-NKP / no-HKR ablations and each option beyond the paper, every one a list of YAML
+overlays. Each variant is fitted for the same ``max_steps``, tested on the held-out world, and its
+figures cached in ``OUT/variants/<name>/result.json``: a rerun skips finished variants, so an
+interrupted study resumes. The study then writes ``OUT/study.md`` and ``OUT/study.csv`` (one row
+per variant under reference rows) and ``OUT/paint_vs_twin.png`` (painting energy drop against
+twin energy drop per variant, with the diagonal where a method flattens both alike).
+
+Per variant, :class:`mirage_gsd.world.study_report.StudyReport` (a test-loop callback) adds to the
+module's DCS/CCS/BG R^2 table the world's ground truth, selectivity with a 95% bootstrap interval
+and the share of DCS on the ROI's border band. Heavy imports wait for the handler (fast ``--help``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+
+from mirage_gsd.console import format_change, format_score
+
+# --- running the variants --------------------------------------------------------------------
+
+
+def load_study(path: Path) -> dict:
+    import yaml
+
+    study = yaml.safe_load(Path(path).read_text())
+    names = [v["name"] for v in study["variants"]]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{path}: variant names repeat: {names}")
+    return study
+
+
+def _steps_of(folder: Path) -> int:
+    """The last training step the CSV logger recorded."""
+    steps = [0]
+    for metrics in folder.rglob("metrics.csv"):
+        with metrics.open() as handle:
+            steps += [int(row["step"]) + 1 for row in csv.DictReader(handle) if row.get("train/loss")]
+    return max(steps)
+
+
+def run_variant(variant: dict, study: dict, args, paths: list[str]) -> dict:
+    """Fit and test one variant in ``OUT/variants/<name>`` unless its ``result.json`` is there."""
+    from mirage_gsd.demo import best_checkpoint
+    from mirage_gsd.lightning_cli import run_lightning_cli
+
+    folder = args.out / "variants" / variant["name"]
+    result_path, fit_path = folder / "result.json", folder / "fit.json"
+    if result_path.exists():
+        return json.loads(result_path.read_text())
+    configs = [arg for path in [study["base"], *variant.get("configs", [])] for arg in ("--config", str(path))]
+    start = time.perf_counter()
+    if not fit_path.exists():  # a fit that did not finish starts over; a finished one is only tested again
+        shutil.rmtree(folder, ignore_errors=True)
+        budget = [f"--trainer.max_steps={args.max_steps or study['max_steps']}", "--trainer.max_epochs=-1",
+                  f"--trainer.default_root_dir={folder}", *variant.get("args", [])]
+        run_lightning_cli(["fit", *configs, *paths, *budget])
+        fit_path.write_text(json.dumps({"fit_s": round(time.perf_counter() - start, 1)}))
+    fit_s = json.loads(fit_path.read_text())["fit_s"]
+    test_start = time.perf_counter()
+    report = ("--trainer.callbacks+={'class_path': 'mirage_gsd.world.study_report.StudyReport', "
+              f"'init_args': {{'world': '{args.world}', 'out': '{folder}'}}}}")
+    run_lightning_cli(["test", *configs, *paths, f"--trainer.default_root_dir={folder}", report,
+                       f"--ckpt_path={best_checkpoint(folder)}"])
+    result = json.loads((folder / "study_test.json").read_text())
+    test_s = round(time.perf_counter() - test_start, 1)
+    result.update(name=variant["name"], note=variant.get("note", ""), steps=_steps_of(folder), fit_s=fit_s,
+                  test_s=test_s, wall_s=round(fit_s + test_s, 1))
+    result_path.write_text(json.dumps(result, indent=1))
+    return result
+
+
+# --- the table and the figure ------------------------------------------------------------------
+
+
+COLUMNS = ("variant", "steps", "wall min", "DCS", "DCS chg", "CCS x1e-4", "CCS chg", "BG R²", "ROI GT AbsRel chg",
+           "real AbsRel chg", "paint drop", "twin drop", "selectivity pp [95%]", "DCS band share")
+
+
+def _row(result: dict) -> list[str]:
+    table, world, sel = result["mirage"], result["world"], result["selectivity"]
+    s, t, change = table["student"], table["teacher"], table["delta_pct"]
+
+    def world_change(key):
+        return 100.0 * (world["student"][key] - world["teacher"][key]) / world["teacher"][key]
+
+    low, high = sel["selectivity_ci95"]
+    band = result["border_band"].get("student", {}).get("band_share", float("nan"))
+    return [result["name"], str(result["steps"]), f"{result['wall_s'] / 60:.1f}", format_score("dcs", s["dcs"]),
+            format_change(change["dcs"]), format_score("ccs", s["ccs"]), format_change(change["ccs"]),
+            format_score("bg_r2", s["bg_r2"]), format_change(world_change("roi_gt_absrel")),
+            format_change(world_change("real_absrel")), f"{sel['paint_drop_pct']:+.1f}%", f"{sel['twin_drop_pct']:+.1f}%",
+            f"{sel['selectivity_pp']:+.1f} [{low:+.1f}, {high:+.1f}]", f"{100 * band:.0f}%"]
+
+
+def _reference_rows(result: dict) -> list[list[str]]:
+    rows = []
+    band = result["border_band"]
+    for who, label in (("ground_truth", "ref: ground truth (flat ground)"), ("teacher", "ref: teacher")):
+        if who in band:
+            ccs = result["mirage"]["teacher"]["ccs"] if who == "teacher" else float("nan")
+            rows.append([label, "", "", format_score("dcs", band[who]["dcs"]), "", format_score("ccs", ccs), "", "",
+                         "", "", "", "", "", f"{100 * band[who]['band_share']:.0f}%"])
+    return rows
+
+
+def write_table(results: list[dict], out: Path) -> tuple[Path, Path]:
+    rows = _reference_rows(results[0]) + [_row(r) for r in results]
+    csv_path, md_path = out / "study.csv", out / "study.md"
+    with csv_path.open("w", newline="") as handle:
+        csv.writer(handle).writerows([COLUMNS, *rows])
+    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    n = results[0]["selectivity"]["scenes"]
+    size = results[0]["mirage"].get("prediction_size")
+    lines += ["", f"Held-out world: {n} scenes (selectivity, AbsRel), {results[0]['mirage']['student']['n']} instances "
+              f"(DCS/CCS) at {size}; changes are against the teacher; 'DCS band share' is the part of the student's t "
+              f"(top-10% sum) on the ROI's {results[0]['border_band_px']}-px border band; selectivity interval: "
+              f"{results[0]['selectivity']['draws']} bootstrap draws "
+              "over scenes."]
+    md_path.write_text("\n".join(lines) + "\n")
+    return md_path, csv_path
+
+
+def plot_paint_vs_twin(results: list[dict], out_png: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 5.0))
+    drops = [(r["selectivity"]["twin_drop_pct"], r["selectivity"]["paint_drop_pct"]) for r in results]
+    low = min(0.0, *(min(d) for d in drops)) - 5
+    high = max(100.0, *(max(d) for d in drops)) + 5
+    ax.plot([low, high], [low, high], color="grey", linestyle="--", linewidth=1, label="paint drop = twin drop")
+    for result, (twin, paint) in zip(results, drops):
+        ax.scatter(twin, paint, s=28)
+        ax.annotate(result["name"], (twin, paint), textcoords="offset points", xytext=(4, 3), fontsize=8)
+    ax.set_xlim(low, high)
+    ax.set_ylim(low, high)
+    ax.set_xlabel("ROI energy drop on real twins (%)")
+    ax.set_ylabel("ROI energy drop on paintings (%)")
+    ax.set_title("Selective = above the diagonal")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return out_png
+
+
+# --- command line ----------------------------------------------------------------------------
+
+
+def add_world_study_parser(subparsers) -> None:
+    p = subparsers.add_parser("world-study", help="GSD variants on one Mirage World: one table (Markdown + CSV) and a figure",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--study", type=Path, default=Path("configs/world_study.yaml"), help="base config and variants")
+    p.add_argument("--out", type=Path, default=Path("runs/world_study"), help="variant cache, table and figure")
+    p.add_argument("--world", type=Path, default=Path("data/world"), help="Mirage World (rendered if missing)")
+    p.add_argument("--teacher", type=Path, default=Path("data/world_teacher"), help="teacher folder (shipped one if it fits)")
+    p.add_argument("--max-steps", type=int, default=None, help="training steps per variant (default: the study's)")
+    p.add_argument("--only", nargs="*", default=None, help="run only these variants (the table lists every cached one)")
+    p.set_defaults(handler=run_world_study)
+
+
+def run_world_study(args: argparse.Namespace) -> int:
+    import torch
+
+    from mirage_gsd.demo import _log, _paths_args, ensure_manifest, ensure_teacher, ensure_train_twins, ensure_world
+
+    if not torch.cuda.is_available():  # as the demo: ATen's kernels beat oneDNN's on these narrow convolutions
+        torch.backends.mkldnn.enabled = False
+    study = load_study(args.study)
+    manifest, twins, teacher = args.world / "instances.jsonl", args.world / "train_twins", args.teacher
+    if not (manifest.exists() and twins.exists() and (teacher / "config.json").exists()):  # the demo's steps, as needed
+        summary = ensure_world(args.world, 600, 0, 2)
+        manifest, twins = ensure_manifest(args.world), ensure_train_twins(args.world)
+        teacher = ensure_teacher(args.world, summary, args.teacher, 1200, False)
+    variants = [v for v in study["variants"] if args.only is None or v["name"] in args.only]
+    results, start = [], time.perf_counter()
+    for k, variant in enumerate(variants, 1):
+        cached = (args.out / "variants" / variant["name"] / "result.json").exists()
+        _log(f"study [{k}/{len(variants)}] {variant['name']}: {'cached' if cached else 'fit + test'} "
+             f"({time.perf_counter() - start:.0f} s so far)")
+        paths = [p for p in _paths_args(args.world, manifest, twins, teacher, args.out)
+                 if not p.startswith("--trainer.default_root_dir")]  # each variant sets its own
+        results.append(run_variant(variant, study, args, paths))
+    results += [json.loads(p.read_text()) for v in study["variants"] if v not in variants
+                for p in [args.out / "variants" / v["name"] / "result.json"] if p.exists()]
+    md_path, csv_path = write_table(results, args.out)
+    plot_paint_vs_twin(results, args.out / "paint_vs_twin.png")
+    print(md_path.read_text())
+    _log(f"study: {len(results)} variants in {time.perf_counter() - start:.0f} s -> {md_path}, {csv_path}")
+    return 0

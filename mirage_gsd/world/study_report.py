@@ -1,0 +1,132 @@
+"""What a world-study variant reports beyond the test table: bootstrap selectivity and the ROI border band.
+
+:class:`StudyReport` is a test-loop callback (``world-study`` attaches it to each variant's ``test``):
+it adds the world's ground-truth report (:mod:`mirage_gsd.world.report`), selectivity with a 95%
+bootstrap interval over held-out scenes (:func:`bootstrap_selectivity`) and
+:func:`border_band_share`, the part of ``t`` (hence of DCS) that lies on the ROI's border band, for
+teacher, student and the ground truth (the flat ground the paint lies on).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from lightning.pytorch import Callback
+
+from mirage_gsd import geometry as G
+from mirage_gsd.metrics.mirage import MIN_ROI_PIXELS, TOP_SHARE
+
+BAND_PX = 2  # the ROI's border band: pixels within 2 px of the ROI's edge
+BOOTSTRAP = 2000
+
+
+# --- diagnostics -----------------------------------------------------------------------------
+
+
+def border_band_share(full_in_crop: torch.Tensor, crop: torch.Tensor, roi: torch.Tensor, band: int = BAND_PX) -> dict:
+    """Per-instance ``t`` (top-10% sum of L in the ROI, as DCS) and the part of it on the border band.
+
+    Args: ``full_in_crop``, ``crop`` (B, 1, h, w) predictions in the crop frame, ``roi`` (B, 1, h, w).
+    The band is the ROI minus its erosion by ``band`` px. Returns ``t`` and ``t_band`` (B, 2) as
+    [full, crop] and ``valid`` (B,); ``t - t_band`` is what the interior alone contributes.
+    """
+    G.check_map(crop, "crop")
+    mask = G.mask_to_bool(roi)
+    interior = ~G.binary_dilate(~mask, 2 * band + 1) & mask
+    views = torch.cat([full_in_crop, crop]).double()
+    masks = torch.cat([mask, mask])
+    response = G.second_order(G.quantile_normalize(views, masks)).flatten(1)
+    inside = masks.flatten(1)
+    values, order = response.masked_fill(~inside, -math.inf).sort(1, descending=True)
+    count = inside.sum(1)
+    top = torch.arange(values.shape[1])[None] < torch.ceil(TOP_SHARE * count)[:, None]
+    on_band = (inside & ~torch.cat([interior, interior]).flatten(1)).gather(1, order)
+    kept = torch.where(top, values, torch.zeros_like(values))
+    t, t_band = kept.sum(1), (kept * on_band).sum(1)
+    batch = crop.shape[0]
+    return {"t": torch.stack([t[:batch], t[batch:]], 1), "t_band": torch.stack([t_band[:batch], t_band[batch:]], 1),
+            "valid": count[:batch] >= MIN_ROI_PIXELS}
+
+
+def dcs_of_top_sums(t: np.ndarray) -> float:
+    """DCS from per-instance ``t`` pairs (N, 2): ``||mean t|| + mean ||t||``."""
+    return float(np.linalg.norm(t.mean(0)) + np.linalg.norm(t, axis=1).mean()) if len(t) else float("nan")
+
+
+def bootstrap_selectivity(energy: dict, draws: int = BOOTSTRAP, seed: int = 0) -> dict:
+    """Selectivity (pp) and its 95% percentile interval over scenes resampled with replacement.
+
+    ``energy[who][view]`` holds per-scene ROI energies (N,) for ``who`` in teacher/student and
+    ``view`` in paint/twin; selectivity = paint drop - twin drop, drops of the scene means.
+    """
+    def drops(index):
+        mean = {who: {view: energy[who][view][index].mean() for view in ("paint", "twin")} for who in energy}
+        paint = 100.0 * (1.0 - mean["student"]["paint"] / mean["teacher"]["paint"])
+        twin = 100.0 * (1.0 - mean["student"]["twin"] / mean["teacher"]["twin"])
+        return paint, twin
+
+    n = len(energy["teacher"]["paint"])
+    rng = np.random.default_rng(seed)
+    samples = np.array([np.subtract(*drops(rng.integers(0, n, n))) for _ in range(draws)])
+    paint, twin = drops(np.arange(n))
+    low, high = np.percentile(samples, [2.5, 97.5])
+    return {"paint_drop_pct": float(paint), "twin_drop_pct": float(twin), "selectivity_pp": float(paint - twin),
+            "selectivity_ci95": [float(low), float(high)], "scenes": n, "draws": draws}
+
+
+# --- the per-variant report (a test-loop callback) ---------------------------------------------
+
+
+class StudyReport(Callback):
+    """At the end of ``test``: the world's ground truth, bootstrap selectivity and the border-band
+    diagnostic, written to ``<out>/study_test.json`` (``out`` defaults to the trainer's log folder)."""
+
+    def __init__(self, world: str, out: str | None = None, batch_size: int = 16):
+        self.world, self.out, self.batch_size = Path(world), out, batch_size
+
+    @torch.no_grad()
+    def _band_rows(self, trainer, module) -> dict:
+        t = {who: [] for who in ("teacher", "student", "ground_truth")}
+        band = {who: [] for who in t}
+        for batch in trainer.datamodule.test_dataloader():
+            roi, size = batch["crop_roi"], tuple(batch["crop"].shape[-2:])
+            box, image_size = batch["crop_box"].double(), batch["image_size"].double()
+            maps = {who: (net(batch["full"]), net(batch["crop"])) for who, net in (("teacher", module.teacher), ("student", module.student))}
+            if "full_depth" in batch:  # the flat ground: both GT views bilinear from the full render
+                disparity = 1.0 / batch["full_depth"].clamp_min(1e-3)
+                maps["ground_truth"] = (disparity, None)
+            for who, (full, crop) in maps.items():
+                full_in_crop = G.resample_to_crop(full.double(), box, image_size, size)
+                crop = full_in_crop if crop is None else torch.nn.functional.interpolate(crop.double(), size, mode="bilinear")
+                out = border_band_share(full_in_crop, crop, roi)
+                t[who].append(out["t"][out["valid"]])
+                band[who].append(out["t_band"][out["valid"]])
+        rows = {}
+        for who in t:
+            if not t[who]:
+                continue
+            total, on_band = torch.cat(t[who]).numpy(), torch.cat(band[who]).numpy()
+            rows[who] = {"dcs": dcs_of_top_sums(total), "dcs_without_band": dcs_of_top_sums(total - on_band),
+                         "band_share": float(on_band.sum() / max(total.sum(), 1e-12))}
+        return rows
+
+    def on_test_end(self, trainer, pl_module) -> None:
+        from mirage_gsd.world.report import evaluate_world, held_out_scene_keys, load_world_test_set, roi_energy
+
+        data = load_world_test_set(self.world, held_out_scene_keys(self.world))
+        output = pl_module.student.output
+        predictions: dict = {}
+        world = evaluate_world({"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)},
+                               data, self.batch_size, predictions)
+        energy = {who: {view: roi_energy(predictions[who][view], data["roi"]).double().numpy() for view in ("paint", "twin")}
+                  for who in ("teacher", "student")}
+        report = {"mirage": getattr(pl_module, "last_results", {}).get("test"), "world": world,
+                  "selectivity": bootstrap_selectivity(energy), "border_band": self._band_rows(trainer, pl_module),
+                  "border_band_px": BAND_PX}
+        folder = Path(self.out or trainer.log_dir or trainer.default_root_dir)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "study_test.json").write_text(json.dumps(report, indent=1))

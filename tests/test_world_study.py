@@ -1,0 +1,152 @@
+"""world-study: the border-band diagnostic, bootstrap selectivity, the variant cache, the table and the figure."""
+
+import csv
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from mirage_gsd.metrics.mirage import dcs_ccs, instance_dcs_ccs
+from mirage_gsd.world import study
+from mirage_gsd.world.study_report import bootstrap_selectivity, border_band_share, dcs_of_top_sums
+
+H, W = 40, 48
+
+
+def _roi(batch=1):
+    roi = torch.zeros(batch, 1, H, W)
+    roi[..., 8:32, 10:38] = 1.0
+    return roi
+
+
+def test_top_sums_and_dcs_are_the_metrics_own():
+    torch.manual_seed(0)
+    full, crop = torch.rand(3, 1, H, W), torch.rand(3, 1, H, W)
+    roi = _roi(3)
+    out = border_band_share(full, crop, roi)
+    top10sum, _, valid = instance_dcs_ccs(full, crop, roi)
+    torch.testing.assert_close(out["t"], top10sum.double())
+    assert out["valid"].tolist() == valid.tolist()
+    assert dcs_of_top_sums(out["t"].numpy()) == pytest.approx(float(dcs_ccs(full, crop, roi)["dcs"]), rel=1e-9)
+    assert ((out["t_band"] >= 0) & (out["t_band"] <= out["t"] + 1e-12)).all()
+
+
+def test_a_bump_in_the_middle_has_no_band_share_and_a_step_at_the_edge_has_most_of_it():
+    roi = _roi()
+    ys, xs = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    bump = torch.exp(-((ys - 20.0) ** 2 + (xs - 24.0) ** 2) / 8.0).view(1, 1, H, W)  # 12+ px from the ROI's edge
+    middle = border_band_share(bump, bump, roi)
+    assert middle["t"].min() > 0 and middle["t_band"].abs().max() == 0
+    # a one-pixel rim raised at the ROI's edge: the curvature sits on the band
+    inner = torch.zeros_like(roi)
+    inner[..., 9:31, 11:37] = 1.0
+    rim = roi - inner
+    edge = border_band_share(rim, rim, roi)
+    assert (edge["t_band"] / edge["t"]).min() > 0.5
+
+
+def _energy(paint_factor, twin_factor, n=30, seed=0):
+    rng = np.random.default_rng(seed)
+    teacher = {"paint": rng.uniform(1, 2, n), "twin": rng.uniform(1, 2, n)}
+    student = {"paint": paint_factor * teacher["paint"], "twin": twin_factor * teacher["twin"]}
+    return {"teacher": teacher, "student": student}
+
+
+def test_bootstrap_selectivity_of_a_uniform_scaling_is_exact():
+    out = bootstrap_selectivity(_energy(0.4, 0.9), draws=200)
+    assert out["paint_drop_pct"] == pytest.approx(60.0) and out["twin_drop_pct"] == pytest.approx(10.0)
+    assert out["selectivity_pp"] == pytest.approx(50.0)
+    assert out["selectivity_ci95"] == pytest.approx([50.0, 50.0])
+
+
+def test_bootstrap_interval_widens_with_scene_noise_and_holds_the_estimate():
+    energy = _energy(0.5, 0.5)
+    rng = np.random.default_rng(1)
+    energy["student"]["paint"] = energy["student"]["paint"] * rng.uniform(0.2, 1.8, 30)
+    out = bootstrap_selectivity(energy, draws=500)
+    low, high = out["selectivity_ci95"]
+    assert low < out["selectivity_pp"] < high and high - low > 5.0
+
+
+def _result(name, paint_drop, twin_drop):
+    row = {"dcs": 6.0, "ccs": 4e-4, "bg_r2": 0.97, "n": 10}
+    teacher = {"dcs": 10.0, "ccs": 8e-4, "bg_r2": 0.97, "n": 10}
+    world = {"roi_gt_absrel": 0.05, "real_absrel": 0.1}
+    return {
+        "name": name, "steps": 20, "wall_s": 90.0,
+        "mirage": {"student": row, "teacher": teacher, "delta_pct": {"dcs": -40.0, "ccs": -50.0}, "prediction_size": [H, W]},
+        "world": {"teacher": world, "student": {"roi_gt_absrel": 0.025, "real_absrel": 0.12}},
+        "selectivity": {"paint_drop_pct": paint_drop, "twin_drop_pct": twin_drop, "selectivity_pp": paint_drop - twin_drop,
+                        "selectivity_ci95": [paint_drop - twin_drop - 3, paint_drop - twin_drop + 3], "scenes": 5, "draws": 100},
+        "border_band": {"student": {"dcs": 6.0, "dcs_without_band": 2.0, "band_share": 0.6},
+                        "teacher": {"dcs": 10.0, "dcs_without_band": 5.0, "band_share": 0.5},
+                        "ground_truth": {"dcs": 3.0, "dcs_without_band": 1.0, "band_share": 0.7}},
+        "border_band_px": 2,
+    }
+
+
+def test_table_has_reference_rows_then_one_row_per_variant_and_the_figure_is_written(tmp_path):
+    results = [_result("paper", 54.0, 58.0), _result("paired", 50.0, 20.0)]
+    md, csv_path = study.write_table(results, tmp_path)
+    rows = list(csv.reader(csv_path.open()))
+    assert [r[0] for r in rows[1:]] == ["ref: ground truth (flat ground)", "ref: teacher", "paper", "paired"]
+    paired = dict(zip(rows[0], rows[4]))
+    assert paired["selectivity pp [95%]"] == "+30.0 [+27.0, +33.0]" and paired["DCS chg"] == "-40.0%"
+    assert paired["ROI GT AbsRel chg"] == "-50.0%" and paired["real AbsRel chg"] == "+20.0%"
+    assert "| paired |" in md.read_text()
+    figure = study.plot_paint_vs_twin(results, tmp_path / "paint_vs_twin.png")
+    assert figure.stat().st_size > 1000
+
+
+def test_a_cached_variant_is_not_fitted_again(tmp_path, monkeypatch):
+    import mirage_gsd.lightning_cli as lightning_cli
+
+    cached = tmp_path / "variants" / "paper" / "result.json"
+    cached.parent.mkdir(parents=True)
+    cached.write_text(json.dumps(_result("paper", 1.0, 2.0)))
+
+    def refuse(argv):
+        raise AssertionError(f"a cached variant was run again: {argv[:1]}")
+
+    monkeypatch.setattr(lightning_cli, "run_lightning_cli", refuse)
+    args = SimpleNamespace(out=tmp_path, world=tmp_path, max_steps=None)
+    got = study.run_variant({"name": "paper"}, {"base": "configs/quickstart.yaml", "max_steps": 5}, args, [])
+    assert got["selectivity"]["paint_drop_pct"] == 1.0
+    with pytest.raises(AssertionError, match="run again"):  # a variant without a result is run
+        study.run_variant({"name": "other"}, {"base": "configs/quickstart.yaml", "max_steps": 5}, args, [])
+
+
+def test_the_shipped_study_names_unique_variants_whose_overlays_exist():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = study.load_study(root / "configs" / "world_study.yaml")
+    names = [v["name"] for v in spec["variants"]]
+    assert {"paper", "no_nkp", "no_hkr"} <= set(names)
+    for variant in spec["variants"]:
+        for overlay in variant.get("configs", []):
+            assert (root / overlay).is_file(), overlay
+
+
+@pytest.mark.parametrize("overlay", ["world_study_paired.yaml", "world_study_paired_objects.yaml"])
+def test_paired_overlays_reach_the_datamodule_and_the_loss(tmp_path, overlay):
+    from pathlib import Path
+
+    import yaml
+
+    from _paths import split_benchmark
+    from mirage_gsd.data.datamodule import MirageDataModule
+    from mirage_gsd.lightning_cli import MirageCLI
+    from mirage_gsd.module import GSDModule
+
+    images, manifest = split_benchmark(tmp_path)
+    base = tmp_path / "tiny.yaml"
+    base.write_text(yaml.safe_dump({"model": {"lora": {"r": 2, "alpha": 4}},
+                                    "data": {"root": str(images), "manifest": str(manifest)},
+                                    "trainer": {"accelerator": "cpu", "default_root_dir": str(tmp_path / "runs")}}))
+    config = Path(__file__).resolve().parents[1] / "configs" / overlay
+    cli = MirageCLI(GSDModule, MirageDataModule, args=["--config", str(base), "--config", str(config)], run=False)
+    assert cli.datamodule.paired_twins is True
+    assert cli.model.loss.weights.objects == (1.0 if "objects" in overlay else 0.0)
