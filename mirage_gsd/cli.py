@@ -186,6 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_export_parser(sub)
     _add_world(sub)
     _add_world_teacher(sub)
+    from mirage_gsd.world.study import add_world_study_parser
+
+    add_world_study_parser(sub)
     from mirage_gsd.demo import add_demo_parser
 
     add_demo_parser(sub)
