@@ -10,6 +10,7 @@ beside it (not as a submodule, so the weights are not registered twice) and give
 - export: :func:`merge_lora` (peft ``merge_and_unload``) leaves plain modules behind, so
   ``backbone.model.save_pretrained(folder)`` writes an ordinary transformers/diffusers checkpoint;
 - small checkpoints: :func:`lora_state_dict` / :func:`load_lora_state_dict` (adapter weights only).
+- sharing the adapter alone: :func:`save_adapter` (peft ``save_pretrained``).
 
 Ablations finetune the whole encoder or decoder instead (``mode="encoder" | "decoder"``); the
 student's own weights then move, so the teacher must be a frozen copy taken before training:
@@ -117,6 +118,19 @@ def merge_lora(backbone: DepthBackbone) -> DepthBackbone:
     backbone.model = peft_model.merge_and_unload()
     del backbone.__dict__[_PEFT_ATTRIBUTE]
     return backbone
+
+
+def save_adapter(backbone: DepthBackbone, folder: str, base_model: str | None = None) -> None:
+    """The adapter alone in peft's format (``adapter_config.json`` + ``adapter_model.safetensors``),
+    for ``PeftModel.from_pretrained(base, folder)``; ``base_model`` is the name the config records."""
+    peft_model = _peft_model(backbone)
+    config = peft_model.peft_config[peft_model.active_adapter]
+    recorded = config.base_model_name_or_path
+    config.base_model_name_or_path = base_model  # not the absolute folder the base happened to load from
+    try:
+        peft_model.save_pretrained(folder, safe_serialization=True)
+    finally:
+        config.base_model_name_or_path = recorded
 
 
 def lora_state_dict(backbone: DepthBackbone) -> dict[str, torch.Tensor]:
