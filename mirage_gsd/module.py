@@ -22,7 +22,7 @@ from mirage_gsd import geometry as G
 from mirage_gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.losses import GSDLoss, autocast_disabled
 from mirage_gsd.metrics.mirage import BackgroundPreservation, DCSCCS
-from mirage_gsd.registry import create_backbone
+from mirage_gsd.registry import create_backbone, portable_pretrained
 
 TABLE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
 OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimizer]
@@ -70,6 +70,9 @@ class GSDModule(LightningModule):
     ):
         super().__init__()
         self.save_hyperparameters(ignore=["loss", "optimizer"])
+        if isinstance((backbone_args or {}).get("pretrained"), str):
+            # the checkpoint names the base as given, a shipped asset relative to the package: runs stay portable
+            self.hparams["backbone_args"] = {**backbone_args, "pretrained": portable_pretrained(backbone_args["pretrained"])}
         self.backbone_name = backbone
         self.student = create_backbone(backbone, **(backbone_args or {}))
         teacher_mode = "encoder" if separate_teacher and finetune == "lora" else finetune
