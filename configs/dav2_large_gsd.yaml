@@ -4,6 +4,8 @@
 # Point the paths at your local copies (no download happens at run time unless a hub id is given):
 #   python -m mirage_gsd instances --root /data/3d-mirage --val-share 0.05
 #   python -m mirage_gsd fit --config configs/dav2_large_gsd.yaml
+# one seed for weights init, LoRA dropout, flips and jitter: a rerun gives the same adapter
+seed_everything: 1337
 model:
   backbone: dpt_dinov2
   backbone_args:

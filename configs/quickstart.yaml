@@ -6,6 +6,8 @@
 # It is the paper's recipe (LoRA r16/alpha32 on the encoder, the paper's loss weights, AdamW, clip
 # 1.0, batch 8, 4:1 negatives, hflip, jitter) scaled to a laptop CPU: 144x192 world images, a
 # small teacher processed at 98 px, one crop per scene and epoch, a higher learning rate.
+# one seed for weights init, LoRA dropout, flips and jitter: a rerun gives the same adapter
+seed_everything: 1337
 model:
   backbone: dpt_dinov2
   backbone_args:

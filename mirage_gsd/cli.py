@@ -206,6 +206,9 @@ def _take_verbose(argv: list[str]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> None:
     argv = _take_verbose(list(sys.argv[1:] if argv is None else argv))
+    from mirage_gsd.console import install_noise_filters
+
+    install_noise_filters()  # known third-party tips, banners and bars off unless --verbose
     if argv and argv[0] in LIGHTNING_COMMANDS:
         from mirage_gsd.lightning_cli import run_lightning_cli
 

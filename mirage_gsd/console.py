@@ -7,7 +7,12 @@ Every table, progress bar, README figure and plot goes through :func:`format_sco
 
 from __future__ import annotations
 
+import logging
 import math
+import os
+import re
+import sys
+import warnings
 
 #: scores printed in units of 1e-4 (the paper's CCS column); their raw values are ~1e-4..1e-3
 SCALED_KEYS = frozenset({"ccs", "D_cluster", "D_avg"})
@@ -42,12 +47,15 @@ def scaled(key: str, value: float) -> float:
 
 def format_score(key: str, value: float) -> str:
     """A score as the tables print it: CCS/D terms x1e-4 with 2 decimals (``0.00044815`` ->
-    ``"4.48"``), BG R^2 with 3, DCS and its d terms with 2; ``"-"`` for NaN/inf."""
+    ``"4.48"``), DCS and its d terms with 2, BG R^2 with 3, anything else with 4 significant
+    digits; ``"-"`` for NaN/inf."""
     if value is None or not math.isfinite(value):
         return "-"
     if key == "bg_r2":
         return f"{value:.3f}"
-    return f"{scaled(key, value):.2f}"
+    if key in LABELS:
+        return f"{scaled(key, value):.2f}"
+    return f"{value:.4g}"
 
 
 def format_change(value: float) -> str:
@@ -55,3 +63,83 @@ def format_change(value: float) -> str:
     if value is None or not math.isfinite(value):
         return "-"
     return f"{value:+.1f}%"
+
+
+# --- third-party noise ---------------------------------------------------------------------------
+
+#: warnings that say nothing about this run (matched at the start of the message, one by one)
+NOISY_WARNINGS = (
+    r"No seed found",  # configs set seed_everything; a random seed is still logged by Lightning
+    r"Starting from v1\.9\.0, `tensorboardX` has been removed",  # the CSV/TensorBoard choice is ours
+    r"`isinstance\(treespec, LeafSpec\)` is deprecated",  # Lightning's _pytree against torch >= 2.9
+    r"The dirpath has changed from",  # --ckpt_path from another run's folder: expected when testing
+    r"You are using a custom batch sampler `SizeBatchSampler`",  # predict's equal-size batches keep every photo
+)
+#: Lightning log lines that are tips or environment banners, not about the run
+NOISY_LOG_LINES = re.compile(
+    r"^(💡 Tip:|(GPU|TPU|HPU|IPU) available:|Seed set to |`weights_only` was not set|"
+    r"You are using a CUDA device .* that has Tensor Cores)"
+)
+# the loggers those lines are logged on (a logger's filter sees its own records, whoever imports
+# first), and the package loggers whose handlers also see their children's
+_LIGHTNING_LOGGERS = (
+    "lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero", "lightning.fabric.utilities.seed",
+    "lightning.pytorch.trainer.connectors.checkpoint_connector", "lightning.pytorch", "lightning.fabric",
+)
+
+
+def verbose() -> bool:
+    """``python -m mirage_gsd --verbose ...`` (``MIRAGE_VERBOSE=1``): show everything."""
+    return os.environ.get("MIRAGE_VERBOSE", "") not in ("", "0")
+
+
+class _DropNoise(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not NOISY_LOG_LINES.match(record.getMessage())
+
+
+_DROP_NOISE = _DropNoise()
+
+
+def install_noise_filters() -> None:
+    """Turn off the known third-party noise (unless :func:`verbose`): the warnings in
+    :data:`NOISY_WARNINGS`, Lightning's tips and banners, transformers/diffusers/hub loading bars.
+    Filters are narrow (by message), so any other warning still shows."""
+    if verbose():
+        return
+    for message in NOISY_WARNINGS:
+        warnings.filterwarnings("ignore", message=message)
+    for name in _LIGHTNING_LOGGERS:
+        logger = logging.getLogger(name)
+        if _DROP_NOISE not in logger.filters:
+            logger.addFilter(_DROP_NOISE)
+        for handler in logger.handlers:  # records of child loggers reach these handlers directly
+            if _DROP_NOISE not in handler.filters:
+                handler.addFilter(_DROP_NOISE)
+    # the "Loading weights" / "Writing model shards" bars: transformers reads this when imported
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    if "transformers" in sys.modules:  # imported already: tell it directly
+        from transformers.utils import logging as transformers_logging
+
+        transformers_logging.disable_progress_bar()
+
+
+# --- the progress bar ----------------------------------------------------------------------------
+
+
+def progress_metrics(metrics: dict) -> dict[str, str]:
+    """Lightning's progress-bar metrics as short, formatted items: ``val/student/ccs`` ->
+    ``{"CCS x1e-4": "4.48"}``, ``train/loss`` -> ``{"loss": "0.512"}``; ``v_num`` dropped (the
+    run folder says it), so the bar stays on one line at 80 columns."""
+    shown: dict[str, str] = {}
+    for name, value in metrics.items():
+        if name == "v_num":
+            continue
+        key = str(name).rsplit("/", 1)[-1]
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            shown[key] = str(value)
+            continue
+        shown[score_label(key) if key in LABELS else key] = format_score(key, number) if key in LABELS else f"{number:.3f}"
+    return shown

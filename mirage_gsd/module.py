@@ -230,7 +230,9 @@ class GSDModule(LightningModule):
 
     def on_test_epoch_end(self) -> None:
         table = self._finish("test")
-        print_table(table, title=f"3D-Mirage test ({table['student']['n']} instances)")
+        folder = self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir  # on every rank: it broadcasts
+        print_table(table, title=f"3D-Mirage test ({table['student']['n']} instances)",
+                    json_path=Path(folder) / "mirage_test.json")
 
     @rank_zero_only
     def _write_table(self, stage: str, table: dict, points: dict | None = None) -> None:
@@ -264,23 +266,35 @@ class GSDModule(LightningModule):
             )
 
 
-def teacher_student_table(title: str, source: dict, columns, changes: list[str], change_label: str = "delta %"):
-    """A rich table: teacher and student rows of ``source[who][key]``, then a row of changes."""
+def teacher_student_table(title: str, source: dict, columns, changes: list[str], change_label: str = "change",
+                          caption: str | None = None):
+    """A rich table: teacher and student rows of ``source[who][key]``, then a row of changes.
+
+    Headers and cells come from :mod:`mirage_gsd.console` (CCS and D terms x1e-4, two-line
+    headers), so seven score columns fit 80 terminal columns."""
     from rich.table import Table
 
-    view = Table(title=title)
-    view.add_column("model")
+    from mirage_gsd.console import format_score, score_label
+
+    view = Table(title=title, caption=caption)
+    view.add_column("", no_wrap=True)
     for key in columns:
-        view.add_column(key, justify="right")
+        view.add_column(score_label(key, multiline=True), justify="right", no_wrap=True)
     for who in ("teacher", "student"):
-        view.add_row(who, *(f"{source[who][k]:.4g}" for k in columns))
+        view.add_row(who, *(format_score(k, source[who][k]) for k in columns))
     view.add_row(change_label, *changes)
     return view
 
 
-def print_table(table: dict, title: str = "3D-Mirage") -> None:
-    """Teacher, student and relative change as a rich table (the paper's Table 1 layout)."""
+def print_table(table: dict, title: str = "3D-Mirage", json_path: str | Path | None = None) -> None:
+    """Teacher, student and relative change as a rich table (the paper's Table 1 layout), with the
+    prediction size and where the full-precision JSON went."""
     from rich.console import Console
 
-    changes = [f"{table['delta_pct'][k]:+.1f}" for k in TABLE_KEYS]
-    Console().print(teacher_student_table(title, table, TABLE_KEYS, changes))
+    from mirage_gsd.console import format_change
+
+    changes = [format_change(table["delta_pct"][k]) for k in TABLE_KEYS]
+    size = table.get("prediction_size")
+    notes = [f"{size[0]}x{size[1]} predictions" if size else None, f"full precision: {json_path}" if json_path else None]
+    caption = "; ".join(n for n in notes if n) or None
+    Console().print(teacher_student_table(title, table, TABLE_KEYS, changes, caption=caption))

@@ -1,0 +1,143 @@
+"""The console: scores as x1e-4 where the paper prints them so, tables that fit 80 columns, a one-line
+progress bar, and third-party noise off unless --verbose (in-process filters and a real CLI run)."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+import yaml
+from rich.console import Console
+
+from mirage_gsd import console
+from mirage_gsd.module import TABLE_KEYS, teacher_student_table
+
+from _paths import split_benchmark
+
+REPO = Path(__file__).resolve().parents[1]
+# what must never reach a default run's console (issue 9's list)
+NOISE = ("No seed found", "Tip:", "tensorboardX", "LeafSpec", "dirpath has changed", "weights_only",
+         "Loading weights", "GPU available", "Test metric", "DataLoader 0")
+
+
+def test_small_scores_are_shown_x1e4_and_the_rest_as_the_tables_print_them():
+    assert console.format_score("ccs", 0.00044815) == "4.48"
+    assert console.format_score("D_cluster", 0.000858) == "8.58"
+    assert console.format_score("dcs", 11.4401) == "11.44"
+    assert console.format_score("bg_r2", 0.97312) == "0.973"
+    assert console.format_score("roi_absrel", 0.05703) == "0.05703"
+    assert console.format_score("ccs", math.nan) == "-"
+    assert console.score_label("ccs") == "CCS x1e-4" and console.score_label("dcs") == "DCS"
+    assert console.score_label("D_avg", multiline=True) == "D_avg\nx1e-4"
+    assert console.format_change(-47.66) == "-47.7%" and console.format_change(math.inf) == "-"
+
+
+def test_progress_bar_items_are_short_and_scaled():
+    shown = console.progress_metrics({"v_num": 3, "train/loss": 1.60812, "val/student/dcs": 94.512,
+                                      "val/student/ccs": 0.00072017})
+    assert shown == {"loss": "1.608", "DCS": "94.51", "CCS x1e-4": "7.20"}
+
+
+def test_teacher_student_table_fits_80_columns():
+    row = {"d_cluster": 8.12, "d_avg": 3.31, "dcs": 11.44, "D_cluster": 0.00051, "D_avg": 0.00035,
+           "ccs": 0.000858, "bg_r2": 0.973}
+    table = {"teacher": row, "student": {k: v / 2 for k, v in row.items()}}
+    view = teacher_student_table("3D-Mirage test (196 instances)", table, TABLE_KEYS, ["-50.0%"] * len(TABLE_KEYS),
+                                 caption="144x192 predictions; full precision: runs/x/mirage_test.json")
+    screen = Console(width=80, record=True, file=open(os.devnull, "w"))
+    screen.print(view)
+    lines = screen.export_text().splitlines()
+    assert max(len(line) for line in lines) <= 80
+    text = "\n".join(lines)
+    assert "…" not in text and "x1e-4" in text and "8.58" in text and "4.29" in text  # CCS teacher, student
+
+
+@pytest.fixture
+def quiet(monkeypatch):
+    """Install the filters in a sandbox: warning filters and logging filters are restored after."""
+    monkeypatch.delenv("MIRAGE_VERBOSE", raising=False)
+    loggers = [logging.getLogger(name) for name in console._LIGHTNING_LOGGERS]
+    with warnings.catch_warnings():
+        yield
+        for logger in loggers:
+            logger.removeFilter(console._DROP_NOISE)
+            for handler in logger.handlers:
+                handler.removeFilter(console._DROP_NOISE)
+
+
+class Collect(logging.Handler):
+    def __init__(self):
+        super().__init__(logging.INFO)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(record.getMessage())
+
+
+def test_known_noise_is_filtered_by_message_and_the_rest_still_shows(quiet):
+    # a handler on Lightning's package logger, as Lightning installs one: child records reach it directly
+    collect = Collect()
+    package = logging.getLogger("lightning.pytorch")
+    package.addHandler(collect)
+    level, package.level = package.level, logging.INFO
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("default")
+            console.install_noise_filters()  # after simplefilter, as a run has it: filters are prepended
+            warnings.warn("No seed found, seed set to 42")
+            warnings.warn("The dirpath has changed from 'a' to 'b', therefore ...")
+            warnings.warn("something the user must see")
+        rank_zero = logging.getLogger("lightning.pytorch.utilities.rank_zero")
+        for message in ("💡 Tip: For seamless cloud logging ...", "GPU available: False, used: False",
+                        "saved runs/checkpoints/final.ckpt"):
+            rank_zero.info(message)
+    finally:
+        package.removeHandler(collect)
+        package.level = level
+    assert [str(w.message) for w in caught] == ["something the user must see"]
+    assert collect.lines == ["saved runs/checkpoints/final.ckpt"]
+
+
+def test_verbose_keeps_everything(monkeypatch):
+    monkeypatch.setenv("MIRAGE_VERBOSE", "1")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")
+        console.install_noise_filters()
+        warnings.warn("No seed found, seed set to 42")
+    assert len(caught) == 1
+
+
+def test_a_cli_run_prints_no_third_party_noise_and_an_80_column_table(tmp_path):
+    images, manifest = split_benchmark(tmp_path)
+    config = {
+        "model": {"backbone": "dpt_dinov2", "lora": {"r": 4, "alpha": 8}},
+        "data": {"root": str(images), "manifest": str(manifest), "batch_size": 2, "full_size": [42, 56],
+                 "crop_size": [42, 56]},
+        "trainer": {"accelerator": "cpu", "default_root_dir": str(tmp_path / "runs"), "enable_model_summary": False,
+                    "max_steps": 2, "limit_val_batches": 1},
+    }
+    config_path = tmp_path / "tiny.yaml"
+    config_path.write_text(yaml.safe_dump(config))
+    env = {**os.environ, "COLUMNS": "80", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env.pop("MIRAGE_VERBOSE", None)
+    outputs = []
+    for command in (["fit", "--config", str(config_path)],
+                    ["test", "--config", str(config_path), "--ckpt_path", str(tmp_path / "runs" / "checkpoints" / "last.ckpt")]):
+        done = subprocess.run([sys.executable, "-m", "mirage_gsd", *command], cwd=REPO, env=env, capture_output=True,
+                              text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        outputs.append(done.stdout + done.stderr)
+    for text in outputs:
+        assert not [noise for noise in NOISE if noise in text], text[-3000:]
+    # one checkpoints folder for the run: best, last and final side by side
+    assert sorted(p.name for p in (tmp_path / "runs" / "checkpoints").iterdir())[-2:] == ["final.ckpt", "last.ckpt"]
+    assert not list((tmp_path / "runs").rglob("lightning_logs/*/checkpoints"))
+    table = [line for line in outputs[1].splitlines() if line.startswith(("┃", "│", "┏", "└"))]
+    assert table and max(len(line) for line in table) <= 80
+    assert any("x1e-4" in line for line in table)
