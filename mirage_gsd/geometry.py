@@ -53,9 +53,14 @@ def _host_reads_are_free(x: torch.Tensor) -> bool:
 # --- second-order response -------------------------------------------------------------------
 
 def second_differences(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(dxx, dyy)`` of ``x`` (B, 1, H, W) with [1, -2, 1] kernels and replicate padding."""
+    """``(dxx, dyy)`` of ``x`` (B, 1, H, W) with [1, -2, 1] kernels and replicate padding.
+
+    ``kornia.filters.filter2d`` with these kernels and ``border_type="replicate"`` gives the same
+    maps (max difference 2.4e-7 in float32, 4.4e-16 in float64; a test checks it) but took 6-21x
+    longer on 8x518x686, one thread (float32 24-59 ms here against 518-584 ms;
+    ``bench/kornia_ops.py``), so the shifted slices of one replicate-padded copy stay.
+    """
     check_map(x, "x")
-    # Shifted slices of one replicate-padded copy: the same as a 3-tap filter2d, several times faster.
     padded = F.pad(x, (1, 1, 1, 1), mode="replicate")
     center = padded[..., 1:-1, 1:-1]
     # (next - 2 center) + previous, in place and with one doubled centre: each full-size pass counts
@@ -260,10 +265,11 @@ def _running_or(mask: torch.Tensor, size: int, dim: int) -> torch.Tensor:
 def binary_dilate(mask: torch.Tensor, size: int) -> torch.Tensor:
     """Binary dilation of ``mask`` (B, C, H, W) by a ``size x size`` square -> bool (B, C, H, W).
 
-    Equal to ``kornia.morphology.dilation`` with a flat square kernel (a test checks it against
-    OpenCV), computed on bool maps as a row OR then a column OR over doubling windows: each axis
-    costs about log2(size) byte-wide ORs, some 50x less than a max-pool at 518x686 on the CPU.
-    ``size`` is odd; every channel is dilated on its own.
+    Equal to ``kornia.morphology.dilation`` with a flat square kernel (tests check it against
+    kornia and OpenCV), computed on bool maps as a row OR then a column OR over doubling windows:
+    each axis costs about log2(size) byte-wide ORs. On 8x518x686 with a 15x15 square, one thread
+    (``bench/kornia_ops.py``): 3 ms, against 1.5-1.8 s for a max-pool and 2.8-3.1 s for
+    ``kornia.morphology.dilation``. ``size`` is odd; every channel is dilated on its own.
     """
     if not isinstance(mask, torch.Tensor) or mask.ndim != 4:
         shape = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__

@@ -483,3 +483,24 @@ def test_batched_calls_equal_per_sample_calls():
     for i in range(3):
         single = G.resample_to_crop(sample(x, i), boxes[i : i + 1], sizes[i : i + 1], (5, 7))
         np.testing.assert_allclose(out[i : i + 1].numpy(), single.numpy(), rtol=1e-12, atol=1e-12)
+
+
+def test_second_differences_equal_kornia_filter2d_with_replicate_border():
+    # the design card's library op, kept out of the hot path only for speed (bench/kornia_ops.py)
+    import kornia
+
+    x = torch.rand(3, 1, 17, 23, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    along_x = torch.tensor([[[0.0, 0.0, 0.0], [1.0, -2.0, 1.0], [0.0, 0.0, 0.0]]], dtype=torch.float64)
+    dxx, dyy = G.second_differences(x)
+    torch.testing.assert_close(dxx, kornia.filters.filter2d(x, along_x, border_type="replicate"), rtol=0, atol=1e-14)
+    torch.testing.assert_close(dyy, kornia.filters.filter2d(x, along_x.transpose(1, 2), border_type="replicate"),
+                               rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("size", [3, 7, 15])
+def test_binary_dilate_equals_kornia_morphology_dilation(size):
+    import kornia
+
+    masks = torch.rand(2, 1, 31, 40, generator=torch.Generator().manual_seed(size)) > 0.9
+    expected = kornia.morphology.dilation(masks.float(), torch.ones(size, size)) > 0.5
+    assert torch.equal(G.binary_dilate(masks, size), expected)
