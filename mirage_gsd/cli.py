@@ -204,22 +204,52 @@ def _take_verbose(argv: list[str]) -> list[str]:
     return argv
 
 
-def main(argv: list[str] | None = None) -> None:
-    argv = _take_verbose(list(sys.argv[1:] if argv is None else argv))
-    from mirage_gsd.console import install_noise_filters
+#: what a user's input (a file, a folder, an option) raises: shown as one line, exit 2
+USER_ERRORS = (ValueError, OSError, KeyError)
+USER_ERROR_EXIT = 2
 
-    install_noise_filters()  # known third-party tips, banners and bars off unless --verbose
+
+def _verbose() -> bool:
+    return os.environ.get("MIRAGE_VERBOSE", "") not in ("", "0")
+
+
+def _one_line(error: BaseException) -> str:
+    # a KeyError's str() is the repr of its message; the code here raises KeyError with a sentence
+    text = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
+    if isinstance(error, OSError) and error.filename and str(error.filename) not in text:
+        text = f"{error.filename}: {error.strerror or text}"
+    return " ".join(str(text).split()) or type(error).__name__
+
+
+def _run(argv: list[str]) -> int:
     if argv and argv[0] in LIGHTNING_COMMANDS:
         from mirage_gsd.lightning_cli import run_lightning_cli
 
         run_lightning_cli(argv)
-        return
+        return 0
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
-        sys.exit(0)
-    sys.exit(args.handler(args))
+        return 0
+    return args.handler(args)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run one command; a user error ends it with one line on stderr and exit 2 (``--verbose``:
+    the full traceback instead)."""
+    argv = _take_verbose(list(sys.argv[1:] if argv is None else argv))
+    from mirage_gsd.console import install_noise_filters
+
+    install_noise_filters()  # known third-party tips, banners and bars off unless --verbose
+    try:
+        code = _run(argv)
+    except USER_ERRORS as error:
+        if _verbose():
+            raise
+        print(f"error: {_one_line(error)} (--verbose shows the traceback)", file=sys.stderr)
+        sys.exit(USER_ERROR_EXIT)
+    sys.exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover

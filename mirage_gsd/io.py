@@ -29,7 +29,7 @@ import numpy as np
 
 PathLike = str | os.PathLike
 
-__all__ = ["ImageDecodeError", "check_complete", "load_image", "load_map", "load_mask"]
+__all__ = ["ImageDecodeError", "check_complete", "load_image", "load_map", "load_mask", "read_checkpoint"]
 
 _JPEG_START, _JPEG_SCAN, _JPEG_END = b"\xff\xd8", b"\xff\xda", b"\xff\xd9"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -232,3 +232,26 @@ def load_mask(path: PathLike) -> np.ndarray:
         # alpha is opaque everywhere in most files: only the colour channels carry the mask
         pixels = pixels[:, :, :3].max(axis=2)
     return pixels != 0
+
+
+def read_checkpoint(path: PathLike, option: str | None = None) -> dict:
+    """A Lightning checkpoint as a dict (on the CPU), or a ``ValueError`` naming the file.
+
+    A missing, truncated or foreign file fails inside ``torch.load`` with whatever the unpickler
+    met first (``invalid load key``, ``invalid literal for int()``, a zip error); the message here
+    says which file and that it is not a checkpoint. ``option`` (e.g. ``"ckpt_path"``) prefixes it.
+    """
+    import torch
+
+    path = Path(path)
+    where = f"{option}: {path}" if option else str(path)
+    if not path.is_file():
+        raise ValueError(f"{where}: no such checkpoint file")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # noqa: BLE001 - any failure to unpickle means "not a checkpoint"
+        detail = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ValueError(f"{where}: not a readable checkpoint ({detail[:120]})") from None
+    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
+        raise ValueError(f"{where}: not a Lightning checkpoint (no 'state_dict')")
+    return checkpoint

@@ -4,22 +4,46 @@ Configs inject the backbone, LoRA settings, loss weights, optimizer and data (``
 ``init_args``); an ablation is a YAML file. Defaults that reproduce the paper: AdamW 1e-4 with
 weight decay 0.01 (the module's default optimizer), gradient clipping at 1.0, one epoch, a rich
 progress bar and the best checkpoint chosen on the validation split's student DCS.
+
+With ``--ckpt_path`` the checkpoint and the config meet by one rule (:meth:`MirageCLI._parse_ckpt_path`):
+what the trained tensors depend on (backbone and its arguments, finetuning mode, LoRA settings,
+the loss's gate shape) comes from the checkpoint, and a config that asks for something else is
+refused in one line naming both values; everything else (output folders, evaluation options,
+loss weights) is the config's. The loss settings travel in the checkpoint's hyper-parameters.
+
+Under DDP, Lightning relaunches ``python -m mirage_gsd`` once per extra rank with ``sys.argv``:
+:func:`run_lightning_cli` puts the user's arguments there for the run.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import os
 import sys
+import tempfile
 from pathlib import Path
+from typing import Any
 
+from jsonargparse import Namespace
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint, RichProgressBar
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.utilities import rank_zero_info
 
 from mirage_gsd.console import install_noise_filters, progress_metrics, verbose
 from mirage_gsd.data.datamodule import MirageDataModule
+from mirage_gsd.io import read_checkpoint
+from mirage_gsd.lora import LoRASettings
+from mirage_gsd.losses import GSDLoss
 from mirage_gsd.module import GSDModule
 from mirage_gsd.predict import PredictionWriter, check_output_folder, resolve_images
+from mirage_gsd.registry import portable_pretrained
+
+#: model options the checkpoint's tensors depend on: taken from the checkpoint, never overridden
+FIXED_MODEL_KEYS = ("backbone", "backbone_args", "finetune", "lora", "separate_teacher")
+#: loss options that shape the plane gate's tensors
+LOSS_SHAPE_KEYS = ("mode", "planes", "gate_hidden")
+DEFAULT_LOSS_CLASS = f"{GSDLoss.__module__}.{GSDLoss.__qualname__}"
 
 
 class FinalCheckpoint(Callback):
@@ -40,6 +64,123 @@ class FinalCheckpoint(Callback):
     def on_exception(self, trainer, pl_module, exception) -> None:
         if trainer.state.fn == "fit" and trainer.global_step > 0:
             self._save(trainer)
+
+
+class BadDataReport(Callback):
+    """At each epoch's end, one summary line of the items the datamodule skipped (each was named once)."""
+
+    def _summarize(self, trainer, stage: str) -> None:
+        log = getattr(trainer.datamodule, "skip_log", None)
+        if log is not None:
+            log.summarize(stage, trainer.current_epoch)
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        self._summarize(trainer, "train")
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        if not trainer.sanity_checking:
+            self._summarize(trainer, "val")
+
+    def on_test_epoch_end(self, trainer, pl_module) -> None:
+        self._summarize(trainer, "test")
+
+
+# --- checkpoint vs config ------------------------------------------------------------------------
+
+
+def _plain(value: Any) -> Any:
+    """jsonargparse Namespaces and dataclasses as plain dicts, for comparing and reporting."""
+    if isinstance(value, Namespace):
+        return _plain(value.as_dict())
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _normalized(key: str, value: Any) -> Any:
+    """A fixed model option in one form: LoRA settings with their defaults filled in, the base
+    model's path as a checkpoint records it."""
+    value = _plain(value)
+    if key == "lora":
+        return dataclasses.asdict(LoRASettings(**(value or {})))
+    if key == "backbone_args":
+        value = dict(value or {})
+        if isinstance(value.get("pretrained"), str):
+            value["pretrained"] = portable_pretrained(value["pretrained"])
+        return value
+    return value
+
+
+def _loss_shape(config: Any) -> dict:
+    """``class_path`` and the gate-shaping options of a loss config (None = the default GSDLoss)."""
+    config = _plain(config) or {}
+    class_path = config.get("class_path", DEFAULT_LOSS_CLASS)
+    given = config.get("init_args") or {}
+    shape = {"class_path": class_path}
+    if class_path == DEFAULT_LOSS_CLASS:
+        defaults = inspect.signature(GSDLoss.__init__).parameters
+        shape.update({k: given.get(k, defaults[k].default) for k in LOSS_SHAPE_KEYS})
+    else:
+        shape.update({k: given[k] for k in LOSS_SHAPE_KEYS if k in given})
+    return shape
+
+
+def _first_difference(saved: Any, given: Any, name: str) -> tuple[str, Any, Any]:
+    """The dotted option name and the two values where ``saved`` and ``given`` first differ."""
+    if isinstance(saved, dict) and isinstance(given, dict):
+        for key in sorted(set(saved) | set(given)):
+            if saved.get(key) != given.get(key):
+                return _first_difference(saved.get(key), given.get(key), f"{name}.{key}")
+    return name, saved, given
+
+
+def _refuse(ckpt_path: str, name: str, saved: Any, given: Any) -> None:
+    raise ValueError(f"{name}: {ckpt_path} was trained with {saved!r} but the config asks for {given!r}; "
+                     f"drop the option or use a checkpoint trained with it")
+
+
+def reconcile_checkpoint(ckpt_path: str, hparams: dict, model: Namespace, defaults: Namespace) -> dict:
+    """The model options a checkpoint's ``hparams`` must set in the user's ``model`` config.
+
+    A fixed option left at its default takes the checkpoint's value; one the user set to something
+    else is refused (``ValueError`` naming the option and both values). Options that may change
+    (output folders, evaluation settings) are never taken from the checkpoint.
+    """
+    updates: dict[str, Any] = {}
+    for key in FIXED_MODEL_KEYS:
+        if key not in hparams:
+            continue
+        saved, given = _normalized(key, hparams[key]), _normalized(key, model.get(key))
+        if saved == given:
+            continue
+        if given == _normalized(key, defaults.get(key)):
+            updates[key] = _plain(hparams[key])
+            continue
+        _refuse(ckpt_path, *_first_difference(saved, given, f"model.{key}"))
+    if "loss" in hparams:
+        saved_loss = _plain(hparams["loss"])
+        given_loss = _plain(model.get("loss"))
+        if given_loss is None:  # the default config: the checkpoint's loss, weights and all
+            if saved_loss is not None:
+                updates["loss"] = saved_loss
+        elif _loss_shape(saved_loss) != _loss_shape(given_loss):
+            _refuse(ckpt_path, *_first_difference(_loss_shape(saved_loss), _loss_shape(given_loss), "model.loss"))
+    return updates
+
+
+def _check_writable(option: str, folder: str | os.PathLike | None) -> None:
+    """Refuse an output folder that cannot be created or written, in one line, before any work."""
+    path = Path(folder) if folder is not None else Path.cwd()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as err:
+        raise ValueError(f"{option}: cannot write to {path} ({err.strerror or err})") from None
 
 
 class RunCheckpoint(ModelCheckpoint):
@@ -92,9 +233,30 @@ class MirageCLI(LightningCLI):
             }
         )
 
+    def _parse_ckpt_path(self) -> None:
+        """Merge ``--ckpt_path``'s hyper-parameters into the config by the module docstring's rule
+        (Lightning's own version lets the checkpoint override every model option silently)."""
+        subcommand = self.config.get("subcommand")
+        if not subcommand:
+            return
+        ckpt_path = self.config[subcommand].get("ckpt_path")
+        if not ckpt_path:
+            return
+        checkpoint = read_checkpoint(ckpt_path, option="ckpt_path")
+        hparams = {k: v for k, v in (checkpoint.get("hyper_parameters") or {}).items() if not k.startswith("_")}
+        if not hparams:
+            return
+        defaults = self._subcommand_parsers[subcommand].get_defaults().model
+        updates = reconcile_checkpoint(str(ckpt_path), hparams, self.config[subcommand].model, defaults)
+        if updates:
+            self.config = self.parser.parse_object({subcommand: {"model": updates}}, self.config)
+
     def before_instantiate_classes(self) -> None:
-        if self.subcommand == "predict":
-            config = self.config["predict"]
+        subcommand = self.config.get("subcommand")
+        if not subcommand:
+            return
+        config = self.config[subcommand]
+        if subcommand == "predict":
             # a bad --writer.out or --data.predict_root fails before the model loads
             check_output_folder(config["writer"]["out"])
             if config["data"].get("predict_root") is not None:
@@ -102,6 +264,17 @@ class MirageCLI(LightningCLI):
             # predicting writes depth maps only: no lightning_logs/version_N, no config.yaml
             config["trainer"]["logger"] = False
             self.save_config_callback = None
+            return
+        _check_writable("trainer.default_root_dir", config.trainer.get("default_root_dir"))
+        if config.model.get("results_dir"):
+            _check_writable("model.results_dir", config.model.results_dir)
+
+    def after_instantiate_classes(self) -> None:
+        super().after_instantiate_classes()
+        subcommand = self.config.get("subcommand")
+        if subcommand and self.model is not None:
+            # the loss settings travel in the checkpoint: `test` rebuilds the gate the adapters were trained with
+            self.model.hparams["loss"] = _plain(self.config[subcommand].model.get("loss"))
 
     def validate(self, model, datamodule=None, **kwargs):
         """``trainer.validate`` without Lightning's metric table (ours is printed), unless --verbose."""
@@ -117,15 +290,18 @@ class MirageCLI(LightningCLI):
 
 
 def run_lightning_cli(argv: list[str]) -> MirageCLI:
+    """Run one LightningCLI subcommand with ``argv`` (``["fit", "--config", ...]``).
+
+    ``sys.argv`` holds ``argv`` for the run: Lightning's DDP launcher starts the other ranks as
+    ``python -m mirage_gsd`` with ``sys.argv[1:]``, and LightningCLI then reads only that.
+    """
     install_noise_filters()
-    # LightningCLI warns when both `args` and sys.argv carry arguments; ours come only from `argv`
-    saved, sys.argv = sys.argv, sys.argv[:1]
+    saved, sys.argv = sys.argv, [sys.argv[0], *argv]
     try:
         return MirageCLI(
             GSDModule,
             MirageDataModule,
-            args=argv,
-            trainer_defaults={"callbacks": [QuietProgressBar(), FinalCheckpoint()]},
+            trainer_defaults={"callbacks": [QuietProgressBar(), FinalCheckpoint(), BadDataReport()]},
             save_config_kwargs={"overwrite": True},
             auto_configure_optimizers=False,
         )

@@ -9,11 +9,15 @@ BG R^2 for student and teacher on the benchmark's fixed instances and report the
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any, Callable, Iterable, Literal
 
+import numpy as np
 import torch
 from lightning.pytorch import LightningModule
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_only
@@ -22,7 +26,7 @@ from mirage_gsd import geometry as G
 from mirage_gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.losses import GSDLoss, autocast_disabled
 from mirage_gsd.metrics.mirage import BackgroundPreservation, DCSCCS
-from mirage_gsd.registry import create_backbone, portable_pretrained
+from mirage_gsd.registry import create_backbone, get_backbone_class, portable_pretrained
 
 TABLE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
 OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimizer]
@@ -74,16 +78,19 @@ class GSDModule(LightningModule):
             # the checkpoint names the base as given, a shipped asset relative to the package: runs stay portable
             self.hparams["backbone_args"] = {**backbone_args, "pretrained": portable_pretrained(backbone_args["pretrained"])}
         self.backbone_name = backbone
+        _check_backbone_args(backbone, backbone_args)
         self.student = create_backbone(backbone, **(backbone_args or {}))
         teacher_mode = "encoder" if separate_teacher and finetune == "lora" else finetune
         if teacher_mode != "lora":
             self.teacher = make_teacher(self.student, "encoder")  # a frozen copy, taken before any change
         if isinstance(lora, dict):  # hyper-parameters of CLI-made checkpoints hold plain dicts
-            lora = LoRASettings(**lora)
+            lora = lora_settings(lora)
         configure_finetuning(self.student, finetune, lora or LoRASettings())
         if teacher_mode == "lora":
             self.teacher = make_teacher(self.student, "lora")
         self.finetune = finetune
+        if isinstance(loss, dict):  # a checkpoint's loss settings ({class_path, init_args}, see lightning_cli.py)
+            loss = loss_from_config(loss)
         self.loss = loss or GSDLoss()
         self.optimizer_factory = optimizer
         self.loss_space = loss_space
@@ -96,6 +103,7 @@ class GSDModule(LightningModule):
                 self._metrics[f"{stage}_{who}_dcs"] = DCSCCS()
                 self._metrics[f"{stage}_{who}_bg"] = BackgroundPreservation()
         self.last_results: dict[str, dict] = {}
+        self._trajectory_seed: int | None = None
 
     # --- predictions -------------------------------------------------------------------------
 
@@ -120,6 +128,14 @@ class GSDModule(LightningModule):
         rank_zero_info(trainable_summary(self.student, f"{self.backbone_name} {label}"))
         gate = sum(p.numel() for p in self.loss.parameters())
         rank_zero_info(f"plane gate: {gate:,} parameters")
+        if self._trajectory_seed is None:  # a resumed run keeps the seed its checkpoint holds
+            self._trajectory_seed = int(os.environ.get("PL_GLOBAL_SEED", 0))
+
+    def on_train_batch_start(self, batch: dict, batch_idx: int) -> None:
+        # each step's randomness (LoRA dropout, the loss's random ring halves) depends only on
+        # (seed, epoch, batch, rank): a resumed run and any num_workers draw what an uninterrupted run drew
+        seed = self._trajectory_seed if self._trajectory_seed is not None else 0
+        torch.manual_seed(step_seed(seed, self.current_epoch, batch_idx, self.global_rank))
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         views = {}
@@ -149,6 +165,8 @@ class GSDModule(LightningModule):
     # --- evaluation --------------------------------------------------------------------------
 
     def _eval_step(self, batch: dict, stage: str) -> None:
+        if not batch["id"]:  # every item of the batch was unreadable (the datamodule named them)
+            return
         crop_size = tuple(batch["crop"].shape[-2:])
         roi = batch["crop_roi"]
         preds = {}
@@ -217,7 +235,9 @@ class GSDModule(LightningModule):
                 if math.isfinite(value):
                     self.log(f"{stage}/{who}/{key}", value, sync_dist=False, prog_bar=(who == "student" and key in ("dcs", "ccs")))
         self.last_results[stage] = table
-        self._write_table(stage, table, points)
+        # the folder on every rank: trainer.log_dir broadcasts, so it must not be read in rank-zero-only code
+        folder = self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir
+        self._write_table(Path(folder), stage, table, points)
         return table
 
     def on_validation_epoch_end(self) -> None:
@@ -231,13 +251,13 @@ class GSDModule(LightningModule):
     def on_test_epoch_end(self) -> None:
         table = self._finish("test")
         folder = self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir  # on every rank: it broadcasts
-        print_table(table, title=f"3D-Mirage test ({table['student']['n']} instances)",
-                    json_path=Path(folder) / "mirage_test.json")
+        if self.global_rank == 0:
+            print_table(table, title=f"3D-Mirage test ({table['student']['n']} instances)",
+                        json_path=Path(folder) / "mirage_test.json")
 
     @rank_zero_only
-    def _write_table(self, stage: str, table: dict, points: dict | None = None) -> None:
-        folder = self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir
-        path = Path(folder) / f"mirage_{stage}.json"
+    def _write_table(self, folder: Path, stage: str, table: dict, points: dict | None = None) -> None:
+        path = folder / f"mirage_{stage}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(table, indent=1))
         if points and stage == "test":
@@ -252,9 +272,13 @@ class GSDModule(LightningModule):
         """Keep only trained tensors (adapters, gate, finetuned group); the base is in the config."""
         trained = {name for name, p in self.named_parameters() if p.requires_grad}
         checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items() if k in trained}
-        checkpoint["mirage_gsd"] = {"backbone": self.backbone_name, "finetune": self.finetune, "trained_keys": len(trained)}
+        checkpoint["mirage_gsd"] = {"backbone": self.backbone_name, "finetune": self.finetune, "trained_keys": len(trained),
+                                    "trajectory_seed": self._trajectory_seed}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
+        seed = checkpoint.get("mirage_gsd", {}).get("trajectory_seed")
+        if seed is not None:
+            self._trajectory_seed = int(seed)
         expected = {name for name, p in self.named_parameters() if p.requires_grad}
         got = set(checkpoint.get("state_dict", {}))
         missing = expected - got
@@ -264,6 +288,43 @@ class GSDModule(LightningModule):
                 f"(e.g. {sorted(missing)[:2]}); was it written for backbone "
                 f"{checkpoint.get('mirage_gsd', {}).get('backbone')!r}?"
             )
+
+
+def step_seed(seed: int, epoch: int, batch_idx: int, rank: int) -> int:
+    """A 63-bit torch seed for one training step, well mixed from its four coordinates."""
+    return int(np.random.SeedSequence([seed % 2**32, epoch, batch_idx, rank]).generate_state(2, np.uint64)[0] >> 1)
+
+
+def lora_settings(options: dict) -> LoRASettings:
+    """``LoRASettings`` from a dict, an unknown key refused in one line naming ``model.lora``."""
+    known = [field.name for field in dataclasses.fields(LoRASettings)]
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise ValueError(f"model.lora: unknown option(s) {', '.join(map(repr, unknown))} (LoRA takes {', '.join(known)})")
+    return LoRASettings(**options)
+
+
+def _check_backbone_args(backbone: str, backbone_args: dict | None) -> None:
+    """Refuse a typo in ``model.backbone_args`` in one line, before the backbone is built."""
+    if not backbone_args:
+        return
+    parameters = inspect.signature(get_backbone_class(backbone).__init__).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return  # the adapter forwards unknown options itself
+    known = [name for name in parameters if name != "self"]
+    unknown = sorted(set(backbone_args) - set(known))
+    if unknown:
+        raise ValueError(f"model.backbone_args: {backbone!r} takes no option {', '.join(map(repr, unknown))} "
+                         f"(it takes {', '.join(known)})")
+
+
+def loss_from_config(config: dict) -> torch.nn.Module:
+    """The loss a ``{class_path, init_args}`` dict describes (how a checkpoint keeps its loss settings)."""
+    from jsonargparse import ArgumentParser
+
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_argument("--loss", type=GSDLoss)
+    return parser.instantiate_classes(parser.parse_object({"loss": config})).loss
 
 
 def teacher_student_table(title: str, source: dict, columns, changes: list[str], change_label: str = "change",

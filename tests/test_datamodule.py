@@ -13,13 +13,12 @@ import numpy as np
 import pytest
 import torch
 from lightning.fabric.utilities.exceptions import MisconfigurationException
-from torch.utils.data import DistributedSampler
 
 from mirage_gsd.annotations import Scene, Surface, load_scene
 from mirage_gsd.data.datamodule import MirageDataModule, ViewRenderer, collate_views, surface_masks
 from mirage_gsd.data.instances import make_instances, read_manifest, write_manifest
 from mirage_gsd.data.negatives import NegativesDataset, find_images
-from mirage_gsd.data.sampler import InterleavedBatchSampler
+from mirage_gsd.data.sampler import InterleavedBatchSampler, ShardSampler
 from mirage_gsd.io import load_image
 
 from _paths import FIXTURE_ROOT
@@ -438,4 +437,6 @@ def test_ddp_shards_by_rank_and_refuses_lightning_sampler_injection(data):
     loader = module.train_dataloader()
     assert (loader.batch_sampler.num_replicas, loader.batch_sampler.rank) == (2, 1) and len(loader) == 5
     val = module.val_dataloader()
-    assert isinstance(val.sampler, DistributedSampler) and val.sampler.rank == 1
+    # rank 1 of 2 gets every second instance and no padded duplicate (a synced score counts each once)
+    assert isinstance(val.sampler, ShardSampler)
+    assert list(val.sampler) == list(range(1, len(module.val_dataset), 2))

@@ -25,9 +25,13 @@ augmented. Epochs reach the datasets through the batch sampler: Lightning calls
 ``TrainDataset.set_epoch``, which writes a shared-memory counter the workers read.
 
 Under DDP the Trainer needs ``use_distributed_sampler=False`` (the project's configs set it): the
-train batch sampler shards by rank itself, and this module then shards val/test with a
-``DistributedSampler(shuffle=False)`` exactly as Lightning would (it pads up to world_size - 1
-duplicates; benchmark numbers come from one device or from saved predictions).
+train batch sampler shards by rank itself, and val/test are sharded by :class:`ShardSampler`,
+which never pads, so scores synced across ranks count every instance once and equal one
+device's. The train loader resumes mid-epoch (:class:`ResumableLoader`).
+
+Bad items (:mod:`mirage_gsd.data.skips`): an unreadable training image is replaced by the next
+readable item, an unreadable val/test image or a crop box outside its image leaves its instance
+out; each is named once and counted in a summary at the end of every epoch (:attr:`MirageDataModule.skip_log`).
 """
 
 from __future__ import annotations
@@ -45,12 +49,14 @@ import torch
 from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.utilities import rank_zero_warn
-from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler
+from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from mirage_gsd.annotations import AnnotationError, Scene, load_scene
-from mirage_gsd.data.instances import DEFAULT_SEED, make_instances, read_manifest, sample_crop_boxes, scene_rng
+from mirage_gsd.data.instances import (DEFAULT_SEED, crop_box_problem, make_instances, read_manifest,
+                                       sample_crop_boxes, scene_rng)
 from mirage_gsd.data.negatives import NegativesDataset
-from mirage_gsd.data.sampler import InterleavedBatchSampler, SharedEpoch
+from mirage_gsd.data.sampler import InterleavedBatchSampler, ResumableLoader, ShardSampler, SharedEpoch
+from mirage_gsd.data.skips import SkipLog, drop_unreadable, load_or_mark, load_or_replace
 from mirage_gsd.io import load_image, load_map
 
 # Mirage World keeps depth/<image folder>/<key>.npy beside its image folders; a flat depth/<key>.npy also works
@@ -258,9 +264,17 @@ class ViewRenderer:
 
 
 def collate_views(items: list[dict]) -> dict:
-    """Stack rendered items into the batch contract; instances zero-padded to the largest J (>= 1)."""
+    """Stack rendered items into the batch contract; instances zero-padded to the largest J (>= 1).
+
+    Unreadable evaluation items are left out and the items' skip messages gathered in
+    ``skipped`` (only when there are some); a batch of unreadable items only is
+    ``{"id": [], "scene": [], "skipped": [...]}``.
+    """
     if not items:
         raise ValueError("collate_views needs at least one item")
+    items, skipped = drop_unreadable(items)
+    if not items:
+        return {"id": [], "scene": [], "skipped": skipped}
     batch = {key: torch.stack([item[key] for item in items]) for key in (*IMAGE_KEYS, *MASK_KEYS, "crop_box", "image_size")}
     surfaces = max(1, max(item["full_instances"].shape[0] for item in items))
     for key in INSTANCE_KEYS:
@@ -276,6 +290,8 @@ def collate_views(items: list[dict]) -> dict:
     batch["is_negative"] = torch.tensor([bool(item["is_negative"]) for item in items], dtype=torch.bool)
     batch["id"] = [item["id"] for item in items]
     batch["scene"] = [item["scene"] for item in items]
+    if skipped:
+        batch["skipped"] = skipped
     return batch
 
 
@@ -335,6 +351,9 @@ class SceneCropsDataset(Dataset):
         return self._boxes[scene.key]
 
     def __getitem__(self, index: int) -> dict:
+        return load_or_replace(self._item, index, len(self))
+
+    def _item(self, index: int) -> dict:
         scene, crop = self.scenes[index // self.crops_per_scene], index % self.crops_per_scene
         epoch = self.epoch.get()
         crop_box = self.crop_boxes(scene, epoch)[crop]
@@ -358,6 +377,9 @@ class InstanceDataset(Dataset):
         return len(self.records)
 
     def __getitem__(self, index: int) -> dict:
+        return load_or_mark(self._item, index, self.records[index]["id"])
+
+    def _item(self, index: int) -> dict:
         record = self.records[index]
         image_path = Path(record["image_path"])
         return self.views.render(load_image(image_path), record["crop_box"], self.scenes[record["scene"]],
@@ -470,6 +492,7 @@ class MirageDataModule(LightningDataModule):
         self.train_views = ViewRenderer(full_size, crop_size, hflip=hflip, jitter=jitter)
         self.eval_views = ViewRenderer(full_size, crop_size)
         self.skipped: list[str] = []
+        self.skip_log = SkipLog()
         self.train_dataset: TrainDataset | None = None
         self.val_dataset: InstanceDataset | None = None
         self.test_dataset: InstanceDataset | None = None
@@ -508,7 +531,32 @@ class MirageDataModule(LightningDataModule):
             scenes[key] = scene
         return scenes
 
+    def _inside_images(self, records: list[dict], scenes: dict[str, Scene], stage: str) -> list[dict]:
+        """``records`` whose crop box lies inside its image; the others named once and left out."""
+        kept = []
+        for record in records:
+            scene = scenes[record["scene"]]
+            problem = crop_box_problem(record["crop_box"], scene.width, scene.height)
+            if problem is None:
+                kept.append(record)
+            else:
+                announce = self.trainer is None or self.trainer.global_rank == 0  # every rank finds the same
+                self.skip_log.record_standing(stage, f"{record['id']}: {scene.annotation_path}: {problem}", announce)
+        return kept
+
+    def on_before_batch_transfer(self, batch, dataloader_idx: int):
+        """Hand each batch's skip messages to :attr:`skip_log` (here, in the main process: workers cannot print once)."""
+        if isinstance(batch, dict) and "skipped" in batch and self.trainer is not None and not self.trainer.predicting:
+            stage = "train" if self.trainer.training else "test" if self.trainer.testing else "val"
+            if not self.trainer.sanity_checking:
+                self.skip_log.record(stage, batch.pop("skipped"))
+            else:
+                batch.pop("skipped")
+        return batch
+
     def setup(self, stage: str | None = None) -> None:
+        if self.trainer is not None:
+            self.skip_log.rank = self.trainer.global_rank
         if stage == "predict" or self.train_dataset is not None:
             return  # predict reads only predict_root; scenes and splits are fixed for the module's life
         records = self._records()
@@ -531,7 +579,7 @@ class MirageDataModule(LightningDataModule):
             source = self.manifest or self.root
             raise ValueError(f"{source}: no train scene left to train on ({len(self.skipped)} bad scene(s) skipped)")
         fallback_boxes: dict[str, list] = defaultdict(list)
-        for record in train_records:
+        for record in self._inside_images(train_records, scenes, "train"):
             fallback_boxes[record["scene"]].append(record["crop_box"])
 
         illusions = SceneCropsDataset([scenes[k] for k in train_keys], self.train_views, self.crops_per_scene,
@@ -543,8 +591,10 @@ class MirageDataModule(LightningDataModule):
         else:
             rank_zero_warn("no negative folders given: every train batch is an illusion batch")
         self.train_dataset = TrainDataset(illusions, negatives)
-        self.val_dataset = InstanceDataset(val_records, scenes, self.eval_views, self.depth_for)
-        self.test_dataset = InstanceDataset(by_split[self.test_split], scenes, self.eval_views, self.depth_for)
+        self.val_dataset = InstanceDataset(self._inside_images(val_records, scenes, "val"), scenes,
+                                           self.eval_views, self.depth_for)
+        self.test_dataset = InstanceDataset(self._inside_images(by_split[self.test_split], scenes, "test"), scenes,
+                                            self.eval_views, self.depth_for)
 
     # ----------------------------------------------------------------------------------- loaders
 
@@ -584,14 +634,28 @@ class MirageDataModule(LightningDataModule):
         )
         # Lightning creates the first epoch's iterator before its first set_epoch: start at the trainer's epoch
         batch_sampler.set_epoch(self.trainer.current_epoch if self.trainer is not None else 0)
-        return DataLoader(dataset, batch_sampler=batch_sampler, collate_fn=collate,
-                          persistent_workers=self.num_workers > 0, **_worker_options(self.num_workers))
+        return ResumableLoader(dataset, batch_sampler=batch_sampler, collate_fn=collate, position=self._trained_batches,
+                               persistent_workers=self.num_workers > 0, **_worker_options(self.num_workers))
+
+    def _trained_batches(self) -> int:
+        """Batches of the current epoch whose training step finished, counted as Lightning resumes them.
+
+        Saved during ``on_train_batch_end`` (ModelCheckpoint, an interrupt there), the batch is
+        processed but not yet completed, and Lightning's restart counts it done; otherwise it
+        restarts after the last completed batch.
+        """
+        if self.trainer is None:
+            return 0
+        progress = self.trainer.fit_loop.epoch_loop.batch_progress.current
+        if progress.ready == progress.started == progress.processed == progress.completed + 1:
+            return progress.processed
+        return progress.completed
 
     def _eval_dataloader(self, dataset: InstanceDataset) -> DataLoader:
         sampler = None
         num_replicas, rank = self._replicas_and_rank()
         if num_replicas is not None and num_replicas > 1 and not self._lightning_injects_sampler():
-            sampler = DistributedSampler(dataset, num_replicas=num_replicas, rank=rank, shuffle=False)
+            sampler = ShardSampler(len(dataset), num_replicas=num_replicas, rank=rank)
         return DataLoader(dataset, batch_size=self.batch_size, shuffle=False, sampler=sampler,
                           collate_fn=collate_views,
                           **_worker_options(self.num_workers))

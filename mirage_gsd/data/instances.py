@@ -299,6 +299,14 @@ def write_manifest(records: Iterable[dict], path: Path | str) -> Path:
     return path
 
 
+def crop_box_problem(crop_box: Sequence[float], width: int, height: int) -> str | None:
+    """Why ``crop_box`` cannot be cut from a ``width`` x ``height`` image (as ``score`` rules), or None."""
+    x1, y1, x2, y2 = (float(v) for v in crop_box)
+    if 0 <= x1 < x2 <= width and 0 <= y1 < y2 <= height:
+        return None
+    return f"crop box {list(crop_box)} is outside the {width}x{height} image"
+
+
 def _check_record(record, where: str) -> None:
     if not isinstance(record, dict):
         raise ValueError(f"{where}: expected a JSON object, got {type(record).__name__}")

@@ -30,6 +30,7 @@ from torch.utils.data import Dataset
 from mirage_gsd.annotations import IMAGE_SUFFIXES
 from mirage_gsd.data.instances import scene_rng
 from mirage_gsd.data.sampler import SharedEpoch
+from mirage_gsd.data.skips import load_or_replace
 from mirage_gsd.io import load_image, load_map
 
 if TYPE_CHECKING:
@@ -123,6 +124,10 @@ class NegativesDataset(Dataset):
         return len(self.items)
 
     def __getitem__(self, index: int) -> dict:
+        # an unreadable photo is replaced by the next readable one and named (mirage_gsd/data/skips.py)
+        return load_or_replace(self._item, index, len(self))
+
+    def _item(self, index: int) -> dict:
         item_id, path = self.items[index]
         image = load_image(path)
         height, width = image.shape[:2]

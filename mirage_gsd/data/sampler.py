@@ -10,6 +10,13 @@ negative indices (the permutation is seeded by ``(seed, epoch)``, identical on e
 its illusion shard with its own items up to the common length, and therefore yields the same
 number of batches with the same illusion/negative pattern as every other rank: collectives line up.
 
+A mid-epoch checkpoint resumes where it stopped: :class:`ResumableLoader` gives Lightning the
+sampler's epoch and the number of batches already trained, and the resumed iterator skips them
+(the order is a function of (seed, epoch), so skipping reproduces the rest of the epoch exactly).
+
+Validation and test use :class:`ShardSampler`: every instance on exactly one rank, no padding, so
+a score synced across ranks counts each instance once.
+
 Lightning: pass it as ``DataLoader(batch_sampler=...)`` and build the Trainer with
 ``use_distributed_sampler=False``, or Lightning tries to re-instantiate it around a
 ``DistributedSampler`` (it shards itself). Lightning calls ``set_epoch`` only on
@@ -20,12 +27,12 @@ itself and ``set_epoch`` arrives here at every epoch start (it also reaches ``on
 from __future__ import annotations
 
 import math
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import Sampler
+from torch.utils.data import DataLoader, Sampler
 
 
 def _replicas_and_rank(num_replicas: int | None, rank: int | None) -> tuple[int, int]:
@@ -77,6 +84,7 @@ class InterleavedBatchSampler(Sampler[list[int]]):
         self.shuffle, self.seed, self.drop_last = shuffle, seed, drop_last
         self.on_set_epoch = on_set_epoch
         self.epoch = 0
+        self._resume: tuple[int, int] | None = None  # (epoch, batches to skip) from a checkpoint
 
     @property
     def sampler(self) -> "InterleavedBatchSampler":
@@ -85,8 +93,14 @@ class InterleavedBatchSampler(Sampler[list[int]]):
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
+        if self._resume is not None and self._resume[0] != self.epoch:
+            self._resume = None  # the resumed epoch is over
         if self.on_set_epoch is not None:
             self.on_set_epoch(self.epoch)
+
+    def resume(self, epoch: int, position: int) -> None:
+        """Start ``epoch``'s iteration after its first ``position`` batches (a mid-epoch checkpoint)."""
+        self._resume = (int(epoch), int(position))
 
     # ----------------------------------------------------------------------------------- counts
 
@@ -136,7 +150,7 @@ class InterleavedBatchSampler(Sampler[list[int]]):
             passes.append(shard[self._order(len(shard), stream=2, rounds=len(passes))])
         return np.concatenate(passes)[:count] + self.n_illusion
 
-    def __iter__(self) -> Iterator[list[int]]:
+    def _batches(self) -> Iterator[list[int]]:
         illusions = self._illusion_shard()
         negatives = self._negative_stream(self.negative_batches * self.batch_size)
         for index in range(self.illusion_batches):
@@ -144,6 +158,48 @@ class InterleavedBatchSampler(Sampler[list[int]]):
             if (index + 1) % self.ratio == 0 and (index + 1) // self.ratio <= self.negative_batches:
                 k = (index + 1) // self.ratio - 1
                 yield negatives[k * self.batch_size : (k + 1) * self.batch_size].tolist()
+
+    def __iter__(self) -> Iterator[list[int]]:
+        skip = self._resume[1] if self._resume is not None and self._resume[0] == self.epoch else 0
+        for position, batch in enumerate(self._batches()):
+            if position >= skip:
+                yield batch
+
+
+class ShardSampler(Sampler[int]):
+    """Indices ``rank, rank + num_replicas, ...`` of ``range(length)``: each item on exactly one
+    rank, in order, never padded (``DistributedSampler`` repeats items to even out the ranks,
+    which a metric synced across ranks would count twice). Ranks may differ by one item."""
+
+    def __init__(self, length: int, num_replicas: int | None = None, rank: int | None = None):
+        self.length = int(length)
+        self.num_replicas, self.rank = _replicas_and_rank(num_replicas, rank)
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(range(self.rank, self.length, self.num_replicas))
+
+    def __len__(self) -> int:
+        return len(range(self.rank, self.length, self.num_replicas))
+
+
+class ResumableLoader(DataLoader):
+    """A ``DataLoader`` over an :class:`InterleavedBatchSampler` that Lightning can resume mid-epoch.
+
+    Lightning saves ``state_dict()`` in the checkpoint's fit loop and hands it back through
+    ``load_state_dict`` before it creates the resumed iterator. ``position`` says how many of the
+    epoch's batches are trained (the datamodule reads it from the trainer's progress counters:
+    with worker prefetching, the sampler itself has always handed out more).
+    """
+
+    def __init__(self, *args: Any, position: Callable[[], int], **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self._position = position
+
+    def state_dict(self) -> dict:
+        return {"epoch": self.batch_sampler.epoch, "position": int(self._position())}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.batch_sampler.resume(state["epoch"], state["position"])
 
 
 class SharedEpoch:
