@@ -1,8 +1,10 @@
 # Quickstart on Mirage World (what `make demo` runs through `python -m mirage_gsd demo`).
-# The demo fills in the paths (world folder, teacher weights, run folder); to run it by hand:
-#   python -m mirage_gsd fit --config configs/quickstart.yaml \
-#     --model.backbone_args.pretrained=data/world_teacher --data.root=data/world/scenes \
-#     --data.manifest=data/world/instances.jsonl --data.negatives='[data/world/negatives, data/world/train_twins]'
+# The demo fills in the paths (world folder, teacher weights, run folder); after `make demo` (which
+# rendered data/world) the same run by hand is
+#   python -m mirage_gsd fit --config configs/quickstart.yaml
+# The teacher is the shipped mirage_gsd/assets/world_teacher (found from any directory, recorded so
+# in checkpoints); a teacher the demo had to train (a world other than its default) is in
+# data/world_teacher: add --model.backbone_args.pretrained=data/world_teacher.
 # It is the paper's recipe (LoRA r16/alpha32 on the encoder, the paper's loss weights, AdamW, clip
 # 1.0, batch 8, 4:1 negatives, hflip, jitter) scaled to a laptop CPU: 144x192 world images, a
 # small teacher processed at 98 px, one crop per scene and epoch, a higher learning rate.
@@ -11,7 +13,7 @@ seed_everything: 1337
 model:
   backbone: dpt_dinov2
   backbone_args:
-    pretrained: data/world_teacher
+    pretrained: mirage_gsd/assets/world_teacher
     input_size: 98
   finetune: lora
   lora:

@@ -1,15 +1,25 @@
 """``python -m mirage_gsd export``: fold a trained adapter into its backbone, save it in the library's format.
 
-    python -m mirage_gsd export --ckpt ADAPTER.ckpt --out DIR [--config CONFIG.yaml] [--probe-size H W]
+    python -m mirage_gsd export --ckpt ADAPTER.ckpt --out DIR [--config CONFIG.yaml] [--pretrained BASE]
+                                [--probe-size H W]
 
 A GSD checkpoint holds only what training changed (LoRA tensors or the finetuned group, and the
 plane gate) plus Lightning's ``hyper_parameters``. Export rebuilds the :class:`GSDModule` from
 those hyper-parameters (or from ``--config``, a LightningCLI YAML whose ``model`` section is used),
 loads the trained student tensors, merges LoRA into the base weights (peft ``merge_and_unload``;
 ``finetune: encoder | decoder`` has nothing to merge) and calls the adapter's ``save_pretrained``:
-DIR is an ordinary transformers (``config.json`` + ``model.safetensors``) or diffusers
-(``unet/``, ``vae/``, ...) folder that loads without importing mirage_gsd. The gate is training
-machinery and is not exported.
+DIR is an ordinary transformers (``config.json`` + ``model.safetensors`` +
+``preprocessor_config.json``: ``AutoModelForDepthEstimation`` and ``pipeline("depth-estimation")``)
+or diffusers folder (``MarigoldDepthPipeline.from_pretrained(DIR)``) that loads without importing
+mirage_gsd. Beside it: ``DIR/README.md``, a model card (base model, LoRA settings, data, the
+scores found beside the checkpoint), and for LoRA ``DIR/adapter/``, the adapter alone in peft's
+format (``PeftModel.from_pretrained(base, DIR/adapter)``). The gate is training machinery and is
+not exported.
+
+The base model is the one the checkpoint names (``--pretrained`` overrides it); it is resolved
+before anything loads (:func:`mirage_gsd.registry.resolve_pretrained`), so a missing base fails at
+once with one line. ``mirage_export.json`` records paths relative to the working directory when
+they lie under it, so a moved clone keeps a valid record.
 
 Two checks run on a seeded random batch and are printed and written to ``DIR/mirage_export.json``:
 
@@ -37,6 +47,9 @@ if TYPE_CHECKING:  # torch is imported inside the functions: `python -m mirage_g
     import torch
 
 EXPORT_RECORD = "mirage_export.json"
+MODEL_CARD = "README.md"
+ADAPTER_FOLDER = "adapter"
+RESULT_FILES = ("mirage_test.json", "mirage_val.json")
 DEFAULT_PROBE_SIZE = (64, 96)
 _WEIGHT_SUFFIXES = (".safetensors", ".bin")
 _LORA_KEY_MARKERS = ("lora_", ".base_layer.")
@@ -50,14 +63,18 @@ def _read_checkpoint(ckpt: Path) -> dict:
 
     if not ckpt.is_file():
         raise FileNotFoundError(f"{ckpt}: no such checkpoint")
-    checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False)
+    try:
+        checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False)
+    except Exception as err:  # noqa: BLE001 - whatever the unpickler meets first, the file is not a checkpoint
+        raise ValueError(f"{ckpt}: not a readable checkpoint ({str(err).strip().splitlines()[0][:120] if str(err).strip() else type(err).__name__})") from None
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise ValueError(f"{ckpt}: not a Lightning checkpoint (no 'state_dict')")
     return checkpoint
 
 
-def module_from_hparams(hparams: dict[str, Any] | None, source: Path):
-    """``GSDModule(**hparams)`` from a checkpoint's ``hyper_parameters`` (LightningCLI keys dropped)."""
+def module_from_hparams(hparams: dict[str, Any] | None, source: Path, pretrained: str | None = None):
+    """``GSDModule(**hparams)`` from a checkpoint's ``hyper_parameters`` (LightningCLI keys dropped);
+    ``pretrained`` replaces the base model the checkpoint names."""
     from mirage_gsd.lora import LoRASettings
     from mirage_gsd.module import GSDModule
 
@@ -65,6 +82,8 @@ def module_from_hparams(hparams: dict[str, Any] | None, source: Path):
         raise ValueError(f"{source}: the checkpoint holds no hyper_parameters; pass --config")
     # LightningCLI adds private keys (``_instantiator``, ``_class_path``) that are not init args
     kwargs = {key: value for key, value in dict(hparams).items() if not key.startswith("_")}
+    if pretrained is not None:
+        kwargs["backbone_args"] = {**(kwargs.get("backbone_args") or {}), "pretrained": pretrained}
     if isinstance(kwargs.get("lora"), dict):
         kwargs["lora"] = LoRASettings(**kwargs["lora"])  # LightningCLI stores the dataclass as a dict
     try:
@@ -73,8 +92,9 @@ def module_from_hparams(hparams: dict[str, Any] | None, source: Path):
         raise ValueError(f"{source}: its hyper_parameters do not fit GSDModule ({err}); pass --config") from err
 
 
-def module_from_config(config: Path):
-    """The ``GSDModule`` of a LightningCLI YAML (its ``model`` section), instantiated with jsonargparse."""
+def module_from_config(config: Path, pretrained: str | None = None):
+    """The ``GSDModule`` of a LightningCLI YAML (its ``model`` section), instantiated with jsonargparse;
+    ``pretrained`` replaces the config's base model."""
     import yaml
     from jsonargparse import ArgumentParser
 
@@ -85,9 +105,12 @@ def module_from_config(config: Path):
     document = yaml.safe_load(config.read_text()) or {}
     if not isinstance(document, dict):
         raise ValueError(f"{config}: expected a YAML mapping with a 'model' section")
+    model = dict(document.get("model") or {})
+    if pretrained is not None:
+        model["backbone_args"] = {**(model.get("backbone_args") or {}), "pretrained": pretrained}
     parser = ArgumentParser(exit_on_error=False)
     parser.add_class_arguments(GSDModule, "model")
-    parsed = parser.parse_object({"model": document.get("model") or {}})
+    parsed = parser.parse_object({"model": model})
     return parser.instantiate_classes(parsed).model
 
 
@@ -111,14 +134,23 @@ def load_trained_student(module, state_dict: dict[str, torch.Tensor], source: Pa
     return len(student_state)
 
 
-def load_module(ckpt: str | Path, config: str | Path | None = None):
-    """The :class:`GSDModule` of ``ckpt`` with its trained student tensors loaded, in eval mode."""
+def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: str | None = None):
+    """The :class:`GSDModule` of ``ckpt`` with its trained student tensors loaded, in eval mode.
+
+    The module comes from ``config`` (a LightningCLI YAML) or the checkpoint's hyper-parameters;
+    ``pretrained`` replaces the base model the checkpoint names (a moved base folder).
+    """
+    from mirage_gsd.registry import PRETRAINED_FLAG, BaseModelNotFound
+
     ckpt = Path(ckpt)
     checkpoint = _read_checkpoint(ckpt)
-    if config is not None:
-        module = module_from_config(Path(config))
-    else:
-        module = module_from_hparams(checkpoint.get("hyper_parameters"), ckpt)
+    try:
+        if config is not None:
+            module = module_from_config(Path(config), pretrained)
+        else:
+            module = module_from_hparams(checkpoint.get("hyper_parameters"), ckpt, pretrained)
+    except BaseModelNotFound as err:  # the export command's option, not LightningCLI's
+        raise BaseModelNotFound(f"{ckpt}: {str(err).replace(PRETRAINED_FLAG, '--pretrained')}") from None
     written_for = checkpoint.get("mirage_gsd", {}).get("backbone")
     if written_for is not None and written_for != module.backbone_name:
         raise ValueError(f"{ckpt}: written for backbone {written_for!r}, but the model is {module.backbone_name!r}")
@@ -153,13 +185,16 @@ def reload_arguments(backbone, folder: Path) -> dict[str, Any]:
     return arguments
 
 
-def saved_tensor_names(folder: Path) -> list[str]:
-    """Names of every tensor in the ``.safetensors`` / ``.bin`` files under ``folder``."""
+def saved_tensor_names(folder: Path, skip: tuple[str, ...] = (ADAPTER_FOLDER,)) -> list[str]:
+    """Names of every tensor in the ``.safetensors`` / ``.bin`` files under ``folder``, except in
+    its subfolders named in ``skip`` (the adapter-only copy)."""
     import torch
     from safetensors import safe_open
 
     names = []
     for path in sorted(folder.rglob("*")):
+        if path.relative_to(folder).parts[0] in skip:
+            continue
         if path.suffix == ".safetensors":
             with safe_open(str(path), framework="pt") as handle:
                 names.extend(handle.keys())
@@ -184,37 +219,51 @@ def export_checkpoint(
     probe_size: tuple[int, int] = DEFAULT_PROBE_SIZE,
     probe_batch: int = 2,
     seed: int = 0,
+    pretrained: str | None = None,
 ) -> dict[str, Any]:
-    """Merge the adapter of ``ckpt`` into its backbone and save it to ``out`` (library format).
+    """Merge the adapter of ``ckpt`` into its backbone and save it to ``out`` (library format),
+    with the model card and (LoRA) the adapter alone in ``out/adapter``.
 
-    Returns the record written to ``out/mirage_export.json``: backbone, finetune mode, source
-    checkpoint, prediction type, model class, ``max_abs_diff`` (merged vs unmerged student on a
-    seeded random batch of ``probe_batch`` images at ``probe_size`` = (H, W)) and ``reload``
+    Returns the record written to ``out/mirage_export.json``: backbone, finetune mode, base model,
+    source checkpoint, prediction type, model class, ``max_abs_diff`` (merged vs unmerged student
+    on a seeded random batch of ``probe_batch`` images at ``probe_size`` = (H, W)) and ``reload``
     (adapter args for the export and the reloaded model's max abs diff to the merged student).
+    ``pretrained`` replaces the base model the checkpoint names.
     """
     import torch
 
     with torch.no_grad():
-        return _export(Path(ckpt), Path(out), config, probe_size, probe_batch, seed)
+        return _export(Path(ckpt), Path(out), config, probe_size, probe_batch, seed, pretrained)
 
 
-def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: int) -> dict[str, Any]:
+def _portable_path(path: Path) -> str:
+    """``path`` relative to the working directory when it lies under it, else as given."""
+    absolute, here = path.resolve(), Path.cwd().resolve()
+    return absolute.relative_to(here).as_posix() if absolute.is_relative_to(here) else str(path)
+
+
+def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: int, pretrained) -> dict[str, Any]:
     import torch
 
-    from mirage_gsd.lora import has_lora, merge_lora
-    from mirage_gsd.registry import create_backbone
+    from mirage_gsd.lora import count_trainable, has_lora, merge_lora, save_adapter
+    from mirage_gsd.registry import create_backbone, portable_pretrained
 
-    module = load_module(ckpt, config)
+    module = load_module(ckpt, config, pretrained)
     student = module.student
+    base_model = (module.hparams.get("backbone_args") or {}).get("pretrained")
+    base_model = portable_pretrained(base_model) if isinstance(base_model, str) else None
     generator = torch.Generator().manual_seed(seed)
     images = torch.rand(probe_batch, 3, *probe_size, generator=generator)
 
     unmerged = student(images)
-    if has_lora(student):
+    trained_parameters = count_trainable(student)[0]
+    out.mkdir(parents=True, exist_ok=True)
+    adapter = has_lora(student)
+    if adapter:
+        save_adapter(student, str(out / ADAPTER_FOLDER), base_model)
         merge_lora(student)
     merged = student(images)
 
-    out.mkdir(parents=True, exist_ok=True)
     student.save_pretrained(str(out))
     adapter_leftovers = [n for n in saved_tensor_names(out) if any(m in n for m in _LORA_KEY_MARKERS)]
     if adapter_leftovers:
@@ -222,10 +271,14 @@ def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: i
 
     arguments = reload_arguments(student, out)
     reloaded = create_backbone(module.backbone_name, **arguments).eval()
+    arguments["pretrained"] = _portable_path(out)
     record = {
         "backbone": module.backbone_name,
         "finetune": module.finetune,
-        "source_checkpoint": str(ckpt.resolve()),
+        "base_model": base_model,
+        "adapter": ADAPTER_FOLDER if adapter else None,
+        "trained_parameters": trained_parameters,
+        "source_checkpoint": _portable_path(ckpt),
         "prediction_type": student.output,
         "model_class": f"{type(student.model).__module__}.{type(student.model).__qualname__}",
         "max_abs_diff": _max_abs_diff(merged, unmerged),
@@ -235,7 +288,130 @@ def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: i
         "gate_exported": False,
     }
     (out / EXPORT_RECORD).write_text(json.dumps(record, indent=1) + "\n")
+    (out / MODEL_CARD).write_text(model_card(module, record, ckpt))
     return record
+
+
+# --- model card ------------------------------------------------------------------------------
+
+
+def _beside_checkpoint(ckpt: Path, name: str) -> Path | None:
+    """``name`` in the checkpoint's folder or the one above, or the newest ``lightning_logs/version_*/name``."""
+    for folder in (ckpt.parent, ckpt.parent.parent):
+        if (folder / name).is_file():
+            return folder / name
+        versions = sorted(folder.glob(f"lightning_logs/version_*/{name}"), key=lambda path: path.stat().st_mtime)
+        if versions:
+            return versions[-1]
+    return None
+
+
+def _scores_section(ckpt: Path) -> list[str]:
+    from mirage_gsd.console import format_change, format_score, score_label
+
+    found = next((path for path in map(lambda name: _beside_checkpoint(ckpt, name), RESULT_FILES) if path), None)
+    if found is None:
+        return ["No `mirage_test.json` or `mirage_val.json` was found beside the checkpoint: not measured here."]
+    table = json.loads(found.read_text())
+    keys = ("dcs", "ccs", "bg_r2")
+    size = table.get("prediction_size")
+    lines = [
+        f"From `{found.name}` ({table.get('student', {}).get('n', '?')} instances, predictions at "
+        f"{'x'.join(map(str, size)) if size else 'an unrecorded size'}; DCS/CCS depend on the resolution).",
+        "",
+        "| model | " + " | ".join(score_label(key) for key in keys) + " |",
+        "|---|" + "---:|" * len(keys),
+    ]
+    for who in ("teacher", "student"):
+        if who in table:
+            lines.append(f"| {who} | " + " | ".join(format_score(key, table[who].get(key)) for key in keys) + " |")
+    if "delta_pct" in table:
+        lines.append("| change | " + " | ".join(format_change(table["delta_pct"].get(key)) for key in keys) + " |")
+    return lines
+
+
+def _data_section(ckpt: Path) -> list[str]:
+    import yaml
+
+    config = _beside_checkpoint(ckpt, "config.yaml")
+    data = (yaml.safe_load(config.read_text()) or {}).get("data") if config else None
+    if not data:
+        return ["Training data: not recorded beside the checkpoint (no LightningCLI `config.yaml`)."]
+    shown = ("root", "manifest", "negatives", "full_size", "crop_size", "batch_size", "negative_ratio")
+    return ["Training data (LightningCLI `config.yaml` of the run):", ""] + [
+        f"- `{key}`: `{data[key]}`" for key in shown if data.get(key) is not None
+    ]
+
+
+def model_card(module, record: dict[str, Any], ckpt: Path) -> str:
+    """``README.md`` of an export: what it is, how it was trained and measured, how to load it."""
+    hparams = module.hparams
+    lora = hparams.get("lora") or {}
+    lora = lora if isinstance(lora, dict) else vars(lora)
+    base = record["base_model"] or f"random init of the `{record['backbone']}` adapter (a test model)"
+    if record["finetune"] == "lora":
+        targets = lora.get("target_modules")
+        targets = f"`{targets}`" if targets else "the backbone's defaults"
+        if lora.get("include_attention"):
+            targets += " + attention"
+        method = (f"LoRA r={lora.get('r', 16)}, alpha={lora.get('alpha', 32)}, dropout {lora.get('dropout', 0.05)}, "
+                  f"bias {lora.get('bias', 'none')}, targets: {targets}")
+    else:
+        method = f"full finetuning of the {record['finetune']} (no adapter)"
+    trainable, total = record["trained_parameters"], sum(p.numel() for p in module.student.parameters())
+    library = "diffusers" if record["backbone"] == "unet_diffusion" else "transformers"
+    lines = [
+        f"# {record['backbone']} GSD student",
+        "",
+        "Grounded Self-Distillation (mirage-gsd): a student distilled from its frozen teacher to flatten "
+        "painted 3D illusions and keep real geometry; the adapter is merged into the base weights.",
+        "",
+        f"- base model: `{base}`" if record["base_model"] else f"- base model: {base}",
+        f"- method: {method}",
+        f"- parameters: {total:,} in the exported model; the training changed {trainable:,}" if trainable
+        else f"- parameters: {total:,}",
+        f"- prediction: {record['prediction_type']} (`{record['model_class']}`)",
+        f"- checkpoint: `{Path(record['source_checkpoint']).name}`",
+        "",
+        *_data_section(ckpt),
+        "",
+        "## Scores (3D-Mirage: DCS, CCS, background R²)",
+        "",
+        *_scores_section(ckpt),
+        "",
+        "## Loading",
+        "",
+        "```python",
+    ]
+    if library == "transformers":
+        lines += [
+            "from transformers import AutoImageProcessor, AutoModelForDepthEstimation, pipeline",
+            'model = AutoModelForDepthEstimation.from_pretrained("EXPORT")',
+            'depth = pipeline("depth-estimation", model="EXPORT")(image)["predicted_depth"]',
+        ]
+    else:
+        lines += [
+            "from diffusers import MarigoldDepthPipeline",
+            'pipe = MarigoldDepthPipeline.from_pretrained("EXPORT")',
+            "depth = pipe(image, num_inference_steps=1).prediction",
+        ]
+    lines.append("```")
+    if record["backbone"] == "zoedepth":
+        lines += ["", "transformers' ZoeDepth post-processing (and so `pipeline`) needs torchvision."]
+    if record["backbone"] == "unet_diffusion":
+        lines += ["", "`text_encoder/` is the base pipeline's own, or an empty-prompt encoder that only "
+                  "reproduces the embedding of `\"\"` (Marigold encodes nothing else)."]
+    if record["adapter"]:
+        lines += [
+            "",
+            f"The adapter alone (`{record['adapter']}/`, peft format) applies to the base model:",
+            "",
+            "```python",
+            "from peft import PeftModel",
+            f'student = PeftModel.from_pretrained(base, "EXPORT/{record["adapter"]}")  # base: the {library} model of the base',
+            "```",
+        ]
+    return "\n".join(lines) + "\n"
 
 
 # --- command line ----------------------------------------------------------------------------
@@ -254,6 +430,8 @@ def add_export_parser(subparsers) -> None:
     p.add_argument("--ckpt", required=True, type=Path, help="adapter checkpoint written by `fit`")
     p.add_argument("--out", required=True, type=Path, help="folder to write the exported model to")
     p.add_argument("--config", type=Path, default=None, help="LightningCLI YAML whose model section rebuilds the module")
+    p.add_argument("--pretrained", default=None,
+                   help="base model (folder or hub id) replacing the one the checkpoint names, e.g. after moving it")
     p.add_argument("--probe-size", nargs=2, type=int, default=DEFAULT_PROBE_SIZE, metavar=("H", "W"),
                    help=f"image size of the random check batch (default {DEFAULT_PROBE_SIZE[0]} {DEFAULT_PROBE_SIZE[1]})")
     p.set_defaults(handler=_run_export)
@@ -264,7 +442,8 @@ def _run_export(args) -> int:
 
     console = Console(stderr=True)
     try:
-        record = export_checkpoint(args.ckpt, args.out, args.config, probe_size=tuple(args.probe_size))
+        record = export_checkpoint(args.ckpt, args.out, args.config, probe_size=tuple(args.probe_size),
+                                   pretrained=args.pretrained)
     except (OSError, KeyError, ValueError, RuntimeError) as err:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err  # KeyError's str() adds quotes
         console.print(f"error: {message}", style="red", highlight=False, markup=False, soft_wrap=True)

@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -178,35 +180,25 @@ def test_export_refuses_a_checkpoint_of_other_adapters(tmp_path):
         export_checkpoint(ckpt, tmp_path / "out", config=config)
 
 
-# --- the CLI loop per backbone ---------------------------------------------------------------
+# --- the CLI loop per backbone, in a clone-like folder with relative paths ----------------------
 
 
-@pytest.fixture(scope="module")
-def benchmark(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cli")
-    images, manifest = split_benchmark(root)
-    return root, images, manifest
+def _fit_test_export(clone: Path, backbone: str) -> dict:
+    """In ``clone`` (the working directory): save a tiny base, fit fast_dev_run on it, test, export."""
+    from mirage_gsd.registry import create_backbone
 
-
-@pytest.mark.parametrize("backbone", BUILT_INS)
-def test_cli_fit_test_export(benchmark, tmp_path, backbone, capsys):
-    root, images, manifest = benchmark
+    torch.manual_seed(0)
+    create_backbone(backbone).save_pretrained(str(clone / "base" / backbone))
     config = {
-        "model": {"backbone": backbone, "lora": {"r": 4, "alpha": 8}},
-        "data": {"root": str(images), "manifest": str(manifest), "batch_size": 2,
+        "model": {"backbone": backbone, "backbone_args": {"pretrained": f"base/{backbone}"}, "lora": {"r": 4, "alpha": 8}},
+        "data": {"root": "data/images", "manifest": "data/instances.jsonl", "batch_size": 2,
                  "full_size": [42, 56], "crop_size": [42, 56]},
-        "trainer": {"accelerator": "cpu", "default_root_dir": str(tmp_path / "runs"), "enable_model_summary": False},
+        "trainer": {"accelerator": "cpu", "default_root_dir": f"runs/{backbone}", "enable_model_summary": False},
     }
-    config_path = tmp_path / "tiny.yaml"
-    config_path.write_text(yaml.safe_dump(config))
-    run_cli(["fit", "--config", str(config_path), "--trainer.fast_dev_run=true"])
-    final = tmp_path / "runs" / "checkpoints" / "final.ckpt"
-    assert final.is_file()
-
-    run_cli(["test", "--config", str(config_path), "--ckpt_path", str(final)])
-    table = json.loads(sorted((tmp_path / "runs").rglob("mirage_test.json"))[-1].read_text())
-    assert table["student"]["n"] == table["teacher"]["n"] == 4  # the one test scene's 4 crops
-    assert all(torch.isfinite(torch.tensor(table[who]["dcs"])) for who in ("student", "teacher"))
+    (clone / f"{backbone}.yaml").write_text(yaml.safe_dump(config))
+    run_cli(["fit", "--config", f"{backbone}.yaml", "--trainer.fast_dev_run=true"])
+    final = Path("runs", backbone, "checkpoints", "final.ckpt")
+    run_cli(["test", "--config", f"{backbone}.yaml", "--ckpt_path", str(final)])
 
     # one AdamW step barely moves lora_B: make the merge matter before exporting
     checkpoint = torch.load(final, map_location="cpu", weights_only=False)
@@ -215,13 +207,158 @@ def test_cli_fit_test_export(benchmark, tmp_path, backbone, capsys):
         if ".lora_B." in key:
             checkpoint["state_dict"][key] = torch.randn(value.shape, generator=generator) * 0.05
     torch.save(checkpoint, final)
-    capsys.readouterr()
-    run_cli(["export", "--ckpt", str(final), "--out", str(tmp_path / "export")])
-    assert "max |merged - unmerged|" in capsys.readouterr().out
-    record = json.loads((tmp_path / "export" / EXPORT_RECORD).read_text())
-    assert record["backbone"] == backbone and record["source_checkpoint"] == str(final.resolve())
+    run_cli(["export", "--ckpt", str(final), "--out", f"exports/{backbone}"])
+    return {"ckpt": final, "export": Path("exports", backbone), "base": Path("base", backbone),
+            "hparams": checkpoint["hyper_parameters"]}
+
+
+@pytest.fixture(scope="module")
+def clone(tmp_path_factory):
+    """A clone-like folder after fit/test/export of every built-in (data, bases, runs, exports, all relative)."""
+    root = tmp_path_factory.mktemp("clone")
+    split_benchmark(root / "data")
+    made = {}
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(root)
+        for backbone in BUILT_INS:
+            made[backbone] = _fit_test_export(root, backbone)
+    return root, made
+
+
+@pytest.mark.parametrize("backbone", BUILT_INS)
+def test_cli_fit_test_export(clone, backbone):
+    root, made = clone
+    run = made[backbone]
+    table = json.loads(sorted((root / "runs" / backbone).rglob("mirage_test.json"))[-1].read_text())
+    assert table["student"]["n"] == table["teacher"]["n"] == 4  # the one test scene's 4 crops
+    assert all(torch.isfinite(torch.tensor(table[who]["dcs"])) for who in ("student", "teacher"))
+    assert run["hparams"]["backbone_args"]["pretrained"] == f"base/{backbone}"  # as given, not absolute
+
+    record = json.loads((root / run["export"] / EXPORT_RECORD).read_text())
+    assert record["backbone"] == backbone and record["base_model"] == f"base/{backbone}"
     band = TOLERANCE * max(1.0, record["prediction_scale"])
     assert record["max_abs_diff"] < band and record["reload"]["max_abs_diff"] < band
+    # nothing in the record points at the folder the clone happens to be in
+    assert str(root) not in json.dumps(record) and str(root.resolve()) not in json.dumps(record)
+    assert record["source_checkpoint"] == run["ckpt"].as_posix()
+
+    card = (root / run["export"] / "README.md").read_text()
+    assert f"base/{backbone}" in card and "LoRA r=4, alpha=8" in card
+    assert "mirage_test.json" in card and "CCS x1e-4" in card  # the test table written beside the run
+    assert "data/images" in card  # the run's LightningCLI config
+    adapter_config = json.loads((root / run["export"] / "adapter" / "adapter_config.json").read_text())
+    assert adapter_config["base_model_name_or_path"] == f"base/{backbone}" and adapter_config["r"] == 4
+
+
+def _expected_outputs(root: Path, made: dict) -> Path:
+    """The unmerged students' outputs on fixed inputs, saved for a process that never imports mirage_gsd."""
+    from mirage_gsd.export import load_module
+
+    expected = {}
+    images = probe_images(1, (48, 72))
+    with pytest.MonkeyPatch.context() as patch, torch.no_grad():
+        patch.chdir(root)
+        for backbone, run in made.items():
+            student = load_module(run["ckpt"]).student
+            if backbone == "unet_diffusion":
+                latent = torch.randn(1, 8, 12, 16, generator=torch.Generator().manual_seed(2))
+                timestep = torch.tensor([999])
+                unet_output = student.model(latent, timestep, encoder_hidden_states=student.empty_text_embedding).sample
+                expected[backbone] = {"images": images, "prediction": student(images), "latent": latent,
+                                      "unet_output": unet_output, "resolution": student.processing_resolution}
+            else:
+                pixels = student.preprocess(images)
+                pixels = pixels[0] if isinstance(pixels, tuple) else pixels
+                expected[backbone] = {"pixels": pixels, "depth": student.model(pixel_values=pixels).predicted_depth}
+    torch.save(expected, root / "expected.pt")
+    return root / "expected.pt"
+
+
+STANDARD_LOADERS = textwrap.dedent("""
+    import sys
+    import numpy as np
+    import torch
+    from PIL import Image
+    from diffusers import MarigoldDepthPipeline, UNet2DConditionModel
+    from peft import PeftModel
+    from transformers import AutoModelForDepthEstimation, pipeline
+
+    expected = torch.load("expected.pt", weights_only=True)
+    worst = {}
+
+    def gap(got, want):
+        return float((got - want).abs().max()) / max(1.0, float(want.abs().max()))
+
+    for name in ("dpt_dinov2", "zoedepth"):
+        pixels, depth = expected[name]["pixels"], expected[name]["depth"]
+        with torch.no_grad():
+            merged = AutoModelForDepthEstimation.from_pretrained(f"exports/{name}").eval()
+            base = AutoModelForDepthEstimation.from_pretrained(f"base/{name}").eval()
+            assert gap(base(pixel_values=pixels).predicted_depth, depth) > 1e-3  # the adapter changes the output
+            adapted = PeftModel.from_pretrained(base, f"exports/{name}/adapter").eval()
+            worst[name] = max(gap(merged(pixel_values=pixels).predicted_depth, depth),
+                              gap(adapted(pixel_values=pixels).predicted_depth, depth))
+    photo = Image.fromarray((np.random.RandomState(0).rand(40, 70, 3) * 255).astype("uint8"))
+    assert pipeline("depth-estimation", model="exports/dpt_dinov2")(photo)["predicted_depth"].shape == (40, 70)
+
+    marigold = expected["unet_diffusion"]
+    pipe = MarigoldDepthPipeline.from_pretrained("exports/unet_diffusion")
+    pipe.set_progress_bar_config(disable=True)
+    height, width = marigold["images"].shape[-2:]
+    scale = marigold["resolution"] / max(height, width)
+    latent_size = [-(-int(side * scale) // 2) for side in (height, width)]  # processed, padded to the VAE factor 2
+    prediction = pipe(marigold["images"], num_inference_steps=1, ensemble_size=1,
+                      processing_resolution=marigold["resolution"], latents=torch.zeros(1, 4, *latent_size),
+                      output_type="pt").prediction
+    base_unet = UNet2DConditionModel.from_pretrained("base/unet_diffusion", subfolder="unet")
+    adapted_unet = PeftModel.from_pretrained(base_unet, "exports/unet_diffusion/adapter").eval()
+    with torch.no_grad():
+        text = pipe.empty_text_embedding
+        unet_output = adapted_unet(marigold["latent"], torch.tensor([999]), encoder_hidden_states=text).sample
+    worst["unet_diffusion"] = max(gap(prediction, marigold["prediction"]), gap(unet_output, marigold["unet_output"]))
+    ours = sorted(m for m in sys.modules if m.split(".")[0] in ("mirage_gsd", "backbones"))
+    assert not ours, ours
+    print(worst)
+    assert max(worst.values()) < 1e-4, worst
+""")
+
+
+def test_standard_loaders_reproduce_the_student_without_mirage_gsd(clone):
+    root, made = clone
+    _expected_outputs(root, made)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    done = subprocess.run([sys.executable, "-c", STANDARD_LOADERS], cwd=root, env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
+def test_a_moved_clone_still_tests_and_exports(clone, tmp_path, monkeypatch, capsys):
+    root, made = clone
+    moved = tmp_path / "moved"
+    for part in ("data", "base", "runs", "dpt_dinov2.yaml"):
+        source = root / part
+        (shutil.copytree if source.is_dir() else shutil.copy2)(source, moved / part)
+    away = root.with_name(root.name + "-away")
+    root.rename(away)  # nothing may still point at the old folder
+    try:
+        monkeypatch.chdir(moved)
+        final = made["dpt_dinov2"]["ckpt"]
+        run_cli(["test", "--config", "dpt_dinov2.yaml", "--ckpt_path", str(final)])
+        run_cli(["export", "--ckpt", str(final), "--out", "exports/dpt_dinov2"])
+        assert json.loads(Path("exports/dpt_dinov2", EXPORT_RECORD).read_text())["base_model"] == "base/dpt_dinov2"
+
+        shutil.move("base/dpt_dinov2", "elsewhere")  # a base that is not where the checkpoint says
+        capsys.readouterr()
+        start = time.perf_counter()
+        with pytest.raises(SystemExit) as exit_:
+            main(["export", "--ckpt", str(final), "--out", "exports/again"])
+        assert exit_.value.code == 2 and time.perf_counter() - start < 5.0
+        error = capsys.readouterr().err.strip()
+        assert len(error.splitlines()) == 1 and "base/dpt_dinov2" in error and "--pretrained" in error
+        run_cli(["export", "--ckpt", str(final), "--out", "exports/again", "--pretrained", "elsewhere"])
+        assert json.loads(Path("exports/again", EXPORT_RECORD).read_text())["base_model"] == "elsewhere"
+    finally:
+        away.rename(root)
 
 
 def test_cli_export_names_a_missing_checkpoint(tmp_path, capsys):
