@@ -120,7 +120,7 @@ def _run_backbones(args) -> int:
 
 
 def _add_world(sub) -> None:
-    from mirage_gsd.data.world import add_world_arguments
+    from mirage_gsd.world.writer import add_world_arguments
 
     p = sub.add_parser(
         "world",
@@ -132,7 +132,7 @@ def _add_world(sub) -> None:
 
 
 def _run_world(args) -> int:
-    from mirage_gsd.data.world import run_world
+    from mirage_gsd.world.writer import run_world
 
     run_world(args)
     return 0

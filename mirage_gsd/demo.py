@@ -51,7 +51,7 @@ def _log(message: str) -> None:
 
 
 def ensure_world(world: Path, scenes: int, seed: int, workers: int) -> dict:
-    from mirage_gsd.data.world import generate_world
+    from mirage_gsd.world import generate_world
 
     info = world / "world.json"
     if info.exists():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from mirage_gsd.data import world
+from mirage_gsd import world
 
 SIZE = (96, 128)
 SEED = 11
@@ -58,6 +59,18 @@ def test_same_seed_same_bytes_in_any_process_count(small_world, tmp_path):
     assert any(name.endswith(".npy") for name in first) and any(name.endswith(".png") for name in first)
     for name in first:
         assert first[name] == second[name], f"{name} differs between two runs with seed {SEED}"
+
+
+#: sha256 of the world below, written by mirage_gsd/data/world.py before it became the package
+#: mirage_gsd/world/ (commit 5703d47): the split must not change a byte
+WORLD_SHA256 = "cb898082ec25d2c8dc84b2a519a4a01e3591761dd209770ed7def9b6434d9c48"
+
+
+def test_package_split_writes_the_bytes_of_the_single_module(small_world):
+    digest = hashlib.sha256()
+    for name, payload in _files(small_world).items():
+        digest.update(name.encode() + b"\0" + payload)
+    assert digest.hexdigest() == WORLD_SHA256
 
 
 def test_different_seed_differs():
@@ -225,6 +238,32 @@ def test_crop_view_matches_the_scoring_sampling():
     zoom = world.render_view(scene, (30, 20, 30 + 40, 20 + 30), (61, 81))
     np.testing.assert_allclose(zoom["depth"][::2, ::2], scene.depth[20:51, 30:71], rtol=1e-6)
     assert zoom["painting"].shape == (61, 81, 3) and zoom["paint_mask"].shape == (61, 81)
+
+
+def test_crop_views_cut_from_the_native_render_equal_a_native_render_of_the_crop():
+    from mirage_gsd.data.datamodule import ViewRenderer
+    from mirage_gsd.world.views import crop_view, disparity_view
+
+    scene = world.make_scene(SEED, 3, SIZE, nested_share=0.0, two_surface_share=0.0)
+    x1, y1, h, w = 24, 18, 48, 64
+    native = world.render_view(scene, (x1, y1, x1 + w - 1, y1 + h - 1), (h, w))  # the crop camera's pixels
+    pixel_box = [x1, y1, x1 + w, y1 + h]  # the same pixels as an end-exclusive slice
+    assert np.array_equal(crop_view(scene.twin, pixel_box, (h, w)), native["twin"])
+    assert np.array_equal(crop_view(scene.flat, pixel_box, (h, w)), native["flat"])
+    # the painting too, but for a few painted pixels whose outline and grain the crop camera redraws
+    same = (crop_view(scene.painting, pixel_box, (h, w)) == native["painting"]).all(-1)
+    painted = native["paint_mask"] > 0
+    assert painted.any() and same[~painted].all() and same[painted].mean() > 0.9
+    np.testing.assert_allclose(disparity_view(scene.depth, pixel_box, (h, w)), 1.0 / native["depth"], rtol=1e-6)
+    # the data module cuts the same pixels from the image file the world writes
+    item = ViewRenderer(full_size=(SIZE[0] // 2, SIZE[1] // 2), crop_size=(h, w)).render(
+        scene.painting.astype(np.float32) / 255.0, pixel_box, None, item_id="x", scene_key="x")
+    cut = crop_view(scene.painting, pixel_box, (h, w)).astype(np.float32)
+    assert np.allclose(item["crop"].permute(1, 2, 0).numpy() * 255.0, cut, atol=1e-3)
+    # a view at half the native size averages 2x2 native pixels: a plane stays exactly a plane
+    half = disparity_view(scene.depth, None, (SIZE[0] // 2, SIZE[1] // 2))
+    quads = (1.0 / scene.depth.astype(np.float64)).reshape(SIZE[0] // 2, 2, SIZE[1] // 2, 2).mean((1, 3))
+    np.testing.assert_allclose(half, quads, rtol=1e-5)
 
 
 def test_cli_writes_a_world(tmp_path):

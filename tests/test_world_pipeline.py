@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from mirage_gsd import geometry as G
-from mirage_gsd.data.world import generate_world
+from mirage_gsd.world import generate_world
 from mirage_gsd.demo import ensure_manifest, ensure_train_twins
 from mirage_gsd.world.report import evaluate_world, load_world_test_set, roi_energy, selectivity, held_out_scene_keys
 from mirage_gsd.world.teacher import ssi_loss, train_world_teacher, world_depth_pairs

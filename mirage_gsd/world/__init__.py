@@ -1,8 +1,27 @@
 """Mirage World: a procedural street world where monocular depth hallucinates, with ground truth.
 
+A pinhole camera 1.2-1.8 m above a street looks down at real 3D objects (boxes, steps, cylinders,
+spherical caps, gaussian mounds, pits, dents, kerbs) and at *paintings* of such objects: the
+object's appearance from this very camera painted anamorphically on the flat surface it stands
+on, so its ground-truth depth is the plane. Each painted scene comes with its real twin (the
+painted objects real) and its flat control (the paintings removed). Same file formats as the
+3D-Mirage release, plus depth, masks and meta.
+
 One file per seam, imports flowing one way: ``camera`` -> ``materials`` -> ``primitives`` (ray
-casting) -> ``render`` (lighting, shading) -> ``layouts`` (settings, objects, placement) ->
-``paint`` (illusions, scenes) -> ``writer`` (the dataset on disk, the ``world`` command); then
-``views`` (full and crop views like a photo's), ``teacher`` (the small depth teacher trained on
-real objects only) and ``report`` (ground-truth checks of a teacher and its student).
+casting) -> ``rendering`` (light, shading, shadows) -> ``layouts`` (settings, objects) -> ``paint``
+(paintings and their cues) -> ``scenes`` (painted scenes, twins, negatives, crop views) ->
+``writer`` (the dataset on disk, the ``world`` command). Built on them: ``views`` (full and crop
+views like a photo's), ``teacher`` (the small depth teacher trained on real objects only) and
+``report`` (ground-truth checks of a teacher and its student).
 """
+
+from mirage_gsd.world.camera import Camera
+from mirage_gsd.world.layouts import HOLE_KINDS, OBJECT_KINDS
+from mirage_gsd.world.paint import SHADOW_MODES, PaintCue
+from mirage_gsd.world.scenes import (DEFAULT_SIZE, GENERATOR_VERSION, WorldNegative, WorldScene, make_negative,
+                                     make_scene, render_view)
+from mirage_gsd.world.writer import add_world_arguments, generate_world, run_world, world_main, write_negative, write_scene
+
+__all__ = ["Camera", "DEFAULT_SIZE", "GENERATOR_VERSION", "HOLE_KINDS", "OBJECT_KINDS", "PaintCue", "SHADOW_MODES",
+           "WorldNegative", "WorldScene", "add_world_arguments", "generate_world", "make_negative", "make_scene",
+           "render_view", "run_world", "world_main", "write_negative", "write_scene"]

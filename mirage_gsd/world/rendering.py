@@ -1,0 +1,135 @@
+"""Lighting and rendering: sun and sky light, Lambertian shading, cast shadows, tone mapping.
+
+:func:`render` ray casts one camera view of a list of primitives and returns a :class:`Render`
+(linear colour, camera-z depth, surface and object ids, the real-structure mask); shadows come
+from a shadow ray toward the sun (:func:`shadow_tests`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from mirage_gsd.world.camera import Camera
+from mirage_gsd.world.primitives import Primitive, cast_rays, screen_candidates
+
+FACES = 8  # surface id = uid * FACES + face
+
+
+@dataclass
+class Lighting:
+    sun: np.ndarray  # unit vector toward the sun
+    sun_rgb: np.ndarray
+    ambient_rgb: np.ndarray
+    exposure: float
+
+    def to_dict(self) -> dict:
+        return {"sun": np.round(self.sun, 6).tolist(), "sun_rgb": np.round(self.sun_rgb, 4).tolist(),
+                "ambient_rgb": np.round(self.ambient_rgb, 4).tolist(), "exposure": round(self.exposure, 4)}
+
+
+@dataclass
+class Render:
+    """One view of one layout; images (H, W, ...) in linear RGB."""
+
+    color: np.ndarray  # (H, W, 3) float64
+    albedo: np.ndarray  # (H, W, 3)
+    light: np.ndarray  # (H, W, 3) illumination received (shadows included)
+    lit: np.ndarray  # (H, W, 3) illumination without shadows
+    sky: np.ndarray  # (H, W, 3) ambient part alone (what a shadowed point receives)
+    depth: np.ndarray  # (H, W) float32 camera-z metres
+    uid: np.ndarray  # (H, W) int32 object id hit
+    surface: np.ndarray  # (H, W) int64 uid * 8 + face
+    structure: np.ndarray  # (H, W) bool real 3D structure
+    points: np.ndarray  # (H, W, 3) world hit points
+    normals: np.ndarray  # (H, W, 3)
+    shadow_by: dict[int, np.ndarray]  # uid -> (H, W) bool: that object blocks the sun here
+    shadow_any: np.ndarray  # (H, W) bool
+
+
+def _sun_basis(sun: np.ndarray) -> np.ndarray:
+    """(2, 3): two unit vectors orthogonal to the sun direction."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(sun[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    first = np.cross(sun, helper)
+    first /= np.linalg.norm(first)
+    return np.stack([first, np.cross(sun, first)])
+
+
+def shadow_tests(prims, points, normals, sun, track: set[int]):
+    """Which points (N, 3) some primitive hides from the sun; per-uid masks for ``track``."""
+    n = len(points)
+    blocked = np.zeros(n, dtype=bool)
+    by_uid: dict[int, np.ndarray] = {}
+    facing = np.nonzero(normals @ sun > 0)[0]
+    if facing.size:
+        origins = points[facing] + 2e-4 * normals[facing] * (1 + np.linalg.norm(points[facing], axis=1, keepdims=True))
+        dirs = np.broadcast_to(sun, origins.shape)
+        basis = _sun_basis(sun)
+        flat_origins = origins @ basis.T  # seen along the sun, a caster hides only what lies behind it
+        along = origins @ sun
+        for prim in prims:
+            if not prim.casts_shadow:
+                continue
+            corners = prim.bounds()
+            if corners is None:
+                rows = np.arange(len(origins))
+            else:
+                flat_corners = corners @ basis.T
+                lo, hi = flat_corners.min(0) - 1e-6, flat_corners.max(0) + 1e-6
+                rows = np.nonzero((flat_origins >= lo).all(1) & (flat_origins <= hi).all(1)
+                                  & (along <= (corners @ sun).max() + 1e-6))[0]
+            if rows.size == 0:
+                continue
+            hidden = facing[rows[prim.occludes(origins[rows], dirs[rows])]]
+            if prim.uid in track:
+                mask = by_uid.setdefault(prim.uid, np.zeros(n, dtype=bool))
+                mask[hidden] = True
+            blocked[hidden] = True
+    for uid in track:
+        by_uid.setdefault(uid, np.zeros(n, dtype=bool))
+    return blocked, by_uid
+
+
+def tonemap(color: np.ndarray, exposure: float) -> np.ndarray:
+    return np.round(255 * np.clip(color * exposure, 0, 1) ** (1 / 2.2)).astype(np.uint8)
+
+
+def render(prims: Sequence[Primitive], camera: Camera, lighting: Lighting, track: set[int] = frozenset()) -> Render:
+    """Ray cast ``prims`` from ``camera``; ``track`` names the uids whose shadows are reported apart."""
+    height, width = camera.height, camera.width
+    origins, dirs = camera.rays()
+    t, normals, faces, which = cast_rays(prims, origins, dirs, screen_candidates(prims, camera))
+    missed = which < 0
+    t = np.where(missed, 1e3, t)  # never happens with facades, kept so a bad layout cannot crash
+    points = origins + t[:, None] * dirs
+    uid_of = np.array([p.uid for p in prims] + [0], dtype=np.int64)
+    uids = uid_of[which]
+    footprint = t / camera.fx / np.maximum(np.abs((normals * dirs).sum(1)) / np.linalg.norm(dirs, axis=1), 0.15)
+    albedo = np.full((len(t), 3), 0.5)
+    structure = np.zeros(len(t), dtype=bool)
+    for index, prim in enumerate(prims):
+        rows = np.nonzero(which == index)[0]
+        if rows.size == 0:
+            continue
+        albedo[rows] = prim.material.albedo(points[rows], normals[rows], footprint[rows])
+        if prim.structure:
+            structure[rows] = ~np.isin(faces[rows], prim.flat_faces)
+    blocked, by_uid = shadow_tests(prims, points, normals, lighting.sun, set(track))
+    sky = lighting.ambient_rgb[None] * (0.65 + 0.35 * normals[:, 1:2])
+    direct = lighting.sun_rgb[None] * np.clip(normals @ lighting.sun, 0, None)[:, None]
+    light = sky + direct * ~blocked[:, None]
+    lit = sky + direct
+    color = np.clip(albedo, 0, 1) * light
+    color[missed] = [0.6, 0.7, 0.9]
+    shape3 = (height, width, 3)
+    return Render(
+        color=color.reshape(shape3), albedo=albedo.reshape(shape3), light=light.reshape(shape3),
+        lit=lit.reshape(shape3), sky=sky.reshape(shape3), depth=t.reshape(height, width).astype(np.float32),
+        uid=uids.reshape(height, width).astype(np.int32),
+        surface=(uids * FACES + faces).reshape(height, width), structure=structure.reshape(height, width),
+        points=points.reshape(shape3), normals=normals.reshape(shape3),
+        shadow_by={uid: mask.reshape(height, width) for uid, mask in by_uid.items()},
+        shadow_any=blocked.reshape(height, width),
+    )
