@@ -21,7 +21,6 @@ point annotations made on the stored pixels (DA-2K, DIW) expect.
 from __future__ import annotations
 
 import os
-import re
 from pathlib import Path
 
 import cv2
@@ -151,31 +150,6 @@ def load_image(path: PathLike) -> np.ndarray:
     return np.ascontiguousarray(_to_unit_range(path, rgb))
 
 
-def _read_pfm(path: Path) -> np.ndarray:
-    with open(path, "rb") as handle:
-        header = handle.readline().strip()
-        if header not in (b"Pf", b"PF"):
-            raise ValueError(f"{path}: not a PFM file (header {header[:8]!r})")
-        size = re.match(rb"^\s*(\d+)\s+(\d+)\s*$", handle.readline())
-        scale_line = handle.readline().strip()
-        if size is None:
-            raise ValueError(f"{path}: malformed PFM size line")
-        try:
-            scale = float(scale_line)
-        except ValueError:
-            raise ValueError(f"{path}: malformed PFM scale line {scale_line[:16]!r}") from None
-        width, height = int(size.group(1)), int(size.group(2))
-        channels = 3 if header == b"PF" else 1
-        # a negative scale marks little-endian samples
-        dtype = np.dtype("<f4" if scale < 0 else ">f4")
-        data = np.frombuffer(handle.read(), dtype=dtype)
-    if data.size != width * height * channels:
-        raise ValueError(f"{path}: PFM holds {data.size} samples, expected {width * height * channels}")
-    # PFM rows are stored bottom to top
-    data = data.reshape(height, width, channels)[::-1, :, 0]
-    return np.ascontiguousarray(data, dtype=np.float32)
-
-
 def load_map(path: PathLike, png_scale: float = 1.0, allow_8bit: bool = False) -> np.ndarray:
     """Read a scalar map (depth, disparity) as float32 ``(H, W)``.
 
@@ -203,9 +177,9 @@ def load_map(path: PathLike, png_scale: float = 1.0, allow_8bit: bool = False) -
             raise ValueError(f"{path}: expected a (H, W) array, got shape {values.shape}")
         return values.astype(np.float32)
     if suffix == ".pfm":
-        if not path.is_file():
-            raise ValueError(f"{path}: no such file")
-        return _read_pfm(path)
+        # OpenCV reads PFM (either byte order, rows stored bottom to top); a colour PF keeps its first channel
+        pixels = _read_unchanged(path)
+        return np.ascontiguousarray(pixels[:, :, -1] if pixels.ndim == 3 else pixels, dtype=np.float32)
     pixels = _read_unchanged(path)
     if pixels.ndim == 3:
         if pixels.shape[2] != 1:

@@ -46,6 +46,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
+from mirage_gsd.annotations import IMAGE_SUFFIXES
 from mirage_gsd.io import load_image, load_map, load_mask
 from mirage_gsd.metrics.depth import DepthMetrics
 
@@ -65,7 +66,6 @@ __all__ = [
 ]
 
 PathLike = str | os.PathLike
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 DISPARITY_SUFFIXES = (".npy", ".pfm", ".png", ".tif", ".tiff")
 OUTPUTS = ("disparity", "depth")
 
