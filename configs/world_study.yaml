@@ -8,14 +8,14 @@ variants:
   - name: paired
     note: painting + own twin in every illusion batch
     configs: [configs/world_study_paired.yaml]
-  - name: paired_objects
-    configs: [configs/world_study_paired_objects.yaml]
-  - name: fit_margin
-    note: ring planes fitted 3 px out, past the teacher's blur
-    configs: [configs/ablations/fit_margin.yaml]
   - name: seam_margin
     note: seam/edge terms free next to the ROI
     configs: [configs/ablations/seam_margin.yaml]
+  - name: fit_margin
+    note: ring planes fitted 3 px out, past the teacher's blur
+    configs: [configs/ablations/fit_margin.yaml]
+  - name: paired_objects
+    configs: [configs/world_study_paired_objects.yaml]
   - name: lora_attention
     configs: [configs/ablations/lora_attention.yaml]
   - name: lr_high

@@ -73,11 +73,12 @@ def test_bootstrap_interval_widens_with_scene_noise_and_holds_the_estimate():
 def _result(name, paint_drop, twin_drop):
     row = {"dcs": 6.0, "ccs": 4e-4, "bg_r2": 0.97, "n": 10}
     teacher = {"dcs": 10.0, "ccs": 8e-4, "bg_r2": 0.97, "n": 10}
-    world = {"roi_gt_absrel": 0.05, "real_absrel": 0.1}
+    world = {"roi_gt_absrel": 0.05, "real_absrel": 0.1, "object_absrel": 0.1, "relief_gain": 0.5}
     return {
         "name": name, "steps": 20, "wall_s": 90.0,
         "mirage": {"student": row, "teacher": teacher, "delta_pct": {"dcs": -40.0, "ccs": -50.0}, "prediction_size": [H, W]},
-        "world": {"teacher": world, "student": {"roi_gt_absrel": 0.025, "real_absrel": 0.12}},
+        "world": {"teacher": world, "student": {"roi_gt_absrel": 0.025, "real_absrel": 0.12, "object_absrel": 0.15,
+                                                "relief_gain": 0.2}},
         "selectivity": {"paint_drop_pct": paint_drop, "twin_drop_pct": twin_drop, "selectivity_pp": paint_drop - twin_drop,
                         "selectivity_ci95": [paint_drop - twin_drop - 3, paint_drop - twin_drop + 3], "scenes": 5, "draws": 100},
         "border_band": {"student": {"dcs": 6.0, "dcs_without_band": 2.0, "band_share": 0.6},
@@ -95,6 +96,8 @@ def test_table_has_reference_rows_then_one_row_per_variant_and_the_figure_is_wri
     paired = dict(zip(rows[0], rows[4]))
     assert paired["selectivity pp [95%]"] == "+30.0 [+27.0, +33.0]" and paired["DCS chg"] == "-40.0%"
     assert paired["ROI GT AbsRel chg"] == "-50.0%" and paired["real AbsRel chg"] == "+20.0%"
+    assert paired["object AbsRel chg"] == "+50.0%" and paired["relief kept"] == "40%"
+    assert all(len(row) == len(rows[0]) for row in rows)
     assert "| paired |" in md.read_text()
     figure = study.plot_paint_vs_twin(results, tmp_path / "paint_vs_twin.png")
     assert figure.stat().st_size > 1000

@@ -82,22 +82,28 @@ def run_variant(variant: dict, study: dict, args, paths: list[str]) -> dict:
 
 
 COLUMNS = ("variant", "steps", "wall min", "DCS", "DCS chg", "CCS x1e-4", "CCS chg", "BG R²", "ROI GT AbsRel chg",
-           "real AbsRel chg", "paint drop", "twin drop", "selectivity pp [95%]", "DCS band share")
+           "real AbsRel chg", "object AbsRel chg", "relief kept", "paint drop", "twin drop", "selectivity pp [95%]",
+           "DCS band share")
 
 
 def _row(result: dict) -> list[str]:
     table, world, sel = result["mirage"], result["world"], result["selectivity"]
     s, t, change = table["student"], table["teacher"], table["delta_pct"]
 
-    def world_change(key):
+    def world_change(key):  # painted-object AbsRel and relief come with the world report of issue 10
+        if key not in world["teacher"]:
+            return float("nan")
         return 100.0 * (world["student"][key] - world["teacher"][key]) / world["teacher"][key]
+
+    relief = 100.0 + world_change("relief_gain")  # the student's relief gain on twins as a share of the teacher's
 
     low, high = sel["selectivity_ci95"]
     band = result["border_band"].get("student", {}).get("band_share", float("nan"))
     return [result["name"], str(result["steps"]), f"{result['wall_s'] / 60:.1f}", format_score("dcs", s["dcs"]),
             format_change(change["dcs"]), format_score("ccs", s["ccs"]), format_change(change["ccs"]),
             format_score("bg_r2", s["bg_r2"]), format_change(world_change("roi_gt_absrel")),
-            format_change(world_change("real_absrel")), f"{sel['paint_drop_pct']:+.1f}%", f"{sel['twin_drop_pct']:+.1f}%",
+            format_change(world_change("real_absrel")), format_change(world_change("object_absrel")),
+            f"{relief:.0f}%" if math.isfinite(relief) else "-", f"{sel['paint_drop_pct']:+.1f}%", f"{sel['twin_drop_pct']:+.1f}%",
             f"{sel['selectivity_pp']:+.1f} [{low:+.1f}, {high:+.1f}]", f"{100 * band:.0f}%"]
 
 
@@ -107,8 +113,8 @@ def _reference_rows(result: dict) -> list[list[str]]:
     for who, label in (("ground_truth", "ref: ground truth (flat ground)"), ("teacher", "ref: teacher")):
         if who in band:
             ccs = result["mirage"]["teacher"]["ccs"] if who == "teacher" else float("nan")
-            rows.append([label, "", "", format_score("dcs", band[who]["dcs"]), "", format_score("ccs", ccs), "", "",
-                         "", "", "", "", "", f"{100 * band[who]['band_share']:.0f}%"])
+            rows.append([label, "", "", format_score("dcs", band[who]["dcs"]), "", format_score("ccs", ccs),
+                         *[""] * (len(COLUMNS) - 7), f"{100 * band[who]['band_share']:.0f}%"])
     return rows
 
 
@@ -123,7 +129,8 @@ def write_table(results: list[dict], out: Path) -> tuple[Path, Path]:
     size = results[0]["mirage"].get("prediction_size")
     lines += ["", f"Held-out world: {n} scenes (selectivity, AbsRel), {results[0]['mirage']['student']['n']} instances "
               f"(DCS/CCS) at {size}; changes are against the teacher; 'DCS band share' is the part of the student's t "
-              f"(top-10% sum) on the ROI's {results[0]['border_band_px']}-px border band; selectivity interval: "
+              f"(top-10% sum) on the ROI's {results[0]['border_band_px']}-px border band; 'relief kept': the student's relief "
+              "gain on the twins over the teacher's; 'object AbsRel': on the twins' painted-object pixels; selectivity interval: "
               f"{results[0]['selectivity']['draws']} bootstrap draws "
               "over scenes."]
     md_path.write_text("\n".join(lines) + "\n")
