@@ -78,3 +78,22 @@ def test_offline_mode_uses_the_cached_snapshot_and_never_the_network(tmp_path, m
     assert model.input_size == 56  # the snapshot's preprocessor_config.json was read: it loaded from the cache
     with pytest.raises(BaseModelNotFound, match="HF_HUB_OFFLINE"):
         resolve_pretrained("org/not-cached")
+
+
+def test_a_checkpoint_of_the_shipped_teacher_exports_from_any_directory(tmp_path, monkeypatch):
+    from lightning.pytorch import Trainer
+
+    from mirage_gsd.export import export_checkpoint
+    from mirage_gsd.module import GSDModule
+
+    # what the demo passes: the asset's absolute path in this checkout
+    module = GSDModule(backbone="dpt_dinov2", backbone_args={"pretrained": str(ASSET_TEACHER), "input_size": 98})
+    assert module.hparams["backbone_args"] == {"pretrained": "mirage_gsd/assets/world_teacher", "input_size": 98}
+    trainer = Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                      enable_model_summary=False)
+    trainer.strategy.connect(module)
+    trainer.save_checkpoint(tmp_path / "teacher_run.ckpt")
+    monkeypatch.chdir(tmp_path)  # no checkout here: the package's own folder provides the asset
+    record = export_checkpoint("teacher_run.ckpt", "export", probe_size=(42, 56))
+    assert record["base_model"] == "mirage_gsd/assets/world_teacher"
+    assert record["source_checkpoint"] == "teacher_run.ckpt" and record["reload"]["backbone_args"]["pretrained"] == "export"
