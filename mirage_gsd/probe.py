@@ -33,7 +33,6 @@ import json
 import math
 import os
 import pickle
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
@@ -42,21 +41,11 @@ import numpy as np
 
 from mirage_gsd.threads import add_threads_argument, set_threads
 
-KINDS = ("plugin", "export", "checkpoint", "predictions")
-ENTRY_KEYS = {
-    "plugin": {"name", "kind", "backbone", "args"},
-    "export": {"name", "kind", "backbone", "args", "path"},
-    "checkpoint": {"name", "kind", "path", "who", "args"},
-    "predictions": {"name", "kind", "path"},
-}
 PROBE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs")
-COLUMN_LABELS = {"d_cluster": "d_cluster", "d_avg": "d_avg", "dcs": "DCS",
-                 "D_cluster": "D_cluster", "D_avg": "D_avg", "ccs": "CCS"}
 DEFAULT_SIZE = (480, 640)  # (H, W): the datamodule's processing size
 DEFAULT_EXPORT_BACKBONE = "dpt_dinov2"
 CACHE_META = "probe.json"
 MODEL_SEED = 0  # random-init weights are drawn from this seed (see load_model)
-_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
 class ProbeError(ValueError):
@@ -67,6 +56,45 @@ class ProbeError(ValueError):
 
 
 # --- models.yaml -----------------------------------------------------------------------------
+
+#: a model's name names its cache folder
+SAFE_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
+
+
+def _entry_schemas() -> dict[str, type]:
+    """One dataclass per ``kind``: jsonargparse checks keys, types and required fields against it.
+
+    Made here, with type objects rather than annotations, so that jsonargparse is imported only
+    when a models.yaml is read."""
+    from dataclasses import make_dataclass
+    from typing import Literal, Optional
+
+    from jsonargparse.typing import restricted_string_type
+
+    name = ("name", restricted_string_type("FileNameSafe", SAFE_NAME))
+    args = ("args", dict, field(default_factory=dict))
+    fields = {
+        "plugin": [name, ("backbone", str), args],
+        "export": [name, ("path", Optional[str], field(default=None)),
+                   ("backbone", str, field(default=DEFAULT_EXPORT_BACKBONE)), args],
+        "checkpoint": [name, ("path", str), ("who", Literal["student", "teacher"], field(default="student")), args],
+        "predictions": [name, ("path", str)],
+    }
+    return {kind: make_dataclass(f"{kind.title()}Entry", [items[0], ("kind", Literal[kind]), *items[1:]])
+            for kind, items in fields.items()}
+
+
+def _validated(schema: type, raw: dict) -> dict:
+    """``raw`` checked against ``schema`` by jsonargparse, defaults filled; ``ValueError`` in one line."""
+    from jsonargparse import ArgumentParser
+
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_class_arguments(schema, "entry")
+    try:
+        parsed = parser.parse_object({"entry": raw})
+    except Exception as err:  # noqa: BLE001 - jsonargparse raises its ArgumentError (an argparse subclass)
+        raise ValueError(" ".join(str(err).replace("entry.", "").split())) from None
+    return dict(vars(parsed.entry))
 
 
 @dataclass(frozen=True)
@@ -118,34 +146,28 @@ def read_models(path: Path | str) -> list[ModelEntry]:
         raise ProbeError(path, "expected a non-empty list of models ({name, kind, ...})")
     folder = path.resolve().parent
     entries: list[ModelEntry] = []
+    schemas = _entry_schemas()
     for index, raw in enumerate(document):
         where = f"entry {index}"
         if not isinstance(raw, dict):
             raise ProbeError(path, f"{where}: expected a mapping, got {type(raw).__name__}")
-        name = raw.get("name")
-        if not isinstance(name, str) or not _SAFE_NAME.match(name):
-            raise ProbeError(path, f"{where}: 'name' must be a file-name-safe string (letters, digits, . _ -), got {name!r}")
-        where = f"entry {index} ({name})"
+        if isinstance(raw.get("name"), str):
+            where = f"entry {index} ({raw['name']})"
         kind = raw.get("kind")
-        if kind not in KINDS:
-            raise ProbeError(path, f"{where}: unknown kind {kind!r}; expected one of {', '.join(KINDS)}")
-        unknown = set(raw) - ENTRY_KEYS[kind]
-        if unknown:
-            raise ProbeError(path, f"{where}: unknown key(s) {sorted(unknown)} for kind {kind!r}; "
-                                   f"allowed: {sorted(ENTRY_KEYS[kind])}")
-        args = raw.get("args") or {}
-        if not isinstance(args, dict):
-            raise ProbeError(path, f"{where}: 'args' must be a mapping, got {type(args).__name__}")
+        if kind not in schemas:
+            raise ProbeError(path, f"{where}: unknown kind {kind!r}; expected one of {', '.join(schemas)}")
+        try:
+            checked = _validated(schemas[kind], raw)
+        except ValueError as err:
+            raise ProbeError(path, f"{where}: {err}") from None
+        name, args = checked["name"], checked.get("args") or {}
         args = {key: _resolve(folder, value) if key == "pretrained" else value for key, value in args.items()}
-        model_path = raw.get("path")
+        model_path = checked.get("path")
         if model_path is not None:
             model_path = Path(model_path) if Path(model_path).is_absolute() else (folder / model_path).resolve()
-        backbone = raw.get("backbone")
-        who = raw.get("who", "student")
-        if kind == "plugin" and not backbone:
-            raise ProbeError(path, f"{where}: a plugin needs 'backbone' (a registered name)")
+        backbone = checked.get("backbone")
+        who = checked.get("who", "student")
         if kind == "export":
-            backbone = backbone or DEFAULT_EXPORT_BACKBONE
             if model_path is not None:
                 args = {**args, "pretrained": str(model_path)}
             if not args.get("pretrained"):
@@ -155,8 +177,6 @@ def read_models(path: Path | str) -> list[ModelEntry]:
                 raise ProbeError(path, f"{where}: kind {kind!r} needs 'path'")
             if not model_path.exists():
                 raise ProbeError(path, f"{where}: {model_path} does not exist")
-        if kind == "checkpoint" and who not in ("student", "teacher"):
-            raise ProbeError(path, f"{where}: 'who' must be 'student' or 'teacher', got {who!r}")
         if any(e.name == name for e in entries):
             raise ProbeError(path, f"{where}: the name {name!r} is used twice (it names the cache folder)")
         entries.append(ModelEntry(name, kind, backbone, args, model_path, who))
@@ -343,10 +363,6 @@ def _size_label(sizes: Iterable[Sequence[int]]) -> str:
     return f"{unique[0][0]}x{unique[0][1]}" if len(unique) == 1 else "mixed"
 
 
-def _format(value: float) -> str:
-    return "nan" if not math.isfinite(value) else f"{value:.4g}"
-
-
 def _format_delta(value: float) -> str:
     return "nan" if not math.isfinite(value) else f"{value:+.1f}"
 
@@ -354,20 +370,23 @@ def _format_delta(value: float) -> str:
 def write_tables(result: dict, out: Path) -> tuple[Path, Path]:
     """``table.md`` and ``table.csv`` from the probe's result (see :func:`run_probe`)."""
     models = result["models"]
-    header_md = ["model", "kind", "size", *(COLUMN_LABELS[k] for k in PROBE_KEYS), "n", "skipped",
-                 *(f"\u0394{COLUMN_LABELS[k]} %" for k in PROBE_KEYS)]
+    from mirage_gsd.console import LABELS, format_score, score_label
+
+    header_md = ["model", "kind", "size", *(score_label(k) for k in PROBE_KEYS), "n", "skipped",
+                 *(f"\u0394{LABELS[k]} %" for k in PROBE_KEYS)]
     lines = [
         f"# 3D-Mirage probe: {result['split']} split, {result['instances']} instances",
         "",
         f"Relative change (%) against **{result['baseline']}**. Views rendered at "
-        f"{result['size'][0]}x{result['size'][1]} (H x W); scores depend on the prediction size.",
+        f"{result['size'][0]}x{result['size'][1]} (H x W); scores depend on the prediction size. "
+        f"CCS and its D terms x1e-4; table.csv and scores.json keep full precision.",
         "",
         "| " + " | ".join(header_md) + " |",
         "|" + "|".join(["---"] * 3 + ["---:"] * (len(header_md) - 3)) + "|",
     ]
     for model in models:
         cells = [model["name"], model["kind"], model["prediction_size"],
-                 *(_format(model["scores"][k]) for k in PROBE_KEYS), str(model["n"]), str(model["skipped"]),
+                 *(format_score(k, model["scores"][k]) for k in PROBE_KEYS), str(model["n"]), str(model["skipped"]),
                  *(_format_delta(model["delta_pct"][k]) for k in PROBE_KEYS)]
         lines.append("| " + " | ".join(cells) + " |")
     md_path = out / "table.md"
@@ -384,20 +403,24 @@ def write_tables(result: dict, out: Path) -> tuple[Path, Path]:
 
 
 def print_probe_table(result: dict, console=None) -> None:
-    """The headline columns (components are in table.md) as a rich table."""
+    """The headline columns (components are in table.md) as a rich table that fits 80 columns;
+    model names are never cut (a long one wraps onto a second line instead)."""
     from rich.console import Console
     from rich.table import Table
 
-    view = Table(title=f"3D-Mirage probe ({result['split']}, {result['instances']} instances, "
-                       f"\u0394 % vs {result['baseline']}; components in table.md)")
-    for column in ("model", "size"):
-        view.add_column(column)
-    for column in ("DCS", "CCS", "n", "skipped", "\u0394DCS %", "\u0394CCS %"):
-        view.add_column(column, justify="right")
+    from mirage_gsd.console import format_change, format_score, score_label
+
+    sizes = sorted({model["prediction_size"] for model in result["models"]})
+    size = sizes[0] if len(sizes) == 1 else "mixed sizes"
+    view = Table(title=f"3D-Mirage probe: {result['split']}, {result['instances']} instances, {size}",
+                 caption=f"change against {result['baseline']}; components in table.md")
+    view.add_column("model", overflow="fold", max_width=28)
+    for column in ("DCS", score_label("ccs", multiline=True), "n", "skipped", "\u0394DCS", "\u0394CCS"):
+        view.add_column(column, justify="right", no_wrap=True)
     for model in result["models"]:
-        view.add_row(model["name"], model["prediction_size"], _format(model["scores"]["dcs"]), _format(model["scores"]["ccs"]),
+        view.add_row(model["name"], format_score("dcs", model["scores"]["dcs"]), format_score("ccs", model["scores"]["ccs"]),
                      str(model["n"]), str(model["skipped"]),
-                     _format_delta(model["delta_pct"]["dcs"]), _format_delta(model["delta_pct"]["ccs"]))
+                     format_change(model["delta_pct"]["dcs"]), format_change(model["delta_pct"]["ccs"]))
     (console or Console()).print(view)
 
 

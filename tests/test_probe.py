@@ -191,18 +191,20 @@ def test_models_yaml_errors_name_the_file_and_entry(tmp_path):
     path = tmp_path / "models.yaml"
     cases = [
         ([{"name": "a", "kind": "magic"}], "unknown kind 'magic'"),
-        ([{"name": "a", "kind": "plugin"}], "needs 'backbone'"),
+        ([{"name": "a", "kind": "plugin"}], "required: backbone"),
         ([{"name": "a", "kind": "predictions", "path": "nowhere"}], "does not exist"),
-        ([{"name": "a/b", "kind": "plugin", "backbone": "x"}], "file-name-safe"),
+        ([{"name": "a/b", "kind": "plugin", "backbone": "x"}], "FileNameSafe"),
         ([{"name": "a", "kind": "plugin", "backbone": "x"}, {"name": "a", "kind": "plugin", "backbone": "y"}], "used twice"),
-        ([{"name": "a", "kind": "plugin", "backbone": "x", "pth": 1}], "unknown key"),
+        ([{"name": "a", "kind": "plugin", "backbone": "x", "pth": 1}], "does not accept option 'pth'"),
+        ([{"name": "a", "kind": "checkpoint", "path": ".", "who": "me"}], "who.*student.*teacher"),
+        ([{"name": "a", "kind": "plugin", "backbone": "x", "args": 3}], "args"),
         ({"not": "a list"}, "non-empty list"),
     ]
     for document, message in cases:
         path.write_text(yaml.safe_dump(document))
         with pytest.raises(probe.ProbeError, match=message) as error:
             probe.read_models(path)
-        assert str(path) in str(error.value)
+        assert str(path) in str(error.value) and "\n" not in str(error.value)  # one line naming the file
 
 
 def test_export_and_checkpoint_entries_rebuild_the_same_networks(tmp_path):
@@ -253,3 +255,20 @@ def test_plot_command_redraws_scores_and_draws_masks(probed, tmp_path):
     assert written == ["0000_masks.png", "0001_masks.png"]
     assert mpimg.imread(tmp_path / "masks" / "0000_masks.png")[..., :3].std() > 0.05
     assert run(["plot", "--out", tmp_path / "none"]) == 2
+
+
+def test_console_and_markdown_show_ccs_x1e4_and_whole_names(probed):
+    from rich.console import Console
+
+    expected_ccs = f"{probed['expected']['ccs'] * 1e4:.2f}"  # the paper's unit
+    fixture_row = next(line for line in (probed["out"] / "table.md").read_text().splitlines() if line.startswith("| fixture"))
+    assert expected_ccs in fixture_row.split(" | ")
+    result = json.loads((probed["out"] / "scores.json").read_text())
+    result["models"][2]["name"] = "final_student_of_a_rather_long_run_name"
+    screen = Console(width=80, record=True, file=open(os.devnull, "w"))
+    probe.print_probe_table(result, screen)
+    lines = screen.export_text().splitlines()
+    assert max(len(line) for line in lines) <= 80 and "…" not in "".join(lines)
+    cells = "".join(line.split("│")[1].strip() for line in lines if line.startswith("│"))
+    assert "final_student_of_a_rather_long_run_name" in cells  # folded over lines, never cut
+    assert any(expected_ccs in line for line in lines) and any("x1e-4" in line for line in lines)
