@@ -91,9 +91,11 @@ def _run_score(args) -> int:
         progress=lambda items: track(items, description="scoring", console=console, transient=True),
     )
     table = Table(title=f"3D-Mirage scores ({args.split}, {report.n} instances, {len(report.skipped)} skipped)")
-    for key in SCORE_KEYS:
-        table.add_column(key, justify="right")
-    table.add_row(*(f"{report.scores[k]:.4f}" for k in SCORE_KEYS))
+    from mirage_gsd.console import format_score, score_label
+
+    for key in SCORE_KEYS:  # CCS and its D terms x1e-4, as the paper prints them; --out keeps full precision
+        table.add_column(score_label(key, multiline=True), justify="right")
+    table.add_row(*(format_score(k, report.scores[k]) for k in SCORE_KEYS))
     from rich.console import Console
 
     Console().print(table)

@@ -141,3 +141,17 @@ def test_a_cli_run_prints_no_third_party_noise_and_an_80_column_table(tmp_path):
     table = [line for line in outputs[1].splitlines() if line.startswith(("┃", "│", "┏", "└"))]
     assert table and max(len(line) for line in table) <= 80
     assert any("x1e-4" in line for line in table)
+
+
+def test_score_prints_ccs_x1e4_and_keeps_full_precision_in_json(tmp_path, capsys):
+    import json
+
+    from _paths import FIXTURE_ROOT, run_cli
+
+    out = tmp_path / "scores.json"
+    run_cli(["score", "--manifest", str(FIXTURE_ROOT / "instances.jsonl"), "--predictions",
+             str(FIXTURE_ROOT / "predictions"), "--out", str(out)])
+    printed = capsys.readouterr().out
+    expected = json.loads((FIXTURE_ROOT / "expected.json").read_text())
+    assert "x1e-4" in printed and f"{expected['ccs'] * 1e4:.2f}" in printed
+    assert json.loads(out.read_text())["ccs"] == pytest.approx(expected["ccs"], rel=1e-10)
