@@ -95,7 +95,7 @@ def test_cli_score_reproduces_expected_json(mirage_small, tmp_path, capsys):
         assert len(entry["top10sum"]) == 2 and len(entry["mean10"]) == 2
     assert_instances({e["id"]: (e["top10sum"], e["mean10"]) for e in report["per_instance"]},
                      expected["by_id"], list(expected["by_id"]))
-    assert "dcs" in capsys.readouterr().out  # the table is printed
+    assert "DCS" in capsys.readouterr().out  # the table is printed (display labels)
 
 
 def test_score_predictions_reproduces_expected_json(mirage_small):
