@@ -27,6 +27,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch, Rectangle
 
 from mirage_gsd import geometry as G
+from mirage_gsd.console import SCALE, SCALE_SUFFIX
 
 MODEL_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 MASK_COLOURS = {
@@ -67,24 +68,28 @@ def plot_second_order_space(
             :class:`mirage_gsd.scoring.InstanceScore` objects).
         out_png: where the PNG goes (folders are created).
     Returns:
-        ``{name: {"top10sum": (N, 2), "mean10": (N, 2)}}``: the points drawn, columns [full, crop].
+        ``{name: {"top10sum": (N, 2), "mean10": (N, 2)}}``: the points drawn, columns [full, crop],
+        in the scores' units (the mu panel shows them x1e-4, the unit of the CCS column).
     """
     if not scores_by_model:
         raise ValueError("plot_second_order_space: no model to plot")
     data = {name: {key: _pairs(items, key) for key in ("top10sum", "mean10")} for name, items in scores_by_model.items()}
+    # mu is drawn in the unit the tables print CCS in (x1e-4): short tick labels that never overlap
+    unit = {"top10sum": 1.0, "mean10": SCALE}
     figure = Figure(figsize=(11.5, 5.7))
     panels = figure.subplots(1, 2, gridspec_kw={"left": 0.07, "right": 0.98, "top": 0.88, "bottom": 0.17, "wspace": 0.22})
     titles = {
         "top10sum": ("top-10% sum t (DCS)", "t on the full view (resampled to the crop)", "t on the crop view"),
-        "mean10": ("upper mean \u03bc (CCS)", "\u03bc on the full view (resampled to the crop)", "\u03bc on the crop view"),
+        "mean10": (f"upper mean \u03bc (CCS), {SCALE_SUFFIX}", f"\u03bc on the full view (resampled to the crop), {SCALE_SUFFIX}",
+                   f"\u03bc on the crop view, {SCALE_SUFFIX}"),
     }
     for axis, key in zip(panels, ("top10sum", "mean10")):
         title, xlabel, ylabel = titles[key]
-        extent = max([float(np.max(d[key])) for d in data.values() if d[key].size] + [1e-12]) * 1.05
+        extent = max([float(np.max(d[key])) * unit[key] for d in data.values() if d[key].size] + [1e-12]) * 1.05
         axis.plot([0, extent], [0, extent], color="0.45", linestyle="--", linewidth=1, label="full = crop", zorder=1)
         for index, (name, points) in enumerate(data.items()):
             colour = MODEL_COLOURS[index % len(MODEL_COLOURS)]
-            values = points[key]
+            values = points[key] * unit[key]
             axis.scatter(values[:, 0], values[:, 1], s=26, color=colour, alpha=0.75, edgecolors="none",
                          label=f"{name} (n={len(values)})", zorder=2)
             if len(values):
@@ -143,8 +148,10 @@ def _display_range(values: np.ndarray, mask: np.ndarray | None = None) -> tuple[
 
 
 def _colorbar(figure: Figure, axis, image) -> None:
-    # an inset axis: no layout engine needed (constrained layout costs seconds a figure)
-    figure.colorbar(image, cax=axis.inset_axes([1.03, 0.0, 0.05, 1.0]))
+    # an inset axis: no layout engine needed (constrained layout costs seconds a figure); the
+    # figure keeps a right margin and the panels a gap wide enough for its tick labels
+    bar = figure.colorbar(image, cax=axis.inset_axes([1.03, 0.0, 0.05, 1.0]))
+    bar.ax.tick_params(labelsize=8)
 
 
 def _outline(axis, mask: np.ndarray, colour: str = "yellow") -> None:
@@ -197,9 +204,9 @@ def plot_instance_panels(
     # every panel of a row shows its view with the view's own aspect ratio, whatever the prediction's grid
     ratios = [height / width, (y2 - y1) / (x2 - x1)]
     panel = 3.0
-    figure = Figure(figsize=(6 * panel + 2.2, panel * sum(ratios) + 1.6))
-    grid = figure.add_gridspec(2, 6, height_ratios=ratios, left=0.01, right=0.965, bottom=0.02,
-                               top=0.86 if title else 0.9, wspace=0.28, hspace=0.3)
+    figure = Figure(figsize=(6 * panel + 3.0, panel * sum(ratios) + 1.6))
+    grid = figure.add_gridspec(2, 6, height_ratios=ratios, left=0.01, right=0.94, bottom=0.02,
+                               top=0.86 if title else 0.9, wspace=0.36, hspace=0.3)
     axes = np.array([[figure.add_subplot(grid[row, column]) for column in range(6)] for row in range(2)])
     for row, (view, (picture, picture_roi, teacher, student)) in enumerate(views.items()):
         teacher, student = np.asarray(teacher, np.float64), np.asarray(student, np.float64)

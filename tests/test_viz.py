@@ -99,3 +99,29 @@ def test_boundary_masks_counts(tmp_path):
     # without a prediction the image luminance is the response; edge stays inside the ring
     plain = plot_boundary_masks(image, roi, tmp_path / "plain.png")
     assert not (plain["edge"] & ~plain["ring"]).any()
+
+
+def _ink_columns(pixels: np.ndarray) -> np.ndarray:
+    """Per image column: does anything but the white background show there?"""
+    return (pixels[..., :3] < 0.9).any(axis=(0, 2))
+
+
+def test_instance_panel_colorbar_labels_stay_inside_the_figure(tmp_path):
+    image, roi = _instance()
+    rng = np.random.default_rng(0)
+    # a student within 2e-3 of its teacher: difference ticks like -0.015, cut at the right edge before
+    teacher = rng.uniform(0.0, 1.0, (12, 16))
+    student = teacher + rng.normal(0.0, 2e-3, teacher.shape)
+    out = tmp_path / "panel.png"
+    plot_instance_panels(image, roi, teacher, teacher[2:10, 4:12], student, student[2:10, 4:12], out, [8, 4, 24, 20])
+    ink = _ink_columns(mpimg.imread(out))
+    assert not ink[-4:].any()  # a margin of background after the last colorbar's labels
+
+
+def test_second_order_space_draws_mu_x1e4(tmp_path):
+    # mu ~ 1e-4..1e-3 as on real data: the axis shows x1e-4 units, so tick labels are short
+    points = [{"top10sum": [5.0 + i, 4.0 + i], "mean10": [(2 + i) * 1e-4, (1 + i) * 1e-4]} for i in range(6)]
+    out = tmp_path / "space.png"
+    data = plot_second_order_space({"teacher": points}, out)
+    _check_png(out)
+    np.testing.assert_allclose(data["teacher"]["mean10"][:, 0], [(2 + i) * 1e-4 for i in range(6)])  # returned unscaled
