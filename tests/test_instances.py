@@ -242,7 +242,10 @@ def test_instances_main(tmp_path, capsys):
     args = Namespace(root=str(root), out=str(out), seed=1337, crops=2, min_coverage=0.4, test_share=0.34, val_share=0.0)
     assert instances_main(args) == 0
     said = capsys.readouterr().out
-    assert "3 scenes" in said and "6 instances" in said and "1 skipped" in said and "broken.json" in said
+    assert "3 scenes" in said and "6 instances" in said and "1 skipped" in said
+    assert len(said.strip().splitlines()) == 1  # one summary line; the reasons go to a file it names
+    reasons = out.with_suffix(".skipped.txt")
+    assert str(reasons) in said.replace("\n", "") and "broken.json" in reasons.read_text()
     loaded = read_manifest(out)
     assert len(loaded) == 6 and loaded[0]["image"] == "../scenes/s1.png" and loaded[0]["image_path"].is_file()
     nothing = tmp_path / "nothing"

@@ -383,9 +383,9 @@ def instances_main(args) -> int:
             manifest_dir=out.parent,
         )
     except (AnnotationError, FileNotFoundError) as err:
-        for bad in skipped:
-            console.print(f"  skipped {bad}", markup=False)
-        console.print(f"[red]instances: nothing written[/red]: {escape(str(err))}")
+        reasons = _write_skip_reasons(skipped, out)
+        where = f"; {len(skipped)} skipped, reasons in {reasons}" if reasons else ""
+        console.print(f"[red]instances: nothing written[/red]: {escape(str(err))}{escape(where)}")
         return 1
     write_manifest(records, out)
     per_split: dict[str, int] = {}
@@ -393,8 +393,24 @@ def instances_main(args) -> int:
         per_split[record["split"]] = per_split.get(record["split"], 0) + 1
     splits = ", ".join(f"{name} {per_split[name]}" for name in ("train", "val", "test") if name in per_split)
     scenes = len({r["scene"] for r in records})
+    reasons = _write_skip_reasons(skipped, out)
     console.print(f"instances: {scenes} scenes -> {len(records)} instances ({splits}), "
-                  f"{len(skipped)} skipped -> {out}", markup=False)
-    for bad in skipped:
-        console.print(f"  skipped {bad}", markup=False)
+                  f"{len(skipped)} skipped{f' (reasons in {reasons})' if reasons else ''} -> {out}", markup=False)
     return 0
+
+
+def _write_skip_reasons(skipped: list, manifest: Path) -> Path | None:
+    """``<manifest>.skipped.txt`` beside the manifest, one "<file>: <problem>" a line (printed too
+    with --verbose); a stale one is removed when nothing was skipped. Returns its path, or None."""
+    from mirage_gsd.console import verbose
+
+    path = manifest.with_suffix(".skipped.txt")
+    if not skipped:
+        path.unlink(missing_ok=True)
+        return None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(f"{bad}\n" for bad in skipped), encoding="utf-8")
+    if verbose():
+        for bad in skipped:
+            print(f"  skipped {bad}")
+    return path
