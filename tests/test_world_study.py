@@ -153,3 +153,25 @@ def test_paired_overlays_reach_the_datamodule_and_the_loss(tmp_path, overlay):
     cli = MirageCLI(GSDModule, MirageDataModule, args=["--config", str(base), "--config", str(config)], run=False)
     assert cli.datamodule.paired_twins is True
     assert cli.model.loss.weights.objects == (1.0 if "objects" in overlay else 0.0)
+
+
+def test_a_study_of_cached_variants_only_writes_the_table_in_the_studys_order(tmp_path, monkeypatch):
+    import mirage_gsd.lightning_cli as lightning_cli
+
+    world, teacher, out = tmp_path / "world", tmp_path / "teacher", tmp_path / "out"
+    (world / "train_twins").mkdir(parents=True)
+    (world / "instances.jsonl").write_text("")
+    teacher.mkdir()
+    (teacher / "config.json").write_text("{}")
+    for name, drops in (("second", (10.0, 5.0)), ("first", (50.0, 40.0))):
+        folder = out / "variants" / name
+        folder.mkdir(parents=True)
+        (folder / "result.json").write_text(json.dumps(_result(name, *drops)))
+    spec = tmp_path / "study.yaml"
+    spec.write_text("base: configs/quickstart.yaml\nmax_steps: 5\nvariants:\n  - name: first\n  - name: second\n  - name: missing\n")
+    monkeypatch.setattr(lightning_cli, "run_lightning_cli", lambda argv: (_ for _ in ()).throw(AssertionError("ran")))
+    args = SimpleNamespace(study=spec, out=out, world=world, teacher=teacher, max_steps=None, only=["first", "second"])
+    assert study.run_world_study(args) == 0
+    rows = list(csv.reader((out / "study.csv").open()))
+    assert [r[0] for r in rows[3:]] == ["first", "second"]
+    assert (out / "paint_vs_twin.png").exists() and (out / "study.md").exists()

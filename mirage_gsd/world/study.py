@@ -192,16 +192,17 @@ def run_world_study(args: argparse.Namespace) -> int:
         manifest, twins = ensure_manifest(args.world), ensure_train_twins(args.world)
         teacher = ensure_teacher(args.world, summary, args.teacher, 1200, False)
     variants = [v for v in study["variants"] if args.only is None or v["name"] in args.only]
-    results, start = [], time.perf_counter()
+    paths = [p for p in _paths_args(args.world, manifest, twins, teacher, args.out)
+             if not p.startswith("--trainer.default_root_dir")]  # each variant sets its own
+    start = time.perf_counter()
     for k, variant in enumerate(variants, 1):
         cached = (args.out / "variants" / variant["name"] / "result.json").exists()
         _log(f"study [{k}/{len(variants)}] {variant['name']}: {'cached' if cached else 'fit + test'} "
              f"({time.perf_counter() - start:.0f} s so far)")
-        paths = [p for p in _paths_args(args.world, manifest, twins, teacher, args.out)
-                 if not p.startswith("--trainer.default_root_dir")]  # each variant sets its own
-        results.append(run_variant(variant, study, args, paths))
-    results += [json.loads(p.read_text()) for v in study["variants"] if v not in variants
-                for p in [args.out / "variants" / v["name"] / "result.json"] if p.exists()]
+        run_variant(variant, study, args, paths)
+    # every cached variant of the study, in the study's order
+    results = [json.loads(p.read_text()) for v in study["variants"]
+               for p in [args.out / "variants" / v["name"] / "result.json"] if p.exists()]
     md_path, csv_path = write_table(results, args.out)
     plot_paint_vs_twin(results, args.out / "paint_vs_twin.png")
     print(md_path.read_text())
