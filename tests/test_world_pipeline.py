@@ -1,5 +1,6 @@
 """The Mirage World pipeline around the generator: teacher data and loss, ground-truth report, demo steps."""
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -101,3 +102,67 @@ def test_world_teacher_trains_and_saves_a_plain_transformers_folder(world, tmp_p
     assert summary["steps"] == 3 and np.isfinite(summary["final_loss"])
     model = DepthAnythingForDepthEstimation.from_pretrained(tmp_path / "teacher")
     assert model.config.backbone_config.hidden_size == 96
+
+
+# --- reference rows and the figures that discriminate ------------------------------------------
+
+VIEW = (48, 64)  # half the native 96x128 of ``crop_world``: views cut from a render twice their size
+
+
+@pytest.fixture(scope="module")
+def crop_world(tmp_path_factory) -> Path:
+    """Big enough for crop boxes (at 64x80 the crop rule finds none in most scenes)."""
+    out = tmp_path_factory.mktemp("crop_world")
+    generate_world(out, scenes=30, seed=3, size=(96, 128), progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def test_batches(crop_world) -> list[dict]:
+    import warnings
+
+    from mirage_gsd.data.datamodule import MirageDataModule
+
+    module = MirageDataModule(root=str(crop_world / "scenes"), manifest=str(ensure_manifest(crop_world)), full_size=VIEW,
+                              crop_size=VIEW, batch_size=8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        module.setup("test")
+    return list(module.test_dataloader())
+
+
+def test_flat_answer_scores_like_a_plane_and_a_staircase_does_not(test_batches):
+    from mirage_gsd.metrics.mirage import dcs_ccs
+    from mirage_gsd.world.report import dcs_rows, instance_rows
+
+    rows, scenes = instance_rows(test_batches, {})
+    scores = dcs_rows(rows, scenes, draws=20)
+    floor, truth, flat = (scores[k]["dcs"] for k in ("tilted_plane", "ground_truth", "ground_truth_plane"))
+    assert scores["ground_truth"]["scenes"] == len(set(scenes)) >= 2
+    assert flat == pytest.approx(floor, rel=0.25)  # the ROI's true plane scores the metric's floor
+    assert math.isfinite(truth) and truth >= 0.9 * flat
+    # the old rule: crop ground truth upsampled nearest-neighbour from a coarse view is a staircase
+    batch = test_batches[0]
+    full = 1.0 / batch["full_depth"].double()
+    coarse = torch.nn.functional.interpolate(1.0 / batch["crop_depth"].double(), scale_factor=0.25, mode="area")
+    stairs = torch.nn.functional.interpolate(coarse, size=VIEW, mode="nearest")
+    full_in_crop = G.resample_to_crop(full, batch["crop_box"].double(), batch["image_size"].double(), VIEW)
+    assert float(dcs_ccs(full_in_crop, stairs, batch["crop_roi"])["dcs"]) > 2 * flat
+
+
+def test_relief_gain_is_one_for_the_truth_zero_without_objects_and_half_for_half(crop_world):
+    from mirage_gsd.world.report import figures, reference_predictions, scene_statistics
+
+    data = load_world_test_set(crop_world, size=VIEW)
+    report = evaluate_world({}, data, draws=50)
+    truth, oracle = report["ground_truth"], report["no_object_oracle"]
+    assert truth["relief_gain"] == pytest.approx(1.0, abs=1e-6) and truth["relief_corr"] == pytest.approx(1.0, abs=1e-6)
+    assert abs(oracle["relief_gain"]) < 1e-6
+    # seeing no object costs AbsRel on the painted objects' own pixels; the perfect model pays none
+    assert truth["object_absrel"] < 1e-5 and oracle["object_absrel"] > 0.01
+    assert oracle["ci95"]["object_absrel"][0] <= oracle["object_absrel"] <= oracle["ci95"]["object_absrel"][1]
+    # half the relief over the flat ground, any scale and shift: gain 0.5, correlation 1
+    flat, twin = data["paint_disparity"], data["twin_disparity"]
+    half = dict(reference_predictions(data)["ground_truth"], twin=3.0 * (flat + 0.5 * (twin - flat)) + 2.0)
+    values = figures(scene_statistics(half, data), np.arange(len(data["keys"])))
+    assert values["relief_gain"] == pytest.approx(0.5, abs=1e-4) and values["relief_corr"] == pytest.approx(1.0, abs=1e-4)
