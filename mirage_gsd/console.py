@@ -75,16 +75,18 @@ NOISY_WARNINGS = (
     r"The dirpath has changed from",  # --ckpt_path from another run's folder: expected when testing
     r"You are using a custom batch sampler `SizeBatchSampler`",  # predict's equal-size batches keep every photo
 )
-#: Lightning log lines that are tips or environment banners, not about the run
+#: Lightning log lines that are tips or environment banners, and transformers' note that an
+#: image processor falls back to its PIL twin without torchvision (export saves one): not about the run
 NOISY_LOG_LINES = re.compile(
     r"^(💡 Tip:|(GPU|TPU|HPU|IPU) available:|Seed set to |`weights_only` was not set|"
-    r"You are using a CUDA device .* that has Tensor Cores)"
+    r"You are using a CUDA device .* that has Tensor Cores|`\w+ImageProcessor` requires torchvision \(not installed\))"
 )
 # the loggers those lines are logged on (a logger's filter sees its own records, whoever imports
 # first), and the package loggers whose handlers also see their children's
 _LIGHTNING_LOGGERS = (
     "lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero", "lightning.fabric.utilities.seed",
     "lightning.pytorch.trainer.connectors.checkpoint_connector", "lightning.pytorch", "lightning.fabric",
+    "transformers.utils.import_utils",
 )
 
 

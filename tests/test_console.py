@@ -155,3 +155,17 @@ def test_score_prints_ccs_x1e4_and_keeps_full_precision_in_json(tmp_path, capsys
     expected = json.loads((FIXTURE_ROOT / "expected.json").read_text())
     assert "x1e-4" in printed and f"{expected['ccs'] * 1e4:.2f}" in printed
     assert json.loads(out.read_text())["ccs"] == pytest.approx(expected["ccs"], rel=1e-10)
+
+
+def test_the_torchvision_fallback_note_of_an_export_is_filtered(quiet, tmp_path):
+    collect = Collect()
+    source = logging.getLogger("transformers.utils.import_utils")
+    source.addHandler(collect)
+    try:
+        console.install_noise_filters()
+        source.warning("`DPTImageProcessor` requires torchvision (not installed); falling back to `DPTImageProcessorPil`")
+        source.warning("a transformers warning that matters")
+    finally:
+        source.removeHandler(collect)
+        source.removeFilter(console._DROP_NOISE)
+    assert collect.lines == ["a transformers warning that matters"]
