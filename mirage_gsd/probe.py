@@ -6,6 +6,7 @@
     - {name: gsd-merged, kind: export, path: runs/export}           # backbone: dpt_dinov2 by default
     - {name: gsd-lora, kind: checkpoint, path: runs/checkpoints/final.ckpt, who: student}
     - {name: depthpro, kind: predictions, path: preds/depthpro}      # full/<scene>.npy, crop/<id>.npy
+    - {name: truth-plane, kind: ground_truth, args: {plane: true}}    # Mirage World reference rows
 
 Relative paths are read from the YAML's folder. Every model that is not ``predictions`` predicts
 the full view and the crop view of every instance, rendered like the datamodule renders them
@@ -79,6 +80,7 @@ def _entry_schemas() -> dict[str, type]:
                    ("backbone", str, field(default=DEFAULT_EXPORT_BACKBONE)), args],
         "checkpoint": [name, ("path", str), ("who", Literal["student", "teacher"], field(default="student")), args],
         "predictions": [name, ("path", str)],
+        "ground_truth": [name, args],  # a Mirage World's true disparity; args {plane: true} flattens each ROI
     }
     return {kind: make_dataclass(f"{kind.title()}Entry", [items[0], ("kind", Literal[kind]), *items[1:]])
             for kind, items in fields.items()}
@@ -490,6 +492,12 @@ def run_probe(
                                      completed=len(expected_files(chosen, folder)) - len(missing))
             if not missing:
                 continue  # complete cache: the model is not even loaded
+            if entry.kind == "ground_truth":  # reference rows: what a perfect (or perfectly flat) model scores
+                from mirage_gsd.world.report import write_truth_predictions
+
+                write_truth_predictions(chosen, folder, size, plane=bool(entry.args.get("plane")),
+                                        on_saved=lambda count, task=task: progress.advance(task, count))
+                continue
             net = load_model(entry, device)
             predict_missing(net, chosen, folder, size, device, batch_size,
                             on_saved=lambda count, task=task: progress.advance(task, count), on_skip=warn)

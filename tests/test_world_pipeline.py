@@ -166,3 +166,15 @@ def test_relief_gain_is_one_for_the_truth_zero_without_objects_and_half_for_half
     half = dict(reference_predictions(data)["ground_truth"], twin=3.0 * (flat + 0.5 * (twin - flat)) + 2.0)
     values = figures(scene_statistics(half, data), np.arange(len(data["keys"])))
     assert values["relief_gain"] == pytest.approx(0.5, abs=1e-4) and values["relief_corr"] == pytest.approx(1.0, abs=1e-4)
+
+
+def test_probe_prints_the_reference_rows(crop_world, tmp_path):
+    from mirage_gsd.probe import run_probe
+
+    models = tmp_path / "models.yaml"
+    models.write_text("- {name: truth, kind: ground_truth}\n- {name: truth_plane, kind: ground_truth, args: {plane: true}}\n")
+    result = run_probe(ensure_manifest(crop_world), models, tmp_path / "probe", size=VIEW, panels=0)
+    rows = {m["name"]: m for m in result["models"]}
+    assert rows["truth"]["n"] == rows["truth_plane"]["n"] > 0
+    assert rows["truth_plane"]["scores"]["ccs"] < rows["truth"]["scores"]["ccs"]  # the plane has no relief to clamp
+    assert (tmp_path / "probe" / "cache" / "truth_plane" / "full").is_dir()

@@ -387,6 +387,41 @@ def dcs_rows(rows: dict[str, dict[str, list]], scenes: list[str], draws: int = B
     return out
 
 
+def write_truth_predictions(records, folder: Path, size: tuple[int, int], plane: bool = False,
+                            on_saved=None) -> int:
+    """Ground-truth disparity of ``records`` in the score layout (``full/<scene>.npy``,
+    ``crop/<id>.npy``, float32 at ``size``), the views made as the data module makes them; with
+    ``plane`` each ROI holds its plane (:func:`plane_filled`). Files already there are kept
+    (the probe's cache). Returns how many files were written; ``on_saved(count)`` hears each."""
+    from mirage_gsd.data.datamodule import DepthPattern, ViewRenderer
+
+    folder = Path(folder)
+    (folder / "full").mkdir(parents=True, exist_ok=True)
+    (folder / "crop").mkdir(parents=True, exist_ok=True)
+    views, depth_for, written = ViewRenderer(size, size), DepthPattern(), 0
+    for record in records:
+        targets = {"full": folder / "full" / f"{record['scene']}.npy", "crop": folder / "crop" / f"{record['id']}.npy"}
+        if all(path.exists() for path in targets.values()):
+            continue
+        image_path = Path(record["image_path"])
+        depth_path = depth_for(image_path)
+        if depth_path is None:
+            raise FileNotFoundError(f"{image_path}: no ground-truth depth beside it (is the manifest a Mirage World's?)")
+        scene = load_scene(record["annotation_path"])
+        item = views.render(load_image(image_path), record["crop_box"], scene, item_id=record["id"],
+                            scene_key=record["scene"], depth=np.load(depth_path))
+        missing = [(view, path) for view, path in targets.items() if not path.exists()]
+        for view, path in missing:
+            truth = 1.0 / item[f"{view}_depth"][None].clamp_min(1e-3).double()
+            if plane:
+                truth = plane_filled(truth, item[f"{view}_roi"][None], item[f"{view}_instances"][None])
+            np.save(path, truth[0, 0].float().numpy())
+        written += len(missing)
+        if on_saved is not None:
+            on_saved(len(missing))
+    return written
+
+
 class WorldGroundTruth(Callback):
     """At the end of ``test``, add Mirage World's ground-truth report and the DCS/CCS reference rows.
 
