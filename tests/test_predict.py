@@ -245,7 +245,7 @@ def test_an_undecodable_photo_is_skipped_and_named(setup, tmp_path, caplog):
     assert any("broken.jpg" in record.getMessage() for record in caplog.records)
 
 
-def test_unwritable_output_fails_before_the_model_loads(setup, tmp_path):
+def test_unwritable_output_fails_before_the_model_loads(setup, tmp_path, capsys):
     root, config, _, _ = setup
     blocker = tmp_path / "a_file"
     blocker.write_text("")
@@ -253,9 +253,11 @@ def test_unwritable_output_fails_before_the_model_loads(setup, tmp_path):
     broken["model"]["backbone_args"] = {"pretrained": str(tmp_path / "no_such_weights")}  # loading would fail
     broken_path = tmp_path / "broken.yaml"
     broken_path.write_text(yaml.safe_dump(broken))
-    with pytest.raises(ValueError, match="writer.out"):
+    with pytest.raises((ValueError, SystemExit)) as error:  # the CLI turns a user error into one line, exit 2
         main(["predict", "--config", str(broken_path), "--data.predict_root", str(root / "images"),
               "--writer.out", str(blocker / "out")])
+    message = str(error.value) if error.type is ValueError else capsys.readouterr().err
+    assert "writer.out" in message and "no_such_weights" not in message
 
 
 def test_predict_writes_no_log_folder(setup, student_run):
