@@ -656,12 +656,13 @@ def add_probe_parser(sub) -> None:
 
 
 def _run_probe_command(args) -> int:
+    threads = set_threads(args.threads)
     from rich.console import Console
     from rich.markup import escape
 
     console = Console(stderr=True)
     try:
-        console.print(f"threads: {set_threads(args.threads)}", highlight=False)
+        console.print(f"threads: {threads}", highlight=False)
         result = run_probe(args.manifest, args.models, args.out, split=args.split, baseline=args.baseline,
                            device=args.device, size=tuple(args.size), batch_size=args.batch_size,
                            panels=args.panels, console=console)
