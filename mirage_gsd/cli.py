@@ -12,6 +12,8 @@ import os
 import sys
 from pathlib import Path
 
+from mirage_gsd.threads import add_threads_argument, set_threads
+
 LIGHTNING_COMMANDS = {
     "fit": "train the LoRA student with Grounded Self-Distillation (LightningCLI)",
     "validate": "run the validation loop: DCS/CCS/BG R^2 for student and teacher (LightningCLI)",
@@ -67,10 +69,12 @@ def _add_score(sub) -> None:
     p.add_argument("--predictions", required=True, type=Path, help="folder with full/ and crop/ .npy files")
     p.add_argument("--split", default="test", help="train | val | test | all (default: test)")
     p.add_argument("--out", type=Path, default=None, help="write the scores as JSON here")
+    add_threads_argument(p)
     p.set_defaults(handler=_run_score)
 
 
 def _run_score(args) -> int:
+    threads = set_threads(args.threads)  # before torch loads, so OpenMP reads its wait policy
     from rich.progress import track
     from rich.table import Table
 
@@ -79,6 +83,7 @@ def _run_score(args) -> int:
 
     console = _console()
     try:
+        console.print(f"threads: {threads}", highlight=False)
         records = read_manifest(args.manifest)
     except (OSError, ValueError) as err:
         console.print(f"[red]error[/red] {err}")

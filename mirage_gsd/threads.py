@@ -14,10 +14,22 @@ import os
 DEFAULT_THREADS = 1
 
 
+def _thread_count(text: str) -> int:
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number of at least 1, got {text!r}")
+    return value
+
+
 def add_threads_argument(parser, default: int = DEFAULT_THREADS) -> None:
-    """``--threads N`` on an argparse parser."""
+    """``--threads N`` (N >= 1) on an argparse parser; call :func:`set_threads` before importing torch."""
     parser.add_argument(
-        "--threads", type=int, default=default,
+        "--threads", type=_thread_count, default=default,
         help=f"CPU threads for torch (default {default}: spinning OpenMP workers slow a shared machine down)",
     )
 
