@@ -60,3 +60,14 @@ class DepthBackbone(nn.Module):
     def check_images(images: torch.Tensor) -> None:
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"expected images of shape (B, 3, H, W), got {tuple(images.shape)}")
+
+
+def checkpoint_activations(model: nn.Module) -> None:
+    """Gradient checkpointing of a transformers or diffusers ``model``: each layer's activations are
+    recomputed in backward instead of held (about one layer's worth kept per block; bench/memory.py)."""
+    if hasattr(model, "gradient_checkpointing_enable"):  # transformers; non-reentrant works with frozen inputs
+        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    elif hasattr(model, "enable_gradient_checkpointing"):  # diffusers
+        model.enable_gradient_checkpointing()
+    else:
+        raise ValueError(f"gradient_checkpointing: {type(model).__name__} supports neither transformers' nor diffusers' switch")

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation
 
-from backbones.base import DepthBackbone
+from backbones.base import DepthBackbone, checkpoint_activations
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -175,6 +175,8 @@ class DPTDinoV2(DepthBackbone):
         local_files_only: never touch the network in ``from_pretrained``.
         head_init_std: re-initialize the head's last conv with weights ~ N(0, std) (also for a
             pretrained model, e.g. a new head on a pretrained encoder).
+        gradient_checkpointing: recompute the DINOv2 encoder's layer activations in backward
+            instead of holding them (memory for compute; bench/memory.py has the figures).
 
     Random init: transformers initializes every conv with N(0, 0.02), which shrinks activations
     layer after layer, and the relative head ends in a ReLU, so a random model outputs ~1e-8 and
@@ -197,6 +199,7 @@ class DPTDinoV2(DepthBackbone):
         local_files_only: bool = False,
         head_init_std: float | None = None,
         seed: int = 0,
+        gradient_checkpointing: bool = False,
     ) -> None:
         super().__init__()
         if resize_rule not in ("processor", "lower_bound"):
@@ -215,6 +218,8 @@ class DPTDinoV2(DepthBackbone):
             saved_size = _saved_input_size(pretrained)
         if head_init_std is not None:
             self._reinit_head_output(head_init_std)
+        if gradient_checkpointing:
+            checkpoint_activations(self.model.backbone)
         default = TINY_INPUT_SIZE if pretrained is None else (saved_size or PRETRAINED_INPUT_SIZE)
         self.input_size = input_size or default
         self.keep_aspect = keep_aspect

@@ -68,7 +68,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from backbones.base import DepthBackbone
+from backbones.base import DepthBackbone, checkpoint_activations
 
 EMPTY_TEXT_FILE = "empty_text_embedding.pt"
 MODEL_INDEX = "model_index.json"
@@ -325,6 +325,8 @@ class UNetDiffusion(DepthBackbone):
         clip_prediction: clip the decoded depth to [-1, 1] before the affine map (as the pipeline).
         empty_text_embedding: path of a ``.pt`` tensor overriding the folder's empty-text embedding.
         seed: seed of the tiny random model (the global RNG is left untouched).
+        gradient_checkpointing: recompute the UNet's block activations in backward instead of
+            holding them (memory for compute; the frozen VAE is not checkpointed).
     """
 
     output = "depth"
@@ -340,6 +342,7 @@ class UNetDiffusion(DepthBackbone):
         clip_prediction: bool = True,
         empty_text_embedding: str | None = None,
         seed: int = 0,
+        gradient_checkpointing: bool = False,
     ) -> None:
         super().__init__()
         from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
@@ -389,6 +392,8 @@ class UNetDiffusion(DepthBackbone):
         self.vae.requires_grad_(False)  # the latent codec stays fixed; only the UNet is adapted
         self.vae.eval()
         self.model.eval()
+        if gradient_checkpointing:
+            checkpoint_activations(self.model)
         # Cached so forward keeps working when a LoRA wrapper replaces self.model.
         self.latent_channels = self.vae.config.latent_channels
         self.scaling_factor = self.vae.config.scaling_factor

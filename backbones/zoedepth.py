@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from backbones.base import DepthBackbone
+from backbones.base import DepthBackbone, checkpoint_activations
 
 PREPROCESSOR_CONFIG = "preprocessor_config.json"
 
@@ -229,6 +229,8 @@ class ZoeDepth(DepthBackbone):
         output_size: ``"input"`` resizes the prediction to the input ``(H, W)``; ``(h, w)`` to a
             fixed size; ``"native"`` keeps the network's resolution (padding cut off).
         seed: seed of the tiny random model (the global RNG is left untouched).
+        gradient_checkpointing: recompute the encoder's (BEiT / DINOv2) layer activations in
+            backward instead of holding them (memory for compute).
     """
 
     output = "depth"
@@ -244,6 +246,7 @@ class ZoeDepth(DepthBackbone):
         pad: bool | None = None,
         output_size: OutputSize = "input",
         seed: int = 0,
+        gradient_checkpointing: bool = False,
     ) -> None:
         super().__init__()
         from transformers import ZoeDepthConfig, ZoeDepthForDepthEstimation
@@ -260,6 +263,8 @@ class ZoeDepth(DepthBackbone):
                 spread_init(self.model)
             preprocessing = dict(TINY_PREPROCESSING)
         self.model.eval()
+        if gradient_checkpointing:
+            checkpoint_activations(self.model.backbone)
 
         patch_size = self.model.config.backbone_config.patch_size
         if ensure_multiple_of is None:
