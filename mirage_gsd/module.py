@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import contextlib
 import json
 import math
 import os
@@ -58,6 +59,9 @@ class GSDModule(LightningModule):
         loss_space: ``"disparity"`` turns depth outputs into disparity before the loss (planes are
             affine in disparity); ``"native"`` uses the backbone's output as it is.
         results_dir: where the validation/test tables are written (default: the logger's folder).
+        view_backward: ``"joint"`` backpropagates both views' loss at once (both graphs held);
+            ``"sequential"`` backpropagates the crop view before the full view runs, so one view's
+            activations are held at a time (about half the peak; same gradients, bench/memory.py).
     """
 
     def __init__(
@@ -71,8 +75,12 @@ class GSDModule(LightningModule):
         optimizer: OptimizerFactory = default_optimizer,
         loss_space: Literal["disparity", "native"] = "disparity",
         results_dir: str | None = None,
+        view_backward: Literal["joint", "sequential"] = "joint",
     ):
         super().__init__()
+        if view_backward not in ("joint", "sequential"):
+            raise ValueError(f"model.view_backward must be 'joint' or 'sequential', got {view_backward!r}")
+        self.view_backward = view_backward
         self.save_hyperparameters(ignore=["loss", "optimizer"])
         if isinstance((backbone_args or {}).get("pretrained"), str):
             # the checkpoint names the base as given, a shipped asset relative to the package: runs stay portable
@@ -137,26 +145,53 @@ class GSDModule(LightningModule):
         seed = self._trajectory_seed if self._trajectory_seed is not None else 0
         torch.manual_seed(step_seed(seed, self.current_epoch, batch_idx, self.global_rank))
 
+    def _branch_inputs(self, batch: dict, view: str) -> dict:
+        """One view's loss inputs: student and teacher predictions with the view's masks."""
+        student, teacher = self.predict_pair(batch[view])
+        inputs = {"student": student, "teacher": teacher, "roi": batch[f"{view}_roi"], "instances": batch[f"{view}_instances"]}
+        if f"{view}_objects" in batch:  # paired batches: the twins' real-object masks
+            inputs["objects"] = batch[f"{view}_objects"]
+        return inputs
+
+    def _crop_view_backward_first(self, batch: dict, batch_idx: int) -> tuple[dict, torch.Tensor]:
+        """``view_backward="sequential"``: the crop view's forward, loss and backward run before the
+        full view's forward, so its graph is freed first; returns the logged terms and the full
+        view's loss, which Lightning backpropagates. The loss is a sum over views, so the gradients
+        are the joint ones; the crop backward goes through the strategy like Lightning's own (precision
+        plugin's loss scaling, the accumulation divisor) with the gradient sync left to the last one.
+        """
+        if batch_idx % self.trainer.accumulate_grad_batches == 0:  # what Lightning zeroes after training_step
+            for optimizer in self.trainer.optimizers:
+                optimizer.zero_grad()
+        negative = batch["is_negative"]
+        crop = self.loss(self._branch_inputs(batch, "crop"), None, negative)
+        strategy = self.trainer.strategy
+        block_sync = getattr(strategy, "block_backward_sync", contextlib.nullcontext)
+        with block_sync(), autocast_disabled(batch["crop"].device.type):
+            strategy.backward(crop["loss"] / self.trainer.accumulate_grad_batches, None)
+        full = self.loss(None, self._branch_inputs(batch, "full"), negative)
+        out = {**crop, **full, "loss": crop["loss"].detach() + full["loss"].detach()}
+        return out, full["loss"]
+
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        views = {}
-        for view in ("crop", "full"):
-            student, teacher = self.predict_pair(batch[view])
-            views[view] = {
-                "student": student,
-                "teacher": teacher,
-                "roi": batch[f"{view}_roi"],
-                "instances": batch[f"{view}_instances"],
-            }
-            if f"{view}_objects" in batch:  # paired batches: the twins' real-object masks
-                views[view]["objects"] = batch[f"{view}_objects"]
-        out = self.loss(views["crop"], views["full"], batch["is_negative"])
+        if self.view_backward == "sequential":
+            out, to_backward = self._crop_view_backward_first(batch, batch_idx)
+        else:
+            out = self.loss(self._branch_inputs(batch, "crop"), self._branch_inputs(batch, "full"), batch["is_negative"])
+            to_backward = out["loss"]
         batch_size = batch["crop"].shape[0]
         self.log("train/loss", out["loss"], prog_bar=True, batch_size=batch_size)
         # every term of every view (train/crop/seam, train/full/gate, ...): what holds the student up
         for name, value in out.items():
             if name != "loss":
                 self.log(f"train/{name}", value, batch_size=batch_size)
-        return out["loss"]
+        return to_backward
+
+    def optimizer_zero_grad(self, epoch: int, batch_idx: int, optimizer) -> None:
+        # Lightning zeroes between training_step and its backward, which would drop the crop view's
+        # gradients: view by view, training_step zeroes at the window's first batch instead
+        if self.view_backward != "sequential":
+            super().optimizer_zero_grad(epoch, batch_idx, optimizer)
 
     def configure_optimizers(self):
         params = [p for p in self.parameters() if p.requires_grad]

@@ -31,11 +31,12 @@ def benchmark(tmp_path_factory) -> Path:
     return root
 
 
-def _precision_args(precision: str) -> dict:
+def _precision_args(precision: str, init_scale: float = 2.0**16) -> dict:
     # Trainer(precision="16-mixed") on a CPU silently runs bf16; the plugin keeps fp16 autocast
     # (and its grad scaler), which is what a GPU user's 16-mixed runs
     if precision == "16-mixed":
-        return {"plugins": [MixedPrecision("16-mixed", "cpu")]}
+        scaler = torch.amp.GradScaler("cpu", init_scale=init_scale)
+        return {"plugins": [MixedPrecision("16-mixed", "cpu", scaler=scaler)]}
     return {"precision": precision}
 
 
@@ -131,3 +132,87 @@ def test_sample_coords_in_bfloat16_on_the_cpu_path():
     # pixel 5 of a 3x4 grid is row 1, column 1: x = -1 + 2/3, y = 0
     torch.testing.assert_close(x.float(), torch.tensor([[-1.0, -1 / 3, 1.0]]), atol=1e-2, rtol=0)
     torch.testing.assert_close(y.float(), torch.tensor([[-1.0, 0.0, 1.0]]), atol=1e-2, rtol=0)
+
+
+# --- memory options: gradient checkpointing and view-by-view backward --------------------------
+
+
+def _count_layer_calls(module: GSDModule) -> dict[str, int]:
+    """Calls of every frozen conv/linear of the student, by name (checkpointing re-runs some in backward)."""
+    calls: dict[str, int] = {}
+    for name, layer in module.student.named_modules():
+        if isinstance(layer, (torch.nn.Linear, torch.nn.Conv2d)) and "lora_" not in name:
+            layer.register_forward_hook(lambda *_, name=name: calls.__setitem__(name, calls.get(name, 0) + 1))
+    return calls
+
+
+def _lora_gradients(module: GSDModule) -> dict[str, torch.Tensor]:
+    return {n: p.grad.clone() for n, p in module.named_parameters() if p.requires_grad and p.grad is not None}
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_gradient_checkpointing_gives_the_same_gradients_and_recomputes_only_when_enabled(backbone):
+    from test_module import tiny_batch
+
+    batch = tiny_batch()
+    grads, calls = {}, {}
+    for checkpointing in (False, True):
+        torch.manual_seed(0)
+        module = GSDModule(backbone=backbone, backbone_args={"gradient_checkpointing": checkpointing},
+                           lora=LoRASettings(r=2, alpha=4, dropout=0.0))
+        module.train()
+        layer_calls = _count_layer_calls(module)
+        torch.manual_seed(1)
+        module.training_step(batch, 0).backward()
+        grads[checkpointing], calls[checkpointing] = _lora_gradients(module), max(layer_calls.values())
+    # student and teacher pass each layer once per view; checkpointing re-runs the student's passes in backward
+    assert calls[False] == 4 and calls[True] == 6, calls
+    assert grads[False].keys() == grads[True].keys() and grads[False]
+    for name, grad in grads[False].items():
+        torch.testing.assert_close(grads[True][name], grad, rtol=1e-4, atol=1e-6, msg=name)
+
+
+
+
+def _fit_one_step(benchmark, tmp_path, view_backward: str, precision: str, accumulate: int = 2):
+    """Parameters after one optimizer step (over ``accumulate`` batches, clipped) and the backward count."""
+    from lightning.pytorch.callbacks import Callback
+
+    class BackwardCounter(Callback):
+        count = 0
+
+        def on_before_backward(self, trainer, pl_module, loss):
+            BackwardCounter.count += 1
+
+    torch.manual_seed(0)
+    module = GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=2, alpha=4, dropout=0.0), view_backward=view_backward,
+                       optimizer=lambda params: torch.optim.SGD(params, lr=1.0), results_dir=str(tmp_path))
+    data = MirageDataModule(root=str(benchmark / "images"), manifest=str(benchmark / "instances.jsonl"),
+                            batch_size=2, full_size=(42, 56), crop_size=(42, 56), hflip=0.0, jitter=0.0)
+    before = {n: p.detach().clone() for n, p in module.named_parameters() if p.requires_grad}
+    counter = BackwardCounter()
+    trainer = Trainer(accelerator="cpu", max_steps=1, limit_val_batches=0, logger=False, enable_checkpointing=False,
+                      enable_progress_bar=False, enable_model_summary=False, default_root_dir=str(tmp_path),
+                      accumulate_grad_batches=accumulate, gradient_clip_val=1e-2, callbacks=[counter],
+                      **_precision_args(precision, init_scale=16.0))  # 2^16 overflows fp16 and skips the step
+    trainer.fit(module, data)
+    steps = {n: before[n] - p.detach() for n, p in module.named_parameters() if p.requires_grad}
+    return steps, BackwardCounter.count
+
+
+@pytest.mark.parametrize("precision", ["32", "16-mixed"])
+def test_sequential_view_backward_takes_the_joint_step(benchmark, tmp_path, precision):
+    """Same clipped, accumulated SGD step as the joint loss, with two backward passes per batch instead of one."""
+    joint, joint_backwards = _fit_one_step(benchmark, tmp_path / "joint", "joint", precision)
+    sequential, sequential_backwards = _fit_one_step(benchmark, tmp_path / "sequential", "sequential", precision)
+    assert joint_backwards == 2 and sequential_backwards == 4  # 2 accumulated batches
+    total = torch.sqrt(sum(step.square().sum() for step in joint.values()))
+    assert float(total) == pytest.approx(1e-2, rel=1e-3)  # the clip binds: the test sees the clipping too
+    tolerance = {"32": 1e-5, "16-mixed": 2e-3}[precision]
+    for name, step in joint.items():
+        torch.testing.assert_close(sequential[name], step, rtol=tolerance, atol=tolerance * 1e-2, msg=name)
+
+
+def test_view_backward_is_checked():
+    with pytest.raises(ValueError, match="view_backward"):
+        GSDModule(view_backward="both")
