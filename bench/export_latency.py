@@ -29,6 +29,7 @@ from typing import Any
 import torch
 
 from backbones.dpt_dinov2 import ARCHITECTURES
+from mirage_gsd.threads import add_threads_argument, set_threads
 from mirage_gsd.lora import LoRASettings, apply_lora, merge_lora
 from mirage_gsd.registry import create_backbone
 
@@ -101,9 +102,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", nargs="+", default=["tiny", "small"], choices=sorted(SETUPS))
     parser.add_argument("--runs", type=int, default=7, help="timed forwards per variant (small); tiny runs 20x as many")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: a shared machine)")
+    add_threads_argument(parser)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    args.threads = set_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} thread(s), LoRA r={LORA.r} alpha={LORA.alpha}, batch 1")
     header = f"{'size':<6} {'backbone':<15} {'input':>9} {'params':>8} {'base ms':>9} {'unmerged ms':>12} {'merged ms':>10} {'unmerged/base':>14} {'merged/base':>12}"
     print(header)

@@ -2,7 +2,7 @@
 
 Prints the median time of one instance (ROI rasterization, full->crop resampling, DCS/CCS
 statistics; prediction loading excluded) and the projected and measured time for 1,872 instances.
-Run: .venv/bin/python bench/score.py [--instances 1872]
+Run: .venv/bin/python bench/score.py [--instances 1872] [--threads 1]
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import time
 import numpy as np
 import torch
 
+from mirage_gsd.threads import add_threads_argument, set_threads
 from mirage_gsd.annotations import Scene, Surface
 from mirage_gsd.metrics.mirage import DCSCCS
 from mirage_gsd.scoring import instance_views
@@ -33,9 +34,9 @@ def make_scene(rng: np.random.Generator) -> Scene:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--instances", type=int, default=1872)
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    add_threads_argument(parser)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    args.threads = set_threads(args.threads)
     rng = np.random.default_rng(0)
     scene = make_scene(rng)
     crop_box = [640 - 480, 480 - 362, 640 + 480, 480 + 362]

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from mirage_gsd.threads import add_threads_argument, set_threads
 from mirage_gsd import geometry as G
 from mirage_gsd.module import GSDModule
 
@@ -116,10 +117,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=1)
+    add_threads_argument(parser)
     parser.add_argument("--input-size", type=int, default=182, help="encoder input size (the adapter resizes predictions back to 518x686)")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    args.threads = set_threads(args.threads)
     torch.manual_seed(0)
     warnings.filterwarnings("ignore", message=".*self.log.*")  # training_step outside a Trainer
 
