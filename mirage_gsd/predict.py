@@ -31,8 +31,9 @@ to the glob's or file's folder) the writer puts under ``DIR``:
 - ``second_order/<rel>.npy`` and ``.png``: ``second_order`` of the prediction quantile-normalized
   over the whole image (the scoring protocol's ``L(QN(D))``), computed at the network's output
   resolution (the sidecar's ``second_order_size``: second differences of a bilinearly upsampled
-  map would only show its interpolation grid) and resized bilinearly to the original size; the
-  PNG is colourized up to the map's 99% quantile.
+  map would only show its interpolation grid; dpt_dinov2 and unet_diffusion give their processing
+  size, zoedepth and plugins the photo's, as their adapters return it) and resized bilinearly to
+  the photo's size; the PNG is colourized up to the map's 99% quantile.
 """
 
 from __future__ import annotations
