@@ -16,6 +16,7 @@ from mirage_gsd.api import DepthModel, load_model, load_photo, photo_size
 from mirage_gsd.export import export_checkpoint
 from mirage_gsd.lora import LoRASettings
 from mirage_gsd.module import GSDModule
+from mirage_gsd.registry import create_backbone, list_backbones
 
 from _paths import run_cli
 
@@ -141,3 +142,23 @@ def test_unknown_source_names_itself(tmp_path):
         load_model("no_such_model")
     with pytest.raises(FileNotFoundError, match="mirage_export.json"):
         load_model(tmp_path)
+
+
+@pytest.mark.parametrize("name", list_backbones())
+def test_every_backbone_gives_depth_at_the_photo_size_through_its_own_rule(name):
+    from mirage_gsd.api import infer_batch
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        adapter = create_backbone(name).eval()
+    photos = torch.rand(2, 3, 50, 74, generator=torch.Generator().manual_seed(2))  # not a multiple of 14 or 8
+    depth, native = infer_batch(adapter, photos)
+    assert depth.shape == (2, 1, 50, 74) and native.shape[:2] == (2, 1)
+    with torch.no_grad():
+        own = adapter(photos)  # the adapter's own resize back to the input size (bilinear)
+    scale = float(own.abs().max())
+    if name == "dpt_dinov2":  # bicubic like transformers' pipeline: close to the bilinear, not equal
+        assert tuple(native.shape[-2:]) == adapter.processed_size(50, 74)
+        assert 0 < float((depth - own).abs().max()) < 0.05 * scale
+    else:
+        torch.testing.assert_close(depth, own, rtol=1e-5, atol=1e-6 * scale)
