@@ -66,7 +66,8 @@ def _read_checkpoint(ckpt: Path) -> dict:
     try:
         checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False)
     except Exception as err:  # noqa: BLE001 - whatever the unpickler meets first, the file is not a checkpoint
-        raise ValueError(f"{ckpt}: not a readable checkpoint ({str(err).strip().splitlines()[0][:120] if str(err).strip() else type(err).__name__})") from None
+        detail = (str(err).strip().splitlines() or [type(err).__name__])[0][:120]
+        raise ValueError(f"{ckpt}: not a readable checkpoint ({detail})") from None
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise ValueError(f"{ckpt}: not a Lightning checkpoint (no 'state_dict')")
     return checkpoint

@@ -33,7 +33,6 @@ import inspect
 import json
 import math
 import os
-import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
@@ -196,8 +195,8 @@ def _checkpoint_model(entry: ModelEntry, device: str):
 
     try:
         checkpoint = torch.load(entry.path, map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
-        raise ProbeError(entry.path, f"cannot read the checkpoint ({err})") from None
+    except Exception as err:  # noqa: BLE001 - a garbage file fails anywhere in the unpickler (e.g. "invalid literal for int()")
+        raise ProbeError(entry.path, f"cannot read the checkpoint ({str(err).strip()[:120] or type(err).__name__})") from None
     hparams = checkpoint.get("hyper_parameters") if isinstance(checkpoint, dict) else None
     if not isinstance(hparams, dict):
         raise ProbeError(entry.path, "no 'hyper_parameters' in the checkpoint: was it written by GSDModule?")

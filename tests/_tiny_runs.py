@@ -1,0 +1,100 @@
+"""A tiny run folder for the long-run tests (DDP, resume, bad data, precedence, user errors):
+the shared fixture's 6 scenes with 3 crops each (an odd 3 test instances), 3 random negatives, a
+random 0.16M-parameter dpt_dinov2 at 42x56, and helpers to run the CLI in-process or as
+``python -m mirage_gsd`` (DDP ranks are relaunched that way)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import yaml
+from lightning.pytorch.callbacks import Callback
+
+from _paths import split_benchmark
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def make_run_folder(root: Path, crops: int = 3, **data) -> Path:
+    """Scenes, manifest, negatives and ``tiny.yaml`` under ``root``; returns the config path."""
+    import shutil
+
+    from mirage_gsd.data.instances import make_instances, write_manifest
+
+    images, manifest = split_benchmark(root)
+    write_manifest(make_instances(images, crops=crops, val_share=0.2, manifest_dir=root), manifest)
+    negatives = root / "negatives"
+    if negatives.exists():
+        shutil.rmtree(negatives)
+    negatives.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(negatives / f"street_{i}.png"), rng.integers(0, 255, (60, 80, 3), dtype=np.uint8))
+    config = {
+        "seed_everything": 7,
+        "model": {"backbone": "dpt_dinov2", "lora": {"r": 4, "alpha": 8}},
+        "data": {
+            "manifest": str(manifest),
+            "negatives": [str(negatives)],
+            "batch_size": 2,
+            "full_size": [42, 56],
+            "crop_size": [42, 56],
+            "crops_per_scene": 1,
+            "negative_ratio": 1,
+            **data,
+        },
+        "trainer": {
+            "accelerator": "cpu",
+            "default_root_dir": str(root / "runs"),
+            "enable_model_summary": False,
+            "logger": False,
+            "max_epochs": 1,
+        },
+    }
+    path = root / "tiny.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def manifest_records(config: Path) -> list[dict]:
+    manifest = Path(yaml.safe_load(config.read_text())["data"]["manifest"])
+    return [json.loads(line) for line in manifest.read_text().splitlines() if line.strip()]
+
+
+def run_module(args: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
+    """``python -m mirage_gsd ARGS`` in a fresh process, one thread per process."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
+    return subprocess.run([sys.executable, "-m", "mirage_gsd", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=str(REPO))
+
+
+def trained_tensors(checkpoint: Path) -> dict[str, torch.Tensor]:
+    """The adapters and gate a checkpoint holds."""
+    return torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
+
+
+def assert_same_tensors(first: dict[str, torch.Tensor], second: dict[str, torch.Tensor]) -> None:
+    assert first.keys() == second.keys() and first
+    for key in first:
+        assert torch.equal(first[key], second[key]), key
+
+
+
+class InterruptAfterStep(Callback):
+    """Presses Ctrl-C (raises KeyboardInterrupt) once ``step`` optimizer steps are done, inside
+    ``on_train_batch_end``: what an interrupt between two steps looks like to Lightning."""
+
+    def __init__(self, step: int):
+        self.step = step
+
+    def on_train_batch_end(self, trainer, *args) -> None:
+        if trainer.global_step == self.step:
+            raise KeyboardInterrupt

@@ -1,0 +1,65 @@
+"""Exact resume: a run interrupted mid-epoch or stopped at an epoch's end and resumed ends with the
+uninterrupted run's adapters bit for bit, and num_workers does not change the weights."""
+
+from __future__ import annotations
+
+import signal
+
+import pytest
+
+from mirage_gsd.cli import main
+
+from _paths import run_cli
+from _tiny_runs import assert_same_tensors, make_run_folder, trained_tensors
+
+# two epochs of 4 steps (2 illusion + 2 negative batches); a checkpoint at every epoch's end
+TWO_EPOCHS = ["--trainer.max_epochs=2", "--checkpoint.monitor=null", "--checkpoint.save_top_k=-1",
+              "--checkpoint.every_n_epochs=1"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("resume")
+    config = make_run_folder(root)
+
+    def fit(name: str, *extra: str) -> object:
+        run_cli(["fit", "--config", str(config), *TWO_EPOCHS, f"--trainer.default_root_dir={root / name}", *extra])
+        return root / name / "checkpoints"
+
+    fit("straight")
+    return root, config, fit
+
+
+def test_resume_after_an_interrupt_mid_epoch_is_exact(runs):
+    root, config, fit = runs
+    interrupt = '--trainer.callbacks+={"class_path": "_tiny_runs.InterruptAfterStep", "init_args": {"step": 2}}'
+    handler = signal.getsignal(signal.SIGINT)
+    try:
+        with pytest.raises(SystemExit) as stop:  # Lightning's graceful Ctrl-C shutdown exits 1 after the callbacks ran
+            main(["fit", "--config", str(config), *TWO_EPOCHS, f"--trainer.default_root_dir={root / 'interrupted'}",
+                  interrupt])
+        assert stop.value.code == 1
+    finally:
+        signal.signal(signal.SIGINT, handler)  # Lightning ignores further Ctrl-C after one
+    saved = root / "interrupted" / "checkpoints" / "final.ckpt"
+    assert saved.is_file()
+    assert trained_tensors(saved).keys()
+    fit("resumed_mid_epoch", f"--ckpt_path={saved}")
+    assert_same_tensors(trained_tensors(root / "straight" / "checkpoints" / "final.ckpt"),
+                        trained_tensors(root / "resumed_mid_epoch" / "checkpoints" / "final.ckpt"))
+
+
+def test_resume_from_an_epoch_end_checkpoint_is_exact(runs):
+    root, config, fit = runs
+    epoch_end = root / "straight" / "checkpoints" / "gsd-epoch=0-step=4.ckpt"
+    assert epoch_end.is_file(), sorted(p.name for p in epoch_end.parent.iterdir())
+    fit("resumed_epoch_end", f"--ckpt_path={epoch_end}")
+    assert_same_tensors(trained_tensors(root / "straight" / "checkpoints" / "final.ckpt"),
+                        trained_tensors(root / "resumed_epoch_end" / "checkpoints" / "final.ckpt"))
+
+
+def test_num_workers_do_not_change_the_weights(runs):
+    root, config, fit = runs
+    fit("two_workers", "--data.num_workers=2")
+    assert_same_tensors(trained_tensors(root / "straight" / "checkpoints" / "final.ckpt"),
+                        trained_tensors(root / "two_workers" / "checkpoints" / "final.ckpt"))
