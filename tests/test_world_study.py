@@ -103,22 +103,29 @@ def test_table_has_reference_rows_then_one_row_per_variant_and_the_figure_is_wri
     assert figure.stat().st_size > 1000
 
 
-def test_a_cached_variant_is_not_fitted_again(tmp_path, monkeypatch):
+def test_a_cached_variant_is_not_fitted_again_unless_its_configs_changed(tmp_path, monkeypatch):
     import mirage_gsd.lightning_cli as lightning_cli
 
+    base = tmp_path / "base.yaml"
+    base.write_text("trainer: {max_epochs: 1}\n")
+    spec = {"base": str(base), "max_steps": 5}
     cached = tmp_path / "variants" / "paper" / "result.json"
     cached.parent.mkdir(parents=True)
-    cached.write_text(json.dumps(_result("paper", 1.0, 2.0)))
+    cached.write_text(json.dumps({**_result("paper", 1.0, 2.0),
+                                  "fingerprint": study.variant_fingerprint({"name": "paper"}, spec, 5)}))
 
     def refuse(argv):
         raise AssertionError(f"a cached variant was run again: {argv[:1]}")
 
     monkeypatch.setattr(lightning_cli, "run_lightning_cli", refuse)
     args = SimpleNamespace(out=tmp_path, world=tmp_path, max_steps=None)
-    got = study.run_variant({"name": "paper"}, {"base": "configs/quickstart.yaml", "max_steps": 5}, args, [])
+    got = study.run_variant({"name": "paper"}, spec, args, [])
     assert got["selectivity"]["paint_drop_pct"] == 1.0
     with pytest.raises(AssertionError, match="run again"):  # a variant without a result is run
-        study.run_variant({"name": "other"}, {"base": "configs/quickstart.yaml", "max_steps": 5}, args, [])
+        study.run_variant({"name": "other"}, spec, args, [])
+    base.write_text("trainer: {max_epochs: 2}\n")  # the base changed: the cached figures are stale
+    with pytest.raises(AssertionError, match="run again"):
+        study.run_variant({"name": "paper"}, spec, args, [])
 
 
 def test_the_shipped_study_names_unique_variants_whose_overlays_exist():
@@ -163,12 +170,15 @@ def test_a_study_of_cached_variants_only_writes_the_table_in_the_studys_order(tm
     (world / "instances.jsonl").write_text("")
     teacher.mkdir()
     (teacher / "config.json").write_text("{}")
+    base = tmp_path / "base.yaml"
+    base.write_text("trainer: {max_epochs: 1}\n")
+    spec = tmp_path / "study.yaml"
+    spec.write_text(f"base: {base}\nmax_steps: 5\nvariants:\n  - name: first\n  - name: second\n  - name: missing\n")
     for name, drops in (("second", (10.0, 5.0)), ("first", (50.0, 40.0))):
         folder = out / "variants" / name
         folder.mkdir(parents=True)
-        (folder / "result.json").write_text(json.dumps(_result(name, *drops)))
-    spec = tmp_path / "study.yaml"
-    spec.write_text("base: configs/quickstart.yaml\nmax_steps: 5\nvariants:\n  - name: first\n  - name: second\n  - name: missing\n")
+        fingerprint = study.variant_fingerprint({"name": name}, study.load_study(spec), 5)
+        (folder / "result.json").write_text(json.dumps({**_result(name, *drops), "fingerprint": fingerprint}))
     monkeypatch.setattr(lightning_cli, "run_lightning_cli", lambda argv: (_ for _ in ()).throw(AssertionError("ran")))
     args = SimpleNamespace(study=spec, out=out, world=world, teacher=teacher, max_steps=None, only=["first", "second"])
     assert study.run_world_study(args) == 0

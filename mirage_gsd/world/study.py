@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import math
 import shutil
@@ -47,6 +48,23 @@ def _steps_of(folder: Path) -> int:
     return max(steps)
 
 
+def variant_fingerprint(variant: dict, study: dict, max_steps: int) -> str:
+    """What a cached variant was made from: its config files' bytes, extra arguments and step budget."""
+    digest = hashlib.sha1()
+    for path in [study["base"], *variant.get("configs", [])]:
+        digest.update(Path(path).read_bytes())
+    digest.update(json.dumps({"args": variant.get("args", []), "max_steps": max_steps}).encode())
+    return digest.hexdigest()[:16]
+
+
+def _cached(path: Path, fingerprint: str) -> dict | None:
+    """The JSON at ``path`` if it was made from ``fingerprint`` (a config edited since is run again)."""
+    if not path.exists():
+        return None
+    cached = json.loads(path.read_text())
+    return cached if cached.get("fingerprint") == fingerprint else None
+
+
 def run_variant(variant: dict, study: dict, args, paths: list[str]) -> dict:
     """Fit and test one variant in ``OUT/variants/<name>`` unless its ``result.json`` is there."""
     from mirage_gsd.demo import best_checkpoint
@@ -54,17 +72,22 @@ def run_variant(variant: dict, study: dict, args, paths: list[str]) -> dict:
 
     folder = args.out / "variants" / variant["name"]
     result_path, fit_path = folder / "result.json", folder / "fit.json"
-    if result_path.exists():
-        return json.loads(result_path.read_text())
+    max_steps = args.max_steps or study["max_steps"]
+    fingerprint = variant_fingerprint(variant, study, max_steps)
+    result = _cached(result_path, fingerprint)
+    if result is not None:
+        return result
     configs = [arg for path in [study["base"], *variant.get("configs", [])] for arg in ("--config", str(path))]
     start = time.perf_counter()
-    if not fit_path.exists():  # a fit that did not finish starts over; a finished one is only tested again
+    fit = _cached(fit_path, fingerprint)
+    if fit is None:  # a fit that did not finish (or an edited config) starts over; a finished one is only tested
         shutil.rmtree(folder, ignore_errors=True)
-        budget = [f"--trainer.max_steps={args.max_steps or study['max_steps']}", "--trainer.max_epochs=-1",
+        budget = [f"--trainer.max_steps={max_steps}", "--trainer.max_epochs=-1",
                   f"--trainer.default_root_dir={folder}", *variant.get("args", [])]
         run_lightning_cli(["fit", *configs, *paths, *budget])
-        fit_path.write_text(json.dumps({"fit_s": round(time.perf_counter() - start, 1)}))
-    fit_s = json.loads(fit_path.read_text())["fit_s"]
+        fit = {"fit_s": round(time.perf_counter() - start, 1), "fingerprint": fingerprint}
+        fit_path.write_text(json.dumps(fit))
+    fit_s = fit["fit_s"]
     test_start = time.perf_counter()
     report = ("--trainer.callbacks+={'class_path': 'mirage_gsd.world.study_report.StudyReport', "
               f"'init_args': {{'world': '{args.world}', 'out': '{folder}'}}}}")
@@ -73,7 +96,7 @@ def run_variant(variant: dict, study: dict, args, paths: list[str]) -> dict:
     result = json.loads((folder / "study_test.json").read_text())
     test_s = round(time.perf_counter() - test_start, 1)
     result.update(name=variant["name"], note=variant.get("note", ""), steps=_steps_of(folder), fit_s=fit_s,
-                  test_s=test_s, wall_s=round(fit_s + test_s, 1))
+                  test_s=test_s, wall_s=round(fit_s + test_s, 1), fingerprint=fingerprint)
     result_path.write_text(json.dumps(result, indent=1))
     return result
 
@@ -196,13 +219,16 @@ def run_world_study(args: argparse.Namespace) -> int:
              if not p.startswith("--trainer.default_root_dir")]  # each variant sets its own
     start = time.perf_counter()
     for k, variant in enumerate(variants, 1):
-        cached = (args.out / "variants" / variant["name"] / "result.json").exists()
+        cached = _cached(args.out / "variants" / variant["name"] / "result.json",
+                         variant_fingerprint(variant, study, args.max_steps or study["max_steps"])) is not None
         _log(f"study [{k}/{len(variants)}] {variant['name']}: {'cached' if cached else 'fit + test'} "
              f"({time.perf_counter() - start:.0f} s so far)")
         run_variant(variant, study, args, paths)
-    # every cached variant of the study, in the study's order
-    results = [json.loads(p.read_text()) for v in study["variants"]
-               for p in [args.out / "variants" / v["name"] / "result.json"] if p.exists()]
+    # every cached variant of the study made from its current configs, in the study's order
+    max_steps = args.max_steps or study["max_steps"]
+    results = [r for v in study["variants"]
+               for r in [_cached(args.out / "variants" / v["name"] / "result.json", variant_fingerprint(v, study, max_steps))]
+               if r is not None]
     md_path, csv_path = write_table(results, args.out)
     plot_paint_vs_twin(results, args.out / "paint_vs_twin.png")
     print(md_path.read_text())
