@@ -141,11 +141,14 @@ def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: 
     The module comes from ``config`` (a LightningCLI YAML) or the checkpoint's hyper-parameters;
     ``pretrained`` replaces the base model the checkpoint names (a moved base folder).
     """
-    from mirage_gsd.registry import PRETRAINED_FLAG, BaseModelNotFound
+    from mirage_gsd.registry import PRETRAINED_FLAG, BaseModelNotFound, resolve_pretrained
 
     ckpt = Path(ckpt)
     checkpoint = _read_checkpoint(ckpt)
+    recorded = ((checkpoint.get("hyper_parameters") or {}).get("backbone_args") or {}).get("pretrained")
     try:
+        if config is None and isinstance(pretrained or recorded, str):
+            resolve_pretrained(pretrained or recorded)  # fail before peft, Lightning and the model libraries load
         if config is not None:
             module = module_from_config(Path(config), pretrained)
         else:
@@ -310,7 +313,9 @@ def _beside_checkpoint(ckpt: Path, name: str) -> Path | None:
 def _scores_section(ckpt: Path) -> list[str]:
     from mirage_gsd.console import format_change, format_score, score_label
 
-    found = next((path for path in map(lambda name: _beside_checkpoint(ckpt, name), RESULT_FILES) if path), None)
+    found = None
+    for name in RESULT_FILES:  # the test table first, else the last validation table
+        found = found or _beside_checkpoint(ckpt, name)
     if found is None:
         return ["No `mirage_test.json` or `mirage_val.json` was found beside the checkpoint: not measured here."]
     table = json.loads(found.read_text())

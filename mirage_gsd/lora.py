@@ -128,7 +128,8 @@ def save_adapter(backbone: DepthBackbone, folder: str, base_model: str | None = 
     recorded = config.base_model_name_or_path
     config.base_model_name_or_path = base_model  # not the absolute folder the base happened to load from
     try:
-        peft_model.save_pretrained(folder, safe_serialization=True)
+        # no token embeddings are adapted; "auto" would ask the hub about the base model's config
+        peft_model.save_pretrained(folder, safe_serialization=True, save_embedding_layers=False)
     finally:
         config.base_model_name_or_path = recorded
 
