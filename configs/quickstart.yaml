@@ -6,8 +6,9 @@
 # in checkpoints); a teacher the demo had to train (a world other than its default) is in
 # data/world_teacher: add --model.backbone_args.pretrained=data/world_teacher.
 # It is the paper's recipe (LoRA r16/alpha32 on the encoder, the paper's loss weights, AdamW, clip
-# 1.0, batch 8, 4:1 negatives, hflip, jitter) scaled to a laptop CPU: 144x192 world images, a
-# small teacher processed at 98 px, one crop per scene and epoch, a higher learning rate.
+# 1.0, batch 8, 4:1 negatives, hflip, jitter) scaled to a laptop CPU: 96x128 views of a world
+# rendered at 192x256 (crops cut from native pixels, never upsampled), a small teacher with 7-px
+# patches processed at 98 px (14x19 tokens), one crop per scene, one epoch, a higher learning rate.
 # one seed for weights init, LoRA dropout, flips and jitter: a rerun gives the same adapter
 seed_everything: 1337
 model:
@@ -30,17 +31,17 @@ data:
   manifest: data/world/instances.jsonl
   negatives: [data/world/negatives, data/world/train_twins]
   batch_size: 8
-  full_size: [144, 192]
-  crop_size: [144, 192]
+  full_size: [96, 128]
+  crop_size: [96, 128]
   crops_per_scene: 1
   negative_ratio: 4
   hflip: 0.5
   jitter: 0.05
 trainer:
   accelerator: cpu
-  max_epochs: 3
+  max_epochs: 1
   gradient_clip_val: 1.0
-  val_check_interval: 0.5
+  val_check_interval: 1.0
   log_every_n_steps: 10
   default_root_dir: runs/quickstart
   enable_model_summary: false

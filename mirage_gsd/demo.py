@@ -2,14 +2,17 @@
 
 ``make demo`` runs ``python -m mirage_gsd demo --config configs/quickstart.yaml``:
 
-1. render Mirage World into ``data/world`` unless it is there (``world --scenes N``);
+1. render Mirage World into ``data/world`` unless it is there (``world --scenes N --size 192 256``:
+   twice the 96x128 views the models see, so a crop view is cut from native pixels);
 2. write its manifest (scene-level split, 4 crops per scene) and a folder of the real twins of
    the train scenes, which join the negatives (real objects the student must keep);
 3. get the world teacher: the shipped weights in ``mirage_gsd/assets/world_teacher`` when they
    were made for this world, else train one (``world-teacher``);
 4. ``fit`` GSD with the quickstart config, then ``test`` the best checkpoint with the ground-truth
-   callback, printing one table (DCS, CCS, BG R^2, ROI ground-truth error, real-object AbsRel,
-   selectivity against the twins, the flat-ground control) and saving a picture.
+   callback (:class:`mirage_gsd.world.report.WorldGroundTruth`), printing the DCS/CCS reference
+   rows (a tilted plane, the ground truth, the ground truth with each ROI's plane, teacher,
+   student) and the ground-truth figures with 95% intervals (ROI energies, AbsRel on the twins'
+   painted objects beside a no-object oracle, relief recovery, selectivity), and saving a picture.
 
 Every step reuses what an earlier run left, so an interrupted demo resumes.
 """
@@ -24,6 +27,7 @@ import time
 from pathlib import Path
 
 ASSET_TEACHER = Path(__file__).resolve().parent / "assets" / "world_teacher"
+WORLD_SIZE = (192, 256)  # native renders twice the quickstart's 96x128 views
 
 
 def add_demo_parser(subparsers) -> None:
@@ -36,8 +40,10 @@ def add_demo_parser(subparsers) -> None:
     p.add_argument("--world", type=Path, default=Path("data/world"), help="where Mirage World lives (made if missing)")
     p.add_argument("--scenes", type=int, default=600, help="painted scenes to render when the world is missing")
     p.add_argument("--seed", type=int, default=0, help="world seed (the shipped teacher was trained on seed 0)")
+    p.add_argument("--size", type=int, nargs=2, default=list(WORLD_SIZE), metavar=("H", "W"),
+                   help="native render size (the shipped teacher's world: 192 256)")
     p.add_argument("--teacher", type=Path, default=Path("data/world_teacher"), help="teacher folder (trained if missing)")
-    p.add_argument("--teacher-steps", type=int, default=1200, help="training steps when a teacher must be trained")
+    p.add_argument("--teacher-steps", type=int, default=800, help="training steps when a teacher must be trained")
     p.add_argument("--retrain-teacher", action="store_true", help="ignore the shipped teacher weights")
     p.add_argument("--runs", type=Path, default=Path("runs/quickstart"), help="fit/test output folder")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="world rendering processes")
@@ -50,16 +56,20 @@ def _log(message: str) -> None:
     Console(stderr=True).print(f"[bold cyan]demo[/bold cyan] {message}", highlight=False)
 
 
-def ensure_world(world: Path, scenes: int, seed: int, workers: int) -> dict:
+def ensure_world(world: Path, scenes: int, seed: int, workers: int, size: tuple[int, int] = WORLD_SIZE) -> dict:
     from mirage_gsd.world import generate_world
 
     info = world / "world.json"
     if info.exists():
         summary = json.loads(info.read_text())
+        made = (summary["counts"]["scenes"], summary["seed"], tuple(summary["size"]))
+        if made != (scenes, seed, tuple(size)):
+            raise SystemExit(f"demo: {world} holds a world of {made[0]} scenes, seed {made[1]}, size {made[2]}; "
+                             f"asked for {scenes}, {seed}, {tuple(size)}: pass another --world or remove it")
         _log(f"world: reusing {world} ({summary['counts']['scenes']} scenes, seed {summary['seed']})")
         return summary
-    _log(f"world: rendering {scenes} scenes into {world}")
-    return generate_world(world, scenes=scenes, seed=seed, workers=workers)
+    _log(f"world: rendering {scenes} scenes at {size[0]}x{size[1]} into {world}")
+    return generate_world(world, scenes=scenes, seed=seed, size=tuple(size), workers=workers)
 
 
 def ensure_manifest(world: Path) -> Path:
@@ -117,7 +127,7 @@ def ensure_teacher(world: Path, world_summary: dict, teacher: Path, steps: int, 
         _log(f"teacher: shipped weights {ASSET_TEACHER}")
         return ASSET_TEACHER
     _log(f"teacher: training on real objects only ({steps} steps) -> {teacher}")
-    train_world_teacher(world, teacher, steps=steps)
+    train_world_teacher(world, teacher, steps=steps, batch_size=8)
     return teacher
 
 
@@ -150,7 +160,7 @@ def run_demo(args: argparse.Namespace) -> int:
     # oneDNN's kernels for these narrow convolutions are ~3x slower than ATen's on small CPUs
     if not torch.cuda.is_available():
         torch.backends.mkldnn.enabled = False
-    summary = ensure_world(args.world, args.scenes, args.seed, args.workers)
+    summary = ensure_world(args.world, args.scenes, args.seed, args.workers, tuple(args.size))
     manifest = ensure_manifest(args.world)
     twins = ensure_train_twins(args.world)
     teacher = ensure_teacher(args.world, summary, args.teacher, args.teacher_steps, args.retrain_teacher)

@@ -441,7 +441,8 @@ class WorldGroundTruth(Callback):
         # after the module's own epoch end, so its DCS/CCS table is there to join
         keys = held_out_scene_keys(self.world)[: self.limit]
         datamodule = getattr(trainer, "datamodule", None)
-        size = tuple(datamodule.full_size) if datamodule is not None and hasattr(datamodule, "full_size") else None
+        views = getattr(datamodule, "eval_views", None)  # the data module's ViewRenderer: the test loop's sizes
+        size = tuple(views.full_size) if views is not None else None
         data = load_world_test_set(self.world, keys, size)
         output = pl_module.student.output
         nets = {"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)}
@@ -572,8 +573,8 @@ def world_table_lines(report: dict) -> list[str]:
         lines.append(f"  no-object oracle: AbsRel on twin objects "
                      f"{_cell(oracle['object_absrel'], oracle['ci95']['object_absrel'], 1, 3)}, "
                      f"relief gain {oracle['relief_gain']:.2f}")
-        lines.append(f"  perfect model: AbsRel on twin objects {truth['object_absrel']:.3f}, relief gain "
-                     f"{truth['relief_gain']:.2f}, painting/flat {truth['flat_ratio']:.2f}")
+        lines.append(f"  perfect model: AbsRel on twin objects {truth['object_absrel']:.3f}, "
+                     f"relief gain {truth['relief_gain']:.2f}")
     sel = report.get("selectivity")
     if sel:
         ci = sel["ci95"]
@@ -587,16 +588,9 @@ def world_table_lines(report: dict) -> list[str]:
 
 
 def print_world_table(report: dict) -> None:
-    """The module's DCS/CCS table when there, then :func:`world_table_lines`."""
+    """:func:`world_table_lines` on the console (the test loop has printed its DCS/CCS table)."""
     from rich.console import Console
 
-    from mirage_gsd.module import teacher_student_table
-
     console = Console()
-    mirage = report.get("mirage")
-    if mirage:
-        columns = ["dcs", "d_cluster", "d_avg", "ccs", "D_cluster", "D_avg", "bg_r2"]
-        changes = [_change(mirage["student"][k], mirage["teacher"][k]) for k in columns]
-        console.print(teacher_student_table("3D-Mirage scores on held-out world instances", mirage, columns, changes))
     for line in world_table_lines(report):
         console.print(line, highlight=False, markup=False, soft_wrap=True)
