@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from mirage_gsd import geometry as G
 from mirage_gsd.metrics.mirage import dcs_ccs, instance_dcs_ccs
 from mirage_gsd.world import study
 from mirage_gsd.world.study_report import bootstrap_selectivity, border_band_share, dcs_of_top_sums
@@ -45,6 +46,28 @@ def test_a_bump_in_the_middle_has_no_band_share_and_a_step_at_the_edge_has_most_
     rim = roi - inner
     edge = border_band_share(rim, rim, roi)
     assert (edge["t_band"] / edge["t"]).min() > 0.5
+
+
+def test_band_rows_score_teacher_student_and_ground_truth_like_the_metric():
+    from mirage_gsd.world.study_report import StudyReport
+
+    torch.manual_seed(0)
+    roi = _roi(2)
+    depth = 1.0 + torch.rand(2, 1, H, W)
+    batch = {"full": torch.rand(2, 3, H, W), "crop": torch.rand(2, 3, H, W), "crop_roi": roi, "full_depth": depth,
+             "crop_box": torch.tensor([[0.0, 0.0, W, H]] * 2), "image_size": torch.tensor([[W, H]] * 2, dtype=torch.float)}
+    nets = {"teacher": lambda x: x[:, :1] + 1.0, "student": lambda x: x[:, 1:2] + 1.0}
+    trainer = SimpleNamespace(datamodule=SimpleNamespace(test_dataloader=lambda: [batch]))
+    rows = StudyReport("unused")._band_rows(trainer, SimpleNamespace(**nets))
+    def in_crop(full):  # the protocol's resampling of a full view into the crop box
+        return G.resample_to_crop(full.double(), batch["crop_box"].double(), batch["image_size"].double(), (H, W))
+
+    truth = in_crop(1.0 / depth)  # ground truth: both views from the full render
+    for who, (full, crop) in {"teacher": (in_crop(nets["teacher"](batch["full"])), nets["teacher"](batch["crop"])),
+                              "ground_truth": (truth, truth)}.items():
+        expected = dcs_ccs(full, crop.double(), roi)
+        assert rows[who]["dcs"] == pytest.approx(float(expected["dcs"]), rel=1e-6), who
+        assert rows[who]["ccs"] == pytest.approx(float(expected["ccs"]), rel=1e-6, abs=1e-12), who
 
 
 def _energy(paint_factor, twin_factor, n=30, seed=0):

@@ -135,7 +135,7 @@ def _reference_rows(result: dict) -> list[list[str]]:
     band = result["border_band"]
     for who, label in (("ground_truth", "ref: ground truth (flat ground)"), ("teacher", "ref: teacher")):
         if who in band:
-            ccs = result["mirage"]["teacher"]["ccs"] if who == "teacher" else float("nan")
+            ccs = band[who].get("ccs", result["mirage"]["teacher"]["ccs"] if who == "teacher" else float("nan"))
             rows.append([label, "", "", format_score("dcs", band[who]["dcs"]), "", format_score("ccs", ccs),
                          *[""] * (len(COLUMNS) - 7), f"{100 * band[who]['band_share']:.0f}%"])
     return rows

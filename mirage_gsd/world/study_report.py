@@ -18,7 +18,7 @@ import torch
 from lightning.pytorch import Callback
 
 from mirage_gsd import geometry as G
-from mirage_gsd.metrics.mirage import MIN_ROI_PIXELS, TOP_SHARE
+from mirage_gsd.metrics.mirage import MIN_ROI_PIXELS, TOP_SHARE, aggregate_dcs_ccs, instance_dcs_ccs
 
 BAND_PX = 2  # the ROI's border band: pixels within 2 px of the ROI's edge
 BOOTSTRAP = 2000
@@ -91,7 +91,7 @@ class StudyReport(Callback):
     @torch.no_grad()
     def _band_rows(self, trainer, module) -> dict:
         t = {who: [] for who in ("teacher", "student", "ground_truth")}
-        band = {who: [] for who in t}
+        band, mean10 = {who: [] for who in t}, {who: [] for who in t}
         for batch in trainer.datamodule.test_dataloader():
             roi, size = batch["crop_roi"], tuple(batch["crop"].shape[-2:])
             box, image_size = batch["crop_box"].double(), batch["image_size"].double()
@@ -105,13 +105,16 @@ class StudyReport(Callback):
                 out = border_band_share(full_in_crop, crop, roi)
                 t[who].append(out["t"][out["valid"]])
                 band[who].append(out["t_band"][out["valid"]])
+                mean10[who].append(instance_dcs_ccs(full_in_crop, crop, roi)[1][out["valid"]])
         rows = {}
         for who in t:
             if not t[who]:
                 continue
             total, on_band = torch.cat(t[who]).numpy(), torch.cat(band[who]).numpy()
+            means = torch.cat(mean10[who])
+            ccs = aggregate_dcs_ccs(torch.from_numpy(total), means, torch.ones(len(means), dtype=torch.bool))["ccs"]
             rows[who] = {"dcs": dcs_of_top_sums(total), "dcs_without_band": dcs_of_top_sums(total - on_band),
-                         "band_share": float(on_band.sum() / max(total.sum(), 1e-12))}
+                         "band_share": float(on_band.sum() / max(total.sum(), 1e-12)), "ccs": float(ccs)}
         return rows
 
     def on_test_end(self, trainer, pl_module) -> None:
