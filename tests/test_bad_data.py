@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io as bytes_io
+import re
 
 import cv2
 import numpy as np
@@ -89,3 +90,69 @@ def test_missing_empty_and_garbage_files_are_decode_errors(tmp_path):
         with pytest.raises(ImageDecodeError) as info:
             load_image(tmp_path / name)
         assert str(info.value).startswith(str(tmp_path / name))
+
+
+# --- a run over bad data ----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def bad_world(tmp_path_factory):
+    """The tiny run folder with a truncated PNG and a truncated JPEG among the train scenes and
+    crop boxes outside their image in val and test."""
+    import json
+
+    from _tiny_runs import make_run_folder, manifest_records
+
+    root = tmp_path_factory.mktemp("bad")
+    config = make_run_folder(root)
+    records = manifest_records(config)
+    train_scenes = sorted({r["scene"] for r in records if r["split"] == "train"})
+    images = root / "images"
+    _truncate(images / f"{train_scenes[0]}.png", keep=0.6)
+    # the second train scene becomes a JPEG cut short (its annotation and manifest point to it)
+    jpeg_scene = train_scenes[1]
+    cv2.imwrite(str(images / f"{jpeg_scene}.jpg"), cv2.imread(str(images / f"{jpeg_scene}.png")))
+    (images / f"{jpeg_scene}.png").unlink()
+    _truncate(images / f"{jpeg_scene}.jpg", keep=0.6)
+    annotation = json.loads((images / f"{jpeg_scene}.json").read_text())
+    annotation["imagePath"] = f"{jpeg_scene}.jpg"
+    (images / f"{jpeg_scene}.json").write_text(json.dumps(annotation))
+    outside = {}
+    for record in records:
+        if record["scene"] == jpeg_scene:
+            record["image"] = record["image"].replace(".png", ".jpg")
+        if record["split"] in ("val", "test") and record["split"] not in outside:
+            record["crop_box"] = [10, 10, 5000, 400]  # wider than any of the fixture's images
+            outside[record["split"]] = record["id"]
+    manifest = root / "instances.jsonl"
+    manifest.write_text("".join(json.dumps({k: r[k] for k in ("id", "scene", "image", "annotation", "crop_box", "split")})
+                                + "\n" for r in records))
+    names = {"png": f"{train_scenes[0]}.png", "jpeg": f"{jpeg_scene}.jpg", **outside}
+    return root, config, names, records
+
+
+def test_fit_and_test_skip_count_and_name_bad_items(bad_world, capfd):
+    import json
+
+    from _paths import run_cli
+
+    root, config, names, records = bad_world
+    run_cli(["fit", "--config", str(config), "--trainer.max_epochs=2"])
+    err = capfd.readouterr().err
+    assert (root / "runs" / "checkpoints" / "final.ckpt").is_file()
+    for key in ("png", "jpeg", "val"):
+        # named once when first met (each bad image is drawn once per epoch, in both epochs)
+        assert sum(f"skipped a bad" in line and names[key] in line for line in err.splitlines()) == 1, (key, err[-3000:])
+    assert "truncated PNG" in err and "truncated JPEG" in err and re.search(r"is outside the \d+x\d+ image", err), err
+    train_summaries = [line for line in err.splitlines() if "train: " in line and "bad item(s) skipped" in line]
+    # one summary per epoch naming both images (a replacement that is bad too counts as another skip)
+    assert len(train_summaries) == 2, train_summaries
+    for line in train_summaries:
+        assert "(2 distinct)" in line and names["png"] in line and names["jpeg"] in line, line
+
+    run_cli(["test", "--config", str(config), "--ckpt_path", str(root / "runs" / "checkpoints" / "final.ckpt"),
+             f"--model.results_dir={root / 'results'}"])
+    err = capfd.readouterr().err
+    assert names["test"] in err and "test: 1 bad item(s) skipped" in err, err[-3000:]
+    table = json.loads((root / "results" / "mirage_test.json").read_text())
+    assert table["student"]["n"] == sum(r["split"] == "test" for r in records) - 1

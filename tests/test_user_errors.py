@@ -1,0 +1,89 @@
+"""A user's mistake (a missing or unreadable file, an unwritable folder, a typo in a nested option,
+a garbage checkpoint) ends the command with one line naming the file or option and exit 2; the
+traceback comes back with ``--verbose``."""
+
+from __future__ import annotations
+
+import pytest
+import yaml
+
+from mirage_gsd.cli import main
+
+from _tiny_runs import make_run_folder
+
+FIT = ["--trainer.fast_dev_run=true"]
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    root = tmp_path_factory.mktemp("errors")
+    config = make_run_folder(root)
+    (root / "empty").mkdir()
+    (root / "in_the_way").write_text("a file where a folder should be")
+    (root / "garbage.ckpt").write_bytes(b"\x80\x02 this is no checkpoint" * 20)
+    (root / "text.ckpt").write_text("not a checkpoint either\n")
+    return root, config
+
+
+def _one_line_error(args: list[str], capsys) -> str:
+    with pytest.raises(SystemExit) as stop:
+        main(args)
+    assert stop.value.code == 2, args
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    errors = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, err[-2000:]
+    return errors[0]
+
+
+CASES = {
+    "missing manifest": (["fit", "--data.manifest={root}/nope.jsonl", *FIT], ["nope.jsonl", "not found"]),
+    "empty negatives": (["fit", "--data.negatives=[{root}/empty]", *FIT], ["empty", "no image found"]),
+    "missing negatives": (["fit", "--data.negatives=[{root}/absent]", *FIT], ["absent", "not a folder"]),
+    "unwritable run folder": (["fit", "--trainer.default_root_dir={root}/in_the_way/run", *FIT],
+                              ["trainer.default_root_dir", "in_the_way"]),
+    "unwritable results folder": (["test", "--model.results_dir={root}/in_the_way/results"],
+                                  ["model.results_dir", "in_the_way"]),
+    "typo in model.lora": (["fit", "--model.lora.rank=4", *FIT], ["model.lora", "'rank'"]),
+    "typo in model.backbone_args": (["fit", "--model.backbone_args.inputsize=56", *FIT],
+                                    ["model.backbone_args", "'inputsize'"]),
+    "garbage checkpoint to test": (["test", "--ckpt_path={root}/garbage.ckpt"], ["garbage.ckpt", "not a readable checkpoint"]),
+    "text checkpoint to predict": (["predict", "--ckpt_path={root}/text.ckpt", "--data.predict_root={root}/negatives",
+                                    "--writer.out={root}/predictions"], ["text.ckpt", "not a readable checkpoint"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_lightning_commands_fail_in_one_line(folder, capsys, case):
+    root, config = folder
+    args, expected = CASES[case]
+    args = [args[0], "--config", str(config), *(a.format(root=root) for a in args[1:])]
+    line = _one_line_error(args, capsys)
+    for text in expected:
+        assert text in line, (case, line)
+
+
+@pytest.mark.parametrize("name", ["garbage.ckpt", "text.ckpt"])
+def test_export_and_probe_name_a_garbage_checkpoint(folder, capsys, name):
+    root, config = folder
+    line = _one_line_error(["export", "--ckpt", str(root / name), "--out", str(root / "export")], capsys)
+    assert name in line and "checkpoint" in line
+    models = root / "models.yaml"
+    models.write_text(yaml.safe_dump([{"name": "student", "kind": "checkpoint", "path": str(root / name)}]))
+    manifest = yaml.safe_load(config.read_text())["data"]["manifest"]
+    with pytest.raises(SystemExit) as stop:
+        main(["probe", "--manifest", manifest, "--models", str(models), "--out", str(root / f"probe_{name}")])
+    assert stop.value.code == 2
+    # probe prints its own error through rich, which wraps at the console width: compare unwrapped
+    err = " ".join(capsys.readouterr().err.split())
+    assert "Traceback" not in err and f"{name}: cannot read the checkpoint" in err
+
+
+def test_verbose_shows_the_traceback(folder, monkeypatch):
+    root, config = folder
+    monkeypatch.delenv("MIRAGE_VERBOSE", raising=False)
+    with pytest.raises(ValueError, match="model.lora"):
+        main(["--verbose", "fit", "--config", str(config), "--model.lora.rank=4", *FIT])
+    import os
+
+    assert os.environ["MIRAGE_VERBOSE"] == "1"
