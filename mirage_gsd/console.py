@@ -79,7 +79,8 @@ NOISY_WARNINGS = (
 #: image processor falls back to its PIL twin without torchvision (export saves one): not about the run
 NOISY_LOG_LINES = re.compile(
     r"^(💡 Tip:|(GPU|TPU|HPU|IPU) available:|Seed set to |`weights_only` was not set|"
-    r"You are using a CUDA device .* that has Tensor Cores|`\w+ImageProcessor` requires torchvision \(not installed\))"
+    r"You are using a CUDA device .* that has Tensor Cores|`\w+ImageProcessor` requires torchvision \(not installed\)|"
+    r"`Trainer\(\w+=1(\.0)?\)` was configured so )"  # Lightning echoing a config value back
 )
 # the loggers those lines are logged on (a logger's filter sees its own records, whoever imports
 # first), and the package loggers whose handlers also see their children's

@@ -95,6 +95,7 @@ def test_known_noise_is_filtered_by_message_and_the_rest_still_shows(quiet):
             warnings.warn("something the user must see")
         rank_zero = logging.getLogger("lightning.pytorch.utilities.rank_zero")
         for message in ("💡 Tip: For seamless cloud logging ...", "GPU available: False, used: False",
+                        "`Trainer(val_check_interval=1.0)` was configured so validation will run at the end of the training epoch..",
                         "saved runs/checkpoints/final.ckpt"):
             rank_zero.info(message)
     finally:
