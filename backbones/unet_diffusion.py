@@ -561,6 +561,10 @@ class UNetDiffusion(DepthBackbone):
         self.model.save_pretrained(root / "unet")
         self.vae.save_pretrained(root / "vae")
         self.scheduler.save_pretrained(root / "scheduler")
+        for config_file in root.glob("*/*config.json"):  # where the base loaded from is no part of the export
+            settings = json.loads(config_file.read_text())
+            if settings.pop("_name_or_path", None) is not None:
+                config_file.write_text(json.dumps(settings, indent=2, sort_keys=True) + "\n")
         embedding = self.empty_text_embedding.detach().cpu().clone()
         torch.save(embedding, root / EMPTY_TEXT_FILE)
         if self.text_encoder_source is not None:

@@ -265,6 +265,8 @@ def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: i
     adapter = has_lora(student)
     if adapter:
         save_adapter(student, str(out / ADAPTER_FOLDER), base_model)
+        # peft's placeholder card names the base by its absolute path; DIR/README.md is the card
+        (out / ADAPTER_FOLDER / MODEL_CARD).unlink(missing_ok=True)
         merge_lora(student)
     merged = student(images)
 

@@ -238,8 +238,10 @@ def test_cli_fit_test_export(clone, backbone):
     assert record["backbone"] == backbone and record["base_model"] == f"base/{backbone}"
     band = TOLERANCE * max(1.0, record["prediction_scale"])
     assert record["max_abs_diff"] < band and record["reload"]["max_abs_diff"] < band
-    # nothing in the record points at the folder the clone happens to be in
-    assert str(root) not in json.dumps(record) and str(root.resolve()) not in json.dumps(record)
+    # nothing in the export points at the folder the clone happens to be in
+    for text_file in (root / run["export"]).rglob("*"):
+        if text_file.suffix in (".json", ".md", ".txt", ".yaml"):
+            assert str(root.resolve()) not in text_file.read_text(), text_file
     assert record["source_checkpoint"] == run["ckpt"].as_posix()
 
     card = (root / run["export"] / "README.md").read_text()
