@@ -1,4 +1,5 @@
-"""File readers shared by the data sets and benchmarks: images, scalar maps, binary masks.
+"""File readers shared by the data sets and benchmarks: images, scalar maps, binary masks, and
+the checkpoints the commands are given (:func:`read_checkpoint`: a garbage file is one line).
 
 Everything is read with OpenCV (``cv2.IMREAD_UNCHANGED``) so bit depth and alpha survive the
 read, then converted here, once, to what the rest of the code expects:

@@ -5,6 +5,8 @@ the ablations); the teacher is the same weights with the adapters disabled (or a
 Each training batch is dual-view (full image and crop); validation and test compute DCS, CCS and
 BG R^2 for student and teacher on the benchmark's fixed instances and report the relative change
 (the paper's Table 1). Checkpoints carry only what training changed: the adapters and the gate.
+Each training step reseeds torch from (seed, epoch, batch, rank) (:func:`step_seed`), so a resumed
+run repeats the uninterrupted one bit for bit; the seed travels in the checkpoint.
 """
 
 from __future__ import annotations

@@ -156,3 +156,30 @@ def test_fit_and_test_skip_count_and_name_bad_items(bad_world, capfd):
     assert names["test"] in err and "test: 1 bad item(s) skipped" in err, err[-3000:]
     table = json.loads((root / "results" / "mirage_test.json").read_text())
     assert table["student"]["n"] == sum(r["split"] == "test" for r in records) - 1
+
+
+def test_training_replaces_and_evaluation_drops_an_unreadable_item(capsys):
+    from mirage_gsd.data.skips import SkipLog, drop_unreadable, load_or_mark, load_or_replace
+
+    def load(index: int) -> dict:
+        if index in (1, 2):
+            raise ImageDecodeError(f"/data/{index}.png", "truncated PNG")
+        return {"id": str(index)}
+
+    replaced = load_or_replace(load, 1, length=4)
+    assert replaced["id"] == "3" and [m.split(":")[0] for m in replaced["skipped"]] == ["/data/1.png", "/data/2.png"]
+    assert load_or_replace(load, 3, length=4)["skipped"] == []
+    with pytest.raises(ValueError, match="unreadable training items in a row"):
+        load_or_replace(lambda i: load(1), 0, length=4)
+
+    items = [load_or_mark(load, i, f"id{i}") for i in range(4)]
+    kept, messages = drop_unreadable(items)
+    assert [item["id"] for item in kept] == ["0", "3"] and len(messages) == 2
+
+    log = SkipLog()
+    log.record("test", messages)
+    log.record("test", messages[:1])  # met again: counted, not named again
+    err = capsys.readouterr().err
+    assert err.count("/data/1.png") == 1 and err.count("/data/2.png") == 1
+    assert log.summarize("test").startswith("test: 3 bad item(s) skipped (2 distinct)")
+    assert log.summary("test") is None  # counting starts afresh after a summary
