@@ -10,7 +10,8 @@ export-vs-student difference (max |reloaded export - trained student| on the sam
 Not part of ``make test``: minutes per backbone on 2 cores and 10-20 GB of RAM. Each backbone runs
 in its own process, one after another, so peaks do not add up.
 Run: .venv/bin/python bench/real_size.py [--backbones dpt_dinov2 zoedepth unet_diffusion]
-     [--size 480 640] [--batch 1] [--threads 1] [--view-backward joint] [--work /tmp/real_size]
+     [--size 480 640] [--batch 1] [--threads 1] [--view-backward sequential] [--gradient-checkpointing]
+     [--work /tmp/real_size]
 """
 
 from __future__ import annotations
@@ -91,7 +92,7 @@ def _peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
 
 
-def run_one(name: str, size: tuple[int, int], batch: int, work: Path, view_backward: str) -> dict:
+def run_one(name: str, size: tuple[int, int], batch: int, work: Path, view_backward: str, checkpointing: bool) -> dict:
     """Fit one step, test one batch, export and reload ``name``; the figures as a dict."""
     import torch
     import yaml
@@ -113,15 +114,14 @@ def run_one(name: str, size: tuple[int, int], batch: int, work: Path, view_backw
     folder = work / name
     images, manifest, negatives = write_data(folder / "data", size)
     overlay = {
-        "model": {"backbone": name, "backbone_args": backbone_args(name)},
+        "model": {"backbone": name, "backbone_args": {**backbone_args(name), "gradient_checkpointing": checkpointing}},
         "data": {"root": str(images), "manifest": str(manifest), "negatives": [str(negatives)], "batch_size": batch,
                  "num_workers": 0, "full_size": list(size), "crop_size": list(size), "crops_per_scene": 1},
         "trainer": {"accelerator": "cpu", "precision": "bf16-mixed", "max_steps": 1, "limit_val_batches": 0,
                     "limit_test_batches": 1, "default_root_dir": str(folder / "run"), "logger": False,
                     "enable_progress_bar": False},
     }
-    if view_backward != "joint":
-        overlay["model"]["view_backward"] = view_backward
+    overlay["model"]["view_backward"] = view_backward
     overlay_path = folder / "overlay.yaml"
     overlay_path.write_text(yaml.safe_dump(overlay))
     timer = StepTimer()
@@ -150,7 +150,7 @@ def run_one(name: str, size: tuple[int, int], batch: int, work: Path, view_backw
         student = model.student.float().eval()(probe)
         reloaded = create_backbone(name, **record["reload"]["backbone_args"]).eval()(probe)
     return {
-        "backbone": name, "size": list(size), "batch": batch, "view_backward": view_backward,
+        "backbone": name, "size": list(size), "batch": batch, "view_backward": view_backward, "checkpointing": checkpointing,
         "threads": torch.get_num_threads(), "parameters": total, "trainable": trainable,
         "build_s": build_seconds, "step_s": timer.seconds, "test_batch_s": test_seconds, "export_s": export_seconds,
         "peak_rss_fit_gib": fit_rss, "peak_rss_gib": _peak_rss_gib(),
@@ -162,10 +162,11 @@ def run_one(name: str, size: tuple[int, int], batch: int, work: Path, view_backw
 
 
 def print_table(rows: list[dict]) -> None:
-    print("| backbone | params | trainable | size, batch | step s | test batch s | export s | peak RSS GiB | export vs student |")
-    print("|---|---:|---:|---|---:|---:|---:|---:|---:|")
+    print("| backbone | params | trainable | size, batch | memory options | step s | test batch s | export s | peak RSS GiB | export vs student |")
+    print("|---|---:|---:|---|---|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['backbone']} | {r['parameters'] / 1e6:.0f}M | {r['trainable'] / 1e6:.2f}M | {r['size'][0]}x{r['size'][1]}, {r['batch']} "
+        options = f"{r['view_backward']} views" + (", checkpointing" if r["checkpointing"] else "")
+        print(f"| {r['backbone']} | {r['parameters'] / 1e6:.0f}M | {r['trainable'] / 1e6:.2f}M | {r['size'][0]}x{r['size'][1]}, {r['batch']} | {options} "
               f"| {r['step_s']:.1f} | {r['test_batch_s']:.1f} | {r['export_s']:.1f} | {r['peak_rss_gib']:.1f} "
               f"| {r['export_vs_student']:.2g} (scale {r['prediction_scale']:.3g}) |")
 
@@ -175,7 +176,9 @@ def main() -> None:
     parser.add_argument("--backbones", nargs="+", default=list(BACKBONES), choices=BACKBONES)
     parser.add_argument("--size", type=int, nargs=2, default=[480, 640], metavar=("H", "W"), help="view size (default 480 640)")
     parser.add_argument("--batch", type=int, default=1, help="batch size (default 1: batch 2 of DAv2-L peaked at 19.3 GB)")
-    parser.add_argument("--view-backward", default="joint", choices=("joint", "sequential"))
+    parser.add_argument("--view-backward", default="sequential", choices=("joint", "sequential"),
+                        help="model.view_backward (default sequential, as the paper config)")
+    parser.add_argument("--gradient-checkpointing", action="store_true", help="backbone_args.gradient_checkpointing")
     parser.add_argument("--work", type=Path, default=Path("/tmp/real_size"), help="scratch folder (exports are GBs)")
     parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)  # internal: run the single backbone here
     from mirage_gsd.threads import add_threads_argument, set_threads
@@ -184,14 +187,14 @@ def main() -> None:
     args = parser.parse_args()
     if args.one:
         print(f"threads: {set_threads(args.threads)}", file=sys.stderr)
-        row = run_one(args.backbones[0], tuple(args.size), args.batch, args.work, args.view_backward)
+        row = run_one(args.backbones[0], tuple(args.size), args.batch, args.work, args.view_backward, args.gradient_checkpointing)
         print("RESULT " + json.dumps(row), flush=True)
         return
     rows = []
     for name in args.backbones:
         command = [sys.executable, __file__, "--one", "--backbones", name, "--size", *map(str, args.size),
                    "--batch", str(args.batch), "--threads", str(args.threads), "--work", str(args.work),
-                   "--view-backward", args.view_backward]
+                   "--view-backward", args.view_backward] + (["--gradient-checkpointing"] if args.gradient_checkpointing else [])
         print(f"== {name}: {' '.join(command[1:])}", flush=True)
         done = subprocess.run(command, capture_output=True, text=True)
         results = [line for line in done.stdout.splitlines() if line.startswith("RESULT ")]

@@ -6,10 +6,20 @@
 #   python -m mirage_gsd fit --config configs/dav2_large_gsd.yaml
 # one seed for weights init, LoRA dropout, flips and jitter: a rerun gives the same adapter
 seed_everything: 1337
+# GPU memory (`python bench/memory.py`: tensors saved for backward at 480x640 under 16/bf16
+# autocast, DAv2-L, random weights, encoder extrapolated per layer from 4 and 8 layers): 2.63 GiB
+# per image per view plus 0.63 GiB per forward, 1.3 GiB of weights. Estimated peaks for batch 8:
+#   both views' graphs held (view_backward: joint)           44.6 GiB   80 GB cards only
+#   view_backward: sequential (the default below)             22.9 GiB   fits 40 GB (same gradients)
+#   + backbone_args.gradient_checkpointing: true               7.8 GiB   24 GB cards (encoder runs twice)
+#   joint + trainer.accumulate_grad_batches: 2, batch_size: 4 23.6 GiB   fits 40 GB, effective batch 8
+# Estimates leave out allocator fragmentation and backward's transient buffers: keep ~15% spare.
 model:
   backbone: dpt_dinov2
   backbone_args:
     pretrained: depth-anything/Depth-Anything-V2-Large-hf   # or a local folder
+    gradient_checkpointing: false   # true recomputes the encoder's layers in backward (see above)
+  view_backward: sequential   # crop view's backward before the full view runs: one view's graph held
   finetune: lora
   lora:
     r: 16
