@@ -266,11 +266,15 @@ class GSDModule(LightningModule):
         table["delta_pct"] = {k: relative_change(table["student"][k], table["teacher"][k]) for k in TABLE_KEYS}
         size = getattr(self, "_last_prediction_size", None)
         table["prediction_size"] = list(size) if size else None
+        # the scores are already global (synced metric states): averaging the ranks' equal values changes
+        # nothing and stops Lightning's per-key "use sync_dist=True" warning under DDP
+        distributed = self.trainer.world_size > 1
         for who in ("student", "teacher"):
             for key in TABLE_KEYS:
                 value = table[who][key]
                 if math.isfinite(value):
-                    self.log(f"{stage}/{who}/{key}", value, sync_dist=False, prog_bar=(who == "student" and key in ("dcs", "ccs")))
+                    self.log(f"{stage}/{who}/{key}", value, sync_dist=distributed,
+                             prog_bar=(who == "student" and key in ("dcs", "ccs")))
         self.last_results[stage] = table
         # the folder on every rank: trainer.log_dir broadcasts, so it must not be read in rank-zero-only code
         folder = self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir
