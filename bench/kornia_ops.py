@@ -17,6 +17,7 @@ import kornia
 import torch
 import torch.nn.functional as F
 
+from mirage_gsd.threads import add_threads_argument, set_threads
 from mirage_gsd import geometry as G
 
 SHAPE = (8, 1, 518, 686)
@@ -36,8 +37,9 @@ def best_of(function, repeats: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
+    add_threads_argument(parser)
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    print(f"threads: {set_threads(args.threads)}")
     along_x = torch.tensor([[[0.0, 0.0, 0.0], [1.0, -2.0, 1.0], [0.0, 0.0, 0.0]]])
     along_y = along_x.transpose(1, 2).contiguous()
     for dtype in (torch.float32, torch.float64):

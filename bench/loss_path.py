@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from mirage_gsd.threads import add_threads_argument, set_threads
 from mirage_gsd import geometry as G
 from mirage_gsd.data.datamodule import MirageDataModule
 from mirage_gsd.losses import GSDLoss
@@ -92,8 +93,9 @@ def main() -> None:
     parser.add_argument("--teacher", type=Path, default=Path("mirage_gsd/assets/world_teacher"))
     parser.add_argument("--size", type=int, nargs=2, default=[144, 192])
     parser.add_argument("--limit", type=int, default=64, help="held-out instances")
+    add_threads_argument(parser)
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    print(f"threads: {set_threads(args.threads)}")
     batches = collect(args.world, args.teacher, tuple(args.size), args.limit)
     n = sum(v["full"]["roi"].shape[0] for v in batches)
     print(f"{n} held-out instances at {tuple(args.size)}; terms weighted, summed over both views, mean per instance")

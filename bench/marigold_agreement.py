@@ -22,6 +22,8 @@ import time
 
 import torch
 
+from mirage_gsd.threads import add_threads_argument, set_threads
+
 STABLE_DIFFUSION_VAE = {
     "in_channels": 3,
     "out_channels": 3,
@@ -79,9 +81,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--size", choices=("tiny", "marigold"), default="tiny")
     parser.add_argument("--resolution", type=int, default=320)
-    parser.add_argument("--threads", type=int, default=1)
+    add_threads_argument(parser)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    args.threads = set_threads(args.threads)
     print(f"{args.size} model, resolution {args.resolution}, 1 step, ensemble 1, {args.threads} thread(s)")
     start = time.perf_counter()
     compare(args.size, args.resolution, {}, "scheduler set_alpha_to_one")
