@@ -8,6 +8,10 @@ variants:
   - name: paired
     note: painting + own twin in every illusion batch
     configs: [configs/world_study_paired.yaml]
+  - name: paired_b16
+    note: paired with 8 paintings + 8 twins a batch (as many paintings a step as the paper)
+    configs: [configs/world_study_paired.yaml]
+    args: [--data.batch_size=16]
   - name: seam_margin
     note: seam/edge terms free next to the ROI
     configs: [configs/ablations/seam_margin.yaml]
