@@ -151,11 +151,13 @@ def test_a_cached_variant_is_not_fitted_again_unless_its_configs_changed(tmp_pat
         study.run_variant({"name": "paper"}, spec, args, [])
 
 
-def test_the_shipped_study_names_unique_variants_whose_overlays_exist():
+@pytest.mark.parametrize("name", ["world_study.yaml", "world_study_144x192.yaml"])
+def test_the_shipped_study_names_unique_variants_whose_overlays_exist(name):
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    spec = study.load_study(root / "configs" / "world_study.yaml")
+    spec = study.load_study(root / "configs" / name)
+    assert (root / spec["base"]).is_file()
     names = [v["name"] for v in spec["variants"]]
     assert {"paper", "no_nkp", "no_hkr"} <= set(names)
     for variant in spec["variants"]:
