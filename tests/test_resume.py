@@ -60,6 +60,8 @@ def test_resume_from_an_epoch_end_checkpoint_is_exact(runs):
 
 def test_num_workers_do_not_change_the_weights(runs):
     root, config, fit = runs
-    fit("two_workers", "--data.num_workers=2")
-    assert_same_tensors(trained_tensors(root / "straight" / "checkpoints" / "final.ckpt"),
+    # one epoch without validation (each worker start imports torch: seconds on 2 cores), against
+    # the 0-worker run's epoch-end checkpoint
+    fit("two_workers", "--data.num_workers=2", "--trainer.max_epochs=1", "--trainer.limit_val_batches=0")
+    assert_same_tensors(trained_tensors(root / "straight" / "checkpoints" / "gsd-epoch=0-step=4.ckpt"),
                         trained_tensors(root / "two_workers" / "checkpoints" / "final.ckpt"))
