@@ -276,9 +276,7 @@ class GSDModule(LightningModule):
                     self.log(f"{stage}/{who}/{key}", value, sync_dist=distributed,
                              prog_bar=(who == "student" and key in ("dcs", "ccs")))
         self.last_results[stage] = table
-        # the folder on every rank: trainer.log_dir broadcasts, so it must not be read in rank-zero-only code
-        folder = self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir
-        self._write_table(Path(folder), stage, table, points)
+        self._write_table(stage, table, points)
         return table
 
     def on_validation_epoch_end(self) -> None:
@@ -296,8 +294,14 @@ class GSDModule(LightningModule):
             print_table(table, title=f"3D-Mirage test ({table['student']['n']} instances)",
                         json_path=Path(folder) / "mirage_test.json")
 
+    def _write_table(self, stage: str, table: dict, points: dict | None = None) -> None:
+        """Write ``mirage_<stage>.json`` (and the test plot); call it on every rank."""
+        # the folder on every rank: trainer.log_dir broadcasts, so it must not be read in rank-zero-only code
+        folder = Path(self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir)
+        self._write_table_files(folder, stage, table, points)
+
     @rank_zero_only
-    def _write_table(self, folder: Path, stage: str, table: dict, points: dict | None = None) -> None:
+    def _write_table_files(self, folder: Path, stage: str, table: dict, points: dict | None = None) -> None:
         path = folder / f"mirage_{stage}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(table, indent=1))
