@@ -7,9 +7,10 @@ disparity output, scale-and-shift-invariant loss with median / mean-absolute-dev
 normalization (least-squares alignment let a prototype learn inverted disparity), plus a
 multi-scale gradient-matching term that keeps object edges sharp.
 
-To resolve objects it uses 7-pixel patches (a 14x19 token grid at 98 px; 14-pixel patches gave
-7x9 tokens and a teacher that recovered 38% of the real relief) and trains on the views the
-student sees: the full view and zoomed crop views cut from the native render (``views``).
+It trains on the views the student sees: the full view and zoomed crop views cut from a native
+render twice their size (:mod:`mirage_gsd.world.views`), processed at 98 px, about 1:1 for the
+quickstart's 96x128 views (the first teacher saw 144x192 views shrunk to 98 px). ``backbone_config``
+(or ``--patch-size 7``) trades compute for a finer token grid.
 
     python -m mirage_gsd world-teacher --world data/world --out data/world_teacher
 """
@@ -33,15 +34,15 @@ from mirage_gsd.io import load_image
 from mirage_gsd.registry import create_backbone
 from mirage_gsd.world.views import crop_view, disparity
 
-#: a small ViT that trains on 2 CPU cores in about an hour; 7-px patches so objects span tokens
+#: a small ViT that trains in minutes on 2 CPU cores and still learns shape-from-shading
 WORLD_TEACHER_CONFIG = {
-    "patch_size": 7,
+    "patch_size": 14,
     "backbone_config": {
         "hidden_size": 96,
         "num_hidden_layers": 4,
         "num_attention_heads": 4,
         "intermediate_size": 192,
-        "patch_size": 7,
+        "patch_size": 14,
         "out_indices": [1, 2, 3, 4],
     },
     "reassemble_hidden_size": 96,
@@ -240,6 +241,8 @@ def add_world_teacher_arguments(parser: argparse.ArgumentParser) -> argparse.Arg
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--init", type=Path, default=None, help="continue training from this teacher folder")
     parser.add_argument("--checkpoint-every", type=int, default=0, help="also save every N steps under OUT/checkpoints")
+    parser.add_argument("--patch-size", type=int, default=WORLD_TEACHER_CONFIG["patch_size"],
+                        help="ViT patch of a teacher trained from scratch (7: 4x the tokens, ~3x the compute)")
     return parser
 
 
@@ -247,6 +250,9 @@ def run_world_teacher(args: argparse.Namespace) -> dict:
     if not torch.cuda.is_available():
         torch.backends.mkldnn.enabled = False  # ATen's convs are ~3x faster for these narrow layers on CPU
     command = "python -m mirage_gsd " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["world-teacher"] else None
+    config = copy.deepcopy(WORLD_TEACHER_CONFIG)
+    config["patch_size"] = config["backbone_config"]["patch_size"] = args.patch_size
     return train_world_teacher(args.world, args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                input_size=args.input_size, view_size=tuple(args.view_size), seed=args.seed,
-                               init=args.init, checkpoint_every=args.checkpoint_every, command=command)
+                               backbone_config=config, init=args.init, checkpoint_every=args.checkpoint_every,
+                               command=command)
