@@ -143,6 +143,23 @@ def _refuse(ckpt_path: str, name: str, saved: Any, given: Any) -> None:
                      f"drop the option or use a checkpoint trained with it")
 
 
+def _reconcile_backbone_args(ckpt_path: str, saved_args: Any, given_args: Any, default_args: Any, updates: dict) -> None:
+    """``backbone_args`` by the fixed-option rule, except ``pretrained``: where the base weights lie
+    may change (a moved clone, a re-downloaded base), so a given one wins over the recorded one."""
+    saved, given = _normalized("backbone_args", saved_args), _normalized("backbone_args", given_args)
+    location = given.pop("pretrained", None)
+    saved_location = saved.pop("pretrained", None)
+    default = _normalized("backbone_args", default_args)
+    default.pop("pretrained", None)
+    if saved != given and given != default:
+        _refuse(ckpt_path, *_first_difference(saved, given, "model.backbone_args"))
+    if saved != given or (location is not None and location != saved_location):
+        merged = _plain(saved_args) or {}
+        if location is not None:
+            merged["pretrained"] = _plain(given_args)["pretrained"]
+        updates["backbone_args"] = merged
+
+
 def reconcile_checkpoint(ckpt_path: str, hparams: dict, model: Namespace, defaults: Namespace) -> dict:
     """The model options a checkpoint's ``hparams`` must set in the user's ``model`` config.
 
@@ -153,6 +170,9 @@ def reconcile_checkpoint(ckpt_path: str, hparams: dict, model: Namespace, defaul
     updates: dict[str, Any] = {}
     for key in FIXED_MODEL_KEYS:
         if key not in hparams:
+            continue
+        if key == "backbone_args":
+            _reconcile_backbone_args(ckpt_path, hparams[key], model.get(key), defaults.get(key), updates)
             continue
         saved, given = _normalized(key, hparams[key]), _normalized(key, model.get(key))
         if saved == given:
