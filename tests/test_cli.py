@@ -3,7 +3,7 @@ import pytest
 from mirage_gsd.cli import build_parser, main
 
 COMMANDS = {"fit", "validate", "test", "predict", "instances", "score", "probe", "plot", "export", "world",
-            "world-teacher", "demo", "backbones"}
+            "world-teacher", "world-study", "demo", "backbones"}
 
 
 def test_help_lists_every_subcommand(capsys):
