@@ -2,10 +2,10 @@
 
 A world is rendered at a native size at least twice the model's input (e.g. 192x256 for 96x128
 views), so a crop view is cut from native pixels, as a crop of a photo is, never upsampled from
-a low-resolution full render. Images and ground truth follow one rule, the data module's:
-INTER_AREA when both sides shrink, INTER_LINEAR otherwise; ground truth is resampled as
-disparity (1 / depth), in which a plane is affine and stays a plane under bilinear resampling
-(nearest-neighbour left a staircase that scored DCS 94 on the ground truth itself).
+a low-resolution full render. Images follow the data module's rule (INTER_AREA when both sides
+shrink, INTER_LINEAR otherwise); ground truth is resampled bilinearly as disparity (1 / depth),
+in which a plane is affine and stays exactly a plane (nearest neighbour left a staircase that
+scored DCS 94 on the ground truth itself; OpenCV's INTER_AREA steps at non-integer scales).
 """
 
 from __future__ import annotations
@@ -19,13 +19,15 @@ import numpy as np
 MIN_DEPTH = 1e-3
 
 
-def resize_plane(array: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(H, W) or (H, W, C) -> ``size`` = (h, w): INTER_AREA when both sides shrink, else INTER_LINEAR."""
+def resize_plane(array: np.ndarray, size: tuple[int, int], bilinear: bool = False) -> np.ndarray:
+    """(H, W) or (H, W, C) -> ``size`` = (h, w): INTER_AREA when both sides shrink, else INTER_LINEAR;
+    ``bilinear``: always INTER_LINEAR (ground truth)."""
     h, w = (int(v) for v in size)
     if array.shape[:2] == (h, w):
         return array.copy()
     shrinks = h <= array.shape[0] and w <= array.shape[1]
-    return cv2.resize(array, (w, h), interpolation=cv2.INTER_AREA if shrinks else cv2.INTER_LINEAR)
+    area = shrinks and not bilinear
+    return cv2.resize(array, (w, h), interpolation=cv2.INTER_AREA if area else cv2.INTER_LINEAR)
 
 
 def pixel_box(crop_box: Sequence[float], width: int, height: int) -> tuple[int, int, int, int]:
@@ -36,12 +38,13 @@ def pixel_box(crop_box: Sequence[float], width: int, height: int) -> tuple[int, 
     return x1, y1, x2, y2
 
 
-def crop_view(array: np.ndarray, crop_box: Sequence[float] | None, size: tuple[int, int]) -> np.ndarray:
+def crop_view(array: np.ndarray, crop_box: Sequence[float] | None, size: tuple[int, int],
+              bilinear: bool = False) -> np.ndarray:
     """The view of ``crop_box`` (``None``: the whole render) of a native array at ``size`` (h, w)."""
     if crop_box is not None:
         x1, y1, x2, y2 = pixel_box(crop_box, array.shape[1], array.shape[0])
         array = array[y1:y2, x1:x2]
-    return resize_plane(np.ascontiguousarray(array), size)
+    return resize_plane(np.ascontiguousarray(array), size, bilinear)
 
 
 def disparity(depth: np.ndarray) -> np.ndarray:
@@ -51,4 +54,4 @@ def disparity(depth: np.ndarray) -> np.ndarray:
 
 def disparity_view(depth: np.ndarray, crop_box: Sequence[float] | None, size: tuple[int, int]) -> np.ndarray:
     """Ground-truth disparity of a view: native depth -> disparity -> :func:`crop_view`."""
-    return crop_view(disparity(depth), crop_box, size)
+    return crop_view(disparity(depth), crop_box, size, bilinear=True)
