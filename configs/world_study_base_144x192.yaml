@@ -1,11 +1,13 @@
 # The quickstart as it was for the first world (144x192 renders, views at 144x192, 3 epochs), frozen so
 # that world-study measurements on that world stay comparable while configs/quickstart.yaml moves on.
-# LightningCLI's default seed (0) made explicit.
+# LightningCLI's default seed (0) made explicit; the teacher shipped for it (dce1662), extracted with
+# mkdir -p data/world_teacher_v1; for f in config.json model.safetensors preprocessor_config.json teacher.json; do
+#   git show dce1662:mirage_gsd/assets/world_teacher/$f > data/world_teacher_v1/$f; done
 seed_everything: 0
 model:
   backbone: dpt_dinov2
   backbone_args:
-    pretrained: mirage_gsd/assets/world_teacher
+    pretrained: data/world_teacher_v1
     input_size: 98
   finetune: lora
   lora:

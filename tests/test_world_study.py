@@ -199,14 +199,17 @@ def test_a_study_of_cached_variants_only_writes_the_table_in_the_studys_order(tm
     base.write_text("trainer: {max_epochs: 1}\n")
     spec = tmp_path / "study.yaml"
     spec.write_text(f"base: {base}\nmax_steps: 5\nvariants:\n  - name: first\n  - name: second\n  - name: missing\n")
+    args = SimpleNamespace(study=spec, out=out, world=world, teacher=teacher, max_steps=None, only=["first", "second"])
     for name, drops in (("second", (10.0, 5.0)), ("first", (50.0, 40.0))):
         folder = out / "variants" / name
         folder.mkdir(parents=True)
-        fingerprint = study.variant_fingerprint({"name": name}, study.load_study(spec), 5)
+        fingerprint = study.variant_fingerprint({"name": name}, study.load_study(spec), 5, study._inputs(args))
         (folder / "result.json").write_text(json.dumps({**_result(name, *drops), "fingerprint": fingerprint}))
     monkeypatch.setattr(lightning_cli, "run_lightning_cli", lambda argv: (_ for _ in ()).throw(AssertionError("ran")))
-    args = SimpleNamespace(study=spec, out=out, world=world, teacher=teacher, max_steps=None, only=["first", "second"])
     assert study.run_world_study(args) == 0
     rows = list(csv.reader((out / "study.csv").open()))
     assert [r[0] for r in rows[3:]] == ["first", "second"]
     assert (out / "paint_vs_twin.png").exists() and (out / "study.md").exists()
+    (teacher / "config.json").write_text('{"hidden_size": 2}')  # another teacher: every cached variant is stale
+    with pytest.raises(AssertionError, match="ran"):
+        study.run_world_study(args)

@@ -48,13 +48,20 @@ def _steps_of(folder: Path) -> int:
     return max(steps)
 
 
-def variant_fingerprint(variant: dict, study: dict, max_steps: int) -> str:
-    """What a cached variant was made from: its config files' bytes, extra arguments and step budget."""
+def variant_fingerprint(variant: dict, study: dict, max_steps: int, inputs: tuple[Path, ...] = ()) -> str:
+    """What a cached variant was made from: its config files' bytes, extra arguments, step budget and
+    ``inputs`` (files such as the teacher's weights and the world's summary; missing ones are skipped)."""
     digest = hashlib.sha1()
-    for path in [study["base"], *variant.get("configs", [])]:
+    for path in [study["base"], *variant.get("configs", []), *(p for p in inputs if Path(p).is_file())]:
         digest.update(Path(path).read_bytes())
     digest.update(json.dumps({"args": variant.get("args", []), "max_steps": max_steps}).encode())
     return digest.hexdigest()[:16]
+
+
+def _inputs(args) -> tuple[Path, ...]:
+    # a teacher replaced on disk (or another world) makes every cached variant stale
+    teacher = getattr(args, "teacher", None)
+    return (Path(args.world) / "world.json", *((teacher / "model.safetensors", teacher / "config.json") if teacher else ()))
 
 
 def _cached(path: Path, fingerprint: str) -> dict | None:
@@ -73,7 +80,7 @@ def run_variant(variant: dict, study: dict, args, paths: list[str]) -> dict:
     folder = args.out / "variants" / variant["name"]
     result_path, fit_path = folder / "result.json", folder / "fit.json"
     max_steps = args.max_steps or study["max_steps"]
-    fingerprint = variant_fingerprint(variant, study, max_steps)
+    fingerprint = variant_fingerprint(variant, study, max_steps, _inputs(args))
     result = _cached(result_path, fingerprint)
     if result is not None:
         return result
@@ -214,20 +221,22 @@ def run_world_study(args: argparse.Namespace) -> int:
         summary = ensure_world(args.world, 600, 0, 2)
         manifest, twins = ensure_manifest(args.world), ensure_train_twins(args.world)
         teacher = ensure_teacher(args.world, summary, args.teacher, 1200, False)
+    args.teacher = teacher  # the teacher really used: its weights are part of every variant's fingerprint
     variants = [v for v in study["variants"] if args.only is None or v["name"] in args.only]
     paths = [p for p in _paths_args(args.world, manifest, twins, teacher, args.out)
              if not p.startswith("--trainer.default_root_dir")]  # each variant sets its own
     start = time.perf_counter()
     for k, variant in enumerate(variants, 1):
         cached = _cached(args.out / "variants" / variant["name"] / "result.json",
-                         variant_fingerprint(variant, study, args.max_steps or study["max_steps"])) is not None
+                         variant_fingerprint(variant, study, args.max_steps or study["max_steps"], _inputs(args))) is not None
         _log(f"study [{k}/{len(variants)}] {variant['name']}: {'cached' if cached else 'fit + test'} "
              f"({time.perf_counter() - start:.0f} s so far)")
         run_variant(variant, study, args, paths)
     # every cached variant of the study made from its current configs, in the study's order
     max_steps = args.max_steps or study["max_steps"]
     results = [r for v in study["variants"]
-               for r in [_cached(args.out / "variants" / v["name"] / "result.json", variant_fingerprint(v, study, max_steps))]
+               for r in [_cached(args.out / "variants" / v["name"] / "result.json",
+                                 variant_fingerprint(v, study, max_steps, _inputs(args)))]
                if r is not None]
     md_path, csv_path = write_table(results, args.out)
     plot_paint_vs_twin(results, args.out / "paint_vs_twin.png")
