@@ -33,3 +33,25 @@ def run_cli(args: list[str]) -> None:
         main(args)
     except SystemExit as exit_:
         assert exit_.code in (0, None), f"{args[0]} exited with {exit_.code}"
+
+
+def save_trained_checkpoint(module, ckpt: Path, seed: int = 1) -> Path:
+    """``module`` with random non-zero LoRA B matrices (zero at init: the student would equal the
+    teacher), saved as ``fit`` through the CLI saves it: LoRA settings as a plain dict, since
+    LightningCLI reads ``--ckpt_path`` hyper-parameters with ``weights_only=True``."""
+    import torch
+    from lightning.pytorch import Trainer
+
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, parameter in module.named_parameters():
+            if ".lora_B." in name:
+                parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.2)
+    trainer = Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                      enable_model_summary=False)
+    trainer.strategy.connect(module)
+    trainer.save_checkpoint(ckpt)
+    checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False)
+    checkpoint["hyper_parameters"]["lora"] = vars(checkpoint["hyper_parameters"]["lora"])
+    torch.save(checkpoint, ckpt)
+    return ckpt

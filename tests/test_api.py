@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from lightning.pytorch import Trainer
 from PIL import Image, ImageOps
 
 from mirage_gsd.api import DepthModel, load_model, load_photo, photo_size
@@ -18,7 +17,7 @@ from mirage_gsd.lora import LoRASettings
 from mirage_gsd.module import GSDModule
 from mirage_gsd.registry import create_backbone, list_backbones
 
-from _paths import run_cli
+from _paths import run_cli, save_trained_checkpoint
 
 RELATIVE_TOLERANCE = 1e-3
 EXIF_ORIENTATION = 0x0112
@@ -47,19 +46,7 @@ def trained(tmp_path_factory):
     """A tiny dpt_dinov2 student with non-zero LoRA, its checkpoint (as the CLI writes it) and export."""
     root = tmp_path_factory.mktemp("api")
     module = GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=4, alpha=8))
-    generator = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for name, parameter in module.student.named_parameters():
-            if parameter.requires_grad:  # lora_B starts at zero: the student would equal the teacher
-                parameter.add_(torch.randn(parameter.shape, generator=generator) * 0.2)
-    trainer = Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                      enable_model_summary=False)
-    trainer.strategy.connect(module)
-    ckpt = root / "adapter.ckpt"
-    trainer.save_checkpoint(ckpt)
-    checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False)
-    checkpoint["hyper_parameters"]["lora"] = vars(checkpoint["hyper_parameters"]["lora"])  # as `fit` stores it
-    torch.save(checkpoint, ckpt)
+    ckpt = save_trained_checkpoint(module, root / "adapter.ckpt")
     export = root / "export"
     export_checkpoint(ckpt, export)
     config = root / "predict.yaml"

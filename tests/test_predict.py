@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from lightning.pytorch import Trainer
 from shapely.geometry import Point, Polygon
 
 from mirage_gsd.cli import main
@@ -21,6 +20,8 @@ from mirage_gsd.api import load_photo
 from mirage_gsd.lora import LoRASettings
 from mirage_gsd.module import GSDModule
 from mirage_gsd.predict import ImageFolderDataset, PredictionWriter, SizeBatchSampler, photo_loader, resolve_images
+
+from _paths import save_trained_checkpoint
 
 FULL_SIZE = (48, 64)
 # relative path -> (height, width, channels as stored)
@@ -49,21 +50,7 @@ def setup(tmp_path_factory):
     (labelme / "a_rgb.json").write_text(json.dumps({"shapes": shapes, "imageWidth": 70, "imageHeight": 50}))
 
     module = tiny_module()
-    generator = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for name, parameter in module.named_parameters():
-            if ".lora_B." in name:  # zero at init: the student would equal the teacher
-                parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.2)
-    trainer = Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                      enable_model_summary=False)
-    trainer.strategy.connect(module)
-    ckpt = root / "adapter.ckpt"
-    trainer.save_checkpoint(ckpt)
-    # LightningCLI reads --ckpt_path's hyper-parameters with weights_only=True, which refuses the
-    # LoRASettings object a Python-built module stores; `fit` through the CLI stores a dict, as here
-    checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False)
-    checkpoint["hyper_parameters"]["lora"] = vars(checkpoint["hyper_parameters"]["lora"])
-    torch.save(checkpoint, ckpt)
+    ckpt = save_trained_checkpoint(module, root / "adapter.ckpt")
 
     config = {
         "model": {"backbone": "zoedepth", "lora": {"r": 4, "alpha": 8}},
