@@ -178,15 +178,15 @@ def plot_paint_vs_twin(results: list[dict], out_png: Path) -> Path:
     low = min(0.0, *(min(d) for d in drops)) - 5
     high = max(100.0, *(max(d) for d in drops)) + 5
     ax.plot([low, high], [low, high], color="grey", linestyle="--", linewidth=1, label="paint drop = twin drop")
-    for result, (twin, paint) in zip(results, drops):
-        ax.scatter(twin, paint, s=28)
-        ax.annotate(result["name"], (twin, paint), textcoords="offset points", xytext=(4, 3), fontsize=8)
+    markers = "osD^vP*Xh<>p"
+    for k, (result, (twin, paint)) in enumerate(zip(results, drops)):  # a legend: close variants overlap
+        ax.scatter(twin, paint, s=36, marker=markers[k % len(markers)], label=result["name"])
     ax.set_xlim(low, high)
     ax.set_ylim(low, high)
     ax.set_xlabel("ROI energy drop on real twins (%)")
     ax.set_ylabel("ROI energy drop on paintings (%)")
     ax.set_title("Selective = above the diagonal")
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="lower right", fontsize=7)
     fig.tight_layout()
     fig.savefig(out_png, dpi=120)
     plt.close(fig)
