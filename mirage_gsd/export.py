@@ -58,21 +58,6 @@ _LORA_KEY_MARKERS = ("lora_", ".base_layer.")
 # --- rebuilding the module -------------------------------------------------------------------
 
 
-def _read_checkpoint(ckpt: Path) -> dict:
-    import torch
-
-    if not ckpt.is_file():
-        raise FileNotFoundError(f"{ckpt}: no such checkpoint")
-    try:
-        checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False)
-    except Exception as err:  # noqa: BLE001 - whatever the unpickler meets first, the file is not a checkpoint
-        detail = (str(err).strip().splitlines() or [type(err).__name__])[0][:120]
-        raise ValueError(f"{ckpt}: not a readable checkpoint ({detail})") from None
-    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
-        raise ValueError(f"{ckpt}: not a Lightning checkpoint (no 'state_dict')")
-    return checkpoint
-
-
 def module_from_hparams(hparams: dict[str, Any] | None, source: Path, pretrained: str | None = None):
     """``GSDModule(**hparams)`` from a checkpoint's ``hyper_parameters`` (LightningCLI keys dropped);
     ``pretrained`` replaces the base model the checkpoint names."""
@@ -141,10 +126,11 @@ def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: 
     The module comes from ``config`` (a LightningCLI YAML) or the checkpoint's hyper-parameters;
     ``pretrained`` replaces the base model the checkpoint names (a moved base folder).
     """
+    from mirage_gsd.io import read_checkpoint
     from mirage_gsd.registry import PRETRAINED_FLAG, BaseModelNotFound, resolve_pretrained
 
     ckpt = Path(ckpt)
-    checkpoint = _read_checkpoint(ckpt)
+    checkpoint = read_checkpoint(ckpt)
     recorded = ((checkpoint.get("hyper_parameters") or {}).get("backbone_args") or {}).get("pretrained")
     try:
         if config is None and isinstance(pretrained or recorded, str):
@@ -249,10 +235,10 @@ def _portable_path(path: Path) -> str:
 def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: int, pretrained) -> dict[str, Any]:
     import torch
 
+    module = load_module(ckpt, config, pretrained)  # first: a missing base fails before peft loads
     from mirage_gsd.lora import count_trainable, has_lora, merge_lora, save_adapter
     from mirage_gsd.registry import create_backbone, portable_pretrained
 
-    module = load_module(ckpt, config, pretrained)
     student = module.student
     base_model = (module.hparams.get("backbone_args") or {}).get("pretrained")
     base_model = portable_pretrained(base_model) if isinstance(base_model, str) else None
