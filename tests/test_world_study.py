@@ -11,7 +11,8 @@ import torch
 from mirage_gsd import geometry as G
 from mirage_gsd.metrics.mirage import dcs_ccs, instance_dcs_ccs
 from mirage_gsd.world import study
-from mirage_gsd.world.study_report import bootstrap_selectivity, border_band_share, dcs_of_top_sums
+from mirage_gsd.world.report import bootstrap
+from mirage_gsd.world.study_report import border_band_share, dcs_of_top_sums, study_selectivity
 
 H, W = 40, 48
 
@@ -70,25 +71,33 @@ def test_band_rows_score_teacher_student_and_ground_truth_like_the_metric():
         assert rows[who]["ccs"] == pytest.approx(float(expected["ccs"]), rel=1e-6, abs=1e-12), who
 
 
-def _energy(paint_factor, twin_factor, n=30, seed=0):
+STAT_KEYS = ("e_paint", "e_twin", "e_flat", "e_paint_in", "e_twin_in", "roi_gt_absrel", "real_absrel",
+             "object_absrel", "s_pt", "s_tt", "s_pp", "s_p", "s_t", "s_n")
+
+
+def _world(paint_factor, twin_factor, n=30, seed=0, paint_noise=None, draws=200):
+    """The world report's bootstrap over per-scene stats where the student scales the teacher's
+    ROI energies by ``paint_factor`` on paintings and ``twin_factor`` on twins."""
     rng = np.random.default_rng(seed)
-    teacher = {"paint": rng.uniform(1, 2, n), "twin": rng.uniform(1, 2, n)}
-    student = {"paint": paint_factor * teacher["paint"], "twin": twin_factor * teacher["twin"]}
-    return {"teacher": teacher, "student": student}
+    teacher = {key: np.ones(n) for key in STAT_KEYS}
+    teacher["e_paint"], teacher["e_twin"] = rng.uniform(1, 2, n), rng.uniform(1, 2, n)
+    student = dict(teacher)
+    student["e_paint"] = paint_factor * teacher["e_paint"] * (1.0 if paint_noise is None else paint_noise)
+    student["e_twin"] = twin_factor * teacher["e_twin"]
+    return bootstrap({"teacher": teacher, "student": student}, draws=draws)
 
 
-def test_bootstrap_selectivity_of_a_uniform_scaling_is_exact():
-    out = bootstrap_selectivity(_energy(0.4, 0.9), draws=200)
+def test_study_selectivity_of_a_uniform_scaling_is_exact():
+    out = study_selectivity(_world(0.4, 0.9), 200)
     assert out["paint_drop_pct"] == pytest.approx(60.0) and out["twin_drop_pct"] == pytest.approx(10.0)
     assert out["selectivity_pp"] == pytest.approx(50.0)
     assert out["selectivity_ci95"] == pytest.approx([50.0, 50.0])
+    assert out["scenes"] == 30 and out["draws"] == 200
 
 
 def test_bootstrap_interval_widens_with_scene_noise_and_holds_the_estimate():
-    energy = _energy(0.5, 0.5)
-    rng = np.random.default_rng(1)
-    energy["student"]["paint"] = energy["student"]["paint"] * rng.uniform(0.2, 1.8, 30)
-    out = bootstrap_selectivity(energy, draws=500)
+    noise = np.random.default_rng(1).uniform(0.2, 1.8, 30)
+    out = study_selectivity(_world(0.5, 0.5, paint_noise=noise, draws=500), 500)
     low, high = out["selectivity_ci95"]
     assert low < out["selectivity_pp"] < high and high - low > 5.0
 

@@ -2,7 +2,7 @@
 
 :class:`StudyReport` is a test-loop callback (``world-study`` attaches it to each variant's ``test``):
 it adds the world's ground-truth report (:mod:`mirage_gsd.world.report`), selectivity with a 95%
-bootstrap interval over held-out scenes (:func:`bootstrap_selectivity`) and
+bootstrap interval over held-out scenes (the report's, :func:`study_selectivity`) and
 :func:`border_band_share`, the part of ``t`` (hence of DCS) that lies on the ROI's border band, for
 teacher, student and the ground truth (the flat ground the paint lies on).
 """
@@ -21,7 +21,6 @@ from mirage_gsd import geometry as G
 from mirage_gsd.metrics.mirage import MIN_ROI_PIXELS, TOP_SHARE, aggregate_dcs_ccs, instance_dcs_ccs
 
 BAND_PX = 2  # the ROI's border band: pixels within 2 px of the ROI's edge
-BOOTSTRAP = 2000
 
 
 # --- diagnostics -----------------------------------------------------------------------------
@@ -57,25 +56,14 @@ def dcs_of_top_sums(t: np.ndarray) -> float:
     return float(np.linalg.norm(t.mean(0)) + np.linalg.norm(t, axis=1).mean()) if len(t) else float("nan")
 
 
-def bootstrap_selectivity(energy: dict, draws: int = BOOTSTRAP, seed: int = 0) -> dict:
-    """Selectivity (pp) and its 95% percentile interval over scenes resampled with replacement.
-
-    ``energy[who][view]`` holds per-scene ROI energies (N,) for ``who`` in teacher/student and
-    ``view`` in paint/twin; selectivity = paint drop - twin drop, drops of the scene means.
-    """
-    def drops(index):
-        mean = {who: {view: energy[who][view][index].mean() for view in ("paint", "twin")} for who in energy}
-        paint = 100.0 * (1.0 - mean["student"]["paint"] / mean["teacher"]["paint"])
-        twin = 100.0 * (1.0 - mean["student"]["twin"] / mean["teacher"]["twin"])
-        return paint, twin
-
-    n = len(energy["teacher"]["paint"])
-    rng = np.random.default_rng(seed)
-    samples = np.array([np.subtract(*drops(rng.integers(0, n, n))) for _ in range(draws)])
-    paint, twin = drops(np.arange(n))
-    low, high = np.percentile(samples, [2.5, 97.5])
-    return {"paint_drop_pct": float(paint), "twin_drop_pct": float(twin), "selectivity_pp": float(paint - twin),
-            "selectivity_ci95": [float(low), float(high)], "scenes": n, "draws": draws}
+def study_selectivity(world: dict, draws: int) -> dict:
+    """The world report's bootstrap selectivity (:func:`mirage_gsd.world.report.bootstrap`, made with
+    ``draws`` scene draws) in the study table's keys: the drops of the scene-mean ROI energies and the
+    95% interval over scenes."""
+    sel = world["selectivity"]
+    return {"paint_drop_pct": sel["paint_energy_drop_pct"], "twin_drop_pct": sel["twin_energy_drop_pct"],
+            "selectivity_pp": sel["selectivity_pp"], "selectivity_ci95": sel["ci95"]["selectivity_pp"],
+            "scenes": world["teacher"]["n"], "draws": draws}
 
 
 # --- the per-variant report (a test-loop callback) ---------------------------------------------
@@ -118,17 +106,14 @@ class StudyReport(Callback):
         return rows
 
     def on_test_end(self, trainer, pl_module) -> None:
-        from mirage_gsd.world.report import evaluate_world, held_out_scene_keys, load_world_test_set, roi_energy
+        from mirage_gsd.world.report import BOOTSTRAP_DRAWS, evaluate_world, held_out_scene_keys, load_world_test_set
 
         data = load_world_test_set(self.world, held_out_scene_keys(self.world))
         output = pl_module.student.output
-        predictions: dict = {}
         world = evaluate_world({"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)},
-                               data, self.batch_size, predictions)
-        energy = {who: {view: roi_energy(predictions[who][view], data["roi"]).double().numpy() for view in ("paint", "twin")}
-                  for who in ("teacher", "student")}
+                               data, self.batch_size, draws=BOOTSTRAP_DRAWS)
         report = {"mirage": getattr(pl_module, "last_results", {}).get("test"), "world": world,
-                  "selectivity": bootstrap_selectivity(energy), "border_band": self._band_rows(trainer, pl_module),
+                  "selectivity": study_selectivity(world, BOOTSTRAP_DRAWS), "border_band": self._band_rows(trainer, pl_module),
                   "border_band_px": BAND_PX}
         folder = Path(self.out or trainer.log_dir or trainer.default_root_dir)
         folder.mkdir(parents=True, exist_ok=True)
