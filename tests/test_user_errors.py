@@ -81,7 +81,8 @@ def test_export_and_probe_name_a_garbage_checkpoint(folder, capsys, name):
 
 def test_verbose_shows_the_traceback(folder, monkeypatch):
     root, config = folder
-    monkeypatch.delenv("MIRAGE_VERBOSE", raising=False)
+    monkeypatch.setenv("MIRAGE_VERBOSE", "")  # recorded, so the "1" that --verbose sets is undone after the test
+    monkeypatch.delenv("MIRAGE_VERBOSE")
     with pytest.raises(ValueError, match="model.lora"):
         main(["--verbose", "fit", "--config", str(config), "--model.lora.rank=4", *FIT])
     import os
