@@ -230,3 +230,18 @@ def read_checkpoint(path: PathLike, option: str | None = None) -> dict:
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise ValueError(f"{where}: not a Lightning checkpoint (no 'state_dict')")
     return checkpoint
+
+
+def check_writable_folder(folder: str | os.PathLike, option: str) -> Path:
+    """Create ``folder`` and prove it writable before any work, or a ``ValueError`` in one line
+    naming ``option`` (the flag that sets it) and the folder."""
+    import tempfile
+
+    path = Path(folder).expanduser()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as err:
+        raise ValueError(f"{option}: cannot write to {path} ({err.strerror or err})") from None
+    return path

@@ -21,7 +21,6 @@ import dataclasses
 import inspect
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +31,7 @@ from lightning.pytorch.utilities import rank_zero_info
 
 from mirage_gsd.console import install_noise_filters, progress_metrics, verbose
 from mirage_gsd.data.datamodule import MirageDataModule
-from mirage_gsd.io import read_checkpoint
+from mirage_gsd.io import check_writable_folder, read_checkpoint
 from mirage_gsd.lora import LoRASettings
 from mirage_gsd.losses import GSDLoss
 from mirage_gsd.module import GSDModule
@@ -192,17 +191,6 @@ def reconcile_checkpoint(ckpt_path: str, hparams: dict, model: Namespace, defaul
     return updates
 
 
-def _check_writable(option: str, folder: str | os.PathLike | None) -> None:
-    """Refuse an output folder that cannot be created or written, in one line, before any work."""
-    path = Path(folder) if folder is not None else Path.cwd()
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path):
-            pass
-    except OSError as err:
-        raise ValueError(f"{option}: cannot write to {path} ({err.strerror or err})") from None
-
-
 class RunCheckpoint(ModelCheckpoint):
     """ModelCheckpoint writing to ``<default_root_dir>/checkpoints`` unless ``dirpath`` is set: the
     best, last and final adapters of a run in one folder (not also ``lightning_logs/version_N/``)."""
@@ -285,9 +273,9 @@ class MirageCLI(LightningCLI):
             config["trainer"]["logger"] = False
             self.save_config_callback = None
             return
-        _check_writable("trainer.default_root_dir", config.trainer.get("default_root_dir"))
+        check_writable_folder(config.trainer.get("default_root_dir") or Path.cwd(), "trainer.default_root_dir")
         if config.model.get("results_dir"):
-            _check_writable("model.results_dir", config.model.results_dir)
+            check_writable_folder(config.model.results_dir, "model.results_dir")
 
     def after_instantiate_classes(self) -> None:
         super().after_instantiate_classes()

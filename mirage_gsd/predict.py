@@ -55,7 +55,7 @@ from mirage_gsd import geometry as G
 from mirage_gsd.annotations import ILLUSION_LABEL
 from mirage_gsd.api import load_photo, photo_size
 from mirage_gsd.data.negatives import find_images
-from mirage_gsd.io import ImageDecodeError
+from mirage_gsd.io import ImageDecodeError, check_writable_folder
 
 UINT16_MAX = 65535
 Who = Literal["student", "teacher"]
@@ -182,15 +182,7 @@ def check_output_folder(out: str | Path | None) -> Path:
     """Create ``out`` and prove it writable, before any model is loaded (``--writer.out``)."""
     if out is None:
         raise ValueError("predict: set the output folder with --writer.out DIR")
-    folder = Path(out).expanduser()
-    probe = folder / ".mirage_write_check"
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as err:
-        raise ValueError(f"--writer.out {out}: cannot write there ({err.strerror or err})") from None
-    return folder
+    return check_writable_folder(out, "--writer.out")
 
 
 # --- rendering -------------------------------------------------------------------------------
