@@ -91,3 +91,25 @@ def test_without_the_option_batches_carry_no_object_masks(tiny_world):
 def test_paired_batches_need_an_even_batch_size(tiny_world):
     with pytest.raises(ValueError, match="even"):
         MirageDataModule(root=str(tiny_world / "scenes"), batch_size=3, paired_twins=True)
+
+
+@pytest.mark.parametrize("broken", ["twins", "scenes"])
+def test_an_unreadable_twin_or_painting_replaces_the_whole_pair_and_is_named(tiny_world, broken):
+    datamodule = _datamodule(tiny_world, paired=True)
+    datamodule.setup("fit")
+    dataset = datamodule.train_dataloader().dataset
+    key = dataset.train.illusions.scenes[1].key  # a train scene; broken after setup, as on a failing disk
+    bad = tiny_world / broken / f"{key}.png"
+    bad.write_bytes(bad.read_bytes()[:40])  # a truncated PNG
+    items = [dataset[i] for i in range(dataset.n_illusion)]
+    messages = [m for painting, _ in items for m in painting["skipped"]]
+    assert messages and all(str(bad) in m for m in messages)
+    scenes = []
+    for painting, twin in items:
+        assert painting["scene"] == twin["scene"] != key  # the replacement pair is a real pair
+        torch.testing.assert_close(twin["full"].flip(-1) if not torch.allclose(twin["full"], _twin_view(tiny_world, twin["scene"]), atol=1e-6)
+                                   else twin["full"], _twin_view(tiny_world, twin["scene"]), atol=1e-6, rtol=0)
+        scenes.append(painting["scene"])
+    assert key not in scenes and len(scenes) == dataset.n_illusion
+    batch = next(iter(datamodule.train_dataloader()))
+    assert batch["full"].shape[0] == 4  # batches keep their size

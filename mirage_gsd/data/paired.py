@@ -10,6 +10,10 @@ so that item ``i`` is a list of two rendered items:
   under preservation only);
 - a negative index gives that negative and a partner negative, so every batch keeps its size.
 
+A painting, twin or object mask that cannot be read (or a twin that is missing) replaces the whole
+pair by the next readable pair (:func:`~mirage_gsd.data.skips.load_or_replace`): a painting never
+meets another scene's twin, and the bad file is named in the painting's ``skipped`` messages.
+
 Every item also carries ``full_objects`` / ``crop_objects`` (1, H, W) float {0, 1}: the image's
 real-structure mask in each view (twins and paintings: the world's structure masks; negatives:
 zeros), which ``GSDLoss``'s ``objects`` term uses when its weight is on. :func:`collate_pairs`
@@ -18,6 +22,7 @@ flattens the pairs (painting, twin, painting, twin, ...) into the ordinary batch
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Sequence
 
@@ -28,6 +33,7 @@ from torch.utils.data import Dataset
 
 from mirage_gsd.data.datamodule import DepthPattern, TrainDataset, collate_views, mirror_box
 from mirage_gsd.data.instances import scene_rng
+from mirage_gsd.data.skips import load_or_replace
 from mirage_gsd.io import load_image, load_mask
 
 OBJECT_KEYS = ("full_objects", "crop_objects")
@@ -85,16 +91,25 @@ class PairedTrainDataset(Dataset):
         return out
 
     def _pair_of_painting(self, index: int) -> list[dict]:
+        pair = load_or_replace(lambda i: {"pair": self._pair_at(i)}, index, self.n_illusion)
+        painting, twin = pair["pair"]
+        painting["skipped"] = pair["skipped"] + painting.get("skipped", [])
+        twin["skipped"] = []
+        return [painting, twin]
+
+    def _pair_at(self, index: int) -> list[dict]:
+        """Painting ``index`` and its twin; a ValueError naming the file when one cannot be read."""
         illusions = self.train.illusions
         scene = illusions.scenes[index // illusions.crops_per_scene]
         crop = index % illusions.crops_per_scene
-        painting = illusions[index]
+        painting = illusions._item(index)  # no per-item replacement: the pair is replaced as a whole
         epoch = illusions.epoch.get()
         item_id = f"{scene.key}_e{epoch}_{crop}"
         box = [int(round(float(v))) for v in illusions.crop_boxes(scene, epoch)[crop]]
         twin_path = self.twin_for(scene.image_path)
         if twin_path is None:
-            raise FileNotFoundError(f"{scene.image_path}: no twin image found (patterns {self.twin_for})")
+            raise ValueError(f"{scene.image_path}: no twin image found (patterns {self.twin_for})")
+        twin_path = Path(os.path.normpath(twin_path))  # scenes/../twins/k.png -> twins/k.png in messages
         # the same seed as the painting's: the twin gets the same flip and colour jitter
         rng = scene_rng(illusions.seed, f"aug/{item_id}", epoch) if illusions.augment else None
         twin = illusions.views.render(load_image(twin_path), box, None, item_id=f"{item_id}/twin",
