@@ -20,7 +20,9 @@ import csv
 import hashlib
 import json
 import math
+import os
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -106,6 +108,55 @@ def run_variant(variant: dict, study: dict, args, paths: list[str]) -> dict:
                   test_s=test_s, wall_s=round(fit_s + test_s, 1), fingerprint=fingerprint)
     result_path.write_text(json.dumps(result, indent=1))
     return result
+
+
+def _init_job(threads: int) -> None:
+    """A ``--jobs`` worker: ``threads`` intra-op threads that sleep when idle (this box is 2 shared cores)."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    import torch
+
+    torch.set_num_threads(threads)
+    if not torch.cuda.is_available():
+        torch.backends.mkldnn.enabled = False
+
+
+def _run_job(variant: dict, study: dict, args, paths: list[str]) -> str:
+    """One variant in a worker process, its console output in ``OUT/variants/<name>.log``."""
+    log = args.out / "variants" / f"{variant['name']}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("w") as handle:
+        sys.stdout = sys.stderr = handle
+        os.environ["COLUMNS"] = "100"
+        run_variant(variant, study, args, paths)
+    return variant["name"]
+
+
+def run_variants_in_parallel(todo: list[dict], study: dict, args, paths: list[str], jobs: int, start: float,
+                             job=_run_job) -> list[str]:
+    """Fit and test ``todo`` in ``jobs`` spawned processes (each variant still cached on its own); a
+    variant that fails is named and left out, the others go on. Returns the names that failed."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from mirage_gsd.demo import _log
+
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_init_job,
+                             initargs=(threads,)) as pool:
+        futures = {pool.submit(job, v, study, args, paths): v["name"] for v in todo}
+        _log(f"study: {len(todo)} variants in {jobs} processes x {threads} thread(s); logs in {args.out / 'variants'}")
+        failed = []
+        for k, future in enumerate(as_completed(futures), 1):
+            name = futures[future]
+            try:
+                future.result()
+            except Exception as err:  # the others go on; a rerun resumes this one
+                failed.append(name)
+                _log(f"study [{k}/{len(todo)}] {name}: FAILED ({err}); see {args.out / 'variants' / (name + '.log')}")
+                continue
+            _log(f"study [{k}/{len(todo)}] {name}: done ({time.perf_counter() - start:.0f} s so far)")
+    return failed
 
 
 # --- the table and the figure ------------------------------------------------------------------
@@ -205,6 +256,9 @@ def add_world_study_parser(subparsers) -> None:
     p.add_argument("--teacher", type=Path, default=Path("data/world_teacher"), help="teacher folder (shipped one if it fits)")
     p.add_argument("--max-steps", type=int, default=None, help="training steps per variant (default: the study's)")
     p.add_argument("--only", nargs="*", default=None, help="run only these variants (the table lists every cached one)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="variants fitted at once, each in its own process with cores/jobs threads (2 on a 2-core box "
+                        "halves the wall time; logs go to OUT/variants/<name>.log)")
     p.set_defaults(handler=run_world_study)
 
 
@@ -226,11 +280,14 @@ def run_world_study(args: argparse.Namespace) -> int:
     paths = [p for p in _paths_args(args.world, manifest, twins, teacher, args.out)
              if not p.startswith("--trainer.default_root_dir")]  # each variant sets its own
     start = time.perf_counter()
-    for k, variant in enumerate(variants, 1):
-        cached = _cached(args.out / "variants" / variant["name"] / "result.json",
-                         variant_fingerprint(variant, study, args.max_steps or study["max_steps"], _inputs(args))) is not None
-        _log(f"study [{k}/{len(variants)}] {variant['name']}: {'cached' if cached else 'fit + test'} "
-             f"({time.perf_counter() - start:.0f} s so far)")
+    todo = [v for v in variants
+            if _cached(args.out / "variants" / v["name"] / "result.json",
+                       variant_fingerprint(v, study, args.max_steps or study["max_steps"], _inputs(args))) is None]
+    _log(f"study: {len(variants) - len(todo)} of {len(variants)} variants cached")
+    jobs = max(1, min(getattr(args, "jobs", 1), len(todo)))
+    failed = run_variants_in_parallel(todo, study, args, paths, jobs, start) if jobs > 1 else []
+    for k, variant in enumerate(todo if jobs == 1 else [], 1):
+        _log(f"study [{k}/{len(todo)}] {variant['name']}: fit + test ({time.perf_counter() - start:.0f} s so far)")
         run_variant(variant, study, args, paths)
     # every cached variant of the study made from its current configs, in the study's order
     max_steps = args.max_steps or study["max_steps"]
@@ -238,8 +295,12 @@ def run_world_study(args: argparse.Namespace) -> int:
                for r in [_cached(args.out / "variants" / v["name"] / "result.json",
                                  variant_fingerprint(v, study, max_steps, _inputs(args)))]
                if r is not None]
+    if not results:
+        _log("study: no variant finished; nothing to tabulate")
+        return 1
     md_path, csv_path = write_table(results, args.out)
     plot_paint_vs_twin(results, args.out / "paint_vs_twin.png")
     print(md_path.read_text())
-    _log(f"study: {len(results)} variants in {time.perf_counter() - start:.0f} s -> {md_path}, {csv_path}")
-    return 0
+    _log(f"study: {len(results)} variants in {time.perf_counter() - start:.0f} s -> {md_path}, {csv_path}"
+         + (f"; failed: {', '.join(failed)} (rerun to resume them)" if failed else ""))
+    return 1 if failed else 0
