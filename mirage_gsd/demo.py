@@ -50,10 +50,10 @@ def add_demo_parser(subparsers) -> None:
     p.set_defaults(handler=run_demo)
 
 
-def _log(message: str) -> None:
+def _log(message: str, who: str = "demo") -> None:
     from rich.console import Console
 
-    Console(stderr=True).print(f"[bold cyan]demo[/bold cyan] {message}", highlight=False)
+    Console(stderr=True).print(f"[bold cyan]{who}[/bold cyan] {message}", highlight=False)
 
 
 def ensure_world(world: Path, scenes: int, seed: int, workers: int, size: tuple[int, int] = WORLD_SIZE) -> dict:

@@ -28,6 +28,12 @@ from pathlib import Path
 
 from mirage_gsd.console import format_change, format_score
 
+def _log(message: str) -> None:
+    from mirage_gsd.demo import _log as log
+
+    log(message, who="world-study")
+
+
 # --- running the variants --------------------------------------------------------------------
 
 
@@ -139,13 +145,12 @@ def run_variants_in_parallel(todo: list[dict], study: dict, args, paths: list[st
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from mirage_gsd.demo import _log
 
     threads = max(1, (os.cpu_count() or 1) // jobs)
     with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_init_job,
                              initargs=(threads,)) as pool:
         futures = {pool.submit(job, v, study, args, paths): v["name"] for v in todo}
-        _log(f"study: {len(todo)} variants in {jobs} processes x {threads} thread(s); logs in {args.out / 'variants'}")
+        _log(f"{len(todo)} variants in {jobs} processes x {threads} thread(s); logs in {args.out / 'variants'}")
         failed = []
         for k, future in enumerate(as_completed(futures), 1):
             name = futures[future]
@@ -153,9 +158,9 @@ def run_variants_in_parallel(todo: list[dict], study: dict, args, paths: list[st
                 future.result()
             except Exception as err:  # the others go on; a rerun resumes this one
                 failed.append(name)
-                _log(f"study [{k}/{len(todo)}] {name}: FAILED ({err}); see {args.out / 'variants' / (name + '.log')}")
+                _log(f"[{k}/{len(todo)}] {name}: FAILED ({err}); see {args.out / 'variants' / (name + '.log')}")
                 continue
-            _log(f"study [{k}/{len(todo)}] {name}: done ({time.perf_counter() - start:.0f} s so far)")
+            _log(f"[{k}/{len(todo)}] {name}: done ({time.perf_counter() - start:.0f} s so far)")
     return failed
 
 
@@ -265,7 +270,7 @@ def add_world_study_parser(subparsers) -> None:
 def run_world_study(args: argparse.Namespace) -> int:
     import torch
 
-    from mirage_gsd.demo import _log, _paths_args, ensure_manifest, ensure_teacher, ensure_train_twins, ensure_world
+    from mirage_gsd.demo import _paths_args, ensure_manifest, ensure_teacher, ensure_train_twins, ensure_world
 
     if not torch.cuda.is_available():  # as the demo: ATen's kernels beat oneDNN's on these narrow convolutions
         torch.backends.mkldnn.enabled = False
@@ -283,11 +288,11 @@ def run_world_study(args: argparse.Namespace) -> int:
     todo = [v for v in variants
             if _cached(args.out / "variants" / v["name"] / "result.json",
                        variant_fingerprint(v, study, args.max_steps or study["max_steps"], _inputs(args))) is None]
-    _log(f"study: {len(variants) - len(todo)} of {len(variants)} variants cached")
+    _log(f"{len(variants) - len(todo)} of {len(variants)} variants cached")
     jobs = max(1, min(getattr(args, "jobs", 1), len(todo)))
     failed = run_variants_in_parallel(todo, study, args, paths, jobs, start) if jobs > 1 else []
     for k, variant in enumerate(todo if jobs == 1 else [], 1):
-        _log(f"study [{k}/{len(todo)}] {variant['name']}: fit + test ({time.perf_counter() - start:.0f} s so far)")
+        _log(f"[{k}/{len(todo)}] {variant['name']}: fit + test ({time.perf_counter() - start:.0f} s so far)")
         run_variant(variant, study, args, paths)
     # every cached variant of the study made from its current configs, in the study's order
     max_steps = args.max_steps or study["max_steps"]
@@ -296,11 +301,11 @@ def run_world_study(args: argparse.Namespace) -> int:
                                  variant_fingerprint(v, study, max_steps, _inputs(args)))]
                if r is not None]
     if not results:
-        _log("study: no variant finished; nothing to tabulate")
+        _log("no variant finished; nothing to tabulate")
         return 1
     md_path, csv_path = write_table(results, args.out)
     plot_paint_vs_twin(results, args.out / "paint_vs_twin.png")
     print(md_path.read_text())
-    _log(f"study: {len(results)} variants in {time.perf_counter() - start:.0f} s -> {md_path}, {csv_path}"
+    _log(f"{len(results)} variants in {time.perf_counter() - start:.0f} s -> {md_path}, {csv_path}"
          + (f"; failed: {', '.join(failed)} (rerun to resume them)" if failed else ""))
     return 1 if failed else 0
