@@ -135,6 +135,29 @@ def test_table_has_reference_rows_then_one_row_per_variant_and_the_figure_is_wri
     assert figure.stat().st_size > 1000
 
 
+def test_a_variants_own_arguments_reach_its_fit_and_its_test(tmp_path, monkeypatch):
+    import mirage_gsd.lightning_cli as lightning_cli
+
+    base = tmp_path / "base.yaml"
+    base.write_text("trainer: {max_epochs: 1}\n")
+    spec = {"base": str(base), "max_steps": 5}
+    variant = {"name": "wide", "args": ["--model.backbone_args.input_size=196"]}
+    folder, calls = tmp_path / "variants" / "wide", []
+
+    def fake_cli(argv):
+        calls.append(argv)
+        if argv[0] == "fit":
+            (folder / "checkpoints").mkdir(parents=True)
+            (folder / "checkpoints" / "final.ckpt").write_bytes(b"")
+        else:
+            (folder / "study_test.json").write_text(json.dumps(_result("wide", 1.0, 2.0)))
+
+    monkeypatch.setattr(lightning_cli, "run_lightning_cli", fake_cli)
+    study.run_variant(variant, spec, SimpleNamespace(out=tmp_path, world=tmp_path, max_steps=None), [])
+    assert [argv[0] for argv in calls] == ["fit", "test"]
+    assert all("--model.backbone_args.input_size=196" in argv for argv in calls)  # else the checkpoint refuses the test
+
+
 def test_a_cached_variant_is_not_fitted_again_unless_its_configs_changed(tmp_path, monkeypatch):
     import mirage_gsd.lightning_cli as lightning_cli
 

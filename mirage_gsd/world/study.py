@@ -106,7 +106,8 @@ def run_variant(variant: dict, study: dict, args, paths: list[str]) -> dict:
     test_start = time.perf_counter()
     report = ("--trainer.callbacks+={'class_path': 'mirage_gsd.world.study_report.StudyReport', "
               f"'init_args': {{'world': '{args.world}', 'out': '{folder}'}}}}")
-    run_lightning_cli(["test", *configs, *paths, f"--trainer.default_root_dir={folder}", report,
+    # the variant's own arguments again: the checkpoint refuses a test config that differs from its fit
+    run_lightning_cli(["test", *configs, *paths, f"--trainer.default_root_dir={folder}", *variant.get("args", []), report,
                        f"--ckpt_path={best_checkpoint(folder)}"])
     result = json.loads((folder / "study_test.json").read_text())
     test_s = round(time.perf_counter() - test_start, 1)
