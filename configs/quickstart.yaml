@@ -7,15 +7,16 @@
 # data/world_teacher: add --model.backbone_args.pretrained=data/world_teacher.
 # It is the paper's recipe (LoRA r16/alpha32 on the encoder, the paper's loss weights, AdamW, clip
 # 1.0, batch 8, 4:1 negatives, hflip, jitter) scaled to a laptop CPU: 96x128 views of a world
-# rendered at 192x256 (crops cut from native pixels, never upsampled), a small teacher with 7-px
-# patches processed at 98 px (14x19 tokens), one crop per scene, one epoch, a higher learning rate.
+# rendered at 192x256 (crops cut from native pixels, never upsampled), a small teacher with 14-px
+# patches processed at 196 px (DPT's rule: the 96x128 view becomes 140x196, a 10x14 token grid, where
+# 98 px gave 98x126 and 7x9 tokens), one crop per scene, one epoch, a higher learning rate.
 # one seed for weights init, LoRA dropout, flips and jitter: a rerun gives the same adapter
 seed_everything: 1337
 model:
   backbone: dpt_dinov2
   backbone_args:
     pretrained: mirage_gsd/assets/world_teacher
-    input_size: 98
+    input_size: 196
   finetune: lora
   lora:
     r: 16

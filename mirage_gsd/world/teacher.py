@@ -8,9 +8,10 @@ normalization (least-squares alignment let a prototype learn inverted disparity)
 multi-scale gradient-matching term that keeps object edges sharp.
 
 It trains on the views the student sees: the full view and zoomed crop views cut from a native
-render twice their size (:mod:`mirage_gsd.world.views`), processed at 98 px, about 1:1 for the
-quickstart's 96x128 views (the first teacher saw 144x192 views shrunk to 98 px). ``backbone_config``
-(or ``--patch-size 7``) trades compute for a finer token grid.
+render twice their size (:mod:`mirage_gsd.world.views`), processed at 196 px: a 96x128 view becomes
+140x196 under DPT's resize rule, a 10x14 token grid (at 98 px, 98x126 and 7x9 tokens, the teacher
+recovered 0.64-0.67 of the twins' relief; at 196 px 0.76). ``backbone_config`` (or ``--patch-size 7``) trades compute
+for a finer grid at the view's own size instead.
 
     python -m mirage_gsd world-teacher --world data/world --out data/world_teacher
 """
@@ -52,7 +53,7 @@ WORLD_TEACHER_CONFIG = {
 }
 #: the views the teacher (and the quickstart's student) sees: half the native 192x256 world
 DEFAULT_VIEW_SIZE = (96, 128)
-DEFAULT_INPUT_SIZE = 98
+DEFAULT_INPUT_SIZE = 196  # 96x128 views -> 140x196 (10x14 tokens): 7x9 tokens were too coarse for the objects
 
 
 def world_depth_pairs(world: Path, split_seed: int = 1337) -> tuple[list[tuple[Path, Path]], list[str]]:
@@ -165,6 +166,7 @@ def train_world_teacher(
     checkpoint_every: int = 0,
     command: str | None = None,
     log_every: int = 25,
+    gradient_weight: float = 0.5,
 ) -> dict:
     """Train the world teacher and save it with ``save_pretrained`` (a plain transformers folder).
 
@@ -173,6 +175,8 @@ def train_world_teacher(
     short still leaves weights to evaluate. Returns the summary. ``input_size``: the adapter's
     processing size (a multiple of the patch); ``view_size``: the (h, w) of the views it trains on.
     ``init``: a teacher folder to continue from (its architecture wins over ``backbone_config``).
+    ``gradient_weight``: weight of :func:`ssi_loss`'s multi-scale gradient-matching term (object edges
+    and relief against the ground plane's absolute error).
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -193,7 +197,7 @@ def train_world_teacher(
         "world": str(world), "pairs": len(pairs), "held_out_test_scenes": len(held_out), "steps": steps,
         "batch_size": batch_size, "lr": lr, "schedule": "linear warmup 5%, cosine to 5%", "input_size": input_size,
         "view_size": list(view_size), "training_views": "full view or a 0.4-0.9x zoomed crop (1:1), hflip",
-        "seed": seed, "backbone_config": config, "world_summary": _world_summary(world),
+        "seed": seed, "gradient_weight": gradient_weight, "backbone_config": config, "world_summary": _world_summary(world),
         "command": command,
     }
     start, losses, order = time.perf_counter(), [], []
@@ -213,7 +217,7 @@ def train_world_teacher(
             order += rng.permutation(len(data)).tolist()
         indices, order = order[:batch_size], order[batch_size:]
         images, target = data.batch(indices, rng)
-        loss = ssi_loss(model(images), target)
+        loss = ssi_loss(model(images), target, gradient_weight=gradient_weight)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -241,6 +245,8 @@ def add_world_teacher_arguments(parser: argparse.ArgumentParser) -> argparse.Arg
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--init", type=Path, default=None, help="continue training from this teacher folder")
     parser.add_argument("--checkpoint-every", type=int, default=0, help="also save every N steps under OUT/checkpoints")
+    parser.add_argument("--gradient-weight", type=float, default=0.5,
+                        help="weight of the loss's multi-scale gradient-matching term (sharper objects, more relief)")
     parser.add_argument("--patch-size", type=int, default=WORLD_TEACHER_CONFIG["patch_size"],
                         help="ViT patch of a teacher trained from scratch (7: 4x the tokens, ~3x the compute)")
     return parser
@@ -255,4 +261,4 @@ def run_world_teacher(args: argparse.Namespace) -> dict:
     return train_world_teacher(args.world, args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                input_size=args.input_size, view_size=tuple(args.view_size), seed=args.seed,
                                backbone_config=config, init=args.init, checkpoint_every=args.checkpoint_every,
-                               command=command)
+                               command=command, gradient_weight=args.gradient_weight)
