@@ -117,6 +117,9 @@ def _result(name, paint_drop, twin_drop):
                         "teacher": {"dcs": 10.0, "dcs_without_band": 5.0, "band_share": 0.5},
                         "ground_truth": {"dcs": 3.0, "dcs_without_band": 1.0, "band_share": 0.7}},
         "border_band_px": 2,
+        "reference_rows": {who: {"dcs": dcs, "ccs": ccs, "ci95": {"dcs": [dcs - 0.5, dcs + 0.5], "ccs": [0.0, 2 * ccs]}}
+                           for who, dcs, ccs in (("tilted_plane", 4.25, 0.0), ("ground_truth", 7.0, 3e-4),
+                                                 ("ground_truth_plane", 4.5, 3e-5))},
     }
 
 
@@ -124,8 +127,12 @@ def test_table_has_reference_rows_then_one_row_per_variant_and_the_figure_is_wri
     results = [_result("paper", 54.0, 58.0), _result("paired", 50.0, 20.0)]
     md, csv_path = study.write_table(results, tmp_path)
     rows = list(csv.reader(csv_path.open()))
-    assert [r[0] for r in rows[1:]] == ["ref: ground truth (flat ground)", "ref: teacher", "paper", "paired"]
-    paired = dict(zip(rows[0], rows[4]))
+    assert [r[0] for r in rows[1:]] == ["ref: a tilted plane (the metric's floor)", "ref: ground truth",
+                                        "ref: ground truth, ROI = plane (flat answer)", "ref: teacher", "paper", "paired"]
+    flat = dict(zip(rows[0], rows[3]))
+    assert flat["DCS"] == "4.50 [4.00, 5.00]" and flat["CCS x1e-4"] == "0.30"
+    assert dict(zip(rows[0], rows[4]))["DCS"] == "10.00"  # the teacher's own test-loop DCS
+    paired = dict(zip(rows[0], rows[6]))
     assert paired["selectivity pp [95%]"] == "+30.0 [+27.0, +33.0]" and paired["DCS chg"] == "-40.0%"
     assert paired["ROI GT AbsRel chg"] == "-50.0%" and paired["real AbsRel chg"] == "+20.0%"
     assert paired["object AbsRel chg"] == "+50.0%" and paired["relief kept"] == "40%"
@@ -240,7 +247,7 @@ def test_a_study_of_cached_variants_only_writes_the_table_in_the_studys_order(tm
     monkeypatch.setattr(lightning_cli, "run_lightning_cli", lambda argv: (_ for _ in ()).throw(AssertionError("ran")))
     assert study.run_world_study(args) == 0
     rows = list(csv.reader((out / "study.csv").open()))
-    assert [r[0] for r in rows[3:]] == ["first", "second"]
+    assert [r[0] for r in rows[5:]] == ["first", "second"]
     assert (out / "paint_vs_twin.png").exists() and (out / "study.md").exists()
     (teacher / "config.json").write_text('{"hidden_size": 2}')  # another teacher: every cached variant is stale
     with pytest.raises(AssertionError, match="ran"):

@@ -194,14 +194,23 @@ def _row(result: dict) -> list[str]:
             f"{sel['selectivity_pp']:+.1f} [{low:+.1f}, {high:+.1f}]", f"{100 * band:.0f}%"]
 
 
+REFERENCE_ROWS = (("tilted_plane", "ref: a tilted plane (the metric's floor)"), ("ground_truth", "ref: ground truth"),
+                  ("ground_truth_plane", "ref: ground truth, ROI = plane (flat answer)"))
+
+
 def _reference_rows(result: dict) -> list[list[str]]:
+    """The world report's DCS/CCS reference rows (as the demo prints them), then the teacher."""
     rows = []
-    band = result["border_band"]
-    for who, label in (("ground_truth", "ref: ground truth (flat ground)"), ("teacher", "ref: teacher")):
-        if who in band:
-            ccs = band[who].get("ccs", result["mirage"]["teacher"]["ccs"] if who == "teacher" else float("nan"))
-            rows.append([label, "", "", format_score("dcs", band[who]["dcs"]), "", format_score("ccs", ccs),
-                         *[""] * (len(COLUMNS) - 7), f"{100 * band[who]['band_share']:.0f}%"])
+    refs, band = result.get("reference_rows", {}), result["border_band"]
+    for who, label in REFERENCE_ROWS:
+        if who in refs:
+            low, high = refs[who]["ci95"]["dcs"]
+            rows.append([label, "", "", f"{format_score('dcs', refs[who]['dcs'])} [{low:.2f}, {high:.2f}]", "",
+                         format_score("ccs", refs[who]["ccs"]), *[""] * (len(COLUMNS) - 6)])
+    if "teacher" in band:
+        teacher = result["mirage"]["teacher"]
+        rows.append(["ref: teacher", "", "", format_score("dcs", teacher["dcs"]), "", format_score("ccs", teacher["ccs"]),
+                     *[""] * (len(COLUMNS) - 7), f"{100 * band['teacher']['band_share']:.0f}%"])
     return rows
 
 

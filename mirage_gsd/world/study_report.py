@@ -4,7 +4,8 @@
 it adds the world's ground-truth report (:mod:`mirage_gsd.world.report`), selectivity with a 95%
 bootstrap interval over held-out scenes (the report's, :func:`study_selectivity`) and
 :func:`border_band_share`, the part of ``t`` (hence of DCS) that lies on the ROI's border band, for
-teacher, student and the ground truth (the flat ground the paint lies on).
+teacher, student and the ground truth (the flat ground the paint lies on); and the world report's
+DCS/CCS reference rows (a tilted plane, the ground truth, the ground truth with each ROI's plane).
 """
 
 from __future__ import annotations
@@ -106,7 +107,8 @@ class StudyReport(Callback):
         return rows
 
     def on_test_end(self, trainer, pl_module) -> None:
-        from mirage_gsd.world.report import BOOTSTRAP_DRAWS, evaluate_world, held_out_scene_keys, load_world_test_set
+        from mirage_gsd.world.report import (BOOTSTRAP_DRAWS, dcs_rows, evaluate_world, held_out_scene_keys,
+                                             instance_rows, load_world_test_set)
 
         data = load_world_test_set(self.world, held_out_scene_keys(self.world))
         output = pl_module.student.output
@@ -115,6 +117,10 @@ class StudyReport(Callback):
         report = {"mirage": getattr(pl_module, "last_results", {}).get("test"), "world": world,
                   "selectivity": study_selectivity(world, BOOTSTRAP_DRAWS), "border_band": self._band_rows(trainer, pl_module),
                   "border_band_px": BAND_PX}
+        # the world report's reference rows (a tilted plane, the ground truth, the ground truth with each
+        # ROI's plane: the flat answer), as the demo prints them, with 95% intervals over scenes
+        rows, scenes = instance_rows(trainer.datamodule.test_dataloader(), {})
+        report["reference_rows"] = dcs_rows(rows, scenes, BOOTSTRAP_DRAWS)
         folder = Path(self.out or trainer.log_dir or trainer.default_root_dir)
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "study_test.json").write_text(json.dumps(report, indent=1))
