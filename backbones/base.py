@@ -47,6 +47,11 @@ class DepthBackbone(nn.Module):
         """Module names LoRA attaches to; adapters may widen the set with ``include_attention``."""
         return self.lora_targets
 
+    def probe_features(self) -> tuple[nn.Module, int] | None:
+        """A module whose output is a per-pixel feature map (B, C, h, w) and its C, for training-only
+        probes (``model.paint_probe``); ``None``: this adapter names none."""
+        return None
+
     @property
     def prediction_size(self) -> tuple[int, int] | None:
         """Fixed output size if the adapter has one, else ``None`` (follows the input)."""

@@ -249,6 +249,11 @@ class DPTDinoV2(DepthBackbone):
             return rf"({PATCH_EMBEDDING}|{ENCODER_MLP}|{ENCODER_ATTENTION})"
         return self.lora_targets
 
+    def probe_features(self) -> tuple[nn.Module, int]:
+        """The head's first convolution: the fused neck's features, just before the depth decoding."""
+        conv = self.model.head.conv1
+        return conv, conv.out_channels
+
     def processed_size(self, height: int, width: int) -> tuple[int, int]:
         """Encoder input size for an image of ``(height, width)``; see :func:`processed_size`."""
         multiple = self.model.config.patch_size

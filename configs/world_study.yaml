@@ -41,3 +41,6 @@ variants:
     note: paired + objects term, 8 + 8 a batch, LoRA r64 on attention and MLPs
     configs: [configs/world_study_paired_objects.yaml, configs/ablations/lora_r64.yaml]
     args: [--data.batch_size=16, --model.lora.include_attention=true]
+  - name: paired_objects_probe
+    note: paired + objects term + a training-only paint-vs-real probe on the student's features
+    configs: [configs/world_study_paired_objects.yaml, configs/world_study_paint_probe.yaml]

@@ -29,6 +29,7 @@ from mirage_gsd import geometry as G
 from mirage_gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.losses import GSDLoss, autocast_disabled
 from mirage_gsd.metrics.mirage import BackgroundPreservation, DCSCCS
+from mirage_gsd.paint_probe import PaintProbe
 from mirage_gsd.registry import create_backbone, get_backbone_class, portable_pretrained
 
 TABLE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
@@ -61,6 +62,9 @@ class GSDModule(LightningModule):
         loss_space: ``"disparity"`` turns depth outputs into disparity before the loss (planes are
             affine in disparity); ``"native"`` uses the backbone's output as it is.
         results_dir: where the validation/test tables are written (default: the logger's folder).
+        paint_probe: (off at 0, beyond the paper) weight of a training-only paint-vs-real probe on
+            the student's features (:mod:`mirage_gsd.paint_probe`); needs the real-object masks of
+            paired batches (``data.paired_twins``). Never part of the student or its exports.
         view_backward: ``"joint"`` backpropagates both views' loss at once (both graphs held);
             ``"sequential"`` backpropagates the crop view before the full view runs, so one view's
             activations are held at a time (about half the peak; same gradients, bench/memory.py).
@@ -78,6 +82,7 @@ class GSDModule(LightningModule):
         loss_space: Literal["disparity", "native"] = "disparity",
         results_dir: str | None = None,
         view_backward: Literal["joint", "sequential"] = "joint",
+        paint_probe: float = 0.0,
     ):
         super().__init__()
         if view_backward not in ("joint", "sequential"):
@@ -102,6 +107,16 @@ class GSDModule(LightningModule):
         if isinstance(loss, dict):  # a checkpoint's loss settings ({class_path, init_args}, see lightning_cli.py)
             loss = loss_from_config(loss)
         self.loss = loss or GSDLoss()
+        self.paint_probe_weight = float(paint_probe)
+        self.paint_probe = None
+        if self.paint_probe_weight < 0:
+            raise ValueError(f"model.paint_probe must be >= 0, got {paint_probe}")
+        if self.paint_probe_weight > 0:
+            named = self.student.probe_features()
+            if named is None:
+                raise ValueError(f"model.paint_probe: backbone {backbone!r} names no feature map to probe "
+                                 "(DepthBackbone.probe_features); use 0 or a backbone that does (dpt_dinov2)")
+            self.paint_probe = PaintProbe(*named)
         self.optimizer_factory = optimizer
         self.loss_space = loss_space
         self.results_dir = results_dir
@@ -138,6 +153,9 @@ class GSDModule(LightningModule):
         rank_zero_info(trainable_summary(self.student, f"{self.backbone_name} {label}"))
         gate = sum(p.numel() for p in self.loss.parameters())
         rank_zero_info(f"plane gate: {gate:,} parameters")
+        if self.paint_probe is not None:
+            probe = sum(p.numel() for p in self.paint_probe.parameters())
+            rank_zero_info(f"paint probe (training only, weight {self.paint_probe_weight:g}): {probe:,} parameters")
         if self._trajectory_seed is None:  # a resumed run keeps the seed its checkpoint holds
             self._trajectory_seed = int(os.environ.get("PL_GLOBAL_SEED", 0))
 
@@ -149,11 +167,26 @@ class GSDModule(LightningModule):
 
     def _branch_inputs(self, batch: dict, view: str) -> dict:
         """One view's loss inputs: student and teacher predictions with the view's masks."""
-        student, teacher = self.predict_pair(batch[view])
+        if self.paint_probe is None:
+            student, teacher = self.predict_pair(batch[view])
+        else:  # the teacher first: it runs the same (adapter-free) network, the probe keeps the student's features
+            teacher = self._to_loss_space(self.teacher(batch[view]))
+            with self.paint_probe.capturing():
+                student = self._to_loss_space(self.student(batch[view]))
         inputs = {"student": student, "teacher": teacher, "roi": batch[f"{view}_roi"], "instances": batch[f"{view}_instances"]}
         if f"{view}_objects" in batch:  # paired batches: the twins' real-object masks
             inputs["objects"] = batch[f"{view}_objects"]
         return inputs
+
+    def _with_probe(self, out: dict, batch: dict, view: str) -> dict:
+        """Add the view's paint-probe term (``<view>/paint_probe``, weighted into ``loss``) when it is on."""
+        if self.paint_probe is None:
+            return out
+        if f"{view}_objects" not in batch:
+            raise ValueError("model.paint_probe needs the real-object masks of paired batches: set data.paired_twins: true")
+        term = self.paint_probe.loss(self.paint_probe.take(), batch[f"{view}_roi"], batch[f"{view}_objects"],
+                                     batch["is_negative"])
+        return {**out, f"{view}/paint_probe": term.detach(), "loss": out["loss"] + self.paint_probe_weight * term}
 
     def _crop_view_backward_first(self, batch: dict, batch_idx: int) -> tuple[dict, torch.Tensor]:
         """``view_backward="sequential"``: the crop view's forward, loss and backward run before the
@@ -166,12 +199,12 @@ class GSDModule(LightningModule):
             for optimizer in self.trainer.optimizers:
                 optimizer.zero_grad()
         negative = batch["is_negative"]
-        crop = self.loss(self._branch_inputs(batch, "crop"), None, negative)
+        crop = self._with_probe(self.loss(self._branch_inputs(batch, "crop"), None, negative), batch, "crop")
         strategy = self.trainer.strategy
         block_sync = getattr(strategy, "block_backward_sync", contextlib.nullcontext)
         with block_sync(), autocast_disabled(batch["crop"].device.type):
             strategy.backward(crop["loss"] / self.trainer.accumulate_grad_batches, None)
-        full = self.loss(None, self._branch_inputs(batch, "full"), negative)
+        full = self._with_probe(self.loss(None, self._branch_inputs(batch, "full"), negative), batch, "full")
         out = {**crop, **full, "loss": crop["loss"].detach() + full["loss"].detach()}
         return out, full["loss"]
 
@@ -179,7 +212,13 @@ class GSDModule(LightningModule):
         if self.view_backward == "sequential":
             out, to_backward = self._crop_view_backward_first(batch, batch_idx)
         else:
-            out = self.loss(self._branch_inputs(batch, "crop"), self._branch_inputs(batch, "full"), batch["is_negative"])
+            crop = self._branch_inputs(batch, "crop")
+            if self.paint_probe is not None:  # the crop's captured features, before the full view's pass
+                crop_probe = self._with_probe({"loss": 0.0}, batch, "crop")
+            out = self.loss(crop, self._branch_inputs(batch, "full"), batch["is_negative"])
+            if self.paint_probe is not None:
+                out = self._with_probe(out, batch, "full")
+                out = {**out, "crop/paint_probe": crop_probe["crop/paint_probe"], "loss": out["loss"] + crop_probe["loss"]}
             to_backward = out["loss"]
         batch_size = batch["crop"].shape[0]
         self.log("train/loss", out["loss"], prog_bar=True, batch_size=batch_size)
