@@ -178,3 +178,34 @@ def test_probe_prints_the_reference_rows(crop_world, tmp_path):
     assert rows["truth"]["n"] == rows["truth_plane"]["n"] > 0
     assert rows["truth_plane"]["scores"]["ccs"] < rows["truth"]["scores"]["ccs"]  # the plane has no relief to clamp
     assert (tmp_path / "probe" / "cache" / "truth_plane" / "full").is_dir()
+
+
+def test_study_report_scores_the_world_at_the_test_loops_view_size(crop_world, tmp_path):
+    import json
+    import warnings
+    from types import SimpleNamespace
+
+    from mirage_gsd.data.datamodule import MirageDataModule
+    from mirage_gsd.world.study_report import StudyReport
+
+    datamodule = MirageDataModule(root=str(crop_world / "scenes"), manifest=str(ensure_manifest(crop_world)),
+                                  full_size=VIEW, crop_size=VIEW, batch_size=8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        datamodule.setup("test")
+
+    class Shading(torch.nn.Module):
+        output = "disparity"
+
+        def forward(self, images):
+            return 1.0 + images.mean(1, keepdim=True)
+
+    net = Shading()
+    module = SimpleNamespace(teacher=net, student=net, last_results={})
+    trainer = SimpleNamespace(datamodule=datamodule, log_dir=None, default_root_dir=str(tmp_path))
+    StudyReport(str(crop_world), out=str(tmp_path)).on_test_end(trainer, module)
+    report = json.loads((tmp_path / "study_test.json").read_text())
+    assert report["world_view_size"] == list(VIEW)  # not the 96x128 native render
+    refs = report["reference_rows"]
+    assert set(refs) == {"tilted_plane", "ground_truth", "ground_truth_plane"}
+    assert refs["ground_truth_plane"]["dcs"] < refs["ground_truth"]["dcs"]  # the flat answer is flatter

@@ -2,6 +2,7 @@
 
 import csv
 import json
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -136,7 +137,12 @@ def test_table_has_reference_rows_then_one_row_per_variant_and_the_figure_is_wri
     assert paired["selectivity pp [95%]"] == "+30.0 [+27.0, +33.0]" and paired["DCS chg"] == "-40.0%"
     assert paired["ROI GT AbsRel chg"] == "-50.0%" and paired["real AbsRel chg"] == "+20.0%"
     assert paired["object AbsRel chg"] == "+50.0%" and paired["relief kept"] == "40%"
+    assert paired["steps"] == "20"  # the final checkpoint was tested
     assert all(len(row) == len(rows[0]) for row in rows)
+    best = {**_result("paper", 54.0, 58.0), "steps": 200, "tested_step": 77}
+    assert study._row(best)[1] == "200 (best val: 77)"  # the table says which checkpoint it scored
+    assert study._step_of_checkpoint(Path("gsd-epoch=0-step=77.ckpt"), 200) == 77
+    assert study._step_of_checkpoint(Path("final.ckpt"), 200) == 200
     assert "| paired |" in md.read_text()
     figure = study.plot_paint_vs_twin(results, tmp_path / "paint_vs_twin.png")
     assert figure.stat().st_size > 1000

@@ -56,6 +56,14 @@ def _steps_of(folder: Path) -> int:
     return max(steps)
 
 
+def _step_of_checkpoint(path: Path, last: int) -> int:
+    """The training step a checkpoint was saved at (``gsd-epoch=0-step=77.ckpt`` -> 77; final/last -> ``last``)."""
+    import re
+
+    match = re.search(r"step=(\d+)", path.name)
+    return int(match.group(1)) if match else last
+
+
 def variant_fingerprint(variant: dict, study: dict, max_steps: int, inputs: tuple[Path, ...] = ()) -> str:
     """What a cached variant was made from: its config files' bytes, extra arguments, step budget and
     ``inputs`` (files such as the teacher's weights and the world's summary; missing ones are skipped)."""
@@ -107,11 +115,13 @@ def run_variant(variant: dict, study: dict, args, paths: list[str]) -> dict:
     report = ("--trainer.callbacks+={'class_path': 'mirage_gsd.world.study_report.StudyReport', "
               f"'init_args': {{'world': '{args.world}', 'out': '{folder}'}}}}")
     # the variant's own arguments again: the checkpoint refuses a test config that differs from its fit
+    tested = best_checkpoint(folder)  # the best validation checkpoint, as the demo tests
     run_lightning_cli(["test", *configs, *paths, f"--trainer.default_root_dir={folder}", *variant.get("args", []), report,
-                       f"--ckpt_path={best_checkpoint(folder)}"])
+                       f"--ckpt_path={tested}"])
     result = json.loads((folder / "study_test.json").read_text())
     test_s = round(time.perf_counter() - test_start, 1)
     result.update(name=variant["name"], note=variant.get("note", ""), steps=_steps_of(folder), fit_s=fit_s,
+                  tested_checkpoint=tested.name, tested_step=_step_of_checkpoint(tested, _steps_of(folder)),
                   test_s=test_s, wall_s=round(fit_s + test_s, 1), fingerprint=fingerprint)
     result_path.write_text(json.dumps(result, indent=1))
     return result
@@ -186,7 +196,10 @@ def _row(result: dict) -> list[str]:
 
     low, high = sel["selectivity_ci95"]
     band = result["border_band"].get("student", {}).get("band_share", float("nan"))
-    return [result["name"], str(result["steps"]), f"{result['wall_s'] / 60:.1f}", format_score("dcs", s["dcs"]),
+    steps = str(result["steps"])
+    if result.get("tested_step", result["steps"]) != result["steps"]:
+        steps += f" (best val: {result['tested_step']})"
+    return [result["name"], steps, f"{result['wall_s'] / 60:.1f}", format_score("dcs", s["dcs"]),
             format_change(change["dcs"]), format_score("ccs", s["ccs"]), format_change(change["ccs"]),
             format_score("bg_r2", s["bg_r2"]), format_change(world_change("roi_gt_absrel")),
             format_change(world_change("real_absrel")), format_change(world_change("object_absrel")),
@@ -224,7 +237,8 @@ def write_table(results: list[dict], out: Path) -> tuple[Path, Path]:
     n = results[0]["selectivity"]["scenes"]
     size = results[0]["mirage"].get("prediction_size")
     lines += ["", f"Held-out world: {n} scenes (selectivity, AbsRel), {results[0]['mirage']['student']['n']} instances "
-              f"(DCS/CCS) at {size}; changes are against the teacher; 'DCS band share' is the part of the student's t "
+              f"(DCS/CCS) at {size}; 'steps': trained, and the step of the checkpoint scored (the best validation DCS, "
+              f"as the demo tests) where it is another; changes are against the teacher; 'DCS band share' is the part of the student's t "
               f"(top-10% sum) on the ROI's {results[0]['border_band_px']}-px border band; 'relief kept': the student's relief "
               "gain on the twins over the teacher's; 'object AbsRel': on the twins' painted-object pixels; selectivity interval: "
               f"{results[0]['selectivity']['draws']} bootstrap draws "

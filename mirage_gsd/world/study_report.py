@@ -110,13 +110,17 @@ class StudyReport(Callback):
         from mirage_gsd.world.report import (BOOTSTRAP_DRAWS, dcs_rows, evaluate_world, held_out_scene_keys,
                                              instance_rows, load_world_test_set)
 
-        data = load_world_test_set(self.world, held_out_scene_keys(self.world))
+        # at the test loop's view size (the data module's), as the demo's report: the native render is
+        # 2x the views the student was trained and tested on
+        views = getattr(getattr(trainer, "datamodule", None), "eval_views", None)
+        size = tuple(views.full_size) if views is not None else None
+        data = load_world_test_set(self.world, held_out_scene_keys(self.world), size)
         output = pl_module.student.output
         world = evaluate_world({"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)},
                                data, self.batch_size, draws=BOOTSTRAP_DRAWS)
         report = {"mirage": getattr(pl_module, "last_results", {}).get("test"), "world": world,
                   "selectivity": study_selectivity(world, BOOTSTRAP_DRAWS), "border_band": self._band_rows(trainer, pl_module),
-                  "border_band_px": BAND_PX}
+                  "border_band_px": BAND_PX, "world_view_size": list(data["paint"].shape[-2:])}
         # the world report's reference rows (a tilted plane, the ground truth, the ground truth with each
         # ROI's plane: the flat answer), as the demo prints them, with 95% intervals over scenes
         rows, scenes = instance_rows(trainer.datamodule.test_dataloader(), {})
