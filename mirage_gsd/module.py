@@ -128,6 +128,7 @@ class GSDModule(LightningModule):
                 self._metrics[f"{stage}_{who}_dcs"] = DCSCCS()
                 self._metrics[f"{stage}_{who}_bg"] = BackgroundPreservation()
         self.last_results: dict[str, dict] = {}
+        self._term_history: dict[str, list[torch.Tensor]] = {}
         self._trajectory_seed: int | None = None
 
     # --- predictions -------------------------------------------------------------------------
@@ -222,11 +223,21 @@ class GSDModule(LightningModule):
             to_backward = out["loss"]
         batch_size = batch["crop"].shape[0]
         self.log("train/loss", out["loss"], prog_bar=True, batch_size=batch_size)
-        # every term of every view (train/crop/seam, train/full/gate, ...): what holds the student up
+        # every term of every view (train/crop/seam, train/full/gate, ...): what holds the student up.
+        # Each is the mean over the last log_every_n_steps steps: Lightning records every n-th step
+        # only, and with 4 illusion batches to 1 negative an n of 10 would record negative batches only
+        window = self._log_window()
         for name, value in out.items():
             if name != "loss":
-                self.log(f"train/{name}", value, batch_size=batch_size)
+                recent = self._term_history.setdefault(name, [])
+                recent.append(torch.as_tensor(value).detach().float())
+                del recent[:-window]
+                self.log(f"train/{name}", torch.stack(recent).mean(), batch_size=batch_size)
         return to_backward
+
+    def _log_window(self) -> int:
+        trainer = getattr(self, "_trainer", None)
+        return max(1, int(getattr(trainer, "log_every_n_steps", 1) or 1)) if trainer is not None else 1
 
     def optimizer_zero_grad(self, epoch: int, batch_idx: int, optimizer) -> None:
         # Lightning zeroes between training_step and its backward, which would drop the crop view's

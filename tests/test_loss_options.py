@@ -104,3 +104,32 @@ def test_training_step_logs_every_term_of_every_view(monkeypatch):
     expected = {"train/loss"} | {f"train/{view}/{term}" for view in ("crop", "full") for term in TERMS}
     assert set(logged) == expected
     assert all(torch.isfinite(torch.as_tensor(v)).all() for v in logged.values())
+
+
+def test_logged_terms_are_window_means_so_illusion_batches_are_seen_between_negative_ones(monkeypatch):
+    from types import SimpleNamespace
+
+    from mirage_gsd.module import GSDModule
+
+    torch.manual_seed(0)
+    module = GSDModule(lora={"r": 2, "alpha": 4})
+    module._trainer = SimpleNamespace(log_every_n_steps=5)
+    logged = {}
+    monkeypatch.setattr(module, "log", lambda name, value, **kw: logged.__setitem__(name, float(value)))
+    roi = torch.zeros(2, 1, 42, 56)
+    roi[..., 10:30, 15:40] = 1
+
+    def batch(negative):
+        return {"full": torch.rand(2, 3, 42, 56), "crop": torch.rand(2, 3, 42, 56), "full_roi": roi, "crop_roi": roi,
+                "full_instances": roi.clone(), "crop_instances": roi.clone(),
+                "is_negative": torch.tensor([negative, negative])}
+
+    curvature = []
+    for step, negative in enumerate([False, False, False, False, True]):  # the 4:1 pattern
+        module.training_step(batch(negative), step)
+        curvature.append(logged["train/crop/curvature"])
+    # the value recorded at the negative batch (the only one a period-5 logger would keep) is the
+    # mean over the window, not the negative batch's own zero
+    assert curvature[-1] > 0
+    # the first four are running means of the illusion batches; the negative adds a zero: 4/5 of the last
+    assert curvature[-1] == pytest.approx(0.8 * curvature[3], rel=1e-5)
