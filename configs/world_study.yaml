@@ -44,3 +44,7 @@ variants:
   - name: paired_objects_probe
     note: paired + objects term + a training-only paint-vs-real probe on the student's features
     configs: [configs/world_study_paired_objects.yaml, configs/world_study_paint_probe.yaml]
+  - name: paired_b16_probe
+    note: paired 8 + 8 a batch + the training-only paint-vs-real probe (no objects term)
+    configs: [configs/world_study_paired.yaml, configs/world_study_paint_probe.yaml]
+    args: [--data.batch_size=16]
