@@ -48,3 +48,6 @@ variants:
     note: paired 8 + 8 a batch + the training-only paint-vs-real probe (no objects term)
     configs: [configs/world_study_paired.yaml, configs/world_study_paint_probe.yaml]
     args: [--data.batch_size=16]
+  - name: lr_high_r64
+    note: the two capacity levers together (lr 1e-2, LoRA r64)
+    configs: [configs/ablations/lr_high.yaml, configs/ablations/lora_r64.yaml]
