@@ -96,3 +96,25 @@ def test_the_probe_needs_paired_object_masks():
     del batch["full_objects"], batch["crop_objects"]
     with pytest.raises(ValueError, match="paired_twins"):
         module.training_step(batch, 0)
+
+
+def test_sequential_views_take_the_joint_gradient_with_the_probe_on():
+    from types import SimpleNamespace
+
+    grads = {}
+    for view_backward in ("joint", "sequential"):
+        torch.manual_seed(0)
+        module = GSDModule(lora={"r": 2, "alpha": 4, "dropout": 0.0}, paint_probe=1.0, view_backward=view_backward)
+        module.train()
+        strategy = SimpleNamespace(backward=lambda loss, optimizer: loss.backward())
+        module._trainer = SimpleNamespace(accumulate_grad_batches=1, optimizers=[], strategy=strategy, log_every_n_steps=1)
+        logged = {}
+        module.log = lambda name, value, **kw: logged.__setitem__(name, value)
+        torch.manual_seed(1)
+        module.training_step(_paired_batch(), 0).backward()  # what Lightning backpropagates (the full view's part)
+        assert {"train/crop/paint_probe", "train/full/paint_probe"} <= set(logged)
+        grads[view_backward] = {n: p.grad.clone() for n, p in module.named_parameters() if p.grad is not None}
+    assert grads["joint"].keys() == grads["sequential"].keys()
+    assert any("classifier" in n for n in grads["joint"])
+    for name, grad in grads["joint"].items():
+        torch.testing.assert_close(grads["sequential"][name], grad, rtol=1e-4, atol=1e-7, msg=name)
