@@ -11,9 +11,9 @@ run repeats the uninterrupted one bit for bit; the seed travels in the checkpoin
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import inspect
-import contextlib
 import json
 import math
 import os
@@ -172,7 +172,7 @@ class GSDModule(LightningModule):
             student, teacher = self.predict_pair(batch[view])
         else:  # the teacher first: it runs the same (adapter-free) network, the probe keeps the student's features
             teacher = self._to_loss_space(self.teacher(batch[view]))
-            with self.paint_probe.capturing():
+            with self.paint_probe.capturing(view):
                 student = self._to_loss_space(self.student(batch[view]))
         inputs = {"student": student, "teacher": teacher, "roi": batch[f"{view}_roi"], "instances": batch[f"{view}_instances"]}
         if f"{view}_objects" in batch:  # paired batches: the twins' real-object masks
@@ -185,7 +185,7 @@ class GSDModule(LightningModule):
             return out
         if f"{view}_objects" not in batch:
             raise ValueError("model.paint_probe needs the real-object masks of paired batches: set data.paired_twins: true")
-        term = self.paint_probe.loss(self.paint_probe.take(), batch[f"{view}_roi"], batch[f"{view}_objects"],
+        term = self.paint_probe.loss(self.paint_probe.take(view), batch[f"{view}_roi"], batch[f"{view}_objects"],
                                      batch["is_negative"])
         return {**out, f"{view}/paint_probe": term.detach(), "loss": out["loss"] + self.paint_probe_weight * term}
 
@@ -213,13 +213,9 @@ class GSDModule(LightningModule):
         if self.view_backward == "sequential":
             out, to_backward = self._crop_view_backward_first(batch, batch_idx)
         else:
-            crop = self._branch_inputs(batch, "crop")
-            if self.paint_probe is not None:  # the crop's captured features, before the full view's pass
-                crop_probe = self._with_probe({"loss": 0.0}, batch, "crop")
-            out = self.loss(crop, self._branch_inputs(batch, "full"), batch["is_negative"])
-            if self.paint_probe is not None:
-                out = self._with_probe(out, batch, "full")
-                out = {**out, "crop/paint_probe": crop_probe["crop/paint_probe"], "loss": out["loss"] + crop_probe["loss"]}
+            out = self.loss(self._branch_inputs(batch, "crop"), self._branch_inputs(batch, "full"), batch["is_negative"])
+            for view in ("crop", "full"):
+                out = self._with_probe(out, batch, view)
             to_backward = out["loss"]
         batch_size = batch["crop"].shape[0]
         self.log("train/loss", out["loss"], prog_bar=True, batch_size=batch_size)
@@ -236,8 +232,7 @@ class GSDModule(LightningModule):
         return to_backward
 
     def _log_window(self) -> int:
-        trainer = getattr(self, "_trainer", None)
-        return max(1, int(getattr(trainer, "log_every_n_steps", 1) or 1)) if trainer is not None else 1
+        return max(1, int(getattr(self._trainer, "log_every_n_steps", 1) or 1))  # 1 without a trainer
 
     def optimizer_zero_grad(self, epoch: int, batch_idx: int, optimizer) -> None:
         # Lightning zeroes between training_step and its backward, which would drop the crop view's

@@ -37,30 +37,30 @@ class PaintProbe(nn.Module):
     def __init__(self, features: nn.Module, channels: int):
         super().__init__()
         self.classifier = nn.Conv2d(channels, 1, kernel_size=1)
-        self._capture = False
-        self._features: torch.Tensor | None = None
+        self._capturing: str | None = None
+        self._features: dict[str, torch.Tensor] = {}
         # a list keeps the hooked module out of this module's children (it belongs to the student)
         self._handle = [features.register_forward_hook(self._hook)]
 
     def _hook(self, module, inputs, output) -> None:
-        if self._capture:
-            self._features = output
+        if self._capturing is not None:
+            self._features[self._capturing] = output
 
     @contextlib.contextmanager
-    def capturing(self):
-        """Keep the feature map of the forward pass run inside this block."""
-        self._capture, self._features = True, None
+    def capturing(self, key: str):
+        """Keep the feature map of the forward pass run inside this block under ``key`` (a view)."""
+        self._capturing = key
+        self._features.pop(key, None)
         try:
             yield
         finally:
-            self._capture = False
+            self._capturing = None
 
-    def take(self) -> torch.Tensor:
-        """The captured feature map (once)."""
-        if self._features is None:
-            raise RuntimeError("PaintProbe: no features captured; call the student inside capturing()")
-        features, self._features = self._features, None
-        return features
+    def take(self, key: str) -> torch.Tensor:
+        """The feature map captured under ``key`` (once)."""
+        if key not in self._features:
+            raise RuntimeError(f"PaintProbe: no features captured for {key!r}; call the student inside capturing()")
+        return self._features.pop(key)
 
     def loss(self, features: torch.Tensor, roi: torch.Tensor, objects: torch.Tensor,
              is_negative: torch.Tensor) -> torch.Tensor:
@@ -78,11 +78,6 @@ class PaintProbe(nn.Module):
                 values = logits[mask]
                 total = total + 0.5 * F.binary_cross_entropy_with_logits(values, torch.full_like(values, target))
         return total
-
-    def predict(self, features: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        """Paint probability (B, 1, H, W) at ``size`` (for inspection)."""
-        logits = F.interpolate(self.classifier(features), size=size, mode="bilinear", align_corners=False)
-        return torch.sigmoid(logits)
 
 
 __all__ = ["PaintProbe"]

@@ -63,14 +63,14 @@ def test_the_probe_sees_the_students_features_and_its_gradient_reaches_the_lora(
     seen = []
     module.paint_probe._handle[0].remove()  # re-hook to count the captures
     conv, _ = module.student.probe_features()
-    conv.register_forward_hook(lambda m, i, o: seen.append(module.paint_probe._capture))
+    conv.register_forward_hook(lambda m, i, o: seen.append(module.paint_probe._capturing))
     module.paint_probe._handle = [conv.register_forward_hook(module.paint_probe._hook)]
     logged = {}
     module.log = lambda name, value, **kw: logged.__setitem__(name, value)
     batch = _paired_batch()
     loss = module.training_step(batch, 0)
-    # per view: one teacher pass (not captured) then one student pass (captured)
-    assert seen == [False, True, False, True]
+    # per view: one teacher pass (not captured) then one student pass (captured under the view's name)
+    assert seen == [None, "crop", None, "full"]
     assert {"train/crop/paint_probe", "train/full/paint_probe"} <= set(logged)
     probe_terms = logged["train/crop/paint_probe"] + logged["train/full/paint_probe"]
     assert probe_terms > 0

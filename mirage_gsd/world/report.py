@@ -422,6 +422,13 @@ def write_truth_predictions(records, folder: Path, size: tuple[int, int], plane:
     return written
 
 
+def test_view_size(trainer) -> tuple[int, int] | None:
+    """The (h, w) of the trainer's data module's evaluation views (its ``ViewRenderer``), so world
+    figures are made at the test loop's size; ``None`` (the native render) without a data module."""
+    views = getattr(getattr(trainer, "datamodule", None), "eval_views", None)
+    return tuple(views.full_size) if views is not None else None
+
+
 class WorldGroundTruth(Callback):
     """At the end of ``test``, add Mirage World's ground-truth report and the DCS/CCS reference rows.
 
@@ -441,9 +448,7 @@ class WorldGroundTruth(Callback):
         # after the module's own epoch end, so its DCS/CCS table is there to join
         keys = held_out_scene_keys(self.world)[: self.limit]
         datamodule = getattr(trainer, "datamodule", None)
-        views = getattr(datamodule, "eval_views", None)  # the data module's ViewRenderer: the test loop's sizes
-        size = tuple(views.full_size) if views is not None else None
-        data = load_world_test_set(self.world, keys, size)
+        data = load_world_test_set(self.world, keys, test_view_size(trainer))
         output = pl_module.student.output
         nets = {"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)}
         predictions: dict = {}

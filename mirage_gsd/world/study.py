@@ -28,6 +28,7 @@ from pathlib import Path
 
 from mirage_gsd.console import format_change, format_score
 
+
 def _log(message: str) -> None:
     from mirage_gsd.demo import _log as log
 
@@ -155,7 +156,6 @@ def run_variants_in_parallel(todo: list[dict], study: dict, args, paths: list[st
     variant that fails is named and left out, the others go on. Returns the names that failed."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
-
 
     threads = max(1, (os.cpu_count() or 1) // jobs)
     with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_init_job,
@@ -309,9 +309,13 @@ def run_world_study(args: argparse.Namespace) -> int:
     paths = [p for p in _paths_args(args.world, manifest, twins, teacher, args.out)
              if not p.startswith("--trainer.default_root_dir")]  # each variant sets its own
     start = time.perf_counter()
-    todo = [v for v in variants
-            if _cached(args.out / "variants" / v["name"] / "result.json",
-                       variant_fingerprint(v, study, args.max_steps or study["max_steps"], _inputs(args))) is None]
+    max_steps, inputs = args.max_steps or study["max_steps"], _inputs(args)
+    fingerprints = {v["name"]: variant_fingerprint(v, study, max_steps, inputs) for v in study["variants"]}
+
+    def cached(variant: dict) -> dict | None:
+        return _cached(args.out / "variants" / variant["name"] / "result.json", fingerprints[variant["name"]])
+
+    todo = [v for v in variants if cached(v) is None]
     _log(f"{len(variants) - len(todo)} of {len(variants)} variants cached")
     jobs = max(1, min(getattr(args, "jobs", 1), len(todo)))
     failed = run_variants_in_parallel(todo, study, args, paths, jobs, start) if jobs > 1 else []
@@ -319,11 +323,7 @@ def run_world_study(args: argparse.Namespace) -> int:
         _log(f"[{k}/{len(todo)}] {variant['name']}: fit + test ({time.perf_counter() - start:.0f} s so far)")
         run_variant(variant, study, args, paths)
     # every cached variant of the study made from its current configs, in the study's order
-    max_steps = args.max_steps or study["max_steps"]
-    results = [r for v in study["variants"]
-               for r in [_cached(args.out / "variants" / v["name"] / "result.json",
-                                 variant_fingerprint(v, study, max_steps, _inputs(args)))]
-               if r is not None]
+    results = [r for r in map(cached, study["variants"]) if r is not None]
     if not results:
         _log("no variant finished; nothing to tabulate")
         return 1

@@ -108,13 +108,11 @@ class StudyReport(Callback):
 
     def on_test_end(self, trainer, pl_module) -> None:
         from mirage_gsd.world.report import (BOOTSTRAP_DRAWS, dcs_rows, evaluate_world, held_out_scene_keys,
-                                             instance_rows, load_world_test_set)
+                                             instance_rows, load_world_test_set, test_view_size)
 
-        # at the test loop's view size (the data module's), as the demo's report: the native render is
-        # 2x the views the student was trained and tested on
-        views = getattr(getattr(trainer, "datamodule", None), "eval_views", None)
-        size = tuple(views.full_size) if views is not None else None
-        data = load_world_test_set(self.world, held_out_scene_keys(self.world), size)
+        # at the test loop's view size, as the demo's report: the native render is 2x the views the
+        # student was trained and tested on
+        data = load_world_test_set(self.world, held_out_scene_keys(self.world), test_view_size(trainer))
         output = pl_module.student.output
         world = evaluate_world({"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)},
                                data, self.batch_size, draws=BOOTSTRAP_DRAWS)

@@ -10,8 +10,8 @@ multi-scale gradient-matching term that keeps object edges sharp.
 It trains on the views the student sees: the full view and zoomed crop views cut from a native
 render twice their size (:mod:`mirage_gsd.world.views`), processed at 196 px: a 96x128 view becomes
 140x196 under DPT's resize rule, a 10x14 token grid (at 98 px, 98x126 and 7x9 tokens, the teacher
-recovered 0.64-0.67 of the twins' relief; at 196 px 0.76). ``backbone_config`` (or ``--patch-size 7``) trades compute
-for a finer grid at the view's own size instead.
+recovered 0.64-0.67 of the twins' relief; at 196 px 0.76). ``backbone_config`` (or
+``--patch-size 7``) trades compute for a finer grid at the view's own size instead.
 
     python -m mirage_gsd world-teacher --world data/world --out data/world_teacher
 """
