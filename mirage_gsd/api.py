@@ -184,18 +184,23 @@ def load_model(
     source: str | Path,
     who: Literal["student", "teacher"] = "student",
     device: str | torch.device = "cpu",
+    trust_checkpoint: bool = False,
     **backbone_args: Any,
 ) -> DepthModel:
     """A :class:`DepthModel` from an adapter checkpoint (``.ckpt``: ``who`` picks the student or
     its frozen teacher), a merged export folder (its ``mirage_export.json`` names the backbone)
-    or a registered backbone name (``backbone_args`` as in ``model.backbone_args``)."""
+    or a registered backbone name (``backbone_args`` as in ``model.backbone_args``).
+
+    A checkpoint is opened with ``torch.load(weights_only=True)``: one that needs any other object
+    unpickled raises :class:`mirage_gsd.io.UnsafeCheckpoint` and none of its code runs;
+    ``trust_checkpoint=True`` lifts that, only for a file you wrote yourself."""
     path = Path(source)
     if path.suffix == ".ckpt" or path.is_file():
         from mirage_gsd.export import load_module
 
         if who not in ("student", "teacher"):
             raise ValueError(f"mirage_gsd.api.load_model: who must be 'student' or 'teacher', got {who!r}")
-        module = load_module(path)
+        module = load_module(path, trust=trust_checkpoint or None)
         return DepthModel(module.student if who == "student" else module.teacher, device)
     from mirage_gsd.registry import create_backbone, list_backbones
 

@@ -177,6 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--verbose", action="store_true",
                         help="show third-party messages and full tracebacks (sets MIRAGE_VERBOSE=1)")
+    parser.add_argument("--trust-checkpoint", action="store_true",
+                        help="open checkpoints with full unpickling, which can run code in the file: only "
+                             "for one you wrote yourself with an older version (sets MIRAGE_TRUST_CHECKPOINT=1)")
     sub = parser.add_subparsers(dest="command", metavar="<command>")
     for name, help_text in LIGHTNING_COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
@@ -202,12 +205,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _take_verbose(argv: list[str]) -> list[str]:
-    """Strip the top-level ``--verbose`` (before the command) and publish it to every module and
-    to DDP child processes through the environment."""
-    while argv and argv[0] == "--verbose":
+#: top-level flags (before the command) and the environment variable each sets
+GLOBAL_FLAGS = {"--verbose": "MIRAGE_VERBOSE", "--trust-checkpoint": "MIRAGE_TRUST_CHECKPOINT"}
+
+
+def _take_global_flags(argv: list[str]) -> list[str]:
+    """Strip the top-level flags (before the command) and publish them to every module and to
+    DDP child processes through the environment."""
+    while argv and argv[0] in GLOBAL_FLAGS:
+        os.environ[GLOBAL_FLAGS[argv[0]]] = "1"
         argv = argv[1:]
-        os.environ["MIRAGE_VERBOSE"] = "1"
     return argv
 
 
@@ -245,7 +252,7 @@ def _run(argv: list[str]) -> int:
 def main(argv: list[str] | None = None) -> None:
     """Run one command; a user error ends it with one line on stderr and exit 2 (``--verbose``:
     the full traceback instead)."""
-    argv = _take_verbose(list(sys.argv[1:] if argv is None else argv))
+    argv = _take_global_flags(list(sys.argv[1:] if argv is None else argv))
     from mirage_gsd.console import install_noise_filters
 
     install_noise_filters()  # known third-party tips, banners and bars off unless --verbose

@@ -78,7 +78,7 @@ NOISY_WARNINGS = (
 #: Lightning log lines that are tips or environment banners, and transformers' note that an
 #: image processor falls back to its PIL twin without torchvision (export saves one): not about the run
 NOISY_LOG_LINES = re.compile(
-    r"^(💡 Tip:|(GPU|TPU|HPU|IPU) available:|Seed set to |`weights_only` was not set|"
+    r"^(💡 Tip:|(GPU|TPU|HPU|IPU) available:|Seed set to |"
     r"You are using a CUDA device .* that has Tensor Cores|`\w+ImageProcessor` requires torchvision \(not installed\)|"
     r"`Trainer\(\w+=1(\.0)?\)` was configured so )"  # Lightning echoing a config value back
 )

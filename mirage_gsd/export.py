@@ -58,9 +58,10 @@ _LORA_KEY_MARKERS = ("lora_", ".base_layer.")
 # --- rebuilding the module -------------------------------------------------------------------
 
 
-def module_from_hparams(hparams: dict[str, Any] | None, source: Path, pretrained: str | None = None):
+def module_from_hparams(hparams: dict[str, Any] | None, source: Path, pretrained: str | None = None,
+                        backbone_args: dict[str, Any] | None = None):
     """``GSDModule(**hparams)`` from a checkpoint's ``hyper_parameters`` (LightningCLI keys dropped);
-    ``pretrained`` replaces the base model the checkpoint names."""
+    ``backbone_args`` update the recorded ones and ``pretrained`` replaces the base model it names."""
     from mirage_gsd.lora import LoRASettings
     from mirage_gsd.module import GSDModule
 
@@ -68,6 +69,8 @@ def module_from_hparams(hparams: dict[str, Any] | None, source: Path, pretrained
         raise ValueError(f"{source}: the checkpoint holds no hyper_parameters; pass --config")
     # LightningCLI adds private keys (``_instantiator``, ``_class_path``) that are not init args
     kwargs = {key: value for key, value in dict(hparams).items() if not key.startswith("_")}
+    if backbone_args:
+        kwargs["backbone_args"] = {**(kwargs.get("backbone_args") or {}), **backbone_args}
     if pretrained is not None:
         kwargs["backbone_args"] = {**(kwargs.get("backbone_args") or {}), "pretrained": pretrained}
     if isinstance(kwargs.get("lora"), dict):
@@ -120,25 +123,30 @@ def load_trained_student(module, state_dict: dict[str, torch.Tensor], source: Pa
     return len(student_state)
 
 
-def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: str | None = None):
-    """The :class:`GSDModule` of ``ckpt`` with its trained student tensors loaded, in eval mode.
+def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: str | None = None,
+                backbone_args: dict[str, Any] | None = None, trust: bool | None = None):
+    """The :class:`GSDModule` of ``ckpt`` with its trained student tensors loaded, in eval mode:
+    the one checkpoint -> module loader (export, probe, the API).
 
     The module comes from ``config`` (a LightningCLI YAML) or the checkpoint's hyper-parameters;
-    ``pretrained`` replaces the base model the checkpoint names (a moved base folder).
+    ``backbone_args`` update the recorded ones and ``pretrained`` replaces the base model the
+    checkpoint names (a moved base folder). The file is read by :func:`mirage_gsd.io.read_checkpoint`
+    (``weights_only`` unless ``trust``).
     """
     from mirage_gsd.io import read_checkpoint
     from mirage_gsd.registry import PRETRAINED_FLAG, BaseModelNotFound, resolve_pretrained
 
     ckpt = Path(ckpt)
-    checkpoint = read_checkpoint(ckpt)
+    checkpoint = read_checkpoint(ckpt, trust=trust)
     recorded = ((checkpoint.get("hyper_parameters") or {}).get("backbone_args") or {}).get("pretrained")
+    pretrained = pretrained or (backbone_args or {}).get("pretrained")
     try:
         if config is None and isinstance(pretrained or recorded, str):
             resolve_pretrained(pretrained or recorded)  # fail before peft, Lightning and the model libraries load
         if config is not None:
             module = module_from_config(Path(config), pretrained)
         else:
-            module = module_from_hparams(checkpoint.get("hyper_parameters"), ckpt, pretrained)
+            module = module_from_hparams(checkpoint.get("hyper_parameters"), ckpt, pretrained, backbone_args)
     except BaseModelNotFound as err:  # the export command's option, not LightningCLI's
         raise BaseModelNotFound(f"{ckpt}: {str(err).replace(PRETRAINED_FLAG, '--pretrained')}") from None
     written_for = checkpoint.get("mirage_gsd", {}).get("backbone")

@@ -1,5 +1,6 @@
 """File readers shared by the data sets and benchmarks: images, scalar maps, binary masks, and
-the checkpoints the commands are given (:func:`read_checkpoint`: a garbage file is one line).
+the checkpoints the commands are given (:func:`read_checkpoint`: never runs a file's code, a
+garbage file is one line).
 
 Everything is read with OpenCV (``cv2.IMREAD_UNCHANGED``) so bit depth and alpha survive the
 read, then converted here, once, to what the rest of the code expects:
@@ -22,6 +23,7 @@ point annotations made on the stored pixels (DA-2K, DIW) expect.
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import cv2
@@ -29,7 +31,7 @@ import numpy as np
 
 PathLike = str | os.PathLike
 
-__all__ = ["ImageDecodeError", "check_complete", "load_image", "load_map", "load_mask", "read_checkpoint"]
+__all__ = ["ImageDecodeError", "UnsafeCheckpoint", "check_complete", "load_image", "load_map", "load_mask", "read_checkpoint"]
 
 _JPEG_START, _JPEG_SCAN, _JPEG_END = b"\xff\xd8", b"\xff\xda", b"\xff\xd9"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -209,8 +211,56 @@ def load_mask(path: PathLike) -> np.ndarray:
     return pixels != 0
 
 
-def read_checkpoint(path: PathLike, option: str | None = None) -> dict:
+#: top-level flag and environment variable that let :func:`read_checkpoint` unpickle anything
+TRUST_FLAG = "--trust-checkpoint"
+TRUST_ENV = "MIRAGE_TRUST_CHECKPOINT"
+
+
+class UnsafeCheckpoint(ValueError):
+    """A checkpoint that needs code run to open it (an unpickled class or function outside the
+    allow-list); the message names the file, the refused type and the opt-in."""
+
+
+def trust_checkpoints() -> bool:
+    """True when the user opted in (``python -m mirage_gsd --trust-checkpoint ...`` or
+    ``MIRAGE_TRUST_CHECKPOINT=1``) to unpickle checkpoints they wrote themselves."""
+    return os.environ.get(TRUST_ENV, "") not in ("", "0")
+
+
+def refused_type(error: BaseException) -> str | None:
+    """The class or function a ``weights_only`` load refused (``posix.system``), or None when the
+    error is not such a refusal (a truncated file, a zip error, bytes that are no pickle)."""
+    match = re.search(r"GLOBAL ([\w.]+)", str(error))
+    return match.group(1) if match else None
+
+
+def _load_failure(error: BaseException) -> str:
+    """The line of a ``torch.load`` error that says what was wrong (torch's weights-only errors
+    open with a paragraph of advice)."""
+    text = str(error).strip()
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1].strip()
+    return text.splitlines()[0] if text else type(error).__name__
+
+
+def unsafe_checkpoint(where: str, error: BaseException) -> UnsafeCheckpoint:
+    """The one-line refusal for ``where`` (a path, prefixed by its option) from a load's error."""
+    return UnsafeCheckpoint(
+        f"{where}: refused to open: it needs unpickling of {refused_type(error)}, which could run code "
+        f"(checkpoints of this project hold tensors and plain values only); only for a file you wrote "
+        f"yourself with an older mirage-gsd: python -m mirage_gsd {TRUST_FLAG} <command> ... "
+        f"(or {TRUST_ENV}=1)"
+    )
+
+
+def read_checkpoint(path: PathLike, option: str | None = None, trust: bool | None = None) -> dict:
     """A Lightning checkpoint as a dict (on the CPU), or a ``ValueError`` naming the file.
+
+    Loaded with ``torch.load(weights_only=True)``: tensors, plain Python values and the classes a
+    module registered with ``torch.serialization.add_safe_globals`` (the project's own, see
+    :mod:`mirage_gsd.lora`), never an arbitrary object: a file that needs more raises
+    :class:`UnsafeCheckpoint` and nothing in it runs. ``trust`` (default: :func:`trust_checkpoints`)
+    lifts that for a file the user wrote themselves.
 
     A missing, truncated or foreign file fails inside ``torch.load`` with whatever the unpickler
     met first (``invalid load key``, ``invalid literal for int()``, a zip error); the message here
@@ -222,14 +272,35 @@ def read_checkpoint(path: PathLike, option: str | None = None) -> dict:
     where = f"{option}: {path}" if option else str(path)
     if not path.is_file():
         raise ValueError(f"{where}: no such checkpoint file")
+    trusted = trust_checkpoints() if trust is None else trust
     try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+        checkpoint = torch.load(path, map_location="cpu", weights_only=not trusted)
     except Exception as error:  # noqa: BLE001 - any failure to unpickle means "not a checkpoint"
-        detail = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise ValueError(f"{where}: not a readable checkpoint ({detail[:120]})") from None
+        if not trusted and refused_type(error) is not None:
+            raise unsafe_checkpoint(where, error) from None
+        raise ValueError(f"{where}: not a readable checkpoint ({_load_failure(error)[:120]})") from None
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise ValueError(f"{where}: not a Lightning checkpoint (no 'state_dict')")
     return checkpoint
+
+
+def plain_values(value):
+    """``value`` as plain Python (dicts, lists, str, numbers, bool, None): dataclasses and
+    namespaces (anything with ``as_dict``) become dicts, paths strings, tuples lists. What the
+    project writes into a checkpoint goes through this, so ``weights_only`` reads it back."""
+    import dataclasses
+
+    if hasattr(value, "as_dict") and callable(value.as_dict):  # jsonargparse.Namespace
+        return plain_values(value.as_dict())
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return plain_values(dataclasses.asdict(value))
+    if isinstance(value, dict):
+        return {key: plain_values(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain_values(item) for item in value]
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    return value
 
 
 def check_writable_folder(folder: str | os.PathLike, option: str) -> Path:

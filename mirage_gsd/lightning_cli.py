@@ -31,7 +31,7 @@ from lightning.pytorch.utilities import rank_zero_info
 
 from mirage_gsd.console import install_noise_filters, progress_metrics, verbose
 from mirage_gsd.data.datamodule import MirageDataModule
-from mirage_gsd.io import check_writable_folder, read_checkpoint
+from mirage_gsd.io import check_writable_folder, plain_values, read_checkpoint, trust_checkpoints, unsafe_checkpoint
 from mirage_gsd.lora import LoRASettings
 from mirage_gsd.losses import GSDLoss
 from mirage_gsd.module import GSDModule
@@ -54,7 +54,7 @@ class FinalCheckpoint(Callback):
 
     def _save(self, trainer) -> None:
         path = Path(trainer.default_root_dir) / "checkpoints" / "final.ckpt"
-        trainer.save_checkpoint(path)
+        trainer.save_checkpoint(path, weights_only=False)  # the full state: fit resumes from it exactly
         rank_zero_info(f"saved {path}")
 
     def on_fit_end(self, trainer, pl_module) -> None:
@@ -87,23 +87,10 @@ class BadDataReport(Callback):
 # --- checkpoint vs config ------------------------------------------------------------------------
 
 
-def _plain(value: Any) -> Any:
-    """jsonargparse Namespaces and dataclasses as plain dicts, for comparing and reporting."""
-    if isinstance(value, Namespace):
-        return _plain(value.as_dict())
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return dataclasses.asdict(value)
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
-
-
 def _normalized(key: str, value: Any) -> Any:
     """A fixed model option in one form: LoRA settings with their defaults filled in, the base
     model's path as a checkpoint records it."""
-    value = _plain(value)
+    value = plain_values(value)
     if key == "lora":
         return dataclasses.asdict(LoRASettings(**(value or {})))
     if key == "backbone_args":
@@ -116,7 +103,7 @@ def _normalized(key: str, value: Any) -> Any:
 
 def _loss_shape(config: Any) -> dict:
     """``class_path`` and the gate-shaping options of a loss config (None = the default GSDLoss)."""
-    config = _plain(config) or {}
+    config = plain_values(config) or {}
     class_path = config.get("class_path", DEFAULT_LOSS_CLASS)
     given = config.get("init_args") or {}
     shape = {"class_path": class_path}
@@ -153,9 +140,9 @@ def _reconcile_backbone_args(ckpt_path: str, saved_args: Any, given_args: Any, d
     if saved != given and given != default:
         _refuse(ckpt_path, *_first_difference(saved, given, "model.backbone_args"))
     if saved != given or (location is not None and location != saved_location):
-        merged = _plain(saved_args) or {}
+        merged = plain_values(saved_args) or {}
         if location is not None:
-            merged["pretrained"] = _plain(given_args)["pretrained"]
+            merged["pretrained"] = plain_values(given_args)["pretrained"]
         updates["backbone_args"] = merged
 
 
@@ -177,12 +164,12 @@ def reconcile_checkpoint(ckpt_path: str, hparams: dict, model: Namespace, defaul
         if saved == given:
             continue
         if given == _normalized(key, defaults.get(key)):
-            updates[key] = _plain(hparams[key])
+            updates[key] = plain_values(hparams[key])
             continue
         _refuse(ckpt_path, *_first_difference(saved, given, f"model.{key}"))
     if "loss" in hparams:
-        saved_loss = _plain(hparams["loss"])
-        given_loss = _plain(model.get("loss"))
+        saved_loss = plain_values(hparams["loss"])
+        given_loss = plain_values(model.get("loss"))
         if given_loss is None:  # the default config: the checkpoint's loss, weights and all
             if saved_loss is not None:
                 updates["loss"] = saved_loss
@@ -282,19 +269,43 @@ class MirageCLI(LightningCLI):
         subcommand = self.config.get("subcommand")
         if subcommand and self.model is not None:
             # the loss settings travel in the checkpoint: `test` rebuilds the gate the adapters were trained with
-            self.model.hparams["loss"] = _plain(self.config[subcommand].model.get("loss"))
+            self.model.hparams["loss"] = plain_values(self.config[subcommand].model.get("loss"))
+
+    def _restore_safely(self, run, **kwargs):
+        """Run a trainer method with Lightning's checkpoint restore limited to ``weights_only``
+        (tensors, plain values, the project's allow-listed classes) unless the user trusts the file;
+        a refusal there is the same one line as :func:`mirage_gsd.io.read_checkpoint`'s."""
+        import pickle
+
+        trusted = trust_checkpoints()
+        if kwargs.pop("weights_only", None) is False and not trusted:  # Lightning's own subcommand flag
+            raise ValueError("--weights_only=false: the opt-in for every checkpoint reader is "
+                             "python -m mirage_gsd --trust-checkpoint <command> ...")
+        try:
+            return run(**kwargs, weights_only=not trusted)
+        except pickle.UnpicklingError as error:
+            if trusted or not kwargs.get("ckpt_path"):
+                raise
+            raise unsafe_checkpoint(f"ckpt_path: {kwargs['ckpt_path']}", error) from None
+
+    def fit(self, model, datamodule=None, **kwargs):
+        """``trainer.fit``; a ``--ckpt_path`` to resume from is restored with ``weights_only``."""
+        return self._restore_safely(self.trainer.fit, model=model, datamodule=datamodule, **kwargs)
 
     def validate(self, model, datamodule=None, **kwargs):
         """``trainer.validate`` without Lightning's metric table (ours is printed), unless --verbose."""
-        return self.trainer.validate(model, datamodule=datamodule, **{**kwargs, "verbose": verbose()})
+        return self._restore_safely(self.trainer.validate, model=model, datamodule=datamodule,
+                                    **{**kwargs, "verbose": verbose()})
 
     def test(self, model, datamodule=None, **kwargs):
         """``trainer.test`` without Lightning's metric table (ours is printed), unless --verbose."""
-        return self.trainer.test(model, datamodule=datamodule, **{**kwargs, "verbose": verbose()})
+        return self._restore_safely(self.trainer.test, model=model, datamodule=datamodule,
+                                    **{**kwargs, "verbose": verbose()})
 
     def predict(self, model, datamodule=None, return_predictions=None, **kwargs):
         """``trainer.predict`` keeping no predictions in memory unless asked: the writer has the files."""
-        return self.trainer.predict(model, datamodule=datamodule, return_predictions=bool(return_predictions), **kwargs)
+        return self._restore_safely(self.trainer.predict, model=model, datamodule=datamodule,
+                                    return_predictions=bool(return_predictions), **kwargs)
 
 
 def run_lightning_cli(argv: list[str]) -> MirageCLI:

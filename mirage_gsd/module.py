@@ -26,6 +26,7 @@ from lightning.pytorch import LightningModule
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_only
 
 from mirage_gsd import geometry as G
+from mirage_gsd.io import plain_values
 from mirage_gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.losses import GSDLoss, autocast_disabled
 from mirage_gsd.metrics.mirage import BackgroundPreservation, DCSCCS
@@ -359,7 +360,10 @@ class GSDModule(LightningModule):
     # --- small checkpoints -------------------------------------------------------------------
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        """Keep only trained tensors (adapters, gate, finetuned group); the base is in the config."""
+        """Keep only trained tensors (adapters, gate, finetuned group); the base is in the config.
+        Hyper-parameters are stored as plain values, so the file opens with ``weights_only``."""
+        if "hyper_parameters" in checkpoint:
+            checkpoint["hyper_parameters"] = plain_values(dict(checkpoint["hyper_parameters"]))
         trained = {name for name, p in self.named_parameters() if p.requires_grad}
         checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items() if k in trained}
         checkpoint["mirage_gsd"] = {"backbone": self.backbone_name, "finetune": self.finetune, "trained_keys": len(trained),

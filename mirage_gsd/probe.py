@@ -188,35 +188,14 @@ def read_models(path: Path | str) -> list[ModelEntry]:
 
 
 def _checkpoint_model(entry: ModelEntry, device: str):
-    """Rebuild a GSDModule from its checkpoint's hyper-parameters, load its trained tensors, pick one net."""
-    import torch
-
-    from mirage_gsd.module import GSDModule
+    """The student or teacher of a GSD checkpoint, through the one loader (:func:`mirage_gsd.export.load_module`)."""
+    from mirage_gsd.export import load_module
 
     try:
-        checkpoint = torch.load(entry.path, map_location="cpu", weights_only=False)
-    except Exception as err:  # noqa: BLE001 - a garbage file fails anywhere in the unpickler (e.g. "invalid literal for int()")
-        raise ProbeError(entry.path, f"cannot read the checkpoint ({str(err).strip()[:120] or type(err).__name__})") from None
-    hparams = checkpoint.get("hyper_parameters") if isinstance(checkpoint, dict) else None
-    if not isinstance(hparams, dict):
-        raise ProbeError(entry.path, "no 'hyper_parameters' in the checkpoint: was it written by GSDModule?")
-    # LightningCLI adds its own keys (e.g. _instantiator); keep what GSDModule takes
-    accepted = set(inspect.signature(GSDModule.__init__).parameters) - {"self"}
-    kwargs = {key: value for key, value in hparams.items() if key in accepted}
-    if entry.args:
-        kwargs["backbone_args"] = {**(kwargs.get("backbone_args") or {}), **entry.args}
-    module = GSDModule(**kwargs)
-    # the loss is not needed to predict, and its gate's shape follows a loss config the checkpoint does not keep
-    state = {key: value for key, value in checkpoint.get("state_dict", {}).items() if not key.startswith("loss.")}
-    trained = {name for name, p in module.named_parameters() if p.requires_grad and not name.startswith("loss.")}
-    missing = trained - set(state)
-    if missing:
-        raise ProbeError(entry.path, f"{len(missing)} trained tensors missing (e.g. {sorted(missing)[:2]}); "
-                                     f"does it belong to backbone {kwargs.get('backbone')!r}?")
-    result = module.load_state_dict(state, strict=False)
-    if result.unexpected_keys:
-        raise ProbeError(entry.path, f"{len(result.unexpected_keys)} tensors do not fit the rebuilt model "
-                                     f"(e.g. {result.unexpected_keys[:2]})")
+        module = load_module(entry.path, backbone_args=entry.args or None)
+    except (KeyError, ValueError) as err:
+        text = " ".join(str(err.args[0] if isinstance(err, KeyError) and err.args else err).split())
+        raise ProbeError(entry.path, text.removeprefix(f"{entry.path}: ")) from None
     # move the whole module: a LoRA teacher runs the student's weights without registering them
     module.to(device).eval()
     return module.student if entry.who == "student" else module.teacher
@@ -657,17 +636,13 @@ def add_probe_parser(sub) -> None:
 def _run_probe_command(args) -> int:
     threads = set_threads(args.threads)
     from rich.console import Console
-    from rich.markup import escape
 
     console = Console(stderr=True)
-    try:
-        console.print(f"threads: {threads}", highlight=False)
-        result = run_probe(args.manifest, args.models, args.out, split=args.split, baseline=args.baseline,
-                           device=args.device, size=tuple(args.size), batch_size=args.batch_size,
-                           panels=args.panels, console=console)
-    except (OSError, ValueError) as err:
-        console.print(f"[red]error[/red] {escape(str(err))}")
-        return 2
+    console.print(f"threads: {threads}", highlight=False)
+    # a bad input (a file, a refused checkpoint) reaches the CLI's one-line error, exit 2
+    result = run_probe(args.manifest, args.models, args.out, split=args.split, baseline=args.baseline,
+                       device=args.device, size=tuple(args.size), batch_size=args.batch_size,
+                       panels=args.panels, console=console)
     console.print(f"wrote {args.out / 'table.md'}, table.csv, scores.json and plots", highlight=False)
     return 0 if all(m["n"] > 0 for m in result["models"]) else 1
 

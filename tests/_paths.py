@@ -37,8 +37,8 @@ def run_cli(args: list[str]) -> None:
 
 def save_trained_checkpoint(module, ckpt: Path, seed: int = 1) -> Path:
     """``module`` with random non-zero LoRA B matrices (zero at init: the student would equal the
-    teacher), saved as ``fit`` through the CLI saves it: LoRA settings as a plain dict, since
-    LightningCLI reads ``--ckpt_path`` hyper-parameters with ``weights_only=True``."""
+    teacher), saved as ``fit`` saves it (GSDModule stores its hyper-parameters as plain values:
+    the LoRASettings given here come back as a dict under ``weights_only=True``)."""
     import torch
     from lightning.pytorch import Trainer
 
@@ -51,7 +51,4 @@ def save_trained_checkpoint(module, ckpt: Path, seed: int = 1) -> Path:
                       enable_model_summary=False)
     trainer.strategy.connect(module)
     trainer.save_checkpoint(ckpt)
-    checkpoint = torch.load(ckpt, map_location="cpu", weights_only=False)
-    checkpoint["hyper_parameters"]["lora"] = vars(checkpoint["hyper_parameters"]["lora"])
-    torch.save(checkpoint, ckpt)
     return ckpt

@@ -78,7 +78,7 @@ def run_module(args: list[str], timeout: float = 300) -> subprocess.CompletedPro
 
 def trained_tensors(checkpoint: Path) -> dict[str, torch.Tensor]:
     """The adapters and gate a checkpoint holds."""
-    return torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
+    return torch.load(checkpoint, map_location="cpu", weights_only=True)["state_dict"]
 
 
 def assert_same_tensors(first: dict[str, torch.Tensor], second: dict[str, torch.Tensor]) -> None:

@@ -33,7 +33,7 @@ def _refused(args: list[str], capsys) -> str:
 
 def test_the_loss_settings_travel_in_the_checkpoint(gate16):
     _, _, checkpoint = gate16
-    saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    saved = torch.load(checkpoint, map_location="cpu", weights_only=True)
     assert saved["hyper_parameters"]["loss"]["init_args"]["gate_hidden"] == 16
     assert saved["state_dict"]["loss.gate.net.0.weight"].shape[0] == 16
 

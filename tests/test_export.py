@@ -201,7 +201,7 @@ def _fit_test_export(clone: Path, backbone: str) -> dict:
     run_cli(["test", "--config", f"{backbone}.yaml", "--ckpt_path", str(final)])
 
     # one AdamW step barely moves lora_B: make the merge matter before exporting
-    checkpoint = torch.load(final, map_location="cpu", weights_only=False)
+    checkpoint = torch.load(final, map_location="cpu", weights_only=True)
     generator = torch.Generator().manual_seed(3)
     for key, value in checkpoint["state_dict"].items():
         if ".lora_B." in key:

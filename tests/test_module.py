@@ -48,7 +48,7 @@ def test_fit_fast_dev_run_then_test_from_its_checkpoint(tiny_setup):
     run_cli(["fit", "--config", str(config), "--trainer.fast_dev_run=true"])
     final = root / "runs" / "checkpoints" / "final.ckpt"
     assert final.exists()
-    checkpoint = torch.load(final, map_location="cpu", weights_only=False)
+    checkpoint = torch.load(final, map_location="cpu", weights_only=True)
     keys = list(checkpoint["state_dict"])
     assert keys and all(is_lora_parameter(k) or k.startswith("loss.gate.") for k in keys)
     assert any(k.startswith("loss.gate.") for k in keys) and any(is_lora_parameter(k) for k in keys)

@@ -76,7 +76,7 @@ def test_export_and_probe_name_a_garbage_checkpoint(folder, capsys, name):
     assert stop.value.code == 2
     # probe prints its own error through rich, which wraps at the console width: compare unwrapped
     err = " ".join(capsys.readouterr().err.split())
-    assert "Traceback" not in err and f"{name}: cannot read the checkpoint" in err
+    assert "Traceback" not in err and f"{name}: not a readable checkpoint" in err
 
 
 def test_verbose_shows_the_traceback(folder, monkeypatch):
