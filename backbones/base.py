@@ -8,9 +8,11 @@ that it runs batched on whatever device the images are on.
 
 from __future__ import annotations
 
-from typing import ClassVar, Iterator, Literal
+import contextlib
+from typing import Any, Callable, ClassVar, Iterator, Literal
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -36,6 +38,35 @@ class DepthBackbone(nn.Module):
     def forward(self, images: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
         """``images`` (B, 3, H, W) in [0, 1] -> prediction (B, 1, h, w)."""
         raise NotImplementedError
+
+    @torch.no_grad()
+    def infer(self, images: torch.Tensor, network: Callable[[torch.Tensor], torch.Tensor] | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inference on photos: ``images`` (B, 3, H, W) in [0, 1] at their own size ->
+        ``(depth, native)``: ``depth`` (B, 1, H, W) post-processed back to the photos' size the way
+        the model's library pipeline does it, ``native`` (B, 1, h, w) the network's output at its
+        processing size (what a second-order map is taken on).
+
+        ``network`` runs in place of this adapter's ``forward`` (a teacher: this very adapter with
+        its LoRA off, or its frozen copy). The default resizes a prediction of another size
+        bilinearly (then ``native`` is that resized map); adapters whose library post-processes
+        differently override this.
+        """
+        depth = (network or self)(images)
+        if tuple(depth.shape[-2:]) != tuple(images.shape[-2:]):  # a fixed output size
+            depth = F.interpolate(depth, size=images.shape[-2:], mode="bilinear", align_corners=False)
+        return depth, depth
+
+    @contextlib.contextmanager
+    def _setting(self, name: str, value: Any) -> Iterator[None]:
+        """This adapter's attribute ``name`` set to ``value`` inside the block (its own post-processing
+        switch, e.g. a native-size output for :meth:`infer`)."""
+        saved = getattr(self, name)
+        setattr(self, name, value)
+        try:
+            yield
+        finally:
+            setattr(self, name, saved)
 
     def encoder_parameters(self) -> Iterator[nn.Parameter]:  # pragma: no cover - abstract
         raise NotImplementedError

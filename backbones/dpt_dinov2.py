@@ -275,6 +275,17 @@ class DPTDinoV2(DepthBackbone):
             prediction = F.interpolate(prediction, size=images.shape[-2:], mode="bilinear", align_corners=False)
         return prediction
 
+    @torch.no_grad()
+    def infer(self, images: torch.Tensor, network=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """As transformers' ``post_process_depth_estimation``: the prediction at the processing size,
+        resized to the photo's bicubically (the bilinear resize of :meth:`forward`, kept for
+        training, differs by up to 2.5e-3 relative)."""
+        if not self.resize_output:
+            return super().infer(images, network)
+        with self._setting("resize_output", False):
+            native = (network or self)(images)
+        return F.interpolate(native, size=images.shape[-2:], mode="bicubic", align_corners=False), native
+
     def save_pretrained(self, path: str) -> None:
         """The transformers folder plus ``preprocessor_config.json`` with this adapter's input size,
         so ``AutoImageProcessor`` loads it and a reload processes at the same size."""

@@ -528,6 +528,16 @@ class UNetDiffusion(DepthBackbone):
             depth = F.interpolate(depth, size=target, mode="bilinear", align_corners=False)
         return depth
 
+    @torch.no_grad()
+    def infer(self, images: torch.Tensor, network=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """As diffusers' Marigold pipeline: the prediction at the processing size, resized to the
+        photo's bilinearly."""
+        if self.output_size != "input":
+            return super().infer(images, network)
+        with self._setting("output_size", "native"):
+            native = (network or self)(images)
+        return F.interpolate(native, size=images.shape[-2:], mode="bilinear", align_corners=False), native
+
     # ---------------------------------------------------------------- contract
     @property
     def prediction_size(self) -> tuple[int, int] | None:

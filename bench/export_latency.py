@@ -30,7 +30,7 @@ import torch
 
 from backbones.dpt_dinov2 import ARCHITECTURES
 from mirage_gsd.threads import add_threads_argument, set_threads
-from mirage_gsd.lora import LoRASettings, apply_lora, merge_lora
+from mirage_gsd.gsd.lora import LoRASettings, apply_lora, merge_lora
 from mirage_gsd.registry import create_backbone
 
 # name -> (backbone, adapter kwargs, input (H, W))

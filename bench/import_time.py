@@ -3,7 +3,7 @@
 Each import runs in a fresh interpreter, alternating ``import torch`` and each module, ``--runs``
 times; prints the median wall time of each, the ratio to torch, and the slowest packages that
 ``python -X importtime`` sees under each module beyond torch (so a new heavy import shows its name).
-Run: .venv/bin/python bench/import_time.py [--runs 5] [--modules mirage_gsd.scoring mirage_gsd.cli]
+Run: .venv/bin/python bench/import_time.py [--runs 5] [--modules mirage_gsd.benchmark.scoring mirage_gsd.cli]
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def heaviest_beyond_torch(module: str, top: int = 5) -> list[tuple[str, float]]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=5)
-    parser.add_argument("--modules", nargs="+", default=["mirage_gsd.scoring"])
+    parser.add_argument("--modules", nargs="+", default=["mirage_gsd.benchmark.scoring"])
     args = parser.parse_args()
     print(f"threads: OMP_NUM_THREADS={_env()['OMP_NUM_THREADS']} (imports only); {args.runs} runs each, fresh interpreters")
     times: dict[str, list[float]] = {name: [] for name in ["torch", *args.modules]}

@@ -25,8 +25,8 @@ import contextlib
 import torch
 
 from backbones.dpt_dinov2 import ARCHITECTURES, PRETRAINED_INPUT_SIZE
-from mirage_gsd.lora import LoRASettings
-from mirage_gsd.module import GSDModule
+from mirage_gsd.gsd.lora import LoRASettings
+from mirage_gsd.gsd.module import GSDModule
 from mirage_gsd.threads import add_threads_argument, set_threads
 
 GIB = 2**30

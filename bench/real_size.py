@@ -69,7 +69,7 @@ def write_data(folder: Path, size: tuple[int, int], scenes: int = 2) -> tuple[Pa
     import cv2
     import numpy as np
 
-    from mirage_gsd.data.instances import make_instances, write_manifest
+    from mirage_gsd.benchmark.instances import make_instances, write_manifest
 
     h, w = size
     images, negatives = folder / "scenes", folder / "negatives"
@@ -98,10 +98,10 @@ def run_one(name: str, size: tuple[int, int], batch: int, work: Path, view_backw
     import yaml
     from lightning.pytorch.callbacks import Callback
 
-    from mirage_gsd.data.datamodule import MirageDataModule
-    from mirage_gsd.export import export_checkpoint
-    from mirage_gsd.lightning_cli import FinalCheckpoint, MirageCLI
-    from mirage_gsd.module import GSDModule
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
+    from mirage_gsd.inference.export import export_checkpoint
+    from mirage_gsd.experiments.lightning_cli import FinalCheckpoint, MirageCLI
+    from mirage_gsd.gsd.module import GSDModule
     from mirage_gsd.registry import create_backbone
 
     class StepTimer(Callback):

@@ -15,9 +15,9 @@ import numpy as np
 import torch
 
 from mirage_gsd.threads import add_threads_argument, set_threads
-from mirage_gsd.annotations import Scene, Surface
+from mirage_gsd.benchmark.annotations import Scene, Surface
 from mirage_gsd.metrics.mirage import DCSCCS
-from mirage_gsd.scoring import instance_views
+from mirage_gsd.benchmark.scoring import instance_views
 
 H, W = 518, 686
 

@@ -28,7 +28,7 @@ model:
     bias: none
     include_attention: false
   loss:
-    class_path: mirage_gsd.losses.GSDLoss
+    class_path: mirage_gsd.gsd.losses.GSDLoss
     init_args:
       weights:
         curvature: 1.0      # a1

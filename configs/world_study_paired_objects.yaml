@@ -5,7 +5,7 @@ data:
   paired_twins: true
 model:
   loss:
-    class_path: mirage_gsd.losses.GSDLoss
+    class_path: mirage_gsd.gsd.losses.GSDLoss
     init_args:
       mode: gsd
       weights:

@@ -146,3 +146,10 @@ def progress_metrics(metrics: dict) -> dict[str, str]:
             continue
         shown[score_label(key) if key in LABELS else key] = format_score(key, number) if key in LABELS else f"{number:.3f}"
     return shown
+
+
+def relative_change(student: float, teacher: float) -> float:
+    """Percent change of the student against the teacher (negative = lower)."""
+    if not math.isfinite(student) or not math.isfinite(teacher) or teacher == 0:
+        return float("nan")
+    return 100.0 * (student - teacher) / abs(teacher)

@@ -121,12 +121,20 @@ def masked_count(mask: torch.Tensor) -> torch.Tensor:
     return _as_bool(mask).flatten(1).sum(1)
 
 
-def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of ``x`` over ``mask`` per sample, 0 where the mask is empty: (B, 1, H, W) -> (B,)."""
-    check_map(x, "x")
-    check_map(mask, "mask")
-    weight = _as_bool(mask).to(x.dtype).flatten(1)
-    return (x.flatten(1) * weight).sum(1) / weight.sum(1).clamp_min(1.0)
+def masked_mean(x: torch.Tensor, mask: torch.Tensor, empty: float = 0.0) -> torch.Tensor:
+    """Mean of ``x`` over ``mask`` per sample: (B, ...) -> (B,); ``empty`` where the mask is empty.
+
+    The one masked mean: losses keep the default 0 (an empty region adds nothing), metrics pass
+    ``empty=float("nan")`` (an empty region has no value). Values outside the mask never reach the
+    sum, not even a NaN or inf there.
+    """
+    if x.shape[0] != mask.shape[0] or x[0].numel() != mask[0].numel():
+        raise ValueError(f"mask must have the shape of x {tuple(x.shape)}, got {tuple(mask.shape)}")
+    inside = _as_bool(mask).flatten(1)
+    total = torch.where(inside, x.flatten(1), torch.zeros((), dtype=x.dtype, device=x.device)).sum(1)
+    count = inside.sum(1)
+    mean = total / count.clamp_min(1).to(x.dtype)
+    return mean if empty == 0.0 else torch.where(count > 0, mean, torch.full_like(mean, empty))
 
 
 def masked_std(x: torch.Tensor, mask: torch.Tensor, mean: torch.Tensor | None = None) -> torch.Tensor:

@@ -42,14 +42,14 @@ def test_score_prints_its_thread_count(capsys):
 
 def test_importing_the_scoring_code_leaves_torchmetrics_transformers_and_matplotlib_out():
     # torchmetrics' text/audio/plot modules pulled in transformers and matplotlib: 2x torch's import time
-    code = "import sys, mirage_gsd.scoring; print(sorted(m for m in ('torchmetrics', 'transformers', 'matplotlib') if m in sys.modules))"
+    code = "import sys, mirage_gsd.benchmark.scoring; print(sorted(m for m in ('torchmetrics', 'transformers', 'matplotlib') if m in sys.modules))"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "[]", done.stdout
 
 
-def test_metric_classes_still_load_from_the_functional_module():
-    from mirage_gsd.metrics import mirage, mirage_metric
+def test_metric_classes_and_functionals_share_one_pair():
+    from mirage_gsd.metrics import functional, mirage
 
-    assert mirage.DCSCCS is mirage_metric.DCSCCS and mirage.BackgroundPreservation is mirage_metric.BackgroundPreservation
-    with pytest.raises(AttributeError):
-        mirage.NoSuchMetric  # noqa: B018 - the lazy lookup must not swallow typos
+    # the classes' module names the functionals it aggregates with: one implementation, two doors
+    assert mirage.dcs_ccs is functional.dcs_ccs and mirage.instance_dcs_ccs is functional.instance_dcs_ccs
+    assert not hasattr(functional, "DCSCCS")  # the functional half never loads torchmetrics

@@ -2,7 +2,7 @@
 # Overlay on a recipe: python -m mirage_gsd fit --config configs/dav2_large_gsd.yaml --config configs/ablations/no_nkp.yaml
 model:
   loss:
-    class_path: mirage_gsd.losses.GSDLoss
+    class_path: mirage_gsd.gsd.losses.GSDLoss
     init_args:
       mode: gsd
       weights:

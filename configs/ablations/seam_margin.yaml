@@ -3,7 +3,7 @@
 # Overlay on a recipe: python -m mirage_gsd fit --config configs/quickstart.yaml --config configs/ablations/seam_margin.yaml
 model:
   loss:
-    class_path: mirage_gsd.losses.GSDLoss
+    class_path: mirage_gsd.gsd.losses.GSDLoss
     init_args:
       mode: gsd
       seam_margin: 1

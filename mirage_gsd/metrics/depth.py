@@ -30,6 +30,8 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
+from mirage_gsd import geometry as G
+
 __all__ = [
     "ALIGNMENTS",
     "DEPTH_METRIC_NAMES",
@@ -76,12 +78,9 @@ def _check_mask(name: str, mask: Tensor, like: Tensor) -> None:
 
 
 def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
-    """Mean of ``values`` over ``mask`` per sample: ``(B, ...)`` -> ``(B,)``; NaN where empty."""
-    flat_mask = mask.flatten(1)
-    flat = torch.where(flat_mask, values.flatten(1), torch.zeros((), dtype=values.dtype, device=values.device))
-    count = flat_mask.sum(1)
-    mean = flat.sum(1) / count.clamp_min(1).to(values.dtype)
-    return torch.where(count > 0, mean, torch.full_like(mean, float("nan")))
+    """Mean of ``values`` over ``mask`` per sample: ``(B, ...)`` -> ``(B,)``; NaN where empty
+    (:func:`mirage_gsd.geometry.masked_mean` with a metric's empty value)."""
+    return G.masked_mean(values, mask, empty=float("nan"))
 
 
 def masked_median(values: Tensor, mask: Tensor) -> Tensor:

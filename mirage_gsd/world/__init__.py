@@ -10,9 +10,9 @@ painted objects real) and its flat control (the paintings removed). Same file fo
 One file per seam, imports flowing one way: ``camera`` -> ``materials`` -> ``primitives`` (ray
 casting) -> ``rendering`` (light, shading, shadows) -> ``layouts`` (settings, objects) -> ``paint``
 (paintings and their cues) -> ``scenes`` (painted scenes, twins, negatives, crop views) ->
-``writer`` (the dataset on disk, the ``world`` command). Built on them: ``views`` (full and crop
-views like a photo's), ``teacher`` (the small depth teacher trained on real objects only) and
-``report`` (ground-truth checks of a teacher and its student).
+``writer`` (the dataset on disk); ``views`` (full and crop views like a photo's). The package is
+the generator alone (numpy and OpenCV): the world teacher, its report and the study that use it
+are experiments (:mod:`mirage_gsd.experiments`), the ``world`` command is the CLI's.
 """
 
 from mirage_gsd.world.camera import Camera
@@ -20,8 +20,8 @@ from mirage_gsd.world.layouts import HOLE_KINDS, OBJECT_KINDS
 from mirage_gsd.world.paint import SHADOW_MODES, PaintCue
 from mirage_gsd.world.scenes import (DEFAULT_SIZE, GENERATOR_VERSION, WorldNegative, WorldScene, make_negative,
                                      make_scene, render_view)
-from mirage_gsd.world.writer import add_world_arguments, generate_world, run_world, world_main, write_negative, write_scene
+from mirage_gsd.world.writer import generate_world, write_negative, write_scene
 
 __all__ = ["Camera", "DEFAULT_SIZE", "GENERATOR_VERSION", "HOLE_KINDS", "OBJECT_KINDS", "PaintCue", "SHADOW_MODES",
-           "WorldNegative", "WorldScene", "add_world_arguments", "generate_world", "make_negative", "make_scene",
-           "render_view", "run_world", "world_main", "write_negative", "write_scene"]
+           "WorldNegative", "WorldScene", "generate_world", "make_negative", "make_scene", "render_view",
+           "write_negative", "write_scene"]

@@ -1,4 +1,4 @@
-"""Writing a Mirage World to disk (:func:`generate_world`) and the ``world`` command.
+"""Writing a Mirage World to disk (:func:`generate_world`; the ``world`` command calls it).
 
 Output layout of :func:`generate_world` (keys zero-padded: ``00000``)::
 
@@ -23,19 +23,17 @@ the positions the scoring protocol samples ``D_full`` at.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
 
-from mirage_gsd.world.paint import PaintCue, SHADOW_MODES
+from mirage_gsd.world.paint import PaintCue
 from mirage_gsd.world.scenes import (DEFAULT_SIZE, GENERATOR_VERSION, NEGATIVE_STREAM, SCENE_STREAM,
     WorldNegative, WorldScene, make_negative, make_scene)
 
@@ -175,37 +173,3 @@ def generate_world(out: Path, scenes: int, seed: int, size: tuple[int, int] = DE
             "mean_attempts": round(float(np.mean([r["attempts"] for r in results])), 3) if results else None}
 
 
-def add_world_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    defaults = PaintCue()
-    parser.add_argument("--out", type=Path, required=True, help="folder to write the world into")
-    parser.add_argument("--scenes", type=int, default=2000, help="painted scenes (each with twin and flat)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--negatives", type=int, default=None, help="real-object scenes (default: scenes / 4)")
-    parser.add_argument("--size", type=int, nargs=2, default=list(DEFAULT_SIZE), metavar=("H", "W"))
-    parser.add_argument("--workers", type=int, default=1, help="processes (bytes do not depend on it)")
-    parser.add_argument("--nested-share", type=float, default=0.15)
-    parser.add_argument("--two-surface-share", type=float, default=0.2)
-    parser.add_argument("--cue-texture", type=float, default=defaults.texture_through)
-    parser.add_argument("--cue-border", type=float, default=defaults.border_px)
-    parser.add_argument("--cue-shadow", choices=SHADOW_MODES, default=defaults.shadow)
-    parser.add_argument("--cue-posterize", type=int, default=defaults.posterize)
-    parser.add_argument("--cue-contrast", type=float, default=defaults.contrast)
-    parser.add_argument("--cue-grain", type=float, default=defaults.grain)
-    parser.add_argument("--no-progress", action="store_true")
-    return parser
-
-
-def run_world(args: argparse.Namespace) -> dict:
-    cue = PaintCue(texture_through=args.cue_texture, border_px=args.cue_border, shadow=args.cue_shadow,
-                   posterize=args.cue_posterize, contrast=args.cue_contrast, grain=args.cue_grain)
-    summary = generate_world(args.out, args.scenes, args.seed, tuple(args.size), args.negatives, cue=cue,
-                             nested_share=args.nested_share, two_surface_share=args.two_surface_share,
-                             workers=args.workers, progress=not args.no_progress)
-    print(f"mirage world: {summary['counts']['scenes']} scenes + {summary['counts']['negatives']} negatives "
-          f"in {summary['elapsed_s']:.1f} s ({summary['items_per_s']} /s) -> {summary['out']}")
-    return summary
-
-
-def world_main(argv: Sequence[str] | None = None) -> dict:
-    parser = add_world_arguments(argparse.ArgumentParser(prog="mirage-gsd world", description=__doc__.split("\n")[0]))
-    return run_world(parser.parse_args(argv))

@@ -1,0 +1,391 @@
+"""Every command that is not a LightningCLI subcommand, registered one way: ``add_<name>(sub)``
+defines the flags and sets ``handler``; the handler turns the parsed flags into a call of a typed
+library function. Nothing here imports torch at module level, so ``--help`` stays fast; each
+handler imports what it runs.
+
+A handler returns the exit status; a user error (a missing file, a refused checkpoint) is raised
+and printed by :func:`mirage_gsd.cli.main.main` as one ``error: ...`` line, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from mirage_gsd.threads import add_threads_argument, set_threads
+
+#: the demo's and the study's world: native renders twice the quickstart's 96x128 views
+WORLD_SIZE = (192, 256)
+DEFAULT_PROBE_SIZE = (480, 640)
+DEFAULT_EXPORT_PROBE_SIZE = (64, 96)
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _deprecated(old: str, new: str):
+    """An ``argparse`` action for a flag's old spelling: stores into ``new``'s destination and
+    prints one deprecation line."""
+
+    class Deprecated(argparse.Action):
+        def __call__(self, parser, namespace, values, option_string=None):
+            print(f"note: {old} is deprecated, use {new}", file=sys.stderr)
+            setattr(namespace, self.dest, values)
+
+    return Deprecated
+
+
+# --- benchmark -------------------------------------------------------------------------------
+
+
+def add_instances(sub) -> None:
+    p = sub.add_parser(
+        "instances",
+        help="make the benchmark manifest: 4 context-restricted crops per scene + the scene-level split",
+        description="Read a folder of 3D-Mirage scenes (LabelMe JSON + images) and write instances.jsonl.",
+    )
+    p.add_argument("--root", required=True, type=Path, help="folder of <name>.json + <name>.jpg|png")
+    p.add_argument("--out", type=Path, default=None, help="manifest path (default: ROOT/instances.jsonl)")
+    p.add_argument("--seed", type=int, default=1337, help="split and crop seed (1337 = released protocol)")
+    p.add_argument("--crops", type=int, default=4, help="crops per scene")
+    p.add_argument("--min-coverage", type=float, default=0.4, help="minimum ROI share of each crop's area")
+    p.add_argument("--test-share", type=float, default=0.10, help="share of scenes in the test split")
+    p.add_argument("--val-share", type=float, default=0.0, help="share of scenes in the val split (after test)")
+    p.set_defaults(handler=_run_instances)
+
+
+def _run_instances(args) -> int:
+    from mirage_gsd.benchmark.instances import write_instances
+
+    return write_instances(args.root, args.out, seed=args.seed, crops=args.crops, min_coverage=args.min_coverage,
+                           test_share=args.test_share, val_share=args.val_share)
+
+
+def add_score(sub) -> None:
+    p = sub.add_parser(
+        "score",
+        help="score saved predictions (full/<scene>.npy, crop/<id>.npy) against a manifest: DCS, CCS",
+        description=(
+            "Score a model that is not a plugin from saved predictions. Scores depend on the "
+            "prediction resolution (t is a sum over pixels): the JSON records each crop size."
+        ),
+    )
+    p.add_argument("--manifest", required=True, type=Path, help="instances.jsonl")
+    p.add_argument("--predictions", required=True, type=Path, help="folder with full/ and crop/ .npy files")
+    p.add_argument("--split", default="test", help="train | val | test | all (default: test)")
+    p.add_argument("--out", type=Path, default=None, help="write the scores as JSON here")
+    add_threads_argument(p)
+    p.set_defaults(handler=_run_score)
+
+
+def _run_score(args) -> int:
+    threads = set_threads(args.threads)  # before torch loads, so OpenMP reads its wait policy
+    from rich.console import Console
+    from rich.progress import track
+    from rich.table import Table
+
+    from mirage_gsd.benchmark.instances import read_manifest
+    from mirage_gsd.benchmark.scoring import SCORE_KEYS, score_predictions, write_report
+    from mirage_gsd.console import format_score, score_label
+
+    console = _console()
+    console.print(f"threads: {threads}", highlight=False)
+    records = read_manifest(args.manifest)
+    report = score_predictions(
+        records,
+        args.predictions,
+        split=args.split,
+        on_skip=lambda _id, reason: console.print(f"[yellow]skipped[/yellow] {_id}: {reason}", highlight=False),
+        progress=lambda items: track(items, description="scoring", console=console, transient=True),
+    )
+    table = Table(title=f"3D-Mirage scores ({args.split}, {report.n} instances, {len(report.skipped)} skipped)")
+    for key in SCORE_KEYS:  # CCS and its D terms x1e-4, as the paper prints them; --out keeps full precision
+        table.add_column(score_label(key, multiline=True), justify="right")
+    table.add_row(*(format_score(k, report.scores[k]) for k in SCORE_KEYS))
+    Console().print(table)
+    if args.out is not None:
+        write_report(report, args.out)
+        console.print(f"wrote {args.out}")
+    if report.n == 0:
+        console.print("[red]error[/red] no valid instance to score")
+        return 1
+    return 0
+
+
+def add_probe(sub) -> None:
+    p = sub.add_parser(
+        "probe",
+        help="evaluate a list of models (plugins, exports, checkpoints, saved predictions) on the same instances",
+        description="Probe several models on the same 3D-Mirage instances in one run. "
+                    "Writes OUT/table.md, table.csv, scores.json and plots.",
+    )
+    p.add_argument("--manifest", required=True, type=Path, help="instances.jsonl")
+    p.add_argument("--models", required=True, type=Path, help="models.yaml: a list of {name, kind, ...}")
+    p.add_argument("--split", default="test", help="train | val | test | all (default: test)")
+    p.add_argument("--out", type=Path, default=Path("probe"), help="output folder (default: ./probe); holds the cache")
+    p.add_argument("--baseline", default=None, help="model the relative change is measured against (default: the first)")
+    p.add_argument("--device", default="cpu", help="torch device for the models (default: cpu)")
+    p.add_argument("--size", type=int, nargs=2, default=list(DEFAULT_PROBE_SIZE), metavar=("H", "W"),
+                   help="processing size of both views (default: 480 640)")
+    p.add_argument("--batch-size", type=int, default=8, help="views per forward pass (default: 8)")
+    p.add_argument("--panels", type=int, default=3, help="instances drawn as baseline-vs-model panels (default: 3)")
+    add_threads_argument(p)
+    p.set_defaults(handler=_run_probe)
+
+
+def _run_probe(args) -> int:
+    threads = set_threads(args.threads)
+    from mirage_gsd.benchmark.probe import run_probe
+    from mirage_gsd.experiments.world_report import write_truth_predictions
+    from mirage_gsd.inference.checkpoint import checkpoint_network
+
+    console = _console()
+    console.print(f"threads: {threads}", highlight=False)
+    result = run_probe(args.manifest, args.models, args.out, split=args.split, baseline=args.baseline,
+                       device=args.device, size=tuple(args.size), batch_size=args.batch_size,
+                       panels=args.panels, console=console, load_checkpoint=checkpoint_network,
+                       write_truth=write_truth_predictions)
+    console.print(f"wrote {args.out / 'table.md'}, table.csv, scores.json and plots", highlight=False)
+    return 0 if all(m["n"] > 0 for m in result["models"]) else 1
+
+
+def add_plot(sub) -> None:
+    p = sub.add_parser(
+        "plot",
+        help="redraw the second-order space from saved scores, or draw boundary-mask figures of scenes",
+        description=("`plot --scores scores.json --out DIR` redraws the second-order space of a probe (or a "
+                     "`score --out` JSON); `plot --masks --root SCENES --out DIR` draws ROI, ring, guard, edge "
+                     "and seam of each scene for checking annotations."),
+    )
+    p.add_argument("--scores", type=Path, default=None, help="a probe scores.json or a `score --out` JSON")
+    p.add_argument("--masks", action="store_true", help="draw boundary masks of the scenes in --root")
+    p.add_argument("--root", type=Path, default=None, help="folder of 3D-Mirage scenes (with --masks)")
+    p.add_argument("--limit", type=int, default=None, help="at most this many scenes (with --masks)")
+    p.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="resize images first, as the loss sees them (e.g. 480 640; default: the image's size)")
+    p.add_argument("--predictions", type=Path, default=None,
+                   help="a predictions folder: its full/<scene>.npy splits the ring into edge and seam "
+                        "(default: the image luminance)")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.set_defaults(handler=_run_plot)
+
+
+def _run_plot(args) -> int:
+    from mirage_gsd.benchmark.probe import draw_mask_figures, scores_for_plot
+
+    console = _console()
+    if args.masks:
+        if args.root is None:
+            raise ValueError("plot --masks needs --root SCENES_DIR")
+        written = draw_mask_figures(args.root, args.out, args.limit, tuple(args.size) if args.size else None,
+                                    args.predictions, console)
+    else:
+        if args.scores is None:
+            raise ValueError("plot: give --scores scores.json, or --masks --root SCENES_DIR")
+        from mirage_gsd.benchmark.viz import plot_second_order_space
+
+        written = [args.out / "second_order_space.png"]
+        plot_second_order_space(scores_for_plot(args.scores), written[0])
+    console.print(f"wrote {len(written)} figure(s) to {args.out}", highlight=False)
+    return 0
+
+
+def add_backbones(sub) -> None:
+    p = sub.add_parser("backbones", help="list the registered backbone plugins (built-in and entry points)")
+    p.set_defaults(handler=_run_backbones)
+
+
+def _run_backbones(args) -> int:
+    from mirage_gsd.registry import ENTRY_POINT_GROUP, get_backbone_class, list_backbones
+
+    for name in list_backbones():
+        cls = get_backbone_class(name)
+        print(f"{name:<16} {cls.__module__}.{cls.__qualname__}  (default output: {getattr(cls, 'output', '?')})")
+    print(f"add one: an entry point in the '{ENTRY_POINT_GROUP}' group of your own distribution (docs/plugins.md)")
+    return 0
+
+
+# --- inference -------------------------------------------------------------------------------
+
+
+def add_export(sub) -> None:
+    p = sub.add_parser(
+        "export",
+        help="merge a trained LoRA into its backbone and save it as a plain transformers/diffusers model",
+        description=(
+            "Rebuild the model from the checkpoint's hyper-parameters (or --config), merge the adapter "
+            "and save the backbone with save_pretrained; DIR/mirage_export.json records the checks "
+            "(max |merged - unmerged| and max |reloaded - merged| on a seeded random batch), DIR/README.md "
+            "is a model card and DIR/adapter/ the adapter alone in peft's format."
+        ),
+    )
+    p.add_argument("--ckpt_path", dest="ckpt_path", type=Path, default=None,
+                   help="adapter checkpoint written by `fit` (the spelling `test`/`predict` use)")
+    p.add_argument("--ckpt", dest="ckpt_path", type=Path, action=_deprecated("--ckpt", "--ckpt_path"),
+                   help=argparse.SUPPRESS)
+    p.add_argument("--out", required=True, type=Path, help="folder to write the exported model to")
+    p.add_argument("--config", type=Path, default=None, help="LightningCLI YAML whose model section rebuilds the module")
+    p.add_argument("--pretrained", default=None,
+                   help="base model (folder or hub id) replacing the one the checkpoint names, e.g. after moving it")
+    p.add_argument("--probe-size", nargs=2, type=int, default=DEFAULT_EXPORT_PROBE_SIZE, metavar=("H", "W"),
+                   help=f"image size of the random check batch (default {DEFAULT_EXPORT_PROBE_SIZE[0]} "
+                        f"{DEFAULT_EXPORT_PROBE_SIZE[1]})")
+    p.set_defaults(handler=_run_export)
+
+
+def _run_export(args) -> int:
+    if args.ckpt_path is None:
+        raise ValueError("export: give the adapter checkpoint with --ckpt_path CKPT")
+    from mirage_gsd.inference.export import export_checkpoint
+
+    record = export_checkpoint(args.ckpt_path, args.out, args.config, probe_size=tuple(args.probe_size),
+                               pretrained=args.pretrained)
+    print(f"max |merged - unmerged| = {record['max_abs_diff']:.3g} (prediction scale {record['prediction_scale']:.3g})")
+    print(f"max |reloaded - merged| = {record['reload']['max_abs_diff']:.3g}")
+    print(f"exported {record['backbone']} ({record['prediction_type']}) to {args.out}")
+    return 0
+
+
+# --- Mirage World and the experiments --------------------------------------------------------
+
+
+def add_world(sub) -> None:
+    from mirage_gsd.world.paint import SHADOW_MODES, PaintCue
+    from mirage_gsd.world.scenes import DEFAULT_SIZE
+
+    defaults = PaintCue()
+    p = sub.add_parser(
+        "world",
+        help="render Mirage World: painted illusions, real twins, flat controls, negatives, ground truth",
+        description="Procedural street scenes where monocular depth hallucinates, in the 3D-Mirage layout. "
+                    "Writes the world only: `demo` and `world-study` also write instances.jsonl and train_twins/.",
+    )
+    p.add_argument("--out", type=Path, required=True, help="folder to write the world into")
+    p.add_argument("--scenes", type=int, default=2000, help="painted scenes (each with twin and flat)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--negatives", type=int, default=None, help="real-object scenes (default: scenes / 4)")
+    p.add_argument("--size", type=int, nargs=2, default=list(DEFAULT_SIZE), metavar=("H", "W"))
+    p.add_argument("--workers", type=int, default=1, help="processes (bytes do not depend on it)")
+    p.add_argument("--nested-share", type=float, default=0.15)
+    p.add_argument("--two-surface-share", type=float, default=0.2)
+    p.add_argument("--cue-texture", type=float, default=defaults.texture_through)
+    p.add_argument("--cue-border", type=float, default=defaults.border_px)
+    p.add_argument("--cue-shadow", choices=SHADOW_MODES, default=defaults.shadow)
+    p.add_argument("--cue-posterize", type=int, default=defaults.posterize)
+    p.add_argument("--cue-contrast", type=float, default=defaults.contrast)
+    p.add_argument("--cue-grain", type=float, default=defaults.grain)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(handler=_run_world)
+
+
+def _run_world(args) -> int:
+    from mirage_gsd.world import PaintCue, generate_world
+
+    cue = PaintCue(texture_through=args.cue_texture, border_px=args.cue_border, shadow=args.cue_shadow,
+                   posterize=args.cue_posterize, contrast=args.cue_contrast, grain=args.cue_grain)
+    summary = generate_world(args.out, args.scenes, args.seed, tuple(args.size), args.negatives, cue=cue,
+                             nested_share=args.nested_share, two_surface_share=args.two_surface_share,
+                             workers=args.workers, progress=not args.no_progress)
+    print(f"mirage world: {summary['counts']['scenes']} scenes + {summary['counts']['negatives']} negatives "
+          f"in {summary['elapsed_s']:.1f} s ({summary['items_per_s']} /s) -> {summary['out']}")
+    return 0
+
+
+def add_world_teacher(sub) -> None:
+    p = sub.add_parser(
+        "world-teacher",
+        help="train the small world teacher on real objects only (it then hallucinates on paint)",
+        description="Depth-supervised DPT-DINOv2 on Mirage World's negatives and train twins; saves a transformers folder.",
+    )
+    p.add_argument("--world", type=Path, required=True, help="a folder written by `world`")
+    p.add_argument("--out", type=Path, required=True, help="where to save the teacher (save_pretrained layout)")
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--input-size", type=int, default=None, help="processing size, a multiple of the patch (default 196)")
+    p.add_argument("--view-size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="size of the training views, the student's full and crop views (default 96 128)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--init", type=Path, default=None, help="continue training from this teacher folder")
+    p.add_argument("--checkpoint-every", type=int, default=0, help="also save every N steps under OUT/checkpoints")
+    p.add_argument("--gradient-weight", type=float, default=0.5,
+                   help="weight of the loss's multi-scale gradient-matching term (sharper objects, more relief)")
+    p.add_argument("--patch-size", type=int, default=None,
+                   help="ViT patch of a teacher trained from scratch (default 14; 7: 4x the tokens, ~3x the compute)")
+    p.set_defaults(handler=_run_world_teacher)
+
+
+def _run_world_teacher(args) -> int:
+    from mirage_gsd.experiments.world_teacher import run_world_teacher
+
+    command = "python -m mirage_gsd " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["world-teacher"] else None
+    # sizes left unset take the library's defaults (they live beside the teacher's config)
+    sizes = {k: v for k, v in (("input_size", args.input_size), ("patch_size", args.patch_size),
+                                ("view_size", tuple(args.view_size) if args.view_size else None)) if v is not None}
+    summary = run_world_teacher(args.world, args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                                seed=args.seed, init=args.init, checkpoint_every=args.checkpoint_every,
+                                gradient_weight=args.gradient_weight, command=command, **sizes)
+    _console().print(f"teacher: {summary['pairs']} real-object images, final SSI loss {summary['final_loss']:.3f} -> {args.out}")
+    return 0
+
+
+def add_world_study(sub) -> None:
+    p = sub.add_parser("world-study", help="GSD variants on one Mirage World: one table (Markdown + CSV) and a figure",
+                       description="Fit and test GSD variants (the paper recipe, ablations, new options) on one "
+                                   "Mirage World and teacher; each variant is cached, so a study resumes.")
+    p.add_argument("--study", type=Path, default=Path("configs/world_study.yaml"), help="base config and variants")
+    p.add_argument("--out", type=Path, default=Path("runs/world_study"), help="variant cache, table and figure")
+    p.add_argument("--world", type=Path, default=Path("data/world"), help="Mirage World (rendered if missing)")
+    p.add_argument("--teacher", type=Path, default=Path("data/world_teacher"), help="teacher folder (shipped one if it fits)")
+    p.add_argument("--max-steps", type=int, default=None, help="training steps per variant (default: the study's)")
+    p.add_argument("--only", nargs="*", default=None, help="run only these variants (the table lists every cached one)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="variants fitted at once, each in its own process with cores/jobs threads (2 on a 2-core box "
+                        "halves the wall time; logs go to OUT/variants/<name>.log)")
+    p.set_defaults(handler=_run_world_study)
+
+
+def _run_world_study(args) -> int:
+    from mirage_gsd.experiments.world_study import StudyOptions, run_world_study
+
+    return run_world_study(StudyOptions(study=args.study, out=args.out, world=args.world, teacher=args.teacher,
+                                        max_steps=args.max_steps, only=args.only, jobs=args.jobs))
+
+
+def add_demo(sub) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="quickstart on Mirage World: world -> teacher -> GSD -> test table and picture",
+        description="The quickstart: probe -> score -> tame on Mirage World, end to end, on a laptop CPU. "
+                    "Every step reuses what an earlier run left, so an interrupted demo resumes.",
+    )
+    p.add_argument("--config", type=Path, default=Path("configs/quickstart.yaml"), help="LightningCLI config of fit/test")
+    p.add_argument("--world", type=Path, default=Path("data/world"), help="where Mirage World lives (made if missing)")
+    p.add_argument("--scenes", type=int, default=600, help="painted scenes to render when the world is missing")
+    p.add_argument("--seed", type=int, default=0, help="world seed (the shipped teacher was trained on seed 0)")
+    p.add_argument("--size", type=int, nargs=2, default=list(WORLD_SIZE), metavar=("H", "W"),
+                   help="native render size (the shipped teacher's world: 192 256)")
+    p.add_argument("--teacher", type=Path, default=Path("data/world_teacher"), help="teacher folder (trained if missing)")
+    p.add_argument("--teacher-steps", type=int, default=800, help="training steps when a teacher must be trained")
+    p.add_argument("--retrain-teacher", action="store_true", help="ignore the shipped teacher weights")
+    p.add_argument("--runs", type=Path, default=Path("runs/quickstart"), help="fit/test output folder")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="world rendering processes")
+    p.set_defaults(handler=_run_demo)
+
+
+def _run_demo(args) -> int:
+    from mirage_gsd.experiments.demo import DemoOptions, run_demo
+
+    return run_demo(DemoOptions(config=args.config, world=args.world, scenes=args.scenes, seed=args.seed,
+                                size=tuple(args.size), teacher=args.teacher, teacher_steps=args.teacher_steps,
+                                retrain_teacher=args.retrain_teacher, runs=args.runs, workers=args.workers))
+
+
+#: the order ``--help`` lists them in
+COMMANDS = (add_instances, add_score, add_backbones, add_probe, add_plot, add_export, add_world, add_world_teacher,
+            add_world_study, add_demo)

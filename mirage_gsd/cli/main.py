@@ -1,0 +1,110 @@
+"""``python -m mirage_gsd``: the dispatcher, the top-level flags and the one-line error rule.
+
+``fit``, ``validate``, ``test`` and ``predict`` go to the LightningCLI
+(:mod:`mirage_gsd.experiments.lightning_cli`: configs, ``class_path`` injection, ``--trainer.*``);
+the other commands are registered in :mod:`mirage_gsd.cli.commands`. Nothing here imports torch,
+so ``python -m mirage_gsd --help`` starts fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from mirage_gsd.cli.commands import COMMANDS
+
+LIGHTNING_COMMANDS = {
+    "fit": "train the LoRA student with Grounded Self-Distillation (LightningCLI)",
+    "validate": "run the validation loop: DCS/CCS/BG R^2 for student and teacher (LightningCLI)",
+    "test": "run the test loop and write Table 1 (student vs teacher) as JSON (LightningCLI)",
+    "predict": "write depth maps, previews and second-order maps for a photo, a folder or a glob (LightningCLI)",
+}
+
+
+# --- dispatch --------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m mirage_gsd",
+        description="Probe, score and tame 3D hallucinations of monocular depth models.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Run `python -m mirage_gsd <command> --help` for a command's options.",
+    )
+    parser.add_argument("--verbose", action="store_true",
+                        help="show third-party messages and full tracebacks (sets MIRAGE_VERBOSE=1)")
+    parser.add_argument("--trust-checkpoint", action="store_true",
+                        help="open checkpoints with full unpickling, which can run code in the file: only "
+                             "for one you wrote yourself with an older version (sets MIRAGE_TRUST_CHECKPOINT=1)")
+    sub = parser.add_subparsers(dest="command", metavar="<command>")
+    for name, help_text in LIGHTNING_COMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    for add in COMMANDS:
+        add(sub)
+    return parser
+
+
+#: top-level flags (before the command) and the environment variable each sets
+GLOBAL_FLAGS = {"--verbose": "MIRAGE_VERBOSE", "--trust-checkpoint": "MIRAGE_TRUST_CHECKPOINT"}
+
+
+def _take_global_flags(argv: list[str]) -> list[str]:
+    """Strip the top-level flags (before the command) and publish them to every module and to
+    DDP child processes through the environment."""
+    while argv and argv[0] in GLOBAL_FLAGS:
+        os.environ[GLOBAL_FLAGS[argv[0]]] = "1"
+        argv = argv[1:]
+    return argv
+
+
+#: what a user's input (a file, a folder, an option) raises: shown as one line, exit 2
+USER_ERRORS = (ValueError, OSError, KeyError)
+USER_ERROR_EXIT = 2
+
+
+def _verbose() -> bool:
+    return os.environ.get("MIRAGE_VERBOSE", "") not in ("", "0")
+
+
+def _one_line(error: BaseException) -> str:
+    # a KeyError's str() is the repr of its message; the code here raises KeyError with a sentence
+    text = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
+    if isinstance(error, OSError) and error.filename and str(error.filename) not in text:
+        text = f"{error.filename}: {error.strerror or text}"
+    return " ".join(str(text).split()) or type(error).__name__
+
+
+def _run(argv: list[str]) -> int:
+    if argv and argv[0] in LIGHTNING_COMMANDS:
+        from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+
+        run_lightning_cli(argv)
+        return 0
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    return args.handler(args)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run one command; a user error ends it with one line on stderr and exit 2 (``--verbose``:
+    the full traceback instead)."""
+    argv = _take_global_flags(list(sys.argv[1:] if argv is None else argv))
+    from mirage_gsd.console import install_noise_filters
+
+    install_noise_filters()  # known third-party tips, banners and bars off unless --verbose
+    try:
+        code = _run(argv)
+    except USER_ERRORS as error:
+        if _verbose():
+            raise
+        print(f"error: {_one_line(error)} (--verbose shows the traceback)", file=sys.stderr)
+        sys.exit(USER_ERROR_EXIT)
+    sys.exit(code)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,175 @@
+"""The quickstart: probe -> score -> tame on Mirage World, end to end, on a laptop CPU.
+
+``make demo`` runs ``python -m mirage_gsd demo --config configs/quickstart.yaml``:
+
+1. render Mirage World into ``data/world`` unless it is there (``world --scenes N --size 192 256``:
+   twice the 96x128 views the models see, so a crop view is cut from native pixels);
+2. write its manifest (scene-level split, 4 crops per scene) and a folder of the real twins of
+   the train scenes, which join the negatives (real objects the student must keep);
+3. get the world teacher: the shipped weights in ``mirage_gsd/assets/world_teacher`` when they
+   were made for this world, else train one (``world-teacher``);
+4. ``fit`` GSD with the quickstart config, then ``test`` the best checkpoint with the ground-truth
+   callback (:class:`mirage_gsd.experiments.world_report.WorldGroundTruth`), printing the DCS/CCS reference
+   rows (a tilted plane, the ground truth, the ground truth with each ROI's plane, teacher,
+   student) and the ground-truth figures with 95% intervals (ROI energies, AbsRel on the twins'
+   painted objects beside a no-object oracle, relief recovery, selectivity), and saving a picture.
+
+Every step reuses what an earlier run left, so an interrupted demo resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ASSET_TEACHER = Path(__file__).resolve().parents[1] / "assets" / "world_teacher"
+WORLD_SIZE = (192, 256)  # native renders twice the quickstart's 96x128 views
+
+
+@dataclass
+class DemoOptions:
+    """What ``python -m mirage_gsd demo`` takes (its ``--help`` says each)."""
+
+    config: Path = Path("configs/quickstart.yaml")
+    world: Path = Path("data/world")
+    scenes: int = 600
+    seed: int = 0
+    size: tuple[int, int] = WORLD_SIZE
+    teacher: Path = Path("data/world_teacher")
+    teacher_steps: int = 800
+    retrain_teacher: bool = False
+    runs: Path = Path("runs/quickstart")
+    workers: int = field(default_factory=lambda: min(2, os.cpu_count() or 1))
+
+
+def log(message: str, who: str = "demo") -> None:
+    """One progress line on stderr, prefixed with who says it (``demo``, ``world-study``)."""
+    from rich.console import Console
+
+    Console(stderr=True).print(f"[bold cyan]{who}[/bold cyan] {message}", highlight=False)
+
+
+def ensure_world(world: Path, scenes: int, seed: int, workers: int, size: tuple[int, int] = WORLD_SIZE) -> dict:
+    from mirage_gsd.world import generate_world
+
+    info = world / "world.json"
+    if info.exists():
+        summary = json.loads(info.read_text())
+        made = (summary["counts"]["scenes"], summary["seed"], tuple(summary["size"]))
+        if made != (scenes, seed, tuple(size)):
+            raise SystemExit(f"demo: {world} holds a world of {made[0]} scenes, seed {made[1]}, size {made[2]}; "
+                             f"asked for {scenes}, {seed}, {tuple(size)}: pass another --world or remove it")
+        log(f"world: reusing {world} ({summary['counts']['scenes']} scenes, seed {summary['seed']})")
+        return summary
+    log(f"world: rendering {scenes} scenes at {size[0]}x{size[1]} into {world}")
+    return generate_world(world, scenes=scenes, seed=seed, size=tuple(size), workers=workers)
+
+
+def ensure_manifest(world: Path) -> Path:
+    from mirage_gsd.benchmark.instances import make_instances, write_manifest
+
+    manifest = world / "instances.jsonl"
+    if not manifest.exists():
+        skipped = []
+        records = make_instances(world / "scenes", val_share=0.05, manifest_dir=world, on_error=skipped.append)
+        write_manifest(records, manifest)
+        log(f"manifest: {len(records)} instances -> {manifest} ({len(skipped)} scenes without a valid crop skipped)")
+    return manifest
+
+
+def ensure_train_twins(world: Path) -> Path:
+    """Hard links (or copies) of the twins of non-test scenes: the test twins stay unseen."""
+    from mirage_gsd.experiments.world_report import held_out_scene_keys
+
+    folder = world / "train_twins"
+    if folder.exists():
+        return folder
+    held_out = set(held_out_scene_keys(world))
+    partial = world / "train_twins.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir()
+    for twin in sorted((world / "twins").glob("*.png")):
+        if twin.stem in held_out:
+            continue
+        try:
+            os.link(twin, partial / twin.name)
+        except OSError:
+            shutil.copy2(twin, partial / twin.name)
+    partial.rename(folder)
+    return folder
+
+
+def shipped_teacher_fits(world_summary: dict) -> bool:
+    info = ASSET_TEACHER / "teacher.json"
+    if not info.exists():
+        return False
+    made_for = json.loads(info.read_text()).get("world_summary", {})
+    keys = ("seed", "size", "generator_version")
+    return all(made_for.get(k) == world_summary.get(k) for k in keys) and made_for.get("counts", {}).get(
+        "scenes"
+    ) == world_summary.get("counts", {}).get("scenes")
+
+
+def ensure_teacher(world: Path, world_summary: dict, teacher: Path, steps: int, retrain: bool) -> Path:
+    from mirage_gsd.experiments.world_teacher import train_world_teacher
+
+    if (teacher / "config.json").exists():
+        log(f"teacher: reusing {teacher}")
+        return teacher
+    if not retrain and shipped_teacher_fits(world_summary):
+        log(f"teacher: shipped weights {ASSET_TEACHER}")
+        return ASSET_TEACHER
+    log(f"teacher: training on real objects only ({steps} steps) -> {teacher}")
+    train_world_teacher(world, teacher, steps=steps, batch_size=8)
+    return teacher
+
+
+def world_run_args(world: Path, manifest: Path, twins: Path, teacher: Path, runs: Path) -> list[str]:
+    return [
+        f"--model.backbone_args.pretrained={teacher}",
+        f"--data.root={world / 'scenes'}",
+        f"--data.manifest={manifest}",
+        f"--data.negatives=[{world / 'negatives'}, {twins}]",
+        f"--trainer.default_root_dir={runs}",
+    ]
+
+
+def best_checkpoint(runs: Path) -> Path:
+    candidates = sorted(runs.rglob("gsd-*.ckpt"), key=lambda p: p.stat().st_mtime)
+    if candidates:
+        return candidates[-1]
+    final = runs / "checkpoints" / "final.ckpt"
+    if final.exists():
+        return final
+    raise FileNotFoundError(f"{runs}: no checkpoint written by fit")
+
+
+def run_demo(args: DemoOptions) -> int:
+    import torch
+
+    from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+
+    start = time.perf_counter()
+    # oneDNN's kernels for these narrow convolutions are ~3x slower than ATen's on small CPUs
+    if not torch.cuda.is_available():
+        torch.backends.mkldnn.enabled = False
+    summary = ensure_world(args.world, args.scenes, args.seed, args.workers, tuple(args.size))
+    manifest = ensure_manifest(args.world)
+    twins = ensure_train_twins(args.world)
+    teacher = ensure_teacher(args.world, summary, args.teacher, args.teacher_steps, args.retrain_teacher)
+    paths = world_run_args(args.world, manifest, twins, teacher, args.runs)
+    world_callback = (
+        "--trainer.callbacks+={'class_path': 'mirage_gsd.experiments.world_report.WorldGroundTruth', "
+        f"'init_args': {{'world': '{args.world}'}}}}"
+    )
+    log("fit: Grounded Self-Distillation")
+    run_lightning_cli(["fit", "--config", str(args.config), *paths])
+    checkpoint = best_checkpoint(args.runs)
+    log(f"test: {checkpoint}")
+    run_lightning_cli(["test", "--config", str(args.config), *paths, world_callback, f"--ckpt_path={checkpoint}"])
+    log(f"done in {time.perf_counter() - start:.0f} s; tables and pictures under {args.runs}")
+    return 0

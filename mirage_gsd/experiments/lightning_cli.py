@@ -1,0 +1,329 @@
+"""LightningCLI for ``fit``, ``validate``, ``test`` and ``predict``.
+
+Configs inject the backbone, LoRA settings, loss weights, optimizer and data (``class_path`` /
+``init_args``); an ablation is a YAML file. Defaults that reproduce the paper: AdamW 1e-4 with
+weight decay 0.01 (the module's default optimizer), gradient clipping at 1.0, one epoch, a rich
+progress bar and the best checkpoint chosen on the validation split's student DCS.
+
+With ``--ckpt_path`` the checkpoint and the config meet by one rule (:meth:`MirageCLI._parse_ckpt_path`):
+what the trained tensors depend on (backbone and its arguments, finetuning mode, LoRA settings,
+the loss's gate shape) comes from the checkpoint, and a config that asks for something else is
+refused in one line naming both values; everything else (output folders, evaluation options,
+loss weights) is the config's. The loss settings travel in the checkpoint's hyper-parameters.
+
+Under DDP, Lightning relaunches ``python -m mirage_gsd`` once per extra rank with ``sys.argv``:
+:func:`run_lightning_cli` puts the user's arguments there for the run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from jsonargparse import Namespace
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint, RichProgressBar
+from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.utilities import rank_zero_info
+
+from mirage_gsd.console import install_noise_filters, progress_metrics, verbose
+from mirage_gsd.gsd.data.datamodule import MirageDataModule
+from mirage_gsd.io import check_writable_folder, plain_values, read_checkpoint, trust_checkpoints, unsafe_checkpoint
+from mirage_gsd.gsd.lora import LoRASettings
+from mirage_gsd.gsd.losses import GSDLoss
+from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.inference.predict import PredictionWriter, check_output_folder
+from mirage_gsd.io import resolve_images
+from mirage_gsd.registry import portable_pretrained
+
+#: model options the checkpoint's tensors depend on: taken from the checkpoint, never overridden
+FIXED_MODEL_KEYS = ("backbone", "backbone_args", "finetune", "lora", "separate_teacher")
+#: loss options that shape the plane gate's tensors
+LOSS_SHAPE_KEYS = ("mode", "planes", "gate_hidden")
+DEFAULT_LOSS_CLASS = f"{GSDLoss.__module__}.{GSDLoss.__qualname__}"
+
+
+class FinalCheckpoint(Callback):
+    """Write ``<default_root_dir>/checkpoints/final.ckpt`` when fit ends or is interrupted.
+
+    ModelCheckpoint keeps the best validation adapter; this keeps the last state too, also under
+    ``fast_dev_run`` (where Lightning writes nothing) and after a crash or Ctrl-C.
+    """
+
+    def _save(self, trainer) -> None:
+        path = Path(trainer.default_root_dir) / "checkpoints" / "final.ckpt"
+        trainer.save_checkpoint(path, weights_only=False)  # the full state: fit resumes from it exactly
+        rank_zero_info(f"saved {path}")
+
+    def on_fit_end(self, trainer, pl_module) -> None:
+        self._save(trainer)
+
+    def on_exception(self, trainer, pl_module, exception) -> None:
+        if trainer.state.fn == "fit" and trainer.global_step > 0:
+            self._save(trainer)
+
+
+class BadDataReport(Callback):
+    """At each epoch's end, one summary line of the items the datamodule skipped (each was named once)."""
+
+    def _summarize(self, trainer, stage: str) -> None:
+        log = getattr(trainer.datamodule, "skip_log", None)
+        if log is not None:
+            log.summarize(stage, trainer.current_epoch)
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        self._summarize(trainer, "train")
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        if not trainer.sanity_checking:
+            self._summarize(trainer, "val")
+
+    def on_test_epoch_end(self, trainer, pl_module) -> None:
+        self._summarize(trainer, "test")
+
+
+# --- checkpoint vs config ------------------------------------------------------------------------
+
+
+def _normalized(key: str, value: Any) -> Any:
+    """A fixed model option in one form: LoRA settings with their defaults filled in, the base
+    model's path as a checkpoint records it."""
+    value = plain_values(value)
+    if key == "lora":
+        return dataclasses.asdict(LoRASettings(**(value or {})))
+    if key == "backbone_args":
+        value = dict(value or {})
+        if isinstance(value.get("pretrained"), str):
+            value["pretrained"] = portable_pretrained(value["pretrained"])
+        return value
+    return value
+
+
+def _loss_shape(config: Any) -> dict:
+    """``class_path`` and the gate-shaping options of a loss config (None = the default GSDLoss)."""
+    config = plain_values(config) or {}
+    class_path = config.get("class_path", DEFAULT_LOSS_CLASS)
+    given = config.get("init_args") or {}
+    shape = {"class_path": class_path}
+    if class_path == DEFAULT_LOSS_CLASS:
+        defaults = inspect.signature(GSDLoss.__init__).parameters
+        shape.update({k: given.get(k, defaults[k].default) for k in LOSS_SHAPE_KEYS})
+    else:
+        shape.update({k: given[k] for k in LOSS_SHAPE_KEYS if k in given})
+    return shape
+
+
+def _first_difference(saved: Any, given: Any, name: str) -> tuple[str, Any, Any]:
+    """The dotted option name and the two values where ``saved`` and ``given`` first differ."""
+    if isinstance(saved, dict) and isinstance(given, dict):
+        for key in sorted(set(saved) | set(given)):
+            if saved.get(key) != given.get(key):
+                return _first_difference(saved.get(key), given.get(key), f"{name}.{key}")
+    return name, saved, given
+
+
+def _refuse(ckpt_path: str, name: str, saved: Any, given: Any) -> None:
+    raise ValueError(f"{name}: {ckpt_path} was trained with {saved!r} but the config asks for {given!r}; "
+                     f"drop the option or use a checkpoint trained with it")
+
+
+def _reconcile_backbone_args(ckpt_path: str, saved_args: Any, given_args: Any, default_args: Any, updates: dict) -> None:
+    """``backbone_args`` by the fixed-option rule, except ``pretrained``: where the base weights lie
+    may change (a moved clone, a re-downloaded base), so a given one wins over the recorded one."""
+    saved, given = _normalized("backbone_args", saved_args), _normalized("backbone_args", given_args)
+    location = given.pop("pretrained", None)
+    saved_location = saved.pop("pretrained", None)
+    default = _normalized("backbone_args", default_args)
+    default.pop("pretrained", None)
+    if saved != given and given != default:
+        _refuse(ckpt_path, *_first_difference(saved, given, "model.backbone_args"))
+    if saved != given or (location is not None and location != saved_location):
+        merged = plain_values(saved_args) or {}
+        if location is not None:
+            merged["pretrained"] = plain_values(given_args)["pretrained"]
+        updates["backbone_args"] = merged
+
+
+def reconcile_checkpoint(ckpt_path: str, hparams: dict, model: Namespace, defaults: Namespace) -> dict:
+    """The model options a checkpoint's ``hparams`` must set in the user's ``model`` config.
+
+    A fixed option left at its default takes the checkpoint's value; one the user set to something
+    else is refused (``ValueError`` naming the option and both values). Options that may change
+    (output folders, evaluation settings) are never taken from the checkpoint.
+    """
+    updates: dict[str, Any] = {}
+    for key in FIXED_MODEL_KEYS:
+        if key not in hparams:
+            continue
+        if key == "backbone_args":
+            _reconcile_backbone_args(ckpt_path, hparams[key], model.get(key), defaults.get(key), updates)
+            continue
+        saved, given = _normalized(key, hparams[key]), _normalized(key, model.get(key))
+        if saved == given:
+            continue
+        if given == _normalized(key, defaults.get(key)):
+            updates[key] = plain_values(hparams[key])
+            continue
+        _refuse(ckpt_path, *_first_difference(saved, given, f"model.{key}"))
+    if "loss" in hparams:
+        saved_loss = plain_values(hparams["loss"])
+        given_loss = plain_values(model.get("loss"))
+        if given_loss is None:  # the default config: the checkpoint's loss, weights and all
+            if saved_loss is not None:
+                updates["loss"] = saved_loss
+        elif _loss_shape(saved_loss) != _loss_shape(given_loss):
+            _refuse(ckpt_path, *_first_difference(_loss_shape(saved_loss), _loss_shape(given_loss), "model.loss"))
+    return updates
+
+
+class RunCheckpoint(ModelCheckpoint):
+    """ModelCheckpoint writing to ``<default_root_dir>/checkpoints`` unless ``dirpath`` is set: the
+    best, last and final adapters of a run in one folder (not also ``lightning_logs/version_N/``)."""
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        if self.dirpath is None:
+            self.dirpath = os.path.realpath(os.path.join(trainer.default_root_dir, "checkpoints"))
+        super().setup(trainer, pl_module, stage)
+
+
+class QuietProgressBar(RichProgressBar):
+    """Rich progress bar with short metric names and scores as the tables print them (CCS x1e-4)."""
+
+    def get_metrics(self, trainer, pl_module):
+        return progress_metrics(super().get_metrics(trainer, pl_module))
+
+    def configure_columns(self, trainer) -> list:
+        # a 10-cell bar and elapsed time only, so "Epoch 2/2 ... loss DCS CCS" fits one 80-column line
+        from lightning.pytorch.callbacks.progress.rich_progress import BatchesProcessedColumn, CustomBarColumn
+        from rich.progress import TextColumn, TimeElapsedColumn
+
+        return [
+            TextColumn("[progress.description]{task.description}"),
+            CustomBarColumn(bar_width=10, complete_style=self.theme.progress_bar,
+                            finished_style=self.theme.progress_bar_finished, pulse_style=self.theme.progress_bar_pulse),
+            BatchesProcessedColumn(style=self.theme.batch_progress),
+            TimeElapsedColumn(),
+        ]
+
+
+class MirageCLI(LightningCLI):
+    def add_arguments_to_parser(self, parser) -> None:
+        # the best adapter is chosen on the validation split, never on a training batch
+        parser.add_lightning_class_args(RunCheckpoint, "checkpoint")
+        # --writer.out / --writer.who: inert outside `predict` (it only hooks prediction batches)
+        parser.add_lightning_class_args(PredictionWriter, "writer")
+        parser.set_defaults(
+            {
+                "checkpoint.monitor": "val/student/dcs",
+                "checkpoint.mode": "min",
+                "checkpoint.filename": "gsd-{epoch}-{step}",
+                "checkpoint.save_last": True,
+                "checkpoint.save_top_k": 1,
+                "trainer.max_epochs": 1,
+                "trainer.gradient_clip_val": 1.0,
+                # the 4:1 batch sampler shards by rank itself
+                "trainer.use_distributed_sampler": False,
+            }
+        )
+
+    def _parse_ckpt_path(self) -> None:
+        """Merge ``--ckpt_path``'s hyper-parameters into the config by the module docstring's rule
+        (Lightning's own version lets the checkpoint override every model option silently)."""
+        subcommand = self.config.get("subcommand")
+        if not subcommand:
+            return
+        ckpt_path = self.config[subcommand].get("ckpt_path")
+        if not ckpt_path:
+            return
+        checkpoint = read_checkpoint(ckpt_path, option="ckpt_path")
+        hparams = {k: v for k, v in (checkpoint.get("hyper_parameters") or {}).items() if not k.startswith("_")}
+        if not hparams:
+            return
+        defaults = self._subcommand_parsers[subcommand].get_defaults().model
+        updates = reconcile_checkpoint(str(ckpt_path), hparams, self.config[subcommand].model, defaults)
+        if updates:
+            self.config = self.parser.parse_object({subcommand: {"model": updates}}, self.config)
+
+    def before_instantiate_classes(self) -> None:
+        subcommand = self.config.get("subcommand")
+        if not subcommand:
+            return
+        config = self.config[subcommand]
+        if subcommand == "predict":
+            # a bad --writer.out or --data.predict_root fails before the model loads
+            check_output_folder(config["writer"]["out"])
+            if config["data"].get("predict_root") is not None:
+                resolve_images(config["data"]["predict_root"])
+            # predicting writes depth maps only: no lightning_logs/version_N, no config.yaml
+            config["trainer"]["logger"] = False
+            self.save_config_callback = None
+            return
+        check_writable_folder(config.trainer.get("default_root_dir") or Path.cwd(), "trainer.default_root_dir")
+        if config.model.get("results_dir"):
+            check_writable_folder(config.model.results_dir, "model.results_dir")
+
+    def after_instantiate_classes(self) -> None:
+        super().after_instantiate_classes()
+        subcommand = self.config.get("subcommand")
+        if subcommand and self.model is not None:
+            # the loss settings travel in the checkpoint: `test` rebuilds the gate the adapters were trained with
+            self.model.hparams["loss"] = plain_values(self.config[subcommand].model.get("loss"))
+
+    def _restore_safely(self, run, **kwargs):
+        """Run a trainer method with Lightning's checkpoint restore limited to ``weights_only``
+        (tensors, plain values, the project's allow-listed classes) unless the user trusts the file;
+        a refusal there is the same one line as :func:`mirage_gsd.io.read_checkpoint`'s."""
+        import pickle
+
+        trusted = trust_checkpoints()
+        if kwargs.pop("weights_only", None) is False and not trusted:  # Lightning's own subcommand flag
+            raise ValueError("--weights_only=false: the opt-in for every checkpoint reader is "
+                             "python -m mirage_gsd --trust-checkpoint <command> ...")
+        try:
+            return run(**kwargs, weights_only=not trusted)
+        except pickle.UnpicklingError as error:
+            if trusted or not kwargs.get("ckpt_path"):
+                raise
+            raise unsafe_checkpoint(f"ckpt_path: {kwargs['ckpt_path']}", error) from None
+
+    def fit(self, model, datamodule=None, **kwargs):
+        """``trainer.fit``; a ``--ckpt_path`` to resume from is restored with ``weights_only``."""
+        return self._restore_safely(self.trainer.fit, model=model, datamodule=datamodule, **kwargs)
+
+    def validate(self, model, datamodule=None, **kwargs):
+        """``trainer.validate`` without Lightning's metric table (ours is printed), unless --verbose."""
+        return self._restore_safely(self.trainer.validate, model=model, datamodule=datamodule,
+                                    **{**kwargs, "verbose": verbose()})
+
+    def test(self, model, datamodule=None, **kwargs):
+        """``trainer.test`` without Lightning's metric table (ours is printed), unless --verbose."""
+        return self._restore_safely(self.trainer.test, model=model, datamodule=datamodule,
+                                    **{**kwargs, "verbose": verbose()})
+
+    def predict(self, model, datamodule=None, return_predictions=None, **kwargs):
+        """``trainer.predict`` keeping no predictions in memory unless asked: the writer has the files."""
+        return self._restore_safely(self.trainer.predict, model=model, datamodule=datamodule,
+                                    return_predictions=bool(return_predictions), **kwargs)
+
+
+def run_lightning_cli(argv: list[str]) -> MirageCLI:
+    """Run one LightningCLI subcommand with ``argv`` (``["fit", "--config", ...]``).
+
+    ``sys.argv`` holds ``argv`` for the run: Lightning's DDP launcher starts the other ranks as
+    ``python -m mirage_gsd`` with ``sys.argv[1:]``, and LightningCLI then reads only that.
+    """
+    install_noise_filters()
+    saved, sys.argv = sys.argv, [sys.argv[0], *argv]
+    try:
+        return MirageCLI(
+            GSDModule,
+            MirageDataModule,
+            trainer_defaults={"callbacks": [QuietProgressBar(), FinalCheckpoint(), BadDataReport()]},
+            save_config_kwargs={"overwrite": True},
+            auto_configure_optimizers=False,
+        )
+    finally:
+        sys.argv = saved

@@ -1,0 +1,128 @@
+"""What a world-study variant reports beyond the test table: bootstrap selectivity and the ROI border band.
+
+:class:`StudyReport` is a test-loop callback (``world-study`` attaches it to each variant's ``test``):
+it adds the world's ground-truth report (:mod:`mirage_gsd.experiments.world_report`), selectivity with a 95%
+bootstrap interval over held-out scenes (the report's, :func:`study_selectivity`) and
+:func:`border_band_share`, the part of ``t`` (hence of DCS) that lies on the ROI's border band, for
+teacher, student and the ground truth (the flat ground the paint lies on); and the world report's
+DCS/CCS reference rows (a tilted plane, the ground truth, the ground truth with each ROI's plane).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from lightning.pytorch import Callback
+
+from mirage_gsd import geometry as G
+from mirage_gsd.metrics.functional import MIN_ROI_PIXELS, TOP_SHARE, aggregate_dcs_ccs, instance_dcs_ccs
+
+BAND_PX = 2  # the ROI's border band: pixels within 2 px of the ROI's edge
+
+
+# --- diagnostics -----------------------------------------------------------------------------
+
+
+def border_band_share(full_in_crop: torch.Tensor, crop: torch.Tensor, roi: torch.Tensor, band: int = BAND_PX) -> dict:
+    """Per-instance ``t`` (top-10% sum of L in the ROI, as DCS) and the part of it on the border band.
+
+    Args: ``full_in_crop``, ``crop`` (B, 1, h, w) predictions in the crop frame, ``roi`` (B, 1, h, w).
+    The band is the ROI minus its erosion by ``band`` px. Returns ``t`` and ``t_band`` (B, 2) as
+    [full, crop] and ``valid`` (B,); ``t - t_band`` is what the interior alone contributes.
+    """
+    G.check_map(crop, "crop")
+    mask = G.mask_to_bool(roi)
+    interior = ~G.binary_dilate(~mask, 2 * band + 1) & mask
+    views = torch.cat([full_in_crop, crop]).double()
+    masks = torch.cat([mask, mask])
+    response = G.second_order(G.quantile_normalize(views, masks)).flatten(1)
+    inside = masks.flatten(1)
+    values, order = response.masked_fill(~inside, -math.inf).sort(1, descending=True)
+    count = inside.sum(1)
+    top = torch.arange(values.shape[1])[None] < torch.ceil(TOP_SHARE * count)[:, None]
+    on_band = (inside & ~torch.cat([interior, interior]).flatten(1)).gather(1, order)
+    kept = torch.where(top, values, torch.zeros_like(values))
+    t, t_band = kept.sum(1), (kept * on_band).sum(1)
+    batch = crop.shape[0]
+    return {"t": torch.stack([t[:batch], t[batch:]], 1), "t_band": torch.stack([t_band[:batch], t_band[batch:]], 1),
+            "valid": count[:batch] >= MIN_ROI_PIXELS}
+
+
+def dcs_of_top_sums(t: np.ndarray) -> float:
+    """DCS from per-instance ``t`` pairs (N, 2): ``||mean t|| + mean ||t||``."""
+    return float(np.linalg.norm(t.mean(0)) + np.linalg.norm(t, axis=1).mean()) if len(t) else float("nan")
+
+
+def study_selectivity(world: dict, draws: int) -> dict:
+    """The world report's bootstrap selectivity (:func:`mirage_gsd.experiments.world_report.bootstrap`, made with
+    ``draws`` scene draws) in the study table's keys: the drops of the scene-mean ROI energies and the
+    95% interval over scenes."""
+    sel = world["selectivity"]
+    return {"paint_drop_pct": sel["paint_energy_drop_pct"], "twin_drop_pct": sel["twin_energy_drop_pct"],
+            "selectivity_pp": sel["selectivity_pp"], "selectivity_ci95": sel["ci95"]["selectivity_pp"],
+            "scenes": world["teacher"]["n"], "draws": draws}
+
+
+# --- the per-variant report (a test-loop callback) ---------------------------------------------
+
+
+class StudyReport(Callback):
+    """At the end of ``test``: the world's ground truth, bootstrap selectivity and the border-band
+    diagnostic, written to ``<out>/study_test.json`` (``out`` defaults to the trainer's log folder)."""
+
+    def __init__(self, world: str, out: str | None = None, batch_size: int = 16):
+        self.world, self.out, self.batch_size = Path(world), out, batch_size
+
+    @torch.no_grad()
+    def _band_rows(self, trainer, module) -> dict:
+        t = {who: [] for who in ("teacher", "student", "ground_truth")}
+        band, mean10 = {who: [] for who in t}, {who: [] for who in t}
+        for batch in trainer.datamodule.test_dataloader():
+            roi, size = batch["crop_roi"], tuple(batch["crop"].shape[-2:])
+            box, image_size = batch["crop_box"].double(), batch["image_size"].double()
+            maps = {who: (net(batch["full"]), net(batch["crop"])) for who, net in (("teacher", module.teacher), ("student", module.student))}
+            if "full_depth" in batch:  # the flat ground: both GT views bilinear from the full render
+                disparity = 1.0 / batch["full_depth"].clamp_min(1e-3)
+                maps["ground_truth"] = (disparity, None)
+            for who, (full, crop) in maps.items():
+                full_in_crop = G.resample_to_crop(full.double(), box, image_size, size)
+                crop = full_in_crop if crop is None else torch.nn.functional.interpolate(crop.double(), size, mode="bilinear")
+                out = border_band_share(full_in_crop, crop, roi)
+                t[who].append(out["t"][out["valid"]])
+                band[who].append(out["t_band"][out["valid"]])
+                mean10[who].append(instance_dcs_ccs(full_in_crop, crop, roi)[1][out["valid"]])
+        rows = {}
+        for who in t:
+            if not t[who]:
+                continue
+            total, on_band = torch.cat(t[who]).numpy(), torch.cat(band[who]).numpy()
+            means = torch.cat(mean10[who])
+            ccs = aggregate_dcs_ccs(torch.from_numpy(total), means, torch.ones(len(means), dtype=torch.bool))["ccs"]
+            rows[who] = {"dcs": dcs_of_top_sums(total), "dcs_without_band": dcs_of_top_sums(total - on_band),
+                         "band_share": float(on_band.sum() / max(total.sum(), 1e-12)), "ccs": float(ccs)}
+        return rows
+
+    def on_test_end(self, trainer, pl_module) -> None:
+        from mirage_gsd.experiments.world_report import (BOOTSTRAP_DRAWS, dcs_rows, evaluate_world, held_out_scene_keys,
+                                             instance_rows, load_world_test_set, test_view_size)
+
+        # at the test loop's view size, as the demo's report: the native render is 2x the views the
+        # student was trained and tested on
+        data = load_world_test_set(self.world, held_out_scene_keys(self.world), test_view_size(trainer))
+        output = pl_module.student.output
+        world = evaluate_world({"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)},
+                               data, self.batch_size, draws=BOOTSTRAP_DRAWS)
+        report = {"mirage": getattr(pl_module, "last_results", {}).get("test"), "world": world,
+                  "selectivity": study_selectivity(world, BOOTSTRAP_DRAWS), "border_band": self._band_rows(trainer, pl_module),
+                  "border_band_px": BAND_PX, "world_view_size": list(data["paint"].shape[-2:])}
+        # the world report's reference rows (a tilted plane, the ground truth, the ground truth with each
+        # ROI's plane: the flat answer), as the demo prints them, with 95% intervals over scenes
+        rows, scenes = instance_rows(trainer.datamodule.test_dataloader(), {})
+        report["reference_rows"] = dcs_rows(rows, scenes, BOOTSTRAP_DRAWS)
+        folder = Path(self.out or trainer.log_dir or trainer.default_root_dir)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "study_test.json").write_text(json.dumps(report, indent=1))

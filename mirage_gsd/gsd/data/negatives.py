@@ -1,0 +1,99 @@
+"""Negative images (no illusion): any folder of photos, searched recursively (DESIGN.md, Negatives).
+
+They regularize distillation with the preservation loss only: Penn-Fudan ``PNGImages/``, CamVid
+raw stills, Mirage World's real-object scenes. Each item gets a random context crop box (40-80%
+of each side by default) drawn from ``scene_rng(seed, item_id, epoch)``, and empty ROI and
+instance masks, in the same batch contract as illusion items.
+
+What :func:`mirage_gsd.io.find_images` skips, so a data set's annotations never become photos:
+
+* files with a suffix not in :data:`~mirage_gsd.io.IMAGE_SUFFIXES` (case-insensitive);
+* hidden files and anything under a hidden folder (``.git``, ``.ipynb_checkpoints``);
+* anything under a folder below ``root`` whose lower-case name contains ``mask`` or ``label``
+  (Penn-Fudan ``PedMasks``, ``masks``, ``labels``, CamVid ``LabeledApproved_full``) or is one of
+  :data:`~mirage_gsd.io.ANNOTATION_FOLDERS` (``annotations``, ``gt``, ``depth``, VOC ``SegmentationClass``, ...);
+* files whose stem ends in one of :data:`~mirage_gsd.io.ANNOTATION_STEM_SUFFIXES` (CamVid ``*_L.png`` label
+  images, ``*_mask.png``, ``*_label.png``, ``*_gt.png``).
+
+The folder rules look only below ``root``: a root that is itself called ``labels`` is searched.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Callable, Sequence
+
+import numpy as np
+from torch.utils.data import Dataset
+
+from mirage_gsd.io import find_images
+from mirage_gsd.benchmark.instances import scene_rng
+from mirage_gsd.gsd.data.sampler import SharedEpoch
+from mirage_gsd.gsd.data.skips import load_or_replace
+from mirage_gsd.io import load_image, load_map
+
+if TYPE_CHECKING:
+    from mirage_gsd.benchmark.views import ViewRenderer
+
+CONTEXT_SIDE_SHARE = (0.4, 0.8)
+NEGATIVE_PREFIX = "neg"
+
+
+def context_box(width: int, height: int, rng: np.random.Generator,
+                side_share: tuple[float, float] = CONTEXT_SIDE_SHARE) -> list[int]:
+    """A random box ``[x1, y1, x2, y2]`` whose sides are ``side_share`` of the image's, inside it."""
+    box_w = int(np.clip(round(rng.uniform(*side_share) * width), 1, width))
+    box_h = int(np.clip(round(rng.uniform(*side_share) * height), 1, height))
+    x1 = int(rng.integers(0, width - box_w + 1))
+    y1 = int(rng.integers(0, height - box_h + 1))
+    return [x1, y1, x1 + box_w, y1 + box_h]
+
+
+class NegativesDataset(Dataset):
+    """Items of the batch contract for every photo found under ``roots`` (``is_negative`` True).
+
+    ``views`` renders the full and crop views (and augments them when ``augment``); the crop box
+    and the augmentation follow ``scene_rng(seed, item_id, epoch)``, so :meth:`set_epoch` redraws
+    them. Item ids are ``"neg/<root folder name>/<path below root>"``.
+    """
+
+    def __init__(
+        self,
+        roots: Sequence[Path | str],
+        views: "ViewRenderer",
+        seed: int = 1337,
+        augment: bool = True,
+        side_share: tuple[float, float] = CONTEXT_SIDE_SHARE,
+        depth_for: Callable[[Path], Path | None] | None = None,
+    ):
+        if isinstance(roots, (str, Path)):
+            roots = [roots]
+        self.items: list[tuple[str, Path]] = []
+        for root in map(Path, roots):
+            for path in find_images(root):
+                relative = path.relative_to(root).as_posix()
+                self.items.append((f"{NEGATIVE_PREFIX}/{root.name}/{relative}", path))
+        self.views, self.seed, self.augment = views, seed, augment
+        self.side_share, self.depth_for = side_share, depth_for
+        self.epoch = SharedEpoch()
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch.set(epoch)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict:
+        # an unreadable photo is replaced by the next readable one and named (mirage_gsd/gsd/data/skips.py)
+        return load_or_replace(self._item, index, len(self))
+
+    def _item(self, index: int) -> dict:
+        item_id, path = self.items[index]
+        image = load_image(path)
+        height, width = image.shape[:2]
+        rng = scene_rng(self.seed, item_id, self.epoch.get())
+        crop_box = context_box(width, height, rng, self.side_share)
+        depth_path = self.depth_for(path) if self.depth_for is not None else None
+        depth = load_map(depth_path) if depth_path is not None else None
+        return self.views.render(image, crop_box, None, item_id=item_id, scene_key=item_id,
+                                 depth=depth, rng=rng if self.augment else None)

@@ -1,0 +1,448 @@
+"""``GSDModule``: Grounded Self-Distillation of a depth backbone, as a LightningModule.
+
+The student is a registered backbone with LoRA on its encoder (or a finetuned encoder/decoder for
+the ablations); the teacher is the same weights with the adapters disabled (or a frozen copy).
+Each training batch is dual-view (full image and crop); validation and test compute DCS, CCS and
+BG R^2 for student and teacher on the benchmark's fixed instances and report the relative change
+(the paper's Table 1). Checkpoints carry only what training changed: the adapters and the gate.
+Each training step reseeds torch from (seed, epoch, batch, rank) (:func:`step_seed`), so a resumed
+run repeats the uninterrupted one bit for bit; the seed travels in the checkpoint.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import inspect
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Callable, Iterable, Literal
+
+import numpy as np
+import torch
+from lightning.pytorch import LightningModule
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_only
+
+from mirage_gsd import geometry as G
+from mirage_gsd.console import relative_change
+from mirage_gsd.io import plain_values
+from mirage_gsd.gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
+from mirage_gsd.gsd.losses import GSDLoss, autocast_disabled
+from mirage_gsd.metrics.mirage import BackgroundPreservation, DCSCCS
+from mirage_gsd.gsd.paint_head import PaintProbe
+from mirage_gsd.registry import create_backbone, get_backbone_class, portable_pretrained
+
+TABLE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
+OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimizer]
+
+
+def default_optimizer(params: Iterable[torch.nn.Parameter]) -> torch.optim.Optimizer:
+    """The paper's optimizer: AdamW, lr 1e-4, weight decay 0.01."""
+    return torch.optim.AdamW(params, lr=1e-4, weight_decay=0.01)
+
+
+class GSDModule(LightningModule):
+    """Teacher/student self-distillation with a pluggable backbone.
+
+    Args:
+        backbone: registered backbone name (``python -m mirage_gsd backbones`` lists them).
+        backbone_args: keyword arguments of the backbone adapter (e.g. ``pretrained: <folder>``).
+        finetune: ``"lora"`` (the paper), ``"encoder"`` or ``"decoder"`` (ablations).
+        lora: LoRA hyper-parameters (r 16, alpha 32, dropout 0.05, bias none).
+        separate_teacher: keep a frozen copy of the weights as teacher even with LoRA.
+        loss: the objective with its weights (:class:`GSDLoss`); ablations change it by config.
+        optimizer: a callable ``params -> Optimizer`` (LightningCLI: ``class_path`` + ``init_args``).
+        loss_space: ``"disparity"`` turns depth outputs into disparity before the loss (planes are
+            affine in disparity); ``"native"`` uses the backbone's output as it is.
+        results_dir: where the validation/test tables are written (default: the logger's folder).
+        paint_probe: (off at 0, beyond the paper) weight of a training-only paint-vs-real probe on
+            the student's features (:mod:`mirage_gsd.gsd.paint_head`); needs the real-object masks of
+            paired batches (``data.paired_twins``). Never part of the student or its exports.
+        view_backward: ``"joint"`` backpropagates both views' loss at once (both graphs held);
+            ``"sequential"`` backpropagates the crop view before the full view runs, so one view's
+            activations are held at a time (about half the peak; same gradients, bench/memory.py).
+    """
+
+    def __init__(
+        self,
+        backbone: str = "dpt_dinov2",
+        backbone_args: dict[str, Any] | None = None,
+        finetune: Literal["lora", "encoder", "decoder"] = "lora",
+        lora: LoRASettings | dict | None = None,
+        separate_teacher: bool = False,
+        loss: GSDLoss | None = None,
+        optimizer: OptimizerFactory = default_optimizer,
+        loss_space: Literal["disparity", "native"] = "disparity",
+        results_dir: str | None = None,
+        view_backward: Literal["joint", "sequential"] = "joint",
+        paint_probe: float = 0.0,
+    ):
+        super().__init__()
+        if view_backward not in ("joint", "sequential"):
+            raise ValueError(f"model.view_backward must be 'joint' or 'sequential', got {view_backward!r}")
+        self.view_backward = view_backward
+        self.save_hyperparameters(ignore=["loss", "optimizer"])
+        if isinstance((backbone_args or {}).get("pretrained"), str):
+            # the checkpoint names the base as given, a shipped asset relative to the package: runs stay portable
+            self.hparams["backbone_args"] = {**backbone_args, "pretrained": portable_pretrained(backbone_args["pretrained"])}
+        self.backbone_name = backbone
+        _check_backbone_args(backbone, backbone_args)
+        self.student = create_backbone(backbone, **(backbone_args or {}))
+        teacher_mode = "encoder" if separate_teacher and finetune == "lora" else finetune
+        if teacher_mode != "lora":
+            self.teacher = make_teacher(self.student, "encoder")  # a frozen copy, taken before any change
+        if isinstance(lora, dict):  # hyper-parameters of CLI-made checkpoints hold plain dicts
+            lora = lora_settings(lora)
+        configure_finetuning(self.student, finetune, lora or LoRASettings())
+        if teacher_mode == "lora":
+            self.teacher = make_teacher(self.student, "lora")
+        self.finetune = finetune
+        if isinstance(loss, dict):  # a checkpoint's loss settings ({class_path, init_args}, see lightning_cli.py)
+            loss = loss_from_config(loss)
+        self.loss = loss or GSDLoss()
+        self.paint_probe_weight = float(paint_probe)
+        self.paint_probe = None
+        if self.paint_probe_weight < 0:
+            raise ValueError(f"model.paint_probe must be >= 0, got {paint_probe}")
+        if self.paint_probe_weight > 0:
+            named = self.student.probe_features()
+            if named is None:
+                raise ValueError(f"model.paint_probe: backbone {backbone!r} names no feature map to probe "
+                                 "(DepthBackbone.probe_features); use 0 or a backbone that does (dpt_dinov2)")
+            self.paint_probe = PaintProbe(*named)
+        self.optimizer_factory = optimizer
+        self.loss_space = loss_space
+        self.results_dir = results_dir
+        # adapters and gate are all a checkpoint needs; the frozen base comes from the backbone args
+        self.strict_loading = False
+        self._metrics: dict[str, torch.nn.Module] = torch.nn.ModuleDict()
+        for stage in ("val", "test"):
+            for who in ("student", "teacher"):
+                self._metrics[f"{stage}_{who}_dcs"] = DCSCCS()
+                self._metrics[f"{stage}_{who}_bg"] = BackgroundPreservation()
+        self.last_results: dict[str, dict] = {}
+        self._term_history: dict[str, list[torch.Tensor]] = {}
+        self._trajectory_seed: int | None = None
+
+    # --- predictions -------------------------------------------------------------------------
+
+    def _to_loss_space(self, prediction: torch.Tensor) -> torch.Tensor:
+        if self.loss_space == "disparity" and self.student.output == "depth":
+            return 1.0 / prediction.clamp_min(1e-3)
+        return prediction
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """The student's prediction for images (B, 3, H, W) in [0, 1]."""
+        return self.student(images)
+
+    def predict_pair(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(student, teacher)`` predictions, in the loss space."""
+        teacher = self.teacher(images)
+        return self._to_loss_space(self.student(images)), self._to_loss_space(teacher)
+
+    # --- training ----------------------------------------------------------------------------
+
+    def on_fit_start(self) -> None:
+        label = "LoRA" if self.finetune == "lora" else f"{self.finetune} finetune"
+        rank_zero_info(trainable_summary(self.student, f"{self.backbone_name} {label}"))
+        gate = sum(p.numel() for p in self.loss.parameters())
+        rank_zero_info(f"plane gate: {gate:,} parameters")
+        if self.paint_probe is not None:
+            probe = sum(p.numel() for p in self.paint_probe.parameters())
+            rank_zero_info(f"paint probe (training only, weight {self.paint_probe_weight:g}): {probe:,} parameters")
+        if self._trajectory_seed is None:  # a resumed run keeps the seed its checkpoint holds
+            self._trajectory_seed = int(os.environ.get("PL_GLOBAL_SEED", 0))
+
+    def on_train_batch_start(self, batch: dict, batch_idx: int) -> None:
+        # each step's randomness (LoRA dropout, the loss's random ring halves) depends only on
+        # (seed, epoch, batch, rank): a resumed run and any num_workers draw what an uninterrupted run drew
+        seed = self._trajectory_seed if self._trajectory_seed is not None else 0
+        torch.manual_seed(step_seed(seed, self.current_epoch, batch_idx, self.global_rank))
+
+    def _branch_inputs(self, batch: dict, view: str) -> dict:
+        """One view's loss inputs: student and teacher predictions with the view's masks."""
+        if self.paint_probe is None:
+            student, teacher = self.predict_pair(batch[view])
+        else:  # the teacher first: it runs the same (adapter-free) network, the probe keeps the student's features
+            teacher = self._to_loss_space(self.teacher(batch[view]))
+            with self.paint_probe.capturing(view):
+                student = self._to_loss_space(self.student(batch[view]))
+        inputs = {"student": student, "teacher": teacher, "roi": batch[f"{view}_roi"], "instances": batch[f"{view}_instances"]}
+        if f"{view}_objects" in batch:  # paired batches: the twins' real-object masks
+            inputs["objects"] = batch[f"{view}_objects"]
+        return inputs
+
+    def _with_probe(self, out: dict, batch: dict, view: str) -> dict:
+        """Add the view's paint-probe term (``<view>/paint_probe``, weighted into ``loss``) when it is on."""
+        if self.paint_probe is None:
+            return out
+        if f"{view}_objects" not in batch:
+            raise ValueError("model.paint_probe needs the real-object masks of paired batches: set data.paired_twins: true")
+        term = self.paint_probe.loss(self.paint_probe.take(view), batch[f"{view}_roi"], batch[f"{view}_objects"],
+                                     batch["is_negative"])
+        return {**out, f"{view}/paint_probe": term.detach(), "loss": out["loss"] + self.paint_probe_weight * term}
+
+    def _crop_view_backward_first(self, batch: dict, batch_idx: int) -> tuple[dict, torch.Tensor]:
+        """``view_backward="sequential"``: the crop view's forward, loss and backward run before the
+        full view's forward, so its graph is freed first; returns the logged terms and the full
+        view's loss, which Lightning backpropagates. The loss is a sum over views, so the gradients
+        are the joint ones; the crop backward goes through the strategy like Lightning's own (precision
+        plugin's loss scaling, the accumulation divisor) with the gradient sync left to the last one.
+        """
+        if batch_idx % self.trainer.accumulate_grad_batches == 0:  # what Lightning zeroes after training_step
+            for optimizer in self.trainer.optimizers:
+                optimizer.zero_grad()
+        negative = batch["is_negative"]
+        crop = self._with_probe(self.loss(self._branch_inputs(batch, "crop"), None, negative), batch, "crop")
+        strategy = self.trainer.strategy
+        block_sync = getattr(strategy, "block_backward_sync", contextlib.nullcontext)
+        with block_sync(), autocast_disabled(batch["crop"].device.type):
+            strategy.backward(crop["loss"] / self.trainer.accumulate_grad_batches, None)
+        full = self._with_probe(self.loss(None, self._branch_inputs(batch, "full"), negative), batch, "full")
+        out = {**crop, **full, "loss": crop["loss"].detach() + full["loss"].detach()}
+        return out, full["loss"]
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        if self.view_backward == "sequential":
+            out, to_backward = self._crop_view_backward_first(batch, batch_idx)
+        else:
+            out = self.loss(self._branch_inputs(batch, "crop"), self._branch_inputs(batch, "full"), batch["is_negative"])
+            for view in ("crop", "full"):
+                out = self._with_probe(out, batch, view)
+            to_backward = out["loss"]
+        batch_size = batch["crop"].shape[0]
+        self.log("train/loss", out["loss"], prog_bar=True, batch_size=batch_size)
+        # every term of every view (train/crop/seam, train/full/gate, ...): what holds the student up.
+        # Each is the mean over the last log_every_n_steps steps: Lightning records every n-th step
+        # only, and with 4 illusion batches to 1 negative an n of 10 would record negative batches only
+        window = self._log_window()
+        for name, value in out.items():
+            if name != "loss":
+                recent = self._term_history.setdefault(name, [])
+                recent.append(torch.as_tensor(value).detach().float())
+                del recent[:-window]
+                self.log(f"train/{name}", torch.stack(recent).mean(), batch_size=batch_size)
+        return to_backward
+
+    def _log_window(self) -> int:
+        return max(1, int(getattr(self._trainer, "log_every_n_steps", 1) or 1))  # 1 without a trainer
+
+    def optimizer_zero_grad(self, epoch: int, batch_idx: int, optimizer) -> None:
+        # Lightning zeroes between training_step and its backward, which would drop the crop view's
+        # gradients: view by view, training_step zeroes at the window's first batch instead
+        if self.view_backward != "sequential":
+            super().optimizer_zero_grad(epoch, batch_idx, optimizer)
+
+    def configure_optimizers(self):
+        params = [p for p in self.parameters() if p.requires_grad]
+        return self.optimizer_factory(params)
+
+    # --- evaluation --------------------------------------------------------------------------
+
+    def _eval_step(self, batch: dict, stage: str) -> None:
+        if not batch["id"]:  # every item of the batch was unreadable (the datamodule named them)
+            return
+        crop_size = tuple(batch["crop"].shape[-2:])
+        roi = batch["crop_roi"]
+        preds = {}
+        # score in float64 as `score` does: float32 resampling moved a world teacher's CCS by 4%
+        exact = torch.float32 if batch["crop"].device.type == "mps" else torch.float64
+        for who, net in (("student", self.student), ("teacher", self.teacher)):
+            full = net(batch["full"]).to(exact)
+            crop = net(batch["crop"]).to(exact)
+            # the networks run under the trainer's autocast; resampling and scores never do
+            with autocast_disabled(batch["crop"].device.type):
+                full_in_crop = G.resample_to_crop(full, batch["crop_box"].to(exact), batch["image_size"].to(exact), crop_size)
+                crop = crop if crop.shape[-2:] == crop_size else torch.nn.functional.interpolate(crop, crop_size, mode="bilinear")
+                preds[who] = (full_in_crop, crop)
+                self._metrics[f"{stage}_{who}_dcs"].update(full_in_crop, crop, roi)
+        # background preservation: the crop prediction against the teacher's full view
+        teacher_full = preds["teacher"][0]
+        with autocast_disabled(batch["crop"].device.type):
+            for who in ("student", "teacher"):
+                self._metrics[f"{stage}_{who}_bg"].update(preds[who][1], teacher_full, roi)
+        self._last_prediction_size = crop_size
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def predict_step(self, batch: dict, batch_idx: int) -> dict:
+        """Per photo: ``prediction`` (1, H, W) at the photo's size, ``native`` (1, h, w) as the
+        network gave it (the backbone's own output, disparity or depth), and ``path``.
+
+        ``batch`` holds photos of one size at their own resolution
+        (:func:`mirage_gsd.gsd.data.photos.photo_loader`); the network's own ``infer`` (the adapter's
+        post-processing, :meth:`backbones.base.DepthBackbone.infer`) is the inference path the
+        Python API and the exports share. ``self.predict_who`` (``"student"``
+        unless the prediction writer says ``"teacher"``) picks the network.
+        """
+        if batch["image"].shape[0] == 0:  # every photo of the batch was undecodable
+            return {"prediction": [], "native": [], "path": []}
+        net = self.teacher if getattr(self, "predict_who", "student") == "teacher" else self.student
+        depth, native = net.infer(batch["image"])
+        return {"prediction": list(depth), "native": list(native), "path": batch["path"]}
+
+    def _finish(self, stage: str) -> dict:
+        table: dict[str, dict[str, float]] = {}
+        points: dict[str, list[dict]] = {}  # per-instance (full, crop) values for the second-order-space plot
+        for who in ("student", "teacher"):
+            scores = self._metrics[f"{stage}_{who}_dcs"].compute()
+            with self._metrics[f"{stage}_{who}_dcs"].sync_context():
+                top, mean, valid = self._metrics[f"{stage}_{who}_dcs"].per_instance()
+            points[who] = [{"top10sum": t, "mean10": m} for t, m in zip(top[valid].tolist(), mean[valid].tolist())]
+            background = self._metrics[f"{stage}_{who}_bg"].compute()
+            row = {k: float(scores[k]) for k in TABLE_KEYS if k in scores}
+            row["bg_r2"] = float(background["bg_r2"])
+            row["n"] = int(scores["n"])
+            table[who] = row
+            self._metrics[f"{stage}_{who}_dcs"].reset()
+            self._metrics[f"{stage}_{who}_bg"].reset()
+        table["delta_pct"] = {k: relative_change(table["student"][k], table["teacher"][k]) for k in TABLE_KEYS}
+        size = getattr(self, "_last_prediction_size", None)
+        table["prediction_size"] = list(size) if size else None
+        # the scores are already global (synced metric states): averaging the ranks' equal values changes
+        # nothing and stops Lightning's per-key "use sync_dist=True" warning under DDP
+        distributed = self.trainer.world_size > 1
+        for who in ("student", "teacher"):
+            for key in TABLE_KEYS:
+                value = table[who][key]
+                if math.isfinite(value):
+                    self.log(f"{stage}/{who}/{key}", value, sync_dist=distributed,
+                             prog_bar=(who == "student" and key in ("dcs", "ccs")))
+        self.last_results[stage] = table
+        self._write_table(stage, table, points)
+        return table
+
+    def on_validation_epoch_end(self) -> None:
+        if self.trainer.sanity_checking:
+            for key, metric in self._metrics.items():
+                if key.startswith("val_"):
+                    metric.reset()
+            return
+        self._finish("val")
+
+    def on_test_epoch_end(self) -> None:
+        table = self._finish("test")
+        folder = self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir  # on every rank: it broadcasts
+        if self.global_rank == 0:
+            print_table(table, title=f"3D-Mirage test ({table['student']['n']} instances)",
+                        json_path=Path(folder) / "mirage_test.json")
+
+    def _write_table(self, stage: str, table: dict, points: dict | None = None) -> None:
+        """Write ``mirage_<stage>.json`` (and the test plot); call it on every rank."""
+        # the folder on every rank: trainer.log_dir broadcasts, so it must not be read in rank-zero-only code
+        folder = Path(self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir)
+        self._write_table_files(folder, stage, table, points)
+
+    @rank_zero_only
+    def _write_table_files(self, folder: Path, stage: str, table: dict, points: dict | None = None) -> None:
+        path = folder / f"mirage_{stage}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(table, indent=1))
+        if points and stage == "test":
+            from mirage_gsd.benchmark.viz import plot_second_order_space  # matplotlib only once a test table is written
+
+            plot_second_order_space({who: points[who] for who in ("teacher", "student")},
+                                    path.with_name(f"mirage_{stage}_second_order.png"))
+
+    # --- small checkpoints -------------------------------------------------------------------
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """Keep only trained tensors (adapters, gate, finetuned group); the base is in the config.
+        Hyper-parameters are stored as plain values, so the file opens with ``weights_only``."""
+        if "hyper_parameters" in checkpoint:
+            checkpoint["hyper_parameters"] = plain_values(dict(checkpoint["hyper_parameters"]))
+        trained = {name for name, p in self.named_parameters() if p.requires_grad}
+        checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items() if k in trained}
+        checkpoint["mirage_gsd"] = {"backbone": self.backbone_name, "finetune": self.finetune, "trained_keys": len(trained),
+                                    "trajectory_seed": self._trajectory_seed}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        seed = checkpoint.get("mirage_gsd", {}).get("trajectory_seed")
+        if seed is not None:
+            self._trajectory_seed = int(seed)
+        expected = {name for name, p in self.named_parameters() if p.requires_grad}
+        got = set(checkpoint.get("state_dict", {}))
+        missing = expected - got
+        if missing:
+            raise KeyError(
+                f"checkpoint does not fit this model: {len(missing)} trained tensors missing "
+                f"(e.g. {sorted(missing)[:2]}); was it written for backbone "
+                f"{checkpoint.get('mirage_gsd', {}).get('backbone')!r}?"
+            )
+
+
+def step_seed(seed: int, epoch: int, batch_idx: int, rank: int) -> int:
+    """A 63-bit torch seed for one training step, well mixed from its four coordinates."""
+    return int(np.random.SeedSequence([seed % 2**32, epoch, batch_idx, rank]).generate_state(2, np.uint64)[0] >> 1)
+
+
+def lora_settings(options: dict) -> LoRASettings:
+    """``LoRASettings`` from a dict, an unknown key refused in one line naming ``model.lora``."""
+    known = [field.name for field in dataclasses.fields(LoRASettings)]
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise ValueError(f"model.lora: unknown option(s) {', '.join(map(repr, unknown))} (LoRA takes {', '.join(known)})")
+    return LoRASettings(**options)
+
+
+def _check_backbone_args(backbone: str, backbone_args: dict | None) -> None:
+    """Refuse a typo in ``model.backbone_args`` in one line, before the backbone is built."""
+    if not backbone_args:
+        return
+    parameters = inspect.signature(get_backbone_class(backbone).__init__).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return  # the adapter forwards unknown options itself
+    known = [name for name in parameters if name != "self"]
+    unknown = sorted(set(backbone_args) - set(known))
+    if unknown:
+        raise ValueError(f"model.backbone_args: {backbone!r} takes no option {', '.join(map(repr, unknown))} "
+                         f"(it takes {', '.join(known)})")
+
+
+def loss_from_config(config: dict) -> torch.nn.Module:
+    """The loss a ``{class_path, init_args}`` dict describes (how a checkpoint keeps its loss settings)."""
+    from jsonargparse import ArgumentParser
+
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_argument("--loss", type=GSDLoss)
+    return parser.instantiate_classes(parser.parse_object({"loss": config})).loss
+
+
+def teacher_student_table(title: str, source: dict, columns, changes: list[str], change_label: str = "change",
+                          caption: str | None = None):
+    """A rich table: teacher and student rows of ``source[who][key]``, then a row of changes.
+
+    Headers and cells come from :mod:`mirage_gsd.console` (CCS and D terms x1e-4, two-line
+    headers), so seven score columns fit 80 terminal columns."""
+    from rich.table import Table
+
+    from mirage_gsd.console import format_score, score_label
+
+    view = Table(title=title, caption=caption)
+    view.add_column("", no_wrap=True)
+    for key in columns:
+        view.add_column(score_label(key, multiline=True), justify="right", no_wrap=True)
+    for who in ("teacher", "student"):
+        view.add_row(who, *(format_score(k, source[who][k]) for k in columns))
+    view.add_row(change_label, *changes)
+    return view
+
+
+def print_table(table: dict, title: str = "3D-Mirage", json_path: str | Path | None = None) -> None:
+    """Teacher, student and relative change as a rich table (the paper's Table 1 layout), with the
+    prediction size and where the full-precision JSON went."""
+    from rich.console import Console
+
+    from mirage_gsd.console import format_change
+
+    changes = [format_change(table["delta_pct"][k]) for k in TABLE_KEYS]
+    size = table.get("prediction_size")
+    notes = [f"{size[0]}x{size[1]} predictions" if size else None, f"full precision: {json_path}" if json_path else None]
+    caption = "; ".join(n for n in notes if n) or None
+    Console().print(teacher_student_table(title, table, TABLE_KEYS, changes, caption=caption))

@@ -1,0 +1,118 @@
+"""Depth maps from Python: one inference path shared by ``predict``, this API and the exports.
+
+    from mirage_gsd.inference.api import load_model
+    model = load_model("runs/quickstart/checkpoints/gsd-epoch=2-step=200.ckpt")  # or an export folder,
+    depth = model.infer("photo.jpg")                                           # or a plugin name
+    depth.shape == (H, W)  # numpy float32 at the photo's resolution, EXIF orientation applied
+
+The path, in the spirit of Depth-Anything-V2's ``infer_image``: the photo as a camera shows it
+(:func:`load_photo`: EXIF orientation applied like ``PIL.ImageOps.exif_transpose``) goes to the
+backbone at its own resolution; the adapter applies its library processor's rule (DPT: keep the
+aspect, sides a multiple of 14; ZoeDepth: reflect padding and its size rule; Marigold: longer side
+to the processing resolution) and the network output is brought back to the photo's size the way
+that library's pipeline does it (the adapter's own ``infer``: :meth:`backbones.base.DepthBackbone.infer`).
+``transformers.pipeline("depth-estimation", model=EXPORT)`` on a merged dpt_dinov2 export
+therefore gives the same depth (tests/inference/test_api.py).
+"""
+
+from __future__ import annotations
+
+import json
+from functools import partial
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from backbones.base import DepthBackbone
+from mirage_gsd.benchmark.views import image_tensor
+from mirage_gsd.io import load_photo
+
+__all__ = ["DepthModel", "load_model", "load_photo", "to_tensor"]
+
+
+def to_tensor(image: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) RGB (uint8, uint16 or float in [0, 1]) or (H, W) gray -> (1, 3, H, W) float32 in [0, 1]."""
+    array = np.asarray(image)
+    if array.ndim == 2:
+        array = np.repeat(array[:, :, None], 3, axis=2)
+    if array.ndim != 3 or array.shape[2] not in (3, 4):
+        raise ValueError(f"mirage_gsd.api: expected an (H, W, 3) RGB image, got shape {array.shape}")
+    array = array[:, :, :3]
+    if array.dtype == np.uint8:
+        array = array.astype(np.float32) / 255.0
+    elif array.dtype == np.uint16:
+        array = array.astype(np.float32) / 65535.0
+    else:
+        array = np.clip(array.astype(np.float32), 0.0, 1.0)
+    return image_tensor(array)[None]
+
+class DepthModel:
+    """A backbone (or a GSD student/teacher) ready to turn photos into depth maps.
+
+    Args:
+        network: anything mapping images (B, 3, H, W) in [0, 1] to predictions (B, 1, h, w):
+            a backbone adapter, ``GSDModule.student`` or ``GSDModule.teacher``.
+        device: where it runs (``"cpu"``, ``"cuda"``, ...).
+    """
+
+    def __init__(self, network: torch.nn.Module, device: str | torch.device = "cpu"):
+        self.device = torch.device(device)
+        self.network = network.to(self.device).eval()
+        # an adapter (or a GSD teacher) post-processes as its library does; any other network gets
+        # the contract's default (a prediction of another size resized bilinearly)
+        self._infer = getattr(network, "infer", None) or partial(DepthBackbone.infer, None, network=self.network)
+        #: ``"disparity"`` (larger = closer) or ``"depth"``, as the backbone outputs it
+        self.output: str = getattr(network, "output", "unknown")
+
+    def infer(self, image: str | Path | np.ndarray) -> np.ndarray:
+        """Depth of one photo, float32 (H, W) at its resolution; ``image`` is a path (EXIF
+        orientation applied) or an (H, W, 3) RGB array (uint8, uint16 or float in [0, 1])."""
+        pixels = load_photo(image) if isinstance(image, (str, Path)) else image
+        depth, _ = self._infer(to_tensor(pixels).to(self.device))
+        return depth[0, 0].float().cpu().numpy()
+
+    def __call__(self, image: str | Path | np.ndarray) -> np.ndarray:
+        return self.infer(image)
+
+
+def load_model(
+    source: str | Path,
+    who: Literal["student", "teacher"] = "student",
+    device: str | torch.device = "cpu",
+    trust_checkpoint: bool = False,
+    **backbone_args: Any,
+) -> DepthModel:
+    """A :class:`DepthModel` from an adapter checkpoint (``.ckpt``: ``who`` picks the student or
+    its frozen teacher), a merged export folder (its ``mirage_export.json`` names the backbone)
+    or a registered backbone name (``backbone_args`` as in ``model.backbone_args``).
+
+    A checkpoint is opened with ``torch.load(weights_only=True)``: one that needs any other object
+    unpickled raises :class:`mirage_gsd.io.UnsafeCheckpoint` and none of its code runs;
+    ``trust_checkpoint=True`` lifts that, only for a file you wrote yourself."""
+    path = Path(source)
+    if path.suffix == ".ckpt" or path.is_file():
+        from mirage_gsd.inference.checkpoint import load_module
+
+        if who not in ("student", "teacher"):
+            raise ValueError(f"mirage_gsd.inference.api.load_model: who must be 'student' or 'teacher', got {who!r}")
+        module = load_module(path, trust=trust_checkpoint or None)
+        return DepthModel(module.student if who == "student" else module.teacher, device)
+    from mirage_gsd.registry import create_backbone, list_backbones
+
+    if path.is_dir():
+        from mirage_gsd.inference.export import EXPORT_RECORD
+
+        record_path = path / EXPORT_RECORD
+        if not record_path.is_file():
+            raise FileNotFoundError(f"{path}: not a mirage_gsd export (no {EXPORT_RECORD}); load a plugin by name instead")
+        record = json.loads(record_path.read_text(encoding="utf-8"))
+        arguments = dict(record.get("reload", {}).get("backbone_args") or {})
+        arguments.update(backbone_args, pretrained=str(path))  # the folder itself, wherever it moved
+        return DepthModel(create_backbone(record["backbone"], **arguments), device)
+    if str(source) in list_backbones():
+        return DepthModel(create_backbone(str(source), **backbone_args), device)
+    raise FileNotFoundError(
+        f"{source}: not a checkpoint, an export folder or a backbone name ({', '.join(list_backbones())})"
+    )

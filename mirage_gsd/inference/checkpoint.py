@@ -1,0 +1,126 @@
+"""The one checkpoint -> module loader: a GSD checkpoint (read by
+:func:`mirage_gsd.io.read_checkpoint`, ``weights_only``) rebuilt as its :class:`GSDModule` with the
+trained student tensors loaded. ``export``, ``probe`` and the Python API all load through it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # torch is imported inside the functions: `python -m mirage_gsd --help` stays fast
+    import torch
+
+
+def module_from_hparams(hparams: dict[str, Any] | None, source: Path, pretrained: str | None = None,
+                        backbone_args: dict[str, Any] | None = None):
+    """``GSDModule(**hparams)`` from a checkpoint's ``hyper_parameters`` (LightningCLI keys dropped);
+    ``backbone_args`` update the recorded ones and ``pretrained`` replaces the base model it names."""
+    from mirage_gsd.gsd.lora import LoRASettings
+    from mirage_gsd.gsd.module import GSDModule
+
+    if not hparams:
+        raise ValueError(f"{source}: the checkpoint holds no hyper_parameters; pass --config")
+    # LightningCLI adds private keys (``_instantiator``, ``_class_path``) that are not init args
+    kwargs = {key: value for key, value in dict(hparams).items() if not key.startswith("_")}
+    if backbone_args:
+        kwargs["backbone_args"] = {**(kwargs.get("backbone_args") or {}), **backbone_args}
+    if pretrained is not None:
+        kwargs["backbone_args"] = {**(kwargs.get("backbone_args") or {}), "pretrained": pretrained}
+    if isinstance(kwargs.get("lora"), dict):
+        kwargs["lora"] = LoRASettings(**kwargs["lora"])  # LightningCLI stores the dataclass as a dict
+    try:
+        return GSDModule(**kwargs)
+    except TypeError as err:
+        raise ValueError(f"{source}: its hyper_parameters do not fit GSDModule ({err}); pass --config") from err
+
+
+def module_from_config(config: Path, pretrained: str | None = None):
+    """The ``GSDModule`` of a LightningCLI YAML (its ``model`` section), instantiated with jsonargparse;
+    ``pretrained`` replaces the config's base model."""
+    import yaml
+    from jsonargparse import ArgumentParser
+
+    from mirage_gsd.gsd.module import GSDModule
+
+    if not config.is_file():
+        raise FileNotFoundError(f"{config}: no such config file")
+    document = yaml.safe_load(config.read_text()) or {}
+    if not isinstance(document, dict):
+        raise ValueError(f"{config}: expected a YAML mapping with a 'model' section")
+    model = dict(document.get("model") or {})
+    if pretrained is not None:
+        model["backbone_args"] = {**(model.get("backbone_args") or {}), "pretrained": pretrained}
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_class_arguments(GSDModule, "model")
+    parsed = parser.parse_object({"model": model})
+    return parser.instantiate_classes(parsed).model
+
+
+def load_trained_student(module, state_dict: dict[str, torch.Tensor], source: Path) -> int:
+    """Load the checkpoint's ``student.*`` tensors; every trained student tensor must be there.
+
+    The gate (``loss.*``) is left out on purpose: it is not exported, and a config that changes
+    the loss may change its shape. Returns the number of tensors loaded.
+    """
+    student_state = {key: value for key, value in state_dict.items() if key.startswith("student.")}
+    trained = {name for name, p in module.named_parameters() if p.requires_grad and name.startswith("student.")}
+    missing = trained - set(student_state)
+    unknown = set(student_state) - set(module.state_dict())
+    if missing or unknown:
+        raise KeyError(
+            f"{source}: checkpoint does not fit the rebuilt {module.backbone_name!r} student: "
+            f"{len(missing)} trained tensors missing (e.g. {sorted(missing)[:2]}), "
+            f"{len(unknown)} unknown (e.g. {sorted(unknown)[:2]}); do the LoRA settings or --config match?"
+        )
+    module.load_state_dict(student_state, strict=False)
+    return len(student_state)
+
+
+def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: str | None = None,
+                backbone_args: dict[str, Any] | None = None, trust: bool | None = None):
+    """The :class:`GSDModule` of ``ckpt`` with its trained student tensors loaded, in eval mode:
+    the one checkpoint -> module loader (export, probe, the API).
+
+    The module comes from ``config`` (a LightningCLI YAML) or the checkpoint's hyper-parameters;
+    ``backbone_args`` update the recorded ones and ``pretrained`` replaces the base model the
+    checkpoint names (a moved base folder). The file is read by :func:`mirage_gsd.io.read_checkpoint`
+    (``weights_only`` unless ``trust``).
+    """
+    from mirage_gsd.io import read_checkpoint
+    from mirage_gsd.registry import PRETRAINED_FLAG, BaseModelNotFound, resolve_pretrained
+
+    ckpt = Path(ckpt)
+    checkpoint = read_checkpoint(ckpt, trust=trust)
+    recorded = ((checkpoint.get("hyper_parameters") or {}).get("backbone_args") or {}).get("pretrained")
+    pretrained = pretrained or (backbone_args or {}).get("pretrained")
+    try:
+        if config is None and isinstance(pretrained or recorded, str):
+            resolve_pretrained(pretrained or recorded)  # fail before peft, Lightning and the model libraries load
+        if config is not None:
+            module = module_from_config(Path(config), pretrained)
+        else:
+            module = module_from_hparams(checkpoint.get("hyper_parameters"), ckpt, pretrained, backbone_args)
+    except BaseModelNotFound as err:  # the export command's option, not LightningCLI's
+        raise BaseModelNotFound(f"{ckpt}: {str(err).replace(PRETRAINED_FLAG, '--pretrained')}") from None
+    written_for = checkpoint.get("mirage_gsd", {}).get("backbone")
+    if written_for is not None and written_for != module.backbone_name:
+        raise ValueError(f"{ckpt}: written for backbone {written_for!r}, but the model is {module.backbone_name!r}")
+    load_trained_student(module, checkpoint["state_dict"], ckpt)
+    return module.eval()
+
+
+
+def checkpoint_network(entry, device: str = "cpu"):
+    """The student or teacher network of a probe ``kind: checkpoint`` entry (its ``args`` update the
+    recorded backbone arguments), on ``device`` in eval mode: the probe's
+    :data:`~mirage_gsd.benchmark.probe.CheckpointLoader`."""
+    from mirage_gsd.benchmark.probe import ProbeError
+
+    try:
+        module = load_module(entry.path, backbone_args=entry.args or None)
+    except (KeyError, ValueError) as err:
+        text = " ".join(str(err.args[0] if isinstance(err, KeyError) and err.args else err).split())
+        raise ProbeError(entry.path, text.removeprefix(f"{entry.path}: ")) from None
+    # move the whole module: a LoRA teacher runs the student's weights without registering them
+    module.to(device).eval()
+    return module.student if entry.who == "student" else module.teacher

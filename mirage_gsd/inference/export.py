@@ -1,0 +1,325 @@
+"""``python -m mirage_gsd export``: fold a trained adapter into its backbone, save it in the library's format.
+
+    python -m mirage_gsd export --ckpt ADAPTER.ckpt --out DIR [--config CONFIG.yaml] [--pretrained BASE]
+                                [--probe-size H W]
+
+A GSD checkpoint holds only what training changed (LoRA tensors or the finetuned group, and the
+plane gate) plus Lightning's ``hyper_parameters``. Export rebuilds the :class:`GSDModule` from
+those hyper-parameters (or from ``--config``, a LightningCLI YAML whose ``model`` section is used),
+loads the trained student tensors, merges LoRA into the base weights (peft ``merge_and_unload``;
+``finetune: encoder | decoder`` has nothing to merge) and calls the adapter's ``save_pretrained``:
+DIR is an ordinary transformers (``config.json`` + ``model.safetensors`` +
+``preprocessor_config.json``: ``AutoModelForDepthEstimation`` and ``pipeline("depth-estimation")``)
+or diffusers folder (``MarigoldDepthPipeline.from_pretrained(DIR)``) that loads without importing
+mirage_gsd. Beside it: ``DIR/README.md``, a model card (base model, LoRA settings, data, the
+scores found beside the checkpoint), and for LoRA ``DIR/adapter/``, the adapter alone in peft's
+format (``PeftModel.from_pretrained(base, DIR/adapter)``). The gate is training machinery and is
+not exported.
+
+The base model is the one the checkpoint names (``--pretrained`` overrides it); it is resolved
+before anything loads (:func:`mirage_gsd.registry.resolve_pretrained`), so a missing base fails at
+once with one line. ``mirage_export.json`` records paths relative to the working directory when
+they lie under it, so a moved clone keeps a valid record.
+
+Two checks run on a seeded random batch and are printed and written to ``DIR/mirage_export.json``:
+
+- ``max_abs_diff``: max |merged - unmerged| of the student's prediction (merging must be exact
+  up to float rounding);
+- ``reload.max_abs_diff``: the exported folder loaded back through the adapter with
+  ``reload.backbone_args`` (``pretrained: DIR`` plus the adapter's resolved preprocessing
+  settings) against the merged student; these are the args to give
+  ``model.backbone_args`` to predict with, or keep training from, the export.
+
+A backbone built from random init (no ``pretrained``; tiny test models) is rebuilt from its
+arguments, so the checkpoint only fits if the rebuild gives the same base: zoedepth and
+unet_diffusion take a ``seed``; dpt_dinov2 draws from the global torch RNG.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # torch is imported inside the functions: `python -m mirage_gsd --help` stays fast
+    import torch
+
+EXPORT_RECORD = "mirage_export.json"
+MODEL_CARD = "README.md"
+ADAPTER_FOLDER = "adapter"
+RESULT_FILES = ("mirage_test.json", "mirage_val.json")
+DEFAULT_PROBE_SIZE = (64, 96)
+_WEIGHT_SUFFIXES = (".safetensors", ".bin")
+_LORA_KEY_MARKERS = ("lora_", ".base_layer.")
+
+
+# --- rebuilding the module -------------------------------------------------------------------
+
+
+# --- checks ----------------------------------------------------------------------------------
+
+
+def _json_value(value: Any) -> bool:
+    if isinstance(value, (bool, int, float, str)) or value is None:
+        return True
+    return isinstance(value, (list, tuple)) and all(_json_value(v) for v in value)
+
+
+def reload_arguments(backbone, folder: Path) -> dict[str, Any]:
+    """Adapter kwargs that rebuild ``backbone`` from ``folder``: ``pretrained`` + its resolved settings.
+
+    Every ``__init__`` argument the adapter keeps as a same-named plain attribute (sizes, flags,
+    output size) is taken from the instance, so a model whose defaults depend on ``pretrained``
+    (e.g. a tiny dpt_dinov2's input size) keeps its preprocessing. Weight-building arguments
+    (``config``, ``seed``, re-inits) are not attributes and do not travel.
+    """
+    arguments: dict[str, Any] = {"pretrained": str(folder)}
+    for name in inspect.signature(type(backbone).__init__).parameters:
+        if name in ("self", "pretrained", "config") or name not in backbone.__dict__:
+            continue
+        value = backbone.__dict__[name]
+        if _json_value(value):
+            arguments[name] = list(value) if isinstance(value, tuple) else value
+    return arguments
+
+
+def saved_tensor_names(folder: Path, skip: tuple[str, ...] = (ADAPTER_FOLDER,)) -> list[str]:
+    """Names of every tensor in the ``.safetensors`` / ``.bin`` files under ``folder``, except in
+    its subfolders named in ``skip`` (the adapter-only copy)."""
+    import torch
+    from safetensors import safe_open
+
+    names = []
+    for path in sorted(folder.rglob("*")):
+        if path.relative_to(folder).parts[0] in skip:
+            continue
+        if path.suffix == ".safetensors":
+            with safe_open(str(path), framework="pt") as handle:
+                names.extend(handle.keys())
+        elif path.suffix == ".bin":
+            names.extend(torch.load(path, map_location="cpu", weights_only=True))
+    return names
+
+
+def _max_abs_diff(a: torch.Tensor, b: torch.Tensor) -> float:
+    if a.shape != b.shape:
+        return math.inf
+    return float((a.double() - b.double()).abs().max())
+
+
+# --- export ----------------------------------------------------------------------------------
+
+
+def export_checkpoint(
+    ckpt: str | Path,
+    out: str | Path,
+    config: str | Path | None = None,
+    probe_size: tuple[int, int] = DEFAULT_PROBE_SIZE,
+    probe_batch: int = 2,
+    seed: int = 0,
+    pretrained: str | None = None,
+) -> dict[str, Any]:
+    """Merge the adapter of ``ckpt`` into its backbone and save it to ``out`` (library format),
+    with the model card and (LoRA) the adapter alone in ``out/adapter``.
+
+    Returns the record written to ``out/mirage_export.json``: backbone, finetune mode, base model,
+    source checkpoint, prediction type, model class, ``max_abs_diff`` (merged vs unmerged student
+    on a seeded random batch of ``probe_batch`` images at ``probe_size`` = (H, W)) and ``reload``
+    (adapter args for the export and the reloaded model's max abs diff to the merged student).
+    ``pretrained`` replaces the base model the checkpoint names.
+    """
+    import torch
+
+    with torch.no_grad():
+        return _export(Path(ckpt), Path(out), config, probe_size, probe_batch, seed, pretrained)
+
+
+def _portable_path(path: Path) -> str:
+    """``path`` relative to the working directory when it lies under it, else as given."""
+    absolute, here = path.resolve(), Path.cwd().resolve()
+    return absolute.relative_to(here).as_posix() if absolute.is_relative_to(here) else str(path)
+
+
+def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: int, pretrained) -> dict[str, Any]:
+    import torch
+
+    from mirage_gsd.inference.checkpoint import load_module
+
+    module = load_module(ckpt, config, pretrained)  # first: a missing base fails before peft loads
+    from mirage_gsd.gsd.lora import count_trainable, has_lora, merge_lora, save_adapter
+    from mirage_gsd.registry import create_backbone, portable_pretrained
+
+    student = module.student
+    base_model = (module.hparams.get("backbone_args") or {}).get("pretrained")
+    base_model = portable_pretrained(base_model) if isinstance(base_model, str) else None
+    generator = torch.Generator().manual_seed(seed)
+    images = torch.rand(probe_batch, 3, *probe_size, generator=generator)
+
+    unmerged = student(images)
+    trained_parameters = count_trainable(student)[0]
+    out.mkdir(parents=True, exist_ok=True)
+    adapter = has_lora(student)
+    if adapter:
+        save_adapter(student, str(out / ADAPTER_FOLDER), base_model)
+        # peft's placeholder card names the base by its absolute path; DIR/README.md is the card
+        (out / ADAPTER_FOLDER / MODEL_CARD).unlink(missing_ok=True)
+        merge_lora(student)
+    merged = student(images)
+
+    student.save_pretrained(str(out))
+    adapter_leftovers = [n for n in saved_tensor_names(out) if any(m in n for m in _LORA_KEY_MARKERS)]
+    if adapter_leftovers:
+        raise RuntimeError(f"{out}: the export still holds adapter tensors, e.g. {adapter_leftovers[:2]}")
+
+    arguments = reload_arguments(student, out)
+    reloaded = create_backbone(module.backbone_name, **arguments).eval()
+    arguments["pretrained"] = _portable_path(out)
+    record = {
+        "backbone": module.backbone_name,
+        "finetune": module.finetune,
+        "base_model": base_model,
+        "adapter": ADAPTER_FOLDER if adapter else None,
+        "trained_parameters": trained_parameters,
+        "source_checkpoint": _portable_path(ckpt),
+        "prediction_type": student.output,
+        "model_class": f"{type(student.model).__module__}.{type(student.model).__qualname__}",
+        "max_abs_diff": _max_abs_diff(merged, unmerged),
+        "prediction_scale": float(unmerged.abs().max()),
+        "probe": {"batch": probe_batch, "size": list(probe_size), "seed": seed},
+        "reload": {"backbone_args": arguments, "max_abs_diff": _max_abs_diff(reloaded(images), merged)},
+        "gate_exported": False,
+    }
+    (out / EXPORT_RECORD).write_text(json.dumps(record, indent=1) + "\n")
+    (out / MODEL_CARD).write_text(model_card(module, record, ckpt))
+    return record
+
+
+# --- model card ------------------------------------------------------------------------------
+
+
+def _beside_checkpoint(ckpt: Path, name: str) -> Path | None:
+    """``name`` in the checkpoint's folder or the one above, or the newest ``lightning_logs/version_*/name``."""
+    for folder in (ckpt.parent, ckpt.parent.parent):
+        if (folder / name).is_file():
+            return folder / name
+        versions = sorted(folder.glob(f"lightning_logs/version_*/{name}"), key=lambda path: path.stat().st_mtime)
+        if versions:
+            return versions[-1]
+    return None
+
+
+def _scores_section(ckpt: Path) -> list[str]:
+    from mirage_gsd.console import format_change, format_score, score_label
+
+    found = None
+    for name in RESULT_FILES:  # the test table first, else the last validation table
+        found = found or _beside_checkpoint(ckpt, name)
+    if found is None:
+        return ["No `mirage_test.json` or `mirage_val.json` was found beside the checkpoint: not measured here."]
+    table = json.loads(found.read_text())
+    keys = ("dcs", "ccs", "bg_r2")
+    size = table.get("prediction_size")
+    lines = [
+        f"From `{found.name}` ({table.get('student', {}).get('n', '?')} instances, predictions at "
+        f"{'x'.join(map(str, size)) if size else 'an unrecorded size'}; DCS/CCS depend on the resolution).",
+        "",
+        "| model | " + " | ".join(score_label(key) for key in keys) + " |",
+        "|---|" + "---:|" * len(keys),
+    ]
+    for who in ("teacher", "student"):
+        if who in table:
+            lines.append(f"| {who} | " + " | ".join(format_score(key, table[who].get(key)) for key in keys) + " |")
+    if "delta_pct" in table:
+        lines.append("| change | " + " | ".join(format_change(table["delta_pct"].get(key)) for key in keys) + " |")
+    return lines
+
+
+def _data_section(ckpt: Path) -> list[str]:
+    import yaml
+
+    config = _beside_checkpoint(ckpt, "config.yaml")
+    data = (yaml.safe_load(config.read_text()) or {}).get("data") if config else None
+    if not data:
+        return ["Training data: not recorded beside the checkpoint (no LightningCLI `config.yaml`)."]
+    shown = ("root", "manifest", "negatives", "full_size", "crop_size", "batch_size", "negative_ratio")
+    return ["Training data (LightningCLI `config.yaml` of the run):", ""] + [
+        f"- `{key}`: `{data[key]}`" for key in shown if data.get(key) is not None
+    ]
+
+
+def model_card(module, record: dict[str, Any], ckpt: Path) -> str:
+    """``README.md`` of an export: what it is, how it was trained and measured, how to load it."""
+    hparams = module.hparams
+    lora = hparams.get("lora") or {}
+    lora = lora if isinstance(lora, dict) else vars(lora)
+    base = record["base_model"] or f"random init of the `{record['backbone']}` adapter (a test model)"
+    if record["finetune"] == "lora":
+        targets = lora.get("target_modules")
+        targets = f"`{targets}`" if targets else "the backbone's defaults"
+        if lora.get("include_attention"):
+            targets += " + attention"
+        method = (f"LoRA r={lora.get('r', 16)}, alpha={lora.get('alpha', 32)}, dropout {lora.get('dropout', 0.05)}, "
+                  f"bias {lora.get('bias', 'none')}, targets: {targets}")
+    else:
+        method = f"full finetuning of the {record['finetune']} (no adapter)"
+    trainable, total = record["trained_parameters"], sum(p.numel() for p in module.student.parameters())
+    library = "diffusers" if record["backbone"] == "unet_diffusion" else "transformers"
+    lines = [
+        f"# {record['backbone']} GSD student",
+        "",
+        "Grounded Self-Distillation (mirage-gsd): a student distilled from its frozen teacher to flatten "
+        "painted 3D illusions and keep real geometry; the adapter is merged into the base weights.",
+        "",
+        f"- base model: `{base}`" if record["base_model"] else f"- base model: {base}",
+        f"- method: {method}",
+        f"- parameters: {total:,} in the exported model; the training changed {trainable:,}" if trainable
+        else f"- parameters: {total:,}",
+        f"- prediction: {record['prediction_type']} (`{record['model_class']}`)",
+        f"- checkpoint: `{Path(record['source_checkpoint']).name}`",
+        "",
+        *_data_section(ckpt),
+        "",
+        "## Scores (3D-Mirage: DCS, CCS, background R²)",
+        "",
+        *_scores_section(ckpt),
+        "",
+        "## Loading",
+        "",
+        "```python",
+    ]
+    if library == "transformers":
+        lines += [
+            "from transformers import AutoImageProcessor, AutoModelForDepthEstimation, pipeline",
+            'model = AutoModelForDepthEstimation.from_pretrained("EXPORT")',
+            'depth = pipeline("depth-estimation", model="EXPORT")(image)["predicted_depth"]',
+        ]
+    else:
+        lines += [
+            "from diffusers import MarigoldDepthPipeline",
+            'pipe = MarigoldDepthPipeline.from_pretrained("EXPORT")',
+            "depth = pipe(image, num_inference_steps=1).prediction",
+        ]
+    lines.append("```")
+    if record["backbone"] == "zoedepth":
+        lines += ["", "transformers' ZoeDepth post-processing (and so `pipeline`) needs torchvision."]
+    if record["backbone"] == "unet_diffusion":
+        lines += ["", "`text_encoder/` is the base pipeline's own, or an empty-prompt encoder that only "
+                  "reproduces the embedding of `\"\"` (Marigold encodes nothing else)."]
+    if record["adapter"]:
+        lines += [
+            "",
+            f"The adapter alone (`{record['adapter']}/`, peft format) applies to the base model:",
+            "",
+            "```python",
+            "from peft import PeftModel",
+            f'student = PeftModel.from_pretrained(base, "EXPORT/{record["adapter"]}")  # base: the {library} model of the base',
+            "```",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+# --- command line ----------------------------------------------------------------------------
+
+

@@ -1,0 +1,249 @@
+"""``python -m mirage_gsd predict``: depth maps, previews and second-order maps for photos.
+
+    python -m mirage_gsd predict --config CFG [--ckpt_path ADAPTER.ckpt] \\
+        --data.predict_root PHOTO|FOLDER|'GLOB' [--data.predict_annotations LABELME_DIR] \\
+        --writer.out DIR [--writer.who student|teacher] [--writer.colormap Spectral_r]
+
+The model is whatever the config builds: an adapter checkpoint on top of it (``--ckpt_path``), a
+merged export (``model.backbone_args.pretrained: EXPORT_DIR``, the ``reload.backbone_args`` of its
+``mirage_export.json``), or the frozen teacher alone (``--writer.who teacher``, no checkpoint).
+With ``--ckpt_path`` LightningCLI takes the model's arguments from the checkpoint's
+hyper-parameters, so the backbone is the one the adapter was trained on whatever the config says.
+
+``predict_root`` is one photo, a folder (searched recursively, sorted; mask and label files left
+out as for negatives) or a glob (``'photos/*.jpg'``, ``**`` recursive). Each photo is read as a
+viewer shows it (EXIF orientation applied) and goes to the network at its own resolution through
+:func:`mirage_gsd.inference.api.infer_batch`, the inference path the Python API and the merged exports
+share: the backbone's processor rule decides the processing size and the prediction comes back
+at the photo's size. Photos of equal size are batched (``data.batch_size``); an undecodable one
+is skipped, named, and the rest go on. The output folder is checked before a model is loaded and
+no training log folder is written. For a photo ``<rel>.<ext>`` (path relative to the folder, or
+to the glob's or file's folder) the writer puts under ``DIR``:
+
+- ``depth/<rel>.png``: 16-bit PNG, the prediction min-max normalized per image;
+  ``depth/<rel>.json`` holds ``min``/``max`` (``value = min + png / 65535 * (max - min)``), the
+  prediction type (``disparity`` or ``depth``, as the backbone outputs it) and who predicted it;
+- ``raw/<rel>.npy``: the prediction itself, float32 ``(H, W)``;
+- ``preview/<rel>.png``: colourized with a matplotlib colormap, near is the colormap's high end
+  for disparity and depth alike; with ``predict_annotations`` (a LabelMe folder, ``<rel>.json``
+  or ``<stem>.json``) the ROI outline (every ``illu`` polygon: surfaces and their exclusions) is
+  drawn on it;
+- ``second_order/<rel>.npy`` and ``.png``: ``second_order`` of the prediction quantile-normalized
+  over the whole image (the scoring protocol's ``L(QN(D))``), computed at the network's output
+  resolution (the sidecar's ``second_order_size``: second differences of a bilinearly upsampled
+  map would only show its interpolation grid; dpt_dinov2 and unet_diffusion give their processing
+  size, zoedepth and plugins the photo's, as their adapters return it) and resized bilinearly to
+  the photo's size; the PNG is colourized up to the map's 99% quantile.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import BasePredictionWriter
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
+
+from mirage_gsd import geometry as G
+from mirage_gsd.benchmark.annotations import ILLUSION_LABEL
+from mirage_gsd.io import check_writable_folder
+
+UINT16_MAX = 65535
+Who = Literal["student", "teacher"]
+# --- data ------------------------------------------------------------------------------------
+
+
+def check_output_folder(out: str | Path | None) -> Path:
+    """Create ``out`` and prove it writable, before any model is loaded (``--writer.out``)."""
+    if out is None:
+        raise ValueError("predict: set the output folder with --writer.out DIR")
+    return check_writable_folder(out, "--writer.out")
+
+
+# --- rendering -------------------------------------------------------------------------------
+
+
+def roi_outlines(annotation_path: str | Path, size: tuple[int, int]) -> list[np.ndarray]:
+    """Every ``illu`` polygon of a LabelMe file as int32 (N, 2) x, y points at ``size`` = (H, W).
+
+    The ROI's outline is the outline of every illusion polygon: outer surfaces and the real
+    objects excluded from them alike. Points are scaled from the file's ``imageWidth`` x
+    ``imageHeight`` when it names them. Raises ``ValueError`` naming the file.
+    """
+    path = Path(annotation_path)
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: cannot read it as LabelMe JSON ({err})") from None
+    shapes = document.get("shapes") if isinstance(document, dict) else None
+    if not isinstance(shapes, list):
+        raise ValueError(f"{path}: not a LabelMe annotation (no 'shapes' list)")
+    height, width = size
+    scale = np.array([1.0, 1.0])
+    if document.get("imageWidth") and document.get("imageHeight"):
+        scale = np.array([width / float(document["imageWidth"]), height / float(document["imageHeight"])])
+    outlines = []
+    for index, shape in enumerate(shapes):
+        if not isinstance(shape, dict) or shape.get("label") != ILLUSION_LABEL:
+            continue
+        try:
+            points = np.asarray(shape.get("points"), dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: shape {index} ('illu') has non-numeric points") from None
+        if points.ndim != 2 or points.shape[1] != 2 or len(points) < 3:
+            raise ValueError(f"{path}: shape {index} ('illu') is not a polygon of >= 3 [x, y] points")
+        outlines.append((points * scale).astype(np.int32))
+    return outlines
+
+
+def colorize(values: np.ndarray, colormap: str) -> np.ndarray:
+    """(H, W) values in [0, 1] -> (H, W, 3) uint8 RGB through a matplotlib colormap."""
+    import matplotlib
+
+    rgba = matplotlib.colormaps[colormap](np.clip(values, 0.0, 1.0))
+    return (rgba[..., :3] * 255.0 + 0.5).astype(np.uint8)
+
+
+def draw_outlines(rgb: np.ndarray, outlines: list[np.ndarray]) -> np.ndarray:
+    """White polygon outlines with a black rim (visible on any colormap), drawn on a copy of ``rgb``."""
+    canvas = rgb.copy()
+    thickness = max(1, round(min(rgb.shape[:2]) / 256))
+    cv2.polylines(canvas, outlines, isClosed=True, color=(0, 0, 0), thickness=thickness + 2, lineType=cv2.LINE_8)
+    cv2.polylines(canvas, outlines, isClosed=True, color=(255, 255, 255), thickness=thickness, lineType=cv2.LINE_8)
+    return canvas
+
+
+def to_uint16(prediction: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """(H, W) float -> (PNG values (H, W) uint16 spanning [0, 65535], min, max); a flat map gives zeros."""
+    low, high = float(prediction.min()), float(prediction.max())
+    span = high - low
+    scaled = (prediction - low) / span if span > 0 else np.zeros_like(prediction)
+    return np.round(scaled * UINT16_MAX).astype(np.uint16), low, high
+
+
+def second_order_response(prediction: torch.Tensor, size: tuple[int, int] | None = None) -> torch.Tensor:
+    """``L(QN(D))`` of predictions (B, 1, h, w), quantiles over each whole image -> (B, 1, h, w),
+    then resized bilinearly to ``size`` = (H, W) if given."""
+    G.check_map(prediction, "prediction")
+    everywhere = torch.ones_like(prediction, dtype=torch.bool)
+    response = G.second_order(G.quantile_normalize(prediction, everywhere))
+    if size is not None and tuple(response.shape[-2:]) != tuple(size):
+        response = torch.nn.functional.interpolate(response, size=tuple(size), mode="bilinear", align_corners=False)
+    return response
+
+
+def _write_png(path: Path, pixels: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if pixels.ndim == 3:
+        pixels = cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(path), pixels):
+        raise OSError(f"{path}: OpenCV could not write it")
+
+
+# --- the writer ------------------------------------------------------------------------------
+
+
+class PredictionWriter(BasePredictionWriter):
+    """Writes each predicted image's depth PNG + sidecar, raw ``.npy``, preview and second-order map.
+
+    Args:
+        out: output folder (required for ``predict``; unused by the other subcommands).
+        who: ``"student"`` (the adapted model) or ``"teacher"`` (the frozen base).
+        colormap: matplotlib colormap of the depth preview.
+        response_colormap: matplotlib colormap of the second-order PNG.
+    """
+
+    def __init__(
+        self,
+        out: str | None = None,
+        who: Who = "student",
+        colormap: str = "Spectral_r",
+        response_colormap: str = "inferno",
+    ):
+        super().__init__(write_interval="batch")
+        import matplotlib
+
+        if who not in ("student", "teacher"):
+            raise ValueError(f"mirage_gsd/inference/predict.py: who must be 'student' or 'teacher', got {who!r}")
+        for name in (colormap, response_colormap):
+            if name not in matplotlib.colormaps:
+                raise ValueError(f"mirage_gsd/inference/predict.py: unknown matplotlib colormap {name!r}")
+        self.out = None if out is None else Path(out)
+        self.who, self.colormap, self.response_colormap = who, colormap, response_colormap
+        self.prediction_type = "unknown"
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        super().setup(trainer, pl_module, stage)
+        if stage != "predict":
+            return
+        self.out = check_output_folder(self.out)
+        pl_module.predict_who = self.who  # read by GSDModule.predict_step
+        network = getattr(pl_module, self.who, None)
+        self.prediction_type = getattr(network, "output", "unknown")
+        self.written, self.skipped = 0, []
+
+    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx) -> None:
+        for relative, reason in batch.get("skipped", []):
+            self.skipped.append(relative)
+            rank_zero_info(f"predict: skipped {relative}: {reason}")
+        annotations = batch.get("annotation") or [""] * len(prediction["path"])
+        natives = prediction.get("native") or prediction["prediction"]
+        for values, native, relative, annotation in zip(prediction["prediction"], natives, prediction["path"], annotations):
+            self.write_one(values.detach().float().cpu(), relative, annotation, native.detach().float().cpu())
+            self.written += 1
+
+    def on_predict_end(self, trainer, pl_module) -> None:
+        skipped = f", {len(self.skipped)} skipped" if self.skipped else ""
+        rank_zero_info(f"predict: {self.written} depth maps ({self.who}) in {self.out}{skipped}")
+
+    def write_one(
+        self, prediction: torch.Tensor, relative: str, annotation: str = "", native: torch.Tensor | None = None
+    ) -> None:
+        """Write every output of one prediction (1, H, W) at the original size of the image at
+        ``relative``; ``native`` (1, h, w) is the network's output the second-order map is taken on."""
+        if prediction.ndim != 3 or prediction.shape[0] != 1:
+            raise ValueError(f"{relative}: expected a (1, H, W) prediction, got {tuple(prediction.shape)}")
+        native = prediction if native is None else native
+        stem = Path(relative).with_suffix("").as_posix()
+        values = prediction[0].numpy().astype(np.float32)
+
+        raw = self.out / "raw" / f"{stem}.npy"
+        raw.parent.mkdir(parents=True, exist_ok=True)
+        np.save(raw, values)
+
+        png, low, high = to_uint16(values)
+        _write_png(self.out / "depth" / f"{stem}.png", png)
+        sidecar = {
+            "image": relative,
+            "size": list(values.shape),
+            "prediction_type": self.prediction_type,
+            "who": self.who,
+            "min": low,
+            "max": high,
+            "decode": "value = min + png / 65535 * (max - min)",
+            "second_order_size": list(native.shape[-2:]),
+        }
+        (self.out / "depth" / f"{stem}.json").write_text(json.dumps(sidecar, indent=1) + "\n")
+
+        near_high = png.astype(np.float32) / UINT16_MAX
+        if self.prediction_type == "depth":
+            near_high = 1.0 - near_high  # near at the colormap's high end, as for disparity
+        preview = colorize(near_high, self.colormap)
+        if annotation:
+            try:
+                preview = draw_outlines(preview, roi_outlines(annotation, values.shape))
+            except ValueError as err:
+                rank_zero_warn(f"no ROI outline on {relative}: {err}")
+        _write_png(self.out / "preview" / f"{stem}.png", preview)
+
+        response = second_order_response(native[None], values.shape)[0, 0].numpy()
+        response_path = self.out / "second_order" / f"{stem}.npy"
+        response_path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(response_path, response)
+        top = float(np.quantile(response, 0.99))
+        scale = top if top > 0 else 1.0
+        _write_png(response_path.with_suffix(".png"), colorize(response / scale, self.response_colormap))

@@ -1,0 +1,252 @@
+"""Crop boxes, per-scene determinism, make_instances over messy folders, and the manifest reader."""
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mirage_gsd.benchmark.annotations import AnnotationError, load_scene, load_scenes
+from mirage_gsd.benchmark.instances import (
+    coverage,
+    write_instances,
+    make_instances,
+    read_manifest,
+    sample_crop_boxes,
+    scene_rng,
+    write_manifest,
+)
+from mirage_gsd.benchmark.split import split_scenes
+
+from _paths import FIXTURE_ROOT
+FIXTURE = FIXTURE_ROOT
+SUPERSAMPLE = 4
+
+
+def write_scene(folder: Path, key: str, size, polygons, extra_shapes=()):
+    """A LabelMe scene: a blank PNG of ``size`` (w, h) and ``illu`` polygons."""
+    folder.mkdir(parents=True, exist_ok=True)
+    width, height = size
+    cv2.imwrite(str(folder / f"{key}.png"), np.zeros((height, width, 3), np.uint8))
+    shapes = [{"label": "illu", "points": [list(map(float, p)) for p in poly], "shape_type": "polygon"} for poly in polygons]
+    shapes += list(extra_shapes)
+    doc = {"version": "5.0.1", "imagePath": f"{key}.png", "imageWidth": width, "imageHeight": height, "shapes": shapes}
+    (folder / f"{key}.json").write_text(json.dumps(doc))
+    return folder / f"{key}.json"
+
+
+AWKWARD = {
+    "thin_diagonal": ((256, 256), [[(0, 0), (14, 0), (256, 242), (256, 256), (242, 256), (0, 14)]]),
+    "corner_blob": ((320, 240), [[(300, 220), (320, 214), (320, 240), (296, 240)]]),
+    "concave_c": ((300, 300), [[(40, 40), (260, 40), (260, 70), (70, 70), (70, 230), (260, 230), (260, 260), (40, 260)]]),
+    "crosses_border": ((200, 150), [[(-50, 100), (120, 80), (150, 200), (-30, 220)]]),
+    "hole_in_middle": ((256, 192), [[(20, 20), (236, 20), (236, 172), (20, 172)], [(80, 60), (176, 60), (176, 132), (80, 132)]]),
+}
+
+
+def raster_coverage(polygons, holes, size, crop_box):
+    """ROI share of a crop from a supersampled OpenCV mask: independent of shapely."""
+    width, height = size
+    mask = np.zeros((height * SUPERSAMPLE, width * SUPERSAMPLE), np.uint8)
+    scaled = lambda ps: [np.round(np.asarray(p, np.float64) * SUPERSAMPLE).astype(np.int32) for p in ps]
+    cv2.fillPoly(mask, scaled(polygons), 1)
+    if holes:
+        cv2.fillPoly(mask, scaled(holes), 0)
+    x1, y1, x2, y2 = (v * SUPERSAMPLE for v in crop_box)
+    return float(mask[y1:y2, x1:x2].mean())
+
+
+def check_boxes(boxes, scene, n=4, min_side=32):
+    assert len(boxes) == n
+    for box in boxes:
+        assert all(isinstance(v, int) for v in box), box
+        x1, y1, x2, y2 = box
+        assert 0 <= x1 < x2 <= scene.width and 0 <= y1 < y2 <= scene.height, box
+        assert x2 - x1 >= min(min_side, scene.width) and y2 - y1 >= min(min_side, scene.height), box
+        assert coverage(scene, box) >= 0.4, (box, coverage(scene, box))
+
+
+def test_fixture_scenes_get_covered_crops(tmp_path):
+    shutil.copytree(FIXTURE / "images", tmp_path / "images")
+    scenes = load_scenes(tmp_path / "images")
+    assert len(scenes) == 6
+    for scene in scenes:
+        boxes = sample_crop_boxes(scene, n=4, rng=scene_rng(1337, scene.key))
+        check_boxes(boxes, scene)
+        assert len({tuple(b) for b in boxes}) == 4  # four different crops
+        for box in boxes:  # the scorer's own raster mask agrees the crop is ROI-rich
+            assert scene.roi_mask(box).mean() >= 0.38
+
+
+@pytest.mark.parametrize("tries", [1024, 0], ids=["sampled", "grow_fallback"])
+@pytest.mark.parametrize("name", sorted(AWKWARD))
+def test_awkward_rois(tmp_path, name, tries):
+    size, polygons = AWKWARD[name]
+    scene = load_scene(write_scene(tmp_path, name, size, polygons))
+    boxes = sample_crop_boxes(scene, n=4, rng=scene_rng(3, name), tries=tries)
+    check_boxes(boxes, scene)
+    assert len({tuple(b) for b in boxes}) == 4
+    holes = polygons[1:] if name == "hole_in_middle" else []
+    for box in boxes:
+        independent = raster_coverage(polygons[:1], holes, size, box)
+        assert independent >= 0.38, (box, independent)
+        assert coverage(scene, box) == pytest.approx(independent, abs=0.02)
+
+
+def test_coverage_excludes_the_hole(tmp_path):
+    size, polygons = AWKWARD["hole_in_middle"]
+    scene = load_scene(write_scene(tmp_path, "hole", size, polygons))
+    outer = [20, 20, 236, 172]
+    assert coverage(scene, outer) == pytest.approx(1 - (96 * 72) / (216 * 152))
+    assert coverage(scene, [80, 60, 176, 132]) == pytest.approx(0.0)
+    assert coverage(scene, [0, 0, 256, 192]) == pytest.approx((216 * 152 - 96 * 72) / (256 * 192))
+    # half the crop on the hole, half on the ROI
+    assert coverage(scene, [60, 70, 100, 110]) == pytest.approx(0.5)
+    for box in ([60, 40, 200, 150], [0, 0, 128, 96], [100, 50, 250, 190]):
+        assert coverage(scene, box) == pytest.approx(raster_coverage(polygons[:1], polygons[1:], size, box), abs=0.01)
+
+
+def test_determinism_per_scene(tmp_path):
+    size, polygons = AWKWARD["concave_c"]
+    scene = load_scene(write_scene(tmp_path, "c", size, polygons))
+    first = sample_crop_boxes(scene, rng=scene_rng(1337, "c"))
+    assert sample_crop_boxes(scene, rng=scene_rng(1337, "c")) == first
+    assert sample_crop_boxes(scene, rng=scene_rng(1338, "c")) != first
+    assert sample_crop_boxes(scene, rng=scene_rng(1337, "c", epoch=1)) != first
+    assert sample_crop_boxes(scene, rng=scene_rng(1337, "other_key")) != first
+
+
+def boxes_by_scene(records):
+    grouped = {}
+    for record in records:
+        grouped.setdefault(record["scene"], []).append(record["crop_box"])
+    return grouped
+
+
+def test_scene_boxes_do_not_depend_on_other_scenes(tmp_path):
+    few, many = tmp_path / "few", tmp_path / "many"
+    for folder in (few, many):
+        write_scene(folder, "m_scene", *AWKWARD["concave_c"])
+    for key in ("a_scene", "z_scene", "b_scene"):  # sort before and after it
+        write_scene(many, key, *AWKWARD["crosses_border"])
+    alone = boxes_by_scene(make_instances(few, test_share=0.0))
+    crowded = boxes_by_scene(make_instances(many, test_share=0.0))
+    assert crowded["m_scene"] == alone["m_scene"]
+
+
+def test_tiny_roi_raises_a_clear_error(tmp_path):
+    path = write_scene(tmp_path, "tiny", (256, 256), [[(100, 100), (110, 100), (105, 110)]])
+    with pytest.raises(AnnotationError, match=r"no crop box with ROI coverage >= 40%") as caught:
+        sample_crop_boxes(load_scene(path), rng=scene_rng(0, "tiny"))
+    assert str(caught.value).startswith(str(path))
+    # a strip 12 px tall: enough area, but no 32 px crop can be 40% ROI
+    path = write_scene(tmp_path, "strip", (256, 256), [[(0, 100), (256, 100), (256, 112), (0, 112)]])
+    with pytest.raises(AnnotationError, match=r"strip\.json: no crop box with ROI coverage >= 40%"):
+        sample_crop_boxes(load_scene(path), rng=scene_rng(0, "strip"))
+
+
+def messy_folder(root: Path):
+    write_scene(root, "s1", *AWKWARD["concave_c"])
+    write_scene(root, "s2", *AWKWARD["hole_in_middle"])
+    write_scene(root, "s3", *AWKWARD["crosses_border"])
+    (root / "broken.json").write_text('{"shapes": [ {"label": "illu", ')
+    cv2.imwrite(str(root / "broken.png"), np.zeros((32, 32, 3), np.uint8))
+    person = {"label": "person", "points": [[1, 1], [20, 1], [20, 20]], "shape_type": "polygon"}
+    write_scene(root, "no_illusion", (64, 64), [], extra_shapes=[person])
+
+
+def test_make_instances_skips_bad_files(tmp_path):
+    root = tmp_path / "scenes"
+    messy_folder(root)
+    errors = []
+    records = make_instances(root, on_error=errors.append, manifest_dir=tmp_path, test_share=0.34)
+    assert len(errors) == 1 and "broken.json" in str(errors[0]) and "malformed JSON" in str(errors[0])
+    assert len(records) == 12
+    assert [r["id"] for r in records] == [f"s{k}_c{i}" for k in (1, 2, 3) for i in range(4)]
+    expected_split = split_scenes(["s1", "s2", "s3"], test_share=0.34)
+    for record in records:
+        key = record["scene"]
+        assert record["image"] == f"scenes/{key}.png" and record["annotation"] == f"scenes/{key}.json"
+        assert record["split"] == expected_split[key]
+        x1, y1, x2, y2 = record["crop_box"]
+        assert x2 > x1 and y2 > y1
+    with pytest.raises(AnnotationError, match="broken.json"):
+        make_instances(root)  # no on_error: the first bad file raises
+
+
+def test_make_instances_reports_uncroppable_scene_and_needs_one_valid(tmp_path):
+    write_scene(tmp_path, "good", *AWKWARD["concave_c"])
+    write_scene(tmp_path, "tiny", (256, 256), [[(100, 100), (110, 100), (105, 110)]])
+    errors = []
+    records = make_instances(tmp_path, on_error=errors.append, progress=True)
+    assert {r["scene"] for r in records} == {"good"} and records[0]["image"] == "good.png"
+    assert len(errors) == 1 and "tiny.json" in str(errors[0])
+    empty = tmp_path / "empty"
+    write_scene(empty, "tiny", (256, 256), [[(100, 100), (110, 100), (105, 110)]])
+    with pytest.raises(AnnotationError, match="no valid 3D-Mirage scene"):
+        make_instances(empty, on_error=lambda err: None)
+
+
+def test_manifest_round_trip(tmp_path):
+    root = tmp_path / "scenes"
+    messy_folder(root)
+    records = make_instances(root, on_error=lambda err: None, manifest_dir=tmp_path)
+    path = write_manifest(records, tmp_path / "instances.jsonl")
+    lines = path.read_text().splitlines()
+    assert len(lines) == 12 and list(json.loads(lines[0])) == ["id", "scene", "image", "annotation", "crop_box", "split"]
+    loaded = read_manifest(path)
+    assert [{k: r[k] for k in records[0]} for r in loaded] == records
+    assert loaded[0]["image_path"] == (root / "s1.png").resolve() and loaded[0]["image_path"].is_file()
+    assert loaded[0]["annotation_path"] == (root / "s1.json").resolve()
+    write_manifest(loaded, tmp_path / "again.jsonl")  # resolved Paths are not written back
+    assert (tmp_path / "again.jsonl").read_text() == path.read_text()
+
+
+def test_fixture_manifest_reads(tmp_path):
+    shutil.copytree(FIXTURE, tmp_path / "bench", ignore=shutil.ignore_patterns("predictions"))
+    loaded = read_manifest(tmp_path / "bench" / "instances.jsonl")
+    assert len(loaded) == 24 and all(r["image_path"].is_file() and r["annotation_path"].is_file() for r in loaded)
+
+
+GOOD = {"id": "a_c0", "scene": "a", "image": "a.png", "annotation": "a.json", "crop_box": [0, 0, 10, 10], "split": "test"}
+
+
+@pytest.mark.parametrize(
+    "bad_line, problem",
+    [
+        ('{"id": "a_c1", ', "malformed JSON"),
+        (json.dumps({k: v for k, v in GOOD.items() if k != "crop_box"} | {"id": "a_c1"}), "missing key.*crop_box"),
+        (json.dumps(GOOD | {"id": "a_c1", "crop_box": [0, 0, 10]}), "crop_box must be 4"),
+        (json.dumps(GOOD | {"id": "a_c1", "crop_box": [0, 0, "10", 10]}), "crop_box must be 4"),
+        (json.dumps(GOOD | {"id": "a_c1", "crop_box": [10, 0, 10, 10]}), "x1 < x2"),
+        (json.dumps(GOOD | {"id": "a_c1", "crop_box": [0, 5, 10, 2]}), "y1 < y2"),
+        (json.dumps(GOOD), "duplicate id"),
+        ("[1, 2]", "JSON object"),
+    ],
+)
+def test_read_manifest_errors_name_the_line(tmp_path, bad_line, problem):
+    path = tmp_path / "instances.jsonl"
+    path.write_text(json.dumps(GOOD) + "\n\n" + bad_line + "\n")
+    with pytest.raises(ValueError, match=re.escape(f"{path}:3: ") + ".*" + problem):
+        read_manifest(path)
+
+
+def test_instances_main(tmp_path, capsys):
+    root = tmp_path / "scenes"
+    messy_folder(root)
+    out = tmp_path / "bench" / "instances.jsonl"
+    assert write_instances(root, out, seed=1337, crops=2, min_coverage=0.4, test_share=0.34, val_share=0.0) == 0
+    said = capsys.readouterr().out
+    assert "3 scenes" in said and "6 instances" in said and "1 skipped" in said
+    assert len(said.strip().splitlines()) == 1  # one summary line; the reasons go to a file it names
+    reasons = out.with_suffix(".skipped.txt")
+    assert str(reasons) in said.replace("\n", "") and "broken.json" in reasons.read_text()
+    loaded = read_manifest(out)
+    assert len(loaded) == 6 and loaded[0]["image"] == "../scenes/s1.png" and loaded[0]["image_path"].is_file()
+    nothing = tmp_path / "nothing"
+    write_scene(nothing, "no_illusion", (64, 64), [], extra_shapes=[{"label": "car", "points": [[1, 1], [9, 1], [9, 9]]}])
+    assert write_instances(nothing, None, seed=1, crops=4, min_coverage=0.4, test_share=0.1, val_share=0.0) == 1
+    assert not (nothing / "instances.jsonl").exists()

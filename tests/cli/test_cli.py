@@ -1,0 +1,26 @@
+import pytest
+
+from mirage_gsd.cli import main
+from mirage_gsd.cli.main import build_parser
+
+COMMANDS = {"fit", "validate", "test", "predict", "instances", "score", "probe", "plot", "export", "world",
+            "world-teacher", "world-study", "demo", "backbones"}
+
+
+def test_help_lists_every_subcommand(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--help"])
+    assert exit_.value.code == 0
+    text = capsys.readouterr().out
+    missing = [c for c in COMMANDS if f"    {c}" not in text]
+    assert not missing, missing
+    assert set(build_parser()._subparsers._group_actions[0].choices) == COMMANDS
+
+
+def test_backbones_lists_the_built_in_plugins(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["backbones"])
+    assert exit_.value.code == 0
+    lines = capsys.readouterr().out.splitlines()
+    names = {line.split()[0] for line in lines[:-1]}
+    assert {"dpt_dinov2", "zoedepth", "unet_diffusion"} <= names

@@ -1,0 +1,211 @@
+"""The Mirage World pipeline around the generator: teacher data and loss, ground-truth report, demo steps."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mirage_gsd import geometry as G
+from mirage_gsd.world import generate_world
+from mirage_gsd.experiments.demo import ensure_manifest, ensure_train_twins
+from mirage_gsd.experiments.world_report import evaluate_world, load_world_test_set, roi_energy, selectivity, held_out_scene_keys
+from mirage_gsd.experiments.world_teacher import ssi_loss, train_world_teacher, world_depth_pairs
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("world")
+    generate_world(out, scenes=20, seed=3, size=(64, 80), progress=False)
+    return out
+
+
+def test_teacher_never_sees_paintings_or_test_twins(world):
+    pairs, held_out = world_depth_pairs(world)
+    images = {p.parent.name + "/" + p.stem for p, _ in pairs}
+    assert held_out and all(f"twins/{k}" not in images for k in held_out)
+    assert not any(name.startswith("scenes/") for name in images)
+    assert any(name.startswith("negatives/") for name in images)
+    assert len(pairs) == len(list((world / "negatives").glob("*.png"))) + 20 - len(held_out)
+
+
+def test_ssi_loss_ignores_scale_and_shift_but_not_shape():
+    torch.manual_seed(0)
+    target = torch.rand(2, 1, 24, 32) + 0.5
+    assert ssi_loss(3.0 * target + 7.0, target) < 1e-5
+    assert ssi_loss(-target, target) > 0.5  # inverted disparity is not a solution
+    assert ssi_loss(target + 0.3 * torch.rand_like(target), target) > 0.05
+
+
+def test_roi_energy_is_zero_for_a_plane_and_grows_with_a_bump():
+    gx, gy = G.pixel_coords(40, 50)
+    plane = (0.3 * gx + 0.7 * gy + 2.0).expand(1, 1, 40, 50)
+    roi = torch.zeros(1, 1, 40, 50, dtype=torch.bool)
+    roi[..., 10:30, 15:35] = True
+    bump = plane + 0.5 * torch.exp(-(gx**2 + gy**2) / 0.05) * roi
+    flat = roi_energy(plane, roi)
+    assert flat < 1e-4
+    assert roi_energy(bump, roi) > 100 * flat + 1e-3
+    # invariant to the prediction's scale and shift (background median / MAD normalization)
+    torch.testing.assert_close(roi_energy(4.0 * bump + 1.0, roi), roi_energy(bump, roi), rtol=1e-4, atol=1e-7)
+
+
+def test_ground_truth_report_of_a_perfect_model(world):
+    data = load_world_test_set(world)
+
+    class GroundTruth(torch.nn.Module):
+        """Looks its images up and answers the true disparity: paint is flat, twins are real."""
+
+        def __init__(self):
+            super().__init__()
+            self.table = {}
+            for view, depth in (("paint", "paint_depth"), ("flat", "paint_depth"), ("twin", "twin_depth")):
+                for image, d in zip(data[view], data[depth]):
+                    self.table[image.sum().item()] = 1.0 / d
+
+        def forward(self, images):
+            return torch.stack([self.table[i.sum().item()] for i in images])
+
+    report = evaluate_world({"truth": (GroundTruth(), "disparity")}, data)["truth"]
+    assert report["roi_gt_absrel"] < 1e-4 and report["real_absrel"] < 1e-4
+    # ground truth: paint is as flat as the flat control, the real twin has the structure
+    assert report["flat_ratio"] == pytest.approx(1.0, abs=1e-3)
+    assert report["twin_energy"] > 3 * report["roi_energy"]
+
+
+def test_selectivity_is_the_difference_of_the_two_drops():
+    report = {
+        "teacher": {"roi_energy": 2.0, "twin_energy": 4.0},
+        "student": {"roi_energy": 0.5, "twin_energy": 3.0},
+    }
+    result = selectivity(report)
+    assert result["paint_energy_drop_pct"] == pytest.approx(75.0)
+    assert result["twin_energy_drop_pct"] == pytest.approx(25.0)
+    assert result["selectivity_pp"] == pytest.approx(50.0)
+
+
+def test_demo_keeps_test_twins_out_of_the_training_negatives(world):
+    manifest = ensure_manifest(world)
+    assert manifest.exists()
+    twins = ensure_train_twins(world)
+    names = {p.stem for p in twins.glob("*.png")}
+    held_out = set(held_out_scene_keys(world))
+    assert names and not names & held_out
+    assert names | held_out == {p.stem for p in (world / "twins").glob("*.png")}
+
+
+def test_world_teacher_trains_and_saves_a_plain_transformers_folder(world, tmp_path):
+    from transformers import DepthAnythingForDepthEstimation
+
+    summary = train_world_teacher(world, tmp_path / "teacher", steps=3, batch_size=4, input_size=56, progress=False)
+    assert summary["steps"] == 3 and np.isfinite(summary["final_loss"])
+    model = DepthAnythingForDepthEstimation.from_pretrained(tmp_path / "teacher")
+    assert model.config.backbone_config.hidden_size == 96
+
+
+# --- reference rows and the figures that discriminate ------------------------------------------
+
+VIEW = (48, 64)  # half the native 96x128 of ``crop_world``: views cut from a render twice their size
+
+
+@pytest.fixture(scope="module")
+def crop_world(tmp_path_factory) -> Path:
+    """Big enough for crop boxes (at 64x80 the crop rule finds none in most scenes)."""
+    out = tmp_path_factory.mktemp("crop_world")
+    generate_world(out, scenes=30, seed=3, size=(96, 128), progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def test_batches(crop_world) -> list[dict]:
+    import warnings
+
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
+
+    module = MirageDataModule(root=str(crop_world / "scenes"), manifest=str(ensure_manifest(crop_world)), full_size=VIEW,
+                              crop_size=VIEW, batch_size=8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        module.setup("test")
+    return list(module.test_dataloader())
+
+
+def test_flat_answer_scores_like_a_plane_and_a_staircase_does_not(test_batches):
+    from mirage_gsd.metrics.mirage import dcs_ccs
+    from mirage_gsd.experiments.world_report import dcs_rows, instance_rows
+
+    rows, scenes = instance_rows(test_batches, {})
+    scores = dcs_rows(rows, scenes, draws=20)
+    floor, truth, flat = (scores[k]["dcs"] for k in ("tilted_plane", "ground_truth", "ground_truth_plane"))
+    assert scores["ground_truth"]["scenes"] == len(set(scenes)) >= 2
+    assert flat == pytest.approx(floor, rel=0.25)  # the ROI's true plane scores the metric's floor
+    assert math.isfinite(truth) and truth >= 0.9 * flat
+    # the old rule: crop ground truth upsampled nearest-neighbour from a coarse view is a staircase
+    batch = test_batches[0]
+    full = 1.0 / batch["full_depth"].double()
+    coarse = torch.nn.functional.interpolate(1.0 / batch["crop_depth"].double(), scale_factor=0.25, mode="area")
+    stairs = torch.nn.functional.interpolate(coarse, size=VIEW, mode="nearest")
+    full_in_crop = G.resample_to_crop(full, batch["crop_box"].double(), batch["image_size"].double(), VIEW)
+    assert float(dcs_ccs(full_in_crop, stairs, batch["crop_roi"])["dcs"]) > 2 * flat
+
+
+def test_relief_gain_is_one_for_the_truth_zero_without_objects_and_half_for_half(crop_world):
+    from mirage_gsd.experiments.world_report import figures, reference_predictions, scene_statistics
+
+    data = load_world_test_set(crop_world, size=VIEW)
+    report = evaluate_world({}, data, draws=50)
+    truth, oracle = report["ground_truth"], report["no_object_oracle"]
+    assert truth["relief_gain"] == pytest.approx(1.0, abs=1e-6) and truth["relief_corr"] == pytest.approx(1.0, abs=1e-6)
+    assert abs(oracle["relief_gain"]) < 1e-6
+    # seeing no object costs AbsRel on the painted objects' own pixels; the perfect model pays none
+    assert truth["object_absrel"] < 1e-5 and oracle["object_absrel"] > 0.01
+    assert oracle["ci95"]["object_absrel"][0] <= oracle["object_absrel"] <= oracle["ci95"]["object_absrel"][1]
+    # half the relief over the flat ground, any scale and shift: gain 0.5, correlation 1
+    flat, twin = data["paint_disparity"], data["twin_disparity"]
+    half = dict(reference_predictions(data)["ground_truth"], twin=3.0 * (flat + 0.5 * (twin - flat)) + 2.0)
+    values = figures(scene_statistics(half, data), np.arange(len(data["keys"])))
+    assert values["relief_gain"] == pytest.approx(0.5, abs=1e-4) and values["relief_corr"] == pytest.approx(1.0, abs=1e-4)
+
+
+def test_probe_prints_the_reference_rows(crop_world, tmp_path):
+    from mirage_gsd.benchmark.probe import run_probe
+
+    models = tmp_path / "models.yaml"
+    models.write_text("- {name: truth, kind: ground_truth}\n- {name: truth_plane, kind: ground_truth, args: {plane: true}}\n")
+    result = run_probe(ensure_manifest(crop_world), models, tmp_path / "probe", size=VIEW, panels=0)
+    rows = {m["name"]: m for m in result["models"]}
+    assert rows["truth"]["n"] == rows["truth_plane"]["n"] > 0
+    assert rows["truth_plane"]["scores"]["ccs"] < rows["truth"]["scores"]["ccs"]  # the plane has no relief to clamp
+    assert (tmp_path / "probe" / "cache" / "truth_plane" / "full").is_dir()
+
+
+def test_study_report_scores_the_world_at_the_test_loops_view_size(crop_world, tmp_path):
+    import json
+    import warnings
+    from types import SimpleNamespace
+
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
+    from mirage_gsd.experiments.study_report import StudyReport
+
+    datamodule = MirageDataModule(root=str(crop_world / "scenes"), manifest=str(ensure_manifest(crop_world)),
+                                  full_size=VIEW, crop_size=VIEW, batch_size=8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        datamodule.setup("test")
+
+    class Shading(torch.nn.Module):
+        output = "disparity"
+
+        def forward(self, images):
+            return 1.0 + images.mean(1, keepdim=True)
+
+    net = Shading()
+    module = SimpleNamespace(teacher=net, student=net, last_results={})
+    trainer = SimpleNamespace(datamodule=datamodule, log_dir=None, default_root_dir=str(tmp_path))
+    StudyReport(str(crop_world), out=str(tmp_path)).on_test_end(trainer, module)
+    report = json.loads((tmp_path / "study_test.json").read_text())
+    assert report["world_view_size"] == list(VIEW)  # not the 96x128 native render
+    refs = report["reference_rows"]
+    assert set(refs) == {"tilted_plane", "ground_truth", "ground_truth_plane"}
+    assert refs["ground_truth_plane"]["dcs"] < refs["ground_truth"]["dcs"]  # the flat answer is flatter

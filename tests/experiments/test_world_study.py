@@ -1,0 +1,293 @@
+"""world-study: the border-band diagnostic, bootstrap selectivity, the variant cache, the table and the figure."""
+
+import csv
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from mirage_gsd import geometry as G
+from mirage_gsd.metrics.functional import dcs_ccs, instance_dcs_ccs
+from mirage_gsd.experiments import world_study as study
+from mirage_gsd.experiments.world_report import bootstrap
+from mirage_gsd.experiments.study_report import border_band_share, dcs_of_top_sums, study_selectivity
+
+H, W = 40, 48
+
+
+def _roi(batch=1):
+    roi = torch.zeros(batch, 1, H, W)
+    roi[..., 8:32, 10:38] = 1.0
+    return roi
+
+
+def test_top_sums_and_dcs_are_the_metrics_own():
+    torch.manual_seed(0)
+    full, crop = torch.rand(3, 1, H, W), torch.rand(3, 1, H, W)
+    roi = _roi(3)
+    out = border_band_share(full, crop, roi)
+    top10sum, _, valid = instance_dcs_ccs(full, crop, roi)
+    torch.testing.assert_close(out["t"], top10sum.double())
+    assert out["valid"].tolist() == valid.tolist()
+    assert dcs_of_top_sums(out["t"].numpy()) == pytest.approx(float(dcs_ccs(full, crop, roi)["dcs"]), rel=1e-9)
+    assert ((out["t_band"] >= 0) & (out["t_band"] <= out["t"] + 1e-12)).all()
+
+
+def test_a_bump_in_the_middle_has_no_band_share_and_a_step_at_the_edge_has_most_of_it():
+    roi = _roi()
+    ys, xs = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    bump = torch.exp(-((ys - 20.0) ** 2 + (xs - 24.0) ** 2) / 8.0).view(1, 1, H, W)  # 12+ px from the ROI's edge
+    middle = border_band_share(bump, bump, roi)
+    assert middle["t"].min() > 0 and middle["t_band"].abs().max() == 0
+    # a one-pixel rim raised at the ROI's edge: the curvature sits on the band
+    inner = torch.zeros_like(roi)
+    inner[..., 9:31, 11:37] = 1.0
+    rim = roi - inner
+    edge = border_band_share(rim, rim, roi)
+    assert (edge["t_band"] / edge["t"]).min() > 0.5
+
+
+def test_band_rows_score_teacher_student_and_ground_truth_like_the_metric():
+    from mirage_gsd.experiments.study_report import StudyReport
+
+    torch.manual_seed(0)
+    roi = _roi(2)
+    depth = 1.0 + torch.rand(2, 1, H, W)
+    batch = {"full": torch.rand(2, 3, H, W), "crop": torch.rand(2, 3, H, W), "crop_roi": roi, "full_depth": depth,
+             "crop_box": torch.tensor([[0.0, 0.0, W, H]] * 2), "image_size": torch.tensor([[W, H]] * 2, dtype=torch.float)}
+    nets = {"teacher": lambda x: x[:, :1] + 1.0, "student": lambda x: x[:, 1:2] + 1.0}
+    trainer = SimpleNamespace(datamodule=SimpleNamespace(test_dataloader=lambda: [batch]))
+    rows = StudyReport("unused")._band_rows(trainer, SimpleNamespace(**nets))
+    def in_crop(full):  # the protocol's resampling of a full view into the crop box
+        return G.resample_to_crop(full.double(), batch["crop_box"].double(), batch["image_size"].double(), (H, W))
+
+    truth = in_crop(1.0 / depth)  # ground truth: both views from the full render
+    for who, (full, crop) in {"teacher": (in_crop(nets["teacher"](batch["full"])), nets["teacher"](batch["crop"])),
+                              "ground_truth": (truth, truth)}.items():
+        expected = dcs_ccs(full, crop.double(), roi)
+        assert rows[who]["dcs"] == pytest.approx(float(expected["dcs"]), rel=1e-6), who
+        assert rows[who]["ccs"] == pytest.approx(float(expected["ccs"]), rel=1e-6, abs=1e-12), who
+
+
+STAT_KEYS = ("e_paint", "e_twin", "e_flat", "e_paint_in", "e_twin_in", "roi_gt_absrel", "real_absrel",
+             "object_absrel", "s_pt", "s_tt", "s_pp", "s_p", "s_t", "s_n")
+
+
+def _world(paint_factor, twin_factor, n=30, seed=0, paint_noise=None, draws=200):
+    """The world report's bootstrap over per-scene stats where the student scales the teacher's
+    ROI energies by ``paint_factor`` on paintings and ``twin_factor`` on twins."""
+    rng = np.random.default_rng(seed)
+    teacher = {key: np.ones(n) for key in STAT_KEYS}
+    teacher["e_paint"], teacher["e_twin"] = rng.uniform(1, 2, n), rng.uniform(1, 2, n)
+    student = dict(teacher)
+    student["e_paint"] = paint_factor * teacher["e_paint"] * (1.0 if paint_noise is None else paint_noise)
+    student["e_twin"] = twin_factor * teacher["e_twin"]
+    return bootstrap({"teacher": teacher, "student": student}, draws=draws)
+
+
+def test_study_selectivity_of_a_uniform_scaling_is_exact():
+    out = study_selectivity(_world(0.4, 0.9), 200)
+    assert out["paint_drop_pct"] == pytest.approx(60.0) and out["twin_drop_pct"] == pytest.approx(10.0)
+    assert out["selectivity_pp"] == pytest.approx(50.0)
+    assert out["selectivity_ci95"] == pytest.approx([50.0, 50.0])
+    assert out["scenes"] == 30 and out["draws"] == 200
+
+
+def test_bootstrap_interval_widens_with_scene_noise_and_holds_the_estimate():
+    noise = np.random.default_rng(1).uniform(0.2, 1.8, 30)
+    out = study_selectivity(_world(0.5, 0.5, paint_noise=noise, draws=500), 500)
+    low, high = out["selectivity_ci95"]
+    assert low < out["selectivity_pp"] < high and high - low > 5.0
+
+
+def _result(name, paint_drop, twin_drop):
+    row = {"dcs": 6.0, "ccs": 4e-4, "bg_r2": 0.97, "n": 10}
+    teacher = {"dcs": 10.0, "ccs": 8e-4, "bg_r2": 0.97, "n": 10}
+    world = {"roi_gt_absrel": 0.05, "real_absrel": 0.1, "object_absrel": 0.1, "relief_gain": 0.5}
+    return {
+        "name": name, "steps": 20, "wall_s": 90.0,
+        "mirage": {"student": row, "teacher": teacher, "delta_pct": {"dcs": -40.0, "ccs": -50.0}, "prediction_size": [H, W]},
+        "world": {"teacher": world, "student": {"roi_gt_absrel": 0.025, "real_absrel": 0.12, "object_absrel": 0.15,
+                                                "relief_gain": 0.2}},
+        "selectivity": {"paint_drop_pct": paint_drop, "twin_drop_pct": twin_drop, "selectivity_pp": paint_drop - twin_drop,
+                        "selectivity_ci95": [paint_drop - twin_drop - 3, paint_drop - twin_drop + 3], "scenes": 5, "draws": 100},
+        "border_band": {"student": {"dcs": 6.0, "dcs_without_band": 2.0, "band_share": 0.6},
+                        "teacher": {"dcs": 10.0, "dcs_without_band": 5.0, "band_share": 0.5},
+                        "ground_truth": {"dcs": 3.0, "dcs_without_band": 1.0, "band_share": 0.7}},
+        "border_band_px": 2,
+        "reference_rows": {who: {"dcs": dcs, "ccs": ccs, "ci95": {"dcs": [dcs - 0.5, dcs + 0.5], "ccs": [0.0, 2 * ccs]}}
+                           for who, dcs, ccs in (("tilted_plane", 4.25, 0.0), ("ground_truth", 7.0, 3e-4),
+                                                 ("ground_truth_plane", 4.5, 3e-5))},
+    }
+
+
+def test_table_has_reference_rows_then_one_row_per_variant_and_the_figure_is_written(tmp_path):
+    results = [_result("paper", 54.0, 58.0), _result("paired", 50.0, 20.0)]
+    md, csv_path = study.write_table(results, tmp_path)
+    rows = list(csv.reader(csv_path.open()))
+    assert [r[0] for r in rows[1:]] == ["ref: a tilted plane (the metric's floor)", "ref: ground truth",
+                                        "ref: ground truth, ROI = plane (flat answer)", "ref: teacher", "paper", "paired"]
+    flat = dict(zip(rows[0], rows[3]))
+    assert flat["DCS"] == "4.50 [4.00, 5.00]" and flat["CCS x1e-4"] == "0.30"
+    assert dict(zip(rows[0], rows[4]))["DCS"] == "10.00"  # the teacher's own test-loop DCS
+    paired = dict(zip(rows[0], rows[6]))
+    assert paired["selectivity pp [95%]"] == "+30.0 [+27.0, +33.0]" and paired["DCS chg"] == "-40.0%"
+    assert paired["ROI GT AbsRel chg"] == "-50.0%" and paired["real AbsRel chg"] == "+20.0%"
+    assert paired["object AbsRel chg"] == "+50.0%" and paired["relief kept"] == "40%"
+    assert paired["steps"] == "20"  # the final checkpoint was tested
+    assert all(len(row) == len(rows[0]) for row in rows)
+    best = {**_result("paper", 54.0, 58.0), "steps": 200, "tested_step": 77}
+    assert study._row(best)[1] == "200 (best val: 77)"  # the table says which checkpoint it scored
+    assert study._step_of_checkpoint(Path("gsd-epoch=0-step=77.ckpt"), 200) == 77
+    assert study._step_of_checkpoint(Path("final.ckpt"), 200) == 200
+    assert "| paired |" in md.read_text()
+    figure = study.plot_paint_vs_twin(results, tmp_path / "paint_vs_twin.png")
+    assert figure.stat().st_size > 1000
+
+
+def test_a_variants_own_arguments_reach_its_fit_and_its_test(tmp_path, monkeypatch):
+    import mirage_gsd.experiments.lightning_cli as lightning_cli
+
+    base = tmp_path / "base.yaml"
+    base.write_text("trainer: {max_epochs: 1}\n")
+    spec = {"base": str(base), "max_steps": 5}
+    variant = {"name": "wide", "args": ["--model.backbone_args.input_size=196"]}
+    folder, calls = tmp_path / "variants" / "wide", []
+
+    def fake_cli(argv):
+        calls.append(argv)
+        if argv[0] == "fit":
+            (folder / "checkpoints").mkdir(parents=True)
+            (folder / "checkpoints" / "final.ckpt").write_bytes(b"")
+        else:
+            (folder / "study_test.json").write_text(json.dumps(_result("wide", 1.0, 2.0)))
+
+    monkeypatch.setattr(lightning_cli, "run_lightning_cli", fake_cli)
+    study.run_variant(variant, spec, SimpleNamespace(out=tmp_path, world=tmp_path, max_steps=None), [])
+    assert [argv[0] for argv in calls] == ["fit", "test"]
+    assert all("--model.backbone_args.input_size=196" in argv for argv in calls)  # else the checkpoint refuses the test
+
+
+def test_a_cached_variant_is_not_fitted_again_unless_its_configs_changed(tmp_path, monkeypatch):
+    import mirage_gsd.experiments.lightning_cli as lightning_cli
+
+    base = tmp_path / "base.yaml"
+    base.write_text("trainer: {max_epochs: 1}\n")
+    spec = {"base": str(base), "max_steps": 5}
+    cached = tmp_path / "variants" / "paper" / "result.json"
+    cached.parent.mkdir(parents=True)
+    cached.write_text(json.dumps({**_result("paper", 1.0, 2.0),
+                                  "fingerprint": study.variant_fingerprint({"name": "paper"}, spec, 5)}))
+
+    def refuse(argv):
+        raise AssertionError(f"a cached variant was run again: {argv[:1]}")
+
+    monkeypatch.setattr(lightning_cli, "run_lightning_cli", refuse)
+    args = SimpleNamespace(out=tmp_path, world=tmp_path, max_steps=None)
+    got = study.run_variant({"name": "paper"}, spec, args, [])
+    assert got["selectivity"]["paint_drop_pct"] == 1.0
+    with pytest.raises(AssertionError, match="run again"):  # a variant without a result is run
+        study.run_variant({"name": "other"}, spec, args, [])
+    base.write_text("trainer: {max_epochs: 2}\n")  # the base changed: the cached figures are stale
+    with pytest.raises(AssertionError, match="run again"):
+        study.run_variant({"name": "paper"}, spec, args, [])
+
+
+@pytest.mark.parametrize("name", ["world_study.yaml", "world_study_144x192.yaml"])
+def test_the_shipped_study_names_unique_variants_whose_overlays_exist(name):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    spec = study.load_study(root / "configs" / name)
+    assert (root / spec["base"]).is_file()
+    names = [v["name"] for v in spec["variants"]]
+    assert {"paper", "no_nkp", "no_hkr"} <= set(names)
+    for variant in spec["variants"]:
+        for overlay in variant.get("configs", []):
+            assert (root / overlay).is_file(), overlay
+
+
+@pytest.mark.parametrize("overlay", ["world_study_paired.yaml", "world_study_paired_objects.yaml"])
+def test_paired_overlays_reach_the_datamodule_and_the_loss(tmp_path, overlay):
+    from pathlib import Path
+
+    import yaml
+
+    from _paths import split_benchmark
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
+    from mirage_gsd.experiments.lightning_cli import MirageCLI
+    from mirage_gsd.gsd.module import GSDModule
+
+    images, manifest = split_benchmark(tmp_path)
+    base = tmp_path / "tiny.yaml"
+    base.write_text(yaml.safe_dump({"model": {"lora": {"r": 2, "alpha": 4}},
+                                    "data": {"root": str(images), "manifest": str(manifest)},
+                                    "trainer": {"accelerator": "cpu", "default_root_dir": str(tmp_path / "runs")}}))
+    config = Path(__file__).resolve().parents[2] / "configs" / overlay
+    cli = MirageCLI(GSDModule, MirageDataModule, args=["--config", str(base), "--config", str(config)], run=False)
+    assert cli.datamodule.paired_twins is True
+    assert cli.model.loss.weights.objects == (1.0 if "objects" in overlay else 0.0)
+
+
+def test_a_study_of_cached_variants_only_writes_the_table_in_the_studys_order(tmp_path, monkeypatch):
+    import mirage_gsd.experiments.lightning_cli as lightning_cli
+
+    world, teacher, out = tmp_path / "world", tmp_path / "teacher", tmp_path / "out"
+    (world / "train_twins").mkdir(parents=True)
+    (world / "instances.jsonl").write_text("")
+    teacher.mkdir()
+    (teacher / "config.json").write_text("{}")
+    base = tmp_path / "base.yaml"
+    base.write_text("trainer: {max_epochs: 1}\n")
+    spec = tmp_path / "study.yaml"
+    spec.write_text(f"base: {base}\nmax_steps: 5\nvariants:\n  - name: first\n  - name: second\n  - name: missing\n")
+    args = SimpleNamespace(study=spec, out=out, world=world, teacher=teacher, max_steps=None, only=["first", "second"])
+    for name, drops in (("second", (10.0, 5.0)), ("first", (50.0, 40.0))):
+        folder = out / "variants" / name
+        folder.mkdir(parents=True)
+        fingerprint = study.variant_fingerprint({"name": name}, study.load_study(spec), 5, study._inputs(args))
+        (folder / "result.json").write_text(json.dumps({**_result(name, *drops), "fingerprint": fingerprint}))
+    monkeypatch.setattr(lightning_cli, "run_lightning_cli", lambda argv: (_ for _ in ()).throw(AssertionError("ran")))
+    assert study.run_world_study(args) == 0
+    rows = list(csv.reader((out / "study.csv").open()))
+    assert [r[0] for r in rows[5:]] == ["first", "second"]
+    assert (out / "paint_vs_twin.png").exists() and (out / "study.md").exists()
+    (teacher / "config.json").write_text('{"hidden_size": 2}')  # another teacher: every cached variant is stale
+    with pytest.raises(AssertionError, match="ran"):
+        study.run_world_study(args)
+
+
+def _fake_job(variant, spec, args, paths):
+    """A --jobs worker stand-in: records where it ran and with how many threads, then caches a result."""
+    import os
+
+    import torch
+
+    if variant["name"] == "broken":
+        raise RuntimeError("this variant fails")
+    folder = args.out / "variants" / variant["name"]
+    folder.mkdir(parents=True, exist_ok=True)
+    fingerprint = study.variant_fingerprint(variant, spec, spec["max_steps"], study._inputs(args))
+    result = {**_result(variant["name"], 30.0, 10.0), "fingerprint": fingerprint,
+              "pid": os.getpid(), "threads": torch.get_num_threads()}
+    (folder / "result.json").write_text(json.dumps(result))
+    return variant["name"]
+
+
+def test_jobs_run_variants_in_their_own_processes_and_a_failure_spares_the_others(tmp_path):
+    import os
+
+    base = tmp_path / "base.yaml"
+    base.write_text("trainer: {max_epochs: 1}\n")
+    spec = {"base": str(base), "max_steps": 5}
+    args = SimpleNamespace(out=tmp_path, world=tmp_path, max_steps=None, teacher=None)
+    todo = [{"name": "first"}, {"name": "broken"}, {"name": "second"}]
+    failed = study.run_variants_in_parallel(todo, spec, args, [], 2, 0.0, job=_fake_job)
+    assert failed == ["broken"]
+    results = [json.loads((tmp_path / "variants" / n / "result.json").read_text()) for n in ("first", "second")]
+    assert all(r["pid"] != os.getpid() for r in results)  # fitted in worker processes
+    assert all(r["threads"] == max(1, (os.cpu_count() or 1) // 2) for r in results)
+    assert not (tmp_path / "variants" / "broken" / "result.json").exists()

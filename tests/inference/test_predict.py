@@ -1,0 +1,254 @@
+"""``predict``: files per photo at its size, the module's own prediction, teacher-only, ROI outlines,
+one photo / folder / glob, batches of equal sizes, undecodable photos skipped, the output folder
+checked before the model loads, no log folders."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import yaml
+from shapely.geometry import Point, Polygon
+
+from mirage_gsd.cli import main
+from mirage_gsd.inference.export import export_checkpoint
+from mirage_gsd.io import load_photo
+from mirage_gsd.gsd.lora import LoRASettings
+from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.gsd.data.photos import ImageFolderDataset, SizeBatchSampler, photo_loader
+from mirage_gsd.inference.predict import PredictionWriter
+from mirage_gsd.io import resolve_images
+
+from _paths import save_trained_checkpoint
+
+FULL_SIZE = (48, 64)
+# relative path -> (height, width, channels as stored)
+IMAGES = {"a_rgb.png": (50, 70, 3), "c_rgba.png": (64, 48, 4), "sub/b_gray.png": (37, 61, 1)}
+POLYGON = [[10.0, 8.0], [60.0, 12.0], [55.0, 40.0], [12.0, 38.0]]  # on a_rgb.png, 70 x 50
+
+
+def tiny_module() -> GSDModule:
+    # zoedepth's tiny random model is seeded by the adapter: the CLI rebuilds the same base
+    return GSDModule(backbone="zoedepth", lora=LoRASettings(r=4, alpha=8))
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("predict")
+    rng = np.random.default_rng(0)
+    for relative, (height, width, channels) in IMAGES.items():
+        path = root / "images" / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        ramp = np.linspace(0, 200, width)[None, :] + np.linspace(0, 50, height)[:, None]
+        pixels = (ramp[..., None] + rng.integers(0, 40, (height, width, channels))).clip(0, 255).astype(np.uint8)
+        cv2.imwrite(str(path), pixels[..., 0] if channels == 1 else pixels)
+    labelme = root / "labelme"
+    labelme.mkdir()
+    shapes = [{"label": "illu", "points": POLYGON, "shape_type": "polygon"}]
+    (labelme / "a_rgb.json").write_text(json.dumps({"shapes": shapes, "imageWidth": 70, "imageHeight": 50}))
+
+    module = tiny_module()
+    ckpt = save_trained_checkpoint(module, root / "adapter.ckpt")
+
+    config = {
+        "model": {"backbone": "zoedepth", "lora": {"r": 4, "alpha": 8}},
+        "data": {"full_size": list(FULL_SIZE), "crop_size": list(FULL_SIZE)},
+        "trainer": {"accelerator": "cpu", "default_root_dir": str(root / "runs"), "enable_model_summary": False},
+    }
+    config_path = root / "predict.yaml"
+    config_path.write_text(yaml.safe_dump(config))
+    return root, config_path, ckpt, module.eval()
+
+
+def run_predict(config: Path, out: Path, *extra: str, images: Path | str | None = None) -> Path:
+    images = config.parent / "images" if images is None else images
+    try:
+        main(["predict", "--config", str(config), "--data.predict_root", str(images), "--writer.out", str(out), *extra])
+    except SystemExit as exit_:
+        assert exit_.code in (0, None)
+    return out
+
+
+@pytest.fixture(scope="module")
+def student_run(setup):
+    root, config, ckpt, _ = setup
+    return run_predict(config, root / "student", "--ckpt_path", str(ckpt), "--data.predict_annotations",
+                       str(root / "labelme"))
+
+
+def model_prediction(net, image_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(prediction at the photo's size, at the network's size): the photo as it is to the network,
+    whose processor rule resizes it (zoedepth's adapter brings it back to the input size itself)."""
+    pixels = torch.from_numpy(load_photo(image_path).transpose(2, 0, 1).copy())[None]
+    with torch.no_grad():
+        original = net(pixels)
+    return original[0, 0].numpy(), original[0, 0].numpy()
+
+
+def numpy_second_order(values: np.ndarray) -> np.ndarray:
+    """L(QN(x)) by the scoring protocol, written out in numpy: 1..99% quantiles, [1, -2, 1], replicate."""
+    low, high = np.quantile(values, [0.01, 0.99])
+    normalized = np.clip((values - low) / (high - low + 1e-6), 0.0, 1.0)
+    padded = np.pad(normalized, 1, mode="edge")
+    dxx = padded[1:-1, 2:] - 2 * padded[1:-1, 1:-1] + padded[1:-1, :-2]
+    dyy = padded[2:, 1:-1] - 2 * padded[1:-1, 1:-1] + padded[:-2, 1:-1]
+    return np.sqrt(dxx**2 + dyy**2 + 1e-12)
+
+
+def test_image_folder_is_recursive_sorted_and_keeps_the_original_size(setup):
+    root = setup[0]
+    dataset = ImageFolderDataset(root / "images", root / "labelme")
+    assert [dataset[i]["path"] for i in range(len(dataset))] == sorted(IMAGES)
+    for i in range(len(dataset)):
+        item = dataset[i]
+        height, width, _ = IMAGES[item["path"]]
+        assert tuple(item["image"].shape) == (3, height, width) and item["image"].dtype == torch.float32
+        assert item["annotation"] == (str(root / "labelme" / "a_rgb.json") if item["path"] == "a_rgb.png" else "")
+    assert dataset.sizes() == [IMAGES[p][:2] for p in sorted(IMAGES)]
+
+
+def test_one_photo_a_folder_or_a_glob(setup, tmp_path):
+    images = setup[0] / "images"
+    assert resolve_images(images / "sub" / "b_gray.png") == (images / "sub", [Path("b_gray.png")])
+    root, found = resolve_images(str(images / "**" / "*_r*.png"))
+    assert root == images and found == [Path("a_rgb.png"), Path("c_rgba.png")]
+    root, found = resolve_images(str(images / "sub" / "*.png"))
+    assert root == images / "sub" and found == [Path("b_gray.png")]
+    with pytest.raises(FileNotFoundError, match="predict_root"):
+        resolve_images(tmp_path / "missing.jpg")
+    with pytest.raises(FileNotFoundError, match="glob"):
+        resolve_images(str(tmp_path / "*.jpg"))
+
+
+def test_clashing_stems_are_refused(tmp_path):
+    for name in ("x.png", "x.jpg"):
+        cv2.imwrite(str(tmp_path / name), np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(ValueError, match="same output files"):
+        resolve_images(tmp_path)
+
+
+def test_photos_of_equal_size_share_a_batch(tmp_path):
+    sizes = [(4, 6), (5, 5), (4, 6), (4, 6), (5, 5)]
+    assert list(SizeBatchSampler(sizes, batch_size=2)) == [[0, 2], [3], [1, 4]]
+    assert list(SizeBatchSampler(sizes, batch_size=2, num_replicas=2, rank=1)) == [[3]]
+    for index, (height, width) in enumerate(sizes):
+        cv2.imwrite(str(tmp_path / f"{index}.png"), np.full((height, width, 3), 40 * index, np.uint8))
+    (tmp_path / "9_broken.png").write_bytes(b"not an image")
+    batches = list(photo_loader(tmp_path, batch_size=8))
+    assert [tuple(b["image"].shape) for b in batches] == [(3, 3, 4, 6), (2, 3, 5, 5), (0, 3, 1, 1)]
+    assert batches[0]["path"] == ["0.png", "2.png", "3.png"]
+    assert batches[2]["skipped"][0][0] == "9_broken.png" and batches[2]["path"] == []
+
+
+def test_every_output_is_written_at_the_original_size(student_run):
+    for relative, (height, width, _) in IMAGES.items():
+        stem = relative.removesuffix(".png")
+        depth = cv2.imread(str(student_run / "depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        assert depth.dtype == np.uint16 and depth.shape == (height, width)
+        assert depth.min() == 0 and depth.max() == 65535  # min-max normalized per image
+        raw = np.load(student_run / "raw" / f"{stem}.npy")
+        assert raw.dtype == np.float32 and raw.shape == (height, width)
+        sidecar = json.loads((student_run / "depth" / f"{stem}.json").read_text())
+        assert sidecar["prediction_type"] == "depth" and sidecar["who"] == "student"
+        assert sidecar["second_order_size"] == [height, width]  # zoedepth: the adapter's own output size
+        decoded = sidecar["min"] + depth / 65535.0 * (sidecar["max"] - sidecar["min"])
+        assert np.abs(decoded - raw).max() <= (raw.max() - raw.min()) / 65535.0  # half a step, with margin
+        preview = cv2.imread(str(student_run / "preview" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        assert preview.shape == (height, width, 3) and preview.dtype == np.uint8
+        response = np.load(student_run / "second_order" / f"{stem}.npy")
+        assert response.shape == (height, width)
+        assert cv2.imread(str(student_run / "second_order" / f"{stem}.png")).shape == (height, width, 3)
+
+
+def test_npy_is_the_module_prediction_and_second_order_follows_the_protocol(setup, student_run):
+    root, _, _, module = setup
+    for relative in IMAGES:
+        stem = relative.removesuffix(".png")
+        original, native = model_prediction(module.student, root / "images" / relative)
+        np.testing.assert_allclose(np.load(student_run / "raw" / f"{stem}.npy"), original, rtol=1e-5, atol=1e-5)
+        height, width, _ = IMAGES[relative]
+        expected = cv2.resize(numpy_second_order(native).astype(np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
+        np.testing.assert_allclose(np.load(student_run / "second_order" / f"{stem}.npy"), expected, atol=1e-4)
+
+
+@pytest.mark.parametrize("with_adapter", [False, True], ids=["no_checkpoint", "adapter_checkpoint"])
+def test_teacher_is_the_frozen_base_and_differs_from_the_student(setup, student_run, with_adapter):
+    root, config, ckpt, module = setup
+    extra = ["--ckpt_path", str(ckpt)] if with_adapter else []
+    out = run_predict(config, root / f"teacher_{with_adapter}", "--writer.who", "teacher", *extra)
+    for relative in IMAGES:
+        stem = relative.removesuffix(".png")
+        teacher = np.load(out / "raw" / f"{stem}.npy")
+        expected, _ = model_prediction(module.teacher, root / "images" / relative)
+        np.testing.assert_allclose(teacher, expected, rtol=1e-5, atol=1e-5)
+        assert np.abs(teacher - np.load(student_run / "raw" / f"{stem}.npy")).max() > 1e-2
+        assert json.loads((out / "depth" / f"{stem}.json").read_text())["who"] == "teacher"
+
+
+def test_merged_export_predicts_what_the_adapter_checkpoint_does(setup, student_run):
+    root, config, ckpt, _ = setup
+    record = export_checkpoint(ckpt, root / "export")
+    merged_config = yaml.safe_load(config.read_text())
+    merged_config["model"]["backbone_args"] = record["reload"]["backbone_args"]
+    merged_path = root / "merged.yaml"
+    merged_path.write_text(yaml.safe_dump(merged_config))
+    out = run_predict(merged_path, root / "merged")
+    for relative in IMAGES:
+        stem = relative.removesuffix(".png")
+        merged, adapted = np.load(out / "raw" / f"{stem}.npy"), np.load(student_run / "raw" / f"{stem}.npy")
+        assert np.abs(merged - adapted).max() < 1e-4 * max(1.0, np.abs(adapted).max())
+
+
+def test_roi_outline_is_drawn_on_the_polygon_edges_only(student_run, tmp_path):
+    # the same predictions written again without annotations
+    writer = PredictionWriter(out=str(tmp_path))
+    writer.prediction_type = "depth"
+    for stem in ("a_rgb", "c_rgba"):
+        writer.write_one(torch.from_numpy(np.load(student_run / "raw" / f"{stem}.npy"))[None], f"{stem}.png")
+    with_outline = cv2.imread(str(student_run / "preview" / "a_rgb.png"))
+    plain = cv2.imread(str(tmp_path / "preview" / "a_rgb.png"))
+    changed = np.argwhere((with_outline != plain).any(axis=2))
+    edge = Polygon(POLYGON).exterior
+    assert len(changed) >= 0.8 * edge.length  # the outline runs all around the polygon
+    distances = np.array([edge.distance(Point(x, y)) for y, x in changed])
+    assert distances.max() <= 2.5  # and nowhere else (1 px line with a 1 px rim)
+    # an image without a LabelMe file gets no outline
+    unannotated = cv2.imread(str(student_run / "preview" / "c_rgba.png"))
+    assert np.array_equal(unannotated, cv2.imread(str(tmp_path / "preview" / "c_rgba.png")))
+
+
+def test_an_undecodable_photo_is_skipped_and_named(setup, tmp_path, caplog):
+    root, config, _, _ = setup
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in ("good_a.png", "good_b.png"):
+        cv2.imwrite(str(photos / name), np.full((30, 40, 3), 90, np.uint8))
+    (photos / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 cut short")
+    with caplog.at_level("INFO"):
+        out = run_predict(config, tmp_path / "out", "--writer.who", "teacher", images=photos)
+    assert sorted(p.name for p in (out / "raw").iterdir()) == ["good_a.npy", "good_b.npy"]
+    assert any("broken.jpg" in record.getMessage() for record in caplog.records)
+
+
+def test_unwritable_output_fails_before_the_model_loads(setup, tmp_path, capsys):
+    root, config, _, _ = setup
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    broken = yaml.safe_load(config.read_text())
+    broken["model"]["backbone_args"] = {"pretrained": str(tmp_path / "no_such_weights")}  # loading would fail
+    broken_path = tmp_path / "broken.yaml"
+    broken_path.write_text(yaml.safe_dump(broken))
+    with pytest.raises((ValueError, SystemExit)) as error:  # the CLI turns a user error into one line, exit 2
+        main(["predict", "--config", str(broken_path), "--data.predict_root", str(root / "images"),
+              "--writer.out", str(blocker / "out")])
+    message = str(error.value) if error.type is ValueError else capsys.readouterr().err
+    assert "writer.out" in message and "no_such_weights" not in message
+
+
+def test_predict_writes_no_log_folder(setup, student_run):
+    runs = setup[0] / "runs"
+    assert not (runs / "lightning_logs").exists() and not any(runs.rglob("config.yaml"))
