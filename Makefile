@@ -27,8 +27,10 @@ bench: $(STAMP)
 	$(PY) bench/train_step.py
 	$(PY) bench/export_latency.py
 
+# ruff (pyproject's [tool.ruff]) and the import contracts (pyproject's [tool.importlinter])
 lint: $(STAMP)
-	$(PY) -m pyflakes mirage_gsd backbones tests bench 2>/dev/null || $(PY) -m compileall -q mirage_gsd backbones tests bench
+	$(VENV)/bin/ruff check mirage_gsd backbones tests bench
+	$(VENV)/bin/lint-imports
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -29,9 +29,9 @@ from typing import Any
 import torch
 
 from backbones.dpt_dinov2 import ARCHITECTURES
-from mirage_gsd.threads import add_threads_argument, set_threads
 from mirage_gsd.gsd.lora import LoRASettings, apply_lora, merge_lora
 from mirage_gsd.registry import create_backbone
+from mirage_gsd.threads import add_threads_argument, set_threads
 
 # name -> (backbone, adapter kwargs, input (H, W))
 SETUPS: dict[str, dict[str, tuple[str, dict[str, Any], tuple[int, int]]]] = {

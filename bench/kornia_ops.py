@@ -17,8 +17,8 @@ import kornia
 import torch
 import torch.nn.functional as F
 
-from mirage_gsd.threads import add_threads_argument, set_threads
 from mirage_gsd import geometry as G
+from mirage_gsd.threads import add_threads_argument, set_threads
 
 SHAPE = (8, 1, 518, 686)
 DILATION = 15

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import torch
 
-from mirage_gsd.threads import add_threads_argument, set_threads
 from mirage_gsd import geometry as G
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.losses import GSDLoss
 from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.threads import add_threads_argument, set_threads
 
 LAMBDAS = [i / 10 for i in range(11)]
 OPTIONS = {"paper": {}, "fit_margin=2": {"fit_margin": 2}, "seam_margin=1": {"seam_margin": 1},

@@ -12,12 +12,11 @@ import statistics
 import time
 
 import numpy as np
-import torch
 
-from mirage_gsd.threads import add_threads_argument, set_threads
 from mirage_gsd.benchmark.annotations import Scene, Surface
-from mirage_gsd.metrics.mirage import DCSCCS
 from mirage_gsd.benchmark.scoring import instance_views
+from mirage_gsd.metrics.mirage import DCSCCS
+from mirage_gsd.threads import add_threads_argument, set_threads
 
 H, W = 518, 686
 

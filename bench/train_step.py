@@ -32,9 +32,9 @@ import numpy as np
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from mirage_gsd.threads import add_threads_argument, set_threads
 from mirage_gsd import geometry as G
 from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.threads import add_threads_argument, set_threads
 
 H, W = 518, 686
 # A DINOv2/DPT a bit bigger than the tests' tiny one (hidden 32): ~0.6M parameters.

@@ -83,8 +83,8 @@ def test_offline_mode_uses_the_cached_snapshot_and_never_the_network(tmp_path, m
 def test_a_checkpoint_of_the_shipped_teacher_exports_from_any_directory(tmp_path, monkeypatch):
     from lightning.pytorch import Trainer
 
-    from mirage_gsd.inference.export import export_checkpoint
     from mirage_gsd.gsd.module import GSDModule
+    from mirage_gsd.inference.export import export_checkpoint
 
     # what the demo passes: the asset's absolute path in this checkout
     module = GSDModule(backbone="dpt_dinov2", backbone_args={"pretrained": str(ASSET_TEACHER), "input_size": 98})

@@ -12,7 +12,13 @@ import pytest
 
 from backbones.dpt_dinov2 import DPTDinoV2
 from mirage_gsd import registry
-from mirage_gsd.registry import ENTRY_POINT_GROUP, create_backbone, get_backbone_class, list_backbones, register_backbone
+from mirage_gsd.registry import (
+    ENTRY_POINT_GROUP,
+    create_backbone,
+    get_backbone_class,
+    list_backbones,
+    register_backbone,
+)
 
 try:  # pytest's default "prepend" import mode puts tests/ itself on sys.path
     from test_backbones import CONTRACT_CHECKS

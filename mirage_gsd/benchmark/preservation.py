@@ -40,14 +40,13 @@ from typing import Any, Callable
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import Tensor
 from lightning.pytorch.callbacks import Callback
+from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, Subset
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
-from mirage_gsd.io import IMAGE_SUFFIXES
-from mirage_gsd.io import load_image, load_map, load_mask
+from mirage_gsd.io import IMAGE_SUFFIXES, load_image, load_map, load_mask
 from mirage_gsd.metrics.depth import DepthMetrics
 
 __all__ = [

@@ -38,7 +38,6 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-
 PROBE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs")
 DEFAULT_SIZE = (480, 640)  # (H, W): the datamodule's processing size
 DEFAULT_EXPORT_BACKBONE = "dpt_dinov2"
@@ -438,8 +437,8 @@ def run_probe(
     from rich.markup import escape
 
     from mirage_gsd.benchmark.instances import read_manifest
-    from mirage_gsd.console import relative_change
     from mirage_gsd.benchmark.scoring import score_predictions
+    from mirage_gsd.console import relative_change
 
     console = console or Console(stderr=True)
     out = Path(out)
@@ -531,9 +530,9 @@ def draw_probe_plots(result: dict, records: Sequence[dict], folders: dict[str, P
                      console=None) -> list[Path]:
     """The second-order-space plot of every model, and baseline-vs-model panels of the first instances."""
     from mirage_gsd.benchmark.annotations import AnnotationError, load_scene
-    from mirage_gsd.io import load_image
     from mirage_gsd.benchmark.scoring import PredictionError, load_prediction
     from mirage_gsd.benchmark.viz import plot_instance_panels, plot_second_order_space
+    from mirage_gsd.io import load_image
 
     written = [out / "second_order_space.png"]
     plot_second_order_space({m["name"]: m["per_instance"] for m in result["models"]}, written[0])
@@ -585,10 +584,10 @@ def draw_mask_figures(root: Path | str, out: Path | str, limit: int | None = Non
                       predictions: Path | str | None = None, console=None) -> list[Path]:
     """Boundary-mask figures (ROI, ring, guard, edge, seam) of the scenes in ``root``, for annotation checks."""
     from mirage_gsd.benchmark.annotations import load_scenes
-    from mirage_gsd.benchmark.views import resize_image
-    from mirage_gsd.io import load_image
     from mirage_gsd.benchmark.scoring import load_prediction
+    from mirage_gsd.benchmark.views import resize_image
     from mirage_gsd.benchmark.viz import plot_boundary_masks
+    from mirage_gsd.io import load_image
 
     def report(err) -> None:
         if console is not None:

@@ -31,12 +31,18 @@ from lightning.pytorch.utilities import rank_zero_info
 
 from mirage_gsd.console import install_noise_filters, progress_metrics, verbose
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
-from mirage_gsd.io import check_writable_folder, plain_values, read_checkpoint, trust_checkpoints, unsafe_checkpoint
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.losses import GSDLoss
 from mirage_gsd.gsd.module import GSDModule
 from mirage_gsd.inference.predict import PredictionWriter, check_output_folder
-from mirage_gsd.io import resolve_images
+from mirage_gsd.io import (
+    check_writable_folder,
+    plain_values,
+    read_checkpoint,
+    resolve_images,
+    trust_checkpoints,
+    unsafe_checkpoint,
+)
 from mirage_gsd.registry import portable_pretrained
 
 #: model options the checkpoint's tensors depend on: taken from the checkpoint, never overridden

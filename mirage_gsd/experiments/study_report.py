@@ -107,8 +107,15 @@ class StudyReport(Callback):
         return rows
 
     def on_test_end(self, trainer, pl_module) -> None:
-        from mirage_gsd.experiments.world_report import (BOOTSTRAP_DRAWS, dcs_rows, evaluate_world, held_out_scene_keys,
-                                             instance_rows, load_world_test_set, test_view_size)
+        from mirage_gsd.experiments.world_report import (
+            BOOTSTRAP_DRAWS,
+            dcs_rows,
+            evaluate_world,
+            held_out_scene_keys,
+            instance_rows,
+            load_world_test_set,
+            test_view_size,
+        )
 
         # at the test loop's view size, as the demo's report: the native render is 2x the views the
         # student was trained and tested on

@@ -539,8 +539,7 @@ def _cell(value: float, interval, scale: float = 1.0, decimals: int = 2) -> str:
 
 
 def _change(student: float, teacher: float) -> str:
-    from mirage_gsd.console import format_change
-    from mirage_gsd.console import relative_change
+    from mirage_gsd.console import format_change, relative_change
 
     return format_change(relative_change(student, teacher))
 

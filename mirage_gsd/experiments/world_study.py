@@ -198,7 +198,7 @@ COLUMNS = ("variant", "steps", "wall min", "DCS", "DCS chg", "CCS x1e-4", "CCS c
 
 def _row(result: dict) -> list[str]:
     table, world, sel = result["mirage"], result["world"], result["selectivity"]
-    s, t, change = table["student"], table["teacher"], table["delta_pct"]
+    s, change = table["student"], table["delta_pct"]
 
     def world_change(key):  # painted-object AbsRel and relief come with the world report of issue 10
         if key not in world["teacher"]:
@@ -292,7 +292,13 @@ def plot_paint_vs_twin(results: list[dict], out_png: Path) -> Path:
 def run_world_study(options: StudyOptions) -> int:
     import torch
 
-    from mirage_gsd.experiments.demo import world_run_args, ensure_manifest, ensure_teacher, ensure_train_twins, ensure_world
+    from mirage_gsd.experiments.demo import (
+        ensure_manifest,
+        ensure_teacher,
+        ensure_train_twins,
+        ensure_world,
+        world_run_args,
+    )
 
     if not torch.cuda.is_available():  # as the demo: ATen's kernels beat oneDNN's on these narrow convolutions
         torch.backends.mkldnn.enabled = False

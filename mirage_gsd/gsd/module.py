@@ -27,11 +27,11 @@ from lightning.pytorch.utilities import rank_zero_info, rank_zero_only
 
 from mirage_gsd import geometry as G
 from mirage_gsd.console import relative_change
-from mirage_gsd.io import plain_values
 from mirage_gsd.gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.gsd.losses import GSDLoss, autocast_disabled
-from mirage_gsd.metrics.mirage import BackgroundPreservation, DCSCCS
 from mirage_gsd.gsd.paint_head import PaintProbe
+from mirage_gsd.io import plain_values
+from mirage_gsd.metrics.mirage import DCSCCS, BackgroundPreservation
 from mirage_gsd.registry import create_backbone, get_backbone_class, portable_pretrained
 
 TABLE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")

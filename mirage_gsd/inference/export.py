@@ -1,39 +1,12 @@
-"""``python -m mirage_gsd export``: fold a trained adapter into its backbone, save it in the library's format.
-
-    python -m mirage_gsd export --ckpt ADAPTER.ckpt --out DIR [--config CONFIG.yaml] [--pretrained BASE]
-                                [--probe-size H W]
-
-A GSD checkpoint holds only what training changed (LoRA tensors or the finetuned group, and the
-plane gate) plus Lightning's ``hyper_parameters``. Export rebuilds the :class:`GSDModule` from
-those hyper-parameters (or from ``--config``, a LightningCLI YAML whose ``model`` section is used),
-loads the trained student tensors, merges LoRA into the base weights (peft ``merge_and_unload``;
-``finetune: encoder | decoder`` has nothing to merge) and calls the adapter's ``save_pretrained``:
-DIR is an ordinary transformers (``config.json`` + ``model.safetensors`` +
-``preprocessor_config.json``: ``AutoModelForDepthEstimation`` and ``pipeline("depth-estimation")``)
-or diffusers folder (``MarigoldDepthPipeline.from_pretrained(DIR)``) that loads without importing
-mirage_gsd. Beside it: ``DIR/README.md``, a model card (base model, LoRA settings, data, the
-scores found beside the checkpoint), and for LoRA ``DIR/adapter/``, the adapter alone in peft's
-format (``PeftModel.from_pretrained(base, DIR/adapter)``). The gate is training machinery and is
-not exported.
-
-The base model is the one the checkpoint names (``--pretrained`` overrides it); it is resolved
-before anything loads (:func:`mirage_gsd.registry.resolve_pretrained`), so a missing base fails at
-once with one line. ``mirage_export.json`` records paths relative to the working directory when
-they lie under it, so a moved clone keeps a valid record.
-
-Two checks run on a seeded random batch and are printed and written to ``DIR/mirage_export.json``:
-
-- ``max_abs_diff``: max |merged - unmerged| of the student's prediction (merging must be exact
-  up to float rounding);
-- ``reload.max_abs_diff``: the exported folder loaded back through the adapter with
-  ``reload.backbone_args`` (``pretrained: DIR`` plus the adapter's resolved preprocessing
-  settings) against the merged student; these are the args to give
-  ``model.backbone_args`` to predict with, or keep training from, the export.
-
-A backbone built from random init (no ``pretrained``; tiny test models) is rebuilt from its
-arguments, so the checkpoint only fits if the rebuild gives the same base: zoedepth and
-unet_diffusion take a ``seed``; dpt_dinov2 draws from the global torch RNG.
-"""
+"""``export``: fold a trained adapter into its backbone and save it in the backbone library's own
+format (transformers or diffusers ``save_pretrained``), so it loads without mirage_gsd; beside it a
+model card (``README.md``), the adapter alone in peft's format (``adapter/``) and
+``mirage_export.json`` with two checks on a seeded random batch: ``max_abs_diff`` (merged against
+unmerged: merging is exact up to float rounding) and ``reload.max_abs_diff`` (the folder loaded
+back through the adapter with ``reload.backbone_args``, the arguments to predict or train from it).
+The module comes from :mod:`mirage_gsd.inference.checkpoint`; a randomly initialized base (tiny test
+models) is rebuilt from its arguments, each adapter seeding its own init. The gate is training
+machinery and is not exported."""
 
 from __future__ import annotations
 

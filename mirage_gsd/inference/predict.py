@@ -1,40 +1,7 @@
-"""``python -m mirage_gsd predict``: depth maps, previews and second-order maps for photos.
-
-    python -m mirage_gsd predict --config CFG [--ckpt_path ADAPTER.ckpt] \\
-        --data.predict_root PHOTO|FOLDER|'GLOB' [--data.predict_annotations LABELME_DIR] \\
-        --writer.out DIR [--writer.who student|teacher] [--writer.colormap Spectral_r]
-
-The model is whatever the config builds: an adapter checkpoint on top of it (``--ckpt_path``), a
-merged export (``model.backbone_args.pretrained: EXPORT_DIR``, the ``reload.backbone_args`` of its
-``mirage_export.json``), or the frozen teacher alone (``--writer.who teacher``, no checkpoint).
-With ``--ckpt_path`` LightningCLI takes the model's arguments from the checkpoint's
-hyper-parameters, so the backbone is the one the adapter was trained on whatever the config says.
-
-``predict_root`` is one photo, a folder (searched recursively, sorted; mask and label files left
-out as for negatives) or a glob (``'photos/*.jpg'``, ``**`` recursive). Each photo is read as a
-viewer shows it (EXIF orientation applied) and goes to the network at its own resolution through
-:func:`mirage_gsd.inference.api.infer_batch`, the inference path the Python API and the merged exports
-share: the backbone's processor rule decides the processing size and the prediction comes back
-at the photo's size. Photos of equal size are batched (``data.batch_size``); an undecodable one
-is skipped, named, and the rest go on. The output folder is checked before a model is loaded and
-no training log folder is written. For a photo ``<rel>.<ext>`` (path relative to the folder, or
-to the glob's or file's folder) the writer puts under ``DIR``:
-
-- ``depth/<rel>.png``: 16-bit PNG, the prediction min-max normalized per image;
-  ``depth/<rel>.json`` holds ``min``/``max`` (``value = min + png / 65535 * (max - min)``), the
-  prediction type (``disparity`` or ``depth``, as the backbone outputs it) and who predicted it;
-- ``raw/<rel>.npy``: the prediction itself, float32 ``(H, W)``;
-- ``preview/<rel>.png``: colourized with a matplotlib colormap, near is the colormap's high end
-  for disparity and depth alike; with ``predict_annotations`` (a LabelMe folder, ``<rel>.json``
-  or ``<stem>.json``) the ROI outline (every ``illu`` polygon: surfaces and their exclusions) is
-  drawn on it;
-- ``second_order/<rel>.npy`` and ``.png``: ``second_order`` of the prediction quantile-normalized
-  over the whole image (the scoring protocol's ``L(QN(D))``), computed at the network's output
-  resolution (the sidecar's ``second_order_size``: second differences of a bilinearly upsampled
-  map would only show its interpolation grid; dpt_dinov2 and unet_diffusion give their processing
-  size, zoedepth and plugins the photo's, as their adapters return it) and resized bilinearly to
-  the photo's size; the PNG is colourized up to the map's 99% quantile.
-"""
+"""``predict``'s writer: for every photo the depth as a 16-bit PNG with its range, the raw float
+map, a colourized preview (ROI outlines drawn when LabelMe files are given) and the second-order
+map the score sees, under ``--writer.out`` (the layout is in the README and ``predict --help``).
+The photos come from :mod:`mirage_gsd.gsd.data.photos`; the depth from the network's own ``infer``."""
 
 from __future__ import annotations
 

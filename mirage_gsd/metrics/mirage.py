@@ -11,8 +11,15 @@ from __future__ import annotations
 import torch
 from torchmetrics import Metric
 
-from mirage_gsd.metrics.functional import (MIN_ROI_PIXELS, aggregate_background, aggregate_dcs_ccs, background_preservation,
-                                          dcs_ccs, instance_background, instance_dcs_ccs)
+from mirage_gsd.metrics.functional import (
+    MIN_ROI_PIXELS,
+    aggregate_background,
+    aggregate_dcs_ccs,
+    background_preservation,
+    dcs_ccs,
+    instance_background,
+    instance_dcs_ccs,
+)
 
 
 class DCSCCS(Metric):

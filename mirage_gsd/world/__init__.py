@@ -18,8 +18,15 @@ are experiments (:mod:`mirage_gsd.experiments`), the ``world`` command is the CL
 from mirage_gsd.world.camera import Camera
 from mirage_gsd.world.layouts import HOLE_KINDS, OBJECT_KINDS
 from mirage_gsd.world.paint import SHADOW_MODES, PaintCue
-from mirage_gsd.world.scenes import (DEFAULT_SIZE, GENERATOR_VERSION, WorldNegative, WorldScene, make_negative,
-                                     make_scene, render_view)
+from mirage_gsd.world.scenes import (
+                                     DEFAULT_SIZE,
+                                     GENERATOR_VERSION,
+                                     WorldNegative,
+                                     WorldScene,
+                                     make_negative,
+                                     make_scene,
+                                     render_view,
+)
 from mirage_gsd.world.writer import generate_world, write_negative, write_scene
 
 __all__ = ["Camera", "DEFAULT_SIZE", "GENERATOR_VERSION", "HOLE_KINDS", "OBJECT_KINDS", "PaintCue", "SHADOW_MODES",

@@ -16,8 +16,7 @@ import numpy as np
 
 from mirage_gsd.world.camera import Camera
 from mirage_gsd.world.materials import Asphalt, Banded, Faced, Grass, Solid, Tiles, srgb_to_linear
-from mirage_gsd.world.primitives import (Box, Cap, Cylinder, Dent, Frame, Mound, Pit, Plane, Primitive, UP,
-    cast_rays)
+from mirage_gsd.world.primitives import UP, Box, Cap, Cylinder, Dent, Frame, Mound, Pit, Plane, Primitive, cast_rays
 from mirage_gsd.world.rendering import FACES, Lighting
 
 OBJECT_KINDS = ("box", "steps", "cylinder", "cap", "mound", "pit", "dent", "kerb")

@@ -15,10 +15,9 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from mirage_gsd.world.layouts import Layout, Support
 from mirage_gsd.world.primitives import Primitive
 from mirage_gsd.world.rendering import FACES, Render, shadow_tests
-from mirage_gsd.world.layouts import Layout, Support
-
 
 SHADOW_MODES = ("real", "none", "rotated")
 

@@ -17,12 +17,24 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from mirage_gsd.world.layouts import (
+    HOLE_KINDS,
+    OBJECT_KINDS,
+    Layout,
+    Support,
+    WorldObject,
+    boxes_overlap,
+    build_setting,
+    draw_seed,
+    fits,
+    place,
+    random_color,
+    screen_box,
+)
 from mirage_gsd.world.materials import Solid
+from mirage_gsd.world.paint import Illusion, PaintCue, check_scene, compose, outline_polygons, painted_parts
 from mirage_gsd.world.primitives import Box, Cylinder, Frame
 from mirage_gsd.world.rendering import Render, render, tonemap
-from mirage_gsd.world.layouts import (HOLE_KINDS, Layout, OBJECT_KINDS, Support, WorldObject, boxes_overlap,
-    build_setting, draw_seed, fits, place, random_color, screen_box)
-from mirage_gsd.world.paint import Illusion, PaintCue, check_scene, compose, outline_polygons, painted_parts
 
 GENERATOR_VERSION = "1.0"
 DEFAULT_SIZE = (144, 192)

@@ -34,8 +34,16 @@ import cv2
 import numpy as np
 
 from mirage_gsd.world.paint import PaintCue
-from mirage_gsd.world.scenes import (DEFAULT_SIZE, GENERATOR_VERSION, NEGATIVE_STREAM, SCENE_STREAM,
-    WorldNegative, WorldScene, make_negative, make_scene)
+from mirage_gsd.world.scenes import (
+    DEFAULT_SIZE,
+    GENERATOR_VERSION,
+    NEGATIVE_STREAM,
+    SCENE_STREAM,
+    WorldNegative,
+    WorldScene,
+    make_negative,
+    make_scene,
+)
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:

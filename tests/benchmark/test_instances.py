@@ -12,16 +12,17 @@ import pytest
 from mirage_gsd.benchmark.annotations import AnnotationError, load_scene, load_scenes
 from mirage_gsd.benchmark.instances import (
     coverage,
-    write_instances,
     make_instances,
     read_manifest,
     sample_crop_boxes,
     scene_rng,
+    write_instances,
     write_manifest,
 )
 from mirage_gsd.benchmark.split import split_scenes
 
 from _paths import FIXTURE_ROOT
+
 FIXTURE = FIXTURE_ROOT
 SUPERSAMPLE = 4
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from mirage_gsd.io import load_image, load_map, load_mask
 from mirage_gsd.benchmark.preservation import DA2K, DIW, DepthFolder, IllusionDisparity, ordinal_correct
+from mirage_gsd.io import load_image, load_map, load_mask
 
 HEIGHT, WIDTH = 6, 8
 

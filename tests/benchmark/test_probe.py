@@ -16,12 +16,14 @@ import yaml
 
 import mirage_gsd.benchmark.probe as probe
 from mirage_gsd.benchmark.annotations import load_scene
-from mirage_gsd.cli import main
 from mirage_gsd.benchmark.instances import read_manifest
 from mirage_gsd.benchmark.scoring import instance_views, load_prediction
 from mirage_gsd.benchmark.viz import plot_second_order_space
+from mirage_gsd.cli import main
+from mirage_gsd.inference.checkpoint import checkpoint_network
 
 from _paths import FIXTURE_ROOT
+
 FIXTURE = FIXTURE_ROOT
 SIZE = (42, 56)
 
@@ -59,9 +61,9 @@ class LoadCounter:
     def __init__(self, real):
         self.real, self.calls = real, []
 
-    def __call__(self, entry, device="cpu"):
+    def __call__(self, entry, device="cpu", load_checkpoint=None):
         self.calls.append(entry.name)
-        return self.real(entry, device)
+        return self.real(entry, device, load_checkpoint)
 
 
 @pytest.fixture(scope="module")
@@ -234,16 +236,16 @@ def test_export_and_checkpoint_entries_rebuild_the_same_networks(tmp_path):
     merged, student_entry, teacher_entry = probe.read_models(tmp_path / "models.yaml")
     with torch.no_grad():
         torch.testing.assert_close(probe.load_model(merged)(images), model(images))
-        student = probe.load_model(student_entry)
+        student = probe.load_model(student_entry, load_checkpoint=checkpoint_network)
         torch.testing.assert_close(student(images), module.student(images))
-        teacher = probe.load_model(teacher_entry)
+        teacher = probe.load_model(teacher_entry, load_checkpoint=checkpoint_network)
         torch.testing.assert_close(teacher(images), module.teacher(images))
         assert not torch.allclose(student(images), teacher(images))
     broken = dict(state)
     broken.pop(next(k for k in sorted(broken) if is_lora_parameter(k)))
     torch.save({"hyper_parameters": dict(module.hparams), "state_dict": broken}, tmp_path / "gsd.ckpt")
     with pytest.raises(probe.ProbeError, match="gsd.ckpt.*missing"):
-        probe.load_model(student_entry)
+        probe.load_model(student_entry, load_checkpoint=checkpoint_network)
 
 
 def test_plot_command_redraws_scores_and_draws_masks(probed, tmp_path):

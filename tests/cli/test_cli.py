@@ -24,3 +24,15 @@ def test_backbones_lists_the_built_in_plugins(capsys):
     lines = capsys.readouterr().out.splitlines()
     names = {line.split()[0] for line in lines[:-1]}
     assert {"dpt_dinov2", "zoedepth", "unet_diffusion"} <= names
+
+
+def test_top_level_help_does_not_import_torch():
+    """`python -m mirage_gsd --help` lists every command without loading torch or Lightning."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom mirage_gsd.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "print(sorted(m for m in ('torch', 'lightning', 'transformers') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "world-study" in done.stdout and "export" in done.stdout  # the help itself was printed
+    assert done.stdout.strip().splitlines()[-1] == "[]", done.stdout[-500:]

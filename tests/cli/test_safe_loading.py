@@ -11,9 +11,9 @@ import torch
 import yaml
 
 from mirage_gsd.cli import main
-from mirage_gsd.io import TRUST_ENV, UnsafeCheckpoint, read_checkpoint
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.io import TRUST_ENV, UnsafeCheckpoint, read_checkpoint
 
 from _paths import save_trained_checkpoint
 from _tiny_runs import make_run_folder
@@ -64,7 +64,7 @@ def _commands(root, config, hostile) -> dict[str, list[str]]:
     manifest = yaml.safe_load(config.read_text())["data"]["manifest"]
     lightning = ["--config", str(config), f"--ckpt_path={hostile}"]
     return {
-        "export": ["export", "--ckpt", str(hostile), "--out", str(root / "export")],
+        "export": ["export", "--ckpt_path", str(hostile), "--out", str(root / "export")],
         "fit": ["fit", *lightning, "--trainer.fast_dev_run=true"],
         "validate": ["validate", *lightning],
         "test": ["test", *lightning],
@@ -109,7 +109,7 @@ def test_trust_checkpoint_is_the_opt_in(folder, capsys, tmp_path):
     own = tmp_path / "own.ckpt"
     torch.save({"state_dict": {}, "hyper_parameters": {"note": _Payload(marker)}}, own)
     with pytest.raises(SystemExit):
-        main(["--trust-checkpoint", "export", "--ckpt", str(own), "--out", str(tmp_path / "export")])
+        main(["--trust-checkpoint", "export", "--ckpt_path", str(own), "--out", str(tmp_path / "export")])
     assert marker.exists()
     assert os.environ[TRUST_ENV] == "1"
 

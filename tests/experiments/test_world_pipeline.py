@@ -8,10 +8,16 @@ import pytest
 import torch
 
 from mirage_gsd import geometry as G
-from mirage_gsd.world import generate_world
 from mirage_gsd.experiments.demo import ensure_manifest, ensure_train_twins
-from mirage_gsd.experiments.world_report import evaluate_world, load_world_test_set, roi_energy, selectivity, held_out_scene_keys
+from mirage_gsd.experiments.world_report import (
+    evaluate_world,
+    held_out_scene_keys,
+    load_world_test_set,
+    roi_energy,
+    selectivity,
+)
 from mirage_gsd.experiments.world_teacher import ssi_loss, train_world_teacher, world_depth_pairs
+from mirage_gsd.world import generate_world
 
 
 @pytest.fixture(scope="module")
@@ -132,8 +138,8 @@ def test_batches(crop_world) -> list[dict]:
 
 
 def test_flat_answer_scores_like_a_plane_and_a_staircase_does_not(test_batches):
-    from mirage_gsd.metrics.mirage import dcs_ccs
     from mirage_gsd.experiments.world_report import dcs_rows, instance_rows
+    from mirage_gsd.metrics.mirage import dcs_ccs
 
     rows, scenes = instance_rows(test_batches, {})
     scores = dcs_rows(rows, scenes, draws=20)
@@ -170,10 +176,12 @@ def test_relief_gain_is_one_for_the_truth_zero_without_objects_and_half_for_half
 
 def test_probe_prints_the_reference_rows(crop_world, tmp_path):
     from mirage_gsd.benchmark.probe import run_probe
+    from mirage_gsd.experiments.world_report import write_truth_predictions
 
     models = tmp_path / "models.yaml"
     models.write_text("- {name: truth, kind: ground_truth}\n- {name: truth_plane, kind: ground_truth, args: {plane: true}}\n")
-    result = run_probe(ensure_manifest(crop_world), models, tmp_path / "probe", size=VIEW, panels=0)
+    result = run_probe(ensure_manifest(crop_world), models, tmp_path / "probe", size=VIEW, panels=0,
+                       write_truth=write_truth_predictions)
     rows = {m["name"]: m for m in result["models"]}
     assert rows["truth"]["n"] == rows["truth_plane"]["n"] > 0
     assert rows["truth_plane"]["scores"]["ccs"] < rows["truth"]["scores"]["ccs"]  # the plane has no relief to clamp
@@ -185,8 +193,8 @@ def test_study_report_scores_the_world_at_the_test_loops_view_size(crop_world, t
     import warnings
     from types import SimpleNamespace
 
-    from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.experiments.study_report import StudyReport
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
 
     datamodule = MirageDataModule(root=str(crop_world / "scenes"), manifest=str(ensure_manifest(crop_world)),
                                   full_size=VIEW, crop_size=VIEW, batch_size=8)

@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from mirage_gsd import geometry as G
-from mirage_gsd.metrics.functional import dcs_ccs, instance_dcs_ccs
 from mirage_gsd.experiments import world_study as study
-from mirage_gsd.experiments.world_report import bootstrap
 from mirage_gsd.experiments.study_report import border_band_share, dcs_of_top_sums, study_selectivity
+from mirage_gsd.experiments.world_report import bootstrap
+from mirage_gsd.metrics.functional import dcs_ccs, instance_dcs_ccs
 
 H, W = 40, 48
 
@@ -216,10 +216,11 @@ def test_paired_overlays_reach_the_datamodule_and_the_loss(tmp_path, overlay):
 
     import yaml
 
-    from _paths import split_benchmark
-    from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.experiments.lightning_cli import MirageCLI
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.gsd.module import GSDModule
+
+    from _paths import split_benchmark
 
     images, manifest = split_benchmark(tmp_path)
     base = tmp_path / "tiny.yaml"

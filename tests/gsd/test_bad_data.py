@@ -142,7 +142,7 @@ def test_fit_and_test_skip_count_and_name_bad_items(bad_world, capfd):
     assert (root / "runs" / "checkpoints" / "final.ckpt").is_file()
     for key in ("png", "jpeg", "val"):
         # named once when first met (each bad image is drawn once per epoch, in both epochs)
-        assert sum(f"skipped a bad" in line and names[key] in line for line in err.splitlines()) == 1, (key, err[-3000:])
+        assert sum("skipped a bad" in line and names[key] in line for line in err.splitlines()) == 1, (key, err[-3000:])
     assert "truncated PNG" in err and "truncated JPEG" in err and re.search(r"is outside the \d+x\d+ image", err), err
     train_summaries = [line for line in err.splitlines() if "train: " in line and "bad item(s) skipped" in line]
     # one summary per epoch naming both images (a replacement that is bad too counts as another skip)

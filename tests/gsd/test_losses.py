@@ -236,7 +236,7 @@ def _ref_branch(loss, student, teacher, roi, instances, is_negative, roi_is_illu
             cx, cy = gx[inst].mean(), gy[inst].mean()
             side = (gx - cx) * math.cos(angles[i, jj]) + (gy - cy) * math.sin(angles[i, jj])
             supports = [ring_j, ring_j & (side >= 0), ring_j & (side < 0)][:k_planes]
-            planes, residuals, gaps = [], [], []
+            residuals, gaps = [], []
             for support in supports:
                 phi = np.stack([gx[support], gy[support], np.ones(support.sum())], 1)
                 coeffs = np.linalg.solve(phi.T @ phi + ridge * np.eye(3), phi.T @ z_t.numpy()[support])

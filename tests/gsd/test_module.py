@@ -13,6 +13,7 @@ from mirage_gsd.gsd.lora import is_lora_parameter
 from mirage_gsd.gsd.module import GSDModule
 
 from _paths import run_cli, split_benchmark
+
 REPO = Path(__file__).resolve().parents[2]
 ABLATIONS = sorted((REPO / "configs" / "ablations").glob("*.yaml"))
 
@@ -67,8 +68,8 @@ def test_fit_fast_dev_run_then_test_from_its_checkpoint(tiny_setup):
 
 @pytest.mark.parametrize("ablation", ABLATIONS, ids=[p.stem for p in ABLATIONS])
 def test_every_ablation_config_runs_one_step(tiny_setup, ablation):
-    from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.experiments.lightning_cli import MirageCLI
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
 
     root, config = tiny_setup
     overlay = yaml.safe_load(ablation.read_text())["model"]

@@ -11,11 +11,11 @@ import torch
 import yaml
 from PIL import Image, ImageOps
 
-from mirage_gsd.inference.api import DepthModel, load_model
-from mirage_gsd.io import load_photo, photo_size
-from mirage_gsd.inference.export import export_checkpoint
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.inference.api import DepthModel, load_model
+from mirage_gsd.inference.export import export_checkpoint
+from mirage_gsd.io import load_photo, photo_size
 from mirage_gsd.registry import create_backbone, list_backbones
 
 from _paths import run_cli, save_trained_checkpoint

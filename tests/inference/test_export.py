@@ -21,11 +21,12 @@ import yaml
 from lightning.pytorch import Trainer
 
 from mirage_gsd.cli import main
-from mirage_gsd.inference.export import EXPORT_RECORD, export_checkpoint, saved_tensor_names
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.inference.export import EXPORT_RECORD, export_checkpoint, saved_tensor_names
 
 from _paths import run_cli, split_benchmark
+
 BUILT_INS = ("dpt_dinov2", "zoedepth", "unet_diffusion")
 # what each adapter predicts, from the models' definitions (relative Depth-Anything: disparity)
 PREDICTION_TYPE = {"dpt_dinov2": "disparity", "zoedepth": "depth", "unet_diffusion": "depth"}
@@ -207,7 +208,7 @@ def _fit_test_export(clone: Path, backbone: str) -> dict:
         if ".lora_B." in key:
             checkpoint["state_dict"][key] = torch.randn(value.shape, generator=generator) * 0.05
     torch.save(checkpoint, final)
-    run_cli(["export", "--ckpt", str(final), "--out", f"exports/{backbone}"])
+    run_cli(["export", "--ckpt_path", str(final), "--out", f"exports/{backbone}"])
     return {"ckpt": final, "export": Path("exports", backbone), "base": Path("base", backbone),
             "hparams": checkpoint["hyper_parameters"]}
 
@@ -346,26 +347,31 @@ def test_a_moved_clone_still_tests_and_exports(clone, tmp_path, monkeypatch, cap
         monkeypatch.chdir(moved)
         final = made["dpt_dinov2"]["ckpt"]
         run_cli(["test", "--config", "dpt_dinov2.yaml", "--ckpt_path", str(final)])
-        run_cli(["export", "--ckpt", str(final), "--out", "exports/dpt_dinov2"])
+        run_cli(["export", "--ckpt_path", str(final), "--out", "exports/dpt_dinov2"])
         assert json.loads(Path("exports/dpt_dinov2", EXPORT_RECORD).read_text())["base_model"] == "base/dpt_dinov2"
 
         shutil.move("base/dpt_dinov2", "elsewhere")  # a base that is not where the checkpoint says
         capsys.readouterr()
         start = time.perf_counter()
         with pytest.raises(SystemExit) as exit_:
-            main(["export", "--ckpt", str(final), "--out", "exports/again"])
+            main(["export", "--ckpt_path", str(final), "--out", "exports/again"])
         assert exit_.value.code == 2 and time.perf_counter() - start < 5.0
         error = capsys.readouterr().err.strip()
         assert len(error.splitlines()) == 1 and "base/dpt_dinov2" in error and "--pretrained" in error
-        run_cli(["export", "--ckpt", str(final), "--out", "exports/again", "--pretrained", "elsewhere"])
+        run_cli(["export", "--ckpt_path", str(final), "--out", "exports/again", "--pretrained", "elsewhere"])
         assert json.loads(Path("exports/again", EXPORT_RECORD).read_text())["base_model"] == "elsewhere"
     finally:
         away.rename(root)
 
 
-def test_cli_export_names_a_missing_checkpoint(tmp_path, capsys):
+@pytest.mark.parametrize("flag", ["--ckpt_path", "--ckpt"])
+def test_cli_export_names_a_missing_checkpoint(tmp_path, capsys, flag):
+    """``--ckpt_path`` as in test/predict; the old ``--ckpt`` still works, with one deprecation line."""
     with pytest.raises(SystemExit) as exit_:
-        main(["export", "--ckpt", str(tmp_path / "nope.ckpt"), "--out", str(tmp_path / "out")])
+        main(["export", flag, str(tmp_path / "nope.ckpt"), "--out", str(tmp_path / "out")])
     assert exit_.value.code == 2
-    assert "nope.ckpt: no such checkpoint" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "nope.ckpt: no such checkpoint" in err
+    notes = [line for line in err.splitlines() if line.startswith("note:")]
+    assert notes == (["note: --ckpt is deprecated, use --ckpt_path"] if flag == "--ckpt" else [])
     assert not (tmp_path / "out").exists()

@@ -15,13 +15,12 @@ import yaml
 from shapely.geometry import Point, Polygon
 
 from mirage_gsd.cli import main
-from mirage_gsd.inference.export import export_checkpoint
-from mirage_gsd.io import load_photo
+from mirage_gsd.gsd.data.photos import ImageFolderDataset, SizeBatchSampler, photo_loader
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.module import GSDModule
-from mirage_gsd.gsd.data.photos import ImageFolderDataset, SizeBatchSampler, photo_loader
+from mirage_gsd.inference.export import export_checkpoint
 from mirage_gsd.inference.predict import PredictionWriter
-from mirage_gsd.io import resolve_images
+from mirage_gsd.io import load_photo, resolve_images
 
 from _paths import save_trained_checkpoint
 

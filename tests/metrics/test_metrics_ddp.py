@@ -6,7 +6,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from mirage_gsd.metrics.mirage import BackgroundPreservation, DCSCCS
+from mirage_gsd.metrics.mirage import DCSCCS, BackgroundPreservation
 
 N, H, W = 6, 40, 52
 

@@ -14,8 +14,8 @@ from mirage_gsd.metrics.depth import (
     disparity_metrics,
     masked_median,
     metric_keys,
-    plane_residual,
     planarity_error,
+    plane_residual,
     roi_plane_error,
 )
 

@@ -22,7 +22,7 @@ from transformers.image_utils import IMAGENET_DEFAULT_MEAN, IMAGENET_DEFAULT_STD
 
 from backbones.base import DepthBackbone
 from backbones.dpt_dinov2 import DPTDinoV2, processed_size
-from mirage_gsd.gsd.lora import adapters_disabled, apply_lora, is_lora_parameter, merge_lora
+from mirage_gsd.gsd.lora import adapters_disabled, apply_lora, is_lora_parameter, make_teacher, merge_lora
 from mirage_gsd.registry import create_backbone, list_backbones
 
 BackboneFactory = Callable[[], DepthBackbone]
@@ -145,8 +145,25 @@ def check_parameter_groups(make: BackboneFactory) -> None:
     assert encoder | decoder <= owned, "a group holds parameters the backbone does not own"
 
 
+def check_infer(make: BackboneFactory) -> None:
+    """``infer`` owns the post-processing: depth at the photo's size, a finite native map, the same
+    numbers for the teacher (adapters off) as for the base, no gradient kept."""
+    torch.manual_seed(0)
+    backbone = make().eval()
+    images = random_images(37, 53)  # an odd size: no processor rule maps it onto itself
+    depth, native = backbone.infer(images)
+    assert depth.shape == (2, 1, 37, 53) and native.ndim == 4 and native.shape[:2] == (2, 1)
+    assert torch.isfinite(depth).all() and torch.isfinite(native).all() and not depth.requires_grad
+    if native.shape[-2:] == depth.shape[-2:]:
+        torch.testing.assert_close(depth, native)
+    apply_lora(backbone)
+    teacher = make_teacher(backbone, "lora")
+    torch.testing.assert_close(teacher.infer(images)[0], depth)  # zero-initialized LoRA: the base
+
+
 CONTRACT_CHECKS = (
     check_forward,
+    check_infer,
     check_output_flag,
     check_lora_targets,
     check_lora_gradients,
@@ -176,6 +193,9 @@ class TestBackboneContract:
 
     def test_output_flag(self, name):
         check_output_flag(factory(name))
+
+    def test_infer(self, name):
+        check_infer(factory(name))
 
     def test_lora_targets(self, name):
         check_lora_targets(factory(name))

@@ -32,7 +32,6 @@ out; each is named once and counted in a summary at the end of every epoch (:att
 from __future__ import annotations
 
 import multiprocessing as mp
-
 from collections import defaultdict
 from pathlib import Path
 from typing import Callable, Sequence
@@ -45,7 +44,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import DataLoader
 
 from mirage_gsd.benchmark.annotations import AnnotationError, Scene, load_scene
-from mirage_gsd.benchmark.instances import (DEFAULT_SEED, crop_box_problem, make_instances, read_manifest)
+from mirage_gsd.benchmark.instances import DEFAULT_SEED, crop_box_problem, make_instances, read_manifest
 from mirage_gsd.benchmark.views import DEFAULT_DEPTH_PATTERNS, ViewRenderer, depth_lookup
 from mirage_gsd.gsd.data.datasets import InstanceDataset, SceneCropsDataset, TrainDataset, collate_views
 from mirage_gsd.gsd.data.negatives import NegativesDataset

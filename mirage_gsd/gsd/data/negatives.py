@@ -26,11 +26,10 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import numpy as np
 from torch.utils.data import Dataset
 
-from mirage_gsd.io import find_images
 from mirage_gsd.benchmark.instances import scene_rng
 from mirage_gsd.gsd.data.sampler import SharedEpoch
 from mirage_gsd.gsd.data.skips import load_or_replace
-from mirage_gsd.io import load_image, load_map
+from mirage_gsd.io import find_images, load_image, load_map
 
 if TYPE_CHECKING:
     from mirage_gsd.benchmark.views import ViewRenderer

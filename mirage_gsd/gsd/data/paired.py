@@ -31,9 +31,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from mirage_gsd.benchmark.instances import scene_rng
 from mirage_gsd.benchmark.views import DepthPattern, mirror_box
 from mirage_gsd.gsd.data.datasets import TrainDataset, collate_views
-from mirage_gsd.benchmark.instances import scene_rng
 from mirage_gsd.gsd.data.skips import load_or_replace
 from mirage_gsd.io import load_image, load_mask
 
