@@ -1,0 +1,324 @@
+"""The benchmark's data onto disk, offline: a folder laid out like the hub snapshot stands in for
+the hub, a stand-in ``snapshot_download`` for the network, tiny zips for the official archives."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import zipfile
+from pathlib import Path
+
+import cv2
+import huggingface_hub
+import numpy as np
+import pytest
+import requests
+from huggingface_hub.errors import LocalEntryNotFoundError
+
+from mirage_gsd.benchmark.datasets import MIRAGE_PATTERNS, RECORD_NAME, describe, fetch_3d_mirage, unpack_negatives
+
+SCENE_FILES = ["0001.jpg", "0001.json", "0002.png", "0002.json", "0003.jpeg", "0003.json"]
+
+
+def _png(seed: int, size: tuple[int, int] = (6, 4)) -> bytes:
+    pixels = np.random.default_rng(seed).integers(0, 256, (size[1], size[0], 3), dtype=np.uint8)
+    ok, encoded = cv2.imencode(".png", pixels)
+    assert ok
+    return encoded.tobytes()
+
+
+def _labelme(image_name: str) -> str:
+    shape = {"label": "illu", "points": [[1, 1], [4, 1], [4, 3]], "shape_type": "polygon"}
+    return json.dumps({"shapes": [shape], "imagePath": image_name, "imageWidth": 6, "imageHeight": 4})
+
+
+def _files(root: Path) -> set[str]:
+    """Every file under ``root`` (relative POSIX paths), hidden ones included."""
+    return {path.relative_to(root).as_posix() for path in root.rglob("*") if path.is_file()}
+
+
+@pytest.fixture
+def hub_copy(tmp_path: Path) -> Path:
+    """A folder laid out like the hub snapshot: three scenes and files the patterns leave out."""
+    root = tmp_path / "hub"
+    root.mkdir()
+    for index, name in enumerate(SCENE_FILES):
+        if name.endswith(".json"):
+            image = next(n for n in SCENE_FILES if n.startswith(name[:4]) and not n.endswith(".json"))
+            (root / name).write_text(_labelme(image), encoding="utf-8")
+        else:
+            (root / name).write_bytes(_png(index))
+    (root / "README.md").write_text("# 3D-Mirage\n", encoding="utf-8")
+    (root / ".gitattributes").write_text("*.jpg filter=lfs\n", encoding="utf-8")
+    (root / "extra.png").write_bytes(_png(99))
+    return root
+
+
+@pytest.fixture
+def no_hub(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Fail the test if anything asks the hub."""
+    def refuse(*args, **kwargs):
+        pytest.fail(f"snapshot_download was called ({kwargs.get('repo_id', args)})")
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", refuse)
+
+
+def fake_hub(hub: Path, calls: list[dict]):
+    """A ``snapshot_download`` that serves ``hub`` as the hub would: matching files, kept if there."""
+    def snapshot_download(**kwargs) -> str:
+        calls.append(kwargs)
+        local_dir = Path(kwargs["local_dir"])
+        for name in SCENE_FILES:
+            if not (local_dir / name).exists():
+                shutil.copyfile(hub / name, local_dir / name)
+        (local_dir / ".cache" / "huggingface").mkdir(parents=True, exist_ok=True)
+        return str(local_dir)
+    return snapshot_download
+
+
+# --- 3D-Mirage -----------------------------------------------------------------------------------
+
+
+def test_source_copies_exactly_the_pattern_files(hub_copy: Path, tmp_path: Path, no_hub) -> None:
+    out = tmp_path / "mirage"
+    summary = fetch_3d_mirage(out, source=hub_copy)
+    assert _files(out) == set(SCENE_FILES) | {RECORD_NAME}
+    for name in SCENE_FILES:
+        assert (out / name).read_bytes() == (hub_copy / name).read_bytes()
+    assert summary == {"out": str(out), "scenes": 3, "images": 3, "annotations": 3, "copied": 6, "kept": 0}
+    record = json.loads((out / RECORD_NAME).read_text(encoding="utf-8"))
+    assert record["names"] == sorted(SCENE_FILES) and record["files"] == 6
+    assert record["repo_id"] == "hdnndh/3D-Mirage"
+    assert describe(summary) == f"3D-Mirage: 3 scenes (3 images, 3 annotations) in {out}; 6 file(s) copied, 0 kept"
+
+
+def test_second_run_from_source_copies_nothing(hub_copy: Path, tmp_path: Path, no_hub) -> None:
+    out = tmp_path / "mirage"
+    fetch_3d_mirage(out, source=hub_copy)
+    stamps = {name: (out / name).stat().st_mtime_ns for name in SCENE_FILES}
+    again = fetch_3d_mirage(out, source=hub_copy)
+    assert (again["copied"], again["kept"], again["scenes"]) == (0, 6, 3)
+    assert {name: (out / name).stat().st_mtime_ns for name in SCENE_FILES} == stamps
+
+
+def test_partial_copy_is_completed_from_source(hub_copy: Path, tmp_path: Path, no_hub) -> None:
+    out = tmp_path / "mirage"
+    fetch_3d_mirage(out, source=hub_copy)
+    (out / "0001.jpg").unlink()
+    (out / "0002.json").unlink()
+    (out / "0003.jpeg").write_bytes(b"trunc")  # an interrupted copy: a different size is copied again
+    wrapped = []
+    summary = fetch_3d_mirage(out, source=hub_copy, progress=lambda items: wrapped.extend(items) or items)
+    assert (summary["copied"], summary["kept"]) == (3, 3)
+    assert sorted(wrapped) == ["0001.jpg", "0002.json", "0003.jpeg"]
+    for name in SCENE_FILES:
+        assert (out / name).read_bytes() == (hub_copy / name).read_bytes()
+
+
+def test_unpaired_source_is_refused_before_copying(hub_copy: Path, tmp_path: Path, no_hub) -> None:
+    (hub_copy / "0004.json").write_text(_labelme("0004.jpg"), encoding="utf-8")
+    out = tmp_path / "mirage"
+    with pytest.raises(ValueError) as caught:
+        fetch_3d_mirage(out, source=hub_copy)
+    message = str(caught.value)
+    assert message.startswith(f"{hub_copy}: 1 file(s) without their partner (0004.json)") and "\n" not in message
+    assert not out.exists()
+
+
+def test_complete_copy_with_record_makes_no_hub_call(hub_copy: Path, tmp_path: Path, no_hub) -> None:
+    out = tmp_path / "mirage"
+    fetch_3d_mirage(out, source=hub_copy)
+    recorded = (out / RECORD_NAME).stat().st_mtime_ns
+    summary = fetch_3d_mirage(out)  # no source: must trust the recorded copy, not ask the hub
+    assert (summary["scenes"], summary["copied"], summary["kept"]) == (3, 0, 6)
+    assert (out / RECORD_NAME).stat().st_mtime_ns == recorded  # nothing written: the copy may be read-only
+
+
+def test_paired_copy_without_record_makes_no_hub_call_and_gets_one(hub_copy: Path, tmp_path: Path, no_hub) -> None:
+    out = tmp_path / "mirage"
+    out.mkdir()
+    for name in SCENE_FILES:
+        shutil.copyfile(hub_copy / name, out / name)  # e.g. unpacked by hand from another machine
+    summary = fetch_3d_mirage(out)
+    assert (summary["scenes"], summary["copied"], summary["kept"]) == (3, 0, 6)
+    assert json.loads((out / RECORD_NAME).read_text(encoding="utf-8"))["names"] == sorted(SCENE_FILES)
+
+
+def test_copy_that_lost_a_recorded_scene_is_fetched_again(hub_copy: Path, tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "mirage"
+    fetch_3d_mirage(out, source=hub_copy)
+    (out / "0003.jpeg").unlink()
+    (out / "0003.json").unlink()  # still json/image pairs, but no longer what the record lists
+    calls: list[dict] = []
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", fake_hub(hub_copy, calls))
+    summary = fetch_3d_mirage(out)
+    assert len(calls) == 1
+    assert (summary["scenes"], summary["copied"], summary["kept"]) == (3, 2, 4)
+
+
+def test_hub_download_resumes_a_partial_copy(hub_copy: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "mirage"
+    out.mkdir()
+    shutil.copyfile(hub_copy / "0001.jpg", out / "0001.jpg")  # an earlier run stopped after one file
+    calls: list[dict] = []
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", fake_hub(hub_copy, calls))
+    summary = fetch_3d_mirage(out, revision="abc123")
+    assert calls == [{"repo_id": "hdnndh/3D-Mirage", "repo_type": "dataset", "allow_patterns": list(MIRAGE_PATTERNS),
+                      "local_dir": out, "revision": "abc123"}]
+    assert (summary["copied"], summary["kept"], summary["scenes"]) == (5, 1, 3)
+    assert _files(out) - {RECORD_NAME} == set(SCENE_FILES)  # the hub's .cache folder holds no file here
+    assert json.loads((out / RECORD_NAME).read_text(encoding="utf-8"))["revision"] == "abc123"
+
+
+@pytest.mark.parametrize("error", [
+    LocalEntryNotFoundError("Cannot find the requested files in the disk cache\nand outgoing traffic is disabled"),
+    requests.ConnectionError("Max retries exceeded with url: /api/datasets/hdnndh/3D-Mirage"),
+    OSError("[Errno -3] Temporary failure in name resolution"),
+], ids=["local-entry-not-found", "connection-error", "os-error"])
+def test_unreachable_hub_is_one_line_error_that_keeps_partial_files(
+        hub_copy: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, error: Exception) -> None:
+    out = tmp_path / "mirage"
+
+    def offline(**kwargs):
+        shutil.copyfile(hub_copy / "0001.jpg", Path(kwargs["local_dir"]) / "0001.jpg")  # got one file, then lost it
+        raise error
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", offline)
+    with pytest.raises(ValueError) as caught:
+        fetch_3d_mirage(out)
+    message = str(caught.value)
+    assert "\n" not in message
+    assert message.startswith(f"{out}: cannot reach the Hugging Face hub for dataset hdnndh/3D-Mirage "
+                              f"({type(error).__name__}: ")
+    assert message.endswith("download it on a machine with network (hf download hdnndh/3D-Mirage --repo-type dataset "
+                            "--local-dir DIR) and pass --source DIR")
+    assert (out / "0001.jpg").is_file() and not (out / RECORD_NAME).exists()
+
+
+# --- negatives -----------------------------------------------------------------------------------
+
+PENNFUDAN_PHOTOS = ["FudanPed00001.png", "PennPed00001.png"]
+CAMVID_PHOTOS = ["0001TP_006690.png", "Seq05VD_f00000.png"]
+
+
+@pytest.fixture
+def pennfudan_zip(tmp_path: Path) -> Path:
+    """``PennFudanPed.zip`` as released: photos, masks, annotation text and a readme."""
+    path = tmp_path / "PennFudanPed.zip"
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("PennFudanPed/", "")
+        archive.writestr("PennFudanPed/PNGImages/", "")
+        for index, name in enumerate(PENNFUDAN_PHOTOS):
+            stem = name[:-4]
+            archive.writestr(f"PennFudanPed/PNGImages/{name}", _png(10 + index))
+            archive.writestr(f"PennFudanPed/PedMasks/{stem}_mask.png", _png(20 + index))
+            archive.writestr(f"PennFudanPed/Annotation/{stem}.txt", "Image filename : ...\n")
+        archive.writestr("PennFudanPed/readme.txt", "Penn-Fudan Database for Pedestrian Detection\n")
+        archive.writestr("__MACOSX/PennFudanPed/PNGImages/._FudanPed00001.png", b"\x00\x05\x16\x07")
+    return path
+
+
+@pytest.fixture
+def camvid_zip(tmp_path: Path) -> Path:
+    """``701_StillsRaw_full.zip`` with a label folder beside the stills."""
+    path = tmp_path / "701_StillsRaw_full.zip"
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for index, name in enumerate(CAMVID_PHOTOS):
+            archive.writestr(f"701_StillsRaw_full/{name}", _png(30 + index))
+            archive.writestr(f"LabeledApproved_full/{name[:-4]}_L.png", _png(40 + index))
+    return path
+
+
+def _member_bytes(archive_path: Path, member: str) -> bytes:
+    with zipfile.ZipFile(archive_path) as archive:
+        return archive.read(member)
+
+
+def test_only_photos_come_out_of_the_archives(pennfudan_zip: Path, camvid_zip: Path, tmp_path: Path) -> None:
+    out = tmp_path / "negatives"
+    summary = unpack_negatives(out, pennfudan=pennfudan_zip, camvid=camvid_zip)
+    assert _files(out) == {f"pennfudan/{n}" for n in PENNFUDAN_PHOTOS} | {f"camvid/{n}" for n in CAMVID_PHOTOS}
+    assert (out / "pennfudan" / "FudanPed00001.png").read_bytes() == _member_bytes(
+        pennfudan_zip, "PennFudanPed/PNGImages/FudanPed00001.png")
+    assert (out / "camvid" / "Seq05VD_f00000.png").read_bytes() == _member_bytes(
+        camvid_zip, "701_StillsRaw_full/Seq05VD_f00000.png")
+    assert summary == {"out": str(out), "pennfudan": 2, "camvid": 2, "written": 4, "kept": 0}
+    assert describe(summary) == f"negatives: 2 Penn-Fudan and 2 CamVid photos in {out}; 4 written, 0 kept"
+
+
+def test_second_unpack_writes_nothing(pennfudan_zip: Path, camvid_zip: Path, tmp_path: Path) -> None:
+    out = tmp_path / "negatives"
+    unpack_negatives(out, pennfudan=pennfudan_zip, camvid=camvid_zip)
+    stamps = {name: (out / name).stat().st_mtime_ns for name in _files(out)}
+    again = unpack_negatives(out, pennfudan=pennfudan_zip, camvid=camvid_zip)
+    assert (again["written"], again["kept"], again["pennfudan"], again["camvid"]) == (0, 4, 2, 2)
+    assert {name: (out / name).stat().st_mtime_ns for name in _files(out)} == stamps
+
+
+def test_one_archive_is_enough(camvid_zip: Path, tmp_path: Path) -> None:
+    out = tmp_path / "negatives"
+    summary = unpack_negatives(out, camvid=camvid_zip)
+    assert (summary["pennfudan"], summary["camvid"], summary["written"]) == (0, 2, 2)
+    assert _files(out) == {f"camvid/{n}" for n in CAMVID_PHOTOS}
+
+
+def test_a_different_file_of_the_same_name_is_never_overwritten(pennfudan_zip: Path, tmp_path: Path) -> None:
+    out = tmp_path / "negatives"
+    (out / "pennfudan").mkdir(parents=True)
+    mine = out / "pennfudan" / "FudanPed00001.png"
+    mine.write_bytes(_png(77))
+    summary = unpack_negatives(out, pennfudan=pennfudan_zip)
+    assert mine.read_bytes() == _png(77)
+    assert (out / "pennfudan" / "PennFudanPed_FudanPed00001.png").read_bytes() == _member_bytes(
+        pennfudan_zip, "PennFudanPed/PNGImages/FudanPed00001.png")
+    assert (summary["written"], summary["kept"]) == (2, 0)
+    assert unpack_negatives(out, pennfudan=pennfudan_zip)["written"] == 0  # the renamed copy is found again
+
+
+def _not_a_zip(tmp_path: Path) -> Path:
+    path = tmp_path / "PennFudanPed.zip"
+    path.write_text("<html>404 Not Found</html>", encoding="utf-8")
+    return path
+
+
+def _masks_only(tmp_path: Path) -> Path:
+    path = tmp_path / "PennFudanPed.zip"
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("PennFudanPed/PedMasks/FudanPed00001_mask.png", _png(1))
+    return path
+
+
+@pytest.mark.parametrize("make, problem", [
+    (lambda tmp: tmp / "missing" / "PennFudanPed.zip", "no such file"),
+    (_not_a_zip, "not a zip archive"),
+    (_masks_only, "no image under PennFudanPed/PNGImages/ inside"),
+], ids=["missing", "not-a-zip", "no-photo-folder"])
+def test_bad_archive_is_a_value_error_naming_it(make, problem: str, camvid_zip: Path, tmp_path: Path) -> None:
+    archive = make(tmp_path)
+    out = tmp_path / "negatives"
+    with pytest.raises(ValueError) as caught:
+        unpack_negatives(out, pennfudan=archive, camvid=camvid_zip)
+    message = str(caught.value)
+    assert message.startswith(f"{archive}: {problem}") and "\n" not in message
+    assert message.endswith("expected the Penn-Fudan archive PennFudanPed.zip with PennFudanPed/PNGImages/*.png")
+    assert not out.exists()  # every archive is checked before anything is written
+
+
+def test_no_archive_is_a_value_error(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"no negatives archive given; pass pennfudan=PennFudanPed.zip and/or "
+                                         r"camvid=701_StillsRaw_full.zip$"):
+        unpack_negatives(tmp_path / "negatives")
+
+
+@pytest.mark.parametrize("second_seed", [2, 1], ids=["different-bytes", "same-bytes"])
+def test_two_photos_of_one_name_in_an_archive_both_come_out(second_seed: int, tmp_path: Path) -> None:
+    path = tmp_path / "701_StillsRaw_full.zip"
+    with zipfile.ZipFile(path, "w") as archive:  # a re-zipped copy that holds the stills folder twice
+        archive.writestr("701_StillsRaw_full/0001TP_006690.png", _png(1))
+        archive.writestr("copy/701_StillsRaw_full/0001TP_006690.png", _png(second_seed))
+    out = tmp_path / "negatives"
+    summary = unpack_negatives(out, camvid=path)
+    assert (out / "camvid" / "0001TP_006690.png").read_bytes() == _png(1)  # members go in sorted order
+    assert (out / "camvid" / "701_StillsRaw_full_0001TP_006690.png").read_bytes() == _png(second_seed)
+    assert (summary["camvid"], summary["written"]) == (2, 2)
+    assert unpack_negatives(out, camvid=path)["written"] == 0
