@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TypedDict
 
-from mirage_gsd.annotations import IMAGE_SUFFIXES
+from mirage_gsd.io import IMAGE_SUFFIXES
 
 __all__ = ["MIRAGE_PATTERNS", "MIRAGE_REPO_ID", "NEGATIVE_ARCHIVES", "RECORD_NAME", "MirageSummary",
            "NegativeArchive", "NegativesSummary", "describe", "fetch_3d_mirage", "unpack_negatives"]

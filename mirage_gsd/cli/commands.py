@@ -210,6 +210,48 @@ def _run_backbones(args) -> int:
     return 0
 
 
+def add_data(sub) -> None:
+    p = sub.add_parser(
+        "data",
+        help="get the paper's data: the 3D-Mirage release from the hub, the negatives from their archives",
+        description="`data 3d-mirage --out DIR` downloads the released scenes (resumable; a complete local copy "
+                    "is used as is; --source DIR copies from a local snapshot instead). `data negatives "
+                    "--pennfudan ZIP --camvid ZIP --out DIR` unpacks the official archives, images only.",
+    )
+    which = p.add_subparsers(dest="dataset", metavar="<dataset>", required=True)
+    mirage = which.add_parser("3d-mirage", help="the 468 released scenes (LabelMe JSON + images)")
+    mirage.add_argument("--out", type=Path, required=True, help="folder for the scenes (then: instances --root OUT)")
+    mirage.add_argument("--repo-id", default="hdnndh/3D-Mirage", help="dataset repository on the Hugging Face hub")
+    mirage.add_argument("--revision", default=None, help="a branch, tag or commit of the dataset repository")
+    mirage.add_argument("--source", type=Path, default=None,
+                        help="a local copy laid out like the hub snapshot (air-gapped machines): copied, no network")
+    mirage.set_defaults(handler=_run_data_mirage)
+    negatives = which.add_parser("negatives", help="Penn-Fudan and CamVid images from their official zip archives")
+    negatives.add_argument("--out", type=Path, required=True, help="folder for pennfudan/ and camvid/")
+    negatives.add_argument("--pennfudan", type=Path, default=None, help="PennFudanPed.zip")
+    negatives.add_argument("--camvid", type=Path, default=None, help="701_StillsRaw_full.zip")
+    negatives.set_defaults(handler=_run_data_negatives)
+
+
+def _run_data_mirage(args) -> int:
+    from rich.progress import track
+
+    from mirage_gsd.benchmark.datasets import describe, fetch_3d_mirage
+
+    console = _console()
+    summary = fetch_3d_mirage(args.out, args.repo_id, args.revision, source=args.source,
+                              progress=lambda items: track(items, description="copying", console=console, transient=True))
+    print(describe(summary))
+    return 0
+
+
+def _run_data_negatives(args) -> int:
+    from mirage_gsd.benchmark.datasets import describe, unpack_negatives
+
+    print(describe(unpack_negatives(args.out, args.pennfudan, args.camvid)))
+    return 0
+
+
 # --- inference -------------------------------------------------------------------------------
 
 
@@ -387,5 +429,5 @@ def _run_demo(args) -> int:
 
 
 #: the order ``--help`` lists them in
-COMMANDS = (add_instances, add_score, add_backbones, add_probe, add_plot, add_export, add_world, add_world_teacher,
+COMMANDS = (add_data, add_instances, add_score, add_backbones, add_probe, add_plot, add_export, add_world, add_world_teacher,
             add_world_study, add_demo)
