@@ -8,6 +8,11 @@
     - {name: depthpro, kind: predictions, path: preds/depthpro}      # full/<scene>.npy, crop/<id>.npy
     - {name: truth-plane, kind: ground_truth, args: {plane: true}}    # Mirage World reference rows
 
+Any entry may carry the paper's reported scores, ``paper_dcs`` and ``paper_ccs`` (CCS in the unit
+the paper and ``table.md`` print it, x1e-4; ``table.csv`` and ``scores.json`` hold it raw, like the
+measured CCS); the tables then show them beside the measured ones with the ratio measured / paper,
+which means something only at the paper's prediction size (``--size``).
+
 Relative paths are read from the YAML's folder. Every model that is not ``predictions`` predicts
 the full view and the crop view of every instance, rendered like the datamodule renders them
 (:class:`mirage_gsd.data.datamodule.ViewRenderer`: the whole image and the ORIGINAL image's crop
@@ -17,7 +22,8 @@ loaded, so an interrupted probe resumes. Then every model is scored with
 :func:`mirage_gsd.scoring.score_predictions` and the run writes
 
 - ``OUT/table.md`` / ``OUT/table.csv``: one row per model, the six scores, ``n`` and the relative
-  change (%) of each score against the ``--baseline`` row (default: the first model);
+  change (%) of each score against the ``--baseline`` row (default: the first model); with paper
+  numbers, the paper's DCS / CCS and measured / paper;
 - ``OUT/scores.json``: the same with every per-instance value and every skipped instance;
 - ``OUT/second_order_space.png`` and ``OUT/panels/<model>/<id>.png`` (baseline vs that model on the
   first ``--panels`` instances of the split).
@@ -45,6 +51,8 @@ PROBE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs")
 DEFAULT_SIZE = (480, 640)  # (H, W): the datamodule's processing size
 DEFAULT_EXPORT_BACKBONE = "dpt_dinov2"
 CACHE_META = "probe.json"
+#: optional reported scores an entry may carry (YAML key -> score key); CCS is given x1e-4, as printed
+PAPER_KEYS = {"paper_dcs": "dcs", "paper_ccs": "ccs"}
 MODEL_SEED = 0  # random-init weights are drawn from this seed (see load_model)
 
 
@@ -108,9 +116,12 @@ class ModelEntry:
     args: dict = field(default_factory=dict)
     path: Path | None = None
     who: str = "student"
+    #: the paper's reported scores by score key (``"dcs"``, ``"ccs"``), in raw units like the measured ones
+    paper: dict = field(default_factory=dict)
 
     def describe(self) -> dict:
-        """JSON-able description (kept in the cache to catch a changed entry under the same name)."""
+        """JSON-able description (kept in the cache to catch a changed entry under the same name;
+        paper numbers are left out: they do not change the predictions)."""
         out: dict[str, Any] = {"name": self.name, "kind": self.kind}
         if self.backbone is not None:
             out["backbone"] = self.backbone
@@ -128,6 +139,23 @@ def _resolve(folder: Path, value: Any) -> Any:
     if isinstance(value, str) and value and not Path(value).is_absolute() and (folder / value).exists():
         return str((folder / value).resolve())
     return value
+
+
+def _paper_numbers(raw: dict) -> dict:
+    """``paper_dcs`` / ``paper_ccs`` of an entry as ``{"dcs": ..., "ccs": ...}`` in raw units;
+    ``ValueError`` naming the key unless each is a finite number >= 0 (a YAML number, not a string)."""
+    from mirage_gsd.console import SCALE, SCALED_KEYS
+
+    paper = {}
+    for key, score in PAPER_KEYS.items():
+        if key not in raw:
+            continue
+        value = raw[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            unit = " x1e-4, as the paper prints it" if score in SCALED_KEYS else ""
+            raise ValueError(f"{key} must be a finite number >= 0 (the paper's {score.upper()}{unit}), got {value!r}")
+        paper[score] = float(value) / SCALE if score in SCALED_KEYS else float(value)
+    return paper
 
 
 def read_models(path: Path | str) -> list[ModelEntry]:
@@ -158,7 +186,8 @@ def read_models(path: Path | str) -> list[ModelEntry]:
         if kind not in schemas:
             raise ProbeError(path, f"{where}: unknown kind {kind!r}; expected one of {', '.join(schemas)}")
         try:
-            checked = _validated(schemas[kind], raw)
+            paper = _paper_numbers(raw)
+            checked = _validated(schemas[kind], {key: value for key, value in raw.items() if key not in PAPER_KEYS})
         except ValueError as err:
             raise ProbeError(path, f"{where}: {err}") from None
         name, args = checked["name"], checked.get("args") or {}
@@ -180,7 +209,7 @@ def read_models(path: Path | str) -> list[ModelEntry]:
                 raise ProbeError(path, f"{where}: {model_path} does not exist")
         if any(e.name == name for e in entries):
             raise ProbeError(path, f"{where}: the name {name!r} is used twice (it names the cache folder)")
-        entries.append(ModelEntry(name, kind, backbone, args, model_path, who))
+        entries.append(ModelEntry(name, kind, backbone, args, model_path, who, paper))
     return entries
 
 
@@ -347,19 +376,38 @@ def _format_delta(value: float) -> str:
     return "nan" if not math.isfinite(value) else f"{value:+.1f}"
 
 
+def _paper_ratio(measured: float, reported: float | None) -> float | None:
+    """measured / paper; ``None`` without a paper number, NaN where the ratio is undefined."""
+    if reported is None:
+        return None
+    return measured / reported if reported > 0 and math.isfinite(measured) else float("nan")
+
+
+def _format_ratio(value: float | None) -> str:
+    return "-" if value is None or not math.isfinite(value) else f"{value:.2f}"
+
+
+def _paper_columns(result: dict) -> list[str]:
+    """Score keys for which some model carries a paper number, in table order."""
+    return [key for key in PAPER_KEYS.values() if any(key in m.get("paper", {}) for m in result["models"])]
+
+
 def write_tables(result: dict, out: Path) -> tuple[Path, Path]:
     """``table.md`` and ``table.csv`` from the probe's result (see :func:`run_probe`)."""
     models = result["models"]
     from mirage_gsd.console import LABELS, format_score, score_label
 
+    paper_keys = _paper_columns(result)
     header_md = ["model", "kind", "size", *(score_label(k) for k in PROBE_KEYS), "n", "skipped",
-                 *(f"\u0394{LABELS[k]} %" for k in PROBE_KEYS)]
+                 *(f"\u0394{LABELS[k]} %" for k in PROBE_KEYS),
+                 *(label for k in paper_keys for label in (f"paper {score_label(k)}", f"{LABELS[k]} / paper"))]
     lines = [
         f"# 3D-Mirage probe: {result['split']} split, {result['instances']} instances",
         "",
         f"Relative change (%) against **{result['baseline']}**. Views rendered at "
         f"{result['size'][0]}x{result['size'][1]} (H x W); scores depend on the prediction size. "
-        f"CCS and its D terms x1e-4; table.csv and scores.json keep full precision.",
+        f"CCS and its D terms x1e-4; table.csv and scores.json keep full precision."
+        + (" Paper columns: the reported score and measured / paper." if paper_keys else ""),
         "",
         "| " + " | ".join(header_md) + " |",
         "|" + "|".join(["---"] * 3 + ["---:"] * (len(header_md) - 3)) + "|",
@@ -368,17 +416,25 @@ def write_tables(result: dict, out: Path) -> tuple[Path, Path]:
         cells = [model["name"], model["kind"], model["prediction_size"],
                  *(format_score(k, model["scores"][k]) for k in PROBE_KEYS), str(model["n"]), str(model["skipped"]),
                  *(_format_delta(model["delta_pct"][k]) for k in PROBE_KEYS)]
+        for key in paper_keys:
+            reported = model.get("paper", {}).get(key)
+            cells += [format_score(key, reported) if reported is not None else "-",
+                      _format_ratio(model.get("paper_ratio", {}).get(key))]
         lines.append("| " + " | ".join(cells) + " |")
     md_path = out / "table.md"
     md_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     csv_path = out / "table.csv"
     with open(csv_path, "w", newline="", encoding="utf-8") as handle:
         writer = csv.writer(handle)
-        writer.writerow(["model", "kind", "size", *PROBE_KEYS, "n", "skipped", *(f"delta_{k}_pct" for k in PROBE_KEYS)])
+        writer.writerow(["model", "kind", "size", *PROBE_KEYS, "n", "skipped", *(f"delta_{k}_pct" for k in PROBE_KEYS),
+                         *(column for k in PAPER_KEYS.values() for column in (f"paper_{k}", f"{k}_over_paper"))])
         for model in models:
+            paper, ratio = model.get("paper", {}), model.get("paper_ratio", {})
             writer.writerow([model["name"], model["kind"], model["prediction_size"],
                              *(repr(model["scores"][k]) for k in PROBE_KEYS), model["n"], model["skipped"],
-                             *(repr(model["delta_pct"][k]) for k in PROBE_KEYS)])
+                             *(repr(model["delta_pct"][k]) for k in PROBE_KEYS),
+                             *(repr(value) if value is not None else "" for k in PAPER_KEYS.values()
+                               for value in (paper.get(k), ratio.get(k)))])
     return md_path, csv_path
 
 
@@ -388,19 +444,22 @@ def print_probe_table(result: dict, console=None) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from mirage_gsd.console import format_change, format_score, score_label
+    from mirage_gsd.console import LABELS, format_change, format_score, score_label
 
     sizes = sorted({model["prediction_size"] for model in result["models"]})
     size = sizes[0] if len(sizes) == 1 else "mixed sizes"
     view = Table(title=f"3D-Mirage probe: {result['split']}, {result['instances']} instances, {size}",
                  caption=f"change against {result['baseline']}; components in table.md")
     view.add_column("model", overflow="fold", max_width=28)
-    for column in ("DCS", score_label("ccs", multiline=True), "n", "skipped", "\u0394DCS", "\u0394CCS"):
+    paper_keys = _paper_columns(result)
+    for column in ("DCS", score_label("ccs", multiline=True), "n", "skipped", "\u0394DCS", "\u0394CCS",
+                   *(f"{LABELS[k]} /\npaper" for k in paper_keys)):
         view.add_column(column, justify="right", no_wrap=True)
     for model in result["models"]:
         view.add_row(model["name"], format_score("dcs", model["scores"]["dcs"]), format_score("ccs", model["scores"]["ccs"]),
                      str(model["n"]), str(model["skipped"]),
-                     format_change(model["delta_pct"]["dcs"]), format_change(model["delta_pct"]["ccs"]))
+                     format_change(model["delta_pct"]["dcs"]), format_change(model["delta_pct"]["ccs"]),
+                     *(_format_ratio(model.get("paper_ratio", {}).get(k)) for k in paper_keys))
     (console or Console()).print(view)
 
 
@@ -430,7 +489,8 @@ def run_probe(
 
     Returns the content of ``OUT/scores.json``: ``{"split", "size", "baseline", "instances",
     "manifest", "models": [{"name", "kind", "spec", "folder", "prediction_size", "scores", "n",
-    "skipped", "delta_pct", "per_instance", "skipped_instances"}, ...]}`` in the YAML's order.
+    "skipped", "delta_pct", "paper", "paper_ratio", "per_instance", "skipped_instances"}, ...]}`` in the
+    YAML's order (``paper``: the entry's reported scores in raw units, ``paper_ratio``: measured / paper).
     """
     from rich.console import Console
     from rich.markup import escape
@@ -507,6 +567,8 @@ def run_probe(
             "n": report["n"],
             "skipped": report["skipped"],
             "delta_pct": {k: relative_change(scores[k], base_scores[k]) for k in PROBE_KEYS},
+            "paper": dict(entry.paper),
+            "paper_ratio": {k: _paper_ratio(scores[k], value) for k, value in entry.paper.items()},
             "per_instance": report["per_instance"],
             "skipped_instances": report["skipped_instances"],
         })
