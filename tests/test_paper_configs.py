@@ -1,16 +1,92 @@
-"""The probe's paper_dcs / paper_ccs columns (the paper's reported scores beside the measured ones)."""
+"""The paper's configs: the Table 1 probe list (configs/probe_paper.yaml), the ZoeDepth and Marigold
+transfer recipes (configs/zoedepth_gsd.yaml, configs/marigold_gsd.yaml) with their LoRA sizes on
+the real architectures, and the probe's paper_dcs / paper_ccs columns. Nothing here downloads:
+hub ids are only checked for form, and any socket connection fails the test."""
 
 from __future__ import annotations
 
 import csv
+import inspect
 import io
 import json
+import shutil
+import socket
+from pathlib import Path
 
 import pytest
 import yaml
 
-from mirage_gsd import probe
+from mirage_gsd import probe, registry
 from mirage_gsd.cli import main
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+PROBE_PAPER = CONFIGS / "probe_paper.yaml"
+
+
+@pytest.fixture
+def no_network(monkeypatch):
+    """Any socket connection or base-model resolution fails the test."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError(f"network access attempted: {args[1:] or kwargs}")
+
+    monkeypatch.setattr(socket.socket, "connect", refuse)
+    monkeypatch.setattr(socket, "create_connection", refuse)
+    monkeypatch.setattr(registry, "resolve_pretrained", refuse)
+
+
+# --- configs/probe_paper.yaml ----------------------------------------------------------------
+
+
+def _raw_entries() -> list[dict]:
+    return yaml.safe_load(PROBE_PAPER.read_text())
+
+
+def _copy_probe_paper(root: Path) -> Path:
+    """probe_paper.yaml at ``root/configs/`` so its relative ``../predictions/...`` land under ``root``."""
+    (root / "configs").mkdir(parents=True)
+    return Path(shutil.copy(PROBE_PAPER, root / "configs" / PROBE_PAPER.name))
+
+
+def test_probe_paper_passes_the_probe_check_once_its_predictions_exist(tmp_path, no_network):
+    models = _copy_probe_paper(tmp_path)
+    # on a fresh machine the predictions rows are refused, in one line naming the missing folder
+    with pytest.raises(probe.ProbeError, match=r"depth-pro.*does not exist") as error:
+        probe.read_models(models)
+    assert str(models) in str(error.value) and "\n" not in str(error.value)
+
+    predictions = [entry for entry in _raw_entries() if entry["kind"] == "predictions"]
+    for entry in predictions:
+        for view in ("full", "crop"):
+            (models.parent / entry["path"] / view).mkdir(parents=True)
+    entries = probe.read_models(models)
+
+    assert [e.name for e in entries] == [entry["name"] for entry in _raw_entries()]
+    assert {e.name for e in entries if e.kind == "predictions"} == {"depth-pro", "midas-dpt", "depthfm"}
+    hub_ids = {e.args["pretrained"] for e in entries if e.kind == "plugin"}
+    assert hub_ids == {
+        "LiheYoung/depth-anything-small-hf", "LiheYoung/depth-anything-base-hf", "LiheYoung/depth-anything-large-hf",
+        "depth-anything/Depth-Anything-V2-Small-hf", "depth-anything/Depth-Anything-V2-Base-hf",
+        "depth-anything/Depth-Anything-V2-Large-hf", "depth-anything/Depth-Anything-V2-Metric-Indoor-Large-hf",
+        "depth-anything/Depth-Anything-V2-Metric-Outdoor-Large-hf", "Intel/zoedepth-nyu-kitti",
+        "prs-eth/marigold-depth-lcm-v1-0",
+    }
+    assert all(registry.looks_like_hub_id(hub_id) for hub_id in hub_ids)
+    # the only paper number filled in is the one issue 20 gives (ZoeDepth's DCS 589); never invented ones
+    assert {e.name: e.paper for e in entries if e.paper} == {"zoedepth": {"dcs": 589.0}}
+
+
+def test_probe_paper_plugins_are_registered_and_take_their_args():
+    names = registry.list_backbones()
+    plugins = [entry for entry in _raw_entries() if entry["kind"] == "plugin"]
+    assert {entry["backbone"] for entry in plugins} == {"dpt_dinov2", "zoedepth", "unet_diffusion"}
+    for entry in plugins:
+        assert entry["backbone"] in names, entry["name"]
+        signature = inspect.signature(registry.get_backbone_class(entry["backbone"]).__init__)
+        accepted = set(signature.parameters) - {"self"}
+        assert set(entry["args"]) <= accepted, f"{entry['name']}: {set(entry['args']) - accepted} not accepted"
+        signature.bind(None, **entry["args"])  # binds as keyword arguments, nothing built
+
 
 # --- paper_dcs / paper_ccs in the probe -----------------------------------------------------------
 

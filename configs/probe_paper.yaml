@@ -1,0 +1,119 @@
+# The paper's Table 1 probe on 3D-Mirage: every Table 1 model a built-in plugin loads by hub id,
+# and saved-prediction rows for the ones no built-in adapter loads.
+#   python -m mirage_gsd instances --root /data/3d-mirage
+#   python -m mirage_gsd probe --manifest /data/3d-mirage/instances.jsonl --models configs/probe_paper.yaml \
+#       --size 480 640 --device cuda --out probe/paper
+# Both views are rendered at 640x480 (--size 480 640, the paper's processing size); each model then
+# resizes them as its released processor does, written out below so each row states it:
+# Depth-Anything towards 518 keeping the aspect, sides multiples of 14 (480x640 -> 518x686), ZoeDepth
+# reflect-padded then towards 384x512, multiples of 32 (-> 384x512), Marigold longer side 768
+# (-> 576x768); every prediction comes back at 480x640. Scores depend on the prediction size (t is a sum over pixels), so rows
+# from saved predictions must be saved at 480x640 too. Each row is scored on its model's own output:
+# disparity (relative Depth-Anything), metres (metric Depth-Anything, ZoeDepth, Depth Pro), affine
+# depth in [0, 1] (Marigold).
+# Weights come from the hub on first use (or a local folder: replace the hub id by its path).
+# The predictions rows need their folders (`probe` refuses a row whose folder is missing): make them
+# as written at the end of this file, or delete the rows you do not have.
+# paper_dcs / paper_ccs (CCS x1e-4, as the paper prints it) add the paper's numbers and measured /
+# paper to table.md and table.csv. Only the one given in issue 20 is filled in; the others: fill
+# from the paper's Table 1.
+
+# Depth-Anything v1 (relative disparity). Paper numbers: fill from the paper's Table 1.
+- name: dav1-small
+  kind: plugin
+  backbone: dpt_dinov2
+  args: {pretrained: LiheYoung/depth-anything-small-hf, input_size: 518}
+- name: dav1-base
+  kind: plugin
+  backbone: dpt_dinov2
+  args: {pretrained: LiheYoung/depth-anything-base-hf, input_size: 518}
+- name: dav1-large
+  kind: plugin
+  backbone: dpt_dinov2
+  args: {pretrained: LiheYoung/depth-anything-large-hf, input_size: 518}
+
+# Depth-Anything v2 (relative disparity). Paper numbers: fill from the paper's Table 1.
+- name: dav2-small
+  kind: plugin
+  backbone: dpt_dinov2
+  args: {pretrained: depth-anything/Depth-Anything-V2-Small-hf, input_size: 518}
+- name: dav2-base
+  kind: plugin
+  backbone: dpt_dinov2
+  args: {pretrained: depth-anything/Depth-Anything-V2-Base-hf, input_size: 518}
+- name: dav2-large
+  kind: plugin
+  backbone: dpt_dinov2
+  args: {pretrained: depth-anything/Depth-Anything-V2-Large-hf, input_size: 518}
+
+# Depth-Anything v2 metric (metres; the checkpoint's config says so: max_depth 20 indoor, 80 outdoor).
+# Paper numbers: fill from the paper's Table 1.
+- name: dav2-metric-indoor
+  kind: plugin
+  backbone: dpt_dinov2
+  args: {pretrained: depth-anything/Depth-Anything-V2-Metric-Indoor-Large-hf, input_size: 518}
+- name: dav2-metric-outdoor
+  kind: plugin
+  backbone: dpt_dinov2
+  args: {pretrained: depth-anything/Depth-Anything-V2-Metric-Outdoor-Large-hf, input_size: 518}
+
+# ZoeDepth (BEiT-L/16 at 384, NYU + KITTI heads, metres).
+# paper_dcs 589: ZoeDepth's DCS before GSD in the paper's transfer result as issue 20 quotes it
+# (589 -> 335 with configs/zoedepth_gsd.yaml); CCS: fill from the paper's Table 1.
+- name: zoedepth
+  kind: plugin
+  backbone: zoedepth
+  args: {pretrained: Intel/zoedepth-nyu-kitti, processing_size: [384, 512], ensure_multiple_of: 32}
+  paper_dcs: 589
+
+# Marigold: the adapter runs ONE denoising step (backbones/unet_diffusion.py), so it needs a
+# one-step checkpoint: the LCM distillation (LCMScheduler, default_denoising_steps 1). Not
+# prs-eth/marigold-depth-v1-0: its DDIM scheduler has the default "leading" spacing with
+# steps_offset 1, so one step runs the UNet at t = 1 on a t = 999 latent (measured: DDIMScheduler
+# with its settings gives timesteps [1]); that model needs 10-50 steps and an ensemble, i.e. the
+# diffusers MarigoldDepthPipeline, and then a predictions row like the ones below.
+# prs-eth/marigold-depth-v1-1 (DDIM, "trailing" spacing) also runs here in one step.
+# The one step starts from a zero depth latent (the pipeline's default is fresh noise).
+# Paper numbers: fill from the paper's Table 1.
+- name: marigold-lcm
+  kind: plugin
+  backbone: unet_diffusion
+  args: {pretrained: prs-eth/marigold-depth-lcm-v1-0, processing_resolution: 768}
+
+# Models no built-in adapter loads: their saved predictions, in the score layout
+# (<path>/full/<scene>.npy and <path>/crop/<id>.npy, float32 (480, 640)).
+# - Depth Pro: transformers has DepthProForDepthEstimation (apple/DepthPro-hf), but no built-in
+#   adapter wraps it (dpt_dinov2 builds DepthAnythingForDepthEstimation only; Depth Pro has its own
+#   fixed 1536x1536 multi-scale processor and field-of-view head). A plugin would be a new adapter
+#   (docs/plugins.md); until then, predictions.
+# - MiDaS / DPT: transformers has DPTForDepthEstimation (Intel/dpt-large, Intel/dpt-hybrid-midas,
+#   Intel/dpt-beit-large-512: take the variant of the paper's Table 1), but dpt_dinov2 cannot load
+#   it: another model class, config and head than Depth-Anything's.
+# - DepthFM: neither transformers nor diffusers has it; it needs the depth-fm library (CompVis) and
+#   its flow-matching ODE sampler, which unet_diffusion's one diffusion step is not.
+# To make a folder, render the views exactly as the plugin rows get them and save the outputs
+# (`predict` below is the model's image (3, 480, 640) in [0, 1] -> numpy (480, 640)):
+#   import numpy as np; from pathlib import Path
+#   from mirage_gsd.annotations import load_scene
+#   from mirage_gsd.data.datamodule import ViewRenderer
+#   from mirage_gsd.data.instances import read_manifest
+#   from mirage_gsd.io import load_image
+#   views, out = ViewRenderer(full_size=(480, 640), crop_size=(480, 640)), Path("predictions/depth-pro")
+#   for r in read_manifest("/data/3d-mirage/instances.jsonl"):
+#       if r["split"] != "test": continue
+#       item = views.render(load_image(r["image_path"]), r["crop_box"], load_scene(r["annotation_path"]),
+#                           item_id=r["id"], scene_key=r["scene"])
+#       for view, key in (("full", r["scene"]), ("crop", r["id"])):
+#           (out / view).mkdir(parents=True, exist_ok=True)
+#           np.save(out / view / f"{key}.npy", predict(item[view]).astype(np.float32))
+# then check it alone: python -m mirage_gsd score --manifest ... --predictions predictions/depth-pro
+# Paths are relative to this file's folder. Paper numbers: fill from the paper's Table 1.
+- name: depth-pro
+  kind: predictions
+  path: ../predictions/depth-pro
+- name: midas-dpt
+  kind: predictions
+  path: ../predictions/midas-dpt
+- name: depthfm
+  kind: predictions
+  path: ../predictions/depthfm
