@@ -5,6 +5,7 @@ hub ids are only checked for form, and any socket connection fails the test."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import inspect
 import io
@@ -14,13 +15,18 @@ import socket
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
+from torch import nn
 
 from mirage_gsd import probe, registry
 from mirage_gsd.cli import main
+from mirage_gsd.lora import LoRASettings, apply_lora, count_trainable, is_lora_parameter
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PROBE_PAPER = CONFIGS / "probe_paper.yaml"
+TRANSFER_CONFIGS = {"zoedepth": CONFIGS / "zoedepth_gsd.yaml", "unet_diffusion": CONFIGS / "marigold_gsd.yaml"}
+PAPER_RECIPE = CONFIGS / "dav2_large_gsd.yaml"
 
 
 @pytest.fixture
@@ -86,6 +92,175 @@ def test_probe_paper_plugins_are_registered_and_take_their_args():
         accepted = set(signature.parameters) - {"self"}
         assert set(entry["args"]) <= accepted, f"{entry['name']}: {set(entry['args']) - accepted} not accepted"
         signature.bind(None, **entry["args"])  # binds as keyword arguments, nothing built
+
+
+# --- configs/zoedepth_gsd.yaml, configs/marigold_gsd.yaml ---------------------------------------
+
+
+def _print_config(path: Path) -> dict:
+    """``python -m mirage_gsd fit --config PATH --print_config``, in-process; the printed config."""
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed), pytest.raises(SystemExit) as exit_:
+        main(["fit", "--config", str(path), "--print_config"])
+    assert exit_.value.code in (0, None)
+    return yaml.safe_load(printed.getvalue())
+
+
+@pytest.mark.parametrize("backbone", sorted(TRANSFER_CONFIGS))
+def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, no_network):
+    from mirage_gsd.module import _check_backbone_args
+
+    config = _print_config(TRANSFER_CONFIGS[backbone])
+    model = config["model"]
+    assert model["backbone"] == backbone and model["finetune"] == "lora"
+    assert registry.looks_like_hub_id(model["backbone_args"]["pretrained"])
+    _check_backbone_args(backbone, model["backbone_args"])  # fit's own check of the adapter's options
+    lora = model["lora"]
+    assert (lora["r"], lora["alpha"], lora["dropout"], lora["bias"]) == (16, 32, 0.05, "none")
+    assert lora["target_modules"] is None and not lora["include_attention"]  # the adapter's own targets
+    # everything but the backbone, its loss space and the run folder is the DAv2-L recipe
+    recipe = _print_config(PAPER_RECIPE)
+    for section in (config, recipe):
+        section["trainer"].pop("default_root_dir")
+        for key in ("backbone", "backbone_args", "loss_space"):
+            section["model"].pop(key)
+    assert config == recipe
+
+
+ZOEDEPTH_NYU_KITTI = {
+    # Intel/zoedepth-nyu-kitti: BEiT-L/16 at 384 (MiDaS v3.1's encoder), DPT neck, NYU + KITTI bins heads
+    "backbone_config": {
+        "model_type": "beit", "image_size": 384, "patch_size": 16, "num_hidden_layers": 24, "hidden_size": 1024,
+        "intermediate_size": 4096, "num_attention_heads": 16, "use_relative_position_bias": True,
+        "reshape_hidden_states": False, "out_features": ["stage6", "stage12", "stage18", "stage24"],
+    },
+    "neck_hidden_sizes": [256, 512, 1024, 1024], "fusion_hidden_size": 256, "bottleneck_features": 256,
+    "num_relative_features": 32, "bin_embedding_dim": 128, "num_attractors": [16, 8, 4, 1],
+    "bin_configurations": [{"name": "nyu", "n_bins": 64, "min_depth": 0.001, "max_depth": 10.0},
+                           {"name": "kitti", "n_bins": 64, "min_depth": 0.001, "max_depth": 80.0}],
+    "num_patch_transformer_layers": 4, "patch_transformer_hidden_size": 128,
+    "patch_transformer_intermediate_size": 1024, "patch_transformer_num_attention_heads": 4,
+}
+
+SD2_UNET = {
+    # Marigold's U-Net: Stable Diffusion 2's (865.9M), the image and depth latents stacked on input
+    "sample_size": 96, "in_channels": 8, "out_channels": 4,
+    "down_block_types": ["CrossAttnDownBlock2D"] * 3 + ["DownBlock2D"],
+    "up_block_types": ["UpBlock2D"] + ["CrossAttnUpBlock2D"] * 3,
+    "block_out_channels": [320, 640, 1280, 1280], "layers_per_block": 2, "cross_attention_dim": 1024,
+    "attention_head_dim": [5, 10, 20, 20], "use_linear_projection": True, "norm_num_groups": 32,
+}
+
+
+def _config_lora(path: Path) -> LoRASettings:
+    return LoRASettings(**yaml.safe_load(path.read_text())["model"]["lora"])
+
+
+def _linear(rank: int, fan_in: int, fan_out: int) -> int:
+    return rank * (fan_in + fan_out)  # A: r x in, B: out x r
+
+
+def _conv(rank: int, fan_in: int, fan_out: int, kernel: int) -> int:
+    return rank * (fan_in * kernel * kernel + fan_out)  # A: a conv in -> r with the kernel, B: 1x1 r -> out
+
+
+def beit_lora_count(rank: int, hidden: int, layers: int, intermediate: int, patch: int) -> int:
+    """Patch embedding + per layer the attention output (hidden -> hidden) and the MLP (hidden ->
+    intermediate -> hidden)."""
+    per_layer = _linear(rank, hidden, hidden) + _linear(rank, hidden, intermediate) + _linear(rank, intermediate, hidden)
+    return _conv(rank, 3, hidden, patch) + layers * per_layer
+
+
+def sd2_unet_lora_count(rank: int, in_channels: int = 8, include_time_embedding: bool = False) -> int:
+    """Every Linear and Conv2d of Stable Diffusion 2's U-Net, walked block by block from its shapes."""
+    widths, cross, time_width = (320, 640, 1280, 1280), 1024, 4 * 320
+
+    def resnet(fan_in: int, width: int) -> int:
+        count = _conv(rank, fan_in, width, 3) + _conv(rank, width, width, 3)
+        count += _conv(rank, fan_in, width, 1) if fan_in != width else 0  # the 1x1 shortcut
+        return count + (_linear(rank, time_width, width) if include_time_embedding else 0)  # time_emb_proj
+
+    def transformer(width: int) -> int:
+        projections = 2 * _linear(rank, width, width)  # proj_in, proj_out (linear projection)
+        self_attention = 4 * _linear(rank, width, width)  # q, k, v, out
+        cross_attention = 2 * _linear(rank, width, width) + 2 * _linear(rank, cross, width)  # q, out; k, v
+        feed_forward = _linear(rank, width, 2 * 4 * width) + _linear(rank, 4 * width, width)  # GEGLU, out
+        return projections + self_attention + cross_attention + feed_forward
+
+    count = _conv(rank, in_channels, widths[0], 3) + _conv(rank, widths[0], 4, 3)  # conv_in, conv_out
+    if include_time_embedding:
+        count += _linear(rank, widths[0], time_width) + _linear(rank, time_width, time_width)
+    skips, channels = [widths[0]], widths[0]
+    for index, width in enumerate(widths):  # down: 2 resnets (+ attention in the first three), downsample
+        for _ in range(2):
+            count += resnet(channels, width) + (transformer(width) if index < 3 else 0)
+            channels = width
+            skips.append(width)
+        if index < 3:
+            count += _conv(rank, width, width, 3)
+            skips.append(width)
+    count += 2 * resnet(widths[-1], widths[-1]) + transformer(widths[-1])  # mid block
+    for index, width in enumerate(reversed(widths)):  # up: 3 resnets on concatenated skips, upsample
+        for _ in range(3):
+            count += resnet(channels + skips.pop(), width) + (transformer(width) if index > 0 else 0)
+            channels = width
+        if index < 3:
+            count += _conv(rank, width, width, 3)
+    assert not skips
+    return count
+
+
+def lora_count(model: nn.Module) -> int:
+    return sum(p.numel() for name, p in model.named_parameters() if is_lora_parameter(name))
+
+
+@pytest.mark.slow
+def test_zoedepth_recipe_lora_count_on_the_real_architecture():
+    from backbones.zoedepth import ZoeDepth
+
+    settings = _config_lora(TRANSFER_CONFIGS["zoedepth"])
+    with torch.device("meta"):  # the real shapes, no memory: weights are never read
+        backbone = ZoeDepth(config=ZOEDEPTH_NYU_KITTI)
+        base = sum(p.numel() for p in backbone.model.parameters())
+        apply_lora(backbone, settings)
+    trainable, _ = count_trainable(backbone)
+    expected = beit_lora_count(16, hidden=1024, layers=24, intermediate=4096, patch=16)
+    assert trainable == lora_count(backbone) == expected == 4_747_264  # the figure in zoedepth_gsd.yaml
+    assert base == 345_073_307  # ZoeDepth's paper: 345M for the BEiT-L-384 models
+    adapted = {name.split(".lora_")[0] for name, _ in backbone.model.named_parameters() if is_lora_parameter(name)}
+    assert len(adapted) == 1 + 24 * 3 and all(name.startswith("backbone.") for name in adapted)  # the encoder only
+
+
+@pytest.mark.slow
+def test_marigold_recipe_lora_count_is_the_papers_16_2m():
+    from diffusers import UNet2DConditionModel
+
+    from backbones.unet_diffusion import UNetDiffusion
+
+    settings = _config_lora(TRANSFER_CONFIGS["unet_diffusion"])
+
+    def adapter_with_marigold_unet() -> UNetDiffusion:
+        # the adapter's VAE and scheduler cannot be built on the meta device; its U-Net (what LoRA
+        # targets and counts) can: put Marigold's there, at its real shapes and without memory
+        adapter = UNetDiffusion()
+        with torch.device("meta"):
+            adapter.model = UNet2DConditionModel(**SD2_UNET)
+        return adapter
+
+    recipe = apply_lora(adapter_with_marigold_unet(), settings)
+    base = sum(p.numel() for name, p in recipe.model.named_parameters() if not is_lora_parameter(name))
+    assert base == 865_922_244  # SD2's 865,910,724 + 4 more input channels of conv_in (4 x 320 x 9)
+    measured = lora_count(recipe.model)
+    assert measured == sd2_unet_lora_count(16) == 16_223_424  # the figure in marigold_gsd.yaml
+    assert round(measured / 1e6, 1) == 16.2 and round(100 * measured / base, 2) == 1.87  # the paper's 16.2M, 1.87%
+
+    # literally every Linear and Conv2d, timestep embedding included, is not the paper's count
+    everything = adapter_with_marigold_unet()
+    names = [name for name, module in everything.model.named_modules() if isinstance(module, (nn.Linear, nn.Conv2d))]
+    apply_lora(everything, LoRASettings(r=settings.r, alpha=settings.alpha, target_modules=names))
+    literal = lora_count(everything.model)
+    assert literal == sd2_unet_lora_count(16, include_time_embedding=True) == 17_063_104
+    assert round(literal / 1e6, 1) == 17.1
 
 
 # --- paper_dcs / paper_ccs in the probe -----------------------------------------------------------
