@@ -40,7 +40,7 @@ model:
     bias: none
     include_attention: false   # no effect here: the U-Net's attention projections are targets anyway
   loss:
-    class_path: mirage_gsd.losses.GSDLoss
+    class_path: mirage_gsd.gsd.losses.GSDLoss
     init_args:
       weights:
         curvature: 1.0      # a1

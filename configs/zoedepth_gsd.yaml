@@ -33,7 +33,7 @@ model:
     bias: none
     include_attention: false   # true adds q/k/v (beyond the paper)
   loss:
-    class_path: mirage_gsd.losses.GSDLoss
+    class_path: mirage_gsd.gsd.losses.GSDLoss
     init_args:
       weights:
         curvature: 1.0      # a1

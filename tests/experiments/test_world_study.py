@@ -166,7 +166,7 @@ def test_a_variants_own_arguments_reach_its_fit_and_its_test(tmp_path, monkeypat
             (folder / "study_test.json").write_text(json.dumps(_result("wide", 1.0, 2.0)))
 
     monkeypatch.setattr(lightning_cli, "run_lightning_cli", fake_cli)
-    study.run_variant(variant, spec, SimpleNamespace(out=tmp_path, world=tmp_path, max_steps=None), [])
+    study.run_variant(variant, spec, study.StudyOptions(out=tmp_path, world=tmp_path, max_steps=None), [])
     assert [argv[0] for argv in calls] == ["fit", "test"]
     assert all("--model.backbone_args.input_size=196" in argv for argv in calls)  # else the checkpoint refuses the test
 
@@ -186,7 +186,7 @@ def test_a_cached_variant_is_not_fitted_again_unless_its_configs_changed(tmp_pat
         raise AssertionError(f"a cached variant was run again: {argv[:1]}")
 
     monkeypatch.setattr(lightning_cli, "run_lightning_cli", refuse)
-    args = SimpleNamespace(out=tmp_path, world=tmp_path, max_steps=None)
+    args = study.StudyOptions(out=tmp_path, world=tmp_path, max_steps=None)
     got = study.run_variant({"name": "paper"}, spec, args, [])
     assert got["selectivity"]["paint_drop_pct"] == 1.0
     with pytest.raises(AssertionError, match="run again"):  # a variant without a result is run
@@ -245,7 +245,7 @@ def test_a_study_of_cached_variants_only_writes_the_table_in_the_studys_order(tm
     base.write_text("trainer: {max_epochs: 1}\n")
     spec = tmp_path / "study.yaml"
     spec.write_text(f"base: {base}\nmax_steps: 5\nvariants:\n  - name: first\n  - name: second\n  - name: missing\n")
-    args = SimpleNamespace(study=spec, out=out, world=world, teacher=teacher, max_steps=None, only=["first", "second"])
+    args = study.StudyOptions(study=spec, out=out, world=world, teacher=teacher, max_steps=None, only=["first", "second"])
     for name, drops in (("second", (10.0, 5.0)), ("first", (50.0, 40.0))):
         folder = out / "variants" / name
         folder.mkdir(parents=True)
@@ -284,7 +284,7 @@ def test_jobs_run_variants_in_their_own_processes_and_a_failure_spares_the_other
     base = tmp_path / "base.yaml"
     base.write_text("trainer: {max_epochs: 1}\n")
     spec = {"base": str(base), "max_steps": 5}
-    args = SimpleNamespace(out=tmp_path, world=tmp_path, max_steps=None, teacher=None)
+    args = study.StudyOptions(out=tmp_path, world=tmp_path, max_steps=None, teacher=None)
     todo = [{"name": "first"}, {"name": "broken"}, {"name": "second"}]
     failed = study.run_variants_in_parallel(todo, spec, args, [], 2, 0.0, job=_fake_job)
     assert failed == ["broken"]

@@ -19,11 +19,12 @@ import torch
 import yaml
 from torch import nn
 
-from mirage_gsd import probe, registry
+from mirage_gsd import registry
+from mirage_gsd.benchmark import probe
 from mirage_gsd.cli import main
-from mirage_gsd.lora import LoRASettings, apply_lora, count_trainable, is_lora_parameter
+from mirage_gsd.gsd.lora import LoRASettings, apply_lora, count_trainable, is_lora_parameter
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 PROBE_PAPER = CONFIGS / "probe_paper.yaml"
 TRANSFER_CONFIGS = {"zoedepth": CONFIGS / "zoedepth_gsd.yaml", "unet_diffusion": CONFIGS / "marigold_gsd.yaml"}
 PAPER_RECIPE = CONFIGS / "dav2_large_gsd.yaml"
@@ -108,7 +109,7 @@ def _print_config(path: Path) -> dict:
 
 @pytest.mark.parametrize("backbone", sorted(TRANSFER_CONFIGS))
 def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, no_network):
-    from mirage_gsd.module import _check_backbone_args
+    from mirage_gsd.gsd.module import _check_backbone_args
 
     config = _print_config(TRANSFER_CONFIGS[backbone])
     model = config["model"]
