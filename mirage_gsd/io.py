@@ -285,6 +285,17 @@ def read_checkpoint(path: PathLike, option: str | None = None, trust: bool | Non
     return checkpoint
 
 
+def file_digest(path: PathLike) -> str:
+    """``sha256:<hex>`` of a file's bytes: what a result file records of the checkpoint it scored."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return f"sha256:{digest.hexdigest()}"
+
+
 def plain_values(value):
     """``value`` as plain Python (dicts, lists, str, numbers, bool, None): dataclasses and
     namespaces (anything with ``as_dict``) become dicts, paths strings, tuples lists. What the

@@ -93,16 +93,29 @@ def _run_score(args) -> int:
     from mirage_gsd.benchmark.scoring import SCORE_KEYS, score_predictions, write_report
     from mirage_gsd.console import format_score, score_label
 
+    from mirage_gsd.console import verbose
+
     console = _console()
     console.print(f"threads: {threads}", highlight=False)
     records = read_manifest(args.manifest)
+    if not args.predictions.is_dir():
+        raise FileNotFoundError(f"{args.predictions}: no such predictions folder (expected full/<scene>.npy and "
+                                "crop/<id>.npy inside)")
+    # every skip is in the report (and the JSON's skipped_instances); the console gets one summary line
+    on_skip = (lambda _id, reason: console.print(f"skipped {_id}: {reason}", highlight=False, markup=False)) \
+        if verbose() else None
     report = score_predictions(
         records,
         args.predictions,
         split=args.split,
-        on_skip=lambda _id, reason: console.print(f"[yellow]skipped[/yellow] {_id}: {reason}", highlight=False),
+        on_skip=on_skip,
         progress=lambda items: track(items, description="scoring", console=console, transient=True),
     )
+    if report.skipped:
+        where = f"; each with its reason in {args.out} (skipped_instances)" if args.out else \
+            "; --out FILE.json lists each with its reason (skipped_instances), --verbose prints them"
+        console.print(f"skipped {len(report.skipped)} of {len(report.skipped) + report.n} instances{where}",
+                      highlight=False, markup=False)
     table = Table(title=f"3D-Mirage scores ({args.split}, {report.n} instances, {len(report.skipped)} skipped)")
     for key in SCORE_KEYS:  # CCS and its D terms x1e-4, as the paper prints them; --out keeps full precision
         table.add_column(score_label(key, multiline=True), justify="right")
@@ -112,7 +125,7 @@ def _run_score(args) -> int:
         write_report(report, args.out)
         console.print(f"wrote {args.out}")
     if report.n == 0:
-        console.print("[red]error[/red] no valid instance to score")
+        print("error: no valid instance to score", file=sys.stderr)
         return 1
     return 0
 

@@ -25,8 +25,34 @@ LIGHTNING_COMMANDS = {
 # --- dispatch --------------------------------------------------------------------------------
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a user error as one line (the closest valid option named), never the usage
+    dump; abbreviations are not expanded."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
+    def _options(self) -> list[str]:
+        found = [o for a in self._actions for o in a.option_strings if o.startswith("--")]
+        for action in self._actions:
+            for parser in getattr(action, "_name_parser_map", {}).values():
+                found += [o for a in parser._actions for o in a.option_strings if o.startswith("--")]
+        return found
+
+    def error(self, message: str):
+        import difflib
+        import re
+
+        unknown = re.search(r"unrecognized arguments: (--[\w.\-]+)", message)
+        close = difflib.get_close_matches(unknown.group(1).split("=")[0], self._options(), n=1, cutoff=0.75) if unknown else []
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        raise ValueError(f"{self.prog}: {message}{hint}; {self.prog} --help lists the options")
+
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="python -m mirage_gsd",
         description="Probe, score and tame 3D hallucinations of monocular depth models.",
         formatter_class=argparse.RawDescriptionHelpFormatter,

@@ -167,7 +167,8 @@ def run_demo(args: DemoOptions) -> int:
         f"'init_args': {{'world': '{args.world}'}}}}"
     )
     log("fit: Grounded Self-Distillation")
-    run_lightning_cli(["fit", "--config", str(args.config), *paths])
+    # the demo owns its run folder: a rerun of the demo replaces the run it made before
+    run_lightning_cli(["fit", "--config", str(args.config), *paths, "--overwrite_run=true"])
     checkpoint = best_checkpoint(args.runs)
     log(f"test: {checkpoint}")
     run_lightning_cli(["test", "--config", str(args.config), *paths, world_callback, f"--ckpt_path={checkpoint}"])

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from jsonargparse import Namespace
-from lightning.pytorch.callbacks import Callback, ModelCheckpoint, RichProgressBar
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint, ProgressBar, RichProgressBar
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.utilities import rank_zero_info
 
@@ -185,6 +185,21 @@ def reconcile_checkpoint(ckpt_path: str, hparams: dict, model: Namespace, defaul
     return updates
 
 
+def _keep_finished_run(root: Path, resuming: bool, overwrite: bool) -> None:
+    """A fit into a folder that holds a finished run (``checkpoints/final.ckpt``) is refused in one
+    line unless it resumes that run (``--ckpt_path``) or ``--overwrite_run=true`` replaces it, in
+    which case the old run's checkpoints go first (Lightning would write ``last-v1.ckpt`` beside them)."""
+    checkpoints = root / "checkpoints"
+    if resuming or not (checkpoints / "final.ckpt").is_file():
+        return
+    if not overwrite:
+        raise ValueError(f"trainer.default_root_dir: {root} holds a finished run ({checkpoints / 'final.ckpt'}); "
+                         "pick another --trainer.default_root_dir, resume it with --ckpt_path, or replace it "
+                         "with --overwrite_run=true")
+    for old in checkpoints.glob("*.ckpt"):
+        old.unlink()
+
+
 class RunCheckpoint(ModelCheckpoint):
     """ModelCheckpoint writing to ``<default_root_dir>/checkpoints`` unless ``dirpath`` is set: the
     best, last and final adapters of a run in one folder (not also ``lightning_logs/version_N/``)."""
@@ -200,6 +215,12 @@ class QuietProgressBar(RichProgressBar):
 
     def get_metrics(self, trainer, pl_module):
         return progress_metrics(super().get_metrics(trainer, pl_module))
+
+    def _get_train_description(self, current_epoch: int) -> str:
+        # a step-bounded run (max_epochs=-1, as world-study fits) has no last epoch to show: "Epoch 0/-2" read as a bug
+        if self.trainer.max_epochs is not None and self.trainer.max_epochs < 0:
+            return f"{f'Epoch {current_epoch}':{len(self.validation_description)}}"
+        return super()._get_train_description(current_epoch)
 
     def configure_columns(self, trainer) -> list:
         # a 10-cell bar and elapsed time only, so "Epoch 2/2 ... loss DCS CCS" fits one 80-column line
@@ -221,6 +242,9 @@ class MirageCLI(LightningCLI):
         parser.add_lightning_class_args(RunCheckpoint, "checkpoint")
         # --writer.out / --writer.who: inert outside `predict` (it only hooks prediction batches)
         parser.add_lightning_class_args(PredictionWriter, "writer")
+        parser.add_argument("--overwrite_run", type=bool, default=False,
+                            help="fit: replace the finished run in trainer.default_root_dir (its checkpoints/*.ckpt); "
+                                 "without it a second fit into a folder holding checkpoints/final.ckpt is refused")
         parser.set_defaults(
             {
                 "checkpoint.monitor": "val/student/dcs",
@@ -234,6 +258,16 @@ class MirageCLI(LightningCLI):
                 "trainer.use_distributed_sampler": False,
             }
         )
+
+    def parse_arguments(self, parser, args) -> None:
+        """Parse as LightningCLI does; a bad flag is one line naming it and its closest valid
+        spelling (not argparse's usage dump of every option), abbreviations are never expanded."""
+        import argparse
+
+        try:
+            super().parse_arguments(parser, args)
+        except argparse.ArgumentError as error:
+            raise ValueError(_one_line_parse_error(parser, str(error))) from None
 
     def _parse_ckpt_path(self) -> None:
         """Merge ``--ckpt_path``'s hyper-parameters into the config by the module docstring's rule
@@ -267,7 +301,9 @@ class MirageCLI(LightningCLI):
             config["trainer"]["logger"] = False
             self.save_config_callback = None
             return
-        check_writable_folder(config.trainer.get("default_root_dir") or Path.cwd(), "trainer.default_root_dir")
+        root = check_writable_folder(config.trainer.get("default_root_dir") or Path.cwd(), "trainer.default_root_dir")
+        if subcommand == "fit":
+            _keep_finished_run(root, resuming=bool(config.get("ckpt_path")), overwrite=bool(config.get("overwrite_run")))
         if config.model.get("results_dir"):
             check_writable_folder(config.model.results_dir, "model.results_dir")
 
@@ -299,6 +335,15 @@ class MirageCLI(LightningCLI):
         """``trainer.fit``; a ``--ckpt_path`` to resume from is restored with ``weights_only``."""
         return self._restore_safely(self.trainer.fit, model=model, datamodule=datamodule, **kwargs)
 
+    def _instantiate_trainer(self, config: dict, callbacks: list):
+        """The trainer, without the project's progress bar when ``--trainer.enable_progress_bar=false``
+        (Lightning refuses a progress-bar callback then)."""
+        if config.get("enable_progress_bar") is False:
+            defaults = self.trainer_defaults.get("callbacks", [])
+            self.trainer_defaults = {**self.trainer_defaults,
+                                     "callbacks": [c for c in defaults if not isinstance(c, ProgressBar)]}
+        return super()._instantiate_trainer(config, callbacks)
+
     def validate(self, model, datamodule=None, **kwargs):
         """``trainer.validate`` without Lightning's metric table (ours is printed), unless --verbose."""
         return self._restore_safely(self.trainer.validate, model=model, datamodule=datamodule,
@@ -310,9 +355,45 @@ class MirageCLI(LightningCLI):
                                     **{**kwargs, "verbose": verbose()})
 
     def predict(self, model, datamodule=None, return_predictions=None, **kwargs):
-        """``trainer.predict`` keeping no predictions in memory unless asked: the writer has the files."""
-        return self._restore_safely(self.trainer.predict, model=model, datamodule=datamodule,
-                                    return_predictions=bool(return_predictions), **kwargs)
+        """``trainer.predict`` keeping no predictions in memory unless asked: the writer has the files.
+        A run that wrote no depth map at all is a failure (one line, exit 2), not a success."""
+        result = self._restore_safely(self.trainer.predict, model=model, datamodule=datamodule,
+                                      return_predictions=bool(return_predictions), **kwargs)
+        writers = [c for c in self.trainer.callbacks if isinstance(c, PredictionWriter)]
+        if writers and self.trainer.is_global_zero and sum(w.written for w in writers) == 0:
+            skipped = sum(len(w.skipped) for w in writers)
+            raise ValueError(f"predict: no depth map written ({skipped} photo(s) skipped, each named above)")
+        return result
+
+
+PROG = "python -m mirage_gsd"
+SUBCOMMANDS = ("fit", "validate", "test", "predict")
+
+
+def _parser_kwargs() -> dict:
+    """Every parser raises instead of printing its usage, takes no abbreviation
+    (``--trainer.max_step`` is not ``--trainer.max_steps``) and is named as the user runs it."""
+    common = {"exit_on_error": False, "allow_abbrev": False}
+    return {**common, "prog": PROG, **{name: {**common, "prog": f"{PROG} {name}"} for name in SUBCOMMANDS}}
+
+
+def _one_line_parse_error(parser, message: str) -> str:
+    """``message`` on one line, with the closest valid option for an unknown one."""
+    import difflib
+    import re
+
+    text = " ".join(message.split())
+    subcommand = next((a for a in sys.argv[1:] if a in SUBCOMMANDS), None)
+    action = getattr(parser, "_subcommands_action", None)
+    sub_parser = action._name_parser_map.get(subcommand) if action is not None and subcommand else None
+    unknown = re.search(r"(--[\w.\-]+)", text)
+    hint = ""
+    if sub_parser is not None and unknown and ("nrecognized" in text or "not expected" in text or "No action" in text):
+        options = [o for a in sub_parser._actions for o in a.option_strings if o.startswith("--")]
+        close = difflib.get_close_matches(unknown.group(1), options, n=1, cutoff=0.75)
+        hint = f" (did you mean {close[0]}?)" if close else ""
+    where = f"{PROG} {subcommand}" if subcommand else PROG
+    return f"{subcommand or 'command'}: {text}{hint}; {where} --help lists the options"
 
 
 def run_lightning_cli(argv: list[str]) -> MirageCLI:
@@ -329,6 +410,7 @@ def run_lightning_cli(argv: list[str]) -> MirageCLI:
             MirageDataModule,
             trainer_defaults={"callbacks": [QuietProgressBar(), FinalCheckpoint(), BadDataReport()]},
             save_config_kwargs={"overwrite": True},
+            parser_kwargs=_parser_kwargs(),
             auto_configure_optimizers=False,
         )
     finally:

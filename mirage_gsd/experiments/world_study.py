@@ -49,12 +49,12 @@ def load_study(path: Path) -> dict:
 
 
 def _steps_of(folder: Path) -> int:
-    """The last training step the CSV logger recorded."""
-    steps = [0]
-    for metrics in folder.rglob("metrics.csv"):
-        with metrics.open() as handle:
-            steps += [int(row["step"]) + 1 for row in csv.DictReader(handle) if row.get("train/loss")]
-    return max(steps)
+    """The optimizer steps the variant's fit took, as the trainer counted them (``global_step`` of
+    its ``checkpoints/final.ckpt``; logged rows missed the steps between two log points)."""
+    from mirage_gsd.io import read_checkpoint
+
+    final = folder / "checkpoints" / "final.ckpt"
+    return int(read_checkpoint(final).get("global_step", 0)) if final.is_file() else 0
 
 
 def _step_of_checkpoint(path: Path, last: int) -> int:
@@ -121,7 +121,7 @@ def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
         shutil.rmtree(folder, ignore_errors=True)
         budget = [f"--trainer.max_steps={max_steps}", "--trainer.max_epochs=-1",
                   f"--trainer.default_root_dir={folder}", *variant.get("args", [])]
-        run_lightning_cli(["fit", *configs, *paths, *budget])
+        run_lightning_cli(["fit", *configs, *paths, *budget, "--overwrite_run=true"])  # a stale variant is refitted
         fit = {"fit_s": round(time.perf_counter() - start, 1), "fingerprint": fingerprint}
         fit_path.write_text(json.dumps(fit))
     fit_s = fit["fit_s"]

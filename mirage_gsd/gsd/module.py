@@ -305,6 +305,7 @@ class GSDModule(LightningModule):
         table["delta_pct"] = {k: relative_change(table["student"][k], table["teacher"][k]) for k in TABLE_KEYS}
         size = getattr(self, "_last_prediction_size", None)
         table["prediction_size"] = list(size) if size else None
+        table["scored"] = self._what_was_scored(stage)
         # the scores are already global (synced metric states): averaging the ranks' equal values changes
         # nothing and stops Lightning's per-key "use sync_dist=True" warning under DDP
         distributed = self.trainer.world_size > 1
@@ -318,13 +319,32 @@ class GSDModule(LightningModule):
         self._write_table(stage, table, points)
         return table
 
+    def _what_was_scored(self, stage: str) -> dict:
+        """Which weights a result file's scores belong to: the ``--ckpt_path`` checkpoint (path and
+        content hash), or none (the weights of a running fit at ``step``, or an untrained student),
+        and which split with which batch limit. ``export`` quotes a result only for its own checkpoint."""
+        from mirage_gsd.io import file_digest
+
+        trainer = self.trainer
+        fitting = trainer.state.fn == "fit"
+        path = None if fitting else trainer.ckpt_path
+        checkpoint = {"path": str(path), "sha256": file_digest(path)} if path and Path(path).is_file() else None
+        limit = trainer.limit_val_batches if stage == "val" else trainer.limit_test_batches
+        return {"checkpoint": checkpoint, "split": stage, "during_fit_step": trainer.global_step if fitting else None,
+                "limit_batches": limit}
+
     def on_validation_epoch_end(self) -> None:
         if self.trainer.sanity_checking:
             for key, metric in self._metrics.items():
                 if key.startswith("val_"):
                     metric.reset()
             return
-        self._finish("val")
+        table = self._finish("val")
+        if self.trainer.state.fn == "validate":  # the validate command prints its table; fit's validations only log
+            folder = self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir  # on every rank
+            if self.global_rank == 0:
+                print_table(table, title=f"3D-Mirage validation ({table['student']['n']} instances)",
+                            json_path=Path(folder) / "mirage_val.json")
 
     def on_test_epoch_end(self) -> None:
         table = self._finish("test")

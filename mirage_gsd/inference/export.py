@@ -183,20 +183,47 @@ def _beside_checkpoint(ckpt: Path, name: str) -> Path | None:
     return None
 
 
+def results_for(ckpt: Path) -> Path | None:
+    """The result file (``mirage_test.json``, else ``mirage_val.json``; the newest of each) beside the
+    checkpoint's run folder that scored this very checkpoint: its ``scored.checkpoint.sha256``
+    equals the file's. A result of another checkpoint, or of a running fit, is never quoted."""
+    from mirage_gsd.io import file_digest
+
+    digest = file_digest(ckpt)
+    for name in RESULT_FILES:  # the test table first, else a validation table
+        candidates = []
+        for folder in (ckpt.parent, ckpt.parent.parent):
+            candidates += [folder / name, *folder.glob(f"lightning_logs/version_*/{name}")]
+        matching = []
+        for path in candidates:
+            try:
+                scored = (json.loads(path.read_text()).get("scored") or {}).get("checkpoint") or {}
+            except (OSError, ValueError):
+                continue
+            if scored.get("sha256") == digest:
+                matching.append(path)
+        if matching:
+            return max(matching, key=lambda path: path.stat().st_mtime)
+    return None
+
+
 def _scores_section(ckpt: Path) -> list[str]:
     from mirage_gsd.console import format_change, format_score, score_label
 
-    found = None
-    for name in RESULT_FILES:  # the test table first, else the last validation table
-        found = found or _beside_checkpoint(ckpt, name)
+    found = results_for(ckpt)
     if found is None:
-        return ["No `mirage_test.json` or `mirage_val.json` was found beside the checkpoint: not measured here."]
+        return [f"Not measured: no `mirage_test.json` or `mirage_val.json` beside the run scored `{ckpt.name}` "
+                "itself (`python -m mirage_gsd test --ckpt_path CKPT` writes one that records the checkpoint's hash)."]
     table = json.loads(found.read_text())
     keys = ("dcs", "ccs", "bg_r2")
     size = table.get("prediction_size")
+    scored = table["scored"]
+    limit = scored.get("limit_batches")
+    limited = "" if limit in (None, 1.0) else f", limited to {limit} batches"
     lines = [
-        f"From `{found.name}` ({table.get('student', {}).get('n', '?')} instances, predictions at "
-        f"{'x'.join(map(str, size)) if size else 'an unrecorded size'}; DCS/CCS depend on the resolution).",
+        f"From `{found.name}`: the {scored.get('split', '?')} split, {table.get('student', {}).get('n', '?')} instances"
+        f"{limited}, predictions at {'x'.join(map(str, size)) if size else 'an unrecorded size'} "
+        f"(DCS/CCS depend on the resolution), scored on this checkpoint ({scored['checkpoint']['sha256'][:19]}...).",
         "",
         "| model | " + " | ".join(score_label(key) for key in keys) + " |",
         "|---|" + "---:|" * len(keys),
@@ -207,6 +234,20 @@ def _scores_section(ckpt: Path) -> list[str]:
     if "delta_pct" in table:
         lines.append("| change | " + " | ".join(format_change(table["delta_pct"].get(key)) for key in keys) + " |")
     return lines
+
+
+def describe_base(base_model: str | None, backbone: str) -> str:
+    """The base model as a reader of the card can load it: a hub id as is, a package asset with
+    where it comes from, a local folder said to be one."""
+    if not base_model:
+        return f"random init of the `{backbone}` adapter (a test model)"
+    if base_model.startswith("mirage_gsd/assets/"):
+        asset = base_model.removeprefix("mirage_gsd/")
+        return (f"`{base_model}`, shipped inside the mirage-gsd package (`pip install mirage-gsd`; the folder is "
+                f"`importlib.resources.files('mirage_gsd') / '{asset}'`)")
+    if Path(base_model).expanduser().is_absolute() or Path(base_model).exists():
+        return f"`{base_model}`, a local folder of the machine that trained it (not a hub id)"
+    return f"`{base_model}` (Hugging Face hub id)"
 
 
 def _data_section(ckpt: Path) -> list[str]:
@@ -227,7 +268,7 @@ def model_card(module, record: dict[str, Any], ckpt: Path) -> str:
     hparams = module.hparams
     lora = hparams.get("lora") or {}
     lora = lora if isinstance(lora, dict) else vars(lora)
-    base = record["base_model"] or f"random init of the `{record['backbone']}` adapter (a test model)"
+    base = describe_base(record["base_model"], record["backbone"])
     if record["finetune"] == "lora":
         targets = lora.get("target_modules")
         targets = f"`{targets}`" if targets else "the backbone's defaults"
@@ -245,7 +286,7 @@ def model_card(module, record: dict[str, Any], ckpt: Path) -> str:
         "Grounded Self-Distillation (mirage-gsd): a student distilled from its frozen teacher to flatten "
         "painted 3D illusions and keep real geometry; the adapter is merged into the base weights.",
         "",
-        f"- base model: `{base}`" if record["base_model"] else f"- base model: {base}",
+        f"- base model: {base}",
         f"- method: {method}",
         f"- parameters: {total:,} in the exported model; the training changed {trainable:,}" if trainable
         else f"- parameters: {total:,}",

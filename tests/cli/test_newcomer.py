@@ -1,0 +1,165 @@
+"""What a new user tripped on, following the README: model cards quote only their own
+checkpoint's scores, a second fit keeps the first run, nothing written is a failure, steps come from
+the trainer, errors are one line, validate prints its table, abbreviations are refused, the
+progress bar follows Lightning's flag."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from mirage_gsd.cli import main
+
+from _paths import FIXTURE_ROOT
+from _tiny_runs import make_run_folder
+
+FIT = ["--trainer.fast_dev_run=true"]
+
+
+def _exit(args: list[str]) -> int:
+    with pytest.raises(SystemExit) as stop:
+        main(args)
+    return stop.value.code or 0
+
+
+def _error_lines(err: str) -> list[str]:
+    return [line for line in err.splitlines() if line.startswith("error:")]
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    root = tmp_path_factory.mktemp("newcomer")
+    return root, make_run_folder(root)
+
+
+def _fit(config: Path, runs: Path, *extra: str) -> int:
+    return _exit(["fit", "--config", str(config), f"--trainer.default_root_dir={runs}", *FIT, *extra])
+
+
+def test_a_model_card_quotes_only_its_own_checkpoints_scores(folder, capsys):
+    root, config = folder
+    first, other = root / "card_first", root / "card_other"
+    assert _fit(config, first) == 0
+    assert _fit(config, other, "--seed_everything=11") == 0
+    mine, theirs = other / "checkpoints" / "final.ckpt", first / "checkpoints" / "final.ckpt"
+    # the README's trap: the first run's checkpoint tested into the other run's folder
+    assert _exit(["test", "--config", str(config), f"--ckpt_path={theirs}", f"--trainer.default_root_dir={other}"]) == 0
+    scored = json.loads((other / "mirage_test.json").read_text())["scored"]
+    assert scored["checkpoint"]["path"] == str(theirs) and scored["split"] == "test"
+    assert _exit(["export", "--ckpt_path", str(mine), "--out", str(root / "export_before")]) == 0
+    card = (root / "export_before" / "README.md").read_text()
+    assert "Not measured" in card and "| student |" not in card
+    assert _exit(["test", "--config", str(config), f"--ckpt_path={mine}", f"--trainer.default_root_dir={other}"]) == 0
+    assert _exit(["export", "--ckpt_path", str(mine), "--out", str(root / "export_after")]) == 0
+    card = (root / "export_after" / "README.md").read_text()
+    assert "scored on this checkpoint" in card and "| student |" in card and "Not measured" not in card
+    assert "random init of the `dpt_dinov2` adapter" in card  # the base, as a reader can take it
+    capsys.readouterr()
+
+
+def test_a_second_fit_into_a_finished_run_keeps_it(folder, capsys):
+    root, config = folder
+    runs = root / "twice"
+    assert _fit(config, runs) == 0
+    final = runs / "checkpoints" / "final.ckpt"
+    before = final.read_bytes()
+    capsys.readouterr()
+    assert _fit(config, runs) == 2
+    errors = _error_lines(capsys.readouterr().err)
+    assert len(errors) == 1 and "finished run" in errors[0] and "--overwrite_run=true" in errors[0], errors
+    assert final.read_bytes() == before
+    assert _fit(config, runs, "--overwrite_run=true") == 0  # the explicit way to replace it
+    assert sorted(p.name for p in (runs / "checkpoints").glob("*.ckpt")) == ["final.ckpt"]
+
+
+def test_predict_that_wrote_nothing_fails(folder, tmp_path, capsys):
+    root, config = folder
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    (photos / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)  # a PNG signature, no image
+    code = _exit(["predict", "--config", str(config), f"--data.predict_root={photos}",
+                  f"--writer.out={tmp_path / 'out'}"])
+    assert code != 0
+    errors = _error_lines(capsys.readouterr().err)
+    assert len(errors) == 1 and "no depth map written" in errors[0] and "1 photo(s) skipped" in errors[0]
+
+
+def test_world_study_counts_steps_from_the_trainer(tmp_path):
+    from lightning.pytorch.callbacks import RichProgressBar
+
+    from mirage_gsd.experiments import world_study
+    from mirage_gsd.experiments.lightning_cli import QuietProgressBar
+
+    (tmp_path / "checkpoints").mkdir()
+    torch.save({"state_dict": {}, "global_step": 2}, tmp_path / "checkpoints" / "final.ckpt")
+    assert world_study._steps_of(tmp_path) == 2  # no metrics.csv row was logged in 2 steps
+    bar = QuietProgressBar()
+    bar._trainer = SimpleNamespace(max_epochs=-1)  # a step-bounded fit, as world-study runs them
+    assert "-2" not in bar._get_train_description(0) and "Epoch 0" in bar._get_train_description(0)
+    bar._trainer = SimpleNamespace(max_epochs=3)
+    assert bar._get_train_description(1).strip() == RichProgressBar._get_train_description(bar, 1).strip() == "Epoch 1/2"
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--bogus"], ["python -m mirage_gsd:", "--bogus"]),
+    (["score", "--manifest", "m", "--predictions", "p", "--thread", "2"], ["--thread", "did you mean --threads?"]),
+    (["fit", "--trainer.max_stepz=5"], ["python -m mirage_gsd fit --help", "did you mean --trainer.max_steps?"]),
+    (["fit", "--trainer.max_step=5"], ["--trainer.max_step=5", "did you mean --trainer.max_steps?"]),  # no abbreviation
+])
+def test_a_bad_flag_is_one_line_naming_it(folder, capsys, args, expected):
+    root, config = folder
+    if args[0] == "fit":
+        args = ["fit", "--config", str(config), *args[1:], *FIT]
+    assert _exit(args) == 2
+    err = capsys.readouterr().err
+    assert "usage:" not in err and "__main__.py" not in err
+    errors = _error_lines(err)
+    assert len(errors) == 1 and len(err.strip().splitlines()) == 1, err[-1500:]
+    for text in expected:
+        assert text in errors[0], (text, errors[0])
+
+
+def test_score_names_a_missing_folder_and_sums_up_its_skips(tmp_path, capsys):
+    manifest = FIXTURE_ROOT / "instances.jsonl"
+    assert _exit(["score", "--manifest", str(manifest), "--predictions", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err
+    assert _error_lines(err) == [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(_error_lines(err)) == 1 and "nowhere: no such predictions folder" in _error_lines(err)[0]
+    assert "prediction file not found" not in err
+    predictions = tmp_path / "predictions"
+    shutil.copytree(FIXTURE_ROOT / "predictions", predictions)
+    for crop in sorted((predictions / "crop").glob("*.npy"))[:5]:
+        crop.unlink()
+    out = tmp_path / "scores.json"
+    assert _exit(["score", "--manifest", str(manifest), "--predictions", str(predictions), "--split", "all",
+                  "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    skip_lines = [line for line in err.splitlines() if "skipped" in line]
+    assert len(skip_lines) == 1 and "skipped 5 of" in skip_lines[0], err
+    assert len(json.loads(out.read_text())["skipped_instances"]) == 5
+
+
+def test_validate_prints_its_table_and_where_it_went(folder, capsys):
+    root, config = folder
+    assert _exit(["validate", "--config", str(config), f"--trainer.default_root_dir={root / 'validated'}"]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "3D-Mirage validation" in out and "mirage_val.json" in out
+    assert (root / "validated" / "mirage_val.json").is_file()
+
+
+def test_fit_with_lightnings_progress_bar_flag_off(folder, capsys):
+    root, config = folder
+    assert _fit(config, root / "no_bar", "--trainer.enable_progress_bar=false") == 0
+    assert (root / "no_bar" / "checkpoints" / "final.ckpt").is_file()
+    assert "Epoch 0" not in capsys.readouterr().out
+
+
+def test_the_readme_tiny_plugin_commands_run(folder):
+    """README 'Trying a plugin without weights': a registered plugin's tiny random model end to end."""
+    root, config = folder
+    assert _fit(config, root / "try_zoedepth", "--model.backbone=zoedepth", "--model.backbone_args={}") == 0
