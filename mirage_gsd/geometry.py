@@ -122,18 +122,26 @@ def masked_count(mask: torch.Tensor) -> torch.Tensor:
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor, empty: float = 0.0) -> torch.Tensor:
-    """Mean of ``x`` over ``mask`` per sample: (B, ...) -> (B,); ``empty`` where the mask is empty.
+    """Mean of ``x`` over ``mask`` per sample: (B, 1, H, W) -> (B,); ``empty`` where the mask is empty
+    (:func:`flat_masked_mean` after the shape check)."""
+    check_map(x, "x")
+    check_map(mask, "mask")
+    return flat_masked_mean(x.flatten(1), mask.flatten(1), empty)
 
-    The one masked mean: losses keep the default 0 (an empty region adds nothing), metrics pass
-    ``empty=float("nan")`` (an empty region has no value). Values outside the mask never reach the
-    sum, not even a NaN or inf there.
+
+def flat_masked_mean(values: torch.Tensor, mask: torch.Tensor, empty: float = 0.0) -> torch.Tensor:
+    """The one masked mean: ``values`` and ``mask`` (B, N) -> (B,), ``empty`` where the mask is empty.
+
+    Losses keep the default 0 (an empty region adds nothing), metrics pass ``empty=float("nan")``
+    (an empty region has no value). Values outside the mask never reach the sum, not even a NaN
+    or inf there.
     """
-    if x.shape[0] != mask.shape[0] or x[0].numel() != mask[0].numel():
-        raise ValueError(f"mask must have the shape of x {tuple(x.shape)}, got {tuple(mask.shape)}")
-    inside = _as_bool(mask).flatten(1)
-    total = torch.where(inside, x.flatten(1), torch.zeros((), dtype=x.dtype, device=x.device)).sum(1)
+    if values.shape != mask.shape or values.ndim != 2:
+        raise ValueError(f"values and mask must both be (B, N), got {tuple(values.shape)} and {tuple(mask.shape)}")
+    inside = _as_bool(mask)
+    total = torch.where(inside, values, torch.zeros((), dtype=values.dtype, device=values.device)).sum(1)
     count = inside.sum(1)
-    mean = total / count.clamp_min(1).to(x.dtype)
+    mean = total / count.clamp_min(1).to(values.dtype)
     return mean if empty == 0.0 else torch.where(count > 0, mean, torch.full_like(mean, empty))
 
 

@@ -115,7 +115,7 @@ def _run_score(args) -> int:
         where = f"; each with its reason in {args.out} (skipped_instances)" if args.out else \
             "; --out FILE.json lists each with its reason (skipped_instances), --verbose prints them"
         console.print(f"skipped {len(report.skipped)} of {len(report.skipped) + report.n} instances{where}",
-                      highlight=False, markup=False)
+                      highlight=False, markup=False, soft_wrap=True)
     table = Table(title=f"3D-Mirage scores ({args.split}, {report.n} instances, {len(report.skipped)} skipped)")
     for key in SCORE_KEYS:  # CCS and its D terms x1e-4, as the paper prints them; --out keeps full precision
         table.add_column(score_label(key, multiline=True), justify="right")

@@ -79,8 +79,8 @@ def _check_mask(name: str, mask: Tensor, like: Tensor) -> None:
 
 def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
     """Mean of ``values`` over ``mask`` per sample: ``(B, ...)`` -> ``(B,)``; NaN where empty
-    (:func:`mirage_gsd.geometry.masked_mean` with a metric's empty value)."""
-    return G.masked_mean(values, mask, empty=float("nan"))
+    (:func:`mirage_gsd.geometry.flat_masked_mean` with a metric's empty value)."""
+    return G.flat_masked_mean(values.flatten(1), mask.flatten(1), empty=float("nan"))
 
 
 def masked_median(values: Tensor, mask: Tensor) -> Tensor:

@@ -74,7 +74,8 @@ def test_a_second_fit_into_a_finished_run_keeps_it(folder, capsys):
     assert len(errors) == 1 and "finished run" in errors[0] and "--overwrite_run=true" in errors[0], errors
     assert final.read_bytes() == before
     assert _fit(config, runs, "--overwrite_run=true") == 0  # the explicit way to replace it
-    assert sorted(p.name for p in (runs / "checkpoints").glob("*.ckpt")) == ["final.ckpt"]
+    names = sorted(p.name for p in (runs / "checkpoints").glob("*.ckpt"))
+    assert "final.ckpt" in names and not [n for n in names if "-v" in n], names  # no last-v1.ckpt beside old files
 
 
 def test_predict_that_wrote_nothing_fails(folder, tmp_path, capsys):

@@ -134,13 +134,11 @@ def test_unknown_source_names_itself(tmp_path):
 
 @pytest.mark.parametrize("name", list_backbones())
 def test_every_backbone_gives_depth_at_the_photo_size_through_its_own_rule(name):
-    from mirage_gsd.inference.api import infer_batch
-
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         adapter = create_backbone(name).eval()
     photos = torch.rand(2, 3, 50, 74, generator=torch.Generator().manual_seed(2))  # not a multiple of 14 or 8
-    depth, native = infer_batch(adapter, photos)
+    depth, native = adapter.infer(photos)
     assert depth.shape == (2, 1, 50, 74) and native.shape[:2] == (2, 1)
     with torch.no_grad():
         own = adapter(photos)  # the adapter's own resize back to the input size (bilinear)
