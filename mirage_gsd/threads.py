@@ -9,6 +9,7 @@ takes effect when set before torch (and its OpenMP runtime) is first imported.
 
 from __future__ import annotations
 
+import functools
 import os
 
 DEFAULT_THREADS = 1
@@ -51,3 +52,21 @@ def set_threads(threads: int) -> int:
     except RuntimeError:  # already fixed once any parallel work ran; the intra-op count is what matters
         pass
     return torch.get_num_threads()
+
+
+def aten_convolutions(function):
+    """Run ``function`` with oneDNN off on a CPU-only machine and restore the switch afterwards:
+    ATen's kernels are ~3x faster for the world models' narrow convolutions on small CPUs, and a
+    process-wide switch leaked into whatever ran next in the same process (tests compared numbers
+    across processes that did and did not flip it)."""
+
+    @functools.wraps(function)
+    def wrapper(*args, **kwargs):
+        import torch
+
+        if torch.cuda.is_available():
+            return function(*args, **kwargs)
+        with torch.backends.mkldnn.flags(enabled=False):
+            return function(*args, **kwargs)
+
+    return wrapper

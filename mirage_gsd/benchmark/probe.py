@@ -313,7 +313,7 @@ def predict_missing(
         nonlocal written
         if not pending:
             return
-        with torch.inference_mode():
+        with torch.no_grad():  # not inference_mode: a model's cached tensors must stay usable by a later fit
             out = net(torch.stack([view for _, view in pending]).to(device))
         if out.ndim != 4 or out.shape[1] != 1:
             raise ValueError(f"model output must be (B, 1, h, w), got {tuple(out.shape)}")

@@ -26,6 +26,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mirage_gsd.threads import aten_convolutions
+
 ASSET_TEACHER = Path(__file__).resolve().parents[1] / "assets" / "world_teacher"
 WORLD_SIZE = (192, 256)  # native renders twice the quickstart's 96x128 views
 
@@ -148,15 +150,11 @@ def best_checkpoint(runs: Path) -> Path:
     raise FileNotFoundError(f"{runs}: no checkpoint written by fit")
 
 
+@aten_convolutions
 def run_demo(args: DemoOptions) -> int:
-    import torch
-
     from mirage_gsd.experiments.lightning_cli import run_lightning_cli
 
     start = time.perf_counter()
-    # oneDNN's kernels for these narrow convolutions are ~3x slower than ATen's on small CPUs
-    if not torch.cuda.is_available():
-        torch.backends.mkldnn.enabled = False
     summary = ensure_world(args.world, args.scenes, args.seed, args.workers, tuple(args.size))
     manifest = ensure_manifest(args.world)
     twins = ensure_train_twins(args.world)

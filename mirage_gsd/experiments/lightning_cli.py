@@ -256,6 +256,9 @@ class MirageCLI(LightningCLI):
                 "trainer.gradient_clip_val": 1.0,
                 # the 4:1 batch sampler shards by rank itself
                 "trainer.use_distributed_sampler": False,
+                # evaluation under no_grad, not inference_mode: a backbone's cached tensors made during a
+                # validation (BEiT's relative-position index in ZoeDepth) stay usable by the next training step
+                "trainer.inference_mode": False,
             }
         )
 

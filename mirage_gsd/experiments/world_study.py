@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mirage_gsd.console import format_change, format_score
+from mirage_gsd.threads import aten_convolutions
 
 
 def _log(message: str) -> None:
@@ -289,9 +290,8 @@ def plot_paint_vs_twin(results: list[dict], out_png: Path) -> Path:
 # --- command line ----------------------------------------------------------------------------
 
 
+@aten_convolutions  # as the demo
 def run_world_study(options: StudyOptions) -> int:
-    import torch
-
     from mirage_gsd.experiments.demo import (
         ensure_manifest,
         ensure_teacher,
@@ -300,8 +300,6 @@ def run_world_study(options: StudyOptions) -> int:
         world_run_args,
     )
 
-    if not torch.cuda.is_available():  # as the demo: ATen's kernels beat oneDNN's on these narrow convolutions
-        torch.backends.mkldnn.enabled = False
     study = load_study(options.study)
     manifest, twins, teacher = options.world / "instances.jsonl", options.world / "train_twins", options.teacher
     if not (manifest.exists() and twins.exists() and (teacher / "config.json").exists()):  # the demo's steps, as needed

@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from mirage_gsd.benchmark.split import split_scenes
 from mirage_gsd.io import load_image
 from mirage_gsd.registry import create_backbone
+from mirage_gsd.threads import aten_convolutions
 from mirage_gsd.world.views import crop_view, disparity
 
 #: a small ViT that trains in minutes on 2 CPU cores and still learns shape-from-shading
@@ -231,14 +232,13 @@ def train_world_teacher(
     return save(out, steps)
 
 
+@aten_convolutions
 def run_world_teacher(world: Path, out: Path, steps: int = 1500, batch_size: int = 16, lr: float = 5e-4,
                       input_size: int = DEFAULT_INPUT_SIZE, view_size: tuple[int, int] = DEFAULT_VIEW_SIZE,
                       seed: int = 0, init: Path | None = None, checkpoint_every: int = 0, gradient_weight: float = 0.5,
                       patch_size: int = WORLD_TEACHER_CONFIG["patch_size"], command: str | None = None) -> dict:
     """:func:`train_world_teacher` with the world teacher's config at ``patch_size`` (the
     ``world-teacher`` command; ``command`` is recorded in ``teacher.json``)."""
-    if not torch.cuda.is_available():
-        torch.backends.mkldnn.enabled = False  # ATen's convs are ~3x faster for these narrow layers on CPU
     config = copy.deepcopy(WORLD_TEACHER_CONFIG)
     config["patch_size"] = config["backbone_config"]["patch_size"] = patch_size
     return train_world_teacher(world, out, steps=steps, batch_size=batch_size, lr=lr, input_size=input_size,

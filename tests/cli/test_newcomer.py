@@ -160,7 +160,22 @@ def test_fit_with_lightnings_progress_bar_flag_off(folder, capsys):
     assert "Epoch 0" not in capsys.readouterr().out
 
 
-def test_the_readme_tiny_plugin_commands_run(folder):
-    """README 'Trying a plugin without weights': a registered plugin's tiny random model end to end."""
+def test_the_readme_tiny_plugin_command_runs(folder):
+    """README 'Trying a plugin without weights', on zoedepth."""
     root, config = folder
-    assert _fit(config, root / "try_zoedepth", "--model.backbone=zoedepth", "--model.backbone_args={}") == 0
+    runs = root / "try_zoedepth"
+    assert _fit(config, runs, "--model.backbone=zoedepth", "--model.backbone_args={}") == 0
+    assert (runs / "checkpoints" / "final.ckpt").is_file()
+
+
+def test_evaluation_runs_under_no_grad_not_inference_mode(folder):
+    """A tensor a backbone caches while evaluating under inference_mode cannot be saved for backward
+    later (BEiT's relative-position index in ZoeDepth broke a gradient step after a test loop in
+    the same process); the project's trainer evaluates under no_grad."""
+    from mirage_gsd.experiments.lightning_cli import MirageCLI
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
+    from mirage_gsd.gsd.module import GSDModule
+
+    root, config = folder
+    cli = MirageCLI(GSDModule, MirageDataModule, args=["--config", str(config)], run=False)
+    assert cli.trainer.test_loop.inference_mode is False and cli.trainer.predict_loop.inference_mode is False

@@ -161,7 +161,7 @@ def test_a_variants_own_arguments_reach_its_fit_and_its_test(tmp_path, monkeypat
         calls.append(argv)
         if argv[0] == "fit":
             (folder / "checkpoints").mkdir(parents=True)
-            (folder / "checkpoints" / "final.ckpt").write_bytes(b"")
+            torch.save({"state_dict": {}, "global_step": 3}, folder / "checkpoints" / "final.ckpt")
         else:
             (folder / "study_test.json").write_text(json.dumps(_result("wide", 1.0, 2.0)))
 

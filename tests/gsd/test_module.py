@@ -83,7 +83,8 @@ def test_every_ablation_config_runs_one_step(tiny_setup, ablation):
     if "finetune" in overlay:
         assert cli.model.finetune == overlay["finetune"]
         assert not any(is_lora_parameter(n) for n, _ in cli.model.named_parameters())
-    run_cli(["fit", "--config", str(config), "--config", str(ablation), "--trainer.fast_dev_run=true"])
+    run_cli(["fit", "--config", str(config), "--config", str(ablation), "--trainer.fast_dev_run=true",
+             f"--trainer.default_root_dir={root / ablation.stem}"])  # a run folder each: a finished run is kept
 
 
 def test_paper_recipe_parses():

@@ -199,15 +199,15 @@ def _fit_test_export(clone: Path, backbone: str) -> dict:
     (clone / f"{backbone}.yaml").write_text(yaml.safe_dump(config))
     run_cli(["fit", "--config", f"{backbone}.yaml", "--trainer.fast_dev_run=true"])
     final = Path("runs", backbone, "checkpoints", "final.ckpt")
-    run_cli(["test", "--config", f"{backbone}.yaml", "--ckpt_path", str(final)])
 
-    # one AdamW step barely moves lora_B: make the merge matter before exporting
+    # one AdamW step barely moves lora_B: make the merge matter before testing and exporting
     checkpoint = torch.load(final, map_location="cpu", weights_only=True)
     generator = torch.Generator().manual_seed(3)
     for key, value in checkpoint["state_dict"].items():
         if ".lora_B." in key:
             checkpoint["state_dict"][key] = torch.randn(value.shape, generator=generator) * 0.05
     torch.save(checkpoint, final)
+    run_cli(["test", "--config", f"{backbone}.yaml", "--ckpt_path", str(final)])  # the card quotes this file's scores
     run_cli(["export", "--ckpt_path", str(final), "--out", f"exports/{backbone}"])
     return {"ckpt": final, "export": Path("exports", backbone), "base": Path("base", backbone),
             "hparams": checkpoint["hyper_parameters"]}
