@@ -247,9 +247,9 @@ class GSDModule(LightningModule):
 
     # --- evaluation --------------------------------------------------------------------------
 
-    def _eval_step(self, batch: dict, stage: str) -> None:
+    def _eval_step(self, batch: dict, stage: str) -> dict | None:
         if not batch["id"]:  # every item of the batch was unreadable (the datamodule named them)
-            return
+            return None
         crop_size = tuple(batch["crop"].shape[-2:])
         roi = batch["crop_roi"]
         preds = {}
@@ -270,9 +270,12 @@ class GSDModule(LightningModule):
             for who in ("student", "teacher"):
                 self._metrics[f"{stage}_{who}_bg"].update(preds[who][1], teacher_full, roi)
         self._last_prediction_size = crop_size
+        return preds
 
-    def validation_step(self, batch: dict, batch_idx: int) -> None:
-        self._eval_step(batch, "val")
+    def validation_step(self, batch: dict, batch_idx: int) -> dict | None:
+        """Update the scores; returns ``{who: (full_in_crop, crop)}`` for who in student, teacher:
+        the (B, 1, h, w) predictions as scored, for callbacks (:mod:`mirage_gsd.val_images`)."""
+        return self._eval_step(batch, "val")
 
     def test_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step(batch, "test")
