@@ -37,6 +37,7 @@ from mirage_gsd.losses import GSDLoss
 from mirage_gsd.module import GSDModule
 from mirage_gsd.predict import PredictionWriter, check_output_folder, resolve_images
 from mirage_gsd.registry import portable_pretrained
+from mirage_gsd.val_images import ValidationImages
 
 #: model options the checkpoint's tensors depend on: taken from the checkpoint, never overridden
 FIXED_MODEL_KEYS = ("backbone", "backbone_args", "finetune", "lora", "separate_teacher")
@@ -214,6 +215,8 @@ class MirageCLI(LightningCLI):
         parser.add_lightning_class_args(RunCheckpoint, "checkpoint")
         # --writer.out / --writer.who: inert outside `predict` (it only hooks prediction batches)
         parser.add_lightning_class_args(PredictionWriter, "writer")
+        # teacher vs student pictures of the first validation instances; --val_images.count=0 turns them off
+        parser.add_lightning_class_args(ValidationImages, "val_images")
         parser.set_defaults(
             {
                 "checkpoint.monitor": "val/student/dcs",

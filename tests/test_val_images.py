@@ -1,0 +1,147 @@
+"""Validation pictures (mirage_gsd/val_images.py): fixed instances, every n-th validation, never the
+sanity check; PNGs without TensorBoard, image summaries with it; off with --val_images.count=0."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from _paths import run_cli
+from _tiny_runs import make_run_folder, manifest_records
+from mirage_gsd.val_images import PANEL_GAP, ValidationImages, panel_shape, second_order_maps, validation_panel
+
+SIZE = (42, 56)  # the tiny run's crop and full predictions
+# lr 0.05: after two steps the LoRA student visibly differs from its teacher (1e-4 moves it by < 1 colour level)
+FAST_LORA = ["--model.optimizer=torch.optim.AdamW", "--model.optimizer.lr=0.05"]
+
+
+@pytest.fixture(scope="module")
+def config(tmp_path_factory) -> Path:
+    return make_run_folder(tmp_path_factory.mktemp("val_images"))
+
+
+def fit(config: Path, root: Path, *args: str) -> Path:
+    run_cli(["fit", "--config", str(config), f"--trainer.default_root_dir={root}", "--trainer.limit_train_batches=2",
+             *args])
+    return root
+
+
+def val_ids(config: Path) -> list[str]:
+    return [record["id"] for record in manifest_records(config) if record["split"] == "val"]
+
+
+def tiles(panel: np.ndarray) -> np.ndarray:
+    """(2, 5, h, w, 3): the panel's rows (crop, full) of tiles (image, teacher, student, teacher L, student L)."""
+    height, width = SIZE
+    return np.stack([np.stack([panel[r * (height + PANEL_GAP):r * (height + PANEL_GAP) + height,
+                                     c * (width + PANEL_GAP):c * (width + PANEL_GAP) + width] for c in range(5)])
+                     for r in range(2)])
+
+
+def test_a_fit_writes_the_fixed_instances_every_nth_validation(config, tmp_path):
+    root = fit(config, tmp_path / "run", "--trainer.max_epochs=3", "--val_images.count=2",
+               "--val_images.every_n_validations=2", *FAST_LORA)
+    folders = sorted(p.name for p in (root / "val_images").iterdir())
+    # validations after steps 2, 4 and 6: the 1st and the 3rd drawn; the sanity check (step 0) never
+    assert folders == ["step_000002", "step_000006"]
+    first_two = val_ids(config)[:2]
+    for folder in folders:
+        assert sorted(p.stem for p in (root / "val_images" / folder).glob("*.png")) == sorted(first_two)
+    for instance in first_two:
+        panel = cv2.imread(str(root / "val_images" / "step_000006" / f"{instance}.png"))
+        assert panel is not None and panel.shape == panel_shape(*SIZE)
+        drawn = tiles(panel).astype(np.int16)
+        assert (panel[SIZE[0]:SIZE[0] + PANEL_GAP] == 128).all()  # the gap between the two rows
+        for row in drawn:
+            for tile in row:
+                assert tile.std() > 1  # a picture, not a flat fill
+            # LoRA moved the student: its output and its L differ from the teacher's
+            assert np.abs(row[1] - row[2]).mean() > 1 and np.abs(row[3] - row[4]).mean() > 1
+    earlier = cv2.imread(str(root / "val_images" / "step_000002" / f"{first_two[0]}.png"))
+    later = cv2.imread(str(root / "val_images" / "step_000006" / f"{first_two[0]}.png"))
+    assert np.array_equal(tiles(earlier)[:, 0], tiles(later)[:, 0])  # the same instance: the same image tiles
+
+
+def test_count_zero_writes_nothing(config, tmp_path):
+    root = fit(config, tmp_path / "off", "--val_images.count=0")
+    assert (root / "checkpoints" / "final.ckpt").is_file()
+    assert not list(root.rglob("val_images")) and not list(root.rglob("*.png"))
+
+
+def test_under_bf16_autocast_a_csv_run_writes_pngs_beside_metrics_csv(config, tmp_path):
+    root = fit(config, tmp_path / "csv", "--trainer.precision=bf16-mixed", "--trainer.logger=CSVLogger",
+               f"--trainer.logger.save_dir={tmp_path / 'csv'}")
+    (metrics,) = root.rglob("metrics.csv")
+    written = sorted((metrics.parent / "val_images" / "step_000002").glob("*.png"))
+    # the default count is 4; the tiny run validates on 3 instances
+    assert [p.stem for p in written] == sorted(val_ids(config))
+    for path in written:
+        panel = cv2.imread(str(path))
+        assert panel.shape == panel_shape(*SIZE)
+        assert all(tile.std() > 1 for tile in tiles(panel).reshape(-1, *SIZE, 3))
+
+
+def test_a_tensorboard_run_logs_image_summaries(config, tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    root = fit(config, tmp_path / "tb", "--trainer.logger=TensorBoardLogger", f"--trainer.logger.save_dir={tmp_path / 'tb'}",
+               "--val_images.count=2")
+    (events,) = {p.parent for p in root.rglob("events.out.tfevents.*")}
+    board = EventAccumulator(str(events), size_guidance={"images": 0})
+    board.Reload()
+    tags = board.Tags()["images"]
+    assert sorted(tags) == sorted(f"val_images/{i}" for i in val_ids(config)[:2])
+    for tag in tags:
+        (image,) = board.Images(tag)
+        assert image.step == 2 and (image.height, image.width) == panel_shape(*SIZE)[:2]
+        decoded = cv2.imdecode(np.frombuffer(image.encoded_image_string, np.uint8), cv2.IMREAD_COLOR)
+        assert decoded.shape == panel_shape(*SIZE) and decoded.std() > 1
+    assert not list(root.rglob("*.png"))  # TensorBoard has them: no PNG files as well
+
+
+def test_teacher_and_student_share_the_colour_range():
+    rng = np.random.default_rng(0)
+    height, width = SIZE
+    roi = np.zeros(SIZE, bool)
+    roi[10:30, 12:40] = True
+    teacher = tuple(rng.normal(size=SIZE) for _ in range(2))
+    student = (teacher[0], teacher[1] * 2.0)  # the crop view twice the teacher's
+    panel = validation_panel(rng.random((3, *SIZE)), rng.random((3, 60, 80)), np.array([8.0, 6.0, 48.0, 36.0]),
+                             np.array([80.0, 60.0]), roi, np.ones((60, 80), bool), teacher, student)
+    drawn = tiles(panel)
+    assert panel.shape == panel_shape(height, width)
+    assert np.array_equal(drawn[1, 1], drawn[1, 2])  # equal full-view predictions: equal tiles
+    # one range for both: a range per map would draw x and 2x alike (the 2-98% stretch is scale-free)
+    assert not np.array_equal(drawn[0, 1], drawn[0, 2])
+    # L as the score sees it: a scale change of the prediction leaves L(QN(x)) unchanged
+    maps = torch.from_numpy(np.stack([teacher[1], student[1]])[:, None])
+    responses = second_order_maps(maps, torch.from_numpy(roi)[None, None])
+    assert torch.allclose(responses[0], responses[1], atol=1e-9)
+    assert np.array_equal(drawn[0, 3], drawn[0, 4])
+
+
+def test_bad_options_are_refused():
+    with pytest.raises(ValueError, match="count"):
+        ValidationImages(count=-1)
+    with pytest.raises(ValueError, match="every_n_validations"):
+        ValidationImages(every_n_validations=0)
+
+
+def test_under_ddp_rank_zero_writes_the_first_instances_of_the_whole_validation_set(config, tmp_path):
+    from _tiny_runs import run_module
+
+    root = tmp_path / "ddp"
+    done = run_module(["fit", "--config", str(config), "--trainer.strategy=ddp", "--trainer.devices=2",
+                       "--trainer.accelerator=cpu", f"--trainer.default_root_dir={root}", "--trainer.limit_train_batches=2",
+                       "--val_images.count=2"])
+    assert done.returncode == 0, done.stderr[-3000:]
+    # the sharded loader gives rank 0 instances 0 and 2, rank 1 instance 1: the second comes from rank 1
+    written = sorted(p.stem for p in (root / "val_images" / "step_000002").glob("*.png"))
+    assert written == sorted(val_ids(config)[:2])
+    assert len(list(root.rglob("*.png"))) == 2
