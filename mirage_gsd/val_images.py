@@ -4,17 +4,20 @@
 validation set (the same ones every epoch) and, at every ``every_n_validations``-th validation
 (never the sanity check), turns the predictions the validation step already made
 (:meth:`mirage_gsd.module.GSDModule.validation_step` returns them) into one RGB panel per instance
-(:func:`validation_panel`): no extra forward pass. The panels go to TensorBoard when a logger is a
+(:func:`draw_panels`): no extra forward pass. The panels go to TensorBoard when a logger is a
 ``TensorBoardLogger`` (tag ``val_images/<id>``, at the global step), otherwise to PNG files
 ``<log dir>/val_images/step_<global step>/<id>.png``, beside ``metrics.csv`` for a CSVLogger and
 under ``default_root_dir`` without a logger. Under DDP each rank draws the chosen instances it
-scored and rank zero gathers and writes them.
+scored and rank zero gathers them; one background thread encodes and writes.
 
-Pure numpy/OpenCV drawing (no matplotlib): the callback runs inside the training loop.
+Drawing is torch/numpy/OpenCV (no matplotlib): it runs inside the training loop.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -33,10 +36,11 @@ GAP_GREY = 128
 ROI_OUTLINE = (255, 220, 0)  # RGB yellow
 CROP_BOX_OUTLINE = (0, 255, 255)  # RGB cyan
 OUTSIDE_ROI_SHADE = 0.35  # L outside the ROI is not scored: drawn dimmed
+L_RANGE_FLOOR = 1e-3  # the top of the L colour range at least: a flat ROI is drawn dark, not stretched
 DEPTH_COLORMAP = cv2.COLORMAP_MAGMA  # as mirage_gsd.viz draws outputs
 SECOND_ORDER_COLORMAP = cv2.COLORMAP_INFERNO  # and L, on a square-root scale
 
-__all__ = ["ValidationImages", "panel_shape", "second_order_maps", "validation_panel"]
+__all__ = ["ValidationImages", "draw_panels", "panel_shape", "second_order_maps"]
 
 
 # --- drawing ---------------------------------------------------------------------------------
@@ -54,119 +58,176 @@ def second_order_maps(predictions: torch.Tensor, roi: torch.Tensor) -> torch.Ten
         return G.second_order(G.quantile_normalize(predictions.double(), roi))
 
 
-def _colour(values: np.ndarray, low: float, high: float, colormap: int, power: float = 1.0) -> np.ndarray:
-    """(h, w) values -> (h, w, 3) uint8 RGB over ``[low, high]``."""
-    scaled = np.clip((values - low) / max(high - low, 1e-12), 0.0, 1.0) ** power
-    return cv2.applyColorMap(np.round(scaled * 255).astype(np.uint8), colormap)[..., ::-1]
+@functools.cache
+def _colour_table(colormap: int) -> np.ndarray:
+    """OpenCV's ``colormap`` as a (1, 256, 3) uint8 RGB table for ``cv2.LUT`` (a third of the time of
+    ``cv2.applyColorMap`` or a torch index on the panels' small tiles)."""
+    levels = np.arange(256, dtype=np.uint8)[:, None]
+    return np.ascontiguousarray(cv2.applyColorMap(levels, colormap)[None, :, 0, ::-1])
 
 
-def _picture(image: np.ndarray) -> np.ndarray:
-    """(3, h, w) float in [0, 1] -> (h, w, 3) uint8 RGB (contiguous, for OpenCV's drawing)."""
-    return np.ascontiguousarray(np.round(np.clip(image.transpose(1, 2, 0), 0.0, 1.0) * 255).astype(np.uint8))
+def _colour(values: torch.Tensor, low: torch.Tensor, high: torch.Tensor, colormap: int, power: float = 1.0) -> np.ndarray:
+    """(K, C, h, w) values over ``[low, high]`` (K,) -> (K, C, h, w, 3) uint8 RGB."""
+    low, high = low.view(-1, 1, 1, 1), high.view(-1, 1, 1, 1)
+    scaled = ((values - low) / (high - low).clamp_min(1e-12)).clamp(0.0, 1.0) ** power
+    levels = (scaled * 255).round().to(torch.uint8).numpy().reshape(-1, values.shape[-1], 1)
+    return cv2.LUT(np.repeat(levels, 3, axis=2), _colour_table(colormap)).reshape(*values.shape, 3)
 
 
-def _outline(tile: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int]) -> np.ndarray:
+def _stacked_quantile(x: torch.Tensor, mask: torch.Tensor, q: list[float]) -> torch.Tensor:
+    """Quantiles over all C maps of each sample: (K, C, h, w) with a mask of that shape -> (K, Q)."""
+    k, c, h, w = x.shape
+    return G.masked_quantile(x.reshape(k, 1, c * h, w), mask.reshape(k, 1, c * h, w), q)
+
+
+def _pictures(images: torch.Tensor, size: tuple[int, int]) -> np.ndarray:
+    """(K, 3, H, W) float in [0, 1] -> (K, h, w, 3) uint8 RGB at ``size`` (writable, for OpenCV's drawing)."""
+    if tuple(images.shape[-2:]) != size:
+        images = torch.nn.functional.interpolate(images, size, mode="area")
+    return (images.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy().copy()
+
+
+def _outline(tile: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int]) -> None:
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
-    return cv2.drawContours(tile, contours, -1, colour, 1)
-
-
-def _row(picture: np.ndarray, teacher: np.ndarray, student: np.ndarray, teacher_l: np.ndarray,
-         student_l: np.ndarray, roi: np.ndarray, l_top: float) -> list[np.ndarray]:
-    """One view's five tiles; teacher and student share each colour range."""
-    both = np.concatenate([teacher.ravel(), student.ravel()])
-    low, high = np.percentile(both, [2, 98])
-    tiles = [picture, *(_colour(d, low, high, DEPTH_COLORMAP) for d in (teacher, student))]
-    for response in (teacher_l, student_l):
-        tile = _colour(response, 0.0, l_top, SECOND_ORDER_COLORMAP, power=0.5)
-        tiles.append(np.where(roi[..., None], tile, np.round(tile * OUTSIDE_ROI_SHADE).astype(np.uint8)))
-    return tiles
+    cv2.drawContours(tile, contours, -1, colour, 1)
 
 
 def panel_shape(height: int, width: int) -> tuple[int, int, int]:
-    """(H, W, 3) of a :func:`validation_panel` for (height, width) crop predictions."""
+    """(H, W, 3) of a :func:`draw_panels` panel for (height, width) crop predictions."""
     return 2 * height + PANEL_GAP, 5 * width + 4 * PANEL_GAP, 3
 
 
-def validation_panel(
-    crop_image: np.ndarray,
-    full_image: np.ndarray,
-    crop_box: np.ndarray,
-    image_size: np.ndarray,
-    crop_roi: np.ndarray,
-    full_roi: np.ndarray,
-    teacher: tuple[np.ndarray, np.ndarray],
-    student: tuple[np.ndarray, np.ndarray],
+def draw_panels(
+    crop: torch.Tensor,
+    full: torch.Tensor,
+    crop_box: torch.Tensor,
+    image_size: torch.Tensor,
+    crop_roi: torch.Tensor,
+    full_roi: torch.Tensor,
+    teacher: tuple[torch.Tensor, torch.Tensor],
+    student: tuple[torch.Tensor, torch.Tensor],
 ) -> np.ndarray:
-    """One instance as a uint8 RGB panel of :func:`panel_shape`, two rows of five (h, w) tiles.
+    """K instances as uint8 RGB panels (K, *panel_shape(h, w)): two rows of five (h, w) tiles.
 
     Row 1, crop view: crop image with the ROI outlined | teacher | student (the raw outputs, one
     2-98% range for both) | teacher L | student L. Row 2, full view where the score reads it (the
-    full prediction resampled to the crop box): full image with the crop box and the ROI | the same
+    full prediction resampled to the crop box): full image with the ROI and the crop box | the same
     four. ``L = second_order(quantile_normalize(prediction, ROI))``; the four L tiles share one
-    square-root colour range (0 to the 99th percentile in the ROI), so views and models compare;
-    outside the ROI (not scored) they are dimmed.
+    square-root colour range (0 to the 99th percentile in the ROI, at least ``L_RANGE_FLOOR``), so
+    views and models compare; outside the ROI (not scored) they are dimmed.
 
-    Args:
-        crop_image: (3, h, w) float in [0, 1]; full_image: (3, Hf, Wf) float in [0, 1].
-        crop_box: ``[x1, y1, x2, y2]`` in original pixels; image_size: ``(W0, H0)``.
-        crop_roi: (h, w) bool; full_roi: (Hf, Wf) bool.
-        teacher, student: ``(full_in_crop, crop)`` predictions, each (h, w).
+    Args (a validation batch's tensors, on the CPU):
+        crop: (K, 3, h, w), full: (K, 3, Hf, Wf) float in [0, 1].
+        crop_box: (K, 4) ``[x1, y1, x2, y2]`` in original pixels; image_size: (K, 2) ``(W0, H0)``.
+        crop_roi: (K, 1, h, w), full_roi: (K, 1, Hf, Wf) in {0, 1}.
+        teacher, student: ``(full_in_crop, crop)`` predictions, each (K, 1, h, w).
     """
-    height, width = crop_roi.shape
-    for name, maps in (("teacher", teacher), ("student", student)):
-        if any(m.shape != (height, width) for m in maps):
-            raise ValueError(f"validation_panel: {name} maps {[m.shape for m in maps]} must match the crop ROI {crop_roi.shape}")
-    stacked = torch.from_numpy(np.stack([teacher[1], student[1], teacher[0], student[0]])[:, None].astype(np.float64))
-    responses = second_order_maps(stacked, torch.from_numpy(crop_roi)[None, None])[:, 0].numpy()
-    inside = responses[:, crop_roi] if crop_roi.any() else responses
-    l_top = float(max(np.percentile(inside, 99), 1e-12))
+    G.check_map(crop_roi, "crop_roi")
+    k, _, height, width = crop_roi.shape
+    maps = torch.cat([teacher[1], student[1], teacher[0], student[0]], 1).double()  # crop T, S; full T, S
+    if maps.shape != (k, 4, height, width):
+        raise ValueError(f"draw_panels: teacher and student maps must be (K, 1, h, w) = {(k, 1, height, width)}, "
+                         f"got {[tuple(m.shape) for m in (*teacher, *student)]}")
+    roi = (crop_roi > 0.5).expand(k, 4, height, width)
+    responses = second_order_maps(maps.reshape(4 * k, 1, height, width), roi.reshape(4 * k, 1, height, width))
+    responses = responses.reshape(k, 4, height, width)
+    # the L range: over the ROI (what is scored), or over every pixel where an instance has no ROI
+    scored = torch.where(roi.flatten(1).any(1).view(-1, 1, 1, 1), roi, torch.ones_like(roi))
+    l_top = _stacked_quantile(responses, scored, [0.99])[:, 0].clamp_min(L_RANGE_FLOOR)
+    l_tiles = _colour(responses, torch.zeros_like(l_top), l_top, SECOND_ORDER_COLORMAP, power=0.5)
+    l_tiles = np.where(roi[..., None].numpy(), l_tiles, (l_tiles * OUTSIDE_ROI_SHADE).astype(np.uint8))
+    # the outputs: one range per view over teacher and student together (rows of (K * 2, 2, h, w))
+    views = maps.reshape(2 * k, 2, height, width)
+    low, high = _stacked_quantile(views, torch.ones(views.shape, dtype=torch.bool), [0.02, 0.98]).T
+    depth_tiles = _colour(views, low, high, DEPTH_COLORMAP).reshape(k, 4, height, width, 3)
 
-    crop_picture = _outline(_picture(crop_image), crop_roi, ROI_OUTLINE)
-    full_picture = _picture(full_image)
-    full_picture = _outline(full_picture, full_roi, ROI_OUTLINE)
-    full_picture = cv2.resize(full_picture, (width, height), interpolation=cv2.INTER_AREA)
-    scale = np.array([width, height, width, height], np.float64) / np.tile(image_size.astype(np.float64), 2)
-    x1, y1, x2, y2 = np.round(crop_box.astype(np.float64) * scale).astype(int)
-    cv2.rectangle(full_picture, (int(x1), int(y1)), (int(x2) - 1, int(y2) - 1), CROP_BOX_OUTLINE, 1)
+    crop_pictures = _pictures(crop.float(), (height, width))
+    full_pictures = _pictures(full.float(), (height, width))
+    full_rois = torch.nn.functional.interpolate((full_roi > 0.5).float(), (height, width), mode="nearest") > 0.5
+    scale = torch.tensor([width, height, width, height], dtype=torch.float64) / image_size.double().repeat(1, 2)
+    boxes = (crop_box.double() * scale).round().long().tolist()
+    for index, (x1, y1, x2, y2) in enumerate(boxes):
+        _outline(crop_pictures[index], crop_roi[index, 0].numpy() > 0.5, ROI_OUTLINE)
+        _outline(full_pictures[index], full_rois[index, 0].numpy(), ROI_OUTLINE)
+        cv2.rectangle(full_pictures[index], (x1, y1), (x2 - 1, y2 - 1), CROP_BOX_OUTLINE, 1)
 
-    rows = [_row(crop_picture, teacher[1], student[1], responses[0], responses[1], crop_roi, l_top),
-            _row(full_picture, teacher[0], student[0], responses[2], responses[3], crop_roi, l_top)]
-    panel = np.full(panel_shape(height, width), GAP_GREY, np.uint8)
-    for r, tiles in enumerate(rows):
-        for c, tile in enumerate(tiles):
+    rows = [[crop_pictures, depth_tiles[:, 0], depth_tiles[:, 1], l_tiles[:, 0], l_tiles[:, 1]],
+            [full_pictures, depth_tiles[:, 2], depth_tiles[:, 3], l_tiles[:, 2], l_tiles[:, 3]]]
+    panels = np.full((k, *panel_shape(height, width)), GAP_GREY, np.uint8)
+    for r, row in enumerate(rows):
+        for c, tiles in enumerate(row):
             top, left = r * (height + PANEL_GAP), c * (width + PANEL_GAP)
-            panel[top:top + height, left:left + width] = tile
-    return panel
+            panels[:, top:top + height, left:left + width] = tiles
+    return panels
 
 
-def _instance_panel(batch: dict, predictions: dict, index: int) -> np.ndarray:
-    """The panel of item ``index`` of a validation batch and its ``{who: (full_in_crop, crop)}``."""
-    def host(x: torch.Tensor) -> np.ndarray:  # float32 first: numpy has no bfloat16
-        return x[index].detach().float().cpu().numpy()
+Items = dict[str, Any]  # draw_panels' keyword arguments for a few instances, on the CPU
 
-    maps = {who: tuple(host(p)[0].astype(np.float64) for p in predictions[who]) for who in ("teacher", "student")}
-    return validation_panel(host(batch["crop"]), host(batch["full"]), host(batch["crop_box"]), host(batch["image_size"]),
-                            host(batch["crop_roi"])[0] > 0.5, host(batch["full_roi"])[0] > 0.5,
-                            maps["teacher"], maps["student"])
+
+def _host_items(batch: dict, predictions: dict, indices: list[int]) -> Items:
+    """:func:`draw_panels`' arguments for items ``indices`` of a validation batch and of its
+    predictions ``{who: (full_in_crop, crop)}``, copied to the CPU."""
+    def host(x: torch.Tensor) -> torch.Tensor:  # float32 at least: numpy has no bfloat16
+        x = x[indices].detach()
+        return x.to("cpu", torch.float64 if x.dtype == torch.float64 else torch.float32)
+
+    items = {key: host(batch[key]) for key in ("crop", "full", "crop_box", "image_size", "crop_roi", "full_roi")}
+    return items | {who: tuple(host(p) for p in predictions[who]) for who in ("teacher", "student")}
+
+
+def _cat(values: list) -> Any:
+    """Concatenate tensors, or tuples of tensors element by element, along the batch."""
+    if isinstance(values[0], tuple):
+        return tuple(torch.cat(parts) for parts in zip(*values))
+    return torch.cat(values)
+
+
+def _merged(groups: list[tuple[list[str], Items]]) -> list[tuple[list[str], Items]]:
+    """All groups as one (one :func:`draw_panels` call) when their views share one size."""
+    sizes = {(tuple(items["crop"].shape[-2:]), tuple(items["full"].shape[-2:])) for _, items in groups}
+    if len(groups) < 2 or len(sizes) > 1:
+        return groups
+    ids = [instance for group_ids, _ in groups for instance in group_ids]
+    return [(ids, {key: _cat([items[key] for _, items in groups]) for key in groups[0][1]})]
+
+
+def _draw(groups: list[tuple[list[str], Items]]) -> dict[str, np.ndarray]:
+    """``{id: panel}`` for the instances ``groups`` hold, in order."""
+    return {instance: panel for ids, items in _merged(groups) for instance, panel in zip(ids, draw_panels(**items))}
+
+
+def _write(panels: dict[str, np.ndarray], boards: list, folder: Path | None, step: int) -> None:
+    """Hand the panels to TensorBoard writers, or write them as ``folder/<id>.png``."""
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+    for instance, panel in panels.items():
+        for board in boards:
+            board.add_image(f"val_images/{instance}", panel, global_step=step, dataformats="HWC")
+        if folder is not None:
+            path = folder / f"{instance.replace('/', '_').replace(chr(92), '_')}.png"
+            if not cv2.imwrite(str(path), panel[..., ::-1]):
+                raise OSError(f"val_images: could not write {path}")
 
 
 # --- the callback ----------------------------------------------------------------------------
 
 
 def _gather_on_rank_zero(panels: dict[str, np.ndarray], trainer) -> dict[str, np.ndarray]:
-    """Every rank's panels merged on rank zero (others get ``{}``); as they are on one device."""
+    """Every rank's panels on rank zero, in rank order (the other ranks get ``{}``)."""
     if trainer.world_size == 1 or not (torch.distributed.is_available() and torch.distributed.is_initialized()):
         return panels
     gathered: list[Any] | None = [None] * trainer.world_size if trainer.global_rank == 0 else None
     torch.distributed.gather_object(panels, gathered, dst=0)
-    merged: dict[str, np.ndarray] = {}
-    for part in gathered or []:
-        merged.update(part)
-    return merged
+    return {instance: panel for part in gathered or [] for instance, panel in part.items()}
 
 
 class ValidationImages(Callback):
     """Log teacher vs student pictures of the first ``count`` validation instances.
+
+    As the batches go by, the validation step's predictions of the chosen instances are copied to
+    the CPU; at the validation's end each rank draws its own, rank zero gathers them and one
+    background thread encodes and writes them (file I/O off the training loop; the run waits for
+    the last pictures when it ends). ``bench/val_images.py`` measures what it adds to a validation.
 
     Args:
         count: how many instances (the first of the validation set, fixed across epochs); 0 turns
@@ -183,8 +244,11 @@ class ValidationImages(Callback):
         self._validations = 0
         self._ids: list[str] | None = None
         self._active = False
-        self._panels: dict[str, np.ndarray] = {}
+        self._groups: list[tuple[list[str], Items]] = []  # this validation's chosen instances, a batch a group
+        self._seen: set[str] = set()
         self._warned = False
+        self._writer: ThreadPoolExecutor | None = None
+        self._job: Future | None = None
 
     def _chosen_ids(self, trainer) -> list[str] | None:
         """The first ``count`` ids of the validation dataset, when it lists its instances (the
@@ -203,7 +267,7 @@ class ValidationImages(Callback):
             return
         self._active = self._validations % self.every_n_validations == 0
         self._validations += 1
-        self._panels = {}
+        self._groups, self._seen = [], set()
         if self._active and self._ids is None:
             self._ids = self._chosen_ids(trainer)
 
@@ -215,32 +279,49 @@ class ValidationImages(Callback):
                 rank_zero_warn("val_images: validation_step returned no {student, teacher} predictions: no images")
                 self._warned = True
             return
+        indices, ids = [], []
         for index, instance in enumerate(batch["id"]):
-            wanted = instance in self._ids if self._ids is not None else len(self._panels) < self.count
-            if wanted and instance not in self._panels:
-                self._panels[instance] = _instance_panel(batch, outputs, index)
+            wanted = instance in self._ids if self._ids is not None else len(self._seen) < self.count
+            if wanted and instance not in self._seen:
+                self._seen.add(instance)
+                indices.append(index)
+                ids.append(instance)
+        if indices:
+            self._groups.append((ids, _host_items(batch, outputs, indices)))
 
     def on_validation_epoch_end(self, trainer, pl_module) -> None:
         if not self._active:
             return
-        panels = _gather_on_rank_zero(self._panels, trainer)
-        self._panels = {}
+        panels = _gather_on_rank_zero(_draw(self._groups), trainer)
+        self._groups, self._seen = [], set()
         folder = trainer.log_dir  # on every rank: it broadcasts
         if not trainer.is_global_zero:
             return
         # without a list of the dataset's instances: the first each rank saw, rank zero's first
         order = self._ids if self._ids is not None else list(panels)[: self.count]
         panels = {instance: panels[instance] for instance in order if instance in panels}
-        boards = [logger for logger in trainer.loggers if isinstance(logger, TensorBoardLogger)]
-        if boards:
-            for logger in boards:
-                for instance, panel in panels.items():
-                    logger.experiment.add_image(f"val_images/{instance}", panel, global_step=trainer.global_step,
-                                                dataformats="HWC")
-            return
-        out = Path(folder or trainer.default_root_dir) / "val_images" / f"step_{trainer.global_step:06d}"
-        out.mkdir(parents=True, exist_ok=True)
-        for instance, panel in panels.items():
-            name = instance.replace("/", "_").replace("\\", "_")
-            if not cv2.imwrite(str(out / f"{name}.png"), panel[..., ::-1]):
-                raise OSError(f"val_images: could not write {out / name}.png")
+        boards = [logger.experiment for logger in trainer.loggers if isinstance(logger, TensorBoardLogger)]
+        out = None if boards else Path(folder or trainer.default_root_dir) / "val_images" / f"step_{trainer.global_step:06d}"
+        self._wait()  # one validation's pictures in flight at most
+        if self._writer is None:
+            self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="val_images")
+        self._job = self._writer.submit(_write, panels, boards, out, trainer.global_step)
+
+    def _wait(self) -> None:
+        """Block until the pictures in flight are written; their error, if any, is raised here."""
+        job, self._job = self._job, None
+        if job is not None:
+            job.result()
+
+    def teardown(self, trainer, pl_module, stage: str) -> None:
+        try:
+            self._wait()
+        finally:
+            if self._writer is not None:
+                self._writer.shutdown()
+                self._writer = None
+
+    def on_exception(self, trainer, pl_module, exception: BaseException) -> None:
+        # the pictures already drawn still land; a failure writing them must not hide the run's own error
+        with contextlib.suppress(Exception):
+            self.teardown(trainer, pl_module, "")

@@ -9,11 +9,16 @@ import cv2
 import numpy as np
 import pytest
 import torch
-import yaml
-
 from _paths import run_cli
 from _tiny_runs import make_run_folder, manifest_records
-from mirage_gsd.val_images import PANEL_GAP, ValidationImages, panel_shape, second_order_maps, validation_panel
+
+from mirage_gsd.val_images import (
+    PANEL_GAP,
+    ValidationImages,
+    draw_panels,
+    panel_shape,
+    second_order_maps,
+)
 
 SIZE = (42, 56)  # the tiny run's crop and full predictions
 # lr 0.05: after two steps the LoRA student visibly differs from its teacher (1e-4 moves it by < 1 colour level)
@@ -106,24 +111,33 @@ def test_a_tensorboard_run_logs_image_summaries(config, tmp_path):
 
 
 def test_teacher_and_student_share_the_colour_range():
-    rng = np.random.default_rng(0)
-    height, width = SIZE
-    roi = np.zeros(SIZE, bool)
-    roi[10:30, 12:40] = True
-    teacher = tuple(rng.normal(size=SIZE) for _ in range(2))
+    generator = torch.Generator().manual_seed(0)
+    roi = torch.zeros(1, 1, *SIZE)
+    roi[..., 10:30, 12:40] = 1
+    teacher = tuple(torch.randn(1, 1, *SIZE, generator=generator) for _ in range(2))
     student = (teacher[0], teacher[1] * 2.0)  # the crop view twice the teacher's
-    panel = validation_panel(rng.random((3, *SIZE)), rng.random((3, 60, 80)), np.array([8.0, 6.0, 48.0, 36.0]),
-                             np.array([80.0, 60.0]), roi, np.ones((60, 80), bool), teacher, student)
+    (panel,) = draw_panels(torch.rand(1, 3, *SIZE, generator=generator), torch.rand(1, 3, 60, 80, generator=generator),
+                           torch.tensor([[8.0, 6.0, 48.0, 36.0]]), torch.tensor([[80.0, 60.0]]), roi,
+                           torch.ones(1, 1, 60, 80), teacher, student)
     drawn = tiles(panel)
-    assert panel.shape == panel_shape(height, width)
+    assert panel.shape == panel_shape(*SIZE)
     assert np.array_equal(drawn[1, 1], drawn[1, 2])  # equal full-view predictions: equal tiles
     # one range for both: a range per map would draw x and 2x alike (the 2-98% stretch is scale-free)
     assert not np.array_equal(drawn[0, 1], drawn[0, 2])
     # L as the score sees it: a scale change of the prediction leaves L(QN(x)) unchanged
-    maps = torch.from_numpy(np.stack([teacher[1], student[1]])[:, None])
-    responses = second_order_maps(maps, torch.from_numpy(roi)[None, None])
+    responses = second_order_maps(torch.cat([teacher[1], student[1]]), roi)
     assert torch.allclose(responses[0], responses[1], atol=1e-9)
     assert np.array_equal(drawn[0, 3], drawn[0, 4])
+
+
+def test_a_flat_prediction_draws_dark_second_order_tiles():
+    roi = torch.zeros(1, 1, *SIZE)
+    roi[..., 5:35, 5:50] = 1
+    # QN gives zeros, L = 1e-6 everywhere: a colour range fitted to that would light every pixel up
+    flat = torch.full((1, 1, *SIZE), 2.0, dtype=torch.float64)
+    (panel,) = draw_panels(torch.rand(1, 3, *SIZE), torch.rand(1, 3, *SIZE), torch.tensor([[0.0, 0.0, 56.0, 42.0]]),
+                           torch.tensor([[56.0, 42.0]]), roi, roi, (flat, flat), (flat, flat))
+    assert tiles(panel)[:, 3:].max() < 20  # inferno's dark end
 
 
 def test_bad_options_are_refused():
@@ -138,10 +152,10 @@ def test_under_ddp_rank_zero_writes_the_first_instances_of_the_whole_validation_
 
     root = tmp_path / "ddp"
     done = run_module(["fit", "--config", str(config), "--trainer.strategy=ddp", "--trainer.devices=2",
-                       "--trainer.accelerator=cpu", f"--trainer.default_root_dir={root}", "--trainer.limit_train_batches=2",
-                       "--val_images.count=2"])
+                       "--trainer.accelerator=cpu", f"--trainer.default_root_dir={root}", "--trainer.limit_train_batches=1",
+                       "--trainer.num_sanity_val_steps=0", "--val_images.count=2"])
     assert done.returncode == 0, done.stderr[-3000:]
     # the sharded loader gives rank 0 instances 0 and 2, rank 1 instance 1: the second comes from rank 1
-    written = sorted(p.stem for p in (root / "val_images" / "step_000002").glob("*.png"))
+    written = sorted(p.stem for p in (root / "val_images" / "step_000001").glob("*.png"))
     assert written == sorted(val_ids(config)[:2])
     assert len(list(root.rglob("*.png"))) == 2
