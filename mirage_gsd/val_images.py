@@ -272,7 +272,7 @@ class ValidationImages(Callback):
             self._ids = self._chosen_ids(trainer)
 
     def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
-        if not self._active or dataloader_idx != 0 or not batch.get("id"):
+        if not self._active or dataloader_idx != 0 or not isinstance(batch, dict) or not batch.get("id"):
             return
         if not (isinstance(outputs, dict) and "student" in outputs and "teacher" in outputs):
             if not self._warned:
