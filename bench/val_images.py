@@ -4,12 +4,13 @@ On the tests' tiny run (tests/_tiny_runs.py: the shared fixture's scenes, a rand
 dpt_dinov2 with LoRA, 42x56 views, 3 validation instances in batches of 2) one Trainer validates
 with the callback off (``count=0``) and one with it on (``--count``, default 4: every validation
 instance is drawn, the worst case), alternating, ``--repeats`` times after one warm-up each. A
-pass is ``on_validation_start`` to ``on_validation_end``; the callback's PNG writing runs on its own
-thread after that, so it is timed apart (and the run waits for it at teardown). Prints, as medians:
+pass is ``on_validation_start`` to ``on_validation_end``; the callback draws and writes on its own
+thread after that, so that is timed apart (the run waits for it at teardown). Prints, as medians:
 - wall time of a pass without and with pictures, and their ratio;
-- CPU time of the loop's thread in a pass without and with, the writer thread's CPU time, and
-  (with - without + writer) / without: what the pictures cost in all, which other processes on a
-  shared machine disturb far less than wall time;
+- CPU time of the loop's thread in a pass without and with;
+- the cost itself, timed directly (a difference of two passes is as noisy as the cost on a shared
+  machine): CPU time inside the callback's hooks on the loop thread and on its drawing/writing
+  thread, as shares of a pass without pictures;
 - torch.get_num_threads().
 The drawing reuses the predictions the validation step made: what it adds grows with the number
 and size of the pictures, not with the model or the validation set.
@@ -66,15 +67,37 @@ def main() -> None:
             self.wall.append(time.perf_counter() - self._wall)
             self.cpu.append(time.thread_time() - self._cpu)
 
-    writer_cpu: list[float] = []
-    write = val_images._write
+    class TimedImages(val_images.ValidationImages):
+        """The callback with the loop-thread CPU time of its hooks added up, a pass an entry."""
 
-    def timed_write(*write_args) -> None:  # runs on the callback's writer thread: its own CPU clock
+        def __init__(self, count: int):
+            super().__init__(count=count)
+            self.cpu: list[float] = []
+
+        def on_validation_epoch_start(self, trainer, pl_module) -> None:
+            self.cpu.append(0.0)
+            self._timed(super().on_validation_epoch_start, trainer, pl_module)
+
+        def on_validation_batch_end(self, *hook_args, **hook_kwargs) -> None:
+            self._timed(super().on_validation_batch_end, *hook_args, **hook_kwargs)
+
+        def on_validation_epoch_end(self, trainer, pl_module) -> None:
+            self._timed(super().on_validation_epoch_end, trainer, pl_module)
+
+        def _timed(self, hook, *hook_args, **hook_kwargs) -> None:
+            start = time.thread_time()
+            hook(*hook_args, **hook_kwargs)
+            self.cpu[-1] += time.thread_time() - start
+
+    publish_cpu: list[float] = []
+    publish = val_images._publish
+
+    def timed_publish(*publish_args) -> None:  # runs on the callback's thread: its own CPU clock
         start = time.thread_time()
-        write(*write_args)
-        writer_cpu.append(time.thread_time() - start)
+        publish(*publish_args)
+        publish_cpu.append(time.thread_time() - start)
 
-    val_images._write = timed_write
+    val_images._publish = timed_publish
     install_noise_filters()
     warnings.filterwarnings("ignore")
     with tempfile.TemporaryDirectory() as folder:
@@ -83,10 +106,11 @@ def main() -> None:
         model = GSDModule(**config["model"])
         datamodule = MirageDataModule(**config["data"])
         timers = {"off": PassTimer(), "on": PassTimer()}
+        images = {"off": TimedImages(0), "on": TimedImages(args.count)}
         trainers = {
             name: Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
                           enable_model_summary=False, default_root_dir=str(Path(folder) / name),
-                          callbacks=[val_images.ValidationImages(count=args.count if name == "on" else 0), timers[name]])
+                          callbacks=[images[name], timers[name]])
             for name in ("off", "on")
         }
         for _ in range(args.repeats + 1):  # alternating, so a load change on the machine hits both alike
@@ -104,12 +128,14 @@ def main() -> None:
           f"medians of {args.repeats} passes")
     off, on = median(timers["off"].wall), median(timers["on"].wall)
     print(f"wall, validation pass:     without pictures {off * 1e3:7.1f} ms, with {on * 1e3:7.1f} ms, ratio {on / off:.3f}")
-    off, on, writer = median(timers["off"].cpu), median(timers["on"].cpu), median(writer_cpu)
-    print(f"CPU, loop thread per pass: without pictures {off * 1e3:7.1f} ms, with {on * 1e3:7.1f} ms; "
-          f"PNG writer thread {writer * 1e3:.1f} ms")
-    print(f"cost of the pictures: (with - without + writer) / without = {100 * (on - off + writer) / off:.1f}% "
-          f"(loop thread alone: {100 * (on - off) / off:+.1f}%)")
-
+    off, on, writer = median(timers["off"].cpu), median(timers["on"].cpu), median(publish_cpu)
+    hooks = median(images["on"].cpu)
+    print(f"CPU, loop thread per pass: without pictures {off * 1e3:7.1f} ms, with {on * 1e3:7.1f} ms "
+          f"(difference {100 * (on - off) / off:+.1f}%: noise of the same order on a shared machine)")
+    print(f"CPU of the pictures per pass: callback hooks on the loop thread {hooks * 1e3:.1f} ms, "
+          f"drawing + PNG writing on its thread {writer * 1e3:.1f} ms")
+    print(f"cost of the pictures: loop thread {100 * hooks / off:.1f}% of a pass, "
+          f"with its own thread {100 * (hooks + writer) / off:.1f}%")
 
 if __name__ == "__main__":
     main()

@@ -7,8 +7,8 @@ validation set (the same ones every epoch) and, at every ``every_n_validations``
 (:func:`draw_panels`): no extra forward pass. The panels go to TensorBoard when a logger is a
 ``TensorBoardLogger`` (tag ``val_images/<id>``, at the global step), otherwise to PNG files
 ``<log dir>/val_images/step_<global step>/<id>.png``, beside ``metrics.csv`` for a CSVLogger and
-under ``default_root_dir`` without a logger. Under DDP each rank draws the chosen instances it
-scored and rank zero gathers them; one background thread encodes and writes.
+under ``default_root_dir`` without a logger. Under DDP rank zero gathers the chosen instances
+from the ranks that scored them; one background thread draws and writes.
 
 Drawing is torch/numpy/OpenCV (no matplotlib): it runs inside the training loop.
 """
@@ -209,25 +209,33 @@ def _write(panels: dict[str, np.ndarray], boards: list, folder: Path | None, ste
                 raise OSError(f"val_images: could not write {path}")
 
 
+def _publish(groups: list[tuple[list[str], Items]], ids: list[str] | None, count: int, boards: list,
+             folder: Path | None, step: int) -> None:
+    """Draw ``groups`` and write the panels of ``ids`` (``None``: the first ``count`` drawn)."""
+    panels = _draw(groups)
+    order = ids if ids is not None else list(panels)[:count]
+    _write({instance: panels[instance] for instance in order if instance in panels}, boards, folder, step)
+
+
 # --- the callback ----------------------------------------------------------------------------
 
 
-def _gather_on_rank_zero(panels: dict[str, np.ndarray], trainer) -> dict[str, np.ndarray]:
-    """Every rank's panels on rank zero, in rank order (the other ranks get ``{}``)."""
+def _gather_on_rank_zero(groups: list, trainer) -> list:
+    """Every rank's list joined on rank zero, in rank order (the other ranks get ``[]``)."""
     if trainer.world_size == 1 or not (torch.distributed.is_available() and torch.distributed.is_initialized()):
-        return panels
+        return groups
     gathered: list[Any] | None = [None] * trainer.world_size if trainer.global_rank == 0 else None
-    torch.distributed.gather_object(panels, gathered, dst=0)
-    return {instance: panel for part in gathered or [] for instance, panel in part.items()}
+    torch.distributed.gather_object(groups, gathered, dst=0)
+    return [group for part in gathered or [] for group in part]
 
 
 class ValidationImages(Callback):
     """Log teacher vs student pictures of the first ``count`` validation instances.
 
     As the batches go by, the validation step's predictions of the chosen instances are copied to
-    the CPU; at the validation's end each rank draws its own, rank zero gathers them and one
-    background thread encodes and writes them (file I/O off the training loop; the run waits for
-    the last pictures when it ends). ``bench/val_images.py`` measures what it adds to a validation.
+    the CPU; at the validation's end rank zero gathers them and one background thread draws and
+    writes the pictures, off the training loop (the run waits for the last ones when it ends).
+    ``bench/val_images.py`` measures what they cost.
 
     Args:
         count: how many instances (the first of the validation set, fixed across epochs); 0 turns
@@ -292,26 +300,29 @@ class ValidationImages(Callback):
     def on_validation_epoch_end(self, trainer, pl_module) -> None:
         if not self._active:
             return
-        panels = _gather_on_rank_zero(_draw(self._groups), trainer)
+        groups = _gather_on_rank_zero(self._groups, trainer)
         self._groups, self._seen = [], set()
         folder = trainer.log_dir  # on every rank: it broadcasts
         if not trainer.is_global_zero:
             return
-        # without a list of the dataset's instances: the first each rank saw, rank zero's first
-        order = self._ids if self._ids is not None else list(panels)[: self.count]
-        panels = {instance: panels[instance] for instance in order if instance in panels}
         boards = [logger.experiment for logger in trainer.loggers if isinstance(logger, TensorBoardLogger)]
         out = None if boards else Path(folder or trainer.default_root_dir) / "val_images" / f"step_{trainer.global_step:06d}"
         self._wait()  # one validation's pictures in flight at most
         if self._writer is None:
             self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="val_images")
-        self._job = self._writer.submit(_write, panels, boards, out, trainer.global_step)
+        # without a list of the dataset's instances: the first each rank saw, rank zero's first
+        self._job = self._writer.submit(_publish, groups, self._ids, self.count, boards, out, trainer.global_step)
 
     def _wait(self) -> None:
-        """Block until the pictures in flight are written; their error, if any, is raised here."""
+        """Block until the pictures in flight are written. A folder or disk that refuses them is a
+        warning (the pictures are a view of training, not its result); any other error is raised."""
         job, self._job = self._job, None
-        if job is not None:
+        if job is None:
+            return
+        try:
             job.result()
+        except OSError as error:
+            rank_zero_warn(f"val_images: pictures not written: {error}")
 
     def teardown(self, trainer, pl_module, stage: str) -> None:
         try:

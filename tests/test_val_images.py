@@ -91,6 +91,15 @@ def test_under_bf16_autocast_a_csv_run_writes_pngs_beside_metrics_csv(config, tm
         assert all(tile.std() > 1 for tile in tiles(panel).reshape(-1, *SIZE, 3))
 
 
+def test_a_folder_that_refuses_the_pictures_is_a_warning_not_a_failed_run(config, tmp_path):
+    root = tmp_path / "refused"
+    root.mkdir()
+    (root / "val_images").write_text("a file where the folder would go")
+    with pytest.warns(UserWarning, match="val_images: pictures not written"):
+        fit(config, root)
+    assert (root / "checkpoints" / "final.ckpt").is_file()
+
+
 def test_a_tensorboard_run_logs_image_summaries(config, tmp_path):
     pytest.importorskip("tensorboard")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
