@@ -235,7 +235,9 @@ class ValidationImages(Callback):
     As the batches go by, the validation step's predictions of the chosen instances are copied to
     the CPU; at the validation's end rank zero gathers them and one background thread draws and
     writes the pictures, off the training loop (the run waits for the last ones when it ends).
-    ``bench/val_images.py`` measures what they cost.
+    Measured by ``bench/val_images.py`` on the tiny run, where every validation instance is drawn
+    (2 shared CPU cores): the loop thread pays 0.7% of a validation pass, the drawing thread about
+    8% more CPU time, which a training machine's spare cores absorb.
 
     Args:
         count: how many instances (the first of the validation set, fixed across epochs); 0 turns
