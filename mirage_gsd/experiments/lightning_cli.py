@@ -34,6 +34,7 @@ from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.losses import GSDLoss
 from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.gsd.val_images import ValidationImages
 from mirage_gsd.inference.predict import PredictionWriter, check_output_folder
 from mirage_gsd.io import (
     check_writable_folder,
@@ -245,6 +246,8 @@ class MirageCLI(LightningCLI):
         parser.add_argument("--overwrite_run", type=bool, default=False,
                             help="fit: replace the finished run in trainer.default_root_dir (its checkpoints/*.ckpt); "
                                  "without it a second fit into a folder holding checkpoints/final.ckpt is refused")
+        # teacher vs student pictures of the first validation instances; --val_images.count=0 turns them off
+        parser.add_lightning_class_args(ValidationImages, "val_images")
         parser.set_defaults(
             {
                 "checkpoint.monitor": "val/student/dcs",
