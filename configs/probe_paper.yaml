@@ -1,6 +1,7 @@
 # The paper's Table 1 probe on 3D-Mirage: every Table 1 model a built-in plugin loads by hub id,
 # and saved-prediction rows for the ones no built-in adapter loads.
-#   python -m mirage_gsd instances --root /data/3d-mirage
+#   python -m mirage_gsd data 3d-mirage --out /data/3d-mirage
+#   python -m mirage_gsd instances --root /data/3d-mirage --val-share 0.05
 #   python -m mirage_gsd probe --manifest /data/3d-mirage/instances.jsonl --models configs/probe_paper.yaml \
 #       --size 480 640 --device cuda --out probe/paper
 # Both views are rendered at 640x480 (--size 480 640, the paper's processing size); each model then

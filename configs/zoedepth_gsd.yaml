@@ -56,7 +56,7 @@ model:
 data:
   root: /data/3d-mirage
   manifest: /data/3d-mirage/instances.jsonl
-  negatives: [/data/PennFudanPed/PNGImages, /data/CamVid/701_StillsRaw_full]
+  negatives: [/data/negatives]   # `python -m mirage_gsd data negatives --out /data/negatives` (pennfudan/, camvid/)
   batch_size: 8
   num_workers: 4
   full_size: [480, 640]
