@@ -285,6 +285,14 @@ def read_checkpoint(path: PathLike, option: str | None = None, trust: bool | Non
     return checkpoint
 
 
+def image_tensor(image: np.ndarray):
+    """(H, W, C) image -> (C, H, W) float32 tensor: the one image-to-tensor conversion
+    (:func:`kornia.utils.image_to_tensor` on a contiguous float32 copy)."""
+    from kornia.utils import image_to_tensor
+
+    return image_to_tensor(np.ascontiguousarray(image, dtype=np.float32), keepdim=True)
+
+
 def file_digest(path: PathLike) -> str:
     """``sha256:<hex>`` of a file's bytes: what a result file records of the checkpoint it scored."""
     import hashlib

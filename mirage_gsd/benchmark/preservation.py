@@ -46,7 +46,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
-from mirage_gsd.io import IMAGE_SUFFIXES, load_image, load_map, load_mask
+from mirage_gsd.io import IMAGE_SUFFIXES, image_tensor, load_image, load_map, load_mask
 from mirage_gsd.metrics.depth import DepthMetrics
 
 __all__ = [
@@ -83,7 +83,7 @@ def _check_output(output: str) -> None:
 
 
 def _image_tensor(path: Path) -> Tensor:
-    return torch.from_numpy(load_image(path)).permute(2, 0, 1).contiguous()
+    return image_tensor(load_image(path))
 
 
 def _prediction_map(prediction: Tensor, size: tuple[int, int], device: torch.device) -> Tensor:

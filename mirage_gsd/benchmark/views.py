@@ -7,7 +7,8 @@ paper's 640x480 processing). Images are resized with ``cv2.INTER_AREA`` when bot
 the target size (``Scene.roi_mask``'s int32-truncation + ``cv2.fillPoly`` rule); ground-truth depth
 is resampled bilinearly (:func:`resize_depth`), which keeps a plane a plane (nearest neighbour left
 a staircase that scored DCS 94 on the ground truth itself; OpenCV's INTER_AREA steps at
-non-integer scales). Crop boxes are rounded to pixels by one rule (:func:`pixel_box`).
+non-integer scales). The resize and crop-box rules are :mod:`mirage_gsd.pixels`', shared with the
+world's renders.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import numpy as np
 import torch
 
 from mirage_gsd.benchmark.annotations import Scene
-from mirage_gsd.io import load_map
+from mirage_gsd.io import image_tensor, load_map
+from mirage_gsd.pixels import pixel_box, resize_depth, resize_image
 
 # Mirage World keeps depth/<image folder>/<key>.npy beside its image folders; a flat depth/<key>.npy also works
 DEFAULT_DEPTH_PATTERNS = ("{image_dir}/../depth/{folder}/{stem}.npy", "{image_dir}/../depth/{stem}.npy")
@@ -30,7 +32,7 @@ MASK_KEYS = ("full_roi", "crop_roi")
 INSTANCE_KEYS = ("full_instances", "crop_instances")
 DEPTH_KEYS = ("full_depth", "crop_depth")
 
-__all__ = ["DepthPattern", "ViewRenderer", "pixel_box", "resize_depth", "resize_image", "surface_masks"]
+__all__ = ["DepthPattern", "ViewRenderer", "image_tensor", "pixel_box", "resize_depth", "resize_image", "surface_masks"]
 
 
 # --------------------------------------------------------------------------------------------- depth
@@ -80,19 +82,6 @@ def surface_masks(scene: Scene, crop_box: Sequence[float] | None = None, size: t
     return scene.surface_masks(crop_box, size)
 
 
-def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(H, W, C) or (H, W) -> ``size`` = (h, w): INTER_AREA when both sides shrink, INTER_LINEAR otherwise."""
-    h, w = size
-    shrinks = h <= image.shape[0] and w <= image.shape[1]
-    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrinks else cv2.INTER_LINEAR)
-
-
-def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(H, W) -> (h, w) bilinearly at pixel centres: exact on planes, so a flat surface stays flat."""
-    h, w = size
-    return cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)
-
-
 def mirror_box(crop_box: Sequence[float], width: float) -> list[float]:
     """``[x1, y1, x2, y2]`` of the same region in the horizontally flipped image."""
     x1, y1, x2, y2 = crop_box
@@ -124,23 +113,6 @@ def color_jitter(views: list[np.ndarray], factors: Sequence[float]) -> list[np.n
         view += gray
         np.clip(view, 0.0, 1.0, out=view)
     return views
-
-
-def pixel_box(crop_box: Sequence[float], width: int, height: int, where: str) -> list[int]:
-    """The crop box rule every view follows: ``[x1, y1, x2, y2]`` rounded to whole pixels, inside the
-    ``width`` x ``height`` image, or a ``ValueError`` naming ``where``."""
-    x1, y1, x2, y2 = (int(round(float(v))) for v in crop_box)
-    if not (0 <= x1 < x2 <= width and 0 <= y1 < y2 <= height):
-        raise ValueError(f"{where}: crop_box {list(crop_box)} does not fit inside the {width}x{height} image")
-    return [x1, y1, x2, y2]
-
-
-def image_tensor(image: np.ndarray) -> torch.Tensor:
-    """(H, W, C) float image -> (C, H, W) float32 tensor: the one image-to-tensor conversion
-    (:func:`kornia.utils.image_to_tensor` on a contiguous float32 copy)."""
-    from kornia.utils import image_to_tensor
-
-    return image_to_tensor(np.ascontiguousarray(image, dtype=np.float32), keepdim=True)
 
 
 def plane_tensor(plane: np.ndarray) -> torch.Tensor:

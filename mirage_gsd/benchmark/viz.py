@@ -28,6 +28,7 @@ from matplotlib.patches import Patch, Rectangle
 
 from mirage_gsd import geometry as G
 from mirage_gsd.console import SCALE, SCALE_SUFFIX
+from mirage_gsd.pixels import pixel_box
 
 MODEL_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 MASK_COLOURS = {
@@ -192,9 +193,7 @@ def plot_instance_panels(
         raise ValueError(f"plot_instance_panels: image must be (H, W, 3), got {image.shape}")
     height, width = image.shape[:2]
     full_roi = _roi_mask(roi, height, width)
-    x1, y1, x2, y2 = (int(round(float(v))) for v in crop_box)
-    if not (0 <= x1 < x2 <= width and 0 <= y1 < y2 <= height):
-        raise ValueError(f"plot_instance_panels: crop box {list(crop_box)} is outside the {width}x{height} image")
+    x1, y1, x2, y2 = pixel_box(crop_box, width, height, "plot_instance_panels")
     views = {
         "full": (image, full_roi, teacher_full, student_full),
         "crop": (image[y1:y2, x1:x2], full_roi[y1:y2, x1:x2], teacher_crop, student_crop),

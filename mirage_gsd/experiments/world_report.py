@@ -44,7 +44,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from mirage_gsd import geometry as G
 from mirage_gsd.benchmark.annotations import load_scene
 from mirage_gsd.benchmark.split import split_scenes
-from mirage_gsd.io import load_image
+from mirage_gsd.io import image_tensor, load_image
 from mirage_gsd.metrics.depth import align_least_squares, apply_scale_shift, depth_metrics
 from mirage_gsd.metrics.functional import aggregate_dcs_ccs, instance_dcs_ccs
 from mirage_gsd.world.views import crop_view, disparity_view
@@ -68,7 +68,7 @@ def held_out_scene_keys(world: Path, split_seed: int = 1337) -> list[str]:
 def _image_view(path: Path, size: tuple[int, int] | None) -> torch.Tensor:
     image = load_image(path)
     image = image if size is None else crop_view(image, None, size)
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)
+    return image_tensor(image)
 
 
 def _mask_view(mask: np.ndarray, size: tuple[int, int] | None) -> torch.Tensor:

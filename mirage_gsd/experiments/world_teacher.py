@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from mirage_gsd.benchmark.split import split_scenes
-from mirage_gsd.io import load_image
+from mirage_gsd.io import image_tensor, load_image
 from mirage_gsd.registry import create_backbone
 from mirage_gsd.threads import aten_convolutions
 from mirage_gsd.world.views import crop_view, disparity
@@ -103,7 +103,7 @@ class ZoomedViews:
         target = crop_view(disp, box, self.view_size)
         if rng.random() < 0.5:
             view, target = view[:, ::-1], target[:, ::-1]
-        return (torch.from_numpy(np.ascontiguousarray(view.transpose(2, 0, 1))),
+        return (image_tensor(view),
                 torch.from_numpy(np.ascontiguousarray(target))[None])
 
     def batch(self, indices: list[int], rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:

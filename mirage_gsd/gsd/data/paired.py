@@ -36,6 +36,7 @@ from mirage_gsd.benchmark.views import DepthPattern, mirror_box
 from mirage_gsd.gsd.data.datasets import TrainDataset, collate_views
 from mirage_gsd.gsd.data.skips import load_or_replace
 from mirage_gsd.io import load_image, load_mask
+from mirage_gsd.pixels import pixel_box
 
 OBJECT_KEYS = ("full_objects", "crop_objects")
 # Mirage World's layout: scenes/<key>.png beside twins/<key>.png and masks/{scenes,twins}/<key>.png
@@ -106,7 +107,7 @@ class PairedTrainDataset(Dataset):
         painting = illusions._item(index)  # no per-item replacement: the pair is replaced as a whole
         epoch = illusions.epoch.get()
         item_id = f"{scene.key}_e{epoch}_{crop}"
-        box = [int(round(float(v))) for v in illusions.crop_boxes(scene, epoch)[crop]]
+        box = pixel_box(illusions.crop_boxes(scene, epoch)[crop], scene.width, scene.height, item_id)
         twin_path = self.twin_for(scene.image_path)
         if twin_path is None:
             raise ValueError(f"{scene.image_path}: no twin image found (patterns {self.twin_for})")

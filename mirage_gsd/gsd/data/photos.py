@@ -6,11 +6,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from mirage_gsd.io import ImageDecodeError, load_photo, photo_size, resolve_images
+from mirage_gsd.io import ImageDecodeError, image_tensor, load_photo, photo_size, resolve_images
 
 
 class ImageFolderDataset(Dataset):
@@ -51,7 +50,7 @@ class ImageFolderDataset(Dataset):
             photo = load_photo(self.root / relative)
         except ImageDecodeError as err:
             return {**item, "image": None, "error": err.reason}
-        return {**item, "image": torch.from_numpy(np.ascontiguousarray(photo.transpose(2, 0, 1)))}
+        return {**item, "image": image_tensor(photo)}
 
 
 class SizeBatchSampler(Sampler[list[int]]):
