@@ -66,7 +66,11 @@ def aten_convolutions(function):
 
         if torch.cuda.is_available():
             return function(*args, **kwargs)
-        with torch.backends.mkldnn.flags(enabled=False):
+        # the one switch by hand: torch.backends.mkldnn.flags() also resets TF32 and warns about it on CPU builds
+        saved, torch.backends.mkldnn.enabled = torch.backends.mkldnn.enabled, False
+        try:
             return function(*args, **kwargs)
+        finally:
+            torch.backends.mkldnn.enabled = saved
 
     return wrapper

@@ -98,3 +98,20 @@ class InterruptAfterStep(Callback):
     def on_train_batch_end(self, trainer, *args) -> None:
         if trainer.global_step == self.step:
             raise KeyboardInterrupt
+
+
+def one_line_error(args: list[str], capsys) -> str:
+    """``python -m mirage_gsd ARGS`` in-process, expected to fail as a user error: exit 2, no
+    traceback, exactly one ``error:`` line on stderr, which is returned."""
+    import pytest
+
+    from mirage_gsd.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(args)
+    assert stop.value.code == 2, args
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    errors = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, err[-2000:]
+    return errors[0]

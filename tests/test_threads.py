@@ -53,3 +53,26 @@ def test_metric_classes_and_functionals_share_one_pair():
     # the classes' module names the functionals it aggregates with: one implementation, two doors
     assert mirage.dcs_ccs is functional.dcs_ccs and mirage.instance_dcs_ccs is functional.instance_dcs_ccs
     assert not hasattr(functional, "DCSCCS")  # the functional half never loads torchmetrics
+
+
+def test_aten_convolutions_switches_onednn_off_inside_only():
+    """The world runs turn oneDNN off for their own duration; the process keeps its setting after,
+    also when the run fails (it leaked into later code when it was a process-wide switch)."""
+    import torch
+
+    from mirage_gsd.threads import aten_convolutions
+
+    seen = []
+
+    @aten_convolutions
+    def run(fail: bool):
+        seen.append(torch.backends.mkldnn.enabled)
+        if fail:
+            raise RuntimeError("inside")
+
+    before = torch.backends.mkldnn.enabled
+    run(False)
+    with pytest.raises(RuntimeError):
+        run(True)
+    inside = before if torch.cuda.is_available() else False  # on a GPU machine the switch is left alone
+    assert seen == [inside, inside] and torch.backends.mkldnn.enabled == before

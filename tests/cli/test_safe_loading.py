@@ -16,7 +16,7 @@ from mirage_gsd.gsd.module import GSDModule
 from mirage_gsd.io import TRUST_ENV, UnsafeCheckpoint, read_checkpoint
 
 from _paths import save_trained_checkpoint
-from _tiny_runs import make_run_folder
+from _tiny_runs import make_run_folder, one_line_error
 
 
 class _Payload:
@@ -47,17 +47,6 @@ def no_trust(monkeypatch):
     monkeypatch.delenv("MIRAGE_VERBOSE")
 
 
-def _refused(args: list[str], capsys) -> str:
-    with pytest.raises(SystemExit) as stop:
-        main(args)
-    assert stop.value.code == 2, args
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    errors = [line for line in err.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, err[-2000:]
-    return errors[0]
-
-
 def _commands(root, config, hostile) -> dict[str, list[str]]:
     models = root / "models.yaml"
     models.write_text(yaml.safe_dump([{"name": "shared", "kind": "checkpoint", "path": str(hostile)}]))
@@ -77,7 +66,7 @@ def _commands(root, config, hostile) -> dict[str, list[str]]:
 @pytest.mark.parametrize("command", ["export", "fit", "validate", "test", "predict", "probe"])
 def test_a_hostile_checkpoint_is_refused_in_one_line_and_never_runs(folder, capsys, command):
     root, config, hostile, marker = folder
-    line = _refused(_commands(root, config, hostile)[command], capsys)
+    line = one_line_error(_commands(root, config, hostile)[command], capsys)
     assert not marker.exists(), f"{command} ran the checkpoint's code"
     assert "evil.ckpt" in line and "posix.system" in line and "--trust-checkpoint" in line, line
 
@@ -97,7 +86,7 @@ def test_lightning_restore_is_weights_only_too(folder, capsys, monkeypatch):
 
     root, config, hostile, marker = folder
     monkeypatch.setattr(lightning_cli, "read_checkpoint", lambda *args, **kwargs: {"state_dict": {}})
-    line = _refused(["test", "--config", str(config), f"--ckpt_path={hostile}"], capsys)
+    line = one_line_error(["test", "--config", str(config), f"--ckpt_path={hostile}"], capsys)
     assert not marker.exists()
     assert "ckpt_path" in line and "evil.ckpt" in line and "posix.system" in line, line
 

@@ -9,7 +9,7 @@ import yaml
 
 from mirage_gsd.cli import main
 
-from _tiny_runs import make_run_folder
+from _tiny_runs import make_run_folder, one_line_error
 
 FIT = ["--trainer.fast_dev_run=true"]
 
@@ -23,17 +23,6 @@ def folder(tmp_path_factory):
     (root / "garbage.ckpt").write_bytes(b"\x80\x02 this is no checkpoint" * 20)
     (root / "text.ckpt").write_text("not a checkpoint either\n")
     return root, config
-
-
-def _one_line_error(args: list[str], capsys) -> str:
-    with pytest.raises(SystemExit) as stop:
-        main(args)
-    assert stop.value.code == 2, args
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    errors = [line for line in err.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, err[-2000:]
-    return errors[0]
 
 
 CASES = {
@@ -58,7 +47,7 @@ def test_lightning_commands_fail_in_one_line(folder, capsys, case):
     root, config = folder
     args, expected = CASES[case]
     args = [args[0], "--config", str(config), *(a.format(root=root) for a in args[1:])]
-    line = _one_line_error(args, capsys)
+    line = one_line_error(args, capsys)
     for text in expected:
         assert text in line, (case, line)
 
@@ -66,7 +55,7 @@ def test_lightning_commands_fail_in_one_line(folder, capsys, case):
 @pytest.mark.parametrize("name", ["garbage.ckpt", "text.ckpt"])
 def test_export_and_probe_name_a_garbage_checkpoint(folder, capsys, name):
     root, config = folder
-    line = _one_line_error(["export", "--ckpt", str(root / name), "--out", str(root / "export")], capsys)
+    line = one_line_error(["export", "--ckpt", str(root / name), "--out", str(root / "export")], capsys)
     assert name in line and "checkpoint" in line
     models = root / "models.yaml"
     models.write_text(yaml.safe_dump([{"name": "student", "kind": "checkpoint", "path": str(root / name)}]))
