@@ -179,3 +179,13 @@ def test_evaluation_runs_under_no_grad_not_inference_mode(folder):
     root, config = folder
     cli = MirageCLI(GSDModule, MirageDataModule, args=["--config", str(config)], run=False)
     assert cli.trainer.test_loop.inference_mode is False and cli.trainer.predict_loop.inference_mode is False
+
+
+@pytest.mark.parametrize("command", ["score", "export"])
+def test_verbose_shows_the_traceback_of_score_and_export(tmp_path, monkeypatch, command):
+    monkeypatch.setenv("MIRAGE_VERBOSE", "")  # recorded, so the "1" that --verbose sets is undone after the test
+    monkeypatch.delenv("MIRAGE_VERBOSE")
+    args = {"score": ["score", "--manifest", str(FIXTURE_ROOT / "instances.jsonl"), "--predictions", str(tmp_path / "no")],
+            "export": ["export", "--ckpt_path", str(tmp_path / "no.ckpt"), "--out", str(tmp_path / "out")]}[command]
+    with pytest.raises((OSError, ValueError)):  # the exception itself, not a one-line exit
+        main(["--verbose", *args])
