@@ -4,8 +4,10 @@
 it adds the world's ground-truth report (:mod:`mirage_gsd.experiments.world_report`), selectivity with a 95%
 bootstrap interval over held-out scenes (the report's, :func:`study_selectivity`) and
 :func:`border_band_share`, the part of ``t`` (hence of DCS) that lies on the ROI's border band, for
-teacher, student and the ground truth (the flat ground the paint lies on); and the world report's
-DCS/CCS reference rows (a tilted plane, the ground truth, the ground truth with each ROI's plane).
+teacher, student and the ground truth (the flat ground the paint lies on); the world report's
+DCS/CCS reference rows (a tilted plane, the ground truth, the ground truth with each ROI's plane);
+and :func:`feature_gap_rows`, the painting-vs-twin feature gap of teacher and student at the
+backbone's probe features (:mod:`mirage_gsd.gsd.selective`), the selectivity diagnosis's number.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import torch
 from lightning.pytorch import Callback
 
 from mirage_gsd import geometry as G
+from mirage_gsd.gsd.selective import FeatureTap, feature_gap_stats
 from mirage_gsd.metrics.functional import MIN_ROI_PIXELS, TOP_SHARE, aggregate_dcs_ccs, instance_dcs_ccs
 
 BAND_PX = 2  # the ROI's border band: pixels within 2 px of the ROI's edge
@@ -65,6 +68,37 @@ def study_selectivity(world: dict, draws: int) -> dict:
     return {"paint_drop_pct": sel["paint_energy_drop_pct"], "twin_drop_pct": sel["twin_energy_drop_pct"],
             "selectivity_pp": sel["selectivity_pp"], "selectivity_ci95": sel["ci95"]["selectivity_pp"],
             "scenes": world["teacher"]["n"], "draws": draws}
+
+
+@torch.no_grad()
+def feature_gap_rows(module, data: dict, batch_size: int = 16) -> dict | None:
+    """Painting-vs-twin feature gap on :func:`~mirage_gsd.experiments.world_report.load_world_test_set` data.
+
+    Returns ``{"teacher": {...}, "student": {...}, "kept": gap_S / gap_T}`` with each network's mean
+    ``gap`` and ``relative`` gap over the pairs (:func:`mirage_gsd.gsd.selective.feature_gap_stats`),
+    or ``None`` where the backbone names no probe features."""
+    named = module.student.probe_features()
+    if named is None:
+        return None
+    tap = FeatureTap(named[0])
+    values = {who: {"gap": [], "relative": []} for who in ("teacher", "student")}
+    try:
+        for start in range(0, len(data["paint"]), batch_size):
+            roi = data["roi"][start : start + batch_size]
+            for who, net in (("teacher", module.teacher), ("student", module.student)):
+                features = {}
+                for view in ("paint", "twin"):
+                    with tap.capturing(view):
+                        net(data[view][start : start + batch_size])
+                    features[view] = tap.take(view)
+                stats = feature_gap_stats(features["paint"], features["twin"], roi)
+                for key in ("gap", "relative"):
+                    values[who][key].append(stats[key][stats["valid"]])
+    finally:
+        tap.remove()
+    rows = {who: {key: float(torch.cat(v).mean()) for key, v in keys.items()} for who, keys in values.items()}
+    rows["kept"] = rows["student"]["gap"] / max(rows["teacher"]["gap"], 1e-12)
+    return rows
 
 
 # --- the per-variant report (a test-loop callback) ---------------------------------------------
@@ -130,6 +164,7 @@ class StudyReport(Callback):
         # ROI's plane: the flat answer), as the demo prints them, with 95% intervals over scenes
         rows, scenes = instance_rows(trainer.datamodule.test_dataloader(), {})
         report["reference_rows"] = dcs_rows(rows, scenes, BOOTSTRAP_DRAWS)
+        report["feature_gap"] = feature_gap_rows(pl_module, data, self.batch_size)
         folder = Path(self.out or trainer.log_dir or trainer.default_root_dir)
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "study_test.json").write_text(json.dumps(report, indent=1))

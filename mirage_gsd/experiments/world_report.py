@@ -47,6 +47,7 @@ from mirage_gsd.benchmark.split import split_scenes
 from mirage_gsd.io import load_image
 from mirage_gsd.metrics.depth import align_least_squares, apply_scale_shift, depth_metrics
 from mirage_gsd.metrics.functional import aggregate_dcs_ccs, instance_dcs_ccs
+from mirage_gsd.metrics.selectivity import roi_energy
 from mirage_gsd.world.views import crop_view, disparity_view
 
 WORLD_KEYS = ("roi_energy", "flat_energy", "twin_energy", "flat_ratio", "roi_gt_absrel", "real_absrel")
@@ -119,19 +120,6 @@ def load_world_test_set(world: Path, keys: list[str] | None = None, size: tuple[
     stacked["twin_depth"] = 1.0 / stacked["twin_disparity"]
     stacked["keys"] = keys
     return stacked
-
-
-def roi_energy(prediction: torch.Tensor, roi: torch.Tensor) -> torch.Tensor:
-    """Second-order energy inside ``roi`` of a background-normalized prediction: (B, 1, H, W) -> (B,)."""
-    background = G.background_mask(roi, 4)
-    flat = prediction.flatten(1)
-    keep = background.flatten(1)
-    # background median and mean absolute deviation, batched with masked entries pushed aside
-    values = torch.where(keep, flat, torch.full_like(flat, float("nan")))
-    median = values.nanmedian(dim=1).values
-    mad = (values - median[:, None]).abs().nanmean(dim=1).clamp_min(1e-6)
-    z = (prediction - median.view(-1, 1, 1, 1)) / mad.view(-1, 1, 1, 1)
-    return G.masked_mean(G.second_order(z), roi)
 
 
 def erode(mask: torch.Tensor, px: int) -> torch.Tensor:

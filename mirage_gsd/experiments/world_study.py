@@ -45,7 +45,31 @@ def load_study(path: Path) -> dict:
     names = [v["name"] for v in study["variants"]]
     if len(set(names)) != len(names):
         raise ValueError(f"{path}: variant names repeat: {names}")
+    check_val_every(study, study["max_steps"], path)
     return study
+
+
+def check_val_every(study: dict, max_steps: int, where: object = "study") -> None:
+    """A study's ``val_every`` (validation every N optimizer steps, across epochs) must divide its step
+    budget: steps after the last validation are trained but never scored (no checkpoint can hold them)."""
+    every = study.get("val_every")
+    if every is not None and (int(every) <= 0 or max_steps % int(every)):
+        raise ValueError(f"{where}: val_every {every} must be a positive divisor of max_steps {max_steps}, "
+                         "or the steps after the last validation are trained and never scored")
+
+
+def budget_args(study: dict, max_steps: int) -> list[str]:
+    """The trainer's step budget for a variant, with validation every ``val_every`` steps when the study sets it.
+
+    Without ``val_every`` the variant validates once an epoch (the base config's), so with an epoch of
+    77 steps a 200-step budget trains steps 155-200 that no validation sees (the first study's 'best val'
+    column: 77, 154, 155)."""
+    args = [f"--trainer.max_steps={max_steps}", "--trainer.max_epochs=-1"]
+    every = study.get("val_every")
+    if every is not None:
+        check_val_every(study, max_steps)
+        args += [f"--trainer.val_check_interval={int(every)}", "--trainer.check_val_every_n_epoch=null"]
+    return args
 
 
 def _steps_of(folder: Path) -> int:
@@ -71,7 +95,10 @@ def variant_fingerprint(variant: dict, study: dict, max_steps: int, inputs: tupl
     digest = hashlib.sha1()
     for path in [study["base"], *variant.get("configs", []), *(p for p in inputs if Path(p).is_file())]:
         digest.update(Path(path).read_bytes())
-    digest.update(json.dumps({"args": variant.get("args", []), "max_steps": max_steps}).encode())
+    budget = {"args": variant.get("args", []), "max_steps": max_steps}
+    if study.get("val_every") is not None:  # the first study's fingerprints stay as they were
+        budget["val_every"] = study["val_every"]
+    digest.update(json.dumps(budget).encode())
     return digest.hexdigest()[:16]
 
 
@@ -119,8 +146,7 @@ def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
     fit = _cached(fit_path, fingerprint)
     if fit is None:  # a fit that did not finish (or an edited config) starts over; a finished one is only tested
         shutil.rmtree(folder, ignore_errors=True)
-        budget = [f"--trainer.max_steps={max_steps}", "--trainer.max_epochs=-1",
-                  f"--trainer.default_root_dir={folder}", *variant.get("args", [])]
+        budget = [*budget_args(study, max_steps), f"--trainer.default_root_dir={folder}", *variant.get("args", [])]
         run_lightning_cli(["fit", *configs, *paths, *budget, "--overwrite_run=true"])  # a stale variant is refitted
         fit = {"fit_s": round(time.perf_counter() - start, 1), "fingerprint": fingerprint}
         fit_path.write_text(json.dumps(fit))
@@ -193,7 +219,16 @@ def run_variants_in_parallel(todo: list[dict], study: dict, options, paths: list
 
 COLUMNS = ("variant", "steps", "wall min", "DCS", "DCS chg", "CCS x1e-4", "CCS chg", "BG R²", "ROI GT AbsRel chg",
            "real AbsRel chg", "object AbsRel chg", "relief kept", "paint drop", "twin drop", "selectivity pp [95%]",
-           "DCS band share")
+           "DCS band share", "feature gap S / T (kept)")
+
+
+def _feature_gap_cell(result: dict) -> str:
+    """The student's and the teacher's relative painting-vs-twin feature gap and the share of the
+    teacher's gap the student keeps (:func:`mirage_gsd.experiments.study_report.feature_gap_rows`)."""
+    gap = result.get("feature_gap")
+    if not gap:
+        return "-"
+    return f"{100 * gap['student']['relative']:.1f}% / {100 * gap['teacher']['relative']:.1f}% ({100 * gap['kept']:.0f}%)"
 
 
 def _row(result: dict) -> list[str]:
@@ -217,7 +252,7 @@ def _row(result: dict) -> list[str]:
             format_score("bg_r2", s["bg_r2"]), format_change(world_change("roi_gt_absrel")),
             format_change(world_change("real_absrel")), format_change(world_change("object_absrel")),
             f"{relief:.0f}%" if math.isfinite(relief) else "-", f"{sel['paint_drop_pct']:+.1f}%", f"{sel['twin_drop_pct']:+.1f}%",
-            f"{sel['selectivity_pp']:+.1f} [{low:+.1f}, {high:+.1f}]", f"{100 * band:.0f}%"]
+            f"{sel['selectivity_pp']:+.1f} [{low:+.1f}, {high:+.1f}]", f"{100 * band:.0f}%", _feature_gap_cell(result)]
 
 
 REFERENCE_ROWS = (("tilted_plane", "ref: a tilted plane (the metric's floor)"), ("ground_truth", "ref: ground truth"),
@@ -236,7 +271,8 @@ def _reference_rows(result: dict) -> list[list[str]]:
     if "teacher" in band:
         teacher = result["mirage"]["teacher"]
         rows.append(["ref: teacher", "", "", format_score("dcs", teacher["dcs"]), "", format_score("ccs", teacher["ccs"]),
-                     *[""] * (len(COLUMNS) - 7), f"{100 * band['teacher']['band_share']:.0f}%"])
+                     *[""] * (len(COLUMNS) - 8), f"{100 * band['teacher']['band_share']:.0f}%",
+                     f"{100 * gap['teacher']['relative']:.1f}%" if (gap := result.get("feature_gap")) else ""])
     return rows
 
 
@@ -253,7 +289,10 @@ def write_table(results: list[dict], out: Path) -> tuple[Path, Path]:
               f"(DCS/CCS) at {size}; 'steps': trained, and the step of the checkpoint scored (the best validation DCS, "
               f"as the demo tests) where it is another; changes are against the teacher; 'DCS band share' is the part of the student's t "
               f"(top-10% sum) on the ROI's {results[0]['border_band_px']}-px border band; 'relief kept': the student's relief "
-              "gain on the twins over the teacher's; 'object AbsRel': on the twins' painted-object pixels; selectivity interval: "
+              "gain on the twins over the teacher's; 'object AbsRel': on the twins' painted-object pixels; 'feature gap': "
+              "mean ROI distance between a painting's and its twin's features at the backbone's probe features (the DPT "
+              "head's first convolution) over the twin's feature norm, student / teacher, and the share of the teacher's "
+              "gap the student keeps; selectivity interval: "
               f"{results[0]['selectivity']['draws']} bootstrap draws "
               "over scenes."]
     md_path.write_text("\n".join(lines) + "\n")

@@ -47,6 +47,9 @@ class LoRASettings:
     include_attention: bool = False
     #: overrides the backbone's own targets (peft form: a regex string or a list of name suffixes)
     target_modules: list[str] | str | None = None
+    #: (beyond the paper) modules trained in full (peft ``modules_to_save``: a trainable copy beside the
+    #: original, which the teacher keeps), e.g. the patch embedding; name suffixes
+    modules_to_save: list[str] | None = None
 
     def lora_config(self, backbone: DepthBackbone) -> LoraConfig:
         targets = self.target_modules
@@ -55,7 +58,8 @@ class LoRASettings:
         if not targets:
             raise ValueError(f"mirage_gsd/gsd/lora.py: {type(backbone).__name__} names no LoRA target modules")
         return LoraConfig(
-            r=self.r, lora_alpha=self.alpha, lora_dropout=self.dropout, bias=self.bias, target_modules=targets
+            r=self.r, lora_alpha=self.alpha, lora_dropout=self.dropout, bias=self.bias, target_modules=targets,
+            modules_to_save=self.modules_to_save,
         )
 
 

@@ -11,6 +11,10 @@ Per branch (the crop view and the full view), with student ``s``, frozen teacher
   which plane the ring supports, and an anchor to the best plane;
 - **NKP** (outside the ROI): keep the teacher's values and curvature on the background, a smooth
   continuation of the teacher on the seam, and its curvature on the edge and the guard band.
+- beyond the paper (off by default): the ``objects`` term keeps the teacher on a paired twin's
+  real-object pixels, and the paired ``difference`` term (:meth:`GSDLoss.pair_difference`) asks the
+  student's twin-minus-painting difference to be the teacher's twin relief over the painting's ring
+  plane, so that a painting and its own real twin are pushed apart, not flattened alike.
 
 Everything is batched: ROI instances are padded into ``(B, J, H, W)`` masks, plane fits are solved
 as batched 3x3 systems, and empty masks give zero terms, so the step holds no ``.item()``.
@@ -53,6 +57,8 @@ class GSDWeights:
     full_view: float = 1.0  # lambda_F
     # beyond the paper (off by default): keep the teacher on real-object pixels (paired twins)
     objects: float = 0.0  # mean_obj |z - z_T| + mean_obj |L(z) - L(z_T)|, inside NKP
+    # beyond the paper (off by default): painting/twin pairs (GSDLoss.pair_difference), added to the painting's row
+    difference: float = 0.0  # mean_roi |D - D*| + mean_roi |L(D) - L(D*)|, D = z(twin) - z(painting)
 
 
 GATE_FEATURES = 10  # per-instance statistics, plus the K residuals (see _gate_features)
@@ -242,6 +248,7 @@ class GSDLoss(nn.Module):
         is_negative: torch.Tensor,
         roi_is_illusion: torch.Tensor | None = None,
         objects: torch.Tensor | None = None,
+        context: dict | None = None,
     ) -> dict[str, torch.Tensor]:
         """Per-sample loss terms (B,) for one view, computed in float32 (or float64 inputs' float64)
         with autocast off, whatever precision the predictions come in.
@@ -255,6 +262,9 @@ class GSDLoss(nn.Module):
             roi_is_illusion: (B, J) bool; where False the gate may "keep the teacher".
             objects: (B, 1, H, W) real-object mask (a paired twin's), or None; its ``objects``
                 term enters NKP with ``weights.objects`` (0 by default).
+            context: a dict to fill with what :meth:`pair_difference` needs (the float32 predictions,
+                the teacher's background statistics, each positive's whole-ring plane as a map); None
+                (the default) computes none of it.
 
         Full-size maps are touched only by the terms that need them; teacher-side statistics of
         the thin ring (edge threshold, seam smoothing, plane fits, residuals) run on a list of ring
@@ -267,14 +277,15 @@ class GSDLoss(nn.Module):
         # matmuls below in half precision: upcast the predictions and keep autocast out
         with autocast_disabled(student.device.type):
             return self._branch(_at_least_float32(student), _at_least_float32(teacher), roi, instances, is_negative,
-                                roi_is_illusion, objects)
+                                roi_is_illusion, objects, context)
 
     def _near_roi(self, roi: torch.Tensor, ring: "_PixelList", margin: int) -> torch.Tensor:
         """Ring pixels within ``margin`` px of the bool ``roi`` (B, 1, H, W), as a {0, 1} float (B, N)."""
         near = G.binary_dilate(roi, 2 * margin + 1)
         return ring.take_mask(near, ring.x.dtype)[:, 0]
 
-    def _branch(self, student, teacher, roi, instances, is_negative, roi_is_illusion, objects=None) -> dict[str, torch.Tensor]:
+    def _branch(self, student, teacher, roi, instances, is_negative, roi_is_illusion, objects=None,
+                context=None) -> dict[str, torch.Tensor]:
         if instances.ndim != 4 or instances.shape[0] != student.shape[0] or instances.shape[2:] != student.shape[2:]:
             raise ValueError(f"instances must be (B, J, H, W) matching student {tuple(student.shape)}, got {tuple(instances.shape)}")
         w = self.weights
@@ -336,7 +347,9 @@ class GSDLoss(nn.Module):
             if self.fit_margin:  # fit the planes on the ring's outer band only
                 own_rings_f = own_rings_f * (1.0 - self._near_roi(roi_b, ring, self.fit_margin))[:, None]
             ring_sides = _RingSide(ring, ring.take(z_t), own_rings_f, seam_f)
-        hkr_terms = self._hkr(z, z_t, inst_b, ring_sides, roi_is_illusion)
+        if context is not None:
+            context.update(student=student, teacher=teacher, mu=mu, sigma=sigma)
+        hkr_terms = self._hkr(z, z_t, inst_b, ring_sides, roi_is_illusion, context)
         hkr_terms["curvature"] = curvature if self.mode == "gsd" else torch.zeros_like(nkp)
         terms.update(hkr_terms)
         hkr = w.plane * (hkr_terms["plane"] + w.anchor * hkr_terms["anchor"]) + w.gate * hkr_terms["gate"]
@@ -377,8 +390,9 @@ class GSDLoss(nn.Module):
             supports += [rings * (side >= 0), rings * (side < 0)]
         return torch.stack(supports[: self.planes], dim=2)
 
-    def _hkr(self, z, z_t, instances, ring, roi_is_illusion) -> dict[str, torch.Tensor]:
-        """Plane terms, on one row of pixels per instance: ``instances`` bool (B, J, H, W)."""
+    def _hkr(self, z, z_t, instances, ring, roi_is_illusion, context=None) -> dict[str, torch.Tensor]:
+        """Plane terms, on one row of pixels per instance: ``instances`` bool (B, J, H, W); ``context``:
+        receives ``plane`` and ``plane_mask`` (:meth:`_plane_map`) when given."""
         b, j = instances.shape[:2]
         dtype = z.dtype
         rows = _InstanceRows(instances, dtype)
@@ -394,6 +408,8 @@ class GSDLoss(nn.Module):
             coeffs = G.fit_planes_at(ring.z_t[:, 0], ring.pixels.x, ring.pixels.y, supports.reshape(b, j * k, -1), self.ridge)
             a, slope_y, c = (coeffs.view(b, j, k, 3)[..., i, None] for i in range(3))
             planes = torch.addcmul(torch.addcmul(c, a, rows.x[:, :, None]), slope_y, rows.y[:, :, None])  # (B, J, K, M)
+            if context is not None:
+                context["plane"], context["plane_mask"] = self._plane_map(planes[:, :, 0], rows, *z.shape[-2:])
         z_in = rows.take(z)
         plane_gaps = torch.linalg.vecdot((z_in[:, :, None] - planes).abs(), members[:, :, None]) / area[..., None]  # l_jk
         zeros = torch.zeros(b, device=z.device, dtype=dtype)
@@ -435,6 +451,62 @@ class GSDLoss(nn.Module):
             "gate": (gate_ce * present).sum(1),
         }
 
+    @staticmethod
+    def _plane_map(values: torch.Tensor, rows: "_InstanceRows", height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each instance's plane on its own pixels as maps: values (B, J, M) -> ``plane`` (B, 1, H, W)
+        (the mean where instances overlap) and ``plane_mask`` {0, 1} (B, 1, H, W)."""
+        b = values.shape[0]
+        weights = rows.valid.reshape(b, -1)
+        total = values.new_zeros(b, height * width).scatter_add_(1, rows.index, values.reshape(b, -1) * weights)
+        count = values.new_zeros(b, height * width).scatter_add_(1, rows.index, weights)
+        plane = total / count.clamp_min(1.0)
+        return plane.view(b, 1, height, width), (count > 0).to(values.dtype).view(b, 1, height, width)
+
+    # --- painting/twin pairs (beyond the paper) --------------------------------------------------
+
+    @staticmethod
+    def pair_difference(context: dict, pairs: torch.Tensor) -> torch.Tensor:
+        """The paired difference term per (painting, twin) pair: (P,).
+
+        ``context``: what :meth:`branch` filled for the batch; ``pairs`` (P, 2) long, the batch rows of
+        each painting and its twin (same crop, flip and jitter: :mod:`mirage_gsd.gsd.data.paired`).
+        Both images are normalized by the painting's teacher background statistics (the twin's
+        background is the painting's, up to the real objects' shadows). The target is
+        target(twin) - target(painting): the twin's target is the teacher's twin prediction, the
+        painting's is the plane HKR fits on each ROI instance's own ring (whole-ring hypothesis)
+        inside the instance and the teacher outside the ROI (what NKP keeps), so
+        ``D* = z_T(twin) - where(roi, pi, z_T(painting))``. With the student difference
+        ``D = z_S(twin) - z_S(painting)``, on the pixels of the painting's ROI instances::
+
+            mean_roi |D - D*| + mean_roi |L(D) - L(D*)|
+
+        It is zero when the student's difference equals the target, whatever the common level of the
+        two images, and its gradient on the two images is equal and opposite: the twin's pixel is
+        held by ``weight / N_roi`` per pixel (z part) and the painting's pulled by the same amount the
+        other way. HKR pulls a painting's pixel with ``plane * (mixture + anchor) / N_roi`` (0.8 / N_roi
+        at the paper's weights), while NKP holds a twin's ROI pixel only as background, with
+        ``bg_depth / N_background`` (0.04x of that pull in the full view, 0.38x in the crop view): so
+        the difference term at weight w holds the twin with w / 0.8 times HKR's depth pull on paint.
+        """
+        if pairs.numel() == 0:
+            return context["student"].new_zeros(0)
+        paint, twin = pairs[:, 0], pairs[:, 1]
+        mu, sigma = context["mu"][paint], context["sigma"][paint]
+        z_paint = _normalize(context["student"][paint], mu, sigma)
+        z_twin = _normalize(context["student"][twin], mu, sigma)
+        with torch.no_grad():
+            plane_mask = context["plane_mask"][paint]
+            painting_target = torch.where(plane_mask > 0, context["plane"][paint],
+                                          _normalize(context["teacher"][paint], mu, sigma))
+            target = _normalize(context["teacher"][twin], mu, sigma) - painting_target
+            target_response = G.second_order(target)
+            on_roi = plane_mask.flatten(1)
+            count = on_roi.sum(1).clamp_min(1.0)
+        difference = z_twin - z_paint
+        depth_gap = ((difference - target).abs().flatten(1) * on_roi).sum(1) / count
+        curvature_gap = ((G.second_order(difference) - target_response).abs().flatten(1) * on_roi).sum(1) / count
+        return depth_gap + curvature_gap
+
     def _gate_features(self, z_t_in, members, ring, residuals, pixels: int) -> torch.Tensor:
         """Per-instance statistics for the gate: (B, J, GATE_FEATURES + K)."""
         roi_mean, roi_std = _mean_std(z_t_in, members)  # on each instance's row
@@ -457,25 +529,36 @@ class GSDLoss(nn.Module):
 
     # --- both branches -----------------------------------------------------------------------
 
-    def forward(self, crop: dict, full: dict, is_negative: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, crop: dict, full: dict, is_negative: torch.Tensor,
+                pairs: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Dual-view loss. ``crop`` / ``full``: dicts with student, teacher, roi, instances.
 
+        ``pairs`` (P, 2): the (painting, twin) rows of a paired batch; with ``weights.difference`` on,
+        each pair's :meth:`pair_difference` joins its painting's row (so the batch mean keeps HKR's scale).
         Returns ``loss`` (scalar, mean over the batch) and per-term batch means for logging
-        (``crop/<term>``, ``full/<term>``).
+        (``crop/<term>``, ``full/<term>``; ``<view>/difference`` is the mean over pairs).
         """
         w = self.weights
         out = {}
         total = 0.0
+        paired = bool(w.difference) and pairs is not None and pairs.numel() > 0
         for name, view, weight in (("crop", crop, w.crop_view), ("full", full, w.full_view)):
             if view is None or weight == 0:
                 continue
+            context = {} if paired else None
             terms = self.branch(
                 view["student"], view["teacher"], view["roi"], view["instances"], is_negative, view.get("roi_is_illusion"),
-                view.get("objects"),
+                view.get("objects"), context,
             )
+            if paired:
+                pairs = pairs.to(terms["total"].device)
+                difference = self.pair_difference(context, pairs)
+                terms["total"] = terms["total"].index_add(0, pairs[:, 0], w.difference * difference)
             total = total + weight * terms["total"].mean()
             for key, value in terms.items():
                 out[f"{name}/{key}"] = value.mean().detach()
+            if paired:
+                out[f"{name}/difference"] = difference.mean().detach()
         out["loss"] = total if isinstance(total, torch.Tensor) else torch.zeros((), requires_grad=True)
         return out
 

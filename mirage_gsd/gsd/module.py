@@ -30,8 +30,10 @@ from mirage_gsd.console import relative_change
 from mirage_gsd.gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.gsd.losses import GSDLoss, autocast_disabled
 from mirage_gsd.gsd.paint_head import PaintProbe
+from mirage_gsd.gsd.selective import FeatureTap, feature_gap_hinge, feature_gap_stats
 from mirage_gsd.io import plain_values
 from mirage_gsd.metrics.mirage import DCSCCS, BackgroundPreservation
+from mirage_gsd.metrics.selectivity import SelectivityScore
 from mirage_gsd.registry import create_backbone, get_backbone_class, portable_pretrained
 
 TABLE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
@@ -60,6 +62,13 @@ class GSDModule(LightningModule):
         paint_probe: (off at 0, beyond the paper) weight of a training-only paint-vs-real probe on
             the student's features (:mod:`mirage_gsd.gsd.paint_head`); needs the real-object masks of
             paired batches (``data.paired_twins``). Never part of the student or its exports.
+        feature_gap: (off at 0, beyond the paper) weight of the feature-gap hinge on paired batches
+            (:mod:`mirage_gsd.gsd.selective`): zero once the student's painting-vs-twin feature distance
+            in the ROI, at the backbone's probe features, is at least ``feature_gap_share`` of the
+            teacher's. The gap itself (``train/<view>/feature_gap``: student, relative to the twin's
+            feature norm; ``..._teacher``; ``..._kept`` = student / teacher) is logged on every paired
+            batch whatever the weight, and never enters the loss at 0.
+        feature_gap_share: the share of the teacher's gap the hinge asks the student to keep.
         view_backward: ``"joint"`` backpropagates both views' loss at once (both graphs held);
             ``"sequential"`` backpropagates the crop view before the full view runs, so one view's
             activations are held at a time (about half the peak; same gradients, bench/memory.py).
@@ -78,6 +87,8 @@ class GSDModule(LightningModule):
         results_dir: str | None = None,
         view_backward: Literal["joint", "sequential"] = "joint",
         paint_probe: float = 0.0,
+        feature_gap: float = 0.0,
+        feature_gap_share: float = 0.5,
     ):
         super().__init__()
         if view_backward not in ("joint", "sequential"):
@@ -112,6 +123,11 @@ class GSDModule(LightningModule):
                 raise ValueError(f"model.paint_probe: backbone {backbone!r} names no feature map to probe "
                                  "(DepthBackbone.probe_features); use 0 or a backbone that does (dpt_dinov2)")
             self.paint_probe = PaintProbe(*named)
+        self.feature_gap_weight, self.feature_gap_share = float(feature_gap), float(feature_gap_share)
+        if self.feature_gap_weight < 0 or not 0 < self.feature_gap_share:
+            raise ValueError(f"model.feature_gap must be >= 0 and model.feature_gap_share > 0, got {feature_gap}, "
+                             f"{feature_gap_share}")
+        self._feature_taps = self._make_feature_taps(backbone, self.feature_gap_weight > 0)
         self.optimizer_factory = optimizer
         self.loss_space = loss_space
         self.results_dir = results_dir
@@ -122,6 +138,7 @@ class GSDModule(LightningModule):
             for who in ("student", "teacher"):
                 self._metrics[f"{stage}_{who}_dcs"] = DCSCCS()
                 self._metrics[f"{stage}_{who}_bg"] = BackgroundPreservation()
+        self._metrics["val_selectivity"] = SelectivityScore()  # fed only by val batches with twins (data.val_twins)
         self.last_results: dict[str, dict] = {}
         self._term_history: dict[str, list[torch.Tensor]] = {}
         self._trajectory_seed: int | None = None
@@ -161,18 +178,65 @@ class GSDModule(LightningModule):
         seed = self._trajectory_seed if self._trajectory_seed is not None else 0
         torch.manual_seed(step_seed(seed, self.current_epoch, batch_idx, self.global_rank))
 
+    def _make_feature_taps(self, backbone: str, required: bool) -> tuple[FeatureTap, FeatureTap] | None:
+        """Forward hooks on the student's and the teacher's probe features (one module for a LoRA
+        teacher, which is the student with its adapters off); None where the backbone names none."""
+        named = self.student.probe_features()
+        if named is None:
+            if required:
+                raise ValueError(f"model.feature_gap: backbone {backbone!r} names no feature map "
+                                 "(DepthBackbone.probe_features); use 0 or a backbone that does (dpt_dinov2)")
+            return None
+        student_tap = FeatureTap(named[0])
+        frozen = getattr(self.teacher, "frozen", None)
+        return student_tap, (student_tap if frozen is None else FeatureTap(frozen.probe_features()[0]))
+
     def _branch_inputs(self, batch: dict, view: str) -> dict:
-        """One view's loss inputs: student and teacher predictions with the view's masks."""
-        if self.paint_probe is None:
+        """One view's loss inputs: student and teacher predictions with the view's masks (and, on paired
+        batches, both networks' probe features, for the feature gap)."""
+        taps = self._feature_taps if batch.get("pairs") is not None and self._feature_taps is not None else None
+        if self.paint_probe is None and taps is None:
             student, teacher = self.predict_pair(batch[view])
-        else:  # the teacher first: it runs the same (adapter-free) network, the probe keeps the student's features
-            teacher = self._to_loss_space(self.teacher(batch[view]))
-            with self.paint_probe.capturing(view):
+        else:  # the teacher first, as predict_pair: it runs the same (adapter-free) network
+            with taps[1].capturing(f"{view}/teacher") if taps else contextlib.nullcontext():
+                teacher = self._to_loss_space(self.teacher(batch[view]))
+            with contextlib.ExitStack() as stack:
+                if self.paint_probe is not None:
+                    stack.enter_context(self.paint_probe.capturing(view))
+                if taps:
+                    stack.enter_context(taps[0].capturing(f"{view}/student"))
                 student = self._to_loss_space(self.student(batch[view]))
         inputs = {"student": student, "teacher": teacher, "roi": batch[f"{view}_roi"], "instances": batch[f"{view}_instances"]}
         if f"{view}_objects" in batch:  # paired batches: the twins' real-object masks
             inputs["objects"] = batch[f"{view}_objects"]
         return inputs
+
+    def _with_feature_gap(self, out: dict, batch: dict, view: str) -> dict:
+        """Log the view's painting-vs-twin feature gap on a paired batch; with ``feature_gap`` on, add its
+        hinge (``<view>/feature_gap_hinge``) to ``loss``."""
+        pairs = batch.get("pairs")
+        if pairs is None or self._feature_taps is None:
+            return out
+        student = self._feature_taps[0].take(f"{view}/student")
+        teacher = self._feature_taps[1].take(f"{view}/teacher")
+        if pairs.numel() == 0:
+            return out
+        paint, twin = pairs[:, 0], pairs[:, 1]
+        roi = batch[f"{view}_roi"][paint]
+        with torch.no_grad():
+            of_teacher = feature_gap_stats(teacher[paint], teacher[twin], roi)
+        with torch.set_grad_enabled(self.feature_gap_weight > 0 and torch.is_grad_enabled()):
+            of_student = feature_gap_stats(student[paint], student[twin], roi)
+        valid = of_student["valid"]
+        count = valid.sum().clamp_min(1)
+        logged = {f"{view}/feature_gap": (of_student["relative"] * valid).sum() / count,
+                  f"{view}/feature_gap_teacher": (of_teacher["relative"] * valid).sum() / count,
+                  f"{view}/feature_gap_kept": (of_student["gap"] * valid).sum() / (of_teacher["gap"] * valid).sum().clamp_min(1e-12)}
+        out = {**out, **{key: value.detach() for key, value in logged.items()}}
+        if self.feature_gap_weight > 0:
+            hinge = feature_gap_hinge(of_student["gap"], of_teacher["gap"], valid, self.feature_gap_share)
+            out = {**out, f"{view}/feature_gap_hinge": hinge.detach(), "loss": out["loss"] + self.feature_gap_weight * hinge}
+        return out
 
     def _with_probe(self, out: dict, batch: dict, view: str) -> dict:
         """Add the view's paint-probe term (``<view>/paint_probe``, weighted into ``loss``) when it is on."""
@@ -194,13 +258,15 @@ class GSDModule(LightningModule):
         if batch_idx % self.trainer.accumulate_grad_batches == 0:  # what Lightning zeroes after training_step
             for optimizer in self.trainer.optimizers:
                 optimizer.zero_grad()
-        negative = batch["is_negative"]
-        crop = self._with_probe(self.loss(self._branch_inputs(batch, "crop"), None, negative), batch, "crop")
+        negative, pairs = batch["is_negative"], batch.get("pairs")
+        crop = self._with_probe(self.loss(self._branch_inputs(batch, "crop"), None, negative, pairs), batch, "crop")
+        crop = self._with_feature_gap(crop, batch, "crop")
         strategy = self.trainer.strategy
         block_sync = getattr(strategy, "block_backward_sync", contextlib.nullcontext)
         with block_sync(), autocast_disabled(batch["crop"].device.type):
             strategy.backward(crop["loss"] / self.trainer.accumulate_grad_batches, None)
-        full = self._with_probe(self.loss(None, self._branch_inputs(batch, "full"), negative), batch, "full")
+        full = self._with_probe(self.loss(None, self._branch_inputs(batch, "full"), negative, pairs), batch, "full")
+        full = self._with_feature_gap(full, batch, "full")
         out = {**crop, **full, "loss": crop["loss"].detach() + full["loss"].detach()}
         return out, full["loss"]
 
@@ -208,9 +274,11 @@ class GSDModule(LightningModule):
         if self.view_backward == "sequential":
             out, to_backward = self._crop_view_backward_first(batch, batch_idx)
         else:
-            out = self.loss(self._branch_inputs(batch, "crop"), self._branch_inputs(batch, "full"), batch["is_negative"])
+            out = self.loss(self._branch_inputs(batch, "crop"), self._branch_inputs(batch, "full"), batch["is_negative"],
+                            batch.get("pairs"))
             for view in ("crop", "full"):
                 out = self._with_probe(out, batch, view)
+                out = self._with_feature_gap(out, batch, view)
             to_backward = out["loss"]
         batch_size = batch["crop"].shape[0]
         self.log("train/loss", out["loss"], prog_bar=True, batch_size=batch_size)
@@ -246,12 +314,13 @@ class GSDModule(LightningModule):
             return
         crop_size = tuple(batch["crop"].shape[-2:])
         roi = batch["crop_roi"]
-        preds = {}
+        preds, raw = {}, {}
         # score in float64 as `score` does: float32 resampling moved a world teacher's CCS by 4%
         exact = torch.float32 if batch["crop"].device.type == "mps" else torch.float64
         for who, net in (("student", self.student), ("teacher", self.teacher)):
             full = net(batch["full"]).to(exact)
             crop = net(batch["crop"]).to(exact)
+            raw[who] = (full, crop)
             # the networks run under the trainer's autocast; resampling and scores never do
             with autocast_disabled(batch["crop"].device.type):
                 full_in_crop = G.resample_to_crop(full, batch["crop_box"].to(exact), batch["image_size"].to(exact), crop_size)
@@ -263,7 +332,24 @@ class GSDModule(LightningModule):
         with autocast_disabled(batch["crop"].device.type):
             for who in ("student", "teacher"):
                 self._metrics[f"{stage}_{who}_bg"].update(preds[who][1], teacher_full, roi)
+        if stage == "val" and "crop_twin" in batch:
+            self._update_selectivity(batch, raw)
         self._last_prediction_size = crop_size
+
+    def _update_selectivity(self, batch: dict, raw: dict) -> None:
+        """``val/selective`` (:mod:`mirage_gsd.metrics.selectivity`): ROI energies of both networks on the
+        paintings (``raw``: who -> (full, crop) predictions) and on their twins, in both views."""
+        exact = raw["student"][0].dtype
+        twins = {who: (self._to_loss_space(net(batch["full_twin"]).to(exact)), self._to_loss_space(net(batch["crop_twin"]).to(exact)))
+                 for who, net in (("student", self.student), ("teacher", self.teacher))}
+        paint = {who: tuple(self._to_loss_space(p) for p in raw[who]) for who in raw}
+        with autocast_disabled(batch["crop"].device.type):
+            for k, key in enumerate(("full_roi", "crop_roi")):
+                roi = batch[key]
+                maps = [paint["student"][k], paint["teacher"][k], twins["student"][k], twins["teacher"][k]]
+                maps = [m if m.shape[-2:] == roi.shape[-2:] else torch.nn.functional.interpolate(m, roi.shape[-2:], mode="bilinear")
+                        for m in maps]
+                self._metrics["val_selectivity"].update(*maps, roi)
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step(batch, "val")
@@ -306,6 +392,11 @@ class GSDModule(LightningModule):
         size = getattr(self, "_last_prediction_size", None)
         table["prediction_size"] = list(size) if size else None
         table["scored"] = self._what_was_scored(stage)
+        selectivity = self._metrics["val_selectivity"]
+        if stage == "val" and selectivity.update_count:  # validation twins were seen (data.val_twins)
+            scores = selectivity.compute()
+            table["selectivity"] = {key: float(value) for key, value in scores.items()}
+            selectivity.reset()
         # the scores are already global (synced metric states): averaging the ranks' equal values changes
         # nothing and stops Lightning's per-key "use sync_dist=True" warning under DDP
         distributed = self.trainer.world_size > 1
@@ -315,6 +406,8 @@ class GSDModule(LightningModule):
                 if math.isfinite(value):
                     self.log(f"{stage}/{who}/{key}", value, sync_dist=distributed,
                              prog_bar=(who == "student" and key in ("dcs", "ccs")))
+        for key, value in table.get("selectivity", {}).items():  # val/selective: a checkpoint monitor (mode min)
+            self.log(f"val/{key}" if key == "selective" else f"val/student/{key}", value, sync_dist=distributed)
         self.last_results[stage] = table
         self._write_table(stage, table, points)
         return table

@@ -292,3 +292,12 @@ def test_jobs_run_variants_in_their_own_processes_and_a_failure_spares_the_other
     assert all(r["pid"] != os.getpid() for r in results)  # fitted in worker processes
     assert all(r["threads"] == max(1, (os.cpu_count() or 1) // 2) for r in results)
     assert not (tmp_path / "variants" / "broken" / "result.json").exists()
+
+
+def test_study_validation_must_divide_the_step_budget():
+    from mirage_gsd.experiments.world_study import budget_args, check_val_every
+
+    assert budget_args({}, 200) == ["--trainer.max_steps=200", "--trainer.max_epochs=-1"]  # the first study: unchanged
+    assert "--trainer.val_check_interval=50" in budget_args({"val_every": 50}, 200)
+    with pytest.raises(ValueError, match="never scored"):
+        check_val_every({"val_every": 77}, 200)

@@ -45,10 +45,10 @@ from torch.utils.data import DataLoader
 
 from mirage_gsd.benchmark.annotations import AnnotationError, Scene, load_scene
 from mirage_gsd.benchmark.instances import DEFAULT_SEED, crop_box_problem, make_instances, read_manifest
-from mirage_gsd.benchmark.views import DEFAULT_DEPTH_PATTERNS, ViewRenderer, depth_lookup
+from mirage_gsd.benchmark.views import DEFAULT_DEPTH_PATTERNS, DepthPattern, ViewRenderer, depth_lookup
 from mirage_gsd.gsd.data.datasets import InstanceDataset, SceneCropsDataset, TrainDataset, collate_views
 from mirage_gsd.gsd.data.negatives import NegativesDataset
-from mirage_gsd.gsd.data.paired import PairedTrainDataset, collate_pairs
+from mirage_gsd.gsd.data.paired import DEFAULT_TWIN_PATTERNS, PairedTrainDataset, collate_pairs
 from mirage_gsd.gsd.data.sampler import InterleavedBatchSampler, ResumableLoader, ShardSampler
 from mirage_gsd.gsd.data.skips import SkipLog
 
@@ -118,6 +118,7 @@ class MirageDataModule(LightningDataModule):
         predict_root: str | None = None,
         predict_annotations: str | None = None,
         paired_twins: bool = False,
+        val_twins: bool = False,
     ):
         super().__init__()
         if root is None and manifest is None and predict_root is None:
@@ -131,6 +132,8 @@ class MirageDataModule(LightningDataModule):
             raise ValueError(f"paired_twins needs an even batch_size (painting + twin), got {batch_size}")
         # beyond the paper: a painting and its own real twin in every illusion batch (mirage_gsd/gsd/data/paired.py)
         self.paired_twins = paired_twins
+        # beyond the paper: val items carry their scene's real twin, for the val/selective checkpoint monitor
+        self.val_twins = val_twins
         self.root = None if root is None else Path(root)
         self.manifest = None if manifest is None else Path(manifest)
         self.negative_roots = [Path(p) for p in (negatives or [])]
@@ -244,7 +247,8 @@ class MirageDataModule(LightningDataModule):
             rank_zero_warn("no negative folders given: every train batch is an illusion batch")
         self.train_dataset = TrainDataset(illusions, negatives)
         self.val_dataset = InstanceDataset(self._inside_images(val_records, scenes, "val"), scenes,
-                                           self.eval_views, self.depth_for)
+                                           self.eval_views, self.depth_for,
+                                           twin_for=DepthPattern(DEFAULT_TWIN_PATTERNS) if self.val_twins else None)
         self.test_dataset = InstanceDataset(self._inside_images(by_split[self.test_split], scenes, "test"), scenes,
                                             self.eval_views, self.depth_for)
 

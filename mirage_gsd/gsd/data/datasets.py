@@ -18,6 +18,8 @@ from mirage_gsd.gsd.data.sampler import SharedEpoch
 from mirage_gsd.gsd.data.skips import drop_unreadable, load_or_mark, load_or_replace
 from mirage_gsd.io import load_image
 
+TWIN_KEYS = ("full_twin", "crop_twin")  # val items with data.val_twins: the twin's views
+
 
 def collate_views(items: list[dict]) -> dict:
     """Stack rendered items into the batch contract; instances zero-padded to the largest J (>= 1).
@@ -40,7 +42,7 @@ def collate_views(items: list[dict]) -> dict:
             padding = masks.new_zeros((surfaces - masks.shape[0], *masks.shape[1:]))
             padded.append(torch.cat([masks, padding]))
         batch[key] = torch.stack(padded)
-    for key in DEPTH_KEYS:
+    for key in (*DEPTH_KEYS, *TWIN_KEYS):
         if all(key in item for item in items):
             batch[key] = torch.stack([item[key] for item in items])
     batch["is_negative"] = torch.tensor([bool(item["is_negative"]) for item in items], dtype=torch.bool)
@@ -120,14 +122,21 @@ class SceneCropsDataset(Dataset):
 
 
 class InstanceDataset(Dataset):
-    """Val/test: the manifest's instances with their fixed crop boxes, never augmented."""
+    """Val/test: the manifest's instances with their fixed crop boxes, never augmented.
+
+    ``twin_for`` (beyond the paper, ``data.val_twins``): finds each scene's real twin image; every item
+    then also holds ``full_twin`` / ``crop_twin``, the twin rendered with the same views (a missing or
+    unreadable twin makes the item unreadable, as a bad image does).
+    """
 
     def __init__(self, records: Sequence[dict], scenes: dict[str, Scene], views: ViewRenderer,
-                 depth_for: Callable[[Path], Path | None] | None = None):
+                 depth_for: Callable[[Path], Path | None] | None = None,
+                 twin_for: Callable[[Path], Path | None] | None = None):
         missing = sorted({r["scene"] for r in records} - set(scenes))
         if missing:
             raise ValueError(f"instances refer to scene(s) that are not loaded: {missing[:5]}")
         self.records, self.scenes, self.views, self.depth_for = list(records), scenes, views, depth_for
+        self.twin_for = twin_for
 
     def __len__(self) -> int:
         return len(self.records)
@@ -138,9 +147,17 @@ class InstanceDataset(Dataset):
     def _item(self, index: int) -> dict:
         record = self.records[index]
         image_path = Path(record["image_path"])
-        return self.views.render(load_image(image_path), record["crop_box"], self.scenes[record["scene"]],
+        item = self.views.render(load_image(image_path), record["crop_box"], self.scenes[record["scene"]],
                                  item_id=record["id"], scene_key=record["scene"],
                                  depth=load_depth(self.depth_for, image_path))
+        if self.twin_for is not None:
+            twin_path = self.twin_for(image_path)
+            if twin_path is None:
+                raise ValueError(f"{image_path}: no twin image found ({self.twin_for})")
+            twin = self.views.render(load_image(twin_path), record["crop_box"], None, item_id=f"{record['id']}/twin",
+                                     scene_key=record["scene"])
+            item.update({f"{key}_twin": twin[key] for key in IMAGE_KEYS})
+        return item
 
 
 class TrainDataset(ConcatDataset):

@@ -17,7 +17,8 @@ meets another scene's twin, and the bad file is named in the painting's ``skippe
 Every item also carries ``full_objects`` / ``crop_objects`` (1, H, W) float {0, 1}: the image's
 real-structure mask in each view (twins and paintings: the world's structure masks; negatives:
 zeros), which ``GSDLoss``'s ``objects`` term uses when its weight is on. :func:`collate_pairs`
-flattens the pairs (painting, twin, painting, twin, ...) into the ordinary batch contract.
+flattens the pairs (painting, twin, painting, twin, ...) into the ordinary batch contract and lists
+the (painting, twin) rows as ``pairs``, for the paired difference and feature-gap terms (issue 19).
 """
 
 from __future__ import annotations
@@ -139,11 +140,14 @@ class PairedTrainDataset(Dataset):
 
 
 def collate_pairs(pairs: list[list[dict]]) -> dict:
-    """Flatten pairs into one batch (:func:`~mirage_gsd.gsd.data.datamodule.collate_views`) with the object masks."""
+    """Flatten pairs into one batch (:func:`~mirage_gsd.gsd.data.datamodule.collate_views`) with the object masks,
+    and ``pairs`` (P, 2) long: the batch rows of each (painting, twin) pair (negative pairs are not listed)."""
     items = [item for pair in pairs for item in pair]
     batch = collate_views(items)
     for key in OBJECT_KEYS:
         batch[key] = torch.stack([item[key] for item in items])
+    rows = [[2 * k, 2 * k + 1] for k, pair in enumerate(pairs) if not pair[0]["is_negative"]]
+    batch["pairs"] = torch.tensor(rows, dtype=torch.long).view(-1, 2)
     return batch
 
 

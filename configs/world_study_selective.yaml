@@ -1,0 +1,28 @@
+# python -m mirage_gsd world-study --study configs/world_study_selective.yaml --out runs/world_study_selective --jobs 1
+# Selective GSD (issue 19): keep the paint-versus-real difference the teacher already sees. Every variant
+# is paired (a painting and its own twin in each illusion batch) and validated every 50 steps, so all
+# 200 trained steps are scored (with once-an-epoch validation steps 155-200 were never seen).
+# Measured table: docs/world_study/selective.md.
+base: configs/quickstart.yaml
+max_steps: 200
+val_every: 50
+variants:
+  - name: paired
+    note: painting + own twin in every illusion batch (4 + 4), the baseline
+    configs: [configs/world_study_paired.yaml]
+  - name: difference
+    note: paired + difference term 3.0 + objects term 0.5
+    configs: [configs/world_study_selective_difference.yaml]
+  - name: difference_gap
+    note: difference + the feature-gap hinge (weight 1, keep >= 50% of the teacher's gap)
+    configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml]
+  - name: difference_gap_selective
+    note: difference_gap, the checkpoint chosen by val/selective on the validation twins
+    configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml]
+    args: [--data.val_twins=true, --checkpoint.monitor=val/selective, --checkpoint.mode=min]
+  - name: difference_decoder
+    note: difference + LoRA on the DPT neck and head convolutions too
+    configs: [configs/world_study_selective_difference.yaml, configs/ablations/lora_decoder.yaml]
+  - name: difference_patch_embedding
+    note: difference + a fully trained patch embedding (LoRA on the encoder MLPs)
+    configs: [configs/world_study_selective_difference.yaml, configs/ablations/patch_embedding_unfrozen.yaml]

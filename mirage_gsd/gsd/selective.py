@@ -1,0 +1,93 @@
+"""Keep the teacher's paint-versus-real feature gap (beyond the paper, issue 19).
+
+Diagnosis (world study): at the DPT head's first convolution, the teacher's features on a painting
+and on its real twin differ by ~25% (relative) inside the ROI, and the paper-recipe student cuts
+that to ~3%: the depth decoder can no longer tell the two apart. The feature level is the one the
+paint probe uses (:meth:`~backbones.base.DepthBackbone.probe_features`): the fused neck's features,
+the last many-channel map before the depth decoding, at about half the processed input size (the
+encoder's 10x14 token grid is too coarse for a ROI of a few tokens).
+
+- :class:`FeatureTap` keeps that module's output of the forward passes run inside ``capturing(key)``
+  (the LoRA teacher is the student with its adapters off, so one hook sees both networks).
+- :func:`feature_gap_stats`: per painting/twin pair, ``gap = mean_ROI ||f(paint) - f(twin)||`` (channel
+  L2 per pixel, the ROI at the feature map's size, only feature pixels wholly inside it) and the
+  relative gap ``gap / mean_ROI ||f(twin)||``.
+- :func:`feature_gap_hinge`: ``mean_pairs relu(share - gap_S / gap_T)``: zero once the student keeps at
+  least ``share`` of the teacher's gap, positive below; its gradient pushes the two images' student
+  features apart, in opposite directions.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class FeatureTap:
+    """Captures a module's output (B, C, h, w) under a key, only for calls inside :meth:`capturing`."""
+
+    def __init__(self, module: nn.Module):
+        self._capturing: str | None = None
+        self._features: dict[str, torch.Tensor] = {}
+        self._handle = module.register_forward_hook(self._hook)
+
+    def _hook(self, module, inputs, output) -> None:
+        if self._capturing is not None:
+            self._features[self._capturing] = output
+
+    @contextlib.contextmanager
+    def capturing(self, key: str):
+        self._capturing = key
+        self._features.pop(key, None)
+        try:
+            yield
+        finally:
+            self._capturing = None
+
+    def take(self, key: str) -> torch.Tensor:
+        if key not in self._features:
+            raise RuntimeError(f"FeatureTap: no features captured for {key!r}")
+        return self._features.pop(key)
+
+    def remove(self) -> None:
+        self._handle.remove()
+
+
+def roi_at(roi: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """A ROI (B, 1, H, W) at a feature map's ``size``: feature pixels wholly inside it, float {0, 1} (B, 1, h, w)."""
+    inside = F.interpolate((roi > 0.5).float(), size=size, mode="area")
+    return (inside > 0.999).float()
+
+
+def feature_gap_stats(paint: torch.Tensor, twin: torch.Tensor, roi: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Painting/twin feature gap per pair.
+
+    Args: ``paint``, ``twin`` (P, C, h, w) feature maps of each pair's two images; ``roi`` (P, 1, H, W)
+    the painting's ROI at any size. Returns (P,) each: ``gap`` (mean ROI channel-L2 distance),
+    ``relative`` (gap over the twin's mean feature norm there) and ``valid`` (a ROI at the feature size).
+    """
+    if paint.ndim != 4 or paint.shape != twin.shape or roi.shape[0] != paint.shape[0]:
+        raise ValueError(f"feature_gap_stats: paint {tuple(paint.shape)}, twin {tuple(twin.shape)}, roi {tuple(roi.shape)}")
+    paint, twin = paint.float(), twin.float()
+    mask = roi_at(roi, tuple(paint.shape[-2:]))[:, 0]  # (P, h, w)
+    count = mask.flatten(1).sum(1)
+    distance = ((paint - twin).square().sum(1) + 1e-12).sqrt()  # an exact zero would have no gradient
+    norm = (twin.square().sum(1) + 1e-12).sqrt()
+    gap = (distance * mask).flatten(1).sum(1) / count.clamp_min(1.0)
+    level = (norm * mask).flatten(1).sum(1) / count.clamp_min(1.0)
+    return {"gap": gap, "relative": gap / level.clamp_min(1e-12), "valid": count > 0}
+
+
+def feature_gap_hinge(student_gap: torch.Tensor, teacher_gap: torch.Tensor, valid: torch.Tensor,
+                      share: float = 0.5) -> torch.Tensor:
+    """``mean over valid pairs of relu(share - gap_S / gap_T)``: a scalar, 0 without a valid pair."""
+    valid = valid & (teacher_gap > 1e-8)
+    kept = student_gap / teacher_gap.detach().clamp_min(1e-8)
+    shortfall = torch.relu(share - kept) * valid.to(kept.dtype)
+    return shortfall.sum() / valid.sum().clamp_min(1).to(kept.dtype)
+
+
+__all__ = ["FeatureTap", "feature_gap_hinge", "feature_gap_stats", "roi_at"]
