@@ -301,3 +301,38 @@ def test_study_validation_must_divide_the_step_budget():
     assert "--trainer.val_check_interval=50" in budget_args({"val_every": 50}, 200)
     with pytest.raises(ValueError, match="never scored"):
         check_val_every({"val_every": 77}, 200)
+
+
+def test_the_selective_study_validates_every_trained_step_and_its_overlays_reach_the_module(tmp_path):
+    import yaml
+
+    from _paths import split_benchmark
+    from mirage_gsd.experiments.lightning_cli import MirageCLI
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
+    from mirage_gsd.gsd.module import GSDModule
+
+    root = Path(__file__).resolve().parents[2]
+    spec = study.load_study(root / "configs" / "world_study_selective.yaml")
+    assert spec["max_steps"] % spec["val_every"] == 0
+    variants = {v["name"]: v for v in spec["variants"]}
+    assert {"paired", "difference", "difference_gap", "difference_gap_selective"} <= set(variants)
+    images, manifest = split_benchmark(tmp_path)
+    base = tmp_path / "tiny.yaml"
+    base.write_text(yaml.safe_dump({"model": {"lora": {"r": 2, "alpha": 4}},
+                                    "data": {"root": str(images), "manifest": str(manifest)},
+                                    "trainer": {"accelerator": "cpu", "default_root_dir": str(tmp_path / "runs")}}))
+    selective = variants["difference_gap_selective"]
+    args = ["--config", str(base), *(a for c in selective["configs"] for a in ("--config", str(root / c))), *selective["args"]]
+    cli = MirageCLI(GSDModule, MirageDataModule, args=args, run=False)
+    assert cli.datamodule.paired_twins and cli.datamodule.val_twins
+    weights = cli.model.loss.weights
+    assert (weights.difference, weights.objects, cli.model.feature_gap_weight) == (3.0, 0.5, 1.0)
+    assert cli.config["checkpoint"]["monitor"] == "val/selective"
+
+
+def test_the_table_shows_the_feature_gap_where_a_variant_measured_it():
+    measured = {**_result("gap", 50.0, 20.0),
+                "feature_gap": {"teacher": {"relative": 0.25, "gap": 2.0}, "student": {"relative": 0.03, "gap": 0.25},
+                                "kept": 0.125}}
+    assert study._row(measured)[-1] == "3.0% / 25.0% (12%)"
+    assert study._row(_result("old", 50.0, 20.0))[-1] == "-"  # a result from before the column
