@@ -91,9 +91,7 @@ def _run_score(args) -> int:
 
     from mirage_gsd.benchmark.instances import read_manifest
     from mirage_gsd.benchmark.scoring import SCORE_KEYS, score_predictions, write_report
-    from mirage_gsd.console import format_score, score_label
-
-    from mirage_gsd.console import verbose
+    from mirage_gsd.console import format_score, score_label, verbose
 
     console = _console()
     console.print(f"threads: {threads}", highlight=False)

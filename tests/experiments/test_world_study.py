@@ -306,10 +306,11 @@ def test_study_validation_must_divide_the_step_budget():
 def test_the_selective_study_validates_every_trained_step_and_its_overlays_reach_the_module(tmp_path):
     import yaml
 
-    from _paths import split_benchmark
     from mirage_gsd.experiments.lightning_cli import MirageCLI
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.gsd.module import GSDModule
+
+    from _paths import split_benchmark
 
     root = Path(__file__).resolve().parents[2]
     spec = study.load_study(root / "configs" / "world_study_selective.yaml")
