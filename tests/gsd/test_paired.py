@@ -78,6 +78,22 @@ def test_a_paired_batch_holds_each_painting_and_its_own_twin_with_the_twins_obje
             torch.testing.assert_close(batch["crop_objects"][k + 1, 0], crop_mask.flip(-1) if flipped else crop_mask)
             assert batch["full_objects"][k].sum() == 0  # the painting's scene mask here is empty
     assert flips == {True, False}  # both orientations met: the mask followed the image's flip
+    for batch in batches:  # every pair of this world is a painting and its twin: all listed, in order
+        assert batch["pairs"].tolist() == [[k, k + 1] for k in range(0, len(batch["scene"]), 2)]
+
+
+def test_val_twins_render_each_val_scenes_twin_with_the_instances_views(tiny_world):
+    datamodule = MirageDataModule(root=str(tiny_world / "scenes"), batch_size=4, full_size=VIEW, crop_size=VIEW,
+                                  crops_per_scene=1, depth=None, val_twins=True)
+    datamodule.setup("fit")
+    batch = next(iter(datamodule.val_dataloader()))
+    assert batch["crop_twin"].shape == batch["crop"].shape
+    for k, key in enumerate(batch["scene"]):
+        torch.testing.assert_close(batch["full_twin"][k], _twin_view(tiny_world, key), atol=1e-6, rtol=0)  # never flipped
+    plain = MirageDataModule(root=str(tiny_world / "scenes"), batch_size=4, full_size=VIEW, crop_size=VIEW,
+                             crops_per_scene=1, depth=None)
+    plain.setup("fit")
+    assert "crop_twin" not in next(iter(plain.val_dataloader()))  # off by default
 
 
 def test_without_the_option_batches_carry_no_object_masks(tiny_world):
