@@ -485,8 +485,9 @@ class GSDLoss(nn.Module):
         held by ``weight / N_roi`` per pixel (z part) and the painting's pulled by the same amount the
         other way. HKR pulls a painting's pixel with ``plane * (mixture + anchor) / N_roi`` (0.8 / N_roi
         at the paper's weights), while NKP holds a twin's ROI pixel only as background, with
-        ``bg_depth / N_background`` (0.04x of that pull in the full view, 0.38x in the crop view): so
-        the difference term at weight w holds the twin with w / 0.8 times HKR's depth pull on paint.
+        ``bg_depth / N_background`` (0.04x of that pull in the full view, 0.38x in the crop view, as
+        issue 19 measured it on the world): so the difference term at weight w holds the twin's ROI
+        pixel with w / 0.8 times HKR's depth pull on the painting's (3.75x at w = 3).
         """
         if pairs.numel() == 0:
             return context["student"].new_zeros(0)
