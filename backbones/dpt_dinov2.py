@@ -252,7 +252,8 @@ class DPTDinoV2(DepthBackbone):
     def probe_features(self) -> tuple[nn.Module, int]:
         """The head's first convolution: the fused neck's features, just before the depth decoding."""
         conv = self.model.head.conv1
-        return conv, conv.out_channels
+        # with LoRA on the head (configs/ablations/lora_decoder.yaml) the conv is a wrapper holding it as base_layer
+        return conv, getattr(conv, "base_layer", conv).out_channels
 
     def processed_size(self, height: int, width: int) -> tuple[int, int]:
         """Encoder input size for an image of ``(height, width)``; see :func:`processed_size`."""
