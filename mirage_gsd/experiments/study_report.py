@@ -77,7 +77,8 @@ def feature_gap_rows(module, data: dict, batch_size: int = 16) -> dict | None:
     Returns ``{"teacher": {...}, "student": {...}, "kept": gap_S / gap_T}`` with each network's mean
     ``gap`` and ``relative`` gap over the pairs (:func:`mirage_gsd.gsd.selective.feature_gap_stats`),
     or ``None`` where the backbone names no probe features."""
-    named = module.student.probe_features()
+    probe_features = getattr(module.student, "probe_features", None)  # a network that is no DepthBackbone names none
+    named = probe_features() if probe_features is not None else None
     if named is None:
         return None
     tap = FeatureTap(named[0])
