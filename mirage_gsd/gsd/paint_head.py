@@ -19,11 +19,11 @@ student: exports, the test loop and inference never see it (no added inference c
 
 from __future__ import annotations
 
-import contextlib
-
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from mirage_gsd.gsd.selective import FeatureTap
 
 
 class PaintProbe(nn.Module):
@@ -37,30 +37,16 @@ class PaintProbe(nn.Module):
     def __init__(self, features: nn.Module, channels: int):
         super().__init__()
         self.classifier = nn.Conv2d(channels, 1, kernel_size=1)
-        self._capturing: str | None = None
-        self._features: dict[str, torch.Tensor] = {}
-        # a list keeps the hooked module out of this module's children (it belongs to the student)
-        self._handle = [features.register_forward_hook(self._hook)]
+        # the tap holds no module: the hooked one belongs to the student
+        self._tap = FeatureTap(features)
 
-    def _hook(self, module, inputs, output) -> None:
-        if self._capturing is not None:
-            self._features[self._capturing] = output
-
-    @contextlib.contextmanager
     def capturing(self, key: str):
         """Keep the feature map of the forward pass run inside this block under ``key`` (a view)."""
-        self._capturing = key
-        self._features.pop(key, None)
-        try:
-            yield
-        finally:
-            self._capturing = None
+        return self._tap.capturing(key)
 
     def take(self, key: str) -> torch.Tensor:
         """The feature map captured under ``key`` (once)."""
-        if key not in self._features:
-            raise RuntimeError(f"PaintProbe: no features captured for {key!r}; call the student inside capturing()")
-        return self._features.pop(key)
+        return self._tap.take(key)
 
     def loss(self, features: torch.Tensor, roi: torch.Tensor, objects: torch.Tensor,
              is_negative: torch.Tensor) -> torch.Tensor:

@@ -61,10 +61,11 @@ def test_the_probe_sees_the_students_features_and_its_gradient_reaches_the_lora(
     torch.manual_seed(0)
     module = GSDModule(lora={"r": 2, "alpha": 4}, paint_probe=1.0)
     seen = []
-    module.paint_probe._handle[0].remove()  # re-hook to count the captures
+    tap = module.paint_probe._tap
+    tap.remove()  # re-hook to count the captures
     conv, _ = module.student.probe_features()
-    conv.register_forward_hook(lambda m, i, o: seen.append(module.paint_probe._capturing))
-    module.paint_probe._handle = [conv.register_forward_hook(module.paint_probe._hook)]
+    conv.register_forward_hook(lambda m, i, o: seen.append(tap._capturing))
+    tap._handle = conv.register_forward_hook(tap._hook)
     logged = {}
     module.log = lambda name, value, **kw: logged.__setitem__(name, value)
     batch = _paired_batch()
