@@ -52,10 +52,7 @@ class DepthBackbone(nn.Module):
         bilinearly (then ``native`` is that resized map); adapters whose library post-processes
         differently override this.
         """
-        depth = (network or self)(images)
-        if tuple(depth.shape[-2:]) != tuple(images.shape[-2:]):  # a fixed output size
-            depth = F.interpolate(depth, size=images.shape[-2:], mode="bilinear", align_corners=False)
-        return depth, depth
+        return infer_resized(network or self, images)
 
     @contextlib.contextmanager
     def _setting(self, name: str, value: Any) -> Iterator[None]:
@@ -96,6 +93,16 @@ class DepthBackbone(nn.Module):
     def check_images(images: torch.Tensor) -> None:
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"expected images of shape (B, 3, H, W), got {tuple(images.shape)}")
+
+
+@torch.no_grad()
+def infer_resized(network: Callable[[torch.Tensor], torch.Tensor], images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The contract's default inference for any ``network`` (B, 3, H, W) -> (B, 1, h, w): a prediction
+    of another size resized bilinearly to the images' (H, W), returned as both ``depth`` and ``native``."""
+    depth = network(images)
+    if tuple(depth.shape[-2:]) != tuple(images.shape[-2:]):  # a fixed output size
+        depth = F.interpolate(depth, size=images.shape[-2:], mode="bilinear", align_corners=False)
+    return depth, depth
 
 
 def checkpoint_activations(model: nn.Module) -> None:

@@ -341,16 +341,11 @@ def check_writable_folder(folder: str | os.PathLike, option: str) -> Path:
 # --- photos: finding them, reading them as a viewer shows them ------------------------------
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
-
 ANNOTATION_FOLDER_WORDS = ("mask", "label")
-
-
 ANNOTATION_FOLDERS = frozenset({
     "annotation", "annotations", "gt", "groundtruth", "ground_truth", "segmentationclass",
     "segmentationobject", "segmentationclassaug", "depth", "disparity",
 })
-
-
 ANNOTATION_STEM_SUFFIXES = ("_l", "_mask", "_masks", "_label", "_labels", "_gt", "_seg")
 
 

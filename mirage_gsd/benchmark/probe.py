@@ -647,9 +647,9 @@ def draw_mask_figures(root: Path | str, out: Path | str, limit: int | None = Non
     """Boundary-mask figures (ROI, ring, guard, edge, seam) of the scenes in ``root``, for annotation checks."""
     from mirage_gsd.benchmark.annotations import load_scenes
     from mirage_gsd.benchmark.scoring import load_prediction
-    from mirage_gsd.benchmark.views import resize_image
     from mirage_gsd.benchmark.viz import plot_boundary_masks
     from mirage_gsd.io import load_image
+    from mirage_gsd.pixels import resize_image
 
     def report(err) -> None:
         if console is not None:

@@ -7,7 +7,7 @@ paper's 640x480 processing). Images are resized with ``cv2.INTER_AREA`` when bot
 the target size (``Scene.roi_mask``'s int32-truncation + ``cv2.fillPoly`` rule); ground-truth depth
 is resampled bilinearly (:func:`resize_depth`), which keeps a plane a plane (nearest neighbour left
 a staircase that scored DCS 94 on the ground truth itself; OpenCV's INTER_AREA steps at
-non-integer scales). The resize and crop-box rules are :mod:`mirage_gsd.pixels`', shared with the
+non-integer scales). The resize and crop-box rules are :mod:`mirage_gsd.pixels`, shared with the
 world's renders.
 """
 
@@ -32,7 +32,7 @@ MASK_KEYS = ("full_roi", "crop_roi")
 INSTANCE_KEYS = ("full_instances", "crop_instances")
 DEPTH_KEYS = ("full_depth", "crop_depth")
 
-__all__ = ["DepthPattern", "ViewRenderer", "image_tensor", "pixel_box", "resize_depth", "resize_image", "surface_masks"]
+__all__ = ["DepthPattern", "ViewRenderer", "surface_masks"]
 
 
 # --------------------------------------------------------------------------------------------- depth

@@ -366,9 +366,14 @@ class MirageCLI(LightningCLI):
         result = self._restore_safely(self.trainer.predict, model=model, datamodule=datamodule,
                                       return_predictions=bool(return_predictions), **kwargs)
         writers = [c for c in self.trainer.callbacks if isinstance(c, PredictionWriter)]
-        if writers and self.trainer.is_global_zero and sum(w.written for w in writers) == 0:
-            skipped = sum(len(w.skipped) for w in writers)
-            raise ValueError(f"predict: no depth map written ({skipped} photo(s) skipped, each named above)")
+        if writers:
+            import torch
+
+            # every rank's count: under DDP rank zero's own shard may hold no photo at all
+            counts = torch.tensor([sum(w.written for w in writers), sum(len(w.skipped) for w in writers)])
+            written, skipped = (int(v) for v in self.trainer.strategy.reduce(counts, reduce_op="sum"))
+            if written == 0:
+                raise ValueError(f"predict: no depth map written ({skipped} photo(s) skipped, each named above)")
         return result
 
 

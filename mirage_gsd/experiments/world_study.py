@@ -161,8 +161,9 @@ def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
                        f"--ckpt_path={tested}"])
     result = json.loads((folder / "study_test.json").read_text())
     test_s = round(time.perf_counter() - test_start, 1)
-    result.update(name=variant["name"], note=variant.get("note", ""), steps=_steps_of(folder), fit_s=fit_s,
-                  tested_checkpoint=tested.name, tested_step=_step_of_checkpoint(tested, _steps_of(folder)),
+    steps = _steps_of(folder)
+    result.update(name=variant["name"], note=variant.get("note", ""), steps=steps, fit_s=fit_s,
+                  tested_checkpoint=tested.name, tested_step=_step_of_checkpoint(tested, steps),
                   test_s=test_s, wall_s=round(fit_s + test_s, 1), fingerprint=fingerprint)
     result_path.write_text(json.dumps(result, indent=1))
     return result

@@ -25,9 +25,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from backbones.base import DepthBackbone
-from mirage_gsd.benchmark.views import image_tensor
-from mirage_gsd.io import load_photo
+from backbones.base import infer_resized
+from mirage_gsd.io import image_tensor, load_photo
 
 __all__ = ["DepthModel", "load_model", "load_photo", "to_tensor"]
 
@@ -62,7 +61,7 @@ class DepthModel:
         self.network = network.to(self.device).eval()
         # an adapter (or a GSD teacher) post-processes as its library does; any other network gets
         # the contract's default (a prediction of another size resized bilinearly)
-        self._infer = getattr(network, "infer", None) or partial(DepthBackbone.infer, None, network=self.network)
+        self._infer = getattr(network, "infer", None) or partial(infer_resized, self.network)
         #: ``"disparity"`` (larger = closer) or ``"depth"``, as the backbone outputs it
         self.output: str = getattr(network, "output", "unknown")
 
