@@ -20,9 +20,17 @@ variants:
     note: difference_gap, the checkpoint chosen by val/selective on the validation twins
     configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml]
     args: [--data.val_twins=true, --checkpoint.monitor=val/selective, --checkpoint.mode=min]
-  - name: difference_decoder
-    note: difference + LoRA on the DPT neck and head convolutions too
-    configs: [configs/world_study_selective_difference.yaml, configs/ablations/lora_decoder.yaml]
-  - name: difference_patch_embedding
-    note: difference + a fully trained patch embedding (LoRA on the encoder MLPs)
-    configs: [configs/world_study_selective_difference.yaml, configs/ablations/patch_embedding_unfrozen.yaml]
+  - name: difference_gap_seed1
+    note: difference_gap, seed 1 (the seed for LoRA init, dropout, flips, jitter and batch order)
+    configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml]
+    args: [--seed_everything=1]
+  - name: difference_gap_seed2
+    note: difference_gap, seed 2
+    configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml]
+    args: [--seed_everything=2]
+  - name: gap_decoder
+    note: difference_gap + LoRA on the DPT neck and head convolutions too
+    configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml, configs/ablations/lora_decoder.yaml]
+  - name: gap_patch_embedding
+    note: difference_gap + a fully trained patch embedding (LoRA on the encoder MLPs)
+    configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml, configs/ablations/patch_embedding_unfrozen.yaml]
