@@ -31,6 +31,7 @@ from mirage_gsd.gsd.lora import LoRASettings, configure_finetuning, make_teacher
 from mirage_gsd.gsd.losses import GSDLoss, autocast_disabled
 from mirage_gsd.gsd.paint_head import PaintProbe
 from mirage_gsd.gsd.selective import FeatureTap, feature_gap_hinge, feature_gap_stats
+from mirage_gsd.gsd.teacher_memo import TeacherMemo, teacher_is_constant
 from mirage_gsd.io import plain_values
 from mirage_gsd.metrics.mirage import DCSCCS, BackgroundPreservation
 from mirage_gsd.metrics.selectivity import SelectivityScore
@@ -72,6 +73,9 @@ class GSDModule(LightningModule):
         view_backward: ``"joint"`` backpropagates both views' loss at once (both graphs held);
             ``"sequential"`` backpropagates the crop view before the full view runs, so one view's
             activations are held at a time (about half the peak; same gradients, bench/memory.py).
+        teacher_memo_mb: host memory for the teacher's validation/test predictions, kept per input so
+            later validation rounds do not recompute them (:mod:`mirage_gsd.gsd.teacher_memo`; the same
+            scores, 0 turns it off; off by itself for a LoRA teacher whose network has batch norm).
     """
 
     def __init__(
@@ -89,6 +93,7 @@ class GSDModule(LightningModule):
         paint_probe: float = 0.0,
         feature_gap: float = 0.0,
         feature_gap_share: float = 0.5,
+        teacher_memo_mb: float = 1024.0,
     ):
         super().__init__()
         if view_backward not in ("joint", "sequential"):
@@ -128,6 +133,7 @@ class GSDModule(LightningModule):
             raise ValueError(f"model.feature_gap must be >= 0 and model.feature_gap_share > 0, got {feature_gap}, "
                              f"{feature_gap_share}")
         self._feature_taps = self._make_feature_taps(backbone, self.feature_gap_weight > 0)
+        self._teacher_memo = TeacherMemo(teacher_memo_mb if teacher_is_constant(self.teacher, self.student) else 0)
         self.optimizer_factory = optimizer
         self.loss_space = loss_space
         self.results_dir = results_dir
@@ -317,7 +323,7 @@ class GSDModule(LightningModule):
         preds, raw = {}, {}
         # score in float64 as `score` does: float32 resampling moved a world teacher's CCS by 4%
         exact = torch.float32 if batch["crop"].device.type == "mps" else torch.float64
-        for who, net in (("student", self.student), ("teacher", self.teacher)):
+        for who, net in self._eval_networks():
             full = net(batch["full"]).to(exact)
             crop = net(batch["crop"]).to(exact)
             raw[who] = (full, crop)
@@ -337,12 +343,26 @@ class GSDModule(LightningModule):
         self._last_prediction_size = crop_size
         return preds
 
+    def _eval_networks(self) -> tuple:
+        """``(who, network)`` for evaluation: the student, and the teacher through its memo (the same
+        predictions; a repeated validation input is not recomputed)."""
+        return (("student", self.student), ("teacher", lambda images: self._teacher_memo(self.teacher, images)))
+
+    def load_state_dict(self, *args, **kwargs):
+        self._teacher_memo.clear()  # new weights may change the teacher's answers
+        return super().load_state_dict(*args, **kwargs)
+
+    def _apply(self, fn, *args, **kwargs):
+        if hasattr(self, "_teacher_memo"):  # a dtype change alters the teacher's answers
+            self._teacher_memo.clear()
+        return super()._apply(fn, *args, **kwargs)
+
     def _update_selectivity(self, batch: dict, raw: dict) -> None:
         """``val/selective`` (:mod:`mirage_gsd.metrics.selectivity`): ROI energies of both networks on the
         paintings (``raw``: who -> (full, crop) predictions) and on their twins, in both views."""
         exact = raw["student"][0].dtype
         twins = {who: (self._to_loss_space(net(batch["full_twin"]).to(exact)), self._to_loss_space(net(batch["crop_twin"]).to(exact)))
-                 for who, net in (("student", self.student), ("teacher", self.teacher))}
+                 for who, net in self._eval_networks()}
         paint = {who: tuple(self._to_loss_space(p) for p in raw[who]) for who in raw}
         with autocast_disabled(batch["crop"].device.type):
             for k, key in enumerate(("full_roi", "crop_roi")):

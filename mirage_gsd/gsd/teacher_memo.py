@@ -1,0 +1,71 @@
+"""The frozen teacher's evaluation predictions, computed once per input.
+
+Validation shows the teacher the same fixed instances at every round (and ``val_twins`` their twins),
+so from the second round on its forward passes repeat work whose answer is known. :class:`TeacherMemo`
+keeps each prediction under a digest of the exact input bytes (with shape, dtype and the autocast
+state), so a hit returns what the teacher computed for that very tensor: the scores cannot change.
+Training inputs are not memoized: flips, jitter and the batch order make them new at every step.
+
+It is only sound while the teacher cannot change, which :func:`teacher_is_constant` checks: a frozen
+copy never does; a LoRA teacher (the student with its adapters off) does when the shared network
+keeps running statistics that the student's training forward updates (batch norm).
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import torch
+from torch import nn
+
+
+def teacher_is_constant(teacher: nn.Module, student: nn.Module) -> bool:
+    """Whether the teacher's output for an input stays the same while the student trains."""
+    if getattr(teacher, "frozen", None) is not None:
+        return True
+    return not any(isinstance(m, nn.modules.batchnorm._NormBase) and m.track_running_stats for m in student.modules())
+
+
+def input_digest(images: torch.Tensor) -> tuple:
+    """Key of an input: a digest of its bytes, its shape and dtype, and the autocast state it meets."""
+    device = images.device.type
+    autocast = torch.is_autocast_enabled(device) if device in ("cpu", "cuda") else False
+    dtype = torch.get_autocast_dtype(device) if autocast else None
+    data = images.detach().contiguous().cpu().reshape(-1).view(torch.uint8).numpy()
+    return (hashlib.blake2b(data.data, digest_size=16).hexdigest(), tuple(images.shape), images.dtype, autocast, dtype)
+
+
+class TeacherMemo:
+    """Teacher predictions by input, held on the host up to ``budget_mb`` (0: never held).
+
+    A prediction that would pass the budget is computed and returned but not kept; ``hits`` and
+    ``misses`` count the calls.
+    """
+
+    def __init__(self, budget_mb: float = 1024.0) -> None:
+        if budget_mb < 0:
+            raise ValueError(f"model.teacher_memo_mb must be >= 0, got {budget_mb}")
+        self.budget = int(budget_mb * 2**20)
+        self.held = 0
+        self.hits = self.misses = 0
+        self._store: dict[tuple, torch.Tensor] = {}
+
+    def __call__(self, teacher: nn.Module, images: torch.Tensor) -> torch.Tensor:
+        if self.budget == 0:
+            return teacher(images)
+        key = input_digest(images)
+        kept = self._store.get(key)
+        if kept is not None:
+            self.hits += 1
+            return kept.to(images.device, non_blocking=True)
+        self.misses += 1
+        prediction = teacher(images)
+        size = prediction.numel() * prediction.element_size()
+        if self.held + size <= self.budget:
+            self._store[key] = prediction.detach().to("cpu", copy=True)
+            self.held += size
+        return prediction
+
+    def clear(self) -> None:
+        self._store.clear()
+        self.held = 0
