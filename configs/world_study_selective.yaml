@@ -34,3 +34,11 @@ variants:
   - name: gap_patch_embedding
     note: difference_gap + a fully trained patch embedding (LoRA on the encoder MLPs)
     configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml, configs/ablations/patch_embedding_unfrozen.yaml]
+  - name: gap_share_1.5
+    note: difference_gap with the hinge asking for 1.5x the teacher's gap (at 0.5 it went quiet once the student kept 117%)
+    configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml]
+    args: [--model.feature_gap_share=1.5]
+  - name: difference_6_gap
+    note: difference_gap with the difference term at 6 (3 in difference_gap)
+    configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml]
+    args: [--model.loss.init_args.weights.difference=6.0]

@@ -329,6 +329,20 @@ def test_the_selective_study_validates_every_trained_step_and_its_overlays_reach
     weights = cli.model.loss.weights
     assert (weights.difference, weights.objects, cli.model.feature_gap_weight) == (3.0, 0.5, 1.0)
     assert cli.config["checkpoint"]["monitor"] == "val/selective"
+    # every variant's overlays and arguments parse and say what its note says
+    built = {}
+    for name, variant in variants.items():
+        args = ["--config", str(base), *(a for c in variant["configs"] for a in ("--config", str(root / c))), *variant.get("args", [])]
+        built[name] = MirageCLI(GSDModule, MirageDataModule, args=args, run=False)
+    assert built["difference_gap_seed1"].config["seed_everything"] == 1
+    assert built["difference_gap_seed2"].config["seed_everything"] == 2
+    assert built["gap_share_1.5"].model.feature_gap_share == 1.5
+    assert built["difference_6_gap"].model.loss.weights.difference == 6.0
+    assert built["difference_6_gap"].model.feature_gap_weight == 1.0
+    decoder = built["gap_decoder"].model.student
+    assert any(".head." in n and "lora_" in n for n, _ in decoder.named_parameters())
+    embedding = built["gap_patch_embedding"].model.student
+    assert any("modules_to_save" in n and p.requires_grad for n, p in embedding.named_parameters())
 
 
 def test_the_table_shows_the_feature_gap_where_a_variant_measured_it():
