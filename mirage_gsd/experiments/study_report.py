@@ -112,34 +112,29 @@ class StudyReport(Callback):
     def __init__(self, world: str, out: str | None = None, batch_size: int = 16):
         self.world, self.out, self.batch_size = Path(world), out, batch_size
 
+    def on_test_start(self, trainer, pl_module) -> None:
+        self._tally = _BandTally()
+
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
+        # the test step's own predictions, as scored (GSDModule.test_step returns them): no second pass
+        if isinstance(outputs, dict) and {"teacher", "student"} <= set(outputs):
+            self._tally.add(batch, {who: outputs[who] for who in ("teacher", "student")})
+
     @torch.no_grad()
     def _band_rows(self, trainer, module) -> dict:
-        t = {who: [] for who in ("teacher", "student", "ground_truth")}
-        band, mean10 = {who: [] for who in t}, {who: [] for who in t}
+        """The border-band rows from a pass of both networks over the test loader (where the test loop
+        left no predictions, e.g. a module whose ``test_step`` returns none)."""
+        tally = _BandTally()
         for batch in trainer.datamodule.test_dataloader():
-            roi, size = batch["crop_roi"], tuple(batch["crop"].shape[-2:])
+            size = tuple(batch["crop"].shape[-2:])
             box, image_size = batch["crop_box"].double(), batch["image_size"].double()
-            maps = {who: (net(batch["full"]), net(batch["crop"])) for who, net in (("teacher", module.teacher), ("student", module.student))}
-            if "full_depth" in batch:  # the flat ground: both GT views bilinear from the full render
-                disparity = 1.0 / batch["full_depth"].clamp_min(1e-3)
-                maps["ground_truth"] = (disparity, None)
-            for who, (full, crop) in maps.items():
-                full_in_crop = G.resample_to_crop(full.double(), box, image_size, size)
-                crop = full_in_crop if crop is None else torch.nn.functional.interpolate(crop.double(), size, mode="bilinear")
-                out = border_band_share(full_in_crop, crop, roi)
-                t[who].append(out["t"][out["valid"]])
-                band[who].append(out["t_band"][out["valid"]])
-                mean10[who].append(instance_dcs_ccs(full_in_crop, crop, roi)[1][out["valid"]])
-        rows = {}
-        for who in t:
-            if not t[who]:
-                continue
-            total, on_band = torch.cat(t[who]).numpy(), torch.cat(band[who]).numpy()
-            means = torch.cat(mean10[who])
-            ccs = aggregate_dcs_ccs(torch.from_numpy(total), means, torch.ones(len(means), dtype=torch.bool))["ccs"]
-            rows[who] = {"dcs": dcs_of_top_sums(total), "dcs_without_band": dcs_of_top_sums(total - on_band),
-                         "band_share": float(on_band.sum() / max(total.sum(), 1e-12)), "ccs": float(ccs)}
-        return rows
+            maps = {}
+            for who, net in (("teacher", module.teacher), ("student", module.student)):
+                full, crop = net(batch["full"]), net(batch["crop"])
+                maps[who] = (G.resample_to_crop(full.double(), box, image_size, size),
+                             torch.nn.functional.interpolate(crop.double(), size, mode="bilinear"))
+            tally.add(batch, maps)
+        return tally.rows()
 
     def on_test_end(self, trainer, pl_module) -> None:
         from mirage_gsd.experiments.world_report import (
@@ -159,7 +154,7 @@ class StudyReport(Callback):
         world = evaluate_world({"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)},
                                data, self.batch_size, draws=BOOTSTRAP_DRAWS)
         report = {"mirage": getattr(pl_module, "last_results", {}).get("test"), "world": world,
-                  "selectivity": study_selectivity(world, BOOTSTRAP_DRAWS), "border_band": self._band_rows(trainer, pl_module),
+                  "selectivity": study_selectivity(world, BOOTSTRAP_DRAWS), "border_band": self._border_band(trainer, pl_module),
                   "border_band_px": BAND_PX, "world_view_size": list(data["paint"].shape[-2:])}
         # the world report's reference rows (a tilted plane, the ground truth, the ground truth with each
         # ROI's plane: the flat answer), as the demo prints them, with 95% intervals over scenes
@@ -169,3 +164,46 @@ class StudyReport(Callback):
         folder = Path(self.out or trainer.log_dir or trainer.default_root_dir)
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "study_test.json").write_text(json.dumps(report, indent=1))
+
+    def _border_band(self, trainer, module) -> dict:
+        tally = getattr(self, "_tally", None)
+        return tally.rows() if tally is not None and tally.count else self._band_rows(trainer, module)
+
+
+class _BandTally:
+    """Per-instance border-band ``t`` of each network (and of the ground truth, where the batch has the
+    flat ground's depth), added a batch at a time from predictions already in the crop frame."""
+
+    def __init__(self) -> None:
+        self.t = {who: [] for who in ("teacher", "student", "ground_truth")}
+        self.band, self.mean10 = {who: [] for who in self.t}, {who: [] for who in self.t}
+        self.count = 0
+
+    @torch.no_grad()
+    def add(self, batch: dict, maps: dict) -> None:
+        """``maps``: who -> ``(full_in_crop, crop)`` (B, 1, h, w) at the crop's size."""
+        roi, size = batch["crop_roi"], tuple(batch["crop"].shape[-2:])
+        maps = dict(maps)
+        if "full_depth" in batch:  # the flat ground: both GT views bilinear from the full render
+            disparity = 1.0 / batch["full_depth"].clamp_min(1e-3)
+            truth = G.resample_to_crop(disparity.double(), batch["crop_box"].double(), batch["image_size"].double(), size)
+            maps["ground_truth"] = (truth, truth)
+        for who, (full_in_crop, crop) in maps.items():
+            full_in_crop, crop = full_in_crop.double(), crop.double()
+            out = border_band_share(full_in_crop, crop, roi)
+            self.t[who].append(out["t"][out["valid"]])
+            self.band[who].append(out["t_band"][out["valid"]])
+            self.mean10[who].append(instance_dcs_ccs(full_in_crop, crop, roi)[1][out["valid"]])
+        self.count += 1
+
+    def rows(self) -> dict:
+        rows = {}
+        for who in self.t:
+            if not self.t[who]:
+                continue
+            total, on_band = torch.cat(self.t[who]).numpy(), torch.cat(self.band[who]).numpy()
+            means = torch.cat(self.mean10[who])
+            ccs = aggregate_dcs_ccs(torch.from_numpy(total), means, torch.ones(len(means), dtype=torch.bool))["ccs"]
+            rows[who] = {"dcs": dcs_of_top_sums(total), "dcs_without_band": dcs_of_top_sums(total - on_band),
+                         "band_share": float(on_band.sum() / max(total.sum(), 1e-12)), "ccs": float(ccs)}
+        return rows

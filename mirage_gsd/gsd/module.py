@@ -378,8 +378,9 @@ class GSDModule(LightningModule):
         the (B, 1, h, w) predictions as scored, for callbacks (:mod:`mirage_gsd.gsd.val_images`)."""
         return self._eval_step(batch, "val")
 
-    def test_step(self, batch: dict, batch_idx: int) -> None:
-        self._eval_step(batch, "test")
+    def test_step(self, batch: dict, batch_idx: int) -> dict | None:
+        """As :meth:`validation_step`: the predictions as scored, for callbacks (the world study's report)."""
+        return self._eval_step(batch, "test")
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
         """Per photo: ``prediction`` (1, H, W) at the photo's size, ``native`` (1, h, w) as the

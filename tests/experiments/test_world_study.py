@@ -72,6 +72,30 @@ def test_band_rows_score_teacher_student_and_ground_truth_like_the_metric():
         assert rows[who]["ccs"] == pytest.approx(float(expected["ccs"]), rel=1e-6, abs=1e-12), who
 
 
+def test_the_report_scores_the_test_loops_own_predictions_as_a_second_pass_would():
+    from mirage_gsd.experiments.study_report import StudyReport
+    from mirage_gsd.gsd.module import GSDModule
+
+    torch.manual_seed(0)
+    module = GSDModule(lora={"r": 2, "alpha": 4}).eval()
+    roi = _roi(2)
+    batch = {"id": ["a", "b"], "full": torch.rand(2, 3, H, W), "crop": torch.rand(2, 3, H, W), "crop_roi": roi,
+             "full_depth": 1.0 + torch.rand(2, 1, H, W), "crop_box": torch.tensor([[4.0, 2.0, W - 6.0, H - 3.0]] * 2),
+             "image_size": torch.tensor([[W, H]] * 2, dtype=torch.float)}
+    trainer = SimpleNamespace(datamodule=SimpleNamespace(test_dataloader=lambda: [batch]))
+    report = StudyReport("unused")
+    report.on_test_start(trainer, module)
+    with torch.no_grad():
+        report.on_test_batch_end(trainer, module, module.test_step(batch, 0), batch, 0)
+    from_the_loop = report._border_band(trainer, module)
+    assert set(from_the_loop) == {"teacher", "student", "ground_truth"}
+    assert from_the_loop == report._band_rows(trainer, module)  # the pass it replaces, to the bit
+    silent = StudyReport("unused")
+    silent.on_test_start(trainer, module)
+    silent.on_test_batch_end(trainer, module, None, batch, 0)  # a test_step that returns nothing: the pass runs
+    assert silent._border_band(trainer, module) == from_the_loop
+
+
 STAT_KEYS = ("e_paint", "e_twin", "e_flat", "e_paint_in", "e_twin_in", "roi_gt_absrel", "real_absrel",
              "object_absrel", "s_pt", "s_tt", "s_pp", "s_p", "s_t", "s_n")
 
