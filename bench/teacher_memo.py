@@ -5,7 +5,7 @@ it; ``--world`` for another), validation twins on as in the selective study, a f
 training steps validating every ``--every`` steps (plus Lightning's 2-batch sanity pass), once with
 the memo and once without. Prints the wall time of each validation pass and whether the two fits'
 validation scores are identical (they must be: a memo hit returns the teacher's own answer).
-Run: .venv/bin/python bench/teacher_memo.py [--steps 4 --every 2] [--threads 1]
+Run: .venv/bin/python bench/teacher_memo.py [--steps 4 --every 2] [--val-batches N] [--threads 1]
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ def main() -> int:
     parser.add_argument("--world", type=Path, default=REPO / "data" / "world", help="a rendered Mirage World")
     parser.add_argument("--steps", type=int, default=4, help="training steps of each fit")
     parser.add_argument("--every", type=int, default=2, help="validate every N steps")
+    parser.add_argument("--val-batches", type=int, default=None, help="validation batches a pass (default: all 15 with twins)")
     add_threads_argument(parser)
     args = parser.parse_args()
     threads = set_threads(args.threads)
@@ -70,17 +71,17 @@ def main() -> int:
         timers[name] = PassTimer()
         with tempfile.TemporaryDirectory() as folder:
             trainer = Trainer(accelerator="cpu", max_steps=args.steps, val_check_interval=args.every,
-                              check_val_every_n_epoch=None, logger=False, enable_checkpointing=False,
+                              check_val_every_n_epoch=None, limit_val_batches=args.val_batches, logger=False, enable_checkpointing=False,
                               enable_progress_bar=False, enable_model_summary=False, default_root_dir=folder,
                               callbacks=[timers[name]])
             trainer.fit(model, MirageDataModule(**data_args))
-        memo[name] = (model._teacher_memo.hits, model._teacher_memo.misses, model._teacher_memo.held / 2**20)
+        memo[name] = (model._teacher_memo.hits, model._teacher_memo.misses)
     print(f"torch threads: {threads} ({torch.get_num_threads()} intra-op); world {args.world}; "
           f"{args.steps} steps, validation every {args.every} (pass 0: Lightning's sanity check)")
     for name, timer in timers.items():
         passes = ", ".join(f"{t:.1f}" for t in timer.wall)
-        hits, misses, held = memo[name]
-        print(f"  {name:8s} validation passes (s): {passes}   teacher memo: {hits} hits, {misses} misses, {held:.1f} MiB held")
+        hits, misses = memo[name]
+        print(f"  {name:8s} validation passes (s): {passes}   teacher memo: {hits} hits, {misses} misses")
     same = timers["memo on"].scores == timers["memo off"].scores
     print(f"  validation scores identical: {same}")
     return 0 if same else 1
