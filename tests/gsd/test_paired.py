@@ -129,3 +129,29 @@ def test_an_unreadable_twin_or_painting_replaces_the_whole_pair_and_is_named(tin
     assert key not in scenes and len(scenes) == dataset.n_illusion
     batch = next(iter(datamodule.train_dataloader()))
     assert batch["full"].shape[0] == 4  # batches keep their size
+
+
+def test_val_twins_stay_out_of_the_training_negatives(tiny_world):
+    import os
+    import shutil
+
+    negatives = tiny_world / "train_twins"  # the demo's folder: every non-test twin, linked or copied
+    negatives.mkdir()
+    for k, key in enumerate(KEYS):
+        source = tiny_world / "twins" / f"{key}.png"
+        os.link(source, negatives / source.name) if k % 2 else shutil.copy2(source, negatives / f"copy_{key}.png")
+
+    def setup(val_twins):
+        datamodule = MirageDataModule(root=str(tiny_world / "scenes"), batch_size=4, full_size=VIEW, crop_size=VIEW,
+                                      crops_per_scene=1, depth=None, negatives=[str(negatives)], val_twins=val_twins)
+        datamodule.setup("fit")
+        return datamodule
+
+    selective = setup(True)
+    val_keys = {r["scene"] for r in selective.val_dataset.records}
+    assert val_keys and val_keys < set(KEYS)
+    kept = {path.stem.removeprefix("copy_") for _, path in selective.train_dataset.negatives.items}
+    assert kept == set(KEYS) - val_keys  # linked or copied, a validation twin is not trained on
+    assert {p.stem.removeprefix("copy_") for p in selective.train_dataset.negatives.excluded} == val_keys
+    plain = setup(False)  # without val twins nothing is left out
+    assert len(plain.train_dataset.negatives.items) == len(KEYS) and not plain.train_dataset.negatives.excluded

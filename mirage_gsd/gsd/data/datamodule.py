@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch import LightningDataModule
-from lightning.pytorch.utilities import rank_zero_warn
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch.utils.data import DataLoader
 
 from mirage_gsd.benchmark.annotations import AnnotationError, Scene, load_scene
@@ -241,14 +241,21 @@ class MirageDataModule(LightningDataModule):
                                       seed=self.seed, min_coverage=self.min_coverage,
                                       fallback_boxes=dict(fallback_boxes), depth_for=self.depth_for)
         negatives = None
+        twin_for = DepthPattern(DEFAULT_TWIN_PATTERNS) if self.val_twins else None
         if self.negative_roots:
-            negatives = NegativesDataset(self.negative_roots, self.train_views, seed=self.seed, depth_for=self.depth_for)
+            # a validation twin among the negatives would be trained on: "twins kept" would score training data
+            val_twins = [twin_for(scenes[k].image_path) for k in sorted({r["scene"] for r in val_records})] if twin_for else []
+            negatives = NegativesDataset(self.negative_roots, self.train_views, seed=self.seed, depth_for=self.depth_for,
+                                         exclude=[p for p in val_twins if p is not None])
+            if negatives.excluded:
+                rank_zero_info(f"data.val_twins: {len(negatives.excluded)} negative image(s) are validation twins "
+                               f"(e.g. {negatives.excluded[0]}) and stay out of training")
         else:
             rank_zero_warn("no negative folders given: every train batch is an illusion batch")
         self.train_dataset = TrainDataset(illusions, negatives)
         self.val_dataset = InstanceDataset(self._inside_images(val_records, scenes, "val"), scenes,
                                            self.eval_views, self.depth_for,
-                                           twin_for=DepthPattern(DEFAULT_TWIN_PATTERNS) if self.val_twins else None)
+                                           twin_for=twin_for)
         self.test_dataset = InstanceDataset(self._inside_images(by_split[self.test_split], scenes, "test"), scenes,
                                             self.eval_views, self.depth_for)
 

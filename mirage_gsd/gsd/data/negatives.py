@@ -20,8 +20,9 @@ The folder rules look only below ``root``: a root that is itself called ``labels
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Collection, Sequence
 
 import numpy as np
 from torch.utils.data import Dataset
@@ -29,7 +30,7 @@ from torch.utils.data import Dataset
 from mirage_gsd.benchmark.instances import scene_rng
 from mirage_gsd.gsd.data.sampler import SharedEpoch
 from mirage_gsd.gsd.data.skips import load_or_replace
-from mirage_gsd.io import find_images, load_image, load_map
+from mirage_gsd.io import file_digest, find_images, load_image, load_map
 
 if TYPE_CHECKING:
     from mirage_gsd.benchmark.views import ViewRenderer
@@ -64,12 +65,18 @@ class NegativesDataset(Dataset):
         augment: bool = True,
         side_share: tuple[float, float] = CONTEXT_SIDE_SHARE,
         depth_for: Callable[[Path], Path | None] | None = None,
+        exclude: Collection[Path] = (),
     ):
         if isinstance(roots, (str, Path)):
             roots = [roots]
         self.items: list[tuple[str, Path]] = []
+        held_out = _ContentSet(exclude)
+        self.excluded: list[Path] = []
         for root in map(Path, roots):
             for path in find_images(root):
+                if path in held_out:
+                    self.excluded.append(path)
+                    continue
                 relative = path.relative_to(root).as_posix()
                 self.items.append((f"{NEGATIVE_PREFIX}/{root.name}/{relative}", path))
         self.views, self.seed, self.augment = views, seed, augment
@@ -96,3 +103,24 @@ class NegativesDataset(Dataset):
         depth = load_map(depth_path) if depth_path is not None else None
         return self.views.render(image, crop_box, None, item_id=item_id, scene_key=item_id,
                                  depth=depth, rng=rng if self.augment else None)
+
+
+class _ContentSet:
+    """Membership by content: a path is in the set when it is one of the files or holds the same bytes
+    (a hard link, or a copy where linking failed)."""
+
+    def __init__(self, paths: Collection[Path]) -> None:
+        self._by_size: dict[int, list[Path]] = {}
+        for path in map(Path, paths):
+            if path.is_file():
+                self._by_size.setdefault(path.stat().st_size, []).append(path)
+        self._digests: dict[Path, str] = {}
+
+    def _digest(self, path: Path) -> str:
+        if path not in self._digests:
+            self._digests[path] = file_digest(path)
+        return self._digests[path]
+
+    def __contains__(self, path: Path) -> bool:
+        candidates = self._by_size.get(path.stat().st_size, [])
+        return any(os.path.samefile(path, other) or self._digest(path) == self._digest(other) for other in candidates)
