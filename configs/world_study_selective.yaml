@@ -21,13 +21,13 @@ variants:
     configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml]
     args: [--data.val_twins=true, --checkpoint.monitor=val/selective, --checkpoint.mode=min]
   - name: difference_gap_seed1
-    note: difference_gap, seed 1 (the seed for LoRA init, dropout, flips, jitter and batch order)
+    note: difference_gap, seed 1 for the model (LoRA init, dropout, ring halves) and the data (crops, flips, jitter, batch order)
     configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml]
-    args: [--seed_everything=1]
+    args: [--seed_everything=1, --data.seed=1]
   - name: difference_gap_seed2
-    note: difference_gap, seed 2
+    note: difference_gap, seed 2 (model and data)
     configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml]
-    args: [--seed_everything=2]
+    args: [--seed_everything=2, --data.seed=2]
   - name: gap_decoder
     note: difference_gap + LoRA on the DPT neck and head convolutions too
     configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml, configs/ablations/lora_decoder.yaml]

@@ -358,8 +358,9 @@ def test_the_selective_study_validates_every_trained_step_and_its_overlays_reach
     for name, variant in variants.items():
         args = ["--config", str(base), *(a for c in variant["configs"] for a in ("--config", str(root / c))), *variant.get("args", [])]
         built[name] = MirageCLI(GSDModule, MirageDataModule, args=args, run=False)
-    assert built["difference_gap_seed1"].config["seed_everything"] == 1
-    assert built["difference_gap_seed2"].config["seed_everything"] == 2
+    for seed in (1, 2):  # a replicate draws the model's and the data's randomness anew
+        replicate = built[f"difference_gap_seed{seed}"]
+        assert replicate.config["seed_everything"] == seed and replicate.datamodule.seed == seed
     assert built["gap_share_1.5"].model.feature_gap_share == 1.5
     assert built["difference_6_gap"].model.loss.weights.difference == 6.0
     assert built["difference_6_gap"].model.feature_gap_weight == 1.0
