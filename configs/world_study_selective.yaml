@@ -42,3 +42,7 @@ variants:
     note: difference_gap with the difference term at 6 (3 in difference_gap)
     configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml]
     args: [--model.loss.init_args.weights.difference=6.0]
+  - name: difference_6_decoder
+    note: the two levers that moved selectivity at 100 steps together, the difference term at 6 and LoRA on the DPT neck and head
+    configs: [configs/world_study_selective_difference.yaml, configs/world_study_selective_gap.yaml, configs/ablations/lora_decoder.yaml]
+    args: [--model.loss.init_args.weights.difference=6.0]
