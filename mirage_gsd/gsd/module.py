@@ -75,7 +75,8 @@ class GSDModule(LightningModule):
             activations are held at a time (about half the peak; same gradients, bench/memory.py).
         teacher_memo_mb: host memory for the teacher's validation/test predictions, kept per input so
             later validation rounds do not recompute them (:mod:`mirage_gsd.gsd.teacher_memo`; the same
-            scores, 0 turns it off; off by itself for a LoRA teacher whose network has batch norm).
+            scores). ``None``: 1 GiB for CPU inputs, off on accelerators (where the exact key costs
+            about a forward); 0 turns it off; off by itself for a LoRA teacher whose network has batch norm.
     """
 
     def __init__(
@@ -93,7 +94,7 @@ class GSDModule(LightningModule):
         paint_probe: float = 0.0,
         feature_gap: float = 0.0,
         feature_gap_share: float = 0.5,
-        teacher_memo_mb: float = 1024.0,
+        teacher_memo_mb: float | None = None,
     ):
         super().__init__()
         if view_backward not in ("joint", "sequential"):
@@ -133,7 +134,7 @@ class GSDModule(LightningModule):
             raise ValueError(f"model.feature_gap must be >= 0 and model.feature_gap_share > 0, got {feature_gap}, "
                              f"{feature_gap_share}")
         self._feature_taps = self._make_feature_taps(backbone, self.feature_gap_weight > 0)
-        self._teacher_memo = TeacherMemo(teacher_memo_mb if teacher_is_constant(self.teacher, self.student) else 0)
+        self._teacher_memo = TeacherMemo(teacher_memo_mb if teacher_is_constant(self.teacher, self.student) else 0.0)
         self.optimizer_factory = optimizer
         self.loss_space = loss_space
         self.results_dir = results_dir

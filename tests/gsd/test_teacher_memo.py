@@ -4,7 +4,7 @@ import torch
 from torch import nn
 
 from mirage_gsd.gsd.module import GSDModule
-from mirage_gsd.gsd.teacher_memo import TeacherMemo, input_digest, teacher_is_constant
+from mirage_gsd.gsd.teacher_memo import CPU_BUDGET_MB, TeacherMemo, input_digest, teacher_is_constant
 
 
 class Counting(nn.Module):
@@ -48,6 +48,13 @@ def test_memo_budget():
     small = TeacherMemo(budget_mb=(64 * 4 * 1.5) / 2**20)  # room for one (1, 1, 8, 8) float32 answer
     small(teacher, x), small(teacher, x + 1), small(teacher, x + 1)
     assert small.held == 64 * 4 and teacher.calls == 5  # the second answer was returned, never kept
+
+
+def test_the_default_budget_holds_cpu_inputs_only():
+    default, fixed = TeacherMemo(), TeacherMemo(64)
+    assert default.budget(torch.device("cpu")) == CPU_BUDGET_MB * 2**20
+    assert default.budget(torch.device("cuda", 0)) == 0  # the exact key costs about a forward there
+    assert fixed.budget(torch.device("cuda", 0)) == fixed.budget(torch.device("cpu")) == 64 * 2**20
 
 
 def _eval_batch(seed=0, batch=2, size=(42, 56)):
