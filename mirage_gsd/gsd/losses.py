@@ -502,10 +502,9 @@ class GSDLoss(nn.Module):
             target = _normalize(context["teacher"][twin], mu, sigma) - painting_target
             target_response = G.second_order(target)
             on_roi = plane_mask.flatten(1)
-            count = on_roi.sum(1).clamp_min(1.0)
         difference = z_twin - z_paint
-        depth_gap = ((difference - target).abs().flatten(1) * on_roi).sum(1) / count
-        curvature_gap = ((G.second_order(difference) - target_response).abs().flatten(1) * on_roi).sum(1) / count
+        depth_gap = G.flat_masked_mean((difference - target).abs().flatten(1), on_roi)
+        curvature_gap = G.flat_masked_mean((G.second_order(difference) - target_response).abs().flatten(1), on_roi)
         return depth_gap + curvature_gap
 
     def _gate_features(self, z_t_in, members, ring, residuals, pixels: int) -> torch.Tensor:

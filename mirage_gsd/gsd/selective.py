@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mirage_gsd import geometry as G
+
 
 class FeatureTap:
     """Captures a module's output (B, C, h, w) under a key, only for calls inside :meth:`capturing`."""
@@ -72,13 +74,12 @@ def feature_gap_stats(paint: torch.Tensor, twin: torch.Tensor, roi: torch.Tensor
     if paint.ndim != 4 or paint.shape != twin.shape or roi.shape[0] != paint.shape[0]:
         raise ValueError(f"feature_gap_stats: paint {tuple(paint.shape)}, twin {tuple(twin.shape)}, roi {tuple(roi.shape)}")
     paint, twin = paint.float(), twin.float()
-    mask = roi_at(roi, tuple(paint.shape[-2:]))[:, 0]  # (P, h, w)
-    count = mask.flatten(1).sum(1)
+    mask = roi_at(roi, tuple(paint.shape[-2:])).flatten(1)  # (P, h * w)
     distance = ((paint - twin).square().sum(1) + 1e-12).sqrt()  # an exact zero would have no gradient
     norm = (twin.square().sum(1) + 1e-12).sqrt()
-    gap = (distance * mask).flatten(1).sum(1) / count.clamp_min(1.0)
-    level = (norm * mask).flatten(1).sum(1) / count.clamp_min(1.0)
-    return {"gap": gap, "relative": gap / level.clamp_min(1e-12), "valid": count > 0}
+    gap = G.flat_masked_mean(distance.flatten(1), mask)
+    level = G.flat_masked_mean(norm.flatten(1), mask)
+    return {"gap": gap, "relative": gap / level.clamp_min(1e-12), "valid": mask.sum(1) > 0}
 
 
 def feature_gap_hinge(student_gap: torch.Tensor, teacher_gap: torch.Tensor, valid: torch.Tensor,

@@ -68,12 +68,10 @@ def _eval_batch(seed=0, batch=2, size=(42, 56)):
 
 
 def _train_one_step(module):
-    roi = torch.zeros(2, 1, 42, 56)
-    roi[:, :, 10:30, 15:40] = 1
-    batch = {"full": torch.rand(2, 3, 42, 56), "crop": torch.rand(2, 3, 42, 56), "full_roi": roi, "crop_roi": roi,
-             "full_instances": roi.clone(), "crop_instances": roi.clone(), "is_negative": torch.tensor([False, True])}
+    from test_module import tiny_batch
+
     optimizer = torch.optim.SGD([p for p in module.parameters() if p.requires_grad], lr=0.5)
-    module.training_step(batch, 0).backward()
+    module.training_step(tiny_batch(), 0).backward()
     optimizer.step()
 
 
