@@ -16,6 +16,12 @@ cannot be turned into pixels (missing, undecodable, truncated) raises its subcla
 :class:`ImageDecodeError`, so a loop over many images can skip that one and go on. OpenCV
 decodes a truncated JPEG into grey rows without an error, so JPEG and PNG files are checked for
 their end marker (EOI, IEND) before decoding.
+
+Every reader of the project (scenes, photos, negatives, archives, the world, the probe) goes
+through one guarded decoder, :func:`decode_image`: the header is read first (PIL reads width and
+height without decoding) and an image over the pixel budget (:func:`pixel_budget`, 50 MP unless
+``--max-image-pixels`` / ``MIRAGE_MAX_IMAGE_PIXELS`` raise it), a file larger than its pixels can
+need, or one that is no image at all is an :class:`ImageDecodeError` before a byte is decoded.
 ``IMREAD_UNCHANGED`` ignores EXIF orientation: pixels come back as stored, which is what
 point annotations made on the stored pixels (DA-2K, DIW) expect.
 """
@@ -25,6 +31,8 @@ from __future__ import annotations
 import glob
 import os
 import re
+import struct
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -32,7 +40,8 @@ import numpy as np
 
 PathLike = str | os.PathLike
 
-__all__ = ["ImageDecodeError", "UnsafeCheckpoint", "check_complete", "load_image", "load_map", "load_mask", "read_checkpoint"]
+__all__ = ["ImageDecodeError", "ImageHeader", "UnsafeCheckpoint", "check_complete", "decode_image", "image_header",
+           "load_image", "load_map", "load_mask", "pixel_budget", "read_checkpoint"]
 
 _JPEG_START, _JPEG_SCAN, _JPEG_END = b"\xff\xd8", b"\xff\xda", b"\xff\xd9"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -104,22 +113,150 @@ def check_complete(path: PathLike, data: bytes) -> None:
         raise ImageDecodeError(path, problem)
 
 
-def _read_unchanged(path: PathLike) -> np.ndarray:
-    path = Path(path)
-    if not path.is_file():
-        raise ImageDecodeError(path, "no such file")
+# --- the guarded decoder: the header is checked before any pixel is decoded ------------------
+
+#: top-level flag and environment variable that set the pixel budget of every image read
+PIXEL_BUDGET_FLAG = "--max-image-pixels"
+PIXEL_BUDGET_ENV = "MIRAGE_MAX_IMAGE_PIXELS"
+#: 50 MP admits every phone camera's photo (12-50 MP) and 45-50 MP full-frame cameras; decoded as
+#: float32 RGB (12 bytes a pixel) such a photo already takes 600 MB of a data-loader worker
+DEFAULT_PIXEL_BUDGET = 50_000_000
+#: no encoding read here needs more than 32 bytes a pixel (4 channels of float64, uncompressed);
+#: the slack holds metadata, ICC profiles and the video a motion photo appends after its image
+MAX_BYTES_PER_PIXEL = 32
+FILE_SLACK_BYTES = 8 << 20
+
+
+def pixel_budget() -> int:
+    """The most pixels (width x height) an image may have: ``MIRAGE_MAX_IMAGE_PIXELS`` (set by
+    ``python -m mirage_gsd --max-image-pixels N``), else :data:`DEFAULT_PIXEL_BUDGET`.
+
+    Raises ``ValueError`` naming the variable when it is not a positive whole number.
+    """
+    text = os.environ.get(PIXEL_BUDGET_ENV, "").strip()
+    if not text:
+        return DEFAULT_PIXEL_BUDGET
     try:
-        data = path.read_bytes()
+        number = float(text)  # 60000000, 60_000_000 and 6e7 all say the same
+    except ValueError:
+        number = float("nan")
+    if not (number.is_integer() and number >= 1):
+        raise ValueError(f"{PIXEL_BUDGET_ENV}={text!r}: the pixel budget must be a positive whole number "
+                         f"(width x height, e.g. {DEFAULT_PIXEL_BUDGET}); set it with python -m mirage_gsd "
+                         f"{PIXEL_BUDGET_FLAG} N")
+    return int(number)
+
+
+def _megapixels(pixels: int) -> str:
+    return f"{pixels / 1e6:.1f} MP"
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What an image file says about itself before decoding: PIL's ``format`` name, the stored
+    ``width`` x ``height`` and the EXIF ``orientation`` (1 = as stored)."""
+
+    format: str
+    width: int
+    height: int
+    orientation: int = 1
+
+    @property
+    def pixels(self) -> int:
+        return self.width * self.height
+
+    @property
+    def byte_limit(self) -> int:
+        """The largest file (or archive member) an image of this size can honestly take."""
+        return self.pixels * MAX_BYTES_PER_PIXEL + FILE_SLACK_BYTES
+
+
+def image_header(path: PathLike, data: bytes | None = None, budget: int | None = None) -> ImageHeader:
+    """The header of the image ``path`` (or of its first bytes ``data``), checked against the
+    pixel budget (default :func:`pixel_budget`) without decoding a pixel.
+
+    Raises :class:`ImageDecodeError` naming ``path`` when it is missing, not an image PIL knows
+    (JPEG, PNG, WebP, BMP, TIFF, PPM/PFM, ...), or over the budget (a decompression bomb: a few
+    hundred bytes of PNG can claim 30000x30000 pixels).
+    """
+    import io as bytes_io
+    import warnings
+
+    from PIL import Image, UnidentifiedImageError
+
+    budget = pixel_budget() if budget is None else budget
+    limit = Image.MAX_IMAGE_PIXELS
+    if limit is not None and budget > limit:
+        # PIL refuses above twice its own limit whatever the caller allows: a budget raised past it
+        # lifts PIL's limit to the budget for the rest of the process
+        Image.MAX_IMAGE_PIXELS = budget
+    if data is None:
+        if not Path(path).is_file():
+            raise ImageDecodeError(path, "no such file" if not Path(path).exists() else "not a regular file")
+        if Path(path).stat().st_size == 0:
+            raise ImageDecodeError(path, "empty file")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the budget below decides
+            with Image.open(Path(path) if data is None else bytes_io.BytesIO(data)) as image:
+                width, height = image.size
+                name = image.format or "image"
+                # PNG's getexif decodes the whole image to look for a late eXIf chunk: only an early one counts
+                has_exif = name != "PNG" or "exif" in image.info
+                try:
+                    orientation = int(image.getexif().get(EXIF_ORIENTATION, 1)) if has_exif else 1
+                except Exception:  # noqa: BLE001 - a broken EXIF block means "as stored"
+                    orientation = 1
+    except Image.DecompressionBombError as error:
+        # PIL's own check, at twice its limit, came first: its message holds the pixel count
+        claimed = re.search(r"\((\d+) pixels\)", str(error))
+        size = f"{_megapixels(int(claimed.group(1)))}, " if claimed else ""
+        raise ImageDecodeError(path, f"a decompression bomb ({size}over the pixel budget of {_megapixels(budget)} "
+                                     f"and PIL's limit; refused from its header, not decoded)") from None
+    except UnidentifiedImageError:
+        raise ImageDecodeError(path, "not an image (no JPEG, PNG, WebP, BMP, TIFF or other header PIL knows)") from None
+    except (OSError, ValueError, SyntaxError, EOFError, struct.error) as error:
+        raise ImageDecodeError(path, f"unreadable image header ({error})") from None
+    header = ImageHeader(name, int(width), int(height), orientation)
+    if header.pixels > budget:
+        raise ImageDecodeError(
+            path, f"{width}x{height} = {_megapixels(header.pixels)} is over the pixel budget of "
+                  f"{_megapixels(budget)} (refused from its header, not decoded; raise it with python -m "
+                  f"mirage_gsd {PIXEL_BUDGET_FLAG} N or {PIXEL_BUDGET_ENV}=N)")
+    return header
+
+
+def decode_image(path: PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """The one guarded image decoder: the pixels of ``path`` as OpenCV decodes them (``flags``:
+    as stored by default; bit depth and alpha kept).
+
+    Before decoding: :func:`image_header` (an image, within the pixel budget), the file no larger
+    than such an image can be, and :func:`check_complete` (no truncated JPEG/PNG). Every failure is
+    an :class:`ImageDecodeError` naming the file, so a loop over many images skips that one.
+    """
+    path = Path(path)
+    header = image_header(path)
+    try:
+        with open(path, "rb") as handle:
+            size = os.fstat(handle.fileno()).st_size
+            if size > header.byte_limit:
+                raise ImageDecodeError(path, f"{size} bytes, more than a {header.width}x{header.height} "
+                                             f"{header.format} can take ({header.byte_limit})")
+            data = handle.read()
     except OSError as error:
         raise ImageDecodeError(path, f"cannot be read ({error.strerror or error})") from None
     if not data:
         raise ImageDecodeError(path, "empty file")
     check_complete(path, data)
     # decode from the bytes already read: one read, and non-ASCII paths work on every platform
-    pixels = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    pixels = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     if pixels is None:
         raise ImageDecodeError(path, "OpenCV cannot decode it as an image")
+    if flags == cv2.IMREAD_UNCHANGED and pixels.shape[:2] != (header.height, header.width):
+        raise ImageDecodeError(path, f"decoded as {pixels.shape[1]}x{pixels.shape[0]}, its header says "
+                                     f"{header.width}x{header.height}")
     return pixels
+
 
 
 def _to_unit_range(path: PathLike, pixels: np.ndarray) -> np.ndarray:
@@ -140,7 +277,7 @@ def load_image(path: PathLike) -> np.ndarray:
     are divided by 65535, 8-bit by 255. Raises :class:`ImageDecodeError` for a missing,
     undecodable or truncated file.
     """
-    pixels = _read_unchanged(path)
+    pixels = decode_image(path)
     if pixels.ndim == 3 and pixels.shape[2] == 1:
         pixels = pixels[:, :, 0]
     if pixels.ndim == 2:
@@ -182,9 +319,9 @@ def load_map(path: PathLike, png_scale: float = 1.0, allow_8bit: bool = False) -
         return values.astype(np.float32)
     if suffix == ".pfm":
         # OpenCV reads PFM (either byte order, rows stored bottom to top); a colour PF keeps its first channel
-        pixels = _read_unchanged(path)
+        pixels = decode_image(path)
         return np.ascontiguousarray(pixels[:, :, -1] if pixels.ndim == 3 else pixels, dtype=np.float32)
-    pixels = _read_unchanged(path)
+    pixels = decode_image(path)
     if pixels.ndim == 3:
         if pixels.shape[2] != 1:
             raise ValueError(f"{path}: a scalar map must have one channel, got {pixels.shape[2]}")
@@ -205,7 +342,7 @@ def load_mask(path: PathLike) -> np.ndarray:
     if path.suffix.lower() == ".npy":
         values = load_map(path)
         return values != 0
-    pixels = _read_unchanged(path)
+    pixels = decode_image(path)
     if pixels.ndim == 3:
         # alpha is opaque everywhere in most files: only the colour channels carry the mask
         pixels = pixels[:, :, :3].max(axis=2)
@@ -431,13 +568,10 @@ _ORIENTATION_STEPS = {
 
 def exif_orientation(path: str | Path) -> int:
     """The EXIF Orientation of an image file (1 = as stored; also for files without EXIF)."""
-    from PIL import Image, UnidentifiedImageError
-
     try:
-        with Image.open(path) as image:  # reads the header only
-            return int(image.getexif().get(EXIF_ORIENTATION, 1))
-    except (OSError, UnidentifiedImageError, ValueError, TypeError):
-        return 1  # load_image reports an unreadable file; a bad EXIF block means "as stored"
+        return image_header(path).orientation
+    except ImageDecodeError:
+        return 1  # load_image reports an unreadable file
 
 
 def orient(pixels: np.ndarray, orientation: int) -> np.ndarray:
@@ -456,12 +590,8 @@ def load_photo(path: str | Path) -> np.ndarray:
 
 def photo_size(path: str | Path) -> tuple[int, int]:
     """(H, W) of a photo after EXIF orientation, from its header; ``(0, 0)`` if it has none."""
-    from PIL import Image, UnidentifiedImageError
-
     try:
-        with Image.open(path) as image:
-            width, height = image.size
-            orientation = int(image.getexif().get(EXIF_ORIENTATION, 1))
-    except (OSError, UnidentifiedImageError, ValueError, TypeError):
-        return (0, 0)  # decoded later by load_image, which names the file if it cannot
-    return (width, height) if orientation in (5, 6, 7, 8) else (height, width)
+        header = image_header(path)
+    except ImageDecodeError:
+        return (0, 0)  # load_photo refuses it later, naming the file and why
+    return (header.width, header.height) if header.orientation in (5, 6, 7, 8) else (header.height, header.width)

@@ -16,11 +16,10 @@ from typing import Iterable
 
 import cv2
 import numpy as np
-from PIL import Image
 from shapely.geometry import MultiPolygon, Polygon, box
 from shapely.validation import explain_validity
 
-from mirage_gsd.io import IMAGE_SUFFIXES
+from mirage_gsd.io import IMAGE_SUFFIXES, ImageDecodeError, image_header
 
 ILLUSION_LABEL = "illu"
 EXCLUSION_BUFFER_PX = 2.0
@@ -128,12 +127,13 @@ def image_for(annotation_path: Path, image_field: str | None) -> Path:
 
 
 def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) from the image header, without decoding the pixels."""
+    """(width, height) from the image header, without decoding the pixels; an image that is none,
+    or over the pixel budget (:func:`mirage_gsd.io.image_header`), makes the scene unusable."""
     try:
-        with Image.open(path) as img:
-            return img.size
-    except (OSError, ValueError) as err:
-        raise AnnotationError(path, f"unreadable image ({err})") from err
+        header = image_header(path)
+    except ImageDecodeError as err:
+        raise AnnotationError(path, f"unreadable image ({err.reason})") from None
+    return header.width, header.height
 
 
 def _polygon_points(shape: dict, index: int, path: Path) -> np.ndarray:

@@ -648,7 +648,7 @@ def draw_mask_figures(root: Path | str, out: Path | str, limit: int | None = Non
     from mirage_gsd.benchmark.annotations import load_scenes
     from mirage_gsd.benchmark.scoring import load_prediction
     from mirage_gsd.benchmark.viz import plot_boundary_masks
-    from mirage_gsd.io import load_image
+    from mirage_gsd.io import ImageDecodeError, load_image
     from mirage_gsd.pixels import resize_image
 
     def report(err) -> None:
@@ -660,7 +660,11 @@ def draw_mask_figures(root: Path | str, out: Path | str, limit: int | None = Non
         raise ProbeError(root, "no 3D-Mirage scene (LabelMe JSON with an 'illu' polygon) found")
     written = []
     for scene in scenes[: limit if limit is not None else len(scenes)]:
-        image = load_image(scene.image_path)
+        try:
+            image = load_image(scene.image_path)
+        except ImageDecodeError as err:  # one bad image costs its figure, not the others
+            report(err)
+            continue
         if size is not None:
             image = resize_image(image, size)
         roi = scene.roi_mask(None, tuple(image.shape[:2]))

@@ -63,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--trust-checkpoint", action="store_true",
                         help="open checkpoints with full unpickling, which can run code in the file: only "
                              "for one you wrote yourself with an older version (sets MIRAGE_TRUST_CHECKPOINT=1)")
+    parser.add_argument("--max-image-pixels", metavar="N", type=int,
+                        help="the pixel budget (width x height) of every image read, checked from its header "
+                             "before decoding; default 50000000 (sets MIRAGE_MAX_IMAGE_PIXELS)")
     sub = parser.add_subparsers(dest="command", metavar="<command>")
     for name, help_text in LIGHTNING_COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
@@ -75,13 +78,36 @@ def build_parser() -> argparse.ArgumentParser:
 GLOBAL_FLAGS = {"--verbose": "MIRAGE_VERBOSE", "--trust-checkpoint": "MIRAGE_TRUST_CHECKPOINT"}
 
 
+#: top-level flags that take a value (``--flag N`` or ``--flag=N``) and the variable each sets
+GLOBAL_VALUE_FLAGS = {"--max-image-pixels": "MIRAGE_MAX_IMAGE_PIXELS"}
+
+
 def _take_global_flags(argv: list[str]) -> list[str]:
     """Strip the top-level flags (before the command) and publish them to every module and to
-    DDP child processes through the environment."""
-    while argv and argv[0] in GLOBAL_FLAGS:
-        os.environ[GLOBAL_FLAGS[argv[0]]] = "1"
-        argv = argv[1:]
+    DDP child processes and data-loader workers through the environment."""
+    while argv:
+        flag, equals, value = argv[0].partition("=")
+        if argv[0] in GLOBAL_FLAGS:
+            os.environ[GLOBAL_FLAGS[argv[0]]] = "1"
+            argv = argv[1:]
+        elif flag in GLOBAL_VALUE_FLAGS:
+            if not equals:
+                if len(argv) < 2:
+                    raise ValueError(f"python -m mirage_gsd: {flag} needs a value ({flag} N)")
+                value, argv = argv[1], argv[1:]
+            os.environ[GLOBAL_VALUE_FLAGS[flag]] = value
+            argv = argv[1:]
+        else:
+            return argv
     return argv
+
+
+def _check_global_values() -> None:
+    """A pixel budget that is no number fails here, in one line, not inside every image read."""
+    if os.environ.get("MIRAGE_MAX_IMAGE_PIXELS", "").strip():
+        from mirage_gsd.io import pixel_budget
+
+        pixel_budget()
 
 
 #: what a user's input (a file, a folder, an option) raises: shown as one line, exit 2
@@ -118,11 +144,16 @@ def _run(argv: list[str]) -> int:
 def main(argv: list[str] | None = None) -> None:
     """Run one command; a user error ends it with one line on stderr and exit 2 (``--verbose``:
     the full traceback instead)."""
-    argv = _take_global_flags(list(sys.argv[1:] if argv is None else argv))
     from mirage_gsd.console import install_noise_filters
 
+    try:
+        argv = _take_global_flags(list(sys.argv[1:] if argv is None else argv))
+    except ValueError as error:
+        print(f"error: {_one_line(error)}", file=sys.stderr)
+        sys.exit(USER_ERROR_EXIT)
     install_noise_filters()  # known third-party tips, banners and bars off unless --verbose
     try:
+        _check_global_values()
         code = _run(argv)
     except USER_ERRORS as error:
         if _verbose():

@@ -44,7 +44,7 @@ from lightning.pytorch.utilities import rank_zero_only
 from mirage_gsd import geometry as G
 from mirage_gsd.benchmark.annotations import load_scene
 from mirage_gsd.benchmark.split import split_scenes
-from mirage_gsd.io import image_tensor, load_image
+from mirage_gsd.io import ImageDecodeError, decode_image, image_tensor, load_image
 from mirage_gsd.metrics.depth import align_least_squares, apply_scale_shift, depth_metrics
 from mirage_gsd.metrics.functional import aggregate_dcs_ccs, instance_dcs_ccs
 from mirage_gsd.metrics.selectivity import roi_energy
@@ -110,9 +110,10 @@ def load_world_test_set(world: Path, keys: list[str] | None = None, size: tuple[
             out[name].append(torch.from_numpy(disparity_view(depth, None, view))[None])
         out["roi"].append(torch.from_numpy(scene.roi_mask(None, view)).bool()[None])
         structure_path = world / "masks" / "twins" / f"{key}.png"
-        structure = cv2.imread(str(structure_path), cv2.IMREAD_UNCHANGED)
-        if structure is None:
-            raise FileNotFoundError(f"{structure_path}: real-structure mask missing")
+        try:
+            structure = decode_image(structure_path)  # object ids as stored (8- or 16-bit)
+        except ImageDecodeError as err:
+            raise FileNotFoundError(f"{structure_path}: real-structure mask missing or unreadable ({err.reason})") from None
         out["structure"].append(_mask_view(structure, size))
         out["objects"].append(_mask_view(np.isin(structure, _painted_uids(world, key)), size))
     stacked = {k: torch.stack(v) for k, v in out.items()}

@@ -191,6 +191,25 @@ def test_make_instances_reports_uncroppable_scene_and_needs_one_valid(tmp_path):
         make_instances(empty, on_error=lambda err: None)
 
 
+def test_a_bomb_among_good_scenes_is_named_and_the_rest_written(tmp_path, capsys):
+    from _bad_files import bomb_png
+
+    root = tmp_path / "scenes"
+    messy_folder(root)
+    write_scene(root, "bomb", (30000, 30000), [[(100, 100), (20000, 100), (20000, 20000)]])
+    (root / "bomb.png").write_bytes(bomb_png(30000, 30000))  # its header claims 900 MP in ~100 bytes
+    write_scene(root, "big", (13000, 13000), [[(100, 100), (9000, 100), (9000, 9000)]])
+    (root / "big.png").write_bytes(bomb_png(13000, 13000))  # under PIL's own limit, over the budget
+    out = tmp_path / "bench" / "instances.jsonl"
+    assert write_instances(root, out, seed=1337, crops=2, min_coverage=0.4, test_share=0.34, val_share=0.0) == 0
+    said = capsys.readouterr().out
+    assert "3 scenes" in said and "6 instances" in said and "3 skipped" in said, said
+    assert {r["scene"] for r in read_manifest(out)} == {"s1", "s2", "s3"}
+    reasons = out.with_suffix(".skipped.txt").read_text().splitlines()
+    assert any(line.startswith(f"{root / 'bomb.png'}: ") and "decompression bomb" in line for line in reasons), reasons
+    assert any(line.startswith(f"{root / 'big.png'}: ") and "over the pixel budget" in line for line in reasons), reasons
+
+
 def test_manifest_round_trip(tmp_path):
     root = tmp_path / "scenes"
     messy_folder(root)

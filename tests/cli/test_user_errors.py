@@ -77,3 +77,26 @@ def test_verbose_shows_the_traceback(folder, monkeypatch):
     import os
 
     assert os.environ["MIRAGE_VERBOSE"] == "1"
+
+
+@pytest.mark.parametrize("argv", [["--max-image-pixels", "lots"], ["--max-image-pixels=0"], ["--max-image-pixels"]],
+                         ids=["not-a-number", "zero", "no-value"])
+def test_a_bad_pixel_budget_is_one_line(argv, monkeypatch, capsys):
+    from mirage_gsd.io import PIXEL_BUDGET_ENV
+
+    monkeypatch.setenv(PIXEL_BUDGET_ENV, "")  # recorded, so what the flag sets is undone after the test
+    line = one_line_error([*argv, "backbones"], capsys)
+    assert "--max-image-pixels" in line, line
+
+
+def test_the_pixel_budget_flag_reaches_every_reader(monkeypatch, capsys):
+    from mirage_gsd.io import PIXEL_BUDGET_ENV, pixel_budget
+
+    monkeypatch.setenv(PIXEL_BUDGET_ENV, "")
+    monkeypatch.setenv("MIRAGE_VERBOSE", "")  # recorded: the --verbose below is undone after the test
+    for argv in (["--max-image-pixels", "60000000"], ["--max-image-pixels=60000000"]):
+        with pytest.raises(SystemExit) as stop:
+            main([*argv, "--verbose", "backbones"])
+        assert stop.value.code in (0, None)
+        assert pixel_budget() == 60_000_000  # the environment carries it to workers and DDP ranks too
+        monkeypatch.setenv(PIXEL_BUDGET_ENV, "")

@@ -183,3 +183,23 @@ def test_training_replaces_and_evaluation_drops_an_unreadable_item(capsys):
     assert err.count("/data/1.png") == 1 and err.count("/data/2.png") == 1
     assert log.summarize("test").startswith("test: 3 bad item(s) skipped (2 distinct)")
     assert log.summary("test") is None  # counting starts afresh after a summary
+
+
+def test_training_replaces_a_bomb_and_names_it(tmp_path):
+    from mirage_gsd.benchmark.views import ViewRenderer
+    from mirage_gsd.gsd.data.negatives import NegativesDataset
+
+    from _bad_files import bomb_png
+
+    photos = tmp_path / "negatives"
+    photos.mkdir()
+    cv2.imwrite(str(photos / "a_good.png"), _pixels())
+    (photos / "b_bomb.png").write_bytes(bomb_png(30000, 30000))
+    (photos / "c_big.png").write_bytes(bomb_png(13000, 13000))
+    cv2.imwrite(str(photos / "d_good.png"), _pixels())
+    dataset = NegativesDataset([photos], ViewRenderer(full_size=(32, 48), crop_size=(32, 48)), augment=False)
+    item = dataset[1]  # the bomb: replaced by the next readable photo, both bad ones named
+    assert item["id"] == "neg/negatives/d_good.png"
+    assert len(item["skipped"]) == 2
+    assert item["skipped"][0].startswith(str(photos / "b_bomb.png")) and "decompression bomb" in item["skipped"][0]
+    assert item["skipped"][1].startswith(str(photos / "c_big.png")) and "over the pixel budget" in item["skipped"][1]

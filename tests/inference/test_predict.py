@@ -233,6 +233,35 @@ def test_an_undecodable_photo_is_skipped_and_named(setup, tmp_path, caplog):
     assert any("broken.jpg" in record.getMessage() for record in caplog.records)
 
 
+def test_bombs_among_photos_are_refused_from_their_headers_and_named(setup, tmp_path, caplog):
+    import tracemalloc
+
+    from _bad_files import bomb_png, zeros_png
+
+    root, config, _, _ = setup
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in ("good_a.png", "good_b.png"):
+        cv2.imwrite(str(photos / name), np.full((30, 40, 3), 90, np.uint8))
+    (photos / "bomb.png").write_bytes(bomb_png(30000, 30000))  # header only: PIL calls it a bomb
+    (photos / "big.png").write_bytes(zeros_png(13000, 13000))  # a valid 169-MP photo of ~170 KB
+    (photos / "notes.png").write_text("a text file named like a photo")
+    tracemalloc.start()
+    try:
+        with caplog.at_level("INFO"):
+            out = run_predict(config, tmp_path / "out", "--writer.who", "teacher", images=photos)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert sorted(p.name for p in (out / "raw").iterdir()) == ["good_a.npy", "good_b.npy"]
+    said = [record.getMessage() for record in caplog.records]
+    for name, reason in (("bomb.png", "decompression bomb"), ("big.png", "13000x13000 = 169.0 MP is over the pixel budget"),
+                         ("notes.png", "not an image")):
+        assert any(f"skipped {name}: " in line and reason in line for line in said), (name, said)
+    assert any("2 depth maps" in line and "3 skipped" in line for line in said), said
+    assert peak < 200 << 20, peak  # decoding big.png alone would take 169 MB as uint8, 2 GB as float RGB
+
+
 def test_unwritable_output_fails_before_the_model_loads(setup, tmp_path, capsys):
     root, config, _, _ = setup
     blocker = tmp_path / "a_file"
