@@ -6,7 +6,16 @@
   A ``.complete`` record written after each success lists the files, so a later run can tell.
 * :func:`unpack_negatives` takes only the photos out of the official Penn-Fudan and CamVid
   archives (masks, annotations and labels stay inside), one folder per data set.
-* :func:`describe` turns either summary into one line for the command that called them.
+* :func:`describe` turns either summary into one line for the command that called them (and a
+  second naming what was refused).
+
+What comes from a stranger's archive or folder is checked member by member, and a bad member is
+refused and named, never written: regular files only (a symbolic link is never followed, a
+symlink member never created), a size cap per member and in total (:data:`MAX_MEMBER_BYTES`,
+:data:`MAX_TOTAL_BYTES`) from the header and again while streaming (a member that streams more
+than its header says is cut off), and every image's header read from its first bytes (an image
+within the pixel budget, :func:`mirage_gsd.io.image_header`) before anything is written, then
+decoded (:func:`mirage_gsd.io.decode_image`) before it is kept. Nothing is written outside ``out``.
 
 Library functions only: typed arguments in, a summary dict out, every failure a one-line
 ``ValueError`` that starts with the file or folder at fault. The CLI lives elsewhere.
@@ -18,7 +27,7 @@ import contextlib
 import fnmatch
 import json
 import os
-import shutil
+import stat
 import zipfile
 import zlib
 from collections.abc import Callable, Iterable
@@ -26,10 +35,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TypedDict
 
-from mirage_gsd.io import IMAGE_SUFFIXES
+import cv2
 
-__all__ = ["MIRAGE_PATTERNS", "MIRAGE_REPO_ID", "NEGATIVE_ARCHIVES", "RECORD_NAME", "MirageSummary",
-           "NegativeArchive", "NegativesSummary", "describe", "fetch_3d_mirage", "unpack_negatives"]
+from mirage_gsd.io import IMAGE_SUFFIXES, ImageDecodeError, decode_image, image_header
+
+__all__ = ["MAX_MEMBER_BYTES", "MAX_TOTAL_BYTES", "MIRAGE_PATTERNS", "MIRAGE_REPO_ID", "NEGATIVE_ARCHIVES",
+           "RECORD_NAME", "MirageSummary", "NegativeArchive", "NegativesSummary", "describe", "fetch_3d_mirage",
+           "unpack_negatives"]
 
 MIRAGE_REPO_ID = "hdnndh/3D-Mirage"
 # the paper notebook's patterns: numbered scenes only (no README.md, .gitattributes or extras)
@@ -38,6 +50,15 @@ MIRAGE_IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 RECORD_NAME = ".complete"
 _PARTIAL_SUFFIX = ".partial"
 _COPY_CHUNK = 1 << 20
+#: the most one archive member or ``--source`` file may write: a photo at the 50-MP pixel budget,
+#: as 8-bit RGB PNG, stays under 160 MB; the official archives hold photos of a few MB at most
+MAX_MEMBER_BYTES = 256 << 20
+#: the most one run may write: the release and both negatives archives together are a few GB
+MAX_TOTAL_BYTES = 16 << 30
+#: what is read of a member before the first byte is written: an image's header must lie in it
+_HEAD_BYTES = 4 << 20
+_TIFF_SIGNATURES = (b"II*\x00", b"MM\x00*")
+_SHOWN_REFUSALS = 3
 
 
 class MirageSummary(TypedDict):
@@ -49,6 +70,7 @@ class MirageSummary(TypedDict):
     annotations: int
     copied: int
     kept: int
+    refused: list[str]
 
 
 class NegativesSummary(TypedDict):
@@ -59,6 +81,7 @@ class NegativesSummary(TypedDict):
     camvid: int
     written: int
     kept: int
+    refused: list[str]
 
 
 @dataclass(frozen=True)
@@ -76,6 +99,113 @@ NEGATIVE_ARCHIVES = {
 }
 
 
+# --- checked copies: what a stranger's archive or folder may write ------------------------------
+
+
+def _size(count: int) -> str:
+    """A byte count as people read it (``2.0 GiB``, ``256.0 MiB``, ``144 bytes``)."""
+    for unit, shift in (("GiB", 30), ("MiB", 20)):
+        if count >= 1 << shift:
+            return f"{count / (1 << shift):.1f} {unit}"
+    return f"{count} bytes"
+
+
+class _Refused(Exception):
+    """A member or file that is not written; the message says why (no path: the caller names it)."""
+
+
+@dataclass
+class _Caps:
+    """The size caps of one run and what it has written so far."""
+
+    member: int = MAX_MEMBER_BYTES
+    total: int = MAX_TOTAL_BYTES
+    written: int = 0
+
+    def admit(self, size: int) -> None:
+        """Refuse, from its header, a member of ``size`` bytes that would break a cap."""
+        if size > self.member:
+            raise _Refused(f"{_size(size)}, over the cap of {_size(self.member)} per file")
+        if self.written + size > self.total:
+            raise _Refused(f"{_size(size)} would take the run past its total cap of {_size(self.total)}")
+
+
+def _reader(stream) -> Callable[[int], bytes]:
+    """``stream.read`` whose failures (a corrupt member, an I/O error) refuse the member."""
+    def read(size: int) -> bytes:
+        try:
+            return stream.read(size)
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as err:
+            raise _Refused(f"corrupt or unreadable ({_one_line(err)})") from None
+    return read
+
+
+def _head_limit(name: str, head: bytes, declared: int) -> int:
+    """The most bytes an image member whose first bytes are ``head`` may hold, or :class:`_Refused`:
+    not an image, over the pixel budget, or larger than its pixels can need (a header that claims
+    a few pixels in front of a stream of zeros)."""
+    try:
+        header = image_header(name, data=head)
+    except ImageDecodeError as err:
+        if declared > len(head) and head.startswith(_TIFF_SIGNATURES):
+            return declared  # a TIFF may keep its header at its end: judged once written
+        raise _Refused(err.reason) from None
+    if declared > header.byte_limit:
+        raise _Refused(f"{_size(declared)}, more than a {header.width}x{header.height} {header.format} can take")
+    return header.byte_limit
+
+
+def _write_checked(read: Callable[[int], bytes], declared: int, target: Path, caps: _Caps, image: bool) -> None:
+    """Stream ``read`` into ``target`` through a hidden partial file, or :class:`_Refused` with
+    nothing left behind: within the caps, at most ``declared`` bytes (a member that streams more is
+    cut off there), an image checked from its header before a byte is written and decoded before
+    it is kept."""
+    caps.admit(declared)
+    head = read(_HEAD_BYTES)
+    limit = _head_limit(target.name, head, declared) if image else declared
+    limit = min(limit, declared, caps.member)
+    partial = target.with_name(f".{target.name}{_PARTIAL_SUFFIX}")
+    count = 0
+    try:
+        with open(partial, "wb") as sink:
+            chunk = head
+            while chunk:
+                count += len(chunk)
+                if count > limit:
+                    raise _Refused(f"streams more than the {_size(limit)} its header allows (cut off there)")
+                sink.write(chunk)
+                chunk = read(_COPY_CHUNK)
+        if image:
+            try:  # a reduced decode reads every byte of the image data at a fraction of the cost
+                decode_image(partial, cv2.IMREAD_REDUCED_GRAYSCALE_4)
+            except ImageDecodeError as err:
+                raise _Refused(err.reason) from None
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+    caps.written += count
+    os.replace(partial, target)
+
+
+def _folder_inside(out: Path, relative: Path) -> Path:
+    """``out / relative`` made, or :class:`_Refused` when a symbolic link on the way would lead
+    the write outside ``out``."""
+    folder = out
+    for part in relative.parts:
+        folder = folder / part
+        if folder.is_symlink():
+            raise _Refused(f"{folder} is a symbolic link: nothing is written through one")
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def _refusal_line(refused: list[str]) -> str:
+    """``refused N: a: why; b: why; c: why; and K more``: a few named, the rest counted."""
+    shown = "; ".join(refused[:_SHOWN_REFUSALS])
+    more = f"; and {len(refused) - _SHOWN_REFUSALS} more" if len(refused) > _SHOWN_REFUSALS else ""
+    return f"refused {len(refused)}: {shown}{more}"
+
+
 # --- 3D-Mirage -----------------------------------------------------------------------------------
 
 
@@ -86,6 +216,8 @@ def fetch_3d_mirage(
     *,
     source: Path | None = None,
     progress: Callable[[list], Iterable] | None = None,
+    max_member_bytes: int = MAX_MEMBER_BYTES,
+    max_total_bytes: int = MAX_TOTAL_BYTES,
 ) -> MirageSummary:
     """Put the 3D-Mirage scene files (:data:`MIRAGE_PATTERNS`) of ``repo_id`` in ``out``.
 
@@ -96,6 +228,11 @@ def fetch_3d_mirage(
     already there, so an interrupted run resumes. ``progress`` wraps the list of files copied
     from ``source`` (e.g. ``rich.progress.track``); the hub shows its own bars.
 
+    A file of ``source`` that is a symbolic link (to a file or a folder) or no regular file, over
+    ``max_member_bytes``, past ``max_total_bytes`` in all, or an image that does not decode as one
+    (see the module's docstring) is refused with its scene's other file and named in
+    ``summary["refused"]``; the other scenes are copied.
+
     No file in ``out`` is deleted (a copy of another size than ``source``'s is replaced). On
     success a ``.complete`` record (file names, repo_id, revision) is written; a complete copy
     that has one is used without writing to it (it may be read-only). Raises ``ValueError`` in one line when the hub cannot be reached,
@@ -104,8 +241,10 @@ def fetch_3d_mirage(
     out = Path(out)
     before = set(_scene_files(out))
     reused = source is None and _is_complete(out, repo_id, revision)
+    refused: list[str] = []
     if source is not None:
-        copied, kept = _copy_from_source(Path(source), out, repo_id, progress)
+        caps = _Caps(max_member_bytes, max_total_bytes)
+        copied, kept = _copy_from_source(Path(source), out, repo_id, progress, caps, refused)
     elif reused:
         copied, kept = 0, len(before)
     else:
@@ -123,25 +262,52 @@ def fetch_3d_mirage(
         _write_record(out, names, repo_id, revision, source)
     annotations = sum(name.lower().endswith(".json") for name in names)
     return MirageSummary(out=str(out), scenes=len(_paired_stems(names)), images=len(names) - annotations,
-                         annotations=annotations, copied=copied, kept=kept)
+                         annotations=annotations, copied=copied, kept=kept, refused=refused)
 
 
-def _scene_files(root: Path) -> list[str]:
+def _scene_files(root: Path, refused: list[tuple[str, str]] | None = None, member_cap: int | None = None) -> list[str]:
     """Relative POSIX paths under ``root`` that the hub patterns select, hidden entries left out.
 
     Patterns match the whole relative path, as the hub matches repository paths; hidden folders
-    hold the hub's own ``.cache`` and this module's record and partial copies.
+    hold the hub's own ``.cache`` and this module's record and partial copies. With ``refused``
+    (a stranger's folder), symbolic links, files that are not regular and files over
+    ``member_cap`` are left out and appended as ``(relative path, why)``.
     """
     if not root.is_dir():
         return []
     found = []
-    for folder, subfolders, files in os.walk(root):
+    for folder, subfolders, files in os.walk(root):  # never descends into a linked folder
         subfolders[:] = [name for name in subfolders if not name.startswith(".")]
+        if refused is not None:
+            for name in [n for n in subfolders if (Path(folder) / n).is_symlink()]:
+                refused.append(((Path(folder) / name).relative_to(root).as_posix(),
+                                "a symbolic link to a folder, not followed"))
+                subfolders.remove(name)
         for name in files:
             relative = (Path(folder) / name).relative_to(root).as_posix()
-            if not name.startswith(".") and any(fnmatch.fnmatch(relative, p) for p in MIRAGE_PATTERNS):
+            if name.startswith(".") or not any(fnmatch.fnmatch(relative, p) for p in MIRAGE_PATTERNS):
+                continue
+            problem = None if refused is None else _source_problem(Path(folder) / name, member_cap)
+            if problem is None:
                 found.append(relative)
+            else:
+                refused.append((relative, problem))
     return sorted(found)
+
+
+def _source_problem(path: Path, member_cap: int | None) -> str | None:
+    """Why the file ``path`` of a source folder is not copied (from ``lstat``: links not followed), or None."""
+    try:
+        info = os.lstat(path)
+    except OSError as err:
+        return f"unreadable ({err.strerror or err})"
+    if stat.S_ISLNK(info.st_mode):
+        return "a symbolic link, not followed"
+    if not stat.S_ISREG(info.st_mode):
+        return "not a regular file"
+    if member_cap is not None and info.st_size > member_cap:
+        return f"{_size(info.st_size)}, over the cap of {_size(member_cap)} per file"
+    return None
 
 
 def _paired_stems(names: list[str]) -> set[str]:
@@ -221,16 +387,22 @@ def _one_line(err: BaseException, limit: int = 160) -> str:
     return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
 
-def _copy_from_source(source: Path, out: Path, repo_id: str,
-                      progress: Callable[[list], Iterable] | None) -> tuple[int, int]:
-    """Copy ``source``'s scene files into ``out``; returns ``(copied, kept)``."""
+def _copy_from_source(source: Path, out: Path, repo_id: str, progress: Callable[[list], Iterable] | None,
+                      caps: _Caps, refused: list[str]) -> tuple[int, int]:
+    """Copy ``source``'s scene files into ``out``; returns ``(copied, kept)`` and appends
+    ``"<file>: why"`` to ``refused`` for every file left out (a refused file takes its partner)."""
     if not source.is_dir():
         raise ValueError(f"{source}: not a folder; expected a local copy of the hub dataset {repo_id} "
                          f"(<name>.json beside <name>.jpg|png)")
-    names = _scene_files(source)
+    found: list[tuple[str, str]] = []
+    names = _scene_files(source, found, caps.member)
+    bad_stems = {os.path.splitext(name)[0] for name, _ in found}
+    found += [(name, "its partner was refused") for name in names if os.path.splitext(name)[0] in bad_stems]
+    names = [name for name in names if os.path.splitext(name)[0] not in bad_stems]
     if not names:
-        raise ValueError(f"{source}: no file matching {', '.join(MIRAGE_PATTERNS)}; expected a local copy "
-                         f"of the hub dataset {repo_id}")
+        raise ValueError(f"{source}: no file matching {', '.join(MIRAGE_PATTERNS)}"
+                         f"{f' that can be copied ({_refusal_line(_named(found))})' if found else ''}; "
+                         f"expected a local copy of the hub dataset {repo_id}")
     unpaired = _unpaired(names)
     if unpaired:  # a broken mirror: copy nothing rather than half of it
         raise ValueError(f"{source}: {_pairing_problem(unpaired)}")
@@ -239,23 +411,52 @@ def _copy_from_source(source: Path, out: Path, repo_id: str,
         target = out / name
         if not (target.is_file() and target.stat().st_size == (source / name).stat().st_size):
             pending.append(name)
+    # images first: an image refused while copying keeps its annotation out too
+    pending.sort(key=lambda name: (name.lower().endswith(".json"), name))
+    failed: set[str] = set()
+    copied = 0
     for name in progress(pending) if progress else pending:
-        _copy_file(source / name, out / name)
-    return len(pending), len(names) - len(pending)
+        stem = os.path.splitext(name)[0]
+        if stem in failed:
+            found.append((name, "its partner was refused"))
+            continue
+        try:
+            _copy_file(source / name, out, Path(name), caps)
+        except _Refused as why:
+            found.append((name, str(why)))
+            failed.add(stem)
+            continue
+        copied += 1
+    refused.extend(_named(found))
+    return copied, len(names) - len(pending)
 
 
-def _copy_file(origin: Path, target: Path) -> None:
-    """Copy through a hidden partial file, so an interrupted copy never passes for a complete one."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    partial = target.with_name(f".{target.name}{_PARTIAL_SUFFIX}")
-    shutil.copyfile(origin, partial)
-    os.replace(partial, target)
+def _named(found: list[tuple[str, str]]) -> list[str]:
+    return [f"{name}: {why}" for name, why in sorted(found)]
+
+
+def _copy_file(origin: Path, out: Path, relative: Path, caps: _Caps) -> None:
+    """Copy ``origin`` to ``out / relative`` through a hidden partial file (an interrupted copy
+    never passes for a complete one), checked like an archive member; the file is opened without
+    following a link, and must be a regular one when it is open."""
+    folder = _folder_inside(out, relative.parent)
+    try:
+        handle = os.open(origin, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+    except OSError as err:  # ELOOP: it became a link since it was listed
+        raise _Refused(f"cannot be opened without following a link ({err.strerror or err})") from None
+    with os.fdopen(handle, "rb") as stream:
+        info = os.fstat(stream.fileno())
+        if not stat.S_ISREG(info.st_mode):
+            raise _Refused("not a regular file")
+        image = relative.suffix.lower() in MIRAGE_IMAGE_SUFFIXES
+        _write_checked(_reader(stream), info.st_size, folder / relative.name, caps, image)
 
 
 # --- negatives -----------------------------------------------------------------------------------
 
 
-def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | None = None) -> NegativesSummary:
+def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | None = None, *,
+                     max_member_bytes: int = MAX_MEMBER_BYTES, max_total_bytes: int = MAX_TOTAL_BYTES) -> NegativesSummary:
     """Photos only from the official archives into ``out/pennfudan/`` and ``out/camvid/``.
 
     ``pennfudan`` is ``PennFudanPed.zip`` (photos in ``PennFudanPed/PNGImages/``; ``PedMasks/``
@@ -263,6 +464,10 @@ def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | No
     ``701_StillsRaw_full/``; label folders stay inside). Members are streamed one at a time. A
     photo already there with the same bytes is kept; a different file of that name is never
     overwritten: the photo gets the archive's name as a prefix. Running it twice writes nothing.
+
+    A member that is a symbolic link or no regular file, encrypted, over ``max_member_bytes`` (or
+    past ``max_total_bytes`` in all), corrupt, or not an image within the pixel budget is refused
+    and named in ``summary["refused"]`` (see the module's docstring); the others are unpacked.
 
     Raises ``ValueError`` naming the archive when it is missing, not a zip, corrupt or without
     its photo folder, and naming ``out`` when no archive is given.
@@ -274,21 +479,27 @@ def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | No
         raise ValueError(f"{out}: no negatives archive given; pass {names}")
     counts = dict.fromkeys(NEGATIVE_ARCHIVES, 0)
     written = kept = 0
+    refused: list[str] = []
+    caps = _Caps(max_member_bytes, max_total_bytes)
     with contextlib.ExitStack() as stack:
         # every archive is checked before anything is written
         opened = {key: _open_archive(path, NEGATIVE_ARCHIVES[key], stack) for key, path in given.items()}
         for key, (archive, members) in opened.items():
-            folder = out / key
-            folder.mkdir(parents=True, exist_ok=True)
+            try:
+                folder = _folder_inside(out, Path(key))
+            except _Refused as why:
+                raise ValueError(f"{out}: {why}") from None
             claimed: set[str] = set()
             for member in members:
-                if _unpack_photo(archive, given[key], member, folder, claimed):
-                    written += 1
-                else:
-                    kept += 1
-            counts[key] = len(members)
+                try:
+                    taken = _unpack_photo(archive, given[key], member, folder, claimed, caps)
+                except _Refused as why:
+                    refused.append(f"{given[key].name}/{member.filename}: {why}")
+                    continue
+                written, kept = (written + 1, kept) if taken else (written, kept + 1)
+                counts[key] += 1
     return NegativesSummary(out=str(out), pennfudan=counts["pennfudan"], camvid=counts["camvid"],
-                            written=written, kept=kept)
+                            written=written, kept=kept, refused=refused)
 
 
 def _open_archive(path: Path, spec: NegativeArchive,
@@ -320,30 +531,43 @@ def _is_photo_member(info: zipfile.ZipInfo, image_folder: str) -> bool:
     return in_folder and os.path.splitext(parts[-1])[1].lower() in IMAGE_SUFFIXES
 
 
+def _member_problem(member: zipfile.ZipInfo) -> str | None:
+    """Why a member cannot be unpacked as a photo, from the archive's directory alone, or None."""
+    kind = stat.S_IFMT(member.external_attr >> 16)  # the Unix file type, 0 when the zip did not record one
+    if kind == stat.S_IFLNK:
+        return "a symbolic link, not followed"
+    if kind not in (0, stat.S_IFREG):
+        return "not a regular file"
+    if member.flag_bits & 0x1:
+        return "encrypted"
+    return None
+
+
 def _unpack_photo(archive: zipfile.ZipFile, path: Path, member: zipfile.ZipInfo, folder: Path,
-                  claimed: set[str]) -> bool:
-    """Stream ``member`` into ``folder`` under a free name; ``False`` when the same bytes were there."""
+                  claimed: set[str], caps: _Caps) -> bool:
+    """Stream ``member`` into ``folder`` under a free name, checked (:func:`_write_checked`);
+    ``False`` when the same bytes were there, :class:`_Refused` when it is not taken."""
+    problem = _member_problem(member)
+    if problem is not None:
+        raise _Refused(problem)
     # only the base name is used, so a member path cannot point outside ``folder``
     name = member.filename.replace("\\", "/").rsplit("/", 1)[-1]
     for candidate in _candidate_names(name, path):
         target = folder / candidate
         if candidate in claimed:
             continue
-        if target.exists():
+        if target.exists() or target.is_symlink():
             if _same_bytes(target, member):
                 claimed.add(candidate)
                 return False
             continue
-        claimed.add(candidate)
-        partial = folder / f".{candidate}{_PARTIAL_SUFFIX}"
         try:
-            with archive.open(member) as stream, open(partial, "wb") as sink:
-                shutil.copyfileobj(stream, sink, _COPY_CHUNK)
-        except (zipfile.BadZipFile, zlib.error, EOFError) as err:
-            partial.unlink(missing_ok=True)
-            raise ValueError(f"{path}: member {member.filename} is corrupt ({_one_line(err)}); "
-                             f"download the archive again") from err
-        os.replace(partial, target)
+            stream = archive.open(member)
+        except (zipfile.BadZipFile, zlib.error, NotImplementedError, RuntimeError, OSError) as err:
+            raise _Refused(f"cannot be opened ({_one_line(err)})") from None  # bad header, method, password
+        with stream:
+            _write_checked(_reader(stream), member.file_size, target, caps, image=True)
+        claimed.add(candidate)
         return True
     raise AssertionError("unreachable: _candidate_names never ends")
 
@@ -359,7 +583,7 @@ def _candidate_names(name: str, archive: Path) -> Iterable[str]:
 
 
 def _same_bytes(path: Path, member: zipfile.ZipInfo) -> bool:
-    if not path.is_file() or path.stat().st_size != member.file_size:
+    if path.is_symlink() or not path.is_file() or path.stat().st_size != member.file_size:
         return False
     crc = 0
     with open(path, "rb") as stream:
@@ -372,10 +596,14 @@ def _same_bytes(path: Path, member: zipfile.ZipInfo) -> bool:
 
 
 def describe(summary: MirageSummary | NegativesSummary) -> str:
-    """One line saying what :func:`fetch_3d_mirage` or :func:`unpack_negatives` wrote."""
+    """One line saying what :func:`fetch_3d_mirage` or :func:`unpack_negatives` wrote, and a
+    second naming a few refused files and counting the rest, when there are any."""
     if "scenes" in summary:
-        return (f"3D-Mirage: {summary['scenes']} scenes ({summary['images']} images, "
+        line = (f"3D-Mirage: {summary['scenes']} scenes ({summary['images']} images, "
                 f"{summary['annotations']} annotations) in {summary['out']}; "
                 f"{summary['copied']} file(s) copied, {summary['kept']} kept")
-    return (f"negatives: {summary['pennfudan']} Penn-Fudan and {summary['camvid']} CamVid photos in "
-            f"{summary['out']}; {summary['written']} written, {summary['kept']} kept")
+    else:
+        line = (f"negatives: {summary['pennfudan']} Penn-Fudan and {summary['camvid']} CamVid photos in "
+                f"{summary['out']}; {summary['written']} written, {summary['kept']} kept")
+    refused = summary.get("refused") or []
+    return f"{line}\n{_refusal_line(refused)}" if refused else line

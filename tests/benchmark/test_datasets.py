@@ -4,7 +4,9 @@ the hub, a stand-in ``snapshot_download`` for the network, tiny zips for the off
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import stat
 import zipfile
 from pathlib import Path
 
@@ -84,7 +86,7 @@ def test_source_copies_exactly_the_pattern_files(hub_copy: Path, tmp_path: Path,
     assert _files(out) == set(SCENE_FILES) | {RECORD_NAME}
     for name in SCENE_FILES:
         assert (out / name).read_bytes() == (hub_copy / name).read_bytes()
-    assert summary == {"out": str(out), "scenes": 3, "images": 3, "annotations": 3, "copied": 6, "kept": 0}
+    assert summary == {"out": str(out), "scenes": 3, "images": 3, "annotations": 3, "copied": 6, "kept": 0, "refused": []}
     record = json.loads((out / RECORD_NAME).read_text(encoding="utf-8"))
     assert record["names"] == sorted(SCENE_FILES) and record["files"] == 6
     assert record["repo_id"] == "hdnndh/3D-Mirage"
@@ -242,7 +244,7 @@ def test_only_photos_come_out_of_the_archives(pennfudan_zip: Path, camvid_zip: P
         pennfudan_zip, "PennFudanPed/PNGImages/FudanPed00001.png")
     assert (out / "camvid" / "Seq05VD_f00000.png").read_bytes() == _member_bytes(
         camvid_zip, "701_StillsRaw_full/Seq05VD_f00000.png")
-    assert summary == {"out": str(out), "pennfudan": 2, "camvid": 2, "written": 4, "kept": 0}
+    assert summary == {"out": str(out), "pennfudan": 2, "camvid": 2, "written": 4, "kept": 0, "refused": []}
     assert describe(summary) == f"negatives: 2 Penn-Fudan and 2 CamVid photos in {out}; 4 written, 0 kept"
 
 
@@ -322,3 +324,190 @@ def test_two_photos_of_one_name_in_an_archive_both_come_out(second_seed: int, tm
     assert (out / "camvid" / "701_StillsRaw_full_0001TP_006690.png").read_bytes() == _png(second_seed)
     assert (summary["camvid"], summary["written"]) == (2, 2)
     assert unpack_negatives(out, camvid=path)["written"] == 0
+
+
+# --- a stranger's archive or folder ----------------------------------------------------------------
+
+
+@pytest.fixture
+def count_writes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Every byte the module writes to a file, counted as it is written (one entry per write)."""
+    import builtins
+
+    from mirage_gsd.benchmark import datasets
+
+    written: list[int] = []
+
+    class Counting:
+        def __init__(self, handle):
+            self.handle = handle
+
+        def write(self, data):
+            written.append(len(data))
+            return self.handle.write(data)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return self.handle.__exit__(*exc)
+
+    def counting_open(path, mode="r", *args, **kwargs):
+        handle = builtins.open(path, mode, *args, **kwargs)
+        return Counting(handle) if "w" in mode else handle
+
+    monkeypatch.setattr(datasets, "open", counting_open, raising=False)
+    return written
+
+
+def _tree(root: Path, leave_out: Path) -> set[str]:
+    """Every entry under ``root`` outside ``leave_out``, links included."""
+    return {p.relative_to(root).as_posix() for p in root.rglob("*") if leave_out not in (p, *p.parents)}
+
+
+GIB = 1 << 30
+
+
+@pytest.fixture(scope="module")
+def zeros_2gib() -> tuple[bytes, int]:
+    from _bad_files import zero_stream
+
+    return zero_stream(2 * GIB)  # ~2 MB of deflate data
+
+
+@pytest.mark.parametrize("member_cap, reason", [(None, "2.0 GiB, over the cap of 256.0 MiB per file"),
+                                                (4 * GIB, "not an image")], ids=["default-cap", "raised-cap"])
+def test_a_zip_bomb_writes_nothing_and_is_named(zeros_2gib, member_cap, reason, tmp_path: Path, count_writes) -> None:
+    import tracemalloc
+
+    from _bad_files import REGULAR, deflated, raw_zip
+
+    data, crc = zeros_2gib
+    archive = raw_zip(tmp_path / "PennFudanPed.zip", [
+        ("PennFudanPed/PNGImages/FudanPed00001.png", *deflated(_png(1)), REGULAR),
+        ("PennFudanPed/PNGImages/FudanPed00002.png", data, crc, 2 * GIB, REGULAR),
+    ])
+    assert archive.stat().st_size < 4 << 20
+    out = tmp_path / "negatives"
+    caps = {} if member_cap is None else {"max_member_bytes": member_cap}
+    tracemalloc.start()
+    try:
+        summary = unpack_negatives(out, pennfudan=archive, **caps)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert _files(out) == {"pennfudan/FudanPed00001.png"}
+    [refused] = summary["refused"]
+    assert refused.startswith(f"PennFudanPed.zip/PennFudanPed/PNGImages/FudanPed00002.png: {reason}"), refused
+    assert (summary["pennfudan"], summary["written"]) == (1, 1)
+    assert sum(count_writes) == len(_png(1))  # the good photo, not a byte of the bomb
+    assert peak < 16 << 20, peak  # the first 4 MB of the member are read to find its header, no more
+    assert _tree(tmp_path, out) == {"PennFudanPed.zip"}
+
+
+def test_a_member_that_lies_about_its_size_is_cut_off(tmp_path: Path, count_writes) -> None:
+    from _bad_files import REGULAR, deflated, raw_zip
+
+    honest = _png(3) + bytes(32 << 20)  # a photo and 32 MB of zeros behind it
+    data, crc, size = deflated(honest)
+    archive = raw_zip(tmp_path / "701_StillsRaw_full.zip", [
+        ("701_StillsRaw_full/0001TP_006690.png", *deflated(_png(1)), REGULAR),
+        ("701_StillsRaw_full/0001TP_006720.png", data, crc, 64 << 10, REGULAR),  # says 64 KB
+    ])
+    out = tmp_path / "negatives"
+    summary = unpack_negatives(out, camvid=archive)
+    assert _files(out) == {"camvid/0001TP_006690.png"}
+    [refused] = summary["refused"]
+    assert refused.startswith("701_StillsRaw_full.zip/701_StillsRaw_full/0001TP_006720.png: corrupt"), refused
+    assert sum(count_writes) <= len(_png(1)) + (64 << 10)
+
+
+def test_links_and_members_that_are_no_image_are_refused_and_named(tmp_path: Path) -> None:
+    from _bad_files import REGULAR, SYMLINK, deflated, raw_zip
+
+    folder = "PennFudanPed/PNGImages"
+    archive = raw_zip(tmp_path / "PennFudanPed.zip", [
+        (f"{folder}/FudanPed00001.png", *deflated(_png(1)), REGULAR),
+        (f"{folder}/FudanPed00002.png", *deflated(b"/etc/passwd"), SYMLINK),
+        (f"{folder}/FudanPed00003.png", *deflated(b"a text file named like a photo\n"), REGULAR),
+        (f"{folder}/FudanPed00004.png", *deflated(_png(4)[:-20]), REGULAR),  # cut short
+        (f"{folder}/FudanPed00005.png", *deflated(b"\x89PNG\r\n\x1a\n" + bytes(100)), REGULAR),
+        (f"{folder}/FudanPed00006.png", *deflated(_png(6)), stat.S_IFIFO | 0o644),
+    ])
+    out = tmp_path / "negatives"
+    summary = unpack_negatives(out, pennfudan=archive)
+    assert _files(out) == {"pennfudan/FudanPed00001.png"}
+    assert not any(p.is_symlink() for p in out.rglob("*"))
+    reasons = dict(line.rsplit("/", 1)[1].split(": ", 1) for line in summary["refused"])
+    assert reasons["FudanPed00002.png"].startswith("a symbolic link, not followed")
+    assert reasons["FudanPed00003.png"].startswith("not an image")
+    assert reasons["FudanPed00004.png"].startswith("truncated PNG")
+    assert reasons["FudanPed00005.png"].startswith("not an image")  # a PNG signature and no header
+    assert reasons["FudanPed00006.png"].startswith("not a regular file")
+    assert (summary["pennfudan"], summary["written"], len(summary["refused"])) == (1, 1, 5)
+    main, refusals = describe(summary).split("\n")
+    assert main == f"negatives: 1 Penn-Fudan and 0 CamVid photos in {out}; 1 written, 0 kept"
+    assert refusals.startswith("refused 5: PennFudanPed.zip/PennFudanPed/PNGImages/FudanPed00002.png: a symbolic link")
+    assert refusals.count("PennFudanPed.zip/") == 3 and refusals.endswith("; and 2 more")
+    assert _tree(tmp_path, out) == {"PennFudanPed.zip"}
+
+
+def test_a_link_in_out_is_never_written_through(camvid_zip: Path, tmp_path: Path) -> None:
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    out = tmp_path / "negatives"
+    out.mkdir()
+    (out / "camvid").symlink_to(elsewhere)
+    with pytest.raises(ValueError, match=r"negatives/camvid is a symbolic link: nothing is written through one"):
+        unpack_negatives(out, camvid=camvid_zip)
+    assert not any(elsewhere.iterdir())
+
+
+def test_the_total_cap_refuses_what_would_pass_it(pennfudan_zip: Path, tmp_path: Path) -> None:
+    out = tmp_path / "negatives"
+    summary = unpack_negatives(out, pennfudan=pennfudan_zip, max_total_bytes=len(_png(10)) + 10)
+    assert _files(out) == {"pennfudan/FudanPed00001.png"}
+    [refused] = summary["refused"]
+    assert "PennPed00001.png" in refused and "past its total cap" in refused
+
+
+def test_a_stream_longer_than_its_size_is_cut_off(tmp_path: Path) -> None:
+    import io
+
+    from mirage_gsd.benchmark.datasets import _Caps, _Refused, _write_checked
+
+    growing = io.BytesIO(_png(1) + bytes(1 << 20))  # a file that grew after it was measured
+    target = tmp_path / "photo.png"
+    with pytest.raises(_Refused, match=f"streams more than the {len(_png(1))} bytes its header allows"):
+        _write_checked(growing.read, len(_png(1)), target, _Caps(), image=True)
+    assert list(tmp_path.iterdir()) == []  # no partial file left behind
+
+
+def test_source_links_and_files_that_are_no_image_are_refused_with_their_scene(hub_copy: Path, tmp_path: Path,
+                                                                              no_hub) -> None:
+    secret = tmp_path / "secret.txt"
+    secret.write_text("root:x:0:0:root:/root:/bin/bash\n")
+    (hub_copy / "0004.jpg").symlink_to(secret)
+    (hub_copy / "0004.json").write_text(_labelme("0004.jpg"), encoding="utf-8")
+    (hub_copy / "0005.png").write_text("a text file named like a photo\n")
+    (hub_copy / "0005.json").write_text(_labelme("0005.png"), encoding="utf-8")
+    os.mkfifo(hub_copy / "0006.jpg")  # reading it would block for ever
+    (hub_copy / "0006.json").write_text(_labelme("0006.jpg"), encoding="utf-8")
+    linked = tmp_path / "linked"
+    linked.mkdir()
+    (linked / "0007.png").write_bytes(_png(7))
+    (linked / "0007.json").write_text(_labelme("0007.png"), encoding="utf-8")
+    (hub_copy / "8").symlink_to(linked)  # a folder whose files the patterns would select
+    out = tmp_path / "mirage"
+    before = _tree(tmp_path, out)
+    summary = fetch_3d_mirage(out, source=hub_copy)
+    assert _files(out) == set(SCENE_FILES) | {RECORD_NAME}
+    assert not any(p.is_symlink() for p in out.rglob("*"))
+    assert _tree(tmp_path, out) == before  # nothing written outside out, the linked folder untouched
+    assert (summary["scenes"], summary["copied"]) == (3, 6)
+    reasons = dict(line.split(": ", 1) for line in summary["refused"])
+    assert reasons.pop("0005.png").startswith("not an image")
+    assert reasons == {"0004.jpg": "a symbolic link, not followed", "0004.json": "its partner was refused",
+                       "0005.json": "its partner was refused", "0006.jpg": "not a regular file",
+                       "0006.json": "its partner was refused", "8": "a symbolic link to a folder, not followed"}
+    assert describe(summary).split("\n")[1].startswith("refused 7: 0004.jpg: a symbolic link, not followed; ")
