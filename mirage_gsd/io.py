@@ -34,6 +34,7 @@ import re
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import cv2
 import numpy as np
@@ -171,9 +172,9 @@ class ImageHeader:
         return self.pixels * MAX_BYTES_PER_PIXEL + FILE_SLACK_BYTES
 
 
-def image_header(path: PathLike, data: bytes | None = None, budget: int | None = None) -> ImageHeader:
-    """The header of the image ``path`` (or of its first bytes ``data``), checked against the
-    pixel budget (default :func:`pixel_budget`) without decoding a pixel.
+def image_header(path: PathLike, data: bytes | BinaryIO | None = None, budget: int | None = None) -> ImageHeader:
+    """The header of the image ``path`` (or of ``data``: its first bytes, or the file already
+    open), checked against the pixel budget (default :func:`pixel_budget`) without decoding a pixel.
 
     Raises :class:`ImageDecodeError` naming ``path`` when it is missing, not an image PIL knows
     (JPEG, PNG, WebP, BMP, TIFF, PPM/PFM, ...), or over the budget (a decompression bomb: a few
@@ -198,7 +199,8 @@ def image_header(path: PathLike, data: bytes | None = None, budget: int | None =
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # the budget below decides
-            with Image.open(Path(path) if data is None else bytes_io.BytesIO(data)) as image:
+            source = Path(path) if data is None else bytes_io.BytesIO(data) if isinstance(data, bytes) else data
+            with Image.open(source) as image:  # a file object given stays open
                 width, height = image.size
                 name = image.format or "image"
                 # PNG's getexif decodes the whole image to look for a late eXIf chunk: only an early one counts
@@ -235,18 +237,21 @@ def decode_image(path: PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarra
     an :class:`ImageDecodeError` naming the file, so a loop over many images skips that one.
     """
     path = Path(path)
-    header = image_header(path)
+    if not path.is_file():
+        raise ImageDecodeError(path, "no such file" if not path.exists() else "not a regular file")
     try:
-        with open(path, "rb") as handle:
+        with open(path, "rb") as handle:  # one open for the header and the bytes
             size = os.fstat(handle.fileno()).st_size
+            if size == 0:
+                raise ImageDecodeError(path, "empty file")
+            header = image_header(path, handle)
             if size > header.byte_limit:
                 raise ImageDecodeError(path, f"{size} bytes, more than a {header.width}x{header.height} "
                                              f"{header.format} can take ({header.byte_limit})")
+            handle.seek(0)
             data = handle.read()
     except OSError as error:
         raise ImageDecodeError(path, f"cannot be read ({error.strerror or error})") from None
-    if not data:
-        raise ImageDecodeError(path, "empty file")
     check_complete(path, data)
     # decode from the bytes already read: one read, and non-ASCII paths work on every platform
     pixels = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
