@@ -16,14 +16,14 @@ cannot be turned into pixels (missing, undecodable, truncated) raises its subcla
 :class:`ImageDecodeError`, so a loop over many images can skip that one and go on. OpenCV
 decodes a truncated JPEG into grey rows without an error, so JPEG and PNG files are checked for
 their end marker (EOI, IEND) before decoding.
+``IMREAD_UNCHANGED`` ignores EXIF orientation: pixels come back as stored, which is what
+point annotations made on the stored pixels (DA-2K, DIW) expect.
 
 Every reader of the project (scenes, photos, negatives, archives, the world, the probe) goes
 through one guarded decoder, :func:`decode_image`: the header is read first (PIL reads width and
 height without decoding) and an image over the pixel budget (:func:`pixel_budget`, 50 MP unless
 ``--max-image-pixels`` / ``MIRAGE_MAX_IMAGE_PIXELS`` raise it), a file larger than its pixels can
 need, or one that is no image at all is an :class:`ImageDecodeError` before a byte is decoded.
-``IMREAD_UNCHANGED`` ignores EXIF orientation: pixels come back as stored, which is what
-point annotations made on the stored pixels (DA-2K, DIW) expect.
 """
 
 from __future__ import annotations
@@ -261,7 +261,6 @@ def decode_image(path: PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarra
         raise ImageDecodeError(path, f"decoded as {pixels.shape[1]}x{pixels.shape[0]}, its header says "
                                      f"{header.width}x{header.height}")
     return pixels
-
 
 
 def _to_unit_range(path: PathLike, pixels: np.ndarray) -> np.ndarray:
