@@ -227,7 +227,10 @@ def add_data(sub) -> None:
         help="get the paper's data: the 3D-Mirage release from the hub, the negatives from their archives",
         description="`data 3d-mirage --out DIR` downloads the released scenes (resumable; a complete local copy "
                     "is used as is; --source DIR copies from a local snapshot instead). `data negatives "
-                    "--pennfudan ZIP --camvid ZIP --out DIR` unpacks the official archives, images only.",
+                    "--pennfudan ZIP --camvid ZIP --out DIR` unpacks the official archives, images only. What an "
+                    "archive or --source holds is checked file by file (regular files only, links never followed, "
+                    "size caps per file and per run, images decoded within the pixel budget): a refused file is "
+                    "named in one summary line and the rest is written.",
     )
     which = p.add_subparsers(dest="dataset", metavar="<dataset>", required=True)
     mirage = which.add_parser("3d-mirage", help="the 468 released scenes (LabelMe JSON + images)")
