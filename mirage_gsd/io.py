@@ -32,7 +32,8 @@ import numpy as np
 
 PathLike = str | os.PathLike
 
-__all__ = ["ImageDecodeError", "UnsafeCheckpoint", "check_complete", "load_image", "load_map", "load_mask", "read_checkpoint"]
+__all__ = ["ImageDecodeError", "UnsafeCheckpoint", "check_complete", "check_structure", "load_image", "load_map", "load_mask",
+           "read_checkpoint"]
 
 _JPEG_START, _JPEG_SCAN, _JPEG_END = b"\xff\xd8", b"\xff\xda", b"\xff\xd9"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -222,10 +223,24 @@ class UnsafeCheckpoint(ValueError):
     allow-list); the message names the file, the refused type and the opt-in."""
 
 
+#: the values of :data:`TRUST_ENV` read as yes and as no (any case); anything else is refused
+TRUST_YES = ("1", "true", "yes", "on")
+TRUST_NO = ("", "0", "false", "no", "off")
+
+
 def trust_checkpoints() -> bool:
     """True when the user opted in (``python -m mirage_gsd --trust-checkpoint ...`` or
-    ``MIRAGE_TRUST_CHECKPOINT=1``) to unpickle checkpoints they wrote themselves."""
-    return os.environ.get(TRUST_ENV, "") not in ("", "0")
+    ``MIRAGE_TRUST_CHECKPOINT=1``) to unpickle checkpoints they wrote themselves.
+
+    ``1/true/yes/on`` mean yes, unset or ``0/false/no/off`` no; any other value is a ``ValueError``
+    naming the variable: a misspelt "no" must not open a file with full unpickling."""
+    value = os.environ.get(TRUST_ENV, "").strip().lower()
+    if value in TRUST_YES:
+        return True
+    if value in TRUST_NO:
+        return False
+    raise ValueError(f"{TRUST_ENV}={os.environ[TRUST_ENV]!r}: not understood; use one of {'/'.join(TRUST_YES)} "
+                     f"to trust checkpoints you wrote yourself, or {'/'.join(TRUST_NO[1:])} (or unset it) not to")
 
 
 def refused_type(error: BaseException) -> str | None:
@@ -254,6 +269,81 @@ def unsafe_checkpoint(where: str, error: BaseException) -> UnsafeCheckpoint:
     )
 
 
+#: the most a checkpoint's values may hold, counted as a walk meets them (a value referenced twice
+#: counts twice), and how deep they may nest: far above what a run writes (a full-encoder
+#: finetune of DAv2-L with its optimizer state holds about 10,000), far below what a walk over
+#: them (a copy, a comparison, a config merge) needs minutes or gigabytes for
+CHECKPOINT_MAX_ELEMENTS = 1_000_000
+CHECKPOINT_MAX_DEPTH = 32
+_CONTAINERS = (dict, list, tuple, set, frozenset)
+_END = object()
+
+
+def _children(container):
+    if isinstance(container, dict):
+        for key, item in container.items():
+            yield key
+            yield item
+    else:
+        yield from container
+
+
+def check_structure(value, where: str, max_elements: int = CHECKPOINT_MAX_ELEMENTS,
+                    max_depth: int = CHECKPOINT_MAX_DEPTH) -> None:
+    """Refuse, with a ``ValueError`` naming ``where``, nested containers that hold themselves (a
+    cycle), nest deeper than ``max_depth`` or would take a walk over more than ``max_elements``
+    elements.
+
+    Each distinct container is visited once and its walked size remembered by identity, so a
+    list of two references to one list of two references ... (2^40 elements in a few hundred
+    bytes of pickle) costs as many steps as it has distinct containers and is refused as soon as
+    the count passes the budget; the walk's own stack is at most ``max_depth`` deep.
+    """
+    if not isinstance(value, _CONTAINERS):
+        return
+    finished: dict[int, int] = {}  # id -> walked size of a container whose walk is complete
+    on_path = {id(value)}
+    frames = [[value, _children(value), 1]]  # container, its remaining children, walked size so far
+    while frames:
+        frame = frames[-1]
+        child = next(frame[1], _END)
+        if child is _END:
+            frames.pop()
+            on_path.discard(id(frame[0]))
+            finished[id(frame[0])] = frame[2]
+            if not frames:
+                return
+            frames[-1][2] += frame[2]
+        elif not isinstance(child, _CONTAINERS):
+            frame[2] += 1
+        elif id(child) in finished:
+            frame[2] += finished[id(child)]
+        elif id(child) in on_path:
+            raise ValueError(f"{where}: refused: a {type(child).__name__} in it contains itself (a cycle)")
+        elif len(frames) >= max_depth:
+            raise ValueError(f"{where}: refused: its values nest deeper than {max_depth} levels")
+        else:
+            on_path.add(id(child))
+            frames.append([child, _children(child), 1])
+            continue
+        if frames[-1][2] > max_elements:
+            raise ValueError(f"{where}: refused: walking its values would visit more than {max_elements:,} "
+                             "elements (references to the same value count each time)")
+
+
+def _check_state_dict(state_dict, where: str) -> None:
+    """A Lightning ``state_dict``: names (str) to tensors, or a ``ValueError`` naming the first key that is not."""
+    import torch
+
+    if not isinstance(state_dict, dict):
+        raise ValueError(f"{where}: its 'state_dict' is a {type(state_dict).__name__}, not a mapping of names to tensors")
+    for key, tensor in state_dict.items():
+        if not isinstance(key, str):
+            raise ValueError(f"{where}: state_dict key {key!r} is not a name")
+        if not isinstance(tensor, torch.Tensor):
+            raise ValueError(f"{where}: state_dict[{key!r}] is a {type(tensor).__name__}, not a tensor")
+
+
 def read_checkpoint(path: PathLike, option: str | None = None, trust: bool | None = None) -> dict:
     """A Lightning checkpoint as a dict (on the CPU), or a ``ValueError`` naming the file.
 
@@ -266,6 +356,10 @@ def read_checkpoint(path: PathLike, option: str | None = None, trust: bool | Non
     A missing, truncated or foreign file fails inside ``torch.load`` with whatever the unpickler
     met first (``invalid load key``, ``invalid literal for int()``, a zip error); the message here
     says which file and that it is not a checkpoint. ``option`` (e.g. ``"ckpt_path"``) prefixes it.
+    Then, before anything walks the values, :func:`check_structure` refuses cycles and values past
+    :data:`CHECKPOINT_MAX_DEPTH` / :data:`CHECKPOINT_MAX_ELEMENTS`, and the ``state_dict`` must map
+    names to tensors. What the values mean (hyper-parameters, tensor shapes) is checked by the
+    GSD checkpoint format, :mod:`mirage_gsd.gsd.hparams`.
     """
     import torch
 
@@ -282,6 +376,8 @@ def read_checkpoint(path: PathLike, option: str | None = None, trust: bool | Non
         raise ValueError(f"{where}: not a readable checkpoint ({_load_failure(error)[:120]})") from None
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise ValueError(f"{where}: not a Lightning checkpoint (no 'state_dict')")
+    check_structure(checkpoint, where)  # before anything walks it
+    _check_state_dict(checkpoint["state_dict"], where)
     return checkpoint
 
 
