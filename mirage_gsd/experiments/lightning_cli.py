@@ -10,6 +10,10 @@ what the trained tensors depend on (backbone and its arguments, finetuning mode,
 the loss's gate shape) comes from the checkpoint, and a config that asks for something else is
 refused in one line naming both values; everything else (output folders, evaluation options,
 loss weights) is the config's. The loss settings travel in the checkpoint's hyper-parameters.
+A checkpoint's values are data: they are checked by :mod:`mirage_gsd.gsd.checkpoint_format` (no
+``class_path`` but the GSD loss's, registered backbones only, known keys) before they meet the
+config, and Lightning's own restore reads the file through the same checks
+(:class:`CheckedCheckpointIO`).
 
 Under DDP, Lightning relaunches ``python -m mirage_gsd`` once per extra rank with ``sys.argv``:
 :func:`run_lightning_cli` puts the user's arguments there for the run.
@@ -27,9 +31,11 @@ from typing import Any
 from jsonargparse import Namespace
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint, ProgressBar, RichProgressBar
 from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities import rank_zero_info
 
 from mirage_gsd.console import install_noise_filters, progress_metrics, verbose
+from mirage_gsd.gsd.checkpoint_format import GSD_LOSS_CLASS, loss_for_checkpoint, read_hparams
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.losses import GSDLoss
@@ -50,7 +56,6 @@ from mirage_gsd.registry import portable_pretrained
 FIXED_MODEL_KEYS = ("backbone", "backbone_args", "finetune", "lora", "separate_teacher")
 #: loss options that shape the plane gate's tensors
 LOSS_SHAPE_KEYS = ("mode", "planes", "gate_hidden")
-DEFAULT_LOSS_CLASS = f"{GSDLoss.__module__}.{GSDLoss.__qualname__}"
 
 
 class FinalCheckpoint(Callback):
@@ -71,6 +76,45 @@ class FinalCheckpoint(Callback):
     def on_exception(self, trainer, pl_module, exception) -> None:
         if trainer.state.fn == "fit" and trainer.global_step > 0:
             self._save(trainer)
+
+
+class CheckedCheckpointIO(TorchCheckpointIO):
+    """Lightning's own ``--ckpt_path`` restore reads the file as every other reader does: through
+    :func:`mirage_gsd.io.read_checkpoint` (``weights_only`` unless trusted, the structure budget, one
+    line for a bad file) and :func:`~mirage_gsd.gsd.checkpoint_format.read_hparams`."""
+
+    def load_checkpoint(self, path, map_location=None, weights_only=None) -> dict:
+        from mirage_gsd import io
+
+        checkpoint = io.read_checkpoint(path, option="ckpt_path", trust=None if weights_only is None else not weights_only)
+        read_hparams(checkpoint.get("hyper_parameters"), f"ckpt_path: {path}")
+        return checkpoint
+
+
+def _restore_errors_in_one_line(trainer) -> None:
+    """Whatever Lightning's restore meets in a malformed checkpoint (loop or optimizer state of the
+    wrong shape, a missing version key) becomes one line naming the file: the connector's two
+    restore steps are wrapped on this trainer; errors of the run after the restore are untouched."""
+    import functools
+
+    connector = getattr(trainer, "_checkpoint_connector", None)
+    for name in ("_restore_modules_and_callbacks", "restore_training_state"):
+        step = getattr(connector, name, None)
+        if step is None:
+            continue
+
+        @functools.wraps(step)
+        def checked(*args, _step=step, **kwargs):
+            try:
+                return _step(*args, **kwargs)
+            except Exception as error:  # noqa: BLE001 - any failure here is the file's
+                path = connector._ckpt_path
+                text = " ".join(str(error.args[0] if isinstance(error, KeyError) and error.args else error).split())
+                if path is None or (isinstance(error, (ValueError, KeyError)) and text.startswith("ckpt_path:")):
+                    raise  # not a checkpoint restore, or already the project's one line naming the file
+                raise ValueError(f"ckpt_path: {path}: cannot be restored ({type(error).__name__}: {text[:160]})") from None
+
+        setattr(connector, name, checked)
 
 
 class BadDataReport(Callback):
@@ -112,10 +156,10 @@ def _normalized(key: str, value: Any) -> Any:
 def _loss_shape(config: Any) -> dict:
     """``class_path`` and the gate-shaping options of a loss config (None = the default GSDLoss)."""
     config = plain_values(config) or {}
-    class_path = config.get("class_path", DEFAULT_LOSS_CLASS)
+    class_path = config.get("class_path", GSD_LOSS_CLASS)
     given = config.get("init_args") or {}
     shape = {"class_path": class_path}
-    if class_path == DEFAULT_LOSS_CLASS:
+    if class_path == GSD_LOSS_CLASS:
         defaults = inspect.signature(GSDLoss.__init__).parameters
         shape.update({k: given.get(k, defaults[k].default) for k in LOSS_SHAPE_KEYS})
     else:
@@ -155,7 +199,8 @@ def _reconcile_backbone_args(ckpt_path: str, saved_args: Any, given_args: Any, d
 
 
 def reconcile_checkpoint(ckpt_path: str, hparams: dict, model: Namespace, defaults: Namespace) -> dict:
-    """The model options a checkpoint's ``hparams`` must set in the user's ``model`` config.
+    """The model options a checkpoint's ``hparams`` (checked plain values,
+    :func:`~mirage_gsd.gsd.checkpoint_format.read_hparams`) must set in the user's ``model`` config.
 
     A fixed option left at its default takes the checkpoint's value; one the user set to something
     else is refused (``ValueError`` naming the option and both values). Options that may change
@@ -285,7 +330,8 @@ class MirageCLI(LightningCLI):
         if not ckpt_path:
             return
         checkpoint = read_checkpoint(ckpt_path, option="ckpt_path")
-        hparams = {k: v for k, v in (checkpoint.get("hyper_parameters") or {}).items() if not k.startswith("_")}
+        # checked before any of it meets jsonargparse, which would import a class_path it names
+        hparams = read_hparams(checkpoint.get("hyper_parameters"), f"ckpt_path: {ckpt_path}")
         if not hparams:
             return
         defaults = self._subcommand_parsers[subcommand].get_defaults().model
@@ -318,7 +364,7 @@ class MirageCLI(LightningCLI):
         subcommand = self.config.get("subcommand")
         if subcommand and self.model is not None:
             # the loss settings travel in the checkpoint: `test` rebuilds the gate the adapters were trained with
-            self.model.hparams["loss"] = plain_values(self.config[subcommand].model.get("loss"))
+            self.model.hparams["loss"] = loss_for_checkpoint(self.config[subcommand].model.get("loss"))
 
     def _restore_safely(self, run, **kwargs):
         """Run a trainer method with Lightning's checkpoint restore limited to ``weights_only``
@@ -348,7 +394,11 @@ class MirageCLI(LightningCLI):
             defaults = self.trainer_defaults.get("callbacks", [])
             self.trainer_defaults = {**self.trainer_defaults,
                                      "callbacks": [c for c in defaults if not isinstance(c, ProgressBar)]}
-        return super()._instantiate_trainer(config, callbacks)
+        trainer = super()._instantiate_trainer(config, callbacks)
+        if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:  # a plugin the config chose is kept
+            trainer.strategy.checkpoint_io = CheckedCheckpointIO()
+        _restore_errors_in_one_line(trainer)
+        return trainer
 
     def validate(self, model, datamodule=None, **kwargs):
         """``trainer.validate`` without Lightning's metric table (ours is printed), unless --verbose."""

@@ -12,8 +12,6 @@ run repeats the uninterrupted one bit for bit; the seed travels in the checkpoin
 from __future__ import annotations
 
 import contextlib
-import dataclasses
-import inspect
 import json
 import math
 import os
@@ -27,15 +25,22 @@ from lightning.pytorch.utilities import rank_zero_info, rank_zero_only
 
 from mirage_gsd import geometry as G
 from mirage_gsd.console import relative_change
+from mirage_gsd.gsd.checkpoint_format import (
+    check_backbone_args,
+    check_state_dict,
+    hparams_for_checkpoint,
+    lora_from_plain,
+    loss_from_plain,
+    run_record,
+)
 from mirage_gsd.gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.gsd.losses import GSDLoss, autocast_disabled
 from mirage_gsd.gsd.paint_head import PaintProbe
 from mirage_gsd.gsd.selective import FeatureTap, feature_gap_hinge, feature_gap_stats
 from mirage_gsd.gsd.teacher_memo import TeacherMemo, teacher_is_constant
-from mirage_gsd.io import plain_values
 from mirage_gsd.metrics.mirage import DCSCCS, BackgroundPreservation
 from mirage_gsd.metrics.selectivity import SelectivityScore
-from mirage_gsd.registry import create_backbone, get_backbone_class, portable_pretrained
+from mirage_gsd.registry import create_backbone, portable_pretrained
 
 TABLE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
 OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimizer]
@@ -105,19 +110,19 @@ class GSDModule(LightningModule):
             # the checkpoint names the base as given, a shipped asset relative to the package: runs stay portable
             self.hparams["backbone_args"] = {**backbone_args, "pretrained": portable_pretrained(backbone_args["pretrained"])}
         self.backbone_name = backbone
-        _check_backbone_args(backbone, backbone_args)
+        check_backbone_args(backbone, backbone_args)
         self.student = create_backbone(backbone, **(backbone_args or {}))
         teacher_mode = "encoder" if separate_teacher and finetune == "lora" else finetune
         if teacher_mode != "lora":
             self.teacher = make_teacher(self.student, "encoder")  # a frozen copy, taken before any change
         if isinstance(lora, dict):  # hyper-parameters of CLI-made checkpoints hold plain dicts
-            lora = lora_settings(lora)
+            lora = lora_from_plain(lora)
         configure_finetuning(self.student, finetune, lora or LoRASettings())
         if teacher_mode == "lora":
             self.teacher = make_teacher(self.student, "lora")
         self.finetune = finetune
-        if isinstance(loss, dict):  # a checkpoint's loss settings ({class_path, init_args}, see lightning_cli.py)
-            loss = loss_from_config(loss)
+        if isinstance(loss, dict):  # a checkpoint's loss settings ({class_path, init_args}): checked, never imported
+            loss = loss_from_plain(loss)
         self.loss = loss or GSDLoss()
         self.paint_probe_weight = float(paint_probe)
         self.paint_probe = None
@@ -493,64 +498,37 @@ class GSDModule(LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Keep only trained tensors (adapters, gate, finetuned group); the base is in the config.
-        Hyper-parameters are stored as plain values, so the file opens with ``weights_only``."""
+        Hyper-parameters are stored as plain values (:mod:`mirage_gsd.gsd.checkpoint_format`), so the
+        file opens with ``weights_only``."""
         if "hyper_parameters" in checkpoint:
-            checkpoint["hyper_parameters"] = plain_values(dict(checkpoint["hyper_parameters"]))
+            checkpoint["hyper_parameters"] = hparams_for_checkpoint(checkpoint["hyper_parameters"])
         trained = {name for name, p in self.named_parameters() if p.requires_grad}
         checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items() if k in trained}
         checkpoint["mirage_gsd"] = {"backbone": self.backbone_name, "finetune": self.finetune, "trained_keys": len(trained),
                                     "trajectory_seed": self._trajectory_seed}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
-        seed = checkpoint.get("mirage_gsd", {}).get("trajectory_seed")
-        if seed is not None:
-            self._trajectory_seed = int(seed)
+        """Lightning's restore (``--ckpt_path``): every tensor must be one of this model's with its
+        shape, every trained one there (one line naming the file and the key otherwise)."""
+        source = f"ckpt_path: {getattr(self._trainer, 'ckpt_path', None) or 'the checkpoint'}"
+        record = run_record(checkpoint, source)
+        if record.get("trajectory_seed") is not None:
+            self._trajectory_seed = record["trajectory_seed"]
+        check_state_dict(checkpoint.get("state_dict", {}), {k: v.shape for k, v in self.state_dict().items()}, source)
         expected = {name for name, p in self.named_parameters() if p.requires_grad}
         got = set(checkpoint.get("state_dict", {}))
         missing = expected - got
         if missing:
             raise KeyError(
-                f"checkpoint does not fit this model: {len(missing)} trained tensors missing "
+                f"{source}: checkpoint does not fit this model: {len(missing)} trained tensors missing "
                 f"(e.g. {sorted(missing)[:2]}); was it written for backbone "
-                f"{checkpoint.get('mirage_gsd', {}).get('backbone')!r}?"
+                f"{record.get('backbone')!r}?"
             )
 
 
 def step_seed(seed: int, epoch: int, batch_idx: int, rank: int) -> int:
     """A 63-bit torch seed for one training step, well mixed from its four coordinates."""
     return int(np.random.SeedSequence([seed % 2**32, epoch, batch_idx, rank]).generate_state(2, np.uint64)[0] >> 1)
-
-
-def lora_settings(options: dict) -> LoRASettings:
-    """``LoRASettings`` from a dict, an unknown key refused in one line naming ``model.lora``."""
-    known = [field.name for field in dataclasses.fields(LoRASettings)]
-    unknown = sorted(set(options) - set(known))
-    if unknown:
-        raise ValueError(f"model.lora: unknown option(s) {', '.join(map(repr, unknown))} (LoRA takes {', '.join(known)})")
-    return LoRASettings(**options)
-
-
-def _check_backbone_args(backbone: str, backbone_args: dict | None) -> None:
-    """Refuse a typo in ``model.backbone_args`` in one line, before the backbone is built."""
-    if not backbone_args:
-        return
-    parameters = inspect.signature(get_backbone_class(backbone).__init__).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
-        return  # the adapter forwards unknown options itself
-    known = [name for name in parameters if name != "self"]
-    unknown = sorted(set(backbone_args) - set(known))
-    if unknown:
-        raise ValueError(f"model.backbone_args: {backbone!r} takes no option {', '.join(map(repr, unknown))} "
-                         f"(it takes {', '.join(known)})")
-
-
-def loss_from_config(config: dict) -> torch.nn.Module:
-    """The loss a ``{class_path, init_args}`` dict describes (how a checkpoint keeps its loss settings)."""
-    from jsonargparse import ArgumentParser
-
-    parser = ArgumentParser(exit_on_error=False)
-    parser.add_argument("--loss", type=GSDLoss)
-    return parser.instantiate_classes(parser.parse_object({"loss": config})).loss
 
 
 def teacher_student_table(title: str, source: dict, columns, changes: list[str], change_label: str = "change",

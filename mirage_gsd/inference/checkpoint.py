@@ -1,6 +1,8 @@
 """The one checkpoint -> module loader: a GSD checkpoint (read by
-:func:`mirage_gsd.io.read_checkpoint`, ``weights_only``) rebuilt as its :class:`GSDModule` with the
-trained student tensors loaded. ``export``, ``probe`` and the Python API all load through it."""
+:func:`mirage_gsd.io.read_checkpoint`, ``weights_only``, its structure budgeted) rebuilt as its
+:class:`GSDModule` from hyper-parameters checked by :mod:`mirage_gsd.gsd.checkpoint_format` (no
+``class_path`` in a checkpoint is ever imported), with the trained student tensors loaded.
+``export``, ``probe`` and the Python API all load through it."""
 
 from __future__ import annotations
 
@@ -11,26 +13,23 @@ if TYPE_CHECKING:  # torch is imported inside the functions: `python -m mirage_g
     import torch
 
 
-def module_from_hparams(hparams: dict[str, Any] | None, source: Path, pretrained: str | None = None,
+def module_from_hparams(hparams: dict[str, Any], source: Path, pretrained: str | None = None,
                         backbone_args: dict[str, Any] | None = None):
-    """``GSDModule(**hparams)`` from a checkpoint's ``hyper_parameters`` (LightningCLI keys dropped);
+    """``GSDModule(**hparams)`` from a checkpoint's hyper-parameters as
+    :func:`~mirage_gsd.gsd.checkpoint_format.read_hparams` returns them (checked plain values);
     ``backbone_args`` update the recorded ones and ``pretrained`` replaces the base model it names."""
-    from mirage_gsd.gsd.lora import LoRASettings
     from mirage_gsd.gsd.module import GSDModule
 
     if not hparams:
         raise ValueError(f"{source}: the checkpoint holds no hyper_parameters; pass --config")
-    # LightningCLI adds private keys (``_instantiator``, ``_class_path``) that are not init args
-    kwargs = {key: value for key, value in dict(hparams).items() if not key.startswith("_")}
+    kwargs = dict(hparams)
     if backbone_args:
         kwargs["backbone_args"] = {**(kwargs.get("backbone_args") or {}), **backbone_args}
     if pretrained is not None:
         kwargs["backbone_args"] = {**(kwargs.get("backbone_args") or {}), "pretrained": pretrained}
-    if isinstance(kwargs.get("lora"), dict):
-        kwargs["lora"] = LoRASettings(**kwargs["lora"])  # LightningCLI stores the dataclass as a dict
     try:
         return GSDModule(**kwargs)
-    except TypeError as err:
+    except TypeError as err:  # a recorded value of the wrong type for the backbone's adapter
         raise ValueError(f"{source}: its hyper_parameters do not fit GSDModule ({err}); pass --config") from err
 
 
@@ -57,11 +56,17 @@ def module_from_config(config: Path, pretrained: str | None = None):
 
 
 def load_trained_student(module, state_dict: dict[str, torch.Tensor], source: Path) -> int:
-    """Load the checkpoint's ``student.*`` tensors; every trained student tensor must be there.
+    """Load the checkpoint's ``student.*`` tensors; every trained student tensor must be there, and
+    every tensor of the file must be one of the model's with its shape
+    (:func:`~mirage_gsd.gsd.checkpoint_format.check_state_dict`).
 
     The gate (``loss.*``) is left out on purpose: it is not exported, and a config that changes
     the loss may change its shape. Returns the number of tensors loaded.
     """
+    from mirage_gsd.gsd.checkpoint_format import TRAINING_ONLY_PREFIXES, check_state_dict
+
+    check_state_dict(state_dict, {key: value.shape for key, value in module.state_dict().items()}, str(source),
+                     optional=(*TRAINING_ONLY_PREFIXES, "loss."), unchecked=("loss.",))
     student_state = {key: value for key, value in state_dict.items() if key.startswith("student.")}
     trained = {name for name, p in module.named_parameters() if p.requires_grad and name.startswith("student.")}
     missing = trained - set(student_state)
@@ -86,12 +91,15 @@ def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: 
     checkpoint names (a moved base folder). The file is read by :func:`mirage_gsd.io.read_checkpoint`
     (``weights_only`` unless ``trust``).
     """
+    from mirage_gsd.gsd.checkpoint_format import read_hparams, run_record
     from mirage_gsd.io import read_checkpoint
     from mirage_gsd.registry import PRETRAINED_FLAG, BaseModelNotFound, resolve_pretrained
 
     ckpt = Path(ckpt)
     checkpoint = read_checkpoint(ckpt, trust=trust)
-    recorded = ((checkpoint.get("hyper_parameters") or {}).get("backbone_args") or {}).get("pretrained")
+    record = run_record(checkpoint, str(ckpt))
+    hparams = read_hparams(checkpoint.get("hyper_parameters"), str(ckpt)) if config is None else {}
+    recorded = (hparams.get("backbone_args") or {}).get("pretrained")
     pretrained = pretrained or (backbone_args or {}).get("pretrained")
     try:
         if config is None and isinstance(pretrained or recorded, str):
@@ -99,10 +107,10 @@ def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: 
         if config is not None:
             module = module_from_config(Path(config), pretrained)
         else:
-            module = module_from_hparams(checkpoint.get("hyper_parameters"), ckpt, pretrained, backbone_args)
+            module = module_from_hparams(hparams, ckpt, pretrained, backbone_args)
     except BaseModelNotFound as err:  # the export command's option, not LightningCLI's
         raise BaseModelNotFound(f"{ckpt}: {str(err).replace(PRETRAINED_FLAG, '--pretrained')}") from None
-    written_for = checkpoint.get("mirage_gsd", {}).get("backbone")
+    written_for = record.get("backbone")
     if written_for is not None and written_for != module.backbone_name:
         raise ValueError(f"{ckpt}: written for backbone {written_for!r}, but the model is {module.backbone_name!r}")
     load_trained_student(module, checkpoint["state_dict"], ckpt)

@@ -109,13 +109,13 @@ def _print_config(path: Path) -> dict:
 
 @pytest.mark.parametrize("backbone", sorted(TRANSFER_CONFIGS))
 def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, no_network):
-    from mirage_gsd.gsd.module import _check_backbone_args
+    from mirage_gsd.gsd.checkpoint_format import check_backbone_args
 
     config = _print_config(TRANSFER_CONFIGS[backbone])
     model = config["model"]
     assert model["backbone"] == backbone and model["finetune"] == "lora"
     assert registry.looks_like_hub_id(model["backbone_args"]["pretrained"])
-    _check_backbone_args(backbone, model["backbone_args"])  # fit's own check of the adapter's options
+    check_backbone_args(backbone, model["backbone_args"])  # fit's own check of the adapter's options
     lora = model["lora"]
     assert (lora["r"], lora["alpha"], lora["dropout"], lora["bias"]) == (16, 32, 0.05, "none")
     assert lora["target_modules"] is None and not lora["include_attention"]  # the adapter's own targets
