@@ -156,7 +156,13 @@ def _paper_numbers(raw: dict) -> dict:
 
 
 def read_models(path: Path | str) -> list[ModelEntry]:
-    """Parse ``models.yaml``: a list of entries (or ``{models: [...]}``); errors name the file and entry."""
+    """Parse ``models.yaml``: a list of entries (or ``{models: [...]}``); errors name the file and entry.
+
+    The file is data (``yaml.safe_load``): a ``kind`` is one of the schemas below and a
+    ``backbone`` a name that later resolves only through :mod:`mirage_gsd.registry` (installed
+    plugins); no string in it is imported. A checkpoint entry's file is read by the
+    :data:`CheckpointLoader` the command passes in (the project's one checkpoint loader, which
+    treats the file as data too)."""
     import yaml
 
     path = Path(path)

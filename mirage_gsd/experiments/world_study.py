@@ -40,6 +40,9 @@ def _log(message: str) -> None:
 
 
 def load_study(path: Path) -> dict:
+    """A study file: trusted like a YAML config, not data. Its variants are LightningCLI options
+    (``class_path`` entries included) that jsonargparse imports and builds: run only a study you
+    have read, as a script."""
     import yaml
 
     study = yaml.safe_load(Path(path).read_text())
