@@ -92,8 +92,9 @@ _LIGHTNING_LOGGERS = (
 
 
 def verbose() -> bool:
-    """``python -m mirage_gsd --verbose ...`` (``MIRAGE_VERBOSE=1``): show everything."""
-    return os.environ.get("MIRAGE_VERBOSE", "") not in ("", "0")
+    """``python -m mirage_gsd --verbose ...`` (``MIRAGE_VERBOSE=1``): show everything. The same
+    yes-words as ``MIRAGE_TRUST_CHECKPOINT`` (``1/true/yes/on``, any case): ``false`` is no."""
+    return os.environ.get("MIRAGE_VERBOSE", "").strip().lower() in ("1", "true", "yes", "on")
 
 
 class _DropNoise(logging.Filter):

@@ -170,3 +170,13 @@ def test_the_torchvision_fallback_note_of_an_export_is_filtered(quiet, tmp_path)
         source.removeHandler(collect)
         source.removeFilter(console._DROP_NOISE)
     assert collect.lines == ["a transformers warning that matters"]
+
+
+@pytest.mark.parametrize("value, expected", [("1", True), ("TRUE", True), (" on ", True), ("yes", True),
+                                             ("false", False), ("no", False), ("off", False), ("0", False),
+                                             ("", False)])
+def test_verbose_reads_the_same_yes_words_as_the_trust_switch(monkeypatch, value, expected):
+    from mirage_gsd.console import verbose
+
+    monkeypatch.setenv("MIRAGE_VERBOSE", value)
+    assert verbose() is expected

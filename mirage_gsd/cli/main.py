@@ -116,7 +116,9 @@ USER_ERROR_EXIT = 2
 
 
 def _verbose() -> bool:
-    return os.environ.get("MIRAGE_VERBOSE", "") not in ("", "0")
+    from mirage_gsd.console import verbose
+
+    return verbose()
 
 
 def _one_line(error: BaseException) -> str:

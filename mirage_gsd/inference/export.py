@@ -183,6 +183,21 @@ def _beside_checkpoint(ckpt: Path, name: str) -> Path | None:
     return None
 
 
+def _sidecar_mapping(path: Path, parse) -> dict:
+    """A run folder's side file (``config.yaml``, ``mirage_*.json``) as a mapping, or ``{}`` when it
+    cannot be read or is no mapping: the card is written from what it can trust, a folder someone
+    else made included (a list or a broken file there must not stop the export)."""
+    try:
+        value = parse(path.read_text())
+    except Exception:  # noqa: BLE001 - any unreadable side file is the same as an absent one
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def _mapping(value) -> dict:
+    return value if isinstance(value, dict) else {}
+
+
 def results_for(ckpt: Path) -> Path | None:
     """The result file (``mirage_test.json``, else ``mirage_val.json``; the newest of each) beside the
     checkpoint's run folder that scored this very checkpoint: its ``scored.checkpoint.sha256``
@@ -196,10 +211,7 @@ def results_for(ckpt: Path) -> Path | None:
             candidates += [folder / name, *folder.glob(f"lightning_logs/version_*/{name}")]
         matching = []
         for path in candidates:
-            try:
-                scored = (json.loads(path.read_text()).get("scored") or {}).get("checkpoint") or {}
-            except (OSError, ValueError):
-                continue
+            scored = _mapping(_mapping(_sidecar_mapping(path, json.loads).get("scored")).get("checkpoint"))
             if scored.get("sha256") == digest:
                 matching.append(path)
         if matching:
@@ -214,14 +226,15 @@ def _scores_section(ckpt: Path) -> list[str]:
     if found is None:
         return [f"Not measured: no `mirage_test.json` or `mirage_val.json` beside the run scored `{ckpt.name}` "
                 "itself (`python -m mirage_gsd test --ckpt_path CKPT` writes one that records the checkpoint's hash)."]
-    table = json.loads(found.read_text())
+    table = _sidecar_mapping(found, json.loads)
     keys = ("dcs", "ccs", "bg_r2")
     size = table.get("prediction_size")
+    size = size if isinstance(size, list) else None
     scored = table["scored"]
     limit = scored.get("limit_batches")
     limited = "" if limit in (None, 1.0) else f", limited to {limit} batches"
     lines = [
-        f"From `{found.name}`: the {scored.get('split', '?')} split, {table.get('student', {}).get('n', '?')} instances"
+        f"From `{found.name}`: the {scored.get('split', '?')} split, {_mapping(table.get('student')).get('n', '?')} instances"
         f"{limited}, predictions at {'x'.join(map(str, size)) if size else 'an unrecorded size'} "
         f"(DCS/CCS depend on the resolution), scored on this checkpoint ({scored['checkpoint']['sha256'][:19]}...).",
         "",
@@ -229,11 +242,18 @@ def _scores_section(ckpt: Path) -> list[str]:
         "|---|" + "---:|" * len(keys),
     ]
     for who in ("teacher", "student"):
-        if who in table:
-            lines.append(f"| {who} | " + " | ".join(format_score(key, table[who].get(key)) for key in keys) + " |")
-    if "delta_pct" in table:
-        lines.append("| change | " + " | ".join(format_change(table["delta_pct"].get(key)) for key in keys) + " |")
+        if isinstance(table.get(who), dict):
+            lines.append(f"| {who} | " + " | ".join(format_score(key, _number(table[who].get(key))) for key in keys)
+                         + " |")
+    if isinstance(table.get("delta_pct"), dict):
+        lines.append("| change | " + " | ".join(format_change(_number(table["delta_pct"].get(key))) for key in keys)
+                     + " |")
     return lines
+
+
+def _number(value):
+    """A score read from a side file, or None (printed as not measured) when it is not a number."""
+    return value if isinstance(value, (int, float)) and not isinstance(value, bool) else None
 
 
 def describe_base(base_model: str | None, backbone: str) -> str:
@@ -254,7 +274,7 @@ def _data_section(ckpt: Path) -> list[str]:
     import yaml
 
     config = _beside_checkpoint(ckpt, "config.yaml")
-    data = (yaml.safe_load(config.read_text()) or {}).get("data") if config else None
+    data = _mapping(_sidecar_mapping(config, yaml.safe_load).get("data")) if config else None
     if not data:
         return ["Training data: not recorded beside the checkpoint (no LightningCLI `config.yaml`)."]
     shown = ("root", "manifest", "negatives", "full_size", "crop_size", "batch_size", "negative_ratio")

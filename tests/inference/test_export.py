@@ -375,3 +375,37 @@ def test_cli_export_names_a_missing_checkpoint(tmp_path, capsys, flag):
     notes = [line for line in err.splitlines() if line.startswith("note:")]
     assert notes == (["note: --ckpt is deprecated, use --ckpt_path"] if flag == "--ckpt" else [])
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("config_text, result", [
+    ("- a list\n- not a mapping\n", ["a list"]),
+    ("data: [1, 2]\n", {"scored": {"checkpoint": "not a mapping"}}),
+    ("data: {root: [unclosed\n", {"scored": {"checkpoint": {"sha256": "SHA"}, "split": "test"},
+                                  "student": ["n"], "teacher": {"dcs": "high"}, "delta_pct": 3,
+                                  "prediction_size": "big"}),
+])
+def test_the_card_reads_a_strangers_side_files_without_failing(tmp_path, config_text, result):
+    """A downloaded run folder's config.yaml and mirage_test.json may hold anything: the card is
+    written from what is a mapping of the expected shape, and a malformed file counts as absent."""
+    import json
+
+    from mirage_gsd.inference import export
+    from mirage_gsd.io import file_digest
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    ckpt = run / "checkpoints" / "final.ckpt"
+    ckpt.write_bytes(b"weights")
+    (run / "config.yaml").write_text(config_text)
+    if isinstance(result, dict) and isinstance(result["scored"]["checkpoint"], dict):
+        result["scored"]["checkpoint"]["sha256"] = file_digest(ckpt)
+    (run / "mirage_test.json").write_text(json.dumps(result))
+    data = export._data_section(ckpt)
+    assert data[0].startswith("Training data: not recorded"), data
+    scores = export._scores_section(ckpt)
+    if isinstance(result, dict) and isinstance(result["scored"]["checkpoint"], dict):
+        # the hash matches, so the table is quoted; its malformed cells read as not measured
+        assert "scored on this checkpoint" in scores[0] and "an unrecorded size" in scores[0], scores
+        assert "| teacher | - | - | - |" in scores and not any(line.startswith("| change") for line in scores)
+    else:
+        assert scores[0].startswith("Not measured"), scores
