@@ -62,8 +62,24 @@ class ProbeError(ValueError):
 
 # --- models.yaml -----------------------------------------------------------------------------
 
-#: a model's name names its cache folder
-SAFE_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
+#: a model's name names its cache folder: one path component (``\Z``, not ``$``, which lets "ok\n" through)
+SAFE_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]*\Z"
+#: keys read here before jsonargparse checks the rest of an entry
+OWN_KEYS = (*PAPER_KEYS, "paper_row")
+#: what a ``kind: predictions`` entry whose folder is absent says it needs, unless it says ``how_to_make``
+DEFAULT_HOW_TO_MAKE = ("save one float32 prediction per view in the score layout (full/<scene>.npy, crop/<id>.npy; "
+                       "README: 'Scoring a model that is not a plugin')")
+
+
+def _check_name(name: Any) -> str:
+    """A model name usable as one folder name under ``OUT/cache``, or ``ValueError`` quoting it (repr: a
+    newline or a slash in it shows)."""
+    import re
+
+    if not isinstance(name, str) or not re.match(SAFE_NAME, name):
+        raise ValueError(f"name {name!r} cannot name a cache folder: use letters, digits, '.', '_' and '-', "
+                         "starting with a letter or a digit (no path, no space, no newline)")
+    return name
 
 
 def _entry_schemas() -> dict[str, type]:
@@ -83,7 +99,7 @@ def _entry_schemas() -> dict[str, type]:
         "export": [name, ("path", Optional[str], field(default=None)),
                    ("backbone", str, field(default=DEFAULT_EXPORT_BACKBONE)), args],
         "checkpoint": [name, ("path", str), ("who", Literal["student", "teacher"], field(default="student")), args],
-        "predictions": [name, ("path", str)],
+        "predictions": [name, ("path", str), ("how_to_make", Optional[str], field(default=None))],
         "ground_truth": [name, args],  # a Mirage World's true disparity; args {plane: true} flattens each ROI
     }
     return {kind: make_dataclass(f"{kind.title()}Entry", [items[0], ("kind", Literal[kind]), *items[1:]])
@@ -115,6 +131,8 @@ class ModelEntry:
     who: str = "student"
     #: the paper's reported scores by score key (``"dcs"``, ``"ccs"``), in raw units like the measured ones
     paper: dict = field(default_factory=dict)
+    #: ``kind: predictions``: what makes the folder, said when it is absent (the entry is then not run)
+    how_to_make: str | None = None
 
     def describe(self) -> dict:
         """JSON-able description (kept in the cache to catch a changed entry under the same name;
@@ -140,10 +158,19 @@ def _resolve(folder: Path, value: Any) -> Any:
 
 def _paper_numbers(raw: dict) -> dict:
     """``paper_dcs`` / ``paper_ccs`` of an entry as ``{"dcs": ..., "ccs": ...}`` in raw units;
-    ``ValueError`` naming the key unless each is a finite number >= 0 (a YAML number, not a string)."""
+    ``ValueError`` naming the key unless each is a finite number >= 0 (a YAML number, not a string).
+
+    ``paper_row`` names a row of the shipped paper tables (:mod:`mirage_gsd.benchmark.paper`) and
+    gives both; a ``paper_dcs`` / ``paper_ccs`` beside it must agree with that row (to the printed
+    digits), so a list cannot drift from the paper's data."""
+    from mirage_gsd.benchmark.paper import paper_row
     from mirage_gsd.console import SCALE, SCALED_KEYS
 
-    paper = {}
+    reported = {}
+    if "paper_row" in raw:
+        row = paper_row(raw["paper_row"], "paper_row")
+        reported = {score: row[score] for score in PAPER_KEYS.values() if score in row}
+    paper = dict(reported)
     for key, score in PAPER_KEYS.items():
         if key not in raw:
             continue
@@ -152,6 +179,10 @@ def _paper_numbers(raw: dict) -> dict:
             unit = " x1e-4, as the paper prints it" if score in SCALED_KEYS else ""
             raise ValueError(f"{key} must be a finite number >= 0 (the paper's {score.upper()}{unit}), got {value!r}")
         paper[score] = float(value) / SCALE if score in SCALED_KEYS else float(value)
+        if score in reported and not math.isclose(paper[score], reported[score], rel_tol=5e-4):
+            shown = reported[score] * SCALE if score in SCALED_KEYS else reported[score]
+            raise ValueError(f"{key} {value!r} disagrees with paper_row {raw['paper_row']!r} ({shown:.4g}); "
+                             f"drop {key} or the row")
     return paper
 
 
@@ -177,14 +208,17 @@ def read_models(path: Path | str) -> list[ModelEntry]:
         where = f"entry {index}"
         if not isinstance(raw, dict):
             raise ProbeError(path, f"{where}: expected a mapping, got {type(raw).__name__}")
-        if isinstance(raw.get("name"), str):
-            where = f"entry {index} ({raw['name']})"
+        try:
+            _check_name(raw.get("name"))
+        except ValueError as err:
+            raise ProbeError(path, f"{where}: {err}") from None
+        where = f"entry {index} ({raw['name']})"
         kind = raw.get("kind")
         if kind not in schemas:
             raise ProbeError(path, f"{where}: unknown kind {kind!r}; expected one of {', '.join(schemas)}")
         try:
             paper = _paper_numbers(raw)
-            checked = _validated(schemas[kind], {key: value for key, value in raw.items() if key not in PAPER_KEYS})
+            checked = _validated(schemas[kind], {key: value for key, value in raw.items() if key not in OWN_KEYS})
         except ValueError as err:
             raise ProbeError(path, f"{where}: {err}") from None
         name, args = checked["name"], checked.get("args") or {}
@@ -202,11 +236,13 @@ def read_models(path: Path | str) -> list[ModelEntry]:
         if kind in ("checkpoint", "predictions"):
             if model_path is None:
                 raise ProbeError(path, f"{where}: kind {kind!r} needs 'path'")
-            if not model_path.exists():
+            # an absent predictions folder is not an error of the list: run_probe lists that model as not run
+            if kind == "checkpoint" and not model_path.exists():
                 raise ProbeError(path, f"{where}: {model_path} does not exist")
         if any(e.name == name for e in entries):
             raise ProbeError(path, f"{where}: the name {name!r} is used twice (it names the cache folder)")
-        entries.append(ModelEntry(name, kind, backbone, args, model_path, who, paper))
+        entries.append(ModelEntry(name, kind, backbone, args, model_path, who, paper,
+                                  how_to_make=checked.get("how_to_make")))
     return entries
 
 
@@ -235,10 +271,13 @@ def load_model(entry: ModelEntry, device: str = "cpu", load_checkpoint: Checkpoi
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(MODEL_SEED)
         if entry.kind in ("plugin", "export"):
-            from mirage_gsd.registry import create_backbone
+            from mirage_gsd.registry import PRETRAINED_FLAG, BaseModelNotFound, create_backbone
 
             try:
                 net = create_backbone(entry.backbone, **entry.args)
+            except BaseModelNotFound as err:  # the probe's own setting, not fit's --model.backbone_args.pretrained
+                raise ProbeError(f"model {entry.name!r}", str(err).replace(PRETRAINED_FLAG, probe_pretrained_setting(entry))) \
+                    from None
             except (OSError, KeyError, TypeError, ValueError) as err:
                 source = entry.args.get("pretrained") or entry.backbone
                 raise ProbeError(source, f"cannot build model {entry.name!r} ({type(err).__name__}: {err})") from None
@@ -249,6 +288,14 @@ def load_model(entry: ModelEntry, device: str = "cpu", load_checkpoint: Checkpoi
                                              "(python -m mirage_gsd probe passes one)")
             return load_checkpoint(entry, device)
     raise ValueError(f"model {entry.name!r} of kind {entry.kind!r} has no network to load")
+
+
+def probe_pretrained_setting(entry: ModelEntry) -> str:
+    """Where a probe entry names its base model, for an error that asks to change it."""
+    if entry.kind == "export":
+        return f"the 'path' of entry {entry.name!r} in the models file (the merged export folder)"
+    return (f"'pretrained' in the args of entry {entry.name!r} in the models file (a local folder, or a hub id "
+            "in the hub cache: HF_HOME)")
 
 
 # --- cache -----------------------------------------------------------------------------------
@@ -417,6 +464,8 @@ def write_tables(result: dict, out: Path) -> tuple[Path, Path]:
             cells += [format_score(key, reported) if reported is not None else "-",
                       _format_ratio(model.get("paper_ratio", {}).get(key))]
         lines.append("| " + " | ".join(cells) + " |")
+    if result.get("not_run"):
+        lines += ["", *(f"- {line}" for line in not_run_lines(result))]
     md_path = out / "table.md"
     md_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     csv_path = out / "table.csv"
@@ -482,16 +531,20 @@ def run_probe(
     console=None,
     load_checkpoint: CheckpointLoader | None = None,
     write_truth: TruthWriter | None = None,
+    only: Sequence[str] | None = None,
 ) -> dict:
     """Predict (or reuse), score and tabulate every model of ``models`` on ``manifest``'s ``split``.
 
     ``load_checkpoint`` and ``write_truth`` serve the ``checkpoint`` and ``ground_truth`` kinds
     (:data:`CheckpointLoader`, :data:`TruthWriter`); an entry of a kind without one is refused.
+    ``only`` names the entries to run (all by default). A ``predictions`` entry whose folder is
+    absent does not stop the others: it is listed under ``not_run`` with what makes its folder.
 
     Returns the content of ``OUT/scores.json``: ``{"split", "size", "baseline", "instances",
     "manifest", "models": [{"name", "kind", "spec", "folder", "prediction_size", "scores", "n",
-    "skipped", "delta_pct", "paper", "paper_ratio", "per_instance", "skipped_instances"}, ...]}`` in the
-    YAML's order (``paper``: the entry's reported scores in raw units, ``paper_ratio``: measured / paper).
+    "skipped", "delta_pct", "paper", "paper_ratio", "per_instance", "skipped_instances"}, ...], "not_run":
+    [{"name", "reason", "how_to_make"}, ...]}`` in the YAML's order (``paper``: the entry's reported
+    scores in raw units, ``paper_ratio``: measured / paper).
     """
     from rich.console import Console
     from rich.markup import escape
@@ -509,10 +562,16 @@ def run_probe(
     chosen = [r for r in records if split in (None, "all") or r["split"] == split]
     if not chosen:
         raise ProbeError(manifest, f"no instance in split {split!r}")
-    entries = read_models(models)
+    entries = _chosen_entries(read_models(models), only, models)
+    not_run = [{"name": e.name, "reason": f"{e.path} does not exist", "how_to_make": e.how_to_make or DEFAULT_HOW_TO_MAKE}
+               for e in entries if e.kind == "predictions" and not e.path.is_dir()]
+    entries = [e for e in entries if e.name not in {m["name"] for m in not_run}]
+    if not entries:
+        raise ProbeError(models, "no model to run: " + "; ".join(f"{m['name']}: {m['reason']}" for m in not_run))
     baseline = baseline or entries[0].name
     if baseline not in {e.name for e in entries}:
-        raise ProbeError(models, f"--baseline {baseline!r} is not one of the models ({', '.join(e.name for e in entries)})")
+        raise ProbeError(models, f"--baseline {baseline!r} is not one of the models that run "
+                                 f"({', '.join(e.name for e in entries)})")
 
     def warn(instance_id: str, reason: str) -> None:
         console.print(f"[yellow]skipped[/yellow] {escape(instance_id)}: {escape(reason)}", highlight=False)
@@ -554,7 +613,7 @@ def run_probe(
     base_scores = reports[baseline].scores
     result: dict[str, Any] = {
         "split": split, "size": list(size), "baseline": baseline, "instances": len(chosen),
-        "manifest": str(Path(manifest).resolve()), "models": [],
+        "manifest": str(Path(manifest).resolve()), "models": [], "not_run": not_run,
     }
     for entry in entries:
         report = reports[entry.name].to_json()
@@ -580,6 +639,26 @@ def run_probe(
     print_probe_table(result, Console() if console.stderr else console)
     draw_probe_plots(result, chosen, folders, out, panels, console)
     return result
+
+
+def not_run_lines(result: dict) -> list[str]:
+    """One line per model the run left out: its name, why, and what makes its predictions."""
+    return [f"not run: {m['name']}: {m['reason']}; to run it, {m['how_to_make']}" for m in result.get("not_run", [])]
+
+
+def _chosen_entries(entries: list[ModelEntry], only: Sequence[str] | None, models: Path | str) -> list[ModelEntry]:
+    """The entries ``--only`` names, in the list's order; a name not in the list is refused with the closest one."""
+    if not only:
+        return entries
+    import difflib
+
+    names = [e.name for e in entries]
+    for name in only:
+        if name not in names:
+            close = difflib.get_close_matches(name, names, n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ProbeError(models, f"--only {name!r} is not one of the models{hint}; they are {', '.join(names)}")
+    return [e for e in entries if e.name in set(only)]
 
 
 def _advancing(items: list, progress, task) -> Iterable:

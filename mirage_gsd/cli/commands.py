@@ -145,13 +145,16 @@ def add_probe(sub) -> None:
                    help="processing size of both views (default: 480 640)")
     p.add_argument("--batch-size", type=int, default=8, help="views per forward pass (default: 8)")
     p.add_argument("--panels", type=int, default=3, help="instances drawn as baseline-vs-model panels (default: 3)")
+    p.add_argument("--only", nargs="+", default=None, metavar="NAME",
+                   help="run only these models of the list (default: all; a predictions folder that is absent is "
+                        "listed as not run)")
     add_threads_argument(p)
     p.set_defaults(handler=_run_probe)
 
 
 def _run_probe(args) -> int:
     threads = set_threads(args.threads)
-    from mirage_gsd.benchmark.probe import run_probe
+    from mirage_gsd.benchmark.probe import not_run_lines, run_probe
     from mirage_gsd.experiments.world_report import write_truth_predictions
     from mirage_gsd.inference.checkpoint import checkpoint_network
 
@@ -160,8 +163,10 @@ def _run_probe(args) -> int:
     result = run_probe(args.manifest, args.models, args.out, split=args.split, baseline=args.baseline,
                        device=args.device, size=tuple(args.size), batch_size=args.batch_size,
                        panels=args.panels, console=console, load_checkpoint=checkpoint_network,
-                       write_truth=write_truth_predictions)
+                       write_truth=write_truth_predictions, only=args.only)
     console.print(f"wrote {args.out / 'table.md'}, table.csv, scores.json and plots", highlight=False)
+    for line in not_run_lines(result):  # last, where a reader of the run looks: what is missing and how to make it
+        console.print(line, highlight=False, markup=False, soft_wrap=True)
     return 0 if all(m["n"] > 0 for m in result["models"]) else 1
 
 

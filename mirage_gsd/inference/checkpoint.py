@@ -77,14 +77,16 @@ def load_trained_student(module, state_dict: dict[str, torch.Tensor], source: Pa
 
 
 def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: str | None = None,
-                backbone_args: dict[str, Any] | None = None, trust: bool | None = None):
+                backbone_args: dict[str, Any] | None = None, trust: bool | None = None,
+                pretrained_option: str = "--pretrained"):
     """The :class:`GSDModule` of ``ckpt`` with its trained student tensors loaded, in eval mode:
     the one checkpoint -> module loader (export, probe, the API).
 
     The module comes from ``config`` (a LightningCLI YAML) or the checkpoint's hyper-parameters;
     ``backbone_args`` update the recorded ones and ``pretrained`` replaces the base model the
     checkpoint names (a moved base folder). The file is read by :func:`mirage_gsd.io.read_checkpoint`
-    (``weights_only`` unless ``trust``).
+    (``weights_only`` unless ``trust``). A base model that is not there is refused naming
+    ``pretrained_option``, the caller's way to set it (export's ``--pretrained`` by default).
     """
     from mirage_gsd.io import read_checkpoint
     from mirage_gsd.registry import PRETRAINED_FLAG, BaseModelNotFound, resolve_pretrained
@@ -100,8 +102,8 @@ def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: 
             module = module_from_config(Path(config), pretrained)
         else:
             module = module_from_hparams(checkpoint.get("hyper_parameters"), ckpt, pretrained, backbone_args)
-    except BaseModelNotFound as err:  # the export command's option, not LightningCLI's
-        raise BaseModelNotFound(f"{ckpt}: {str(err).replace(PRETRAINED_FLAG, '--pretrained')}") from None
+    except BaseModelNotFound as err:  # the caller's option, not LightningCLI's
+        raise BaseModelNotFound(f"{ckpt}: {str(err).replace(PRETRAINED_FLAG, pretrained_option)}") from None
     written_for = checkpoint.get("mirage_gsd", {}).get("backbone")
     if written_for is not None and written_for != module.backbone_name:
         raise ValueError(f"{ckpt}: written for backbone {written_for!r}, but the model is {module.backbone_name!r}")
@@ -114,11 +116,12 @@ def checkpoint_network(entry, device: str = "cpu"):
     """The student or teacher network of a probe ``kind: checkpoint`` entry (its ``args`` update the
     recorded backbone arguments), on ``device`` in eval mode: the probe's
     :data:`~mirage_gsd.benchmark.probe.CheckpointLoader`."""
-    from mirage_gsd.benchmark.probe import ProbeError
+    from mirage_gsd.benchmark.probe import ProbeError, probe_pretrained_setting
 
     try:
-        module = load_module(entry.path, backbone_args=entry.args or None)
-    except (KeyError, ValueError) as err:
+        module = load_module(entry.path, backbone_args=entry.args or None,
+                             pretrained_option=probe_pretrained_setting(entry))
+    except (KeyError, ValueError, FileNotFoundError) as err:
         text = " ".join(str(err.args[0] if isinstance(err, KeyError) and err.args else err).split())
         raise ProbeError(entry.path, text.removeprefix(f"{entry.path}: ")) from None
     # move the whole module: a LoRA teacher runs the student's weights without registering them

@@ -194,8 +194,11 @@ def test_models_yaml_errors_name_the_file_and_entry(tmp_path):
     cases = [
         ([{"name": "a", "kind": "magic"}], "unknown kind 'magic'"),
         ([{"name": "a", "kind": "plugin"}], "required: backbone"),
-        ([{"name": "a", "kind": "predictions", "path": "nowhere"}], "does not exist"),
-        ([{"name": "a/b", "kind": "plugin", "backbone": "x"}], "FileNameSafe"),
+        ([{"name": "a", "kind": "checkpoint", "path": "nowhere"}], "does not exist"),
+        ([{"name": "a", "kind": "plugin", "backbone": "x", "paper_row": "DAv3-L"}], "no reported row 'DAv3-L'"),
+        ([{"name": "a", "kind": "plugin", "backbone": "x", "paper_row": "DA-S", "paper_dcs": 500}],
+         "paper_dcs 500 disagrees with paper_row 'DA-S'"),
+        ([{"name": "a/b", "kind": "plugin", "backbone": "x"}], "cannot name a cache folder"),
         ([{"name": "a", "kind": "plugin", "backbone": "x"}, {"name": "a", "kind": "plugin", "backbone": "y"}], "used twice"),
         ([{"name": "a", "kind": "plugin", "backbone": "x", "pth": 1}], "does not accept option 'pth'"),
         ([{"name": "a", "kind": "checkpoint", "path": ".", "who": "me"}], "who.*student.*teacher"),
@@ -274,3 +277,58 @@ def test_console_and_markdown_show_ccs_x1e4_and_whole_names(probed):
     cells = "".join(line.split("│")[1].strip() for line in lines if line.startswith("│"))
     assert "final_student_of_a_rather_long_run_name" in cells  # folded over lines, never cut
     assert any(expected_ccs in line for line in lines) and any("x1e-4" in line for line in lines)
+
+
+@pytest.mark.parametrize("name", ["ok\n", "../x", "/abs", "", "a b", "x/../../y"])
+def test_a_model_name_is_checked_like_a_folder_name(tmp_path, capsys, name):
+    models = tmp_path / "models.yaml"
+    models.write_text(yaml.safe_dump([{"name": name, "kind": "plugin", "backbone": "dpt_dinov2"}]))
+    with pytest.raises(probe.ProbeError, match="cannot name a cache folder") as error:
+        probe.read_models(models)
+    assert "\n" not in str(error.value) and repr(name) in str(error.value)  # the name quoted, its newline visible
+    assert run(["probe", "--manifest", FIXTURE / "instances.jsonl", "--models", models, "--out", tmp_path / "out"]) == 2
+    assert not (tmp_path / "out").exists()  # no folder made from the name
+
+
+def test_an_absent_predictions_folder_is_listed_as_not_run(tmp_path, capsys, monkeypatch):
+    root = _writable_copy(FIXTURE, tmp_path / "mirage_small")
+    models = root / "models.yaml"
+    models.write_text(yaml.safe_dump([
+        {"name": "fixture", "kind": "predictions", "path": "predictions", "paper_row": "DA-S"},
+        {"name": "depth-pro", "kind": "predictions", "path": "../nowhere/depth-pro",
+         "how_to_make": "run make_depth_pro.py into it"},
+        {"name": "bare", "kind": "predictions", "path": "absent"},
+        {"name": "tiny", "kind": "plugin", "backbone": "dpt_dinov2"},
+    ]))
+    counter = LoadCounter(probe.load_model)
+    monkeypatch.setattr(probe, "load_model", counter)
+    out = root / "out"
+    args = ["probe", "--manifest", root / "instances.jsonl", "--models", models, "--out", out, "--size", *SIZE,
+            "--panels", 0, "--only", "fixture", "depth-pro", "bare"]
+    assert run(args) == 0
+    assert counter.calls == []  # --only: tiny is not in the subset
+    assert [r["model"] for r in _csv_rows(out)] == ["fixture"]
+    err = " ".join(capsys.readouterr().err.split())  # rich wraps at the console width
+    assert "not run: depth-pro:" in err and "to run it, run make_depth_pro.py into it" in err
+    assert "not run: bare:" in err and "crop/<id>.npy" in err  # the default line says the score layout
+    assert err.rstrip().endswith(probe.DEFAULT_HOW_TO_MAKE.split()[-1])  # the not-run lines come last
+    scores = json.loads((out / "scores.json").read_text())
+    assert [m["name"] for m in scores["not_run"]] == ["depth-pro", "bare"]
+    assert "- not run: depth-pro:" in (out / "table.md").read_text()
+    assert scores["models"][0]["paper"]["dcs"] == pytest.approx(459.8)  # paper_row filled it from the shipped data
+    assert run([*args[:-3], "fixtur"]) == 2
+    assert "did you mean 'fixture'" in capsys.readouterr().err
+
+
+def test_an_unreachable_base_names_the_probes_own_setting(tmp_path, capsys, monkeypatch):
+    import huggingface_hub.constants
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)  # as with no network: the cache only
+    models = tmp_path / "models.yaml"
+    models.write_text(yaml.safe_dump([{"name": "hub-model", "kind": "plugin", "backbone": "dpt_dinov2",
+                                       "args": {"pretrained": "nobody-here/no-such-model-hf"}}]))
+    assert run(["probe", "--manifest", FIXTURE / "instances.jsonl", "--models", models, "--out", tmp_path / "out",
+                "--size", *SIZE]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "no-such-model-hf" in err and "--model.backbone_args" not in err
+    assert "'pretrained' in the args of entry 'hub-model'" in err

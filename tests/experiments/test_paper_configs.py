@@ -55,32 +55,45 @@ def _copy_probe_paper(root: Path) -> Path:
     return Path(shutil.copy(PROBE_PAPER, root / "configs" / PROBE_PAPER.name))
 
 
-def test_probe_paper_passes_the_probe_check_once_its_predictions_exist(tmp_path, no_network):
+def test_probe_paper_reads_on_a_fresh_machine_and_quotes_table_1(tmp_path, no_network):
+    from mirage_gsd.benchmark.paper import paper_row
+    from mirage_gsd.console import SCALE
+
     models = _copy_probe_paper(tmp_path)
-    # on a fresh machine the predictions rows are refused, in one line naming the missing folder
-    with pytest.raises(probe.ProbeError, match=r"depth-pro.*does not exist") as error:
-        probe.read_models(models)
-    assert str(models) in str(error.value) and "\n" not in str(error.value)
-
-    predictions = [entry for entry in _raw_entries() if entry["kind"] == "predictions"]
-    for entry in predictions:
-        for view in ("full", "crop"):
-            (models.parent / entry["path"] / view).mkdir(parents=True)
+    # no predictions folder yet: the list still reads (probe lists those rows as not run)
     entries = probe.read_models(models)
-
     assert [e.name for e in entries] == [entry["name"] for entry in _raw_entries()]
-    assert {e.name for e in entries if e.kind == "predictions"} == {"depth-pro", "midas-dpt", "depthfm"}
+    predictions = {e.name: e for e in entries if e.kind == "predictions"}
+    assert set(predictions) == {"depth-pro", "midas-dpt", "depthfm"}
+    assert all(not e.path.exists() and "save" in e.how_to_make for e in predictions.values())
     hub_ids = {e.args["pretrained"] for e in entries if e.kind == "plugin"}
+    metric = {f"depth-anything/Depth-Anything-V2-Metric-{where}-{size}-hf"
+              for where in ("Indoor", "Outdoor") for size in ("Small", "Base", "Large")}
     assert hub_ids == {
         "LiheYoung/depth-anything-small-hf", "LiheYoung/depth-anything-base-hf", "LiheYoung/depth-anything-large-hf",
         "depth-anything/Depth-Anything-V2-Small-hf", "depth-anything/Depth-Anything-V2-Base-hf",
-        "depth-anything/Depth-Anything-V2-Large-hf", "depth-anything/Depth-Anything-V2-Metric-Indoor-Large-hf",
-        "depth-anything/Depth-Anything-V2-Metric-Outdoor-Large-hf", "Intel/zoedepth-nyu-kitti",
+        "depth-anything/Depth-Anything-V2-Large-hf", *metric, "Intel/zoedepth-nyu-kitti",
         "prs-eth/marigold-depth-lcm-v1-0",
     }
     assert all(registry.looks_like_hub_id(hub_id) for hub_id in hub_ids)
-    # the only paper number filled in is the one issue 20 gives (ZoeDepth's DCS 589); never invented ones
-    assert {e.name: e.paper for e in entries if e.paper} == {"zoedepth": {"dcs": 589.0}}
+    # every entry names its paper row and quotes that row's DCS and CCS (x1e-4), as the shipped data has them
+    table1 = [line.split(",")[0] for line in (probe_paper_data() / "table1.csv").read_text().splitlines()[2:]]
+    rows = {entry["name"]: entry["paper_row"] for entry in _raw_entries()}
+    assert set(rows) == {e.name for e in entries}
+    for entry in _raw_entries():
+        row = paper_row(entry["paper_row"], "test")
+        assert entry["paper_dcs"] == pytest.approx(row["dcs"], rel=1e-3), entry["name"]
+        assert entry["paper_ccs"] == pytest.approx(row["ccs"] * SCALE, rel=1e-3), entry["name"]
+    # Table 1 rows without an entry: the GSD student (it needs a trained checkpoint) and Marigold's own setting
+    assert set(table1) - set(rows.values()) == {"GSD (DAv2-L student)", "Marigold"}
+    # the one-step LCM adapter reproduces the transfer table's teacher, not Table 1's Marigold setting
+    assert rows["marigold-lcm"] == "marigold_lcm_teacher" and "Marigold" not in rows.values()
+
+
+def probe_paper_data() -> Path:
+    from mirage_gsd.benchmark.paper import PAPER_DIR
+
+    return PAPER_DIR
 
 
 def test_probe_paper_plugins_are_registered_and_take_their_args():
