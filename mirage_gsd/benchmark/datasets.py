@@ -32,6 +32,8 @@ __all__ = ["MIRAGE_PATTERNS", "MIRAGE_REPO_ID", "NEGATIVE_ARCHIVES", "RECORD_NAM
            "NegativeArchive", "NegativesSummary", "describe", "fetch_3d_mirage", "unpack_negatives"]
 
 MIRAGE_REPO_ID = "hdnndh/3D-Mirage"
+#: scenes in the paper's release (47 test + 421 train)
+RELEASE_SCENES = 468
 # the paper notebook's patterns: numbered scenes only (no README.md, .gitattributes or extras)
 MIRAGE_PATTERNS = ("[0-9]*.jpg", "[0-9]*.jpeg", "[0-9]*.png", "[0-9]*.json")
 MIRAGE_IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -49,6 +51,10 @@ class MirageSummary(TypedDict):
     annotations: int
     copied: int
     kept: int
+    #: the scenes a full copy holds (None: not known for this repository)
+    expected: int | None
+    #: fewer scenes than expected, marked complete because the caller allowed it
+    partial: bool
 
 
 class NegativesSummary(TypedDict):
@@ -86,6 +92,8 @@ def fetch_3d_mirage(
     *,
     source: Path | None = None,
     progress: Callable[[list], Iterable] | None = None,
+    expected_scenes: int | None = None,
+    allow_partial: bool = False,
 ) -> MirageSummary:
     """Put the 3D-Mirage scene files (:data:`MIRAGE_PATTERNS`) of ``repo_id`` in ``out``.
 
@@ -100,10 +108,14 @@ def fetch_3d_mirage(
     success a ``.complete`` record (file names, repo_id, revision) is written; a complete copy
     that has one is used without writing to it (it may be read-only). Raises ``ValueError`` in one line when the hub cannot be reached,
     ``source`` is not a usable copy, or the files do not come in json/image pairs.
+
+    With ``expected_scenes`` (the release's :data:`RELEASE_SCENES`), a copy with fewer scenes is
+    not complete: it is kept (a later run completes it) but not recorded, and ``ValueError`` says
+    found vs expected, unless ``allow_partial`` records it as complete anyway (``partial`` in the summary).
     """
     out = Path(out)
     before = set(_scene_files(out))
-    reused = source is None and _is_complete(out, repo_id, revision)
+    reused = source is None and _is_complete(out, repo_id, revision, expected_scenes)
     if source is not None:
         copied, kept = _copy_from_source(Path(source), out, repo_id, progress)
     elif reused:
@@ -119,11 +131,17 @@ def fetch_3d_mirage(
     unpaired = _unpaired(names)
     if unpaired:
         raise ValueError(f"{out}: {_pairing_problem(unpaired)}")
+    scenes = len(_paired_stems(names))
+    partial = expected_scenes is not None and scenes < expected_scenes
+    if partial and not allow_partial and not (reused and _recorded_partial(out)):  # allowed once: recorded so
+        where = f"--source {source}" if source is not None else repo_id
+        raise ValueError(f"{out}: {scenes} of the release's {expected_scenes} scenes found (from {where}); kept but "
+                         f"not marked complete: --allow-partial uses a partial copy as it is")
     if not (reused and (out / RECORD_NAME).is_file()):
-        _write_record(out, names, repo_id, revision, source)
+        _write_record(out, names, repo_id, revision, source, partial)
     annotations = sum(name.lower().endswith(".json") for name in names)
-    return MirageSummary(out=str(out), scenes=len(_paired_stems(names)), images=len(names) - annotations,
-                         annotations=annotations, copied=copied, kept=kept)
+    return MirageSummary(out=str(out), scenes=scenes, images=len(names) - annotations,
+                         annotations=annotations, copied=copied, kept=kept, expected=expected_scenes, partial=partial)
 
 
 def _scene_files(root: Path) -> list[str]:
@@ -164,14 +182,15 @@ def _pairing_problem(unpaired: list[str]) -> str:
             f"<name>{'|'.join(MIRAGE_IMAGE_SUFFIXES)} beside it and every image its <name>.json")
 
 
-def _is_complete(out: Path, repo_id: str, revision: str | None) -> bool:
-    """Every scene file has its partner and, where a record exists, the files are the recorded ones."""
+def _is_complete(out: Path, repo_id: str, revision: str | None, expected_scenes: int | None = None) -> bool:
+    """Every scene file has its partner and, where a record exists, the files are the recorded ones;
+    without a record, at least ``expected_scenes`` scenes (a partial copy is complete only once recorded)."""
     names = _scene_files(out)
     if not names or _unpaired(names):
         return False
     record_path = out / RECORD_NAME
     if not record_path.is_file():
-        return True
+        return expected_scenes is None or len(_paired_stems(names)) >= expected_scenes
     try:
         record = json.loads(record_path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -183,9 +202,17 @@ def _is_complete(out: Path, repo_id: str, revision: str | None) -> bool:
     return record.get("names") == names
 
 
-def _write_record(out: Path, names: list[str], repo_id: str, revision: str | None, source: Path | None) -> None:
+def _recorded_partial(out: Path) -> bool:
+    try:
+        return json.loads((out / RECORD_NAME).read_text(encoding="utf-8")).get("partial") is True
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _write_record(out: Path, names: list[str], repo_id: str, revision: str | None, source: Path | None,
+                  partial: bool = False) -> None:
     record = {"files": len(names), "repo_id": repo_id, "revision": revision,
-              "source": None if source is None else str(source), "names": names}
+              "source": None if source is None else str(source), "partial": partial, "names": names}
     partial = out / (RECORD_NAME + _PARTIAL_SUFFIX)
     partial.write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
     os.replace(partial, out / RECORD_NAME)
@@ -374,7 +401,10 @@ def _same_bytes(path: Path, member: zipfile.ZipInfo) -> bool:
 def describe(summary: MirageSummary | NegativesSummary) -> str:
     """One line saying what :func:`fetch_3d_mirage` or :func:`unpack_negatives` wrote."""
     if "scenes" in summary:
-        return (f"3D-Mirage: {summary['scenes']} scenes ({summary['images']} images, "
+        expected = summary.get("expected")
+        found = f"{summary['scenes']} of {expected}" if expected is not None else f"{summary['scenes']}"
+        partial = " (a partial copy, marked complete by --allow-partial)" if summary.get("partial") else ""
+        return (f"3D-Mirage: {found} scenes{partial} ({summary['images']} images, "
                 f"{summary['annotations']} annotations) in {summary['out']}; "
                 f"{summary['copied']} file(s) copied, {summary['kept']} kept")
     return (f"negatives: {summary['pennfudan']} Penn-Fudan and {summary['camvid']} CamVid photos in "

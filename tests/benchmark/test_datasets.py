@@ -84,7 +84,8 @@ def test_source_copies_exactly_the_pattern_files(hub_copy: Path, tmp_path: Path,
     assert _files(out) == set(SCENE_FILES) | {RECORD_NAME}
     for name in SCENE_FILES:
         assert (out / name).read_bytes() == (hub_copy / name).read_bytes()
-    assert summary == {"out": str(out), "scenes": 3, "images": 3, "annotations": 3, "copied": 6, "kept": 0}
+    assert summary == {"out": str(out), "scenes": 3, "images": 3, "annotations": 3, "copied": 6, "kept": 0,
+                       "expected": None, "partial": False}
     record = json.loads((out / RECORD_NAME).read_text(encoding="utf-8"))
     assert record["names"] == sorted(SCENE_FILES) and record["files"] == 6
     assert record["repo_id"] == "hdnndh/3D-Mirage"
@@ -322,3 +323,31 @@ def test_two_photos_of_one_name_in_an_archive_both_come_out(second_seed: int, tm
     assert (out / "camvid" / "701_StillsRaw_full_0001TP_006690.png").read_bytes() == _png(second_seed)
     assert (summary["camvid"], summary["written"]) == (2, 2)
     assert unpack_negatives(out, camvid=path)["written"] == 0
+
+
+def test_a_short_copy_is_not_complete_without_allow_partial(hub_copy: Path, tmp_path: Path, monkeypatch, capsys) -> None:
+    """The CLI knows the release's size: a 3-scene --source is copied (a later run completes it) but
+    not recorded complete, and the one-line error says found vs expected; --allow-partial records it."""
+    from mirage_gsd.cli import main
+
+    out = tmp_path / "mirage"
+    with pytest.raises(SystemExit) as stop:
+        main(["data", "3d-mirage", "--out", str(out), "--source", str(hub_copy)])
+    assert stop.value.code == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "3 of the release's 468 scenes" in errors[0] and "--allow-partial" in errors[0]
+    assert not (out / RECORD_NAME).exists() and (out / SCENE_FILES[0]).is_file()
+    asked = []
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", lambda **kwargs: asked.append(kwargs) or str(out))
+    with pytest.raises(SystemExit) as stop:  # nor is the short copy reused as complete by a plain rerun: it asks the hub
+        main(["data", "3d-mirage", "--out", str(out)])
+    assert stop.value.code == 2 and len(asked) == 1
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        main(["data", "3d-mirage", "--out", str(out), "--source", str(hub_copy), "--allow-partial"])
+    assert stop.value.code == 0
+    assert "3 of 468 scenes (a partial copy" in capsys.readouterr().out
+    assert json.loads((out / RECORD_NAME).read_text(encoding="utf-8"))["partial"] is True
+    with pytest.raises(SystemExit) as stop:  # recorded: used as it is, no hub call
+        main(["data", "3d-mirage", "--out", str(out)])
+    assert stop.value.code == 0 and len(asked) == 1
