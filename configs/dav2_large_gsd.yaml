@@ -20,6 +20,9 @@ model:
     pretrained: depth-anything/Depth-Anything-V2-Large-hf   # or a local folder
     gradient_checkpointing: false   # true recomputes the encoder's layers in backward (see above)
   view_backward: sequential   # crop view's backward before the full view runs: one view's graph held
+  # the test table prints the paper's rows beside the measured ones, with measured / paper
+  # (mirage_gsd/assets/paper/taming.csv: DCS 994.6 -> 58.64, CCS x1e-4 14.66 -> 1.91, BG R^2 0.9395)
+  paper_rows: {teacher: dav2l_teacher, student: dav2l_gsd}
   finetune: lora
   lora:
     r: 16

@@ -1,4 +1,5 @@
-# The paper's transfer recipe for Marigold (paper: one epoch, DCS -44%, CCS -40%): LoRA r16/alpha32
+# The paper's transfer recipe for Marigold (paper: one epoch, DCS -44%, CCS -40%, from the one-step LCM
+# teacher at DCS 2009, not Table 1's 1427: see paper_rows below): LoRA r16/alpha32
 # on every Linear and Conv2d of the U-Net but its timestep-embedding layers (time_embedding.* and
 # each resnet's time_emb_proj): the unet_diffusion adapter's own targets, so model.lora.target_modules
 # stays unset. That set is what gives the paper's 16.2M: on Marigold's U-Net (Stable Diffusion 2's,
@@ -32,6 +33,12 @@ model:
   # not disparity (and near 0 the 1e-3 clamp turns it into a wall of 1000), so the loss runs on the
   # output as it is; its ring planes are then fits in affine depth, an approximation.
   loss_space: native
+  # The paper's rows beside the measured ones in the test table, with measured / paper: the
+  # transfer table's "Marigold teacher (LCM single step)", DCS 2009 / CCS x1e-4 77.5, and its GSD
+  # student, 1127 / 46.9 (mirage_gsd/assets/paper/taming.csv). That is the setting this config
+  # reproduces: the LCM model in one step, as the adapter runs it. Table 1's Marigold row (DCS 1427,
+  # CCS 46.96) is Marigold under its own inference setting, which this one-step adapter does not run.
+  paper_rows: {teacher: marigold_lcm_teacher, student: marigold_gsd}
   finetune: lora
   lora:
     r: 16

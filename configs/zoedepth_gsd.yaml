@@ -25,6 +25,9 @@ model:
     gradient_checkpointing: false   # true recomputes the BEiT layers in backward
   view_backward: sequential   # crop view's backward before the full view runs: one view's graph held
   loss_space: disparity   # metric depth -> 1 / depth: ground planes are affine in disparity
+  # the test table prints the paper's transfer rows beside the measured ones, with measured / paper
+  # (mirage_gsd/assets/paper/taming.csv: DCS 589.27 -> 335.12, CCS x1e-4 15.05 -> 11.36)
+  paper_rows: {teacher: zoedepth_teacher, student: zoedepth_gsd}
   finetune: lora
   lora:
     r: 16

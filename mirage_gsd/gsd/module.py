@@ -38,6 +38,8 @@ from mirage_gsd.metrics.selectivity import SelectivityScore
 from mirage_gsd.registry import create_backbone, get_backbone_class, portable_pretrained
 
 TABLE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
+#: what a table says of a student scored without a checkpoint (LoRA starts as the identity: student = teacher)
+UNTRAINED_STUDENT = "untrained (no --ckpt_path given)"
 OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimizer]
 
 
@@ -77,6 +79,10 @@ class GSDModule(LightningModule):
             later validation rounds do not recompute them (:mod:`mirage_gsd.gsd.teacher_memo`; the same
             scores). ``None``: 1 GiB for CPU inputs, off on accelerators (where the exact key costs
             about a forward); 0 turns it off; off by itself for a LoRA teacher whose network has batch norm.
+        paper_rows: the paper's reported rows the test and validation tables print beside the measured
+            ones, with measured / paper: ``{"teacher": "dav2l_teacher", "student": "dav2l_gsd"}``, names
+            of the shipped paper tables (:mod:`mirage_gsd.benchmark.paper`). Comparable only at the
+            paper's data and prediction size.
     """
 
     def __init__(
@@ -95,6 +101,7 @@ class GSDModule(LightningModule):
         feature_gap: float = 0.0,
         feature_gap_share: float = 0.5,
         teacher_memo_mb: float | None = None,
+        paper_rows: dict[str, str] | None = None,
     ):
         super().__init__()
         if view_backward not in ("joint", "sequential"):
@@ -138,6 +145,7 @@ class GSDModule(LightningModule):
         self.optimizer_factory = optimizer
         self.loss_space = loss_space
         self.results_dir = results_dir
+        self.paper = _paper_reference(paper_rows)
         # adapters and gate are all a checkpoint needs; the frozen base comes from the backbone args
         self.strict_loading = False
         self._metrics: dict[str, torch.nn.Module] = torch.nn.ModuleDict()
@@ -418,6 +426,10 @@ class GSDModule(LightningModule):
         size = getattr(self, "_last_prediction_size", None)
         table["prediction_size"] = list(size) if size else None
         table["scored"] = self._what_was_scored(stage)
+        if self.paper:
+            table["paper"] = self.paper
+            table["paper_ratio"] = {who: {k: table[who][k] / v if v > 0 else float("nan") for k, v in row.items() if k != "row"}
+                                    for who, row in self.paper.items()}
         selectivity = self._metrics["val_selectivity"]
         if stage == "val" and selectivity.update_count:  # validation twins were seen (data.val_twins)
             scores = selectivity.compute()
@@ -449,8 +461,11 @@ class GSDModule(LightningModule):
         path = None if fitting else trainer.ckpt_path
         checkpoint = {"path": str(path), "sha256": file_digest(path)} if path and Path(path).is_file() else None
         limit = trainer.limit_val_batches if stage == "val" else trainer.limit_test_batches
-        return {"checkpoint": checkpoint, "split": stage, "during_fit_step": trainer.global_step if fitting else None,
-                "limit_batches": limit}
+        scored = {"checkpoint": checkpoint, "split": stage, "during_fit_step": trainer.global_step if fitting else None,
+                  "limit_batches": limit}
+        if not fitting and path is None:  # validate / test without --ckpt_path: the student is its initial self
+            scored["student"] = UNTRAINED_STUDENT
+        return scored
 
     def on_validation_epoch_end(self) -> None:
         if self.trainer.sanity_checking:
@@ -498,8 +513,10 @@ class GSDModule(LightningModule):
             checkpoint["hyper_parameters"] = plain_values(dict(checkpoint["hyper_parameters"]))
         trained = {name for name, p in self.named_parameters() if p.requires_grad}
         checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items() if k in trained}
+        # fast_dev_run: a try-out of the set-up, which the next fit into the same folder may replace
+        try_out = bool(self._trainer is not None and self.trainer.fast_dev_run)
         checkpoint["mirage_gsd"] = {"backbone": self.backbone_name, "finetune": self.finetune, "trained_keys": len(trained),
-                                    "trajectory_seed": self._trajectory_seed}
+                                    "trajectory_seed": self._trajectory_seed, "fast_dev_run": try_out}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         seed = checkpoint.get("mirage_gsd", {}).get("trajectory_seed")
@@ -526,7 +543,8 @@ def lora_settings(options: dict) -> LoRASettings:
     known = [field.name for field in dataclasses.fields(LoRASettings)]
     unknown = sorted(set(options) - set(known))
     if unknown:
-        raise ValueError(f"model.lora: unknown option(s) {', '.join(map(repr, unknown))} (LoRA takes {', '.join(known)})")
+        raise ValueError(f"model.lora: unknown option(s) {', '.join(map(repr, unknown))}"
+                         f"{_closest(unknown[0], known, 'model.lora')} (LoRA takes {', '.join(known)})")
     return LoRASettings(**options)
 
 
@@ -540,8 +558,29 @@ def _check_backbone_args(backbone: str, backbone_args: dict | None) -> None:
     known = [name for name in parameters if name != "self"]
     unknown = sorted(set(backbone_args) - set(known))
     if unknown:
-        raise ValueError(f"model.backbone_args: {backbone!r} takes no option {', '.join(map(repr, unknown))} "
-                         f"(it takes {', '.join(known)})")
+        raise ValueError(f"model.backbone_args: {backbone!r} takes no option {', '.join(map(repr, unknown))}"
+                         f"{_closest(unknown[0], known, 'model.backbone_args')} (it takes {', '.join(known)})")
+
+
+def _closest(given: str, known: Iterable[str], prefix: str) -> str:
+    """`` (did you mean --PREFIX.NAME?)`` for the valid name closest to a misspelt ``given``, else ``""``."""
+    import difflib
+
+    close = difflib.get_close_matches(given, list(known), n=1, cutoff=0.6)
+    return f" (did you mean --{prefix}.{close[0]}?)" if close else ""
+
+
+def _paper_reference(rows: dict[str, str] | None) -> dict[str, dict]:
+    """``{"teacher": {"row": name, "dcs": ..., ...}, ...}`` for ``model.paper_rows``, each row read from
+    the shipped paper tables; a bad key or an unknown row refused in one line naming the option."""
+    from mirage_gsd.benchmark.paper import paper_row
+
+    if not rows:
+        return {}
+    unknown = sorted(set(rows) - {"teacher", "student"})
+    if unknown:
+        raise ValueError(f"model.paper_rows: unknown key(s) {', '.join(map(repr, unknown))} (it takes teacher, student)")
+    return {who: {"row": name, **paper_row(name, f"model.paper_rows.{who}")} for who, name in rows.items()}
 
 
 def loss_from_config(config: dict) -> torch.nn.Module:
@@ -575,13 +614,46 @@ def teacher_student_table(title: str, source: dict, columns, changes: list[str],
 
 def print_table(table: dict, title: str = "3D-Mirage", json_path: str | Path | None = None) -> None:
     """Teacher, student and relative change as a rich table (the paper's Table 1 layout), with the
-    prediction size and where the full-precision JSON went."""
+    prediction size, where the full-precision JSON went and, scored without a checkpoint, that the
+    student is untrained; then the paper's rows (``model.paper_rows``) with measured / paper."""
     from rich.console import Console
 
     from mirage_gsd.console import format_change
 
     changes = [format_change(table["delta_pct"][k]) for k in TABLE_KEYS]
     size = table.get("prediction_size")
-    notes = [f"{size[0]}x{size[1]} predictions" if size else None, f"full precision: {json_path}" if json_path else None]
+    untrained = (table.get("scored") or {}).get("student") == UNTRAINED_STUDENT
+    paper = table.get("paper") or {}
+    notes = [f"student {UNTRAINED_STUDENT}: student = teacher" if untrained else None,
+             f"{size[0]}x{size[1]} predictions" if size else None, f"full precision: {json_path}" if json_path else None]
     caption = "; ".join(n for n in notes if n) or None
-    Console().print(teacher_student_table(title, table, TABLE_KEYS, changes, caption=caption))
+    screen = Console()
+    screen.print(teacher_student_table(title, table, TABLE_KEYS, changes, caption=caption))
+    if paper:
+        screen.print(paper_table(table))
+
+
+def paper_table(table: dict):
+    """The paper's reported teacher / student scores beside the measured ones (``model.paper_rows``):
+    per score the paper's value and measured / paper, for the scores the paper reports."""
+    from rich.table import Table
+
+    from mirage_gsd.console import LABELS, format_score, score_label
+
+    paper, ratios = table["paper"], table.get("paper_ratio") or {}
+    keys = [k for k in TABLE_KEYS if any(k in row for row in paper.values())]
+    view = Table(title="the paper's rows (" + ", ".join(f"{who}: {row['row']}" for who, row in paper.items()) + ")")
+    view.add_column("", no_wrap=True)
+    for key in keys:
+        view.add_column(f"paper\n{score_label(key)}", justify="right", no_wrap=True)
+        view.add_column(f"{LABELS[key]}\n/ paper", justify="right", no_wrap=True)
+    for who, row in paper.items():
+        cells = []
+        for key in keys:
+            cells += [format_score(key, row[key]) if key in row else "-", _format_ratio(ratios.get(who, {}).get(key))]
+        view.add_row(who, *cells)
+    return view
+
+
+def _format_ratio(value: float | None) -> str:
+    return "-" if value is None or not math.isfinite(value) else f"{value:.2f}"

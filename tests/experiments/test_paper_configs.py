@@ -132,13 +132,26 @@ def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, n
     lora = model["lora"]
     assert (lora["r"], lora["alpha"], lora["dropout"], lora["bias"]) == (16, 32, 0.05, "none")
     assert lora["target_modules"] is None and not lora["include_attention"]  # the adapter's own targets
-    # everything but the backbone, its loss space and the run folder is the DAv2-L recipe
+    # everything but the backbone, its loss space, the paper rows it compares with and the run folder is the DAv2-L recipe
     recipe = _print_config(PAPER_RECIPE)
     for section in (config, recipe):
         section["trainer"].pop("default_root_dir")
-        for key in ("backbone", "backbone_args", "loss_space"):
+        for key in ("backbone", "backbone_args", "loss_space", "paper_rows"):
             section["model"].pop(key)
     assert config == recipe
+
+
+def test_each_recipe_names_the_paper_rows_it_reproduces(no_network):
+    from mirage_gsd.benchmark.paper import paper_row
+
+    rows = {name: _print_config(path)["model"]["paper_rows"]
+            for name, path in {"dpt_dinov2": PAPER_RECIPE, **TRANSFER_CONFIGS}.items()}
+    assert rows == {"dpt_dinov2": {"teacher": "dav2l_teacher", "student": "dav2l_gsd"},
+                    "zoedepth": {"teacher": "zoedepth_teacher", "student": "zoedepth_gsd"},
+                    # the one-step LCM teacher of the transfer table (2009), not Table 1's Marigold setting (1427)
+                    "unet_diffusion": {"teacher": "marigold_lcm_teacher", "student": "marigold_gsd"}}
+    assert paper_row("marigold_lcm_teacher", "test")["dcs"] == 2009 and paper_row("Marigold", "test")["dcs"] == 1427
+    assert paper_row("dav2l_gsd", "test")["bg_r2"] == pytest.approx(0.9395)
 
 
 ZOEDEPTH_NYU_KITTI = {
