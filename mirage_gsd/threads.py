@@ -5,6 +5,9 @@ default of one thread per core, scoring ran 5-10x slower per instance under load
 thread (issue 12). So the default is one thread, and more threads are asked for explicitly, with
 OpenMP told to sleep rather than spin while it waits (``OMP_WAIT_POLICY=PASSIVE``), which only
 takes effect when set before torch (and its OpenMP runtime) is first imported.
+
+The device a command asks for is checked here too (:func:`check_device`): a CUDA device on a torch
+without one is one line naming the flag and what this torch has, not a 50-line assertion.
 """
 
 from __future__ import annotations
@@ -74,3 +77,40 @@ def aten_convolutions(function):
             torch.backends.mkldnn.enabled = saved
 
     return wrapper
+
+
+def available_devices() -> list[str]:
+    """The torch device types this process can use: ``cpu``, then ``cuda`` / ``mps`` where present."""
+    import torch
+
+    found = ["cpu"]
+    if torch.cuda.is_available():
+        found.append(f"cuda ({torch.cuda.device_count()} device(s))")
+    mps = getattr(torch.backends, "mps", None)
+    if mps is not None and mps.is_available():
+        found.append("mps")
+    return found
+
+
+def check_device(device: str, option: str) -> str:
+    """``device`` (a torch device, or Lightning's accelerator ``gpu``) when this torch can use it;
+    otherwise ``ValueError`` naming ``option``, why (a CPU-only build, no visible device) and what is
+    available. ``auto``, ``cpu`` and accelerators this does not know pass as they are."""
+    import torch
+
+    kind, _, index = str(device).partition(":")
+    available = available_devices()
+    mps = getattr(torch.backends, "mps", None)
+    has_mps = mps is not None and mps.is_available()
+    if kind == "gpu" and (torch.cuda.is_available() or has_mps):
+        return device
+    if kind in ("cuda", "gpu"):
+        if not torch.cuda.is_available():
+            why = (f"this torch ({torch.__version__}) is built without CUDA" if torch.version.cuda is None
+                   else f"this torch (CUDA {torch.version.cuda}) sees no CUDA device")
+            raise ValueError(f"{option}={device}: {why}; available: {', '.join(available)}")
+        if index and (not index.isdigit() or int(index) >= torch.cuda.device_count()):
+            raise ValueError(f"{option}={device}: no such CUDA device; available: {', '.join(available)}")
+    if kind == "mps" and not has_mps:
+        raise ValueError(f"{option}={device}: this torch has no MPS device; available: {', '.join(available)}")
+    return device

@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-from mirage_gsd.threads import add_threads_argument, set_threads
+from mirage_gsd.threads import add_threads_argument, check_device, set_threads
 
 #: the demo's and the study's world: native renders twice the quickstart's 96x128 views
 WORLD_SIZE = (192, 256)
@@ -154,6 +154,7 @@ def add_probe(sub) -> None:
 
 def _run_probe(args) -> int:
     threads = set_threads(args.threads)
+    check_device(args.device, "--device")  # before any model loads
     from mirage_gsd.benchmark.probe import not_run_lines, run_probe
     from mirage_gsd.experiments.world_report import write_truth_predictions
     from mirage_gsd.inference.checkpoint import checkpoint_network
@@ -241,6 +242,9 @@ def add_data(sub) -> None:
     mirage.add_argument("--revision", default=None, help="a branch, tag or commit of the dataset repository")
     mirage.add_argument("--source", type=Path, default=None,
                         help="a local copy laid out like the hub snapshot (air-gapped machines): copied, no network")
+    mirage.add_argument("--allow-partial", action="store_true",
+                        help="mark a copy with fewer scenes than the release's 468 complete (without it a short copy "
+                             "is kept, not marked complete, and the command fails saying found vs expected)")
     mirage.set_defaults(handler=_run_data_mirage)
     negatives = which.add_parser("negatives", help="Penn-Fudan and CamVid images from their official zip archives")
     negatives.add_argument("--out", type=Path, required=True, help="folder for pennfudan/ and camvid/")
@@ -252,11 +256,14 @@ def add_data(sub) -> None:
 def _run_data_mirage(args) -> int:
     from rich.progress import track
 
-    from mirage_gsd.benchmark.datasets import describe, fetch_3d_mirage
+    from mirage_gsd.benchmark.datasets import MIRAGE_REPO_ID, RELEASE_SCENES, describe, fetch_3d_mirage
 
     console = _console()
+    # the release's size is known for the release only; another repository is taken as it comes
+    expected = RELEASE_SCENES if args.repo_id == MIRAGE_REPO_ID else None
     summary = fetch_3d_mirage(args.out, args.repo_id, args.revision, source=args.source,
-                              progress=lambda items: track(items, description="copying", console=console, transient=True))
+                              progress=lambda items: track(items, description="copying", console=console, transient=True),
+                              expected_scenes=expected, allow_partial=args.allow_partial)
     print(describe(summary))
     return 0
 

@@ -40,12 +40,25 @@ class _Parser(argparse.ArgumentParser):
                 found += [o for a in parser._actions for o in a.option_strings if o.startswith("--")]
         return found
 
+    def parse_known_args(self, args=None, namespace=None):
+        # kept for error(): a misspelt flag also leaves its required twin missing, and argparse then
+        # reports only "required: --manifest", never the "--manifst" that caused it
+        self._given = list(sys.argv[1:] if args is None else args)
+        return super().parse_known_args(args, namespace)
+
     def error(self, message: str):
         import difflib
         import re
 
+        options = self._options()
         unknown = re.search(r"unrecognized arguments: (--[\w.\-]+)", message)
-        close = difflib.get_close_matches(unknown.group(1).split("=")[0], self._options(), n=1, cutoff=0.75) if unknown else []
+        flag = unknown.group(1).split("=")[0] if unknown else None
+        if flag is None and "required" in message:
+            strays = [t.split("=")[0] for t in getattr(self, "_given", []) if t.startswith("--") and t.split("=")[0] not in options]
+            if strays:
+                flag = strays[0]
+                message = f"{message} ({flag} is not an option)"
+        close = difflib.get_close_matches(flag, options, n=1, cutoff=0.75) if flag else []
         hint = f" (did you mean {close[0]}?)" if close else ""
         raise ValueError(f"{self.prog}: {message}{hint}; {self.prog} --help lists the options")
 

@@ -45,6 +45,7 @@ from mirage_gsd.io import (
     unsafe_checkpoint,
 )
 from mirage_gsd.registry import portable_pretrained
+from mirage_gsd.threads import check_device
 
 #: model options the checkpoint's tensors depend on: taken from the checkpoint, never overridden
 FIXED_MODEL_KEYS = ("backbone", "backbone_args", "finetune", "lora", "separate_teacher")
@@ -186,17 +187,47 @@ def reconcile_checkpoint(ckpt_path: str, hparams: dict, model: Namespace, defaul
     return updates
 
 
-def _keep_finished_run(root: Path, resuming: bool, overwrite: bool) -> None:
+#: ``--ckpt_path`` values Lightning resolves inside the run's own folder
+LIGHTNING_CKPT_NAMES = ("last", "best", "hpc", "registry")
+
+
+def _resumes_own_run(checkpoints: Path, ckpt_path: str | None) -> bool:
+    """Whether ``--ckpt_path`` continues the run whose checkpoints are in ``checkpoints`` (a file
+    there, or a name Lightning looks up there), not another run's checkpoint."""
+    if not ckpt_path:
+        return False
+    if str(ckpt_path) in LIGHTNING_CKPT_NAMES:
+        return True
+    return Path(ckpt_path).resolve().parent == checkpoints.resolve()
+
+
+def _is_try_out(final: Path) -> bool:
+    """Whether ``final`` was written by a ``fast_dev_run`` try-out (its ``mirage_gsd`` record says
+    so): a smoke test of the set-up, not a trained run worth keeping."""
+    try:
+        return bool(read_checkpoint(final).get("mirage_gsd", {}).get("fast_dev_run"))
+    except (OSError, ValueError):
+        return False  # unreadable: keep it, the user decides
+
+
+def _keep_finished_run(root: Path, ckpt_path: str | None, overwrite: bool) -> None:
     """A fit into a folder that holds a finished run (``checkpoints/final.ckpt``) is refused in one
-    line unless it resumes that run (``--ckpt_path``) or ``--overwrite_run=true`` replaces it, in
-    which case the old run's checkpoints go first (Lightning would write ``last-v1.ckpt`` beside them)."""
+    line unless it resumes that run (``--ckpt_path`` to a checkpoint of that folder: another run's
+    checkpoint would replace this one's ``final.ckpt``) or ``--overwrite_run=true`` replaces it.
+
+    A ``fast_dev_run`` try-out (one batch, the README's plugin check) leaves a ``final.ckpt`` marked
+    as such: the next fit replaces it without a flag, so a try-out can be repeated, while a trained
+    run stays protected from a try-out too. When a run is replaced, its checkpoints go first
+    (Lightning would write ``last-v1.ckpt`` beside them)."""
     checkpoints = root / "checkpoints"
-    if resuming or not (checkpoints / "final.ckpt").is_file():
+    final = checkpoints / "final.ckpt"
+    if not final.is_file() or _resumes_own_run(checkpoints, ckpt_path):
         return
-    if not overwrite:
-        raise ValueError(f"trainer.default_root_dir: {root} holds a finished run ({checkpoints / 'final.ckpt'}); "
-                         "pick another --trainer.default_root_dir, resume it with --ckpt_path, or replace it "
-                         "with --overwrite_run=true")
+    if not overwrite and not _is_try_out(final):
+        other = f" (--ckpt_path {ckpt_path} is another run's checkpoint)" if ckpt_path else ""
+        raise ValueError(f"trainer.default_root_dir: {root} holds a finished run ({final}){other}; "
+                         "pick another --trainer.default_root_dir, resume it with --ckpt_path to its own "
+                         "checkpoints, or replace it with --overwrite_run=true")
     for old in checkpoints.glob("*.ckpt"):
         old.unlink()
 
@@ -298,6 +329,9 @@ class MirageCLI(LightningCLI):
         if not subcommand:
             return
         config = self.config[subcommand]
+        accelerator = config["trainer"].get("accelerator")
+        if isinstance(accelerator, str):  # Lightning's own refusal is a MisconfigurationException traceback
+            check_device(accelerator, "--trainer.accelerator")
         if subcommand == "predict":
             # a bad --writer.out or --data.predict_root fails before the model loads
             check_output_folder(config["writer"]["out"])
@@ -309,7 +343,7 @@ class MirageCLI(LightningCLI):
             return
         root = check_writable_folder(config.trainer.get("default_root_dir") or Path.cwd(), "trainer.default_root_dir")
         if subcommand == "fit":
-            _keep_finished_run(root, resuming=bool(config.get("ckpt_path")), overwrite=bool(config.get("overwrite_run")))
+            _keep_finished_run(root, config.get("ckpt_path"), overwrite=bool(config.get("overwrite_run")))
         if config.model.get("results_dir"):
             check_writable_folder(config.model.results_dir, "model.results_dir")
 
@@ -404,7 +438,33 @@ def _one_line_parse_error(parser, message: str) -> str:
         close = difflib.get_close_matches(unknown.group(1), options, n=1, cutoff=0.75)
         hint = f" (did you mean {close[0]}?)" if close else ""
     where = f"{PROG} {subcommand}" if subcommand else PROG
+    rejected = _rejected_init_arg(text)
+    if rejected is not None:  # jsonargparse's paragraph on a Union of class types, for one misspelt init arg
+        return f"{subcommand or 'command'}: {rejected}; {where} --help lists the options"
     return f"{subcommand or 'command'}: {text}{hint}; {where} --help lists the options"
+
+
+def _rejected_init_arg(text: str) -> str | None:
+    """``--model.loss.init_args.planez``: jsonargparse says every subtype of the Union failed, with
+    "Option 'planez' is not accepted" inside; this says that alone, with the class's closest parameter."""
+    import difflib
+    import importlib
+    import re
+
+    key = re.search(r'Parser key "([\w.]+)"', text)
+    class_path = re.search(r"class_path '([\w.]+)'", text)
+    option = re.search(r"Option '([\w.]+)' is not accepted", text)
+    if not (key and class_path and option):
+        return None
+    module, _, name = class_path.group(1).rpartition(".")
+    try:
+        parameters = [p for p in inspect.signature(getattr(importlib.import_module(module), name).__init__).parameters
+                      if p not in ("self", "args", "kwargs")]
+    except (ImportError, AttributeError, TypeError, ValueError):
+        parameters = []
+    close = difflib.get_close_matches(option.group(1), parameters, n=1, cutoff=0.6)
+    hint = f" (did you mean --{key.group(1)}.init_args.{close[0]}?)" if close else ""
+    return f"{key.group(1)}: {class_path.group(1)} takes no option {option.group(1)!r}{hint}"
 
 
 def run_lightning_cli(argv: list[str]) -> MirageCLI:
