@@ -396,9 +396,51 @@ def write_instances(root: Path | str, out: Path | str | None = None, *, seed: in
     splits = ", ".join(f"{name} {per_split[name]}" for name in ("train", "val", "test") if name in per_split)
     scenes = len({r["scene"] for r in records})
     reasons = _write_skip_reasons(skipped, out)
+    left_out = left_out_of(root, scenes, test_share=test_share, val_share=val_share)  # not errors, but not silent
     console.print(f"instances: {scenes} scenes -> {len(records)} instances ({splits}), "
-                  f"{len(skipped)} skipped{f' (reasons in {reasons})' if reasons else ''} -> {out}", markup=False)
+                  f"{len(skipped)} skipped{f' (reasons in {reasons})' if reasons else ''} -> {out}"
+                  + (f"; left out: {'; '.join(left_out)}" if left_out else ""), markup=False)
     return 0
+
+
+def left_out_of(root: Path, scenes: int, test_share: float = 0.10, val_share: float = 0.0) -> list[str]:
+    """What a manifest of ``root`` leaves out without an error, each with why: a split whose share
+    rounds to no scene, files without an ``illu`` polygon, shapes with another label, and LabelMe
+    files in subfolders (the release is one flat folder). Reads the JSON files' labels only."""
+    from collections import Counter
+
+    from mirage_gsd.benchmark.annotations import ILLUSION_LABEL, find_annotations
+    from mirage_gsd.benchmark.split import split_counts
+
+    notes = []
+    _, n_val, n_test = split_counts(scenes, test_share, val_share)
+    for name, share, count in (("test", test_share, n_test), ("val", val_share, n_val)):
+        if share > 0 and count == 0:
+            notes.append(f"the {name} split is empty (--{name}-share {share:g} of {scenes} scenes rounds to 0)")
+    not_scenes, other_labels = [], Counter()
+    for path in find_annotations(root):
+        try:
+            shapes = json.loads(path.read_text(encoding="utf-8")).get("shapes") or []
+        except (OSError, ValueError, AttributeError):
+            continue  # a broken file is among the skipped ones, with its reason
+        labels = [shape.get("label") for shape in shapes if isinstance(shape, dict)]
+        if ILLUSION_LABEL not in labels:
+            not_scenes.append(path.name)
+        other_labels.update(str(label) for label in labels if label != ILLUSION_LABEL)
+    if not_scenes:
+        shown = ", ".join(not_scenes[:3]) + (", ..." if len(not_scenes) > 3 else "")
+        notes.append(f"{len(not_scenes)} file(s) without an '{ILLUSION_LABEL}' polygon, not scenes ({shown})")
+    if other_labels:
+        shown = ", ".join(f"{label!r} x{count}" for label, count in other_labels.most_common(4))
+        notes.append(f"{sum(other_labels.values())} shape(s) with a label other than '{ILLUSION_LABEL}' ({shown}): "
+                     f"only '{ILLUSION_LABEL}' marks an illusion")
+    nested = Counter(path.relative_to(root).parts[0] for path in Path(root).rglob("*.json")
+                     if path.parent != Path(root) and not path.relative_to(root).parts[0].startswith("."))
+    if nested:
+        shown = ", ".join(f"{folder}/ ({count})" for folder, count in sorted(nested.items())[:3])
+        notes.append(f"{sum(nested.values())} .json file(s) in subfolders, not read ({shown}): the scenes must lie "
+                     f"directly in --root")
+    return notes
 
 
 def _write_skip_reasons(skipped: list, manifest: Path) -> Path | None:

@@ -251,3 +251,27 @@ def test_instances_main(tmp_path, capsys):
     write_scene(nothing, "no_illusion", (64, 64), [], extra_shapes=[{"label": "car", "points": [[1, 1], [9, 1], [9, 9]]}])
     assert write_instances(nothing, None, seed=1, crops=4, min_coverage=0.4, test_share=0.1, val_share=0.0) == 1
     assert not (nothing / "instances.jsonl").exists()
+
+
+def test_instances_says_in_one_line_what_it_left_out(mirage_small, capsys):
+    """A small folder (val share rounds to 0), a file labelled only 'Illu', a shape labelled 'person'
+    and scenes in a subfolder are not errors; one summary line names each with why."""
+    from conftest import write_scene
+
+    from mirage_gsd.cli import main
+
+    images = mirage_small / "images"
+    square = [(10, 10), (40, 10), (40, 40), (10, 40)]
+    write_scene(images, "9001", [square], (64, 48), labels=["Illu"])
+    write_scene(images, "9002", [square, [(45, 5), (60, 5), (60, 20)]], (64, 48), labels=["illu", "person"])
+    write_scene(images / "more", "9003", [square], (64, 48))
+    with pytest.raises(SystemExit) as stop:
+        main(["instances", "--root", str(images), "--out", str(mirage_small / "m.jsonl"), "--val-share", "0.05"])
+    assert stop.value.code == 0
+    lines = capsys.readouterr().out.splitlines()
+    left = [line.split("; left out: ")[1] for line in lines if "; left out: " in line]
+    assert len(left) == 1 and len(lines) == 1, lines  # the one summary line
+    for text in ("val split is empty (--val-share 0.05 of 7 scenes rounds to 0)", "1 file(s) without an 'illu' polygon",
+                 "9001.json", "8 shape(s) with a label other than 'illu'", "'Illu' x1", "'person' x7",  # 6 in the fixture
+                 "1 .json file(s) in subfolders, not read (more/ (1))"):
+        assert text in left[0], (text, left[0])
