@@ -65,7 +65,8 @@ def test_a_model_card_quotes_only_its_own_checkpoints_scores(folder, capsys):
 def test_a_second_fit_into_a_finished_run_keeps_it(folder, capsys):
     root, config = folder
     runs = root / "twice"
-    assert _fit(config, runs) == 0
+    trained = ["--trainer.limit_train_batches=2", "--trainer.limit_val_batches=1"]  # not a fast_dev_run try-out
+    assert _exit(["fit", "--config", str(config), f"--trainer.default_root_dir={runs}", *trained]) == 0
     final = runs / "checkpoints" / "final.ckpt"
     before = final.read_bytes()
     capsys.readouterr()
@@ -111,6 +112,12 @@ def test_world_study_counts_steps_from_the_trainer(tmp_path):
     (["score", "--manifest", "m", "--predictions", "p", "--thread", "2"], ["--thread", "did you mean --threads?"]),
     (["fit", "--trainer.max_stepz=5"], ["python -m mirage_gsd fit --help", "did you mean --trainer.max_steps?"]),
     (["fit", "--trainer.max_step=5"], ["--trainer.max_step=5", "did you mean --trainer.max_steps?"]),  # no abbreviation
+    # a misspelt required flag: argparse itself reports only the missing --manifest
+    (["score", "--manifst", "m", "--predictions", "p"], ["--manifst is not an option", "did you mean --manifest?"]),
+    (["fit", "--model.backbone_args.input_sise=56"], ["'input_sise'", "did you mean --model.backbone_args.input_size?"]),
+    # an init arg of a class option: jsonargparse's answer is a paragraph on every subtype of the Union
+    (["fit", "--model.loss.init_args.planez=3"], ["'planez'", "did you mean --model.loss.init_args.planes?"]),
+    (["fit", "--model.lora.alpah=8"], ["'alpah'", "did you mean --model.lora.alpha?"]),
 ])
 def test_a_bad_flag_is_one_line_naming_it(folder, capsys, args, expected):
     root, config = folder
@@ -121,6 +128,7 @@ def test_a_bad_flag_is_one_line_naming_it(folder, capsys, args, expected):
     assert "usage:" not in err and "__main__.py" not in err
     errors = _error_lines(err)
     assert len(errors) == 1 and len(err.strip().splitlines()) == 1, err[-1500:]
+    assert "Union" not in errors[0] and "Subtypes" not in errors[0]
     for text in expected:
         assert text in errors[0], (text, errors[0])
 
