@@ -10,8 +10,14 @@
 
 Any entry may carry the paper's reported scores, ``paper_dcs`` and ``paper_ccs`` (CCS in the unit
 the paper and ``table.md`` print it, x1e-4; ``table.csv`` and ``scores.json`` hold it raw, like the
-measured CCS); the tables then show them beside the measured ones with the ratio measured / paper,
-which means something only at the paper's prediction size (``--size``).
+measured CCS), or ``paper_row`` naming a row of the shipped paper tables
+(:mod:`mirage_gsd.benchmark.paper`), which gives both and must agree with any given beside it; the
+tables then show them beside the measured ones with the ratio measured / paper, which means
+something only at the paper's prediction size (``--size``).
+
+A ``predictions`` entry whose folder is absent is not run and does not stop the others: the run
+lists it under ``not_run`` with its ``how_to_make`` line (what makes the folder); ``only`` runs a
+subset of the list. A name is one folder name under ``OUT/cache``.
 
 Relative paths are read from the YAML's folder. Every model that is not ``predictions`` predicts
 the full view and the crop view of every instance, rendered like the datamodule renders them
