@@ -191,14 +191,14 @@ def reconcile_checkpoint(ckpt_path: str, hparams: dict, model: Namespace, defaul
 LIGHTNING_CKPT_NAMES = ("last", "best", "hpc", "registry")
 
 
-def _resumes_own_run(checkpoints: Path, ckpt_path: str | None) -> bool:
-    """Whether ``--ckpt_path`` continues the run whose checkpoints are in ``checkpoints`` (a file
-    there, or a name Lightning looks up there), not another run's checkpoint."""
+def _resumes_own_run(root: Path, ckpt_path: str | None) -> bool:
+    """Whether ``--ckpt_path`` continues the run of the folder ``root`` (a file inside it, or a name
+    Lightning looks up there), not another run's checkpoint."""
     if not ckpt_path:
         return False
     if str(ckpt_path) in LIGHTNING_CKPT_NAMES:
         return True
-    return Path(ckpt_path).resolve().parent == checkpoints.resolve()
+    return Path(root).resolve() in Path(ckpt_path).resolve().parents
 
 
 def _is_try_out(final: Path) -> bool:
@@ -221,7 +221,7 @@ def _keep_finished_run(root: Path, ckpt_path: str | None, overwrite: bool) -> No
     (Lightning would write ``last-v1.ckpt`` beside them)."""
     checkpoints = root / "checkpoints"
     final = checkpoints / "final.ckpt"
-    if not final.is_file() or _resumes_own_run(checkpoints, ckpt_path):
+    if not final.is_file() or _resumes_own_run(root, ckpt_path):
         return
     if not overwrite and not _is_try_out(final):
         other = f" (--ckpt_path {ckpt_path} is another run's checkpoint)" if ckpt_path else ""
@@ -276,7 +276,8 @@ class MirageCLI(LightningCLI):
         parser.add_lightning_class_args(PredictionWriter, "writer")
         parser.add_argument("--overwrite_run", type=bool, default=False,
                             help="fit: replace the finished run in trainer.default_root_dir (its checkpoints/*.ckpt); "
-                                 "without it a second fit into a folder holding checkpoints/final.ckpt is refused")
+                                 "without it a fit into a folder holding checkpoints/final.ckpt is refused unless it "
+                                 "resumes that folder's own checkpoint (a fast_dev_run try-out's is replaced)")
         # teacher vs student pictures of the first validation instances; --val_images.count=0 turns them off
         parser.add_lightning_class_args(ValidationImages, "val_images")
         parser.set_defaults(
