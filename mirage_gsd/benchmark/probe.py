@@ -121,7 +121,15 @@ def _validated(schema: type, raw: dict) -> dict:
     try:
         parsed = parser.parse_object({"entry": raw})
     except Exception as err:  # noqa: BLE001 - jsonargparse raises its ArgumentError (an argparse subclass)
-        raise ValueError(" ".join(str(err).replace("entry.", "").split())) from None
+        import dataclasses
+        import difflib
+        import re
+
+        text = " ".join(str(err).replace("entry.", "").split())
+        unknown = re.search(r"does not accept option '([\w.-]+)'", text)
+        known = [f.name for f in dataclasses.fields(schema)] + list(OWN_KEYS)
+        close = difflib.get_close_matches(unknown.group(1), known, n=1, cutoff=0.6) if unknown else []
+        raise ValueError(text + (f" (did you mean '{close[0]}'?)" if close else "")) from None
     return dict(vars(parsed.entry))
 
 

@@ -201,6 +201,7 @@ def test_models_yaml_errors_name_the_file_and_entry(tmp_path):
         ([{"name": "a/b", "kind": "plugin", "backbone": "x"}], "cannot name a cache folder"),
         ([{"name": "a", "kind": "plugin", "backbone": "x"}, {"name": "a", "kind": "plugin", "backbone": "y"}], "used twice"),
         ([{"name": "a", "kind": "plugin", "backbone": "x", "pth": 1}], "does not accept option 'pth'"),
+        ([{"name": "a", "kind": "plugin", "backbone": "x", "paper_dsc": 1}], "did you mean 'paper_dcs'"),
         ([{"name": "a", "kind": "checkpoint", "path": ".", "who": "me"}], "who.*student.*teacher"),
         ([{"name": "a", "kind": "plugin", "backbone": "x", "args": 3}], "args"),
         ({"not": "a list"}, "non-empty list"),
