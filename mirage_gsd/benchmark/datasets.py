@@ -44,6 +44,8 @@ __all__ = ["MAX_MEMBER_BYTES", "MAX_TOTAL_BYTES", "MIRAGE_PATTERNS", "MIRAGE_REP
            "unpack_negatives"]
 
 MIRAGE_REPO_ID = "hdnndh/3D-Mirage"
+#: scenes in the paper's release (47 test + 421 train)
+RELEASE_SCENES = 468
 # the paper notebook's patterns: numbered scenes only (no README.md, .gitattributes or extras)
 MIRAGE_PATTERNS = ("[0-9]*.jpg", "[0-9]*.jpeg", "[0-9]*.png", "[0-9]*.json")
 MIRAGE_IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -71,6 +73,10 @@ class MirageSummary(TypedDict):
     copied: int
     kept: int
     refused: list[str]
+    #: the scenes a full copy holds (None: not known for this repository)
+    expected: int | None
+    #: fewer scenes than expected, marked complete because the caller allowed it
+    partial: bool
 
 
 class NegativesSummary(TypedDict):
@@ -218,6 +224,8 @@ def fetch_3d_mirage(
     progress: Callable[[list], Iterable] | None = None,
     max_member_bytes: int = MAX_MEMBER_BYTES,
     max_total_bytes: int = MAX_TOTAL_BYTES,
+    expected_scenes: int | None = None,
+    allow_partial: bool = False,
 ) -> MirageSummary:
     """Put the 3D-Mirage scene files (:data:`MIRAGE_PATTERNS`) of ``repo_id`` in ``out``.
 
@@ -237,10 +245,14 @@ def fetch_3d_mirage(
     success a ``.complete`` record (file names, repo_id, revision) is written; a complete copy
     that has one is used without writing to it (it may be read-only). Raises ``ValueError`` in one line when the hub cannot be reached,
     ``source`` is not a usable copy, or the files do not come in json/image pairs.
+
+    With ``expected_scenes`` (the release's :data:`RELEASE_SCENES`), a copy with fewer scenes is
+    not complete: it is kept (a later run completes it) but not recorded, and ``ValueError`` says
+    found vs expected, unless ``allow_partial`` records it as complete anyway (``partial`` in the summary).
     """
     out = Path(out)
     before = set(_scene_files(out))
-    reused = source is None and _is_complete(out, repo_id, revision)
+    reused = source is None and _is_complete(out, repo_id, revision, expected_scenes)
     refused: list[str] = []
     if source is not None:
         caps = _Caps(max_member_bytes, max_total_bytes)
@@ -258,11 +270,18 @@ def fetch_3d_mirage(
     unpaired = _unpaired(names)
     if unpaired:
         raise ValueError(f"{out}: {_pairing_problem(unpaired)}")
+    scenes = len(_paired_stems(names))
+    partial = expected_scenes is not None and scenes < expected_scenes
+    if partial and not allow_partial and not (reused and _recorded_partial(out)):  # allowed once: recorded so
+        where = f"--source {source}" if source is not None else repo_id
+        raise ValueError(f"{out}: {scenes} of the release's {expected_scenes} scenes found (from {where}); kept but "
+                         f"not marked complete: --allow-partial uses a partial copy as it is")
     if not (reused and (out / RECORD_NAME).is_file()):
-        _write_record(out, names, repo_id, revision, source)
+        _write_record(out, names, repo_id, revision, source, partial)
     annotations = sum(name.lower().endswith(".json") for name in names)
-    return MirageSummary(out=str(out), scenes=len(_paired_stems(names)), images=len(names) - annotations,
-                         annotations=annotations, copied=copied, kept=kept, refused=refused)
+    return MirageSummary(out=str(out), scenes=scenes, images=len(names) - annotations,
+                         annotations=annotations, copied=copied, kept=kept, refused=refused,
+                         expected=expected_scenes, partial=partial)
 
 
 def _scene_files(root: Path, refused: list[tuple[str, str]] | None = None, member_cap: int | None = None) -> list[str]:
@@ -330,14 +349,15 @@ def _pairing_problem(unpaired: list[str]) -> str:
             f"<name>{'|'.join(MIRAGE_IMAGE_SUFFIXES)} beside it and every image its <name>.json")
 
 
-def _is_complete(out: Path, repo_id: str, revision: str | None) -> bool:
-    """Every scene file has its partner and, where a record exists, the files are the recorded ones."""
+def _is_complete(out: Path, repo_id: str, revision: str | None, expected_scenes: int | None = None) -> bool:
+    """Every scene file has its partner and, where a record exists, the files are the recorded ones;
+    without a record, at least ``expected_scenes`` scenes (a partial copy is complete only once recorded)."""
     names = _scene_files(out)
     if not names or _unpaired(names):
         return False
     record_path = out / RECORD_NAME
     if not record_path.is_file():
-        return True
+        return expected_scenes is None or len(_paired_stems(names)) >= expected_scenes
     try:
         record = json.loads(record_path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -349,9 +369,17 @@ def _is_complete(out: Path, repo_id: str, revision: str | None) -> bool:
     return record.get("names") == names
 
 
-def _write_record(out: Path, names: list[str], repo_id: str, revision: str | None, source: Path | None) -> None:
+def _recorded_partial(out: Path) -> bool:
+    try:
+        return json.loads((out / RECORD_NAME).read_text(encoding="utf-8")).get("partial") is True
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _write_record(out: Path, names: list[str], repo_id: str, revision: str | None, source: Path | None,
+                  partial: bool = False) -> None:
     record = {"files": len(names), "repo_id": repo_id, "revision": revision,
-              "source": None if source is None else str(source), "names": names}
+              "source": None if source is None else str(source), "partial": partial, "names": names}
     partial = out / (RECORD_NAME + _PARTIAL_SUFFIX)
     partial.write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
     os.replace(partial, out / RECORD_NAME)
@@ -599,7 +627,10 @@ def describe(summary: MirageSummary | NegativesSummary) -> str:
     """One line saying what :func:`fetch_3d_mirage` or :func:`unpack_negatives` wrote, and a
     second naming a few refused files and counting the rest, when there are any."""
     if "scenes" in summary:
-        line = (f"3D-Mirage: {summary['scenes']} scenes ({summary['images']} images, "
+        expected = summary.get("expected")
+        found = f"{summary['scenes']} of {expected}" if expected is not None else f"{summary['scenes']}"
+        partial = " (a partial copy, marked complete by --allow-partial)" if summary.get("partial") else ""
+        line = (f"3D-Mirage: {found} scenes{partial} ({summary['images']} images, "
                 f"{summary['annotations']} annotations) in {summary['out']}; "
                 f"{summary['copied']} file(s) copied, {summary['kept']} kept")
     else:

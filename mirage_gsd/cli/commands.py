@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-from mirage_gsd.threads import add_threads_argument, set_threads
+from mirage_gsd.threads import add_threads_argument, check_device, set_threads
 
 #: the demo's and the study's world: native renders twice the quickstart's 96x128 views
 WORLD_SIZE = (192, 256)
@@ -145,13 +145,17 @@ def add_probe(sub) -> None:
                    help="processing size of both views (default: 480 640)")
     p.add_argument("--batch-size", type=int, default=8, help="views per forward pass (default: 8)")
     p.add_argument("--panels", type=int, default=3, help="instances drawn as baseline-vs-model panels (default: 3)")
+    p.add_argument("--only", nargs="+", default=None, metavar="NAME",
+                   help="run only these models of the list (default: all; a predictions folder that is absent is "
+                        "listed as not run)")
     add_threads_argument(p)
     p.set_defaults(handler=_run_probe)
 
 
 def _run_probe(args) -> int:
     threads = set_threads(args.threads)
-    from mirage_gsd.benchmark.probe import run_probe
+    check_device(args.device, "--device")  # before any model loads
+    from mirage_gsd.benchmark.probe import not_run_lines, run_probe
     from mirage_gsd.experiments.world_report import write_truth_predictions
     from mirage_gsd.inference.checkpoint import checkpoint_network
 
@@ -160,8 +164,10 @@ def _run_probe(args) -> int:
     result = run_probe(args.manifest, args.models, args.out, split=args.split, baseline=args.baseline,
                        device=args.device, size=tuple(args.size), batch_size=args.batch_size,
                        panels=args.panels, console=console, load_checkpoint=checkpoint_network,
-                       write_truth=write_truth_predictions)
+                       write_truth=write_truth_predictions, only=args.only)
     console.print(f"wrote {args.out / 'table.md'}, table.csv, scores.json and plots", highlight=False)
+    for line in not_run_lines(result):  # last, where a reader of the run looks: what is missing and how to make it
+        console.print(line, highlight=False, markup=False, soft_wrap=True)
     return 0 if all(m["n"] > 0 for m in result["models"]) else 1
 
 
@@ -239,6 +245,9 @@ def add_data(sub) -> None:
     mirage.add_argument("--revision", default=None, help="a branch, tag or commit of the dataset repository")
     mirage.add_argument("--source", type=Path, default=None,
                         help="a local copy laid out like the hub snapshot (air-gapped machines): copied, no network")
+    mirage.add_argument("--allow-partial", action="store_true",
+                        help="mark a copy with fewer scenes than the release's 468 complete (without it a short copy "
+                             "is kept, not marked complete, and the command fails saying found vs expected)")
     mirage.set_defaults(handler=_run_data_mirage)
     negatives = which.add_parser("negatives", help="Penn-Fudan and CamVid images from their official zip archives")
     negatives.add_argument("--out", type=Path, required=True, help="folder for pennfudan/ and camvid/")
@@ -250,11 +259,14 @@ def add_data(sub) -> None:
 def _run_data_mirage(args) -> int:
     from rich.progress import track
 
-    from mirage_gsd.benchmark.datasets import describe, fetch_3d_mirage
+    from mirage_gsd.benchmark.datasets import MIRAGE_REPO_ID, RELEASE_SCENES, describe, fetch_3d_mirage
 
     console = _console()
+    # the release's size is known for the release only; another repository is taken as it comes
+    expected = RELEASE_SCENES if args.repo_id == MIRAGE_REPO_ID else None
     summary = fetch_3d_mirage(args.out, args.repo_id, args.revision, source=args.source,
-                              progress=lambda items: track(items, description="copying", console=console, transient=True))
+                              progress=lambda items: track(items, description="copying", console=console, transient=True),
+                              expected_scenes=expected, allow_partial=args.allow_partial)
     print(describe(summary))
     return 0
 

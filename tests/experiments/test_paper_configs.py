@@ -55,32 +55,45 @@ def _copy_probe_paper(root: Path) -> Path:
     return Path(shutil.copy(PROBE_PAPER, root / "configs" / PROBE_PAPER.name))
 
 
-def test_probe_paper_passes_the_probe_check_once_its_predictions_exist(tmp_path, no_network):
+def test_probe_paper_reads_on_a_fresh_machine_and_quotes_table_1(tmp_path, no_network):
+    from mirage_gsd.benchmark.paper import paper_row
+    from mirage_gsd.console import SCALE
+
     models = _copy_probe_paper(tmp_path)
-    # on a fresh machine the predictions rows are refused, in one line naming the missing folder
-    with pytest.raises(probe.ProbeError, match=r"depth-pro.*does not exist") as error:
-        probe.read_models(models)
-    assert str(models) in str(error.value) and "\n" not in str(error.value)
-
-    predictions = [entry for entry in _raw_entries() if entry["kind"] == "predictions"]
-    for entry in predictions:
-        for view in ("full", "crop"):
-            (models.parent / entry["path"] / view).mkdir(parents=True)
+    # no predictions folder yet: the list still reads (probe lists those rows as not run)
     entries = probe.read_models(models)
-
     assert [e.name for e in entries] == [entry["name"] for entry in _raw_entries()]
-    assert {e.name for e in entries if e.kind == "predictions"} == {"depth-pro", "midas-dpt", "depthfm"}
+    predictions = {e.name: e for e in entries if e.kind == "predictions"}
+    assert set(predictions) == {"depth-pro", "midas-dpt", "depthfm"}
+    assert all(not e.path.exists() and "save" in e.how_to_make for e in predictions.values())
     hub_ids = {e.args["pretrained"] for e in entries if e.kind == "plugin"}
+    metric = {f"depth-anything/Depth-Anything-V2-Metric-{where}-{size}-hf"
+              for where in ("Indoor", "Outdoor") for size in ("Small", "Base", "Large")}
     assert hub_ids == {
         "LiheYoung/depth-anything-small-hf", "LiheYoung/depth-anything-base-hf", "LiheYoung/depth-anything-large-hf",
         "depth-anything/Depth-Anything-V2-Small-hf", "depth-anything/Depth-Anything-V2-Base-hf",
-        "depth-anything/Depth-Anything-V2-Large-hf", "depth-anything/Depth-Anything-V2-Metric-Indoor-Large-hf",
-        "depth-anything/Depth-Anything-V2-Metric-Outdoor-Large-hf", "Intel/zoedepth-nyu-kitti",
+        "depth-anything/Depth-Anything-V2-Large-hf", *metric, "Intel/zoedepth-nyu-kitti",
         "prs-eth/marigold-depth-lcm-v1-0",
     }
     assert all(registry.looks_like_hub_id(hub_id) for hub_id in hub_ids)
-    # the only paper number filled in is the one issue 20 gives (ZoeDepth's DCS 589); never invented ones
-    assert {e.name: e.paper for e in entries if e.paper} == {"zoedepth": {"dcs": 589.0}}
+    # every entry names its paper row and quotes that row's DCS and CCS (x1e-4), as the shipped data has them
+    table1 = [line.split(",")[0] for line in (probe_paper_data() / "table1.csv").read_text().splitlines()[2:]]
+    rows = {entry["name"]: entry["paper_row"] for entry in _raw_entries()}
+    assert set(rows) == {e.name for e in entries}
+    for entry in _raw_entries():
+        row = paper_row(entry["paper_row"], "test")
+        assert entry["paper_dcs"] == pytest.approx(row["dcs"], rel=1e-3), entry["name"]
+        assert entry["paper_ccs"] == pytest.approx(row["ccs"] * SCALE, rel=1e-3), entry["name"]
+    # Table 1 rows without an entry: the GSD student (it needs a trained checkpoint) and Marigold's own setting
+    assert set(table1) - set(rows.values()) == {"GSD (DAv2-L student)", "Marigold"}
+    # the one-step LCM adapter reproduces the transfer table's teacher, not Table 1's Marigold setting
+    assert rows["marigold-lcm"] == "marigold_lcm_teacher" and "Marigold" not in rows.values()
+
+
+def probe_paper_data() -> Path:
+    from mirage_gsd.benchmark.paper import PAPER_DIR
+
+    return PAPER_DIR
 
 
 def test_probe_paper_plugins_are_registered_and_take_their_args():
@@ -119,13 +132,26 @@ def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, n
     lora = model["lora"]
     assert (lora["r"], lora["alpha"], lora["dropout"], lora["bias"]) == (16, 32, 0.05, "none")
     assert lora["target_modules"] is None and not lora["include_attention"]  # the adapter's own targets
-    # everything but the backbone, its loss space and the run folder is the DAv2-L recipe
+    # everything but the backbone, its loss space, the paper rows it compares with and the run folder is the DAv2-L recipe
     recipe = _print_config(PAPER_RECIPE)
     for section in (config, recipe):
         section["trainer"].pop("default_root_dir")
-        for key in ("backbone", "backbone_args", "loss_space"):
+        for key in ("backbone", "backbone_args", "loss_space", "paper_rows"):
             section["model"].pop(key)
     assert config == recipe
+
+
+def test_each_recipe_names_the_paper_rows_it_reproduces(no_network):
+    from mirage_gsd.benchmark.paper import paper_row
+
+    rows = {name: _print_config(path)["model"]["paper_rows"]
+            for name, path in {"dpt_dinov2": PAPER_RECIPE, **TRANSFER_CONFIGS}.items()}
+    assert rows == {"dpt_dinov2": {"teacher": "dav2l_teacher", "student": "dav2l_gsd"},
+                    "zoedepth": {"teacher": "zoedepth_teacher", "student": "zoedepth_gsd"},
+                    # the one-step LCM teacher of the transfer table (2009), not Table 1's Marigold setting (1427)
+                    "unet_diffusion": {"teacher": "marigold_lcm_teacher", "student": "marigold_gsd"}}
+    assert paper_row("marigold_lcm_teacher", "test")["dcs"] == 2009 and paper_row("Marigold", "test")["dcs"] == 1427
+    assert paper_row("dav2l_gsd", "test")["bg_r2"] == pytest.approx(0.9395)
 
 
 ZOEDEPTH_NYU_KITTI = {
@@ -331,3 +357,24 @@ def test_a_paper_score_that_is_not_a_number_is_refused_in_one_line(mirage_small,
     assert exit_.value.code == 2
     errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and str(models) in errors[0] and key in errors[0]
+
+
+def test_the_readme_offline_list_downloads_every_hub_id_the_configs_name():
+    def pretrained_values(node):
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if key == "pretrained" and isinstance(value, str):
+                    yield value
+                yield from pretrained_values(value)
+        elif isinstance(node, list):
+            for value in node:
+                yield from pretrained_values(value)
+
+    named = {value for path in CONFIGS.rglob("*.yaml") for value in pretrained_values(yaml.safe_load(path.read_text()))}
+    # local folders (the world teachers under data/ and the shipped asset) are not hub ids
+    hub_ids = {v for v in named if registry.looks_like_hub_id(v) and not v.startswith(("data/", "mirage_gsd/"))}
+    assert len(hub_ids) == 14
+    readme = (CONFIGS.parent / "README.md").read_text()
+    offline = readme[readme.index("**Offline (an air-gapped GPU machine).**"):readme.index("**The paper's numbers**")]
+    listed = set(offline.split("for id in ")[1].split("; do")[0].replace("\\", " ").split())
+    assert listed == hub_ids
