@@ -82,6 +82,9 @@ MODEL_VALUES = {
     "feature_gap": (_number, "a number"),
     "feature_gap_share": (_number, "a number"),
     "teacher_memo_mb": (_optional(_number), "a number or null"),
+    "paper_rows": (_optional(lambda v: isinstance(v, dict) and set(v) <= {"teacher", "student"}
+                             and all(isinstance(row, str) for row in v.values())),
+                   "a mapping of teacher/student to a paper row id, or null"),
 }
 
 #: the largest sizes a checkpoint may ask of the modules built from it (a size is memory: a gate of
@@ -105,9 +108,13 @@ LORA_VALUES = {
 }
 
 
-def _closest(name: Any, valid: Iterable[str]) -> str:
+def _closest(name: Any, valid: Iterable[str], where: str = "") -> str:
+    """`` (did you mean ...?)`` with the valid name closest to ``name``: as the command-line flag
+    when ``where`` is an option path (``model.lora`` -> ``--model.lora.alpha``), else quoted."""
     close = difflib.get_close_matches(str(name), list(valid), n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
+    if not close:
+        return ""
+    return f" (did you mean --{where}.{close[0]}?)" if where.startswith("model.") else f" (did you mean {close[0]!r}?)"
 
 
 def _check_keys(given: dict, valid: Iterable[str], where: str) -> None:
@@ -115,7 +122,7 @@ def _check_keys(given: dict, valid: Iterable[str], where: str) -> None:
     valid = list(valid)
     for key in sorted(given, key=str):
         if not isinstance(key, str) or key not in valid:
-            raise CheckpointFormatError(f"{where}: unknown option {key!r}{_closest(key, valid)}; "
+            raise CheckpointFormatError(f"{where}: unknown option {key!r}{_closest(key, valid, where)}; "
                                         f"valid: {', '.join(valid)}")
 
 
@@ -211,7 +218,7 @@ def check_backbone_args(backbone: str, backbone_args: dict | None, where: str = 
     known = [name for name in parameters if name != "self"]
     for key in sorted(backbone_args, key=str):
         if key not in known:
-            raise CheckpointFormatError(f"{where}: {backbone!r} takes no option {key!r}{_closest(key, known)} "
+            raise CheckpointFormatError(f"{where}: {backbone!r} takes no option {key!r}{_closest(key, known, where)} "
                                         f"(it takes {', '.join(known)})")
 
 
@@ -294,6 +301,8 @@ RUN_RECORD_VALUES = {
     "finetune": (lambda v: isinstance(v, str), "a finetuning mode"),
     "trained_keys": (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
     "trajectory_seed": (_optional(lambda v: isinstance(v, int) and not isinstance(v, bool)), "an integer or null"),
+    # a fast_dev_run try-out's checkpoint, which a later fit into the same folder may replace
+    "fast_dev_run": (lambda v: isinstance(v, bool), "true or false"),
 }
 
 
