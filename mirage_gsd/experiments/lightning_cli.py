@@ -203,12 +203,37 @@ def _keep_finished_run(root: Path, resuming: bool, overwrite: bool) -> None:
 
 class RunCheckpoint(ModelCheckpoint):
     """ModelCheckpoint writing to ``<default_root_dir>/checkpoints`` unless ``dirpath`` is set: the
-    best, last and final adapters of a run in one folder (not also ``lightning_logs/version_N/``)."""
+    best, last and final adapters of a run in one folder (not also ``lightning_logs/version_N/``).
+
+    A fit whose step budget ends before its first validation (``--trainer.max_steps`` under an
+    epoch, as a short world-study budget) has no score to rank by: no "best" checkpoint is written
+    (Lightning would save an unscored one under the best's name, after a warning the length of its
+    metric list), and one line at the end says so; ``last.ckpt`` and ``final.ckpt`` hold the weights.
+    A monitor that is still missing after a validation ran is a misnamed key: Lightning's error stands.
+    """
 
     def setup(self, trainer, pl_module, stage: str) -> None:
         if self.dirpath is None:
             self.dirpath = os.path.realpath(os.path.join(trainer.default_root_dir, "checkpoints"))
+        self._validated = self._unscored = False
         super().setup(trainer, pl_module, stage)
+
+    def on_validation_end(self, trainer, pl_module) -> None:
+        if not trainer.sanity_checking:
+            self._validated = True
+        super().on_validation_end(trainer, pl_module)
+
+    def _save_topk_checkpoint(self, trainer, monitor_candidates: dict) -> None:
+        if self.monitor is not None and self.monitor not in monitor_candidates and not self._validated:
+            self._unscored = True
+            return
+        super()._save_topk_checkpoint(trainer, monitor_candidates)
+
+    def on_fit_end(self, trainer, pl_module) -> None:
+        if self._unscored and not self.best_model_path:
+            rank_zero_info(f"checkpoint: the fit ended at step {trainer.global_step}, before its first validation: "
+                           f"no best checkpoint on {self.monitor} (last.ckpt and final.ckpt hold the weights)")
+        super().on_fit_end(trainer, pl_module)
 
 
 class QuietProgressBar(RichProgressBar):

@@ -301,6 +301,38 @@ def write_table(results: list[dict], out: Path) -> tuple[Path, Path]:
     return md_path, csv_path
 
 
+#: the console table's columns (the CSV and the Markdown table keep all of COLUMNS)
+CONSOLE_COLUMNS = ("variant", "ckpt", "DCS (chg)", "CCS chg", "BG R²", "selectivity [95%]")
+
+
+def console_table(results: list[dict], width: int = 80) -> list[str]:
+    """The key columns of the study as lines of at most ``width`` characters: the variant, the step
+    of the checkpoint tested, DCS with its change, CCS change, BG R^2 and selectivity with its
+    interval (each against the teacher, named in the first line). A name too long for the width is
+    cut with an ellipsis; the CSV and the Markdown table keep every column and the full names."""
+    teacher = results[0]["mirage"]["teacher"]
+    header = [f"{len(results)} variants, changes against the teacher (DCS {format_score('dcs', teacher['dcs'])}, "
+              f"CCS x1e-4 {format_score('ccs', teacher['ccs'])})",
+              "ckpt: the step tested; selectivity in pp; study.md and study.csv hold every column"]
+    rows = []
+    for result in results:
+        table, sel = result["mirage"], result["selectivity"]
+        low, high = sel["selectivity_ci95"]
+        rows.append([result["name"], str(result.get("tested_step", result["steps"])),
+                     f"{format_score('dcs', table['student']['dcs'])} ({format_change(table['delta_pct']['dcs'])})",
+                     format_change(table["delta_pct"]["ccs"]), format_score("bg_r2", table["student"]["bg_r2"]),
+                     f"{sel['selectivity_pp']:+.1f} [{low:+.1f},{high:+.1f}]"])
+    widths = [max(len(row[k]) for row in [list(CONSOLE_COLUMNS), *rows]) for k in range(len(CONSOLE_COLUMNS))]
+    rest = sum(widths[1:]) + 2 * (len(widths) - 1)
+    widths[0] = max(len(CONSOLE_COLUMNS[0]), min(widths[0], width - rest))
+
+    def line(cells: list[str]) -> str:
+        name = cells[0] if len(cells[0]) <= widths[0] else cells[0][: widths[0] - 1] + "\u2026"
+        return "  ".join([f"{name:<{widths[0]}}", *(f"{c:>{w}}" for c, w in zip(cells[1:], widths[1:]))]).rstrip()
+
+    return [*(text[:width] for text in header), line(list(CONSOLE_COLUMNS)), *map(line, rows)]
+
+
 def plot_paint_vs_twin(results: list[dict], out_png: Path) -> Path:
     import matplotlib
 
@@ -371,7 +403,7 @@ def run_world_study(options: StudyOptions) -> int:
         return 1
     md_path, csv_path = write_table(results, options.out)
     plot_paint_vs_twin(results, options.out / "paint_vs_twin.png")
-    print(md_path.read_text())
+    print("\n".join(console_table(results)))
     _log(f"{len(results)} variants in {time.perf_counter() - start:.0f} s -> {md_path}, {csv_path}"
          + (f"; failed: {', '.join(failed)} (rerun to resume them)" if failed else ""))
     return 1 if failed else 0

@@ -157,7 +157,23 @@ def test_fit_with_lightnings_progress_bar_flag_off(folder, capsys):
     root, config = folder
     assert _fit(config, root / "no_bar", "--trainer.enable_progress_bar=false") == 0
     assert (root / "no_bar" / "checkpoints" / "final.ckpt").is_file()
-    assert "Epoch 0" not in capsys.readouterr().out
+    assert "Epoch 1" not in capsys.readouterr().out
+
+
+def test_a_budget_that_ends_before_the_first_validation_writes_no_unscored_best(folder, caplog):
+    """A step budget under one epoch (a short world-study) validates nothing: Lightning used to warn
+    in 700 characters that the monitored key was missing and save an unscored "best" checkpoint."""
+    import warnings
+
+    root, config = folder
+    runs = root / "short_budget"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert _exit(["fit", "--config", str(config), f"--trainer.default_root_dir={runs}", "--trainer.max_steps=1",
+                      "--trainer.max_epochs=-1", "--val_images.count=0"]) == 0
+    assert not [w for w in caught if "monitored key" in str(w.message)]
+    assert sorted(p.name for p in (runs / "checkpoints").glob("*.ckpt")) == ["final.ckpt", "last.ckpt"]
+    assert "ended at step 1, before its first validation: no best checkpoint on val/student/dcs" in caplog.text
 
 
 def test_the_readme_tiny_plugin_command_runs(folder):

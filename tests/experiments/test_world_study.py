@@ -376,3 +376,20 @@ def test_the_table_shows_the_feature_gap_where_a_variant_measured_it():
                                 "kept": 0.125}}
     assert study._row(measured)[-1] == "3.0% / 25.0% (12%)"
     assert study._row(_result("old", 50.0, 20.0))[-1] == "-"  # a result from before the column
+
+
+def test_the_console_table_keeps_the_key_columns_in_80_characters_and_the_csv_keeps_all(tmp_path):
+    long_name = "paired_objects_capacity_with_a_name_longer_than_the_screen"
+    results = [_result("paper", 54.0, 58.0), {**_result(long_name, 50.0, 20.0), "steps": 200, "tested_step": 155}]
+    lines = study.console_table(results)
+    assert max(map(len, lines)) <= 80
+    header = lines[2].split()
+    assert header[:2] == ["variant", "ckpt"] and "selectivity" in header and "R²" in header
+    paper = lines[3].split()
+    assert paper[0] == "paper" and paper[1] == "20" and paper[2:4] == ["6.00", "(-40.0%)"]
+    assert lines[4].split()[1] == "155" and lines[4].startswith("paired_objects_") and "\u2026" in lines[4]
+    assert "+30.0 [+27.0,+33.0]" in lines[4]
+    _, csv_path = study.write_table(results, tmp_path)
+    rows = list(csv.reader(csv_path.open()))
+    assert tuple(rows[0]) == study.COLUMNS and len(study.COLUMNS) > len(study.CONSOLE_COLUMNS)
+    assert rows[-1][0] == long_name  # the CSV keeps the full name and every column
