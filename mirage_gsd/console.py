@@ -12,7 +12,9 @@ import math
 import os
 import re
 import sys
+import time
 import warnings
+from typing import Callable, TextIO
 
 #: scores printed in units of 1e-4 (the paper's CCS column); their raw values are ~1e-4..1e-3
 SCALED_KEYS = frozenset({"ccs", "D_cluster", "D_avg"})
@@ -125,6 +127,109 @@ def install_noise_filters() -> None:
         from transformers.utils import logging as transformers_logging
 
         transformers_logging.disable_progress_bar()
+
+
+# --- progress in a log file ----------------------------------------------------------------------
+
+#: seconds between two plain progress lines when stdout is not a terminal (0: every update)
+PROGRESS_SECONDS_ENV = "MIRAGE_PROGRESS_SECONDS"
+DEFAULT_PROGRESS_SECONDS = 30.0
+
+
+def progress_seconds() -> float:
+    """The interval of :class:`ProgressLines`: ``MIRAGE_PROGRESS_SECONDS`` (default 30 s)."""
+    text = os.environ.get(PROGRESS_SECONDS_ENV, "").strip()
+    try:
+        seconds = float(text) if text else DEFAULT_PROGRESS_SECONDS
+    except ValueError:
+        raise ValueError(f"{PROGRESS_SECONDS_ENV}={text!r}: expected a number of seconds") from None
+    if not math.isfinite(seconds) or seconds < 0:
+        raise ValueError(f"{PROGRESS_SECONDS_ENV}={text!r}: expected a number of seconds >= 0")
+    return seconds
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 100 else f"{seconds / 60:.1f} min"
+
+
+class ProgressLines:
+    """Plain progress lines for a log file: ``"<what>: 120/600 (20%), 35 s, about 2.3 min left"``,
+    at most one every ``seconds`` (default :func:`progress_seconds`).
+
+    A terminal has the rich bars, which redraw in place; a file or pipe (SLURM, CI, ``> log``) gets
+    nothing from them until the end, so these lines are written only when ``stream`` (default
+    stdout) is not a terminal. Loops call :meth:`update` with what is done; the Lightning loops get
+    the same lines from :class:`mirage_gsd.experiments.lightning_cli.LoopProgressLines`.
+    """
+
+    def __init__(self, what: str, total: int | None = None, seconds: float | None = None,
+                 stream: TextIO | None = None, clock: Callable[[], float] = time.monotonic):
+        self.what, self.total = what, total
+        self.seconds = progress_seconds() if seconds is None else float(seconds)
+        self._stream, self._clock = stream, clock
+        self.start = self._last = clock()
+        self.done = 0
+
+    @property
+    def stream(self) -> TextIO:
+        return self._stream or sys.stdout
+
+    def active(self) -> bool:
+        isatty = getattr(self.stream, "isatty", None)
+        return not (isatty and isatty())
+
+    def restart(self, what: str | None = None, total: int | None = None) -> None:
+        """A new stage on the same clock rules: the next line comes ``seconds`` from now."""
+        self.what = what or self.what
+        self.total, self.done = total, 0
+        self.start = self._last = self._clock()
+
+    def update(self, done: int, total: int | None = None, extra: str = "", force: bool = False) -> bool:
+        """``done`` of ``total`` (default the one given before); writes a line if one is due (or
+        ``force``) and stdout is not a terminal. Returns whether a line was written."""
+        self.done = done
+        if total is not None:
+            self.total = total
+        now = self._clock()
+        if not force and now - self._last < self.seconds:
+            return False
+        if not self.active():
+            return False
+        self._last = now
+        elapsed = now - self.start
+        parts = [f"{done}/{self.total} ({100 * done / self.total:.0f}%)" if self.total else f"{done}", _duration(elapsed)]
+        if self.total and 0 < done < self.total:
+            parts.append(f"about {_duration(elapsed * (self.total - done) / done)} left")
+        if extra:
+            parts.append(extra)
+        print(f"{self.what}: {', '.join(parts)}", file=self.stream, flush=True)
+        return True
+
+    def advance(self, count: int = 1, extra: str = "") -> bool:
+        return self.update(self.done + count, extra=extra)
+
+
+def progress_bars(*columns, prefix: str, **kwargs):
+    """A ``rich.progress.Progress`` whose tasks also write :class:`ProgressLines` (``"<prefix>
+    <task description>: ..."``) when stdout is not a terminal: the same bars, readable in a log."""
+    from rich.progress import Progress
+
+    class LoggedProgress(Progress):
+        def __init__(self):
+            super().__init__(*columns, **kwargs)
+            self.lines: dict = {}
+
+        def add_task(self, description: str, *args, **task_kwargs):
+            task = super().add_task(description, *args, **task_kwargs)
+            self.lines[task] = ProgressLines(f"{prefix} {description}", task_kwargs.get("total"))
+            self.lines[task].done = int(task_kwargs.get("completed", 0))
+            return task
+
+        def advance(self, task_id, advance: float = 1) -> None:
+            super().advance(task_id, advance)
+            self.lines[task_id].advance(int(advance))
+
+    return LoggedProgress()
 
 
 # --- the progress bar ----------------------------------------------------------------------------

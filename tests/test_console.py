@@ -170,3 +170,78 @@ def test_the_torchvision_fallback_note_of_an_export_is_filtered(quiet, tmp_path)
         source.removeHandler(collect)
         source.removeFilter(console._DROP_NOISE)
     assert collect.lines == ["a transformers warning that matters"]
+
+
+class _Log:
+    """A log file as far as ProgressLines can tell: not a terminal."""
+
+    def __init__(self, terminal: bool = False):
+        self.text, self.terminal = "", terminal
+
+    def write(self, text: str) -> None:
+        self.text += text
+
+    def flush(self) -> None:
+        pass
+
+    def isatty(self) -> bool:
+        return self.terminal
+
+
+def test_progress_lines_come_at_the_interval_in_a_log_and_never_on_a_terminal(monkeypatch):
+    now = [0.0]
+    log = _Log()
+    lines = console.ProgressLines("world: rendered", 600, seconds=30, stream=log, clock=lambda: now[0])
+    for done in range(1, 601):
+        now[0] = done * 0.5  # 2 items a second: 300 s in all, a line every 30 s
+        lines.update(done)
+    written = log.text.splitlines()
+    assert len(written) == 10
+    assert written[0] == "world: rendered: 60/600 (10%), 30 s, about 4.5 min left"
+    assert written[-1].startswith("world: rendered: 600/600 (100%), 5.0 min") and "left" not in written[-1]
+    terminal = _Log(terminal=True)
+    quiet = console.ProgressLines("fit", 10, seconds=0, stream=terminal, clock=lambda: now[0])
+    assert not any(quiet.update(k) for k in range(10)) and terminal.text == ""
+    monkeypatch.setenv(console.PROGRESS_SECONDS_ENV, "5")
+    assert console.ProgressLines("x").seconds == 5.0
+    monkeypatch.setenv(console.PROGRESS_SECONDS_ENV, "soon")
+    with pytest.raises(ValueError, match="MIRAGE_PROGRESS_SECONDS='soon'"):
+        console.progress_seconds()
+
+
+def test_a_run_writing_to_a_log_shows_progress_before_it_ends(tmp_path):
+    """``python -m mirage_gsd world`` and ``fit`` with stdout a pipe: the progress lines come while
+    the work runs (before the closing summary), not only as a bar at the end."""
+    from _tiny_runs import make_run_folder
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", console.PROGRESS_SECONDS_ENV: "0",
+           "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+
+    def run(*args: str) -> list[str]:
+        done = subprocess.run([sys.executable, "-m", "mirage_gsd", *args], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, env=env, cwd=str(REPO), timeout=600)
+        assert done.returncode == 0, done.stdout[-2000:]
+        return done.stdout.splitlines()
+
+    world = run("world", "--out", str(tmp_path / "world"), "--scenes", "3", "--size", "72", "96")
+    first = next(k for k, line in enumerate(world) if line.startswith("world: rendered: 1/4 (25%)"))
+    assert first < next(k for k, line in enumerate(world) if line.startswith("mirage world: 3 scenes"))
+    config = make_run_folder(tmp_path)
+    fit = run("fit", "--config", str(config), f"--trainer.default_root_dir={tmp_path / 'run'}", "--val_images.count=0")
+    first = next(k for k, line in enumerate(fit) if line.startswith("fit: epoch 1/1: 1/"))
+    assert "step 1" in fit[first] and "loss" in fit[first]
+    assert any(line.startswith("fit: validation: 1/") for line in fit)
+    assert first < next(k for k, line in enumerate(fit) if "final.ckpt" in line)
+
+
+def test_rich_bars_of_the_probe_also_write_plain_lines_to_a_log(monkeypatch, capsys):
+    import io
+
+    from rich.progress import BarColumn, TextColumn
+
+    monkeypatch.setenv(console.PROGRESS_SECONDS_ENV, "0")
+    with console.progress_bars(TextColumn("{task.description}"), BarColumn(), prefix="probe:",
+                               console=Console(file=io.StringIO())) as bars:
+        task = bars.add_task("predict tiny", total=4, completed=1)
+        bars.advance(task, 2)
+    assert capsys.readouterr().out.splitlines() == ["probe: predict tiny: 3/4 (75%), 0 s, about 0 s left"]

@@ -463,10 +463,13 @@ def print_probe_table(result: dict, console=None) -> None:
 
 
 def _progress(console):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    """rich's bars on a terminal; in a log file also a plain line per task at the set interval."""
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=console, transient=False)
+    from mirage_gsd.console import progress_bars
+
+    return progress_bars(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                         prefix="probe:", console=console, transient=False)
 
 
 def run_probe(

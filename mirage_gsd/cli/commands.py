@@ -337,13 +337,15 @@ def add_world(sub) -> None:
 
 
 def _run_world(args) -> int:
+    from mirage_gsd.console import ProgressLines
     from mirage_gsd.world import PaintCue, generate_world
 
     cue = PaintCue(texture_through=args.cue_texture, border_px=args.cue_border, shadow=args.cue_shadow,
                    posterize=args.cue_posterize, contrast=args.cue_contrast, grain=args.cue_grain)
     summary = generate_world(args.out, args.scenes, args.seed, tuple(args.size), args.negatives, cue=cue,
                              nested_share=args.nested_share, two_surface_share=args.two_surface_share,
-                             workers=args.workers, progress=not args.no_progress)
+                             workers=args.workers, progress=not args.no_progress,
+                             on_rendered=None if args.no_progress else ProgressLines("world: rendered").update)
     print(f"mirage world: {summary['counts']['scenes']} scenes + {summary['counts']['negatives']} negatives "
           f"in {summary['elapsed_s']:.1f} s ({summary['items_per_s']} /s) -> {summary['out']}")
     return 0

@@ -56,6 +56,7 @@ def log(message: str, who: str = "demo") -> None:
 
 
 def ensure_world(world: Path, scenes: int, seed: int, workers: int, size: tuple[int, int] = WORLD_SIZE) -> dict:
+    from mirage_gsd.console import ProgressLines
     from mirage_gsd.world import generate_world
 
     info = world / "world.json"
@@ -68,7 +69,8 @@ def ensure_world(world: Path, scenes: int, seed: int, workers: int, size: tuple[
         log(f"world: reusing {world} ({summary['counts']['scenes']} scenes, seed {summary['seed']})")
         return summary
     log(f"world: rendering {scenes} scenes at {size[0]}x{size[1]} into {world}")
-    return generate_world(world, scenes=scenes, seed=seed, size=tuple(size), workers=workers)
+    return generate_world(world, scenes=scenes, seed=seed, size=tuple(size), workers=workers,
+                          on_rendered=ProgressLines("world: rendered").update)
 
 
 def ensure_manifest(world: Path) -> Path:

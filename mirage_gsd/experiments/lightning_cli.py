@@ -29,7 +29,7 @@ from lightning.pytorch.callbacks import Callback, ModelCheckpoint, ProgressBar, 
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.utilities import rank_zero_info
 
-from mirage_gsd.console import install_noise_filters, progress_metrics, verbose
+from mirage_gsd.console import ProgressLines, install_noise_filters, progress_metrics, verbose
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.losses import GSDLoss
@@ -243,10 +243,12 @@ class QuietProgressBar(RichProgressBar):
         return progress_metrics(super().get_metrics(trainer, pl_module))
 
     def _get_train_description(self, current_epoch: int) -> str:
-        # a step-bounded run (max_epochs=-1, as world-study fits) has no last epoch to show: "Epoch 0/-2" read as a bug
-        if self.trainer.max_epochs is not None and self.trainer.max_epochs < 0:
-            return f"{f'Epoch {current_epoch}':{len(self.validation_description)}}"
-        return super()._get_train_description(current_epoch)
+        # counted from 1, as a reader counts: Lightning's "Epoch 0/0" for a one-epoch fit read as nothing done;
+        # a step-bounded run (max_epochs=-1, as world-study fits) has no last epoch to show ("Epoch 0/-2")
+        description = f"Epoch {current_epoch + 1}"
+        if self.trainer.max_epochs is not None and self.trainer.max_epochs > 0:
+            description += f"/{self.trainer.max_epochs}"
+        return f"{description:{len(self.validation_description)}}"
 
     def configure_columns(self, trainer) -> list:
         # a 10-cell bar and elapsed time only, so "Epoch 2/2 ... loss DCS CCS" fits one 80-column line
@@ -260,6 +262,63 @@ class QuietProgressBar(RichProgressBar):
             BatchesProcessedColumn(style=self.theme.batch_progress),
             TimeElapsedColumn(),
         ]
+
+
+def _batch_count(count) -> int | None:
+    """Lightning's batch count (a number, or one per dataloader), None where unknown (inf)."""
+    total = sum(count) if isinstance(count, (list, tuple)) else count
+    return int(total) if total is not None and total != float("inf") else None
+
+
+class LoopProgressLines(Callback):
+    """Plain progress lines of the fit, validate, test and predict loops when stdout is not a
+    terminal (a log file: the rich bar shows only at the end there), one at most every
+    ``MIRAGE_PROGRESS_SECONDS`` (30 s by default) per loop: ``fit: epoch 1/1: 40/77 (52%), 95 s,
+    about 1.5 min left, step 40/200, loss 0.512, DCS 9.12``. On a terminal it writes nothing."""
+
+    def __init__(self, seconds: float | None = None):
+        self.seconds = seconds
+        self._train: ProgressLines | None = None
+        self._eval: ProgressLines | None = None
+
+    def _lines(self, what: str, total) -> ProgressLines:
+        return ProgressLines(what, _batch_count(total), self.seconds)
+
+    def on_train_epoch_start(self, trainer, pl_module) -> None:
+        epochs = f"/{trainer.max_epochs}" if trainer.max_epochs and trainer.max_epochs > 0 else ""
+        self._train = self._lines(f"fit: epoch {trainer.current_epoch + 1}{epochs}", trainer.num_training_batches)
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx: int) -> None:
+        if self._train is None:
+            return
+        steps = f"step {trainer.global_step}" + (f"/{trainer.max_steps}" if trainer.max_steps and trainer.max_steps > 0 else "")
+        shown = progress_metrics(trainer.progress_bar_metrics)
+        self._train.update(batch_idx + 1, extra=", ".join([steps, *(f"{k} {v}" for k, v in shown.items())]))
+
+    def _eval_start(self, trainer, what: str, total) -> None:
+        self._eval = None if trainer.sanity_checking else self._lines(what, total)
+
+    def _eval_batch(self) -> None:
+        if self._eval is not None:
+            self._eval.advance()
+
+    def on_validation_epoch_start(self, trainer, pl_module) -> None:
+        self._eval_start(trainer, "fit: validation" if trainer.state.fn == "fit" else "validate", trainer.num_val_batches)
+
+    def on_validation_batch_end(self, *args, **kwargs) -> None:
+        self._eval_batch()
+
+    def on_test_epoch_start(self, trainer, pl_module) -> None:
+        self._eval_start(trainer, "test", trainer.num_test_batches)
+
+    def on_test_batch_end(self, *args, **kwargs) -> None:
+        self._eval_batch()
+
+    def on_predict_epoch_start(self, trainer, pl_module) -> None:
+        self._eval_start(trainer, "predict", trainer.num_predict_batches)
+
+    def on_predict_batch_end(self, *args, **kwargs) -> None:
+        self._eval_batch()
 
 
 class MirageCLI(LightningCLI):
@@ -369,10 +428,10 @@ class MirageCLI(LightningCLI):
     def _instantiate_trainer(self, config: dict, callbacks: list):
         """The trainer, without the project's progress bar when ``--trainer.enable_progress_bar=false``
         (Lightning refuses a progress-bar callback then)."""
-        if config.get("enable_progress_bar") is False:
+        if config.get("enable_progress_bar") is False:  # nor its plain lines for a log
             defaults = self.trainer_defaults.get("callbacks", [])
-            self.trainer_defaults = {**self.trainer_defaults,
-                                     "callbacks": [c for c in defaults if not isinstance(c, ProgressBar)]}
+            self.trainer_defaults = {**self.trainer_defaults, "callbacks": [
+                c for c in defaults if not isinstance(c, (ProgressBar, LoopProgressLines))]}
         return super()._instantiate_trainer(config, callbacks)
 
     def validate(self, model, datamodule=None, **kwargs):
@@ -444,7 +503,7 @@ def run_lightning_cli(argv: list[str]) -> MirageCLI:
         return MirageCLI(
             GSDModule,
             MirageDataModule,
-            trainer_defaults={"callbacks": [QuietProgressBar(), FinalCheckpoint(), BadDataReport()]},
+            trainer_defaults={"callbacks": [QuietProgressBar(), LoopProgressLines(), FinalCheckpoint(), BadDataReport()]},
             save_config_kwargs={"overwrite": True},
             parser_kwargs=_parser_kwargs(),
             auto_configure_optimizers=False,

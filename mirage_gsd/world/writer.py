@@ -29,6 +29,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -120,11 +121,13 @@ def _count(values) -> dict:
 
 def generate_world(out: Path, scenes: int, seed: int, size: tuple[int, int] = DEFAULT_SIZE,
                    negatives: int | None = None, *, cue: PaintCue | None = None, nested_share: float = 0.15,
-                   two_surface_share: float = 0.2, workers: int = 1, progress: bool = True) -> dict:
+                   two_surface_share: float = 0.2, workers: int = 1, progress: bool = True,
+                   on_rendered: Callable[[int, int], object] | None = None) -> dict:
     """Render a Mirage World under ``out`` (layout in the module docstring); -> summary.
 
     ``negatives`` defaults to a quarter of ``scenes`` (the 4:1 illusion:negative batches).
-    ``workers`` > 1 renders in that many processes; the bytes do not depend on it."""
+    ``workers`` > 1 renders in that many processes; the bytes do not depend on it. ``progress``:
+    rich's bar; ``on_rendered(done, total)`` is called after every item (a log's progress lines)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     if scenes < 0 or (negatives is not None and negatives < 0):
@@ -150,10 +153,14 @@ def generate_world(out: Path, scenes: int, seed: int, size: tuple[int, int] = DE
                 for result in pool.map(_make_and_write, jobs, chunksize=8):
                     results.append(result)
                     bar.advance(task)
+                    if on_rendered is not None:
+                        on_rendered(len(results), len(jobs))
         else:
             for job in jobs:
                 results.append(_make_and_write(job))
                 bar.advance(task)
+                if on_rendered is not None:
+                    on_rendered(len(results), len(jobs))
     elapsed = time.perf_counter() - start
     scene_results = [r for r in results if r["stream"] == SCENE_STREAM]
     negative_results = [r for r in results if r["stream"] == NEGATIVE_STREAM]

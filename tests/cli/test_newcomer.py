@@ -101,9 +101,13 @@ def test_world_study_counts_steps_from_the_trainer(tmp_path):
     assert world_study._steps_of(tmp_path) == 2  # no metrics.csv row was logged in 2 steps
     bar = QuietProgressBar()
     bar._trainer = SimpleNamespace(max_epochs=-1)  # a step-bounded fit, as world-study runs them
-    assert "-2" not in bar._get_train_description(0) and "Epoch 0" in bar._get_train_description(0)
+    assert bar._get_train_description(0).strip() == "Epoch 1"
+    bar._trainer = SimpleNamespace(max_epochs=1)  # the demo's one epoch: Lightning's own bar reads "Epoch 0/0"
+    assert RichProgressBar._get_train_description(bar, 0).strip() == "Epoch 0/0"
+    assert bar._get_train_description(0).strip() == "Epoch 1/1"
     bar._trainer = SimpleNamespace(max_epochs=3)
-    assert bar._get_train_description(1).strip() == RichProgressBar._get_train_description(bar, 1).strip() == "Epoch 1/2"
+    assert bar._get_train_description(1).strip() == "Epoch 2/3"
+    assert len(bar._get_train_description(1)) == len(RichProgressBar._get_train_description(bar, 1))  # same padding
 
 
 @pytest.mark.parametrize("args, expected", [
