@@ -10,10 +10,13 @@ import numpy as np
 import pytest
 import torch
 
+from mirage_gsd.gsd import val_images
 from mirage_gsd.gsd.val_images import (
-    PANEL_GAP,
+    BACKGROUND,
     ValidationImages,
+    distinct_scenes_first,
     draw_panels,
+    panel_layout,
     panel_shape,
     second_order_maps,
 )
@@ -41,12 +44,12 @@ def val_ids(config: Path) -> list[str]:
     return [record["id"] for record in manifest_records(config) if record["split"] == "val"]
 
 
-def tiles(panel: np.ndarray) -> np.ndarray:
-    """(2, 5, h, w, 3): the panel's rows (crop, full) of tiles (image, teacher, student, teacher L, student L)."""
-    height, width = SIZE
-    return np.stack([np.stack([panel[r * (height + PANEL_GAP):r * (height + PANEL_GAP) + height,
-                                     c * (width + PANEL_GAP):c * (width + PANEL_GAP) + width] for c in range(5)])
-                     for r in range(2)])
+def tiles(panel: np.ndarray, size: tuple[int, int] = SIZE) -> np.ndarray:
+    """(2, 5, h, w, 3): the panel's rows (crop, full) of tiles (image, teacher, student, teacher L,
+    student L) at their drawn size."""
+    layout = panel_layout(*size)
+    height, width = layout.tile
+    return np.stack([np.stack([panel[top:top + height, left:left + width] for top, left in row]) for row in layout.tiles])
 
 
 def test_a_fit_writes_the_fixed_instances_every_nth_validation(config, tmp_path):
@@ -62,7 +65,9 @@ def test_a_fit_writes_the_fixed_instances_every_nth_validation(config, tmp_path)
         panel = cv2.imread(str(root / "val_images" / "step_000006" / f"{instance}.png"))
         assert panel is not None and panel.shape == panel_shape(*SIZE)
         drawn = tiles(panel).astype(np.int16)
-        assert (panel[SIZE[0]:SIZE[0] + PANEL_GAP] == 128).all()  # the gap between the two rows
+        (top, left), (below, _) = panel_layout(*SIZE).tiles[0][0], panel_layout(*SIZE).tiles[1][0]
+        height = panel_layout(*SIZE).tile[0]
+        assert (panel[top + height:below, left:] == BACKGROUND).all()  # the gap between the two rows
         for row in drawn:
             for tile in row:
                 assert tile.std() > 1  # a picture, not a flat fill
@@ -218,3 +223,68 @@ def test_under_ddp_rank_zero_writes_the_first_instances_of_the_whole_validation_
     written = sorted(p.stem for p in (root / "val_images" / "step_000001").glob("*.png"))
     assert written == sorted(val_ids(config)[:2])
     assert len(list(root.rglob("*.png"))) == 2
+
+
+def _instance(generator: torch.Generator, size: tuple[int, int] = SIZE):
+    """draw_panels' arguments for one random instance whose full image is 60x80."""
+    roi = torch.zeros(1, 1, *size)
+    roi[..., size[0] // 4:3 * size[0] // 4, size[1] // 5:4 * size[1] // 5] = 1
+    teacher = tuple(torch.randn(1, 1, *size, generator=generator) for _ in range(2))
+    student = tuple(0.5 * t + 0.1 * torch.randn(1, 1, *size, generator=generator) for t in teacher)
+    return (torch.rand(1, 3, *size, generator=generator), torch.rand(1, 3, 60, 80, generator=generator),
+            torch.tensor([[8.0, 6.0, 48.0, 36.0]]), torch.tensor([[80.0, 60.0]]), roi, torch.ones(1, 1, 60, 80),
+            teacher, student)
+
+
+def test_every_tile_is_titled_and_each_map_kind_has_a_labelled_colour_bar(monkeypatch):
+    said = []
+    monkeypatch.setattr(val_images, "_put_text", lambda canvas, text, left, baseline: said.append((text, left, baseline)))
+    arguments = _instance(torch.Generator().manual_seed(3))
+    (panel,) = draw_panels(*arguments, ids=["0007_c2"])
+    texts = [text for text, *_ in said]
+    assert "0007_c2: teacher vs student" in texts
+    for title in ("image", "teacher depth", "student depth", "depth", "teacher L", "student L", "L", "crop", "full", "view"):
+        assert title in texts, title
+    assert any("second-order" in text for text in texts) and any("crop box (cyan)" in text for text in texts)
+    layout = panel_layout(*SIZE)
+    height = layout.tile[0]
+    for row, view in enumerate((1, 0)):  # crop row: the crop predictions; full row: the full ones
+        (top, left), (l_top, l_left) = layout.bars[row]
+        # a bar runs its colormap from the top of the range (first pixel) to the bottom (last)
+        for colormap, (bar_top, bar_left) in ((val_images.DEPTH_COLORMAP, (top, left)),
+                                              (val_images.SECOND_ORDER_COLORMAP, (l_top, l_left))):
+            bar = panel[bar_top:bar_top + height, bar_left + val_images.BAR_WIDTH // 2]
+            table = val_images._colour_table(colormap)[0]
+            assert np.array_equal(bar[0], table[255]) and np.array_equal(bar[-1], table[0])
+        # the depth bar's labels are the row's 2-98% range over teacher and student
+        ticks = sorted(float(text) for text, x, y in said
+                       if x == left + val_images.BAR_WIDTH + 5 and top <= y <= top + height)
+        shown = torch.cat([arguments[6][view], arguments[7][view]]).numpy()
+        assert ticks == pytest.approx(np.quantile(shown, [0.02, 0.98]), rel=0.01)
+        l_ticks = [text for text, x, y in said if x == l_left + val_images.BAR_WIDTH + 5 and l_top <= y <= l_top + height]
+        assert len(l_ticks) == 3 and "0" in l_ticks
+    monkeypatch.undo()
+    (drawn,) = draw_panels(*arguments, ids=["0007_c2"])
+    first_tile_top = layout.tiles[0][0][0]
+    assert (drawn[:first_tile_top] < 100).any()  # the titles are ink on the PNG, not only calls
+
+
+def test_small_maps_are_enlarged_by_whole_pixels_and_full_size_ones_shrunk():
+    assert panel_layout(42, 56).tile == (126, 168) and panel_layout(96, 128).tile == (96, 128)
+    assert panel_layout(480, 640).tile == (192, 256)
+    height, width, _ = panel_shape(480, 640)
+    assert height <= 480 and width <= 1600  # 960x3200 when every tile was drawn at its native size
+    (panel,) = draw_panels(*_instance(torch.Generator().manual_seed(4)))
+    teacher_depth = tiles(panel)[0, 1]
+    assert np.array_equal(teacher_depth, np.repeat(np.repeat(teacher_depth[::3, ::3], 3, 0), 3, 1))  # nearest, no smoothing
+
+
+def test_the_pictures_show_distinct_scenes_before_a_second_crop_of_one():
+    records = [{"id": f"{scene}_c{crop}", "scene": scene} for scene in ("0001", "0004", "0009") for crop in range(4)]
+    assert distinct_scenes_first(records, 4) == ["0001_c0", "0004_c0", "0009_c0", "0001_c1"]
+    assert distinct_scenes_first(records[:4], 2) == ["0001_c0", "0001_c1"]  # one scene: its crops in order
+    from types import SimpleNamespace
+
+    loader = SimpleNamespace(dataset=SimpleNamespace(records=records))
+    chosen = ValidationImages(count=3)._chosen_ids(SimpleNamespace(val_dataloaders=loader))
+    assert chosen == ["0001_c0", "0004_c0", "0009_c0"]
