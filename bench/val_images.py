@@ -1,7 +1,7 @@
 """What the validation pictures cost: a validation pass with and without :class:`ValidationImages`.
 
 On the tests' tiny run (tests/_tiny_runs.py: the shared fixture's scenes, a random 0.16M-parameter
-dpt_dinov2 with LoRA, 42x56 views, 3 validation instances in batches of 2) one Trainer validates
+dpt_dinov2 with LoRA, 42x56 views or ``--size H W``, 3 validation instances in batches of 2) one Trainer validates
 with the callback off (``count=0``) and one with it on (``--count``, default 4: every validation
 instance is drawn, the worst case), alternating, ``--repeats`` times after one warm-up each. A
 pass is ``on_validation_start`` to ``on_validation_end``; the callback draws and writes on its own
@@ -14,7 +14,7 @@ thread after that, so that is timed apart (the run waits for it at teardown). Pr
 - torch.get_num_threads().
 The drawing reuses the predictions the validation step made: what it adds grows with the number
 and size of the pictures, not with the model or the validation set.
-Run: .venv/bin/python bench/val_images.py [--repeats 15] [--count 4] [--threads 1]
+Run: .venv/bin/python bench/val_images.py [--repeats 15] [--count 4] [--size 96 128] [--threads 1]
 """
 
 from __future__ import annotations
@@ -38,6 +38,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--count", type=int, default=4, help="instances drawn when the callback is on")
+    parser.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                        help="view size (default: the tiny run's 42x56)")
     add_threads_argument(parser)
     args = parser.parse_args()
     set_threads(args.threads)
@@ -102,7 +104,8 @@ def main() -> None:
     install_noise_filters()
     warnings.filterwarnings("ignore")
     with tempfile.TemporaryDirectory() as folder:
-        config = yaml.safe_load(make_run_folder(Path(folder)).read_text())
+        views = {"full_size": args.size, "crop_size": args.size} if args.size else {}
+        config = yaml.safe_load(make_run_folder(Path(folder), **views).read_text())
         seed_everything(config["seed_everything"], verbose=False)
         model = GSDModule(**config["model"])
         datamodule = MirageDataModule(**config["data"])

@@ -42,10 +42,10 @@ OUTSIDE_ROI_SHADE = 0.35  # L outside the ROI is not scored: drawn dimmed
 L_RANGE_FLOOR = 1e-3  # the top of the L colour range at least: a flat ROI is drawn dark, not stretched
 DEPTH_COLORMAP = cv2.COLORMAP_MAGMA  # as mirage_gsd.benchmark.viz draws outputs
 SECOND_ORDER_COLORMAP = cv2.COLORMAP_INFERNO  # and L, on a square-root scale
-# tiles are drawn 128-256 px wide whatever the prediction size: a 42x56 tile is enlarged by whole
-# pixels (nearest, so no smoothing is added), a 480x640 one shrunk by area (a 480x640 run's panel
-# was 960x3200 at native size)
-MIN_TILE_WIDTH, MAX_TILE_WIDTH = 128, 256
+# tiles are drawn 112-256 px wide whatever the prediction size (the titles fit, the PNGs stay small):
+# a 42x56 tile is enlarged by whole pixels (nearest, so no smoothing is added), a 480x640 one shrunk
+# by area (drawn at native size, a 480x640 run's panel was 960x3200)
+MIN_TILE_WIDTH, MAX_TILE_WIDTH = 112, 256
 FONT, FONT_SCALE, LINE = cv2.FONT_HERSHEY_SIMPLEX, 0.4, 14  # ~8-px letters, a 14-px line
 ROW_LABEL_WIDTH = 64
 BAR_WIDTH, BAR_LABELS = 10, 48  # a colour bar and its tick labels to its right
@@ -129,7 +129,7 @@ def _wrapped(text: str, width: int) -> list[str]:
 
 
 def _tile_size(height: int, width: int) -> tuple[int, int]:
-    """The (h, w) a (height, width) map is drawn at: whole-pixel enlargement up to 128 px wide, an
+    """The (h, w) a (height, width) map is drawn at: whole-pixel enlargement up to 112 px wide, an
     area shrink down to 256 px wide, the aspect kept."""
     if width < MIN_TILE_WIDTH:
         factor = -(-MIN_TILE_WIDTH // width)

@@ -270,13 +270,13 @@ def test_every_tile_is_titled_and_each_map_kind_has_a_labelled_colour_bar(monkey
 
 
 def test_small_maps_are_enlarged_by_whole_pixels_and_full_size_ones_shrunk():
-    assert panel_layout(42, 56).tile == (126, 168) and panel_layout(96, 128).tile == (96, 128)
+    assert panel_layout(42, 56).tile == (84, 112) and panel_layout(96, 128).tile == (96, 128)
     assert panel_layout(480, 640).tile == (192, 256)
     height, width, _ = panel_shape(480, 640)
     assert height <= 480 and width <= 1600  # 960x3200 when every tile was drawn at its native size
     (panel,) = draw_panels(*_instance(torch.Generator().manual_seed(4)))
     teacher_depth = tiles(panel)[0, 1]
-    assert np.array_equal(teacher_depth, np.repeat(np.repeat(teacher_depth[::3, ::3], 3, 0), 3, 1))  # nearest, no smoothing
+    assert np.array_equal(teacher_depth, np.repeat(np.repeat(teacher_depth[::2, ::2], 2, 0), 2, 1))  # nearest, no smoothing
 
 
 def test_the_pictures_show_distinct_scenes_before_a_second_crop_of_one():
