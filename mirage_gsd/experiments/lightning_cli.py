@@ -285,8 +285,10 @@ class LoopProgressLines(Callback):
         return ProgressLines(what, _batch_count(total), self.seconds)
 
     def on_train_epoch_start(self, trainer, pl_module) -> None:
-        epochs = f"/{trainer.max_epochs}" if trainer.max_epochs and trainer.max_epochs > 0 else ""
-        self._train = self._lines(f"fit: epoch {trainer.current_epoch + 1}{epochs}", trainer.num_training_batches)
+        self._train = None
+        if trainer.is_global_zero:  # one rank speaks under DDP
+            epochs = f"/{trainer.max_epochs}" if trainer.max_epochs and trainer.max_epochs > 0 else ""
+            self._train = self._lines(f"fit: epoch {trainer.current_epoch + 1}{epochs}", trainer.num_training_batches)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx: int) -> None:
         if self._train is None:
@@ -296,7 +298,7 @@ class LoopProgressLines(Callback):
         self._train.update(batch_idx + 1, extra=", ".join([steps, *(f"{k} {v}" for k, v in shown.items())]))
 
     def _eval_start(self, trainer, what: str, total) -> None:
-        self._eval = None if trainer.sanity_checking else self._lines(what, total)
+        self._eval = None if trainer.sanity_checking or not trainer.is_global_zero else self._lines(what, total)
 
     def _eval_batch(self) -> None:
         if self._eval is not None:
