@@ -16,7 +16,8 @@ DEMO_OUTPUT = REPO / "docs" / "demo_output.txt"
 SECTION_START, SECTION_END = "`make demo` renders", "![Mirage World test examples"
 # a paragraph about another run (ATen's portable kernels), whose figures that run printed
 OTHER_RUNS = ("**How much the numbers move across CPUs.**",)
-NUMBER = re.compile(r"(?<![\w.\-+])[+-]?\d+\.\d+(?:%|x)?(?![\w.])")
+# decimals (``8.02``, ``-59.3%``, ``6.5x``) and whole percentages (``-57%``; not the ``1%/99%`` clamp)
+NUMBER = re.compile(r"(?<![\w.\-+/])[+-]?(?:\d+\.\d+(?:%|x)?(?![\w.])|\d+%(?!/))")
 
 
 def _section(text: str) -> str:
@@ -61,7 +62,9 @@ def _check_prose(readme: str, output: str) -> None:
     plane, teacher, student = (_value(output, label) for label in ("ground truth, ROI = plane", "teacher", "student"))
     plane_ccs, teacher_ccs, student_ccs = (_value(output, label, 1) for label in
                                            ("ground truth, ROI = plane", "teacher", "student"))
-    derived = {f"{teacher / plane:.1f}x", f"{student / plane:.1f}x"}
+    closed = round(100 * (teacher - student) / (teacher - plane))
+    closed_ccs = round(100 * (teacher_ccs - student_ccs) / (teacher_ccs - plane_ccs))
+    derived = {f"{teacher / plane:.1f}x", f"{student / plane:.1f}x", f"{closed}%", f"{closed_ccs}%"}
     printed = set(NUMBER.findall(output)) | {n.lstrip("+") for n in NUMBER.findall(output)}
     prose = _prose(_section(readme))
     quoted = [n for paragraph in prose for n in NUMBER.findall(paragraph)]
@@ -69,8 +72,6 @@ def _check_prose(readme: str, output: str) -> None:
     unknown = [n for n in quoted if n not in printed and n not in derived]
     assert not unknown, f"README quickstart figures not in docs/demo_output.txt nor derived from it: {unknown}"
     text = " ".join(" ".join(prose).split())
-    closed = round(100 * (teacher - student) / (teacher - plane))
-    closed_ccs = round(100 * (teacher_ccs - student_ccs) / (teacher_ccs - plane_ccs))
     assert f"closed {closed}% of the teacher's distance to a flat answer (CCS: {closed_ccs}%)" in text
 
 
