@@ -1,5 +1,6 @@
 """What the console shows: score formatting (CCS and its D terms as x1e-4, as the paper prints
-them) and the filters that keep known third-party noise off unless ``--verbose`` is given.
+them), the filters that keep known third-party noise off unless ``--verbose`` is given, and the
+plain progress lines a log file gets where a terminal has bars (:class:`ProgressLines`).
 
 Every table, progress bar, README figure and plot goes through :func:`format_score` and
 :func:`score_label`, so a score reads the same everywhere; JSON files keep full precision.
