@@ -5,10 +5,10 @@ set, one per scene first (:func:`distinct_scenes_first`; the same ones every epo
 ``every_n_validations``-th validation (never the sanity check), turns the predictions the validation
 step already made (:meth:`mirage_gsd.gsd.module.GSDModule.validation_step` returns them) into one
 labelled RGB panel per instance (:func:`draw_panels`, laid out by :func:`panel_layout`: titles,
-row labels, a colour bar per map kind, a legend): no extra forward pass. The panels go to TensorBoard when a logger is a
-``TensorBoardLogger`` (tag ``val_images/<id>``, at the global step), otherwise to PNG files
-``<log dir>/val_images/step_<global step>/<id>.png``, beside ``metrics.csv`` for a CSVLogger and
-under ``default_root_dir`` without a logger. Under DDP rank zero gathers the chosen instances
+row labels, a colour bar per map kind, a legend): no extra forward pass. The panels go to
+TensorBoard when a logger is a ``TensorBoardLogger`` (tag ``val_images/<id>``, at the global step),
+otherwise to PNG files ``<log dir>/val_images/step_<global step>/<id>.png``, beside ``metrics.csv``
+for a CSVLogger and under ``default_root_dir`` without a logger. Under DDP rank zero gathers the chosen instances
 from the ranks that scored them; one background thread draws and writes.
 
 Drawing is torch/numpy/OpenCV, labels included (no matplotlib): it stays a small share of the
