@@ -1,4 +1,4 @@
-"""Start-up cost of the scoring code against ``import torch`` (issue 12: at most 1.5x).
+"""Start-up cost of the scoring code against ``import torch`` (target: at most 1.5x).
 
 Each import runs in a fresh interpreter, alternating ``import torch`` and each module, ``--runs``
 times; prints the median wall time of each, the ratio to torch, and the slowest packages that

@@ -1,4 +1,4 @@
-"""``score`` per-instance cost on a loaded machine, by thread setting (issue 12: within 2x of OMP_NUM_THREADS=1).
+"""``score`` per-instance cost on a loaded machine, by thread setting (target: within 2x of OMP_NUM_THREADS=1).
 
 Makes ``--instances`` instances from the shared fixture's scenes (its 24 crops repeated) with random
 smooth predictions at ``--size``, starts ``--load`` busy Python loops, then runs

@@ -3,11 +3,11 @@
 # on every Linear and Conv2d of the U-Net but its timestep-embedding layers (time_embedding.* and
 # each resnet's time_emb_proj): the unet_diffusion adapter's own targets, so model.lora.target_modules
 # stays unset. That set is what gives the paper's 16.2M: on Marigold's U-Net (Stable Diffusion 2's,
-# 8 input channels; random init, tests/test_paper_configs.py) it is 16,223,424 LoRA parameters,
+# 8 input channels; random init, tests/experiments/test_paper_configs.py) it is 16,223,424 LoRA parameters,
 # 1.87% of 865,922,244, while literally every Linear and Conv2d (timestep embedding included) would
 # be 17,063,104 (17.1M). With one fixed timestep those layers see a constant input: an adapter there
 # is only a bias change. The VAE stays frozen.
-# Everything else is configs/dav2_large_gsd.yaml's recipe (tests/test_paper_configs.py checks they
+# Everything else is configs/dav2_large_gsd.yaml's recipe (tests/experiments/test_paper_configs.py checks they
 # agree): the paper's loss weights, AdamW 1e-4 / wd 0.01, clip 1.0, batch 8, one epoch, 4:1
 # illusion:negative batches, 640x480 views, 50% hflip, 5% jitter.
 # Base model: the adapter runs Marigold in ONE denoising step, so it takes a one-step checkpoint:

@@ -1,5 +1,5 @@
 # python -m mirage_gsd world-study --study configs/world_study_selective.yaml --out runs/world_study_selective --jobs 1
-# Selective GSD (issue 19): keep the paint-versus-real difference the teacher already sees. Every variant
+# Selective GSD (docs/world_study/selective.md): keep the paint-versus-real difference the teacher already sees. Every variant
 # is paired (a painting and its own twin in each illusion batch) and validated every 50 steps, so all
 # trained steps are scored (with once-an-epoch validation, steps 155-200 of a 200-step budget were never seen).
 # Measured table: docs/world_study/selective.md.

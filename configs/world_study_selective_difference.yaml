@@ -1,4 +1,4 @@
-# Beyond the paper (world only, issue 19): paired twins, the objects term at 0.5 and the paired
+# Beyond the paper (world only; docs/world_study/selective.md): paired twins, the objects term at 0.5 and the paired
 # difference term at 3.0 (GSDWeights.difference: the student's twin-minus-painting difference held to
 # the teacher's twin relief minus the painting's ring plane, in z and in L(z), on the painting's ROI).
 # Overlay: python -m mirage_gsd fit --config configs/quickstart.yaml --config configs/world_study_selective_difference.yaml

@@ -3,9 +3,9 @@
 # patch embedding and, in each of its 24 layers, the attention-output projection and both MLP
 # linears: the zoedepth adapter's own targets (backbones/zoedepth.py, LORA_TARGET_PATTERN), so
 # model.lora.target_modules stays unset. Everything else is configs/dav2_large_gsd.yaml's recipe
-# (tests/test_paper_configs.py checks they agree): the paper's loss weights, AdamW 1e-4 / wd 0.01,
+# (tests/experiments/test_paper_configs.py checks they agree): the paper's loss weights, AdamW 1e-4 / wd 0.01,
 # clip 1.0, batch 8, one epoch, 4:1 illusion:negative batches, 640x480 views, 50% hflip, 5% jitter.
-# LoRA parameters on ZoeDepth's architecture (random init, tests/test_paper_configs.py):
+# LoRA parameters on ZoeDepth's architecture (random init, tests/experiments/test_paper_configs.py):
 # 4,747,264 = 16 x (768 + 1024) for the patch embedding + 24 x 16 x (2 x 1024 + 2 x (1024 + 4096)),
 # 1.38% of the model's 345,073,307.
 # Point the paths at your local copies (no download happens at run time unless a hub id is given):

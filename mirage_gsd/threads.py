@@ -2,7 +2,7 @@
 
 On a small shared machine OpenMP's workers busy-wait for siblings that are descheduled: at torch's
 default of one thread per core, scoring ran 5-10x slower per instance under load than with one
-thread (issue 12). So the default is one thread, and more threads are asked for explicitly, with
+thread (`bench/score_load.py` measures it). So the default is one thread, and more threads are asked for explicitly, with
 OpenMP told to sleep rather than spin while it waits (``OMP_WAIT_POLICY=PASSIVE``), which only
 takes effect when set before torch (and its OpenMP runtime) is first imported.
 

@@ -21,7 +21,7 @@ from mirage_gsd.gsd.module import TABLE_KEYS, teacher_student_table
 from _paths import split_benchmark
 
 REPO = Path(__file__).resolve().parents[1]
-# what must never reach a default run's console (issue 9's list)
+# what must never reach a default run's console (the noise the README's console section lists)
 NOISE = ("No seed found", "Tip:", "tensorboardX", "LeafSpec", "dirpath has changed", "weights_only",
          "Loading weights", "GPU available", "Test metric", "DataLoader 0")
 

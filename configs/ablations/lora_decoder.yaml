@@ -1,4 +1,4 @@
-# Capacity (beyond the paper, issue 19): LoRA on the DPT neck and head convolutions too (the paper's
+# Capacity (beyond the paper; docs/world_study/selective.md): LoRA on the DPT neck and head convolutions too (the paper's
 # targets, patch embedding + encoder MLPs, plus every neck/head Conv2d; the neck's ConvTranspose2d
 # resize layers are left out: peft has no LoRA for them). dpt_dinov2 module names.
 model:

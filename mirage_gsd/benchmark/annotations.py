@@ -1,6 +1,6 @@
 """3D-Mirage annotations: LabelMe JSON -> illusion surfaces with their real-object exclusions.
 
-Rules (DESIGN.md, Data formats): every shape labelled ``illu`` is an illusion polygon in
+Rules (docs/design.md, "Data formats"): every shape labelled ``illu`` is an illusion polygon in
 full-image pixels; other labels are ignored. A polygon covered by another polygon's 2-pixel buffer
 is a real object standing inside that illusion and is cut out of the ROI. A file without an
 ``illu`` polygon is not a scene. Anything malformed raises :class:`AnnotationError` whose message

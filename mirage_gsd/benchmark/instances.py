@@ -1,7 +1,7 @@
 """3D-Mirage instances: seed-deterministic context crops per scene and the ``instances.jsonl`` manifest.
 
 An instance is a full image, its ROI polygons and one crop box ``[x1, y1, x2, y2]`` (int full-image
-pixels) whose area is at least ``min_coverage`` ROI (DESIGN.md, Instances). Each scene draws its
+pixels) whose area is at least ``min_coverage`` ROI (docs/design.md, "Instances"). Each scene draws its
 crops from its own generator, seeded by ``(seed, crc32(key), epoch)``, so its boxes do not depend
 on the other scenes or their order.
 

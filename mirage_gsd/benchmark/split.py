@@ -1,6 +1,6 @@
 """Scene-level train/val/test split of 3D-Mirage, reproducing the released protocol.
 
-Released rule (DESIGN.md, Split): scene keys in sorted order, ``numpy.random.RandomState(seed)
+Released rule (docs/design.md, "Split"): scene keys in sorted order, ``numpy.random.RandomState(seed)
 .permutation(n)`` indexes them; the first ``round(test_share * n)`` permuted keys are test (47 of
 468), the next ``round(val_share * n)`` are val, the rest train (421 of 468 without val). The split
 is per scene, so a scene's crops never straddle splits.

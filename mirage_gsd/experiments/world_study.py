@@ -240,7 +240,7 @@ def _row(result: dict) -> list[str]:
     table, world, sel = result["mirage"], result["world"], result["selectivity"]
     s, change = table["student"], table["delta_pct"]
 
-    def world_change(key):  # painted-object AbsRel and relief come with the world report of issue 10
+    def world_change(key):  # painted-object AbsRel and relief come with the world report (experiments/world_report.py)
         if key not in world["teacher"]:
             return float("nan")
         return 100.0 * (world["student"][key] - world["teacher"][key]) / world["teacher"][key]

@@ -1,4 +1,4 @@
-"""Grounded Self-Distillation losses (DESIGN.md, "Grounded Self-Distillation").
+"""Grounded Self-Distillation losses (docs/design.md, "The GSD loss").
 
 Per branch (the crop view and the full view), with student ``s``, frozen teacher ``t`` and the ROI
 ``m``:
@@ -486,7 +486,7 @@ class GSDLoss(nn.Module):
         other way. HKR pulls a painting's pixel with ``plane * (mixture + anchor) / N_roi`` (0.8 / N_roi
         at the paper's weights), while NKP holds a twin's ROI pixel only as background, with
         ``bg_depth / N_background`` (0.04x of that pull in the full view, 0.38x in the crop view, as
-        issue 19 measured it on the world): so the difference term at weight w holds the twin's ROI
+        as measured on the world's paired batches): so the difference term at weight w holds the twin's ROI
         pixel with w / 0.8 times HKR's depth pull on the painting's (3.75x at w = 3).
         """
         if pairs.numel() == 0:

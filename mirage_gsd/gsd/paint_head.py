@@ -1,4 +1,4 @@
-"""A training-only paint-vs-real probe on the student's features (beyond the paper, issue 11).
+"""A training-only paint-vs-real probe on the student's features (beyond the paper: plain GSD flattens paintings and their real twins alike).
 
 GSD alone learns "flatten what looks like an object": a painting and its real twin look alike to
 the student, so both are flattened (selectivity near 0 in the world study). The world's paint

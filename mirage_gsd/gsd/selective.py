@@ -1,4 +1,4 @@
-"""Keep the teacher's paint-versus-real feature gap (beyond the paper, issue 19).
+"""Keep the teacher's paint-versus-real feature gap (beyond the paper; docs/world_study/selective.md).
 
 Diagnosis (world study): at the DPT head's first convolution, the teacher's features on a painting
 and on its real twin differ by ~25% (relative) inside the ROI, and the paper-recipe student cuts

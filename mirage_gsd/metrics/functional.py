@@ -1,6 +1,6 @@
 """Reference-free hallucination scores: DCS, CCS and background preservation (BG R^2).
 
-Protocol (DESIGN.md, Scoring protocol). Per instance, in the crop frame (h, w):
+Protocol (docs/design.md, "Scoring protocol"). Per instance, in the crop frame (h, w):
 quantile-normalize the crop prediction and the full prediction resampled to the crop over the ROI,
 take the second-order magnitude ``L``, then ``t`` = sum of the ceil(10%) largest ``L`` in the ROI
 and ``mu`` = mean of the ``L`` values >= their 10% quantile. Over instances:

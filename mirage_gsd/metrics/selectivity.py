@@ -1,4 +1,4 @@
-"""Selectivity on painting/twin pairs: flatten the paint, keep the real twin (beyond the paper, issue 19).
+"""Selectivity on painting/twin pairs: flatten the paint, keep the real twin (beyond the paper; docs/world_study/selective.md).
 
 A painting and its real twin (Mirage World: same camera and layout, the painted objects real) get
 the ROI energy :func:`roi_energy` (``mean_ROI |L(z)|`` of a prediction normalized by its own

@@ -25,7 +25,7 @@ U = np.array([1.0, -1.0]) / math.sqrt(2.0)
 
 
 def aggregate(tops, means) -> dict[str, float]:
-    """DCS / CCS and components from per-instance (N, 2) pairs, as DESIGN.md writes them."""
+    """DCS / CCS and components from per-instance (N, 2) pairs, as docs/design.md ("Scoring protocol") writes them."""
     tops, means = np.asarray(tops, np.float64).reshape(-1, 2), np.asarray(means, np.float64).reshape(-1, 2)
     d_cluster = float(np.linalg.norm(tops.mean(0)))
     d_avg = float(np.linalg.norm(tops, axis=1).mean())

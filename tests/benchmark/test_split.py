@@ -16,7 +16,7 @@ def release_keys(n=468):
 
 
 def reference_test_set(keys, seed, share):
-    """The rule written out from DESIGN.md, independently of split_scenes."""
+    """The rule written out from docs/design.md ("Split"), independently of split_scenes."""
     by_name = sorted(keys)
     permuted = [by_name[i] for i in np.random.RandomState(seed).permutation(len(by_name))]
     return set(permuted[: int(round(share * len(by_name)))]), permuted

@@ -1,4 +1,4 @@
-"""GSDLoss options beyond the paper (issue 11): each is off by default and reaches the loss only when on;
+"""GSDLoss options beyond the paper: each is off by default and reaches the loss only when on;
 training_step logs every term of every view."""
 
 import pytest

@@ -149,7 +149,7 @@ def test_weights_scale_the_terms():
 
 # --- the optimized loss against a straightforward reference -----------------------------------
 #
-# The reference follows DESIGN.md ("Grounded Self-Distillation") literally: one sample and one
+# The reference follows docs/design.md ("The GSD loss") literally: one sample and one
 # instance at a time, OpenCV dilations, numpy quantiles, explicit 13x13 Gaussian window sums and
 # an explicit normal-equation solve. Only the gate MLP is shared (it holds the parameters).
 
@@ -195,7 +195,7 @@ def _mean(x: torch.Tensor, mask) -> torch.Tensor:
 
 
 def _ref_branch(loss, student, teacher, roi, instances, is_negative, roi_is_illusion, angles):
-    """Per-sample terms of DESIGN.md's GSD branch, float64; ``angles`` (B, J) split the rings."""
+    """Per-sample terms of docs/design.md's GSD loss, float64; ``angles`` (B, J) split the rings."""
     wt = loss.weights
     b, j, h, w = instances.shape
     k_planes, ridge = loss.planes, loss.ridge

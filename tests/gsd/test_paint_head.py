@@ -1,4 +1,4 @@
-"""The training-only paint-vs-real probe (mirage_gsd/gsd/paint_head.py, issue 11): off by default, labels
+"""The training-only paint-vs-real probe (mirage_gsd/gsd/paint_head.py): off by default, labels
 paint and real pixels only, keeps the student's features (not the LoRA teacher's), reaches the LoRA
 weights, and stays out of the student."""
 

@@ -1,4 +1,4 @@
-"""Selective GSD (issue 19): the paired difference term, the feature-gap hinge, the val/selective monitor.
+"""Selective GSD: the paired difference term, the feature-gap hinge, the val/selective monitor.
 
 Each option is off by default and reaches the loss only when on; the difference term vanishes when the
 student's twin-minus-painting difference is the target and pushes the two images apart; the hinge is

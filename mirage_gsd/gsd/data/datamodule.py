@@ -1,4 +1,4 @@
-"""Dual-view batches for Grounded Self-Distillation: 3D-Mirage scenes and negatives, 4:1 (DESIGN.md).
+"""Dual-view batches for Grounded Self-Distillation: 3D-Mirage scenes and negatives, 4:1 (docs/design.md, "A training run, batch by batch").
 
 Every item is rendered twice from the ORIGINAL pixels, the full view and the crop view, by the
 benchmark's one view rule (:class:`mirage_gsd.benchmark.views.ViewRenderer`).

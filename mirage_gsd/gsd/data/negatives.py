@@ -1,4 +1,4 @@
-"""Negative images (no illusion): any folder of photos, searched recursively (DESIGN.md, Negatives).
+"""Negative images (no illusion): any folder of photos, searched recursively (docs/design.md, "Negatives").
 
 They regularize distillation with the preservation loss only: Penn-Fudan ``PNGImages/``, CamVid
 raw stills, Mirage World's real-object scenes. Each item gets a random context crop box (40-80%

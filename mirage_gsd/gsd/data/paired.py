@@ -1,4 +1,4 @@
-"""Paired train batches: every painting meets its own real twin in the same step (issue 11, selectivity).
+"""Paired train batches: every painting meets its own real twin in the same step (for selectivity: docs/world_study/selective.md).
 
 Mirage World gives each painted scene a real twin: the same camera and layout with the painted
 objects real (``twins/<key>.png``) and the twin's real-structure mask (``masks/twins/<key>.png``).
@@ -18,7 +18,7 @@ Every item also carries ``full_objects`` / ``crop_objects`` (1, H, W) float {0, 
 real-structure mask in each view (twins and paintings: the world's structure masks; negatives:
 zeros), which ``GSDLoss``'s ``objects`` term uses when its weight is on. :func:`collate_pairs`
 flattens the pairs (painting, twin, painting, twin, ...) into the ordinary batch contract and lists
-the (painting, twin) rows as ``pairs``, for the paired difference and feature-gap terms (issue 19).
+the (painting, twin) rows as ``pairs``, for the paired difference and feature-gap terms.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Rank-aware batch sampler interleaving illusion and negative batches ``ratio``:1 (DESIGN.md, GSD).
+"""Rank-aware batch sampler interleaving illusion and negative batches ``ratio``:1 (docs/design.md, "A training run, batch by batch").
 
 Index space (what the train dataset concatenates): illusion items ``[0, n_illusion)`` then
 negatives ``[n_illusion, n_illusion + n_negative)``. Every batch is homogeneous, so a loss can
