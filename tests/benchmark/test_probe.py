@@ -15,6 +15,7 @@ import torch
 import yaml
 
 import mirage_gsd.benchmark.probe as probe
+import mirage_gsd.benchmark.probe.runner as probe_runner  # run_probe looks load_model up there: patched there
 from mirage_gsd.benchmark.annotations import load_scene
 from mirage_gsd.benchmark.instances import read_manifest
 from mirage_gsd.benchmark.scoring import instance_views, load_prediction
@@ -84,7 +85,7 @@ def probed(tmp_path_factory):
             "--size", *SIZE, "--panels", 1]
     counter = LoadCounter(probe.load_model)
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(probe, "load_model", counter)
+        patch.setattr(probe_runner, "load_model", counter)
         code = run(args)
     assert code == 0
     return {"root": root, "out": out, "args": args, "loads": counter.calls, "records": records,
@@ -163,7 +164,7 @@ def test_rerun_resumes_from_the_cache(probed, monkeypatch):
     before = {p: p.stat().st_mtime_ns for p in cache.rglob("*.npy")}
     first_scores = json.loads((out / "scores.json").read_text())
     counter = LoadCounter(probe.load_model)
-    monkeypatch.setattr(probe, "load_model", counter)
+    monkeypatch.setattr(probe_runner, "load_model", counter)
     assert run(probed["args"]) == 0
     assert counter.calls == []  # a complete cache: the model is not even loaded
     assert {p: p.stat().st_mtime_ns for p in cache.rglob("*.npy")} == before
@@ -302,7 +303,7 @@ def test_an_absent_predictions_folder_is_listed_as_not_run(tmp_path, capsys, mon
         {"name": "tiny", "kind": "plugin", "backbone": "dpt_dinov2"},
     ]))
     counter = LoadCounter(probe.load_model)
-    monkeypatch.setattr(probe, "load_model", counter)
+    monkeypatch.setattr(probe_runner, "load_model", counter)
     out = root / "out"
     args = ["probe", "--manifest", root / "instances.jsonl", "--models", models, "--out", out, "--size", *SIZE,
             "--panels", 0, "--only", "fixture", "depth-pro", "bare"]

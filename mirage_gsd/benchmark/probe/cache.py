@@ -1,0 +1,124 @@
+"""Each model's predictions cached in the score layout under ``OUT/cache/<name>/``, so an interrupted probe resumes.
+
+Views are rendered like the datamodule renders them (:class:`mirage_gsd.benchmark.views.ViewRenderer`:
+the whole image and the ORIGINAL image's crop box, each resized to the probe's size). A file already
+in the cache is not recomputed and is written whole or not at all; ``probe.json`` beside the files
+records the entry and size that made them, so a cache made by another model or size is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from mirage_gsd.benchmark.probe.errors import ProbeError
+
+CACHE_META = "probe.json"
+
+def expected_files(records: Sequence[dict], folder: Path) -> list[Path]:
+    """Every prediction file the score layout needs for ``records``: full/<scene>.npy, crop/<id>.npy."""
+    scenes = dict.fromkeys(r["scene"] for r in records)
+    return [folder / "full" / f"{s}.npy" for s in scenes] + [folder / "crop" / f"{r['id']}.npy" for r in records]
+
+
+def check_cache_meta(folder: Path, meta: dict) -> None:
+    """Record ``meta`` beside a new cache, or :class:`ProbeError` when an existing cache was made by another one."""
+    path = folder / CACHE_META
+    if path.exists():
+        try:
+            saved = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            saved = None
+        if saved != meta:
+            raise ProbeError(path, f"this cache was made by {saved}, this run asks {meta}; "
+                                   f"delete {folder} or pick another --out")
+    else:
+        folder.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(meta, indent=1))
+
+
+def _save_atomic(path: Path, array: np.ndarray) -> None:
+    # write then rename, so an interrupted run never leaves half a file that counts as done
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    with open(partial, "wb") as handle:
+        np.save(handle, array)
+    os.replace(partial, path)
+
+
+def predict_missing(
+    net,
+    records: Sequence[dict],
+    folder: Path,
+    size: tuple[int, int],
+    device: str = "cpu",
+    batch_size: int = 8,
+    on_saved: Callable[[int], None] | None = None,
+    on_skip: Callable[[str, str], None] | None = None,
+) -> int:
+    """Predict and save every view of ``records`` whose file is missing under ``folder``; returns the count.
+
+    Views are rendered from the original pixels by the benchmark's :class:`~mirage_gsd.benchmark.views.ViewRenderer`
+    (``full_size = crop_size = size``); predictions are saved as float32 (h, w).
+    """
+    import torch
+
+    from mirage_gsd.benchmark.annotations import AnnotationError, load_scene
+    from mirage_gsd.benchmark.views import ViewRenderer
+    from mirage_gsd.io import load_image
+
+    renderer = ViewRenderer(full_size=size, crop_size=size)
+    pending: list[tuple[Path, torch.Tensor]] = []  # (file, rendered view (3, H, W))
+    written = 0
+
+    def flush() -> None:
+        nonlocal written
+        if not pending:
+            return
+        with torch.no_grad():  # not inference_mode: a model's cached tensors must stay usable by a later fit
+            out = net(torch.stack([view for _, view in pending]).to(device))
+        if out.ndim != 4 or out.shape[1] != 1:
+            raise ValueError(f"model output must be (B, 1, h, w), got {tuple(out.shape)}")
+        for (path, _), prediction in zip(pending, out[:, 0].float().cpu().numpy()):
+            _save_atomic(path, prediction)
+        written += len(pending)
+        if on_saved is not None:
+            on_saved(len(pending))
+        pending.clear()
+
+    by_scene: dict[str, list[dict]] = {}
+    for record in records:
+        by_scene.setdefault(record["scene"], []).append(record)
+    for scene_key, group in by_scene.items():
+        full_path = folder / "full" / f"{scene_key}.npy"
+        crops = [r for r in group if not (folder / "crop" / f"{r['id']}.npy").exists()]
+        if full_path.exists() and not crops:
+            continue
+        try:
+            image = load_image(group[0]["image_path"])
+            scene = load_scene(group[0]["annotation_path"])
+        except (AnnotationError, ValueError) as err:
+            for record in group:
+                if on_skip is not None:
+                    on_skip(record["id"], str(err))
+            continue
+        # the full view comes with any rendered item; render the first record if no crop is missing
+        for record in crops or group[:1]:
+            try:
+                item = renderer.render(image, record["crop_box"], scene, item_id=record["id"], scene_key=scene_key)
+            except ValueError as err:
+                if on_skip is not None:
+                    on_skip(record["id"], str(err))
+                continue
+            if not full_path.exists() and all(path != full_path for path, _ in pending):
+                pending.append((full_path, item["full"]))
+            if record in crops:
+                pending.append((folder / "crop" / f"{record['id']}.npy", item["crop"]))
+            if len(pending) >= batch_size:
+                flush()
+    flush()
+    return written
