@@ -332,10 +332,10 @@ def test_two_photos_of_one_name_in_an_archive_both_come_out(second_seed: int, tm
 
 @pytest.fixture
 def count_writes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """Every byte the module writes to a file, counted as it is written (one entry per write)."""
+    """Every byte the package writes to a file, counted as it is written (one entry per write)."""
     import builtins
 
-    from mirage_gsd.benchmark import datasets
+    from mirage_gsd.benchmark.datasets import checked  # every write of the package goes through it
 
     written: list[int] = []
 
@@ -357,7 +357,7 @@ def count_writes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
         handle = builtins.open(path, mode, *args, **kwargs)
         return Counting(handle) if "w" in mode else handle
 
-    monkeypatch.setattr(datasets, "open", counting_open, raising=False)
+    monkeypatch.setattr(checked, "open", counting_open, raising=False)
     return written
 
 
@@ -475,12 +475,12 @@ def test_the_total_cap_refuses_what_would_pass_it(pennfudan_zip: Path, tmp_path:
 def test_a_stream_longer_than_its_size_is_cut_off(tmp_path: Path) -> None:
     import io
 
-    from mirage_gsd.benchmark.datasets import _Caps, _Refused, _write_checked
+    from mirage_gsd.benchmark.datasets.checked import Caps, Refused, write_checked
 
     growing = io.BytesIO(_png(1) + bytes(1 << 20))  # a file that grew after it was measured
     target = tmp_path / "photo.png"
-    with pytest.raises(_Refused, match=f"streams more than the {len(_png(1))} bytes its header allows"):
-        _write_checked(growing.read, len(_png(1)), target, _Caps(), image=True)
+    with pytest.raises(Refused, match=f"streams more than the {len(_png(1))} bytes its header allows"):
+        write_checked(growing.read, len(_png(1)), target, Caps(), image=True)
     assert list(tmp_path.iterdir()) == []  # no partial file left behind
 
 
