@@ -16,7 +16,7 @@ function returns the arrays it drew so tests (and notebooks) can check them.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import cv2
 import numpy as np
@@ -193,61 +193,23 @@ def plot_instance_panels(
         raise ValueError(f"plot_instance_panels: image must be (H, W, 3), got {image.shape}")
     height, width = image.shape[:2]
     full_roi = _roi_mask(roi, height, width)
-    x1, y1, x2, y2 = pixel_box(crop_box, width, height, "plot_instance_panels")
+    x1, y1, x2, y2 = box = pixel_box(crop_box, width, height, "plot_instance_panels")
     views = {
         "full": (image, full_roi, teacher_full, student_full),
         "crop": (image[y1:y2, x1:x2], full_roi[y1:y2, x1:x2], teacher_crop, student_crop),
     }
-    teacher_name, student_name = names
     drawn: dict[str, np.ndarray] = {}
     # every panel of a row shows its view with the view's own aspect ratio, whatever the prediction's grid
     ratios = [height / width, (y2 - y1) / (x2 - x1)]
-    panel = 3.0
-    figure = Figure(figsize=(6 * panel + 3.0, panel * sum(ratios) + 1.6))
-    grid = figure.add_gridspec(2, 6, height_ratios=ratios, left=0.01, right=0.94, bottom=0.02,
-                               top=0.86 if title else 0.9, wspace=0.36, hspace=0.3)
-    axes = np.array([[figure.add_subplot(grid[row, column]) for column in range(6)] for row in range(2)])
+    figure, axes = _panel_grid(ratios, title)
     for row, (view, (picture, picture_roi, teacher, student)) in enumerate(views.items()):
-        teacher, student = np.asarray(teacher, np.float64), np.asarray(student, np.float64)
-        if teacher.ndim != 2 or student.ndim != 2:
-            raise ValueError(f"plot_instance_panels: {view} predictions must be (h, w), got {teacher.shape}, {student.shape}")
-        if teacher.shape != student.shape:
-            # compare on the student's grid
-            teacher = cv2.resize(teacher, (student.shape[1], student.shape[0]), interpolation=cv2.INTER_LINEAR)
-        roi_here = _resize_mask(picture_roi, student.shape)
-        responses = {teacher_name: _response(teacher, roi_here), student_name: _response(student, roi_here)}
-        difference = responses[student_name] - responses[teacher_name]
-        drawn[f"{view}/roi"] = roi_here
-        for name, response in responses.items():
+        compared = _compare_on_student_grid(view, teacher, student, picture_roi, names)
+        drawn[f"{view}/roi"] = compared.roi
+        for name, response in compared.responses.items():
             drawn[f"{view}/{name}_second_order"] = response
-        drawn[f"{view}/difference"] = difference
-        aspect = ratios[row] * student.shape[1] / student.shape[0]
-
-        axis = axes[row, 0]
-        axis.imshow(np.clip(picture, 0, 1), aspect=ratios[row] * picture.shape[1] / picture.shape[0])
-        _outline(axis, picture_roi)
-        if view == "full":
-            axis.add_patch(Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, edgecolor="cyan", linewidth=1.5, linestyle="--"))
-        axis.set_title(f"{view} view" + (": ROI, crop box" if view == "full" else ": ROI"))
-        for column, (name, prediction) in enumerate(((teacher_name, teacher), (student_name, student)), start=1):
-            low, high = _display_range(prediction)
-            axes[row, column].imshow(prediction, cmap="magma", vmin=low, vmax=high, aspect=aspect)
-            _outline(axes[row, column], roi_here, "white")
-            axes[row, column].set_title(f"{name}: output")
-        roi_values = np.concatenate([r[roi_here] for r in responses.values()]) if roi_here.any() else np.zeros(1)
-        top = float(max(np.percentile(roi_values, 99), 1e-12))
-        for column, (name, response) in enumerate(responses.items(), start=3):
-            # square-root colour scale: L is heavy-tailed, a linear one leaves all but the peaks black
-            shown = axes[row, column].imshow(response, cmap="inferno", norm=PowerNorm(0.5, vmin=0.0, vmax=top), aspect=aspect)
-            _outline(axes[row, column], roi_here, "cyan")
-            axes[row, column].set_title(f"{name}: second-order L")
-        _colorbar(figure, axes[row, 4], shown)
-        inside = difference[roi_here] if roi_here.any() else difference.ravel()
-        bound = float(max(np.percentile(np.abs(inside), 99), 1e-12))  # a few border pixels must not wash it out
-        shown = axes[row, 5].imshow(difference, cmap=DIFFERENCE_CMAP, vmin=-bound, vmax=bound, aspect=aspect)
-        _outline(axes[row, 5], roi_here, "black")
-        axes[row, 5].set_title(f"L: {student_name} \u2212 {teacher_name}")
-        _colorbar(figure, axes[row, 5], shown)
+        drawn[f"{view}/difference"] = compared.difference
+        _draw_view_row(figure, axes[row], view, picture, picture_roi, box if view == "full" else None, ratios[row],
+                       names, compared)
     for axis in axes.ravel():
         axis.set_xticks([])
         axis.set_yticks([])
@@ -259,6 +221,79 @@ def plot_instance_panels(
         figure.suptitle(title, y=0.99)
     _save(figure, out_png, dpi=90)
     return drawn
+
+
+class _Compared(NamedTuple):
+    """One view of the two models on the student's prediction grid, with what the panels draw of it."""
+
+    teacher: np.ndarray
+    student: np.ndarray
+    roi: np.ndarray
+    #: second-order response by model name, the baseline first
+    responses: dict[str, np.ndarray]
+    difference: np.ndarray
+
+
+def _panel_grid(ratios: Sequence[float], title: str | None) -> tuple[Figure, np.ndarray]:
+    """The figure and its (2, 6) axes: one row per view, each row as tall as its view's aspect ratio."""
+    panel = 3.0
+    figure = Figure(figsize=(6 * panel + 3.0, panel * sum(ratios) + 1.6))
+    grid = figure.add_gridspec(2, 6, height_ratios=ratios, left=0.01, right=0.94, bottom=0.02,
+                               top=0.86 if title else 0.9, wspace=0.36, hspace=0.3)
+    return figure, np.array([[figure.add_subplot(grid[row, column]) for column in range(6)] for row in range(2)])
+
+
+def _compare_on_student_grid(view: str, teacher: np.ndarray, student: np.ndarray, picture_roi: np.ndarray,
+                             names: tuple[str, str]) -> _Compared:
+    """Both (h, w) predictions of ``view`` on the student's grid, the ROI resized to it, both responses and
+    student minus teacher; ``ValueError`` unless both are 2-D."""
+    teacher_name, student_name = names
+    teacher, student = np.asarray(teacher, np.float64), np.asarray(student, np.float64)
+    if teacher.ndim != 2 or student.ndim != 2:
+        raise ValueError(f"plot_instance_panels: {view} predictions must be (h, w), got {teacher.shape}, {student.shape}")
+    if teacher.shape != student.shape:
+        # compare on the student's grid
+        teacher = cv2.resize(teacher, (student.shape[1], student.shape[0]), interpolation=cv2.INTER_LINEAR)
+    roi_here = _resize_mask(picture_roi, student.shape)
+    responses = {teacher_name: _response(teacher, roi_here), student_name: _response(student, roi_here)}
+    return _Compared(teacher, student, roi_here, responses, responses[student_name] - responses[teacher_name])
+
+
+def _draw_view_row(figure: Figure, axes: np.ndarray, view: str, picture: np.ndarray, picture_roi: np.ndarray,
+                   crop_rect: Sequence[int] | None, ratio: float, names: tuple[str, str], compared: _Compared) -> None:
+    """One row of six panels: the picture with its ROI (and ``crop_rect``, the crop box, on the full view),
+    both outputs, both second-order responses on one scale, and their difference."""
+    teacher_name, student_name = names
+    roi_here, responses, difference = compared.roi, compared.responses, compared.difference
+    aspect = ratio * compared.student.shape[1] / compared.student.shape[0]
+
+    axis = axes[0]
+    axis.imshow(np.clip(picture, 0, 1), aspect=ratio * picture.shape[1] / picture.shape[0])
+    _outline(axis, picture_roi)
+    if crop_rect is not None:
+        x1, y1, x2, y2 = crop_rect
+        axis.add_patch(Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, edgecolor="cyan", linewidth=1.5, linestyle="--"))
+    axis.set_title(f"{view} view" + (": ROI, crop box" if view == "full" else ": ROI"))
+    for column, (name, prediction) in enumerate(((teacher_name, compared.teacher), (student_name, compared.student)),
+                                                start=1):
+        low, high = _display_range(prediction)
+        axes[column].imshow(prediction, cmap="magma", vmin=low, vmax=high, aspect=aspect)
+        _outline(axes[column], roi_here, "white")
+        axes[column].set_title(f"{name}: output")
+    roi_values = np.concatenate([r[roi_here] for r in responses.values()]) if roi_here.any() else np.zeros(1)
+    top = float(max(np.percentile(roi_values, 99), 1e-12))
+    for column, (name, response) in enumerate(responses.items(), start=3):
+        # square-root colour scale: L is heavy-tailed, a linear one leaves all but the peaks black
+        shown = axes[column].imshow(response, cmap="inferno", norm=PowerNorm(0.5, vmin=0.0, vmax=top), aspect=aspect)
+        _outline(axes[column], roi_here, "cyan")
+        axes[column].set_title(f"{name}: second-order L")
+    _colorbar(figure, axes[4], shown)
+    inside = difference[roi_here] if roi_here.any() else difference.ravel()
+    bound = float(max(np.percentile(np.abs(inside), 99), 1e-12))  # a few border pixels must not wash it out
+    shown = axes[5].imshow(difference, cmap=DIFFERENCE_CMAP, vmin=-bound, vmax=bound, aspect=aspect)
+    _outline(axes[5], roi_here, "black")
+    axes[5].set_title(f"L: {student_name} \u2212 {teacher_name}")
+    _colorbar(figure, axes[5], shown)
 
 
 # --- boundary masks --------------------------------------------------------------------------
