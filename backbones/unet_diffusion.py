@@ -345,40 +345,59 @@ class UNetDiffusion(DepthBackbone):
         gradient_checkpointing: bool = False,
     ) -> None:
         super().__init__()
-        from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
-
         if pretrained is not None:
             if config:
                 raise ValueError("backbones/unet_diffusion.py: pass either `pretrained` or `config` overrides, not both")
-            self.model = UNet2DConditionModel.from_pretrained(pretrained, subfolder="unet")
-            self.vae = AutoencoderKL.from_pretrained(pretrained, subfolder="vae")
-            self.scheduler = _scheduler_from_pretrained(pretrained)
-            embedding = self._pretrained_empty_text(pretrained, empty_text_embedding)
-            has_encoder = _resolve_file(pretrained, "tokenizer/tokenizer_config.json") is not None and (
-                _resolve_file(pretrained, "text_encoder/config.json") is not None
-            )
-            # exports carry the base's own text encoder when the embedding is what it computes
-            self.text_encoder_source = pretrained if has_encoder and empty_text_embedding is None else None
-            index_file = _resolve_file(pretrained, MODEL_INDEX)
-            index = json.loads(index_file.read_text()) if index_file else {}
-            default_resolution = index.get("default_processing_resolution") or DEFAULT_PROCESSING_RESOLUTION
+            embedding, default_resolution = self._load_pretrained(pretrained, empty_text_embedding)
         else:
-            config = config or {}
-            unknown = set(config) - {"unet", "vae", "scheduler", "text_sequence"}
-            if unknown:
-                raise ValueError(f"backbones/unet_diffusion.py: unknown config keys {sorted(unknown)}")
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed)
-                self.vae = AutoencoderKL(**_merge(TINY_VAE, config.get("vae")))
-                self.model = UNet2DConditionModel(**_merge(TINY_UNET, config.get("unet")))
-                text_shape = (1, config.get("text_sequence", TINY_TEXT_SEQUENCE), self.model.config.cross_attention_dim)
-                embedding = torch.randn(text_shape)
-            if empty_text_embedding is not None:
-                embedding = _load_embedding(empty_text_embedding)
-            self.scheduler = DDIMScheduler(**_merge(TINY_SCHEDULER, config.get("scheduler")))
-            default_resolution = TINY_PROCESSING_RESOLUTION
-            self.text_encoder_source = None
+            embedding, default_resolution = self._build_tiny(config or {}, seed, empty_text_embedding)
+        self._register_empty_text(embedding)
+        self._freeze_codec(gradient_checkpointing)
+        self._set_one_step_schedule()
+        self._set_run_options(default_resolution if processing_resolution is None else int(processing_resolution),
+                              output_size, depth_latent_init, noise_seed, clip_prediction)
 
+    # ---------------------------------------------------------------- construction, in __init__'s order
+    def _load_pretrained(self, pretrained: str, empty_text_embedding: str | None) -> tuple[torch.Tensor, int]:
+        """UNet, VAE and scheduler from a diffusers folder or hub id; returns the empty-text embedding and
+        the folder's default processing resolution."""
+        from diffusers import AutoencoderKL, UNet2DConditionModel
+
+        self.model = UNet2DConditionModel.from_pretrained(pretrained, subfolder="unet")
+        self.vae = AutoencoderKL.from_pretrained(pretrained, subfolder="vae")
+        self.scheduler = _scheduler_from_pretrained(pretrained)
+        embedding = self._pretrained_empty_text(pretrained, empty_text_embedding)
+        has_encoder = _resolve_file(pretrained, "tokenizer/tokenizer_config.json") is not None and (
+            _resolve_file(pretrained, "text_encoder/config.json") is not None
+        )
+        # exports carry the base's own text encoder when the embedding is what it computes
+        self.text_encoder_source = pretrained if has_encoder and empty_text_embedding is None else None
+        index_file = _resolve_file(pretrained, MODEL_INDEX)
+        index = json.loads(index_file.read_text()) if index_file else {}
+        return embedding, index.get("default_processing_resolution") or DEFAULT_PROCESSING_RESOLUTION
+
+    def _build_tiny(self, config: dict[str, Any], seed: int, empty_text_embedding: str | None) -> tuple[torch.Tensor, int]:
+        """A tiny random UNet and VAE drawn from ``seed`` (the global RNG left alone), with ``config``'s
+        overrides; returns the empty-text embedding (random unless a file is given) and the tiny resolution."""
+        from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+
+        unknown = set(config) - {"unet", "vae", "scheduler", "text_sequence"}
+        if unknown:
+            raise ValueError(f"backbones/unet_diffusion.py: unknown config keys {sorted(unknown)}")
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.vae = AutoencoderKL(**_merge(TINY_VAE, config.get("vae")))
+            self.model = UNet2DConditionModel(**_merge(TINY_UNET, config.get("unet")))
+            text_shape = (1, config.get("text_sequence", TINY_TEXT_SEQUENCE), self.model.config.cross_attention_dim)
+            embedding = torch.randn(text_shape)
+        if empty_text_embedding is not None:
+            embedding = _load_embedding(empty_text_embedding)
+        self.scheduler = DDIMScheduler(**_merge(TINY_SCHEDULER, config.get("scheduler")))
+        self.text_encoder_source = None
+        return embedding, TINY_PROCESSING_RESOLUTION
+
+    def _register_empty_text(self, embedding: torch.Tensor) -> None:
+        """The empty-prompt conditioning as the ``(1, sequence, cross_attention_dim)`` buffer (a 2-D one gains the 1)."""
         if embedding.ndim == 2:
             embedding = embedding.unsqueeze(0)
         cross_dim = self.model.config.cross_attention_dim
@@ -389,6 +408,8 @@ class UNetDiffusion(DepthBackbone):
             )
         self.register_buffer("empty_text_embedding", embedding.to(self.model.dtype))
 
+    def _freeze_codec(self, gradient_checkpointing: bool) -> None:
+        """The VAE frozen, both in eval mode, and the latent sizes cached; the UNet must take image + depth latents."""
         self.vae.requires_grad_(False)  # the latent codec stays fixed; only the UNet is adapted
         self.vae.eval()
         self.model.eval()
@@ -404,6 +425,8 @@ class UNetDiffusion(DepthBackbone):
                 f"image + depth latents need {2 * self.latent_channels}"
             )
 
+    def _set_one_step_schedule(self) -> None:
+        """The one timestep and the closed-form scales of the single denoising step."""
         self.scheduler.set_timesteps(1)  # the pipeline's one-step schedule: T - 1 with "trailing" spacing
         self.timestep = int(self.scheduler.timesteps[0])
         self.prediction_type = self.scheduler.config.prediction_type
@@ -417,7 +440,10 @@ class UNetDiffusion(DepthBackbone):
         self.signal_scale, self.noise_scale = alpha_bar**0.5, (1.0 - alpha_bar) ** 0.5
         self.step_scales = _one_step_scales(self.scheduler, self.timestep)
 
-        self.processing_resolution = default_resolution if processing_resolution is None else int(processing_resolution)
+    def _set_run_options(self, processing_resolution: int, output_size: OutputSize, depth_latent_init: str,
+                         noise_seed: int, clip_prediction: bool) -> None:
+        """The forward pass's options, each checked."""
+        self.processing_resolution = processing_resolution
         if self.processing_resolution < 0:
             raise ValueError("backbones/unet_diffusion.py: processing_resolution must be >= 0 (0 = input size)")
         if depth_latent_init not in ("zeros", "noise"):
