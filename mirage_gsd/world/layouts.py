@@ -111,7 +111,10 @@ def draw_seed(rng) -> int:
 
 
 def build_setting(rng: np.random.Generator, size: tuple[int, int], near_wall: bool, raised: bool = False) -> Layout:
-    """Camera, sun, ground and facades; a raised pavement or a plinth now and then (``raised``: often)."""
+    """Camera, sun, ground and facades; a raised pavement or a plinth now and then (``raised``: often).
+
+    The draws from ``rng`` come in a fixed order (camera, light, ground, facades, pavements,
+    plinth), which the helpers keep: a world's seed gives the same scenes only while it holds."""
     height, width = size
     focal = width * rng.uniform(0.8, 0.95)
     pitch = math.radians(rng.uniform(10, 16) if near_wall else rng.uniform(16, 32))
@@ -128,34 +131,50 @@ def build_setting(rng: np.random.Generator, size: tuple[int, int], near_wall: bo
     lighting = Lighting(sun, np.array([1.0, 0.95, 0.86]) * rng.uniform(0.85, 1.05),
                         np.array([0.55, 0.62, 0.75]) * rng.uniform(0.45, 0.6), rng.uniform(0.9, 1.15))
 
-    objects: list[WorldObject] = []
-    supports: dict[str, Support] = {}
-
-    def tiles(scale=1.0, axes=(0, 2)):
-        side = rng.uniform(0.3, 0.6) * scale
-        return Tiles(_grey(rng.uniform(0.45, 0.7), rng.uniform(0.9, 1.1, 3)), _grey(rng.uniform(0.2, 0.35)),
-                     (side, side * rng.choice([1.0, 1.0, 2.0])), rng.uniform(0.012, 0.025), axes,
-                     jitter=rng.uniform(0.06, 0.2), seed=draw_seed(rng))
-
     grass = Grass(srgb_to_linear([0.32, 0.5, 0.2]) * rng.uniform(0.8, 1.2), seed=draw_seed(rng))
     wall_left = road_centre - road_half - rng.uniform(2.0, 4.0)
     wall_right = road_centre + road_half + rng.uniform(2.0, 4.0)
+    ground_material = _ground_material(rng, setting, road_centre, road_half, grass)
+    objects = [WorldObject(1, "ground", "env", [Plane(1, ground_material, casts_shadow=False, structure=False,
+                                                      point=np.zeros(3), normal=UP.copy())])]
+    supports = {"ground": Support("ground", 1 * FACES, UP.copy(), True, plane_uid=1)}
+
+    back_z = rng.uniform(6.5, 9.0) if near_wall else rng.uniform(14.0, 30.0)
+    _add_facades(rng, objects, supports, wall_left, wall_right, back_z)
+    uid = 5
+    if setting == "street":
+        uid = _add_pavements(rng, objects, supports, uid, raised, road_centre, road_half, wall_left, wall_right, back_z)
+    _maybe_add_plinth(rng, objects, supports, uid, camera, camera_x, raised, near_wall)
+    info = {"setting": setting, "road_centre": road_centre, "road_half_width": road_half,
+            "walls": [wall_left, wall_right, back_z], "supports": sorted(supports)}
+    return Layout(camera, lighting, objects, supports, info)
+
+
+def _tiles(rng, scale: float = 1.0, axes: tuple[int, int] = (0, 2)) -> Tiles:
+    """Paving of a random grey, tile size (``scale`` times 0.3-0.6 m, square or 1:2) and jitter."""
+    side = rng.uniform(0.3, 0.6) * scale
+    return Tiles(_grey(rng.uniform(0.45, 0.7), rng.uniform(0.9, 1.1, 3)), _grey(rng.uniform(0.2, 0.35)),
+                 (side, side * rng.choice([1.0, 1.0, 2.0])), rng.uniform(0.012, 0.025), axes,
+                 jitter=rng.uniform(0.06, 0.2), seed=draw_seed(rng))
+
+
+def _ground_material(rng, setting: str, road_centre: float, road_half: float, grass: Grass):
+    """The ground's paint: a street's asphalt between two verges, a plaza's tiles, or a park's path through grass."""
     if setting == "street":
         asphalt = Asphalt(_grey(rng.uniform(0.3, 0.4)), road_centre, road_half,
                           zebra_z=float(rng.uniform(4, 9)) if rng.random() < 0.35 else None, seed=draw_seed(rng))
-        verge = tiles() if rng.random() < 0.6 else grass
-        ground_material = Banded((road_centre - road_half, road_centre + road_half), (verge, asphalt, verge))
-    elif setting == "plaza":
-        ground_material = tiles()
-    else:
-        path = tiles(0.8) if rng.random() < 0.5 else Asphalt(_grey(0.35), road_centre, 1.2, seed=draw_seed(rng))
-        half = rng.uniform(1.0, 1.8)
-        ground_material = Banded((road_centre - half, road_centre + half), (grass, path, grass))
-    objects.append(WorldObject(1, "ground", "env", [Plane(1, ground_material, casts_shadow=False, structure=False,
-                                                          point=np.zeros(3), normal=UP.copy())]))
-    supports["ground"] = Support("ground", 1 * FACES, UP.copy(), True, plane_uid=1)
+        verge = _tiles(rng) if rng.random() < 0.6 else grass
+        return Banded((road_centre - road_half, road_centre + road_half), (verge, asphalt, verge))
+    if setting == "plaza":
+        return _tiles(rng)
+    path = _tiles(rng, 0.8) if rng.random() < 0.5 else Asphalt(_grey(0.35), road_centre, 1.2, seed=draw_seed(rng))
+    half = rng.uniform(1.0, 1.8)
+    return Banded((road_centre - half, road_centre + half), (grass, path, grass))
 
-    back_z = rng.uniform(6.5, 9.0) if near_wall else rng.uniform(14.0, 30.0)
+
+def _add_facades(rng, objects: list[WorldObject], supports: dict[str, Support], wall_left: float, wall_right: float,
+                 back_z: float) -> None:
+    """The left, right and back walls (uids 2 to 4), each brick (most often) or plaster, and their supports."""
     for uid, (name, point, normal) in enumerate(
             [("wall_left", (wall_left, 0, 0), (1, 0, 0)), ("wall_right", (wall_right, 0, 0), (-1, 0, 0)),
              ("wall_back", (0, 0, back_z), (0, 0, -1))], start=2):
@@ -171,21 +190,31 @@ def build_setting(rng: np.random.Generator, size: tuple[int, int], near_wall: bo
         objects.append(WorldObject(uid, name, "env", [wall]))
         supports[name] = Support(name, uid * FACES, np.asarray(normal, float), True, plane_uid=uid)
 
-    uid = 5
-    if setting == "street":
-        kerb_height = rng.uniform(0.1, 0.16)
-        for side in ("left", "right"):
-            if rng.random() > (0.75 if raised else 0.55):
-                continue
-            inner = road_centre - road_half if side == "left" else road_centre + road_half
-            outer = (wall_left - 1.0) if side == "left" else (wall_right + 1.0)
-            lo, hi = np.array([min(inner, outer), 0.0, -4.0]), np.array([max(inner, outer), kerb_height, back_z + 1.0])
-            material = Faced(tiles(), Solid(_grey(rng.uniform(0.55, 0.7)), noise=0.08, seed=draw_seed(rng)))
-            objects.append(WorldObject(uid, "pavement", "env", [Box(uid, material, flat_faces=(3,),
-                                                                    frame=Frame(np.zeros(3), np.eye(3)), lo=lo, hi=hi)],
-                                       params={"side": side, "kerb_height": kerb_height}))
-            supports[f"pavement_{side}"] = Support(f"pavement_{side}", uid * FACES + 3, UP.copy(), False)
-            uid += 1
+
+def _add_pavements(rng, objects: list[WorldObject], supports: dict[str, Support], uid: int, raised: bool,
+                   road_centre: float, road_half: float, wall_left: float, wall_right: float, back_z: float) -> int:
+    """A raised pavement along either side of a street, from the kerb to the wall (``raised``: more often);
+    returns the next free uid."""
+    kerb_height = rng.uniform(0.1, 0.16)
+    for side in ("left", "right"):
+        if rng.random() > (0.75 if raised else 0.55):
+            continue
+        inner = road_centre - road_half if side == "left" else road_centre + road_half
+        outer = (wall_left - 1.0) if side == "left" else (wall_right + 1.0)
+        lo, hi = np.array([min(inner, outer), 0.0, -4.0]), np.array([max(inner, outer), kerb_height, back_z + 1.0])
+        material = Faced(_tiles(rng), Solid(_grey(rng.uniform(0.55, 0.7)), noise=0.08, seed=draw_seed(rng)))
+        objects.append(WorldObject(uid, "pavement", "env", [Box(uid, material, flat_faces=(3,),
+                                                                frame=Frame(np.zeros(3), np.eye(3)), lo=lo, hi=hi)],
+                                   params={"side": side, "kerb_height": kerb_height}))
+        supports[f"pavement_{side}"] = Support(f"pavement_{side}", uid * FACES + 3, UP.copy(), False)
+        uid += 1
+    return uid
+
+
+def _maybe_add_plinth(rng, objects: list[WorldObject], supports: dict[str, Support], uid: int, camera: Camera,
+                      camera_x: float, raised: bool, near_wall: bool) -> None:
+    """A plinth a few metres ahead of the camera, clear of the pavements and never near a wall
+    (``raised``: most often). Its size is drawn whether or not it is built."""
     pavement_spans = [(o.prims[0].lo[0], o.prims[0].hi[0]) for o in objects if o.kind == "pavement"]
     forward = rng.uniform(3.2, 5.0)
     across = camera_x + forward * math.tan(camera.yaw) + rng.uniform(-1.0, 1.0)
@@ -201,9 +230,6 @@ def build_setting(rng: np.random.Generator, size: tuple[int, int], near_wall: bo
                              params={"half_width": half_w, "half_depth": half_d, "height": top})
         objects.append(plinth)
         supports["plinth"] = Support("plinth", uid * FACES + 3, UP.copy(), False)
-    info = {"setting": setting, "road_centre": road_centre, "road_half_width": road_half,
-            "walls": [wall_left, wall_right, back_z], "supports": sorted(supports)}
-    return Layout(camera, lighting, objects, supports, info)
 
 
 def _make_object(rng, kind: str, uid: int, role: str, support: Support, anchor: np.ndarray, scale: float,
