@@ -69,7 +69,7 @@ def write_data(folder: Path, size: tuple[int, int], scenes: int = 2) -> tuple[Pa
     import cv2
     import numpy as np
 
-    from mirage_gsd.benchmark.instances import make_instances, write_manifest
+    from mirage_gsd.scenes.instances import make_instances, write_manifest
 
     h, w = size
     images, negatives = folder / "scenes", folder / "negatives"

@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 
-from mirage_gsd.benchmark.annotations import Scene, Surface
 from mirage_gsd.benchmark.scoring import instance_views
 from mirage_gsd.metrics.mirage import DCSCCS
+from mirage_gsd.scenes.annotations import Scene, Surface
 from mirage_gsd.threads import add_threads_argument, set_threads
 
 H, W = 518, 686

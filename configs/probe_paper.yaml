@@ -95,9 +95,9 @@
 # To make a folder, render the views exactly as the plugin rows get them and save the outputs
 # (`predict` below is the model's image (3, 480, 640) in [0, 1] -> numpy (480, 640)):
 #   import numpy as np; from pathlib import Path
-#   from mirage_gsd.benchmark.annotations import load_scene
+#   from mirage_gsd.scenes.annotations import load_scene
 #   from mirage_gsd.gsd.data.datamodule import ViewRenderer
-#   from mirage_gsd.benchmark.instances import read_manifest
+#   from mirage_gsd.scenes.instances import read_manifest
 #   from mirage_gsd.io import load_image
 #   views, out = ViewRenderer(full_size=(480, 640), crop_size=(480, 640)), Path("predictions/depth-pro")
 #   for r in read_manifest("/data/3d-mirage/instances.jsonl"):

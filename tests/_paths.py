@@ -16,7 +16,7 @@ def split_benchmark(root: Path) -> tuple[Path, Path]:
     """A writable copy of the fixture's scenes under ``root`` with a train/val/test manifest."""
     import shutil
 
-    from mirage_gsd.benchmark.instances import make_instances, write_manifest
+    from mirage_gsd.scenes.instances import make_instances, write_manifest
 
     images = root / "images"
     shutil.copytree(FIXTURE_ROOT / "images", images)

@@ -26,7 +26,7 @@ def make_run_folder(root: Path, crops: int = 3, **data) -> Path:
     """Scenes, manifest, negatives and ``tiny.yaml`` under ``root``; returns the config path."""
     import shutil
 
-    from mirage_gsd.benchmark.instances import make_instances, write_manifest
+    from mirage_gsd.scenes.instances import make_instances, write_manifest
 
     images, manifest = split_benchmark(root)
     write_manifest(make_instances(images, crops=crops, val_share=0.2, manifest_dir=root), manifest)

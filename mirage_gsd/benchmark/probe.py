@@ -15,7 +15,7 @@ which means something only at the paper's prediction size (``--size``).
 
 Relative paths are read from the YAML's folder. Every model that is not ``predictions`` predicts
 the full view and the crop view of every instance, rendered like the datamodule renders them
-(:class:`mirage_gsd.benchmark.views.ViewRenderer`: the whole image and the ORIGINAL image's crop
+(:class:`mirage_gsd.scenes.views.ViewRenderer`: the whole image and the ORIGINAL image's crop
 box, each resized to ``--size``), into ``OUT/cache/<name>/`` in the score layout. That folder is the
 cache: a file already there is not recomputed, and a model whose cache is complete is not even
 loaded, so an interrupted probe resumes. Then every model is scored with
@@ -302,14 +302,14 @@ def predict_missing(
 ) -> int:
     """Predict and save every view of ``records`` whose file is missing under ``folder``; returns the count.
 
-    Views are rendered from the original pixels by the benchmark's :class:`~mirage_gsd.benchmark.views.ViewRenderer`
+    Views are rendered from the original pixels by the benchmark's :class:`~mirage_gsd.scenes.views.ViewRenderer`
     (``full_size = crop_size = size``); predictions are saved as float32 (h, w).
     """
     import torch
 
-    from mirage_gsd.benchmark.annotations import AnnotationError, load_scene
-    from mirage_gsd.benchmark.views import ViewRenderer
     from mirage_gsd.io import load_image
+    from mirage_gsd.scenes.annotations import AnnotationError, load_scene
+    from mirage_gsd.scenes.views import ViewRenderer
 
     renderer = ViewRenderer(full_size=size, crop_size=size)
     pending: list[tuple[Path, torch.Tensor]] = []  # (file, rendered view (3, H, W))
@@ -502,9 +502,9 @@ def run_probe(
     from rich.console import Console
     from rich.markup import escape
 
-    from mirage_gsd.benchmark.instances import read_manifest
     from mirage_gsd.benchmark.scoring import score_predictions
     from mirage_gsd.console import relative_change
+    from mirage_gsd.scenes.instances import read_manifest
 
     console = console or Console(stderr=True)
     out = Path(out)
@@ -597,10 +597,10 @@ def _advancing(items: list, progress, task) -> Iterable:
 def draw_probe_plots(result: dict, records: Sequence[dict], folders: dict[str, Path], out: Path, panels: int = 3,
                      console=None) -> list[Path]:
     """The second-order-space plot of every model, and baseline-vs-model panels of the first instances."""
-    from mirage_gsd.benchmark.annotations import AnnotationError, load_scene
     from mirage_gsd.benchmark.scoring import PredictionError, load_prediction
     from mirage_gsd.benchmark.viz import plot_instance_panels, plot_second_order_space
     from mirage_gsd.io import load_image
+    from mirage_gsd.scenes.annotations import AnnotationError, load_scene
 
     written = [out / "second_order_space.png"]
     plot_second_order_space({m["name"]: m["per_instance"] for m in result["models"]}, written[0])
@@ -651,11 +651,11 @@ def scores_for_plot(path: Path | str) -> dict[str, list]:
 def draw_mask_figures(root: Path | str, out: Path | str, limit: int | None = None, size: tuple[int, int] | None = None,
                       predictions: Path | str | None = None, console=None) -> list[Path]:
     """Boundary-mask figures (ROI, ring, guard, edge, seam) of the scenes in ``root``, for annotation checks."""
-    from mirage_gsd.benchmark.annotations import load_scenes
     from mirage_gsd.benchmark.scoring import load_prediction
     from mirage_gsd.benchmark.viz import plot_boundary_masks
     from mirage_gsd.io import ImageDecodeError, load_image
     from mirage_gsd.pixels import resize_image
+    from mirage_gsd.scenes.annotations import load_scenes
 
     def report(err) -> None:
         if console is not None:

@@ -16,9 +16,9 @@ from typing import Callable, Iterable
 import numpy as np
 import torch
 
-from mirage_gsd.benchmark.annotations import AnnotationError, Scene, load_scene
 from mirage_gsd.geometry import resample_to_crop
 from mirage_gsd.metrics.functional import MIN_ROI_PIXELS, aggregate_dcs_ccs, instance_dcs_ccs
+from mirage_gsd.scenes.annotations import AnnotationError, Scene, load_scene
 
 SCORE_KEYS = ("dcs", "d_cluster", "d_avg", "ccs", "D_cluster", "D_avg")
 
@@ -116,7 +116,7 @@ def score_predictions(
     """Score every manifest record (``split`` filters) from a predictions folder.
 
     ``records`` are manifest entries with ``annotation_path`` resolved (see
-    :func:`mirage_gsd.benchmark.instances.read_manifest`). ``on_skip(id, reason)`` hears each skip.
+    :func:`mirage_gsd.scenes.instances.read_manifest`). ``on_skip(id, reason)`` hears each skip.
     """
     predictions = Path(predictions)
     chosen = [r for r in records if split in (None, "all") or r.get("split") == split]

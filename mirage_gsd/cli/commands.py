@@ -60,7 +60,7 @@ def add_instances(sub) -> None:
 
 
 def _run_instances(args) -> int:
-    from mirage_gsd.benchmark.instances import write_instances
+    from mirage_gsd.scenes.instances import write_instances
 
     return write_instances(args.root, args.out, seed=args.seed, crops=args.crops, min_coverage=args.min_coverage,
                            test_share=args.test_share, val_share=args.val_share)
@@ -89,9 +89,9 @@ def _run_score(args) -> int:
     from rich.progress import track
     from rich.table import Table
 
-    from mirage_gsd.benchmark.instances import read_manifest
     from mirage_gsd.benchmark.scoring import SCORE_KEYS, score_predictions, write_report
     from mirage_gsd.console import format_score, score_label, verbose
+    from mirage_gsd.scenes.instances import read_manifest
 
     console = _console()
     console.print(f"threads: {threads}", highlight=False)

@@ -72,7 +72,7 @@ def ensure_world(world: Path, scenes: int, seed: int, workers: int, size: tuple[
 
 
 def ensure_manifest(world: Path) -> Path:
-    from mirage_gsd.benchmark.instances import make_instances, write_manifest
+    from mirage_gsd.scenes.instances import make_instances, write_manifest
 
     manifest = world / "instances.jsonl"
     if not manifest.exists():

@@ -42,12 +42,12 @@ from lightning.pytorch import Callback
 from lightning.pytorch.utilities import rank_zero_only
 
 from mirage_gsd import geometry as G
-from mirage_gsd.benchmark.annotations import load_scene
-from mirage_gsd.benchmark.split import split_scenes
 from mirage_gsd.io import ImageDecodeError, decode_image, image_tensor, load_image
 from mirage_gsd.metrics.depth import align_least_squares, apply_scale_shift, depth_metrics
 from mirage_gsd.metrics.functional import aggregate_dcs_ccs, instance_dcs_ccs
 from mirage_gsd.metrics.selectivity import roi_energy
+from mirage_gsd.scenes.annotations import load_scene
+from mirage_gsd.scenes.split import split_scenes
 from mirage_gsd.world.views import crop_view, disparity_view
 
 WORLD_KEYS = ("roi_energy", "flat_energy", "twin_energy", "flat_ratio", "roi_gt_absrel", "real_absrel")
@@ -382,7 +382,7 @@ def write_truth_predictions(records, folder: Path, size: tuple[int, int], plane:
     ``crop/<id>.npy``, float32 at ``size``), the views made as the data module makes them; with
     ``plane`` each ROI holds its plane (:func:`plane_filled`). Files already there are kept
     (the probe's cache). Returns how many files were written; ``on_saved(count)`` hears each."""
-    from mirage_gsd.benchmark.views import DepthPattern, ViewRenderer
+    from mirage_gsd.scenes.views import DepthPattern, ViewRenderer
 
     folder = Path(folder)
     (folder / "full").mkdir(parents=True, exist_ok=True)

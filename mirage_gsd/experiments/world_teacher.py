@@ -28,9 +28,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mirage_gsd.benchmark.split import split_scenes
 from mirage_gsd.io import image_tensor, load_image
 from mirage_gsd.registry import create_backbone
+from mirage_gsd.scenes.split import split_scenes
 from mirage_gsd.threads import aten_convolutions
 from mirage_gsd.world.views import crop_view, disparity
 

@@ -16,8 +16,8 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 
 from mirage_gsd import geometry as G
-from mirage_gsd.benchmark.annotations import ILLUSION_LABEL
 from mirage_gsd.io import check_writable_folder
+from mirage_gsd.scenes.annotations import ILLUSION_LABEL
 
 UINT16_MAX = 65535
 Who = Literal["student", "teacher"]

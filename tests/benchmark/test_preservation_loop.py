@@ -9,11 +9,11 @@ import pytest
 import torch
 from lightning.pytorch import Trainer
 
-from mirage_gsd.benchmark.instances import make_instances, write_manifest
 from mirage_gsd.benchmark.preservation import DA2K, IllusionDisparity, PreservationCallback, build_benchmark
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings, is_lora_parameter
 from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.scenes.instances import make_instances, write_manifest
 
 from _paths import FIXTURE_ROOT
 

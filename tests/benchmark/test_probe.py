@@ -15,12 +15,12 @@ import torch
 import yaml
 
 import mirage_gsd.benchmark.probe as probe
-from mirage_gsd.benchmark.annotations import load_scene
-from mirage_gsd.benchmark.instances import read_manifest
 from mirage_gsd.benchmark.scoring import instance_views, load_prediction
 from mirage_gsd.benchmark.viz import plot_second_order_space
 from mirage_gsd.cli import main
 from mirage_gsd.inference.checkpoint import checkpoint_network
+from mirage_gsd.scenes.annotations import load_scene
+from mirage_gsd.scenes.instances import read_manifest
 
 from _paths import FIXTURE_ROOT
 

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from mirage_gsd.benchmark.instances import read_manifest, write_manifest
 from mirage_gsd.benchmark.scoring import score_predictions
 from mirage_gsd.cli import main
 from mirage_gsd.metrics.mirage import DCSCCS, dcs_ccs, instance_dcs_ccs
+from mirage_gsd.scenes.instances import read_manifest, write_manifest
 
 torch.set_num_threads(1)
 

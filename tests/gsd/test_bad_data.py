@@ -186,8 +186,8 @@ def test_training_replaces_and_evaluation_drops_an_unreadable_item(capsys):
 
 
 def test_training_replaces_a_bomb_and_names_it(tmp_path):
-    from mirage_gsd.benchmark.views import ViewRenderer
     from mirage_gsd.gsd.data.negatives import NegativesDataset
+    from mirage_gsd.scenes.views import ViewRenderer
 
     from _bad_files import bomb_png
 

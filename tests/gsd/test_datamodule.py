@@ -14,14 +14,14 @@ import pytest
 import torch
 from lightning.fabric.utilities.exceptions import MisconfigurationException
 
-from mirage_gsd.benchmark.annotations import Scene, Surface, load_scene
-from mirage_gsd.benchmark.instances import make_instances, read_manifest, write_manifest
-from mirage_gsd.benchmark.views import ViewRenderer, surface_masks
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.data.datasets import collate_views
 from mirage_gsd.gsd.data.negatives import NegativesDataset
 from mirage_gsd.gsd.data.sampler import InterleavedBatchSampler, ShardSampler
 from mirage_gsd.io import find_images, load_image
+from mirage_gsd.scenes.annotations import Scene, Surface, load_scene
+from mirage_gsd.scenes.instances import make_instances, read_manifest, write_manifest
+from mirage_gsd.scenes.views import ViewRenderer, surface_masks
 
 from _paths import FIXTURE_ROOT
 

@@ -241,7 +241,7 @@ def test_crop_view_matches_the_scoring_sampling():
 
 
 def test_crop_views_cut_from_the_native_render_equal_a_native_render_of_the_crop():
-    from mirage_gsd.benchmark.views import ViewRenderer
+    from mirage_gsd.scenes.views import ViewRenderer
     from mirage_gsd.world.views import crop_view, disparity_view
 
     scene = world.make_scene(SEED, 3, SIZE, nested_share=0.0, two_surface_share=0.0)

@@ -1,7 +1,7 @@
 """Dual-view batches for Grounded Self-Distillation: 3D-Mirage scenes and negatives, 4:1 (DESIGN.md).
 
 Every item is rendered twice from the ORIGINAL pixels, the full view and the crop view, by the
-benchmark's one view rule (:class:`mirage_gsd.benchmark.views.ViewRenderer`).
+benchmark's one view rule (:class:`mirage_gsd.scenes.views.ViewRenderer`).
 
 The batch contract (a dict, see :func:`collate_views`):
 
@@ -43,14 +43,14 @@ from lightning.pytorch import LightningDataModule
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch.utils.data import DataLoader
 
-from mirage_gsd.benchmark.annotations import AnnotationError, Scene, load_scene
-from mirage_gsd.benchmark.instances import DEFAULT_SEED, crop_box_problem, make_instances, read_manifest
-from mirage_gsd.benchmark.views import DEFAULT_DEPTH_PATTERNS, DepthPattern, ViewRenderer, depth_lookup
 from mirage_gsd.gsd.data.datasets import InstanceDataset, SceneCropsDataset, TrainDataset, collate_views
 from mirage_gsd.gsd.data.negatives import NegativesDataset
 from mirage_gsd.gsd.data.paired import DEFAULT_TWIN_PATTERNS, PairedTrainDataset, collate_pairs
 from mirage_gsd.gsd.data.sampler import InterleavedBatchSampler, ResumableLoader, ShardSampler
 from mirage_gsd.gsd.data.skips import SkipLog
+from mirage_gsd.scenes.annotations import AnnotationError, Scene, load_scene
+from mirage_gsd.scenes.instances import DEFAULT_SEED, crop_box_problem, make_instances, read_manifest
+from mirage_gsd.scenes.views import DEFAULT_DEPTH_PATTERNS, DepthPattern, ViewRenderer, depth_lookup
 
 # the benchmark split (and the val hold-out) never follow the training seed
 SPLIT_SEED = DEFAULT_SEED

@@ -10,13 +10,13 @@ from typing import Callable, Sequence
 import torch
 from torch.utils.data import ConcatDataset, Dataset
 
-from mirage_gsd.benchmark.annotations import AnnotationError, Scene
-from mirage_gsd.benchmark.instances import sample_crop_boxes, scene_rng
-from mirage_gsd.benchmark.views import DEPTH_KEYS, IMAGE_KEYS, INSTANCE_KEYS, MASK_KEYS, ViewRenderer, load_depth
 from mirage_gsd.gsd.data.negatives import NegativesDataset
 from mirage_gsd.gsd.data.sampler import SharedEpoch
 from mirage_gsd.gsd.data.skips import drop_unreadable, load_or_mark, load_or_replace
 from mirage_gsd.io import load_image
+from mirage_gsd.scenes.annotations import AnnotationError, Scene
+from mirage_gsd.scenes.instances import sample_crop_boxes, scene_rng
+from mirage_gsd.scenes.views import DEPTH_KEYS, IMAGE_KEYS, INSTANCE_KEYS, MASK_KEYS, ViewRenderer, load_depth
 
 TWIN_KEYS = ("full_twin", "crop_twin")  # val items with data.val_twins: the twin's views
 

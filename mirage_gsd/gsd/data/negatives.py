@@ -27,13 +27,13 @@ from typing import TYPE_CHECKING, Callable, Collection, Sequence
 import numpy as np
 from torch.utils.data import Dataset
 
-from mirage_gsd.benchmark.instances import scene_rng
 from mirage_gsd.gsd.data.sampler import SharedEpoch
 from mirage_gsd.gsd.data.skips import load_or_replace
 from mirage_gsd.io import file_digest, find_images, load_image, load_map
+from mirage_gsd.scenes.instances import scene_rng
 
 if TYPE_CHECKING:
-    from mirage_gsd.benchmark.views import ViewRenderer
+    from mirage_gsd.scenes.views import ViewRenderer
 
 CONTEXT_SIDE_SHARE = (0.4, 0.8)
 NEGATIVE_PREFIX = "neg"

@@ -32,12 +32,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from mirage_gsd.benchmark.instances import scene_rng
-from mirage_gsd.benchmark.views import DepthPattern, mirror_box
 from mirage_gsd.gsd.data.datasets import TrainDataset, collate_views
 from mirage_gsd.gsd.data.skips import load_or_replace
 from mirage_gsd.io import load_image, load_mask
 from mirage_gsd.pixels import pixel_box
+from mirage_gsd.scenes.instances import scene_rng
+from mirage_gsd.scenes.views import DepthPattern, mirror_box
 
 OBJECT_KEYS = ("full_objects", "crop_objects")
 # Mirage World's layout: scenes/<key>.png beside twins/<key>.png and masks/{scenes,twins}/<key>.png

@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mirage_gsd.benchmark.annotations import AnnotationError, load_scene, load_scenes
-from mirage_gsd.benchmark.instances import (
+from mirage_gsd.scenes.annotations import AnnotationError, load_scene, load_scenes
+from mirage_gsd.scenes.instances import (
     coverage,
     make_instances,
     read_manifest,
@@ -19,7 +19,7 @@ from mirage_gsd.benchmark.instances import (
     write_instances,
     write_manifest,
 )
-from mirage_gsd.benchmark.split import split_scenes
+from mirage_gsd.scenes.split import split_scenes
 
 from _paths import FIXTURE_ROOT
 

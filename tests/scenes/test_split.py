@@ -5,7 +5,7 @@ import random
 import numpy as np
 import pytest
 
-from mirage_gsd.benchmark.split import split_counts, split_scenes
+from mirage_gsd.scenes.split import split_counts, split_scenes
 
 
 def release_keys(n=468):

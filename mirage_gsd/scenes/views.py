@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 import torch
 
-from mirage_gsd.benchmark.annotations import Scene
 from mirage_gsd.io import image_tensor, load_map
 from mirage_gsd.pixels import pixel_box, resize_depth, resize_image
+from mirage_gsd.scenes.annotations import Scene
 
 # Mirage World keeps depth/<image folder>/<key>.npy beside its image folders; a flat depth/<key>.npy also works
 DEFAULT_DEPTH_PATTERNS = ("{image_dir}/../depth/{folder}/{stem}.npy", "{image_dir}/../depth/{stem}.npy")

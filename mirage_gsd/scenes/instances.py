@@ -30,8 +30,8 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.ops import polylabel
 
-from mirage_gsd.benchmark.annotations import AnnotationError, Scene, load_scenes
-from mirage_gsd.benchmark.split import split_scenes
+from mirage_gsd.scenes.annotations import AnnotationError, Scene, load_scenes
+from mirage_gsd.scenes.split import split_scenes
 
 DEFAULT_SEED = 1337
 MIN_SIDE_PX = 32

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from mirage_gsd.benchmark.annotations import AnnotationError, NotAScene, load_scene, load_scenes
-from mirage_gsd.benchmark.instances import read_manifest
 from mirage_gsd.io import load_image
+from mirage_gsd.scenes.annotations import AnnotationError, NotAScene, load_scene, load_scenes
+from mirage_gsd.scenes.instances import read_manifest
 
 SQUARE = [(10, 10), (90, 10), (90, 90), (10, 90)]
 INNER = [(30, 30), (60, 30), (60, 60), (30, 60)]
