@@ -47,8 +47,8 @@ def main() -> None:
     from lightning.pytorch import Trainer, seed_everything
     from lightning.pytorch.callbacks import Callback
 
+    from mirage_gsd.callbacks import val_images
     from mirage_gsd.console import install_noise_filters
-    from mirage_gsd.gsd import val_images
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.gsd.module import GSDModule
 

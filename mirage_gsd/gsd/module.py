@@ -381,7 +381,7 @@ class GSDModule(LightningModule):
 
     def validation_step(self, batch: dict, batch_idx: int) -> dict | None:
         """Update the scores; returns ``{who: (full_in_crop, crop)}`` for who in student, teacher:
-        the (B, 1, h, w) predictions as scored, for callbacks (:mod:`mirage_gsd.gsd.val_images`)."""
+        the (B, 1, h, w) predictions as scored, for callbacks (:mod:`mirage_gsd.callbacks.val_images`)."""
         return self._eval_step(batch, "val")
 
     def test_step(self, batch: dict, batch_idx: int) -> dict | None:

@@ -1,4 +1,4 @@
-"""Validation pictures (mirage_gsd/gsd/val_images.py): fixed instances, every n-th validation, never the
+"""Validation pictures (mirage_gsd/callbacks/val_images.py): fixed instances, every n-th validation, never the
 sanity check; PNGs without TensorBoard, image summaries with it; off with --val_images.count=0."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from mirage_gsd.gsd.val_images import (
+from mirage_gsd.callbacks.val_images import (
     PANEL_GAP,
     ValidationImages,
     draw_panels,
@@ -117,7 +117,7 @@ def test_the_tensorboard_branch_sends_each_panel_to_the_board(config, tmp_path, 
     from lightning.pytorch import Trainer
     from lightning.pytorch.loggers import Logger
 
-    from mirage_gsd.gsd import val_images
+    from mirage_gsd.callbacks import val_images
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.gsd.module import GSDModule
 
