@@ -224,7 +224,7 @@ def read_models(path: Path | str) -> list[ModelEntry]:
 #: it (``python -m mirage_gsd probe`` passes :func:`mirage_gsd.inference.checkpoint.checkpoint_network`).
 CheckpointLoader = Callable[["ModelEntry", str], Any]
 #: writes a ``kind: ground_truth`` entry's predictions: ``(records, folder, size, plane, on_saved)``
-#: (Mirage World's reference rows: :func:`mirage_gsd.experiments.world_report.write_truth_predictions`)
+#: (Mirage World's reference rows: :func:`mirage_gsd.callbacks.world_report.write_truth_predictions`)
 TruthWriter = Callable[..., None]
 
 

@@ -152,7 +152,7 @@ def add_probe(sub) -> None:
 def _run_probe(args) -> int:
     threads = set_threads(args.threads)
     from mirage_gsd.benchmark.probe import run_probe
-    from mirage_gsd.experiments.world_report import write_truth_predictions
+    from mirage_gsd.callbacks.world_report import write_truth_predictions
     from mirage_gsd.inference.checkpoint import checkpoint_network
 
     console = _console()

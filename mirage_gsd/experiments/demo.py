@@ -9,7 +9,7 @@
 3. get the world teacher: the shipped weights in ``mirage_gsd/assets/world_teacher`` when they
    were made for this world, else train one (``world-teacher``);
 4. ``fit`` GSD with the quickstart config, then ``test`` the best checkpoint with the ground-truth
-   callback (:class:`mirage_gsd.experiments.world_report.WorldGroundTruth`), printing the DCS/CCS reference
+   callback (:class:`mirage_gsd.callbacks.world_report.WorldGroundTruth`), printing the DCS/CCS reference
    rows (a tilted plane, the ground truth, the ground truth with each ROI's plane, teacher,
    student) and the ground-truth figures with 95% intervals (ROI energies, AbsRel on the twins'
    painted objects beside a no-object oracle, relief recovery, selectivity), and saving a picture.
@@ -85,7 +85,7 @@ def ensure_manifest(world: Path) -> Path:
 
 def ensure_train_twins(world: Path) -> Path:
     """Hard links (or copies) of the twins of non-test scenes: the test twins stay unseen."""
-    from mirage_gsd.experiments.world_report import held_out_scene_keys
+    from mirage_gsd.callbacks.world_report import held_out_scene_keys
 
     folder = world / "train_twins"
     if folder.exists():
@@ -161,7 +161,7 @@ def run_demo(args: DemoOptions) -> int:
     teacher = ensure_teacher(args.world, summary, args.teacher, args.teacher_steps, args.retrain_teacher)
     paths = world_run_args(args.world, manifest, twins, teacher, args.runs)
     world_callback = (
-        "--trainer.callbacks+={'class_path': 'mirage_gsd.experiments.world_report.WorldGroundTruth', "
+        "--trainer.callbacks+={'class_path': 'mirage_gsd.callbacks.world_report.WorldGroundTruth', "
         f"'init_args': {{'world': '{args.world}'}}}}"
     )
     log("fit: Grounded Self-Distillation")

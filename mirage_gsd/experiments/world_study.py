@@ -8,7 +8,7 @@ interrupted study resumes. The study then writes ``OUT/study.md`` and ``OUT/stud
 per variant under reference rows) and ``OUT/paint_vs_twin.png`` (painting energy drop against
 twin energy drop per variant, with the diagonal where a method flattens both alike).
 
-Per variant, :class:`mirage_gsd.experiments.study_report.StudyReport` (a test-loop callback) adds to the
+Per variant, :class:`mirage_gsd.callbacks.study_report.StudyReport` (a test-loop callback) adds to the
 module's DCS/CCS/BG R^2 table the world's ground truth, selectivity with a 95% bootstrap interval
 and the share of DCS on the ROI's border band. Heavy imports wait for the handler (fast ``--help``).
 """
@@ -156,7 +156,7 @@ def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
         fit_path.write_text(json.dumps(fit))
     fit_s = fit["fit_s"]
     test_start = time.perf_counter()
-    report = ("--trainer.callbacks+={'class_path': 'mirage_gsd.experiments.study_report.StudyReport', "
+    report = ("--trainer.callbacks+={'class_path': 'mirage_gsd.callbacks.study_report.StudyReport', "
               f"'init_args': {{'world': '{options.world}', 'out': '{folder}'}}}}")
     # the variant's own arguments again: the checkpoint refuses a test config that differs from its fit
     tested = best_checkpoint(folder)  # the best validation checkpoint, as the demo tests
@@ -229,7 +229,7 @@ COLUMNS = ("variant", "steps", "wall min", "DCS", "DCS chg", "CCS x1e-4", "CCS c
 
 def _feature_gap_cell(result: dict) -> str:
     """The student's and the teacher's relative painting-vs-twin feature gap and the share of the
-    teacher's gap the student keeps (:func:`mirage_gsd.experiments.study_report.feature_gap_rows`)."""
+    teacher's gap the student keeps (:func:`mirage_gsd.callbacks.study_report.feature_gap_rows`)."""
     gap = result.get("feature_gap")
     if not gap:
         return "-"

@@ -8,14 +8,14 @@ import pytest
 import torch
 
 from mirage_gsd import geometry as G
-from mirage_gsd.experiments.demo import ensure_manifest, ensure_train_twins
-from mirage_gsd.experiments.world_report import (
+from mirage_gsd.callbacks.world_report import (
     evaluate_world,
     held_out_scene_keys,
     load_world_test_set,
     roi_energy,
     selectivity,
 )
+from mirage_gsd.experiments.demo import ensure_manifest, ensure_train_twins
 from mirage_gsd.experiments.world_teacher import ssi_loss, train_world_teacher, world_depth_pairs
 from mirage_gsd.world import generate_world
 
@@ -138,7 +138,7 @@ def test_batches(crop_world) -> list[dict]:
 
 
 def test_flat_answer_scores_like_a_plane_and_a_staircase_does_not(test_batches):
-    from mirage_gsd.experiments.world_report import dcs_rows, instance_rows
+    from mirage_gsd.callbacks.world_report import dcs_rows, instance_rows
     from mirage_gsd.metrics.mirage import dcs_ccs
 
     rows, scenes = instance_rows(test_batches, {})
@@ -157,7 +157,7 @@ def test_flat_answer_scores_like_a_plane_and_a_staircase_does_not(test_batches):
 
 
 def test_relief_gain_is_one_for_the_truth_zero_without_objects_and_half_for_half(crop_world):
-    from mirage_gsd.experiments.world_report import figures, reference_predictions, scene_statistics
+    from mirage_gsd.callbacks.world_report import figures, reference_predictions, scene_statistics
 
     data = load_world_test_set(crop_world, size=VIEW)
     report = evaluate_world({}, data, draws=50)
@@ -176,7 +176,7 @@ def test_relief_gain_is_one_for_the_truth_zero_without_objects_and_half_for_half
 
 def test_probe_prints_the_reference_rows(crop_world, tmp_path):
     from mirage_gsd.benchmark.probe import run_probe
-    from mirage_gsd.experiments.world_report import write_truth_predictions
+    from mirage_gsd.callbacks.world_report import write_truth_predictions
 
     models = tmp_path / "models.yaml"
     models.write_text("- {name: truth, kind: ground_truth}\n- {name: truth_plane, kind: ground_truth, args: {plane: true}}\n")
@@ -193,7 +193,7 @@ def test_study_report_scores_the_world_at_the_test_loops_view_size(crop_world, t
     import warnings
     from types import SimpleNamespace
 
-    from mirage_gsd.experiments.study_report import StudyReport
+    from mirage_gsd.callbacks.study_report import StudyReport
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
 
     datamodule = MirageDataModule(root=str(crop_world / "scenes"), manifest=str(ensure_manifest(crop_world)),

@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from mirage_gsd import geometry as G
+from mirage_gsd.callbacks.study_report import border_band_share, dcs_of_top_sums, study_selectivity
+from mirage_gsd.callbacks.world_report import bootstrap
 from mirage_gsd.experiments import world_study as study
-from mirage_gsd.experiments.study_report import border_band_share, dcs_of_top_sums, study_selectivity
-from mirage_gsd.experiments.world_report import bootstrap
 from mirage_gsd.metrics.functional import dcs_ccs, instance_dcs_ccs
 
 H, W = 40, 48
@@ -51,7 +51,7 @@ def test_a_bump_in_the_middle_has_no_band_share_and_a_step_at_the_edge_has_most_
 
 
 def test_band_rows_score_teacher_student_and_ground_truth_like_the_metric():
-    from mirage_gsd.experiments.study_report import StudyReport
+    from mirage_gsd.callbacks.study_report import StudyReport
 
     torch.manual_seed(0)
     roi = _roi(2)
@@ -73,7 +73,7 @@ def test_band_rows_score_teacher_student_and_ground_truth_like_the_metric():
 
 
 def test_the_report_scores_the_test_loops_own_predictions_as_a_second_pass_would():
-    from mirage_gsd.experiments.study_report import StudyReport
+    from mirage_gsd.callbacks.study_report import StudyReport
     from mirage_gsd.gsd.module import GSDModule
 
     torch.manual_seed(0)

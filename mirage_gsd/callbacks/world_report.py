@@ -421,7 +421,7 @@ def test_view_size(trainer) -> tuple[int, int] | None:
 class WorldGroundTruth(Callback):
     """At the end of ``test``, add Mirage World's ground-truth report and the DCS/CCS reference rows.
 
-    Attach in a config: ``trainer.callbacks: [{class_path: mirage_gsd.experiments.world_report.WorldGroundTruth,
+    Attach in a config: ``trainer.callbacks: [{class_path: mirage_gsd.callbacks.world_report.WorldGroundTruth,
     init_args: {world: data/world}}]``. Writes ``mirage_world_test.json`` beside the test table.
     The views are the data module's (``full_size``) so every figure is at the test loop's size.
     """
