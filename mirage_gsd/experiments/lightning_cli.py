@@ -34,6 +34,7 @@ from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities import rank_zero_info
 
+from mirage_gsd.callbacks.predict_writer import PredictionWriter, check_output_folder
 from mirage_gsd.callbacks.val_images import ValidationImages
 from mirage_gsd.console import install_noise_filters, progress_metrics, verbose
 from mirage_gsd.gsd.checkpoint_format import GSD_LOSS_CLASS, loss_for_checkpoint, read_hparams
@@ -41,7 +42,6 @@ from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.losses import GSDLoss
 from mirage_gsd.gsd.module import GSDModule
-from mirage_gsd.inference.predict import PredictionWriter, check_output_folder
 from mirage_gsd.io import (
     check_writable_folder,
     plain_values,

@@ -142,7 +142,7 @@ class MirageDataModule(LightningDataModule):
         self.val_split, self.test_split = val_split, test_split
         self.min_coverage, self.crops_per_scene = min_coverage, crops_per_scene
         self.depth_for = depth_lookup(depth)
-        # predict: any folder of images (mirage_gsd/inference/predict.py), LabelMe files optional
+        # predict: any folder of images (mirage_gsd/callbacks/predict_writer.py), LabelMe files optional
         self.predict_root, self.predict_annotations = predict_root, predict_annotations
         self.train_views = ViewRenderer(full_size, crop_size, hflip=hflip, jitter=jitter)
         self.eval_views = ViewRenderer(full_size, crop_size)

@@ -135,10 +135,10 @@ class PredictionWriter(BasePredictionWriter):
         import matplotlib
 
         if who not in ("student", "teacher"):
-            raise ValueError(f"mirage_gsd/inference/predict.py: who must be 'student' or 'teacher', got {who!r}")
+            raise ValueError(f"mirage_gsd/callbacks/predict_writer.py: who must be 'student' or 'teacher', got {who!r}")
         for name in (colormap, response_colormap):
             if name not in matplotlib.colormaps:
-                raise ValueError(f"mirage_gsd/inference/predict.py: unknown matplotlib colormap {name!r}")
+                raise ValueError(f"mirage_gsd/callbacks/predict_writer.py: unknown matplotlib colormap {name!r}")
         self.out = None if out is None else Path(out)
         self.who, self.colormap, self.response_colormap = who, colormap, response_colormap
         self.prediction_type = "unknown"

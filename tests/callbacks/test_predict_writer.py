@@ -14,12 +14,12 @@ import torch
 import yaml
 from shapely.geometry import Point, Polygon
 
+from mirage_gsd.callbacks.predict_writer import PredictionWriter
 from mirage_gsd.cli import main
 from mirage_gsd.gsd.data.photos import ImageFolderDataset, SizeBatchSampler, photo_loader
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.module import GSDModule
 from mirage_gsd.inference.export import export_checkpoint
-from mirage_gsd.inference.predict import PredictionWriter
 from mirage_gsd.io import load_photo, resolve_images
 
 from _paths import save_trained_checkpoint
