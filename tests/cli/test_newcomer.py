@@ -93,8 +93,8 @@ def test_predict_that_wrote_nothing_fails(folder, tmp_path, capsys):
 def test_world_study_counts_steps_from_the_trainer(tmp_path):
     from lightning.pytorch.callbacks import RichProgressBar
 
+    from mirage_gsd.callbacks.run import QuietProgressBar
     from mirage_gsd.experiments import world_study
-    from mirage_gsd.experiments.lightning_cli import QuietProgressBar
 
     (tmp_path / "checkpoints").mkdir()
     torch.save({"state_dict": {}, "global_step": 2}, tmp_path / "checkpoints" / "final.ckpt")
