@@ -34,6 +34,7 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from mirage_gsd.callbacks.predict_writer import PredictionWriter, check_output_folder
 from mirage_gsd.callbacks.run import BadDataReport, FinalCheckpoint, QuietProgressBar, RunCheckpoint
+from mirage_gsd.callbacks.second_order_plot import SecondOrderPlot
 from mirage_gsd.callbacks.val_images import ValidationImages
 from mirage_gsd.console import install_noise_filters, verbose
 from mirage_gsd.gsd.checkpoint_format import GSD_LOSS_CLASS, loss_for_checkpoint, read_hparams
@@ -393,7 +394,7 @@ def run_lightning_cli(argv: list[str]) -> MirageCLI:
         return MirageCLI(
             GSDModule,
             MirageDataModule,
-            trainer_defaults={"callbacks": [QuietProgressBar(), FinalCheckpoint(), BadDataReport()]},
+            trainer_defaults={"callbacks": [QuietProgressBar(), FinalCheckpoint(), BadDataReport(), SecondOrderPlot()]},
             save_config_kwargs={"overwrite": True},
             parser_kwargs=_parser_kwargs(),
             auto_configure_optimizers=False,

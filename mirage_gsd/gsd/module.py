@@ -152,6 +152,9 @@ class GSDModule(LightningModule):
                 self._metrics[f"{stage}_{who}_bg"] = BackgroundPreservation()
         self._metrics["val_selectivity"] = SelectivityScore()  # fed only by val batches with twins (data.val_twins)
         self.last_results: dict[str, dict] = {}
+        # per-instance (full, crop) top-10% sums and means of the last table, for the second-order-space
+        # plot (mirage_gsd.callbacks.second_order_plot draws it)
+        self.last_points: dict[str, dict[str, list[dict]]] = {}
         self._term_history: dict[str, list[torch.Tensor]] = {}
         self._trajectory_seed: int | None = None
 
@@ -440,7 +443,8 @@ class GSDModule(LightningModule):
         for key, value in table.get("selectivity", {}).items():  # val/selective: a checkpoint monitor (mode min)
             self.log(f"val/{key}" if key == "selective" else f"val/student/{key}", value, sync_dist=distributed)
         self.last_results[stage] = table
-        self._write_table(stage, table, points)
+        self.last_points[stage] = points
+        self._write_table(stage, table)
         return table
 
     def _what_was_scored(self, stage: str) -> dict:
@@ -477,22 +481,17 @@ class GSDModule(LightningModule):
             print_table(table, title=f"3D-Mirage test ({table['student']['n']} instances)",
                         json_path=Path(folder) / "mirage_test.json")
 
-    def _write_table(self, stage: str, table: dict, points: dict | None = None) -> None:
-        """Write ``mirage_<stage>.json`` (and the test plot); call it on every rank."""
+    def _write_table(self, stage: str, table: dict) -> None:
+        """Write ``mirage_<stage>.json``; call it on every rank."""
         # the folder on every rank: trainer.log_dir broadcasts, so it must not be read in rank-zero-only code
         folder = Path(self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir)
-        self._write_table_files(folder, stage, table, points)
+        self._write_table_files(folder, stage, table)
 
     @rank_zero_only
-    def _write_table_files(self, folder: Path, stage: str, table: dict, points: dict | None = None) -> None:
+    def _write_table_files(self, folder: Path, stage: str, table: dict) -> None:
         path = folder / f"mirage_{stage}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(table, indent=1))
-        if points and stage == "test":
-            from mirage_gsd.benchmark.viz import plot_second_order_space  # matplotlib only once a test table is written
-
-            plot_second_order_space({who: points[who] for who in ("teacher", "student")},
-                                    path.with_name(f"mirage_{stage}_second_order.png"))
 
     # --- small checkpoints -------------------------------------------------------------------
 

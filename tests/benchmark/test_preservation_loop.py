@@ -10,6 +10,7 @@ import torch
 from lightning.pytorch import Trainer
 
 from mirage_gsd.benchmark.preservation import DA2K, IllusionDisparity, PreservationCallback, build_benchmark
+from mirage_gsd.callbacks.second_order_plot import SecondOrderPlot
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings, is_lora_parameter
 from mirage_gsd.gsd.module import GSDModule
@@ -68,7 +69,7 @@ def test_one_test_run_reports_mirage_and_preservation(tmp_path, capsys):
                 parameter.normal_(0.0, 0.5)  # LoRA B starts at zero: make the student differ from the teacher
     data = MirageDataModule(manifest=str(manifest), full_size=(42, 56), crop_size=(42, 56), batch_size=4)
     trainer = Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                      enable_model_summary=False, callbacks=[callback])
+                      enable_model_summary=False, callbacks=[callback, SecondOrderPlot()])
     trainer.test(module, datamodule=data)
 
     table = json.loads((tmp_path / "results" / "mirage_test.json").read_text())

@@ -64,6 +64,8 @@ def test_fit_fast_dev_run_then_test_from_its_checkpoint(tiny_setup):
             assert np.isfinite(table[who][key]), (who, key)
     assert set(table["delta_pct"]) >= {"dcs", "ccs"}
     assert table["prediction_size"] == [42, 56]
+    # the CLI attaches the second-order-space plot: it lies beside the table it belongs to
+    assert tables[-1].with_name("mirage_test_second_order.png").stat().st_size > 10_000
 
 
 @pytest.mark.parametrize("ablation", ABLATIONS, ids=[p.stem for p in ABLATIONS])
