@@ -43,9 +43,9 @@ from lightning.pytorch.utilities import rank_zero_only
 
 from mirage_gsd import geometry as G
 from mirage_gsd.io import ImageDecodeError, decode_image, image_tensor, load_image
-from mirage_gsd.metrics.depth import align_least_squares, apply_scale_shift, depth_metrics
 from mirage_gsd.metrics.functional import aggregate_dcs_ccs, instance_dcs_ccs
-from mirage_gsd.metrics.selectivity import roi_energy
+from mirage_gsd.metrics.functional.depth import align_least_squares, apply_scale_shift, depth_metrics
+from mirage_gsd.metrics.functional.selectivity import roi_energy
 from mirage_gsd.scenes.annotations import load_scene
 from mirage_gsd.scenes.split import split_scenes
 from mirage_gsd.world.views import crop_view, disparity_view

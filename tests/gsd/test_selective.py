@@ -186,7 +186,7 @@ def test_the_selectivity_monitor_picks_the_selective_checkpoint(tmp_path):
     import lightning.pytorch as pl
     from lightning.pytorch.callbacks import ModelCheckpoint
 
-    from mirage_gsd.metrics.selectivity import roi_energy
+    from mirage_gsd.metrics.functional.selectivity import roi_energy
 
     gx, gy = G.pixel_coords(H, W, dtype=torch.float64)
     plane = (0.8 * gx - 0.5 * gy + 2.0).view(1, 1, H, W).expand(3, 1, H, W)

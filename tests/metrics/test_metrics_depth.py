@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from mirage_gsd.metrics.depth import (
-    DepthMetrics,
+from mirage_gsd.metrics.depth import DepthMetrics
+from mirage_gsd.metrics.functional.depth import (
     align_least_squares,
     align_least_squares_disparity,
     align_median_mad,
