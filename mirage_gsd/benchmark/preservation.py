@@ -24,8 +24,9 @@ Layouts (as published, as far as known; every assumption is written in the class
 * :class:`DepthFolder`: ``rgb/<name>.png|jpg`` + ``depth/<name>.png|npy`` (NYUv2 / KITTI style).
 * :class:`IllusionDisparity`: ``images/``, ``disparity/``, ``masks/`` (the 3DVI protocol).
 
-In the Lightning test loop, :class:`PreservationCallback` runs the student and the teacher of a
-:class:`mirage_gsd.gsd.module.GSDModule` on benchmarks built from specs by :func:`build_benchmark`
+In the Lightning test loop, :class:`mirage_gsd.callbacks.preservation.PreservationCallback` runs the
+student and the teacher of a :class:`mirage_gsd.gsd.module.GSDModule` on benchmarks built from specs
+by :func:`build_benchmark`
 (``{name: da2k, root: /data/DA-2K}``) and adds them to the test table, so one ``test`` reports
 the 3D-Mirage scores and what the taming cost elsewhere.
 """
@@ -39,15 +40,13 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-import torch.nn.functional as F
-from lightning.pytorch.callbacks import Callback
 from torch import Tensor
-from torch.utils.data import DataLoader, Dataset, Subset
+from torch.utils.data import DataLoader, Dataset
 from torchmetrics import Metric
-from torchmetrics.utilities import dim_zero_cat
 
 from mirage_gsd.io import IMAGE_SUFFIXES, image_tensor, load_image, load_map, load_mask
-from mirage_gsd.metrics.depth import DepthMetrics
+from mirage_gsd.metrics.functional.preservation import OUTPUTS, check_output, ordinal_correct
+from mirage_gsd.metrics.preservation import GroundTruthMetric, OrdinalPairMetric
 
 __all__ = [
     "BENCHMARKS",
@@ -55,18 +54,17 @@ __all__ = [
     "DIW",
     "DepthFolder",
     "EVAL_CROPS",
+    "OUTPUTS",
     "GroundTruthMetric",
     "IllusionDisparity",
     "OrdinalPairMetric",
     "PreservationBenchmark",
-    "PreservationCallback",
     "build_benchmark",
     "ordinal_correct",
 ]
 
 PathLike = str | os.PathLike
 DISPARITY_SUFFIXES = (".npy", ".pfm", ".png", ".tif", ".tiff")
-OUTPUTS = ("disparity", "depth")
 
 # Evaluation crops as fractions (top, bottom, left, right) of the ground truth's height / width.
 EVAL_CROPS = {
@@ -77,27 +75,8 @@ EVAL_CROPS = {
 
 
 # --------------------------------------------------------------------------- shared helpers
-def _check_output(output: str) -> None:
-    if output not in OUTPUTS:
-        raise ValueError(f"output must be one of {OUTPUTS}, got {output!r}")
-
-
 def _image_tensor(path: Path) -> Tensor:
     return image_tensor(load_image(path))
-
-
-def _prediction_map(prediction: Tensor, size: tuple[int, int], device: torch.device) -> Tensor:
-    """A raw prediction ``(B, 1, h, w)`` or ``(B, h, w)`` as float ``(B, 1, H, W)`` at ``size``."""
-    if not isinstance(prediction, Tensor):
-        raise TypeError(f"a prediction must be a Tensor, got {type(prediction).__name__}")
-    if prediction.ndim == 3:
-        prediction = prediction.unsqueeze(1)
-    if prediction.ndim != 4 or prediction.shape[1] != 1:
-        raise ValueError(f"a prediction must be (B, 1, h, w) or (B, h, w), got {tuple(prediction.shape)}")
-    prediction = prediction.detach().to(device=device, dtype=torch.float32)
-    if tuple(prediction.shape[-2:]) != tuple(size):
-        prediction = F.interpolate(prediction, size=tuple(size), mode="bilinear", align_corners=False)
-    return prediction
 
 
 def _find_with_stem(folder: Path, stem: str, suffixes: tuple[str, ...]) -> Path | None:
@@ -127,97 +106,6 @@ def _check_same_size(image: Tensor, other: np.ndarray, image_path: Path, other_p
             f"{other_path}: size {other.shape[0]}x{other.shape[1]} differs from its image "
             f"{image_path} ({image.shape[-2]}x{image.shape[-1]})"
         )
-
-
-# --------------------------------------------------------------------------- ordinal pairs
-def ordinal_correct(pred: Tensor, closer: Tensor, further: Tensor, output: str = "disparity") -> Tensor:
-    """Whether ``pred`` orders each point pair like the annotation.
-
-    Args:
-        pred: ``(B, 1, H, W)`` prediction at the annotation's pixel grid.
-        closer, further: ``(B, P, 2)`` integer ``(row, col)`` of the closer / further point.
-        output: ``"disparity"`` (correct when ``pred[closer] > pred[further]``) or ``"depth"``
-            (correct when ``pred[closer] < pred[further]``).
-
-    Returns:
-        ``(B, P)`` bool. A predicted tie is never correct (as in DIW's evaluator, which tests
-        ``(z_A - z_B) * truth > 0``).
-    """
-    _check_output(output)
-    if pred.ndim != 4 or pred.shape[1] != 1:
-        raise ValueError(f"pred must have shape (B, 1, H, W), got {tuple(pred.shape)}")
-    for name, points in (("closer", closer), ("further", further)):
-        if points.ndim != 3 or points.shape[0] != pred.shape[0] or points.shape[2] != 2:
-            raise ValueError(f"{name} must have shape (B, P, 2), got {tuple(points.shape)}")
-    height, width = pred.shape[-2:]
-    flat = pred.flatten(1)
-
-    def sample(points: Tensor) -> Tensor:
-        rows, cols = points[..., 0].long(), points[..., 1].long()
-        if (rows < 0).any() or (rows >= height).any() or (cols < 0).any() or (cols >= width).any():
-            raise ValueError(f"a point lies outside the {height}x{width} prediction")
-        return flat.gather(1, rows * width + cols)
-
-    closer_value, further_value = sample(closer.to(pred.device)), sample(further.to(pred.device))
-    return closer_value > further_value if output == "disparity" else closer_value < further_value
-
-
-class OrdinalPairMetric(Metric):
-    """Pairwise ordinal agreement, accumulated per pair (``dist_reduce_fx="cat"``).
-
-    ``update(prediction, batch)`` reads ``batch["image"]`` (for the grid), ``batch["closer"]``
-    and ``batch["further"]`` (``(B, P, 2)`` row/col). ``compute()`` returns
-    ``{"accuracy": percent correct}`` (DA-2K) or ``{"whdr": share of disagreeing pairs}``
-    (DIW; every pair has weight 1, so WHDR is the plain disagreement rate in [0, 1]).
-    """
-
-    full_state_update = False
-    higher_is_better = None  # accuracy goes up, WHDR down: set by ``report``, not by the class
-
-    def __init__(self, output: str = "disparity", report: str = "accuracy", **kwargs) -> None:
-        super().__init__(**kwargs)
-        _check_output(output)
-        if report not in ("accuracy", "whdr"):
-            raise ValueError(f"report must be 'accuracy' or 'whdr', got {report!r}")
-        self.output = output
-        self.report = report
-        self.add_state("correct", default=[], dist_reduce_fx="cat")
-
-    def update(self, prediction: Tensor, batch: dict[str, Any]) -> None:
-        image = batch["image"]
-        pred = _prediction_map(prediction, tuple(image.shape[-2:]), image.device)
-        correct = ordinal_correct(pred, batch["closer"], batch["further"], self.output)
-        self.correct.append(correct.flatten().float())
-
-    def compute(self) -> dict[str, Tensor]:
-        agreement = dim_zero_cat(self.correct).mean()
-        if self.report == "accuracy":
-            return {"accuracy": agreement * 100.0}
-        return {"whdr": 1.0 - agreement}
-
-
-# --------------------------------------------------------------------------- ground-truth maps
-class GroundTruthMetric(DepthMetrics):
-    """:class:`DepthMetrics` fed from a benchmark batch: ``update(prediction, batch)``.
-
-    Reads ``batch[target_key]`` and ``batch["valid"]`` (``(B, 1, H, W)``), and
-    ``batch[roi_key]`` when a ``roi_key`` is given. ``depth_to_disparity`` turns a depth
-    prediction into ``1 / max(depth, 1e-6)`` first (for disparity ground truth).
-    """
-
-    def __init__(self, target_key: str, roi_key: str | None = None, depth_to_disparity: bool = False, **kwargs) -> None:
-        super().__init__(with_roi=roi_key is not None, **kwargs)
-        self.target_key = target_key
-        self.roi_key = roi_key
-        self.depth_to_disparity = depth_to_disparity
-
-    def update(self, prediction: Tensor, batch: dict[str, Any]) -> None:  # type: ignore[override]
-        target = batch[self.target_key]
-        pred = _prediction_map(prediction, tuple(target.shape[-2:]), target.device)
-        if self.depth_to_disparity:
-            pred = 1.0 / pred.clamp_min(1e-6)
-        roi = batch[self.roi_key] if self.roi_key else None
-        self._accumulate(self._measure(pred, target, batch["valid"], roi, None))
 
 
 # --------------------------------------------------------------------------- base
@@ -507,7 +395,7 @@ class DepthFolder(PreservationBenchmark):
         }
 
     def metric(self, output: str = "disparity", alignment: str | None = None, **kwargs) -> GroundTruthMetric:
-        _check_output(output)
+        check_output(output)
         alignment = alignment or ("lsq_disparity" if output == "disparity" else "lsq")
         return GroundTruthMetric(
             target_key="depth", protocol="depth", alignment=alignment, depth_range=(self.min_depth, self.max_depth), **kwargs
@@ -573,7 +461,7 @@ class IllusionDisparity(PreservationBenchmark):
         }
 
     def metric(self, output: str = "disparity", alignment: str = "median_mad", **kwargs) -> GroundTruthMetric:
-        _check_output(output)
+        check_output(output)
         return GroundTruthMetric(
             target_key="disparity",
             roi_key="illusion",
@@ -602,7 +490,8 @@ def build_benchmark(spec: dict[str, Any]) -> PreservationBenchmark:
 
     ``name`` is a key of :data:`BENCHMARKS`; ``root`` is the benchmark's folder (DIW: its CSV);
     other keys go to the reader (``depth_scale``, ``eval_crop``, ``image_root``, ...), except the
-    run keys ``label``, ``limit`` and ``metric`` that :class:`PreservationCallback` reads.
+    run keys ``label``, ``limit`` and ``metric`` that
+    :class:`~mirage_gsd.callbacks.preservation.PreservationCallback` reads.
     """
     if not isinstance(spec, dict):
         raise ValueError(f"a preservation benchmark spec must be a mapping {{name, root, ...}}, got {spec!r}")
@@ -616,68 +505,6 @@ def build_benchmark(spec: dict[str, Any]) -> PreservationBenchmark:
         return BENCHMARKS[name](spec["root"], **options)
     except TypeError as error:
         raise ValueError(f"{spec['root']}: preservation benchmark {name!r} does not take {sorted(options)} ({error})") from None
-
-
-class PreservationCallback(Callback):
-    """Score the student and the teacher on preservation benchmarks when the test loop ends.
-
-    Args:
-        benchmarks: specs for :func:`build_benchmark`, each optionally with ``label`` (the
-            table's name, default ``name``), ``limit`` (first N items) and ``metric`` (keyword
-            arguments of the benchmark's metric, e.g. ``{alignment: none}``).
-
-    The benchmarks are read when the callback is built, so a wrong folder fails before a run.
-    At ``on_test_end`` each one runs through ``pl_module.student`` and ``pl_module.teacher``
-    (items sharded over ranks, the metrics sync), the results go to :attr:`results` and into
-    ``pl_module.last_results["test"]["preservation"]``, which the module's table writer saves
-    again to ``mirage_test.json``, and a table is printed:
-    ``{label: {"teacher": {...}, "student": {...}, "delta_pct": {...}, "n": items}}``.
-    """
-
-    def __init__(self, benchmarks: list[dict[str, Any]]) -> None:
-        super().__init__()
-        self.specs = [dict(spec) for spec in benchmarks]
-        self.benchmarks = [build_benchmark(spec) for spec in self.specs]
-        self.labels = [str(spec.get("label") or spec["name"]) for spec in self.specs]
-        if len(set(self.labels)) != len(self.labels):
-            raise ValueError(f"preservation benchmark labels must differ, got {self.labels}; set 'label'")
-        self.results: dict[str, dict] = {}
-
-    def _evaluate(self, trainer, pl_module, benchmark: PreservationBenchmark, spec: dict) -> dict:
-        from mirage_gsd.console import relative_change
-
-        nets = {"teacher": pl_module.teacher, "student": pl_module.student}
-        output = getattr(pl_module.student, "output", "disparity")
-        limit = spec.get("limit")
-        count = len(benchmark) if limit is None else min(int(limit), len(benchmark))
-        shard = Subset(benchmark, range(trainer.global_rank, count, trainer.world_size))
-        metrics = {who: benchmark.metric(output=output, **dict(spec.get("metric") or {})).to(pl_module.device) for who in nets}
-        with torch.no_grad():
-            for batch in DataLoader(shard, batch_size=1, shuffle=False):
-                batch = {k: v.to(pl_module.device) if isinstance(v, Tensor) else v for k, v in batch.items()}
-                for who, net in nets.items():
-                    metrics[who].update(net(batch["image"]), batch)
-        values = {who: {key: float(value) for key, value in metric.compute().items()} for who, metric in metrics.items()}
-        delta = {key: relative_change(values["student"][key], values["teacher"][key]) for key in values["student"]}
-        return {**values, "delta_pct": delta, "n": count}
-
-    def on_test_end(self, trainer, pl_module) -> None:
-        self.results = {
-            label: self._evaluate(trainer, pl_module, benchmark, spec)
-            for label, benchmark, spec in zip(self.labels, self.benchmarks, self.specs)
-        }
-        table = getattr(pl_module, "last_results", {}).get("test")
-        if table is not None and hasattr(pl_module, "_write_table"):
-            table["preservation"] = self.results
-            pl_module._write_table("test", table)
-        flat = {
-            f"test/preservation/{label}/{who}/{key}": value
-            for label, result in self.results.items() for who in ("teacher", "student") for key, value in result[who].items()
-        }
-        for logger in trainer.loggers:
-            logger.log_metrics(flat, step=trainer.global_step)
-        if trainer.is_global_zero:
-            print_preservation(self.results)
 
 
 def print_preservation(results: dict[str, dict]) -> None:
@@ -696,3 +523,16 @@ def print_preservation(results: dict[str, dict]) -> None:
             view.add_row(f"{label} ({result['n']})", key, f"{result['teacher'][key]:.4g}", f"{result['student'][key]:.4g}",
                          f"{delta:+.1f}" if delta == delta else "nan")
     Console().print(view)
+
+
+def __getattr__(name: str):
+    # the callback's old address, kept for configs that name it (class_path): an alias, with a warning
+    if name == "PreservationCallback":
+        import warnings
+
+        from mirage_gsd.callbacks.preservation import PreservationCallback
+
+        warnings.warn("mirage_gsd.benchmark.preservation.PreservationCallback moved to "
+                      "mirage_gsd.callbacks.preservation.PreservationCallback", DeprecationWarning, stacklevel=2)
+        return PreservationCallback
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

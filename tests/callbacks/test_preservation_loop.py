@@ -9,7 +9,8 @@ import pytest
 import torch
 from lightning.pytorch import Trainer
 
-from mirage_gsd.benchmark.preservation import DA2K, IllusionDisparity, PreservationCallback, build_benchmark
+from mirage_gsd.benchmark.preservation import DA2K, IllusionDisparity, build_benchmark
+from mirage_gsd.callbacks.preservation import PreservationCallback
 from mirage_gsd.callbacks.second_order_plot import SecondOrderPlot
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings, is_lora_parameter
@@ -107,3 +108,13 @@ def test_build_benchmark_specs(tmp_path):
         build_benchmark({"name": "da2k", "root": str(tmp_path / "d"), "depth_scale": 2})
     with pytest.raises(ValueError, match="labels must differ"):
         PreservationCallback([{"name": "da2k", "root": str(tmp_path / "d")}] * 2)
+
+
+def test_the_old_address_of_the_callback_is_an_alias_that_warns():
+    import mirage_gsd.benchmark.preservation as readers
+
+    with pytest.warns(DeprecationWarning, match="mirage_gsd.callbacks.preservation.PreservationCallback"):
+        alias = readers.PreservationCallback
+    assert alias is PreservationCallback
+    with pytest.raises(AttributeError, match="no attribute 'NoSuchName'"):
+        readers.NoSuchName
