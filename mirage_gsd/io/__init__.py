@@ -1,0 +1,110 @@
+"""File readers shared by the data sets and benchmarks, one module per kind of file:
+
+- :mod:`~mirage_gsd.io.images`: the one guarded image decoder (:func:`decode_image`, the pixel
+  budget), :func:`load_image` (float32 RGB in [0, 1]) and the one image-to-tensor conversion;
+- :mod:`~mirage_gsd.io.maps`: scalar maps (depth, disparity) and binary masks;
+- :mod:`~mirage_gsd.io.photos`: finding photos and reading them upright (EXIF orientation);
+- :mod:`~mirage_gsd.io.checkpoints`: reading a checkpoint without running its code;
+- :mod:`~mirage_gsd.io.files`: a file's digest, a writable output folder.
+
+Every public name is re-exported here, so ``from mirage_gsd.io import load_image`` reads as it
+always did. Every failure is a ``ValueError`` whose message starts with the offending path.
+"""
+
+from mirage_gsd.io.checkpoints import (
+    CHECKPOINT_MAX_DEPTH,
+    CHECKPOINT_MAX_ELEMENTS,
+    TRUST_ENV,
+    TRUST_FLAG,
+    TRUST_NO,
+    TRUST_YES,
+    UnsafeCheckpoint,
+    check_structure,
+    plain_values,
+    read_checkpoint,
+    refused_type,
+    trust_checkpoints,
+    unsafe_checkpoint,
+)
+from mirage_gsd.io.files import (
+    check_writable_folder,
+    file_digest,
+)
+from mirage_gsd.io.images import (
+    DEFAULT_PIXEL_BUDGET,
+    EXIF_ORIENTATION,
+    FILE_SLACK_BYTES,
+    MAX_BYTES_PER_PIXEL,
+    PIXEL_BUDGET_ENV,
+    PIXEL_BUDGET_FLAG,
+    ImageDecodeError,
+    ImageHeader,
+    PathLike,
+    check_complete,
+    decode_image,
+    image_header,
+    image_tensor,
+    load_image,
+    pixel_budget,
+)
+from mirage_gsd.io.maps import (
+    load_map,
+    load_mask,
+)
+from mirage_gsd.io.photos import (
+    ANNOTATION_FOLDER_WORDS,
+    ANNOTATION_FOLDERS,
+    ANNOTATION_STEM_SUFFIXES,
+    IMAGE_SUFFIXES,
+    exif_orientation,
+    find_images,
+    load_photo,
+    orient,
+    photo_size,
+    resolve_images,
+)
+
+__all__ = [
+    "ANNOTATION_FOLDERS",
+    "ANNOTATION_FOLDER_WORDS",
+    "ANNOTATION_STEM_SUFFIXES",
+    "CHECKPOINT_MAX_DEPTH",
+    "CHECKPOINT_MAX_ELEMENTS",
+    "DEFAULT_PIXEL_BUDGET",
+    "EXIF_ORIENTATION",
+    "FILE_SLACK_BYTES",
+    "IMAGE_SUFFIXES",
+    "ImageDecodeError",
+    "ImageHeader",
+    "MAX_BYTES_PER_PIXEL",
+    "PIXEL_BUDGET_ENV",
+    "PIXEL_BUDGET_FLAG",
+    "PathLike",
+    "TRUST_ENV",
+    "TRUST_FLAG",
+    "TRUST_NO",
+    "TRUST_YES",
+    "UnsafeCheckpoint",
+    "check_complete",
+    "check_structure",
+    "check_writable_folder",
+    "decode_image",
+    "exif_orientation",
+    "file_digest",
+    "find_images",
+    "image_header",
+    "image_tensor",
+    "load_image",
+    "load_map",
+    "load_mask",
+    "load_photo",
+    "orient",
+    "photo_size",
+    "pixel_budget",
+    "plain_values",
+    "read_checkpoint",
+    "refused_type",
+    "resolve_images",
+    "trust_checkpoints",
+    "unsafe_checkpoint",
+]
