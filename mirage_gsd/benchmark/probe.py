@@ -44,8 +44,10 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from mirage_gsd.scenes.protocol import PAPER_VIEW_SIZE
+
 PROBE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs")
-DEFAULT_SIZE = (480, 640)  # (H, W): the datamodule's processing size
+DEFAULT_SIZE = PAPER_VIEW_SIZE  # (H, W): the datamodule's processing size
 DEFAULT_EXPORT_BACKBONE = "dpt_dinov2"
 CACHE_META = "probe.json"
 #: optional reported scores an entry may carry (YAML key -> score key); CCS is given x1e-4, as printed

@@ -47,6 +47,7 @@ from mirage_gsd.metrics.functional import aggregate_dcs_ccs, instance_dcs_ccs
 from mirage_gsd.metrics.functional.depth import align_least_squares, apply_scale_shift, depth_metrics
 from mirage_gsd.metrics.functional.selectivity import roi_energy
 from mirage_gsd.scenes.annotations import load_scene
+from mirage_gsd.scenes.protocol import DEFAULT_SEED
 from mirage_gsd.scenes.split import split_scenes
 from mirage_gsd.world.views import crop_view, disparity_view
 
@@ -60,7 +61,7 @@ OFF_STRUCTURE_PX = 2  # alignment pixels keep this far from real structure (view
 BOOTSTRAP_DRAWS = 1000
 
 
-def held_out_scene_keys(world: Path, split_seed: int = 1337) -> list[str]:
+def held_out_scene_keys(world: Path, split_seed: int = DEFAULT_SEED) -> list[str]:
     keys = sorted(p.stem for p in (Path(world) / "scenes").glob("*.json"))
     splits = split_scenes(keys, seed=split_seed)
     return [k for k in keys if splits[k] == "test"]

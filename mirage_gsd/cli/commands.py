@@ -14,11 +14,12 @@ import os
 import sys
 from pathlib import Path
 
+from mirage_gsd.scenes.protocol import DEFAULT_SEED, MIN_COVERAGE, PAPER_VIEW_SIZE
 from mirage_gsd.threads import add_threads_argument, set_threads
 
 #: the demo's and the study's world: native renders twice the quickstart's 96x128 views
 WORLD_SIZE = (192, 256)
-DEFAULT_PROBE_SIZE = (480, 640)
+DEFAULT_PROBE_SIZE = PAPER_VIEW_SIZE
 DEFAULT_EXPORT_PROBE_SIZE = (64, 96)
 
 
@@ -51,9 +52,10 @@ def add_instances(sub) -> None:
     )
     p.add_argument("--root", required=True, type=Path, help="folder of <name>.json + <name>.jpg|png")
     p.add_argument("--out", type=Path, default=None, help="manifest path (default: ROOT/instances.jsonl)")
-    p.add_argument("--seed", type=int, default=1337, help="split and crop seed (1337 = released protocol)")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                   help=f"split and crop seed ({DEFAULT_SEED} = released protocol)")
     p.add_argument("--crops", type=int, default=4, help="crops per scene")
-    p.add_argument("--min-coverage", type=float, default=0.4, help="minimum ROI share of each crop's area")
+    p.add_argument("--min-coverage", type=float, default=MIN_COVERAGE, help="minimum ROI share of each crop's area")
     p.add_argument("--test-share", type=float, default=0.10, help="share of scenes in the test split")
     p.add_argument("--val-share", type=float, default=0.0, help="share of scenes in the val split (after test)")
     p.set_defaults(handler=_run_instances)

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 
 from mirage_gsd.io import image_tensor, load_image
 from mirage_gsd.registry import create_backbone
+from mirage_gsd.scenes.protocol import DEFAULT_SEED
 from mirage_gsd.scenes.split import split_scenes
 from mirage_gsd.threads import aten_convolutions
 from mirage_gsd.world.views import crop_view, disparity
@@ -55,7 +56,7 @@ DEFAULT_VIEW_SIZE = (96, 128)
 DEFAULT_INPUT_SIZE = 196  # 96x128 views -> 140x196 (10x14 tokens): 7x9 tokens were too coarse for the objects
 
 
-def world_depth_pairs(world: Path, split_seed: int = 1337) -> tuple[list[tuple[Path, Path]], list[str]]:
+def world_depth_pairs(world: Path, split_seed: int = DEFAULT_SEED) -> tuple[list[tuple[Path, Path]], list[str]]:
     """Real-object training pairs (image, depth): every negative, and the twins of non-test scenes.
 
     Returns the pairs and the held-out test scene keys (their twins are never trained on).

@@ -31,9 +31,9 @@ from shapely.geometry import Polygon
 from shapely.ops import polylabel
 
 from mirage_gsd.scenes.annotations import AnnotationError, Scene, load_scenes
+from mirage_gsd.scenes.protocol import DEFAULT_SEED, MIN_COVERAGE
 from mirage_gsd.scenes.split import split_scenes
 
-DEFAULT_SEED = 1337
 MIN_SIDE_PX = 32
 CONTEXT_SIDE_SHARE = (0.35, 0.85)
 CANDIDATE_BATCH = 256
@@ -152,7 +152,7 @@ def sample_crop_boxes(
     scene: Scene,
     n: int = 4,
     rng: np.random.Generator | None = None,
-    min_coverage: float = 0.4,
+    min_coverage: float = MIN_COVERAGE,
     side_share: tuple[float, float] = CONTEXT_SIDE_SHARE,
     min_side: int = MIN_SIDE_PX,
     tries: int = 1024,
@@ -160,7 +160,7 @@ def sample_crop_boxes(
     """``n`` distinct crop boxes ``[x1, y1, x2, y2]`` inside the image, each with ROI coverage >= ``min_coverage``.
 
     Sides are at least ``min_side`` px (or the image side if smaller) and at most ``side_share[1]``
-    of the image side. ``rng`` defaults to ``scene_rng(1337, scene.key)``. If fewer than ``n``
+    of the image side. ``rng`` defaults to ``scene_rng(DEFAULT_SEED, scene.key)``. If fewer than ``n``
     distinct boxes exist, the found ones repeat; if none exists, raises :class:`AnnotationError`.
     """
     if n < 1:
@@ -235,7 +235,7 @@ def make_instances(
     root: Path | str,
     seed: int = DEFAULT_SEED,
     crops: int = 4,
-    min_coverage: float = 0.4,
+    min_coverage: float = MIN_COVERAGE,
     test_share: float = 0.10,
     val_share: float = 0.0,
     on_error: Callable[[AnnotationError], None] | None = None,
@@ -363,7 +363,7 @@ def read_manifest(path: Path | str) -> list[dict]:
 
 
 def write_instances(root: Path | str, out: Path | str | None = None, *, seed: int = DEFAULT_SEED, crops: int = 4,
-                    min_coverage: float = 0.4, test_share: float = 0.10, val_share: float = 0.0) -> int:
+                    min_coverage: float = MIN_COVERAGE, test_share: float = 0.10, val_share: float = 0.0) -> int:
     """The ``instances`` command: write ``out`` (default ``ROOT/instances.jsonl``) and print a
     one-line summary; returns 1 if nothing is valid."""
     from rich.console import Console

@@ -13,6 +13,8 @@ from typing import Sequence
 
 import numpy as np
 
+from mirage_gsd.scenes.protocol import DEFAULT_SEED
+
 SPLITS = ("train", "val", "test")
 
 
@@ -29,7 +31,7 @@ def split_counts(n: int, test_share: float = 0.10, val_share: float = 0.0) -> tu
 
 
 def split_scenes(
-    keys: Sequence[str], seed: int = 1337, test_share: float = 0.10, val_share: float = 0.0
+    keys: Sequence[str], seed: int = DEFAULT_SEED, test_share: float = 0.10, val_share: float = 0.0
 ) -> dict[str, str]:
     """Map every scene key to ``"train"``, ``"val"`` or ``"test"``; the input order does not matter."""
     ordered = sorted(keys)

@@ -24,6 +24,7 @@ import torch
 from mirage_gsd.io import image_tensor, load_map
 from mirage_gsd.pixels import pixel_box, resize_depth, resize_image
 from mirage_gsd.scenes.annotations import Scene
+from mirage_gsd.scenes.protocol import PAPER_VIEW_SIZE
 
 # Mirage World keeps depth/<image folder>/<key>.npy beside its image folders; a flat depth/<key>.npy also works
 DEFAULT_DEPTH_PATTERNS = ("{image_dir}/../depth/{folder}/{stem}.npy", "{image_dir}/../depth/{stem}.npy")
@@ -130,8 +131,8 @@ class ViewRenderer:
     A flip mirrors every rendered array and the crop box (``[W0 - x2, y1, W0 - x1, y2]``).
     """
 
-    full_size: tuple[int, int] = (480, 640)
-    crop_size: tuple[int, int] = (480, 640)
+    full_size: tuple[int, int] = PAPER_VIEW_SIZE
+    crop_size: tuple[int, int] = PAPER_VIEW_SIZE
     hflip: float = 0.0
     jitter: float = 0.0
 

@@ -49,7 +49,8 @@ from mirage_gsd.gsd.data.paired import DEFAULT_TWIN_PATTERNS, PairedTrainDataset
 from mirage_gsd.gsd.data.sampler import InterleavedBatchSampler, ResumableLoader, ShardSampler
 from mirage_gsd.gsd.data.skips import SkipLog
 from mirage_gsd.scenes.annotations import AnnotationError, Scene, load_scene
-from mirage_gsd.scenes.instances import DEFAULT_SEED, crop_box_problem, make_instances, read_manifest
+from mirage_gsd.scenes.instances import crop_box_problem, make_instances, read_manifest
+from mirage_gsd.scenes.protocol import DEFAULT_SEED, MIN_COVERAGE, PAPER_VIEW_SIZE
 from mirage_gsd.scenes.views import DEFAULT_DEPTH_PATTERNS, DepthPattern, ViewRenderer, depth_lookup
 
 # the benchmark split (and the val hold-out) never follow the training seed
@@ -104,15 +105,15 @@ class MirageDataModule(LightningDataModule):
         negatives: list[str] | None = None,
         batch_size: int = 8,
         num_workers: int = 0,
-        full_size: tuple[int, int] = (480, 640),
-        crop_size: tuple[int, int] = (480, 640),
+        full_size: tuple[int, int] = PAPER_VIEW_SIZE,
+        crop_size: tuple[int, int] = PAPER_VIEW_SIZE,
         negative_ratio: int = 4,
         hflip: float = 0.5,
         jitter: float = 0.05,
-        seed: int = 1337,
+        seed: int = DEFAULT_SEED,
         val_split: str = "val",
         test_split: str = "test",
-        min_coverage: float = 0.4,
+        min_coverage: float = MIN_COVERAGE,
         crops_per_scene: int = 4,
         depth: str | Sequence[str] | Callable[[Path], Path | None] | None = DEFAULT_DEPTH_PATTERNS,
         predict_root: str | None = None,

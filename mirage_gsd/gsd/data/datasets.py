@@ -16,6 +16,7 @@ from mirage_gsd.gsd.data.skips import drop_unreadable, load_or_mark, load_or_rep
 from mirage_gsd.io import load_image
 from mirage_gsd.scenes.annotations import AnnotationError, Scene
 from mirage_gsd.scenes.instances import sample_crop_boxes, scene_rng
+from mirage_gsd.scenes.protocol import DEFAULT_SEED, MIN_COVERAGE
 from mirage_gsd.scenes.views import DEPTH_KEYS, IMAGE_KEYS, INSTANCE_KEYS, MASK_KEYS, ViewRenderer, load_depth
 
 TWIN_KEYS = ("full_twin", "crop_twin")  # val items with data.val_twins: the twin's views
@@ -70,8 +71,8 @@ class SceneCropsDataset(Dataset):
         scenes: Sequence[Scene],
         views: ViewRenderer,
         crops_per_scene: int = 4,
-        seed: int = 1337,
-        min_coverage: float = 0.4,
+        seed: int = DEFAULT_SEED,
+        min_coverage: float = MIN_COVERAGE,
         fallback_boxes: dict[str, list[list[float]]] | None = None,
         augment: bool = True,
         depth_for: Callable[[Path], Path | None] | None = None,

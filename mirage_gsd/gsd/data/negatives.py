@@ -31,6 +31,7 @@ from mirage_gsd.gsd.data.sampler import SharedEpoch
 from mirage_gsd.gsd.data.skips import load_or_replace
 from mirage_gsd.io import file_digest, find_images, load_image, load_map
 from mirage_gsd.scenes.instances import scene_rng
+from mirage_gsd.scenes.protocol import DEFAULT_SEED
 
 if TYPE_CHECKING:
     from mirage_gsd.scenes.views import ViewRenderer
@@ -61,7 +62,7 @@ class NegativesDataset(Dataset):
         self,
         roots: Sequence[Path | str],
         views: "ViewRenderer",
-        seed: int = 1337,
+        seed: int = DEFAULT_SEED,
         augment: bool = True,
         side_share: tuple[float, float] = CONTEXT_SIDE_SHARE,
         depth_for: Callable[[Path], Path | None] | None = None,

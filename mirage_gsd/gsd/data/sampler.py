@@ -34,6 +34,8 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
+from mirage_gsd.scenes.protocol import DEFAULT_SEED
+
 
 def _replicas_and_rank(num_replicas: int | None, rank: int | None) -> tuple[int, int]:
     distributed = dist.is_available() and dist.is_initialized()
@@ -64,7 +66,7 @@ class InterleavedBatchSampler(Sampler[list[int]]):
         batch_size: int,
         ratio: int = 4,
         shuffle: bool = True,
-        seed: int = 1337,
+        seed: int = DEFAULT_SEED,
         drop_last: bool = False,
         num_replicas: int | None = None,
         rank: int | None = None,
