@@ -15,11 +15,14 @@ import torch.nn.functional as F
 EPS_L = 1e-12
 
 
-def check_map(x: torch.Tensor, name: str = "input") -> None:
-    """Raise unless ``x`` is a ``(B, 1, H, W)`` tensor."""
+def check_map(x: torch.Tensor, name: str = "input", floating: bool = False) -> None:
+    """The one shape check of a map: raise a ``ValueError`` naming ``name`` unless ``x`` is a
+    ``(B, 1, H, W)`` tensor (and, with ``floating``, of a floating dtype, as metrics require)."""
     if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 1:
         shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
         raise ValueError(f"{name} must be a (B, 1, H, W) tensor, got {shape}")
+    if floating and not x.is_floating_point():
+        raise ValueError(f"{name} must be a float tensor, got {x.dtype}")
 
 
 def _as_bool(mask: torch.Tensor) -> torch.Tensor:

@@ -444,6 +444,14 @@ def test_functions_reject_a_map_without_channel_axis(name):
         SHAPE_CALLS[name]()
 
 
+def test_check_map_refuses_integer_maps_only_when_asked():
+    G.check_map(torch.ones(1, 1, 2, 2, dtype=torch.long), "depth")  # shape only: the losses' masks may be ints
+    with pytest.raises(ValueError, match=r"^depth must be a float tensor, got torch.int64$"):
+        G.check_map(torch.ones(1, 1, 2, 2, dtype=torch.long), "depth", floating=True)
+    with pytest.raises(ValueError, match=r"^depth must be a \(B, 1, H, W\) tensor, got \(1, 2, 2\)$"):
+        G.check_map(torch.ones(1, 2, 2), "depth", floating=True)
+
+
 @pytest.mark.parametrize("name", sorted(MASK_ONLY_CALLS))
 def test_functions_reject_a_mask_without_channel_axis(name):
     call, message = MASK_ONLY_CALLS[name]

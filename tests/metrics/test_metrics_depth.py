@@ -255,6 +255,21 @@ def test_shape_and_dtype_checks():
         depth_metrics(good, good, torch.ones(1, 1, 3, 3))
     with pytest.raises(ValueError, match="alignment"):
         depth_metrics(good, good, good.bool(), alignment="affine")
+    # the one shape check (geometry.check_map) names the argument; metrics also ask for a float map
+    with pytest.raises(ValueError, match=r"^target must be a float tensor, got torch.int64$"):
+        depth_metrics(good, torch.ones(1, 1, 3, 3, dtype=torch.long), good.bool())
+    with pytest.raises(ValueError, match=r"^pred must be a \(B, 1, H, W\) tensor, got list$"):
+        depth_metrics([1.0], good, good.bool())
+
+
+def test_an_empty_region_has_no_value_and_the_others_are_unchanged():
+    # the metrics' masked mean is geometry's with empty=NaN: an empty ROI is NaN, the rest as before
+    target = torch.tensor([[1.0, 2.0], [4.0, 8.0]])[None, None]
+    pred = 1.5 * target
+    roi = torch.zeros(1, 1, 2, 2, dtype=torch.bool)
+    out = depth_metrics(pred, target, _all(target), roi=roi, alignment="none")
+    assert math.isnan(out["absrel_roi"].item())
+    assert out["absrel"].item() == pytest.approx(0.5) and out["absrel_nonroi"].item() == pytest.approx(0.5)
 
 
 # --------------------------------------------------------------------------- Metric

@@ -41,7 +41,6 @@ __all__ = [
     "apply_scale_shift",
     "depth_metrics",
     "disparity_metrics",
-    "masked_mean",
     "masked_median",
     "metric_keys",
     "plane_residual",
@@ -56,29 +55,16 @@ REGION_SUFFIXES = ("", "_roi", "_nonroi")
 BAD_THRESHOLDS = {"bad2": 2.0, "bad3": 3.0, "bad5": 5.0}
 DELTA1_THRESHOLD = 1.25
 _MAD_FLOOR = 1e-8
+#: what a metric over an empty region is (geometry.flat_masked_mean's ``empty``): no value
+EMPTY_VALUE = float("nan")
 
 
 # --------------------------------------------------------------------------- checks and reductions
-def _check_map(name: str, x: Tensor) -> None:
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{name} must be a Tensor, got {type(x).__name__}")
-    if x.ndim != 4 or x.shape[1] != 1:
-        raise ValueError(f"{name} must have shape (B, 1, H, W), got {tuple(x.shape)}")
-    if not x.is_floating_point():
-        raise ValueError(f"{name} must be a float tensor, got {x.dtype}")
-
-
 def _check_mask(name: str, mask: Tensor, like: Tensor) -> None:
     if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
         raise ValueError(f"{name} must be a bool tensor of shape {tuple(like.shape)}")
     if mask.shape != like.shape:
         raise ValueError(f"{name} must have shape {tuple(like.shape)}, got {tuple(mask.shape)}")
-
-
-def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
-    """Mean of ``values`` over ``mask`` per sample: ``(B, ...)`` -> ``(B,)``; NaN where empty
-    (:func:`mirage_gsd.geometry.flat_masked_mean` with a metric's empty value)."""
-    return G.flat_masked_mean(values.flatten(1), mask.flatten(1), empty=float("nan"))
 
 
 def masked_median(values: Tensor, mask: Tensor) -> Tensor:
@@ -110,8 +96,8 @@ def align_least_squares(pred: Tensor, target: Tensor, mask: Tensor) -> tuple[Ten
         in closed form (centred, float64) for the whole batch. A constant prediction gets
         ``scale = 0, shift = mean(target)``; an empty mask gets NaN.
     """
-    _check_map("pred", pred)
-    _check_map("target", target)
+    G.check_map(pred, "pred", floating=True)
+    G.check_map(target, "target", floating=True)
     _check_mask("mask", mask, pred)
     weight = mask.flatten(1).double()
     zero = torch.zeros((), dtype=torch.float64, device=pred.device)
@@ -136,7 +122,7 @@ def align_least_squares(pred: Tensor, target: Tensor, mask: Tensor) -> tuple[Ten
 
 def apply_scale_shift(pred: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
     """``scale * pred + shift`` with per-sample ``(B,)`` coefficients; ``(B, 1, H, W)`` out."""
-    _check_map("pred", pred)
+    G.check_map(pred, "pred", floating=True)
     return _per_sample(scale) * pred + _per_sample(shift)
 
 
@@ -155,8 +141,8 @@ def align_least_squares_disparity(
     Returns:
         ``(B, 1, H, W)`` aligned depth ``1 / max(scale * pred + shift, min_disparity)``.
     """
-    _check_map("pred", pred)
-    _check_map("target_depth", target_depth)
+    G.check_map(pred, "pred", floating=True)
+    G.check_map(target_depth, "target_depth", floating=True)
     _check_mask("mask", mask, pred)
     positive_target = target_depth > 0
     target_disparity = torch.where(positive_target, 1.0 / torch.where(positive_target, target_depth, 1.0), 0.0)
@@ -181,13 +167,14 @@ def align_median_mad(pred: Tensor, target: Tensor, fit_mask: Tensor) -> Tensor:
     Returns:
         ``(B, 1, H, W)`` aligned prediction (NaN for a sample with an empty fit mask).
     """
-    _check_map("pred", pred)
-    _check_map("target", target)
+    G.check_map(pred, "pred", floating=True)
+    G.check_map(target, "target", floating=True)
     _check_mask("fit_mask", fit_mask, pred)
     median_pred = masked_median(pred, fit_mask)
     median_target = masked_median(target, fit_mask)
-    mad_pred = masked_mean((pred - _per_sample(median_pred)).abs(), fit_mask)
-    mad_target = masked_mean((target - _per_sample(median_target)).abs(), fit_mask)
+    fit = fit_mask.flatten(1)
+    mad_pred = G.flat_masked_mean((pred - _per_sample(median_pred)).abs().flatten(1), fit, empty=EMPTY_VALUE)
+    mad_target = G.flat_masked_mean((target - _per_sample(median_target)).abs().flatten(1), fit, empty=EMPTY_VALUE)
     # a constant prediction maps onto the target's median instead of dividing by zero
     normalised = (pred - _per_sample(median_pred)) / _per_sample(mad_pred.clamp_min(_MAD_FLOOR))
     return normalised * _per_sample(mad_target) + _per_sample(median_target)
@@ -256,7 +243,7 @@ def _region_metrics(
     out: dict[str, Tensor] = {}
     for suffix, region in _regions(scored, roi).items():
         for name in names:
-            value = masked_mean(maps[name], region)
+            value = G.flat_masked_mean(maps[name].flatten(1), region.flatten(1), empty=EMPTY_VALUE)
             out[f"{name}{suffix}"] = value.sqrt() if name == "rmse" else value
     return out
 
@@ -291,8 +278,8 @@ def depth_metrics(
         AbsRel = mean ``|p - t| / t``; RMSE = sqrt of mean ``(p - t)^2``; delta1 = share of
         pixels with ``max(p / t, t / p) < 1.25`` (a fraction in [0, 1]).
     """
-    _check_map("pred", pred)
-    _check_map("target", target)
+    G.check_map(pred, "pred", floating=True)
+    G.check_map(target, "target", floating=True)
     _check_mask("valid", valid, pred)
     if roi is not None:
         _check_mask("roi", roi, pred)
@@ -331,8 +318,8 @@ def disparity_metrics(
         ``|p - t|`` above 2/3/5 px), and ``absrel``, ``rmse``, ``delta1`` computed on the
         disparities themselves, over all / roi / non-roi pixels; each ``(B,)``.
     """
-    _check_map("pred_disp", pred_disp)
-    _check_map("target_disp", target_disp)
+    G.check_map(pred_disp, "pred_disp", floating=True)
+    G.check_map(target_disp, "target_disp", floating=True)
     _check_mask("valid", valid, pred_disp)
     if alignment not in ("median_mad", "lsq", "none"):
         raise ValueError(f"disparity alignment must be 'median_mad', 'lsq' or 'none', got {alignment!r}")
@@ -372,7 +359,7 @@ def plane_residual(x: Tensor, roi: Tensor) -> Tensor:
         ``(B,)`` mean ``|x - plane|`` over ``roi``, in ``x``'s units; 0 for a plane, NaN for an
         empty roi.
     """
-    _check_map("x", x)
+    G.check_map(x, "x", floating=True)
     _check_mask("roi", roi, x)
     batch, _, height, width = x.shape
     design = _plane_design(height, width, x.device)  # (H*W, 3)
@@ -383,7 +370,7 @@ def plane_residual(x: Tensor, roi: Tensor) -> Tensor:
     coefficients = (torch.linalg.pinv(normal) @ rhs.unsqueeze(-1)).squeeze(-1)  # (B, 3)
     plane = coefficients @ design.T  # (B, H*W)
     residual = (values - plane).abs()
-    return masked_mean(residual, roi.flatten(1)).to(x.dtype)
+    return G.flat_masked_mean(residual.flatten(1), roi.flatten(1), empty=EMPTY_VALUE).to(x.dtype)
 
 
 def _masked_range(x: Tensor, mask: Tensor) -> Tensor:
@@ -412,8 +399,8 @@ def roi_plane_error(pred: Tensor, target: Tensor, roi: Tensor, valid: Tensor | N
     Returns:
         ``(B,)``; NaN for an empty roi.
     """
-    _check_map("pred", pred)
-    _check_map("target", target)
+    G.check_map(pred, "pred", floating=True)
+    G.check_map(target, "target", floating=True)
     _check_mask("roi", roi, pred)
     scored = torch.isfinite(target)
     if valid is not None:
@@ -421,7 +408,7 @@ def roi_plane_error(pred: Tensor, target: Tensor, roi: Tensor, valid: Tensor | N
         scored = scored & valid
     aligned = apply_scale_shift(pred, *align_least_squares(pred, target, scored))
     inside = roi & scored
-    error = masked_mean((aligned - target).abs(), inside)
+    error = G.flat_masked_mean((aligned - target).abs().flatten(1), inside.flatten(1), empty=EMPTY_VALUE)
     return error / _masked_range(target, inside).clamp_min(1e-6)
 
 
