@@ -334,7 +334,7 @@ def count_writes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     """Every byte the module writes to a file, counted as it is written (one entry per write)."""
     import builtins
 
-    from mirage_gsd.benchmark import datasets
+    from mirage_gsd.benchmark import checked_copy, datasets
 
     written: list[int] = []
 
@@ -356,7 +356,8 @@ def count_writes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
         handle = builtins.open(path, mode, *args, **kwargs)
         return Counting(handle) if "w" in mode else handle
 
-    monkeypatch.setattr(datasets, "open", counting_open, raising=False)
+    for module in (datasets, checked_copy):  # the fetchers and the checked copy they write through
+        monkeypatch.setattr(module, "open", counting_open, raising=False)
     return written
 
 
