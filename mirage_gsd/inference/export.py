@@ -28,9 +28,6 @@ _WEIGHT_SUFFIXES = (".safetensors", ".bin")
 _LORA_KEY_MARKERS = ("lora_", ".base_layer.")
 
 
-# --- rebuilding the module -------------------------------------------------------------------
-
-
 # --- checks ----------------------------------------------------------------------------------
 
 
@@ -332,8 +329,3 @@ def model_card(module, record: dict[str, Any], ckpt: Path) -> str:
             "```",
         ]
     return "\n".join(lines) + "\n"
-
-
-# --- command line ----------------------------------------------------------------------------
-
-
