@@ -79,8 +79,8 @@ def main() -> None:
     import yaml
 
     from mirage_gsd import geometry as G
+    from mirage_gsd.callbacks.val_images import second_order_maps
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
-    from mirage_gsd.gsd.val_images import second_order_maps
     from mirage_gsd.registry import create_backbone
 
     config = yaml.safe_load((REPO / "configs" / "quickstart.yaml").read_text())

@@ -14,11 +14,12 @@ import os
 import sys
 from pathlib import Path
 
+from mirage_gsd.scenes.protocol import DEFAULT_SEED, MIN_COVERAGE, PAPER_VIEW_SIZE
 from mirage_gsd.threads import add_threads_argument, check_device, set_threads
 
 #: the demo's and the study's world: native renders twice the quickstart's 96x128 views
 WORLD_SIZE = (192, 256)
-DEFAULT_PROBE_SIZE = (480, 640)
+DEFAULT_PROBE_SIZE = PAPER_VIEW_SIZE
 DEFAULT_EXPORT_PROBE_SIZE = (64, 96)
 
 
@@ -51,16 +52,17 @@ def add_instances(sub) -> None:
     )
     p.add_argument("--root", required=True, type=Path, help="folder of <name>.json + <name>.jpg|png")
     p.add_argument("--out", type=Path, default=None, help="manifest path (default: ROOT/instances.jsonl)")
-    p.add_argument("--seed", type=int, default=1337, help="split and crop seed (1337 = released protocol)")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                   help=f"split and crop seed ({DEFAULT_SEED} = released protocol)")
     p.add_argument("--crops", type=int, default=4, help="crops per scene")
-    p.add_argument("--min-coverage", type=float, default=0.4, help="minimum ROI share of each crop's area")
+    p.add_argument("--min-coverage", type=float, default=MIN_COVERAGE, help="minimum ROI share of each crop's area")
     p.add_argument("--test-share", type=float, default=0.10, help="share of scenes in the test split")
     p.add_argument("--val-share", type=float, default=0.0, help="share of scenes in the val split (after test)")
     p.set_defaults(handler=_run_instances)
 
 
 def _run_instances(args) -> int:
-    from mirage_gsd.benchmark.instances import write_instances
+    from mirage_gsd.scenes.instances import write_instances
 
     return write_instances(args.root, args.out, seed=args.seed, crops=args.crops, min_coverage=args.min_coverage,
                            test_share=args.test_share, val_share=args.val_share)
@@ -89,9 +91,9 @@ def _run_score(args) -> int:
     from rich.progress import track
     from rich.table import Table
 
-    from mirage_gsd.benchmark.instances import read_manifest
     from mirage_gsd.benchmark.scoring import SCORE_KEYS, score_predictions, write_report
     from mirage_gsd.console import format_score, score_label, verbose
+    from mirage_gsd.scenes.instances import read_manifest
 
     console = _console()
     console.print(f"threads: {threads}", highlight=False)
@@ -156,7 +158,7 @@ def _run_probe(args) -> int:
     threads = set_threads(args.threads)
     check_device(args.device, "--device")  # before any model loads
     from mirage_gsd.benchmark.probe import not_run_lines, run_probe
-    from mirage_gsd.experiments.world_report import write_truth_predictions
+    from mirage_gsd.callbacks.world_report import write_truth_predictions
     from mirage_gsd.inference.checkpoint import checkpoint_network
 
     console = _console()

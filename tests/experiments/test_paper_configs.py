@@ -56,8 +56,8 @@ def _copy_probe_paper(root: Path) -> Path:
 
 
 def test_probe_paper_reads_on_a_fresh_machine_and_quotes_table_1(tmp_path, no_network):
-    from mirage_gsd.benchmark.paper import paper_row
     from mirage_gsd.console import SCALE
+    from mirage_gsd.paper import paper_row
 
     models = _copy_probe_paper(tmp_path)
     # no predictions folder yet: the list still reads (probe lists those rows as not run)
@@ -91,7 +91,7 @@ def test_probe_paper_reads_on_a_fresh_machine_and_quotes_table_1(tmp_path, no_ne
 
 
 def probe_paper_data() -> Path:
-    from mirage_gsd.benchmark.paper import PAPER_DIR
+    from mirage_gsd.paper import PAPER_DIR
 
     return PAPER_DIR
 
@@ -142,7 +142,7 @@ def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, n
 
 
 def test_each_recipe_names_the_paper_rows_it_reproduces(no_network):
-    from mirage_gsd.benchmark.paper import paper_row
+    from mirage_gsd.paper import paper_row
 
     rows = {name: _print_config(path)["model"]["paper_rows"]
             for name, path in {"dpt_dinov2": PAPER_RECIPE, **TRANSFER_CONFIGS}.items()}

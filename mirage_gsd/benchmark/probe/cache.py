@@ -1,6 +1,6 @@
 """Each model's predictions cached in the score layout under ``OUT/cache/<name>/``, so an interrupted probe resumes.
 
-Views are rendered like the datamodule renders them (:class:`mirage_gsd.benchmark.views.ViewRenderer`:
+Views are rendered like the datamodule renders them (:class:`mirage_gsd.scenes.views.ViewRenderer`:
 the whole image and the ORIGINAL image's crop box, each resized to the probe's size). A file already
 in the cache is not recomputed and is written whole or not at all; ``probe.json`` beside the files
 records the entry and size that made them, so a cache made by another model or size is refused.
@@ -62,14 +62,14 @@ def predict_missing(
 ) -> int:
     """Predict and save every view of ``records`` whose file is missing under ``folder``; returns the count.
 
-    Views are rendered from the original pixels by the benchmark's :class:`~mirage_gsd.benchmark.views.ViewRenderer`
+    Views are rendered from the original pixels by the benchmark's :class:`~mirage_gsd.scenes.views.ViewRenderer`
     (``full_size = crop_size = size``); predictions are saved as float32 (h, w).
     """
     import torch
 
-    from mirage_gsd.benchmark.annotations import AnnotationError, load_scene
-    from mirage_gsd.benchmark.views import ViewRenderer
     from mirage_gsd.io import load_image
+    from mirage_gsd.scenes.annotations import AnnotationError, load_scene
+    from mirage_gsd.scenes.views import ViewRenderer
 
     renderer = ViewRenderer(full_size=size, crop_size=size)
     pending: list[tuple[Path, torch.Tensor]] = []  # (file, rendered view (3, H, W))

@@ -11,7 +11,7 @@ The file is a list of entries (or ``{models: [...]}``), each ``{name, kind, ...}
 Any entry may carry the paper's reported scores, ``paper_dcs`` and ``paper_ccs`` (CCS in the unit
 the paper and ``table.md`` print it, x1e-4; ``table.csv`` and ``scores.json`` hold it raw, like the
 measured CCS), or ``paper_row`` naming a row of the shipped paper tables
-(:mod:`mirage_gsd.benchmark.paper`), which gives both and must agree with any given beside it.
+(:mod:`mirage_gsd.paper`), which gives both and must agree with any given beside it.
 A name is one folder name under ``OUT/cache``; relative paths are read from the YAML's folder.
 """
 
@@ -133,11 +133,11 @@ def _paper_numbers(raw: dict) -> dict:
     """``paper_dcs`` / ``paper_ccs`` of an entry as ``{"dcs": ..., "ccs": ...}`` in raw units;
     ``ValueError`` naming the key unless each is a finite number >= 0 (a YAML number, not a string).
 
-    ``paper_row`` names a row of the shipped paper tables (:mod:`mirage_gsd.benchmark.paper`) and
+    ``paper_row`` names a row of the shipped paper tables (:mod:`mirage_gsd.paper`) and
     gives both; a ``paper_dcs`` / ``paper_ccs`` beside it must agree with that row (to the printed
     digits), so a list cannot drift from the paper's data."""
-    from mirage_gsd.benchmark.paper import paper_row
     from mirage_gsd.console import SCALE, SCALED_KEYS
+    from mirage_gsd.paper import paper_row
 
     reported = {}
     if "paper_row" in raw:

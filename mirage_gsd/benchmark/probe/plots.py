@@ -13,10 +13,10 @@ from mirage_gsd.benchmark.probe.errors import ProbeError
 def draw_probe_plots(result: dict, records: Sequence[dict], folders: dict[str, Path], out: Path, panels: int = 3,
                      console=None) -> list[Path]:
     """The second-order-space plot of every model, and baseline-vs-model panels of the first instances."""
-    from mirage_gsd.benchmark.annotations import AnnotationError, load_scene
     from mirage_gsd.benchmark.scoring import PredictionError, load_prediction
     from mirage_gsd.benchmark.viz import plot_instance_panels, plot_second_order_space
     from mirage_gsd.io import load_image
+    from mirage_gsd.scenes.annotations import AnnotationError, load_scene
 
     written = [out / "second_order_space.png"]
     plot_second_order_space({m["name"]: m["per_instance"] for m in result["models"]}, written[0])
@@ -65,11 +65,11 @@ def scores_for_plot(path: Path | str) -> dict[str, list]:
 def draw_mask_figures(root: Path | str, out: Path | str, limit: int | None = None, size: tuple[int, int] | None = None,
                       predictions: Path | str | None = None, console=None) -> list[Path]:
     """Boundary-mask figures (ROI, ring, guard, edge, seam) of the scenes in ``root``, for annotation checks."""
-    from mirage_gsd.benchmark.annotations import load_scenes
     from mirage_gsd.benchmark.scoring import load_prediction
     from mirage_gsd.benchmark.viz import plot_boundary_masks
     from mirage_gsd.io import ImageDecodeError, load_image
     from mirage_gsd.pixels import resize_image
+    from mirage_gsd.scenes.annotations import load_scenes
 
     def report(err) -> None:
         if console is not None:

@@ -18,8 +18,9 @@ from mirage_gsd.benchmark.probe.errors import ProbeError
 from mirage_gsd.benchmark.probe.models import CheckpointLoader, TruthWriter, load_model
 from mirage_gsd.benchmark.probe.plots import draw_probe_plots
 from mirage_gsd.benchmark.probe.tables import PROBE_KEYS, print_probe_table, write_tables
+from mirage_gsd.scenes.protocol import PAPER_VIEW_SIZE
 
-DEFAULT_SIZE = (480, 640)  # (H, W): the datamodule's processing size
+DEFAULT_SIZE = PAPER_VIEW_SIZE  # (H, W): the datamodule's processing size
 
 
 def run_probe(
@@ -98,7 +99,7 @@ def _checked_size(size: Sequence[int]) -> tuple[int, int]:
 
 def _chosen_records(manifest: Path | str, split: str | None) -> list[dict]:
     """The manifest's records of ``split`` (every record for ``None`` or ``"all"``); none is an error."""
-    from mirage_gsd.benchmark.instances import read_manifest
+    from mirage_gsd.scenes.instances import read_manifest
 
     chosen = [r for r in read_manifest(manifest) if split in (None, "all") or r["split"] == split]
     if not chosen:

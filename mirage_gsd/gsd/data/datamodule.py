@@ -1,7 +1,7 @@
 """Dual-view batches for Grounded Self-Distillation: 3D-Mirage scenes and negatives, 4:1 (docs/design.md, "A training run, batch by batch").
 
 Every item is rendered twice from the ORIGINAL pixels, the full view and the crop view, by the
-benchmark's one view rule (:class:`mirage_gsd.benchmark.views.ViewRenderer`).
+benchmark's one view rule (:class:`mirage_gsd.scenes.views.ViewRenderer`).
 
 The batch contract (a dict, see :func:`collate_views`):
 
@@ -43,14 +43,15 @@ from lightning.pytorch import LightningDataModule
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch.utils.data import DataLoader
 
-from mirage_gsd.benchmark.annotations import AnnotationError, Scene, load_scene
-from mirage_gsd.benchmark.instances import DEFAULT_SEED, crop_box_problem, make_instances, read_manifest
-from mirage_gsd.benchmark.views import DEFAULT_DEPTH_PATTERNS, DepthPattern, ViewRenderer, depth_lookup
 from mirage_gsd.gsd.data.datasets import InstanceDataset, SceneCropsDataset, TrainDataset, collate_views
 from mirage_gsd.gsd.data.negatives import NegativesDataset
 from mirage_gsd.gsd.data.paired import DEFAULT_TWIN_PATTERNS, PairedTrainDataset, collate_pairs
 from mirage_gsd.gsd.data.sampler import InterleavedBatchSampler, ResumableLoader, ShardSampler
 from mirage_gsd.gsd.data.skips import SkipLog
+from mirage_gsd.scenes.annotations import AnnotationError, Scene, load_scene
+from mirage_gsd.scenes.instances import crop_box_problem, make_instances, read_manifest
+from mirage_gsd.scenes.protocol import DEFAULT_SEED, MIN_COVERAGE, PAPER_VIEW_SIZE
+from mirage_gsd.scenes.views import DEFAULT_DEPTH_PATTERNS, DepthPattern, ViewRenderer, depth_lookup
 
 # the benchmark split (and the val hold-out) never follow the training seed
 SPLIT_SEED = DEFAULT_SEED
@@ -104,15 +105,15 @@ class MirageDataModule(LightningDataModule):
         negatives: list[str] | None = None,
         batch_size: int = 8,
         num_workers: int = 0,
-        full_size: tuple[int, int] = (480, 640),
-        crop_size: tuple[int, int] = (480, 640),
+        full_size: tuple[int, int] = PAPER_VIEW_SIZE,
+        crop_size: tuple[int, int] = PAPER_VIEW_SIZE,
         negative_ratio: int = 4,
         hflip: float = 0.5,
         jitter: float = 0.05,
-        seed: int = 1337,
+        seed: int = DEFAULT_SEED,
         val_split: str = "val",
         test_split: str = "test",
-        min_coverage: float = 0.4,
+        min_coverage: float = MIN_COVERAGE,
         crops_per_scene: int = 4,
         depth: str | Sequence[str] | Callable[[Path], Path | None] | None = DEFAULT_DEPTH_PATTERNS,
         predict_root: str | None = None,
@@ -142,7 +143,7 @@ class MirageDataModule(LightningDataModule):
         self.val_split, self.test_split = val_split, test_split
         self.min_coverage, self.crops_per_scene = min_coverage, crops_per_scene
         self.depth_for = depth_lookup(depth)
-        # predict: any folder of images (mirage_gsd/inference/predict.py), LabelMe files optional
+        # predict: any folder of images (mirage_gsd/callbacks/predict_writer.py), LabelMe files optional
         self.predict_root, self.predict_annotations = predict_root, predict_annotations
         self.train_views = ViewRenderer(full_size, crop_size, hflip=hflip, jitter=jitter)
         self.eval_views = ViewRenderer(full_size, crop_size)

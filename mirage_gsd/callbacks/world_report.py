@@ -42,12 +42,13 @@ from lightning.pytorch import Callback
 from lightning.pytorch.utilities import rank_zero_only
 
 from mirage_gsd import geometry as G
-from mirage_gsd.benchmark.annotations import load_scene
-from mirage_gsd.benchmark.split import split_scenes
 from mirage_gsd.io import ImageDecodeError, decode_image, image_tensor, load_image
-from mirage_gsd.metrics.depth import align_least_squares, apply_scale_shift, depth_metrics
 from mirage_gsd.metrics.functional import aggregate_dcs_ccs, instance_dcs_ccs
-from mirage_gsd.metrics.selectivity import roi_energy
+from mirage_gsd.metrics.functional.depth import align_least_squares, apply_scale_shift, depth_metrics
+from mirage_gsd.metrics.functional.selectivity import roi_energy
+from mirage_gsd.scenes.annotations import load_scene
+from mirage_gsd.scenes.protocol import DEFAULT_SEED
+from mirage_gsd.scenes.split import split_scenes
 from mirage_gsd.world.views import crop_view, disparity_view
 
 WORLD_KEYS = ("roi_energy", "flat_energy", "twin_energy", "flat_ratio", "roi_gt_absrel", "real_absrel")
@@ -60,7 +61,7 @@ OFF_STRUCTURE_PX = 2  # alignment pixels keep this far from real structure (view
 BOOTSTRAP_DRAWS = 1000
 
 
-def held_out_scene_keys(world: Path, split_seed: int = 1337) -> list[str]:
+def held_out_scene_keys(world: Path, split_seed: int = DEFAULT_SEED) -> list[str]:
     keys = sorted(p.stem for p in (Path(world) / "scenes").glob("*.json"))
     splits = split_scenes(keys, seed=split_seed)
     return [k for k in keys if splits[k] == "test"]
@@ -382,7 +383,7 @@ def write_truth_predictions(records, folder: Path, size: tuple[int, int], plane:
     ``crop/<id>.npy``, float32 at ``size``), the views made as the data module makes them; with
     ``plane`` each ROI holds its plane (:func:`plane_filled`). Files already there are kept
     (the probe's cache). Returns how many files were written; ``on_saved(count)`` hears each."""
-    from mirage_gsd.benchmark.views import DepthPattern, ViewRenderer
+    from mirage_gsd.scenes.views import DepthPattern, ViewRenderer
 
     folder = Path(folder)
     (folder / "full").mkdir(parents=True, exist_ok=True)
@@ -421,7 +422,7 @@ def test_view_size(trainer) -> tuple[int, int] | None:
 class WorldGroundTruth(Callback):
     """At the end of ``test``, add Mirage World's ground-truth report and the DCS/CCS reference rows.
 
-    Attach in a config: ``trainer.callbacks: [{class_path: mirage_gsd.experiments.world_report.WorldGroundTruth,
+    Attach in a config: ``trainer.callbacks: [{class_path: mirage_gsd.callbacks.world_report.WorldGroundTruth,
     init_args: {world: data/world}}]``. Writes ``mirage_world_test.json`` beside the test table.
     The views are the data module's (``full_size``) so every figure is at the test loop's size.
     """

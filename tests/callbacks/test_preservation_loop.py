@@ -9,11 +9,13 @@ import pytest
 import torch
 from lightning.pytorch import Trainer
 
-from mirage_gsd.benchmark.instances import make_instances, write_manifest
-from mirage_gsd.benchmark.preservation import DA2K, IllusionDisparity, PreservationCallback, build_benchmark
+from mirage_gsd.benchmark.preservation import DA2K, IllusionDisparity, build_benchmark
+from mirage_gsd.callbacks.preservation import PreservationCallback
+from mirage_gsd.callbacks.second_order_plot import SecondOrderPlot
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings, is_lora_parameter
 from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.scenes.instances import make_instances, write_manifest
 
 from _paths import FIXTURE_ROOT
 
@@ -68,7 +70,7 @@ def test_one_test_run_reports_mirage_and_preservation(tmp_path, capsys):
                 parameter.normal_(0.0, 0.5)  # LoRA B starts at zero: make the student differ from the teacher
     data = MirageDataModule(manifest=str(manifest), full_size=(42, 56), crop_size=(42, 56), batch_size=4)
     trainer = Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                      enable_model_summary=False, callbacks=[callback])
+                      enable_model_summary=False, callbacks=[callback, SecondOrderPlot()])
     trainer.test(module, datamodule=data)
 
     table = json.loads((tmp_path / "results" / "mirage_test.json").read_text())
@@ -106,3 +108,13 @@ def test_build_benchmark_specs(tmp_path):
         build_benchmark({"name": "da2k", "root": str(tmp_path / "d"), "depth_scale": 2})
     with pytest.raises(ValueError, match="labels must differ"):
         PreservationCallback([{"name": "da2k", "root": str(tmp_path / "d")}] * 2)
+
+
+def test_the_old_address_of_the_callback_is_an_alias_that_warns():
+    import mirage_gsd.benchmark.preservation as readers
+
+    with pytest.warns(DeprecationWarning, match="mirage_gsd.callbacks.preservation.PreservationCallback"):
+        alias = readers.PreservationCallback
+    assert alias is PreservationCallback
+    with pytest.raises(AttributeError, match="no attribute 'NoSuchName'"):
+        readers.NoSuchName

@@ -16,8 +16,8 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 
 from mirage_gsd import geometry as G
-from mirage_gsd.benchmark.annotations import ILLUSION_LABEL
 from mirage_gsd.io import check_writable_folder
+from mirage_gsd.scenes.annotations import ILLUSION_LABEL
 
 UINT16_MAX = 65535
 Who = Literal["student", "teacher"]
@@ -135,10 +135,10 @@ class PredictionWriter(BasePredictionWriter):
         import matplotlib
 
         if who not in ("student", "teacher"):
-            raise ValueError(f"mirage_gsd/inference/predict.py: who must be 'student' or 'teacher', got {who!r}")
+            raise ValueError(f"mirage_gsd/callbacks/predict_writer.py: who must be 'student' or 'teacher', got {who!r}")
         for name in (colormap, response_colormap):
             if name not in matplotlib.colormaps:
-                raise ValueError(f"mirage_gsd/inference/predict.py: unknown matplotlib colormap {name!r}")
+                raise ValueError(f"mirage_gsd/callbacks/predict_writer.py: unknown matplotlib colormap {name!r}")
         self.out = None if out is None else Path(out)
         self.who, self.colormap, self.response_colormap = who, colormap, response_colormap
         self.prediction_type = "unknown"

@@ -13,7 +13,7 @@ import csv
 import functools
 from pathlib import Path
 
-PAPER_DIR = Path(__file__).resolve().parent.parent / "assets" / "paper"
+PAPER_DIR = Path(__file__).resolve().parent / "assets" / "paper"
 #: file -> the column that names a row
 PAPER_FILES = {"table1.csv": "model", "taming.csv": "id"}
 SCORE_COLUMNS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")

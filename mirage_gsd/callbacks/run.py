@@ -1,0 +1,176 @@
+"""The callbacks every LightningCLI run carries: the final checkpoint (also after a crash), the
+best adapter in the run's own ``checkpoints`` folder, one summary line of the data an epoch skipped,
+and a progress bar that fits one 80-column line."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint, RichProgressBar
+from lightning.pytorch.utilities import rank_zero_info
+
+from mirage_gsd.console import ProgressLines, progress_metrics
+
+__all__ = ["BadDataReport", "FinalCheckpoint", "QuietProgressBar", "RunCheckpoint"]
+
+
+class FinalCheckpoint(Callback):
+    """Write ``<default_root_dir>/checkpoints/final.ckpt`` when fit ends or is interrupted.
+
+    ModelCheckpoint keeps the best validation adapter; this keeps the last state too, also under
+    ``fast_dev_run`` (where Lightning writes nothing) and after a crash or Ctrl-C.
+    """
+
+    def _save(self, trainer) -> None:
+        path = Path(trainer.default_root_dir) / "checkpoints" / "final.ckpt"
+        trainer.save_checkpoint(path, weights_only=False)  # the full state: fit resumes from it exactly
+        rank_zero_info(f"saved {path}")
+
+    def on_fit_end(self, trainer, pl_module) -> None:
+        self._save(trainer)
+
+    def on_exception(self, trainer, pl_module, exception) -> None:
+        if trainer.state.fn == "fit" and trainer.global_step > 0:
+            self._save(trainer)
+
+
+class RunCheckpoint(ModelCheckpoint):
+    """ModelCheckpoint writing to ``<default_root_dir>/checkpoints`` unless ``dirpath`` is set: the
+    best, last and final adapters of a run in one folder (not also ``lightning_logs/version_N/``).
+
+    A fit whose step budget ends before its first validation (``--trainer.max_steps`` under an
+    epoch, as a short world-study budget) has no score to rank by: no "best" checkpoint is written
+    (Lightning would save an unscored one under the best's name, after a warning the length of its
+    metric list), and one line at the end says so; ``last.ckpt`` and ``final.ckpt`` hold the weights.
+    A monitor that is still missing after a validation ran is a misnamed key: Lightning's error stands.
+    """
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        if self.dirpath is None:
+            self.dirpath = os.path.realpath(os.path.join(trainer.default_root_dir, "checkpoints"))
+        self._validated = self._unscored = False
+        super().setup(trainer, pl_module, stage)
+
+    def on_validation_end(self, trainer, pl_module) -> None:
+        if not trainer.sanity_checking:
+            self._validated = True
+        super().on_validation_end(trainer, pl_module)
+
+    def _save_topk_checkpoint(self, trainer, monitor_candidates: dict) -> None:
+        if self.monitor is not None and self.monitor not in monitor_candidates and not self._validated:
+            self._unscored = True
+            return
+        super()._save_topk_checkpoint(trainer, monitor_candidates)
+
+    def on_fit_end(self, trainer, pl_module) -> None:
+        if self._unscored and not self.best_model_path:
+            rank_zero_info(f"checkpoint: the fit ended at step {trainer.global_step}, before its first validation: "
+                           f"no best checkpoint on {self.monitor} (last.ckpt and final.ckpt hold the weights)")
+        super().on_fit_end(trainer, pl_module)
+
+
+class BadDataReport(Callback):
+    """At each epoch's end, one summary line of the items the datamodule skipped (each was named once)."""
+
+    def _summarize(self, trainer, stage: str) -> None:
+        log = getattr(trainer.datamodule, "skip_log", None)
+        if log is not None:
+            log.summarize(stage, trainer.current_epoch)
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        self._summarize(trainer, "train")
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        if not trainer.sanity_checking:
+            self._summarize(trainer, "val")
+
+    def on_test_epoch_end(self, trainer, pl_module) -> None:
+        self._summarize(trainer, "test")
+
+
+class QuietProgressBar(RichProgressBar):
+    """Rich progress bar with short metric names and scores as the tables print them (CCS x1e-4)."""
+
+    def get_metrics(self, trainer, pl_module):
+        return progress_metrics(super().get_metrics(trainer, pl_module))
+
+    def _get_train_description(self, current_epoch: int) -> str:
+        # counted from 1, as a reader counts: Lightning's "Epoch 0/0" for a one-epoch fit read as nothing done;
+        # a step-bounded run (max_epochs=-1, as world-study fits) has no last epoch to show ("Epoch 0/-2")
+        description = f"Epoch {current_epoch + 1}"
+        if self.trainer.max_epochs is not None and self.trainer.max_epochs > 0:
+            description += f"/{self.trainer.max_epochs}"
+        return f"{description:{len(self.validation_description)}}"
+
+    def configure_columns(self, trainer) -> list:
+        # a 10-cell bar and elapsed time only, so "Epoch 2/2 ... loss DCS CCS" fits one 80-column line
+        from lightning.pytorch.callbacks.progress.rich_progress import BatchesProcessedColumn, CustomBarColumn
+        from rich.progress import TextColumn, TimeElapsedColumn
+
+        return [
+            TextColumn("[progress.description]{task.description}"),
+            CustomBarColumn(bar_width=10, complete_style=self.theme.progress_bar,
+                            finished_style=self.theme.progress_bar_finished, pulse_style=self.theme.progress_bar_pulse),
+            BatchesProcessedColumn(style=self.theme.batch_progress),
+            TimeElapsedColumn(),
+        ]
+
+
+def _batch_count(count) -> int | None:
+    """Lightning's batch count (a number, or one per dataloader), None where unknown (inf)."""
+    total = sum(count) if isinstance(count, (list, tuple)) else count
+    return int(total) if total is not None and total != float("inf") else None
+
+
+class LoopProgressLines(Callback):
+    """Plain progress lines of the fit, validate, test and predict loops when stdout is not a
+    terminal (a log file: the rich bar shows only at the end there), one at most every
+    ``MIRAGE_PROGRESS_SECONDS`` (30 s by default) per loop: ``fit: epoch 1/1: 40/77 (52%), 95 s,
+    about 1.5 min left, step 40/200, loss 0.512, DCS 9.12``. On a terminal it writes nothing."""
+
+    def __init__(self, seconds: float | None = None):
+        self.seconds = seconds
+        self._train: ProgressLines | None = None
+        self._eval: ProgressLines | None = None
+
+    def _lines(self, what: str, total) -> ProgressLines:
+        return ProgressLines(what, _batch_count(total), self.seconds)
+
+    def on_train_epoch_start(self, trainer, pl_module) -> None:
+        self._train = None
+        if trainer.is_global_zero:  # one rank speaks under DDP
+            epochs = f"/{trainer.max_epochs}" if trainer.max_epochs and trainer.max_epochs > 0 else ""
+            self._train = self._lines(f"fit: epoch {trainer.current_epoch + 1}{epochs}", trainer.num_training_batches)
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx: int) -> None:
+        if self._train is None:
+            return
+        steps = f"step {trainer.global_step}" + (f"/{trainer.max_steps}" if trainer.max_steps and trainer.max_steps > 0 else "")
+        shown = progress_metrics(trainer.progress_bar_metrics)
+        self._train.update(batch_idx + 1, extra=", ".join([steps, *(f"{k} {v}" for k, v in shown.items())]))
+
+    def _eval_start(self, trainer, what: str, total) -> None:
+        self._eval = None if trainer.sanity_checking or not trainer.is_global_zero else self._lines(what, total)
+
+    def _eval_batch(self) -> None:
+        if self._eval is not None:
+            self._eval.advance()
+
+    def on_validation_epoch_start(self, trainer, pl_module) -> None:
+        self._eval_start(trainer, "fit: validation" if trainer.state.fn == "fit" else "validate", trainer.num_val_batches)
+
+    def on_validation_batch_end(self, *args, **kwargs) -> None:
+        self._eval_batch()
+
+    def on_test_epoch_start(self, trainer, pl_module) -> None:
+        self._eval_start(trainer, "test", trainer.num_test_batches)
+
+    def on_test_batch_end(self, *args, **kwargs) -> None:
+        self._eval_batch()
+
+    def on_predict_epoch_start(self, trainer, pl_module) -> None:
+        self._eval_start(trainer, "predict", trainer.num_predict_batches)
+
+    def on_predict_batch_end(self, *args, **kwargs) -> None:
+        self._eval_batch()
