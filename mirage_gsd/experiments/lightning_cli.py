@@ -30,6 +30,7 @@ from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.utilities import rank_zero_info
 
 from mirage_gsd.console import install_noise_filters, progress_metrics, verbose
+from mirage_gsd.experiments.mask_cli import add_task_argument, mask_cli_class, task_of
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.losses import GSDLoss
@@ -248,6 +249,7 @@ class MirageCLI(LightningCLI):
                                  "without it a second fit into a folder holding checkpoints/final.ckpt is refused")
         # teacher vs student pictures of the first validation instances; --val_images.count=0 turns them off
         parser.add_lightning_class_args(ValidationImages, "val_images")
+        add_task_argument(parser)  # `task: mask` trains the mirage mask instead (experiments/mask_cli.py)
         parser.set_defaults(
             {
                 "checkpoint.monitor": "val/student/dcs",
@@ -414,11 +416,19 @@ def run_lightning_cli(argv: list[str]) -> MirageCLI:
     ``python -m mirage_gsd`` with ``sys.argv[1:]``, and LightningCLI then reads only that.
     """
     install_noise_filters()
+    mask = task_of(argv) == "mask"
     saved, sys.argv = sys.argv, [sys.argv[0], *argv]
     try:
-        return MirageCLI(
-            GSDModule,
-            MirageDataModule,
+        if mask:
+            from mirage_gsd.gsd.mask.data import MaskDataModule
+            from mirage_gsd.gsd.mask.module import MaskModule
+
+            cli, module, datamodule = mask_cli_class(MirageCLI), MaskModule, MaskDataModule
+        else:
+            cli, module, datamodule = MirageCLI, GSDModule, MirageDataModule
+        return cli(
+            module,
+            datamodule,
             trainer_defaults={"callbacks": [QuietProgressBar(), FinalCheckpoint(), BadDataReport()]},
             save_config_kwargs={"overwrite": True},
             parser_kwargs=_parser_kwargs(),

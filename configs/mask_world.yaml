@@ -1,0 +1,44 @@
+# The mirage mask on Mirage World: where a depth model is likely fooled by paint.
+#   python -m mirage_gsd fit  --config configs/mask_world.yaml
+#   python -m mirage_gsd test --config configs/mask_world.yaml --ckpt_path runs/mask_world/checkpoints/mask-*.ckpt
+# (after `make demo`, which renders data/world with its manifest). A small U-Net on RGB at the
+# world's 96x128 views, balanced BCE; every painting meets its own real twin and its flat control in
+# the same batch (all 0 but the painting's ROI), 4 such batches to 1 of negatives; 10% of the
+# negative images are held out for the false-positive figures. The gate (threshold, dilation, blur)
+# is chosen on the validation scenes at every validation and stored in the checkpoint.
+task: mask
+seed_everything: 1337
+model:
+  widths: [16, 32, 48]
+  input_size: [96, 128]
+  optimizer:
+    class_path: torch.optim.AdamW
+    init_args:
+      lr: 3.0e-3
+      weight_decay: 1.0e-4
+data:
+  root: data/world/scenes
+  manifest: data/world/instances.jsonl
+  # the twins come paired with their paintings; the world's negatives are the rest of the zeros
+  negatives: [data/world/negatives]
+  batch_size: 24
+  full_size: [96, 128]
+  crop_size: [96, 128]
+  crops_per_scene: 1
+  negative_ratio: 4
+  hflip: 0.5
+  jitter: 0.05
+  paired_twins: true
+  val_twins: true
+  flats: true
+  held_out_negatives: 0.1
+  depth: null
+trainer:
+  accelerator: cpu
+  max_epochs: 8
+  gradient_clip_val: 1.0
+  val_check_interval: 1.0
+  check_val_every_n_epoch: 2
+  log_every_n_steps: 10
+  default_root_dir: runs/mask_world
+  enable_model_summary: false

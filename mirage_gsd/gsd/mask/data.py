@@ -1,0 +1,208 @@
+"""The mirage mask's data: GSD's datamodule, labelled for a per-pixel paint decision.
+
+The label of a view is its ROI mask (``full_roi`` / ``crop_roi``: the ``illu`` polygons with the
+nested real-object exclusions cleared, the benchmark's one rasterization rule); twins, flat renders
+and negatives carry empty ROIs, so they are all 0. Where the world has twins
+(``data.paired_twins``) every painting meets its own twin and, with ``flats``, its flat control
+(``flat/<key>.png``: the same ground without the paint) in the same batch, all three with the same
+crop box, flip and jitter: the prototype discriminated paint from real only when paired.
+
+Evaluation (val and test) has two loaders: the manifest's instances, with their twins and flat
+controls rendered on the same views where the world has them (``val_twins`` / ``flats``), and a
+held-out share of the negative images (``held_out_negatives``; never trained on), for the mask's
+false-positive rate on real scenes. ``extra_negatives`` are further evaluation-only image folders
+(e.g. Penn-Fudan's people, ``data negatives --masks``).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from mirage_gsd.benchmark.instances import scene_rng
+from mirage_gsd.benchmark.views import IMAGE_KEYS, DepthPattern
+from mirage_gsd.gsd.data.datamodule import MirageDataModule, _worker_options, held_out_scenes
+from mirage_gsd.gsd.data.datasets import InstanceDataset, TrainDataset, collate_views
+from mirage_gsd.gsd.data.negatives import NegativesDataset
+from mirage_gsd.gsd.data.paired import DEFAULT_TWIN_PATTERNS, PairedTrainDataset
+from mirage_gsd.gsd.data.sampler import InterleavedBatchSampler, ResumableLoader
+from mirage_gsd.gsd.data.skips import load_or_replace
+from mirage_gsd.io import load_image
+from mirage_gsd.pixels import pixel_box
+
+# Mirage World's flat control beside each scene: scenes/<key>.png -> flat/<key>.png
+DEFAULT_FLAT_PATTERNS = ("{image_dir}/../flat/{stem}.png",)
+FLAT_KEYS = ("full_flat", "crop_flat")
+
+
+class MaskTrainDataset(PairedTrainDataset):
+    """:class:`PairedTrainDataset` with the painting's flat control as a third member (``flats``):
+    groups of (painting, twin, flat) or three negatives, every member labelled by its own ROI."""
+
+    def __init__(self, train: TrainDataset, flats: bool = True, flat_for=None):
+        super().__init__(train)
+        self.flats = flats
+        self.flat_for = flat_for or DepthPattern(DEFAULT_FLAT_PATTERNS)
+
+    @property
+    def group(self) -> int:
+        return 3 if self.flats else 2
+
+    def _pair_at(self, index: int) -> list[dict]:
+        pair = super()._pair_at(index)
+        if not self.flats:
+            return pair
+        illusions = self.train.illusions
+        scene = illusions.scenes[index // illusions.crops_per_scene]
+        crop = index % illusions.crops_per_scene
+        epoch = illusions.epoch.get()
+        item_id = f"{scene.key}_e{epoch}_{crop}"
+        box = pixel_box(illusions.crop_boxes(scene, epoch)[crop], scene.width, scene.height, item_id)
+        flat_path = self.flat_for(scene.image_path)
+        if flat_path is None:
+            raise ValueError(f"{scene.image_path}: no flat control found (patterns {self.flat_for}); set data.flats: false")
+        rng = scene_rng(illusions.seed, f"aug/{item_id}", epoch) if illusions.augment else None  # the painting's draw
+        flat = illusions.views.render(load_image(Path(os.path.normpath(flat_path))), box, None,
+                                      item_id=f"{item_id}/flat", scene_key=scene.key, rng=rng)
+        return [*pair, flat]
+
+    def _pair_of_painting(self, index: int) -> list[dict]:
+        # the group is replaced as a whole when any member cannot be read (a painting never meets another's twin)
+        loaded = load_or_replace(lambda i: {"group": self._pair_at(i)}, index, self.n_illusion)
+        group = loaded["group"]
+        group[0]["skipped"] = loaded["skipped"] + group[0].get("skipped", [])
+        for item in group[1:]:
+            item["skipped"] = []
+        return group
+
+    def __getitem__(self, index: int) -> list[dict]:
+        if index < self.n_illusion:
+            return self._pair_of_painting(index)
+        offset = index - self.n_illusion
+        step = max(1, self.n_negative // self.group)
+        return [self.train[self.n_illusion + (offset + k * step) % self.n_negative] for k in range(self.group)]
+
+
+def collate_groups(groups: list[list[dict]]) -> dict:
+    """Flatten (painting, twin[, flat]) groups into one batch of the views contract."""
+    items = [item for group in groups for item in group]
+    for item in items:  # the paired dataset's object masks are GSD's; the mask needs only images and ROIs
+        item.pop("full_objects", None)
+        item.pop("crop_objects", None)
+    return collate_views(items)
+
+
+class MaskInstanceDataset(InstanceDataset):
+    """Val/test instances with their twins (``twin_for``) and flat controls (``flat_for``) on the same views."""
+
+    def __init__(self, base: InstanceDataset, flat_for=None, twin_for=None):
+        super().__init__(base.records, base.scenes, base.views, base.depth_for, twin_for=twin_for or base.twin_for)
+        self.flat_for = flat_for
+
+    def _item(self, index: int) -> dict:
+        item = super()._item(index)
+        if self.flat_for is not None:
+            record = self.records[index]
+            flat_path = self.flat_for(Path(record["image_path"]))
+            if flat_path is None:
+                raise ValueError(f"{record['image_path']}: no flat control found ({self.flat_for})")
+            flat = self.views.render(load_image(flat_path), record["crop_box"], None, item_id=f"{record['id']}/flat",
+                                     scene_key=record["scene"])
+            item.update({f"{key}_flat": flat[key] for key in IMAGE_KEYS})
+        return item
+
+
+def collate_instances(items: list[dict]) -> dict:
+    batch = collate_views(items)
+    if batch["id"] and all(FLAT_KEYS[0] in item for item in items if "full" in item):
+        kept = [item for item in items if "full" in item]
+        for key in FLAT_KEYS:
+            batch[key] = torch.stack([item[key] for item in kept])
+    return batch
+
+
+class MaskDataModule(MirageDataModule):
+    """:class:`MirageDataModule` for the mirage mask (module docstring).
+
+    Args (beyond the parent's):
+        flats: a flat control (``flat/<key>.png``) beside every painting, in training groups and in evaluation.
+        held_out_negatives: the share of negative images kept out of training and evaluated for false positives.
+        extra_negatives: evaluation-only image folders (real scenes never trained on).
+    """
+
+    def __init__(self, *args, flats: bool = False, held_out_negatives: float = 0.1,
+                 extra_negatives: list[str] | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        if not 0.0 <= held_out_negatives < 1.0:
+            raise ValueError(f"data.held_out_negatives must lie in [0, 1), got {held_out_negatives}")
+        if flats and not self.paired_twins:
+            raise ValueError("data.flats needs data.paired_twins: true (the flat control joins its painting's group)")
+        self.flats, self.held_out_negatives = flats, held_out_negatives
+        self.extra_negatives = [Path(p) for p in (extra_negatives or [])]
+        self.eval_negatives: Dataset | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        fresh = self.train_dataset is None and stage != "predict"
+        super().setup(stage)
+        if not fresh:
+            return
+        flat_for = DepthPattern(DEFAULT_FLAT_PATTERNS) if self.flats else None
+        self.val_dataset = MaskInstanceDataset(self.val_dataset, flat_for)
+        # the test twins are never trained on (the world's train_twins leave them out): the mask's false positives there
+        twin_for = DepthPattern(DEFAULT_TWIN_PATTERNS) if self.val_twins else None
+        self.test_dataset = MaskInstanceDataset(self.test_dataset, flat_for, twin_for=twin_for)
+        train = self.train_dataset
+        held: list[Path] = []
+        if train.negatives is not None and self.held_out_negatives > 0:
+            paths = {str(path): path for _, path in train.negatives.items}
+            keys = held_out_scenes(paths, share=self.held_out_negatives, seed=self.seed)
+            held = [paths[k] for k in sorted(keys)]
+            train.negatives.items = [(i, p) for i, p in train.negatives.items if str(p) not in keys]
+            self.train_dataset = TrainDataset(train.illusions, train.negatives)
+        evaluated = NegativesDataset([], self.eval_views, seed=self.seed, augment=False, depth_for=None)
+        evaluated.items = [(f"neg/held_out/{p.parent.name}/{p.name}", p) for p in held]
+        for root in self.extra_negatives:
+            extra = NegativesDataset([root], self.eval_views, seed=self.seed, augment=False, depth_for=None)
+            evaluated.items += extra.items
+        # each image's full view and one fixed context crop, never augmented
+        self.eval_negatives = evaluated if evaluated.items else None
+
+    def train_dataloader(self) -> DataLoader:
+        if not self.paired_twins:
+            return super().train_dataloader()
+        self._require_setup()
+        num_replicas, rank = self._replicas_and_rank()
+        dataset = MaskTrainDataset(self.train_dataset, flats=self.flats)
+        if self.batch_size % dataset.group:
+            raise ValueError(f"data.batch_size {self.batch_size} must be a multiple of {dataset.group} "
+                             "(painting, twin" + (", flat" if self.flats else "") + ")")
+        batch_sampler = InterleavedBatchSampler(
+            dataset.n_illusion, dataset.n_negative, self.batch_size // dataset.group, ratio=self.negative_ratio,
+            shuffle=True, seed=self.seed, num_replicas=num_replicas, rank=rank, on_set_epoch=dataset.set_epoch,
+        )
+        batch_sampler.set_epoch(self.trainer.current_epoch if self.trainer is not None else 0)
+        return ResumableLoader(dataset, batch_sampler=batch_sampler, collate_fn=collate_groups,
+                               position=self._trained_batches, persistent_workers=self.num_workers > 0,
+                               **_worker_options(self.num_workers))
+
+    def _eval_loaders(self, instances: Dataset) -> list[DataLoader]:
+        loaders = [DataLoader(instances, batch_size=self.batch_size, shuffle=False, collate_fn=collate_instances,
+                              **_worker_options(self.num_workers))]
+        if self.eval_negatives is not None:
+            loaders.append(DataLoader(self.eval_negatives, batch_size=self.batch_size, shuffle=False,
+                                      collate_fn=collate_views, **_worker_options(self.num_workers)))
+        return loaders
+
+    def val_dataloader(self) -> list[DataLoader]:
+        self._require_setup()
+        return self._eval_loaders(self.val_dataset)
+
+    def test_dataloader(self) -> list[DataLoader]:
+        self._require_setup()
+        return self._eval_loaders(self.test_dataset)
+
+
+__all__ = ["MaskDataModule", "MaskTrainDataset", "collate_groups", "collate_instances", "FLAT_KEYS"]

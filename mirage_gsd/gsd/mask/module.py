@@ -1,0 +1,229 @@
+"""``MaskModule``: the mirage mask as a Lightning task of its own (``fit`` / ``test`` of a mask config).
+
+Training: balanced binary cross-entropy of :class:`~mirage_gsd.gsd.mask.network.MaskUNet` on both
+views of every item of :class:`~mirage_gsd.gsd.mask.data.MaskDataModule` (label = the ROI; twins,
+flat controls and negatives 0): positive and negative pixels of a batch weigh half the loss each,
+since paint covers a few percent of the pixels.
+
+Validation chooses the gate (threshold, dilation, blur; :class:`GateSettings`) on the validation
+scenes and stores it in the network's buffers, so the checkpoint written after that validation
+carries it: the candidate with the highest pooled soft IoU between ``m'`` and the ROI over the
+paintings, their twins, their flat controls and the held-out negatives (every false pixel of a
+twin counts against it). ``val/mask_iou`` is that IoU (the checkpoint monitor, mode max); the
+mask-quality figures (:mod:`mirage_gsd.metrics.mask_quality`) are logged beside it. Test never
+chooses: it scores the stored gate on the test scenes and writes ``mirage_mask_test.json``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import torch
+import torch.nn.functional as F
+from lightning.pytorch import LightningModule
+from lightning.pytorch.utilities import rank_zero_info
+
+from mirage_gsd import geometry as G
+from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet
+from mirage_gsd.io import plain_values
+from mirage_gsd.metrics.mask_quality import MaskQuality
+
+OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimizer]
+QUALITY_KEYS = ("iou", "recall", "precision", "twin_mean", "twin_share", "flat_mean", "flat_share",
+                "negative_mean", "negative_share")
+
+
+def default_mask_optimizer(params: Iterable[torch.nn.Parameter]) -> torch.optim.Optimizer:
+    return torch.optim.AdamW(params, lr=3e-3, weight_decay=1e-4)
+
+
+def balanced_bce(logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+    """BCE with positive and negative pixels weighing half each (plain BCE when one kind is absent)."""
+    label = G.mask_to_float(label, torch.float32)
+    logits = logits.float()
+    per_pixel = F.binary_cross_entropy_with_logits(logits, label, reduction="none")
+    positive = label.sum()
+    negative = label.numel() - positive
+    both = (positive > 0) & (negative > 0)
+    weight_pos = torch.where(both, label.numel() / (2 * positive.clamp_min(1)), torch.ones_like(positive))
+    weight_neg = torch.where(both, label.numel() / (2 * negative.clamp_min(1)), torch.ones_like(negative))
+    return (per_pixel * torch.where(label > 0.5, weight_pos, weight_neg)).mean()
+
+
+class MaskModule(LightningModule):
+    """Trains the mirage mask and chooses its gate on validation scenes (module docstring).
+
+    Args:
+        widths: the U-Net's channels per level, finest first.
+        input_size: ``(h, w)`` the network sees every image at (the world's views: 96x128).
+        optimizer: a callable ``params -> Optimizer`` (LightningCLI: ``class_path`` + ``init_args``).
+        thresholds, dilations, sigmas: the gate candidates validation chooses from.
+        results_dir: where ``mirage_mask_test.json`` goes (default: the logger's folder).
+    """
+
+    def __init__(
+        self,
+        widths: Sequence[int] = (16, 32, 48),
+        input_size: Sequence[int] = (96, 128),
+        optimizer: OptimizerFactory = default_mask_optimizer,
+        thresholds: Sequence[float] = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8),
+        dilations: Sequence[int] = (1, 3, 5),
+        sigmas: Sequence[float] = (0.0, 1.0, 2.0),
+        results_dir: str | None = None,
+    ):
+        super().__init__()
+        self.save_hyperparameters(ignore=["optimizer"])
+        self.network = MaskUNet(tuple(widths), tuple(input_size))
+        self.optimizer_factory = optimizer
+        self.candidates = [GateSettings(float(t), int(d), float(s))
+                           for t, d, s in itertools.product(thresholds, dilations, sigmas)]
+        if not self.candidates:
+            raise ValueError("model.thresholds, model.dilations and model.sigmas must each list at least one value")
+        self.results_dir = results_dir
+        self.quality = torch.nn.ModuleDict({stage: MaskQuality() for stage in ("val", "test")})
+        self._seen: list[tuple[str, torch.Tensor, torch.Tensor]] = []  # validation (group, m, region), on the CPU
+        self.last_results: dict[str, dict] = {}
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """The mask probability ``m`` (B, 1, H, W) of images (B, 3, H, W) in [0, 1], at their size."""
+        return self.network.probability(images)
+
+    def on_fit_start(self) -> None:
+        count = sum(p.numel() for p in self.network.parameters())
+        rank_zero_info(f"mirage mask: U-Net {list(self.network.widths)} at {list(self.network.input_size)}, "
+                       f"{count:,} parameters")
+
+    # --- training ----------------------------------------------------------------------------
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        losses = [balanced_bce(self.network(batch[view]), self._label(batch[f"{view}_roi"])) for view in ("full", "crop")]
+        loss = sum(losses) / len(losses)
+        self.log("train/loss", loss, prog_bar=True, batch_size=batch["full"].shape[0])
+        return loss
+
+    def _label(self, roi: torch.Tensor) -> torch.Tensor:
+        """The ROI at the network's resolution (nearest: labels are not blended)."""
+        size = self.network.input_size
+        return roi if tuple(roi.shape[-2:]) == size else F.interpolate(roi.float(), size, mode="nearest")
+
+    def configure_optimizers(self):
+        return self.optimizer_factory(self.network.parameters())
+
+    # --- evaluation --------------------------------------------------------------------------
+
+    def _maps(self, batch: dict, dataloader_idx: int) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
+        """``(group, m, label-or-region)`` for every view of the batch, at the network's size."""
+        out = []
+        for view in ("full", "crop"):
+            roi = self._label(batch[f"{view}_roi"])
+            if dataloader_idx == 1:  # held-out negatives: the whole image should stay unmasked
+                out.append(("negative", self.network.probability(batch[view], roi.shape[-2:]), torch.ones_like(roi)))
+                continue
+            out.append(("paint", self.network.probability(batch[view], roi.shape[-2:]), roi))
+            for group in ("twin", "flat"):
+                if f"{view}_{group}" in batch:
+                    out.append((group, self.network.probability(batch[f"{view}_{group}"], roi.shape[-2:]), roi))
+        return out
+
+    def _eval_step(self, batch: dict, stage: str, dataloader_idx: int) -> None:
+        if not batch["id"]:
+            return
+        threshold = self.network.gate.threshold
+        quality = self.quality[stage]
+        for group, mask, region in self._maps(batch, dataloader_idx):
+            if stage == "val":  # scored once the gate is chosen, at the epoch's end
+                self._seen.append((group, mask.detach().cpu(), region.detach().cpu()))
+            else:
+                quality.update(group, mask, region, threshold)
+
+    def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._eval_step(batch, "val", dataloader_idx)
+
+    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._eval_step(batch, "test", dataloader_idx)
+
+    def choose_gate(self, seen: list[tuple[str, torch.Tensor, torch.Tensor]]) -> tuple[GateSettings, float]:
+        """The candidate gate with the highest pooled soft IoU on ``seen`` ``(group, m, region)`` maps:
+        the label is the ROI on paintings and 0 on every pixel of any other group."""
+        masks = torch.cat([m for _, m, _ in seen])
+        labels = torch.cat([G.mask_to_float(y) if group == "paint" else torch.zeros_like(m) for group, m, y in seen])
+        best, best_iou = self.candidates[0], -1.0
+        for candidate in self.candidates:
+            overlap = total = 0.0
+            for start in range(0, masks.shape[0], 64):  # bounded memory for kornia's unfolded dilation
+                gate = G.soften_mask(masks[start:start + 64], candidate.dilation, candidate.sigma, floor=candidate.threshold)
+                label = labels[start:start + 64]
+                inter = float((gate * label).sum())
+                overlap += inter
+                total += float(gate.sum() + label.sum()) - inter
+            iou = overlap / max(total, 1e-12)
+            if iou > best_iou:
+                best, best_iou = candidate, iou
+        return best, best_iou
+
+    def on_validation_epoch_end(self) -> None:
+        seen, self._seen = self._seen, []
+        quality = self.quality["val"]
+        if self.trainer.sanity_checking or not seen:
+            quality.reset()
+            return
+        gate, iou = self.choose_gate(seen)
+        self.network.set_gate(gate)
+        # the quality figures at the chosen threshold (the steps' were at the previous one)
+        quality.reset()
+        for group, mask, region in seen:
+            quality.update(group, mask, region, gate.threshold)
+        scores = {k: float(v) for k, v in quality.compute().items() if v == v}
+        quality.reset()
+        self.log("val/mask_iou", iou, prog_bar=True)
+        for key, value in scores.items():
+            self.log(f"val/mask/{key}", value)
+        for key, value in zip(("threshold", "dilation", "sigma"), (gate.threshold, gate.dilation, gate.sigma)):
+            self.log(f"val/gate/{key}", float(value))
+        self.last_results["val"] = {"gate": gate.__dict__, "soft_iou": iou, **scores}
+
+    def on_test_epoch_end(self) -> None:
+        quality = self.quality["test"]
+        scores = {k: float(v) for k, v in quality.compute().items()}
+        quality.reset()
+        table = {"gate": self.network.gate.__dict__, "gate_chosen_on": "validation scenes", **scores}
+        self.last_results["test"] = table
+        folder = Path(self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir)
+        if self.global_rank == 0:
+            folder.mkdir(parents=True, exist_ok=True)
+            path = folder / "mirage_mask_test.json"
+            path.write_text(json.dumps(table, indent=1))
+            print(format_quality(table, f"mirage mask on the test split (gate: {_gate_text(self.network.gate)})"))
+            print(f"full precision: {path}")
+
+    # --- checkpoints -------------------------------------------------------------------------
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """Plain hyper-parameters (the file opens with ``weights_only``) and the record :func:`load_mask` reads."""
+        if "hyper_parameters" in checkpoint:
+            checkpoint["hyper_parameters"] = plain_values(dict(checkpoint["hyper_parameters"]))
+        checkpoint["mirage_mask"] = self.network.config()
+
+
+def _gate_text(gate: GateSettings) -> str:
+    return f"threshold {gate.threshold:g}, dilation {gate.dilation}, blur sigma {gate.sigma:g}"
+
+
+def format_quality(table: dict, title: str) -> str:
+    """Mask quality as a few aligned lines (NaN where a group had no image)."""
+    def cell(key):
+        value = table.get(key, float("nan"))
+        return "-" if value != value else f"{value:.3f}"
+
+    lines = [title,
+             f"  paintings  IoU {cell('iou')}  recall {cell('recall')}  precision {cell('precision')}",
+             "  mean m / share > 0.5:",
+             f"    twin objects {cell('twin_mean')} / {cell('twin_share')}   flat renders {cell('flat_mean')} / "
+             f"{cell('flat_share')}   negatives {cell('negative_mean')} / {cell('negative_share')}"]
+    return "\n".join(lines)
+
+
+__all__ = ["MaskModule", "balanced_bce", "format_quality"]

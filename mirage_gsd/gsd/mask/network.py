@@ -1,0 +1,166 @@
+"""The mirage-mask network and its gate settings: what a mask checkpoint and a ``mirage_mask/``
+export hold (:func:`load_mask` reads both).
+
+:class:`MaskUNet` is a small U-Net on RGB (about 93k parameters at the default widths) that sees
+every image at its own ``input_size`` (the world's 96x128 views) and returns the per-pixel
+probability that a pixel is painted illusion at the image's size. :class:`GateSettings` are the
+threshold (the floor under which ``m`` is 0 in the gate, and the cut for binary masks), the
+dilation and the blur that turn ``m`` into the gate ``m'`` (:func:`mirage_gsd.geometry.soften_mask`);
+they are chosen on validation scenes by :class:`mirage_gsd.gsd.mask.module.MaskModule` and kept as
+buffers, so they travel with the weights.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mirage_gsd import geometry as G
+
+MASK_CONFIG = "config.json"
+MASK_WEIGHTS = "model.safetensors"
+
+
+@dataclass(frozen=True)
+class GateSettings:
+    """How ``m`` becomes the gate: ``m'`` = blur(dilate(m where m >= threshold))."""
+
+    threshold: float = 0.5
+    dilation: int = 3
+    sigma: float = 1.0
+
+
+def _block(channels_in: int, channels_out: int) -> nn.Sequential:
+    groups = 4 if channels_out % 4 == 0 else 1
+    return nn.Sequential(
+        nn.Conv2d(channels_in, channels_out, 3, padding=1), nn.GroupNorm(groups, channels_out), nn.SiLU(),
+        nn.Conv2d(channels_out, channels_out, 3, padding=1), nn.GroupNorm(groups, channels_out), nn.SiLU(),
+    )
+
+
+class MaskUNet(nn.Module):
+    """Per-pixel mirage probability from RGB: images (B, 3, H, W) in [0, 1] -> logits (B, 1, h, w) at ``input_size``.
+
+    Args:
+        widths: channels of each level, finest first (three levels: two poolings).
+        input_size: ``(h, w)`` every image is resized to (bilinear, antialiased) before the network.
+    """
+
+    def __init__(self, widths: tuple[int, ...] = (16, 32, 48), input_size: tuple[int, int] = (96, 128)):
+        super().__init__()
+        widths = tuple(int(w) for w in widths)
+        if len(widths) < 2 or min(widths) < 1:
+            raise ValueError(f"mask widths must list at least two positive channel counts, got {widths}")
+        self.widths, self.input_size = widths, tuple(int(v) for v in input_size)
+        self.down = nn.ModuleList()
+        channels = 3
+        for width in widths:
+            self.down.append(_block(channels, width))
+            channels = width
+        self.up = nn.ModuleList(_block(widths[k + 1] + widths[k], widths[k]) for k in reversed(range(len(widths) - 1)))
+        self.head = nn.Conv2d(widths[0], 1, 1)
+        # a mask that starts near "nothing is paint": most pixels are not
+        nn.init.constant_(self.head.bias, -2.0)
+        # gate settings, chosen on validation scenes (MaskModule); buffers, so they travel with the weights
+        self.register_buffer("gate_settings", torch.tensor([0.5, 3.0, 1.0], dtype=torch.float64))
+
+    @property
+    def gate(self) -> GateSettings:
+        threshold, dilation, sigma = self.gate_settings.tolist()
+        return GateSettings(float(threshold), int(round(dilation)), float(sigma))
+
+    def set_gate(self, settings: GateSettings) -> None:
+        self.gate_settings.copy_(torch.tensor([settings.threshold, settings.dilation, settings.sigma], dtype=torch.float64))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"mask network: images must be (B, 3, H, W), got {tuple(images.shape)}")
+        x = images.float()
+        if tuple(x.shape[-2:]) != self.input_size:
+            x = F.interpolate(x, self.input_size, mode="bilinear", align_corners=False, antialias=True)
+        skips = []
+        for k, block in enumerate(self.down):
+            x = block(x if k == 0 else F.max_pool2d(x, 2, ceil_mode=True))
+            skips.append(x)
+        for block, skip in zip(self.up, reversed(skips[:-1])):
+            x = F.interpolate(x, skip.shape[-2:], mode="bilinear", align_corners=False)
+            x = block(torch.cat([x, skip], dim=1))
+        return self.head(x)
+
+    def probability(self, images: torch.Tensor, size: tuple[int, int] | None = None) -> torch.Tensor:
+        """``m`` in [0, 1]: (B, 1, H, W) at ``size`` (default: the images' own), in float32."""
+        logits = self(images).float()
+        size = tuple(images.shape[-2:]) if size is None else tuple(size)
+        if tuple(logits.shape[-2:]) != size:
+            logits = F.interpolate(logits, size, mode="bilinear", align_corners=False)
+        return torch.sigmoid(logits)
+
+    def gate_map(self, images: torch.Tensor, size: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(m, m')`` at ``size``: the probability and the gate made from it with :attr:`gate`."""
+        mask = self.probability(images)
+        gate = self.gate
+        soft = G.soften_mask(mask, gate.dilation, gate.sigma, floor=gate.threshold)
+        size = tuple(images.shape[-2:]) if size is None else tuple(size)
+        if tuple(mask.shape[-2:]) != size:
+            mask = F.interpolate(mask, size, mode="bilinear", align_corners=False)
+            soft = F.interpolate(soft, size, mode="bilinear", align_corners=False)
+        return mask, soft
+
+    def config(self) -> dict:
+        return {"architecture": "unet", "widths": list(self.widths), "input_size": list(self.input_size),
+                "gate": asdict(self.gate)}
+
+
+def mask_from_config(config: dict) -> MaskUNet:
+    if config.get("architecture", "unet") != "unet":
+        raise ValueError(f"mirage mask: unknown architecture {config.get('architecture')!r} (this version builds 'unet')")
+    network = MaskUNet(tuple(config.get("widths", (16, 32, 48))), tuple(config.get("input_size", (96, 128))))
+    if "gate" in config:
+        network.set_gate(GateSettings(**config["gate"]))
+    return network
+
+
+def save_mask(network: MaskUNet, folder: str | Path) -> Path:
+    """``folder/config.json`` + ``folder/model.safetensors``: the mask alone, loadable without Lightning."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / MASK_CONFIG).write_text(json.dumps(network.config(), indent=1) + "\n")
+    save_file({k: v.detach().cpu().contiguous() for k, v in network.state_dict().items()}, str(folder / MASK_WEIGHTS))
+    return folder
+
+
+def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
+    """A mask network from a ``mirage_mask/`` folder (safetensors + config) or a mask checkpoint
+    (``.ckpt`` written by ``fit`` of a mask config, opened with ``weights_only``); a file that is
+    neither is a ``ValueError`` naming ``option`` and the path."""
+    from mirage_gsd.io import read_checkpoint
+
+    path = Path(source)
+    if path.is_dir():
+        if not (path / MASK_CONFIG).is_file() or not (path / MASK_WEIGHTS).is_file():
+            raise ValueError(f"{option}: {path}: not a mirage mask folder (needs {MASK_CONFIG} and {MASK_WEIGHTS})")
+        from safetensors.torch import load_file
+
+        network = mask_from_config(json.loads((path / MASK_CONFIG).read_text()))
+        network.load_state_dict(load_file(str(path / MASK_WEIGHTS)))
+        return network.eval()
+    checkpoint = read_checkpoint(path, option=option)
+    record = checkpoint.get("mirage_mask")
+    if not isinstance(record, dict):
+        raise ValueError(f"{option}: {path} is not a mirage mask checkpoint (no 'mirage_mask' record; "
+                         "a GSD checkpoint goes to --ckpt_path)")
+    network = mask_from_config(record)
+    prefix = "network."
+    state = {k[len(prefix):]: v for k, v in checkpoint["state_dict"].items() if k.startswith(prefix)}
+    network.load_state_dict(state)
+    return network.eval()
+
+
+__all__ = ["GateSettings", "MaskUNet", "load_mask", "mask_from_config", "save_mask"]

@@ -1,0 +1,186 @@
+"""The mirage mask (mirage_gsd/gsd/mask/): labels and paired groups, the balanced loss, the gate chosen
+on validation scenes, the gate's tensor ops, and `fit` / `test` of a mask config end to end."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from mirage_gsd import geometry as G
+from mirage_gsd.experiments.mask_cli import task_of
+from mirage_gsd.gsd.mask.data import MaskDataModule
+from mirage_gsd.gsd.mask.module import MaskModule, balanced_bce
+from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, load_mask, save_mask
+from mirage_gsd.world import generate_world
+
+VIEW = (48, 64)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    from mirage_gsd.experiments.demo import ensure_manifest
+
+    out = tmp_path_factory.mktemp("mask_world")
+    generate_world(out, scenes=16, seed=3, size=(96, 128), progress=False)
+    ensure_manifest(out)
+    return out
+
+
+def _datamodule(world, **kwargs):
+    options = dict(root=str(world / "scenes"), manifest=str(world / "instances.jsonl"),
+                   negatives=[str(world / "negatives")], batch_size=6, full_size=VIEW, crop_size=VIEW,
+                   crops_per_scene=1, negative_ratio=1, hflip=0.5, jitter=0.0, paired_twins=True,
+                   val_twins=True, flats=True, depth=None)
+    options.update(kwargs)
+    return MaskDataModule(**options)
+
+
+def test_training_groups_are_a_painting_its_twin_and_its_flat_control_with_only_the_painting_labelled(world):
+    datamodule = _datamodule(world)
+    datamodule.setup("fit")
+    seen = 0
+    for batch in datamodule.train_dataloader():
+        for k in range(0, len(batch["id"]), 3):
+            if batch["is_negative"][k]:
+                assert batch["full_roi"][k:k + 3].sum() == 0  # three negatives: all zero
+                continue
+            key = batch["scene"][k]
+            assert batch["scene"][k + 1] == batch["scene"][k + 2] == key
+            assert batch["full_roi"][k].sum() > 0
+            assert batch["full_roi"][k + 1].sum() == 0 and batch["full_roi"][k + 2].sum() == 0
+            assert batch["crop_roi"][k + 1].sum() == 0 and batch["crop_roi"][k + 2].sum() == 0
+            for j in (1, 2):
+                torch.testing.assert_close(batch["crop_box"][k + j], batch["crop_box"][k])  # same crop and flip
+            # the flat control is the painting without its paint: equal outside the ROI, different inside
+            outside = batch["full_roi"][k, 0] < 0.5
+            paint, flat = batch["full"][k], batch["full"][k + 2]
+            assert (paint - flat).abs()[:, ~outside].mean() > 5 * (paint - flat).abs()[:, outside].mean()
+            seen += 1
+    assert seen >= 3
+
+
+def test_nested_real_objects_inside_a_painting_are_labelled_zero(tmp_path, write_scene):
+    outer = [(10, 10), (70, 10), (70, 50), (10, 50)]
+    inner = [(30, 20), (50, 20), (50, 40), (30, 40)]  # inside the outer polygon: a real object cut out of the ROI
+    for key in ("00000", "00001", "00002", "00003", "00004"):
+        write_scene(tmp_path / "scenes", key, [outer, inner], (80, 60))
+    datamodule = MaskDataModule(root=str(tmp_path / "scenes"), batch_size=2, full_size=(60, 80), crop_size=(60, 80),
+                                crops_per_scene=1, depth=None, held_out_negatives=0.0)
+    datamodule.setup("fit")
+    item = datamodule.train_dataset[0]
+    roi = item["full_roi"][0]
+    assert roi[15, 15] == 1 and roi[30, 40] == 0 and roi[5, 5] == 0
+
+
+def test_held_out_negatives_are_never_trained_on_and_are_evaluated(world):
+    datamodule = _datamodule(world, held_out_negatives=0.25)
+    datamodule.setup("fit")
+    trained = {str(path) for _, path in datamodule.train_dataset.negatives.items}
+    evaluated = {str(path) for _, path in datamodule.eval_negatives.items}
+    assert evaluated and not trained & evaluated
+    assert len(datamodule.val_dataloader()) == 2
+
+
+def test_balanced_bce_gives_positive_and_negative_pixels_equal_weight():
+    label = torch.zeros(1, 1, 20, 50)
+    label[..., :2, :5] = 1  # 1% of the pixels
+    logits = torch.zeros_like(label, requires_grad=True)
+    balanced_bce(logits, label).backward()
+    grad = logits.grad
+    torch.testing.assert_close(grad[label > 0].sum().abs(), grad[label == 0].sum().abs())
+    plain = torch.nn.functional.binary_cross_entropy_with_logits(torch.full_like(label, -4.0), label)
+    assert balanced_bce(torch.full_like(label, -4.0), label) > 10 * plain  # "nothing is paint" is expensive
+
+
+def test_the_gate_chosen_on_validation_keeps_out_a_weak_response_on_twins():
+    module = MaskModule(input_size=VIEW, thresholds=(0.3, 0.5, 0.7), dilations=(1, 3), sigmas=(0.0, 1.0))
+    roi = torch.zeros(1, 1, *VIEW)
+    roi[..., 10:30, 10:40] = 1
+    paint = 0.9 * roi + 0.02
+    twin = 0.45 * roi  # the prototype's failure: a real object half-masked
+    seen = [("paint", paint, roi), ("twin", twin, roi), ("negative", torch.full_like(roi, 0.05), torch.ones_like(roi))]
+    gate, iou = module.choose_gate(seen)
+    assert gate.threshold > 0.45 and iou > 0.8
+    gate_low, _ = module.choose_gate([("paint", paint, roi)])  # no twins to keep out: any floor under 0.9 will do
+    assert gate_low.threshold <= 0.7
+
+
+def test_soften_mask_floors_dilates_with_kornia_and_blurs():
+    mask = torch.zeros(1, 1, 15, 15)
+    mask[0, 0, 7, 7] = 0.8
+    mask[0, 0, 2, 2] = 0.2
+    hard = G.soften_mask(mask, dilation=3, sigma=0.0, floor=0.5)
+    expected = torch.zeros_like(mask)
+    expected[0, 0, 6:9, 6:9] = 0.8
+    torch.testing.assert_close(hard, expected)
+    soft = G.soften_mask(mask, dilation=3, sigma=1.0, floor=0.5)
+    assert soft[0, 0, 7, 7] < 0.8 and soft[0, 0, 4, 7] > 0 and soft[0, 0, 2, 2] == 0
+    torch.testing.assert_close(soft.sum(), hard.sum(), rtol=0.02, atol=0)  # a blur moves mass, keeps it
+    with pytest.raises(ValueError, match="dilation"):
+        G.soften_mask(mask, dilation=2)
+
+
+def test_gated_blend_is_teacher_outside_and_student_inside():
+    teacher, student = torch.rand(2, 1, 8, 10), torch.rand(2, 1, 8, 10)
+    gate = torch.zeros(2, 1, 4, 5)
+    gate[..., :, :2] = 1
+    out = G.gated_blend(teacher, student, gate)
+    torch.testing.assert_close(out[..., :, :3], student[..., :, :3])
+    torch.testing.assert_close(out[..., :, 5:], teacher[..., :, 5:])
+
+
+def test_task_is_read_from_the_config_and_the_command_line(tmp_path):
+    config = tmp_path / "m.yaml"
+    config.write_text("task: mask\n")
+    assert task_of(["fit", "--config", str(config)]) == "mask"
+    assert task_of(["fit", f"--config={config}"]) == "mask"
+    assert task_of(["fit", "--config", str(config), "--task", "gsd"]) == "gsd"
+    assert task_of(["fit", "--trainer.max_steps", "3"]) == "gsd"
+    with pytest.raises(ValueError, match="task"):
+        task_of(["fit", "--task=nope"])
+
+
+def test_mask_folder_round_trip_keeps_weights_and_gate(tmp_path):
+    network = MaskUNet(widths=(4, 8), input_size=(24, 32))
+    network.set_gate(GateSettings(0.6, 5, 2.0))
+    save_mask(network, tmp_path / "mirage_mask")
+    again = load_mask(tmp_path / "mirage_mask")
+    images = torch.rand(2, 3, 30, 40)
+    torch.testing.assert_close(again.probability(images), network.eval().probability(images))
+    assert again.gate == GateSettings(0.6, 5, 2.0)
+    with pytest.raises(ValueError, match="not a mirage mask folder"):
+        load_mask(tmp_path)
+
+
+def test_fit_then_test_of_a_mask_config(world, tmp_path):
+    from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+    from mirage_gsd.io import read_checkpoint
+
+    repo = Path(__file__).resolve().parents[2]
+    config = yaml.safe_load((repo / "configs" / "mask_world.yaml").read_text())
+    assert config["task"] == "mask"
+    config["model"]["input_size"] = list(VIEW)
+    config["model"]["widths"] = [4, 8]
+    config["data"].update(root=str(world / "scenes"), manifest=str(world / "instances.jsonl"),
+                          negatives=[str(world / "negatives")], batch_size=6, full_size=list(VIEW),
+                          crop_size=list(VIEW), held_out_negatives=0.25)
+    config["trainer"].update(max_epochs=1, check_val_every_n_epoch=1, default_root_dir=str(tmp_path / "run"),
+                             logger=False, enable_progress_bar=False)
+    path = tmp_path / "mask.yaml"
+    path.write_text(yaml.safe_dump(config))
+    cli = run_lightning_cli(["fit", "--config", str(path)])
+    chosen = cli.model.last_results["val"]["gate"]
+    checkpoints = sorted((tmp_path / "run" / "checkpoints").glob("mask-*.ckpt"))
+    assert len(checkpoints) == 1
+    record = read_checkpoint(checkpoints[0])["mirage_mask"]
+    assert record["gate"] == chosen and record["widths"] == [4, 8]
+    assert load_mask(checkpoints[0]).gate == GateSettings(**chosen)
+    run_lightning_cli(["test", "--config", str(path), "--ckpt_path", str(checkpoints[0]),
+                       "--model.results_dir", str(tmp_path / "results")])
+    table = json.loads((tmp_path / "results" / "mirage_mask_test.json").read_text())
+    assert table["gate"] == chosen and table["gate_chosen_on"] == "validation scenes"
+    for key in ("iou", "recall", "precision", "twin_mean", "twin_share", "flat_mean", "negative_mean"):
+        assert np.isfinite(table[key]), key
