@@ -29,6 +29,8 @@ from mirage_gsd import geometry as G
 from mirage_gsd.console import relative_change
 from mirage_gsd.gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.gsd.losses import GSDLoss, autocast_disabled
+from mirage_gsd.gsd.mask.gate import GatedStudent
+from mirage_gsd.gsd.mask.network import load_mask
 from mirage_gsd.gsd.paint_head import PaintProbe
 from mirage_gsd.gsd.selective import FeatureTap, feature_gap_hinge, feature_gap_stats
 from mirage_gsd.gsd.teacher_memo import TeacherMemo, teacher_is_constant
@@ -77,6 +79,10 @@ class GSDModule(LightningModule):
             later validation rounds do not recompute them (:mod:`mirage_gsd.gsd.teacher_memo`; the same
             scores). ``None``: 1 GiB for CPU inputs, off on accelerators (where the exact key costs
             about a forward); 0 turns it off; off by itself for a LoRA teacher whose network has batch norm.
+        mask: (beyond the paper) a mirage mask (a mask checkpoint or a ``mirage_mask/`` folder,
+            :mod:`mirage_gsd.gsd.mask`): validation, test and predict then score and write the gated
+            student, the teacher outside the mask and the student inside (:class:`GatedStudent`),
+            and predict also writes the mask. Training never sees it.
     """
 
     def __init__(
@@ -95,6 +101,7 @@ class GSDModule(LightningModule):
         feature_gap: float = 0.0,
         feature_gap_share: float = 0.5,
         teacher_memo_mb: float | None = None,
+        mask: str | None = None,
     ):
         super().__init__()
         if view_backward not in ("joint", "sequential"):
@@ -146,6 +153,8 @@ class GSDModule(LightningModule):
                 self._metrics[f"{stage}_{who}_dcs"] = DCSCCS()
                 self._metrics[f"{stage}_{who}_bg"] = BackgroundPreservation()
         self._metrics["val_selectivity"] = SelectivityScore()  # fed only by val batches with twins (data.val_twins)
+        # the mirage mask: loaded frozen, never trained here and never part of this module's checkpoints
+        self.mirage_mask = None if mask is None else load_mask(mask, option="model.mask").requires_grad_(False)
         self.last_results: dict[str, dict] = {}
         self._term_history: dict[str, list[torch.Tensor]] = {}
         self._trajectory_seed: int | None = None
@@ -345,9 +354,19 @@ class GSDModule(LightningModule):
         return preds
 
     def _eval_networks(self) -> tuple:
-        """``(who, network)`` for evaluation: the student, and the teacher through its memo (the same
-        predictions; a repeated validation input is not recomputed)."""
-        return (("student", self.student), ("teacher", lambda images: self._teacher_memo(self.teacher, images)))
+        """``(who, network)`` for evaluation: the student (gated by the mirage mask when there is one),
+        and the teacher through its memo (the same predictions; a repeated validation input is not recomputed)."""
+        def teacher(images: torch.Tensor) -> torch.Tensor:
+            return self._teacher_memo(self.teacher, images)
+
+        return (("student", self.evaluated_student(teacher)), ("teacher", teacher))
+
+    def evaluated_student(self, teacher=None) -> torch.nn.Module:
+        """What evaluation and predict call the student: the student itself, or with ``model.mask`` the
+        gated student (``teacher``: the teacher's callable, default the teacher itself)."""
+        if self.mirage_mask is None:
+            return self.student
+        return GatedStudent(self.student, teacher or self.teacher, self.mirage_mask)
 
     def load_state_dict(self, *args, **kwargs):
         self._teacher_memo.clear()  # new weights may change the teacher's answers
@@ -395,9 +414,12 @@ class GSDModule(LightningModule):
         """
         if batch["image"].shape[0] == 0:  # every photo of the batch was undecodable
             return {"prediction": [], "native": [], "path": []}
-        net = self.teacher if getattr(self, "predict_who", "student") == "teacher" else self.student
+        net = self.teacher if getattr(self, "predict_who", "student") == "teacher" else self.evaluated_student()
         depth, native = net.infer(batch["image"])
-        return {"prediction": list(depth), "native": list(native), "path": batch["path"]}
+        out = {"prediction": list(depth), "native": list(native), "path": batch["path"]}
+        if self.mirage_mask is not None:  # where the model is likely fooled, at the photo's size, whoever predicted
+            out["mirage_mask"] = list(self.mirage_mask.probability(batch["image"]))
+        return out
 
     def _finish(self, stage: str) -> dict:
         table: dict[str, dict[str, float]] = {}

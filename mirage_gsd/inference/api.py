@@ -52,25 +52,37 @@ class DepthModel:
 
     Args:
         network: anything mapping images (B, 3, H, W) in [0, 1] to predictions (B, 1, h, w):
-            a backbone adapter, ``GSDModule.student`` or ``GSDModule.teacher``.
+            a backbone adapter, ``GSDModule.student`` or ``GSDModule.teacher``, a gated student.
         device: where it runs (``"cpu"``, ``"cuda"``, ...).
+        mask: a mirage-mask network (:class:`mirage_gsd.gsd.mask.network.MaskUNet`): ``infer(...,
+            return_mask=True)`` also gives its probability map (where the model is likely fooled).
     """
 
-    def __init__(self, network: torch.nn.Module, device: str | torch.device = "cpu"):
+    def __init__(self, network: torch.nn.Module, device: str | torch.device = "cpu", mask: torch.nn.Module | None = None):
         self.device = torch.device(device)
         self.network = network.to(self.device).eval()
+        self.mask = None if mask is None else mask.to(self.device).eval()
         # an adapter (or a GSD teacher) post-processes as its library does; any other network gets
         # the contract's default (a prediction of another size resized bilinearly)
         self._infer = getattr(network, "infer", None) or partial(infer_resized, self.network)
         #: ``"disparity"`` (larger = closer) or ``"depth"``, as the backbone outputs it
         self.output: str = getattr(network, "output", "unknown")
 
-    def infer(self, image: str | Path | np.ndarray) -> np.ndarray:
+    @torch.no_grad()
+    def infer(self, image: str | Path | np.ndarray, return_mask: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """Depth of one photo, float32 (H, W) at its resolution; ``image`` is a path (EXIF
-        orientation applied) or an (H, W, 3) RGB array (uint8, uint16 or float in [0, 1])."""
+        orientation applied) or an (H, W, 3) RGB array (uint8, uint16 or float in [0, 1]).
+        ``return_mask``: ``(depth, mask)``, the mirage mask's probability (H, W) in [0, 1] beside it
+        (the model needs a ``mask``)."""
         pixels = load_photo(image) if isinstance(image, (str, Path)) else image
-        depth, _ = self._infer(to_tensor(pixels).to(self.device))
-        return depth[0, 0].float().cpu().numpy()
+        tensor = to_tensor(pixels).to(self.device)
+        depth, _ = self._infer(tensor)
+        depth = depth[0, 0].float().cpu().numpy()
+        if not return_mask:
+            return depth
+        if self.mask is None:
+            raise ValueError("mirage_gsd.inference.api: this model has no mirage mask; load it with load_model(..., mask=...)")
+        return depth, self.mask.probability(tensor)[0, 0].float().cpu().numpy()
 
     def __call__(self, image: str | Path | np.ndarray) -> np.ndarray:
         return self.infer(image)
@@ -81,6 +93,7 @@ def load_model(
     who: Literal["student", "teacher"] = "student",
     device: str | torch.device = "cpu",
     trust_checkpoint: bool = False,
+    mask: str | Path | None = None,
     **backbone_args: Any,
 ) -> DepthModel:
     """A :class:`DepthModel` from an adapter checkpoint (``.ckpt``: ``who`` picks the student or
@@ -89,7 +102,17 @@ def load_model(
 
     A checkpoint is opened with ``torch.load(weights_only=True)``: one that needs any other object
     unpickled raises :class:`mirage_gsd.io.UnsafeCheckpoint` and none of its code runs;
-    ``trust_checkpoint=True`` lifts that, only for a file you wrote yourself."""
+    ``trust_checkpoint=True`` lifts that, only for a file you wrote yourself.
+
+    ``mask`` (a mirage-mask checkpoint or ``mirage_mask/`` folder): with an adapter checkpoint and
+    ``who="student"`` the model is the gated student (the teacher outside the mask, the student
+    inside, :class:`mirage_gsd.gsd.mask.gate.GatedStudent`); with any model ``infer(...,
+    return_mask=True)`` returns the mask beside the depth."""
+    mask_network = None
+    if mask is not None:
+        from mirage_gsd.gsd.mask.network import load_mask
+
+        mask_network = load_mask(mask, option="mask")
     path = Path(source)
     if path.suffix == ".ckpt" or path.is_file():
         from mirage_gsd.inference.checkpoint import load_module
@@ -97,7 +120,13 @@ def load_model(
         if who not in ("student", "teacher"):
             raise ValueError(f"mirage_gsd.inference.api.load_model: who must be 'student' or 'teacher', got {who!r}")
         module = load_module(path, trust=trust_checkpoint or None)
-        return DepthModel(module.student if who == "student" else module.teacher, device)
+        if who == "teacher":
+            return DepthModel(module.teacher, device, mask_network)
+        if mask_network is None:
+            return DepthModel(module.student, device)
+        from mirage_gsd.gsd.mask.gate import GatedStudent
+
+        return DepthModel(GatedStudent(module.student, module.teacher, mask_network), device, mask_network)
     from mirage_gsd.registry import create_backbone, list_backbones
 
     if path.is_dir():
@@ -109,9 +138,9 @@ def load_model(
         record = json.loads(record_path.read_text(encoding="utf-8"))
         arguments = dict(record.get("reload", {}).get("backbone_args") or {})
         arguments.update(backbone_args, pretrained=str(path))  # the folder itself, wherever it moved
-        return DepthModel(create_backbone(record["backbone"], **arguments), device)
+        return DepthModel(create_backbone(record["backbone"], **arguments), device, mask_network)
     if str(source) in list_backbones():
-        return DepthModel(create_backbone(str(source), **backbone_args), device)
+        return DepthModel(create_backbone(str(source), **backbone_args), device, mask_network)
     raise FileNotFoundError(
         f"{source}: not a checkpoint, an export folder or a backbone name ({', '.join(list_backbones())})"
     )

@@ -84,6 +84,16 @@ def draw_outlines(rgb: np.ndarray, outlines: list[np.ndarray]) -> np.ndarray:
     return canvas
 
 
+def shade_mask(rgb: np.ndarray, probability: np.ndarray, color: tuple[int, int, int] = (255, 0, 255)) -> np.ndarray:
+    """``rgb`` (H, W, 3) uint8 tinted towards ``color`` by half the mirage-mask ``probability`` (H, W),
+    with the ``m = 0.5`` contour drawn: where the model is likely fooled by paint."""
+    weight = 0.5 * np.clip(probability, 0.0, 1.0)[..., None]
+    canvas = (rgb.astype(np.float32) * (1.0 - weight) + np.asarray(color, np.float32) * weight + 0.5).astype(np.uint8)
+    contours, _ = cv2.findContours((probability >= 0.5).astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(canvas, contours, -1, color, max(1, round(min(rgb.shape[:2]) / 256)))
+    return canvas
+
+
 def to_uint16(prediction: np.ndarray) -> tuple[np.ndarray, float, float]:
     """(H, W) float -> (PNG values (H, W) uint16 spanning [0, 65535], min, max); a flat map gives zeros."""
     low, high = float(prediction.min()), float(prediction.max())
@@ -159,8 +169,11 @@ class PredictionWriter(BasePredictionWriter):
             rank_zero_info(f"predict: skipped {relative}: {reason}")
         annotations = batch.get("annotation") or [""] * len(prediction["path"])
         natives = prediction.get("native") or prediction["prediction"]
-        for values, native, relative, annotation in zip(prediction["prediction"], natives, prediction["path"], annotations):
-            self.write_one(values.detach().float().cpu(), relative, annotation, native.detach().float().cpu())
+        masks = prediction.get("mirage_mask") or [None] * len(prediction["path"])
+        for values, native, relative, annotation, mask in zip(prediction["prediction"], natives, prediction["path"],
+                                                              annotations, masks):
+            self.write_one(values.detach().float().cpu(), relative, annotation, native.detach().float().cpu(),
+                           mask=None if mask is None else mask.detach().float().cpu())
             self.written += 1
 
     def on_predict_end(self, trainer, pl_module) -> None:
@@ -168,10 +181,13 @@ class PredictionWriter(BasePredictionWriter):
         rank_zero_info(f"predict: {self.written} depth maps ({self.who}) in {self.out}{skipped}")
 
     def write_one(
-        self, prediction: torch.Tensor, relative: str, annotation: str = "", native: torch.Tensor | None = None
+        self, prediction: torch.Tensor, relative: str, annotation: str = "", native: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
     ) -> None:
         """Write every output of one prediction (1, H, W) at the original size of the image at
-        ``relative``; ``native`` (1, h, w) is the network's output the second-order map is taken on."""
+        ``relative``; ``native`` (1, h, w) is the network's output the second-order map is taken on;
+        ``mask`` (1, H, W), the mirage mask's probability (``--model.mask``), goes to ``mask/<rel>.npy|.png``
+        and is shaded on the preview."""
         if prediction.ndim != 3 or prediction.shape[0] != 1:
             raise ValueError(f"{relative}: expected a (1, H, W) prediction, got {tuple(prediction.shape)}")
         native = prediction if native is None else native
@@ -194,6 +210,10 @@ class PredictionWriter(BasePredictionWriter):
             "decode": "value = min + png / 65535 * (max - min)",
             "second_order_size": list(native.shape[-2:]),
         }
+        if mask is not None:
+            sidecar["mirage_mask"] = f"mask/{stem}.png"
+            if self.who == "student":
+                sidecar["gated"] = "(1 - m') * teacher + m' * student, m' the mask's gate"
         (self.out / "depth" / f"{stem}.json").write_text(json.dumps(sidecar, indent=1) + "\n")
 
         near_high = png.astype(np.float32) / UINT16_MAX
@@ -205,6 +225,15 @@ class PredictionWriter(BasePredictionWriter):
                 preview = draw_outlines(preview, roi_outlines(annotation, values.shape))
             except ValueError as err:
                 rank_zero_warn(f"no ROI outline on {relative}: {err}")
+        if mask is not None:
+            probability = mask[0].numpy().astype(np.float32)
+            if probability.shape != values.shape:
+                raise ValueError(f"{relative}: mask {probability.shape} and prediction {values.shape} differ in size")
+            mask_path = self.out / "mask" / f"{stem}.npy"
+            mask_path.parent.mkdir(parents=True, exist_ok=True)
+            np.save(mask_path, probability)
+            _write_png(mask_path.with_suffix(".png"), np.round(np.clip(probability, 0, 1) * 255).astype(np.uint8))
+            preview = shade_mask(preview, probability)
         _write_png(self.out / "preview" / f"{stem}.png", preview)
 
         response = second_order_response(native[None], values.shape)[0, 0].numpy()

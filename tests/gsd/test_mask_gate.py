@@ -1,0 +1,132 @@
+"""Gated inference (mirage_gsd/gsd/mask/gate.py): the teacher outside the mirage mask, the student
+inside, one backbone; through the API, predict (the mask written and shaded) and the test loop."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from mirage_gsd.gsd.lora import LoRASettings
+from mirage_gsd.gsd.mask.gate import GatedStudent
+from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, save_mask
+from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.inference.api import load_model
+
+from _paths import run_cli, save_trained_checkpoint
+
+
+def _mask(bias: float | None = None, seed: int = 0) -> MaskUNet:
+    torch.manual_seed(seed)
+    network = MaskUNet(widths=(4, 8), input_size=(24, 32))
+    if bias is not None:  # a constant answer: the head's weights off, its bias alone
+        with torch.no_grad():
+            network.head.weight.zero_()
+            network.head.bias.fill_(bias)
+    network.set_gate(GateSettings(0.3, 3, 1.0))
+    return network.eval()
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("gate")
+    module = GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=4, alpha=8))
+    ckpt = save_trained_checkpoint(module, root / "adapter.ckpt")
+    return root, ckpt, module.eval()
+
+
+def test_a_gate_of_zero_is_the_teacher_and_of_one_the_student(trained):
+    _, _, module = trained
+    images = torch.rand(2, 3, 42, 56)
+    with torch.no_grad():
+        teacher, student = module.teacher(images), module.student(images)
+        assert (teacher - student).abs().max() > 1e-3  # the adapters change the answer
+        off = GatedStudent(module.student, module.teacher, _mask(bias=-30.0))(images)
+        on = GatedStudent(module.student, module.teacher, _mask(bias=30.0))(images)
+    torch.testing.assert_close(off, teacher)
+    torch.testing.assert_close(on, student)
+
+
+def test_a_partial_gate_blends_pixel_by_pixel_between_teacher_and_student(trained):
+    _, _, module = trained
+    images = torch.rand(1, 3, 42, 56)
+    gated = GatedStudent(module.student, module.teacher, _mask(seed=3))
+    with torch.no_grad():
+        prediction, probability = gated.predict_with_mask(images)
+        teacher, student = module.teacher(images), module.student(images)
+        _, gate = gated.mask.gate_map(images, size=tuple(student.shape[-2:]))
+    torch.testing.assert_close(prediction, teacher + gate * (student - teacher))
+    assert probability.shape == student.shape and 0 < gate.mean() < 1
+
+
+def test_the_api_gates_a_checkpoint_and_returns_the_mask(trained, tmp_path):
+    root, ckpt, module = trained
+    folder = save_mask(_mask(seed=4), tmp_path / "mirage_mask")
+    rng = np.random.default_rng(0)
+    photo = rng.integers(0, 255, (45, 60, 3), dtype=np.uint8)
+    model = load_model(ckpt, mask=folder)
+    depth, mask = model.infer(photo, return_mask=True)
+    assert depth.shape == mask.shape == (45, 60) and 0 <= mask.min() <= mask.max() <= 1
+    plain = load_model(ckpt).infer(photo)
+    teacher = load_model(ckpt, who="teacher").infer(photo)
+    # a pixel the gate leaves shut is the teacher's, a fully open one the student's
+    assert not np.allclose(depth, plain) and not np.allclose(depth, teacher)
+    lower, upper = np.minimum(plain, teacher) - 1e-5, np.maximum(plain, teacher) + 1e-5
+    assert ((depth >= lower) & (depth <= upper)).mean() > 0.95  # a blend lies between its two ends (resize aside)
+    with pytest.raises(ValueError, match="no mirage mask"):
+        load_model(ckpt).infer(photo, return_mask=True)
+
+
+def test_predict_writes_the_mask_and_shades_the_preview(trained, tmp_path):
+    root, ckpt, _ = trained
+    folder = save_mask(_mask(seed=5), tmp_path / "mirage_mask")
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rng = np.random.default_rng(1)
+    cv2.imwrite(str(photos / "street.png"), rng.integers(0, 255, (45, 60, 3), dtype=np.uint8))
+    config = tmp_path / "predict.yaml"
+    config.write_text(yaml.safe_dump({"model": {"backbone": "dpt_dinov2"},
+                                      "trainer": {"accelerator": "cpu", "default_root_dir": str(tmp_path / "runs")}}))
+    outputs = {}
+    for name, extra in (("plain", []), ("gated", ["--model.mask", str(folder)])):
+        out = tmp_path / name
+        run_cli(["predict", "--config", str(config), "--ckpt_path", str(ckpt), "--data.predict_root", str(photos),
+                 "--writer.out", str(out), *extra])
+        outputs[name] = out
+    gated = outputs["gated"]
+    mask = np.load(gated / "mask" / "street.npy")
+    expected = load_model(ckpt, mask=folder).infer(str(photos / "street.png"), return_mask=True)
+    np.testing.assert_allclose(mask, expected[1], atol=1e-5)
+    np.testing.assert_allclose(np.load(gated / "raw" / "street.npy"), expected[0], rtol=1e-5, atol=1e-6)
+    png = cv2.imread(str(gated / "mask" / "street.png"), cv2.IMREAD_UNCHANGED)
+    assert png.shape == (45, 60) and abs(png / 255.0 - mask).max() <= 0.5 / 255 + 1e-6
+    assert not (outputs["plain"] / "mask").exists()
+    preview_plain = cv2.imread(str(outputs["plain"] / "preview" / "street.png")).astype(float)
+    preview_gated = cv2.imread(str(gated / "preview" / "street.png")).astype(float)
+    assert np.abs(preview_plain - preview_gated).mean() > 1.0  # the mask is drawn on it
+    sidecar = json.loads((gated / "depth" / "street.json").read_text())
+    assert sidecar["mirage_mask"] == "mask/street.png" and "gated" in sidecar
+
+
+def test_the_test_loop_scores_the_gated_student(trained, tmp_path):
+    from _tiny_runs import make_run_folder
+
+    _, ckpt, _ = trained
+    config = make_run_folder(tmp_path, crops=1)
+    results = {}
+    for name, mask in (("closed", _mask(bias=-30.0)), ("open", _mask(bias=30.0))):
+        folder = save_mask(mask, tmp_path / f"mask_{name}")
+        run_cli(["test", "--config", str(config), "--ckpt_path", str(ckpt), "--model.mask", str(folder),
+                 "--model.backbone_args", "{}", "--model.lora", "{r: 4, alpha: 8}",
+                 "--model.results_dir", str(tmp_path / name)])
+        results[name] = json.loads((tmp_path / name / "mirage_test.json").read_text())
+    run_cli(["test", "--config", str(config), "--ckpt_path", str(ckpt), "--model.results_dir", str(tmp_path / "plain")])
+    plain = json.loads((tmp_path / "plain" / "mirage_test.json").read_text())
+    # a closed gate scores the teacher as the student; an open one the plain student
+    assert results["closed"]["student"]["dcs"] == pytest.approx(results["closed"]["teacher"]["dcs"], rel=1e-9)
+    assert results["open"]["student"]["dcs"] == pytest.approx(plain["student"]["dcs"], rel=1e-6)
+    assert plain["student"]["dcs"] != pytest.approx(plain["teacher"]["dcs"], rel=1e-6)
