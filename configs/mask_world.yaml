@@ -9,7 +9,8 @@
 task: mask
 seed_everything: 1337
 model:
-  widths: [16, 32, 48]
+  widths: [12, 24, 32]
+  views: alternate
   input_size: [96, 128]
   optimizer:
     class_path: torch.optim.AdamW
@@ -35,7 +36,7 @@ data:
   depth: null
 trainer:
   accelerator: cpu
-  max_epochs: 8
+  max_epochs: 6
   gradient_clip_val: 1.0
   val_check_interval: 1.0
   check_val_every_n_epoch: 2

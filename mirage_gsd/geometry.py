@@ -641,3 +641,19 @@ def gated_blend(teacher: torch.Tensor, student: torch.Tensor, gate: torch.Tensor
         gate = F.interpolate(gate, teacher.shape[-2:], mode="bilinear", align_corners=False)
     gate = gate.to(teacher.dtype)
     return teacher + gate * (student - teacher)
+
+
+def ring_plane_fill(disparity: torch.Tensor, gate: torch.Tensor, ring_size: int = 7, cut: float = 0.5) -> torch.Tensor:
+    """Detect-and-repair without a student: ``disparity`` (B, 1, H, W) blended by ``gate`` (B, 1, H, W)
+    in [0, 1] towards the plane fitted (least squares) on the ring of ``ring_size`` px just outside
+    ``gate > cut``: the ground a painting lies on, as the loss's ring planes see it. A sample
+    without such a region, or whose ring is empty, is returned as it is."""
+    check_map(disparity, "disparity")
+    check_map(gate, "gate")
+    region = gate > cut
+    ring = boundary_regions(region, ring_size, 1)["ring"]
+    weights = ring.to(disparity.dtype)
+    plane = eval_planes(fit_planes(disparity, weights), disparity.shape[-2], disparity.shape[-1])[:, :1]
+    usable = (region.flatten(1).any(1) & (ring.flatten(1).sum(1) >= 3)).view(-1, 1, 1, 1)
+    gate = torch.where(usable, gate.to(disparity.dtype), torch.zeros_like(disparity))
+    return disparity + gate * (plane - disparity)

@@ -439,6 +439,32 @@ def _run_demo(args) -> int:
                                 retrain_teacher=args.retrain_teacher, runs=args.runs, workers=args.workers))
 
 
+def add_mask_study(sub) -> None:
+    p = sub.add_parser("mask-study", help="what a mirage mask buys a GSD student on Mirage World (plain, gated, "
+                                          "plane fill, oracles)",
+                       description="Teacher, plain student, gated student and teacher + ring-plane fill on the "
+                                   "predicted and on the true paint mask, on the world's held-out scenes: DCS, BG R^2, "
+                                   "paint drop, two-sided twin energy change, selectivity, relief, and the mask's quality.")
+    p.add_argument("--ckpt_path", type=Path, required=True, help="a GSD adapter checkpoint")
+    p.add_argument("--mask", type=Path, required=True, help="a mirage-mask checkpoint or mirage_mask/ folder")
+    p.add_argument("--world", type=Path, default=Path("data/world"), help="the Mirage World (its instances.jsonl)")
+    p.add_argument("--size", type=int, nargs=2, default=(96, 128), metavar=("H", "W"), help="view size")
+    p.add_argument("--out", type=Path, required=True, help="where mask_study.json and mask_study.md go")
+    p.add_argument("--limit", type=int, default=None, help="only the first N held-out scenes (a quick look)")
+    p.add_argument("--draws", type=int, default=1000, help="bootstrap draws of the 95%% intervals")
+    add_threads_argument(p)
+    p.set_defaults(handler=_run_mask_study)
+
+
+def _run_mask_study(args) -> int:
+    set_threads(args.threads)
+    from mirage_gsd.experiments.mask_study import run_mask_study
+
+    report = run_mask_study(args.ckpt_path, args.mask, args.world, tuple(args.size), args.out, args.draws, args.limit)
+    _console().print(f"mask study: {report['scenes']} held-out scenes -> {args.out / 'mask_study.md'}")
+    return 0
+
+
 #: the order ``--help`` lists them in
 COMMANDS = (add_data, add_instances, add_score, add_backbones, add_probe, add_plot, add_export, add_world, add_world_teacher,
-            add_world_study, add_demo)
+            add_world_study, add_mask_study, add_demo)

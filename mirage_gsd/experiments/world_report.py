@@ -438,7 +438,9 @@ class WorldGroundTruth(Callback):
         datamodule = getattr(trainer, "datamodule", None)
         data = load_world_test_set(self.world, keys, test_view_size(trainer))
         output = pl_module.student.output
-        nets = {"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)}
+        # with model.mask the student is the gated one, as in the module's own test table
+        student = pl_module.evaluated_student() if hasattr(pl_module, "evaluated_student") else pl_module.student
+        nets = {"teacher": (pl_module.teacher, output), "student": (student, output)}
         predictions: dict = {}
         report = evaluate_world(nets, data, self.batch_size, predictions, draws=self.draws)
         if datamodule is not None:

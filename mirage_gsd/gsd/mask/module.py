@@ -62,6 +62,8 @@ class MaskModule(LightningModule):
         optimizer: a callable ``params -> Optimizer`` (LightningCLI: ``class_path`` + ``init_args``).
         thresholds, dilations, sigmas: the gate candidates validation chooses from.
         results_dir: where ``mirage_mask_test.json`` goes (default: the logger's folder).
+        views: ``"alternate"`` trains on the full view and the crop view of a batch in turn, ``"both"``
+            on both every step (twice the cost of a step).
     """
 
     def __init__(
@@ -73,8 +75,12 @@ class MaskModule(LightningModule):
         dilations: Sequence[int] = (1, 3, 5),
         sigmas: Sequence[float] = (0.0, 1.0, 2.0),
         results_dir: str | None = None,
+        views: str = "alternate",
     ):
         super().__init__()
+        if views not in ("alternate", "both"):
+            raise ValueError(f"model.views must be 'alternate' (one view a step, in turn) or 'both', got {views!r}")
+        self.views = views
         self.save_hyperparameters(ignore=["optimizer"])
         self.network = MaskUNet(tuple(widths), tuple(input_size))
         self.optimizer_factory = optimizer
@@ -99,7 +105,10 @@ class MaskModule(LightningModule):
     # --- training ----------------------------------------------------------------------------
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
-        losses = [balanced_bce(self.network(batch[view]), self._label(batch[f"{view}_roi"])) for view in ("full", "crop")]
+        # one view a step, full and crop in turn: half the cost of both, and twice the scenes for the same time
+        view = ("full", "crop")[batch_idx % 2] if self.views == "alternate" else None
+        views = (view,) if view else ("full", "crop")
+        losses = [balanced_bce(self.network(batch[v]), self._label(batch[f"{v}_roi"])) for v in views]
         loss = sum(losses) / len(losses)
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["full"].shape[0])
         return loss
