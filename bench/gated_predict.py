@@ -1,0 +1,104 @@
+"""Gated vs plain predict per image: what the mirage mask costs at inference.
+
+Gated inference runs the backbone twice (the teacher is the student with its LoRA off) plus the
+small mask network, so it should cost about twice the plain student: the target is <= 2.2x.
+Two models, each on one photo through the API's inference path (``DepthBackbone.infer``):
+
+- ``world``: the world teacher (``mirage_gsd/assets/world_teacher``, 196 px processing) with LoRA
+  r16 on its encoder (lora_B randomized, or the adapter of ``--ckpt``) on a 192x256 photo;
+- ``dav2l``: Depth-Anything-V2-Large's architecture at random init (518 px processing) with the
+  paper's LoRA on a 480x640 photo (``--skip-dav2l`` leaves it out: minutes per forward on a CPU core).
+
+The mask is the world config's U-Net (``--mask`` for a trained one). Variants run interleaved,
+round after round, so load drift hits both alike; the table shows the median of ``--runs``
+(after one warm-up each) under ``inference_mode``.
+Run: .venv/bin/python bench/gated_predict.py [--runs 5] [--threads 1] [--skip-dav2l]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch
+
+from mirage_gsd.threads import add_threads_argument, set_threads
+
+
+def _student(setup: str, ckpt: str | None):
+    from mirage_gsd.gsd.lora import LoRASettings, configure_finetuning, make_teacher
+    from mirage_gsd.registry import create_backbone
+
+    if ckpt is not None:
+        from mirage_gsd.inference.checkpoint import load_module
+
+        module = load_module(ckpt)
+        return module.student, module.teacher
+    if setup == "world":
+        student = create_backbone("dpt_dinov2", pretrained="mirage_gsd/assets/world_teacher", input_size=196)
+    else:
+        from backbones.dpt_dinov2 import ARCHITECTURES, PRETRAINED_INPUT_SIZE
+
+        student = create_backbone("dpt_dinov2", pretrained=None, config=ARCHITECTURES["vitl"],
+                                  input_size=PRETRAINED_INPUT_SIZE)
+    configure_finetuning(student, "lora", LoRASettings(r=16, alpha=32))
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for name, parameter in student.named_parameters():
+            if ".lora_B." in name:  # zero at init: the adapters would compute nothing
+                parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.02)
+    return student.eval(), make_teacher(student, "lora")
+
+
+def _mask(path: str | None):
+    from mirage_gsd.gsd.mask.network import MaskUNet, load_mask
+
+    return load_mask(path) if path else MaskUNet(widths=(12, 24, 32), input_size=(96, 128)).eval()
+
+
+def time_setup(setup: str, size: tuple[int, int], runs: int, ckpt: str | None, mask_path: str | None) -> dict:
+    from mirage_gsd.gsd.mask.gate import GatedStudent
+
+    student, teacher = _student(setup, ckpt)
+    gated = GatedStudent(student, teacher, _mask(mask_path)).eval()
+    photo = torch.rand(1, 3, *size, generator=torch.Generator().manual_seed(1))
+    variants = {"plain": lambda: student.infer(photo), "gated": lambda: gated.infer(photo)}
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    with torch.inference_mode():
+        for run in variants.values():
+            run()  # warm-up
+        for _ in range(runs):
+            for name, run in variants.items():
+                start = time.perf_counter()
+                run()
+                times[name].append(time.perf_counter() - start)
+    plain, gated_s = statistics.median(times["plain"]), statistics.median(times["gated"])
+    return {"setup": setup, "photo": f"{size[0]}x{size[1]}", "plain_s": plain, "gated_s": gated_s,
+            "ratio": gated_s / plain}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--ckpt", default=None, help="a world GSD checkpoint (default: random LoRA on the world teacher)")
+    parser.add_argument("--mask", default=None, help="a mirage-mask checkpoint or folder (default: a random one)")
+    parser.add_argument("--skip-dav2l", action="store_true")
+    add_threads_argument(parser)
+    args = parser.parse_args()
+    threads = set_threads(args.threads)
+    rows = [time_setup("world", (192, 256), args.runs, args.ckpt, args.mask)]
+    if not args.skip_dav2l:
+        rows.append(time_setup("dav2l", (480, 640), max(1, args.runs // 2), None, args.mask))
+    print(f"gated vs plain predict, {threads} thread(s), median of {args.runs} runs (dav2l: {max(1, args.runs // 2)})")
+    print(f"{'model':<8} {'photo':>9} {'plain s':>9} {'gated s':>9} {'gated/plain':>12}")
+    for row in rows:
+        print(f"{row['setup']:<8} {row['photo']:>9} {row['plain_s']:>9.3f} {row['gated_s']:>9.3f} {row['ratio']:>11.2f}x")
+
+
+if __name__ == "__main__":
+    main()
