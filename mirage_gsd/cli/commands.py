@@ -288,6 +288,8 @@ def add_export(sub) -> None:
     p.add_argument("--probe-size", nargs=2, type=int, default=DEFAULT_EXPORT_PROBE_SIZE, metavar=("H", "W"),
                    help=f"image size of the random check batch (default {DEFAULT_EXPORT_PROBE_SIZE[0]} "
                         f"{DEFAULT_EXPORT_PROBE_SIZE[1]})")
+    p.add_argument("--mask", type=Path, default=None,
+                   help="a mirage-mask checkpoint or folder: written as DIR/mirage_mask/, the blend in the model card")
     p.set_defaults(handler=_run_export)
 
 
@@ -297,7 +299,7 @@ def _run_export(args) -> int:
     from mirage_gsd.inference.export import export_checkpoint
 
     record = export_checkpoint(args.ckpt_path, args.out, args.config, probe_size=tuple(args.probe_size),
-                               pretrained=args.pretrained)
+                               pretrained=args.pretrained, mask=args.mask)
     print(f"max |merged - unmerged| = {record['max_abs_diff']:.3g} (prediction scale {record['prediction_scale']:.3g})")
     print(f"max |reloaded - merged| = {record['reload']['max_abs_diff']:.3g}")
     print(f"exported {record['backbone']} ({record['prediction_type']}) to {args.out}")

@@ -138,6 +138,29 @@ def save_adapter(backbone: DepthBackbone, folder: str, base_model: str | None = 
         config.base_model_name_or_path = recorded
 
 
+def attach_saved_adapter(backbone: DepthBackbone, folder: str, sign: float = 1.0) -> DepthBackbone:
+    """Attach the adapter ``save_adapter`` wrote to ``folder`` to ``backbone.model``, frozen, its
+    update multiplied by ``sign``: ``-1`` on a merged export gives back the base model with the
+    adapter on and the merged student with it off, one set of weights for a gated student."""
+    from peft import PeftModel
+
+    if has_lora(backbone):
+        raise RuntimeError(f"mirage_gsd/gsd/lora.py: {type(backbone).__name__} already has LoRA adapters")
+    model = backbone.model
+    peft_model = PeftModel.from_pretrained(model, folder, is_trainable=False)
+    if peft_model.base_model.model is not model:
+        raise RuntimeError("mirage_gsd/gsd/lora.py: peft did not inject into backbone.model in place")
+    if sign != 1.0:
+        with torch.no_grad():
+            for name, parameter in peft_model.named_parameters():
+                if ".lora_B." in name:
+                    parameter.mul_(sign)
+    backbone.requires_grad_(False)
+    object.__setattr__(backbone, _PEFT_ATTRIBUTE, peft_model)
+    backbone.train(backbone.training)
+    return backbone
+
+
 def lora_state_dict(backbone: DepthBackbone) -> dict[str, torch.Tensor]:
     """The adapter weights only (peft's key format), detached copies."""
     state = get_peft_model_state_dict(_peft_model(backbone))

@@ -138,7 +138,20 @@ def load_model(
         record = json.loads(record_path.read_text(encoding="utf-8"))
         arguments = dict(record.get("reload", {}).get("backbone_args") or {})
         arguments.update(backbone_args, pretrained=str(path))  # the folder itself, wherever it moved
-        return DepthModel(create_backbone(record["backbone"], **arguments), device, mask_network)
+        backbone = create_backbone(record["backbone"], **arguments)
+        if mask_network is None and record.get("mirage_mask") and who == "student":
+            from mirage_gsd.gsd.mask.network import load_mask
+
+            mask_network = load_mask(path / record["mirage_mask"]["folder"], option="mask")
+        if mask_network is None or who != "student" or not record.get("adapter"):
+            return DepthModel(backbone, device, mask_network)
+        from mirage_gsd.gsd.lora import attach_saved_adapter, make_teacher
+        from mirage_gsd.gsd.mask.gate import GatedStudent
+
+        # one set of weights: the merged student with the adapter off, the base (merged minus it) with it on
+        attach_saved_adapter(backbone, str(path / record["adapter"]), sign=-1.0)
+        student = make_teacher(backbone, "lora")  # "adapters off", here the merged student
+        return DepthModel(GatedStudent(student, backbone, mask_network, adapter=backbone), device, mask_network)
     if str(source) in list_backbones():
         return DepthModel(create_backbone(str(source), **backbone_args), device, mask_network)
     raise FileNotFoundError(

@@ -22,6 +22,7 @@ if TYPE_CHECKING:  # torch is imported inside the functions: `python -m mirage_g
 EXPORT_RECORD = "mirage_export.json"
 MODEL_CARD = "README.md"
 ADAPTER_FOLDER = "adapter"
+MASK_FOLDER = "mirage_mask"
 RESULT_FILES = ("mirage_test.json", "mirage_val.json")
 DEFAULT_PROBE_SIZE = (64, 96)
 _WEIGHT_SUFFIXES = (".safetensors", ".bin")
@@ -93,6 +94,7 @@ def export_checkpoint(
     probe_batch: int = 2,
     seed: int = 0,
     pretrained: str | None = None,
+    mask: str | Path | None = None,
 ) -> dict[str, Any]:
     """Merge the adapter of ``ckpt`` into its backbone and save it to ``out`` (library format),
     with the model card and (LoRA) the adapter alone in ``out/adapter``.
@@ -101,12 +103,45 @@ def export_checkpoint(
     source checkpoint, prediction type, model class, ``max_abs_diff`` (merged vs unmerged student
     on a seeded random batch of ``probe_batch`` images at ``probe_size`` = (H, W)) and ``reload``
     (adapter args for the export and the reloaded model's max abs diff to the merged student).
-    ``pretrained`` replaces the base model the checkpoint names.
+    ``pretrained`` replaces the base model the checkpoint names. ``mask`` (a mirage-mask checkpoint
+    or folder) is written beside the model as ``out/mirage_mask/`` (safetensors + config) and the
+    gated blend goes into the model card; :func:`mirage_gsd.inference.api.load_model` on the folder
+    then gates the student (its teacher: the merged weights minus the saved adapter).
     """
     import torch
 
     with torch.no_grad():
-        return _export(Path(ckpt), Path(out), config, probe_size, probe_batch, seed, pretrained)
+        record = _export(Path(ckpt), Path(out), config, probe_size, probe_batch, seed, pretrained)
+        if mask is not None:
+            record = _export_mask(Path(out), Path(mask), record)
+    return record
+
+
+def _export_mask(out: Path, mask: Path, record: dict[str, Any]) -> dict[str, Any]:
+    from mirage_gsd.gsd.mask.network import load_mask, save_mask
+
+    if not record["adapter"]:
+        raise ValueError(f"--mask: {record['source_checkpoint']} was trained without LoRA: a gated export needs "
+                         "the adapter (its teacher is the merged weights minus it)")
+    network = load_mask(mask, option="--mask")
+    save_mask(network, out / MASK_FOLDER)
+    record["mirage_mask"] = {"folder": MASK_FOLDER, "source": _portable_path(mask), **network.config(),
+                             "blend": "(1 - m') * teacher + m' * student, in disparity"}
+    (out / EXPORT_RECORD).write_text(json.dumps(record, indent=1) + "\n")
+    card = (out / MODEL_CARD).read_text()
+    gate = network.gate
+    card += "\n".join([
+        "", "## Gated inference: the mirage mask", "",
+        f"`{MASK_FOLDER}/` holds a small U-Net ({sum(p.numel() for p in network.parameters()):,} parameters, "
+        f"RGB at {network.input_size[0]}x{network.input_size[1]}) giving the probability `m` that a pixel is "
+        "painted illusion. The gated prediction is `(1 - m') * teacher + m' * student` in disparity, `m'` = `m` "
+        f"floored at {gate.threshold:g}, dilated by a {gate.dilation}x{gate.dilation} square and blurred with "
+        f"sigma {gate.sigma:g} px (chosen on validation scenes); the teacher is this model without the adapter.",
+        "", "```python", "from mirage_gsd.inference.api import load_model",
+        'model = load_model("EXPORT")            # gated: the folder holds mirage_mask/',
+        'depth, mask = model.infer(image, return_mask=True)', "```", ""])
+    (out / MODEL_CARD).write_text(card)
+    return record
 
 
 def _portable_path(path: Path) -> str:

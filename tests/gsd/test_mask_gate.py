@@ -130,3 +130,24 @@ def test_the_test_loop_scores_the_gated_student(trained, tmp_path):
     assert results["closed"]["student"]["dcs"] == pytest.approx(results["closed"]["teacher"]["dcs"], rel=1e-9)
     assert results["open"]["student"]["dcs"] == pytest.approx(plain["student"]["dcs"], rel=1e-6)
     assert plain["student"]["dcs"] != pytest.approx(plain["teacher"]["dcs"], rel=1e-6)
+
+
+def test_an_export_with_its_mask_reproduces_the_gated_predictions(trained, tmp_path):
+    from mirage_gsd.inference.export import export_checkpoint
+
+    _, ckpt, _ = trained
+    folder = save_mask(_mask(seed=6), tmp_path / "mask")
+    export = tmp_path / "export"
+    record = export_checkpoint(ckpt, export, mask=folder)
+    assert (export / "mirage_mask" / "model.safetensors").is_file() and record["mirage_mask"]["gate"]["dilation"] == 3
+    assert "Gated inference" in (export / "README.md").read_text()
+    rng = np.random.default_rng(2)
+    photo = rng.integers(0, 255, (45, 60, 3), dtype=np.uint8)
+    expected_depth, expected_mask = load_model(ckpt, mask=folder).infer(photo, return_mask=True)
+    depth, mask = load_model(export).infer(photo, return_mask=True)
+    scale = np.abs(expected_depth).max()
+    assert np.abs(depth - expected_depth).max() <= 1e-5 * scale
+    np.testing.assert_allclose(mask, expected_mask, atol=1e-6)
+    # the merged student alone (no gating) is still what the folder's library loads
+    plain = load_model(ckpt).infer(photo)
+    assert np.abs(depth - plain).max() > 1e-4 * scale

@@ -30,14 +30,19 @@ class GatedStudent(nn.Module):
         teacher: the same adapter with it off (``GSDModule.teacher``, or any callable with the teacher's
             answer, e.g. through the evaluation memo); not registered here, it holds no weights of its own.
         mask: the mirage-mask network, its gate settings in its buffers.
+        adapter: the backbone adapter whose ``infer`` post-processes (default: ``student``).
     """
 
-    def __init__(self, student: nn.Module, teacher: Callable[[torch.Tensor], torch.Tensor], mask: MaskUNet):
+    def __init__(self, student: nn.Module, teacher: Callable[[torch.Tensor], torch.Tensor], mask: MaskUNet,
+                 adapter: nn.Module | None = None):
         super().__init__()
         self.student = student
+        if adapter is not None and adapter is not student:
+            self.adapter = adapter  # registered: it holds the weights (the student may be a weightless view of it)
+        self._adapter = [adapter or student]
         self._teacher = [teacher]  # a list keeps nn.Module from registering it (a LoRA teacher is the student)
         self.mask = mask
-        self.output = getattr(student, "output", "disparity")
+        self.output = getattr(adapter or student, "output", "disparity")
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """``images`` (B, 3, H, W) in [0, 1] -> the gated prediction (B, 1, h, w), in the student's output."""
@@ -56,7 +61,7 @@ class GatedStudent(nn.Module):
 
     def infer(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`backbones.base.DepthBackbone.infer` of the student's adapter, run with the gated network."""
-        return self.student.infer(images, network=self)
+        return self._adapter[0].infer(images, network=self)
 
     @torch.no_grad()
     def mirage_mask(self, images: torch.Tensor) -> torch.Tensor:
