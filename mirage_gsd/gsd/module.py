@@ -35,6 +35,7 @@ from mirage_gsd.gsd.paint_head import PaintProbe
 from mirage_gsd.gsd.selective import FeatureTap, feature_gap_hinge, feature_gap_stats
 from mirage_gsd.gsd.teacher_memo import TeacherMemo, teacher_is_constant
 from mirage_gsd.io import plain_values
+from mirage_gsd.metrics.mask_quality import MaskQuality
 from mirage_gsd.metrics.mirage import DCSCCS, BackgroundPreservation
 from mirage_gsd.metrics.selectivity import SelectivityScore
 from mirage_gsd.registry import create_backbone, get_backbone_class, portable_pretrained
@@ -155,6 +156,10 @@ class GSDModule(LightningModule):
         self._metrics["val_selectivity"] = SelectivityScore()  # fed only by val batches with twins (data.val_twins)
         # the mirage mask: loaded frozen, never trained here and never part of this module's checkpoints
         self.mirage_mask = None if mask is None else load_mask(mask, option="model.mask").requires_grad_(False)
+        self.mask_source = mask
+        if self.mirage_mask is not None:  # the mask's own quality on the evaluated paintings (and twins, with data.val_twins)
+            for stage in ("val", "test"):
+                self._metrics[f"{stage}_mask"] = MaskQuality(groups=("twin",))
         self.last_results: dict[str, dict] = {}
         self._term_history: dict[str, list[torch.Tensor]] = {}
         self._trajectory_seed: int | None = None
@@ -350,6 +355,8 @@ class GSDModule(LightningModule):
                 self._metrics[f"{stage}_{who}_bg"].update(preds[who][1], teacher_full, roi)
         if stage == "val" and "crop_twin" in batch:
             self._update_selectivity(batch, raw)
+        if self.mirage_mask is not None:
+            self._update_mask_quality(batch, stage)
         self._last_prediction_size = crop_size
         return preds
 
@@ -376,6 +383,17 @@ class GSDModule(LightningModule):
         if hasattr(self, "_teacher_memo"):  # a dtype change alters the teacher's answers
             self._teacher_memo.clear()
         return super()._apply(fn, *args, **kwargs)
+
+    @torch.no_grad()
+    def _update_mask_quality(self, batch: dict, stage: str) -> None:
+        """IoU / recall / precision of the mirage mask on both views' ROIs; mean ``m`` on the twins' ROIs."""
+        threshold = self.mirage_mask.gate.threshold
+        quality = self._metrics[f"{stage}_mask"]
+        for view in ("full", "crop"):
+            roi = batch[f"{view}_roi"]
+            quality.update("paint", self.mirage_mask.probability(batch[view], roi.shape[-2:]), roi, threshold)
+            if f"{view}_twin" in batch:
+                quality.update("twin", self.mirage_mask.probability(batch[f"{view}_twin"], roi.shape[-2:]), roi)
 
     def _update_selectivity(self, batch: dict, raw: dict) -> None:
         """``val/selective`` (:mod:`mirage_gsd.metrics.selectivity`): ROI energies of both networks on the
@@ -440,6 +458,12 @@ class GSDModule(LightningModule):
         size = getattr(self, "_last_prediction_size", None)
         table["prediction_size"] = list(size) if size else None
         table["scored"] = self._what_was_scored(stage)
+        if self.mirage_mask is not None:  # the student rows above are the gated student's
+            quality = self._metrics[f"{stage}_mask"]
+            scores = {key: float(value) for key, value in quality.compute().items()} if quality.update_count else {}
+            quality.reset()
+            table["mirage_mask"] = {"source": str(self.mask_source), "gate": self.mirage_mask.gate.__dict__,
+                                    "student": "gated: (1 - m') * teacher + m' * student", **scores}
         selectivity = self._metrics["val_selectivity"]
         if stage == "val" and selectivity.update_count:  # validation twins were seen (data.val_twins)
             scores = selectivity.compute()

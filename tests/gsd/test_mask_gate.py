@@ -130,6 +130,10 @@ def test_the_test_loop_scores_the_gated_student(trained, tmp_path):
     assert results["closed"]["student"]["dcs"] == pytest.approx(results["closed"]["teacher"]["dcs"], rel=1e-9)
     assert results["open"]["student"]["dcs"] == pytest.approx(plain["student"]["dcs"], rel=1e-6)
     assert plain["student"]["dcs"] != pytest.approx(plain["teacher"]["dcs"], rel=1e-6)
+    # the mask's own quality on the test paintings: an everywhere-open mask finds every ROI pixel, precisely the ROI share
+    opened = results["open"]["mirage_mask"]
+    assert opened["recall"] == pytest.approx(1.0) and 0 < opened["precision"] < 1 and "mirage_mask" not in plain
+    assert results["closed"]["mirage_mask"]["recall"] == pytest.approx(0.0)
 
 
 def test_an_export_with_its_mask_reproduces_the_gated_predictions(trained, tmp_path):
