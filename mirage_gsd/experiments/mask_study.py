@@ -208,11 +208,49 @@ def study_table(report: dict) -> list[str]:
     return lines
 
 
+CSV_COLUMNS = ("row", "dcs", "dcs_low", "dcs_high", "ccs", "bg_r2", "paint_drop_pct", "twin_energy_change_pct",
+               "twin_change_low", "twin_change_high", "selectivity_pp", "selectivity_low", "selectivity_high",
+               "relief_kept_pct", "object_absrel", "roi_gt_absrel", "mask_iou", "mask_recall", "mask_precision",
+               "mask_twin_mean", "mask_twin_share", "mask_flat_mean", "mask_flat_share")
+
+
+def study_csv_rows(report: dict) -> list[dict]:
+    """One dict per row with :data:`CSV_COLUMNS` (the mask's figures repeated on every row: the same mask)."""
+    world, instances, quality = report["world"], report["instances"], report["world"]["mask_quality"]
+    rows = []
+    for row in ROWS:
+        dcs, values = instances[row], world[row]
+        sel = values.get("selectivity", {})
+        change = world["twin_energy_change_ci95"].get(row, [float("nan")] * 2)
+        rows.append({
+            "row": row, "dcs": dcs["dcs"], "dcs_low": dcs["ci95"]["dcs"][0], "dcs_high": dcs["ci95"]["dcs"][1],
+            "ccs": dcs["ccs"], "bg_r2": dcs["bg_r2"], "paint_drop_pct": sel.get("paint_energy_drop_pct", 0.0),
+            "twin_energy_change_pct": values.get("twin_energy_change_pct", 0.0), "twin_change_low": change[0],
+            "twin_change_high": change[1], "selectivity_pp": sel.get("selectivity_pp", 0.0),
+            "selectivity_low": sel.get("ci95", {}).get("selectivity_pp", [0.0, 0.0])[0],
+            "selectivity_high": sel.get("ci95", {}).get("selectivity_pp", [0.0, 0.0])[1],
+            "relief_kept_pct": values.get("relief_kept_pct", 100.0), "object_absrel": values["object_absrel"],
+            "roi_gt_absrel": values["roi_gt_absrel"], "mask_iou": quality["iou"], "mask_recall": quality["recall"],
+            "mask_precision": quality["precision"], "mask_twin_mean": quality["twin_mean"],
+            "mask_twin_share": quality["twin_share"], "mask_flat_mean": quality["flat_mean"],
+            "mask_flat_share": quality["flat_share"],
+        })
+    return rows
+
+
 def write_study(report: dict, out: Path) -> None:
+    """``mask_study.json`` (everything), ``mask_study.md`` (the table) and ``mask_study.csv`` under ``out``."""
+    import csv
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "mask_study.json").write_text(json.dumps(report, indent=1))
     (out / "mask_study.md").write_text("\n".join(study_table(report)) + "\n")
+    with (out / "mask_study.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=CSV_COLUMNS)
+        writer.writeheader()
+        for row in study_csv_rows(report):
+            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
 
 
 __all__ = ["ROWS", "blend_rows", "instance_rows", "mask_study", "run_mask_study", "study_table", "world_rows",

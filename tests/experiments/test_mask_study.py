@@ -51,6 +51,13 @@ def test_every_row_is_scored_and_the_oracles_leave_the_twins_alone(setting, tmp_
     table = (tmp_path / "out" / "mask_study.md").read_text()
     assert all(f"| {row} |" in table for row in ROWS)
     assert json.loads((tmp_path / "out" / "mask_study.json").read_text())["scenes"] == report["scenes"]
+    import csv
+
+    with (tmp_path / "out" / "mask_study.csv").open() as handle:
+        rows = {row["row"]: row for row in csv.DictReader(handle)}
+    assert set(rows) == set(ROWS)
+    assert float(rows["gated_oracle"]["twin_energy_change_pct"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(rows["student"]["dcs"]) == pytest.approx(report["instances"]["student"]["dcs"], rel=1e-5)
 
 
 def test_a_closed_gate_is_the_teacher_in_every_figure(setting, tmp_path):

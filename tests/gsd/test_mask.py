@@ -184,3 +184,14 @@ def test_fit_then_test_of_a_mask_config(world, tmp_path):
     assert table["gate"] == chosen and table["gate_chosen_on"] == "validation scenes"
     for key in ("iou", "recall", "precision", "twin_mean", "twin_share", "flat_mean", "negative_mean"):
         assert np.isfinite(table[key]), key
+
+
+@pytest.mark.parametrize("name", ["mask_world.yaml", "mask_3d_mirage.yaml"])
+def test_the_shipped_mask_configs_parse_as_mask_tasks(name):
+    from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+
+    config = Path(__file__).resolve().parents[2] / "configs" / name
+    assert task_of(["fit", "--config", str(config)]) == "mask"
+    with pytest.raises(SystemExit) as done:  # --print_config parses every option and exits
+        run_lightning_cli(["fit", "--config", str(config), "--print_config"])
+    assert done.value.code in (0, None)
