@@ -6,8 +6,8 @@ and on the test loop's instances (DCS / CCS / BG R^2):
 
 - ``teacher``, ``student``: the frozen base and the plain student;
 - ``gated``: ``(1 - m') teacher + m' student`` with the predicted mask's gate;
-- ``gated_oracle``: the same with the true paint as the gate (the ROI on paintings, nothing on twins
-  and flat controls): the ceiling of gating;
+- ``gated_oracle``: the same with the true paint as the gate (the ROI on paintings, dilated and
+  blurred as the predicted gate is; nothing on twins and flat controls): the ceiling of gating;
 - ``plane_fill``: the teacher with the gated region replaced by the plane of the ring around it
   (:func:`mirage_gsd.geometry.ring_plane_fill`; detect-and-repair, no student), and
   ``plane_fill_oracle`` on the true paint.
@@ -38,7 +38,7 @@ from mirage_gsd.experiments.world_report import (
     load_world_test_set,
     scene_statistics,
 )
-from mirage_gsd.gsd.mask.network import MaskUNet
+from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet
 from mirage_gsd.metrics.functional import instance_dcs_ccs
 from mirage_gsd.metrics.mask_quality import MaskQuality
 from mirage_gsd.metrics.mirage import BackgroundPreservation
@@ -73,7 +73,7 @@ def world_rows(student, teacher, mask: MaskUNet, output: str, data: dict, draws:
         images = data[view]
         t, s = _disparity(teacher, images, output), _disparity(student, images, output)
         probability, gate = mask.gate_map(images, size=tuple(t.shape[-2:]))
-        oracle = data["roi"].double() if view == "paint" else torch.zeros_like(t)
+        oracle = _oracle_gate(data["roi"], gate_settings) if view == "paint" else torch.zeros_like(t)
         for row, value in blend_rows(t, s, gate.double(), oracle).items():
             views[row][view] = value.float()
         region = data["roi"]
@@ -93,6 +93,11 @@ def world_rows(student, teacher, mask: MaskUNet, output: str, data: dict, draws:
     report["mask_quality"] = {k: float(v) for k, v in quality.compute().items()}
     report["mask_gate"] = gate_settings.__dict__
     return report
+
+
+def _oracle_gate(roi: torch.Tensor, gate: GateSettings) -> torch.Tensor:
+    """The true paint as a gate, dilated and blurred like the predicted one (a hard edge is a seam)."""
+    return G.soften_mask(G.mask_to_float(roi, torch.float64), gate.dilation, gate.sigma)
 
 
 def _change(value: float, reference: float) -> float:
@@ -125,7 +130,8 @@ def instance_rows(batches, student, teacher, mask: MaskUNet, output: str, draws:
             images = batch[view]
             t, s = _disparity(teacher, images, output), _disparity(student, images, output)
             _, gate = mask.gate_map(images, size=tuple(t.shape[-2:]))
-            oracle = torch.nn.functional.interpolate(batch[f"{view}_roi"].double(), t.shape[-2:], mode="nearest")
+            roi = torch.nn.functional.interpolate(batch[f"{view}_roi"].double(), t.shape[-2:], mode="nearest")
+            oracle = _oracle_gate(roi, mask.gate)
             per_view[view] = blend_rows(t, s, gate.double(), oracle)
         size = tuple(batch["crop"].shape[-2:])
         box, image_size = batch["crop_box"].double(), batch["image_size"].double()

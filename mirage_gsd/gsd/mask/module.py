@@ -60,7 +60,9 @@ class MaskModule(LightningModule):
         widths: the U-Net's channels per level, finest first.
         input_size: ``(h, w)`` the network sees every image at (the world's views: 96x128).
         optimizer: a callable ``params -> Optimizer`` (LightningCLI: ``class_path`` + ``init_args``).
-        thresholds, dilations, sigmas: the gate candidates validation chooses from.
+        thresholds, dilations, sigmas: the gate candidates validation chooses from. No sigma below 1 px:
+            a hard gate edge leaves a seam between teacher and student that the second-order score
+            sees (measured on the world: gated DCS 103 against the student's 8.0 with sigma 0).
         results_dir: where ``mirage_mask_test.json`` goes (default: the logger's folder).
         views: ``"alternate"`` trains on the full view and the crop view of a batch in turn, ``"both"``
             on both every step (twice the cost of a step).
@@ -72,8 +74,8 @@ class MaskModule(LightningModule):
         input_size: Sequence[int] = (96, 128),
         optimizer: OptimizerFactory = default_mask_optimizer,
         thresholds: Sequence[float] = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8),
-        dilations: Sequence[int] = (1, 3, 5),
-        sigmas: Sequence[float] = (0.0, 1.0, 2.0),
+        dilations: Sequence[int] = (3, 5, 7),
+        sigmas: Sequence[float] = (1.0, 2.0),
         results_dir: str | None = None,
         views: str = "alternate",
     ):
@@ -193,6 +195,15 @@ class MaskModule(LightningModule):
         for key, value in zip(("threshold", "dilation", "sigma"), (gate.threshold, gate.dilation, gate.sigma)):
             self.log(f"val/gate/{key}", float(value))
         self.last_results["val"] = {"gate": gate.__dict__, "soft_iou": iou, **scores}
+        if self.trainer.state.fn == "validate" and self.global_rank == 0:
+            # `validate` re-chooses the gate (other candidates, the same weights): keep it with the mask
+            from mirage_gsd.gsd.mask.network import save_mask
+
+            folder = Path(self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir)
+            save_mask(self.network, folder / "mirage_mask")
+            (folder / "mirage_mask_val.json").write_text(json.dumps(self.last_results["val"], indent=1))
+            print(format_quality(self.last_results["val"], f"mirage mask on the validation split (gate chosen: "
+                                 f"{_gate_text(gate)}, soft IoU {iou:.3f}) -> {folder / 'mirage_mask'}"))
 
     def on_test_epoch_end(self) -> None:
         quality = self.quality["test"]
