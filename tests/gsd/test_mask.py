@@ -76,11 +76,12 @@ def test_nested_real_objects_inside_a_painting_are_labelled_zero(tmp_path, write
 
 
 def test_held_out_negatives_are_never_trained_on_and_are_evaluated(world):
-    datamodule = _datamodule(world, held_out_negatives=0.25)
+    datamodule = _datamodule(world, held_out_negatives=0.5)
     datamodule.setup("fit")
     trained = {str(path) for _, path in datamodule.train_dataset.negatives.items}
-    evaluated = {str(path) for _, path in datamodule.eval_negatives.items}
-    assert evaluated and not trained & evaluated
+    val, test = ({str(path) for _, path in datamodule.eval_negatives[stage].items} for stage in ("val", "test"))
+    assert val and test and not trained & (val | test)
+    assert not val & test  # the gate is chosen on validation negatives, the test's false positives are others
     assert len(datamodule.val_dataloader()) == 2
 
 
@@ -166,7 +167,7 @@ def test_fit_then_test_of_a_mask_config(world, tmp_path):
     config["model"]["widths"] = [4, 8]
     config["data"].update(root=str(world / "scenes"), manifest=str(world / "instances.jsonl"),
                           negatives=[str(world / "negatives")], batch_size=6, full_size=list(VIEW),
-                          crop_size=list(VIEW), held_out_negatives=0.25)
+                          crop_size=list(VIEW), held_out_negatives=0.5)
     config["trainer"].update(max_epochs=1, check_val_every_n_epoch=1, default_root_dir=str(tmp_path / "run"),
                              logger=False, enable_progress_bar=False)
     path = tmp_path / "mask.yaml"

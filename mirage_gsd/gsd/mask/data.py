@@ -9,8 +9,8 @@ crop box, flip and jitter: the prototype discriminated paint from real only when
 
 Evaluation (val and test) has two loaders: the manifest's instances, with their twins and flat
 controls rendered on the same views where the world has them (``val_twins`` / ``flats``), and a
-held-out share of the negative images (``held_out_negatives``; never trained on), for the mask's
-false-positive rate on real scenes. ``extra_negatives`` are further evaluation-only image folders
+held-out share of the negative images (``held_out_negatives``; never trained on; alternate images go
+to validation and to test), for the mask's false-positive rate on real scenes. ``extra_negatives`` are further evaluation-only image folders
 (e.g. Penn-Fudan's people, ``data negatives --masks``).
 """
 
@@ -142,7 +142,7 @@ class MaskDataModule(MirageDataModule):
             raise ValueError("data.flats needs data.paired_twins: true (the flat control joins its painting's group)")
         self.flats, self.held_out_negatives = flats, held_out_negatives
         self.extra_negatives = [Path(p) for p in (extra_negatives or [])]
-        self.eval_negatives: Dataset | None = None
+        self.eval_negatives: dict[str, Dataset | None] = {}
 
     def setup(self, stage: str | None = None) -> None:
         fresh = self.train_dataset is None and stage != "predict"
@@ -162,13 +162,17 @@ class MaskDataModule(MirageDataModule):
             held = [paths[k] for k in sorted(keys)]
             train.negatives.items = [(i, p) for i, p in train.negatives.items if str(p) not in keys]
             self.train_dataset = TrainDataset(train.illusions, train.negatives)
-        evaluated = NegativesDataset([], self.eval_views, seed=self.seed, augment=False, depth_for=None)
-        evaluated.items = [(f"neg/held_out/{p.parent.name}/{p.name}", p) for p in held]
-        for root in self.extra_negatives:
-            extra = NegativesDataset([root], self.eval_views, seed=self.seed, augment=False, depth_for=None)
-            evaluated.items += extra.items
-        # each image's full view and one fixed context crop, never augmented
-        self.eval_negatives = evaluated if evaluated.items else None
+        # the held-out images alternate between validation (the gate is chosen there) and test, so the test's
+        # false-positive figure is on images the choice never saw; evaluation-only folders are test images
+        self.eval_negatives = {}
+        for stage, paths in (("val", held[0::2]), ("test", held[1::2])):
+            evaluated = NegativesDataset([], self.eval_views, seed=self.seed, augment=False, depth_for=None)
+            evaluated.items = [(f"neg/held_out/{p.parent.name}/{p.name}", p) for p in paths]
+            for root in self.extra_negatives if stage == "test" else []:
+                evaluated.items += NegativesDataset([root], self.eval_views, seed=self.seed, augment=False,
+                                                    depth_for=None).items
+            # each image's full view and one fixed context crop, never augmented
+            self.eval_negatives[stage] = evaluated if evaluated.items else None
 
     def train_dataloader(self) -> DataLoader:
         if not self.paired_twins:
@@ -188,21 +192,22 @@ class MaskDataModule(MirageDataModule):
                                position=self._trained_batches, persistent_workers=self.num_workers > 0,
                                **_worker_options(self.num_workers))
 
-    def _eval_loaders(self, instances: Dataset) -> list[DataLoader]:
+    def _eval_loaders(self, instances: Dataset, stage: str) -> list[DataLoader]:
         loaders = [DataLoader(instances, batch_size=self.batch_size, shuffle=False, collate_fn=collate_instances,
                               **_worker_options(self.num_workers))]
-        if self.eval_negatives is not None:
-            loaders.append(DataLoader(self.eval_negatives, batch_size=self.batch_size, shuffle=False,
+        negatives = self.eval_negatives.get(stage)
+        if negatives is not None:
+            loaders.append(DataLoader(negatives, batch_size=self.batch_size, shuffle=False,
                                       collate_fn=collate_views, **_worker_options(self.num_workers)))
         return loaders
 
     def val_dataloader(self) -> list[DataLoader]:
         self._require_setup()
-        return self._eval_loaders(self.val_dataset)
+        return self._eval_loaders(self.val_dataset, "val")
 
     def test_dataloader(self) -> list[DataLoader]:
         self._require_setup()
-        return self._eval_loaders(self.test_dataset)
+        return self._eval_loaders(self.test_dataset, "test")
 
 
 __all__ = ["MaskDataModule", "MaskTrainDataset", "collate_groups", "collate_instances", "FLAT_KEYS"]
