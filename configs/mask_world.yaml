@@ -2,21 +2,22 @@
 #   python -m mirage_gsd fit  --config configs/mask_world.yaml
 #   python -m mirage_gsd test --config configs/mask_world.yaml --ckpt_path runs/mask_world/checkpoints/mask-*.ckpt
 # (after `make demo`, which renders data/world with its manifest). A small U-Net on RGB at the
-# world's 96x128 views (48,625 parameters at widths 12/24/32), balanced BCE, the full and the crop
+# world's 96x128 views (93,473 parameters at widths 16/32/48), balanced BCE, the full and the crop
 # view in turn (one a step); every painting meets its own real twin and its flat control in the
 # same batch (all 0 but the painting's ROI), 4 such batches to 1 of negatives; 10% of the negative
 # images are held out for the false-positive figures. The gate (threshold, dilation, blur) is
-# chosen on the validation scenes at every validation and stored in the checkpoint.
+# chosen on the validation scenes at every validation and stored in the checkpoint. Widths 12/24/32 at
+# lr 3e-3 was the first run (docs/world_study/mask.md): lower IoU, lower selectivity.
 task: mask
 seed_everything: 1337
 model:
-  widths: [12, 24, 32]
+  widths: [16, 32, 48]
   views: alternate
   input_size: [96, 128]
   optimizer:
     class_path: torch.optim.AdamW
     init_args:
-      lr: 3.0e-3
+      lr: 1.0e-3
       weight_decay: 1.0e-4
 data:
   root: data/world/scenes
