@@ -51,8 +51,9 @@ class MirageSummary(TypedDict):
     kept: int
 
 
-class NegativesSummary(TypedDict):
-    """What :func:`unpack_negatives` left in ``out``; ``written`` + ``kept`` = every photo."""
+class NegativesSummary(TypedDict, total=False):
+    """What :func:`unpack_negatives` left in ``out``; ``written`` + ``kept`` = every photo (``people``:
+    the held-out photos with masks, with ``--masks``)."""
 
     out: str
     pennfudan: int
@@ -255,7 +256,38 @@ def _copy_file(origin: Path, target: Path) -> None:
 # --- negatives -----------------------------------------------------------------------------------
 
 
-def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | None = None) -> NegativesSummary:
+#: every PEOPLE_EVERY-th Penn-Fudan photo (sorted by name) is held out with its mask by ``--masks``
+PEOPLE_EVERY = 5
+PEOPLE_MASKS = "PennFudanPed/PedMasks"
+
+
+def _held_out_people(members: list[zipfile.ZipInfo]) -> set[str]:
+    """The names of the Penn-Fudan photos held out as real people (a fixed fifth, by sorted name)."""
+    names = sorted(info.filename for info in members)
+    return set(names[PEOPLE_EVERY - 1::PEOPLE_EVERY])
+
+
+def unpack_people(archive: zipfile.ZipFile, path: Path, members: list[zipfile.ZipInfo], people: Path) -> int:
+    """The held-out people: their photos into ``people/images/`` and their ``PedMasks`` (instance ids, 0
+    background) into ``people/masks/<stem>_mask.png``; a photo whose mask is missing is a ``ValueError``."""
+    (people / "images").mkdir(parents=True, exist_ok=True)
+    (people / "masks").mkdir(parents=True, exist_ok=True)
+    masks = {info.filename.rsplit("/", 1)[-1]: info for info in archive.infolist()
+             if not info.is_dir() and PEOPLE_MASKS in info.filename.replace("\\", "/")}
+    count = 0
+    for member in members:
+        stem = member.filename.replace("\\", "/").rsplit("/", 1)[-1].rsplit(".", 1)[0]
+        mask = masks.get(f"{stem}_mask.png")
+        if mask is None:
+            raise ValueError(f"{path}: no {PEOPLE_MASKS}/{stem}_mask.png for {member.filename}")
+        _unpack_photo(archive, path, member, people / "images", set())
+        _unpack_photo(archive, path, mask, people / "masks", set())
+        count += 1
+    return count
+
+
+def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | None = None,
+                     people: Path | None = None) -> NegativesSummary:
     """Photos only from the official archives into ``out/pennfudan/`` and ``out/camvid/``.
 
     ``pennfudan`` is ``PennFudanPed.zip`` (photos in ``PennFudanPed/PNGImages/``; ``PedMasks/``
@@ -263,6 +295,11 @@ def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | No
     ``701_StillsRaw_full/``; label folders stay inside). Members are streamed one at a time. A
     photo already there with the same bytes is kept; a different file of that name is never
     overwritten: the photo gets the archive's name as a prefix. Running it twice writes nothing.
+
+    ``people`` (``data negatives --masks DIR``): a fixed fifth of the Penn-Fudan photos (every
+    :data:`PEOPLE_EVERY`-th by name) goes with its ``PedMasks`` mask to ``people/`` instead of
+    ``out/pennfudan/``: real people never trained on, for the mirage mask's false positives
+    (:func:`unpack_people`). ``people`` must lie outside ``out`` (a recursive negatives search would find it).
 
     Raises ``ValueError`` naming the archive when it is missing, not a zip, corrupt or without
     its photo folder, and naming ``out`` when no archive is given.
@@ -272,8 +309,15 @@ def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | No
     if not given:
         names = " and/or ".join(f"{key}={spec.archive}" for key, spec in NEGATIVE_ARCHIVES.items())
         raise ValueError(f"{out}: no negatives archive given; pass {names}")
+    if people is not None:
+        people = Path(people)
+        if pennfudan is None:
+            raise ValueError(f"--masks {people}: the held-out people come from Penn-Fudan; pass --pennfudan too")
+        if people.resolve().is_relative_to(out.resolve()):
+            raise ValueError(f"--masks {people}: lies inside --out {out}, where the negatives are searched; "
+                             "pick a folder outside it")
     counts = dict.fromkeys(NEGATIVE_ARCHIVES, 0)
-    written = kept = 0
+    written = kept = held = 0
     with contextlib.ExitStack() as stack:
         # every archive is checked before anything is written
         opened = {key: _open_archive(path, NEGATIVE_ARCHIVES[key], stack) for key, path in given.items()}
@@ -281,14 +325,22 @@ def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | No
             folder = out / key
             folder.mkdir(parents=True, exist_ok=True)
             claimed: set[str] = set()
+            if key == "pennfudan" and people is not None:
+                names = _held_out_people(members)
+                held = unpack_people(archive, given[key], [m for m in members if m.filename in names], people)
+                members = [m for m in members if m.filename not in names]
             for member in members:
                 if _unpack_photo(archive, given[key], member, folder, claimed):
                     written += 1
                 else:
                     kept += 1
             counts[key] = len(members)
-    return NegativesSummary(out=str(out), pennfudan=counts["pennfudan"], camvid=counts["camvid"],
-                            written=written, kept=kept)
+    summary = NegativesSummary(out=str(out), pennfudan=counts["pennfudan"], camvid=counts["camvid"],
+                               written=written, kept=kept)
+    if people is not None:
+        summary["people"] = held
+        summary["people_out"] = str(people)
+    return summary
 
 
 def _open_archive(path: Path, spec: NegativeArchive,
@@ -377,5 +429,8 @@ def describe(summary: MirageSummary | NegativesSummary) -> str:
         return (f"3D-Mirage: {summary['scenes']} scenes ({summary['images']} images, "
                 f"{summary['annotations']} annotations) in {summary['out']}; "
                 f"{summary['copied']} file(s) copied, {summary['kept']} kept")
-    return (f"negatives: {summary['pennfudan']} Penn-Fudan and {summary['camvid']} CamVid photos in "
+    line = (f"negatives: {summary['pennfudan']} Penn-Fudan and {summary['camvid']} CamVid photos in "
             f"{summary['out']}; {summary['written']} written, {summary['kept']} kept")
+    if "people" in summary:
+        line += f"; {summary['people']} held-out people with their masks in {summary['people_out']}"
+    return line

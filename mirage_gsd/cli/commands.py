@@ -241,6 +241,9 @@ def add_data(sub) -> None:
     negatives.add_argument("--out", type=Path, required=True, help="folder for pennfudan/ and camvid/")
     negatives.add_argument("--pennfudan", type=Path, default=None, help="PennFudanPed.zip")
     negatives.add_argument("--camvid", type=Path, default=None, help="701_StillsRaw_full.zip")
+    negatives.add_argument("--masks", type=Path, default=None, metavar="DIR",
+                           help="hold out a fifth of Penn-Fudan with its PedMasks in DIR/images, DIR/masks (outside "
+                                "--out): real people for the mirage mask's false positives (data.people)")
     negatives.set_defaults(handler=_run_data_negatives)
 
 
@@ -259,7 +262,7 @@ def _run_data_mirage(args) -> int:
 def _run_data_negatives(args) -> int:
     from mirage_gsd.benchmark.datasets import describe, unpack_negatives
 
-    print(describe(unpack_negatives(args.out, args.pennfudan, args.camvid)))
+    print(describe(unpack_negatives(args.out, args.pennfudan, args.camvid, people=args.masks)))
     return 0
 
 

@@ -179,11 +179,21 @@ def test_fit_then_test_of_a_mask_config(world, tmp_path):
     record = read_checkpoint(checkpoints[0])["mirage_mask"]
     assert record["gate"] == chosen and record["widths"] == [4, 8]
     assert load_mask(checkpoints[0]).gate == GateSettings(**chosen)
+    people = tmp_path / "people"  # held-out real people: a negative image with a pedestrian mask
+    (people / "masks").mkdir(parents=True)
+    (people / "images").mkdir()
+    negative = sorted((world / "negatives").glob("*.png"))[0]
+    (people / "images" / "p1.png").write_bytes(negative.read_bytes())
+    pedestrian = np.zeros((96, 128), np.uint8)
+    pedestrian[20:80, 40:60] = 1
+    import cv2
+
+    cv2.imwrite(str(people / "masks" / "p1_mask.png"), pedestrian)
     run_lightning_cli(["test", "--config", str(path), "--ckpt_path", str(checkpoints[0]),
-                       "--model.results_dir", str(tmp_path / "results")])
+                       "--model.results_dir", str(tmp_path / "results"), "--data.people", str(people)])
     table = json.loads((tmp_path / "results" / "mirage_mask_test.json").read_text())
     assert table["gate"] == chosen and table["gate_chosen_on"] == "validation scenes"
-    for key in ("iou", "recall", "precision", "twin_mean", "twin_share", "flat_mean", "negative_mean"):
+    for key in ("iou", "recall", "precision", "twin_mean", "twin_share", "flat_mean", "negative_mean", "people_mean"):
         assert np.isfinite(table[key]), key
 
 

@@ -124,6 +124,50 @@ def collate_instances(items: list[dict]) -> dict:
     return batch
 
 
+def collate_negatives(items: list[dict]) -> dict:
+    """Held-out negatives: the views contract, marked so the mask's evaluation knows every pixel is 0."""
+    return {**collate_views(items), "kind": "negative"}
+
+
+class PeopleDataset(Dataset):
+    """Real people never trained on (``data negatives --masks DIR``): ``DIR/images/<stem>.png`` with its
+    Penn-Fudan mask ``DIR/masks/<stem>_mask.png`` (instance ids, 0 background); full views only, each
+    with ``full_people`` (1, H, W) {0, 1}, the pedestrians at the view's size (nearest neighbour)."""
+
+    def __init__(self, root: str | Path, views):
+        root = Path(root)
+        self.items = [(path, root / "masks" / f"{path.stem}_mask.png") for path in sorted((root / "images").glob("*.png"))]
+        missing = [str(mask) for _, mask in self.items if not mask.is_file()]
+        if not self.items or missing:
+            raise ValueError(f"data.people: {root} needs images/<stem>.png with masks/<stem>_mask.png "
+                             f"({'no image found' if not self.items else f'missing {missing[0]}'}); "
+                             "write it with `data negatives --pennfudan ZIP --masks DIR`")
+        self.views = views
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict:
+        from mirage_gsd.gsd.data.paired import _view_mask
+        from mirage_gsd.io import load_mask
+
+        image_path, mask_path = self.items[index]
+        image = load_image(image_path)
+        height, width = image.shape[:2]
+        item = self.views.render(image, [0, 0, width, height], None, item_id=f"people/{image_path.stem}",
+                                 scene_key=f"people/{image_path.stem}")
+        people = _view_mask(load_mask(mask_path) > 0, [0, 0, width, height], self.views.full_size)
+        item["full_people"] = torch.from_numpy(people.astype("float32"))[None]
+        return item
+
+
+def collate_people(items: list[dict]) -> dict:
+    batch = collate_views(items)
+    if batch["id"]:
+        batch["full_people"] = torch.stack([item["full_people"] for item in items if "full" in item])
+    return {**batch, "kind": "people"}
+
+
 class MaskDataModule(MirageDataModule):
     """:class:`MirageDataModule` for the mirage mask (module docstring).
 
@@ -131,11 +175,14 @@ class MaskDataModule(MirageDataModule):
         flats: a flat control (``flat/<key>.png``) beside every painting, in training groups and in evaluation.
         held_out_negatives: the share of negative images kept out of training and evaluated for false positives.
         extra_negatives: evaluation-only image folders (real scenes never trained on).
+        people: a folder of held-out real people with their masks (``data negatives --masks DIR``): the
+            test reports the mask's mean and share > 0.5 inside the pedestrians.
     """
 
     def __init__(self, *args, flats: bool = False, held_out_negatives: float = 0.1,
-                 extra_negatives: list[str] | None = None, **kwargs):
+                 extra_negatives: list[str] | None = None, people: str | None = None, **kwargs):
         super().__init__(*args, **kwargs)
+        self.people = people
         if not 0.0 <= held_out_negatives < 1.0:
             raise ValueError(f"data.held_out_negatives must lie in [0, 1), got {held_out_negatives}")
         if flats and not self.paired_twins:
@@ -198,7 +245,10 @@ class MaskDataModule(MirageDataModule):
         negatives = self.eval_negatives.get(stage)
         if negatives is not None:
             loaders.append(DataLoader(negatives, batch_size=self.batch_size, shuffle=False,
-                                      collate_fn=collate_views, **_worker_options(self.num_workers)))
+                                      collate_fn=collate_negatives, **_worker_options(self.num_workers)))
+        if self.people is not None and stage == "test":
+            loaders.append(DataLoader(PeopleDataset(self.people, self.eval_views), batch_size=self.batch_size,
+                                      shuffle=False, collate_fn=collate_people, **_worker_options(self.num_workers)))
         return loaders
 
     def val_dataloader(self) -> list[DataLoader]:

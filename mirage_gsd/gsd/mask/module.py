@@ -33,7 +33,7 @@ from mirage_gsd.metrics.mask_quality import MaskQuality
 
 OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimizer]
 QUALITY_KEYS = ("iou", "recall", "precision", "twin_mean", "twin_share", "flat_mean", "flat_share",
-                "negative_mean", "negative_share")
+                "negative_mean", "negative_share", "people_mean", "people_share")
 
 
 def default_mask_optimizer(params: Iterable[torch.nn.Parameter]) -> torch.optim.Optimizer:
@@ -91,7 +91,8 @@ class MaskModule(LightningModule):
         if not self.candidates:
             raise ValueError("model.thresholds, model.dilations and model.sigmas must each list at least one value")
         self.results_dir = results_dir
-        self.quality = torch.nn.ModuleDict({stage: MaskQuality() for stage in ("val", "test")})
+        self.quality = torch.nn.ModuleDict({stage: MaskQuality(groups=("twin", "flat", "negative", "people"))
+                                            for stage in ("val", "test")})
         self._seen: list[tuple[str, torch.Tensor, torch.Tensor]] = []  # validation (group, m, region), on the CPU
         self.last_results: dict[str, dict] = {}
 
@@ -128,9 +129,13 @@ class MaskModule(LightningModule):
     def _maps(self, batch: dict, dataloader_idx: int) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
         """``(group, m, label-or-region)`` for every view of the batch, at the network's size."""
         out = []
+        kind = batch.get("kind")
+        if kind == "people":  # held-out real people: measured inside the pedestrians, full views
+            region = self._label(batch["full_people"])
+            return [("people", self.network.probability(batch["full"], region.shape[-2:]), region)]
         for view in ("full", "crop"):
             roi = self._label(batch[f"{view}_roi"])
-            if dataloader_idx == 1:  # held-out negatives: the whole image should stay unmasked
+            if kind == "negative":  # held-out negatives: the whole image should stay unmasked
                 out.append(("negative", self.network.probability(batch[view], roi.shape[-2:]), torch.ones_like(roi)))
                 continue
             out.append(("paint", self.network.probability(batch[view], roi.shape[-2:]), roi))
@@ -243,6 +248,8 @@ def format_quality(table: dict, title: str) -> str:
              "  mean m / share > 0.5:",
              f"    twin objects {cell('twin_mean')} / {cell('twin_share')}   flat renders {cell('flat_mean')} / "
              f"{cell('flat_share')}   negatives {cell('negative_mean')} / {cell('negative_share')}"]
+    if cell("people_mean") != "-":  # held-out real people (data.people)
+        lines[-1] += f"   people {cell('people_mean')} / {cell('people_share')}"
     return "\n".join(lines)
 
 
