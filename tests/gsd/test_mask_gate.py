@@ -155,3 +155,29 @@ def test_an_export_with_its_mask_reproduces_the_gated_predictions(trained, tmp_p
     # the merged student alone (no gating) is still what the folder's library loads
     plain = load_model(ckpt).infer(photo)
     assert np.abs(depth - plain).max() > 1e-4 * scale
+
+
+def test_real_people_kept_compares_plain_and_gated_students_inside_the_pedestrians(trained, tmp_path):
+    from mirage_gsd.benchmark.views import ViewRenderer
+    from mirage_gsd.experiments.people import people_kept
+
+    root, ckpt, _ = trained
+    people = tmp_path / "people"
+    (people / "images").mkdir(parents=True)
+    (people / "masks").mkdir()
+    rng = np.random.default_rng(3)
+    for k in range(3):
+        cv2.imwrite(str(people / "images" / f"p{k}.png"), rng.integers(0, 255, (42, 56, 3), dtype=np.uint8))
+        pedestrian = np.zeros((42, 56), np.uint8)
+        pedestrian[8:36, 20 + k:32 + k] = 1
+        cv2.imwrite(str(people / "masks" / f"p{k}_mask.png"), pedestrian)
+    views = ViewRenderer((42, 56), (42, 56))
+    from mirage_gsd.inference.checkpoint import load_module
+
+    module = load_module(ckpt)
+    plain = people_kept(module, people, views)
+    assert plain["people"] == 3 and "kept_gated" not in plain and plain["kept_plain"] != pytest.approx(1.0, abs=1e-3)
+    module.mirage_mask = _mask(bias=-30.0)  # a mask that never fires: the gated student is the teacher there
+    closed = people_kept(module, people, views)
+    assert closed["kept_gated"] == pytest.approx(1.0, rel=1e-6) and closed["mask_mean"] < 1e-6
+    assert closed["kept_plain"] == pytest.approx(plain["kept_plain"], rel=1e-9)
