@@ -255,6 +255,9 @@ def add_data(sub) -> None:
     negatives.add_argument("--out", type=Path, required=True, help="folder for pennfudan/ and camvid/")
     negatives.add_argument("--pennfudan", type=Path, default=None, help="PennFudanPed.zip")
     negatives.add_argument("--camvid", type=Path, default=None, help="701_StillsRaw_full.zip")
+    negatives.add_argument("--masks", type=Path, default=None, metavar="DIR",
+                           help="hold out a fifth of Penn-Fudan with its PedMasks in DIR/images, DIR/masks (outside "
+                                "--out): real people for the mirage mask's false positives (data.people)")
     negatives.set_defaults(handler=_run_data_negatives)
 
 
@@ -276,7 +279,7 @@ def _run_data_mirage(args) -> int:
 def _run_data_negatives(args) -> int:
     from mirage_gsd.benchmark.datasets import describe, unpack_negatives
 
-    print(describe(unpack_negatives(args.out, args.pennfudan, args.camvid)))
+    print(describe(unpack_negatives(args.out, args.pennfudan, args.camvid, people=args.masks)))
     return 0
 
 
@@ -305,6 +308,8 @@ def add_export(sub) -> None:
     p.add_argument("--probe-size", nargs=2, type=int, default=DEFAULT_EXPORT_PROBE_SIZE, metavar=("H", "W"),
                    help=f"image size of the random check batch (default {DEFAULT_EXPORT_PROBE_SIZE[0]} "
                         f"{DEFAULT_EXPORT_PROBE_SIZE[1]})")
+    p.add_argument("--mask", type=Path, default=None,
+                   help="a mirage-mask checkpoint or folder: written as DIR/mirage_mask/, the blend in the model card")
     p.set_defaults(handler=_run_export)
 
 
@@ -314,7 +319,7 @@ def _run_export(args) -> int:
     from mirage_gsd.inference.export import export_checkpoint
 
     record = export_checkpoint(args.ckpt_path, args.out, args.config, probe_size=tuple(args.probe_size),
-                               pretrained=args.pretrained)
+                               pretrained=args.pretrained, mask=args.mask)
     print(f"max |merged - unmerged| = {record['max_abs_diff']:.3g} (prediction scale {record['prediction_scale']:.3g})")
     print(f"max |reloaded - merged| = {record['reload']['max_abs_diff']:.3g}")
     print(f"exported {record['backbone']} ({record['prediction_type']}) to {args.out}")
@@ -458,6 +463,32 @@ def _run_demo(args) -> int:
                                 retrain_teacher=args.retrain_teacher, runs=args.runs, workers=args.workers))
 
 
+def add_mask_study(sub) -> None:
+    p = sub.add_parser("mask-study", help="what a mirage mask buys a GSD student on Mirage World (plain, gated, "
+                                          "plane fill, oracles)",
+                       description="Teacher, plain student, gated student and teacher + ring-plane fill on the "
+                                   "predicted and on the true paint mask, on the world's held-out scenes: DCS, BG R^2, "
+                                   "paint drop, two-sided twin energy change, selectivity, relief, and the mask's quality.")
+    p.add_argument("--ckpt_path", type=Path, required=True, help="a GSD adapter checkpoint")
+    p.add_argument("--mask", type=Path, required=True, help="a mirage-mask checkpoint or mirage_mask/ folder")
+    p.add_argument("--world", type=Path, default=Path("data/world"), help="the Mirage World (its instances.jsonl)")
+    p.add_argument("--size", type=int, nargs=2, default=(96, 128), metavar=("H", "W"), help="view size")
+    p.add_argument("--out", type=Path, required=True, help="where mask_study.json and mask_study.md go")
+    p.add_argument("--limit", type=int, default=None, help="only the first N held-out scenes (a quick look)")
+    p.add_argument("--draws", type=int, default=1000, help="bootstrap draws of the 95%% intervals")
+    add_threads_argument(p)
+    p.set_defaults(handler=_run_mask_study)
+
+
+def _run_mask_study(args) -> int:
+    set_threads(args.threads)
+    from mirage_gsd.experiments.mask_study import run_mask_study
+
+    report = run_mask_study(args.ckpt_path, args.mask, args.world, tuple(args.size), args.out, args.draws, args.limit)
+    _console().print(f"mask study: {report['scenes']} held-out scenes -> {args.out / 'mask_study.md'}")
+    return 0
+
+
 #: the order ``--help`` lists them in
 COMMANDS = (add_data, add_instances, add_score, add_backbones, add_probe, add_plot, add_export, add_world, add_world_teacher,
-            add_world_study, add_demo)
+            add_world_study, add_mask_study, add_demo)

@@ -37,6 +37,7 @@ from mirage_gsd.callbacks.run import BadDataReport, FinalCheckpoint, LoopProgres
 from mirage_gsd.callbacks.second_order_plot import SecondOrderPlot
 from mirage_gsd.callbacks.val_images import ValidationImages
 from mirage_gsd.console import install_noise_filters, verbose
+from mirage_gsd.experiments.mask_cli import add_task_argument, mask_cli_class, task_of
 from mirage_gsd.gsd.checkpoint_format import GSD_LOSS_CLASS, loss_for_checkpoint, read_hparams
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings
@@ -250,6 +251,7 @@ class MirageCLI(LightningCLI):
                                  "resumes that folder's own checkpoint (a fast_dev_run try-out's is replaced)")
         # teacher vs student pictures of the first validation instances; --val_images.count=0 turns them off
         parser.add_lightning_class_args(ValidationImages, "val_images")
+        add_task_argument(parser)  # `task: mask` trains the mirage mask instead (experiments/mask_cli.py)
         parser.set_defaults(
             {
                 "checkpoint.monitor": "val/student/dcs",
@@ -450,11 +452,19 @@ def run_lightning_cli(argv: list[str]) -> MirageCLI:
     ``python -m mirage_gsd`` with ``sys.argv[1:]``, and LightningCLI then reads only that.
     """
     install_noise_filters()
+    mask = task_of(argv) == "mask"
     saved, sys.argv = sys.argv, [sys.argv[0], *argv]
     try:
-        return MirageCLI(
-            GSDModule,
-            MirageDataModule,
+        if mask:
+            from mirage_gsd.gsd.mask.data import MaskDataModule
+            from mirage_gsd.gsd.mask.module import MaskModule
+
+            cli, module, datamodule = mask_cli_class(MirageCLI), MaskModule, MaskDataModule
+        else:
+            cli, module, datamodule = MirageCLI, GSDModule, MirageDataModule
+        return cli(
+            module,
+            datamodule,
             trainer_defaults={"callbacks": [QuietProgressBar(), LoopProgressLines(), FinalCheckpoint(), BadDataReport(),
                                             SecondOrderPlot()]},
             save_config_kwargs={"overwrite": True},

@@ -35,9 +35,12 @@ from mirage_gsd.gsd.checkpoint_format import (
 )
 from mirage_gsd.gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.gsd.losses import GSDLoss, autocast_disabled
+from mirage_gsd.gsd.mask.gate import GatedStudent
+from mirage_gsd.gsd.mask.network import load_mask
 from mirage_gsd.gsd.paint_head import PaintProbe
 from mirage_gsd.gsd.selective import FeatureTap, feature_gap_hinge, feature_gap_stats
 from mirage_gsd.gsd.teacher_memo import TeacherMemo, teacher_is_constant
+from mirage_gsd.metrics.mask_quality import MaskQuality
 from mirage_gsd.metrics.mirage import DCSCCS, BackgroundPreservation
 from mirage_gsd.metrics.selectivity import SelectivityScore
 from mirage_gsd.registry import create_backbone, portable_pretrained
@@ -88,6 +91,10 @@ class GSDModule(LightningModule):
             ones, with measured / paper: ``{"teacher": "dav2l_teacher", "student": "dav2l_gsd"}``, names
             of the shipped paper tables (:mod:`mirage_gsd.paper`). Comparable only at the
             paper's data and prediction size.
+        mask: (beyond the paper) a mirage mask (a mask checkpoint or a ``mirage_mask/`` folder,
+            :mod:`mirage_gsd.gsd.mask`): validation, test and predict then score and write the gated
+            student, the teacher outside the mask and the student inside (:class:`GatedStudent`),
+            and predict also writes the mask. Training never sees it.
     """
 
     def __init__(
@@ -107,6 +114,7 @@ class GSDModule(LightningModule):
         feature_gap_share: float = 0.5,
         teacher_memo_mb: float | None = None,
         paper_rows: dict[str, str] | None = None,
+        mask: str | None = None,
     ):
         super().__init__()
         if view_backward not in ("joint", "sequential"):
@@ -159,6 +167,12 @@ class GSDModule(LightningModule):
                 self._metrics[f"{stage}_{who}_dcs"] = DCSCCS()
                 self._metrics[f"{stage}_{who}_bg"] = BackgroundPreservation()
         self._metrics["val_selectivity"] = SelectivityScore()  # fed only by val batches with twins (data.val_twins)
+        # the mirage mask: loaded frozen, never trained here and never part of this module's checkpoints
+        self.mirage_mask = None if mask is None else load_mask(mask, option="model.mask").requires_grad_(False)
+        self.mask_source = mask
+        if self.mirage_mask is not None:  # the mask's own quality on the evaluated paintings (and twins, with data.val_twins)
+            for stage in ("val", "test"):
+                self._metrics[f"{stage}_mask"] = MaskQuality(groups=("twin",))
         self.last_results: dict[str, dict] = {}
         # per-instance (full, crop) top-10% sums and means of the last table, for the second-order-space
         # plot (mirage_gsd.callbacks.second_order_plot draws it)
@@ -357,13 +371,25 @@ class GSDModule(LightningModule):
                 self._metrics[f"{stage}_{who}_bg"].update(preds[who][1], teacher_full, roi)
         if stage == "val" and "crop_twin" in batch:
             self._update_selectivity(batch, raw)
+        if self.mirage_mask is not None:
+            self._update_mask_quality(batch, stage)
         self._last_prediction_size = crop_size
         return preds
 
     def _eval_networks(self) -> tuple:
-        """``(who, network)`` for evaluation: the student, and the teacher through its memo (the same
-        predictions; a repeated validation input is not recomputed)."""
-        return (("student", self.student), ("teacher", lambda images: self._teacher_memo(self.teacher, images)))
+        """``(who, network)`` for evaluation: the student (gated by the mirage mask when there is one),
+        and the teacher through its memo (the same predictions; a repeated validation input is not recomputed)."""
+        def teacher(images: torch.Tensor) -> torch.Tensor:
+            return self._teacher_memo(self.teacher, images)
+
+        return (("student", self.evaluated_student(teacher)), ("teacher", teacher))
+
+    def evaluated_student(self, teacher=None) -> torch.nn.Module:
+        """What evaluation and predict call the student: the student itself, or with ``model.mask`` the
+        gated student (``teacher``: the teacher's callable, default the teacher itself)."""
+        if self.mirage_mask is None:
+            return self.student
+        return GatedStudent(self.student, teacher or self.teacher, self.mirage_mask)
 
     def load_state_dict(self, *args, **kwargs):
         self._teacher_memo.clear()  # new weights may change the teacher's answers
@@ -373,6 +399,17 @@ class GSDModule(LightningModule):
         if hasattr(self, "_teacher_memo"):  # a dtype change alters the teacher's answers
             self._teacher_memo.clear()
         return super()._apply(fn, *args, **kwargs)
+
+    @torch.no_grad()
+    def _update_mask_quality(self, batch: dict, stage: str) -> None:
+        """IoU / recall / precision of the mirage mask on both views' ROIs; mean ``m`` on the twins' ROIs."""
+        threshold = self.mirage_mask.gate.threshold
+        quality = self._metrics[f"{stage}_mask"]
+        for view in ("full", "crop"):
+            roi = batch[f"{view}_roi"]
+            quality.update("paint", self.mirage_mask.probability(batch[view], roi.shape[-2:]), roi, threshold)
+            if f"{view}_twin" in batch:
+                quality.update("twin", self.mirage_mask.probability(batch[f"{view}_twin"], roi.shape[-2:]), roi)
 
     def _update_selectivity(self, batch: dict, raw: dict) -> None:
         """``val/selective`` (:mod:`mirage_gsd.metrics.selectivity`): ROI energies of both networks on the
@@ -411,9 +448,12 @@ class GSDModule(LightningModule):
         """
         if batch["image"].shape[0] == 0:  # every photo of the batch was undecodable
             return {"prediction": [], "native": [], "path": []}
-        net = self.teacher if getattr(self, "predict_who", "student") == "teacher" else self.student
+        net = self.teacher if getattr(self, "predict_who", "student") == "teacher" else self.evaluated_student()
         depth, native = net.infer(batch["image"])
-        return {"prediction": list(depth), "native": list(native), "path": batch["path"]}
+        out = {"prediction": list(depth), "native": list(native), "path": batch["path"]}
+        if self.mirage_mask is not None:  # where the model is likely fooled, at the photo's size, whoever predicted
+            out["mirage_mask"] = list(self.mirage_mask.probability(batch["image"]))
+        return out
 
     def _finish(self, stage: str) -> dict:
         table: dict[str, dict[str, float]] = {}
@@ -438,6 +478,12 @@ class GSDModule(LightningModule):
             table["paper"] = self.paper
             table["paper_ratio"] = {who: {k: table[who][k] / v if v > 0 else float("nan") for k, v in row.items() if k != "row"}
                                     for who, row in self.paper.items()}
+        if self.mirage_mask is not None:  # the student rows above are the gated student's
+            quality = self._metrics[f"{stage}_mask"]
+            scores = {key: float(value) for key, value in quality.compute().items()} if quality.update_count else {}
+            quality.reset()
+            table["mirage_mask"] = {"source": str(self.mask_source), "gate": self.mirage_mask.gate.__dict__,
+                                    "student": "gated: (1 - m') * teacher + m' * student", **scores}
         selectivity = self._metrics["val_selectivity"]
         if stage == "val" and selectivity.update_count:  # validation twins were seen (data.val_twins)
             scores = selectivity.compute()

@@ -35,6 +35,7 @@ from mirage_gsd.benchmark.datasets.mirage import (
 )
 from mirage_gsd.benchmark.datasets.negatives import (
     NEGATIVE_ARCHIVES,
+    PEOPLE_EVERY,
     NegativeArchive,
     NegativesSummary,
     unpack_negatives,
@@ -42,5 +43,5 @@ from mirage_gsd.benchmark.datasets.negatives import (
 from mirage_gsd.benchmark.datasets.report import describe
 
 __all__ = ["MAX_MEMBER_BYTES", "MAX_TOTAL_BYTES", "MIRAGE_PATTERNS", "MIRAGE_REPO_ID", "NEGATIVE_ARCHIVES",
-           "RECORD_NAME", "RELEASE_SCENES", "MirageSummary", "NegativeArchive", "NegativesSummary", "describe",
+           "PEOPLE_EVERY", "RECORD_NAME", "RELEASE_SCENES", "MirageSummary", "NegativeArchive", "NegativesSummary", "describe",
            "fetch_3d_mirage", "unpack_negatives"]

@@ -30,8 +30,9 @@ from mirage_gsd.benchmark.datasets.checked import (
 from mirage_gsd.io import IMAGE_SUFFIXES
 
 
-class NegativesSummary(TypedDict):
-    """What :func:`unpack_negatives` left in ``out``; ``written`` + ``kept`` = every photo."""
+class NegativesSummary(TypedDict, total=False):
+    """What :func:`unpack_negatives` left in ``out``; ``written`` + ``kept`` = every photo (``people``,
+    ``people_out``: the held-out photos with their masks, with ``--masks``)."""
 
     out: str
     pennfudan: int
@@ -39,6 +40,8 @@ class NegativesSummary(TypedDict):
     written: int
     kept: int
     refused: list[str]
+    people: int
+    people_out: str
 
 
 @dataclass(frozen=True)
@@ -55,10 +58,47 @@ NEGATIVE_ARCHIVES = {
     "camvid": NegativeArchive("CamVid", "701_StillsRaw_full.zip", "701_StillsRaw_full"),
 }
 
+#: every PEOPLE_EVERY-th Penn-Fudan photo (sorted by name) is held out with its mask by ``--masks``
+PEOPLE_EVERY = 5
+PEOPLE_MASKS = "PennFudanPed/PedMasks"
 
 
-def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | None = None, *,
-                     max_member_bytes: int = MAX_MEMBER_BYTES, max_total_bytes: int = MAX_TOTAL_BYTES) -> NegativesSummary:
+def _held_out_people(members: list[zipfile.ZipInfo]) -> set[str]:
+    """The names of the Penn-Fudan photos held out as real people (a fixed fifth, by sorted name)."""
+    names = sorted(info.filename for info in members)
+    return set(names[PEOPLE_EVERY - 1::PEOPLE_EVERY])
+
+
+def unpack_people(archive: zipfile.ZipFile, path: Path, members: list[zipfile.ZipInfo], people: Path, caps: Caps,
+                  refused: list[str]) -> int:
+    """The held-out people: their photos into ``people/images/`` and their ``PedMasks`` (instance ids, 0
+    background) into ``people/masks/<stem>_mask.png``, each checked like a negative (a refused photo or
+    mask leaves its pair out, named in ``refused``); a photo whose mask is missing is a ``ValueError``."""
+    try:
+        images, masks_folder = folder_inside(people, Path("images")), folder_inside(people, Path("masks"))
+    except Refused as why:
+        raise ValueError(f"--masks {people}: {why}") from None
+    masks = {info.filename.rsplit("/", 1)[-1]: info for info in archive.infolist()
+             if not info.is_dir() and PEOPLE_MASKS in info.filename.replace("\\", "/")}
+    count = 0
+    for member in members:
+        stem = member.filename.replace("\\", "/").rsplit("/", 1)[-1].rsplit(".", 1)[0]
+        mask = masks.get(f"{stem}_mask.png")
+        if mask is None:
+            raise ValueError(f"{path}: no {PEOPLE_MASKS}/{stem}_mask.png for {member.filename}")
+        try:
+            _unpack_photo(archive, path, mask, masks_folder, set(), caps)
+            _unpack_photo(archive, path, member, images, set(), caps)
+        except Refused as why:
+            refused.append(f"{path.name}/{member.filename} (held-out person): {why}")
+            continue
+        count += 1
+    return count
+
+
+def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | None = None,
+                     people: Path | None = None, *, max_member_bytes: int = MAX_MEMBER_BYTES,
+                     max_total_bytes: int = MAX_TOTAL_BYTES) -> NegativesSummary:
     """Photos only from the official archives into ``out/pennfudan/`` and ``out/camvid/``.
 
     ``pennfudan`` is ``PennFudanPed.zip`` (photos in ``PennFudanPed/PNGImages/``; ``PedMasks/``
@@ -71,6 +111,11 @@ def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | No
     past ``max_total_bytes`` in all), corrupt, or not an image within the pixel budget is refused
     and named in ``summary["refused"]`` (see :mod:`mirage_gsd.benchmark.datasets.checked`); the others are unpacked.
 
+    ``people`` (``data negatives --masks DIR``): a fixed fifth of the Penn-Fudan photos (every
+    :data:`PEOPLE_EVERY`-th by name) goes with its ``PedMasks`` mask to ``people/`` instead of
+    ``out/pennfudan/``: real people never trained on, for the mirage mask's false positives
+    (:func:`unpack_people`). ``people`` must lie outside ``out`` (a recursive negatives search would find it).
+
     Raises ``ValueError`` naming the archive when it is missing, not a zip, corrupt or without
     its photo folder, and naming ``out`` when no archive is given.
     """
@@ -79,6 +124,14 @@ def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | No
     if not given:
         names = " and/or ".join(f"{key}={spec.archive}" for key, spec in NEGATIVE_ARCHIVES.items())
         raise ValueError(f"{out}: no negatives archive given; pass {names}")
+    if people is not None:
+        people = Path(people)
+        if pennfudan is None:
+            raise ValueError(f"--masks {people}: the held-out people come from Penn-Fudan; pass --pennfudan too")
+        if people.resolve().is_relative_to(out.resolve()):
+            raise ValueError(f"--masks {people}: lies inside --out {out}, where the negatives are searched; "
+                             "pick a folder outside it")
+    held = 0
     counts = dict.fromkeys(NEGATIVE_ARCHIVES, 0)
     written = kept = 0
     refused: list[str] = []
@@ -92,6 +145,11 @@ def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | No
             except Refused as why:
                 raise ValueError(f"{out}: {why}") from None
             claimed: set[str] = set()
+            if key == "pennfudan" and people is not None:
+                names = _held_out_people(members)
+                held = unpack_people(archive, given[key], [m for m in members if m.filename in names], people, caps,
+                                     refused)
+                members = [m for m in members if m.filename not in names]
             for member in members:
                 try:
                     taken = _unpack_photo(archive, given[key], member, folder, claimed, caps)
@@ -100,8 +158,11 @@ def unpack_negatives(out: Path, pennfudan: Path | None = None, camvid: Path | No
                     continue
                 written, kept = (written + 1, kept) if taken else (written, kept + 1)
                 counts[key] += 1
-    return NegativesSummary(out=str(out), pennfudan=counts["pennfudan"], camvid=counts["camvid"],
-                            written=written, kept=kept, refused=refused)
+    summary = NegativesSummary(out=str(out), pennfudan=counts["pennfudan"], camvid=counts["camvid"],
+                               written=written, kept=kept, refused=refused)
+    if people is not None:
+        summary["people"], summary["people_out"] = held, str(people)
+    return summary
 
 
 def _open_archive(path: Path, spec: NegativeArchive,

@@ -20,5 +20,7 @@ def describe(summary: MirageSummary | NegativesSummary) -> str:
     else:
         line = (f"negatives: {summary['pennfudan']} Penn-Fudan and {summary['camvid']} CamVid photos in "
                 f"{summary['out']}; {summary['written']} written, {summary['kept']} kept")
+        if "people" in summary:
+            line += f"; {summary['people']} held-out people with their masks in {summary['people_out']}"
     refused = summary.get("refused") or []
     return f"{line}\n{refusal_line(refused)}" if refused else line
