@@ -9,7 +9,8 @@ that it runs batched on whatever device the images are on.
 from __future__ import annotations
 
 import contextlib
-from typing import Any, Callable, ClassVar, Iterator, Literal
+from collections.abc import Callable, Iterator
+from typing import Any, ClassVar, Literal
 
 import torch
 import torch.nn.functional as F

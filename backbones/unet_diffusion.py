@@ -60,9 +60,10 @@ r=16; see :func:`marigold_lora_parameter_count`). ``include_time_embedding=True`
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from copy import deepcopy
 from pathlib import Path
-from typing import Any, Iterator, Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F

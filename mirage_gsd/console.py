@@ -15,7 +15,8 @@ import re
 import sys
 import time
 import warnings
-from typing import Callable, TextIO
+from collections.abc import Callable
+from typing import TextIO
 
 #: scores printed in units of 1e-4 (the paper's CCS column); their raw values are ~1e-4..1e-3
 SCALED_KEYS = frozenset({"ccs", "D_cluster", "D_avg"})

@@ -7,7 +7,7 @@ INTER_AREA steps at non-integer scales)."""
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import cv2
 import numpy as np

@@ -14,9 +14,10 @@ from __future__ import annotations
 import os
 import re
 import warnings
+from collections.abc import Callable, Iterable
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 ENTRY_POINT_GROUP = "mirage_gsd.backbones"
 #: the folder holding the ``mirage_gsd`` package: ``mirage_gsd/assets/...`` names resolve against it

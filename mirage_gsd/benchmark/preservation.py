@@ -35,8 +35,9 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -361,11 +362,11 @@ class DepthFolder(PreservationBenchmark):
             self.pairs.append((image_path, depth_path))
 
     @classmethod
-    def nyuv2(cls, root: PathLike, **kwargs) -> "DepthFolder":
+    def nyuv2(cls, root: PathLike, **kwargs) -> DepthFolder:
         return cls(root, **{"depth_scale": 1000.0, "min_depth": 1e-3, "max_depth": 10.0, "eval_crop": "eigen_nyu", **kwargs})
 
     @classmethod
-    def kitti(cls, root: PathLike, **kwargs) -> "DepthFolder":
+    def kitti(cls, root: PathLike, **kwargs) -> DepthFolder:
         return cls(root, **{"depth_scale": 256.0, "min_depth": 1e-3, "max_depth": 80.0, "eval_crop": "garg_kitti", **kwargs})
 
     def __len__(self) -> int:

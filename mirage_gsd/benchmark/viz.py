@@ -15,8 +15,9 @@ function returns the arrays it drew so tests (and notebooks) can check them.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, NamedTuple, Sequence
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np

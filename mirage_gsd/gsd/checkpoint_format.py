@@ -28,7 +28,8 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import inspect
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 from mirage_gsd.gsd.lora import FINETUNE_MODES, LoRASettings
 from mirage_gsd.gsd.losses import GSDLoss, GSDWeights

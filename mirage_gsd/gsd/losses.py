@@ -148,7 +148,7 @@ class _RingSide:
         self.pixels, self.z_t, self.instance_rings, self.seam = pixels, z_t, instance_rings, seam
 
 
-def _edge_seam_on(ring: "_PixelList", teacher_response: torch.Tensor, q: float) -> tuple[torch.Tensor, torch.Tensor]:
+def _edge_seam_on(ring: _PixelList, teacher_response: torch.Tensor, q: float) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`mirage_gsd.geometry.edge_seam` on the ring list: bool edge and seam (B, N)."""
     response = G.take_samples(teacher_response, ring.index)[:, 0].abs()
     threshold = G.sample_quantiles(response, ring.valid, [q])
@@ -279,7 +279,7 @@ class GSDLoss(nn.Module):
             return self._branch(_at_least_float32(student), _at_least_float32(teacher), roi, instances, is_negative,
                                 roi_is_illusion, objects, context)
 
-    def _near_roi(self, roi: torch.Tensor, ring: "_PixelList", margin: int) -> torch.Tensor:
+    def _near_roi(self, roi: torch.Tensor, ring: _PixelList, margin: int) -> torch.Tensor:
         """Ring pixels within ``margin`` px of the bool ``roi`` (B, 1, H, W), as a {0, 1} float (B, N)."""
         near = G.binary_dilate(roi, 2 * margin + 1)
         return ring.take_mask(near, ring.x.dtype)[:, 0]
@@ -375,7 +375,7 @@ class GSDLoss(nn.Module):
 
     # --- plane hypotheses --------------------------------------------------------------------
 
-    def _hypothesis_weights(self, ring: "_RingSide", centroid: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    def _hypothesis_weights(self, ring: _RingSide, centroid: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
         """Fit supports on the ring list (B, J, K, N): each instance's whole ring, then random halves."""
         rings = ring.instance_rings
         b, j, _ = rings.shape
@@ -452,7 +452,7 @@ class GSDLoss(nn.Module):
         }
 
     @staticmethod
-    def _plane_map(values: torch.Tensor, rows: "_InstanceRows", height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _plane_map(values: torch.Tensor, rows: _InstanceRows, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Each instance's plane on its own pixels as maps: values (B, J, M) -> ``plane`` (B, 1, H, W)
         (the mean where instances overlap) and ``plane_mask`` {0, 1} (B, 1, H, W)."""
         b = values.shape[0]

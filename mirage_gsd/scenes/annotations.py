@@ -10,9 +10,9 @@ names the file and the problem in one line, so callers can skip the scene and co
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
 
 import cv2
 import numpy as np

@@ -22,8 +22,8 @@ import json
 import math
 import os
 import zlib
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import shapely

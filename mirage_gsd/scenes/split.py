@@ -9,7 +9,7 @@ is per scene, so a scene's crops never straddle splits.
 from __future__ import annotations
 
 from collections import Counter
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -9,8 +9,8 @@ can be rendered natively instead of upsampled.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
-from typing import Sequence
 
 import numpy as np
 
@@ -57,7 +57,7 @@ class Camera:
         uv = np.stack([self.fx * local[:, 0] / safe_z + self.cx, self.fy * local[:, 1] / safe_z + self.cy], 1)
         return uv, z
 
-    def crop(self, box: Sequence[float], size: tuple[int, int]) -> "Camera":
+    def crop(self, box: Sequence[float], size: tuple[int, int]) -> Camera:
         """The camera whose (h, w) pixel grid samples ``linspace(x1, x2, w)`` x ``linspace(y1, y2, h)``."""
         x1, y1, x2, y2 = (float(v) for v in box)
         h, w = size

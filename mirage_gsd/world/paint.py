@@ -9,8 +9,8 @@ views where it would be hidden or overlapped, :func:`compose` paints it, and
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import cv2
 import numpy as np

@@ -9,8 +9,8 @@ plane) is intersected in a local :class:`Frame` whose y axis is its support's no
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -30,7 +30,7 @@ class Frame:
     axes: np.ndarray
 
     @staticmethod
-    def on(origin, normal, spin: float = 0.0) -> "Frame":
+    def on(origin, normal, spin: float = 0.0) -> Frame:
         normal = np.asarray(normal, dtype=np.float64)
         reference = UP if abs(normal @ UP) < 0.9 else np.array([0.0, 0.0, 1.0])
         z_axis = reference - (reference @ normal) * normal

@@ -7,8 +7,8 @@ from a shadow ray toward the sun (:func:`shadow_tests`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 

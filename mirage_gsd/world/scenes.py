@@ -11,8 +11,8 @@ and the same seed gives the same bytes.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
-from typing import Sequence
 
 import cv2
 import numpy as np

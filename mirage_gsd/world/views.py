@@ -10,7 +10,7 @@ scored DCS 94 on the ground truth itself; OpenCV's INTER_AREA steps at non-integ
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

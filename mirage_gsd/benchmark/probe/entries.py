@@ -53,7 +53,7 @@ def _entry_schemas() -> dict[str, type]:
     Made here, with type objects rather than annotations, so that jsonargparse is imported only
     when a models.yaml is read."""
     from dataclasses import make_dataclass
-    from typing import Literal, Optional
+    from typing import Literal
 
     from jsonargparse.typing import restricted_string_type
 
@@ -61,10 +61,10 @@ def _entry_schemas() -> dict[str, type]:
     args = ("args", dict, field(default_factory=dict))
     fields = {
         "plugin": [name, ("backbone", str), args],
-        "export": [name, ("path", Optional[str], field(default=None)),
+        "export": [name, ("path", str | None, field(default=None)),
                    ("backbone", str, field(default=DEFAULT_EXPORT_BACKBONE)), args],
         "checkpoint": [name, ("path", str), ("who", Literal["student", "teacher"], field(default="student")), args],
-        "predictions": [name, ("path", str), ("how_to_make", Optional[str], field(default=None))],
+        "predictions": [name, ("path", str), ("how_to_make", str | None, field(default=None))],
         "ground_truth": [name, args],  # a Mirage World's true disparity; args {plane: true} flattens each ROI
     }
     return {kind: make_dataclass(f"{kind.title()}Entry", [items[0], ("kind", Literal[kind]), *items[1:]])

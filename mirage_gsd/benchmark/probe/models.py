@@ -7,7 +7,8 @@ caller passes in (:data:`CheckpointLoader`, :data:`TruthWriter`).
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from mirage_gsd.benchmark.probe.entries import ModelEntry
 from mirage_gsd.benchmark.probe.errors import ProbeError

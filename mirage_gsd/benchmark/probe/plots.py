@@ -4,8 +4,8 @@ panels, and the boundary-mask figures of a scene folder (for annotation checks).
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from mirage_gsd.benchmark.probe.errors import ProbeError
 

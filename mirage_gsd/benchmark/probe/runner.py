@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 from mirage_gsd.benchmark.probe.cache import check_cache_meta, expected_files, predict_missing
 from mirage_gsd.benchmark.probe.entries import DEFAULT_HOW_TO_MAKE, ModelEntry, read_models

@@ -33,8 +33,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 from collections import defaultdict
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import cv2
 import numpy as np

@@ -4,8 +4,8 @@ that stacks rendered views into the batch contract (see :mod:`mirage_gsd.gsd.dat
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import torch
 from torch.utils.data import ConcatDataset, Dataset

@@ -21,8 +21,9 @@ The folder rules look only below ``root``: a root that is itself called ``labels
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Collection, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 from torch.utils.data import Dataset
@@ -61,7 +62,7 @@ class NegativesDataset(Dataset):
     def __init__(
         self,
         roots: Sequence[Path | str],
-        views: "ViewRenderer",
+        views: ViewRenderer,
         seed: int = DEFAULT_SEED,
         augment: bool = True,
         side_share: tuple[float, float] = CONTEXT_SIDE_SHARE,

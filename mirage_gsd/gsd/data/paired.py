@@ -24,8 +24,8 @@ the (painting, twin) rows as ``pairs``, for the paired difference and feature-ga
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np

@@ -3,8 +3,9 @@ each at its own size with EXIF orientation applied, batched by equal size (no re
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler

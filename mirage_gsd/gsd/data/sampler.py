@@ -27,7 +27,8 @@ itself and ``set_epoch`` arrives here at every epoch start (it also reaches ``on
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 import torch
@@ -89,7 +90,7 @@ class InterleavedBatchSampler(Sampler[list[int]]):
         self._resume: tuple[int, int] | None = None  # (epoch, batches to skip) from a checkpoint
 
     @property
-    def sampler(self) -> "InterleavedBatchSampler":
+    def sampler(self) -> InterleavedBatchSampler:
         """Where Lightning looks for ``set_epoch`` on a batch sampler; this one is its own index source."""
         return self
 

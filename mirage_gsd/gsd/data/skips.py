@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import sys
 from collections import defaultdict
-from typing import Callable
+from collections.abc import Callable
 
 #: consecutive unreadable items before training gives up (a folder of bad files is not "one bad item")
 MAX_REPLACEMENTS = 16
