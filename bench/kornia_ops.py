@@ -49,7 +49,8 @@ def main() -> None:
             return (kornia.filters.filter2d(x, along_x.to(dtype), border_type="replicate"),
                     kornia.filters.filter2d(x, along_y.to(dtype), border_type="replicate"))
 
-        difference = max(float((a - b).abs().max()) for a, b in zip(G.second_differences(x), with_kornia()))
+        difference = max(float((a - b).abs().max())
+                         for a, b in zip(G.second_differences(x), with_kornia(), strict=True))
         ours, theirs = best_of(lambda: G.second_differences(x), args.repeats), best_of(with_kornia, args.repeats)
         print(f"second differences {str(dtype)[6:]}: slices {ours * 1e3:.1f} ms, kornia filter2d {theirs * 1e3:.1f} ms "
               f"({theirs / ours:.1f}x), max |difference| {difference:.1e}")

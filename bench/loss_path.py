@@ -104,7 +104,7 @@ def main() -> None:
         best = min(range(len(rows)), key=lambda i: rows[i]["total"])
         print(f"\n{name}: total lowest at lam = {LAMBDAS[best]:.1f} (0 = teacher, 1 = flat ROI)")
         print("lam   " + " ".join(f"{k:>12s}" for k in (*SHOWN, "total")))
-        for lam, row in zip(LAMBDAS, rows):
+        for lam, row in zip(LAMBDAS, rows, strict=True):
             print(f"{lam:.1f}  " + " ".join(f"{row[k]:12.5f}" for k in (*SHOWN, "total")))
 
 

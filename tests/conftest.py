@@ -92,7 +92,7 @@ def write_scene(
     shapes = [
         {"label": label, "points": [[float(x), float(y)] for x, y in polygon], "group_id": None,
          "shape_type": "polygon", "flags": {}}
-        for polygon, label in zip(polygons, labels)
+        for polygon, label in zip(polygons, labels, strict=True)
     ]
     document = {"version": "5.0.1", "flags": {}, "shapes": shapes, "imagePath": f"{key}.png",
                 "imageData": None, "imageWidth": width, "imageHeight": height}

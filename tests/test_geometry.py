@@ -461,7 +461,7 @@ def test_functions_reject_a_mask_without_channel_axis(name):
 
 def _per_sample_equal(batched, single_calls):
     for i, single in enumerate(single_calls):
-        for got, want in zip(batched, single):
+        for got, want in zip(batched, single, strict=True):
             np.testing.assert_allclose(got[i : i + 1].numpy(), want.numpy(), rtol=1e-12, atol=1e-12)
 
 

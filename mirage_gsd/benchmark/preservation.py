@@ -260,7 +260,7 @@ class DIW(PreservationBenchmark):
         if len(lines) % 2:
             raise ValueError(f"{self.csv_path}: {len(lines)} non-empty lines; DIW records take two lines each")
         records = []
-        for (_, path_line), (number, coords_line) in zip(lines[::2], lines[1::2]):
+        for (_, path_line), (number, coords_line) in zip(lines[::2], lines[1::2], strict=True):
             fields = [field.strip() for field in coords_line.split(",")]
             where = f"{self.csv_path}: line {number}"
             if len(fields) < 5:

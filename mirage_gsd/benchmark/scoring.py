@@ -161,10 +161,10 @@ def score_predictions(
             continue
         per_instance.append(instance_dcs_ccs(*views))
         scored.append((record["id"], tuple(crop.shape)))
-    for (instance_id, size), (top, mean, _) in zip(scored, per_instance):
+    for (instance_id, size), (top, mean, _) in zip(scored, per_instance, strict=True):
         report.instances.append(InstanceScore(instance_id, tuple(top[0].tolist()), tuple(mean[0].tolist()), size))
     if report.instances:
-        result = aggregate_dcs_ccs(*(torch.cat(column) for column in zip(*per_instance)))
+        result = aggregate_dcs_ccs(*(torch.cat(column) for column in zip(*per_instance, strict=True)))
         report.scores = {k: float(result[k]) for k in SCORE_KEYS}
         report.n = int(result["n"])
     else:

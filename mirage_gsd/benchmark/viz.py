@@ -85,7 +85,7 @@ def plot_second_order_space(
         "mean10": (f"upper mean \u03bc (CCS), {SCALE_SUFFIX}", f"\u03bc on the full view (resampled to the crop), {SCALE_SUFFIX}",
                    f"\u03bc on the crop view, {SCALE_SUFFIX}"),
     }
-    for axis, key in zip(panels, ("top10sum", "mean10")):
+    for axis, key in zip(panels, ("top10sum", "mean10"), strict=True):
         title, xlabel, ylabel = titles[key]
         extent = max([float(np.max(d[key])) * unit[key] for d in data.values() if d[key].size] + [1e-12]) * 1.05
         axis.plot([0, extent], [0, extent], color="0.45", linestyle="--", linewidth=1, label="full = crop", zorder=1)

@@ -159,7 +159,7 @@ class PredictionWriter(BasePredictionWriter):
             rank_zero_info(f"predict: skipped {relative}: {reason}")
         annotations = batch.get("annotation") or [""] * len(prediction["path"])
         natives = prediction.get("native") or prediction["prediction"]
-        for values, native, relative, annotation in zip(prediction["prediction"], natives, prediction["path"], annotations):
+        for values, native, relative, annotation in zip(prediction["prediction"], natives, prediction["path"], annotations, strict=True):
             self.write_one(values.detach().float().cpu(), relative, annotation, native.detach().float().cpu())
             self.written += 1
 

@@ -62,7 +62,7 @@ class PreservationCallback(Callback):
     def on_test_end(self, trainer, pl_module) -> None:
         self.results = {
             label: self._evaluate(trainer, pl_module, benchmark, spec)
-            for label, benchmark, spec in zip(self.labels, self.benchmarks, self.specs)
+            for label, benchmark, spec in zip(self.labels, self.benchmarks, self.specs, strict=True)
         }
         table = getattr(pl_module, "last_results", {}).get("test")
         if table is not None and hasattr(pl_module, "_write_table"):

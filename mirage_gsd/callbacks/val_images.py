@@ -216,9 +216,9 @@ def _colour_bar(panel: np.ndarray, top: int, left: int, height: int, colormap: i
 def _labels(panel: np.ndarray, layout: PanelLayout, title: str) -> None:
     """The title, the column titles, the row labels and the legend of one panel."""
     _put_text(panel, title, 4, LINE - 2)
-    for left, name in zip(layout.column_lefts, COLUMN_TITLES):
+    for left, name in zip(layout.column_lefts, COLUMN_TITLES, strict=True):
         _put_text(panel, name, left, 2 * LINE)
-    for (row_top, _), words in zip((row[0] for row in layout.tiles), ROW_LABELS):
+    for (row_top, _), words in zip((row[0] for row in layout.tiles), ROW_LABELS, strict=True):
         for line, word in enumerate(words):
             _put_text(panel, word, 4, row_top + layout.tile[0] // 2 + line * LINE)
     for line, text in enumerate(layout.legend_lines):
@@ -295,7 +295,7 @@ def draw_panels(
     for index in range(k):
         panel = panels[index]
         for r, row in enumerate(rows):
-            for (top, left), tiles in zip(layout.tiles[r], row):
+            for (top, left), tiles in zip(layout.tiles[r], row, strict=True):
                 panel[top:top + tile_h, left:left + tile_w] = _shown(tiles[index], layout.tile)
             (depth_top, depth_left), (l_top_px, l_left) = layout.bars[r]
             depth_low, depth_high = depth_ranges[index][r]
@@ -327,7 +327,7 @@ def _host_items(batch: dict, predictions: dict, indices: list[int]) -> Items:
 def _cat(values: list) -> Any:
     """Concatenate tensors, or tuples of tensors element by element, along the batch."""
     if isinstance(values[0], tuple):
-        return tuple(torch.cat(parts) for parts in zip(*values))
+        return tuple(torch.cat(parts) for parts in zip(*values, strict=True))
     return torch.cat(values)
 
 
@@ -343,7 +343,7 @@ def _merged(groups: list[tuple[list[str], Items]]) -> list[tuple[list[str], Item
 def _draw(groups: list[tuple[list[str], Items]]) -> dict[str, np.ndarray]:
     """``{id: panel}`` for the instances ``groups`` hold, in order."""
     return {instance: panel for ids, items in _merged(groups)
-            for instance, panel in zip(ids, draw_panels(**items, ids=ids))}
+            for instance, panel in zip(ids, draw_panels(**items, ids=ids), strict=True)}
 
 
 def _write(panels: dict[str, np.ndarray], boards: list, folder: Path | None, step: int) -> None:

@@ -238,7 +238,7 @@ def bootstrap(stats: dict[str, dict[str, np.ndarray]], draws: int = BOOTSTRAP_DR
     if pair is not None and all(p in stats for p in pair):
         student, teacher = pair
         sel = selectivity_figures(report[student], report[teacher])
-        samples = [selectivity_figures(s, t) for s, t in zip(per_draw[student], per_draw[teacher])]
+        samples = [selectivity_figures(s, t) for s, t in zip(per_draw[student], per_draw[teacher], strict=True)]
         sel["ci95"] = {k: _interval([d[k] for d in samples]) for k in sel}
         report["selectivity"] = sel
     return report
@@ -489,7 +489,7 @@ def plot_world_examples(data: dict, predictions: dict, out_png: Path, count: int
             row[3].imshow(response[0], cmap="magma", vmin=0, vmax=vmax)
             row[4].imshow(response[1], cmap="magma", vmin=0, vmax=vmax)
             row[0].set_ylabel(f"{data['keys'][i]} {'painting' if view == 'paint' else 'real twin'}", fontsize=8)
-    for ax, title in zip(axes[0], columns):
+    for ax, title in zip(axes[0], columns, strict=True):
         ax.set_title(title, fontsize=9)
     for ax in axes.flat:
         ax.set_xticks([])

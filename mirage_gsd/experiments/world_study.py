@@ -331,7 +331,8 @@ def console_table(results: list[dict], width: int = 80) -> list[str]:
 
     def line(cells: list[str]) -> str:
         name = cells[0] if len(cells[0]) <= widths[0] else cells[0][: widths[0] - 1] + "\u2026"
-        return "  ".join([f"{name:<{widths[0]}}", *(f"{c:>{w}}" for c, w in zip(cells[1:], widths[1:]))]).rstrip()
+        right = (f"{c:>{w}}" for c, w in zip(cells[1:], widths[1:], strict=True))
+        return "  ".join([f"{name:<{widths[0]}}", *right]).rstrip()
 
     return [*(text[:width] for text in header), line(list(CONSOLE_COLUMNS)), *map(line, rows)]
 
@@ -348,7 +349,7 @@ def plot_paint_vs_twin(results: list[dict], out_png: Path) -> Path:
     high = max(100.0, *(max(d) for d in drops)) + 5
     ax.plot([low, high], [low, high], color="grey", linestyle="--", linewidth=1, label="paint drop = twin drop")
     markers = "osD^vP*Xh<>p"
-    for k, (result, (twin, paint)) in enumerate(zip(results, drops)):  # a legend: close variants overlap
+    for k, (result, (twin, paint)) in enumerate(zip(results, drops, strict=True)):  # a legend: close variants overlap
         ax.scatter(twin, paint, s=36, marker=markers[k % len(markers)], label=result["name"])
     ax.set_xlim(low, high)
     ax.set_ylim(low, high)

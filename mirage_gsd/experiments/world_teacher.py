@@ -108,7 +108,7 @@ class ZoomedViews:
                 torch.from_numpy(np.ascontiguousarray(target))[None])
 
     def batch(self, indices: list[int], rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-        images, targets = zip(*(self.draw(i, rng) for i in indices))
+        images, targets = zip(*(self.draw(i, rng) for i in indices), strict=True)
         return torch.stack(images), torch.stack(targets)
 
 

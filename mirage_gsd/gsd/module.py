@@ -423,7 +423,8 @@ class GSDModule(LightningModule):
             scores = self._metrics[f"{stage}_{who}_dcs"].compute()
             with self._metrics[f"{stage}_{who}_dcs"].sync_context():
                 top, mean, valid = self._metrics[f"{stage}_{who}_dcs"].per_instance()
-            points[who] = [{"top10sum": t, "mean10": m} for t, m in zip(top[valid].tolist(), mean[valid].tolist())]
+            pairs = zip(top[valid].tolist(), mean[valid].tolist(), strict=True)
+            points[who] = [{"top10sum": t, "mean10": m} for t, m in pairs]
             background = self._metrics[f"{stage}_{who}_bg"].compute()
             row = {k: float(scores[k]) for k in TABLE_KEYS if k in scores}
             row["bg_r2"] = float(background["bg_r2"])

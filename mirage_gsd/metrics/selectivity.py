@@ -30,7 +30,7 @@ class SelectivityScore(Metric):
         """Predictions (B, 1, H, W) of a painting and its twin on the same view, the painting's ``roi`` (B, 1, H, W)."""
         roi = G.mask_to_bool(roi)
         present = roi.flatten(1).any(1)  # an empty ROI has no energy to compare
-        for name, prediction in zip(ENERGIES, (student_paint, teacher_paint, student_twin, teacher_twin)):
+        for name, prediction in zip(ENERGIES, (student_paint, teacher_paint, student_twin, teacher_twin), strict=True):
             energy = roi_energy(prediction.double(), roi)
             setattr(self, name, getattr(self, name) + torch.where(present, energy, torch.zeros_like(energy)).sum())
 

@@ -105,7 +105,7 @@ class Scene:
         """One mask per surface (J, h, w) uint8, by the rule of :meth:`roi_mask` (own exclusions cleared)."""
         (h, w), to_frame = self._to_frame(crop_box, size)
         masks = np.zeros((len(self.surfaces), h, w), np.uint8)
-        for mask, surface in zip(masks, self.surfaces):
+        for mask, surface in zip(masks, self.surfaces, strict=True):
             cv2.fillPoly(mask, [to_frame(surface.polygon)], 1)
             if surface.exclusions:
                 cv2.fillPoly(mask, [to_frame(p) for p in surface.exclusions], 0)

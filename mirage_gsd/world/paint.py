@@ -97,7 +97,7 @@ def check_scene(layout: Layout, twin: Render, flat: Render, illusions: list[Illu
     kernel = np.ones((7, 7), np.uint8)
     regions = [body | shadow for body, shadow in parts]
     tracked = {ill.uid for ill in illusions} | {ill.nested_uid for ill in illusions if ill.nested_uid is not None}
-    for j, (illusion, (body, shadow)) in enumerate(zip(illusions, parts)):
+    for j, (illusion, (body, shadow)) in enumerate(zip(illusions, parts, strict=True)):
         region = regions[j]
         area = int(region.sum())
         if area < max(64, 0.004 * height * width) or area > 0.3 * height * width:
@@ -173,7 +173,7 @@ def compose(twin: Render, flat: Render, illusions: list[Illusion], parts, region
              rng: np.random.Generator | None) -> np.ndarray:
     """The painted scene in linear RGB: the flat view with each region repainted."""
     color = flat.color.copy()
-    for illusion, (body, shadow), region in zip(illusions, parts, regions):
+    for illusion, (body, shadow), region in zip(illusions, parts, regions, strict=True):
         if not region.any():
             continue
         twin_direct = twin.lit - twin.sky

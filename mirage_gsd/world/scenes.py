@@ -256,7 +256,7 @@ def _attempt(rng, seed: int, index: int, size, cue: PaintCue, want_nested: bool,
             return reason
         nested_mask = flat.uid == nested.uid
     outlines, exclusions, regions = [], [], []
-    for illusion, (body, shadow) in zip(illusions, parts):
+    for illusion, (body, shadow) in zip(illusions, parts, strict=True):
         paintable = flat.surface == illusion.support.surface
         result = outline_polygons(body | shadow, paintable, nested_mask if illusion.nested_uid is not None else None)
         if isinstance(result, str):

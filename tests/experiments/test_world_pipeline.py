@@ -67,7 +67,7 @@ def test_ground_truth_report_of_a_perfect_model(world):
             super().__init__()
             self.table = {}
             for view, depth in (("paint", "paint_depth"), ("flat", "paint_depth"), ("twin", "twin_depth")):
-                for image, d in zip(data[view], data[depth]):
+                for image, d in zip(data[view], data[depth], strict=True):
                     self.table[image.sum().item()] = 1.0 / d
 
         def forward(self, images):

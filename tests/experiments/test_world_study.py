@@ -154,10 +154,10 @@ def test_table_has_reference_rows_then_one_row_per_variant_and_the_figure_is_wri
     rows = list(csv.reader(csv_path.open()))
     assert [r[0] for r in rows[1:]] == ["ref: a tilted plane (the metric's floor)", "ref: ground truth",
                                         "ref: ground truth, ROI = plane (flat answer)", "ref: teacher", "paper", "paired"]
-    flat = dict(zip(rows[0], rows[3]))
+    flat = dict(zip(rows[0], rows[3], strict=True))
     assert flat["DCS"] == "4.50 [4.00, 5.00]" and flat["CCS x1e-4"] == "0.30"
-    assert dict(zip(rows[0], rows[4]))["DCS"] == "10.00"  # the teacher's own test-loop DCS
-    paired = dict(zip(rows[0], rows[6]))
+    assert dict(zip(rows[0], rows[4], strict=True))["DCS"] == "10.00"  # the teacher's own test-loop DCS
+    paired = dict(zip(rows[0], rows[6], strict=True))
     assert paired["selectivity pp [95%]"] == "+30.0 [+27.0, +33.0]" and paired["DCS chg"] == "-40.0%"
     assert paired["ROI GT AbsRel chg"] == "-50.0%" and paired["real AbsRel chg"] == "+20.0%"
     assert paired["object AbsRel chg"] == "+50.0%" and paired["relief kept"] == "40%"

@@ -92,7 +92,7 @@ def test_validation_rounds_reuse_the_teacher_and_score_the_same():
         # the LoRA teacher is the student's network with its adapters off: 2 student + 2 teacher passes, then 2
         assert calls["n"] == (4 if round_ == 0 else 2)
         for who in ("student", "teacher"):
-            for a, b in zip(on[who], off[who]):
+            for a, b in zip(on[who], off[who], strict=True):
                 assert torch.equal(a, b)
         memo_on.train(), memo_off.train()
         torch.manual_seed(round_)

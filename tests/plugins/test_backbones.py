@@ -245,7 +245,7 @@ def test_tiny_dpt_is_the_same_model_every_time_and_leaves_the_global_rng_alone()
     first = DPTDinoV2()
     assert torch.equal(torch.rand(1), expected_next)
     second = DPTDinoV2()
-    for (name, a), (_, b) in zip(first.state_dict().items(), second.state_dict().items()):
+    for (name, a), (_, b) in zip(first.state_dict().items(), second.state_dict().items(), strict=True):
         assert torch.equal(a, b), name
     assert not torch.equal(DPTDinoV2(seed=1).model.head.conv1.weight, first.model.head.conv1.weight)
 

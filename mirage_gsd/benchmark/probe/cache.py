@@ -83,7 +83,7 @@ def predict_missing(
             out = net(torch.stack([view for _, view in pending]).to(device))
         if out.ndim != 4 or out.shape[1] != 1:
             raise ValueError(f"model output must be (B, 1, h, w), got {tuple(out.shape)}")
-        for (path, _), prediction in zip(pending, out[:, 0].float().cpu().numpy()):
+        for (path, _), prediction in zip(pending, out[:, 0].float().cpu().numpy(), strict=True):
             _save_atomic(path, prediction)
         written += len(pending)
         if on_saved is not None:

@@ -84,7 +84,7 @@ class PairedTrainDataset(Dataset):
         path = self.objects_for(image_path)
         mask = load_mask(path) if path is not None else None
         out = {}
-        for key, size in zip(OBJECT_KEYS, (views.full_size, views.crop_size)):
+        for key, size in zip(OBJECT_KEYS, (views.full_size, views.crop_size), strict=True):
             if mask is None:
                 plane = np.zeros(size, np.uint8)
             else:
@@ -129,7 +129,8 @@ class PairedTrainDataset(Dataset):
     def _negative(self, index: int) -> dict:
         item = self.train[index]
         views = self.train.illusions.views
-        item.update({key: torch.zeros(1, *size) for key, size in zip(OBJECT_KEYS, (views.full_size, views.crop_size))})
+        sizes = (views.full_size, views.crop_size)
+        item.update({key: torch.zeros(1, *size) for key, size in zip(OBJECT_KEYS, sizes, strict=True)})
         return item
 
     def __getitem__(self, index: int) -> list[dict]:

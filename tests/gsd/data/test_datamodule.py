@@ -136,7 +136,7 @@ def test_sampler_interleaves_ratio_to_one_and_covers_every_illusion():
     assert sorted(illusions) == list(range(37))
     negatives = [i for b in batches for i in b if i >= 37]
     assert len(negatives) == 12 and set(negatives) == set(range(37, 42))  # 12 draws cycle all 5
-    assert all(len(b) == 4 for b, kind in zip(batches, expected) if kind == "N")
+    assert all(len(b) == 4 for b, kind in zip(batches, expected, strict=True) if kind == "N")
 
 
 def test_sampler_without_negatives_yields_only_illusion_batches():
@@ -200,10 +200,10 @@ def test_batches_follow_the_contract_and_the_four_to_one_pattern(data):
             assert all(i.startswith("neg/") for i in batch["id"])
         else:
             assert (batch["crop_roi"].flatten(1).sum(1) > 0).all()
-            assert all(i.startswith(f"{s}_e0_") for i, s in zip(batch["id"], batch["scene"]))
+            assert all(i.startswith(f"{s}_e0_") for i, s in zip(batch["id"], batch["scene"], strict=True))
     scenes = {s: load_scene(data["images"] / f"{s}.json") for b in batches if not b["is_negative"].any() for s in b["scene"]}
     for batch in batches:
-        for scene_key, size in zip(batch["scene"], batch["image_size"].tolist()):
+        for scene_key, size in zip(batch["scene"], batch["image_size"].tolist(), strict=True):
             if scene_key in scenes:
                 assert size == [scenes[scene_key].width, scenes[scene_key].height]
 
@@ -276,7 +276,7 @@ def test_hflip_mirrors_views_box_and_masks_consistently(data):
     assert _only_on_boundary(item["full_roi"][0].numpy().astype(np.uint8), mirror.roi_mask(None, FULL))
     expected_instances = surface_masks(mirror, mirrored_box, CROP)
     assert item["crop_instances"].shape[0] == len(scene.surfaces) and expected_instances.sum() > 0
-    for actual, expected in zip(item["crop_instances"].numpy().astype(np.uint8), expected_instances):
+    for actual, expected in zip(item["crop_instances"].numpy().astype(np.uint8), expected_instances, strict=True):
         assert _only_on_boundary(actual, expected)
     unflipped = ViewRenderer(FULL, CROP).render(image, box, scene, item_id="x", scene_key=scene.key)
     assert not torch.equal(unflipped["crop_roi"], item["crop_roi"])  # the flip did something
@@ -306,12 +306,12 @@ def test_train_crops_change_across_epochs_and_eval_crops_stay_fixed(data):
     loader.batch_sampler.set_epoch(1)  # what Lightning does at the start of epoch 1
     epoch1 = [illusions[i] for i in range(len(illusions))]
     assert all(item["id"].split("_")[1] == "e1" for item in epoch1)
-    moved = sum(a["crop_box"].tolist() != b["crop_box"].tolist() for a, b in zip(epoch0, epoch1))
+    moved = sum(a["crop_box"].tolist() != b["crop_box"].tolist() for a, b in zip(epoch0, epoch1, strict=True))
     assert moved >= len(epoch0) // 2
     first, second = ([(b["id"], b["crop_box"]) for b in module.val_dataloader()] for _ in range(2))
     val_boxes = {r["id"]: r["crop_box"] for r in data["records"] if r["split"] == "val"}
     assert [i for b in first for i in b[0]] == sorted(val_boxes)
-    for (ids, boxes), (ids2, boxes2) in zip(first, second):
+    for (ids, boxes), (ids2, boxes2) in zip(first, second, strict=True):
         assert ids == ids2 and torch.equal(boxes, boxes2)
         assert boxes.tolist() == [val_boxes[i] for i in ids]
     test_ids = [i for b in module.test_dataloader() for i in b["id"]]
