@@ -45,13 +45,13 @@ def main() -> None:
     for dtype in (torch.float32, torch.float64):
         x = torch.rand(*SHAPE, generator=torch.Generator().manual_seed(0), dtype=dtype)
 
-        def with_kornia():
+        def with_kornia(x=x, dtype=dtype):  # bound now: best_of calls it within this iteration
             return (kornia.filters.filter2d(x, along_x.to(dtype), border_type="replicate"),
                     kornia.filters.filter2d(x, along_y.to(dtype), border_type="replicate"))
 
         difference = max(float((a - b).abs().max())
                          for a, b in zip(G.second_differences(x), with_kornia(), strict=True))
-        ours, theirs = best_of(lambda: G.second_differences(x), args.repeats), best_of(with_kornia, args.repeats)
+        ours, theirs = best_of(lambda x=x: G.second_differences(x), args.repeats), best_of(with_kornia, args.repeats)
         print(f"second differences {str(dtype)[6:]}: slices {ours * 1e3:.1f} ms, kornia filter2d {theirs * 1e3:.1f} ms "
               f"({theirs / ours:.1f}x), max |difference| {difference:.1e}")
     mask = torch.rand(*SHAPE, generator=torch.Generator().manual_seed(1)) > 0.7

@@ -119,7 +119,7 @@ def main() -> None:
     for checkpointing in (False, True):
         m = {(d, b): measure(d, b, size, checkpointing) for d in (low, high) for b in (1, 2)}
 
-        def at_depth(key: str, b: int) -> float:
+        def at_depth(key: str, b: int, m: dict = m) -> float:
             per_layer = (m[(high, b)][key] - m[(low, b)][key]) / (high - low)
             return m[(high, b)][key] + (FULL_DEPTH - high) * per_layer
 

@@ -90,9 +90,10 @@ def test_known_noise_is_filtered_by_message_and_the_rest_still_shows(quiet):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("default")
             console.install_noise_filters()  # after simplefilter, as a run has it: filters are prepended
-            warnings.warn("No seed found, seed set to 42")
-            warnings.warn("The dirpath has changed from 'a' to 'b', therefore ...")
-            warnings.warn("something the user must see")
+            # stand-ins for the libraries' warnings, raised (and attributed) here
+            warnings.warn("No seed found, seed set to 42", stacklevel=1)
+            warnings.warn("The dirpath has changed from 'a' to 'b', therefore ...", stacklevel=1)
+            warnings.warn("something the user must see", stacklevel=1)
         rank_zero = logging.getLogger("lightning.pytorch.utilities.rank_zero")
         for message in ("💡 Tip: For seamless cloud logging ...", "GPU available: False, used: False",
                         "`Trainer(val_check_interval=1.0)` was configured so validation will run at the end of the training epoch..",
@@ -110,7 +111,7 @@ def test_verbose_keeps_everything(monkeypatch):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("default")
         console.install_noise_filters()
-        warnings.warn("No seed found, seed set to 42")
+        warnings.warn("No seed found, seed set to 42", stacklevel=1)
     assert len(caught) == 1
 
 

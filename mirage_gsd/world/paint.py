@@ -97,7 +97,7 @@ def check_scene(layout: Layout, twin: Render, flat: Render, illusions: list[Illu
     kernel = np.ones((7, 7), np.uint8)
     regions = [body | shadow for body, shadow in parts]
     tracked = {ill.uid for ill in illusions} | {ill.nested_uid for ill in illusions if ill.nested_uid is not None}
-    for j, (illusion, (body, shadow)) in enumerate(zip(illusions, parts, strict=True)):
+    for j, (illusion, (body, _shadow)) in enumerate(zip(illusions, parts, strict=True)):
         region = regions[j]
         area = int(region.sum())
         if area < max(64, 0.004 * height * width) or area > 0.3 * height * width:

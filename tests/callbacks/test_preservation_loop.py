@@ -117,4 +117,4 @@ def test_the_old_address_of_the_callback_is_an_alias_that_warns():
         alias = readers.PreservationCallback
     assert alias is PreservationCallback
     with pytest.raises(AttributeError, match="no attribute 'NoSuchName'"):
-        readers.NoSuchName
+        _ = readers.NoSuchName

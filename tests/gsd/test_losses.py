@@ -443,7 +443,7 @@ def test_pixel_lists_round_trip(monkeypatch):
     mask = torch.rand(3, 1, 9, 11, generator=g) < 0.25
     mask[2] = False
     for compact in (True, False):
-        monkeypatch.setattr(G, "_host_reads_are_free", lambda x: compact)
+        monkeypatch.setattr(G, "_host_reads_are_free", lambda x, compact=compact: compact)
         index, valid = G.mask_samples(mask)
         assert index.shape[1] == (int(mask.flatten(1).sum(1).max()) if compact else 99)
         assert torch.equal(G.put_samples(G.take_samples(mask, index)[:, 0] & valid, index, valid, 9, 11), mask)

@@ -110,7 +110,7 @@ def test_sequential_views_take_the_joint_gradient_with_the_probe_on():
         strategy = SimpleNamespace(backward=lambda loss, optimizer: loss.backward())
         module._trainer = SimpleNamespace(accumulate_grad_batches=1, optimizers=[], strategy=strategy, log_every_n_steps=1)
         logged = {}
-        module.log = lambda name, value, **kw: logged.__setitem__(name, value)
+        module.log = lambda name, value, logged=logged, **kw: logged.__setitem__(name, value)
         torch.manual_seed(1)
         module.training_step(_paired_batch(), 0).backward()  # what Lightning backpropagates (the full view's part)
         assert {"train/crop/paint_probe", "train/full/paint_probe"} <= set(logged)

@@ -43,7 +43,7 @@ def perturb_trained(module: GSDModule, std: float = 0.2) -> None:
     """Move every trained student tensor off its init (peft's lora_B starts at zero: merged == unmerged)."""
     generator = torch.Generator().manual_seed(1)
     with torch.no_grad():
-        for name, parameter in module.student.named_parameters():
+        for parameter in module.student.parameters():
             if parameter.requires_grad:
                 parameter.add_(torch.randn(parameter.shape, generator=generator) * std)
 

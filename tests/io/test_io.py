@@ -46,7 +46,7 @@ def test_a_header_only_bomb_is_refused_from_its_header(tmp_path, side, words):
     path.write_bytes(bomb_png(side, side))
     assert path.stat().st_size < 200
     for read in (load_image, load_photo, decode_image):
-        peak, raised = _peak_bytes(lambda: read(path))
+        peak, raised = _peak_bytes(lambda read=read: read(path))
         assert isinstance(raised, ImageDecodeError), raised
         assert str(raised).startswith(f"{path}: ") and words in raised.reason, raised
         assert "50.0 MP" in raised.reason and "\n" not in str(raised)

@@ -119,7 +119,7 @@ def test_painted_roi_is_planar_and_twin_is_not(small_world):
         assert depth.dtype == np.float32 and depth.shape == SIZE and np.isfinite(depth).all() and depth.min() > 0
         meta = json.loads((small_world / "meta/scenes" / f"{key}.json").read_text())
         paint = cv2.imread(str(small_world / "masks/paint" / f"{key}.png"), cv2.IMREAD_UNCHANGED)
-        for j, illusion in enumerate(meta["illusions"], start=1):
+        for j in range(1, len(meta["illusions"]) + 1):
             region = roi & (paint == j)
             assert region.sum() >= 20
             painted, real = _plane_residual(depth, region), _plane_residual(twin_depth, region)
@@ -159,7 +159,7 @@ def test_ground_painting_depth_is_the_ground_plane(small_world):
 def test_twin_and_painting_share_camera_and_layout(small_world):
     for meta_path in sorted((small_world / "meta/scenes").glob("*.json")):
         meta = json.loads(meta_path.read_text())
-        load = lambda name: cv2.imread(str(small_world / meta["paths"][name]), cv2.IMREAD_UNCHANGED)  # noqa: E731
+        load = lambda name, meta=meta: cv2.imread(str(small_world / meta["paths"][name]), cv2.IMREAD_UNCHANGED)  # noqa: E731
         painting, twin, flat, paint = load("image"), load("twin"), load("flat"), load("paint_mask")
         twin_structure = load("twin_structure_mask")
         painted_object = np.isin(twin_structure, [ill["uid"] for ill in meta["illusions"]])
