@@ -196,10 +196,8 @@ def _place_nested(rng, layout: Layout, flat: Render, illusion: Illusion, region:
     return nested
 
 
-def _attempt(rng, seed: int, index: int, size, cue: PaintCue, want_nested: bool, want_two: bool,
-             distractors: bool) -> WorldScene | str:
-    near_wall = want_two and rng.random() < 0.3
-    layout = build_setting(rng, size, near_wall, raised=want_two and not near_wall)
+def _place_paintings(rng, layout: Layout, want_nested: bool, want_two: bool, near_wall: bool) -> list | str:
+    """The painted objects placed in ``layout`` (one, or two on different supports), or why they do not fit."""
     supports = layout.supports
     pavements = [s for name, s in supports.items() if name.startswith("pavement")]
     first = pavements[int(rng.integers(len(pavements)))] if pavements and rng.random() < 0.25 else supports["ground"]
@@ -222,14 +220,49 @@ def _attempt(rng, seed: int, index: int, size, cue: PaintCue, want_nested: bool,
                                   rows, (0.05, 0.95), scale, inside=True))
         if len(painted) < 2 or painted[1] is None:
             return "no room for a second painting"
+    return painted
+
+
+def _add_distractors(rng, layout: Layout, painted: list) -> None:
+    """Zero to three real objects off the walls, each dropped again if its screen box nears a painting's."""
+    supports = layout.supports
     boxes = [screen_box(layout.camera, obj) for obj in painted]
-    for _ in range(int(rng.integers(0, 4)) if distractors else 0):
+    for _ in range(int(rng.integers(0, 4))):
         candidates = [s for name, s in supports.items() if not name.startswith("wall")]
         support = candidates[int(rng.integers(len(candidates)))]
         obj = place(rng, layout, _pick_kind(rng, _kinds_for(support)), "distractor", support,
                      (0.2, 0.98), (0.0, 1.0), (0.7, 1.2), inside=False, tries=4)
         if obj is not None and any(boxes_overlap(screen_box(layout.camera, obj), b, 10) for b in boxes):
             layout.objects.remove(obj)
+
+
+def _outlines(illusions: list[Illusion], parts, flat: Render, nested_mask: np.ndarray | None) -> tuple | str:
+    """(outlines, exclusions, regions) of the paintings, one entry each, or why one cannot be outlined."""
+    outlines, exclusions, regions = [], [], []
+    for illusion, (body, shadow) in zip(illusions, parts, strict=True):
+        paintable = flat.surface == illusion.support.surface
+        result = outline_polygons(body | shadow, paintable, nested_mask if illusion.nested_uid is not None else None)
+        if isinstance(result, str):
+            return result
+        outer, excluded, region = result
+        if illusion.nested_uid is not None and not _exclusion_covered(outer, excluded):
+            return "nested object not inside its painting"
+        outlines.append(outer)
+        exclusions.append(excluded)
+        regions.append(region)
+    return outlines, exclusions, regions
+
+
+def _attempt(rng, seed: int, index: int, size, cue: PaintCue, want_nested: bool, want_two: bool,
+             distractors: bool) -> WorldScene | str:
+    near_wall = want_two and rng.random() < 0.3
+    layout = build_setting(rng, size, near_wall, raised=want_two and not near_wall)
+    supports = layout.supports
+    painted = _place_paintings(rng, layout, want_nested, want_two, near_wall)
+    if isinstance(painted, str):
+        return painted
+    if distractors:
+        _add_distractors(rng, layout, painted)
     illusions = [Illusion(obj.uid, supports[obj.support], obj.kind,
                           _turned_sun(rng, layout.lighting.sun, cue.shadow_rotation_deg)) for obj in painted]
     painted_uids = {ill.uid for ill in illusions}
@@ -255,18 +288,10 @@ def _attempt(rng, seed: int, index: int, size, cue: PaintCue, want_nested: bool,
         if reason:
             return reason
         nested_mask = flat.uid == nested.uid
-    outlines, exclusions, regions = [], [], []
-    for illusion, (body, shadow) in zip(illusions, parts, strict=True):
-        paintable = flat.surface == illusion.support.surface
-        result = outline_polygons(body | shadow, paintable, nested_mask if illusion.nested_uid is not None else None)
-        if isinstance(result, str):
-            return result
-        outer, excluded, region = result
-        if illusion.nested_uid is not None and not _exclusion_covered(outer, excluded):
-            return "nested object not inside its painting"
-        outlines.append(outer)
-        exclusions.append(excluded)
-        regions.append(region)
+    outlined = _outlines(illusions, parts, flat, nested_mask)
+    if isinstance(outlined, str):
+        return outlined
+    outlines, exclusions, regions = outlined
     painting = compose(twin, flat, illusions, parts, regions, cue, 1.0, rng)
     exposure = layout.lighting.exposure
     paint_mask = np.zeros(flat.depth.shape, np.uint8)

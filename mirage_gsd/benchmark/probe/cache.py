@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -50,6 +51,55 @@ def _save_atomic(path: Path, array: np.ndarray) -> None:
     os.replace(partial, path)
 
 
+def _skip(on_skip: Callable[[str, str], None] | None, records: Sequence[dict], err: Exception) -> None:
+    if on_skip is not None:
+        for record in records:
+            on_skip(record["id"], str(err))
+
+
+def _by_scene(records: Sequence[dict]) -> dict[str, list[dict]]:
+    """``records`` grouped by scene, scenes and records in their first order."""
+    groups: dict[str, list[dict]] = {}
+    for record in records:
+        groups.setdefault(record["scene"], []).append(record)
+    return groups
+
+
+def _missing_views(renderer, scene_key: str, group: list[dict], folder: Path,
+                   on_skip: Callable[[str, str], None] | None) -> Iterator[list[tuple[Path, Any]]]:
+    """For each record of one scene that is rendered, the (file, view (3, H, W)) pairs it adds: its crop if
+    missing, and the scene's full view with the first one if that is missing. Lazily, so that files saved
+    between two records count; a scene whose image or annotation cannot be read skips all its records."""
+    from mirage_gsd.io import load_image
+    from mirage_gsd.scenes.annotations import AnnotationError, load_scene
+
+    full_path = folder / "full" / f"{scene_key}.npy"
+    crops = [r for r in group if not (folder / "crop" / f"{r['id']}.npy").exists()]
+    if full_path.exists() and not crops:
+        return
+    try:
+        image = load_image(group[0]["image_path"])
+        scene = load_scene(group[0]["annotation_path"])
+    except (AnnotationError, ValueError) as err:
+        _skip(on_skip, group, err)
+        return
+    full_wanted = not full_path.exists()
+    # the full view comes with any rendered item; render the first record if no crop is missing
+    for record in crops or group[:1]:
+        try:
+            item = renderer.render(image, record["crop_box"], scene, item_id=record["id"], scene_key=scene_key)
+        except ValueError as err:
+            _skip(on_skip, [record], err)
+            continue
+        added = []
+        if full_wanted:
+            added.append((full_path, item["full"]))
+            full_wanted = False
+        if record in crops:
+            added.append((folder / "crop" / f"{record['id']}.npy", item["crop"]))
+        yield added
+
+
 def predict_missing(
     net,
     records: Sequence[dict],
@@ -67,8 +117,6 @@ def predict_missing(
     """
     import torch
 
-    from mirage_gsd.io import load_image
-    from mirage_gsd.scenes.annotations import AnnotationError, load_scene
     from mirage_gsd.scenes.views import ViewRenderer
 
     renderer = ViewRenderer(full_size=size, crop_size=size)
@@ -90,34 +138,9 @@ def predict_missing(
             on_saved(len(pending))
         pending.clear()
 
-    by_scene: dict[str, list[dict]] = {}
-    for record in records:
-        by_scene.setdefault(record["scene"], []).append(record)
-    for scene_key, group in by_scene.items():
-        full_path = folder / "full" / f"{scene_key}.npy"
-        crops = [r for r in group if not (folder / "crop" / f"{r['id']}.npy").exists()]
-        if full_path.exists() and not crops:
-            continue
-        try:
-            image = load_image(group[0]["image_path"])
-            scene = load_scene(group[0]["annotation_path"])
-        except (AnnotationError, ValueError) as err:
-            for record in group:
-                if on_skip is not None:
-                    on_skip(record["id"], str(err))
-            continue
-        # the full view comes with any rendered item; render the first record if no crop is missing
-        for record in crops or group[:1]:
-            try:
-                item = renderer.render(image, record["crop_box"], scene, item_id=record["id"], scene_key=scene_key)
-            except ValueError as err:
-                if on_skip is not None:
-                    on_skip(record["id"], str(err))
-                continue
-            if not full_path.exists() and all(path != full_path for path, _ in pending):
-                pending.append((full_path, item["full"]))
-            if record in crops:
-                pending.append((folder / "crop" / f"{record['id']}.npy", item["crop"]))
+    for scene_key, group in _by_scene(records).items():
+        for added in _missing_views(renderer, scene_key, group, folder, on_skip):
+            pending.extend(added)
             if len(pending) >= batch_size:
                 flush()
     flush()

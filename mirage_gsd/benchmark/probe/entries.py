@@ -167,9 +167,24 @@ def read_models(path: Path | str) -> list[ModelEntry]:
     plugins); no string in it is imported. A checkpoint entry's file is read by the
     :data:`CheckpointLoader` the command passes in (the project's one checkpoint loader, which
     treats the file as data too)."""
+    path = Path(path)
+    document = _models_document(path)
+    folder = path.resolve().parent
+    entries: list[ModelEntry] = []
+    schemas = _entry_schemas()
+    for index, raw in enumerate(document):
+        entry = _read_entry(path, folder, index, raw, schemas)
+        if any(e.name == entry.name for e in entries):
+            raise ProbeError(path, f"entry {index} ({raw['name']}): the name {entry.name!r} is used twice "
+                                   f"(it names the cache folder)")
+        entries.append(entry)
+    return entries
+
+
+def _models_document(path: Path) -> list:
+    """The raw entries of a models file: ``ProbeError`` unless it is a non-empty YAML list (or ``{models: [...]}``)."""
     import yaml
 
-    path = Path(path)
     try:
         document = yaml.safe_load(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -180,47 +195,50 @@ def read_models(path: Path | str) -> list[ModelEntry]:
         document = document["models"]
     if not isinstance(document, list) or not document:
         raise ProbeError(path, "expected a non-empty list of models ({name, kind, ...})")
-    folder = path.resolve().parent
-    entries: list[ModelEntry] = []
-    schemas = _entry_schemas()
-    for index, raw in enumerate(document):
-        where = f"entry {index}"
-        if not isinstance(raw, dict):
-            raise ProbeError(path, f"{where}: expected a mapping, got {type(raw).__name__}")
-        try:
-            _check_name(raw.get("name"))
-        except ValueError as err:
-            raise ProbeError(path, f"{where}: {err}") from None
-        where = f"entry {index} ({raw['name']})"
-        kind = raw.get("kind")
-        if kind not in schemas:
-            raise ProbeError(path, f"{where}: unknown kind {kind!r}; expected one of {', '.join(schemas)}")
-        try:
-            paper = _paper_numbers(raw)
-            checked = _validated(schemas[kind], {key: value for key, value in raw.items() if key not in OWN_KEYS})
-        except ValueError as err:
-            raise ProbeError(path, f"{where}: {err}") from None
-        name, args = checked["name"], checked.get("args") or {}
-        args = {key: _resolve(folder, value) if key == "pretrained" else value for key, value in args.items()}
-        model_path = checked.get("path")
-        if model_path is not None:
-            model_path = Path(model_path) if Path(model_path).is_absolute() else (folder / model_path).resolve()
-        backbone = checked.get("backbone")
-        who = checked.get("who", "student")
-        if kind == "export":
-            if model_path is not None:
-                args = {**args, "pretrained": str(model_path)}
-            if not args.get("pretrained"):
-                raise ProbeError(path, f"{where}: an export needs 'path' (the merged export folder)")
-        if kind in ("checkpoint", "predictions"):
-            if model_path is None:
-                raise ProbeError(path, f"{where}: kind {kind!r} needs 'path'")
-            # an absent predictions folder is not an error of the list: run_probe lists that model as not run
-            if kind == "checkpoint" and not model_path.exists():
-                raise ProbeError(path, f"{where}: {model_path} does not exist")
-        if any(e.name == name for e in entries):
-            raise ProbeError(path, f"{where}: the name {name!r} is used twice (it names the cache folder)")
-        entries.append(ModelEntry(name, kind, backbone, args, model_path, who, paper,
-                                  how_to_make=checked.get("how_to_make")))
-    return entries
+    return document
 
+
+def _read_entry(path: Path, folder: Path, index: int, raw: Any, schemas: dict[str, type]) -> ModelEntry:
+    """Entry ``index`` of the models file ``path`` checked against its kind's schema, its paths resolved
+    against ``folder`` (the file's); ``ProbeError`` naming the entry."""
+    where = f"entry {index}"
+    if not isinstance(raw, dict):
+        raise ProbeError(path, f"{where}: expected a mapping, got {type(raw).__name__}")
+    try:
+        _check_name(raw.get("name"))
+    except ValueError as err:
+        raise ProbeError(path, f"{where}: {err}") from None
+    where = f"entry {index} ({raw['name']})"
+    kind = raw.get("kind")
+    if kind not in schemas:
+        raise ProbeError(path, f"{where}: unknown kind {kind!r}; expected one of {', '.join(schemas)}")
+    try:
+        paper = _paper_numbers(raw)
+        checked = _validated(schemas[kind], {key: value for key, value in raw.items() if key not in OWN_KEYS})
+    except ValueError as err:
+        raise ProbeError(path, f"{where}: {err}") from None
+    args = checked.get("args") or {}
+    args = {key: _resolve(folder, value) if key == "pretrained" else value for key, value in args.items()}
+    model_path = checked.get("path")
+    if model_path is not None:
+        model_path = Path(model_path) if Path(model_path).is_absolute() else (folder / model_path).resolve()
+    args = _check_paths(path, where, kind, args, model_path)
+    return ModelEntry(checked["name"], kind, checked.get("backbone"), args, model_path, checked.get("who", "student"),
+                      paper, how_to_make=checked.get("how_to_make"))
+
+
+def _check_paths(path: Path, where: str, kind: str, args: dict, model_path: Path | None) -> dict:
+    """The entry's ``args``, an export's folder added as its ``pretrained``; ``ProbeError`` when a kind lacks
+    the path it needs or a checkpoint file is absent."""
+    if kind == "export":
+        if model_path is not None:
+            args = {**args, "pretrained": str(model_path)}
+        if not args.get("pretrained"):
+            raise ProbeError(path, f"{where}: an export needs 'path' (the merged export folder)")
+    if kind in ("checkpoint", "predictions"):
+        if model_path is None:
+            raise ProbeError(path, f"{where}: kind {kind!r} needs 'path'")
+        # an absent predictions folder is not an error of the list: run_probe lists that model as not run
+        if kind == "checkpoint" and not model_path.exists():
+            raise ProbeError(path, f"{where}: {model_path} does not exist")
+    return args
