@@ -108,7 +108,14 @@ class _SecondOrder(torch.autograd.Function):
 
 
 def second_order(x: torch.Tensor) -> torch.Tensor:
-    """Second-order magnitude ``sqrt(dxx^2 + dyy^2 + 1e-12)`` of ``x`` (B, 1, H, W) -> (B, 1, H, W)."""
+    """Second-order magnitude ``sqrt(dxx^2 + dyy^2 + 1e-12)`` of ``x`` (B, 1, H, W) -> (B, 1, H, W).
+
+    Example: a plane has no response inside (the replicate-padded border shows its slope).
+
+    >>> rows, cols = torch.meshgrid(torch.arange(5.0), torch.arange(6.0), indexing="ij")
+    >>> print(round(float(second_order((2 * cols - rows + 3)[None, None])[..., 1:-1, 1:-1].max()), 4))
+    0.0
+    """
     if torch.is_grad_enabled() and x.requires_grad:
         check_map(x, "x")
         return _SecondOrder.apply(x)
@@ -137,7 +144,11 @@ def flat_masked_mean(values: torch.Tensor, mask: torch.Tensor, empty: float = 0.
 
     Losses keep the default 0 (an empty region adds nothing), metrics pass ``empty=float("nan")``
     (an empty region has no value). Values outside the mask never reach the sum, not even a NaN
-    or inf there.
+    or inf there: ``[1, 2, nan]`` over ``[1, 1, 0]`` is 1.5, an empty row 0 by default.
+
+    >>> values, mask = torch.tensor([[1.0, 2.0, float("nan")], [5.0, 6.0, 7.0]]), torch.tensor([[1, 1, 0], [0, 0, 0]])
+    >>> flat_masked_mean(values, mask).tolist()
+    [1.5, 0.0]
     """
     if values.shape != mask.shape or values.ndim != 2:
         raise ValueError(f"values and mask must both be (B, N), got {tuple(values.shape)} and {tuple(mask.shape)}")
@@ -250,7 +261,10 @@ def quantile_normalize(
     """``(x - q_low) / (q_high - q_low + eps)`` clamped to [0, 1], quantiles over ``mask``.
 
     ``x``, ``mask``: (B, 1, H, W) -> (B, 1, H, W). Samples with fewer than ``min_pixels`` mask
-    pixels are all zeros.
+    pixels are all zeros. A constant map normalizes to zeros:
+
+    >>> print(float(quantile_normalize(torch.full((1, 1, 8, 8), 3.0), torch.ones(1, 1, 8, 8)).abs().max()))
+    0.0
     """
     qs = masked_quantile(x, mask, [low, high])
     q_low, q_high = qs[:, 0].view(-1, 1, 1, 1), qs[:, 1].view(-1, 1, 1, 1)
@@ -317,7 +331,13 @@ def boundary_regions(roi: torch.Tensor, ring_size: int = 7, guard_size: int = 3)
     """Bool ``roi``, ``grown`` (= roi + ring), ``ring``, ``guard`` and ``background``, each (B, 1, H, W).
 
     ring = dilate(m, 7x7) - m; guard = dilate(m + ring, 3x3) - (m + ring);
-    background = (1 - m)(1 - ring)(1 - guard).
+    background = (1 - m)(1 - ring)(1 - guard). Around one pixel of a 15x15 map: a ring of
+    7x7 - 1 = 48 pixels, a guard of 9x9 - 7x7 = 32, a background of 15x15 - 9x9 = 144.
+
+    >>> roi = torch.zeros(1, 1, 15, 15, dtype=torch.bool)
+    >>> roi[0, 0, 7, 7] = True
+    >>> [int(boundary_regions(roi)[name].sum()) for name in ("ring", "guard", "background")]
+    [48, 32, 144]
     """
     check_map(roi, "roi")
     m = _as_bool(roi)
@@ -583,7 +603,12 @@ def fit_planes(z: torch.Tensor, weights: torch.Tensor, ridge: float = 1e-3) -> t
     """Ridge least-squares planes ``z = a x + b y + c`` (x, y in [-1, 1]) per weight map.
 
     ``z`` (B, 1, H, W); ``weights`` (B, K, H, W): K fits per sample, each over its own pixels.
-    Returns coefficients (B, K, 3) = (a, b, c); see :func:`fit_planes_at`.
+    Returns coefficients (B, K, 3) = (a, b, c); see :func:`fit_planes_at`. Without the ridge a
+    plane gives back its own coefficients:
+
+    >>> x, y = pixel_coords(4, 5, dtype=torch.float64)
+    >>> [round(float(c), 4) for c in fit_planes(2 * x - y + 3, torch.ones(1, 1, 4, 5), ridge=0.0)[0, 0]]
+    [2.0, -1.0, 3.0]
     """
     check_map(z, "z")
     if weights.ndim != 4 or weights.shape[0] != z.shape[0] or weights.shape[2:] != z.shape[2:]:

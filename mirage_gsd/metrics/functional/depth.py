@@ -72,6 +72,12 @@ def masked_median(values: Tensor, mask: Tensor) -> Tensor:
 
     Masked entries become NaN and ``torch.nanmedian`` skips them: one call for the batch, the
     lower middle value for an even count (torch's convention).
+
+    Example:
+
+    >>> values = torch.tensor([[1.0, 2.0, 3.0, 4.0], [1.0, 2.0, 3.0, 100.0]])
+    >>> masked_median(values, torch.tensor([[True, True, True, True], [True, True, True, False]])).tolist()
+    [2.0, 2.0]
     """
     nan = torch.full((), float("nan"), dtype=values.dtype, device=values.device)
     flat = torch.where(mask.flatten(1), values.flatten(1), nan)
@@ -95,6 +101,13 @@ def align_least_squares(pred: Tensor, target: Tensor, mask: Tensor) -> tuple[Ten
         ``scale, shift``: ``(B,)`` each, in ``pred``'s dtype. The 2x2 normal equations are solved
         in closed form (centred, float64) for the whole batch. A constant prediction gets
         ``scale = 0, shift = mean(target)``; an empty mask gets NaN.
+
+    Example:
+
+    >>> pred = torch.tensor([1.0, 2.0, 3.0, 4.0]).view(1, 1, 2, 2)
+    >>> scale, shift = align_least_squares(pred, 2 * pred + 1, torch.ones_like(pred, dtype=torch.bool))
+    >>> print(round(float(scale), 4), round(float(shift), 4))
+    2.0 1.0
     """
     G.check_map(pred, "pred", floating=True)
     G.check_map(target, "target", floating=True)
@@ -166,6 +179,12 @@ def align_median_mad(pred: Tensor, target: Tensor, fit_mask: Tensor) -> Tensor:
 
     Returns:
         ``(B, 1, H, W)`` aligned prediction (NaN for a sample with an empty fit mask).
+
+    Example: an affine copy of the target is mapped back onto it.
+
+    >>> target = torch.tensor([10.0, 20.0, 30.0, 40.0]).view(1, 1, 2, 2)
+    >>> align_median_mad(10 * target + 5, target, torch.ones_like(target, dtype=torch.bool)).flatten().tolist()
+    [10.0, 20.0, 30.0, 40.0]
     """
     G.check_map(pred, "pred", floating=True)
     G.check_map(target, "target", floating=True)
@@ -277,6 +296,20 @@ def depth_metrics(
         ``{"absrel", "rmse", "delta1"}`` (+ ``_roi`` / ``_nonroi`` variants), each ``(B,)``.
         AbsRel = mean ``|p - t| / t``; RMSE = sqrt of mean ``(p - t)^2``; delta1 = share of
         pixels with ``max(p / t, t / p) < 1.25`` (a fraction in [0, 1]).
+
+    Example: an affine copy is exact after the least-squares alignment; unaligned, 2.2 against
+    2 is 10% off (within delta1's 1.25), 3 against 2 is 50% off (outside it).
+
+    >>> target = torch.tensor([1.0, 2.0, 3.0, 4.0]).view(1, 1, 2, 2)
+    >>> valid = torch.ones_like(target, dtype=torch.bool)
+    >>> {name: round(float(value), 4) for name, value in depth_metrics(0.5 * target + 7, target, valid).items()}
+    {'absrel': 0.0, 'rmse': 0.0, 'delta1': 1.0}
+    >>> two = torch.full((1, 1, 2, 2), 2.0)
+    >>> for guess in (2.2, 3.0):
+    ...     metrics = depth_metrics(torch.full_like(two, guess), two, valid, alignment="none")
+    ...     print({name: round(float(value), 4) for name, value in metrics.items()})
+    {'absrel': 0.1, 'rmse': 0.2, 'delta1': 1.0}
+    {'absrel': 0.5, 'rmse': 1.0, 'delta1': 0.0}
     """
     G.check_map(pred, "pred", floating=True)
     G.check_map(target, "target", floating=True)
@@ -317,6 +350,15 @@ def disparity_metrics(
         ``epe`` (mean ``|p - t|``, px), ``bad2``/``bad3``/``bad5`` (percentage of pixels with
         ``|p - t|`` above 2/3/5 px), and ``absrel``, ``rmse``, ``delta1`` computed on the
         disparities themselves, over all / roi / non-roi pixels; each ``(B,)``.
+
+    Example: every pixel 3 px off is a bad2 pixel and not (strictly) a bad3 one; relative to
+    10, 20, 30 and 40 px that is 0.3, 0.15, 0.1 and 0.075, mean 0.1562, and only the first ratio
+    (1.3) fails delta1.
+
+    >>> target = torch.tensor([10.0, 20.0, 30.0, 40.0]).view(1, 1, 2, 2)
+    >>> metrics = disparity_metrics(target + 3, target, torch.ones_like(target, dtype=torch.bool), alignment="none")
+    >>> {name: round(float(value), 4) for name, value in metrics.items()}
+    {'epe': 3.0, 'bad2': 100.0, 'bad3': 0.0, 'bad5': 0.0, 'absrel': 0.1562, 'rmse': 3.0, 'delta1': 0.75}
     """
     G.check_map(pred_disp, "pred_disp", floating=True)
     G.check_map(target_disp, "target_disp", floating=True)
@@ -358,6 +400,17 @@ def plane_residual(x: Tensor, roi: Tensor) -> Tensor:
     Returns:
         ``(B,)`` mean ``|x - plane|`` over ``roi``, in ``x``'s units; 0 for a plane, NaN for an
         empty roi.
+
+    Example: on a 2x2 map with one corner raised to 1 the best plane is ``(u + v + 1) / 4``,
+    off by 1/4 at every pixel.
+
+    >>> everywhere = torch.ones(1, 1, 2, 2, dtype=torch.bool)
+    >>> corner = torch.tensor([[0.0, 0.0], [0.0, 1.0]]).view(1, 1, 2, 2)
+    >>> print(round(float(plane_residual(corner, everywhere)), 4))
+    0.25
+    >>> tilted = torch.tensor([[1.0, 3.0], [2.0, 4.0]]).view(1, 1, 2, 2)  # 1 + 2 col + row
+    >>> print(round(float(plane_residual(tilted, everywhere)), 4))
+    0.0
     """
     G.check_map(x, "x", floating=True)
     _check_mask("roi", roi, x)

@@ -96,13 +96,41 @@ def dcs_ccs(full_in_crop: torch.Tensor, crop_pred: torch.Tensor, roi: torch.Tens
         crop_pred: (B, 1, h, w) prediction on the crop image.
         roi: (B, 1, h, w) ROI mask in the crop frame.
     Instances with fewer than 16 ROI pixels are skipped; ``"skipped"`` counts them.
+
+    Example: a constant prediction has no relief to score; a 3x3 ROI is too small to count.
+
+    >>> flat = torch.full((1, 1, 16, 16), 2.0)
+    >>> roi = torch.zeros(1, 1, 16, 16, dtype=torch.bool)
+    >>> roi[..., 4:12, 4:12] = True
+    >>> scores = dcs_ccs(flat, flat, roi)
+    >>> print(round(float(scores["dcs"]), 4), round(float(scores["ccs"]), 4), int(scores["n"]))
+    0.0 0.0 1
+    >>> small = torch.zeros_like(roi)
+    >>> small[..., 6:9, 6:9] = True
+    >>> print(int(dcs_ccs(flat, flat, small)["skipped"]))
+    1
     """
     return aggregate_dcs_ccs(*_instance_dcs_ccs(full_in_crop, crop_pred, roi))
 
 
 def aggregate_dcs_ccs(top10sum: torch.Tensor, mean10: torch.Tensor, valid: torch.Tensor) -> dict[str, torch.Tensor]:
     """The :func:`dcs_ccs` dict from accumulated per-instance ``(top10sum, mean10, valid)``
-    ((N, 2), (N, 2), (N,), as :func:`instance_dcs_ccs` returns them); ``"skipped"`` counts the invalid."""
+    ((N, 2), (N, 2), (N,), as :func:`instance_dcs_ccs` returns them); ``"skipped"`` counts the invalid.
+
+    Example: ``t = (3, 4)`` and ``(0, 0)`` average to ``(1.5, 2)``, norm 2.5, and their norms 5 and 0
+    to 2.5, so DCS = 5. ``mu = (1, 0)`` and ``(0, 1)`` project on ``u`` to ``+-1/sqrt(2)``: the cluster
+    term cancels, the average keeps 0.7071. An invalid instance is left out and counted.
+
+    >>> top10sum = torch.tensor([[3.0, 4.0], [0.0, 0.0], [9.0, 9.0]])
+    >>> mean10 = torch.tensor([[1.0, 0.0], [0.0, 1.0], [9.0, 0.0]])
+    >>> scores = aggregate_dcs_ccs(top10sum, mean10, torch.tensor([True, True, False]))
+    >>> print(*(round(float(scores[key]), 4) for key in ("d_cluster", "d_avg", "dcs")))
+    2.5 2.5 5.0
+    >>> print(*(round(float(scores[key]), 4) for key in ("D_cluster", "D_avg", "ccs")))
+    0.0 0.7071 0.7071
+    >>> print(int(scores["n"]), int(scores["skipped"]))
+    2 1
+    """
     out = _aggregate_dcs_ccs(top10sum[valid], mean10[valid])
     out["skipped"] = (~valid).sum()
     return out
@@ -116,6 +144,19 @@ def instance_background(student: torch.Tensor, teacher: torch.Tensor, roi: torch
 
     Background = outside the ROI dilated by ``margin`` px. The student is mapped onto the teacher
     by least squares with scale >= 0 and a shift, fitted and scored on background pixels.
+
+    Example: an affine copy of the teacher keeps the background whole (R^2 = 1); a mirrored one
+    cannot be mapped back with a scale >= 0 and explains none of it (R^2 = 0, Pearson r = -1).
+
+    >>> teacher = torch.arange(32.0).repeat(32, 1)[None, None]
+    >>> roi = torch.zeros(1, 1, 32, 32, dtype=torch.bool)
+    >>> roi[..., 14:18, 14:18] = True
+    >>> values, valid = instance_background(3 * teacher - 2, teacher, roi)
+    >>> print(round(float(values["bg_r2"]), 4), round(float(values["bg_mae_iqr"]), 4), valid.tolist())
+    1.0 0.0 [True]
+    >>> values, _ = instance_background(-teacher, teacher, roi)
+    >>> print(round(float(values["bg_r2"]), 4), round(float(values["bg_pearson"]), 4))
+    0.0 -1.0
     """
     G.check_map(student, "student")
     G.check_map(teacher, "teacher")

@@ -46,6 +46,13 @@ def ordinal_correct(pred: Tensor, closer: Tensor, further: Tensor, output: str =
     Returns:
         ``(B, P)`` bool. A predicted tie is never correct (as in DIW's evaluator, which tests
         ``(z_A - z_B) * truth > 0``).
+
+    Example: the pixel holding 4 is closer than the one holding 1 in disparity, further in depth.
+
+    >>> pred = torch.tensor([[1.0, 2.0], [3.0, 4.0]]).view(1, 1, 2, 2)
+    >>> closer, further = torch.tensor([[[1, 1], [0, 0]]]), torch.tensor([[[0, 0], [0, 0]]])
+    >>> ordinal_correct(pred, closer, further).tolist(), ordinal_correct(pred, closer, further, "depth").tolist()
+    ([[True, False]], [[False, False]])
     """
     check_output(output)
     if pred.ndim != 4 or pred.shape[1] != 1:

@@ -25,7 +25,16 @@ ENERGIES = ("paint_student", "paint_teacher", "twin_student", "twin_teacher")
 
 
 def roi_energy(prediction: torch.Tensor, roi: torch.Tensor) -> torch.Tensor:
-    """Second-order energy inside ``roi`` of a background-normalized prediction: (B, 1, H, W) -> (B,)."""
+    """Second-order energy inside ``roi`` of a background-normalized prediction: (B, 1, H, W) -> (B,).
+
+    Example: a tilted plane has no energy in its ROI, whatever its scale.
+
+    >>> ramp = torch.arange(32.0).repeat(32, 1)[None, None]
+    >>> roi = torch.zeros(1, 1, 32, 32, dtype=torch.bool)
+    >>> roi[..., 14:18, 14:18] = True
+    >>> print(round(float(roi_energy(ramp, roi)), 4), round(float(roi_energy(100 * ramp + 7, roi)), 4))
+    0.0 0.0
+    """
     background = G.background_mask(roi, 4)
     flat = prediction.flatten(1)
     keep = background.flatten(1)
@@ -38,7 +47,15 @@ def roi_energy(prediction: torch.Tensor, roi: torch.Tensor) -> torch.Tensor:
 
 
 def selectivity_scores(sums: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """``paint_kept``, ``twin_kept``, ``selective`` and ``selectivity_pp`` from the summed energies (module docstring)."""
+    """``paint_kept``, ``twin_kept``, ``selective`` and ``selectivity_pp`` from the summed energies (module docstring).
+
+    Example: a student that keeps a quarter of the paintings' energy and all of the twins'.
+
+    >>> sums = {"paint_student": 1.0, "paint_teacher": 4.0, "twin_student": 3.0, "twin_teacher": 3.0}
+    >>> scores = selectivity_scores({name: torch.tensor(value) for name, value in sums.items()})
+    >>> {name: round(float(value), 4) for name, value in scores.items()}
+    {'paint_kept': 0.25, 'twin_kept': 1.0, 'selective': 0.25, 'selectivity_pp': 75.0}
+    """
     paint_kept = sums["paint_student"] / sums["paint_teacher"].clamp_min(1e-12)
     twin_kept = sums["twin_student"] / sums["twin_teacher"].clamp_min(1e-12)
     return {"paint_kept": paint_kept, "twin_kept": twin_kept, "selective": paint_kept + (1.0 - twin_kept).abs(),
