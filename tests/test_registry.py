@@ -20,10 +20,7 @@ from mirage_gsd.registry import (
     register_backbone,
 )
 
-try:  # pytest's default "prepend" import mode puts tests/ itself on sys.path
-    from test_backbones import CONTRACT_CHECKS
-except ModuleNotFoundError:  # tests/ turned into a package
-    from tests.test_backbones import CONTRACT_CHECKS
+from _backbone_contract import CONTRACT_CHECKS
 
 PLUGIN_PACKAGE = "thirdparty_depth"
 
