@@ -171,7 +171,7 @@ class PredictionWriter(BasePredictionWriter):
         natives = prediction.get("native") or prediction["prediction"]
         masks = prediction.get("mirage_mask") or [None] * len(prediction["path"])
         for values, native, relative, annotation, mask in zip(prediction["prediction"], natives, prediction["path"],
-                                                              annotations, masks):
+                                                              annotations, masks, strict=True):
             self.write_one(values.detach().float().cpu(), relative, annotation, native.detach().float().cpu(),
                            mask=None if mask is None else mask.detach().float().cpu())
             self.written += 1
