@@ -5,5 +5,5 @@ paint, and the gate that lets the GSD student answer only there.
 ``gate`` the gated depth network (teacher outside the mask, student inside, one backbone),
 ``data`` the mask's training and evaluation data (ROI labels; twins, flat renders and negatives
 all 0) and ``module`` the Lightning task that trains it and chooses the gate on validation scenes.
-Imports run network <- gate, network <- module <- data's batches (data imports neither).
+``gate`` and ``module`` import ``network``; ``data`` imports neither (the module only consumes its batches).
 """
