@@ -460,7 +460,9 @@ class GSDModule(LightningModule):
         table["scored"] = self._what_was_scored(stage)
         if self.mirage_mask is not None:  # the student rows above are the gated student's
             quality = self._metrics[f"{stage}_mask"]
-            scores = {key: float(value) for key, value in quality.compute().items()} if quality.update_count else {}
+            # a group never seen (no validation twins) is left out rather than written as NaN
+            scores = {key: float(value) for key, value in quality.compute().items() if value == value} \
+                if quality.update_count else {}
             quality.reset()
             table["mirage_mask"] = {"source": str(self.mask_source), "gate": self.mirage_mask.gate.__dict__,
                                     "student": "gated: (1 - m') * teacher + m' * student", **scores}

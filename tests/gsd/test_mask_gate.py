@@ -134,6 +134,7 @@ def test_the_test_loop_scores_the_gated_student(trained, tmp_path):
     opened = results["open"]["mirage_mask"]
     assert opened["recall"] == pytest.approx(1.0) and 0 < opened["precision"] < 1 and "mirage_mask" not in plain
     assert results["closed"]["mirage_mask"]["recall"] == pytest.approx(0.0)
+    assert "twin_mean" not in opened  # no validation twins in a test: left out, not NaN
 
 
 def test_an_export_with_its_mask_reproduces_the_gated_predictions(trained, tmp_path):
