@@ -9,7 +9,7 @@ For batch 8, two ROI instances per image, crop and full views both predicted at 
 (c) whether the step reads anything back to the host. CUDA syncs cannot be seen on a CPU, so the
     step runs once more under a dispatch mode that logs every op that reads a value back or makes
     a tensor from Python data (``.item()``, ``nonzero``, boolean-mask indexing, ``torch.tensor``)
-    with the loss on the path every non-CPU device takes (``geometry._host_reads_are_free``
+    with the loss on the path every non-CPU device takes (``geometry.checks.host_reads_are_free``
     patched to False), and each read is attributed to the code that issued it.
 
 Threads default to 1: on a small shared machine OpenMP's spinning threads wait for descheduled
@@ -163,7 +163,7 @@ def main() -> None:
 
     # (c) host reads, with the loss on the device path
     log = HostReadLog()
-    with mock.patch.object(G, "_host_reads_are_free", lambda x: False), log:
+    with mock.patch.object(G.checks, "host_reads_are_free", lambda x: False), log:
         step()
     in_loss = {key: n for key, n in log.reads.items() if key[1].startswith("mirage_gsd/")}
     print(f"(c) host reads in one step with the loss on the device path: {sum(log.reads.values())} "

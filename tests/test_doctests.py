@@ -10,7 +10,10 @@ import importlib
 import pytest
 
 MODULES = [
-    "mirage_gsd.geometry",
+    "mirage_gsd.geometry.second_order",
+    "mirage_gsd.geometry.reductions",
+    "mirage_gsd.geometry.morphology",
+    "mirage_gsd.geometry.planes",
     "mirage_gsd.metrics.functional.mirage",
     "mirage_gsd.metrics.functional.depth",
     "mirage_gsd.metrics.functional.selectivity",

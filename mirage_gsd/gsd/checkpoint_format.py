@@ -83,6 +83,7 @@ MODEL_VALUES = {
     "feature_gap": (_number, "a number"),
     "feature_gap_share": (_number, "a number"),
     "teacher_memo_mb": (_optional(_number), "a number or null"),
+    "mask": (_optional(lambda v: isinstance(v, str)), "a mask checkpoint or mirage_mask/ folder, or null"),
     "paper_rows": (_optional(lambda v: isinstance(v, dict) and set(v) <= {"teacher", "student"}
                              and all(isinstance(row, str) for row in v.values())),
                    "a mapping of teacher/student to a paper row id, or null"),

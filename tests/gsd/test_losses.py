@@ -387,7 +387,7 @@ def test_device_path_equals_the_cpu_path_and_reads_nothing_back(monkeypatch):
         on_cpu = _run(loss, case)
     assert "aten.nonzero" in cpu_log.reads  # the CPU path compacts the ring: the log sees it
     # the path every non-CPU device takes, forced on the CPU
-    monkeypatch.setattr(G, "_host_reads_are_free", lambda x: False)
+    monkeypatch.setattr(G.checks, "host_reads_are_free", lambda x: False)
     with HostReadLog() as device_log:
         on_device = _run(loss, case)
     assert device_log.reads == []
@@ -443,7 +443,7 @@ def test_pixel_lists_round_trip(monkeypatch):
     mask = torch.rand(3, 1, 9, 11, generator=g) < 0.25
     mask[2] = False
     for compact in (True, False):
-        monkeypatch.setattr(G, "_host_reads_are_free", lambda x, compact=compact: compact)
+        monkeypatch.setattr(G.checks, "host_reads_are_free", lambda x, compact=compact: compact)
         index, valid = G.mask_samples(mask)
         assert index.shape[1] == (int(mask.flatten(1).sum(1).max()) if compact else 99)
         assert torch.equal(G.put_samples(G.take_samples(mask, index)[:, 0] & valid, index, valid, 9, 11), mask)

@@ -206,3 +206,36 @@ def test_the_shipped_mask_configs_parse_as_mask_tasks(name):
     with pytest.raises(SystemExit) as done:  # --print_config parses every option and exits
         run_lightning_cli(["fit", "--config", str(config), "--print_config"])
     assert done.value.code in (0, None)
+
+
+@pytest.mark.parametrize("tamper, expected", [
+    (lambda config, folder: ["not", "a", "mapping"], "not a mapping"),
+    (lambda config, folder: {**config, "widths": [10 ** 9, 8]}, "widths must be"),
+    (lambda config, folder: {**config, "input_size": [24]}, "input_size must be"),
+    (lambda config, folder: {**config, "gate": {"dilation": "wide"}}, "gate.dilation"),
+    (lambda config, folder: {**config, "class_path": "os.system"}, "unknown mask config key 'class_path'"),
+    (lambda config, folder: {**config, "widths": [4, 16]}, "has shape"),  # weights of another network
+])
+def test_a_strangers_mask_folder_is_refused_in_one_line_naming_the_file(tmp_path, tamper, expected):
+    """A mask folder is a file from someone else: its config is checked as data before a network
+    is built (a width of 10^9 would take the machine down), its tensors against that network."""
+    folder = save_mask(MaskUNet(widths=(4, 8), input_size=(24, 32)), tmp_path / "mirage_mask")
+    config_file = folder / "config.json"
+    config_file.write_text(json.dumps(tamper(json.loads(config_file.read_text()), folder)))
+    with pytest.raises(ValueError, match=expected) as caught:
+        load_mask(folder, option="--model.mask")
+    message = str(caught.value)
+    assert message.startswith("--model.mask: ") and str(folder) in message and "\n" not in message
+
+
+def test_a_mask_checkpoint_with_a_foreign_record_is_refused(tmp_path):
+    from mirage_gsd.gsd.mask.network import check_mask_config
+
+    with pytest.raises(ValueError, match="unknown architecture"):
+        check_mask_config({"architecture": "transformer"}, "K.ckpt")
+    ckpt = tmp_path / "K.ckpt"
+    torch.save({"mirage_mask": {"widths": [4, 8], "input_size": [24, 32]}, "state_dict": {"network.x": torch.ones(1)}},
+               ckpt)
+    with pytest.raises(ValueError, match="lack|unknown tensor") as caught:
+        load_mask(ckpt)
+    assert str(ckpt) in str(caught.value)

@@ -1,5 +1,5 @@
 """Mixed precision: one fit step and one test batch per built-in backbone under 32, bf16 and fp16
-autocast, on the CPU path and on the forced device path (``geometry._host_reads_are_free``)."""
+autocast, on the CPU path and on the forced device path (``geometry.checks.host_reads_are_free``)."""
 
 from __future__ import annotations
 
@@ -53,7 +53,7 @@ def _record_layer_dtypes(module: torch.nn.Module) -> list[torch.dtype]:
 @pytest.mark.parametrize("backbone", BACKBONES)
 def test_fit_step_and_test_batch(benchmark, tmp_path, monkeypatch, backbone, precision, path):
     if path == "device":
-        monkeypatch.setattr(G, "_host_reads_are_free", lambda x: False)
+        monkeypatch.setattr(G.checks, "host_reads_are_free", lambda x: False)
     torch.manual_seed(0)
     module = GSDModule(backbone=backbone, lora=LoRASettings(r=2, alpha=4), results_dir=str(tmp_path))
     layer_dtypes = _record_layer_dtypes(module)
@@ -95,7 +95,7 @@ def _loss_inputs(batch: int = 2, size=(40, 52), dtype=torch.float32, seed: int =
 def test_loss_of_half_precision_maps_is_the_float32_loss_of_the_same_values(monkeypatch, dtype, path):
     """Autocast outputs are upcast, not computed in: the loss equals float32's on the rounded values."""
     if path == "device":
-        monkeypatch.setattr(G, "_host_reads_are_free", lambda x: False)
+        monkeypatch.setattr(G.checks, "host_reads_are_free", lambda x: False)
     torch.manual_seed(0)
     loss = GSDLoss()
     view, negative = _loss_inputs(dtype=dtype)

@@ -9,7 +9,7 @@ model holds one backbone, its adapter and the small mask network.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 from torch import nn

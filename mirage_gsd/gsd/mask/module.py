@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import itertools
 import json
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -197,7 +197,7 @@ class MaskModule(LightningModule):
         self.log("val/mask_iou", iou, prog_bar=True)
         for key, value in scores.items():
             self.log(f"val/mask/{key}", value)
-        for key, value in zip(("threshold", "dilation", "sigma"), (gate.threshold, gate.dilation, gate.sigma)):
+        for key, value in zip(("threshold", "dilation", "sigma"), (gate.threshold, gate.dilation, gate.sigma), strict=True):
             self.log(f"val/gate/{key}", float(value))
         self.last_results["val"] = {"gate": gate.__dict__, "soft_iou": iou, **scores}
         if self.trainer.state.fn == "validate" and self.global_rank == 0:

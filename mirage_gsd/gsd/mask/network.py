@@ -87,7 +87,7 @@ class MaskUNet(nn.Module):
         for k, block in enumerate(self.down):
             x = block(x if k == 0 else F.max_pool2d(x, 2, ceil_mode=True))
             skips.append(x)
-        for block, skip in zip(self.up, reversed(skips[:-1])):
+        for block, skip in zip(self.up, reversed(skips[:-1]), strict=True):
             x = F.interpolate(x, skip.shape[-2:], mode="bilinear", align_corners=False)
             x = block(torch.cat([x, skip], dim=1))
         return self.head(x)
@@ -116,13 +116,69 @@ class MaskUNet(nn.Module):
                 "gate": asdict(self.gate)}
 
 
-def mask_from_config(config: dict) -> MaskUNet:
+#: the largest mask a file may ask for: a width is memory, so a stranger's config is bounded first
+MAX_MASK_WIDTH, MAX_MASK_LEVELS, MAX_MASK_SIDE = 1024, 6, 4096
+MASK_CONFIG_KEYS = ("architecture", "widths", "input_size", "gate")
+
+
+def _whole(value, low: int, high: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and low <= value <= high
+
+
+def _real(value, low: float, high: float) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and low <= value <= high
+
+
+def check_mask_config(config, where: str = "mirage mask") -> None:
+    """Refuse, in one ``ValueError`` naming ``where`` and the key, a mask config that is not what
+    :meth:`MaskUNet.config` writes: the config comes from a file (a checkpoint, a ``config.json``),
+    and is checked as data before anything is built from it."""
+    if not isinstance(config, dict):
+        raise ValueError(f"{where}: the mask config is a {type(config).__name__}, not a mapping")
+    unknown = sorted(set(config) - set(MASK_CONFIG_KEYS), key=str)
+    if unknown:
+        raise ValueError(f"{where}: unknown mask config key {unknown[0]!r} (it takes {', '.join(MASK_CONFIG_KEYS)})")
     if config.get("architecture", "unet") != "unet":
-        raise ValueError(f"mirage mask: unknown architecture {config.get('architecture')!r} (this version builds 'unet')")
+        raise ValueError(f"{where}: unknown architecture {config.get('architecture')!r} (this version builds 'unet')")
+    widths = config.get("widths", [16, 32, 48])
+    if not (isinstance(widths, (list, tuple)) and 1 <= len(widths) <= MAX_MASK_LEVELS
+            and all(_whole(width, 1, MAX_MASK_WIDTH) for width in widths)):
+        raise ValueError(f"{where}: widths must be 1 to {MAX_MASK_LEVELS} integers in [1, {MAX_MASK_WIDTH}], got {widths!r}")
+    size = config.get("input_size", [96, 128])
+    if not (isinstance(size, (list, tuple)) and len(size) == 2 and all(_whole(side, 8, MAX_MASK_SIDE) for side in size)):
+        raise ValueError(f"{where}: input_size must be two integers in [8, {MAX_MASK_SIDE}], got {size!r}")
+    gate = config.get("gate", {})
+    checks = {"threshold": lambda v: _real(v, 0.0, 1.0), "dilation": lambda v: _whole(v, 1, 255),
+              "sigma": lambda v: _real(v, 0.0, 64.0)}
+    if not isinstance(gate, dict) or set(gate) - set(checks):
+        raise ValueError(f"{where}: gate must be a mapping of {', '.join(checks)}, got {gate!r}")
+    for key, value in gate.items():
+        if not checks[key](value):
+            raise ValueError(f"{where}: gate.{key} = {value!r} is out of range")
+
+
+def mask_from_config(config: dict, where: str = "mirage mask") -> MaskUNet:
+    check_mask_config(config, where)
     network = MaskUNet(tuple(config.get("widths", (16, 32, 48))), tuple(config.get("input_size", (96, 128))))
     if "gate" in config:
         network.set_gate(GateSettings(**config["gate"]))
     return network
+
+
+def _load_weights(network: MaskUNet, state: dict, where: str) -> MaskUNet:
+    """The weights into ``network``, a missing, extra or wrong-shape tensor one ``ValueError`` naming ``where``."""
+    expected = network.state_dict()
+    for key in sorted(set(expected) | set(state)):
+        if key not in state:
+            raise ValueError(f"{where}: the mask's weights lack {key!r}")
+        if key not in expected:
+            raise ValueError(f"{where}: the mask's weights hold an unknown tensor {key!r}")
+        value = state[key]
+        if not isinstance(value, torch.Tensor) or value.shape != expected[key].shape:
+            shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+            raise ValueError(f"{where}: mask tensor {key!r} has shape {shape}, the config's network {tuple(expected[key].shape)}")
+    network.load_state_dict(state)
+    return network.eval()
 
 
 def save_mask(network: MaskUNet, folder: str | Path) -> Path:
@@ -148,19 +204,29 @@ def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
             raise ValueError(f"{option}: {path}: not a mirage mask folder (needs {MASK_CONFIG} and {MASK_WEIGHTS})")
         from safetensors.torch import load_file
 
-        network = mask_from_config(json.loads((path / MASK_CONFIG).read_text()))
-        network.load_state_dict(load_file(str(path / MASK_WEIGHTS)))
-        return network.eval()
+        config_file = path / MASK_CONFIG
+        try:
+            config = json.loads(config_file.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as err:
+            raise ValueError(f"{option}: {config_file}: not a JSON mask config ({err})") from None
+        network = mask_from_config(config, f"{option}: {config_file}")
+        try:
+            weights = load_file(str(path / MASK_WEIGHTS))
+        except Exception as err:  # noqa: BLE001 - safetensors raises its own error types for a bad header
+            raise ValueError(f"{option}: {path / MASK_WEIGHTS}: not a safetensors file ({err})") from None
+        return _load_weights(network, weights, f"{option}: {path / MASK_WEIGHTS}")
     checkpoint = read_checkpoint(path, option=option)
     record = checkpoint.get("mirage_mask")
     if not isinstance(record, dict):
         raise ValueError(f"{option}: {path} is not a mirage mask checkpoint (no 'mirage_mask' record; "
                          "a GSD checkpoint goes to --ckpt_path)")
-    network = mask_from_config(record)
+    network = mask_from_config(record, f"{option}: {path}")
+    tensors = checkpoint.get("state_dict")
+    if not isinstance(tensors, dict):
+        raise ValueError(f"{option}: {path}: no state_dict of tensors")
     prefix = "network."
-    state = {k[len(prefix):]: v for k, v in checkpoint["state_dict"].items() if k.startswith(prefix)}
-    network.load_state_dict(state)
-    return network.eval()
+    state = {k[len(prefix):]: v for k, v in tensors.items() if isinstance(k, str) and k.startswith(prefix)}
+    return _load_weights(network, state, f"{option}: {path}")
 
 
-__all__ = ["GateSettings", "MaskUNet", "load_mask", "mask_from_config", "save_mask"]
+__all__ = ["GateSettings", "MaskUNet", "check_mask_config", "load_mask", "mask_from_config", "save_mask"]
