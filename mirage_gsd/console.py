@@ -49,6 +49,11 @@ def scaled(key: str, value: float) -> float:
     return value * SCALE if key in SCALED_KEYS else value
 
 
+def format_ratio(value: float | None) -> str:
+    """A measured / reported ratio as the tables print it (``0.87``), ``"-"`` where there is none."""
+    return "-" if value is None or not math.isfinite(value) else f"{value:.2f}"
+
+
 def format_score(key: str, value: float) -> str:
     """A score as the tables print it: CCS/D terms x1e-4 with 2 decimals (``0.00044815`` ->
     ``"4.48"``), DCS and its d terms with 2, BG R^2 with 3, anything else with 4 significant

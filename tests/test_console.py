@@ -16,7 +16,7 @@ import yaml
 from rich.console import Console
 
 from mirage_gsd import console
-from mirage_gsd.gsd.module import TABLE_KEYS, teacher_student_table
+from mirage_gsd.gsd.tables import TABLE_KEYS, teacher_student_table
 
 from _paths import split_benchmark
 

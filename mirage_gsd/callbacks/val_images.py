@@ -225,6 +225,24 @@ def _labels(panel: np.ndarray, layout: PanelLayout, title: str) -> None:
         _put_text(panel, text, 4, layout.legend_top + (line + 1) * LINE - 4)
 
 
+def _outlined_pictures(crop: torch.Tensor, full: torch.Tensor, crop_roi: torch.Tensor, full_roi: torch.Tensor,
+                       crop_box: torch.Tensor, image_size: torch.Tensor, tile: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The crop and full pictures at the drawn ``tile`` size with the ROI outlined, and the crop box
+    on the full picture: 1-px lines drawn at the drawn size, neither blurred away nor fattened."""
+    tile_h, tile_w = tile
+    crop_pictures = _pictures(crop.float(), tile)
+    full_pictures = _pictures(full.float(), tile)
+    crop_rois = torch.nn.functional.interpolate((crop_roi > 0.5).float(), tile, mode="nearest") > 0.5
+    full_rois = torch.nn.functional.interpolate((full_roi > 0.5).float(), tile, mode="nearest") > 0.5
+    scale = torch.tensor([tile_w, tile_h, tile_w, tile_h], dtype=torch.float64) / image_size.double().repeat(1, 2)
+    boxes = (crop_box.double() * scale).round().long().tolist()
+    for index, (x1, y1, x2, y2) in enumerate(boxes):
+        _outline(crop_pictures[index], crop_rois[index, 0].numpy(), ROI_OUTLINE)
+        _outline(full_pictures[index], full_rois[index, 0].numpy(), ROI_OUTLINE)
+        cv2.rectangle(full_pictures[index], (x1, y1), (x2 - 1, y2 - 1), CROP_BOX_OUTLINE, 1)
+    return crop_pictures, full_pictures
+
+
 def draw_panels(
     crop: torch.Tensor,
     full: torch.Tensor,
@@ -277,17 +295,7 @@ def draw_panels(
 
     layout = panel_layout(height, width)
     tile_h, tile_w = layout.tile
-    # the pictures and their outlines at the drawn size: 1-px lines, neither blurred away nor fattened
-    crop_pictures = _pictures(crop.float(), layout.tile)
-    full_pictures = _pictures(full.float(), layout.tile)
-    crop_rois = torch.nn.functional.interpolate((crop_roi > 0.5).float(), layout.tile, mode="nearest") > 0.5
-    full_rois = torch.nn.functional.interpolate((full_roi > 0.5).float(), layout.tile, mode="nearest") > 0.5
-    scale = torch.tensor([tile_w, tile_h, tile_w, tile_h], dtype=torch.float64) / image_size.double().repeat(1, 2)
-    boxes = (crop_box.double() * scale).round().long().tolist()
-    for index, (x1, y1, x2, y2) in enumerate(boxes):
-        _outline(crop_pictures[index], crop_rois[index, 0].numpy(), ROI_OUTLINE)
-        _outline(full_pictures[index], full_rois[index, 0].numpy(), ROI_OUTLINE)
-        cv2.rectangle(full_pictures[index], (x1, y1), (x2 - 1, y2 - 1), CROP_BOX_OUTLINE, 1)
+    crop_pictures, full_pictures = _outlined_pictures(crop, full, crop_roi, full_roi, crop_box, image_size, layout.tile)
 
     rows = [[crop_pictures, depth_tiles[:, 0], depth_tiles[:, 1], l_tiles[:, 0], l_tiles[:, 1]],
             [full_pictures, depth_tiles[:, 2], depth_tiles[:, 3], l_tiles[:, 2], l_tiles[:, 3]]]

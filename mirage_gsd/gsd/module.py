@@ -40,15 +40,13 @@ from mirage_gsd.gsd.mask.gate import GatedStudent
 from mirage_gsd.gsd.mask.network import load_mask
 from mirage_gsd.gsd.paint_head import PaintProbe
 from mirage_gsd.gsd.selective import FeatureTap, feature_gap_hinge, feature_gap_stats
+from mirage_gsd.gsd.tables import TABLE_KEYS, paper_reference, print_table, what_was_scored
 from mirage_gsd.gsd.teacher_memo import TeacherMemo, teacher_is_constant
 from mirage_gsd.metrics.mask_quality import MaskQuality
 from mirage_gsd.metrics.mirage import DCSCCS, BackgroundPreservation
 from mirage_gsd.metrics.selectivity import SelectivityScore
 from mirage_gsd.registry import create_backbone, portable_pretrained
 
-TABLE_KEYS = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
-#: what a table says of a student scored without a checkpoint (LoRA starts as the identity: student = teacher)
-UNTRAINED_STUDENT = "untrained (no --ckpt_path given)"
 OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimizer]
 
 
@@ -140,6 +138,26 @@ class GSDModule(LightningModule):
         if isinstance(loss, dict):  # a checkpoint's loss settings ({class_path, init_args}): checked, never imported
             loss = loss_from_plain(loss)
         self.loss = loss or GSDLoss()
+        self._set_selective_options(backbone, paint_probe, feature_gap, feature_gap_share)
+        self._teacher_memo = TeacherMemo(teacher_memo_mb if teacher_is_constant(self.teacher, self.student) else 0.0)
+        self.optimizer_factory = optimizer
+        self.loss_space = loss_space
+        self.results_dir = results_dir
+        self.paper = paper_reference(paper_rows)
+        # adapters and gate are all a checkpoint needs; the frozen base comes from the backbone args
+        self.strict_loading = False
+        self._set_metrics(mask)
+        self.last_results: dict[str, dict] = {}
+        # per-instance (full, crop) top-10% sums and means of the last table, for the second-order-space
+        # plot (mirage_gsd.callbacks.second_order_plot draws it)
+        self.last_points: dict[str, dict[str, list[dict]]] = {}
+        self._term_history: dict[str, list[torch.Tensor]] = {}
+        self._trajectory_seed: int | None = None
+
+    def _set_selective_options(self, backbone: str, paint_probe: float, feature_gap: float,
+                               feature_gap_share: float) -> None:
+        """The options beyond the paper that read the student's features: the training-only paint
+        probe and the feature-gap hinge (both off at 0)."""
         self.paint_probe_weight = float(paint_probe)
         self.paint_probe = None
         if self.paint_probe_weight < 0:
@@ -155,13 +173,10 @@ class GSDModule(LightningModule):
             raise ValueError(f"model.feature_gap must be >= 0 and model.feature_gap_share > 0, got {feature_gap}, "
                              f"{feature_gap_share}")
         self._feature_taps = self._make_feature_taps(backbone, self.feature_gap_weight > 0)
-        self._teacher_memo = TeacherMemo(teacher_memo_mb if teacher_is_constant(self.teacher, self.student) else 0.0)
-        self.optimizer_factory = optimizer
-        self.loss_space = loss_space
-        self.results_dir = results_dir
-        self.paper = _paper_reference(paper_rows)
-        # adapters and gate are all a checkpoint needs; the frozen base comes from the backbone args
-        self.strict_loading = False
+
+    def _set_metrics(self, mask: str | None) -> None:
+        """The synced score states of validation and test, and the frozen mirage mask with its own
+        quality metric when ``model.mask`` names one."""
         self._metrics: dict[str, torch.nn.Module] = torch.nn.ModuleDict()
         for stage in ("val", "test"):
             for who in ("student", "teacher"):
@@ -174,12 +189,6 @@ class GSDModule(LightningModule):
         if self.mirage_mask is not None:  # the mask's own quality on the evaluated paintings (and twins, with data.val_twins)
             for stage in ("val", "test"):
                 self._metrics[f"{stage}_mask"] = MaskQuality(groups=("twin",))
-        self.last_results: dict[str, dict] = {}
-        # per-instance (full, crop) top-10% sums and means of the last table, for the second-order-space
-        # plot (mirage_gsd.callbacks.second_order_plot draws it)
-        self.last_points: dict[str, dict[str, list[dict]]] = {}
-        self._term_history: dict[str, list[torch.Tensor]] = {}
-        self._trajectory_seed: int | None = None
 
     # --- predictions -------------------------------------------------------------------------
 
@@ -475,7 +484,7 @@ class GSDModule(LightningModule):
         table["delta_pct"] = {k: relative_change(table["student"][k], table["teacher"][k]) for k in TABLE_KEYS}
         size = getattr(self, "_last_prediction_size", None)
         table["prediction_size"] = list(size) if size else None
-        table["scored"] = self._what_was_scored(stage)
+        table["scored"] = what_was_scored(self.trainer, stage)
         if self.paper:
             table["paper"] = self.paper
             table["paper_ratio"] = {who: {k: table[who][k] / v if v > 0 else float("nan") for k, v in row.items() if k != "row"}
@@ -508,23 +517,6 @@ class GSDModule(LightningModule):
         self.last_points[stage] = points
         self._write_table(stage, table)
         return table
-
-    def _what_was_scored(self, stage: str) -> dict:
-        """Which weights a result file's scores belong to: the ``--ckpt_path`` checkpoint (path and
-        content hash), or none (the weights of a running fit at ``step``, or an untrained student),
-        and which split with which batch limit. ``export`` quotes a result only for its own checkpoint."""
-        from mirage_gsd.io import file_digest
-
-        trainer = self.trainer
-        fitting = trainer.state.fn == "fit"
-        path = None if fitting else trainer.ckpt_path
-        checkpoint = {"path": str(path), "sha256": file_digest(path)} if path and Path(path).is_file() else None
-        limit = trainer.limit_val_batches if stage == "val" else trainer.limit_test_batches
-        scored = {"checkpoint": checkpoint, "split": stage, "during_fit_step": trainer.global_step if fitting else None,
-                  "limit_batches": limit}
-        if not fitting and path is None:  # validate / test without --ckpt_path: the student is its initial self
-            scored["student"] = UNTRAINED_STUDENT
-        return scored
 
     def on_validation_epoch_end(self) -> None:
         if self.trainer.sanity_checking:
@@ -595,83 +587,3 @@ class GSDModule(LightningModule):
 def step_seed(seed: int, epoch: int, batch_idx: int, rank: int) -> int:
     """A 63-bit torch seed for one training step, well mixed from its four coordinates."""
     return int(np.random.SeedSequence([seed % 2**32, epoch, batch_idx, rank]).generate_state(2, np.uint64)[0] >> 1)
-
-
-def _paper_reference(rows: dict[str, str] | None) -> dict[str, dict]:
-    """``{"teacher": {"row": name, "dcs": ..., ...}, ...}`` for ``model.paper_rows``, each row read from
-    the shipped paper tables; a bad key or an unknown row refused in one line naming the option."""
-    from mirage_gsd.paper import paper_row
-
-    if not rows:
-        return {}
-    unknown = sorted(set(rows) - {"teacher", "student"})
-    if unknown:
-        raise ValueError(f"model.paper_rows: unknown key(s) {', '.join(map(repr, unknown))} (it takes teacher, student)")
-    return {who: {"row": name, **paper_row(name, f"model.paper_rows.{who}")} for who, name in rows.items()}
-
-
-def teacher_student_table(title: str, source: dict, columns, changes: list[str], change_label: str = "change",
-                          caption: str | None = None):
-    """A rich table: teacher and student rows of ``source[who][key]``, then a row of changes.
-
-    Headers and cells come from :mod:`mirage_gsd.console` (CCS and D terms x1e-4, two-line
-    headers), so seven score columns fit 80 terminal columns."""
-    from rich.table import Table
-
-    from mirage_gsd.console import format_score, score_label
-
-    view = Table(title=title, caption=caption)
-    view.add_column("", no_wrap=True)
-    for key in columns:
-        view.add_column(score_label(key, multiline=True), justify="right", no_wrap=True)
-    for who in ("teacher", "student"):
-        view.add_row(who, *(format_score(k, source[who][k]) for k in columns))
-    view.add_row(change_label, *changes)
-    return view
-
-
-def print_table(table: dict, title: str = "3D-Mirage", json_path: str | Path | None = None) -> None:
-    """Teacher, student and relative change as a rich table (the paper's Table 1 layout), with the
-    prediction size, where the full-precision JSON went and, scored without a checkpoint, that the
-    student is untrained; then the paper's rows (``model.paper_rows``) with measured / paper."""
-    from rich.console import Console
-
-    from mirage_gsd.console import format_change
-
-    changes = [format_change(table["delta_pct"][k]) for k in TABLE_KEYS]
-    size = table.get("prediction_size")
-    untrained = (table.get("scored") or {}).get("student") == UNTRAINED_STUDENT
-    paper = table.get("paper") or {}
-    notes = [f"student {UNTRAINED_STUDENT}: student = teacher" if untrained else None,
-             f"{size[0]}x{size[1]} predictions" if size else None, f"full precision: {json_path}" if json_path else None]
-    caption = "; ".join(n for n in notes if n) or None
-    screen = Console()
-    screen.print(teacher_student_table(title, table, TABLE_KEYS, changes, caption=caption))
-    if paper:
-        screen.print(paper_table(table))
-
-
-def paper_table(table: dict):
-    """The paper's reported teacher / student scores beside the measured ones (``model.paper_rows``):
-    per score the paper's value and measured / paper, for the scores the paper reports."""
-    from rich.table import Table
-
-    from mirage_gsd.console import LABELS, format_score, score_label
-
-    paper, ratios = table["paper"], table.get("paper_ratio") or {}
-    keys = [k for k in TABLE_KEYS if any(k in row for row in paper.values())]
-    view = Table(title="the paper's rows (" + ", ".join(f"{who}: {row['row']}" for who, row in paper.items()) + ")")
-    view.add_column("", no_wrap=True)
-    for key in keys:
-        view.add_column(f"paper\n{score_label(key)}", justify="right", no_wrap=True)
-        view.add_column(f"{LABELS[key]}\n/ paper", justify="right", no_wrap=True)
-    for who, row in paper.items():
-        cells = []
-        for key in keys:
-            cells += [format_score(key, row[key]) if key in row else "-", _format_ratio(ratios.get(who, {}).get(key))]
-        view.add_row(who, *cells)
-    return view
-
-
-def _format_ratio(value: float | None) -> str:
-    return "-" if value is None or not math.isfinite(value) else f"{value:.2f}"

@@ -13,6 +13,7 @@ import torch
 from torchmetrics import Metric
 
 from mirage_gsd import geometry as G
+from mirage_gsd.metrics.functional.mask_quality import soft_iou
 
 PAINT_SUMS = ("hit", "predicted", "positive")
 GROUP_SUMS = ("mass", "above", "count")
@@ -77,13 +78,6 @@ class MaskQuality(Metric):
             out[f"{group}_mean"] = ratio(getattr(self, f"{group}_mass"), count)
             out[f"{group}_share"] = ratio(getattr(self, f"{group}_above"), count)
         return out
-
-
-def soft_iou(gate: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
-    """Pooled soft IoU ``sum(g y) / sum(g + y - g y)`` of a gate (B, 1, H, W) in [0, 1] against {0, 1} labels."""
-    label = G.mask_to_float(label, gate.dtype)
-    overlap = (gate * label).sum()
-    return overlap / (gate.sum() + label.sum() - overlap).clamp_min(1e-12)
 
 
 __all__ = ["MaskQuality", "soft_iou"]

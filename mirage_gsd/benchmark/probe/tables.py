@@ -19,10 +19,6 @@ def _format_delta(value: float) -> str:
     return "nan" if not math.isfinite(value) else f"{value:+.1f}"
 
 
-def _format_ratio(value: float | None) -> str:
-    return "-" if value is None or not math.isfinite(value) else f"{value:.2f}"
-
-
 def _paper_columns(result: dict) -> list[str]:
     """Score keys for which some model carries a paper number, in table order."""
     return [key for key in PAPER_KEYS.values() if any(key in m.get("paper", {}) for m in result["models"])]
@@ -31,7 +27,7 @@ def _paper_columns(result: dict) -> list[str]:
 def write_tables(result: dict, out: Path) -> tuple[Path, Path]:
     """``table.md`` and ``table.csv`` from the probe's result (see :func:`mirage_gsd.benchmark.probe.run_probe`)."""
     models = result["models"]
-    from mirage_gsd.console import LABELS, format_score, score_label
+    from mirage_gsd.console import LABELS, format_ratio, format_score, score_label
 
     paper_keys = _paper_columns(result)
     header_md = ["model", "kind", "size", *(score_label(k) for k in PROBE_KEYS), "n", "skipped",
@@ -55,7 +51,7 @@ def write_tables(result: dict, out: Path) -> tuple[Path, Path]:
         for key in paper_keys:
             reported = model.get("paper", {}).get(key)
             cells += [format_score(key, reported) if reported is not None else "-",
-                      _format_ratio(model.get("paper_ratio", {}).get(key))]
+                      format_ratio(model.get("paper_ratio", {}).get(key))]
         lines.append("| " + " | ".join(cells) + " |")
     if result.get("not_run"):
         lines += ["", *(f"- {line}" for line in not_run_lines(result))]
@@ -82,7 +78,7 @@ def print_probe_table(result: dict, console=None) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from mirage_gsd.console import LABELS, format_change, format_score, score_label
+    from mirage_gsd.console import LABELS, format_change, format_ratio, format_score, score_label
 
     sizes = sorted({model["prediction_size"] for model in result["models"]})
     size = sizes[0] if len(sizes) == 1 else "mixed sizes"
@@ -97,7 +93,7 @@ def print_probe_table(result: dict, console=None) -> None:
         view.add_row(model["name"], format_score("dcs", model["scores"]["dcs"]), format_score("ccs", model["scores"]["ccs"]),
                      str(model["n"]), str(model["skipped"]),
                      format_change(model["delta_pct"]["dcs"]), format_change(model["delta_pct"]["ccs"]),
-                     *(_format_ratio(model.get("paper_ratio", {}).get(k)) for k in paper_keys))
+                     *(format_ratio(model.get("paper_ratio", {}).get(k)) for k in paper_keys))
     (console or Console()).print(view)
 
 

@@ -60,7 +60,7 @@ def people_kept(module, people: Path, views: ViewRenderer, batch_size: int = 8) 
 class RealPeopleKept(Callback):
     """At the end of ``test``, :func:`people_kept` on ``people`` (module docstring).
 
-    Attach in a config: ``trainer.callbacks: [{class_path: mirage_gsd.experiments.people.RealPeopleKept,
+    Attach in a config: ``trainer.callbacks: [{class_path: mirage_gsd.callbacks.people.RealPeopleKept,
     init_args: {people: /data/people}}]``; the views are the data module's full view size.
     """
 
