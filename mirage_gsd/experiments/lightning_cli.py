@@ -38,7 +38,7 @@ from mirage_gsd.callbacks.second_order_plot import SecondOrderPlot
 from mirage_gsd.callbacks.val_images import ValidationImages
 from mirage_gsd.console import install_noise_filters, verbose
 from mirage_gsd.experiments.mask_cli import add_task_argument, mask_cli_class, task_of
-from mirage_gsd.gsd.checkpoint_format import GSD_LOSS_CLASS, loss_for_checkpoint, read_hparams
+from mirage_gsd.gsd.checkpoint_format import GSD_LOSS_CLASS, loss_for_checkpoint, read_hparams, read_task_hparams
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.losses import GSDLoss
@@ -69,7 +69,7 @@ class CheckedCheckpointIO(TorchCheckpointIO):
         from mirage_gsd import io
 
         checkpoint = io.read_checkpoint(path, option="ckpt_path", trust=None if weights_only is None else not weights_only)
-        read_hparams(checkpoint.get("hyper_parameters"), f"ckpt_path: {path}")
+        read_task_hparams(checkpoint, f"ckpt_path: {path}")
         return checkpoint
 
 

@@ -318,3 +318,55 @@ def run_record(checkpoint: dict, source: str) -> dict:
         raise CheckpointFormatError(f"{source}: mirage_gsd: expected a mapping, got {_short(record)}")
     _check_values(record, RUN_RECORD_VALUES, f"{source}: mirage_gsd")
     return record
+
+
+# --- the mirage mask's checkpoints ---------------------------------------------------------------
+
+
+def _sizes(low: int, high: int, most: int = 64):
+    return lambda v: isinstance(v, list) and 1 <= len(v) <= most and all(_size(high)(x) and x >= low for x in v)
+
+
+def _fractions(v: Any) -> bool:
+    return isinstance(v, list) and 1 <= len(v) <= 64 and all(_number(x) and 0 <= x <= 1 for x in v)
+
+
+#: every MaskModule argument a mask checkpoint keeps (all but ``optimizer``), with its check; the
+#: sizes are memory (a width of 10^9 is refused before a network is built)
+MASK_MODEL_VALUES = {
+    "widths": (_sizes(1, 1024, 6), "1 to 6 integers in [1, 1024]"),
+    "input_size": (lambda v: isinstance(v, list) and len(v) == 2 and all(_size(4096)(x) and x >= 8 for x in v),
+                   "two integers in [8, 4096]"),
+    "thresholds": (_fractions, "1 to 64 numbers in [0, 1]"),
+    "dilations": (_sizes(1, 255), "1 to 64 integers in [1, 255]"),
+    "sigmas": (lambda v: isinstance(v, list) and 1 <= len(v) <= 64 and all(_number(x) and 0 <= x <= 64 for x in v),
+               "1 to 64 numbers in [0, 64]"),
+    "results_dir": (_optional(lambda v: isinstance(v, str)), "a folder or null"),
+    "views": (_one_of("alternate", "both"), "alternate or both"),
+}
+
+
+def read_mask_hparams(hparams: Any, source: str) -> dict:
+    """A mask checkpoint's ``hyper_parameters`` as checked plain values for ``MaskModule(**...)``,
+    in the order :func:`read_hparams` checks a GSD checkpoint's (budget, keys, values)."""
+    where = f"{source}: hyper_parameters"
+    if hparams is None:
+        return {}
+    if not isinstance(hparams, dict):
+        raise CheckpointFormatError(f"{where}: expected a mapping, got a {type(hparams).__name__}")
+    try:
+        check_structure(hparams, where, HPARAMS_MAX_ELEMENTS, HPARAMS_MAX_DEPTH)
+    except ValueError as err:
+        raise CheckpointFormatError(str(err)) from None
+    values = {key: list(value) if isinstance(value, tuple) else value
+              for key, value in hparams.items() if key not in LIGHTNING_PRIVATE_KEYS}
+    _check_values(values, MASK_MODEL_VALUES, where)
+    return values
+
+
+def read_task_hparams(checkpoint: dict, source: str) -> dict:
+    """The hyper-parameters of either task's checkpoint, checked by its own format: a mask
+    checkpoint carries its network's record (``mirage_mask``), a GSD checkpoint does not."""
+    if isinstance(checkpoint.get("mirage_mask"), dict):
+        return read_mask_hparams(checkpoint.get("hyper_parameters"), source)
+    return read_hparams(checkpoint.get("hyper_parameters"), source)

@@ -350,3 +350,25 @@ def test_malformed_lightning_state_is_one_line_naming_the_file(bundle, capsys, c
     torch.save(checkpoint, ckpt)
     line = one_line_error(_commands(root, config, ckpt)[command], capsys)
     assert f"ckpt_path: {ckpt}: cannot be restored" in line, line
+
+
+def test_the_mask_format_names_every_argument_a_mask_checkpoint_keeps_and_bounds_its_sizes(tmp_path):
+    """A mask checkpoint's hyper-parameters are MaskModule's arguments, checked like GSD's before
+    Lightning's own restore: a width of 10^9 or an unknown key is one line naming the file."""
+    import inspect
+
+    from mirage_gsd.experiments.lightning_cli import CheckedCheckpointIO
+    from mirage_gsd.gsd.checkpoint_format import MASK_MODEL_VALUES, read_mask_hparams
+    from mirage_gsd.gsd.mask.module import MaskModule
+
+    parameters = inspect.signature(MaskModule.__init__).parameters
+    assert set(MASK_MODEL_VALUES) == set(parameters) - {"self", "optimizer"}
+    defaults = {name: p.default for name, p in parameters.items() if name not in ("self", "optimizer")}
+    assert read_mask_hparams(defaults, "K.ckpt")["widths"] == list(defaults["widths"])  # what fit writes reads back
+    for bad, named in (({"widths": [10 ** 9]}, "widths"), ({"class_path": "os.system"}, "class_path"),
+                       ({"views": "all"}, "views")):
+        ckpt = tmp_path / "mask.ckpt"
+        torch.save({"mirage_mask": {"widths": [4, 8]}, "hyper_parameters": {**defaults, **bad}, "state_dict": {}}, ckpt)
+        with pytest.raises(ValueError, match=named) as caught:
+            CheckedCheckpointIO().load_checkpoint(ckpt)
+        assert str(ckpt) in str(caught.value) and "\n" not in str(caught.value)
