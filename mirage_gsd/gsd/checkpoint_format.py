@@ -240,6 +240,20 @@ def loss_for_checkpoint(config: Any) -> dict | None:
     return plain_values(config)
 
 
+def _bounded_values(hparams: Any, where: str) -> dict:
+    """A checkpoint's hyper-parameter mapping within the structure budget (:data:`HPARAMS_MAX_ELEMENTS`,
+    :data:`HPARAMS_MAX_DEPTH`, no cycle), LightningCLI's private keys dropped unread; ``{}`` for none."""
+    if hparams is None:
+        return {}
+    if not isinstance(hparams, dict):
+        raise CheckpointFormatError(f"{where}: expected a mapping, got a {type(hparams).__name__}")
+    try:
+        check_structure(hparams, where, HPARAMS_MAX_ELEMENTS, HPARAMS_MAX_DEPTH)
+    except ValueError as err:
+        raise CheckpointFormatError(str(err)) from None
+    return {key: value for key, value in hparams.items() if key not in LIGHTNING_PRIVATE_KEYS}
+
+
 def read_hparams(hparams: Any, source: str) -> dict:
     """A checkpoint's ``hyper_parameters`` as checked plain values for ``GSDModule(**...)``, or a
     :class:`CheckpointFormatError` naming ``source`` (the file) and the key.
@@ -251,15 +265,7 @@ def read_hparams(hparams: Any, source: str) -> dict:
     loss (:func:`check_loss_config`: no ``class_path`` but the GSD loss's).
     """
     where = f"{source}: hyper_parameters"
-    if hparams is None:
-        return {}
-    if not isinstance(hparams, dict):
-        raise CheckpointFormatError(f"{where}: expected a mapping, got a {type(hparams).__name__}")
-    try:
-        check_structure(hparams, where, HPARAMS_MAX_ELEMENTS, HPARAMS_MAX_DEPTH)
-    except ValueError as err:
-        raise CheckpointFormatError(str(err)) from None
-    values = {key: value for key, value in hparams.items() if key not in LIGHTNING_PRIVATE_KEYS}
+    values = _bounded_values(hparams, where)
     _check_values(values, MODEL_VALUES, where)
     if "backbone" in values:
         registered = list_backbones()
@@ -350,16 +356,8 @@ def read_mask_hparams(hparams: Any, source: str) -> dict:
     """A mask checkpoint's ``hyper_parameters`` as checked plain values for ``MaskModule(**...)``,
     in the order :func:`read_hparams` checks a GSD checkpoint's (budget, keys, values)."""
     where = f"{source}: hyper_parameters"
-    if hparams is None:
-        return {}
-    if not isinstance(hparams, dict):
-        raise CheckpointFormatError(f"{where}: expected a mapping, got a {type(hparams).__name__}")
-    try:
-        check_structure(hparams, where, HPARAMS_MAX_ELEMENTS, HPARAMS_MAX_DEPTH)
-    except ValueError as err:
-        raise CheckpointFormatError(str(err)) from None
     values = {key: list(value) if isinstance(value, tuple) else value
-              for key, value in hparams.items() if key not in LIGHTNING_PRIVATE_KEYS}
+              for key, value in _bounded_values(hparams, where).items()}
     _check_values(values, MASK_MODEL_VALUES, where)
     return values
 

@@ -112,11 +112,15 @@ class SceneCropsDataset(Dataset):
     def __getitem__(self, index: int) -> dict:
         return load_or_replace(self._item, index, len(self))
 
-    def _item(self, index: int) -> dict:
+    def crop_at(self, index: int) -> tuple[Scene, int, list[float], str]:
+        """Item ``index``'s scene, epoch, crop box (original pixels) and id (``<scene>_e<epoch>_<crop>``):
+        what a companion image of the item (its twin, its flat control) is cut with."""
         scene, crop = self.scenes[index // self.crops_per_scene], index % self.crops_per_scene
         epoch = self.epoch.get()
-        crop_box = self.crop_boxes(scene, epoch)[crop]
-        item_id = f"{scene.key}_e{epoch}_{crop}"
+        return scene, epoch, self.crop_boxes(scene, epoch)[crop], f"{scene.key}_e{epoch}_{crop}"
+
+    def _item(self, index: int) -> dict:
+        scene, epoch, crop_box, item_id = self.crop_at(index)
         rng = scene_rng(self.seed, f"aug/{item_id}", epoch) if self.augment else None
         return self.views.render(load_image(scene.image_path), crop_box, scene, item_id=item_id, scene_key=scene.key,
                                  depth=load_depth(self.depth_for, scene.image_path), rng=rng)

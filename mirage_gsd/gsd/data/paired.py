@@ -45,7 +45,7 @@ DEFAULT_TWIN_PATTERNS = ("{image_dir}/../twins/{stem}.png",)
 DEFAULT_OBJECT_PATTERNS = ("{image_dir}/../masks/{folder}/{stem}.png",)
 
 
-def _view_mask(mask: np.ndarray, box: Sequence[int], size: tuple[int, int]) -> np.ndarray:
+def label_view(mask: np.ndarray, box: Sequence[int], size: tuple[int, int]) -> np.ndarray:
     """A label mask's full and crop views at ``size`` (nearest neighbour: labels are not blended)."""
     x1, y1, x2, y2 = box
     h, w = size
@@ -88,7 +88,7 @@ class PairedTrainDataset(Dataset):
             if mask is None:
                 plane = np.zeros(size, np.uint8)
             else:
-                plane = _view_mask(mask, [0, 0, mask.shape[1], mask.shape[0]] if key == "full_objects" else box, size)
+                plane = label_view(mask, [0, 0, mask.shape[1], mask.shape[0]] if key == "full_objects" else box, size)
             plane = plane[:, ::-1] if flip else plane
             out[key] = torch.from_numpy(np.ascontiguousarray(plane, dtype=np.float32))[None]
         return out
@@ -103,12 +103,9 @@ class PairedTrainDataset(Dataset):
     def _pair_at(self, index: int) -> list[dict]:
         """Painting ``index`` and its twin; a ValueError naming the file when one cannot be read."""
         illusions = self.train.illusions
-        scene = illusions.scenes[index // illusions.crops_per_scene]
-        crop = index % illusions.crops_per_scene
         painting = illusions._item(index)  # no per-item replacement: the pair is replaced as a whole
-        epoch = illusions.epoch.get()
-        item_id = f"{scene.key}_e{epoch}_{crop}"
-        box = pixel_box(illusions.crop_boxes(scene, epoch)[crop], scene.width, scene.height, item_id)
+        scene, epoch, crop_box, item_id = illusions.crop_at(index)
+        box = pixel_box(crop_box, scene.width, scene.height, item_id)
         twin_path = self.twin_for(scene.image_path)
         if twin_path is None:
             raise ValueError(f"{scene.image_path}: no twin image found (patterns {self.twin_for})")

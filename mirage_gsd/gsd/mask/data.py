@@ -56,11 +56,8 @@ class MaskTrainDataset(PairedTrainDataset):
         if not self.flats:
             return pair
         illusions = self.train.illusions
-        scene = illusions.scenes[index // illusions.crops_per_scene]
-        crop = index % illusions.crops_per_scene
-        epoch = illusions.epoch.get()
-        item_id = f"{scene.key}_e{epoch}_{crop}"
-        box = pixel_box(illusions.crop_boxes(scene, epoch)[crop], scene.width, scene.height, item_id)
+        scene, epoch, crop_box, item_id = illusions.crop_at(index)
+        box = pixel_box(crop_box, scene.width, scene.height, item_id)
         flat_path = self.flat_for(scene.image_path)
         if flat_path is None:
             raise ValueError(f"{scene.image_path}: no flat control found (patterns {self.flat_for}); set data.flats: false")
@@ -148,7 +145,7 @@ class PeopleDataset(Dataset):
         return len(self.items)
 
     def __getitem__(self, index: int) -> dict:
-        from mirage_gsd.gsd.data.paired import _view_mask
+        from mirage_gsd.gsd.data.paired import label_view
         from mirage_gsd.io import load_mask
 
         image_path, mask_path = self.items[index]
@@ -156,7 +153,7 @@ class PeopleDataset(Dataset):
         height, width = image.shape[:2]
         item = self.views.render(image, [0, 0, width, height], None, item_id=f"people/{image_path.stem}",
                                  scene_key=f"people/{image_path.stem}")
-        people = _view_mask(load_mask(mask_path) > 0, [0, 0, width, height], self.views.full_size)
+        people = label_view(load_mask(mask_path) > 0, [0, 0, width, height], self.views.full_size)
         item["full_people"] = torch.from_numpy(people.astype("float32"))[None]
         return item
 
