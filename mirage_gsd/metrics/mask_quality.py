@@ -13,7 +13,6 @@ import torch
 from torchmetrics import Metric
 
 from mirage_gsd import geometry as G
-from mirage_gsd.metrics.functional.mask_quality import soft_iou
 
 PAINT_SUMS = ("hit", "predicted", "positive")
 GROUP_SUMS = ("mass", "above", "count")
@@ -80,4 +79,4 @@ class MaskQuality(Metric):
         return out
 
 
-__all__ = ["MaskQuality", "soft_iou"]
+__all__ = ["MaskQuality"]
