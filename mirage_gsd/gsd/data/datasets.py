@@ -156,13 +156,20 @@ class InstanceDataset(Dataset):
                                  item_id=record["id"], scene_key=record["scene"],
                                  depth=load_depth(self.depth_for, image_path))
         if self.twin_for is not None:
-            twin_path = self.twin_for(image_path)
-            if twin_path is None:
-                raise ValueError(f"{image_path}: no twin image found ({self.twin_for})")
-            twin = self.views.render(load_image(twin_path), record["crop_box"], None, item_id=f"{record['id']}/twin",
-                                     scene_key=record["scene"])
-            item.update({f"{key}_twin": twin[key] for key in IMAGE_KEYS})
+            item.update(self.companion_views(record, self.twin_for, "twin", "twin image"))
         return item
+
+    def companion_views(self, record: dict, path_for: Callable[[Path], Path | None], suffix: str, what: str) -> dict:
+        """The image views of a companion of ``record``'s image (its twin, its flat control), cut with
+        the record's crop box and keyed ``<key>_<suffix>``; a companion that cannot be found is a
+        ``ValueError`` naming the image and the pattern."""
+        image_path = Path(record["image_path"])
+        path = path_for(image_path)
+        if path is None:
+            raise ValueError(f"{image_path}: no {what} found ({path_for})")
+        views = self.views.render(load_image(path), record["crop_box"], None, item_id=f"{record['id']}/{suffix}",
+                                  scene_key=record["scene"])
+        return {f"{key}_{suffix}": views[key] for key in IMAGE_KEYS}
 
 
 class TrainDataset(ConcatDataset):

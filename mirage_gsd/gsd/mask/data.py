@@ -31,7 +31,7 @@ from mirage_gsd.gsd.data.skips import load_or_replace
 from mirage_gsd.io import load_image
 from mirage_gsd.pixels import pixel_box
 from mirage_gsd.scenes.instances import scene_rng
-from mirage_gsd.scenes.views import IMAGE_KEYS, DepthPattern
+from mirage_gsd.scenes.views import DepthPattern
 
 # Mirage World's flat control beside each scene: scenes/<key>.png -> flat/<key>.png
 DEFAULT_FLAT_PATTERNS = ("{image_dir}/../flat/{stem}.png",)
@@ -102,13 +102,7 @@ class MaskInstanceDataset(InstanceDataset):
     def _item(self, index: int) -> dict:
         item = super()._item(index)
         if self.flat_for is not None:
-            record = self.records[index]
-            flat_path = self.flat_for(Path(record["image_path"]))
-            if flat_path is None:
-                raise ValueError(f"{record['image_path']}: no flat control found ({self.flat_for})")
-            flat = self.views.render(load_image(flat_path), record["crop_box"], None, item_id=f"{record['id']}/flat",
-                                     scene_key=record["scene"])
-            item.update({f"{key}_flat": flat[key] for key in IMAGE_KEYS})
+            item.update(self.companion_views(self.records[index], self.flat_for, "flat", "flat control"))
         return item
 
 
