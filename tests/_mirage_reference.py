@@ -8,6 +8,9 @@ import pytest
 
 SCORE_KEYS = ("dcs", "d_cluster", "d_avg", "ccs", "D_cluster", "D_avg")
 REL = 1e-4
+#: the package against the fixture's expected.json: both float64 (measured worst 1.4e-14 on the 2-core box),
+#: so only a few ULPs a CPU may differ by are allowed, not a changed formula
+FIXTURE_REL = 1e-10
 U = np.array([1.0, -1.0]) / math.sqrt(2.0)
 
 
@@ -22,6 +25,6 @@ def aggregate(tops, means) -> dict[str, float]:
             "ccs": big_cluster + big_avg, "D_cluster": big_cluster, "D_avg": big_avg}
 
 
-def assert_scores(actual: dict, wanted: dict) -> None:
+def assert_scores(actual: dict, wanted: dict, rel: float = REL) -> None:
     for key in SCORE_KEYS:
-        assert actual[key] == pytest.approx(wanted[key], rel=REL), key
+        assert actual[key] == pytest.approx(wanted[key], rel=rel), key

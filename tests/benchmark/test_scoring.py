@@ -15,7 +15,7 @@ from mirage_gsd.benchmark.scoring import score_predictions
 from mirage_gsd.cli import main
 from mirage_gsd.scenes.instances import read_manifest, write_manifest
 
-from _mirage_reference import REL, SCORE_KEYS, aggregate, assert_scores
+from _mirage_reference import FIXTURE_REL, SCORE_KEYS, aggregate, assert_scores
 
 torch.set_num_threads(1)
 
@@ -34,8 +34,8 @@ def assert_instances(per_instance, expected_by_id, ids) -> None:
     for instance_id in ids:
         top, mean = per_instance[instance_id]
         want = expected_by_id[instance_id]
-        assert list(top) == pytest.approx(want["top10sum"], rel=REL), instance_id
-        assert list(mean) == pytest.approx(want["mean10"], rel=REL), instance_id
+        assert list(top) == pytest.approx(want["top10sum"], rel=FIXTURE_REL), instance_id
+        assert list(mean) == pytest.approx(want["mean10"], rel=FIXTURE_REL), instance_id
 
 
 def run_score(*args: str) -> int:
@@ -58,7 +58,7 @@ def test_expected_json_follows_the_formulas(mirage_small):
     expected = load_expected(mirage_small)
     tops = [p["top10sum"] for p in expected["per_instance"]]
     means = [p["mean10"] for p in expected["per_instance"]]
-    assert_scores(aggregate(tops, means), expected)
+    assert_scores(aggregate(tops, means), expected, FIXTURE_REL)
     assert expected["n"] == len(tops) == N_FIXTURE and expected["skipped"] == 0
 
 
@@ -70,7 +70,7 @@ def test_cli_score_reproduces_expected_json(mirage_small, tmp_path, capsys):
     assert code == 0
     report = json.loads(out.read_text())
     assert set(SCORE_KEYS) | {"n", "skipped", "per_instance"} <= set(report)
-    assert_scores(report, expected)
+    assert_scores(report, expected, FIXTURE_REL)
     assert (report["n"], report["skipped"]) == (N_FIXTURE, 0)
     for entry in report["per_instance"]:
         assert {"id", "top10sum", "mean10"} <= set(entry)
@@ -84,10 +84,10 @@ def test_score_predictions_reproduces_expected_json(mirage_small):
     expected = load_expected(mirage_small)
     report = score_folder(mirage_small)
     assert report.n == N_FIXTURE and report.skipped == []
-    assert_scores(report.scores, expected)
+    assert_scores(report.scores, expected, FIXTURE_REL)
     assert_instances({s.id: (s.top10sum, s.mean10) for s in report.instances}, expected["by_id"], list(expected["by_id"]))
     json_report = report.to_json()
-    assert_scores(json_report, expected)
+    assert_scores(json_report, expected, FIXTURE_REL)
     assert (json_report["n"], json_report["skipped"]) == (N_FIXTURE, 0)
 
 
@@ -98,7 +98,7 @@ def test_singleton_axis_predictions_are_squeezed(mirage_small):
     assert np.load(mirage_small / "predictions" / "crop" / "0000_c0.npy").ndim == 3
     report = score_folder(mirage_small)
     assert report.n == N_FIXTURE and report.skipped == []
-    assert_scores(report.scores, expected)
+    assert_scores(report.scores, expected, FIXTURE_REL)
     assert_instances({s.id: (s.top10sum, s.mean10) for s in report.instances}, expected["by_id"], list(expected["by_id"]))
 
 
