@@ -489,6 +489,49 @@ def _run_mask_study(args) -> int:
     return 0
 
 
+def add_mask_gate(sub) -> None:
+    p = sub.add_parser("mask-gate", help="choose a mirage mask's gate for the GSD student it gates, on the world's "
+                                         "validation scenes",
+                       description="Scores every candidate gate (threshold, dilation, blur, soft or hard) by what the "
+                                   "gated student does on Mirage World's validation scenes: paint drop, two-sided twin "
+                                   "energy change, DCS. Keeps the one with the highest paint drop - |twin change| whose "
+                                   "DCS is at most the teacher's, and writes OUT/mirage_mask/ (the mask with that gate; "
+                                   "give it to --model.mask or mask-study) and OUT/mask_gate.{json,md}.")
+    p.add_argument("--ckpt_path", type=Path, required=True, help="a GSD adapter checkpoint")
+    p.add_argument("--mask", type=Path, required=True, help="a mirage-mask checkpoint or mirage_mask/ folder")
+    p.add_argument("--world", type=Path, default=Path("data/world"), help="the Mirage World (its instances.jsonl)")
+    p.add_argument("--size", type=int, nargs=2, default=(96, 128), metavar=("H", "W"), help="view size")
+    p.add_argument("--out", type=Path, required=True, help="where mirage_mask/ and mask_gate.{json,md} go")
+    p.add_argument("--max-dcs", default="teacher",
+                   help="the DCS a gate may reach on the validation instances: 'teacher' (its own DCS, the default), "
+                        "a number, or 'none'")
+    add_threads_argument(p)
+    p.set_defaults(handler=_run_mask_gate)
+
+
+def _max_dcs(text: str) -> float | str | None:
+    if text in ("teacher", "none"):
+        return None if text == "none" else text
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"--max-dcs: {text!r} is not 'teacher', 'none' or a number") from None
+    if not value > 0:
+        raise ValueError(f"--max-dcs: {text!r} must be positive")
+    return value
+
+
+def _run_mask_gate(args) -> int:
+    set_threads(args.threads)
+    limit = _max_dcs(str(args.max_dcs))
+    from mirage_gsd.experiments.mask_gate import landscape_table, run_mask_gate
+
+    report = run_mask_gate(args.ckpt_path, args.mask, args.world, tuple(args.size), args.out, max_dcs=limit)
+    _console().print("\n".join(landscape_table(report, top=5)))
+    _console().print(f"mask gate: chosen on {report['scenes']} validation scenes -> {args.out / 'mirage_mask'}")
+    return 0
+
+
 #: the order ``--help`` lists them in
 COMMANDS = (add_data, add_instances, add_score, add_backbones, add_probe, add_plot, add_export, add_world, add_world_teacher,
-            add_world_study, add_mask_study, add_demo)
+            add_world_study, add_mask_study, add_mask_gate, add_demo)

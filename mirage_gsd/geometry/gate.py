@@ -12,11 +12,13 @@ from mirage_gsd.geometry.morphology import boundary_regions
 from mirage_gsd.geometry.planes import eval_planes, fit_planes
 
 
-def soften_mask(mask: torch.Tensor, dilation: int = 3, sigma: float = 1.0, floor: float = 0.0) -> torch.Tensor:
+def soften_mask(mask: torch.Tensor, dilation: int = 3, sigma: float = 1.0, floor: float = 0.0,
+                hard: bool = False) -> torch.Tensor:
     """The gate ``m'`` of a mirage-mask probability ``mask`` (B, 1, H, W) in [0, 1] -> (B, 1, H, W).
 
     Values under ``floor`` go to 0 (a weak response on a real object would otherwise let the
-    student in there), then a grey dilation by a ``dilation x dilation`` square
+    student in there) and, with ``hard``, those at or above it to 1 (the student wholly where the
+    mask is sure enough, as on the true paint); then a grey dilation by a ``dilation x dilation`` square
     (``kornia.morphology.dilation``; 0 or 1 = none) widens the mask over the ROI's edge and a
     Gaussian blur of ``sigma`` px (``kornia.filters.gaussian_blur2d``, 0 = none) removes the seam
     a hard edge would leave between teacher and student. At 96x128 and a 3x3 square kornia's
@@ -30,7 +32,9 @@ def soften_mask(mask: torch.Tensor, dilation: int = 3, sigma: float = 1.0, floor
     if sigma < 0 or not 0.0 <= floor < 1.0:
         raise ValueError(f"mask blur sigma must be >= 0 and floor in [0, 1), got {sigma}, {floor}")
     soft = mask.clamp(0.0, 1.0)
-    if floor > 0:
+    if hard:
+        soft = (soft >= floor).to(soft.dtype)
+    elif floor > 0:
         soft = torch.where(soft >= floor, soft, torch.zeros_like(soft))
     if dilation > 1:
         kernel = torch.ones(dilation, dilation, device=mask.device, dtype=mask.dtype)

@@ -349,6 +349,7 @@ MASK_MODEL_VALUES = {
                "1 to 64 numbers in [0, 64]"),
     "results_dir": (_optional(lambda v: isinstance(v, str)), "a folder or null"),
     "views": (_one_of("alternate", "both"), "alternate or both"),
+    "object_weight": (lambda v: _number(v) and 0 < v <= 1000, "a number in (0, 1000]"),
 }
 
 

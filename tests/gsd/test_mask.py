@@ -58,6 +58,11 @@ def test_training_groups_are_a_painting_its_twin_and_its_flat_control_with_only_
             outside = batch["full_roi"][k, 0] < 0.5
             paint, flat = batch["full"][k], batch["full"][k + 2]
             assert (paint - flat).abs()[:, ~outside].mean() > 5 * (paint - flat).abs()[:, outside].mean()
+            # the twin's real objects stand where the painting's ROI is (the hard negatives object_weight
+            # weighs); the flat control has none
+            twin_objects = batch["full_objects"][k + 1, 0] > 0.5
+            assert (twin_objects & ~outside).sum() > 0.3 * (~outside).sum()
+            assert batch["full_objects"][k + 2].sum() == 0
             seen += 1
     assert seen >= 3
 
@@ -122,6 +127,47 @@ def test_soften_mask_floors_dilates_with_kornia_and_blurs():
     torch.testing.assert_close(soft.sum(), hard.sum(), rtol=0.02, atol=0)  # a blur moves mass, keeps it
     with pytest.raises(ValueError, match="dilation"):
         G.soften_mask(mask, dilation=2)
+
+
+def test_a_hard_gate_is_one_wherever_the_mask_passes_its_floor():
+    mask = torch.zeros(1, 1, 15, 15)
+    mask[0, 0, 7, 7] = 0.6
+    mask[0, 0, 2, 2] = 0.2
+    hard = G.soften_mask(mask, dilation=3, sigma=0.0, floor=0.5, hard=True)
+    expected = torch.zeros_like(mask)
+    expected[0, 0, 6:9, 6:9] = 1.0  # the student wholly, not 0.6 of it
+    torch.testing.assert_close(hard, expected)
+
+
+def test_a_mask_saved_before_hard_gates_loads_with_a_soft_gate(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    network = MaskUNet(widths=(4, 8), input_size=(24, 32))
+    network.set_gate(GateSettings(0.6, 5, 2.0, hard=True))
+    assert load_mask(save_mask(network, tmp_path / "new")).gate == GateSettings(0.6, 5, 2.0, True)
+    folder = save_mask(network, tmp_path / "old")
+    weights = load_file(str(folder / "model.safetensors"))
+    weights["gate_settings"] = torch.tensor([0.6, 5.0, 2.0], dtype=torch.float64)  # the three values of old files
+    save_file(weights, str(folder / "model.safetensors"))
+    config = json.loads((folder / "config.json").read_text())
+    del config["gate"]["hard"]
+    (folder / "config.json").write_text(json.dumps(config))
+    assert load_mask(folder).gate == GateSettings(0.6, 5, 2.0, False)
+
+
+def test_object_weight_shifts_the_negatives_weight_onto_real_objects():
+    label = torch.zeros(1, 1, 4, 8)
+    label[..., :, :2] = 1
+    objects = torch.zeros_like(label)
+    objects[..., :, 6:] = 1
+    logits = torch.zeros_like(label)
+    logits[..., :, 6:] = 3.0  # confident paint on the real object: the loss should care more
+    plain = balanced_bce(logits, label)
+    torch.testing.assert_close(balanced_bce(logits, label, objects, 1.0), plain)
+    assert balanced_bce(logits, label, objects, 4.0) > plain
+    logits_off = torch.zeros_like(label)
+    logits_off[..., :, 2:4] = 3.0  # the same error on a plain negative pixel now weighs less
+    assert balanced_bce(logits_off, label, objects, 4.0) < balanced_bce(logits_off, label)
 
 
 def test_gated_blend_is_teacher_outside_and_student_inside():

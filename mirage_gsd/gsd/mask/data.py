@@ -25,9 +25,9 @@ from torch.utils.data import DataLoader, Dataset
 from mirage_gsd.gsd.data.datamodule import MirageDataModule, _worker_options, held_out_scenes
 from mirage_gsd.gsd.data.datasets import InstanceDataset, TrainDataset, collate_views
 from mirage_gsd.gsd.data.negatives import NegativesDataset
-from mirage_gsd.gsd.data.paired import DEFAULT_TWIN_PATTERNS, PairedTrainDataset
+from mirage_gsd.gsd.data.paired import DEFAULT_TWIN_PATTERNS, OBJECT_KEYS, PairedTrainDataset
 from mirage_gsd.gsd.data.sampler import InterleavedBatchSampler, ResumableLoader
-from mirage_gsd.gsd.data.skips import load_or_replace
+from mirage_gsd.gsd.data.skips import drop_unreadable, load_or_replace
 from mirage_gsd.io import load_image
 from mirage_gsd.pixels import pixel_box
 from mirage_gsd.scenes.instances import scene_rng
@@ -84,12 +84,17 @@ class MaskTrainDataset(PairedTrainDataset):
 
 
 def collate_groups(groups: list[list[dict]]) -> dict:
-    """Flatten (painting, twin[, flat]) groups into one batch of the views contract."""
+    """Flatten (painting, twin[, flat]) groups into one batch of the views contract, with the real-object
+    masks of the paired dataset (``full_objects`` / ``crop_objects``; zeros for a flat control or a
+    negative, which carry none) where any member has them: the mask's loss can weigh real objects."""
     items = [item for group in groups for item in group]
-    for item in items:  # the paired dataset's object masks are GSD's; the mask needs only images and ROIs
-        item.pop("full_objects", None)
-        item.pop("crop_objects", None)
-    return collate_views(items)
+    batch = collate_views(items)
+    kept, _ = drop_unreadable(items)  # the rows collate_views stacked
+    if batch["id"] and any(OBJECT_KEYS[0] in item for item in kept):
+        for key in OBJECT_KEYS:
+            roi = key.replace("objects", "roi")
+            batch[key] = torch.stack([item[key] if key in item else torch.zeros_like(item[roi]).float() for item in kept])
+    return batch
 
 
 class MaskInstanceDataset(InstanceDataset):

@@ -40,17 +40,30 @@ def default_mask_optimizer(params: Iterable[torch.nn.Parameter]) -> torch.optim.
     return torch.optim.AdamW(params, lr=3e-3, weight_decay=1e-4)
 
 
-def balanced_bce(logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
-    """BCE with positive and negative pixels weighing half each (plain BCE when one kind is absent)."""
+def balanced_bce(logits: torch.Tensor, label: torch.Tensor, objects: torch.Tensor | None = None,
+                 object_weight: float = 1.0) -> torch.Tensor:
+    """BCE with positive and negative pixels weighing half each (plain BCE when one kind is absent).
+
+    ``objects`` (same shape, {0, 1}): real objects; a negative pixel on one weighs ``object_weight``
+    times a plain negative pixel, the negatives still half the loss in all (hard negatives: a twin's
+    real object is what the mask confuses with paint).
+    """
     label = G.mask_to_float(label, torch.float32)
     logits = logits.float()
     per_pixel = F.binary_cross_entropy_with_logits(logits, label, reduction="none")
+    is_positive = label > 0.5
+    emphasis = torch.ones_like(label)
+    if objects is not None and object_weight != 1.0:
+        emphasis = torch.where((G.mask_to_float(objects, torch.float32) > 0.5) & ~is_positive,
+                               torch.full_like(label, float(object_weight)), emphasis)
     positive = label.sum()
-    negative = label.numel() - positive
+    negative = (emphasis * (1.0 - label)).sum()
     both = (positive > 0) & (negative > 0)
     weight_pos = torch.where(both, label.numel() / (2 * positive.clamp_min(1)), torch.ones_like(positive))
-    weight_neg = torch.where(both, label.numel() / (2 * negative.clamp_min(1)), torch.ones_like(negative))
-    return (per_pixel * torch.where(label > 0.5, weight_pos, weight_neg)).mean()
+    # no paint in the batch: the negatives' weights average 1 (plain BCE when no pixel is emphasised)
+    weight_neg = torch.where(both, label.numel() / (2 * negative.clamp_min(1e-6)), label.numel() / negative.clamp_min(1e-6))
+    weight_neg = torch.where(negative > 0, weight_neg, torch.ones_like(negative))
+    return (per_pixel * torch.where(is_positive, weight_pos, weight_neg * emphasis)).mean()
 
 
 class MaskModule(LightningModule):
@@ -66,6 +79,9 @@ class MaskModule(LightningModule):
         results_dir: where ``mirage_mask_test.json`` goes (default: the logger's folder).
         views: ``"alternate"`` trains on the full view and the crop view of a batch in turn, ``"both"``
             on both every step (twice the cost of a step).
+        object_weight: how much more a negative pixel on a real object (a paired twin's object, a real
+            object standing in a painted scene; ``data.paired_twins``) weighs than another negative
+            pixel (1: all alike, the first masks' loss).
     """
 
     def __init__(
@@ -78,11 +94,15 @@ class MaskModule(LightningModule):
         sigmas: Sequence[float] = (1.0, 2.0),
         results_dir: str | None = None,
         views: str = "alternate",
+        object_weight: float = 1.0,
     ):
         super().__init__()
         if views not in ("alternate", "both"):
             raise ValueError(f"model.views must be 'alternate' (one view a step, in turn) or 'both', got {views!r}")
+        if not 0 < object_weight <= 1000:
+            raise ValueError(f"model.object_weight must lie in (0, 1000], got {object_weight}")
         self.views = views
+        self.object_weight = float(object_weight)
         self.save_hyperparameters(ignore=["optimizer"])
         self.network = MaskUNet(tuple(widths), tuple(input_size))
         self.optimizer_factory = optimizer
@@ -111,10 +131,16 @@ class MaskModule(LightningModule):
         # one view a step, full and crop in turn: half the cost of both, and twice the scenes for the same time
         view = ("full", "crop")[batch_idx % 2] if self.views == "alternate" else None
         views = (view,) if view else ("full", "crop")
-        losses = [balanced_bce(self.network(batch[v]), self._label(batch[f"{v}_roi"])) for v in views]
+        losses = [balanced_bce(self.network(batch[v]), self._label(batch[f"{v}_roi"]), self._objects(batch, v),
+                               self.object_weight) for v in views]
         loss = sum(losses) / len(losses)
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["full"].shape[0])
         return loss
+
+    def _objects(self, batch: dict, view: str) -> torch.Tensor | None:
+        """The view's real objects at the network's size, where the batch has them (paired twins)."""
+        objects = batch.get(f"{view}_objects")
+        return None if objects is None or self.object_weight == 1.0 else self._label(objects)
 
     def _label(self, roi: torch.Tensor) -> torch.Tensor:
         """The ROI at the network's resolution (nearest: labels are not blended)."""
@@ -225,6 +251,13 @@ class MaskModule(LightningModule):
             print(f"full precision: {path}")
 
     # --- checkpoints -------------------------------------------------------------------------
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        """A checkpoint written before gates could be hard keeps three gate values: its gate is soft."""
+        state = checkpoint.get("state_dict", {})
+        gate = state.get("network.gate_settings")
+        if isinstance(gate, torch.Tensor) and gate.shape == (3,):
+            state["network.gate_settings"] = torch.cat([gate.to(torch.float64), gate.new_zeros(1, dtype=torch.float64)])
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Plain hyper-parameters (the file opens with ``weights_only``) and the record :func:`load_mask` reads."""

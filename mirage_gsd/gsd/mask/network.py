@@ -28,11 +28,13 @@ MASK_WEIGHTS = "model.safetensors"
 
 @dataclass(frozen=True)
 class GateSettings:
-    """How ``m`` becomes the gate: ``m'`` = blur(dilate(m where m >= threshold))."""
+    """How ``m`` becomes the gate: ``m'`` = blur(dilate(m where m >= threshold)); with ``hard``,
+    blur(dilate(1 where m >= threshold))."""
 
     threshold: float = 0.5
     dilation: int = 3
     sigma: float = 1.0
+    hard: bool = False
 
 
 def _block(channels_in: int, channels_out: int) -> nn.Sequential:
@@ -67,15 +69,16 @@ class MaskUNet(nn.Module):
         # a mask that starts near "nothing is paint": most pixels are not
         nn.init.constant_(self.head.bias, -2.0)
         # gate settings, chosen on validation scenes (MaskModule); buffers, so they travel with the weights
-        self.register_buffer("gate_settings", torch.tensor([0.5, 3.0, 1.0], dtype=torch.float64))
+        self.register_buffer("gate_settings", torch.tensor([0.5, 3.0, 1.0, 0.0], dtype=torch.float64))
 
     @property
     def gate(self) -> GateSettings:
-        threshold, dilation, sigma = self.gate_settings.tolist()
-        return GateSettings(float(threshold), int(round(dilation)), float(sigma))
+        threshold, dilation, sigma, hard = self.gate_settings.tolist()
+        return GateSettings(float(threshold), int(round(dilation)), float(sigma), bool(hard))
 
     def set_gate(self, settings: GateSettings) -> None:
-        self.gate_settings.copy_(torch.tensor([settings.threshold, settings.dilation, settings.sigma], dtype=torch.float64))
+        values = [settings.threshold, settings.dilation, settings.sigma, float(settings.hard)]
+        self.gate_settings.copy_(torch.tensor(values, dtype=torch.float64))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         if images.ndim != 4 or images.shape[1] != 3:
@@ -104,7 +107,7 @@ class MaskUNet(nn.Module):
         """``(m, m')`` at ``size``: the probability and the gate made from it with :attr:`gate`."""
         mask = self.probability(images)
         gate = self.gate
-        soft = G.soften_mask(mask, gate.dilation, gate.sigma, floor=gate.threshold)
+        soft = G.soften_mask(mask, gate.dilation, gate.sigma, floor=gate.threshold, hard=gate.hard)
         size = tuple(images.shape[-2:]) if size is None else tuple(size)
         if tuple(mask.shape[-2:]) != size:
             mask = F.interpolate(mask, size, mode="bilinear", align_corners=False)
@@ -149,7 +152,7 @@ def check_mask_config(config, where: str = "mirage mask") -> None:
         raise ValueError(f"{where}: input_size must be two integers in [8, {MAX_MASK_SIDE}], got {size!r}")
     gate = config.get("gate", {})
     checks = {"threshold": lambda v: _real(v, 0.0, 1.0), "dilation": lambda v: _whole(v, 1, 255),
-              "sigma": lambda v: _real(v, 0.0, 64.0)}
+              "sigma": lambda v: _real(v, 0.0, 64.0), "hard": lambda v: isinstance(v, bool)}
     if not isinstance(gate, dict) or set(gate) - set(checks):
         raise ValueError(f"{where}: gate must be a mapping of {', '.join(checks)}, got {gate!r}")
     for key, value in gate.items():
@@ -168,6 +171,9 @@ def mask_from_config(config: dict, where: str = "mirage mask") -> MaskUNet:
 def _load_weights(network: MaskUNet, state: dict, where: str) -> MaskUNet:
     """The weights into ``network``, a missing, extra or wrong-shape tensor one ``ValueError`` naming ``where``."""
     expected = network.state_dict()
+    gate = state.get("gate_settings")
+    if isinstance(gate, torch.Tensor) and gate.shape == (3,):  # written before gates could be hard: a soft gate
+        state = {**state, "gate_settings": torch.cat([gate.to(torch.float64), gate.new_zeros(1, dtype=torch.float64)])}
     for key in sorted(set(expected) | set(state)):
         if key not in state:
             raise ValueError(f"{where}: the mask's weights lack {key!r}")

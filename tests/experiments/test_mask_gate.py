@@ -1,0 +1,130 @@
+"""Choosing a mask's gate for its student (mirage_gsd/experiments/mask_gate.py): on validation scenes
+only, an open hard gate is the student and a closed one the teacher, the choice obeys the DCS limit,
+and the written mask carries the chosen gate."""
+
+import json
+
+import pytest
+import torch
+
+from mirage_gsd.callbacks.world_report import held_out_scene_keys
+from mirage_gsd.experiments.mask_gate import (
+    GateLandscape,
+    choose_gate,
+    gate_grid,
+    run_mask_gate,
+    validation_scene_keys,
+)
+from mirage_gsd.gsd.lora import LoRASettings
+from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, load_mask, save_mask
+from mirage_gsd.gsd.module import GSDModule
+from mirage_gsd.world import generate_world
+
+from _paths import save_trained_checkpoint
+
+SIZE = (48, 64)
+
+
+@pytest.fixture(scope="module")
+def setting(tmp_path_factory):
+    from mirage_gsd.scenes.instances import make_instances, write_manifest
+
+    root = tmp_path_factory.mktemp("mask_gate")
+    world = root / "world"
+    generate_world(world, scenes=16, seed=3, size=(96, 128), progress=False)
+    write_manifest(make_instances(world / "scenes", val_share=0.3, manifest_dir=world, on_error=lambda _: None),
+                   world / "instances.jsonl")
+    torch.manual_seed(0)
+    module = GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=4, alpha=8))
+    with torch.no_grad():  # a student that differs from its teacher
+        for name, parameter in module.student.named_parameters():
+            if "lora_B" in name:
+                parameter.normal_(0, 0.5)
+    ckpt = save_trained_checkpoint(module, root / "a.ckpt")
+    return root, world, ckpt
+
+
+def _mask(folder, bias):
+    network = MaskUNet(widths=(4, 8), input_size=SIZE)
+    with torch.no_grad():
+        network.head.weight.zero_()
+        network.head.bias.fill_(bias)
+    return save_mask(network, folder)
+
+
+def test_the_gate_is_chosen_on_validation_scenes_never_on_test(setting, tmp_path):
+    _, world, _ = setting
+    val = validation_scene_keys(world)
+    assert val and not set(val) & set(held_out_scene_keys(world))
+    manifest = tmp_path / "w" / "instances.jsonl"
+    manifest.parent.mkdir()
+    manifest.write_text("\n".join(line for line in (world / "instances.jsonl").read_text().splitlines()
+                                  if json.loads(line)["split"] != "val"))
+    with pytest.raises(ValueError, match="no 'val' instances"):
+        validation_scene_keys(manifest.parent)
+
+
+def test_choice_is_the_best_two_sided_row_within_the_dcs_limit():
+    rows = [{"two_sided_pp": 40.0, "dcs": 50.0}, {"two_sided_pp": 30.0, "dcs": 20.0}, {"two_sided_pp": 10.0, "dcs": 9.0}]
+    assert choose_gate(rows, 25.0) is rows[1]
+    assert choose_gate(rows, None) is rows[0]
+    assert choose_gate(rows, 5.0) is rows[2]  # none within the limit: the most consistent
+
+
+def test_open_and_closed_gates_are_the_student_and_the_teacher(setting, tmp_path):
+    from mirage_gsd.callbacks.world_report import load_world_test_set
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
+    from mirage_gsd.inference.checkpoint import load_module
+
+    _, world, ckpt = setting
+    module = load_module(ckpt).eval()
+    data = load_world_test_set(world, validation_scene_keys(world), SIZE)
+    datamodule = MirageDataModule(manifest=str(world / "instances.jsonl"), full_size=SIZE, crop_size=SIZE,
+                                  batch_size=8, depth=None)
+    datamodule.setup("validate")
+    batches = list(datamodule.val_dataloader())
+    rows = {}
+    for name, bias in (("open", 30.0), ("closed", -30.0)):
+        mask = load_mask(_mask(tmp_path / name, bias))
+        landscape = GateLandscape(module.student, module.teacher, mask, module.student.output, data, batches)
+        rows[name] = landscape.score(GateSettings(0.5, 1, 1.0, hard=True))
+    student_dcs = landscape.dcs(lambda t, s, m: s)
+    teacher_dcs = landscape.dcs(lambda t, s, m: t)
+    assert student_dcs != pytest.approx(teacher_dcs, rel=1e-3)
+    assert rows["open"]["dcs"] == pytest.approx(student_dcs, rel=1e-6)
+    assert rows["closed"]["dcs"] == pytest.approx(teacher_dcs, rel=1e-9)
+    assert rows["closed"]["paint_drop_pct"] == pytest.approx(0.0, abs=1e-9)
+    assert rows["closed"]["twin_energy_change_pct"] == pytest.approx(0.0, abs=1e-9)
+    assert rows["open"]["twin_energy_change_pct"] != pytest.approx(0.0, abs=1e-3)  # the student changes twins too
+    assert rows["open"]["two_sided_pp"] == pytest.approx(
+        rows["open"]["paint_drop_pct"] - abs(rows["open"]["twin_energy_change_pct"]))
+
+
+def test_run_mask_gate_writes_the_mask_with_the_chosen_gate(setting, tmp_path):
+    _, world, ckpt = setting
+    torch.manual_seed(1)
+    network = MaskUNet(widths=(4, 8), input_size=SIZE)
+    source = save_mask(network, tmp_path / "m")
+    candidates = gate_grid(thresholds=(0.3, 0.6), dilations=(1, 3), sigmas=(1.0,))
+    report = run_mask_gate(ckpt, source, world, SIZE, tmp_path / "out", candidates=candidates)
+    assert len(report["rows"]) == len(candidates) == 8
+    chosen = GateSettings(**report["chosen"]["gate"])
+    assert load_mask(tmp_path / "out" / "mirage_mask").gate == chosen
+    allowed = [row for row in report["rows"] if row["dcs"] <= report["references"]["teacher_dcs"]]
+    if allowed:
+        assert report["chosen"]["two_sided_pp"] == max(row["two_sided_pp"] for row in allowed)
+    table = (tmp_path / "out" / "mask_gate.md").read_text()
+    assert "**chosen**" in table and "the mask's own" in table
+    saved = json.loads((tmp_path / "out" / "mask_gate.json").read_text())
+    assert saved["chosen"]["gate"] == report["chosen"]["gate"]
+
+
+def test_cli_refuses_a_bad_dcs_limit_in_one_line(setting, capsys):
+    from mirage_gsd.cli import main
+
+    _, world, ckpt = setting
+    with pytest.raises(SystemExit) as exit_:
+        main(["mask-gate", "--ckpt_path", str(ckpt), "--mask", "m", "--out", "o", "--max-dcs", "lots"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--max-dcs" in err[0]
