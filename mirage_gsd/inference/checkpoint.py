@@ -134,4 +134,13 @@ def checkpoint_network(entry, device: str = "cpu"):
         raise ProbeError(entry.path, text.removeprefix(f"{entry.path}: ")) from None
     # move the whole module: a LoRA teacher runs the student's weights without registering them
     module.to(device).eval()
+    if getattr(entry, "mask", None) is not None:  # the gated student: teacher outside the mask, student inside
+        from mirage_gsd.gsd.mask.gate import GatedStudent
+        from mirage_gsd.gsd.mask.network import load_mask
+
+        try:
+            network = load_mask(entry.mask, option="mask")
+        except ValueError as err:
+            raise ProbeError(entry.path, f"model {entry.name!r}: {err}") from None
+        return GatedStudent(module.student, module.teacher, network.to(device)).eval()
     return module.student if entry.who == "student" else module.teacher

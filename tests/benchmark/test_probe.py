@@ -204,6 +204,8 @@ def test_models_yaml_errors_name_the_file_and_entry(tmp_path):
         ([{"name": "a", "kind": "plugin", "backbone": "x", "pth": 1}], "does not accept option 'pth'"),
         ([{"name": "a", "kind": "plugin", "backbone": "x", "paper_dsc": 1}], "did you mean 'paper_dcs'"),
         ([{"name": "a", "kind": "checkpoint", "path": ".", "who": "me"}], "who.*student.*teacher"),
+        ([{"name": "a", "kind": "checkpoint", "path": ".", "who": "teacher", "mask": "."}], "a mask gates the student"),
+        ([{"name": "a", "kind": "checkpoint", "path": ".", "mask": "nowhere"}], "mask .*nowhere does not exist"),
         ([{"name": "a", "kind": "plugin", "backbone": "x", "args": 3}], "args"),
         ({"not": "a list"}, "non-empty list"),
     ]
@@ -227,7 +229,16 @@ def test_export_and_checkpoint_entries_rebuild_the_same_networks(tmp_path):
         {"name": "merged", "kind": "export", "path": "export", "args": {"input_size": 56}},
         {"name": "student", "kind": "checkpoint", "path": "gsd.ckpt", "who": "student"},
         {"name": "teacher", "kind": "checkpoint", "path": "gsd.ckpt", "who": "teacher"},
+        {"name": "gated", "kind": "checkpoint", "path": "gsd.ckpt", "mask": "mirage_mask"},
     ]))
+    from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, save_mask
+
+    mask = MaskUNet(widths=(4, 8), input_size=SIZE)
+    with torch.no_grad():  # paint on the left half only: the gated answer is the student there, the teacher on the right
+        mask.head.weight.zero_()
+        mask.head.bias.fill_(-30.0)
+    mask.set_gate(GateSettings(0.5, 1, 0.0, hard=True))
+    save_mask(mask, tmp_path / "mirage_mask")
     torch.manual_seed(probe.MODEL_SEED)  # the tiny base is random: the probe rebuilds it from this seed
     module = GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=2, alpha=4)).eval()
     with torch.no_grad():
@@ -238,7 +249,8 @@ def test_export_and_checkpoint_entries_rebuild_the_same_networks(tmp_path):
     state = {k: v for k, v in module.state_dict().items() if k in trained}
     torch.save({"hyper_parameters": {**dict(module.hparams), "_instantiator": "x"}, "state_dict": state}, tmp_path / "gsd.ckpt")
 
-    merged, student_entry, teacher_entry = probe.read_models(tmp_path / "models.yaml")
+    merged, student_entry, teacher_entry, gated_entry = probe.read_models(tmp_path / "models.yaml")
+    assert gated_entry.mask == (tmp_path / "mirage_mask").resolve() and gated_entry.describe()["mask"]
     with torch.no_grad():
         torch.testing.assert_close(probe.load_model(merged)(images), model(images))
         student = probe.load_model(student_entry, load_checkpoint=checkpoint_network)
@@ -246,6 +258,10 @@ def test_export_and_checkpoint_entries_rebuild_the_same_networks(tmp_path):
         teacher = probe.load_model(teacher_entry, load_checkpoint=checkpoint_network)
         torch.testing.assert_close(teacher(images), module.teacher(images))
         assert not torch.allclose(student(images), teacher(images))
+        gated = probe.load_model(gated_entry, load_checkpoint=checkpoint_network)
+        torch.testing.assert_close(gated(images), module.teacher(images))  # a closed mask: the teacher everywhere
+        gated.mask.head.bias.fill_(30.0)
+        torch.testing.assert_close(gated(images), module.student(images))  # an open one: the student
     broken = dict(state)
     broken.pop(next(k for k in sorted(broken) if is_lora_parameter(k)))
     torch.save({"hyper_parameters": dict(module.hparams), "state_dict": broken}, tmp_path / "gsd.ckpt")

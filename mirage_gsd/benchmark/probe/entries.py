@@ -63,7 +63,8 @@ def _entry_schemas() -> dict[str, type]:
         "plugin": [name, ("backbone", str), args],
         "export": [name, ("path", str | None, field(default=None)),
                    ("backbone", str, field(default=DEFAULT_EXPORT_BACKBONE)), args],
-        "checkpoint": [name, ("path", str), ("who", Literal["student", "teacher"], field(default="student")), args],
+        "checkpoint": [name, ("path", str), ("who", Literal["student", "teacher"], field(default="student")),
+                       ("mask", str | None, field(default=None)), args],
         "predictions": [name, ("path", str), ("how_to_make", str | None, field(default=None))],
         "ground_truth": [name, args],  # a Mirage World's true disparity; args {plane: true} flattens each ROI
     }
@@ -106,6 +107,8 @@ class ModelEntry:
     paper: dict = field(default_factory=dict)
     #: ``kind: predictions``: what makes the folder, said when it is absent (the entry is then not run)
     how_to_make: str | None = None
+    #: ``kind: checkpoint``: a mirage mask (checkpoint or ``mirage_mask/`` folder) gating the student
+    mask: Path | None = None
 
     def describe(self) -> dict:
         """JSON-able description (kept in the cache to catch a changed entry under the same name;
@@ -119,6 +122,8 @@ class ModelEntry:
             out["path"] = str(self.path)
         if self.kind == "checkpoint":
             out["who"] = self.who
+        if self.mask is not None:
+            out["mask"] = str(self.mask)
         return out
 
 
@@ -223,8 +228,23 @@ def _read_entry(path: Path, folder: Path, index: int, raw: Any, schemas: dict[st
     if model_path is not None:
         model_path = Path(model_path) if Path(model_path).is_absolute() else (folder / model_path).resolve()
     args = _check_paths(path, where, kind, args, model_path)
+    mask = _mask_path(path, where, folder, checked)
     return ModelEntry(checked["name"], kind, checked.get("backbone"), args, model_path, checked.get("who", "student"),
-                      paper, how_to_make=checked.get("how_to_make"))
+                      paper, how_to_make=checked.get("how_to_make"), mask=mask)
+
+
+def _mask_path(path: Path, where: str, folder: Path, checked: dict) -> Path | None:
+    """A checkpoint entry's ``mask``, resolved against ``folder``; it gates the student, so ``who: teacher``
+    with a mask is refused, and so is a mask that is not there."""
+    mask = checked.get("mask")
+    if mask is None:
+        return None
+    if checked.get("who", "student") != "student":
+        raise ProbeError(path, f"{where}: a mask gates the student (who: student); the teacher is the base model as it is")
+    mask = Path(mask) if Path(mask).is_absolute() else (folder / mask).resolve()
+    if not mask.exists():
+        raise ProbeError(path, f"{where}: mask {mask} does not exist")
+    return mask
 
 
 def _check_paths(path: Path, where: str, kind: str, args: dict, model_path: Path | None) -> dict:
