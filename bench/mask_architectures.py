@@ -21,7 +21,7 @@ with the U-Net's recipe and scores them the U-Net's way, so the two can be compa
 The U-Net row is ``docs/world_study/mask.md``'s w16 measurement (the same recipe through ``fit``);
 its inference time is measured here beside the heads (random weights: the cost does not depend on them).
 The heads are a measurement, not an option of the mask task, gated inference or export.
-Run: .venv/bin/python bench/mask_architectures.py --world data/world [--heads 1x1 3x3] [--steps N] [--threads 1]
+Run: .venv/bin/python bench/mask_architectures.py --world data/world [--heads 1x1 3x3] [--lr LR] [--steps N] [--threads 1]
 """
 
 from __future__ import annotations
@@ -193,13 +193,15 @@ def make_datamodule(config: dict, world: Path):
     return MaskDataModule(**data)
 
 
-def make_optimizer(config: dict):
+def make_optimizer(config: dict, lr: float | None = None):
+    """The config's optimizer (``model.optimizer``), its learning rate replaced by ``lr`` when given."""
     import functools
     import importlib
 
     spec = config["model"]["optimizer"]
     module_name, _, class_name = spec["class_path"].rpartition(".")
-    return functools.partial(getattr(importlib.import_module(module_name), class_name), **spec.get("init_args", {}))
+    options = {**spec.get("init_args", {}), **({} if lr is None else {"lr": lr})}
+    return functools.partial(getattr(importlib.import_module(module_name), class_name), **options)
 
 
 def cpu_seconds() -> float:
@@ -207,7 +209,8 @@ def cpu_seconds() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def train_head(head: str, config: dict, world: Path, out: Path, steps: int | None, eval_batches: int | None) -> dict:
+def train_head(head: str, config: dict, world: Path, out: Path, steps: int | None, eval_batches: int | None,
+               lr: float | None = None) -> dict:
     """Fit one head with the config's recipe, then test it; its figures, parameter count and times."""
     from lightning.pytorch import Trainer, seed_everything
 
@@ -215,7 +218,7 @@ def train_head(head: str, config: dict, world: Path, out: Path, steps: int | Non
     datamodule = make_datamodule(config, world)
     model = config["model"]
     module = head_module_class()(head=head, input_size=model["input_size"], views=model.get("views", "alternate"),
-                                 optimizer=make_optimizer(config), results_dir=str(out / head))
+                                 optimizer=make_optimizer(config, lr), results_dir=str(out / head))
     trainer_options = {k: v for k, v in config["trainer"].items() if k != "default_root_dir"}
     if steps is not None:  # a short run: one "epoch" of `steps` batches, then the validation that chooses the gate
         trainer_options.update(max_epochs=1, limit_train_batches=steps, check_val_every_n_epoch=1)
@@ -291,6 +294,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None,
                         help="a short run: this many training steps, then one validation (default: the config's epochs)")
     parser.add_argument("--eval-batches", type=int, default=None, help="at most this many batches per evaluation loader")
+    parser.add_argument("--lr", type=float, default=None,
+                        help="the heads' learning rate (default: the config's, the U-Net's: Adam moves each weight "
+                             "about lr a step, which bounds how far a head of a few weights gets)")
     parser.add_argument("--runs", type=int, default=30, help="timed inference runs per network (median)")
     parser.add_argument("--out", type=Path, default=Path("runs/mask_architectures"), help="where the JSON goes")
     add_threads_argument(parser)
@@ -306,8 +312,9 @@ def main() -> None:
     from mirage_gsd.gsd.mask.network import MaskUNet
 
     config = read_config()
-    print(f"mask architectures on {args.world}, {threads} thread(s)", flush=True)
-    results = [train_head(head, config, args.world, args.out, args.steps, args.eval_batches) for head in args.heads]
+    lr = config["model"]["optimizer"]["init_args"]["lr"] if args.lr is None else args.lr
+    print(f"mask architectures on {args.world}, {threads} thread(s), heads at lr {lr:g}", flush=True)
+    results = [train_head(head, config, args.world, args.out, args.steps, args.eval_batches, args.lr) for head in args.heads]
 
     unet = MaskUNet(tuple(config["model"]["widths"]), tuple(config["model"]["input_size"])).eval()
     first = results[0]["network"].eval()
@@ -326,11 +333,11 @@ def main() -> None:
                      "ms": f"{timing[result['head'] + '+teacher']:.2f} / {timing[result['head'] + ' alone']:.3f}"})
     print()
     print(f"mirage mask: U-Net on RGB vs a head on the world teacher's features, {threads} thread(s); "
-          f"heads trained {results[0]['steps']} steps ({results[0]['epochs']} epochs)")
+          f"heads trained {results[0]['steps']} steps ({results[0]['epochs']} epochs) at lr {lr:g}")
     print(format_table(rows))
     print(f"inference ms per 96x128 image, median of {args.runs}: " + ", ".join(f"{k} {v:.3f}" for k, v in timing.items()))
     args.out.mkdir(parents=True, exist_ok=True)
-    record = {"threads": threads, "world": str(args.world), "timing_ms": timing,
+    record = {"threads": threads, "world": str(args.world), "lr": lr, "timing_ms": timing,
               "heads": [{k: v for k, v in r.items() if k != "network"} for r in results], "unet_docs": UNET_W16}
     (args.out / "mask_architectures.json").write_text(json.dumps(record, indent=1, default=str))
     print(f"full precision: {args.out / 'mask_architectures.json'}")
