@@ -524,9 +524,24 @@ def _max_dcs(text: str) -> float | str | None:
 def _run_mask_gate(args) -> int:
     set_threads(args.threads)
     limit = _max_dcs(str(args.max_dcs))
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+
+    from mirage_gsd.console import progress_bars
     from mirage_gsd.experiments.mask_gate import landscape_table, run_mask_gate
 
-    report = run_mask_gate(args.ckpt_path, args.mask, args.world, tuple(args.size), args.out, max_dcs=limit)
+    bars = progress_bars(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                         prefix="mask-gate:", console=_console(), transient=False)
+    with bars:
+        task = None
+
+        def progress(done: int, total: int) -> None:
+            nonlocal task
+            if task is None:
+                task = bars.add_task("gates scored on the validation scenes", total=total)
+            bars.advance(task)
+
+        report = run_mask_gate(args.ckpt_path, args.mask, args.world, tuple(args.size), args.out, max_dcs=limit,
+                               progress=progress)
     _console().print("\n".join(landscape_table(report, top=5)))
     _console().print(f"mask gate: chosen on {report['scenes']} validation scenes -> {args.out / 'mirage_mask'}")
     return 0

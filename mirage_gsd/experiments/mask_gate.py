@@ -83,7 +83,7 @@ class GateLandscape:
                                    tuple(batch["crop"].shape[-2:]), per_view))
         if not self.instances:
             raise ValueError("no validation instance to score DCS on")
-        self.teacher_energy = {view: self._energy(views[0], view) for view, views in self.world.items()}
+        self.teacher_energy = {view: self._energy(views[0]) for view, views in self.world.items()}
 
     @staticmethod
     @torch.no_grad()
@@ -91,7 +91,7 @@ class GateLandscape:
         t, s = _disparity(teacher, images, output), _disparity(student, images, output)
         return t, s, mask.probability(images, tuple(t.shape[-2:])).double()
 
-    def _energy(self, disparity: torch.Tensor, view: str) -> float:
+    def _energy(self, disparity: torch.Tensor) -> float:
         return float(np.nanmean(roi_energy(disparity.float(), self.roi).double().numpy()))
 
     def dcs(self, answer) -> float:
@@ -110,7 +110,7 @@ class GateLandscape:
         def answer(t, s, m):
             return G.gated_blend(t, s, G.soften_mask(m, gate.dilation, gate.sigma, floor=gate.threshold, hard=gate.hard))
 
-        energy = {view: self._energy(answer(*views), view) for view, views in self.world.items()}
+        energy = {view: self._energy(answer(*views)) for view, views in self.world.items()}
         paint = 100.0 * (1.0 - energy["paint"] / self.teacher_energy["paint"])
         twin = 100.0 * (energy["twin"] / self.teacher_energy["twin"] - 1.0)
         return {"gate": gate.__dict__, "paint_drop_pct": paint, "twin_energy_change_pct": twin,

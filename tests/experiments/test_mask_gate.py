@@ -128,3 +128,20 @@ def test_cli_refuses_a_bad_dcs_limit_in_one_line(setting, capsys):
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--max-dcs" in err[0]
+
+
+def test_cli_scores_the_whole_grid_and_writes_the_mask(setting, tmp_path, capsys):
+    from mirage_gsd.cli import main
+
+    _, world, ckpt = setting
+    torch.manual_seed(2)
+    source = save_mask(MaskUNet(widths=(4, 8), input_size=SIZE), tmp_path / "m")
+    with pytest.raises(SystemExit) as exit_:
+        main(["mask-gate", "--ckpt_path", str(ckpt), "--mask", str(source), "--world", str(world), "--size", "48", "64",
+              "--out", str(tmp_path / "out"), "--max-dcs", "none", "--threads", "1"])
+    assert exit_.value.code == 0
+    report = json.loads((tmp_path / "out" / "mask_gate.json").read_text())
+    assert len(report["rows"]) == len(gate_grid()) and report["max_dcs"] is None
+    assert report["chosen"]["two_sided_pp"] == max(row["two_sided_pp"] for row in report["rows"])  # no DCS limit
+    assert load_mask(tmp_path / "out" / "mirage_mask").gate == GateSettings(**report["chosen"]["gate"])
+    assert "chosen on" in capsys.readouterr().err  # the console is stderr; stdout stays for data
