@@ -31,12 +31,10 @@ out; each is named once and counted in a summary at the end of every epoch (:att
 
 from __future__ import annotations
 
-import multiprocessing as mp
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-import cv2
 import numpy as np
 from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch import LightningDataModule
@@ -46,7 +44,7 @@ from torch.utils.data import DataLoader
 from mirage_gsd.gsd.data.datasets import InstanceDataset, SceneCropsDataset, TrainDataset, collate_views
 from mirage_gsd.gsd.data.negatives import NegativesDataset
 from mirage_gsd.gsd.data.paired import DEFAULT_TWIN_PATTERNS, PairedTrainDataset, collate_pairs
-from mirage_gsd.gsd.data.sampler import InterleavedBatchSampler, ResumableLoader, ShardSampler
+from mirage_gsd.gsd.data.sampler import InterleavedBatchSampler, ResumableLoader, ShardSampler, worker_options
 from mirage_gsd.gsd.data.skips import SkipLog
 from mirage_gsd.scenes.annotations import AnnotationError, Scene, load_scene
 from mirage_gsd.scenes.instances import crop_box_problem, make_instances, read_manifest
@@ -61,21 +59,6 @@ __all__ = ["MirageDataModule", "held_out_scenes"]
 
 
 # --------------------------------------------------------------------------------------------- datamodule
-
-
-def _worker_options(num_workers: int) -> dict:
-    """DataLoader worker settings. Workers start from a fork server, not a fork of this process:
-    a fork taken after OpenCV's or OpenMP's thread pools ran can deadlock in the worker (seen in
-    the test suite); the fork server has no threads of its own."""
-    if num_workers <= 0:
-        return {"num_workers": 0}
-    context = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-    return {"num_workers": num_workers, "worker_init_fn": _init_worker, "multiprocessing_context": context}
-
-
-def _init_worker(worker_id: int) -> None:
-    # torch already limits each worker to one thread; OpenCV would otherwise take every core per worker
-    cv2.setNumThreads(1)
 
 
 def held_out_scenes(keys: Sequence[str], share: float = VAL_FALLBACK_SHARE, seed: int = SPLIT_SEED) -> set[str]:
@@ -297,7 +280,7 @@ class MirageDataModule(LightningDataModule):
         # Lightning creates the first epoch's iterator before its first set_epoch: start at the trainer's epoch
         batch_sampler.set_epoch(self.trainer.current_epoch if self.trainer is not None else 0)
         return ResumableLoader(dataset, batch_sampler=batch_sampler, collate_fn=collate, position=self._trained_batches,
-                               persistent_workers=self.num_workers > 0, **_worker_options(self.num_workers))
+                               persistent_workers=self.num_workers > 0, **worker_options(self.num_workers))
 
     def _trained_batches(self) -> int:
         """Batches of the current epoch whose training step finished, counted as Lightning resumes them.
@@ -320,7 +303,7 @@ class MirageDataModule(LightningDataModule):
             sampler = ShardSampler(len(dataset), num_replicas=num_replicas, rank=rank)
         return DataLoader(dataset, batch_size=self.batch_size, shuffle=False, sampler=sampler,
                           collate_fn=collate_views,
-                          **_worker_options(self.num_workers))
+                          **worker_options(self.num_workers))
 
     def val_dataloader(self) -> DataLoader:
         self._require_setup()
@@ -339,4 +322,4 @@ class MirageDataModule(LightningDataModule):
             raise ValueError("MirageDataModule: set the photos to predict with --data.predict_root PHOTO|FOLDER|GLOB")
         num_replicas, rank = self._replicas_and_rank()
         return photo_loader(self.predict_root, self.batch_size, self.predict_annotations,
-                            num_replicas=num_replicas or 1, rank=rank or 0, **_worker_options(self.num_workers))
+                            num_replicas=num_replicas or 1, rank=rank or 0, **worker_options(self.num_workers))

@@ -27,6 +27,7 @@ itself and ``set_epoch`` arrives here at every epoch start (it also reaches ``on
 from __future__ import annotations
 
 import math
+import multiprocessing as mp
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -221,3 +222,25 @@ class SharedEpoch:
 
     def get(self) -> int:
         return int(self._value)
+
+
+def worker_options(num_workers: int) -> dict:
+    """DataLoader worker settings. Workers start from a fork server, not a fork of this process:
+    a fork taken after OpenCV's or OpenMP's thread pools ran can deadlock in the worker (seen in
+    the test suite); the fork server has no threads of its own.
+
+    The worker start function lives here, beside the datasets' shared epoch, and not with the
+    DataModule: a worker imports the module of everything it is handed, and the DataModule's
+    imports Lightning (seconds of CPU per worker start on a small machine, for nothing a worker runs).
+    """
+    if num_workers <= 0:
+        return {"num_workers": 0}
+    context = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    return {"num_workers": num_workers, "worker_init_fn": _init_worker, "multiprocessing_context": context}
+
+
+def _init_worker(worker_id: int) -> None:
+    import cv2
+
+    # torch already limits each worker to one thread; OpenCV would otherwise take every core per worker
+    cv2.setNumThreads(1)

@@ -22,11 +22,11 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from mirage_gsd.gsd.data.datamodule import MirageDataModule, _worker_options, held_out_scenes
+from mirage_gsd.gsd.data.datamodule import MirageDataModule, held_out_scenes
 from mirage_gsd.gsd.data.datasets import InstanceDataset, TrainDataset, collate_views
 from mirage_gsd.gsd.data.negatives import NegativesDataset
 from mirage_gsd.gsd.data.paired import DEFAULT_TWIN_PATTERNS, PairedTrainDataset
-from mirage_gsd.gsd.data.sampler import InterleavedBatchSampler, ResumableLoader
+from mirage_gsd.gsd.data.sampler import InterleavedBatchSampler, ResumableLoader, worker_options
 from mirage_gsd.gsd.data.skips import load_or_replace
 from mirage_gsd.io import load_image
 from mirage_gsd.pixels import pixel_box
@@ -228,18 +228,18 @@ class MaskDataModule(MirageDataModule):
         batch_sampler.set_epoch(self.trainer.current_epoch if self.trainer is not None else 0)
         return ResumableLoader(dataset, batch_sampler=batch_sampler, collate_fn=collate_groups,
                                position=self._trained_batches, persistent_workers=self.num_workers > 0,
-                               **_worker_options(self.num_workers))
+                               **worker_options(self.num_workers))
 
     def _eval_loaders(self, instances: Dataset, stage: str) -> list[DataLoader]:
         loaders = [DataLoader(instances, batch_size=self.batch_size, shuffle=False, collate_fn=collate_instances,
-                              **_worker_options(self.num_workers))]
+                              **worker_options(self.num_workers))]
         negatives = self.eval_negatives.get(stage)
         if negatives is not None:
             loaders.append(DataLoader(negatives, batch_size=self.batch_size, shuffle=False,
-                                      collate_fn=collate_negatives, **_worker_options(self.num_workers)))
+                                      collate_fn=collate_negatives, **worker_options(self.num_workers)))
         if self.people is not None and stage == "test":
             loaders.append(DataLoader(PeopleDataset(self.people, self.eval_views), batch_size=self.batch_size,
-                                      shuffle=False, collate_fn=collate_people, **_worker_options(self.num_workers)))
+                                      shuffle=False, collate_fn=collate_people, **worker_options(self.num_workers)))
         return loaders
 
     def val_dataloader(self) -> list[DataLoader]:
