@@ -27,11 +27,12 @@ FIXTURE = FIXTURE_ROOT
 SUPERSAMPLE = 4
 
 
-def write_scene(folder: Path, key: str, size, polygons, extra_shapes=()):
-    """A LabelMe scene: a blank PNG of ``size`` (w, h) and ``illu`` polygons."""
+def write_scene(folder: Path, key: str, size, polygons, extra_shapes=(), image: bool = True):
+    """A LabelMe scene: a blank PNG of ``size`` (w, h) (unless ``image`` is false) and ``illu`` polygons."""
     folder.mkdir(parents=True, exist_ok=True)
     width, height = size
-    cv2.imwrite(str(folder / f"{key}.png"), np.zeros((height, width, 3), np.uint8))
+    if image:
+        cv2.imwrite(str(folder / f"{key}.png"), np.zeros((height, width, 3), np.uint8))
     shapes = [{"label": "illu", "points": [list(map(float, p)) for p in poly], "shape_type": "polygon"} for poly in polygons]
     shapes += list(extra_shapes)
     doc = {"version": "5.0.1", "imagePath": f"{key}.png", "imageWidth": width, "imageHeight": height, "shapes": shapes}
@@ -196,9 +197,10 @@ def test_a_bomb_among_good_scenes_is_named_and_the_rest_written(tmp_path, capsys
 
     root = tmp_path / "scenes"
     messy_folder(root)
-    write_scene(root, "bomb", (30000, 30000), [[(100, 100), (20000, 100), (20000, 20000)]])
+    # the annotations alone: the PNGs are the headers written next (a blank 30000x30000 PNG first cost seconds)
+    write_scene(root, "bomb", (30000, 30000), [[(100, 100), (20000, 100), (20000, 20000)]], image=False)
     (root / "bomb.png").write_bytes(bomb_png(30000, 30000))  # its header claims 900 MP in ~100 bytes
-    write_scene(root, "big", (13000, 13000), [[(100, 100), (9000, 100), (9000, 9000)]])
+    write_scene(root, "big", (13000, 13000), [[(100, 100), (9000, 100), (9000, 9000)]], image=False)
     (root / "big.png").write_bytes(bomb_png(13000, 13000))  # under PIL's own limit, over the budget
     out = tmp_path / "bench" / "instances.jsonl"
     assert write_instances(root, out, seed=1337, crops=2, min_coverage=0.4, test_share=0.34, val_share=0.0) == 0
