@@ -19,8 +19,11 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m mirage_gsd demo --config configs/quickstart.yaml
 
+# two workers (pytest-xdist), each taking whole test modules so a module fixture is built once; the
+# modules holding slow tests go first (tests/conftest.py), so both workers finish together
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=20 tests
 
 bench: $(STAMP)
 	$(PY) bench/score.py

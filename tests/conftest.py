@@ -14,6 +14,15 @@ import pytest
 
 from _paths import FIXTURE_ROOT
 
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # `make test` runs two workers on a two-core machine: one torch thread each, and one for every
+    # process a test starts (OpenMP's spinning workers would otherwise fight over the cores)
+    os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = "1"
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    import torch
+
+    torch.set_num_threads(1)
+
 IMAGE_MODES = ("rgb", "gray", "rgba", "16bit")
 
 
@@ -24,6 +33,14 @@ def _make_writable(root: Path) -> None:
         for name in files:
             path = os.path.join(folder, name)
             os.chmod(path, os.stat(path).st_mode | stat.S_IWUSR | stat.S_IRUSR)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Modules holding a ``slow`` test run first, in their order; the rest keep theirs. ``make test``'s
+    two workers take whole modules (a module fixture is built once), and a long module handed out
+    last would leave one worker idle while the other finishes it."""
+    slow = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow)
 
 
 @pytest.fixture

@@ -115,6 +115,7 @@ def test_verbose_keeps_everything(monkeypatch):
     assert len(caught) == 1
 
 
+@pytest.mark.slow
 def test_a_cli_run_prints_no_third_party_noise_and_an_80_column_table(tmp_path):
     images, manifest = split_benchmark(tmp_path)
     config = {
@@ -220,6 +221,7 @@ def test_progress_lines_come_at_the_interval_in_a_log_and_never_on_a_terminal(mo
         console.progress_seconds()
 
 
+@pytest.mark.slow
 def test_a_run_writing_to_a_log_shows_progress_before_it_ends(tmp_path):
     """``python -m mirage_gsd world`` and ``fit`` with stdout a pipe: the progress lines come while
     the work runs (before the closing summary), not only as a bar at the end."""

@@ -211,6 +211,7 @@ def test_bad_options_are_refused():
         ValidationImages(every_n_validations=0)
 
 
+@pytest.mark.slow
 def test_under_ddp_rank_zero_writes_the_first_instances_of_the_whole_validation_set(config, tmp_path):
     from _tiny_runs import run_module
 

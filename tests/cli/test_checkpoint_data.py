@@ -91,6 +91,7 @@ def _python_m(folder: Path, args: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=300, env=env, cwd=str(folder))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["export", "test", "probe", "load_model"])
 def test_a_module_planted_beside_the_checkpoint_never_runs(bundle, command):
     root, config, good, marker = bundle
@@ -293,6 +294,7 @@ def test_a_structure_bomb_is_one_line_in_bounded_memory(bundle, bombs, capsys, c
     assert peak < 200 * 2**20, f"{command} on {bomb}: {peak / 2**20:.0f} MiB of Python allocations"
 
 
+@pytest.mark.slow
 def test_the_command_that_grew_past_3_gb_stays_small(bundle, bombs):
     """``test`` on the 2^28 list in a fresh process: its whole peak (imports included) stays near a
     bare start's, measured with ``resource.getrusage``."""

@@ -19,6 +19,7 @@ def config(tmp_path_factory):
     return make_run_folder(tmp_path_factory.mktemp("ddp"))
 
 
+@pytest.mark.slow
 def test_two_rank_fit_then_test_equals_one_rank(config):
     root = config.parent
     fit = run_module(["fit", "--config", str(config), *DDP, f"--trainer.default_root_dir={root / 'ddp'}"])

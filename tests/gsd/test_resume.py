@@ -58,6 +58,7 @@ def test_resume_from_an_epoch_end_checkpoint_is_exact(runs):
                         trained_tensors(root / "resumed_epoch_end" / "checkpoints" / "final.ckpt"))
 
 
+@pytest.mark.slow
 def test_num_workers_do_not_change_the_weights(runs):
     root, config, fit = runs
     # one epoch without validation (each worker start imports torch: seconds on 2 cores), against

@@ -137,6 +137,7 @@ def test_export_folder_holds_no_adapter_and_no_gate(exports, backbone):
     assert stored["gate_exported"] is False and stored["reload"]["backbone_args"]["pretrained"] == str(folder)
 
 
+@pytest.mark.slow
 def test_exports_load_without_importing_mirage_gsd(exports, tmp_path):
     folders = {name: str(folder) for name, (_, folder, _) in exports.items()}
     code = textwrap.dedent(f"""
@@ -326,6 +327,7 @@ STANDARD_LOADERS = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_standard_loaders_reproduce_the_student_without_mirage_gsd(clone):
     root, made = clone
     _expected_outputs(root, made)

@@ -2,6 +2,7 @@
 
 import os
 
+import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -38,6 +39,7 @@ def _worker(rank: int, world: int, init_file: str, out_file: str) -> None:
     dist.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_metrics_synced_over_two_gloo_ranks_equal_one_process(tmp_path):
     full, crop, roi = make_instances()
     scores, background = DCSCCS(), BackgroundPreservation()
