@@ -285,32 +285,18 @@ def test_a_study_of_cached_variants_only_writes_the_table_in_the_studys_order(tm
         study.run_world_study(args)
 
 
-def _fake_job(variant, spec, args, paths):
-    """A --jobs worker stand-in: records where it ran and with how many threads, then caches a result."""
-    import os
-
-    import torch
-
-    if variant["name"] == "broken":
-        raise RuntimeError("this variant fails")
-    folder = args.out / "variants" / variant["name"]
-    folder.mkdir(parents=True, exist_ok=True)
-    fingerprint = study.variant_fingerprint(variant, spec, spec["max_steps"], study._inputs(args))
-    result = {**_result(variant["name"], 30.0, 10.0), "fingerprint": fingerprint,
-              "pid": os.getpid(), "threads": torch.get_num_threads()}
-    (folder / "result.json").write_text(json.dumps(result))
-    return variant["name"]
-
-
+@pytest.mark.slow
 def test_jobs_run_variants_in_their_own_processes_and_a_failure_spares_the_others(tmp_path):
     import os
+
+    from _study_jobs import fake_job
 
     base = tmp_path / "base.yaml"
     base.write_text("trainer: {max_epochs: 1}\n")
     spec = {"base": str(base), "max_steps": 5}
     args = study.StudyOptions(out=tmp_path, world=tmp_path, max_steps=None, teacher=None)
     todo = [{"name": "first"}, {"name": "broken"}, {"name": "second"}]
-    failed = study.run_variants_in_parallel(todo, spec, args, [], 2, 0.0, job=_fake_job)
+    failed = study.run_variants_in_parallel(todo, spec, args, [], 2, 0.0, job=fake_job)
     assert failed == ["broken"]
     results = [json.loads((tmp_path / "variants" / n / "result.json").read_text()) for n in ("first", "second")]
     assert all(r["pid"] != os.getpid() for r in results)  # fitted in worker processes
