@@ -14,14 +14,19 @@ import pytest
 
 from _paths import FIXTURE_ROOT
 
-if os.environ.get("PYTEST_XDIST_WORKER"):
-    # `make test` runs two workers on a two-core machine: one torch thread each, and one for every
-    # process a test starts (OpenMP's spinning workers would otherwise fight over the cores)
+
+def pytest_configure(config):
+    """One torch thread in the test process and in every process a test starts, set before any test
+    module imports torch (OpenMP reads its wait policy then): `make test` runs two workers on a
+    two-core machine, and a serial run at torch's default (a thread per core) spins its OpenMP
+    workers whenever the machine is busy (tests/gsd alone: 166 s at one thread, over 640 s at two,
+    at load 7). The suite's tiny models gain nothing from more threads."""
     os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = "1"
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import torch
 
     torch.set_num_threads(1)
+
 
 IMAGE_MODES = ("rgb", "gray", "rgba", "16bit")
 
