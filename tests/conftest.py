@@ -14,6 +14,20 @@ import pytest
 
 from _paths import FIXTURE_ROOT
 
+
+def pytest_configure(config):
+    """One torch thread in the test process and in every process a test starts, set before any test
+    module imports torch (OpenMP reads its wait policy then): `make test` runs two workers on a
+    two-core machine, and a serial run at torch's default (a thread per core) spins its OpenMP
+    workers whenever the machine is busy (tests/gsd alone: 166 s at one thread, over 640 s at two,
+    at load 7). The suite's tiny models gain nothing from more threads."""
+    os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = "1"
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    import torch
+
+    torch.set_num_threads(1)
+
+
 IMAGE_MODES = ("rgb", "gray", "rgba", "16bit")
 
 
@@ -24,6 +38,14 @@ def _make_writable(root: Path) -> None:
         for name in files:
             path = os.path.join(folder, name)
             os.chmod(path, os.stat(path).st_mode | stat.S_IWUSR | stat.S_IRUSR)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Modules holding a ``slow`` test run first, in their order; the rest keep theirs. ``make test``'s
+    two workers take whole modules (a module fixture is built once), and a long module handed out
+    last would leave one worker idle while the other finishes it."""
+    slow = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow)
 
 
 @pytest.fixture
