@@ -7,12 +7,16 @@
 # same batch (all 0 but the painting's ROI), 4 such batches to 1 of negatives; 10% of the negative
 # images are held out for the false-positive figures. The gate (threshold, dilation, blur) is
 # chosen on the validation scenes at every validation and stored in the checkpoint. Widths 12/24/32 at
-# lr 3e-3 was the first run (docs/world_study/mask.md): lower IoU, lower selectivity.
+# lr 3e-3 was the first run (docs/world_study/mask.md): lower IoU, lower selectivity. object_weight 4:
+# a negative pixel on a real object (a twin's, a scene's own) weighs 4x another negative pixel; the
+# masks trained without it fired on the twins' objects (mean m 0.37-0.58), which cost the gated
+# student most of the twins' relief (docs/world_study/mask.md, "Second round").
 task: mask
 seed_everything: 1337
 model:
   widths: [16, 32, 48]
   views: alternate
+  object_weight: 4.0
   input_size: [96, 128]
   optimizer:
     class_path: torch.optim.AdamW
