@@ -463,17 +463,22 @@ def _run_demo(args) -> int:
                                 retrain_teacher=args.retrain_teacher, runs=args.runs, workers=args.workers))
 
 
+def _mask_world_arguments(p, out_help: str) -> None:
+    """The arguments a study of a GSD checkpoint and a mirage mask on Mirage World takes."""
+    p.add_argument("--ckpt_path", type=Path, required=True, help="a GSD adapter checkpoint")
+    p.add_argument("--mask", type=Path, required=True, help="a mirage-mask checkpoint or mirage_mask/ folder")
+    p.add_argument("--world", type=Path, default=Path("data/world"), help="the Mirage World (its instances.jsonl)")
+    p.add_argument("--size", type=int, nargs=2, default=(96, 128), metavar=("H", "W"), help="view size")
+    p.add_argument("--out", type=Path, required=True, help=out_help)
+
+
 def add_mask_study(sub) -> None:
     p = sub.add_parser("mask-study", help="what a mirage mask buys a GSD student on Mirage World (plain, gated, "
                                           "plane fill, oracles)",
                        description="Teacher, plain student, gated student and teacher + ring-plane fill on the "
                                    "predicted and on the true paint mask, on the world's held-out scenes: DCS, BG R^2, "
                                    "paint drop, two-sided twin energy change, selectivity, relief, and the mask's quality.")
-    p.add_argument("--ckpt_path", type=Path, required=True, help="a GSD adapter checkpoint")
-    p.add_argument("--mask", type=Path, required=True, help="a mirage-mask checkpoint or mirage_mask/ folder")
-    p.add_argument("--world", type=Path, default=Path("data/world"), help="the Mirage World (its instances.jsonl)")
-    p.add_argument("--size", type=int, nargs=2, default=(96, 128), metavar=("H", "W"), help="view size")
-    p.add_argument("--out", type=Path, required=True, help="where mask_study.json and mask_study.md go")
+    _mask_world_arguments(p, "where mask_study.json and mask_study.md go")
     p.add_argument("--limit", type=int, default=None, help="only the first N held-out scenes (a quick look)")
     p.add_argument("--draws", type=int, default=1000, help="bootstrap draws of the 95%% intervals")
     add_threads_argument(p)
@@ -497,11 +502,7 @@ def add_mask_gate(sub) -> None:
                                    "energy change, DCS. Keeps the one with the highest paint drop - |twin change| whose "
                                    "DCS is at most the teacher's, and writes OUT/mirage_mask/ (the mask with that gate; "
                                    "give it to --model.mask or mask-study) and OUT/mask_gate.{json,md}.")
-    p.add_argument("--ckpt_path", type=Path, required=True, help="a GSD adapter checkpoint")
-    p.add_argument("--mask", type=Path, required=True, help="a mirage-mask checkpoint or mirage_mask/ folder")
-    p.add_argument("--world", type=Path, default=Path("data/world"), help="the Mirage World (its instances.jsonl)")
-    p.add_argument("--size", type=int, nargs=2, default=(96, 128), metavar=("H", "W"), help="view size")
-    p.add_argument("--out", type=Path, required=True, help="where mirage_mask/ and mask_gate.{json,md} go")
+    _mask_world_arguments(p, "where mirage_mask/ and mask_gate.{json,md} go")
     p.add_argument("--max-dcs", default="teacher",
                    help="the DCS a gate may reach on the validation instances: 'teacher' (its own DCS, the default), "
                         "a number, or 'none'")

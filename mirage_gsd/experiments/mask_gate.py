@@ -32,7 +32,7 @@ import torch
 
 from mirage_gsd import geometry as G
 from mirage_gsd.callbacks.world_report import load_world_test_set
-from mirage_gsd.experiments.mask_study import _disparity
+from mirage_gsd.experiments.mask_study import _disparity, load_study_inputs
 from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet
 from mirage_gsd.metrics.functional import aggregate_dcs_ccs, instance_dcs_ccs
 from mirage_gsd.metrics.functional.selectivity import roi_energy
@@ -174,19 +174,10 @@ def run_mask_gate(ckpt: Path, mask: Path, world: Path, size: tuple[int, int], ou
                   progress=None) -> dict:
     """``mask-gate``: load the GSD checkpoint and the mask, score the candidates on the validation
     scenes, write ``out/mirage_mask/`` (the mask with the chosen gate) and ``out/mask_gate.{json,md}``."""
-    from mirage_gsd.gsd.data.datamodule import MirageDataModule
-    from mirage_gsd.gsd.mask.network import load_mask, save_mask
-    from mirage_gsd.inference.checkpoint import load_module
+    from mirage_gsd.gsd.mask.network import save_mask
 
     world = Path(world)
-    manifest = world / "instances.jsonl"
-    if not manifest.is_file():
-        raise ValueError(f"--world: {world} has no instances.jsonl (run `python -m mirage_gsd demo` once)")
-    module = load_module(Path(ckpt))
-    network = load_mask(mask, option="--mask")
-    datamodule = MirageDataModule(manifest=str(manifest), full_size=size, crop_size=size, batch_size=16, depth=None)
-    datamodule.setup("validate")
-    batches = datamodule.val_dataloader()
+    module, network, batches = load_study_inputs(ckpt, mask, world, size, "validate")
     report = gate_landscape(module, network, world, size, batches, candidates or gate_grid(), max_dcs, progress)
     network.set_gate(GateSettings(**report["chosen"]["gate"]))
     out = Path(out)

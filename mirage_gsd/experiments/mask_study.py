@@ -164,22 +164,29 @@ def mask_study(world: Path, module, mask: MaskUNet, test_batches, size: tuple[in
     return report
 
 
-def run_mask_study(ckpt: Path, mask: Path, world: Path, size: tuple[int, int], out: Path, draws: int = BOOTSTRAP_DRAWS,
-                   limit: int | None = None) -> dict:
-    """``mask-study``: load the checkpoint's module and the mask, score every row, write ``out/mask_study.{json,md}``."""
+def load_study_inputs(ckpt: Path, mask: Path, world: Path, size: tuple[int, int], stage: str):
+    """``(module, mask network, batches)`` for a study of a GSD checkpoint and a mask on the world's
+    ``stage`` instances (``"test"`` or ``"validate"``), the views at ``size``; one-line errors name the option."""
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.gsd.mask.network import load_mask
     from mirage_gsd.inference.checkpoint import load_module
 
-    world = Path(world)
-    manifest = world / "instances.jsonl"
+    manifest = Path(world) / "instances.jsonl"
     if not manifest.is_file():
         raise ValueError(f"--world: {world} has no instances.jsonl (run `python -m mirage_gsd demo` once)")
     module = load_module(Path(ckpt))
     network = load_mask(mask, option="--mask")
     datamodule = MirageDataModule(manifest=str(manifest), full_size=size, crop_size=size, batch_size=16, depth=None)
-    datamodule.setup("test")
-    batches = datamodule.test_dataloader()
+    datamodule.setup(stage)
+    batches = datamodule.test_dataloader() if stage == "test" else datamodule.val_dataloader()
+    return module, network, batches
+
+
+def run_mask_study(ckpt: Path, mask: Path, world: Path, size: tuple[int, int], out: Path, draws: int = BOOTSTRAP_DRAWS,
+                   limit: int | None = None) -> dict:
+    """``mask-study``: load the checkpoint's module and the mask, score every row, write ``out/mask_study.{json,md}``."""
+    world = Path(world)
+    module, network, batches = load_study_inputs(ckpt, mask, world, size, "test")
     if limit is not None:
         keep = set(held_out_scene_keys(world)[:limit])
         batches = [b for b in batches if any(s in keep for s in b["scene"])]
@@ -259,5 +266,5 @@ def write_study(report: dict, out: Path) -> None:
             writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
 
 
-__all__ = ["ROWS", "blend_rows", "instance_rows", "mask_study", "run_mask_study", "study_table", "world_rows",
+__all__ = ["ROWS", "blend_rows", "instance_rows", "load_study_inputs", "mask_study", "run_mask_study", "study_table", "world_rows",
            "write_study"]
