@@ -182,3 +182,23 @@ def test_real_people_kept_compares_plain_and_gated_students_inside_the_pedestria
     closed = people_kept(module, people, views)
     assert closed["kept_gated"] == pytest.approx(1.0, rel=1e-6) and closed["mask_mean"] < 1e-6
     assert closed["kept_plain"] == pytest.approx(plain["kept_plain"], rel=1e-9)
+
+
+def test_a_gated_variant_fits_and_tests_with_its_mask_and_keeps_the_mask_out_of_its_checkpoint(tmp_path):
+    """A world-study variant passes its own arguments to its fit and its test (tests/experiments/test_world_study.py):
+    ``args: [--model.mask=PATH]`` is a gated variant. The fit trains the adapter alone (the mask is frozen
+    and never saved in the GSD checkpoint) and the test gates the student it tested."""
+    from _tiny_runs import make_run_folder
+
+    config = make_run_folder(tmp_path, crops=1)
+    folder = save_mask(_mask(bias=-30.0), tmp_path / "mask_closed")
+    run_cli(["fit", "--config", str(config), "--model.mask", str(folder), "--trainer.max_steps=2",
+             "--trainer.limit_val_batches=1"])
+    ckpt = tmp_path / "runs" / "checkpoints" / "final.ckpt"
+    state = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
+    assert state and not any(key.startswith("mirage_mask") for key in state)
+    run_cli(["test", "--config", str(config), "--model.mask", str(folder), "--ckpt_path", str(ckpt),
+             "--model.results_dir", str(tmp_path / "gated")])
+    result = json.loads((tmp_path / "gated" / "mirage_test.json").read_text())
+    assert result["mirage_mask"]["recall"] == pytest.approx(0.0)  # the closed mask gated this test
+    assert result["student"]["dcs"] == pytest.approx(result["teacher"]["dcs"], rel=1e-9)
