@@ -51,13 +51,10 @@ def gate_grid(thresholds: Sequence[float] = THRESHOLDS, dilations: Sequence[int]
 
 def validation_scene_keys(world: Path) -> list[str]:
     """The scenes of the world manifest's ``val`` split, sorted."""
+    from mirage_gsd.scenes.instances import read_manifest
+
     manifest = Path(world) / "instances.jsonl"
-    keys = set()
-    with manifest.open() as handle:
-        for line in handle:
-            record = json.loads(line) if line.strip() else {}
-            if record.get("split") == "val":
-                keys.add(str(record["scene"]))
+    keys = {str(record["scene"]) for record in read_manifest(manifest) if record["split"] == "val"}
     if not keys:
         raise ValueError(f"{manifest}: no 'val' instances: the gate is chosen on validation scenes, never on test")
     return sorted(keys)
