@@ -220,12 +220,18 @@ def test_roi_outline_is_drawn_on_the_polygon_edges_only(student_run, tmp_path):
     assert np.array_equal(unannotated, cv2.imread(str(tmp_path / "preview" / "c_rgba.png")))
 
 
-def test_an_undecodable_photo_is_skipped_and_named(setup, tmp_path, caplog):
-    root, config, _, _ = setup
+def _two_good_photos(tmp_path):
+    """``tmp_path/photos`` with two plain readable photos, for the bad files to sit among."""
     photos = tmp_path / "photos"
     photos.mkdir()
     for name in ("good_a.png", "good_b.png"):
         cv2.imwrite(str(photos / name), np.full((30, 40, 3), 90, np.uint8))
+    return photos
+
+
+def test_an_undecodable_photo_is_skipped_and_named(setup, tmp_path, caplog):
+    root, config, _, _ = setup
+    photos = _two_good_photos(tmp_path)
     (photos / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 cut short")
     with caplog.at_level("INFO"):
         out = run_predict(config, tmp_path / "out", "--writer.who", "teacher", images=photos)
@@ -239,10 +245,7 @@ def test_bombs_among_photos_are_refused_from_their_headers_and_named(setup, tmp_
     from _bad_files import bomb_png, zeros_png
 
     root, config, _, _ = setup
-    photos = tmp_path / "photos"
-    photos.mkdir()
-    for name in ("good_a.png", "good_b.png"):
-        cv2.imwrite(str(photos / name), np.full((30, 40, 3), 90, np.uint8))
+    photos = _two_good_photos(tmp_path)
     (photos / "bomb.png").write_bytes(bomb_png(30000, 30000))  # header only: PIL calls it a bomb
     (photos / "big.png").write_bytes(zeros_png(13000, 13000))  # a valid 169-MP photo of ~170 KB
     (photos / "notes.png").write_text("a text file named like a photo")
