@@ -12,13 +12,10 @@ import warnings
 from pathlib import Path
 
 import pytest
-import yaml
 from rich.console import Console
 
 from mirage_gsd import console
 from mirage_gsd.gsd.tables import TABLE_KEYS, teacher_student_table
-
-from _paths import split_benchmark
 
 REPO = Path(__file__).resolve().parents[1]
 # what must never reach a default run's console (the noise the README's console section lists)
@@ -115,33 +112,45 @@ def test_verbose_keeps_everything(monkeypatch):
     assert len(caught) == 1
 
 
-@pytest.mark.slow
-def test_a_cli_run_prints_no_third_party_noise_and_an_80_column_table(tmp_path):
-    images, manifest = split_benchmark(tmp_path)
-    config = {
-        "model": {"backbone": "dpt_dinov2", "lora": {"r": 4, "alpha": 8}},
-        "data": {"root": str(images), "manifest": str(manifest), "batch_size": 2, "full_size": [42, 56],
-                 "crop_size": [42, 56]},
-        "trainer": {"accelerator": "cpu", "default_root_dir": str(tmp_path / "runs"), "enable_model_summary": False,
-                    "max_steps": 2, "limit_val_batches": 1},
-    }
-    config_path = tmp_path / "tiny.yaml"
-    config_path.write_text(yaml.safe_dump(config))
-    env = {**os.environ, "COLUMNS": "80", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+@pytest.fixture(scope="module")
+def piped_runs(tmp_path_factory) -> dict:
+    """``python -m mirage_gsd`` as a job writing to a log (stdout a pipe, stderr into it, 80 columns,
+    a progress line at every step): ``world``, then ``fit`` of the tiny run with Lightning's default
+    logger on, then ``test`` of its ``last.ckpt``. Each output as its lines, and the run folder."""
+    from _tiny_runs import make_run_folder
+
+    root = tmp_path_factory.mktemp("piped")
+    env = {**os.environ, "COLUMNS": "80", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+           console.PROGRESS_SECONDS_ENV: "0",
+           "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     env.pop("MIRAGE_VERBOSE", None)
-    outputs = []
-    for command in (["fit", "--config", str(config_path)],
-                    ["test", "--config", str(config_path), "--ckpt_path", str(tmp_path / "runs" / "checkpoints" / "last.ckpt")]):
-        done = subprocess.run([sys.executable, "-m", "mirage_gsd", *command], cwd=REPO, env=env, capture_output=True,
-                              text=True, timeout=300)
-        assert done.returncode == 0, done.stderr[-2000:]
-        outputs.append(done.stdout + done.stderr)
-    for text in outputs:
+
+    def run(*args: str) -> list[str]:
+        done = subprocess.run([sys.executable, "-m", "mirage_gsd", *args], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, env=env, cwd=str(REPO), timeout=600)
+        assert done.returncode == 0, done.stdout[-2000:]
+        return done.stdout.splitlines()
+
+    config = make_run_folder(root)
+    runs = root / "runs"
+    return {"world": run("world", "--out", str(root / "world"), "--scenes", "3", "--size", "72", "96"),
+            "fit": run("fit", "--config", str(config), f"--trainer.default_root_dir={runs}", "--trainer.logger=true",
+                       "--val_images.count=0"),
+            "test": run("test", "--config", str(config), "--ckpt_path", str(runs / "checkpoints" / "last.ckpt")),
+            "runs": runs}
+
+
+@pytest.mark.slow
+def test_a_cli_run_prints_no_third_party_noise_and_an_80_column_table(piped_runs):
+    for command in ("world", "fit", "test"):
+        text = "\n".join(piped_runs[command])
         assert not [noise for noise in NOISE if noise in text], text[-3000:]
-    # one checkpoints folder for the run: best, last and final side by side
-    assert sorted(p.name for p in (tmp_path / "runs" / "checkpoints").iterdir())[-2:] == ["final.ckpt", "last.ckpt"]
-    assert not list((tmp_path / "runs").rglob("lightning_logs/*/checkpoints"))
-    table = [line for line in outputs[1].splitlines() if line.startswith(("┃", "│", "┏", "└"))]
+    # one checkpoints folder for the run: best, last and final side by side, under a logger too
+    runs = piped_runs["runs"]
+    final, best, last = sorted(p.name for p in (runs / "checkpoints").iterdir())
+    assert (final, last) == ("final.ckpt", "last.ckpt") and best.startswith("gsd-epoch=0-"), best
+    assert list(runs.rglob("lightning_logs/*")) and not list(runs.rglob("lightning_logs/*/checkpoints"))
+    table = [line for line in piped_runs["test"] if line.startswith(("┃", "│", "┏", "└"))]
     assert table and max(len(line) for line in table) <= 80
     assert any("x1e-4" in line for line in table)
 
@@ -222,25 +231,13 @@ def test_progress_lines_come_at_the_interval_in_a_log_and_never_on_a_terminal(mo
 
 
 @pytest.mark.slow
-def test_a_run_writing_to_a_log_shows_progress_before_it_ends(tmp_path):
-    """``python -m mirage_gsd world`` and ``fit`` with stdout a pipe: the progress lines come while
-    the work runs (before the closing summary), not only as a bar at the end."""
-    from _tiny_runs import make_run_folder
-
-    env = {**os.environ, "OMP_NUM_THREADS": "1", console.PROGRESS_SECONDS_ENV: "0",
-           "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-
-    def run(*args: str) -> list[str]:
-        done = subprocess.run([sys.executable, "-m", "mirage_gsd", *args], stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True, env=env, cwd=str(REPO), timeout=600)
-        assert done.returncode == 0, done.stdout[-2000:]
-        return done.stdout.splitlines()
-
-    world = run("world", "--out", str(tmp_path / "world"), "--scenes", "3", "--size", "72", "96")
+def test_a_run_writing_to_a_log_shows_progress_before_it_ends(piped_runs):
+    """``world`` and ``fit`` with stdout a pipe: the progress lines come while the work runs (before
+    the closing summary), not only as a bar at the end."""
+    world = piped_runs["world"]
     first = next(k for k, line in enumerate(world) if line.startswith("world: rendered: 1/4 (25%)"))
     assert first < next(k for k, line in enumerate(world) if line.startswith("mirage world: 3 scenes"))
-    config = make_run_folder(tmp_path)
-    fit = run("fit", "--config", str(config), f"--trainer.default_root_dir={tmp_path / 'run'}", "--val_images.count=0")
+    fit = piped_runs["fit"]
     first = next(k for k, line in enumerate(fit) if line.startswith("fit: epoch 1/1: 1/"))
     assert "step 1" in fit[first] and "loss" in fit[first]
     assert any(line.startswith("fit: validation: 1/") for line in fit)

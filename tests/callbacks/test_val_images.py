@@ -1,5 +1,6 @@
 """Validation pictures (mirage_gsd/callbacks/val_images.py): fixed instances, every n-th validation, never the
-sanity check; PNGs without TensorBoard, image summaries with it; off with --val_images.count=0."""
+sanity check; PNGs without TensorBoard, image summaries with it; off with --val_images.count=0.
+What rank 0 draws under DDP is tested with the other two-rank runs, in ``tests/gsd/test_ddp.py``."""
 
 from __future__ import annotations
 
@@ -209,21 +210,6 @@ def test_bad_options_are_refused():
         ValidationImages(count=-1)
     with pytest.raises(ValueError, match="every_n_validations"):
         ValidationImages(every_n_validations=0)
-
-
-@pytest.mark.slow
-def test_under_ddp_rank_zero_writes_the_first_instances_of_the_whole_validation_set(config, tmp_path):
-    from _tiny_runs import run_module
-
-    root = tmp_path / "ddp"
-    done = run_module(["fit", "--config", str(config), "--trainer.strategy=ddp", "--trainer.devices=2",
-                       "--trainer.accelerator=cpu", f"--trainer.default_root_dir={root}", "--trainer.limit_train_batches=1",
-                       "--trainer.num_sanity_val_steps=0", "--val_images.count=2"])
-    assert done.returncode == 0, done.stderr[-3000:]
-    # the sharded loader gives rank 0 instances 0 and 2, rank 1 instance 1: the second comes from rank 1
-    written = sorted(p.stem for p in (root / "val_images" / "step_000001").glob("*.png"))
-    assert written == sorted(val_ids(config)[:2])
-    assert len(list(root.rglob("*.png"))) == 2
 
 
 def _instance(generator: torch.Generator, size: tuple[int, int] = SIZE):

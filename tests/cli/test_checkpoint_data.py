@@ -6,6 +6,7 @@ Every refusal is one line and exit 2 for every command that reads checkpoints.""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -81,33 +82,73 @@ def _commands(root: Path, config: Path, ckpt: Path) -> dict[str, list[str]]:
 
 # --- no import from a checkpoint ------------------------------------------------------------------
 
+# One fresh interpreter started in the bundle's folder runs the commands below one after another, as
+# a shell script would: ``-c`` puts that folder first on ``sys.path`` as ``python -m`` does, so a user
+# who ``cd``s into a download is who runs them. Importing torch and Lightning once for them all, not
+# once each, is most of the suite's time here. The whole-process memory peak is read after the first.
+FRESH_PROCESS = """
+import json, resource, sys, traceback
+from pathlib import Path
+from mirage_gsd.cli import main
+marker, report = Path(sys.argv[1]), Path(sys.argv[2])
+results = {}
+for name, args in json.loads(sys.argv[3]):
+    print(f"@@@ {name}", file=sys.stderr, flush=True)
+    code = 0
+    try:
+        if name == "load_model":
+            from mirage_gsd.inference.api import load_model
+            load_model(args[0])
+        else:
+            main(args)
+    except SystemExit as done:
+        code = done.code
+    except Exception:
+        traceback.print_exc()
+        code = 1
+    sys.stderr.flush()
+    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    results[name] = {"code": code, "imported": marker.exists(), "maxrss_kb": peak_kb}
+report.write_text(json.dumps(results))
+"""
+PLANTED_COMMANDS = ("export", "test", "probe", "load_model")
 
-def _python_m(folder: Path, args: list[str]) -> subprocess.CompletedProcess:
-    """``python -m mirage_gsd ARGS`` run from ``folder``, as a user who ``cd``s into a download does
-    (``python -m`` puts that folder first on ``sys.path``)."""
+
+@pytest.fixture(scope="module")
+def fresh_process(bundle, bombs):
+    """``{command: (exit code, its stderr, the planted module imported by then, the process's peak
+    RSS in KiB by then)}`` for ``test`` on the 2^28-reference bomb, then each command in
+    ``PLANTED_COMMANDS`` on ``model.ckpt``, whose loss names a class in the planted module."""
+    root, config, good, marker = bundle
+    ckpt = _variant(good, root / "model.ckpt", {"loss": {"class_path": f"{PLANTED}.GSDLoss", "init_args": {}}})
+    planted = _commands(root, config, Path(ckpt.name))
+    commands = [("bomb", ["test", "--config", str(config), f"--ckpt_path={bombs['2^28 shared references']}"])]
+    commands += [(name, [ckpt.name] if name == "load_model" else planted[name]) for name in PLANTED_COMMANDS]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
     env.pop(TRUST_ENV, None)
-    return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=300, env=env, cwd=str(folder))
+    report = root / "fresh_process.json"
+    done = subprocess.run([sys.executable, "-c", FRESH_PROCESS, str(marker), str(report), json.dumps(commands)],
+                          capture_output=True, text=True, timeout=600, env=env, cwd=str(root))
+    assert done.returncode == 0 and report.is_file(), done.stderr[-3000:]
+    results = json.loads(report.read_text())
+    said = dict(part.split("\n", 1) for part in done.stderr.split("@@@ ")[1:])
+    assert list(results) == list(said) == [name for name, _ in commands], done.stderr[-3000:]
+    return {name: (result["code"], said[name], result["imported"], result["maxrss_kb"])
+            for name, result in results.items()}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("command", ["export", "test", "probe", "load_model"])
-def test_a_module_planted_beside_the_checkpoint_never_runs(bundle, command):
-    root, config, good, marker = bundle
-    ckpt = _variant(good, root / "model.ckpt", {"loss": {"class_path": f"{PLANTED}.GSDLoss", "init_args": {}}})
-    if command == "load_model":
-        args = ["-c", "from mirage_gsd.inference.api import load_model; load_model('model.ckpt')"]
-    else:
-        args = ["-m", "mirage_gsd", *_commands(root, config, Path("model.ckpt"))[command]]
-    done = _python_m(root, args)
-    assert not marker.exists(), f"{command} imported {PLANTED}.py from the checkpoint's folder"
-    assert f"{PLANTED}.GSDLoss" in done.stderr and GSD_LOSS_CLASS in done.stderr, done.stderr[-2000:]
+@pytest.mark.parametrize("command", PLANTED_COMMANDS)
+def test_a_module_planted_beside_the_checkpoint_never_runs(fresh_process, command):
+    code, stderr, imported, _ = fresh_process[command]
+    assert not imported, f"{command} imported {PLANTED}.py from the checkpoint's folder"
+    assert f"{PLANTED}.GSDLoss" in stderr and GSD_LOSS_CLASS in stderr, stderr[-2000:]
     if command != "load_model":  # the API raises; the commands end in one line
-        assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr[-2000:]
-        assert len([line for line in done.stderr.splitlines() if line.startswith("error:")]) == 1, done.stderr[-2000:]
+        assert code == 2 and "Traceback" not in stderr, stderr[-2000:]
+        assert len([line for line in stderr.splitlines() if line.startswith("error:")]) == 1, stderr[-2000:]
     else:
-        assert "CheckpointFormatError" in done.stderr and ckpt.name in done.stderr
+        assert "CheckpointFormatError" in stderr and "model.ckpt" in stderr, stderr[-2000:]
 
 
 @pytest.fixture
@@ -295,16 +336,11 @@ def test_a_structure_bomb_is_one_line_in_bounded_memory(bundle, bombs, capsys, c
 
 
 @pytest.mark.slow
-def test_the_command_that_grew_past_3_gb_stays_small(bundle, bombs):
-    """``test`` on the 2^28 list in a fresh process: its whole peak (imports included) stays near a
-    bare start's, measured with ``resource.getrusage``."""
-    root, config, _, _ = bundle
-    report = ("import resource, sys\nfrom mirage_gsd.cli import main\ntry:\n    main(sys.argv[1:])\nfinally:\n"
-              "    print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n")
-    done = _python_m(root, ["-c", report, "test", "--config", str(config),
-                            f"--ckpt_path={bombs['2^28 shared references']}"])
-    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr[-2000:]
-    peak_kb = int(done.stderr.split("maxrss_kb")[1].split()[0])
+def test_the_command_that_grew_past_3_gb_stays_small(fresh_process):
+    """``test`` on the 2^28 list as a fresh process's first command: the process's whole peak
+    (imports included) stays near a bare start's, measured with ``resource.getrusage``."""
+    code, stderr, _, peak_kb = fresh_process["bomb"]
+    assert code == 2 and "Traceback" not in stderr and "bomb_0.ckpt" in stderr, stderr[-2000:]
     assert peak_kb < 2 * 2**20, f"peak {peak_kb / 2**10:.0f} MiB"  # a bare import of torch + Lightning: ~0.6 GiB
 
 

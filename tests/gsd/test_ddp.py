@@ -1,9 +1,11 @@
-"""DDP from the command line: 2 gloo ranks on the CPU fit, write their tables once, and test to the
-same scores and instance count as one process (no padded duplicate is scored)."""
+"""DDP from the command line: 2 gloo ranks on the CPU fit, write their tables and validation
+pictures once, and test to the same scores and instance count as one process (no padded duplicate
+is scored). One two-rank fit serves every test here: each rank is a fresh process."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -19,15 +21,24 @@ def config(tmp_path_factory):
     return make_run_folder(tmp_path_factory.mktemp("ddp"))
 
 
-@pytest.mark.slow
-def test_two_rank_fit_then_test_equals_one_rank(config):
-    root = config.parent
-    fit = run_module(["fit", "--config", str(config), *DDP, f"--trainer.default_root_dir={root / 'ddp'}"])
+@pytest.fixture(scope="module")
+def ddp_fit(config) -> Path:
+    """The run folder of a two-rank fit: one training batch per rank, then the validation (after the
+    sanity check) that draws two pictures."""
+    root = config.parent / "ddp"
+    fit = run_module(["fit", "--config", str(config), *DDP, f"--trainer.default_root_dir={root}",
+                      "--trainer.limit_train_batches=1", "--val_images.count=2"])
     assert fit.returncode == 0, fit.stderr[-3000:]
-    checkpoints = root / "ddp" / "checkpoints"
+    return root
+
+
+@pytest.mark.slow
+def test_two_rank_fit_then_test_equals_one_rank(config, ddp_fit):
+    root = config.parent
+    checkpoints = ddp_fit / "checkpoints"
     assert (checkpoints / "final.ckpt").is_file()
     assert list(checkpoints.glob("gsd-*.ckpt")), "ModelCheckpoint wrote no best checkpoint under DDP"
-    assert len(list((root / "ddp").rglob("mirage_val.json"))) == 1
+    assert len(list(ddp_fit.rglob("mirage_val.json"))) == 1
 
     # batch 1: each instance goes through the network alone on either layout, so only the sharding differs
     common = ["test", "--config", str(config), "--ckpt_path", str(checkpoints / "final.ckpt"), "--data.batch_size=1"]
@@ -43,3 +54,12 @@ def test_two_rank_fit_then_test_equals_one_rank(config):
         assert one_rank[who]["n"] == two_ranks[who]["n"] == test_instances
         for key in SCORES:
             assert two_ranks[who][key] == pytest.approx(one_rank[who][key], rel=1e-6, abs=1e-9), (who, key)
+
+
+@pytest.mark.slow
+def test_rank_zero_writes_the_first_validation_instances_of_the_whole_validation_set(config, ddp_fit):
+    # the sharded loader gives rank 0 instances 0 and 2, rank 1 instance 1: the second comes from rank 1
+    val_ids = [record["id"] for record in manifest_records(config) if record["split"] == "val"]
+    written = sorted(p.stem for p in (ddp_fit / "val_images" / "step_000001").glob("*.png"))
+    assert written == sorted(val_ids[:2])
+    assert len(list(ddp_fit.rglob("*.png"))) == 2  # rank 1 writes none, and the sanity check none

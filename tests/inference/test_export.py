@@ -138,23 +138,8 @@ def test_export_folder_holds_no_adapter_and_no_gate(exports, backbone):
 
 
 @pytest.mark.slow
-def test_exports_load_without_importing_mirage_gsd(exports, tmp_path):
-    folders = {name: str(folder) for name, (_, folder, _) in exports.items()}
-    code = textwrap.dedent(f"""
-        import sys
-        from transformers import AutoModelForDepthEstimation
-        from diffusers import AutoencoderKL, UNet2DConditionModel
-        folders = {folders!r}
-        for name in ("dpt_dinov2", "zoedepth"):
-            AutoModelForDepthEstimation.from_pretrained(folders[name])
-        UNet2DConditionModel.from_pretrained(folders["unet_diffusion"], subfolder="unet")
-        AutoencoderKL.from_pretrained(folders["unet_diffusion"], subfolder="vae")
-        ours = sorted(m for m in sys.modules if m.split(".")[0] in ("mirage_gsd", "backbones"))
-        assert not ours, ours
-    """)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
+def test_exports_load_without_importing_mirage_gsd(plain_process):
+    assert not plain_process["api exports"], plain_process["api exports"]
 
 
 @pytest.mark.parametrize("backbone,finetune", [("dpt_dinov2", "encoder"), ("zoedepth", "decoder")])
@@ -278,6 +263,19 @@ def _expected_outputs(root: Path, made: dict) -> Path:
     return root / "expected.pt"
 
 
+API_EXPORTS = textwrap.dedent("""
+    import sys
+    from transformers import AutoModelForDepthEstimation
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    for name in ("dpt_dinov2", "zoedepth"):
+        AutoModelForDepthEstimation.from_pretrained(folders[name])
+    UNet2DConditionModel.from_pretrained(folders["unet_diffusion"], subfolder="unet")
+    AutoencoderKL.from_pretrained(folders["unet_diffusion"], subfolder="vae")
+    ours = sorted(m for m in sys.modules if m.split(".")[0] in ("mirage_gsd", "backbones"))
+    assert not ours, ours
+""")
+
+
 STANDARD_LOADERS = textwrap.dedent("""
     import sys
     import numpy as np
@@ -327,14 +325,39 @@ STANDARD_LOADERS = textwrap.dedent("""
 """)
 
 
-@pytest.mark.slow
-def test_standard_loaders_reproduce_the_student_without_mirage_gsd(clone):
+# One fresh interpreter that never imports mirage_gsd runs both parts in turn: importing torch,
+# transformers and diffusers once for the two, not once each, is most of their time.
+PLAIN_PROCESS = textwrap.dedent("""
+    import json, sys, traceback
+    parts, report = json.loads(sys.argv[1]), {}
+    for name, (code, names) in parts.items():
+        try:
+            exec(code, {"__name__": name, **names})
+            report[name] = ""
+        except Exception:
+            report[name] = traceback.format_exc()
+    print("@@@ " + json.dumps(report))
+""")
+
+
+@pytest.fixture(scope="module")
+def plain_process(exports, clone) -> dict[str, str]:
+    """``{part: "" or its traceback}`` for loading the API's exports (``exports``) and for the
+    standard loaders in the clone (cwd, offline), run one after the other in one fresh process."""
     root, made = clone
     _expected_outputs(root, made)
+    folders = {name: str(folder) for name, (_, folder, _) in exports.items()}
+    parts = {"api exports": (API_EXPORTS, {"folders": folders}), "standard loaders": (STANDARD_LOADERS, {})}
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    done = subprocess.run([sys.executable, "-c", STANDARD_LOADERS], cwd=root, env=env, capture_output=True,
-                          text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
+    done = subprocess.run([sys.executable, "-c", PLAIN_PROCESS, json.dumps(parts)], cwd=root, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "@@@ " in done.stdout, done.stderr[-3000:]
+    return json.loads(done.stdout.rsplit("@@@ ", 1)[1])
+
+
+@pytest.mark.slow
+def test_standard_loaders_reproduce_the_student_without_mirage_gsd(plain_process):
+    assert not plain_process["standard loaders"], plain_process["standard loaders"]
 
 
 def test_a_moved_clone_still_tests_and_exports(clone, tmp_path, monkeypatch, capsys):
