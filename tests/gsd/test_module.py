@@ -70,13 +70,14 @@ def test_fit_fast_dev_run_then_test_from_its_checkpoint(tiny_setup):
 
 @pytest.mark.parametrize("ablation", ABLATIONS, ids=[p.stem for p in ABLATIONS])
 def test_every_ablation_config_runs_one_step(tiny_setup, ablation):
-    from mirage_gsd.experiments.lightning_cli import MirageCLI
-    from mirage_gsd.gsd.data.datamodule import MirageDataModule
+    from mirage_gsd.experiments.lightning_cli import run_lightning_cli
 
     root, config = tiny_setup
     overlay = yaml.safe_load(ablation.read_text())["model"]
-    cli = MirageCLI(GSDModule, MirageDataModule, args=["--config", str(config), "--config", str(ablation)], run=False)
-    # the overlay really reaches the module: weights, loss mode and finetuning mode as written
+    cli = run_lightning_cli(["fit", "--config", str(config), "--config", str(ablation), "--trainer.fast_dev_run=true",
+                             f"--trainer.default_root_dir={root / ablation.stem}"])  # a run folder each: a finished run is kept
+    assert cli.trainer.global_step == 1
+    # the overlay really reaches the module that trained: weights, loss mode and finetuning mode as written
     if "loss" in overlay:
         args = overlay["loss"]["init_args"]
         for key, value in args["weights"].items():
@@ -85,8 +86,6 @@ def test_every_ablation_config_runs_one_step(tiny_setup, ablation):
     if "finetune" in overlay:
         assert cli.model.finetune == overlay["finetune"]
         assert not any(is_lora_parameter(n) for n, _ in cli.model.named_parameters())
-    run_cli(["fit", "--config", str(config), "--config", str(ablation), "--trainer.fast_dev_run=true",
-             f"--trainer.default_root_dir={root / ablation.stem}"])  # a run folder each: a finished run is kept
 
 
 def test_paper_recipe_parses():

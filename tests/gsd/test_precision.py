@@ -22,6 +22,8 @@ from _paths import split_benchmark
 BACKBONES = ("dpt_dinov2", "zoedepth", "unet_diffusion")
 # what each precision must make the student's layers compute in
 LAYER_DTYPE = {"32": torch.float32, "bf16-mixed": torch.bfloat16, "16-mixed": torch.float16}
+# the U-Net's autocast path at a quarter of its tiny default's 64 px (CPU half precision is slow)
+SMALL_INPUT = {"unet_diffusion": {"processing_resolution": 32}}
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +57,8 @@ def test_fit_step_and_test_batch(benchmark, tmp_path, monkeypatch, backbone, pre
     if path == "device":
         monkeypatch.setattr(G.checks, "host_reads_are_free", lambda x: False)
     torch.manual_seed(0)
-    module = GSDModule(backbone=backbone, lora=LoRASettings(r=2, alpha=4), results_dir=str(tmp_path))
+    module = GSDModule(backbone=backbone, lora=LoRASettings(r=2, alpha=4), results_dir=str(tmp_path),
+                       backbone_args=SMALL_INPUT.get(backbone))
     layer_dtypes = _record_layer_dtypes(module)
     data = MirageDataModule(root=str(benchmark / "images"), manifest=str(benchmark / "instances.jsonl"),
                             batch_size=2, full_size=(42, 56), crop_size=(42, 56))
