@@ -240,6 +240,12 @@ def _keep_finished_run(root: Path, ckpt_path: str | None, overwrite: bool) -> No
 
 
 class MirageCLI(LightningCLI):
+    def __init__(self, *args, read_checkpoints: dict[str, dict] | None = None, **kwargs):
+        """LightningCLI's arguments; ``read_checkpoints``: checkpoints already read and checked, by
+        the path the command line gave (see :func:`read_command_line_checkpoint`)."""
+        self._read_checkpoints = dict(read_checkpoints or {})
+        super().__init__(*args, **kwargs)
+
     def add_arguments_to_parser(self, parser) -> None:
         # the best adapter is chosen on the validation split, never on a training batch
         parser.add_lightning_class_args(RunCheckpoint, "checkpoint")
@@ -288,7 +294,8 @@ class MirageCLI(LightningCLI):
         ckpt_path = self.config[subcommand].get("ckpt_path")
         if not ckpt_path:
             return
-        checkpoint = read_checkpoint(ckpt_path, option="ckpt_path")
+        # popped: a run does not hold a second copy of the file's tensors while it trains
+        checkpoint = self._read_checkpoints.pop(str(ckpt_path), None) or read_checkpoint(ckpt_path, option="ckpt_path")
         # checked before any of it meets jsonargparse, which would import a class_path it names
         hparams = read_hparams(checkpoint.get("hyper_parameters"), f"ckpt_path: {ckpt_path}")
         if not hparams:
@@ -445,6 +452,29 @@ def _rejected_init_arg(text: str) -> str | None:
     return f"{key.group(1)}: {class_path.group(1)} takes no option {option.group(1)!r}{hint}"
 
 
+def read_command_line_checkpoint(argv: list[str]) -> dict[str, dict]:
+    """``{path: checkpoint}`` for the ``--ckpt_path`` of a GSD command line, read and its
+    hyper-parameters checked before LightningCLI builds its parser (a second or more): a file the
+    checkpoint format refuses is refused at once, with the message the parsed config would give.
+
+    Nothing when the command line names no file, or when a ``--config`` after the last
+    ``--ckpt_path`` may replace it: a ``ckpt_path`` from a config is read once the config is parsed.
+    """
+    path, after = None, False
+    for k, arg in enumerate(argv):
+        if arg == "--ckpt_path" and k + 1 < len(argv):
+            path, after = argv[k + 1], False
+        elif arg.startswith("--ckpt_path="):
+            path, after = arg.split("=", 1)[1], False
+        elif arg == "--config" or arg.startswith("--config="):
+            after = True
+    if not path or after or path in ("null", "None"):
+        return {}
+    checkpoint = read_checkpoint(path, option="ckpt_path")
+    read_hparams(checkpoint.get("hyper_parameters"), f"ckpt_path: {path}")
+    return {path: checkpoint}
+
+
 def run_lightning_cli(argv: list[str]) -> MirageCLI:
     """Run one LightningCLI subcommand with ``argv`` (``["fit", "--config", ...]``).
 
@@ -459,9 +489,10 @@ def run_lightning_cli(argv: list[str]) -> MirageCLI:
             from mirage_gsd.gsd.mask.data import MaskDataModule
             from mirage_gsd.gsd.mask.module import MaskModule
 
-            cli, module, datamodule = mask_cli_class(MirageCLI), MaskModule, MaskDataModule
+            cli, module, datamodule, checked = mask_cli_class(MirageCLI), MaskModule, MaskDataModule, {}
         else:
             cli, module, datamodule = MirageCLI, GSDModule, MirageDataModule
+            checked = read_command_line_checkpoint(argv)
         return cli(
             module,
             datamodule,
@@ -470,6 +501,7 @@ def run_lightning_cli(argv: list[str]) -> MirageCLI:
             save_config_kwargs={"overwrite": True},
             parser_kwargs=_parser_kwargs(),
             auto_configure_optimizers=False,
+            read_checkpoints=checked,
         )
     finally:
         sys.argv = saved

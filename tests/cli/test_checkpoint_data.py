@@ -335,6 +335,25 @@ def test_a_structure_bomb_is_one_line_in_bounded_memory(bundle, bombs, capsys, c
     assert peak < 200 * 2**20, f"{command} on {bomb}: {peak / 2**20:.0f} MiB of Python allocations"
 
 
+def test_a_command_line_checkpoint_is_refused_before_the_parser_is_built(bundle, bombs, capsys, monkeypatch):
+    """``--ckpt_path`` is read before LightningCLI builds its parser; a ``ckpt_path`` a config file
+    gives (or may give: a ``--config`` after the flag) is read after parsing, with the same checks."""
+    from mirage_gsd.experiments.lightning_cli import MirageCLI
+
+    root, config, _, _ = bundle
+    bomb = bombs["a self-referencing list"]
+    built = []
+    monkeypatch.setattr(MirageCLI, "setup_parser", lambda self, *a, **k: built.append(1) or pytest.fail("parser built"))
+    line = one_line_error(["test", "--config", str(config), f"--ckpt_path={bomb}"], capsys)
+    assert line.startswith(f"error: ckpt_path: {bomb}: ") and "refused" in line and not built, line
+    monkeypatch.undo()
+    with_ckpt = root / "names_the_bomb.yaml"
+    with_ckpt.write_text(yaml.safe_dump({"ckpt_path": str(bomb)}))
+    for args in (["--config", str(with_ckpt)], [f"--ckpt_path={bombs['40 levels of [x, x]']}", "--config", str(with_ckpt)]):
+        line = one_line_error(["test", "--config", str(config), *args], capsys)
+        assert line.startswith(f"error: ckpt_path: {bomb}: ") and "refused" in line, line
+
+
 @pytest.mark.slow
 def test_the_command_that_grew_past_3_gb_stays_small(fresh_process):
     """``test`` on the 2^28 list as a fresh process's first command: the process's whole peak
