@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -224,10 +224,18 @@ class SharedEpoch:
         return int(self._value)
 
 
-def worker_options(num_workers: int) -> dict:
+# what a worker unpickles (datasets, collate and start functions), with torch, cv2 and numpy below
+# them: imported once by the fork server, then inherited by every worker it forks
+WORKER_PRELOAD = ("mirage_gsd.gsd.data.datasets", "mirage_gsd.gsd.data.paired", "mirage_gsd.gsd.data.photos")
+
+
+def worker_options(num_workers: int, preload: Sequence[str] = ()) -> dict:
     """DataLoader worker settings. Workers start from a fork server, not a fork of this process:
     a fork taken after OpenCV's or OpenMP's thread pools ran can deadlock in the worker (seen in
-    the test suite); the fork server has no threads of its own.
+    the test suite); the fork server has no threads of its own. The server imports
+    :data:`WORKER_PRELOAD` and ``preload`` (the modules of what a caller's loaders hand over) when
+    it starts, at the first loader with workers: a worker start is then a fork, not seconds of
+    imports, and evaluation workers restart at every validation.
 
     The worker start function lives here, beside the datasets' shared epoch, and not with the
     DataModule: a worker imports the module of everything it is handed, and the DataModule's
@@ -236,6 +244,8 @@ def worker_options(num_workers: int) -> dict:
     if num_workers <= 0:
         return {"num_workers": 0}
     context = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    if context == "forkserver":  # a server already running keeps what it loaded
+        mp.get_context(context).set_forkserver_preload(["__main__", *WORKER_PRELOAD, *preload])
     return {"num_workers": num_workers, "worker_init_fn": _init_worker, "multiprocessing_context": context}
 
 

@@ -233,18 +233,23 @@ class MaskDataModule(MirageDataModule):
         batch_sampler.set_epoch(self.trainer.current_epoch if self.trainer is not None else 0)
         return ResumableLoader(dataset, batch_sampler=batch_sampler, collate_fn=collate_groups,
                                position=self._trained_batches, persistent_workers=self.num_workers > 0,
-                               **worker_options(self.num_workers))
+                               **self._workers())
+
+    def _workers(self) -> dict:
+        # this module's collate functions reach every worker, and it imports Lightning: the fork
+        # server loads it once rather than each worker start (every validation restarts them)
+        return worker_options(self.num_workers, preload=(__name__,))
 
     def _eval_loaders(self, instances: Dataset, stage: str) -> list[DataLoader]:
         loaders = [DataLoader(instances, batch_size=self.batch_size, shuffle=False, collate_fn=collate_instances,
-                              **worker_options(self.num_workers))]
+                              **self._workers())]
         negatives = self.eval_negatives.get(stage)
         if negatives is not None:
             loaders.append(DataLoader(negatives, batch_size=self.batch_size, shuffle=False,
-                                      collate_fn=collate_negatives, **worker_options(self.num_workers)))
+                                      collate_fn=collate_negatives, **self._workers()))
         if self.people is not None and stage == "test":
             loaders.append(DataLoader(PeopleDataset(self.people, self.eval_views), batch_size=self.batch_size,
-                                      shuffle=False, collate_fn=collate_people, **worker_options(self.num_workers)))
+                                      shuffle=False, collate_fn=collate_people, **self._workers()))
         return loaders
 
     def val_dataloader(self) -> list[DataLoader]:

@@ -443,3 +443,54 @@ def test_ddp_shards_by_rank_and_refuses_lightning_sampler_injection(data):
     # rank 1 of 2 gets every second instance and no padded duplicate (a synced score counts each once)
     assert isinstance(val.sampler, ShardSampler)
     assert list(val.sampler) == list(range(1, len(module.val_dataset), 2))
+
+
+def _project_imports(module: str, seen: set[str] | None = None) -> set[str]:
+    """``module`` and every ``mirage_gsd`` module it imports at its top level, transitively (read
+    from the source, so nothing is imported here)."""
+    import ast
+    import importlib.util
+
+    seen = set() if seen is None else seen
+    spec = importlib.util.find_spec(module)
+    if module in seen or spec is None:  # a name that is no module reaches nothing
+        return seen
+    seen.add(module)
+    tree = ast.parse(Path(spec.origin).read_text())
+    for node in tree.body:
+        names = [alias.name for alias in node.names] if isinstance(node, ast.Import) else (
+            [node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 else [])
+        for name in names:
+            if name.startswith("mirage_gsd."):
+                for parent in range(name.count(".") + 1):  # a package runs its __init__ too
+                    _project_imports(".".join(name.split(".")[:parent + 1]), seen)
+    return seen
+
+
+def test_the_fork_server_preloads_what_every_loader_hands_its_workers(monkeypatch):
+    """A fork server skips a preload name it cannot import without a word: every dataset, collate
+    and start function a loader gives its workers must come from a module the preload reaches."""
+    import multiprocessing as mp
+
+    from mirage_gsd.gsd.data import datasets, negatives, paired, photos, sampler
+    from mirage_gsd.gsd.mask import data as mask_data
+
+    asked = []
+    monkeypatch.setattr(type(mp.get_context("forkserver")), "set_forkserver_preload",
+                        lambda self, names: asked.append(list(names)))
+    assert sampler.worker_options(2)["multiprocessing_context"] == "forkserver"
+    gsd_reach = set().union(*(_project_imports(name) for name in asked[-1] if name != "__main__"))
+    handed = [datasets.InstanceDataset, datasets.TrainDataset, datasets.SceneCropsDataset, datasets.collate_views,
+              negatives.NegativesDataset, paired.PairedTrainDataset, paired.collate_pairs, photos.ImageFolderDataset,
+              photos.collate_photos, sampler.SharedEpoch, sampler.worker_options(1)["worker_init_fn"]]
+    assert not [thing for thing in handed if thing.__module__ not in gsd_reach]
+
+    module = mask_data.MaskDataModule.__new__(mask_data.MaskDataModule)
+    module.num_workers = 2
+    module._workers()
+    mask_reach = set().union(*(_project_imports(name) for name in asked[-1] if name != "__main__"))
+    handed = [mask_data.MaskTrainDataset, mask_data.MaskInstanceDataset, mask_data.PeopleDataset,
+              mask_data.collate_groups, mask_data.collate_instances, mask_data.collate_negatives,
+              mask_data.collate_people]
+    assert gsd_reach < mask_reach and not [thing for thing in handed if thing.__module__ not in mask_reach]
+    assert sampler.worker_options(0) == {"num_workers": 0} and len(asked) == 3  # no workers: no server
