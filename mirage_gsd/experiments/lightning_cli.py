@@ -244,7 +244,16 @@ class MirageCLI(LightningCLI):
         """LightningCLI's arguments; ``read_checkpoints``: checkpoints already read and checked, by
         the path the command line gave (see :func:`read_command_line_checkpoint`)."""
         self._read_checkpoints = dict(read_checkpoints or {})
+        given = kwargs.get("args")
+        given = sys.argv[1:] if given is None else given
+        self._command = given[0] if isinstance(given, (list, tuple)) and given else None
         super().__init__(*args, **kwargs)
+
+    def subcommands(self) -> dict[str, set[str]]:
+        """Lightning's subcommands, cut to the one this run names: a parser of every Trainer,
+        model, data and callback option for each of the four took most of a command's start."""
+        every = LightningCLI.subcommands()
+        return {self._command: every[self._command]} if self._command in every else every
 
     def add_arguments_to_parser(self, parser) -> None:
         # the best adapter is chosen on the validation split, never on a training batch
@@ -400,11 +409,13 @@ PROG = "python -m mirage_gsd"
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
 
-def _parser_kwargs() -> dict:
+def _parser_kwargs(subcommand: str) -> dict:
     """Every parser raises instead of printing its usage, takes no abbreviation
-    (``--trainer.max_step`` is not ``--trainer.max_steps``) and is named as the user runs it."""
+    (``--trainer.max_step`` is not ``--trainer.max_steps``) and is named as the user runs it. Only
+    ``subcommand`` has a parser (see :meth:`MirageCLI.subcommands`)."""
     common = {"exit_on_error": False, "allow_abbrev": False}
-    return {**common, "prog": PROG, **{name: {**common, "prog": f"{PROG} {name}"} for name in SUBCOMMANDS}}
+    named = [subcommand] if subcommand in SUBCOMMANDS else list(SUBCOMMANDS)
+    return {**common, "prog": PROG, **{name: {**common, "prog": f"{PROG} {name}"} for name in named}}
 
 
 def _one_line_parse_error(parser, message: str) -> str:
@@ -499,7 +510,7 @@ def run_lightning_cli(argv: list[str]) -> MirageCLI:
             trainer_defaults={"callbacks": [QuietProgressBar(), LoopProgressLines(), FinalCheckpoint(), BadDataReport(),
                                             SecondOrderPlot()]},
             save_config_kwargs={"overwrite": True},
-            parser_kwargs=_parser_kwargs(),
+            parser_kwargs=_parser_kwargs(argv[0] if argv else ""),
             auto_configure_optimizers=False,
             read_checkpoints=checked,
         )

@@ -77,6 +77,7 @@ def test_every_ablation_config_runs_one_step(tiny_setup, ablation):
     cli = run_lightning_cli(["fit", "--config", str(config), "--config", str(ablation), "--trainer.fast_dev_run=true",
                              f"--trainer.default_root_dir={root / ablation.stem}"])  # a run folder each: a finished run is kept
     assert cli.trainer.global_step == 1
+    assert list(cli._subcommand_parsers) == ["fit"]  # the other three subcommands' parsers are never built
     # the overlay really reaches the module that trained: weights, loss mode and finetuning mode as written
     if "loss" in overlay:
         args = overlay["loss"]["init_args"]
