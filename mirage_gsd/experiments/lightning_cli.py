@@ -246,14 +246,18 @@ class MirageCLI(LightningCLI):
         self._read_checkpoints = dict(read_checkpoints or {})
         given = kwargs.get("args")
         given = sys.argv[1:] if given is None else given
-        self._command = given[0] if isinstance(given, (list, tuple)) and given else None
+        named = given[0] if isinstance(given, (list, tuple)) and given else None
+        every = LightningCLI.subcommands()
+        self._subcommands = {named: every[named]} if named in every else every
+        # the options of a subcommand that gets no parser would reach the main parser
+        kwargs["parser_kwargs"] = {key: value for key, value in (kwargs.get("parser_kwargs") or {}).items()
+                                   if key not in every or key in self._subcommands}
         super().__init__(*args, **kwargs)
 
     def subcommands(self) -> dict[str, set[str]]:
         """Lightning's subcommands, cut to the one this run names: a parser of every Trainer,
         model, data and callback option for each of the four took most of a command's start."""
-        every = LightningCLI.subcommands()
-        return {self._command: every[self._command]} if self._command in every else every
+        return self._subcommands
 
     def add_arguments_to_parser(self, parser) -> None:
         # the best adapter is chosen on the validation split, never on a training batch
@@ -409,13 +413,11 @@ PROG = "python -m mirage_gsd"
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
 
-def _parser_kwargs(subcommand: str) -> dict:
+def _parser_kwargs() -> dict:
     """Every parser raises instead of printing its usage, takes no abbreviation
-    (``--trainer.max_step`` is not ``--trainer.max_steps``) and is named as the user runs it. Only
-    ``subcommand`` has a parser (see :meth:`MirageCLI.subcommands`)."""
+    (``--trainer.max_step`` is not ``--trainer.max_steps``) and is named as the user runs it."""
     common = {"exit_on_error": False, "allow_abbrev": False}
-    named = [subcommand] if subcommand in SUBCOMMANDS else list(SUBCOMMANDS)
-    return {**common, "prog": PROG, **{name: {**common, "prog": f"{PROG} {name}"} for name in named}}
+    return {**common, "prog": PROG, **{name: {**common, "prog": f"{PROG} {name}"} for name in SUBCOMMANDS}}
 
 
 def _one_line_parse_error(parser, message: str) -> str:
@@ -465,8 +467,8 @@ def _rejected_init_arg(text: str) -> str | None:
 
 def read_command_line_checkpoint(argv: list[str]) -> dict[str, dict]:
     """``{path: checkpoint}`` for the ``--ckpt_path`` of a GSD command line, read and its
-    hyper-parameters checked before LightningCLI builds its parser (a second or more): a file the
-    checkpoint format refuses is refused at once, with the message the parsed config would give.
+    hyper-parameters checked before LightningCLI builds its parser: a file the checkpoint format
+    refuses is refused at once, with the message the parsed config would give.
 
     Nothing when the command line names no file, or when a ``--config`` after the last
     ``--ckpt_path`` may replace it: a ``ckpt_path`` from a config is read once the config is parsed.
@@ -510,7 +512,7 @@ def run_lightning_cli(argv: list[str]) -> MirageCLI:
             trainer_defaults={"callbacks": [QuietProgressBar(), LoopProgressLines(), FinalCheckpoint(), BadDataReport(),
                                             SecondOrderPlot()]},
             save_config_kwargs={"overwrite": True},
-            parser_kwargs=_parser_kwargs(argv[0] if argv else ""),
+            parser_kwargs=_parser_kwargs(),
             auto_configure_optimizers=False,
             read_checkpoints=checked,
         )
