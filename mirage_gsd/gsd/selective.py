@@ -1,8 +1,9 @@
 """Keep the teacher's paint-versus-real feature gap (beyond the paper; docs/world_study/selective.md).
 
 Diagnosis (world study): at the DPT head's first convolution, the teacher's features on a painting
-and on its real twin differ by ~25% (relative) inside the ROI, and the paper-recipe student cuts
-that to ~3%: the depth decoder can no longer tell the two apart. The feature level is the one the
+and on its real twin differ by 19.3% (relative) inside the ROI on the held-out pairs, and a student
+trained without a term that keeps that gap loses part of it (the paired variant keeps 76%, 14.1%):
+the depth decoder can tell the two apart less well. The feature level is the one the
 paint probe uses (:meth:`~backbones.base.DepthBackbone.probe_features`): the fused neck's features,
 the last many-channel map before the depth decoding, at about half the processed input size (the
 encoder's 10x14 token grid is too coarse for a ROI of a few tokens).
