@@ -35,14 +35,14 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, default_collate
 from torchmetrics import Metric
 
 from mirage_gsd.io import IMAGE_SUFFIXES, image_tensor, load_image, load_map, load_mask
@@ -62,6 +62,7 @@ __all__ = [
     "PreservationBenchmark",
     "build_benchmark",
     "ordinal_correct",
+    "readable_batches",
 ]
 
 PathLike = str | os.PathLike
@@ -124,13 +125,39 @@ class PreservationBenchmark(Dataset):
     def evaluate(
         self, predict_fn: Callable[[Tensor], Tensor], output: str = "disparity", limit: int | None = None, **metric_kwargs
     ) -> dict[str, float]:
-        """Run ``predict_fn(images (B, 3, H, W) in [0, 1]) -> (B, 1, h, w)`` over the set and score it."""
+        """Run ``predict_fn(images (B, 3, H, W) in [0, 1]) -> (B, 1, h, w)`` over the set (its first
+        ``limit`` items) and score it; an unreadable item is named on stderr and left out."""
         metric = self.metric(output=output, **metric_kwargs)
-        for index, batch in enumerate(self.dataloader()):
-            if limit is not None and index >= limit:
-                break
+        count = len(self) if limit is None else min(int(limit), len(self))
+        skipped: list[str] = []
+        for batch in readable_batches(self, range(count), skipped):
             metric.update(predict_fn(batch["image"]), batch)
+        say_skipped(type(self).__name__, skipped, count)
         return {key: float(value) for key, value in metric.compute().items()}
+
+
+def readable_batches(benchmark: Dataset, indices: Iterable[int], skipped: list[str]) -> Iterator[dict]:
+    """Each item of ``benchmark`` at ``indices`` as a batch of one (images differ in size), in order.
+    An item whose reading fails with a ``ValueError`` (a truncated image, a map of the wrong size,
+    a point outside its image: the message names the file) is left out and its message appended to
+    ``skipped``: one bad file costs its item, not the benchmark."""
+    for index in indices:
+        try:
+            item = benchmark[index]
+        except ValueError as error:
+            skipped.append(str(error))
+            continue
+        yield default_collate([item])
+
+
+def say_skipped(label: str, skipped: list[str], count: int) -> None:
+    """One stderr line per unreadable item, then how many of ``count`` were left out."""
+    import sys
+
+    for message in skipped:
+        print(f"preservation {label}: skipped {message}", file=sys.stderr)
+    if skipped:
+        print(f"preservation {label}: {len(skipped)} of {count} items unreadable, scored without them", file=sys.stderr)
 
 
 # --------------------------------------------------------------------------- DA-2K
@@ -521,7 +548,8 @@ def print_preservation(results: dict[str, dict]) -> None:
     for label, result in results.items():
         for key in result["student"]:
             delta = result["delta_pct"][key]
-            view.add_row(f"{label} ({result['n']})", key, f"{result['teacher'][key]:.4g}", f"{result['student'][key]:.4g}",
+            items = f"{result['n']}, {result['skipped']} unreadable" if result.get("skipped") else f"{result['n']}"
+            view.add_row(f"{label} ({items})", key, f"{result['teacher'][key]:.4g}", f"{result['student'][key]:.4g}",
                          f"{delta:+.1f}" if delta == delta else "nan")
     Console().print(view)
 

@@ -9,9 +9,14 @@ from typing import Any
 import torch
 from lightning.pytorch.callbacks import Callback
 from torch import Tensor
-from torch.utils.data import DataLoader, Subset
 
-from mirage_gsd.benchmark.preservation import PreservationBenchmark, build_benchmark, print_preservation
+from mirage_gsd.benchmark.preservation import (
+    PreservationBenchmark,
+    build_benchmark,
+    print_preservation,
+    readable_batches,
+    say_skipped,
+)
 
 __all__ = ["PreservationCallback"]
 
@@ -29,7 +34,9 @@ class PreservationCallback(Callback):
     (items sharded over ranks, the metrics sync), the results go to :attr:`results` and into
     ``pl_module.last_results["test"]["preservation"]``, which the module's table writer saves
     again to ``mirage_test.json``, and a table is printed:
-    ``{label: {"teacher": {...}, "student": {...}, "delta_pct": {...}, "n": items}}``.
+    ``{label: {"teacher": {...}, "student": {...}, "delta_pct": {...}, "n": items, "skipped": k}}``.
+    An unreadable item (a truncated image, a wrong-size map) is named on stderr, left out and
+    counted in ``skipped``; ``n`` counts the items scored.
     """
 
     def __init__(self, benchmarks: list[dict[str, Any]]) -> None:
@@ -48,16 +55,19 @@ class PreservationCallback(Callback):
         output = getattr(pl_module.student, "output", "disparity")
         limit = spec.get("limit")
         count = len(benchmark) if limit is None else min(int(limit), len(benchmark))
-        shard = Subset(benchmark, range(trainer.global_rank, count, trainer.world_size))
         metrics = {who: benchmark.metric(output=output, **dict(spec.get("metric") or {})).to(pl_module.device) for who in nets}
+        skipped: list[str] = []
         with torch.no_grad():
-            for batch in DataLoader(shard, batch_size=1, shuffle=False):
+            for batch in readable_batches(benchmark, range(trainer.global_rank, count, trainer.world_size), skipped):
                 batch = {k: v.to(pl_module.device) if isinstance(v, Tensor) else v for k, v in batch.items()}
                 for who, net in nets.items():
                     metrics[who].update(net(batch["image"]), batch)
+        say_skipped(spec["name"], skipped, count)  # each rank names the items of its own shard
+        unreadable = int(trainer.strategy.reduce(torch.tensor(float(len(skipped)), device=pl_module.device),
+                                                 reduce_op="sum"))
         values = {who: {key: float(value) for key, value in metric.compute().items()} for who, metric in metrics.items()}
         delta = {key: relative_change(values["student"][key], values["teacher"][key]) for key in values["student"]}
-        return {**values, "delta_pct": delta, "n": count}
+        return {**values, "delta_pct": delta, "n": count - unreadable, "skipped": unreadable}
 
     def on_test_end(self, trainer, pl_module) -> None:
         self.results = {

@@ -98,6 +98,21 @@ def test_da2k_errors_name_the_file(tmp_path):
         bench[0]
 
 
+
+def test_an_unreadable_item_is_named_and_left_out_of_the_score(tmp_path, capsys):
+    bench = _da2k(tmp_path)
+    (tmp_path / "images/outdoor/c.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")  # a cut-off download
+    annotations = json.loads((tmp_path / "annotations.json").read_text())
+    annotations["images/outdoor/c.png"] = [{"point1": [3, 1], "point2": [2, 6], "closer_point": "point2"}]
+    (tmp_path / "annotations.json").write_text(json.dumps(annotations))
+    with_bad = DA2K(tmp_path)
+    cols = lambda im: torch.arange(float(WIDTH)).view(1, 1, 1, WIDTH).expand(1, 1, HEIGHT, WIDTH)
+    assert len(with_bad) == 3 and with_bad.evaluate(cols) == bench.evaluate(cols)  # the two readable items' 1 of 3
+    err = capsys.readouterr().err.splitlines()
+    assert len([line for line in err if "skipped" in line and "c.png" in line]) == 1, err
+    assert err[-1] == "preservation DA2K: 1 of 3 items unreadable, scored without them"
+
+
 # --------------------------------------------------------------------------- DIW
 def _diw(root):
     images = root / "DIW_test"

@@ -57,6 +57,10 @@ def test_one_test_run_reports_mirage_and_preservation(tmp_path, capsys):
     manifest = tmp_path / "instances.jsonl"
     write_manifest(make_instances(images, val_share=0.2, manifest_dir=tmp_path), manifest)
     da2k_root, illusion_root = _da2k(tmp_path / "DA-2K"), _illusion(tmp_path / "3dvi")
+    (da2k_root / "images" / "c.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")  # one bad file costs its item only
+    annotations = json.loads((da2k_root / "annotations.json").read_text())
+    annotations["images/c.png"] = [{"point1": [4, 5], "point2": [1, 2], "closer_point": "point1"}]
+    (da2k_root / "annotations.json").write_text(json.dumps(annotations))
     callback = PreservationCallback([
         {"name": "da2k", "root": str(da2k_root)},
         {"name": "illusion_disparity", "root": str(illusion_root), "label": "3dvi", "limit": 1},
@@ -79,6 +83,7 @@ def test_one_test_run_reports_mirage_and_preservation(tmp_path, capsys):
     preservation = table["preservation"]
     assert set(preservation) == {"da2k", "3dvi"}
     assert preservation["da2k"]["n"] == 2 and preservation["3dvi"]["n"] == 1
+    assert preservation["da2k"]["skipped"] == 1 and preservation["3dvi"]["skipped"] == 0
 
     # the same numbers straight from each benchmark's own evaluate()
     module.eval()
@@ -93,8 +98,11 @@ def test_one_test_run_reports_mirage_and_preservation(tmp_path, capsys):
     assert preservation["3dvi"]["delta_pct"]["epe"] == pytest.approx(100 * (student_epe - teacher_epe) / abs(teacher_epe))
     assert callback.results == preservation
 
-    printed = capsys.readouterr().out
-    assert "Preservation" in printed and "3dvi" in printed and "3D-Mirage test" in printed
+    said = capsys.readouterr()
+    assert "Preservation" in said.out and "3dvi" in said.out and "3D-Mirage test" in said.out
+    assert "da2k (2, 1 unreadable)" in said.out
+    # named once by the test loop, then once by each evaluate() above (teacher, student)
+    assert len([line for line in said.err.splitlines() if "skipped" in line and "c.png" in line]) == 3
 
 
 def test_build_benchmark_specs(tmp_path):
