@@ -48,7 +48,7 @@ class PreservationCallback(Callback):
             raise ValueError(f"preservation benchmark labels must differ, got {self.labels}; set 'label'")
         self.results: dict[str, dict] = {}
 
-    def _evaluate(self, trainer, pl_module, benchmark: PreservationBenchmark, spec: dict) -> dict:
+    def _evaluate(self, trainer, pl_module, label: str, benchmark: PreservationBenchmark, spec: dict) -> dict:
         from mirage_gsd.console import relative_change
 
         nets = {"teacher": pl_module.teacher, "student": pl_module.student}
@@ -62,7 +62,7 @@ class PreservationCallback(Callback):
                 batch = {k: v.to(pl_module.device) if isinstance(v, Tensor) else v for k, v in batch.items()}
                 for who, net in nets.items():
                     metrics[who].update(net(batch["image"]), batch)
-        say_skipped(spec["name"], skipped, count)  # each rank names the items of its own shard
+        say_skipped(label, skipped, count)  # each rank names the items of its own shard
         unreadable = int(trainer.strategy.reduce(torch.tensor(float(len(skipped)), device=pl_module.device),
                                                  reduce_op="sum"))
         values = {who: {key: float(value) for key, value in metric.compute().items()} for who, metric in metrics.items()}
@@ -71,7 +71,7 @@ class PreservationCallback(Callback):
 
     def on_test_end(self, trainer, pl_module) -> None:
         self.results = {
-            label: self._evaluate(trainer, pl_module, benchmark, spec)
+            label: self._evaluate(trainer, pl_module, label, benchmark, spec)
             for label, benchmark, spec in zip(self.labels, self.benchmarks, self.specs, strict=True)
         }
         table = getattr(pl_module, "last_results", {}).get("test")
