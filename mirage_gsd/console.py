@@ -240,6 +240,22 @@ def progress_bars(*columns, prefix: str, **kwargs):
     return LoggedProgress()
 
 
+def stage_progress(bars):
+    """``progress(what, done, total)`` for work in stages on ``bars`` (:func:`progress_bars`): one bar
+    per ``what``, created when the stage first reports, advanced to ``done``."""
+    tasks: dict[str, list] = {}  # what -> [task id, done so far]
+
+    def progress(what: str, done: int, total: int | None) -> None:
+        if what not in tasks:
+            tasks[what] = [bars.add_task(what, total=total), 0]
+        task, before = tasks[what]
+        if done > before:
+            bars.advance(task, done - before)
+            tasks[what][1] = done
+
+    return progress
+
+
 # --- the progress bar ----------------------------------------------------------------------------
 
 

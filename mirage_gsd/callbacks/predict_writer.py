@@ -84,14 +84,29 @@ def draw_outlines(rgb: np.ndarray, outlines: list[np.ndarray]) -> np.ndarray:
     return canvas
 
 
-def shade_mask(rgb: np.ndarray, probability: np.ndarray, color: tuple[int, int, int] = (255, 0, 255)) -> np.ndarray:
-    """``rgb`` (H, W, 3) uint8 tinted towards ``color`` by half the mirage-mask ``probability`` (H, W),
-    with the ``m = 0.5`` contour drawn: where the model is likely fooled by paint."""
-    weight = 0.5 * np.clip(probability, 0.0, 1.0)[..., None]
+def shade_mask(rgb: np.ndarray, gate: np.ndarray, mask: np.ndarray | None = None, threshold: float = 0.5,
+               color: tuple[int, int, int] = (255, 0, 255)) -> np.ndarray:
+    """``rgb`` (H, W, 3) uint8 tinted towards ``color`` by half the gate ``m'`` (H, W) (how much of the
+    answer comes from the tamed model), with the outline of ``mask >= threshold`` (the mask ``m``: where
+    the gate starts) and a one-line legend saying both."""
+    weight = 0.5 * np.clip(gate, 0.0, 1.0)[..., None]
     canvas = (rgb.astype(np.float32) * (1.0 - weight) + np.asarray(color, np.float32) * weight + 0.5).astype(np.uint8)
-    contours, _ = cv2.findContours((probability >= 0.5).astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)
+    outline = gate if mask is None else mask
+    contours, _ = cv2.findContours((outline >= threshold).astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)
     cv2.drawContours(canvas, contours, -1, color, max(1, round(min(rgb.shape[:2]) / 256)))
-    return canvas
+    return legend(canvas, f"tint: gate m'; outline: m >= {threshold:g}", color)
+
+
+def legend(rgb: np.ndarray, text: str, color: tuple[int, int, int]) -> np.ndarray:
+    """``rgb`` with ``text`` on a dark band along its bottom edge, scaled to the picture's width."""
+    height, width = rgb.shape[:2]
+    scale = max(0.3, min(1.0, width / 900))
+    (text_w, text_h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    band = min(height, text_h + base + 6)
+    out = rgb.copy()
+    out[height - band :] = (out[height - band :].astype(np.float32) * 0.35).astype(np.uint8)
+    cv2.putText(out, text, (4, height - base - 3), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
+    return out
 
 
 def to_uint16(prediction: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -170,10 +185,13 @@ class PredictionWriter(BasePredictionWriter):
         annotations = batch.get("annotation") or [""] * len(prediction["path"])
         natives = prediction.get("native") or prediction["prediction"]
         masks = prediction.get("mirage_mask") or [None] * len(prediction["path"])
-        for values, native, relative, annotation, mask in zip(prediction["prediction"], natives, prediction["path"],
-                                                              annotations, masks, strict=True):
+        gates = prediction.get("mirage_gate") or [None] * len(prediction["path"])
+        threshold = pl_module.mirage_mask.gate.threshold if getattr(pl_module, "mirage_mask", None) is not None else 0.5
+        for values, native, relative, annotation, mask, gate in zip(prediction["prediction"], natives, prediction["path"],
+                                                                    annotations, masks, gates, strict=True):
             self.write_one(values.detach().float().cpu(), relative, annotation, native.detach().float().cpu(),
-                           mask=None if mask is None else mask.detach().float().cpu())
+                           mask=None if mask is None else mask.detach().float().cpu(),
+                           gate=None if gate is None else gate.detach().float().cpu(), threshold=threshold)
             self.written += 1
 
     def on_predict_end(self, trainer, pl_module) -> None:
@@ -182,12 +200,13 @@ class PredictionWriter(BasePredictionWriter):
 
     def write_one(
         self, prediction: torch.Tensor, relative: str, annotation: str = "", native: torch.Tensor | None = None,
-        mask: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None, gate: torch.Tensor | None = None, threshold: float = 0.5,
     ) -> None:
         """Write every output of one prediction (1, H, W) at the original size of the image at
         ``relative``; ``native`` (1, h, w) is the network's output the second-order map is taken on;
-        ``mask`` (1, H, W), the mirage mask's probability (``--model.mask``), goes to ``mask/<rel>.npy|.png``
-        and is shaded on the preview."""
+        ``mask`` (1, H, W), the mirage mask's probability ``m`` (``--model.mask``), goes to
+        ``mask/<rel>.npy|.png`` and its gate ``m'`` (what the blend uses) to ``gate/<rel>.npy|.png``;
+        the preview is tinted by ``m'`` with the outline of ``m >= threshold`` (the gate's threshold)."""
         if prediction.ndim != 3 or prediction.shape[0] != 1:
             raise ValueError(f"{relative}: expected a (1, H, W) prediction, got {tuple(prediction.shape)}")
         native = prediction if native is None else native
@@ -212,6 +231,9 @@ class PredictionWriter(BasePredictionWriter):
         }
         if mask is not None:
             sidecar["mirage_mask"] = f"mask/{stem}.png"
+            if gate is not None:
+                sidecar["mirage_gate"] = f"gate/{stem}.png"
+                sidecar["gate_threshold"] = threshold
             if self.who == "student":
                 sidecar["gated"] = "(1 - m') * teacher + m' * student, m' the mask's gate"
         (self.out / "depth" / f"{stem}.json").write_text(json.dumps(sidecar, indent=1) + "\n")
@@ -226,14 +248,17 @@ class PredictionWriter(BasePredictionWriter):
             except ValueError as err:
                 rank_zero_warn(f"no ROI outline on {relative}: {err}")
         if mask is not None:
-            probability = mask[0].numpy().astype(np.float32)
-            if probability.shape != values.shape:
-                raise ValueError(f"{relative}: mask {probability.shape} and prediction {values.shape} differ in size")
-            mask_path = self.out / "mask" / f"{stem}.npy"
-            mask_path.parent.mkdir(parents=True, exist_ok=True)
-            np.save(mask_path, probability)
-            _write_png(mask_path.with_suffix(".png"), np.round(np.clip(probability, 0, 1) * 255).astype(np.uint8))
-            preview = shade_mask(preview, probability)
+            maps = {"mask": mask[0].numpy().astype(np.float32)}
+            if gate is not None:
+                maps["gate"] = gate[0].numpy().astype(np.float32)
+            for folder, probability in maps.items():
+                if probability.shape != values.shape:
+                    raise ValueError(f"{relative}: {folder} {probability.shape} and prediction {values.shape} differ in size")
+                path = self.out / folder / f"{stem}.npy"
+                path.parent.mkdir(parents=True, exist_ok=True)
+                np.save(path, probability)
+                _write_png(path.with_suffix(".png"), np.round(np.clip(probability, 0, 1) * 255).astype(np.uint8))
+            preview = shade_mask(preview, maps.get("gate", maps["mask"]), maps["mask"], threshold)
         _write_png(self.out / "preview" / f"{stem}.png", preview)
 
         response = second_order_response(native[None], values.shape)[0, 0].numpy()

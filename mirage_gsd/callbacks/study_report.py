@@ -1,7 +1,7 @@
 """What a world-study variant reports beyond the test table: bootstrap selectivity and the ROI border band.
 
 :class:`StudyReport` is a test-loop callback (``world-study`` attaches it to each variant's ``test``):
-it adds the world's ground-truth report (:mod:`mirage_gsd.callbacks.world_report`), selectivity with a 95%
+it adds the world's ground-truth report (:mod:`mirage_gsd.benchmark.world_truth`), selectivity with a 95%
 bootstrap interval over held-out scenes (the report's, :func:`study_selectivity`) and
 :func:`border_band_share`, the part of ``t`` (hence of DCS) that lies on the ROI's border band, for
 teacher, student and the ground truth (the flat ground the paint lies on); the world report's
@@ -61,7 +61,7 @@ def dcs_of_top_sums(t: np.ndarray) -> float:
 
 
 def study_selectivity(world: dict, draws: int) -> dict:
-    """The world report's bootstrap selectivity (:func:`mirage_gsd.callbacks.world_report.bootstrap`, made with
+    """The world report's bootstrap selectivity (:func:`mirage_gsd.benchmark.world_truth.bootstrap`, made with
     ``draws`` scene draws) in the study table's keys: the drops of the scene-mean ROI energies and the
     95% interval over scenes."""
     sel = world["selectivity"]
@@ -72,7 +72,7 @@ def study_selectivity(world: dict, draws: int) -> dict:
 
 @torch.no_grad()
 def feature_gap_rows(module, data: dict, batch_size: int = 16) -> dict | None:
-    """Painting-vs-twin feature gap on :func:`~mirage_gsd.callbacks.world_report.load_world_test_set` data.
+    """Painting-vs-twin feature gap on :func:`~mirage_gsd.benchmark.world_truth.load_world_views` data.
 
     Returns ``{"teacher": {...}, "student": {...}, "kept": gap_S / gap_T}`` with each network's mean
     ``gap`` and ``relative`` gap over the pairs (:func:`mirage_gsd.gsd.selective.feature_gap_stats`),
@@ -137,19 +137,18 @@ class StudyReport(Callback):
         return tally.rows()
 
     def on_test_end(self, trainer, pl_module) -> None:
-        from mirage_gsd.callbacks.world_report import (
+        from mirage_gsd.benchmark.world_truth import (
             BOOTSTRAP_DRAWS,
             dcs_rows,
             evaluate_world,
-            held_out_scene_keys,
-            instance_rows,
-            load_world_test_set,
-            test_view_size,
+            instance_statistics,
+            load_world_views,
         )
+        from mirage_gsd.callbacks.world_report import test_view_size
 
         # at the test loop's view size, as the demo's report: the native render is 2x the views the
         # student was trained and tested on
-        data = load_world_test_set(self.world, held_out_scene_keys(self.world), test_view_size(trainer))
+        data = load_world_views(self.world, test_view_size(trainer), "full")
         output = pl_module.student.output
         world = evaluate_world({"teacher": (pl_module.teacher, output), "student": (pl_module.student, output)},
                                data, self.batch_size, draws=BOOTSTRAP_DRAWS)
@@ -158,7 +157,7 @@ class StudyReport(Callback):
                   "border_band_px": BAND_PX, "world_view_size": list(data["paint"].shape[-2:])}
         # the world report's reference rows (a tilted plane, the ground truth, the ground truth with each
         # ROI's plane: the flat answer), as the demo prints them, with 95% intervals over scenes
-        rows, scenes = instance_rows(trainer.datamodule.test_dataloader(), {})
+        rows, scenes = instance_statistics(trainer.datamodule.test_dataloader(), lambda batch: {})
         report["reference_rows"] = dcs_rows(rows, scenes, BOOTSTRAP_DRAWS)
         report["feature_gap"] = feature_gap_rows(pl_module, data, self.batch_size)
         folder = Path(self.out or trainer.log_dir or trainer.default_root_dir)

@@ -158,7 +158,7 @@ def _run_probe(args) -> int:
     threads = set_threads(args.threads)
     check_device(args.device, "--device")  # before any model loads
     from mirage_gsd.benchmark.probe import not_run_lines, run_probe
-    from mirage_gsd.callbacks.world_report import write_truth_predictions
+    from mirage_gsd.benchmark.world_truth import write_truth_predictions
     from mirage_gsd.inference.checkpoint import checkpoint_network
 
     console = _console()
@@ -465,20 +465,52 @@ def _run_demo(args) -> int:
 
 def _mask_world_arguments(p, out_help: str) -> None:
     """The arguments a study of a GSD checkpoint and a mirage mask on Mirage World takes."""
-    p.add_argument("--ckpt_path", type=Path, required=True, help="a GSD adapter checkpoint")
+    p.add_argument("--ckpt_path", type=Path, required=True, help="a GSD adapter checkpoint (the student the mask gates)")
     p.add_argument("--mask", type=Path, required=True, help="a mirage-mask checkpoint or mirage_mask/ folder")
     p.add_argument("--world", type=Path, default=Path("data/world"), help="the Mirage World (its instances.jsonl)")
     p.add_argument("--size", type=int, nargs=2, default=(96, 128), metavar=("H", "W"), help="view size")
     p.add_argument("--out", type=Path, required=True, help=out_help)
 
 
+def _check_study_inputs(args) -> None:
+    """A mask given where the GSD checkpoint goes is named as such, before anything loads."""
+    from mirage_gsd.io import read_checkpoint
+
+    if args.ckpt_path.is_file() and args.ckpt_path.suffix == ".ckpt":
+        record = read_checkpoint(args.ckpt_path, option="--ckpt_path").get("mirage_mask")
+        if isinstance(record, dict):
+            raise ValueError(f"--ckpt_path: {args.ckpt_path} is a mirage mask, not a GSD checkpoint: give it to --mask "
+                             "and the GSD student's checkpoint to --ckpt_path")
+
+
+def _stage_bars(prefix: str):
+    """Rich bars (plain lines in a log) for work in stages, and its ``progress(what, done, total)``."""
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+
+    from mirage_gsd.console import progress_bars, stage_progress
+
+    bars = progress_bars(TextColumn("{task.description}"), BarColumn(bar_width=20), MofNCompleteColumn(),
+                         TimeElapsedColumn(), prefix=prefix, console=_console(), transient=False)
+    return bars, stage_progress(bars)
+
+
+def _print_lines(lines: list[str]) -> None:
+    from rich.console import Console
+
+    console = Console(highlight=False, soft_wrap=True)
+    for line in lines:
+        console.print(line, markup=False)
+
+
 def add_mask_study(sub) -> None:
-    p = sub.add_parser("mask-study", help="what a mirage mask buys a GSD student on Mirage World (plain, gated, "
-                                          "plane fill, oracles)",
-                       description="Teacher, plain student, gated student and teacher + ring-plane fill on the "
-                                   "predicted and on the true paint mask, on the world's held-out scenes: DCS, BG R^2, "
-                                   "paint drop, two-sided twin energy change, selectivity, relief, and the mask's quality.")
-    _mask_world_arguments(p, "where mask_study.json and mask_study.md go")
+    p = sub.add_parser("mask-study", help="what a mirage mask buys a GSD student on Mirage World, on full and crop "
+                                          "views (plain, gated, repaired, oracles)",
+                       description="Teacher, plain student, gated student and detect-and-repair (the teacher with a "
+                                   "ring-plane fill in the gate), each also on the true paint (oracles), on the world's "
+                                   "held-out scenes, full views and crop views: DCS, BG R^2, paint drop, two-sided twin "
+                                   "energy change, selectivity, relief, and the mask's quality by view. Writes "
+                                   "OUT/mask_study.{json,md,csv,png}.")
+    _mask_world_arguments(p, "where mask_study.{json,md,csv,png} go")
     p.add_argument("--limit", type=int, default=None, help="only the first N held-out scenes (a quick look)")
     p.add_argument("--draws", type=int, default=1000, help="bootstrap draws of the 95%% intervals")
     add_threads_argument(p)
@@ -487,36 +519,44 @@ def add_mask_study(sub) -> None:
 
 def _run_mask_study(args) -> int:
     set_threads(args.threads)
-    from mirage_gsd.experiments.mask_study import run_mask_study
+    _check_study_inputs(args)
+    from mirage_gsd.experiments.mask_study import run_mask_study, study_lines
 
-    report = run_mask_study(args.ckpt_path, args.mask, args.world, tuple(args.size), args.out, args.draws, args.limit)
-    _console().print(f"mask study: {report['scenes']} held-out scenes -> {args.out / 'mask_study.md'}")
+    bars, progress = _stage_bars("mask-study:")
+    with bars:
+        report = run_mask_study(args.ckpt_path, args.mask, args.world, tuple(args.size), args.out, args.draws,
+                                args.limit, progress=progress)
+    _print_lines(study_lines(report))
+    _console().print(f"mask study: {report['scenes']} held-out scenes -> {args.out / 'mask_study.md'} (.json, .csv, .png)")
     return 0
 
 
 def add_mask_gate(sub) -> None:
     p = sub.add_parser("mask-gate", help="choose a mirage mask's gate for the GSD student it gates, on the world's "
-                                         "validation scenes",
-                       description="Scores every candidate gate (threshold, dilation, blur, soft or hard) by what the "
-                                   "gated student does on Mirage World's validation scenes: paint drop, two-sided twin "
-                                   "energy change, DCS. Keeps the one with the highest paint drop - |twin change| whose "
-                                   "DCS is at most the teacher's, and writes OUT/mirage_mask/ (the mask with that gate; "
-                                   "give it to --model.mask or mask-study) and OUT/mask_gate.{json,md}.")
-    _mask_world_arguments(p, "where mirage_mask/ and mask_gate.{json,md} go")
-    p.add_argument("--max-dcs", default="teacher",
-                   help="the DCS a gate may reach on the validation instances: 'teacher' (its own DCS, the default), "
-                        "a number, or 'none'")
+                                         "validation scenes, by what it does on both views",
+                       description="Scores every candidate gate (threshold, dilation, blur; soft, hard and "
+                                   "region-relative) by what the gated student does on Mirage World's validation scenes, "
+                                   "full and crop views: paint drop, two-sided twin energy change, DCS. Keeps the one "
+                                   "whose worse view has the highest paint drop - |twin change| among those within the "
+                                   "DCS limit, and writes OUT/mirage_mask/ (the mask with that gate; give it to "
+                                   "--model.mask or mask-study) and OUT/mask_gate.{json,md,png}.")
+    _mask_world_arguments(p, "where mirage_mask/ and mask_gate.{json,md,png} go")
+    p.add_argument("--max-dcs", default="flat2x",
+                   help="the DCS a gate may reach on the validation instances: 'flat2x' (twice the flat answer's, the "
+                        "default), 'teacher' (the teacher's own), a number, or 'none'")
     add_threads_argument(p)
     p.set_defaults(handler=_run_mask_gate)
 
 
 def _max_dcs(text: str) -> float | str | None:
-    if text in ("teacher", "none"):
+    from mirage_gsd.experiments.mask_gate import DCS_LIMITS
+
+    if text in DCS_LIMITS:
         return None if text == "none" else text
     try:
         value = float(text)
     except ValueError:
-        raise ValueError(f"--max-dcs: {text!r} is not 'teacher', 'none' or a number") from None
+        raise ValueError(f"--max-dcs: {text!r} is not {', '.join(map(repr, DCS_LIMITS))} or a number") from None
     if not value > 0:
         raise ValueError(f"--max-dcs: {text!r} must be positive")
     return value
@@ -525,25 +565,14 @@ def _max_dcs(text: str) -> float | str | None:
 def _run_mask_gate(args) -> int:
     set_threads(args.threads)
     limit = _max_dcs(str(args.max_dcs))
-    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
+    _check_study_inputs(args)
+    from mirage_gsd.experiments.mask_gate import landscape_lines, run_mask_gate
 
-    from mirage_gsd.console import progress_bars
-    from mirage_gsd.experiments.mask_gate import landscape_table, run_mask_gate
-
-    bars = progress_bars(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                         prefix="mask-gate:", console=_console(), transient=False)
+    bars, progress = _stage_bars("mask-gate:")
     with bars:
-        task = None
-
-        def progress(done: int, total: int) -> None:
-            nonlocal task
-            if task is None:
-                task = bars.add_task("gates scored on the validation scenes", total=total)
-            bars.advance(task)
-
         report = run_mask_gate(args.ckpt_path, args.mask, args.world, tuple(args.size), args.out, max_dcs=limit,
                                progress=progress)
-    _console().print("\n".join(landscape_table(report, top=5)))
+    _print_lines(landscape_lines(report, top=5))
     _console().print(f"mask gate: chosen on {report['scenes']} validation scenes -> {args.out / 'mirage_mask'}")
     return 0
 

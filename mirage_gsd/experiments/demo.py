@@ -87,7 +87,7 @@ def ensure_manifest(world: Path) -> Path:
 
 def ensure_train_twins(world: Path) -> Path:
     """Hard links (or copies) of the twins of non-test scenes: the test twins stay unseen."""
-    from mirage_gsd.callbacks.world_report import held_out_scene_keys
+    from mirage_gsd.benchmark.world_truth import held_out_scene_keys
 
     folder = world / "train_twins"
     if folder.exists():

@@ -1,122 +1,139 @@
-"""``mask-gate``: a mask's gate chosen for the student it gates, on Mirage World's validation scenes.
+"""``mask-gate``: a mask's gate chosen for the student it gates, on Mirage World's validation scenes,
+by what the gated student does on both views.
 
 ``MaskModule`` chooses the threshold, dilation and blur by the mask's own soft IoU, which sees
 neither the student nor what a gate does to depth: the seam a hard edge leaves, the share of a
-painting the student actually flattens, the relief a false positive takes from a real twin. This
-module chooses it by what it buys: for every candidate gate, the gated student
-``(1 - m') * teacher + m' * student`` on the validation scenes (the manifest's ``val`` split, which
-neither the student's nor the mask's checkpoint choice may use as training data and the test
-split never sees) is scored by
+painting the student actually flattens, the relief a false positive takes from a real twin, a
+close-up whose painting the gate half covers. This module chooses by what a gate buys: every
+candidate of the one gate grid (:func:`~mirage_gsd.gsd.mask.network.gate_grid`: soft, hard and
+region-relative gates) blends ``(1 - m') * teacher + m' * student`` on the validation scenes (the
+manifest's ``val`` split: neither checkpoint choice trains on it and the test split never sees it)
+and is scored, on the full views and on the crop views (the twins cut with their paintings' boxes), by
 
 - the **paint drop**: 1 - the paintings' ROI energy over the teacher's, in percent;
 - the **twin energy change**: the real twins' ROI energy over the teacher's, minus 1, in percent,
   two-sided: a fall is relief flattened, a rise is damage (a seam, a step);
 - **DCS** on the validation instances (full view against crop view).
 
-The chosen gate maximises ``paint drop - |twin energy change|`` among the candidates whose DCS is
-at most ``max_dcs`` (default: the teacher's own on the same instances: a gate must not make the
-views less consistent than no taming at all); when none qualifies, the one with the lowest DCS.
-The candidates are the mask's soft gates and hard ones (``GateSettings.hard``: the student wholly
-where ``m`` passes the threshold, as on the true paint).
+The rule, fixed before any test figure is looked at: among the candidates whose DCS is at most
+``max_dcs`` (default: twice the validation instances' flat answer, the ground truth with each ROI's
+plane, the DCS target), the one whose *worse view* has the highest ``paint drop - |twin change|``;
+when none qualifies, the one with the lowest DCS.
 """
 
 from __future__ import annotations
 
-import itertools
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from mirage_gsd import geometry as G
-from mirage_gsd.callbacks.world_report import load_world_test_set
-from mirage_gsd.experiments.mask_study import _disparity, load_study_inputs
-from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet
+from mirage_gsd.benchmark.world_truth import VIEWS, instance_records, load_world_views, predict_disparity
+from mirage_gsd.benchmark.world_truth.references import reference_answers
+from mirage_gsd.experiments.mask_study import load_study_inputs
+from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, gate_grid
 from mirage_gsd.metrics.functional import aggregate_dcs_ccs, instance_dcs_ccs
 from mirage_gsd.metrics.functional.selectivity import roi_energy
 
-THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
-DILATIONS = (1, 3, 5, 7, 9)
-SIGMAS = (1.0, 2.0)
-WORLD_VIEWS = ("paint", "twin")
-
-
-def gate_grid(thresholds: Sequence[float] = THRESHOLDS, dilations: Sequence[int] = DILATIONS,
-              sigmas: Sequence[float] = SIGMAS, hard: Sequence[bool] = (False, True)) -> list[GateSettings]:
-    """Every combination, soft gates first."""
-    return [GateSettings(float(t), int(d), float(s), bool(h)) for h, t, d, s in itertools.product(hard, thresholds, dilations, sigmas)]
+WORLD_IMAGES = ("paint", "twin")
+#: what ``--max-dcs`` accepts besides a number
+DCS_LIMITS = ("flat2x", "teacher", "none")
 
 
 def validation_scene_keys(world: Path) -> list[str]:
     """The scenes of the world manifest's ``val`` split, sorted."""
-    from mirage_gsd.scenes.instances import read_manifest
-
-    manifest = Path(world) / "instances.jsonl"
-    keys = {str(record["scene"]) for record in read_manifest(manifest) if record["split"] == "val"}
+    keys = sorted({str(record["scene"]) for record in instance_records(world, "val")})
     if not keys:
-        raise ValueError(f"{manifest}: no 'val' instances: the gate is chosen on validation scenes, never on test")
-    return sorted(keys)
+        raise ValueError(f"{Path(world) / 'instances.jsonl'}: no 'val' instances: the gate is chosen on validation "
+                         "scenes, never on test")
+    return keys
 
 
 class GateLandscape:
-    """The teacher's and the student's disparity and the mask's ``m`` on the validation views, computed
-    once; :meth:`score` blends them for any gate.
+    """The teacher's and the student's disparity and the mask's ``m`` (on its own grid) on the
+    validation views, computed once; :meth:`score` blends them for any gate.
 
-    ``world_data``: :func:`~mirage_gsd.callbacks.world_report.load_world_test_set` of the validation
-    scenes; ``batches``: the validation instances (the test loop's batch contract).
+    ``world_views``: view -> :func:`~mirage_gsd.benchmark.world_truth.load_world_views` of the
+    validation scenes; ``batches``: the validation instances (the test loop's batch contract).
     """
 
-    def __init__(self, student, teacher, mask: MaskUNet, output: str, world_data: dict, batches: Iterable[dict]):
-        self.roi = world_data["roi"]
-        self.world = {view: self._views(student, teacher, mask, output, world_data[view]) for view in WORLD_VIEWS}
+    def __init__(self, student, teacher, mask: MaskUNet, output: str, world_views: dict[str, dict],
+                 batches: Iterable[dict], progress=None):
+        self.roi = {view: data["roi"] for view, data in world_views.items()}
+        self.world = {}
+        for view, data in world_views.items():
+            self.world[view] = {image: self._views(student, teacher, mask, output, data[image]) for image in WORLD_IMAGES}
+            if progress is not None:
+                progress(f"validation {view} views", 1, 1)
         self.instances = []
+        total = len(batches) if hasattr(batches, "__len__") else None
         for batch in batches:
             if not batch["id"]:
                 continue
-            per_view = {view: self._views(student, teacher, mask, output, batch[view]) for view in ("full", "crop")}
+            per_view = {view: self._views(student, teacher, mask, output, batch[view]) for view in VIEWS}
+            flat = reference_answers(batch).get("ground_truth_plane")
             self.instances.append((batch["crop_box"].double(), batch["image_size"].double(), batch["crop_roi"],
-                                   tuple(batch["crop"].shape[-2:]), per_view))
+                                   tuple(batch["crop"].shape[-2:]), per_view, flat))
+            if progress is not None:
+                progress("validation instances", len(self.instances), total)
         if not self.instances:
             raise ValueError("no validation instance to score DCS on")
-        self.teacher_energy = {view: self._energy(views[0]) for view, views in self.world.items()}
+        self.teacher_energy = {view: {image: self._energy(views[0], self.roi[view]) for image, views in images.items()}
+                               for view, images in self.world.items()}
 
     @staticmethod
     @torch.no_grad()
     def _views(student, teacher, mask: MaskUNet, output: str, images: torch.Tensor):
-        t, s = _disparity(teacher, images, output), _disparity(student, images, output)
-        return t, s, mask.probability(images, tuple(t.shape[-2:])).double()
+        t, s = predict_disparity(teacher, images, output), predict_disparity(student, images, output)
+        return t, s, mask.grid_probability(images).double()
 
-    def _energy(self, disparity: torch.Tensor) -> float:
-        return float(np.nanmean(roi_energy(disparity.float(), self.roi).double().numpy()))
+    @staticmethod
+    def _energy(disparity: torch.Tensor, roi: torch.Tensor) -> float:
+        return float(np.nanmean(roi_energy(disparity.float(), roi).double().numpy()))
 
     def dcs(self, answer) -> float:
         """DCS of ``answer(t, s, m) -> disparity`` over the validation instances."""
         tops, means, valids = [], [], []
-        for box, image_size, roi, size, per_view in self.instances:
-            full = G.resample_to_crop(answer(*per_view["full"]), box, image_size, size)
-            crop = answer(*per_view["crop"])
+        for box, image_size, roi, size, per_view, _ in self.instances:
+            full, crop = G.crop_pair(answer(*per_view["full"]), answer(*per_view["crop"]), box, image_size, size)
+            top, mean, valid = instance_dcs_ccs(full, crop, roi)
+            tops.append(top), means.append(mean), valids.append(valid)
+        return float(aggregate_dcs_ccs(torch.cat(tops), torch.cat(means), torch.cat(valids))["dcs"])
+
+    def flat_dcs(self) -> float:
+        """DCS of the flat answer (the ground truth with each ROI's plane) on the validation instances."""
+        tops, means, valids = [], [], []
+        for box, image_size, roi, size, _, flat in self.instances:
+            if flat is None:
+                raise ValueError("--max-dcs flat2x needs the world's ground-truth depth beside its scenes")
+            full, crop = G.crop_pair(flat["full"], flat["crop"], box, image_size, size)
             top, mean, valid = instance_dcs_ccs(full, crop, roi)
             tops.append(top), means.append(mean), valids.append(valid)
         return float(aggregate_dcs_ccs(torch.cat(tops), torch.cat(means), torch.cat(valids))["dcs"])
 
     @torch.no_grad()
     def score(self, gate: GateSettings) -> dict:
-        """Paint drop, two-sided twin energy change and DCS of the student gated by ``gate``."""
+        """Paint drop and two-sided twin energy change per view, and DCS, of the student gated by ``gate``."""
         def answer(t, s, m):
-            return G.gated_blend(t, s, G.soften_mask(m, gate.dilation, gate.sigma, floor=gate.threshold, hard=gate.hard))
+            return G.gated_blend(t, s, gate.soften(m))
 
-        energy = {view: self._energy(answer(*views)) for view, views in self.world.items()}
-        paint = 100.0 * (1.0 - energy["paint"] / self.teacher_energy["paint"])
-        twin = 100.0 * (energy["twin"] / self.teacher_energy["twin"] - 1.0)
-        return {"gate": gate.__dict__, "paint_drop_pct": paint, "twin_energy_change_pct": twin,
-                "two_sided_pp": paint - abs(twin), "dcs": self.dcs(answer)}
+        row = {"gate": gate.__dict__}
+        for view, images in self.world.items():
+            energy = {image: self._energy(answer(*values), self.roi[view]) for image, values in images.items()}
+            paint = 100.0 * (1.0 - energy["paint"] / self.teacher_energy[view]["paint"])
+            twin = 100.0 * (energy["twin"] / self.teacher_energy[view]["twin"] - 1.0)
+            row[view] = {"paint_drop_pct": paint, "twin_energy_change_pct": twin, "two_sided_pp": paint - abs(twin)}
+        row["two_sided_pp"] = min(row[view]["two_sided_pp"] for view in self.world)
+        row["dcs"] = self.dcs(answer)
+        return row
 
 
 def choose_gate(rows: list[dict], max_dcs: float | None) -> dict:
-    """The row with the highest ``two_sided_pp`` whose DCS is at most ``max_dcs`` (None: any); when
-    none qualifies, the row with the lowest DCS."""
+    """The row with the highest ``two_sided_pp`` (its worse view's) whose DCS is at most ``max_dcs``
+    (None: any); when none qualifies, the row with the lowest DCS."""
     allowed = [row for row in rows if max_dcs is None or row["dcs"] <= max_dcs]
     if not allowed:
         return min(rows, key=lambda row: row["dcs"])
@@ -124,50 +141,101 @@ def choose_gate(rows: list[dict], max_dcs: float | None) -> dict:
 
 
 def gate_landscape(module, mask: MaskUNet, world: Path, size: tuple[int, int], batches, candidates: list[GateSettings],
-                   max_dcs: float | str | None = "teacher", progress=None) -> dict:
+                   max_dcs: float | str | None = "flat2x", progress=None) -> dict:
     """Every candidate's row on the validation scenes, the references and the choice (module docstring)."""
     module.eval()
     mask.eval()
     keys = validation_scene_keys(world)
-    data = load_world_test_set(Path(world), keys, size)
-    landscape = GateLandscape(module.student, module.teacher, mask, module.student.output, data, batches)
+    records = instance_records(world, "val")
+    views = {"full": load_world_views(Path(world), size, "full", keys),
+             "crop": load_world_views(Path(world), size, "crop", records=records)}
+    landscape = GateLandscape(module.student, module.teacher, mask, module.student.output, views, batches, progress)
     references = {"teacher_dcs": landscape.dcs(lambda t, s, m: t), "student_dcs": landscape.dcs(lambda t, s, m: s)}
-    limit = references["teacher_dcs"] if max_dcs == "teacher" else max_dcs
+    if max_dcs == "flat2x":
+        references["flat_dcs"] = landscape.flat_dcs()
+        limit = 2.0 * references["flat_dcs"]
+    else:
+        limit = references["teacher_dcs"] if max_dcs == "teacher" else max_dcs
     rows = []
     for index, gate in enumerate(candidates):
         rows.append(landscape.score(gate))
         if progress is not None:
-            progress(index + 1, len(candidates))
+            progress("gates scored", index + 1, len(candidates))
     own = landscape.score(mask.gate)
     chosen = choose_gate(rows, limit)
     return {"scenes": len(keys), "instances": sum(len(entry[2]) for entry in landscape.instances),
-            "max_dcs": limit, "references": references, "mask_gate": own, "chosen": chosen, "rows": rows}
+            "crops": len(records), "max_dcs": limit, "max_dcs_rule": max_dcs, "references": references,
+            "mask_gate": own, "chosen": chosen, "rows": rows}
 
 
-def landscape_table(report: dict, top: int = 15) -> list[str]:
-    """Markdown: the chosen gate, the mask's own, and the ``top`` candidates by the criterion."""
-    head = "| gate | paint drop | twin energy change | paint drop - abs(twin change) | DCS |"
-    lines = [head, "|---|---|---|---|---|"]
+def gate_text(gate: dict | GateSettings) -> str:
+    """A gate in a few words: ``"0.4/5/1 hard"``, ``"0.5 hard, region 0.3/0.1"`` (threshold / dilation / blur)."""
+    gate = gate if isinstance(gate, GateSettings) else GateSettings(**gate)
+    text = f"{gate.threshold:g}/{gate.dilation}/{gate.sigma:g}{' hard' if gate.hard else ''}"
+    if gate.dilation_share or gate.sigma_share:
+        text += f", region {gate.dilation_share:g}/{gate.sigma_share:g}"
+    return text
 
-    def line(label: str, row: dict) -> str:
-        gate = GateSettings(**row["gate"])
-        text = f"t {gate.threshold:g}, dilation {gate.dilation}, sigma {gate.sigma:g}{', hard' if gate.hard else ''}"
-        return (f"| {label}{text} | {row['paint_drop_pct']:+.1f}% | {row['twin_energy_change_pct']:+.1f}% "
-                f"| {row['two_sided_pp']:+.1f} | {row['dcs']:.2f} |")
 
-    lines.append(line("**chosen**: ", report["chosen"]))
-    lines.append(line("the mask's own: ", report["mask_gate"]))
-    for row in sorted(report["rows"], key=lambda r: -r["two_sided_pp"])[:top]:
-        lines.append(line("", row))
+def landscape_lines(report: dict, top: int = 8, markdown: bool = False) -> list[str]:
+    """The chosen gate, the mask's own and the ``top`` candidates by the rule: a Markdown table, or 80
+    columns for the console; a row over the DCS limit is marked ``*``."""
+    limit = report["max_dcs"]
+
+    def cells(row: dict) -> list[str]:
+        over = "*" if limit is not None and row["dcs"] > limit else ""
+        return [gate_text(row["gate"]), *(f"{row[v]['paint_drop_pct']:+.1f}%/{row[v]['twin_energy_change_pct']:+.1f}%"
+                                          for v in VIEWS), f"{row['two_sided_pp']:+.1f}", f"{row['dcs']:.2f}{over}"]
+
+    ranked = [("chosen", report["chosen"]), ("own", report["mask_gate"]),
+              *(("", row) for row in sorted(report["rows"], key=lambda r: -r["two_sided_pp"])[:top])]
+    if markdown:
+        lines = ["| | gate (threshold/dilation/blur) | full: paint drop / twin change | crop: paint drop / twin change "
+                 "| worse view, paint drop - abs(twin change) | DCS |", "|---|---|---|---|---|---|"]
+        lines += ["| " + " | ".join([f"**{label}**" if label else "", *cells(row)]) + " |" for label, row in ranked]
+    else:
+        lines = [f"{'':<7}{'gate':<25}{'full drop/twin':>16}{'crop drop/twin':>16}{'worse':>8}{'DCS':>8}"]
+        lines += [f"{label:<7}{c[0]:<25}{c[1]:>16}{c[2]:>16}{c[3]:>8}{c[4]:>8}"
+                  for label, row in ranked for c in [cells(row)]]
     refs = report["references"]
-    lines.append(f"\nTeacher DCS {refs['teacher_dcs']:.2f}, plain student {refs['student_dcs']:.2f}; DCS limit "
-                 f"{'none' if report['max_dcs'] is None else format(report['max_dcs'], '.2f')}; "
-                 f"{report['scenes']} validation scenes, {report['instances']} instances.")
+    shown = "none" if limit is None else format(limit, ".2f")
+    lines.append(f"teacher DCS {refs['teacher_dcs']:.2f}, plain student {refs['student_dcs']:.2f}"
+                 + (f", flat answer {refs['flat_dcs']:.2f}" if "flat_dcs" in refs else "")
+                 + f"; DCS limit {shown} (* over it)")
+    lines.append(f"{report['scenes']} validation scenes, {report['instances']} instances; worse = the lower view's "
+                 "paint drop - |twin change|")
     return lines
 
 
+def plot_landscape(report: dict, out_png: Path) -> Path:
+    """Every candidate's worse-view ``paint drop - |twin change|`` against its validation DCS, the DCS
+    limit, the chosen gate and the mask's own."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.0, 4.2))
+    for hard, colour in ((False, "tab:blue"), (True, "tab:orange")):
+        rows = [r for r in report["rows"] if r["gate"]["hard"] == hard]
+        ax.scatter([r["dcs"] for r in rows], [r["two_sided_pp"] for r in rows], s=14, color=colour, alpha=0.7,
+                   label="hard gates" if hard else "soft gates")
+    for label, row, marker in (("chosen", report["chosen"], "*"), ("the mask's own", report["mask_gate"], "D")):
+        ax.scatter([row["dcs"]], [row["two_sided_pp"]], marker=marker, s=120, color="black", label=label)
+    if report["max_dcs"] is not None:
+        ax.axvline(report["max_dcs"], color="tab:red", lw=0.8, ls="--", label="DCS limit")
+    ax.set_xlabel("DCS on the validation instances")
+    ax.set_ylabel("worse view: paint drop - |twin change| (pp)")
+    ax.set_title(f"{len(report['rows'])} gates on {report['scenes']} validation scenes", fontsize=10)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return Path(out_png)
+
+
 def run_mask_gate(ckpt: Path, mask: Path, world: Path, size: tuple[int, int], out: Path,
-                  candidates: list[GateSettings] | None = None, max_dcs: float | str | None = "teacher",
+                  candidates: list[GateSettings] | None = None, max_dcs: float | str | None = "flat2x",
                   progress=None) -> dict:
     """``mask-gate``: load the GSD checkpoint and the mask, score the candidates on the validation
     scenes, write ``out/mirage_mask/`` (the mask with the chosen gate) and ``out/mask_gate.{json,md}``."""
@@ -181,9 +249,10 @@ def run_mask_gate(ckpt: Path, mask: Path, world: Path, size: tuple[int, int], ou
     save_mask(network, out / "mirage_mask")
     report["command"] = {"ckpt_path": str(ckpt), "mask": str(mask), "world": str(world), "size": list(size)}
     (out / "mask_gate.json").write_text(json.dumps(report, indent=1))
-    (out / "mask_gate.md").write_text("\n".join(landscape_table(report)) + "\n")
+    (out / "mask_gate.md").write_text("\n".join(landscape_lines(report, top=15, markdown=True)) + "\n")
+    plot_landscape(report, out / "mask_gate.png")
     return report
 
 
-__all__ = ["GateLandscape", "choose_gate", "gate_grid", "gate_landscape", "landscape_table", "run_mask_gate",
-           "validation_scene_keys"]
+__all__ = ["DCS_LIMITS", "GateLandscape", "choose_gate", "gate_landscape", "gate_text", "landscape_lines",
+           "plot_landscape", "run_mask_gate", "validation_scene_keys"]

@@ -1,166 +1,42 @@
-"""Rows of the mirage-mask study on Mirage World's held-out scenes: what a mask buys, and what it costs.
+"""``mask-study``: what a mirage mask buys a GSD student on Mirage World's held-out scenes, on both views.
 
-For one GSD checkpoint and one mask, every row is a disparity answer on the world test set's
-paintings, twins and flat controls (:func:`~mirage_gsd.callbacks.world_report.load_world_test_set`)
-and on the test loop's instances (DCS / CCS / BG R^2):
-
-- ``teacher``, ``student``: the frozen base and the plain student;
-- ``gated``: ``(1 - m') teacher + m' student`` with the predicted mask's gate;
-- ``gated_oracle``: the same with the true paint as the gate (the ROI on paintings, dilated and
-  blurred as the predicted gate is; nothing on twins and flat controls): the ceiling of gating;
-- ``plane_fill``: the teacher with the gated region replaced by the plane of the ring around it
-  (:func:`mirage_gsd.geometry.ring_plane_fill`; detect-and-repair, no student), and
-  ``plane_fill_oracle`` on the true paint.
-
-Every row carries the world report's figures (paint / twin energy, relief, AbsRel) with 95%
-intervals over scenes, its selectivity against the teacher, and the **twin energy change**
-(student / teacher ROI energy on the twins, minus 1): two-sided, since a seam or a plane step on a
-real object raises it, and "selectivity" alone would count that rise as a gain. The mask's own
-quality on the same scenes (:class:`mirage_gsd.metrics.mask_quality.MaskQuality`) is reported beside.
+For one GSD checkpoint and one mask, every answer of
+:func:`~mirage_gsd.benchmark.world_truth.evaluate_answers` (the teacher, the plain student, the
+gated student, detect-and-repair: the teacher with a ring-plane fill in the gate, and both with the
+true paint as the gate, the oracles) is scored on the full views and on the crop views (the twins
+and flat controls cut with their paintings' boxes): paint drop, two-sided twin energy change,
+selectivity with its interval, relief kept, AbsRel on the twins' objects, with DCS / CCS / BG R^2 on
+the test instances and each view's share of DCS, and the mask's quality by view.
 """
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 from pathlib import Path
 
-import numpy as np
-import torch
+from mirage_gsd.benchmark.world_truth import BOOTSTRAP_DRAWS, VIEWS, evaluate_answers, held_out_scene_keys
+from mirage_gsd.gsd.mask.network import MaskUNet
 
-from mirage_gsd import geometry as G
-from mirage_gsd.callbacks.world_report import (
-    BOOTSTRAP_DRAWS,
-    _interval,
-    _to_disparity,
-    bootstrap,
-    dcs_rows,
-    held_out_scene_keys,
-    load_world_test_set,
-    scene_statistics,
-)
-from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet
-from mirage_gsd.metrics.functional import instance_dcs_ccs
-from mirage_gsd.metrics.mask_quality import MaskQuality
-from mirage_gsd.metrics.mirage import BackgroundPreservation
-
-ROWS = ("teacher", "student", "gated", "gated_oracle", "plane_fill", "plane_fill_oracle")
-VIEWS = ("paint", "twin", "flat")
-
-
-def blend_rows(teacher: torch.Tensor, student: torch.Tensor, gate: torch.Tensor, oracle: torch.Tensor) -> dict:
-    """The six rows' disparity (B, 1, H, W) from the teacher's and the student's, the predicted gate
-    and the oracle gate (all (B, 1, H, W))."""
-    return {
-        "teacher": teacher, "student": student,
-        "gated": G.gated_blend(teacher, student, gate), "gated_oracle": G.gated_blend(teacher, student, oracle),
-        "plane_fill": G.ring_plane_fill(teacher, gate), "plane_fill_oracle": G.ring_plane_fill(teacher, oracle),
-    }
-
-
-@torch.no_grad()
-def _disparity(net, images: torch.Tensor, output: str, batch_size: int = 16) -> torch.Tensor:
-    out = [net(images[i:i + batch_size]).float() for i in range(0, len(images), batch_size)]
-    return _to_disparity(torch.cat(out), output).double()
-
-
-@torch.no_grad()
-def world_rows(student, teacher, mask: MaskUNet, output: str, data: dict, draws: int = BOOTSTRAP_DRAWS) -> dict:
-    """The world report's figures for every row (module docstring) and the mask's quality on ``data``."""
-    gate_settings = mask.gate
-    quality = MaskQuality(groups=("twin", "flat"))
-    views: dict[str, dict[str, torch.Tensor]] = {row: {} for row in ROWS}
-    for view in VIEWS:
-        images = data[view]
-        t, s = _disparity(teacher, images, output), _disparity(student, images, output)
-        probability, gate = mask.gate_map(images, size=tuple(t.shape[-2:]))
-        oracle = _oracle_gate(data["roi"], gate_settings) if view == "paint" else torch.zeros_like(t)
-        for row, value in blend_rows(t, s, gate.double(), oracle).items():
-            views[row][view] = value.float()
-        region = data["roi"]
-        if view == "paint":
-            quality.update("paint", probability, region, gate_settings.threshold)
-        else:
-            quality.update(view, probability, region)
-    stats = {row: scene_statistics(views[row], data) for row in ROWS}
-    report = bootstrap(stats, draws, pair=None)
-    for row in ROWS[1:]:
-        paired = bootstrap({"student": stats[row], "teacher": stats["teacher"]}, draws)
-        report[row]["selectivity"] = paired["selectivity"]
-        report[row]["twin_energy_change_pct"] = _change(report[row]["twin_energy"], report["teacher"]["twin_energy"])
-        report[row]["relief_kept_pct"] = 100.0 * report[row]["relief_gain"] / report["teacher"]["relief_gain"]
-    report["twin_energy_change_ci95"] = {row: _twin_change_interval(stats[row], stats["teacher"], draws)
-                                         for row in ROWS[1:]}
-    report["mask_quality"] = {k: float(v) for k, v in quality.compute().items()}
-    report["mask_gate"] = gate_settings.__dict__
-    return report
-
-
-def _oracle_gate(roi: torch.Tensor, gate: GateSettings) -> torch.Tensor:
-    """The true paint as a gate, dilated and blurred like the predicted one (a hard edge is a seam)."""
-    return G.soften_mask(G.mask_to_float(roi, torch.float64), gate.dilation, gate.sigma)
-
-
-def _change(value: float, reference: float) -> float:
-    return 100.0 * (value / reference - 1.0) if reference > 0 else float("nan")
-
-
-def _twin_change_interval(row: dict, teacher: dict, draws: int, seed: int = 0) -> list[float]:
-    n = len(row["e_twin"])
-    rng = np.random.default_rng(seed)
-    samples = []
-    for _ in range(draws):
-        index = rng.integers(0, n, n)
-        samples.append(_change(float(np.nanmean(row["e_twin"][index])), float(np.nanmean(teacher["e_twin"][index]))))
-    return _interval(samples)
-
-
-@torch.no_grad()
-def instance_rows(batches, student, teacher, mask: MaskUNet, output: str, draws: int = BOOTSTRAP_DRAWS) -> dict:
-    """DCS / CCS (95% intervals over scenes) and BG R^2 of every row on the test loop's instances;
-    the oracle gate is the instance's ROI in each view."""
-    rows: dict[str, dict[str, list]] = {}
-    background = {row: BackgroundPreservation() for row in ROWS}
-    scenes: list[str] = []
-    for batch in batches:
-        if not batch["id"]:
-            continue
-        scenes += list(batch["scene"])
-        per_view = {}
-        for view in ("full", "crop"):
-            images = batch[view]
-            t, s = _disparity(teacher, images, output), _disparity(student, images, output)
-            _, gate = mask.gate_map(images, size=tuple(t.shape[-2:]))
-            roi = torch.nn.functional.interpolate(batch[f"{view}_roi"].double(), t.shape[-2:], mode="nearest")
-            oracle = _oracle_gate(roi, mask.gate)
-            per_view[view] = blend_rows(t, s, gate.double(), oracle)
-        size = tuple(batch["crop"].shape[-2:])
-        box, image_size = batch["crop_box"].double(), batch["image_size"].double()
-        teacher_full = G.resample_to_crop(per_view["full"]["teacher"], box, image_size, size)
-        for row in ROWS:
-            full_in_crop = G.resample_to_crop(per_view["full"][row], box, image_size, size)
-            crop = per_view["crop"][row]
-            crop = crop if crop.shape[-2:] == size else torch.nn.functional.interpolate(crop, size, mode="bilinear")
-            top, mean, valid = instance_dcs_ccs(full_in_crop, crop, batch["crop_roi"])
-            entry = rows.setdefault(row, {"top": [], "mean": [], "valid": []})
-            entry["top"].append(top), entry["mean"].append(mean), entry["valid"].append(valid)
-            background[row].update(crop, teacher_full, batch["crop_roi"])
-    out = dcs_rows(rows, scenes, draws)
-    for row in ROWS:
-        out[row]["bg_r2"] = float(background[row].compute()["bg_r2"])
-    return out
+#: the answers a study scores, in the order its tables list them
+ROWS = ("teacher", "student", "gated", "repair", "gated_oracle", "repair_oracle")
 
 
 def mask_study(world: Path, module, mask: MaskUNet, test_batches, size: tuple[int, int] | None = None,
-               draws: int = BOOTSTRAP_DRAWS, limit: int | None = None) -> dict:
-    """Both halves of the study for a loaded ``GSDModule`` (its student and LoRA-off teacher) and a mask."""
+               draws: int = BOOTSTRAP_DRAWS, limit: int | None = None, views: tuple[str, ...] = VIEWS,
+               progress=None) -> dict:
+    """The study (module docstring) for a loaded ``GSDModule`` (its student and LoRA-off teacher) and a
+    mask; ``progress(what, done, total)`` hears each stage."""
     module.eval()
     mask.eval()
     keys = held_out_scene_keys(Path(world))[:limit]
-    data = load_world_test_set(Path(world), keys, size)
-    output = module.student.output
-    report = {"world": world_rows(module.student, module.teacher, mask, output, data, draws),
-              "instances": instance_rows(test_batches, module.student, module.teacher, mask, output, draws),
-              "scenes": len(keys), "view_size": list(data["paint"].shape[-2:])}
+    gate = mask.gate
+    report = evaluate_answers(Path(world), module.teacher, module.student, module.student.output, size, test_batches,
+                              gate_map=mask.gate_map, soften=gate.soften, threshold=gate.threshold, keys=keys,
+                              views=views, draws=draws, progress=progress)
+    report["scenes"] = len(keys)
+    report["mask_gate"] = gate.__dict__
     return report
 
 
@@ -176,85 +52,133 @@ def load_study_inputs(ckpt: Path, mask: Path, world: Path, size: tuple[int, int]
         raise ValueError(f"--world: {world} has no instances.jsonl (run `python -m mirage_gsd demo` once)")
     module = load_module(Path(ckpt))
     network = load_mask(mask, option="--mask")
-    datamodule = MirageDataModule(manifest=str(manifest), full_size=size, crop_size=size, batch_size=16, depth=None)
+    # the world's depth rides along: the ground-truth reference rows and the flat answer's DCS need it
+    datamodule = MirageDataModule(manifest=str(manifest), full_size=size, crop_size=size, batch_size=16)
     datamodule.setup(stage)
     batches = datamodule.test_dataloader() if stage == "test" else datamodule.val_dataloader()
     return module, network, batches
 
 
 def run_mask_study(ckpt: Path, mask: Path, world: Path, size: tuple[int, int], out: Path, draws: int = BOOTSTRAP_DRAWS,
-                   limit: int | None = None) -> dict:
-    """``mask-study``: load the checkpoint's module and the mask, score every row, write ``out/mask_study.{json,md}``."""
+                   limit: int | None = None, progress=None) -> dict:
+    """``mask-study``: load the checkpoint's module and the mask, score every answer, write
+    ``out/mask_study.{json,md,csv}`` and ``out/mask_study.png``."""
     world = Path(world)
     module, network, batches = load_study_inputs(ckpt, mask, world, size, "test")
     if limit is not None:
         keep = set(held_out_scene_keys(world)[:limit])
         batches = [b for b in batches if any(s in keep for s in b["scene"])]
-    report = mask_study(world, module, network, batches, size, draws, limit)
+    report = mask_study(world, module, network, batches, size, draws, limit, progress=progress)
     report["command"] = {"ckpt_path": str(ckpt), "mask": str(mask), "world": str(world), "size": list(size)}
     write_study(report, out)
     return report
 
 
+# --- tables ------------------------------------------------------------------------------------------
+
+CSV_COLUMNS = ("view", "row", "dcs", "dcs_low", "dcs_high", "ccs", "dcs_t_full", "dcs_t_crop", "bg_r2", "paint_drop_pct",
+               "twin_energy_change_pct", "twin_change_low", "twin_change_high", "selectivity_pp", "selectivity_low",
+               "selectivity_high", "relief_kept_pct", "object_absrel", "roi_gt_absrel", "mask_recall", "mask_precision",
+               "mask_paint_mean", "mask_twin_mean", "mask_twin_share", "mask_flat_mean", "mask_flat_share")
+
+
+def study_rows(report: dict) -> list[dict]:
+    """One dict per (view, answer) with :data:`CSV_COLUMNS`: DCS, CCS and BG R^2 are two-view scores
+    (the same on both views' lines), the rest the view's own; the mask's figures are the view's."""
+    out = []
+    for view, per_view in report["views"].items():
+        quality = report.get("mask_quality", {}).get(view, {})
+        for row in ROWS:
+            if row not in per_view:
+                continue
+            figures, dcs = per_view[row], report.get("reference_rows", {}).get(row, {})
+            sel = figures.get("selectivity", {})
+            interval = sel.get("ci95", {})
+            nan2 = [math.nan, math.nan]
+            out.append({
+                "view": view, "row": row, "dcs": dcs.get("dcs", math.nan),
+                "dcs_low": dcs.get("ci95", {}).get("dcs", nan2)[0], "dcs_high": dcs.get("ci95", {}).get("dcs", nan2)[1],
+                "ccs": dcs.get("ccs", math.nan), "dcs_t_full": dcs.get("t_full", math.nan),
+                "dcs_t_crop": dcs.get("t_crop", math.nan), "bg_r2": dcs.get("bg_r2", math.nan),
+                "paint_drop_pct": sel.get("paint_energy_drop_pct", math.nan),
+                "twin_energy_change_pct": sel.get("twin_energy_change_pct", math.nan),
+                "twin_change_low": interval.get("twin_energy_change_pct", nan2)[0],
+                "twin_change_high": interval.get("twin_energy_change_pct", nan2)[1],
+                "selectivity_pp": sel.get("selectivity_pp", math.nan),
+                "selectivity_low": interval.get("selectivity_pp", nan2)[0],
+                "selectivity_high": interval.get("selectivity_pp", nan2)[1],
+                "relief_kept_pct": figures.get("relief_kept_pct", 100.0 if row == "teacher" else math.nan),
+                "object_absrel": figures["object_absrel"], "roi_gt_absrel": figures["roi_gt_absrel"],
+                "mask_recall": quality.get("recall", math.nan), "mask_precision": quality.get("precision", math.nan),
+                "mask_paint_mean": quality.get("paint_mean", math.nan), "mask_twin_mean": quality.get("twin_mean", math.nan),
+                "mask_twin_share": quality.get("twin_share", math.nan), "mask_flat_mean": quality.get("flat_mean", math.nan),
+                "mask_flat_share": quality.get("flat_share", math.nan),
+            })
+    return out
+
+
+def _signed(value: float, unit: str = "%") -> str:
+    return "-" if not math.isfinite(value) else f"{value:+.1f}{unit}"
+
+
 def study_table(report: dict) -> list[str]:
-    """The study's Markdown table: one line per row."""
-    world, instances = report["world"], report["instances"]
-    teacher = world["teacher"]
-    head = ("| row | DCS [95%] | BG R² | paint drop | twin energy change [95%] | selectivity pp [95%] | relief kept "
-            "| object AbsRel |")
-    lines = [head, "|" + "---|" * 8]
-    for row in ROWS:
-        dcs = instances[row]
-        cells = [row, f"{dcs['dcs']:.2f} [{dcs['ci95']['dcs'][0]:.2f}, {dcs['ci95']['dcs'][1]:.2f}]", f"{dcs['bg_r2']:.4f}"]
-        if row == "teacher":
-            cells += ["-", "-", "-", "100%", f"{teacher['object_absrel']:.3f}"]
-        else:
-            values = world[row]
-            sel = values["selectivity"]
-            low, high = world["twin_energy_change_ci95"][row]
-            cells += [f"{sel['paint_energy_drop_pct']:+.1f}%",
-                      f"{values['twin_energy_change_pct']:+.1f}% [{low:+.1f}, {high:+.1f}]",
-                      f"{sel['selectivity_pp']:+.1f} [{sel['ci95']['selectivity_pp'][0]:+.1f}, "
-                      f"{sel['ci95']['selectivity_pp'][1]:+.1f}]",
-                      f"{values['relief_kept_pct']:.0f}%", f"{values['object_absrel']:.3f}"]
-        lines.append("| " + " | ".join(cells) + " |")
+    """The study as Markdown: one line per (view, answer)."""
+    lines = ["| view | answer | DCS [95%] | BG R² | paint drop | twin energy change [95%] | selectivity pp [95%] "
+             "| relief kept | object AbsRel |", "|" + "---|" * 9]
+    for r in study_rows(report):
+        dcs = f"{r['dcs']:.2f} [{r['dcs_low']:.2f}, {r['dcs_high']:.2f}]" if math.isfinite(r["dcs"]) else "-"
+        twin = "-" if r["row"] == "teacher" else (f"{_signed(r['twin_energy_change_pct'])} "
+                                                 f"[{_signed(r['twin_change_low'], '')}, {_signed(r['twin_change_high'], '')}]")
+        sel = "-" if r["row"] == "teacher" else (f"{_signed(r['selectivity_pp'], '')} "
+                                                f"[{_signed(r['selectivity_low'], '')}, {_signed(r['selectivity_high'], '')}]")
+        kept = f"{r['relief_kept_pct']:.0f}%" if math.isfinite(r["relief_kept_pct"]) else "-"
+        paint = "-" if r["row"] == "teacher" else _signed(r["paint_drop_pct"])
+        lines.append(f"| {r['view']} | {r['row']} | {dcs} | {r['bg_r2']:.4f} | {paint} | {twin} | {sel} | {kept} "
+                     f"| {r['object_absrel']:.3f} |")
     return lines
 
 
-CSV_COLUMNS = ("row", "dcs", "dcs_low", "dcs_high", "ccs", "bg_r2", "paint_drop_pct", "twin_energy_change_pct",
-               "twin_change_low", "twin_change_high", "selectivity_pp", "selectivity_low", "selectivity_high",
-               "relief_kept_pct", "object_absrel", "roi_gt_absrel", "mask_iou", "mask_recall", "mask_precision",
-               "mask_twin_mean", "mask_twin_share", "mask_flat_mean", "mask_flat_share")
+def study_lines(report: dict) -> list[str]:
+    """The study for an 80-column console: the DCS rows, each answer by view, the mask by view."""
+    from mirage_gsd.benchmark.world_truth.table import dcs_lines, mask_lines, panel_lines
+
+    lines = dcs_lines(report["reference_rows"], report.get("view_size", [])) if report.get("reference_rows") else []
+    lines += ["", *panel_lines(report["views"])]
+    if report.get("mask_quality"):
+        lines += ["", *mask_lines(report["mask_quality"])]
+    return lines
 
 
-def study_csv_rows(report: dict) -> list[dict]:
-    """One dict per row with :data:`CSV_COLUMNS` (the mask's figures repeated on every row: the same mask)."""
-    world, instances, quality = report["world"], report["instances"], report["world"]["mask_quality"]
-    rows = []
-    for row in ROWS:
-        dcs, values = instances[row], world[row]
-        sel = values.get("selectivity", {})
-        change = world["twin_energy_change_ci95"].get(row, [float("nan")] * 2)
-        rows.append({
-            "row": row, "dcs": dcs["dcs"], "dcs_low": dcs["ci95"]["dcs"][0], "dcs_high": dcs["ci95"]["dcs"][1],
-            "ccs": dcs["ccs"], "bg_r2": dcs["bg_r2"], "paint_drop_pct": sel.get("paint_energy_drop_pct", 0.0),
-            "twin_energy_change_pct": values.get("twin_energy_change_pct", 0.0), "twin_change_low": change[0],
-            "twin_change_high": change[1], "selectivity_pp": sel.get("selectivity_pp", 0.0),
-            "selectivity_low": sel.get("ci95", {}).get("selectivity_pp", [0.0, 0.0])[0],
-            "selectivity_high": sel.get("ci95", {}).get("selectivity_pp", [0.0, 0.0])[1],
-            "relief_kept_pct": values.get("relief_kept_pct", 100.0), "object_absrel": values["object_absrel"],
-            "roi_gt_absrel": values["roi_gt_absrel"], "mask_iou": quality["iou"], "mask_recall": quality["recall"],
-            "mask_precision": quality["precision"], "mask_twin_mean": quality["twin_mean"],
-            "mask_twin_share": quality["twin_share"], "mask_flat_mean": quality["flat_mean"],
-            "mask_flat_share": quality["flat_share"],
-        })
-    return rows
+def plot_study(report: dict, out_png: Path) -> Path:
+    """Paint drop against the twin energy change of every answer, full views and crops: a selective
+    answer sits right (paint flattened) on the zero line (twins kept)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.2, 4.4))
+    markers = {"full": "o", "crop": "s"}
+    colours = dict(zip(ROWS[1:], ("tab:gray", "tab:blue", "tab:green", "tab:cyan", "tab:olive"), strict=True))
+    for r in study_rows(report):
+        if r["row"] == "teacher":
+            continue
+        ax.scatter(r["paint_drop_pct"], r["twin_energy_change_pct"], marker=markers[r["view"]], color=colours[r["row"]],
+                   label=f"{r['row']}, {r['view']}", s=40, edgecolors="black", linewidths=0.5)
+    ax.axhline(0.0, color="black", lw=0.6)
+    ax.axhspan(-10, 10, color="tab:green", alpha=0.08, label="twins within 10%")
+    ax.set_xlabel("paint energy drop against the teacher (%)")
+    ax.set_ylabel("twin energy change (%)")
+    ax.set_title("What the mask buys, by view (o full, s crop)", fontsize=10)
+    ax.legend(fontsize=6.5, ncol=2, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return Path(out_png)
 
 
 def write_study(report: dict, out: Path) -> None:
-    """``mask_study.json`` (everything), ``mask_study.md`` (the table) and ``mask_study.csv`` under ``out``."""
-    import csv
-
+    """``mask_study.json`` (everything), ``.md`` (the table), ``.csv`` (:data:`CSV_COLUMNS`) and ``.png`` under ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "mask_study.json").write_text(json.dumps(report, indent=1))
@@ -262,9 +186,10 @@ def write_study(report: dict, out: Path) -> None:
     with (out / "mask_study.csv").open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=CSV_COLUMNS)
         writer.writeheader()
-        for row in study_csv_rows(report):
+        for row in study_rows(report):
             writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    plot_study(report, out / "mask_study.png")
 
 
-__all__ = ["ROWS", "blend_rows", "instance_rows", "load_study_inputs", "mask_study", "run_mask_study", "study_table", "world_rows",
-           "write_study"]
+__all__ = ["CSV_COLUMNS", "ROWS", "load_study_inputs", "mask_study", "plot_study", "run_mask_study", "study_lines",
+           "study_rows", "study_table", "write_study"]

@@ -14,7 +14,7 @@ fits), ``gate`` (the mirage mask's gate). Every public name is importable from `
 
 from mirage_gsd.geometry import checks
 from mirage_gsd.geometry.checks import EPS_L, as_bool, check_map, host_reads_are_free, mask_to_bool, mask_to_float
-from mirage_gsd.geometry.gate import gated_blend, ring_plane_fill, soften_mask
+from mirage_gsd.geometry.gate import gate_answers, gated_blend, ring_plane_fill, soften_mask
 from mirage_gsd.geometry.morphology import (
     background_mask,
     binary_dilate,
@@ -26,7 +26,7 @@ from mirage_gsd.geometry.morphology import (
     gaussian_kernel1d,
     masked_smooth,
 )
-from mirage_gsd.geometry.normalization import background_zstats, zscore
+from mirage_gsd.geometry.normalization import MIN_DEPTH, background_zstats, to_disparity, zscore
 from mirage_gsd.geometry.planes import eval_planes, fit_planes, fit_planes_at, pixel_coords
 from mirage_gsd.geometry.reductions import (
     flat_masked_mean,
@@ -40,12 +40,13 @@ from mirage_gsd.geometry.reductions import (
     top_share_sum,
     top_sum_and_upper_mean,
 )
-from mirage_gsd.geometry.resampling import resample_to_crop
+from mirage_gsd.geometry.resampling import crop_pair, resample_to_crop, zoom
 from mirage_gsd.geometry.samples import mask_samples, masked_smooth_at, put_samples, sample_coords, take_samples
 from mirage_gsd.geometry.second_order import second_differences, second_order
 
 __all__ = [
     "EPS_L",
+    "MIN_DEPTH",
     "as_bool",
     "background_mask",
     "background_zstats",
@@ -53,6 +54,7 @@ __all__ = [
     "boundary_masks",
     "boundary_regions",
     "check_map",
+    "crop_pair",
     "dilate",
     "edge_seam",
     "edge_seam_regions",
@@ -60,6 +62,7 @@ __all__ = [
     "fit_planes",
     "fit_planes_at",
     "flat_masked_mean",
+    "gate_answers",
     "gated_blend",
     "gaussian_kernel1d",
     "host_reads_are_free",
@@ -84,8 +87,10 @@ __all__ = [
     "second_order",
     "soften_mask",
     "take_samples",
+    "to_disparity",
     "top_share_sum",
     "top_sum_and_upper_mean",
+    "zoom",
     "zscore",
     "checks",
 ]

@@ -84,6 +84,7 @@ MODEL_VALUES = {
     "feature_gap_share": (_number, "a number"),
     "teacher_memo_mb": (_optional(_number), "a number or null"),
     "mask": (_optional(lambda v: isinstance(v, str)), "a mask checkpoint or mirage_mask/ folder, or null"),
+    "repair": (_optional(_one_of("plane")), "plane or null"),
     "paper_rows": (_optional(lambda v: isinstance(v, dict) and set(v) <= {"teacher", "student"}
                              and all(isinstance(row, str) for row in v.values())),
                    "a mapping of teacher/student to a paper row id, or null"),
@@ -350,6 +351,11 @@ MASK_MODEL_VALUES = {
     "results_dir": (_optional(lambda v: isinstance(v, str)), "a folder or null"),
     "views": (_one_of("alternate", "both"), "alternate or both"),
     "object_weight": (lambda v: _number(v) and 0 < v <= 1000, "a number in (0, 1000]"),
+    "zoom_out": (lambda v: _number(v) and 0 <= v <= 1, "a number in [0, 1]"),
+    "zoom_in": (lambda v: _number(v) and 0 <= v <= 1, "a number in [0, 1]"),
+    "zoom_in_max": (lambda v: _number(v) and 1 <= v <= 16, "a number in [1, 16]"),
+    "scales": (lambda v: isinstance(v, list) and 1 <= len(v) <= 4 and all(_number(x) and 0.125 <= x <= 1 for x in v),
+               "1 to 4 numbers in [0.125, 1]"),
 }
 
 

@@ -12,6 +12,7 @@ run repeats the uninterrupted one bit for bit; the seed travels in the checkpoin
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -36,7 +37,7 @@ from mirage_gsd.gsd.checkpoint_format import (
 )
 from mirage_gsd.gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.gsd.losses import GSDLoss, autocast_disabled
-from mirage_gsd.gsd.mask.gate import GatedStudent
+from mirage_gsd.gsd.mask.gate import GatedStudent, check_repair
 from mirage_gsd.gsd.mask.network import load_mask
 from mirage_gsd.gsd.paint_head import PaintProbe
 from mirage_gsd.gsd.selective import FeatureTap, feature_gap_hinge, feature_gap_stats
@@ -46,6 +47,7 @@ from mirage_gsd.metrics.mask_quality import MaskQuality
 from mirage_gsd.metrics.mirage import DCSCCS, BackgroundPreservation
 from mirage_gsd.metrics.selectivity import SelectivityScore
 from mirage_gsd.registry import create_backbone, portable_pretrained
+from mirage_gsd.scenes.protocol import VIEWS
 
 OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimizer]
 
@@ -53,6 +55,11 @@ OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimize
 def default_optimizer(params: Iterable[torch.nn.Parameter]) -> torch.optim.Optimizer:
     """The paper's optimizer: AdamW, lr 1e-4, weight decay 0.01."""
     return torch.optim.AdamW(params, lr=1e-4, weight_decay=0.01)
+
+
+#: what the student rows of a table are, by ``model.repair`` (with ``model.mask``)
+STUDENT_ROW = {None: "gated: (1 - m') * teacher + m' * student",
+               "plane": "repaired: the teacher with the plane of the ring around m' inside m' (no student)"}
 
 
 class GSDModule(LightningModule):
@@ -94,6 +101,9 @@ class GSDModule(LightningModule):
             :mod:`mirage_gsd.gsd.mask`): validation, test and predict then score and write the gated
             student, the teacher outside the mask and the student inside (:class:`GatedStudent`),
             and predict also writes the mask. Training never sees it.
+        repair: (beyond the paper, with ``mask``) ``"plane"``: detect-and-repair instead of the gated
+            student: evaluation and predict answer with the teacher, its disparity inside the mask's gate
+            replaced by the plane of the ring around it (no student runs).
     """
 
     def __init__(
@@ -114,6 +124,7 @@ class GSDModule(LightningModule):
         teacher_memo_mb: float | None = None,
         paper_rows: dict[str, str] | None = None,
         mask: str | None = None,
+        repair: str | None = None,
     ):
         super().__init__()
         if view_backward not in ("joint", "sequential"):
@@ -146,6 +157,8 @@ class GSDModule(LightningModule):
         self.paper = paper_reference(paper_rows)
         # adapters and gate are all a checkpoint needs; the frozen base comes from the backbone args
         self.strict_loading = False
+        check_repair(repair, mask)
+        self.repair = repair
         self._set_metrics(mask)
         self.last_results: dict[str, dict] = {}
         # per-instance (full, crop) top-10% sums and means of the last table, for the second-order-space
@@ -187,8 +200,8 @@ class GSDModule(LightningModule):
         self.mirage_mask = None if mask is None else load_mask(mask, option="model.mask").requires_grad_(False)
         self.mask_source = mask
         if self.mirage_mask is not None:  # the mask's own quality on the evaluated paintings (and twins, with data.val_twins)
-            for stage in ("val", "test"):
-                self._metrics[f"{stage}_mask"] = MaskQuality(groups=("twin",))
+            for stage, view in itertools.product(("val", "test"), VIEWS):
+                self._metrics[f"{stage}_mask_{view}"] = MaskQuality(groups=("twin",))
 
     # --- predictions -------------------------------------------------------------------------
 
@@ -396,10 +409,11 @@ class GSDModule(LightningModule):
 
     def evaluated_student(self, teacher=None) -> torch.nn.Module:
         """What evaluation and predict call the student: the student itself, or with ``model.mask`` the
-        gated student (``teacher``: the teacher's callable, default the teacher itself)."""
+        gated student (with ``model.repair``, the repaired teacher; ``teacher``: the teacher's callable,
+        default the teacher itself)."""
         if self.mirage_mask is None:
             return self.student
-        return GatedStudent(self.student, teacher or self.teacher, self.mirage_mask)
+        return GatedStudent(self.student, teacher or self.teacher, self.mirage_mask, repair=self.repair)
 
     def load_state_dict(self, *args, **kwargs):
         self._teacher_memo.clear()  # new weights may change the teacher's answers
@@ -412,10 +426,10 @@ class GSDModule(LightningModule):
 
     @torch.no_grad()
     def _update_mask_quality(self, batch: dict, stage: str) -> None:
-        """IoU / recall / precision of the mirage mask on both views' ROIs; mean ``m`` on the twins' ROIs."""
+        """IoU / recall / precision of the mirage mask on each view's ROIs; mean ``m`` on the twins' ROIs."""
         threshold = self.mirage_mask.gate.threshold
-        quality = self._metrics[f"{stage}_mask"]
-        for view in ("full", "crop"):
+        for view in VIEWS:
+            quality = self._metrics[f"{stage}_mask_{view}"]
             roi = batch[f"{view}_roi"]
             quality.update("paint", self.mirage_mask.probability(batch[view], roi.shape[-2:]), roi, threshold)
             if f"{view}_twin" in batch:
@@ -459,10 +473,16 @@ class GSDModule(LightningModule):
         if batch["image"].shape[0] == 0:  # every photo of the batch was undecodable
             return {"prediction": [], "native": [], "path": []}
         net = self.teacher if getattr(self, "predict_who", "student") == "teacher" else self.evaluated_student()
-        depth, native = net.infer(batch["image"])
+        gates = None
+        if isinstance(net, GatedStudent):  # the mask written is the one the prediction used: one pass
+            depth, native, gates = net.infer(batch["image"], return_mask=True)
+        else:
+            depth, native = net.infer(batch["image"])
+            if self.mirage_mask is not None:  # where the model is likely fooled, at the photo's size, whoever predicted
+                gates = self.mirage_mask.gate_map(batch["image"])
         out = {"prediction": list(depth), "native": list(native), "path": batch["path"]}
-        if self.mirage_mask is not None:  # where the model is likely fooled, at the photo's size, whoever predicted
-            out["mirage_mask"] = list(self.mirage_mask.probability(batch["image"]))
+        if gates is not None:
+            out["mirage_mask"], out["mirage_gate"] = list(gates[0]), list(gates[1])
         return out
 
     def _finish(self, stage: str) -> dict:
@@ -489,14 +509,15 @@ class GSDModule(LightningModule):
             table["paper"] = self.paper
             table["paper_ratio"] = {who: {k: table[who][k] / v if v > 0 else float("nan") for k, v in row.items() if k != "row"}
                                     for who, row in self.paper.items()}
-        if self.mirage_mask is not None:  # the student rows above are the gated student's
-            quality = self._metrics[f"{stage}_mask"]
-            # a group never seen (no validation twins) is left out rather than written as NaN
-            scores = {key: float(value) for key, value in quality.compute().items() if value == value} \
-                if quality.update_count else {}
-            quality.reset()
+        if self.mirage_mask is not None:  # the student rows above are the gated (or repaired) model's
             table["mirage_mask"] = {"source": str(self.mask_source), "gate": self.mirage_mask.gate.__dict__,
-                                    "student": "gated: (1 - m') * teacher + m' * student", **scores}
+                                    "student": STUDENT_ROW[self.repair]}
+            for view in VIEWS:
+                quality = self._metrics[f"{stage}_mask_{view}"]
+                # a group never seen (no validation twins) is left out rather than written as NaN
+                table["mirage_mask"][view] = {key: float(value) for key, value in quality.compute().items()
+                                              if value == value} if quality.update_count else {}
+                quality.reset()
         selectivity = self._metrics["val_selectivity"]
         if stage == "val" and selectivity.update_count:  # validation twins were seen (data.val_twins)
             scores = selectivity.compute()

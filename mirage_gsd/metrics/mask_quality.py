@@ -1,21 +1,12 @@
-"""How good a mirage mask is, on held-out images: overlap with the painted ROIs and the mask's
-response where nothing is painted.
-
-Paintings: ``iou``, ``recall`` and ``precision`` of the binary mask ``m >= threshold`` against the
-ROI, over all pixels pooled. Everywhere else (a group: the twins' ROIs, i.e. the painted objects
-made real; the flat controls' ROIs; whole negative images): ``mean`` (mean ``m``) and ``share``
-(share of pixels with ``m > 0.5``). :class:`MaskQuality` keeps the sums as synced state.
-"""
+"""How good a mirage mask is, on held-out images, as a ``Metric`` whose sums sync across ranks; the
+figures and the sums are :mod:`mirage_gsd.metrics.functional.mask_quality`'s, so the two cannot drift."""
 
 from __future__ import annotations
 
 import torch
 from torchmetrics import Metric
 
-from mirage_gsd import geometry as G
-
-PAINT_SUMS = ("hit", "predicted", "positive")
-GROUP_SUMS = ("mass", "above", "count")
+from mirage_gsd.metrics.functional.mask_quality import GROUP_SUMS, PAINT_SUMS, group_sums, paint_sums, quality_from_sums
 
 
 class MaskQuality(Metric):
@@ -47,36 +38,18 @@ class MaskQuality(Metric):
 
     def update_paintings(self, mask: torch.Tensor, roi: torch.Tensor, threshold: float) -> None:
         """``mask`` (B, 1, H, W) probabilities, ``roi`` (B, 1, H, W) the painted ROI."""
-        G.check_map(mask, "mask")
-        label = G.mask_to_bool(roi)
-        predicted = mask >= threshold
-        self.paint_hit += (predicted & label).sum().double()
-        self.paint_predicted += predicted.sum().double()
-        self.paint_positive += label.sum().double()
+        for name, value in paint_sums(mask, roi, threshold).items():
+            setattr(self, f"paint_{name}", getattr(self, f"paint_{name}") + value)
 
     def update_group(self, group: str, mask: torch.Tensor, where: torch.Tensor | None = None) -> None:
         """``mask`` (B, 1, H, W) on images of ``group`` (nothing painted), inside ``where`` (default: everywhere)."""
-        G.check_map(mask, "mask")
-        inside = torch.ones_like(mask, dtype=torch.bool) if where is None else G.mask_to_bool(where)
-        mask = mask.double()
-        setattr(self, f"{group}_mass", getattr(self, f"{group}_mass") + (mask * inside).sum())
-        setattr(self, f"{group}_above", getattr(self, f"{group}_above") + ((mask > 0.5) & inside).sum().double())
-        setattr(self, f"{group}_count", getattr(self, f"{group}_count") + inside.sum().double())
+        for name, value in group_sums(mask, where).items():
+            setattr(self, f"{group}_{name}", getattr(self, f"{group}_{name}") + value)
 
     def compute(self) -> dict[str, torch.Tensor]:
-        nan = torch.tensor(float("nan"), dtype=torch.float64)
-
-        def ratio(a, b):
-            return a / b if b > 0 else nan
-
-        hit, predicted, positive = self.paint_hit, self.paint_predicted, self.paint_positive
-        out = {"iou": ratio(hit, predicted + positive - hit), "recall": ratio(hit, positive),
-               "precision": ratio(hit, predicted)}
-        for group in self.groups:
-            count = getattr(self, f"{group}_count")
-            out[f"{group}_mean"] = ratio(getattr(self, f"{group}_mass"), count)
-            out[f"{group}_share"] = ratio(getattr(self, f"{group}_above"), count)
-        return out
+        paint = {name: getattr(self, f"paint_{name}") for name in PAINT_SUMS}
+        groups = {group: {name: getattr(self, f"{group}_{name}") for name in GROUP_SUMS} for group in self.groups}
+        return quality_from_sums(paint, groups)
 
 
 __all__ = ["MaskQuality"]

@@ -7,3 +7,6 @@ DEFAULT_SEED = 1337
 MIN_COVERAGE = 0.4
 #: (H, W): the paper's processing size, the full and crop views every model sees
 PAPER_VIEW_SIZE = (480, 640)
+#: the two views of every instance: the whole image and its context-restricted crop (every figure that
+#: depends on the view is reported for both)
+VIEWS = ("full", "crop")

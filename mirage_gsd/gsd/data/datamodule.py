@@ -234,7 +234,7 @@ class MirageDataModule(LightningDataModule):
             if negatives.excluded:
                 rank_zero_info(f"data.val_twins: {len(negatives.excluded)} negative image(s) are validation twins "
                                f"(e.g. {negatives.excluded[0]}) and stay out of training")
-        else:
+        elif stage in (None, "fit"):  # where nothing trains (test, validate, a study) there is nothing to warn of
             rank_zero_warn("no negative folders given: every train batch is an illusion batch")
         self.train_dataset = TrainDataset(illusions, negatives)
         self.val_dataset = InstanceDataset(self._inside_images(val_records, scenes, "val"), scenes,

@@ -16,7 +16,6 @@ chooses: it scores the stored gate on the test scenes and writes ``mirage_mask_t
 
 from __future__ import annotations
 
-import itertools
 import json
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -27,7 +26,16 @@ from lightning.pytorch import LightningModule
 from lightning.pytorch.utilities import rank_zero_info
 
 from mirage_gsd import geometry as G
-from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet
+from mirage_gsd.gsd.mask.network import (
+    GRID_DILATIONS,
+    GRID_SIGMAS,
+    GRID_THRESHOLDS,
+    GateSettings,
+    MaskUNet,
+    complete_gate_buffer,
+    gate_grid,
+)
+from mirage_gsd.gsd.mask.zoom import draw_zoom, zoom_views
 from mirage_gsd.io import plain_values
 from mirage_gsd.metrics.mask_quality import MaskQuality
 
@@ -73,7 +81,8 @@ class MaskModule(LightningModule):
         widths: the U-Net's channels per level, finest first.
         input_size: ``(h, w)`` the network sees every image at (the world's views: 96x128).
         optimizer: a callable ``params -> Optimizer`` (LightningCLI: ``class_path`` + ``init_args``).
-        thresholds, dilations, sigmas: the gate candidates validation chooses from. No sigma below 1 px:
+        thresholds, dilations, sigmas: the soft gate candidates validation chooses from (the one grid of
+            :func:`~mirage_gsd.gsd.mask.network.gate_grid`). No sigma below 1 px:
             a hard gate edge leaves a seam between teacher and student that the second-order score
             sees (measured on the world: gated DCS 103 against the student's 8.0 with sigma 0).
         results_dir: where ``mirage_mask_test.json`` goes (default: the logger's folder).
@@ -82,6 +91,10 @@ class MaskModule(LightningModule):
         object_weight: how much more a negative pixel on a real object (a paired twin's object, a real
             object standing in a painted scene; ``data.paired_twins``) weighs than another negative
             pixel (1: all alike, the first masks' loss).
+        zoom_out, zoom_in, zoom_in_max: scale augmentation (:mod:`mirage_gsd.gsd.mask.zoom`): the share
+            of crop samples zoomed out towards the full view's scale, the share of full-view samples
+            zoomed in, by up to ``zoom_in_max``; 0 = the views as they come.
+        scales: the scales the trained network looks at each image at (:class:`MaskUNet`), kept with it.
     """
 
     def __init__(
@@ -89,25 +102,32 @@ class MaskModule(LightningModule):
         widths: Sequence[int] = (16, 32, 48),
         input_size: Sequence[int] = (96, 128),
         optimizer: OptimizerFactory = default_mask_optimizer,
-        thresholds: Sequence[float] = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8),
-        dilations: Sequence[int] = (3, 5, 7),
-        sigmas: Sequence[float] = (1.0, 2.0),
+        thresholds: Sequence[float] = GRID_THRESHOLDS,
+        dilations: Sequence[int] = GRID_DILATIONS,
+        sigmas: Sequence[float] = GRID_SIGMAS,
         results_dir: str | None = None,
         views: str = "alternate",
         object_weight: float = 1.0,
+        zoom_out: float = 0.0,
+        zoom_in: float = 0.0,
+        zoom_in_max: float = 2.0,
+        scales: Sequence[float] = (1.0,),
     ):
         super().__init__()
         if views not in ("alternate", "both"):
             raise ValueError(f"model.views must be 'alternate' (one view a step, in turn) or 'both', got {views!r}")
         if not 0 < object_weight <= 1000:
             raise ValueError(f"model.object_weight must lie in (0, 1000], got {object_weight}")
+        if not (0.0 <= zoom_out <= 1.0 and 0.0 <= zoom_in <= 1.0 and zoom_in_max >= 1.0):
+            raise ValueError(f"model.zoom_out and model.zoom_in must lie in [0, 1] and model.zoom_in_max be >= 1, "
+                             f"got {zoom_out}, {zoom_in}, {zoom_in_max}")
         self.views = views
         self.object_weight = float(object_weight)
+        self.zoom = (float(zoom_out), float(zoom_in), float(zoom_in_max))
         self.save_hyperparameters(ignore=["optimizer"])
-        self.network = MaskUNet(tuple(widths), tuple(input_size))
+        self.network = MaskUNet(tuple(widths), tuple(input_size), tuple(scales))
         self.optimizer_factory = optimizer
-        self.candidates = [GateSettings(float(t), int(d), float(s))
-                           for t, d, s in itertools.product(thresholds, dilations, sigmas)]
+        self.candidates = gate_grid(thresholds, dilations, sigmas, hard=(False,))
         if not self.candidates:
             raise ValueError("model.thresholds, model.dilations and model.sigmas must each list at least one value")
         self.results_dir = results_dir
@@ -131,11 +151,22 @@ class MaskModule(LightningModule):
         # one view a step, full and crop in turn: half the cost of both, and twice the scenes for the same time
         view = ("full", "crop")[batch_idx % 2] if self.views == "alternate" else None
         views = (view,) if view else ("full", "crop")
-        losses = [balanced_bce(self.network(batch[v]), self._label(batch[f"{v}_roi"]), self._objects(batch, v),
-                               self.object_weight) for v in views]
+        losses = [balanced_bce(*self._step_views(batch, v), self.object_weight) for v in views]
         loss = sum(losses) / len(losses)
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["full"].shape[0])
         return loss
+
+    def _step_views(self, batch: dict, view: str) -> tuple:
+        """``(logits, label, objects)`` of one view of a training batch, zoomed where scale
+        augmentation draws it (labels and objects at the network's size, zoomed alike)."""
+        images, label, objects = batch[view], self._label(batch[f"{view}_roi"]), self._objects(batch, view)
+        scale = draw_zoom(batch, view, *self.zoom)
+        if scale is not None:
+            size = self.network.processed_size(*images.shape[-2:])
+            images = F.interpolate(images.float(), size, mode="bilinear", align_corners=False, antialias=True) \
+                if tuple(images.shape[-2:]) != size else images
+            images, (label, objects) = zoom_views(images, [label, objects], scale)
+        return self.network(images), label, objects
 
     def _objects(self, batch: dict, view: str) -> torch.Tensor | None:
         """The view's real objects at the network's size, where the batch has them (paired twins)."""
@@ -144,7 +175,7 @@ class MaskModule(LightningModule):
 
     def _label(self, roi: torch.Tensor) -> torch.Tensor:
         """The ROI at the network's resolution (nearest: labels are not blended)."""
-        size = self.network.input_size
+        size = self.network.processed_size(*roi.shape[-2:])
         return roi if tuple(roi.shape[-2:]) == size else F.interpolate(roi.float(), size, mode="nearest")
 
     def configure_optimizers(self):
@@ -196,7 +227,7 @@ class MaskModule(LightningModule):
         for candidate in self.candidates:
             overlap = total = 0.0
             for start in range(0, masks.shape[0], 64):  # bounded memory for kornia's unfolded dilation
-                gate = G.soften_mask(masks[start:start + 64], candidate.dilation, candidate.sigma, floor=candidate.threshold)
+                gate = candidate.soften(masks[start:start + 64])
                 label = labels[start:start + 64]
                 inter = float((gate * label).sum())
                 overlap += inter
@@ -253,11 +284,9 @@ class MaskModule(LightningModule):
     # --- checkpoints -------------------------------------------------------------------------
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
-        """A checkpoint written before gates could be hard keeps three gate values: its gate is soft."""
-        state = checkpoint.get("state_dict", {})
-        gate = state.get("network.gate_settings")
-        if isinstance(gate, torch.Tensor) and gate.shape == (3,):
-            state["network.gate_settings"] = torch.cat([gate.to(torch.float64), gate.new_zeros(1, dtype=torch.float64)])
+        """A checkpoint written before gates could be hard or region-relative keeps a shorter gate buffer."""
+        if "state_dict" in checkpoint:
+            checkpoint["state_dict"] = complete_gate_buffer(checkpoint["state_dict"], "network.gate_settings")
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Plain hyper-parameters (the file opens with ``weights_only``) and the record :func:`load_mask` reads."""
