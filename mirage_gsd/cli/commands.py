@@ -495,11 +495,10 @@ def _stage_bars(prefix: str):
 
 
 def _print_lines(lines: list[str]) -> None:
-    from rich.console import Console
-
-    console = Console(highlight=False, soft_wrap=True)
+    """A table on the console (stderr, as every message of these commands: stdout stays for data)."""
+    console = _console()
     for line in lines:
-        console.print(line, markup=False)
+        console.print(line, markup=False, highlight=False, soft_wrap=True)
 
 
 def add_mask_study(sub) -> None:

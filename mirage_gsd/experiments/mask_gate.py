@@ -169,11 +169,12 @@ def gate_landscape(module, mask: MaskUNet, world: Path, size: tuple[int, int], b
 
 
 def gate_text(gate: dict | GateSettings) -> str:
-    """A gate in a few words: ``"0.4/5/1 hard"``, ``"0.5 hard, region 0.3/0.1"`` (threshold / dilation / blur)."""
+    """A gate in a few words: threshold / dilation / blur px, ``hard``, and ``+a/b`` for the shares of
+    the region's size added to dilation and blur: ``"0.4/5/1"``, ``"0.5/1/1 hard +0.3/0.1"``."""
     gate = gate if isinstance(gate, GateSettings) else GateSettings(**gate)
     text = f"{gate.threshold:g}/{gate.dilation}/{gate.sigma:g}{' hard' if gate.hard else ''}"
     if gate.dilation_share or gate.sigma_share:
-        text += f", region {gate.dilation_share:g}/{gate.sigma_share:g}"
+        text += f" +{gate.dilation_share:g}/{gate.sigma_share:g}"
     return text
 
 
@@ -194,16 +195,15 @@ def landscape_lines(report: dict, top: int = 8, markdown: bool = False) -> list[
                  "| worse view, paint drop - abs(twin change) | DCS |", "|---|---|---|---|---|---|"]
         lines += ["| " + " | ".join([f"**{label}**" if label else "", *cells(row)]) + " |" for label, row in ranked]
     else:
-        lines = [f"{'':<7}{'gate':<25}{'full drop/twin':>16}{'crop drop/twin':>16}{'worse':>8}{'DCS':>8}"]
-        lines += [f"{label:<7}{c[0]:<25}{c[1]:>16}{c[2]:>16}{c[3]:>8}{c[4]:>8}"
+        lines = [f"{'':<7}{'gate':<22}{'full drop/twin':>16}{'crop drop/twin':>16}{'worse':>7}{'DCS':>9}"]
+        lines += [f"{label:<7}{c[0]:<22}{c[1]:>16}{c[2]:>16}{c[3]:>7}{c[4]:>9}"
                   for label, row in ranked for c in [cells(row)]]
     refs = report["references"]
     shown = "none" if limit is None else format(limit, ".2f")
-    lines.append(f"teacher DCS {refs['teacher_dcs']:.2f}, plain student {refs['student_dcs']:.2f}"
-                 + (f", flat answer {refs['flat_dcs']:.2f}" if "flat_dcs" in refs else "")
-                 + f"; DCS limit {shown} (* over it)")
-    lines.append(f"{report['scenes']} validation scenes, {report['instances']} instances; worse = the lower view's "
-                 "paint drop - |twin change|")
+    lines.append(f"DCS: teacher {refs['teacher_dcs']:.2f}, plain student {refs['student_dcs']:.2f}"
+                 + (f", flat answer {refs['flat_dcs']:.2f}" if "flat_dcs" in refs else "") + f"; limit {shown} (*)")
+    lines.append(f"{report['scenes']} validation scenes, {report['instances']} instances; worse: the lower view's")
+    lines.append("paint drop - |twin change|, what the choice maximises")
     return lines
 
 

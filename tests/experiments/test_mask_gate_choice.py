@@ -1,22 +1,16 @@
 """Choosing a mask's gate for its student (mirage_gsd/experiments/mask_gate.py): on validation scenes
-only, an open hard gate is the student and a closed one the teacher, the choice obeys the DCS limit,
-and the written mask carries the chosen gate."""
+only, both views scored, an open hard gate is the student and a closed one the teacher, the choice is
+the best worse view within the DCS limit, and the written mask carries the chosen gate."""
 
 import json
 
 import pytest
 import torch
 
-from mirage_gsd.callbacks.world_report import held_out_scene_keys
-from mirage_gsd.experiments.mask_gate import (
-    GateLandscape,
-    choose_gate,
-    gate_grid,
-    run_mask_gate,
-    validation_scene_keys,
-)
+from mirage_gsd.benchmark.world_truth import held_out_scene_keys, instance_records, load_world_views
+from mirage_gsd.experiments.mask_gate import GateLandscape, choose_gate, landscape_lines, run_mask_gate, validation_scene_keys
 from mirage_gsd.gsd.lora import LoRASettings
-from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, load_mask, save_mask
+from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, gate_grid, load_mask, save_mask
 from mirage_gsd.gsd.module import GSDModule
 from mirage_gsd.world import generate_world
 
@@ -71,14 +65,15 @@ def test_choice_is_the_best_two_sided_row_within_the_dcs_limit():
     assert choose_gate(rows, 5.0) is rows[2]  # none within the limit: the most consistent
 
 
-def test_open_and_closed_gates_are_the_student_and_the_teacher(setting, tmp_path):
-    from mirage_gsd.callbacks.world_report import load_world_test_set
+def test_open_and_closed_gates_are_the_student_and_the_teacher_on_both_views(setting, tmp_path):
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.inference.checkpoint import load_module
 
     _, world, ckpt = setting
     module = load_module(ckpt).eval()
-    data = load_world_test_set(world, validation_scene_keys(world), SIZE)
+    views = {"full": load_world_views(world, SIZE, "full", validation_scene_keys(world)),
+             "crop": load_world_views(world, SIZE, "crop", records=instance_records(world, "val"))}
+    assert len(views["crop"]["keys"]) > len(views["full"]["keys"])
     datamodule = MirageDataModule(manifest=str(world / "instances.jsonl"), full_size=SIZE, crop_size=SIZE,
                                   batch_size=8, depth=None)
     datamodule.setup("validate")
@@ -86,18 +81,20 @@ def test_open_and_closed_gates_are_the_student_and_the_teacher(setting, tmp_path
     rows = {}
     for name, bias in (("open", 30.0), ("closed", -30.0)):
         mask = load_mask(_mask(tmp_path / name, bias))
-        landscape = GateLandscape(module.student, module.teacher, mask, module.student.output, data, batches)
+        landscape = GateLandscape(module.student, module.teacher, mask, module.student.output, views, batches)
         rows[name] = landscape.score(GateSettings(0.5, 1, 1.0, hard=True))
     student_dcs = landscape.dcs(lambda t, s, m: s)
     teacher_dcs = landscape.dcs(lambda t, s, m: t)
     assert student_dcs != pytest.approx(teacher_dcs, rel=1e-3)
     assert rows["open"]["dcs"] == pytest.approx(student_dcs, rel=1e-6)
     assert rows["closed"]["dcs"] == pytest.approx(teacher_dcs, rel=1e-9)
-    assert rows["closed"]["paint_drop_pct"] == pytest.approx(0.0, abs=1e-9)
-    assert rows["closed"]["twin_energy_change_pct"] == pytest.approx(0.0, abs=1e-9)
-    assert rows["open"]["twin_energy_change_pct"] != pytest.approx(0.0, abs=1e-3)  # the student changes twins too
-    assert rows["open"]["two_sided_pp"] == pytest.approx(
-        rows["open"]["paint_drop_pct"] - abs(rows["open"]["twin_energy_change_pct"]))
+    for view in ("full", "crop"):
+        assert rows["closed"][view]["paint_drop_pct"] == pytest.approx(0.0, abs=1e-9)
+        assert rows["closed"][view]["twin_energy_change_pct"] == pytest.approx(0.0, abs=1e-9)
+        assert rows["open"][view]["twin_energy_change_pct"] != pytest.approx(0.0, abs=1e-3)  # the student changes twins
+        assert rows["open"][view]["two_sided_pp"] == pytest.approx(
+            rows["open"][view]["paint_drop_pct"] - abs(rows["open"][view]["twin_energy_change_pct"]))
+    assert rows["open"]["two_sided_pp"] == min(rows["open"][view]["two_sided_pp"] for view in ("full", "crop"))
 
 
 def test_run_mask_gate_writes_the_mask_with_the_chosen_gate(setting, tmp_path):
@@ -105,18 +102,27 @@ def test_run_mask_gate_writes_the_mask_with_the_chosen_gate(setting, tmp_path):
     torch.manual_seed(1)
     network = MaskUNet(widths=(4, 8), input_size=SIZE)
     source = save_mask(network, tmp_path / "m")
-    candidates = gate_grid(thresholds=(0.3, 0.6), dilations=(1, 3), sigmas=(1.0,))
+    candidates = gate_grid(thresholds=(0.3, 0.6), dilations=(1, 3), sigmas=(1.0,), shares=((0.3, 0.1),))
     report = run_mask_gate(ckpt, source, world, SIZE, tmp_path / "out", candidates=candidates)
-    assert len(report["rows"]) == len(candidates) == 8
+    assert len(report["rows"]) == len(candidates) == 10
     chosen = GateSettings(**report["chosen"]["gate"])
     assert load_mask(tmp_path / "out" / "mirage_mask").gate == chosen
-    allowed = [row for row in report["rows"] if row["dcs"] <= report["references"]["teacher_dcs"]]
-    if allowed:
-        assert report["chosen"]["two_sided_pp"] == max(row["two_sided_pp"] for row in allowed)
+    # the default limit is twice the flat answer's DCS on the validation instances
+    assert report["max_dcs"] == pytest.approx(2 * report["references"]["flat_dcs"])
+    allowed = [row for row in report["rows"] if row["dcs"] <= report["max_dcs"]]
+    expected = max(allowed, key=lambda row: row["two_sided_pp"]) if allowed else min(report["rows"], key=lambda r: r["dcs"])
+    assert report["chosen"] == expected
     table = (tmp_path / "out" / "mask_gate.md").read_text()
-    assert "**chosen**" in table and "the mask's own" in table
+    assert "**chosen**" in table and "**own**" in table
     saved = json.loads((tmp_path / "out" / "mask_gate.json").read_text())
     assert saved["chosen"]["gate"] == report["chosen"]["gate"]
+    lines = landscape_lines(report, top=len(candidates))
+    assert max(len(line) for line in lines) <= 80
+    # every shown gate over the limit is marked, and none within it
+    shown = [report["chosen"], report["mask_gate"], *sorted(report["rows"], key=lambda r: -r["two_sided_pp"])]
+    marks = [line.rstrip().endswith("*") for line in lines[1 : 1 + len(shown)]]
+    assert marks == [row["dcs"] > report["max_dcs"] for row in shown]
+    assert (tmp_path / "out" / "mask_gate.png").stat().st_size > 1000
 
 
 def test_cli_refuses_a_bad_dcs_limit_in_one_line(setting, capsys):

@@ -122,7 +122,7 @@ def mask_lines(quality: dict) -> list[str]:
     def cell(value):
         return "-" if value is None or not math.isfinite(value) else f"{value:.3f}"
 
-    lines = ["The mirage mask by view: paintings at its threshold, mean m / share > 0.5 elsewhere",
+    lines = ["The mirage mask by view: paintings at its threshold; mean m / share > 0.5",
              f"{'':<8}{'recall':>8}{'precision':>11}{'m, paint':>10}{'twin objects':>18}{'flat controls':>18}"]
     for view, q in quality.items():
         twin = f"{cell(q.get('twin_mean'))} / {cell(q.get('twin_share'))}"
