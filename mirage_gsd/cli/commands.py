@@ -576,6 +576,26 @@ def _run_mask_gate(args) -> int:
     return 0
 
 
+def add_mask_views(sub) -> None:
+    p = sub.add_parser("mask-views", help="mirage-mask designs on both views over several seeds, and the mask to ship",
+                       description="For every design and seed of a study file (configs/mask_views.yaml): fit the mask, "
+                                   "choose its gate for the student on the validation scenes (mask-gate), study it on "
+                                   "the held-out scenes (mask-study). Writes OUT/mask_views.{csv,md,json}; every step "
+                                   "is cached, so a rerun resumes. --ship DIR copies the mask the validation rule picks "
+                                   "(with mask.json: its commands and figures).")
+    p.add_argument("--study", type=Path, default=Path("configs/mask_views.yaml"), help="the study file")
+    p.add_argument("--out", type=Path, default=Path("runs/mask_views"), help="where every (design, seed) goes")
+    p.add_argument("--jobs", type=int, default=1, help="(design, seed) pipelines run side by side")
+    p.add_argument("--ship", type=Path, default=None, help="write the shipped mask there (e.g. mirage_gsd/assets/world_mask)")
+    p.set_defaults(handler=_run_mask_views)
+
+
+def _run_mask_views(args) -> int:
+    from mirage_gsd.experiments.mask_views import MaskViewsOptions, run_mask_views
+
+    return run_mask_views(MaskViewsOptions(args.study, args.out, args.jobs, args.ship))
+
+
 #: the order ``--help`` lists them in
 COMMANDS = (add_data, add_instances, add_score, add_backbones, add_probe, add_plot, add_export, add_world, add_world_teacher,
-            add_world_study, add_mask_study, add_mask_gate, add_demo)
+            add_world_study, add_mask_study, add_mask_gate, add_mask_views, add_demo)

@@ -9,10 +9,12 @@
 3. get the world teacher: the shipped weights in ``mirage_gsd/assets/world_teacher`` when they
    were made for this world, else train one (``world-teacher``);
 4. ``fit`` GSD with the quickstart config, then ``test`` the best checkpoint with the ground-truth
-   callback (:class:`mirage_gsd.callbacks.world_report.WorldGroundTruth`), printing the DCS/CCS reference
-   rows (a tilted plane, the ground truth, the ground truth with each ROI's plane, teacher,
-   student) and the ground-truth figures with 95% intervals (ROI energies, AbsRel on the twins'
-   painted objects beside a no-object oracle, relief recovery, selectivity), and saving a picture.
+   callback (:class:`mirage_gsd.callbacks.world_report.WorldGroundTruth`) and the shipped world mask
+   (``mirage_gsd/assets/world_mask``, when it was made for this world), printing the DCS/CCS rows
+   (a tilted plane, the ground truth, the ground truth with each ROI's plane, teacher, the plain
+   student, the student gated by the mask and the teacher repaired inside it), the ground-truth
+   figures with 95% intervals, each answer's change against the teacher on the full views and on
+   the crop views, and the mask's quality by view, and saving a picture.
 
 Every step reuses what an earlier run left, so an interrupted demo resumes.
 """
@@ -29,6 +31,7 @@ from pathlib import Path
 from mirage_gsd.threads import aten_convolutions
 
 ASSET_TEACHER = Path(__file__).resolve().parents[1] / "assets" / "world_teacher"
+ASSET_MASK = Path(__file__).resolve().parents[1] / "assets" / "world_mask"
 WORLD_SIZE = (192, 256)  # native renders twice the quickstart's 96x128 views
 
 
@@ -107,8 +110,10 @@ def ensure_train_twins(world: Path) -> Path:
     return folder
 
 
-def shipped_teacher_fits(world_summary: dict) -> bool:
-    info = ASSET_TEACHER / "teacher.json"
+def shipped_teacher_fits(world_summary: dict, record: Path = ASSET_TEACHER / "teacher.json") -> bool:
+    """Whether the shipped asset whose record is ``record`` (``teacher.json``, ``mask.json``) was made
+    for the world ``world_summary`` describes (same seed, size, generator and scene count)."""
+    info = record
     if not info.exists():
         return False
     made_for = json.loads(info.read_text()).get("world_summary", {})
@@ -162,15 +167,16 @@ def run_demo(args: DemoOptions) -> int:
     twins = ensure_train_twins(args.world)
     teacher = ensure_teacher(args.world, summary, args.teacher, args.teacher_steps, args.retrain_teacher)
     paths = world_run_args(args.world, manifest, twins, teacher, args.runs)
-    world_callback = (
-        "--trainer.callbacks+={'class_path': 'mirage_gsd.callbacks.world_report.WorldGroundTruth', "
-        f"'init_args': {{'world': '{args.world}'}}}}"
-    )
+    mask = ASSET_MASK if shipped_teacher_fits(summary, ASSET_MASK / "mask.json") else None
+    report = {"class_path": "mirage_gsd.callbacks.world_report.WorldGroundTruth",
+              "init_args": {"world": str(args.world), **({"mask": str(mask)} if mask else {})}}
+    world_callback = f"--trainer.callbacks+={json.dumps(report)}"
     log("fit: Grounded Self-Distillation")
     # the demo owns its run folder: a rerun of the demo replaces the run it made before
     run_lightning_cli(["fit", "--config", str(args.config), *paths, "--overwrite_run=true"])
     checkpoint = best_checkpoint(args.runs)
-    log(f"test: {checkpoint}")
+    log(f"test: {checkpoint}" + (f", gated and repaired by the shipped mask {mask}" if mask else
+                                 " (no shipped mask for this world: plain student only)"))
     run_lightning_cli(["test", "--config", str(args.config), *paths, world_callback, f"--ckpt_path={checkpoint}"])
     log(f"done in {time.perf_counter() - start:.0f} s; tables and pictures under {args.runs}")
     return 0

@@ -172,7 +172,7 @@ def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
     return result
 
 
-def _init_job(threads: int) -> None:
+def init_job(threads: int) -> None:
     """A ``--jobs`` worker: ``threads`` intra-op threads that sleep when idle (this box is 2 shared cores)."""
     os.environ["OMP_NUM_THREADS"] = str(threads)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -202,7 +202,7 @@ def run_variants_in_parallel(todo: list[dict], study: dict, options, paths: list
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     threads = max(1, (os.cpu_count() or 1) // jobs)
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_init_job,
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=init_job,
                              initargs=(threads,)) as pool:
         futures = {pool.submit(job, v, study, options, paths): v["name"] for v in todo}
         _log(f"{len(todo)} variants in {jobs} processes x {threads} thread(s); logs in {options.out / 'variants'}")

@@ -8,7 +8,13 @@ import pytest
 import torch
 
 from mirage_gsd.benchmark.world_truth import held_out_scene_keys, instance_records, load_world_views
-from mirage_gsd.experiments.mask_gate import GateLandscape, choose_gate, landscape_lines, run_mask_gate, validation_scene_keys
+from mirage_gsd.experiments.mask_gate import (
+    GateLandscape,
+    choose_gate,
+    landscape_lines,
+    run_mask_gate,
+    validation_scene_keys,
+)
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, gate_grid, load_mask, save_mask
 from mirage_gsd.gsd.module import GSDModule

@@ -39,7 +39,10 @@ def setting(tmp_path_factory):
     return root, world, ckpt
 
 
-def _mask(folder, bias=None, gate=GateSettings(0.3, 3, 1.0)):
+SOFT_GATE = GateSettings(0.3, 3, 1.0)
+
+
+def _mask(folder, bias=None, gate=SOFT_GATE):
     torch.manual_seed(0)
     network = MaskUNet(widths=(4, 8), input_size=SIZE)
     if bias is not None:
