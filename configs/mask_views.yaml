@@ -10,7 +10,7 @@ ckpt_path: runs/quickstart/checkpoints/gsd-epoch=0-step=77.ckpt
 world: data/world
 size: [96, 128]
 config: configs/mask_world.yaml
-seeds: [1337, 1, 2]
+seeds: [1337, 2, 1]
 designs:
   - name: views_as_they_come   # the first shipped config: full and crop views as they come
     args: []
