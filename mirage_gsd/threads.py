@@ -7,7 +7,8 @@ OpenMP told to sleep rather than spin while it waits (``OMP_WAIT_POLICY=PASSIVE`
 takes effect when set before torch (and its OpenMP runtime) is first imported.
 
 The device a command asks for is checked here too (:func:`check_device`): a CUDA device on a torch
-without one is one line naming the flag and what this torch has, not a 50-line assertion.
+without one is one line naming the flag and what this torch has, not a 50-line assertion; and freed
+memory is kept for reuse rather than returned to the system at every step (:func:`keep_freed_memory`).
 """
 
 from __future__ import annotations
@@ -55,6 +56,36 @@ def set_threads(threads: int) -> int:
     except RuntimeError:  # already fixed once any parallel work ran; the intra-op count is what matters
         pass
     return torch.get_num_threads()
+
+
+#: glibc's mallopt parameters, and the largest mmap threshold it takes on a 64-bit system (32 MiB)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_MMAP_THRESHOLD_MAX = 32 << 20
+
+
+def keep_freed_memory() -> bool:
+    """Keep freed blocks in the process for the next step instead of handing them back to the system.
+
+    glibc serves a block over its mmap threshold (128 KiB to start) with a fresh mapping and unmaps it
+    when freed, and trims the heap's top once 128 KiB are free: a training step's activations (a few
+    MB each) are then mapped, page-faulted in page by page and unmapped again every step. Measured on
+    30 steps of the mirage mask's fit (``fit --config configs/mask_world.yaml --trainer.max_steps 30``,
+    one thread, the 2-core CPU machine under load, ``/usr/bin/time -v``): 3.77 M minor page faults and
+    9.5 s of system time by default, 0.28 M and 1.7 s with blocks up to 32 MiB kept on the heap and the
+    heap never trimmed (user time 97 -> 93 s). Returns whether the settings took (glibc only)."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        mallopt = getattr(libc, "mallopt", None)
+    except OSError:
+        mallopt = None
+    if mallopt is None:  # not glibc (macOS, musl): their allocators keep their own rules
+        return False
+    return all(mallopt(option, value) == 1 for option, value in
+               ((_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX), (_M_TRIM_THRESHOLD, 1 << 30), (_M_TOP_PAD, 64 << 20)))
 
 
 def aten_convolutions(function):

@@ -160,6 +160,7 @@ def main(argv: list[str] | None = None) -> None:
     """Run one command; a user error ends it with one line on stderr and exit 2 (``--verbose``:
     the full traceback instead)."""
     from mirage_gsd.console import install_noise_filters
+    from mirage_gsd.threads import keep_freed_memory
 
     try:
         argv = _take_global_flags(list(sys.argv[1:] if argv is None else argv))
@@ -167,6 +168,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"error: {_one_line(error)}", file=sys.stderr)
         sys.exit(USER_ERROR_EXIT)
     install_noise_filters()  # known third-party tips, banners and bars off unless --verbose
+    keep_freed_memory()  # a step's activations reuse the last step's memory instead of faulting fresh pages in
     try:
         _check_global_values()
         code = _run(argv)
