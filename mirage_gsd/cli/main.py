@@ -3,15 +3,18 @@
 ``fit``, ``validate``, ``test`` and ``predict`` go to the LightningCLI
 (:mod:`mirage_gsd.experiments.lightning_cli`: configs, ``class_path`` injection, ``--trainer.*``);
 the other commands are registered in :mod:`mirage_gsd.cli.commands`. Nothing here imports torch,
-so ``python -m mirage_gsd --help`` starts fast.
+so ``python -m mirage_gsd --help`` starts fast. Ctrl-C and SIGTERM end every command with exit
+status 130 / 143 and one line saying what stopped and how to go on (:mod:`mirage_gsd.interrupts`).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 
+from mirage_gsd import interrupts
 from mirage_gsd.cli.commands import COMMANDS
 
 LIGHTNING_COMMANDS = {
@@ -84,6 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_parser(name, help=help_text, add_help=False)
     for add in COMMANDS:
         add(sub)
+    parser.commands = tuple(sub.choices)
     return parser
 
 
@@ -142,6 +146,20 @@ def _one_line(error: BaseException) -> str:
     return " ".join(str(text).split()) or type(error).__name__
 
 
+def _unknown_command(argv: list[str]) -> str | None:
+    """The one line for a misspelt command (``fti``), ``None`` when ``argv`` names a command or none."""
+    import difflib
+
+    if not argv or argv[0].startswith("-") or argv[0] in LIGHTNING_COMMANDS:
+        return None
+    known = build_parser().commands
+    if argv[0] in known:
+        return None
+    close = difflib.get_close_matches(argv[0], known, n=1, cutoff=0.6)
+    hint = f"did you mean {close[0]}?" if close else "python -m mirage_gsd --help lists the commands"
+    return f"error: unknown command {argv[0]!r} ({hint})"
+
+
 def _run(argv: list[str]) -> int:
     if argv and argv[0] in LIGHTNING_COMMANDS:
         from mirage_gsd.experiments.lightning_cli import run_lightning_cli
@@ -156,25 +174,90 @@ def _run(argv: list[str]) -> int:
     return args.handler(args)
 
 
+#: what running an interrupted command again keeps (the others start over), in the one line
+RERUN_KEEPS = {
+    "demo": "the same command resumes it (world, manifest, teacher and an interrupted fit are kept)",
+    "world-study": "the same command resumes it (finished variants are cached; an interrupted one is fitted again)",
+    "probe": "the same command resumes it (the predictions cached under --out are kept)",
+    "data": "the same command resumes it (the files already copied are kept)",
+    "world": "it wrote no world.json, so nothing takes the folder for a world; the same command renders it again",
+}
+
+
+def _stopped_line(stop: interrupts.Interrupted, name: str, given: list[str]) -> str:
+    """The one line of an interrupted command ``name`` run as ``given``: what stopped, what it saved,
+    and the command that goes on."""
+    import shlex
+
+    again = shlex.join(["python", "-m", "mirage_gsd", *given])
+    head = f"interrupted by {stop.signal_name}: {name} stopped"
+    if stop.checkpoint is not None and name == "fit":
+        resume = shlex.join(["python", "-m", "mirage_gsd", *_without_ckpt_path(given), "--ckpt_path", stop.checkpoint])
+        return f"{head} after step {stop.step}, its state saved in {stop.checkpoint}; resume with: {resume}"
+    if stop.checkpoint is not None:  # the demo's fit, resumed by the demo itself
+        head += f" (its fit after step {stop.step}, the state saved in {stop.checkpoint})"
+    elif name == "fit":
+        head += " before its first training step (nothing to resume)"
+    keeps = RERUN_KEEPS.get(name, "its outputs are missing or incomplete; run it again")
+    return f"{head}; {keeps}: {again}"
+
+
+def _without_ckpt_path(argv: list[str]) -> list[str]:
+    """``argv`` without its ``--ckpt_path X`` / ``--ckpt_path=X`` (the resume line gives its own)."""
+    kept, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--ckpt_path":
+            skip = True
+        elif not arg.startswith("--ckpt_path="):
+            kept.append(arg)
+    return kept
+
+
+def _is_ddp_child() -> bool:
+    # a rank Lightning launched: rank zero says what stopped, once
+    return os.environ.get("LOCAL_RANK", "0") != "0"
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Run one command; a user error ends it with one line on stderr and exit 2 (``--verbose``:
-    the full traceback instead)."""
+    """Run one command; a user error ends it with one line on stderr and exit 2, Ctrl-C / SIGTERM
+    with one line and 130 / 143 (``--verbose``: the full traceback too)."""
     from mirage_gsd.console import install_noise_filters
 
+    given = list(sys.argv[1:] if argv is None else argv)
     try:
-        argv = _take_global_flags(list(sys.argv[1:] if argv is None else argv))
+        argv = _take_global_flags(list(given))
     except ValueError as error:
         print(f"error: {_one_line(error)}", file=sys.stderr)
         sys.exit(USER_ERROR_EXIT)
-    install_noise_filters()  # known third-party tips, banners and bars off unless --verbose
-    try:
-        _check_global_values()
-        code = _run(argv)
-    except USER_ERRORS as error:
-        if _verbose():
-            raise
-        print(f"error: {_one_line(error)} (--verbose shows the traceback)", file=sys.stderr)
+    unknown = _unknown_command(argv)
+    if unknown is not None:
+        print(unknown, file=sys.stderr)
         sys.exit(USER_ERROR_EXIT)
+    install_noise_filters()  # known third-party tips, banners and bars off unless --verbose
+    with interrupts.handled():
+        try:
+            _check_global_values()
+            code = _run(argv)
+            interrupts.raise_pending()  # a signal held to the very end: the command still did not finish
+        except BaseException as error:
+            # whatever ends a stopping command (Lightning's own SIGTERM exit, an error on the way out) is the stop
+            stop = interrupts.received()
+            if stop is None and isinstance(error, KeyboardInterrupt):
+                stop = error if isinstance(error, interrupts.Interrupted) else interrupts.Interrupted(signal.SIGINT)
+            if stop is None:
+                if isinstance(error, USER_ERRORS) and not _verbose():
+                    print(f"error: {_one_line(error)} (--verbose shows the traceback)", file=sys.stderr)
+                    sys.exit(USER_ERROR_EXIT)
+                raise
+            if _verbose():
+                import traceback
+
+                traceback.print_exception(error)
+            if not _is_ddp_child():
+                print(_stopped_line(stop, argv[0] if argv else "python -m mirage_gsd", given), file=sys.stderr, flush=True)
+            sys.exit(stop.exit_code)
     sys.exit(code)
 
 
