@@ -89,7 +89,9 @@ NOISY_WARNINGS = (
 NOISY_LOG_LINES = re.compile(
     r"^(💡 Tip:|(GPU|TPU|HPU|IPU) available:|Seed set to |"
     r"You are using a CUDA device .* that has Tensor Cores|`\w+ImageProcessor` requires torchvision \(not installed\)|"
-    r"`Trainer\(\w+=1(\.0)?\)` was configured so )"  # Lightning echoing a config value back
+    r"`Trainer\(\w+=1(\.0)?\)` was configured so |"  # Lightning echoing a config value back
+    # its notes on a stop, which the CLI's one line says (Ctrl-C or SIGTERM alike, and how to resume)
+    r"(\[rank: \d+\] )?Received SIGTERM: |\s*Detected KeyboardInterrupt, attempting graceful shutdown)"
 )
 # the loggers those lines are logged on (a logger's filter sees its own records, whoever imports
 # first), and the package loggers whose handlers also see their children's

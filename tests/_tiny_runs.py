@@ -88,16 +88,23 @@ def assert_same_tensors(first: dict[str, torch.Tensor], second: dict[str, torch.
 
 
 
-class InterruptAfterStep(Callback):
-    """Presses Ctrl-C (raises KeyboardInterrupt) once ``step`` optimizer steps are done, inside
-    ``on_train_batch_end``: what an interrupt between two steps looks like to Lightning."""
+class SignalMidStep(Callback):
+    """Sends ``signum`` (Ctrl-C by default) to this process in the middle of the training step that
+    follows ``step`` optimizer steps, between its backward pass and its optimizer update. Refuses
+    (AssertionError) where no handler of the project would catch it: it would end the test process."""
 
-    def __init__(self, step: int):
-        self.step = step
+    def __init__(self, step: int, signum: int = 2):
+        self.step, self.signum, self.sent = step, signum, False
 
-    def on_train_batch_end(self, trainer, *args) -> None:
-        if trainer.global_step == self.step:
-            raise KeyboardInterrupt
+    def on_before_optimizer_step(self, trainer, *args) -> None:
+        import signal
+
+        if trainer.global_step != self.step or self.sent:
+            return
+        handler = signal.getsignal(self.signum)
+        assert callable(handler) and handler is not signal.default_int_handler, f"no handler for {self.signum}: {handler}"
+        self.sent = True
+        os.kill(os.getpid(), self.signum)
 
 
 def one_line_error(args: list[str], capsys) -> str:
@@ -115,3 +122,34 @@ def one_line_error(args: list[str], capsys) -> str:
     errors = [line for line in err.splitlines() if line.startswith("error:")]
     assert len(errors) == 1, err[-2000:]
     return errors[0]
+
+
+class StepMarks(Callback):
+    """Writes ``<rank> <pid> <global step>`` lines to ``out`` (one file per rank: ``out.<rank>``): a
+    line at the training start and one after every step, then sleeps ``pause`` seconds after each
+    step from ``slow_from`` on, so that a signal sent once ``out`` shows that step lands mid-run."""
+
+    def __init__(self, out: str, slow_from: int = 2, pause: float = 0.5):
+        self.out, self.slow_from, self.pause = out, slow_from, pause
+
+    def _mark(self, trainer) -> None:
+        with open(f"{self.out}.{trainer.global_rank}", "a") as handle:
+            handle.write(f"{trainer.global_rank} {os.getpid()} {trainer.global_step}\n")
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        self._mark(trainer)
+
+    def on_train_batch_end(self, trainer, *args) -> None:
+        self._mark(trainer)
+        if trainer.global_step >= self.slow_from:
+            import time
+
+            time.sleep(self.pause)
+
+
+def read_marks(out: Path, rank: int = 0) -> list[tuple[int, int, int]]:
+    """The ``(rank, pid, step)`` lines :class:`StepMarks` wrote for ``rank`` so far."""
+    path = Path(f"{out}.{rank}")
+    if not path.is_file():
+        return []
+    return [tuple(int(v) for v in line.split()) for line in path.read_text().splitlines() if line.count(" ") == 2]

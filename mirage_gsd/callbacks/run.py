@@ -1,38 +1,123 @@
-"""The callbacks every LightningCLI run carries: the final checkpoint (also after a crash), the
-best adapter in the run's own ``checkpoints`` folder, one summary line of the data an epoch skipped,
-and a progress bar that fits one 80-column line."""
+"""The callbacks every LightningCLI run carries: the final checkpoint (also after a crash or an
+interrupt, saying which), the stop at a training step's end on Ctrl-C or SIGTERM, the best adapter
+in the run's own ``checkpoints`` folder, one summary line of the data an epoch skipped, and a
+progress bar that fits one 80-column line."""
 
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint, RichProgressBar
 from lightning.pytorch.utilities import rank_zero_info
 
+from mirage_gsd import interrupts
 from mirage_gsd.console import ProgressLines, progress_metrics
 
-__all__ = ["BadDataReport", "FinalCheckpoint", "QuietProgressBar", "RunCheckpoint"]
+__all__ = ["BadDataReport", "FinalCheckpoint", "QuietProgressBar", "RunCheckpoint", "StopAtStepEnd", "fit_ended"]
+
+#: how a fit ended, as its ``final.ckpt`` records it (Lightning's callback state ``FinalCheckpoint``)
+FINISHED = "finished"
 
 
 class FinalCheckpoint(Callback):
     """Write ``<default_root_dir>/checkpoints/final.ckpt`` when fit ends or is interrupted.
 
     ModelCheckpoint keeps the best validation adapter; this keeps the last state too, also under
-    ``fast_dev_run`` (where Lightning writes nothing) and after a crash or Ctrl-C.
+    ``fast_dev_run`` (where Lightning writes nothing) and after a crash, Ctrl-C or SIGTERM. The file
+    records how the fit ended (:func:`fit_ended`: ``"finished"``, the signal's name, or the error's
+    type), so a later fit tells a finished run from one to resume.
     """
 
-    def _save(self, trainer) -> None:
+    def __init__(self):
+        self._ended: str | None = None
+
+    def state_dict(self) -> dict:
+        return {"ended": self._ended}  # None in the checkpoints written while the fit runs
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self._ended = None  # a resumed fit runs again
+
+    def _save(self, trainer, ended: str) -> Path:
+        self._ended = ended
         path = Path(trainer.default_root_dir) / "checkpoints" / "final.ckpt"
         trainer.save_checkpoint(path, weights_only=False)  # the full state: fit resumes from it exactly
         rank_zero_info(f"saved {path}")
+        return path
 
     def on_fit_end(self, trainer, pl_module) -> None:
-        self._save(trainer)
+        self._save(trainer, FINISHED)
 
     def on_exception(self, trainer, pl_module, exception) -> None:
         if trainer.state.fn == "fit" and trainer.global_step > 0:
-            self._save(trainer)
+            stop = interrupts.received()
+            if stop is None and isinstance(exception, KeyboardInterrupt):  # raised by code, not by a signal
+                stop = interrupts.receive(signal.SIGINT)
+            path = self._save(trainer, stop.signal_name if stop is not None else type(exception).__name__)
+            interrupts.saved(str(path), trainer.global_step)
+
+
+def fit_ended(checkpoint: dict) -> str | None:
+    """How the fit that wrote ``checkpoint`` ended, as :class:`FinalCheckpoint` recorded it:
+    ``"finished"``, ``"SIGINT"``/``"SIGTERM"``, an error's type, or ``None`` (a checkpoint written
+    while it ran, or by a version that did not record it)."""
+    state = (checkpoint.get("callbacks") or {}).get(FinalCheckpoint.__qualname__)
+    ended = state.get("ended") if isinstance(state, dict) else None
+    return ended if isinstance(ended, str) else None
+
+
+class StopAtStepEnd(Callback):
+    """Ctrl-C or SIGTERM during a training step stops the fit at that step's end: the step and its
+    optimizer update complete, so :class:`FinalCheckpoint` saves a step boundary and a resumed fit
+    repeats the uninterrupted one (:mod:`mirage_gsd.interrupts` holds the signal meanwhile).
+
+    Under DDP a rank that stopped alone would leave the others waiting in a collective: the signal
+    is held for the whole training loop, validation included, and at every step's end the ranks
+    agree whether any of them got one; then all stop there together.
+    """
+
+    def __init__(self):
+        self._holding = False
+
+    def _hold(self) -> None:
+        if not self._holding:
+            interrupts.hold()
+            self._holding = True
+
+    def _release(self, trainer) -> None:
+        if not self._holding:
+            return
+        self._holding = False
+        if trainer.world_size > 1:
+            import torch
+
+            stop = interrupts.received()
+            signum = torch.tensor(stop.signum if stop is not None else 0, device=trainer.strategy.root_device)
+            agreed = int(trainer.strategy.reduce(signum, reduce_op="max"))
+            if agreed:
+                interrupts.receive(agreed)
+        interrupts.release()
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        if trainer.world_size > 1:
+            self._hold()
+
+    def on_train_batch_start(self, trainer, *args) -> None:
+        self._hold()
+
+    def on_train_batch_end(self, trainer, *args) -> None:
+        self._release(trainer)
+        if trainer.world_size > 1:
+            self._hold()
+
+    def on_train_end(self, trainer, pl_module) -> None:
+        self._release(trainer)
+
+    def on_exception(self, trainer, pl_module, exception) -> None:
+        if self._holding:  # the step failed or was stopped otherwise: its own exception goes on
+            self._holding = False
+            interrupts.drop_hold()
 
 
 class RunCheckpoint(ModelCheckpoint):

@@ -32,8 +32,18 @@ from lightning.pytorch.callbacks import ProgressBar
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
+from mirage_gsd import interrupts
 from mirage_gsd.callbacks.predict_writer import PredictionWriter, check_output_folder
-from mirage_gsd.callbacks.run import BadDataReport, FinalCheckpoint, LoopProgressLines, QuietProgressBar, RunCheckpoint
+from mirage_gsd.callbacks.run import (
+    FINISHED,
+    BadDataReport,
+    FinalCheckpoint,
+    LoopProgressLines,
+    QuietProgressBar,
+    RunCheckpoint,
+    StopAtStepEnd,
+    fit_ended,
+)
 from mirage_gsd.callbacks.second_order_plot import SecondOrderPlot
 from mirage_gsd.callbacks.val_images import ValidationImages
 from mirage_gsd.console import install_noise_filters, verbose
@@ -71,6 +81,10 @@ class CheckedCheckpointIO(TorchCheckpointIO):
         checkpoint = io.read_checkpoint(path, option="ckpt_path", trust=None if weights_only is None else not weights_only)
         read_task_hparams(checkpoint, f"ckpt_path: {path}")
         return checkpoint
+
+    def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
+        with interrupts.held():  # Ctrl-C waits for the file to be whole: half a checkpoint would pass for one
+            super().save_checkpoint(checkpoint, path, storage_options)
 
 
 def _restore_errors_in_one_line(trainer) -> None:
@@ -208,19 +222,25 @@ def _resumes_own_run(root: Path, ckpt_path: str | None) -> bool:
     return Path(root).resolve() in Path(ckpt_path).resolve().parents
 
 
-def _is_try_out(final: Path) -> bool:
-    """Whether ``final`` was written by a ``fast_dev_run`` try-out (its ``mirage_gsd`` record says
-    so): a smoke test of the set-up, not a trained run worth keeping."""
+def final_state(final: Path) -> dict:
+    """What a run's ``final.ckpt`` says of its fit: ``ended`` (:func:`~mirage_gsd.callbacks.run.fit_ended`:
+    ``"finished"``, the signal or error that stopped it, ``None`` when not recorded), ``step`` and
+    ``try_out`` (written by a ``fast_dev_run``: a smoke test of the set-up, not a run worth keeping);
+    ``{}`` when it cannot be read."""
     try:
-        return bool(read_checkpoint(final).get("mirage_gsd", {}).get("fast_dev_run"))
+        checkpoint = read_checkpoint(final)
     except (OSError, ValueError):
-        return False  # unreadable: keep it, the user decides
+        return {}  # unreadable: kept, the user decides
+    return {"ended": fit_ended(checkpoint), "step": checkpoint.get("global_step"),
+            "try_out": bool(checkpoint.get("mirage_gsd", {}).get("fast_dev_run"))}
 
 
 def _keep_finished_run(root: Path, ckpt_path: str | None, overwrite: bool) -> None:
-    """A fit into a folder that holds a finished run (``checkpoints/final.ckpt``) is refused in one
-    line unless it resumes that run (``--ckpt_path`` to a checkpoint of that folder: another run's
+    """A fit into a folder that holds a run (``checkpoints/final.ckpt``) is refused in one line
+    unless it resumes that run (``--ckpt_path`` to a checkpoint of that folder: another run's
     checkpoint would replace this one's ``final.ckpt``) or ``--overwrite_run=true`` replaces it.
+    The line says whether the run finished or was stopped (Ctrl-C, SIGTERM, an error) and how to
+    resume the latter.
 
     A ``fast_dev_run`` try-out (one batch, the README's plugin check) leaves a ``final.ckpt`` marked
     as such: the next fit replaces it without a flag, so a try-out can be repeated, while a trained
@@ -230,8 +250,14 @@ def _keep_finished_run(root: Path, ckpt_path: str | None, overwrite: bool) -> No
     final = checkpoints / "final.ckpt"
     if not final.is_file() or _resumes_own_run(root, ckpt_path):
         return
-    if not overwrite and not _is_try_out(final):
+    state = final_state(final)
+    if not overwrite and not state.get("try_out"):
         other = f" (--ckpt_path {ckpt_path} is another run's checkpoint)" if ckpt_path else ""
+        ended = state.get("ended")
+        if ended not in (None, FINISHED):
+            raise ValueError(f"trainer.default_root_dir: {root} holds a run stopped by {ended} after step "
+                             f"{state.get('step')} ({final}){other}; resume it with --ckpt_path {final}, pick another "
+                             "--trainer.default_root_dir, or replace it with --overwrite_run=true")
         raise ValueError(f"trainer.default_root_dir: {root} holds a finished run ({final}){other}; "
                          "pick another --trainer.default_root_dir, resume it with --ckpt_path to its own "
                          "checkpoints, or replace it with --overwrite_run=true")
@@ -364,6 +390,12 @@ class MirageCLI(LightningCLI):
             if trusted or not kwargs.get("ckpt_path"):
                 raise
             raise unsafe_checkpoint(f"ckpt_path: {kwargs['ckpt_path']}", error) from None
+        except SystemExit as stop:
+            # Lightning ends its Ctrl-C path (callbacks' on_exception, teardown) in sys.exit(1): the interrupt
+            # goes on instead, so that the command exits 130/143 and the demo does not go on to test
+            if isinstance(stop.__context__, KeyboardInterrupt):
+                raise stop.__context__ from None
+            raise
 
     def fit(self, model, datamodule=None, **kwargs):
         """``trainer.fit``; a ``--ckpt_path`` to resume from is restored with ``weights_only``."""
@@ -509,8 +541,9 @@ def run_lightning_cli(argv: list[str]) -> MirageCLI:
         return cli(
             module,
             datamodule,
-            trainer_defaults={"callbacks": [QuietProgressBar(), LoopProgressLines(), FinalCheckpoint(), BadDataReport(),
-                                            SecondOrderPlot()]},
+            # the stop first: a signal is held from the first batch-start hook to the first batch-end hook
+            trainer_defaults={"callbacks": [StopAtStepEnd(), QuietProgressBar(), LoopProgressLines(), FinalCheckpoint(),
+                                            BadDataReport(), SecondOrderPlot()]},
             save_config_kwargs={"overwrite": True},
             parser_kwargs=_parser_kwargs(),
             auto_configure_optimizers=False,

@@ -1,11 +1,13 @@
-"""Exact resume: a run interrupted mid-epoch or stopped at an epoch's end and resumed ends with the
-uninterrupted run's adapters bit for bit, and num_workers does not change the weights."""
+"""Exact resume: a run interrupted mid-epoch (Ctrl-C inside a training step, which finishes first)
+or stopped at an epoch's end and resumed ends with the uninterrupted run's adapters bit for bit,
+and num_workers does not change the weights."""
 
 from __future__ import annotations
 
 import signal
 
 import pytest
+import torch
 
 from mirage_gsd.cli import main
 
@@ -30,19 +32,24 @@ def runs(tmp_path_factory):
     return root, config, fit
 
 
-def test_resume_after_an_interrupt_mid_epoch_is_exact(runs):
+def test_resume_after_a_ctrl_c_mid_step_is_exact(runs, capsys):
     root, config, fit = runs
-    interrupt = '--trainer.callbacks+={"class_path": "_tiny_runs.InterruptAfterStep", "init_args": {"step": 2}}'
+    # Ctrl-C between the third step's backward pass and its optimizer update: the step completes first
+    interrupt = '--trainer.callbacks+={"class_path": "_tiny_runs.SignalMidStep", "init_args": {"step": 2}}'
     handler = signal.getsignal(signal.SIGINT)
-    try:
-        with pytest.raises(SystemExit) as stop:  # Lightning's graceful Ctrl-C shutdown exits 1 after the callbacks ran
-            main(["fit", "--config", str(config), *TWO_EPOCHS, f"--trainer.default_root_dir={root / 'interrupted'}",
-                  interrupt])
-        assert stop.value.code == 1
-    finally:
-        signal.signal(signal.SIGINT, handler)  # Lightning ignores further Ctrl-C after one
+    with pytest.raises(SystemExit) as stop:
+        main(["fit", "--config", str(config), *TWO_EPOCHS, f"--trainer.default_root_dir={root / 'interrupted'}",
+              interrupt])
+    assert stop.value.code == 130
+    assert signal.getsignal(signal.SIGINT) is handler  # main leaves the caller's handler as it was
     saved = root / "interrupted" / "checkpoints" / "final.ckpt"
-    assert saved.is_file()
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("interrupted")]
+    assert lines == [f"interrupted by SIGINT: fit stopped after step 3, its state saved in {saved}; resume with: "
+                     f"python -m mirage_gsd fit --config {config} {' '.join(TWO_EPOCHS)} "
+                     f"--trainer.default_root_dir={root / 'interrupted'} '{interrupt}' --ckpt_path {saved}"]
+    checkpoint = torch.load(saved, map_location="cpu", weights_only=True)
+    assert checkpoint["global_step"] == 3  # the step the signal came in finished, its update included
+    assert checkpoint["callbacks"]["FinalCheckpoint"] == {"ended": "SIGINT"}
     assert trained_tensors(saved).keys()
     fit("resumed_mid_epoch", f"--ckpt_path={saved}")
     assert_same_tensors(trained_tensors(root / "straight" / "checkpoints" / "final.ckpt"),
