@@ -14,7 +14,8 @@
    student) and the ground-truth figures with 95% intervals (ROI energies, AbsRel on the twins'
    painted objects beside a no-object oracle, relief recovery, selectivity), and saving a picture.
 
-Every step reuses what an earlier run left, so an interrupted demo resumes.
+Every step reuses what an earlier run left, so an interrupted demo resumes (an interrupted fit
+from its ``final.ckpt``); an interrupted step ends the demo there, with exit status 130 or 143.
 """
 
 from __future__ import annotations
@@ -142,6 +143,21 @@ def world_run_args(world: Path, manifest: Path, twins: Path, teacher: Path, runs
     ]
 
 
+def fit_start(runs: Path) -> list[str]:
+    """How the demo's fit starts: from where an interrupted fit of ``runs`` stopped (``--ckpt_path``
+    to its ``final.ckpt``), else afresh: the demo owns its run folder, so a rerun replaces a run it
+    finished before."""
+    from mirage_gsd.callbacks.run import FINISHED
+    from mirage_gsd.experiments.lightning_cli import final_state
+
+    final = runs / "checkpoints" / "final.ckpt"
+    state = final_state(final) if final.is_file() else {}
+    if state.get("ended") not in (None, FINISHED) and not state.get("try_out"):
+        log(f"fit: resuming the run stopped by {state['ended']} after step {state['step']} ({final})")
+        return [f"--ckpt_path={final}"]
+    return ["--overwrite_run=true"]
+
+
 def best_checkpoint(runs: Path) -> Path:
     candidates = sorted(runs.rglob("gsd-*.ckpt"), key=lambda p: p.stat().st_mtime)
     if candidates:
@@ -167,8 +183,7 @@ def run_demo(args: DemoOptions) -> int:
         f"'init_args': {{'world': '{args.world}'}}}}"
     )
     log("fit: Grounded Self-Distillation")
-    # the demo owns its run folder: a rerun of the demo replaces the run it made before
-    run_lightning_cli(["fit", "--config", str(args.config), *paths, "--overwrite_run=true"])
+    run_lightning_cli(["fit", "--config", str(args.config), *paths, *fit_start(args.runs)])
     checkpoint = best_checkpoint(args.runs)
     log(f"test: {checkpoint}")
     run_lightning_cli(["test", "--config", str(args.config), *paths, world_callback, f"--ckpt_path={checkpoint}"])

@@ -15,12 +15,14 @@ and the share of DCS on the ROI's border band. Heavy imports wait for the handle
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import json
 import math
 import os
 import shutil
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -172,8 +174,17 @@ def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
     return result
 
 
-def _init_job(threads: int) -> None:
-    """A ``--jobs`` worker: ``threads`` intra-op threads that sleep when idle (this box is 2 shared cores)."""
+#: in a ``--jobs`` worker, set by its parent when the study is stopped: a variant already handed over does not start
+_stopping = None
+
+
+def _init_job(threads: int, stopping=None) -> None:
+    """A ``--jobs`` worker: ``threads`` intra-op threads that sleep when idle (this box is 2 shared cores).
+    Between variants it ignores Ctrl-C and SIGTERM: its parent stops what runs and cancels the rest."""
+    global _stopping
+    _stopping = stopping
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
     os.environ["OMP_NUM_THREADS"] = str(threads)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import torch
@@ -194,6 +205,17 @@ def _run_job(variant: dict, study: dict, options, paths: list[str]) -> str:
     return variant["name"]
 
 
+def _interruptible(job, *args):
+    """``job(*args)`` in a worker, Ctrl-C or SIGTERM stopping it as they stop the command (a fit at a
+    step's end, with its ``final.ckpt``)."""
+    from mirage_gsd import interrupts
+
+    if _stopping is not None and _stopping.is_set():
+        return None
+    with interrupts.handled(keep_ignored=False):
+        return job(*args)
+
+
 def run_variants_in_parallel(todo: list[dict], study: dict, options, paths: list[str], jobs: int, start: float,
                              job=_run_job) -> list[str]:
     """Fit and test ``todo`` in ``jobs`` spawned processes (each variant still cached on its own); a
@@ -202,21 +224,38 @@ def run_variants_in_parallel(todo: list[dict], study: dict, options, paths: list
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     threads = max(1, (os.cpu_count() or 1) // jobs)
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_init_job,
-                             initargs=(threads,)) as pool:
-        futures = {pool.submit(job, v, study, options, paths): v["name"] for v in todo}
+    context = multiprocessing.get_context("spawn")
+    stopping = context.Event()
+    with ProcessPoolExecutor(jobs, mp_context=context, initializer=_init_job, initargs=(threads, stopping)) as pool:
+        futures = {pool.submit(_interruptible, job, v, study, options, paths): v["name"] for v in todo}
         _log(f"{len(todo)} variants in {jobs} processes x {threads} thread(s); logs in {options.out / 'variants'}")
         failed = []
-        for k, future in enumerate(as_completed(futures), 1):
-            name = futures[future]
-            try:
-                future.result()
-            except Exception as err:  # the others go on; a rerun resumes this one
-                failed.append(name)
-                _log(f"[{k}/{len(todo)}] {name}: FAILED ({err}); see {options.out / 'variants' / (name + '.log')}")
-                continue
-            _log(f"[{k}/{len(todo)}] {name}: done ({time.perf_counter() - start:.0f} s so far)")
+        try:
+            for k, future in enumerate(as_completed(futures), 1):
+                name = futures[future]
+                try:
+                    future.result()
+                except Exception as err:  # the others go on; a rerun resumes this one
+                    failed.append(name)
+                    _log(f"[{k}/{len(todo)}] {name}: FAILED ({err}); see {options.out / 'variants' / (name + '.log')}")
+                    continue
+                _log(f"[{k}/{len(todo)}] {name}: done ({time.perf_counter() - start:.0f} s so far)")
+        except KeyboardInterrupt as stop:
+            stopping.set()
+            stop_workers(getattr(stop, "signum", signal.SIGINT))
+            pool.shutdown(cancel_futures=True)  # waits for the running variants' own stops, starts no other
+            raise
     return failed
+
+
+def stop_workers(signum: int) -> None:
+    """Pass a stop on to this process's worker processes (a ``kill`` reaches the parent alone; Ctrl-C in a
+    terminal reaches every worker too, and they ignore the second): each stops its fit at a step's end."""
+    import multiprocessing
+
+    for child in multiprocessing.active_children():
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(child.pid, signum)
 
 
 # --- the table and the figure ------------------------------------------------------------------

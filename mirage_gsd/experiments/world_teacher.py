@@ -28,6 +28,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mirage_gsd import interrupts
 from mirage_gsd.io import image_tensor, load_image
 from mirage_gsd.registry import create_backbone
 from mirage_gsd.scenes.protocol import DEFAULT_SEED
@@ -203,13 +204,15 @@ def train_world_teacher(
     start, losses, order = time.perf_counter(), [], []
 
     def save(folder: Path, step: int) -> dict:
-        model.eval()
-        folder.mkdir(parents=True, exist_ok=True)
-        model.save_pretrained(str(folder))
-        model.train()
-        info = {**summary, "steps_done": step, "final_loss": float(torch.stack(losses[-50:]).mean()),
-                "seconds": round(time.perf_counter() - start, 1)}
-        (folder / "teacher.json").write_text(json.dumps(info, indent=1))
+        # Ctrl-C waits for the folder to be whole: config.json beside half the weights would pass for a teacher
+        with interrupts.held():
+            model.eval()
+            folder.mkdir(parents=True, exist_ok=True)
+            model.save_pretrained(str(folder))
+            model.train()
+            info = {**summary, "steps_done": step, "final_loss": float(torch.stack(losses[-50:]).mean()),
+                    "seconds": round(time.perf_counter() - start, 1)}
+            (folder / "teacher.json").write_text(json.dumps(info, indent=1))
         return info
 
     for step in range(1, steps + 1):

@@ -150,11 +150,15 @@ def generate_world(out: Path, scenes: int, seed: int, size: tuple[int, int] = DE
         task = bar.add_task("render", total=len(jobs))
         if workers > 1:
             with ProcessPoolExecutor(max_workers=workers) as pool:
-                for result in pool.map(_make_and_write, jobs, chunksize=8):
-                    results.append(result)
-                    bar.advance(task)
-                    if on_rendered is not None:
-                        on_rendered(len(results), len(jobs))
+                try:
+                    for result in pool.map(_make_and_write, jobs, chunksize=8):
+                        results.append(result)
+                        bar.advance(task)
+                        if on_rendered is not None:
+                            on_rendered(len(results), len(jobs))
+                except BaseException:  # Ctrl-C: wait for the items under way only, not for the whole world
+                    pool.shutdown(cancel_futures=True)
+                    raise
         else:
             for job in jobs:
                 results.append(_make_and_write(job))
