@@ -24,3 +24,23 @@ def fake_job(variant, spec, args, paths):
               "threads": torch.get_num_threads()}
     (folder / "result.json").write_text(json.dumps(result))
     return variant["name"]
+
+
+def stoppable_job(variant, spec, args, paths):
+    """Marks that it started, then runs for up to 90 s; stopped by a signal, it records which one
+    (and its pid) before the stop goes on, as a variant's fit saves its final checkpoint."""
+    import signal
+    import time
+
+    folder = args.out / "variants" / variant["name"]
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "started").write_text(str(os.getpid()))
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            time.sleep(0.05)
+    except KeyboardInterrupt as stop:
+        name = signal.Signals(stop.signum).name if hasattr(stop, "signum") else "KeyboardInterrupt"
+        (folder / "stopped").write_text(json.dumps({"signal": name, "pid": os.getpid()}))
+        raise
+    return variant["name"]

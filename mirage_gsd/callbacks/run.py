@@ -70,11 +70,12 @@ def fit_ended(checkpoint: dict) -> str | None:
 class StopAtStepEnd(Callback):
     """Ctrl-C or SIGTERM during a training step stops the fit at that step's end: the step and its
     optimizer update complete, so :class:`FinalCheckpoint` saves a step boundary and a resumed fit
-    repeats the uninterrupted one (:mod:`mirage_gsd.interrupts` holds the signal meanwhile).
+    repeats the uninterrupted one (:mod:`mirage_gsd.interrupts` holds the signal meanwhile). One
+    during the restore of ``--ckpt_path`` or the sanity check waits for the training to start.
 
     Under DDP a rank that stopped alone would leave the others waiting in a collective: the signal
-    is held for the whole training loop, validation included, and at every step's end the ranks
-    agree whether any of them got one; then all stop there together.
+    is held for the whole fit, validation included, and at every step's end the ranks agree whether
+    any of them got one; then all stop there together.
     """
 
     def __init__(self):
@@ -99,9 +100,13 @@ class StopAtStepEnd(Callback):
                 interrupts.receive(agreed)
         interrupts.release()
 
+    def on_fit_start(self, trainer, pl_module) -> None:
+        # through the restore and the sanity check too: a stop there would save a half-restored state as final.ckpt
+        self._hold()
+
     def on_train_start(self, trainer, pl_module) -> None:
-        if trainer.world_size > 1:
-            self._hold()
+        if trainer.world_size == 1:
+            self._release(trainer)
 
     def on_train_batch_start(self, trainer, *args) -> None:
         self._hold()

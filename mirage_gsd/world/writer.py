@@ -150,8 +150,8 @@ def generate_world(out: Path, scenes: int, seed: int, size: tuple[int, int] = DE
         task = bar.add_task("render", total=len(jobs))
         if workers > 1:
             with ProcessPoolExecutor(max_workers=workers) as pool:
-                try:
-                    for result in pool.map(_make_and_write, jobs, chunksize=8):
+                try:  # one scene a task (as fast as 8 here): a stop waits for a scene per worker, not a chunk
+                    for result in pool.map(_make_and_write, jobs):
                         results.append(result)
                         bar.advance(task)
                         if on_rendered is not None:

@@ -1,16 +1,20 @@
 """DDP from the command line: 2 gloo ranks on the CPU fit, write their tables and validation
 pictures once, and test to the same scores and instance count as one process (no padded duplicate
-is scored). One two-rank fit serves every test here: each rank is a fresh process."""
+is scored); Ctrl-C stops both ranks at one step. One two-rank fit serves the first two tests here
+(each rank is a fresh process), a second one is stopped."""
 
 from __future__ import annotations
 
 import json
+import signal
+import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from _paths import run_cli
-from _tiny_runs import make_run_folder, manifest_records, run_module
+from _tiny_runs import make_run_folder, manifest_records, read_marks, run_module, start_module
 
 DDP = ["--trainer.strategy=ddp", "--trainer.devices=2", "--trainer.accelerator=cpu"]
 SCORES = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
@@ -63,3 +67,43 @@ def test_rank_zero_writes_the_first_validation_instances_of_the_whole_validation
     written = sorted(p.stem for p in (ddp_fit / "val_images" / "step_000001").glob("*.png"))
     assert written == sorted(val_ids[:2])
     assert len(list(ddp_fit.rglob("*.png"))) == 2  # rank 1 writes none, and the sanity check none
+
+
+@pytest.mark.slow
+def test_ctrl_c_to_the_launching_rank_stops_both_ranks_at_one_step_and_leaves_no_process(config):
+    """A Ctrl-C sent to rank 0 alone (``kill -INT``): the ranks agree at the step's end, both save, the
+    command exits 130 with the one resume line, and the rank Lightning launched is gone."""
+    root, marks = config.parent / "ddp_stopped", config.parent / "ddp_marks"
+    mark = ('--trainer.callbacks+={"class_path": "_tiny_runs.StepMarks", "init_args": '
+            f'{{"out": "{marks}", "slow_from": 2, "pause": 0.3}}}}')
+    fit = start_module(["fit", "--config", str(config), *DDP, "--trainer.max_epochs=20", "--checkpoint.save_top_k=0",
+                        "--checkpoint.monitor=null", f"--trainer.default_root_dir={root}", mark])
+    try:
+        deadline = time.monotonic() + 300
+        while not any(step >= 2 for _, _, step in read_marks(marks)) and fit.poll() is None:
+            assert time.monotonic() < deadline, "the fit never reached step 2"
+            time.sleep(0.05)
+        fit.send_signal(signal.SIGINT)
+        _, err = fit.communicate(timeout=120)
+    finally:
+        fit.kill()
+    assert fit.returncode == 130, err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+    final = root / "checkpoints" / "final.ckpt"
+    checkpoint = torch.load(final, map_location="cpu", weights_only=True)
+    assert checkpoint["callbacks"]["FinalCheckpoint"] == {"ended": "SIGINT"}
+    said = [line for line in err.splitlines() if line.startswith("interrupted")]
+    assert len(said) == 1 and said[0].startswith(f"interrupted by SIGINT: fit stopped after step {checkpoint['global_step']}, "
+                                                 f"its state saved in {final}; resume with: "), err[-3000:]
+    (_, child, _), *_ = read_marks(marks, rank=1)
+    deadline = time.monotonic() + 30
+    while _running(child):
+        assert time.monotonic() < deadline, f"rank 1 (pid {child}) still runs"
+        time.sleep(0.1)
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"  # a zombie has ended
+    except FileNotFoundError:
+        return False

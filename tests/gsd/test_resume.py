@@ -9,7 +9,8 @@ import signal
 import pytest
 import torch
 
-from mirage_gsd.cli import main
+from mirage_gsd import interrupts
+from mirage_gsd.experiments.lightning_cli import run_lightning_cli
 
 from _paths import run_cli
 from _tiny_runs import assert_same_tensors, make_run_folder, trained_tensors
@@ -32,21 +33,16 @@ def runs(tmp_path_factory):
     return root, config, fit
 
 
-def test_resume_after_a_ctrl_c_mid_step_is_exact(runs, capsys):
+def test_resume_after_a_ctrl_c_mid_step_is_exact(runs):
     root, config, fit = runs
     # Ctrl-C between the third step's backward pass and its optimizer update: the step completes first
     interrupt = '--trainer.callbacks+={"class_path": "_tiny_runs.SignalMidStep", "init_args": {"step": 2}}'
-    handler = signal.getsignal(signal.SIGINT)
-    with pytest.raises(SystemExit) as stop:
-        main(["fit", "--config", str(config), *TWO_EPOCHS, f"--trainer.default_root_dir={root / 'interrupted'}",
-              interrupt])
-    assert stop.value.code == 130
-    assert signal.getsignal(signal.SIGINT) is handler  # main leaves the caller's handler as it was
+    # as the demo and the world study run a fit: the interrupt reaches the caller (not Lightning's sys.exit(1))
+    with interrupts.handled(), pytest.raises(interrupts.Interrupted) as stop:
+        run_lightning_cli(["fit", "--config", str(config), *TWO_EPOCHS,
+                           f"--trainer.default_root_dir={root / 'interrupted'}", interrupt])
     saved = root / "interrupted" / "checkpoints" / "final.ckpt"
-    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("interrupted")]
-    assert lines == [f"interrupted by SIGINT: fit stopped after step 3, its state saved in {saved}; resume with: "
-                     f"python -m mirage_gsd fit --config {config} {' '.join(TWO_EPOCHS)} "
-                     f"--trainer.default_root_dir={root / 'interrupted'} '{interrupt}' --ckpt_path {saved}"]
+    assert (stop.value.signum, stop.value.checkpoint, stop.value.step) == (signal.SIGINT, str(saved), 3)
     checkpoint = torch.load(saved, map_location="cpu", weights_only=True)
     assert checkpoint["global_step"] == 3  # the step the signal came in finished, its update included
     assert checkpoint["callbacks"]["FinalCheckpoint"] == {"ended": "SIGINT"}
