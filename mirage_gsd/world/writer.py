@@ -150,15 +150,13 @@ def generate_world(out: Path, scenes: int, seed: int, size: tuple[int, int] = DE
         task = bar.add_task("render", total=len(jobs))
         if workers > 1:
             with ProcessPoolExecutor(max_workers=workers) as pool:
-                try:  # one scene a task (as fast as 8 here): a stop waits for a scene per worker, not a chunk
-                    for result in pool.map(_make_and_write, jobs):
-                        results.append(result)
-                        bar.advance(task)
-                        if on_rendered is not None:
-                            on_rendered(len(results), len(jobs))
-                except BaseException:  # Ctrl-C: wait for the items under way only, not for the whole world
-                    pool.shutdown(cancel_futures=True)
-                    raise
+                # one scene a task (as fast as 8 here): on Ctrl-C map cancels the rest, and the pool's exit
+                # waits for a scene per worker, not a chunk
+                for result in pool.map(_make_and_write, jobs):
+                    results.append(result)
+                    bar.advance(task)
+                    if on_rendered is not None:
+                        on_rendered(len(results), len(jobs))
         else:
             for job in jobs:
                 results.append(_make_and_write(job))

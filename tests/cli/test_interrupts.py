@@ -38,10 +38,11 @@ def _interrupted(args: list[str], capsys, code: int) -> str:
     return lines[0]
 
 
-def _signalling(signum: int, again: bool = False, progress: bool = False):
+def _signalling(signum: int, again: list | None = None, progress: bool = False):
     """A stand-in for a command's slow step: it sends ``signum`` to this process (after one step of its
     ``progress(done, total)`` callback with ``progress``: a live bar) and would take 30 s more if the
-    signal did not stop it; with ``again``, Ctrl-C comes once more while it stops (during the shutdown)."""
+    signal did not stop it. With ``again``, Ctrl-C comes once more while it cleans up (during the
+    shutdown), and the clean-up appends to ``again`` once it has run to its end."""
 
     def slow_step(*args, **kwargs):
         if progress:
@@ -51,8 +52,9 @@ def _signalling(signum: int, again: bool = False, progress: bool = False):
             os.kill(os.getpid(), signum)
             time.sleep(30)
         finally:
-            if again:
+            if again is not None:
                 os.kill(os.getpid(), signal.SIGINT)
+                again.append("cleaned up")
         raise AssertionError("the signal did not stop the command")
 
     return slow_step
@@ -86,10 +88,12 @@ def test_every_command_stops_on_a_signal_with_its_exit_status_and_one_line(comma
     import importlib
 
     flags, module, function = COMMANDS[command]
+    shutdown: list[str] = []
     monkeypatch.setattr(importlib.import_module(module), function,
-                        _signalling(signum, again=True, progress=command == "mask-gate"))
+                        _signalling(signum, again=shutdown, progress=command == "mask-gate"))
     args = [*command.split(), *(flag.format(tmp=tmp_path) for flag in flags)]
     line = _interrupted(args, capsys, 128 + signum)
+    assert shutdown == ["cleaned up"]  # a second Ctrl-C while stopping does not cut the shutdown short
     assert line.startswith(f"interrupted by {signal.Signals(signum).name}: {args[0]} stopped; "), line
     assert line.endswith(": " + shlex.join(["python", "-m", "mirage_gsd", *args])), line  # the command to run again
     assert signal.getsignal(signum) is not interrupts._on_signal  # the caller's handlers are back
@@ -107,6 +111,24 @@ def test_a_plain_keyboard_interrupt_is_ctrl_c_and_verbose_shows_its_traceback(tm
     err = capsys.readouterr().err
     assert stop.value.code == 130 and "Traceback" in err and "ctrl_c" in err, err[-2000:]
     assert err.strip().splitlines()[-1].startswith("interrupted by SIGINT: instances stopped")
+
+
+def test_a_checkpoint_being_written_is_written_whole_before_the_stop(tmp_path, monkeypatch):
+    from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+    from mirage_gsd.experiments.lightning_cli import CheckedCheckpointIO
+
+    write = TorchCheckpointIO.save_checkpoint
+
+    def ctrl_c_midway(self, checkpoint, path, storage_options=None):
+        os.kill(os.getpid(), signal.SIGINT)
+        write(self, checkpoint, path, storage_options)
+
+    monkeypatch.setattr(TorchCheckpointIO, "save_checkpoint", ctrl_c_midway)
+    path = tmp_path / "last.ckpt"
+    with interrupts.handled(), pytest.raises(interrupts.Interrupted):
+        CheckedCheckpointIO().save_checkpoint({"state_dict": {"w": torch.ones(3)}}, path)
+    assert torch.equal(torch.load(path, weights_only=True)["state_dict"]["w"], torch.ones(3))
 
 
 def test_a_misspelt_command_is_one_line_naming_the_closest(capsys):
