@@ -126,6 +126,26 @@ class SignalMidStep(Callback):
         os.kill(os.getpid(), self.signum)
 
 
+class SignalInEvaluation(Callback):
+    """Sends ``signum`` (SIGTERM by default) to this process at the first batch of a validation, test or
+    predict loop that is not the sanity check; refuses where no handler of the project would catch it."""
+
+    def __init__(self, signum: int = 15):
+        self.signum, self.sent = signum, False
+
+    def _send(self, trainer, *args) -> None:
+        import signal
+
+        if self.sent or trainer.sanity_checking:
+            return
+        handler = signal.getsignal(self.signum)
+        assert callable(handler) and handler is not signal.default_int_handler, f"no handler for {self.signum}: {handler}"
+        self.sent = True
+        os.kill(os.getpid(), self.signum)
+
+    on_validation_batch_start = on_test_batch_start = on_predict_batch_start = _send
+
+
 def one_line_error(args: list[str], capsys) -> str:
     """``python -m mirage_gsd ARGS`` in-process, expected to fail as a user error: exit 2, no
     traceback, exactly one ``error:`` line on stderr, which is returned."""

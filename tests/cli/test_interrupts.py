@@ -240,9 +240,24 @@ def test_a_finished_demo_fit_is_replaced_by_the_next_demo(tmp_path):
 THREE_EPOCHS = ["--trainer.max_epochs=3", "--checkpoint.monitor=null", "--checkpoint.save_top_k=0"]
 
 
+@pytest.fixture(scope="module")
+def config(tmp_path_factory) -> Path:
+    return make_run_folder(tmp_path_factory.mktemp("interrupts"))
+
+
+def test_sigterm_stops_validate_in_one_line_and_writes_no_table(config, capsys):
+    results = config.parent / "validated"
+    stop = '--trainer.callbacks+={"class_path": "_tiny_runs.SignalInEvaluation", "init_args": {"signum": 15}}'
+    args = ["validate", "--config", str(config), f"--model.results_dir={results}", stop]
+    line = _interrupted(args, capsys, 143)
+    assert line == ("interrupted by SIGTERM: validate stopped; its outputs are missing or incomplete; run it again: "
+                    + shlex.join(["python", "-m", "mirage_gsd", *args]))
+    assert not (results / "mirage_val.json").exists()
+
+
 @pytest.mark.slow
-def test_sigterm_stops_a_fresh_fit_mid_run_and_its_resume_line_continues_it(tmp_path, capsys):
-    config = make_run_folder(tmp_path)
+def test_sigterm_stops_a_fresh_fit_mid_run_and_its_resume_line_continues_it(config, capsys):
+    tmp_path = config.parent
     root, marks = tmp_path / "stopped", tmp_path / "marks"
     mark = ('--trainer.callbacks+={"class_path": "_tiny_runs.StepMarks", "init_args": '
             f'{{"out": "{marks}", "slow_from": 2, "pause": 0.3}}}}')
