@@ -1,13 +1,16 @@
-"""Exact resume: a run interrupted mid-epoch or stopped at an epoch's end and resumed ends with the
-uninterrupted run's adapters bit for bit, and num_workers does not change the weights."""
+"""Exact resume: a run interrupted mid-epoch (Ctrl-C inside a training step, which finishes first)
+or stopped at an epoch's end and resumed ends with the uninterrupted run's adapters bit for bit,
+and num_workers does not change the weights."""
 
 from __future__ import annotations
 
 import signal
 
 import pytest
+import torch
 
-from mirage_gsd.cli import main
+from mirage_gsd import interrupts
+from mirage_gsd.experiments.lightning_cli import run_lightning_cli
 
 from _paths import run_cli
 from _tiny_runs import assert_same_tensors, make_run_folder, trained_tensors
@@ -30,19 +33,19 @@ def runs(tmp_path_factory):
     return root, config, fit
 
 
-def test_resume_after_an_interrupt_mid_epoch_is_exact(runs):
+def test_resume_after_a_ctrl_c_mid_step_is_exact(runs):
     root, config, fit = runs
-    interrupt = '--trainer.callbacks+={"class_path": "_tiny_runs.InterruptAfterStep", "init_args": {"step": 2}}'
-    handler = signal.getsignal(signal.SIGINT)
-    try:
-        with pytest.raises(SystemExit) as stop:  # Lightning's graceful Ctrl-C shutdown exits 1 after the callbacks ran
-            main(["fit", "--config", str(config), *TWO_EPOCHS, f"--trainer.default_root_dir={root / 'interrupted'}",
-                  interrupt])
-        assert stop.value.code == 1
-    finally:
-        signal.signal(signal.SIGINT, handler)  # Lightning ignores further Ctrl-C after one
+    # Ctrl-C between the third step's backward pass and its optimizer update: the step completes first
+    interrupt = '--trainer.callbacks+={"class_path": "_tiny_runs.SignalMidStep", "init_args": {"step": 2}}'
+    # as the demo and the world study run a fit: the interrupt reaches the caller (not Lightning's sys.exit(1))
+    with interrupts.handled(), pytest.raises(interrupts.Interrupted) as stop:
+        run_lightning_cli(["fit", "--config", str(config), *TWO_EPOCHS,
+                           f"--trainer.default_root_dir={root / 'interrupted'}", interrupt])
     saved = root / "interrupted" / "checkpoints" / "final.ckpt"
-    assert saved.is_file()
+    assert (stop.value.signum, stop.value.checkpoint, stop.value.step) == (signal.SIGINT, str(saved), 3)
+    checkpoint = torch.load(saved, map_location="cpu", weights_only=True)
+    assert checkpoint["global_step"] == 3  # the step the signal came in finished, its update included
+    assert checkpoint["callbacks"]["FinalCheckpoint"] == {"ended": "SIGINT"}
     assert trained_tensors(saved).keys()
     fit("resumed_mid_epoch", f"--ckpt_path={saved}")
     assert_same_tensors(trained_tensors(root / "straight" / "checkpoints" / "final.ckpt"),
