@@ -21,7 +21,6 @@ Depth-Anything image processor (transformers ``DPTImageProcessor`` with ``size=5
 from __future__ import annotations
 
 import itertools
-import json
 import math
 from collections.abc import Iterator
 from pathlib import Path
@@ -32,7 +31,9 @@ import torch.nn.functional as F
 from torch import nn
 from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation
 
-from backbones.base import DepthBackbone, checkpoint_activations
+from backbones.base import DepthBackbone, checkpoint_activations, load_transformers_model
+from backbones.budget import MAX_PROCESSING_SIDE, check_model_bytes, check_side, read_config_file
+from backbones.options import PRETRAINED, SEED, Option
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -87,6 +88,41 @@ ARCHITECTURES: dict[str, dict[str, Any]] = {
                             "image_size": PRETRAINED_INPUT_SIZE, "out_indices": [5, 12, 18, 24]},
         "neck_hidden_sizes": [256, 512, 1024, 1024], "fusion_hidden_size": 256, "head_hidden_size": 32,
     },
+}
+
+
+# What a file (checkpoint, export record, models.yaml) may set: sizes bounded, so a file cannot ask for a
+# model or an image that does not fit; check_model_bytes counts the whole model on top of these.
+_WIDTH = Option.integer(1, 4096)
+TINY_CONFIG_OPTIONS: dict[str, Option] = {
+    "backbone_config": Option.mapping({
+        "model_type": Option.choice("dinov2"),
+        "hidden_size": _WIDTH,
+        "num_hidden_layers": Option.integer(1, 64),
+        "num_attention_heads": Option.integer(1, 64),
+        "mlp_ratio": Option.number(0.25, 16),
+        "image_size": Option.integer(1, MAX_PROCESSING_SIDE),
+        "patch_size": Option.integer(1, 64),
+        "out_indices": Option.sequence(Option.integer(0, 64), most=8),
+        "reshape_hidden_states": Option.flag(),
+        "use_swiglu_ffn": Option.flag(),
+        "layerscale_value": Option.number(0, 10),
+        "drop_path_rate": Option.number(0, 1),
+    }),
+    "patch_size": Option.integer(1, 64),
+    "reassemble_hidden_size": _WIDTH,
+    "reassemble_factors": Option.sequence(Option.number(0.0625, 16), most=4, fewest=4),
+    "neck_hidden_sizes": Option.sequence(_WIDTH, most=4, fewest=4),
+    "fusion_hidden_size": _WIDTH,
+    "head_hidden_size": _WIDTH,
+    "head_in_index": Option.integer(-4, 3),
+    "depth_estimation_type": Option.choice("relative", "metric"),
+    "max_depth": Option.number(0, 10_000),
+}
+#: config attributes a file may override on a pretrained model: its output's kind, not its shapes
+PRETRAINED_CONFIG_OPTIONS: dict[str, Option] = {
+    "depth_estimation_type": Option.choice("relative", "metric"),
+    "max_depth": Option.number(0, 10_000),
 }
 
 
@@ -149,12 +185,18 @@ def tiny_config(overrides: dict[str, Any] | None = None) -> DepthAnythingConfig:
 
 
 def _saved_input_size(pretrained: str) -> int | None:
-    """The processing size in a local folder's ``preprocessor_config.json``, if there is one."""
+    """The processing size in a local folder's ``preprocessor_config.json``, if there is one, within
+    :data:`~backbones.budget.MAX_PROCESSING_SIDE` (a ``ValueError`` naming the file and key)."""
     config = Path(pretrained) / "preprocessor_config.json"
     if not config.is_file():
         return None
-    size = json.loads(config.read_text()).get("size") or {}
-    return size.get("height") or size.get("shortest_edge")
+    size = read_config_file(config).get("size") or {}
+    if not isinstance(size, dict):
+        raise ValueError(f"{config}: size: expected a mapping of height/width, got {size!r}")
+    key = "height" if size.get("height") is not None else "shortest_edge"
+    if size.get(key) is None:
+        return None
+    return check_side(size[key], f"{config}: size.{key}")
 
 
 class DPTDinoV2(DepthBackbone):
@@ -165,7 +207,8 @@ class DPTDinoV2(DepthBackbone):
             ``None`` builds a tiny random model from :func:`tiny_config`.
         config: with ``pretrained=None``, overrides of the tiny config (e.g.
             ``{"depth_estimation_type": "metric", "max_depth": 20}`` or ``ARCHITECTURES["vitl"]``);
-            with ``pretrained``, config attributes passed to ``from_pretrained``.
+            with ``pretrained``, attributes set on the loaded config object (never loader
+            arguments: :func:`backbones.base.load_transformers_model`).
         input_size: the processor's target size; ``None`` = 518 for pretrained models, 56 for the
             tiny one (so tests do not upsample 56x70 images to 420x518).
         keep_aspect: keep the aspect ratio when resizing (the official processors do).
@@ -188,6 +231,18 @@ class DPTDinoV2(DepthBackbone):
     """
 
     lora_targets = rf"({PATCH_EMBEDDING}|{ENCODER_MLP})"
+    file_options = {
+        "pretrained": PRETRAINED,
+        "config": Option.config(tiny=TINY_CONFIG_OPTIONS, pretrained=PRETRAINED_CONFIG_OPTIONS),
+        "input_size": Option.integer(1, MAX_PROCESSING_SIDE, nullable=True),
+        "keep_aspect": Option.flag(),
+        "resize_rule": Option.choice("processor", "lower_bound"),
+        "resize_output": Option.flag(),
+        "local_files_only": Option.flag(),
+        "head_init_std": Option.number(0, 10, nullable=True),
+        "seed": SEED,
+        "gradient_checkpointing": Option.flag(),
+    }
 
     def __init__(
         self,
@@ -208,15 +263,16 @@ class DPTDinoV2(DepthBackbone):
         saved_size = None
         if pretrained is None:
             # a forked RNG: the same random model every time (checkpoints of it can be rebuilt)
+            built = tiny_config(config)
+            check_model_bytes(lambda: DepthAnythingForDepthEstimation(built), "dpt_dinov2 config", built)
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)
-                self.model = DepthAnythingForDepthEstimation(tiny_config(config))
+                self.model = DepthAnythingForDepthEstimation(built)
                 self._reinit_decoder()
         else:
-            self.model = DepthAnythingForDepthEstimation.from_pretrained(
-                pretrained, local_files_only=local_files_only, **dict(config or {})
-            )
-            saved_size = _saved_input_size(pretrained)
+            saved_size = _saved_input_size(pretrained)  # first: a bad processor config fails before the weights load
+            self.model = load_transformers_model(DepthAnythingForDepthEstimation, pretrained, config,
+                                                 local_files_only=local_files_only)
         if head_init_std is not None:
             self._reinit_head_output(head_init_std)
         if gradient_checkpointing:

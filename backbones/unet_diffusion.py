@@ -69,7 +69,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from backbones.base import DepthBackbone, checkpoint_activations
+from backbones.base import (
+    DepthBackbone,
+    checkpoint_activations,
+    load_diffusers_model,
+    load_transformers_model,
+    lora_parameter_count,
+)
+from backbones.budget import MAX_PROCESSING_SIDE, check_model_bytes, check_side, read_config_file
+from backbones.options import PRETRAINED, SEED, Option
 
 EMPTY_TEXT_FILE = "empty_text_embedding.pt"
 MODEL_INDEX = "model_index.json"
@@ -135,6 +143,51 @@ MARIGOLD_UNET: dict[str, Any] = {
 
 OutputSize = Literal["input", "native"] | tuple[int, int]
 
+#: the one-step schedulers :func:`_one_step_scales` has a closed form for: a scheduler config may name no other
+SCHEDULERS = ("DDIMScheduler", "LCMScheduler")
+#: scheduler sizes that allocate (tables of that many timesteps), bounded wherever they are read
+SCHEDULER_STEP_KEYS = ("num_train_timesteps", "original_inference_steps")
+MAX_SCHEDULER_STEPS = 10_000
+
+# What a file (checkpoint, export record, models.yaml) may set: sizes bounded, and the whole model
+# counted by check_model_bytes on top of these.
+_WIDTH = Option.integer(1, 4096)
+_CHANNELS = Option.integer(1, 64)
+_DOWN_BLOCKS = Option.choice("DownBlock2D", "CrossAttnDownBlock2D", "DownEncoderBlock2D")
+_UP_BLOCKS = Option.choice("UpBlock2D", "CrossAttnUpBlock2D", "UpDecoderBlock2D")
+_BLOCKS = {
+    "down_block_types": Option.sequence(_DOWN_BLOCKS, most=8),
+    "up_block_types": Option.sequence(_UP_BLOCKS, most=8),
+    "block_out_channels": Option.sequence(_WIDTH, most=8),
+    "layers_per_block": Option.integer(1, 8),
+    "norm_num_groups": Option.integer(1, 256),
+    "sample_size": Option.integer(1, MAX_PROCESSING_SIDE),
+    "in_channels": _CHANNELS,
+    "out_channels": _CHANNELS,
+}
+TINY_CONFIG_OPTIONS: dict[str, Option] = {
+    "unet": Option.mapping({
+        **_BLOCKS,
+        "cross_attention_dim": _WIDTH,
+        "attention_head_dim": Option.any_of(Option.integer(1, 1024), Option.sequence(Option.integer(1, 1024), most=8)),
+        "use_linear_projection": Option.flag(),
+    }),
+    "vae": Option.mapping({**_BLOCKS, "latent_channels": _CHANNELS, "scaling_factor": Option.number(0, 100)}),
+    "scheduler": Option.mapping({
+        "num_train_timesteps": Option.integer(1, MAX_SCHEDULER_STEPS),
+        "beta_schedule": Option.choice("linear", "scaled_linear", "squaredcos_cap_v2"),
+        "beta_start": Option.number(0, 1),
+        "beta_end": Option.number(0, 1),
+        "prediction_type": Option.choice("v_prediction", "epsilon", "sample"),
+        "timestep_spacing": Option.choice("leading", "trailing", "linspace"),
+        "rescale_betas_zero_snr": Option.flag(),
+        "clip_sample": Option.flag(),
+        "set_alpha_to_one": Option.flag(),
+        "steps_offset": Option.integer(0, MAX_SCHEDULER_STEPS),
+    }),
+    "text_sequence": Option.integer(1, 77),
+}
+
 
 def unwrap(model: nn.Module) -> nn.Module:
     """The library model inside a peft wrapper (``PeftModel``), or ``model`` itself."""
@@ -155,22 +208,6 @@ def lora_target_names(unet: nn.Module, include_time_embedding: bool = False) -> 
             continue
         names.append(name.removesuffix(".base_layer"))
     return names
-
-
-def lora_parameter_count(model: nn.Module, target_names: list[str], rank: int) -> int:
-    """LoRA parameters for ``target_names`` at ``rank``: r(in + out) per Linear, r(in k k + out) per Conv2d."""
-    modules = dict(model.named_modules())
-    count = 0
-    for name in target_names:
-        module = modules[name]
-        if isinstance(module, nn.Linear):
-            count += rank * (module.in_features + module.out_features)
-        elif isinstance(module, nn.Conv2d):
-            kernel_height, kernel_width = module.kernel_size
-            count += rank * (module.in_channels // module.groups * kernel_height * kernel_width + module.out_channels)
-        else:
-            raise TypeError(f"backbones/unet_diffusion.py: {name} is a {type(module).__name__}, not Linear/Conv2d")
-    return count
 
 
 def marigold_lora_parameter_count(rank: int = 16, include_time_embedding: bool = False) -> tuple[int, int]:
@@ -206,16 +243,24 @@ def _resolve_file(pretrained: str, filename: str) -> Path | None:
 
 
 def _scheduler_from_pretrained(pretrained: str):
+    """The folder's scheduler: its config read within budget, its class one of :data:`SCHEDULERS` (a file
+    names no other code), its step tables bounded by :data:`MAX_SCHEDULER_STEPS`, built from the checked config."""
     import diffusers
 
     config_file = _resolve_file(pretrained, "scheduler/scheduler_config.json")
-    class_name = "DDIMScheduler"
-    if config_file is not None:
-        class_name = json.loads(config_file.read_text()).get("_class_name", class_name)
-    scheduler_class = getattr(diffusers, class_name, None)
-    if scheduler_class is None:
-        raise ValueError(f"backbones/unet_diffusion.py: unknown scheduler class {class_name!r} in {pretrained}/scheduler")
-    return scheduler_class.from_pretrained(pretrained, subfolder="scheduler")
+    if config_file is None:
+        raise FileNotFoundError(f"{pretrained}: no scheduler/scheduler_config.json (a diffusers Marigold folder has one)")
+    config = read_config_file(config_file)
+    class_name = config.get("_class_name", "DDIMScheduler")
+    if class_name not in SCHEDULERS:
+        raise ValueError(f"{config_file}: _class_name: {str(class_name)[:80]!r} is not a one-step scheduler this "
+                         f"adapter runs ({', '.join(SCHEDULERS)})")
+    for key in SCHEDULER_STEP_KEYS:
+        if key in config:
+            value = config[key]
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_SCHEDULER_STEPS:
+                raise ValueError(f"{config_file}: {key}: expected an integer in [1, {MAX_SCHEDULER_STEPS}], got {value!r}")
+    return getattr(diffusers, class_name).from_config(config)
 
 
 def _empty_text_from_encoder(pretrained: str) -> torch.Tensor | None:
@@ -224,8 +269,9 @@ def _empty_text_from_encoder(pretrained: str) -> torch.Tensor | None:
         return None
     from transformers import AutoTokenizer, CLIPTextModel
 
-    tokenizer = AutoTokenizer.from_pretrained(pretrained, subfolder="tokenizer")
-    text_encoder = CLIPTextModel.from_pretrained(pretrained, subfolder="text_encoder").eval()
+    # trust_remote_code=False: a tokenizer_config.json's auto_map never names code to run
+    tokenizer = AutoTokenizer.from_pretrained(pretrained, subfolder="tokenizer", trust_remote_code=False)
+    text_encoder = load_transformers_model(CLIPTextModel, pretrained, subfolder="text_encoder").eval()
     tokens = tokenizer("", padding="do_not_pad", return_tensors="pt")  # [BOS, EOS]: nothing to truncate
     with torch.no_grad():
         return text_encoder(tokens.input_ids)[0].float()
@@ -298,8 +344,8 @@ def _copy_text_encoder(source: str, folder: Path) -> None:
         return
     from transformers import AutoTokenizer, CLIPTextModel
 
-    CLIPTextModel.from_pretrained(source, subfolder="text_encoder").save_pretrained(folder / "text_encoder")
-    AutoTokenizer.from_pretrained(source, subfolder="tokenizer").save_pretrained(folder / "tokenizer")
+    load_transformers_model(CLIPTextModel, source, subfolder="text_encoder").save_pretrained(folder / "text_encoder")
+    AutoTokenizer.from_pretrained(source, subfolder="tokenizer", trust_remote_code=False).save_pretrained(folder / "tokenizer")
 
 
 def _load_embedding(path: str | Path) -> torch.Tensor:
@@ -331,6 +377,20 @@ class UNetDiffusion(DepthBackbone):
     """
 
     output = "depth"
+    file_options = {
+        "pretrained": PRETRAINED,
+        "config": Option.config(tiny=TINY_CONFIG_OPTIONS),  # a pretrained model takes no overrides
+        "processing_resolution": Option.integer(0, MAX_PROCESSING_SIDE, nullable=True),
+        "output_size": Option.any_of(Option.choice("input", "native"),
+                                     Option.sequence(Option.integer(1, MAX_PROCESSING_SIDE), most=2, fewest=2)),
+        "depth_latent_init": Option.choice("zeros", "noise"),
+        "noise_seed": SEED,
+        "clip_prediction": Option.flag(),
+        # a .pt read with torch.load(weights_only=True): tensors only, nothing unpickled
+        "empty_text_embedding": Option.text(nullable=True),
+        "seed": SEED,
+        "gradient_checkpointing": Option.flag(),
+    }
 
     def __init__(
         self,
@@ -364,18 +424,21 @@ class UNetDiffusion(DepthBackbone):
         the folder's default processing resolution."""
         from diffusers import AutoencoderKL, UNet2DConditionModel
 
-        self.model = UNet2DConditionModel.from_pretrained(pretrained, subfolder="unet")
-        self.vae = AutoencoderKL.from_pretrained(pretrained, subfolder="vae")
+        index_file = _resolve_file(pretrained, MODEL_INDEX)  # first: a bad index fails before the weights load
+        index = read_config_file(index_file) if index_file else {}
+        resolution = index.get("default_processing_resolution")
+        if resolution is not None:
+            resolution = check_side(resolution, f"{index_file}: default_processing_resolution", low=0)
         self.scheduler = _scheduler_from_pretrained(pretrained)
+        self.model = load_diffusers_model(UNet2DConditionModel, pretrained, "unet")
+        self.vae = load_diffusers_model(AutoencoderKL, pretrained, "vae")
         embedding = self._pretrained_empty_text(pretrained, empty_text_embedding)
         has_encoder = _resolve_file(pretrained, "tokenizer/tokenizer_config.json") is not None and (
             _resolve_file(pretrained, "text_encoder/config.json") is not None
         )
         # exports carry the base's own text encoder when the embedding is what it computes
         self.text_encoder_source = pretrained if has_encoder and empty_text_embedding is None else None
-        index_file = _resolve_file(pretrained, MODEL_INDEX)
-        index = json.loads(index_file.read_text()) if index_file else {}
-        return embedding, index.get("default_processing_resolution") or DEFAULT_PROCESSING_RESOLUTION
+        return embedding, resolution or DEFAULT_PROCESSING_RESOLUTION
 
     def _build_tiny(self, config: dict[str, Any], seed: int, empty_text_embedding: str | None) -> tuple[torch.Tensor, int]:
         """A tiny random UNet and VAE drawn from ``seed`` (the global RNG left alone), with ``config``'s
@@ -385,10 +448,13 @@ class UNetDiffusion(DepthBackbone):
         unknown = set(config) - {"unet", "vae", "scheduler", "text_sequence"}
         if unknown:
             raise ValueError(f"backbones/unet_diffusion.py: unknown config keys {sorted(unknown)}")
+        vae, unet = _merge(TINY_VAE, config.get("vae")), _merge(TINY_UNET, config.get("unet"))
+        check_model_bytes(lambda: AutoencoderKL(**vae), "unet_diffusion config.vae", vae)
+        check_model_bytes(lambda: UNet2DConditionModel(**unet), "unet_diffusion config.unet", unet)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            self.vae = AutoencoderKL(**_merge(TINY_VAE, config.get("vae")))
-            self.model = UNet2DConditionModel(**_merge(TINY_UNET, config.get("unet")))
+            self.vae = AutoencoderKL(**vae)
+            self.model = UNet2DConditionModel(**unet)
             text_shape = (1, config.get("text_sequence", TINY_TEXT_SEQUENCE), self.model.config.cross_attention_dim)
             embedding = torch.randn(text_shape)
         if empty_text_embedding is not None:

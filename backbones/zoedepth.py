@@ -39,7 +39,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from backbones.base import DepthBackbone, checkpoint_activations
+from backbones.base import DepthBackbone, checkpoint_activations, load_transformers_model
+from backbones.budget import MAX_PROCESSING_SIDE, check_model_bytes, check_side, read_config_file
+from backbones.options import PRETRAINED, SEED, Option
 
 PREPROCESSOR_CONFIG = "preprocessor_config.json"
 
@@ -105,6 +107,40 @@ TINY_CONFIG: dict[str, Any] = {
 }
 
 OutputSize = Literal["input", "native"] | tuple[int, int]
+
+# What a file (checkpoint, export record, models.yaml) may set: sizes bounded, and the whole model
+# counted by check_model_bytes on top of these.
+_WIDTH = Option.integer(1, 4096)
+_SIDES = Option.sequence(Option.integer(1, MAX_PROCESSING_SIDE), most=2, fewest=2)
+TINY_CONFIG_OPTIONS: dict[str, Option] = {
+    "backbone_config": Option.mapping({
+        "model_type": Option.choice(*TINY_BACKBONES),
+        "image_size": Option.integer(1, MAX_PROCESSING_SIDE),
+        "patch_size": Option.integer(1, 64),
+        "num_hidden_layers": Option.integer(1, 64),
+        "hidden_size": _WIDTH,
+        "intermediate_size": Option.integer(1, 16_384),
+        "num_attention_heads": Option.integer(1, 64),
+        "mlp_ratio": Option.number(0.25, 16),
+        "use_relative_position_bias": Option.flag(),
+        "reshape_hidden_states": Option.flag(),
+        "out_features": Option.sequence(Option.choice(*(f"stage{k}" for k in range(65))), most=8),
+        "out_indices": Option.sequence(Option.integer(0, 64), most=8),
+    }),
+    "neck_hidden_sizes": Option.sequence(_WIDTH, most=4, fewest=4),
+    "fusion_hidden_size": _WIDTH,
+    "bottleneck_features": _WIDTH,
+    "num_relative_features": _WIDTH,
+    "bin_embedding_dim": _WIDTH,
+    "num_attractors": Option.sequence(Option.integer(1, 1024), most=8),
+    "bin_configurations": Option.sequence(Option.mapping({
+        "n_bins": Option.integer(1, 1024), "min_depth": Option.number(0, 10_000),
+        "max_depth": Option.number(0, 10_000), "name": Option.text(most=64),
+    }), most=4),
+    "bin_centers_type": Option.choice("softplus", "normed"),
+    "max_temp": Option.number(0, 1000),
+    "min_temp": Option.number(0, 1000),
+}
 
 
 def processing_shape(
@@ -185,7 +221,9 @@ def _tiny_config(overrides: dict[str, Any]) -> dict[str, Any]:
 
 
 def _read_preprocessing(pretrained: str) -> dict[str, Any]:
-    """Preprocessing from the checkpoint's ``preprocessor_config.json``, defaults where absent."""
+    """Preprocessing from the checkpoint's ``preprocessor_config.json``, defaults where absent; the file
+    read within its budget and each value checked (sides within :data:`~backbones.budget.MAX_PROCESSING_SIDE`),
+    a bad one a ``ValueError`` naming the file and key."""
     path = Path(pretrained) / PREPROCESSOR_CONFIG
     if not path.is_file():
         if Path(pretrained).is_dir():
@@ -197,19 +235,29 @@ def _read_preprocessing(pretrained: str) -> dict[str, Any]:
             path = Path(hf_hub_download(pretrained, PREPROCESSOR_CONFIG))
         except (EntryNotFoundError, LocalEntryNotFoundError, OSError):
             return dict(DEFAULT_PREPROCESSING)
-    stored = json.loads(path.read_text())
+    stored = read_config_file(path)
     preprocessing = dict(DEFAULT_PREPROCESSING)
     size = stored.get("size")
     if isinstance(size, dict) and "height" in size and "width" in size:
-        preprocessing["size"] = (int(size["height"]), int(size["width"]))
+        preprocessing["size"] = (check_side(size["height"], f"{path}: size.height"),
+                                 check_side(size["width"], f"{path}: size.width"))
     elif isinstance(size, int):
-        preprocessing["size"] = (size, size)
-    for key in ("keep_aspect_ratio", "do_pad", "image_mean", "image_std"):
+        preprocessing["size"] = (check_side(size, f"{path}: size"),) * 2
+    for key in ("keep_aspect_ratio", "do_pad"):
         if key in stored:
+            if not isinstance(stored[key], bool):
+                raise ValueError(f"{path}: {key}: expected true or false, got {stored[key]!r}")
             preprocessing[key] = stored[key]
+    for key in ("image_mean", "image_std"):
+        if key in stored:
+            value = stored[key]
+            if not (isinstance(value, list) and len(value) == 3
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+                raise ValueError(f"{path}: {key}: expected 3 finite numbers, got {str(value)[:80]}")
+            preprocessing[key] = value
     multiple = stored.get("ensure_multiple_of")
-    if multiple is not None and multiple >= 1:
-        preprocessing["ensure_multiple_of"] = int(multiple)
+    if isinstance(multiple, (int, float)) and not isinstance(multiple, bool) and multiple >= 1:
+        preprocessing["ensure_multiple_of"] = check_side(int(multiple), f"{path}: ensure_multiple_of")
     return preprocessing
 
 
@@ -236,6 +284,17 @@ class ZoeDepth(DepthBackbone):
 
     output = "depth"
     lora_targets = LORA_TARGET_PATTERN
+    file_options = {
+        "pretrained": PRETRAINED,
+        "config": Option.config(tiny=TINY_CONFIG_OPTIONS),  # a pretrained model takes no overrides
+        "processing_size": Option.sequence(Option.integer(1, MAX_PROCESSING_SIDE), most=2, fewest=2, nullable=True),
+        "ensure_multiple_of": Option.integer(1, MAX_PROCESSING_SIDE, nullable=True),
+        "keep_aspect_ratio": Option.flag(nullable=True),
+        "pad": Option.flag(nullable=True),
+        "output_size": Option.any_of(Option.choice("input", "native"), _SIDES),
+        "seed": SEED,
+        "gradient_checkpointing": Option.flag(),
+    }
 
     def __init__(
         self,
@@ -255,12 +314,14 @@ class ZoeDepth(DepthBackbone):
         if pretrained is not None:
             if config:
                 raise ValueError("backbones/zoedepth.py: pass either `pretrained` or `config` overrides, not both")
-            self.model = ZoeDepthForDepthEstimation.from_pretrained(pretrained)
-            preprocessing = _read_preprocessing(pretrained)
+            preprocessing = _read_preprocessing(pretrained)  # first: a bad processor config fails before the weights load
+            self.model = load_transformers_model(ZoeDepthForDepthEstimation, pretrained)
         else:
+            built = ZoeDepthConfig(**_tiny_config(config or {}))
+            check_model_bytes(lambda: ZoeDepthForDepthEstimation(built), "zoedepth config", built)
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)
-                self.model = ZoeDepthForDepthEstimation(ZoeDepthConfig(**_tiny_config(config or {})))
+                self.model = ZoeDepthForDepthEstimation(built)
                 spread_init(self.model)
             preprocessing = dict(TINY_PREPROCESSING)
         self.model.eval()

@@ -8,8 +8,10 @@ A checkpoint is data from whoever shared it, so nothing in it names code to run.
 ``class_path`` must be the GSD loss this project ships (:data:`GSD_LOSS_CLASS`) and is compared
 as a string: nothing is imported for it and no checkpoint string reaches jsonargparse (which
 imports a ``class_path`` before it checks its type). The backbone must be a plugin registered
-with :mod:`mirage_gsd.registry`. Every key must be one this format defines; an unknown one is
-refused with the closest valid name. The values are measured first (:func:`mirage_gsd.io.check_structure`,
+with :mod:`mirage_gsd.registry`, and its arguments only what that plugin declares a file may set
+(:func:`mirage_gsd.registry.check_file_options`: keys, kinds, bounds; never a loader's own
+argument). Every key must be one this format defines; an unknown one is refused with the closest
+valid name. The values are measured first (:func:`mirage_gsd.io.check_structure`,
 a tighter budget than the whole file's), so no check walks a bomb. Every refusal is a
 :class:`CheckpointFormatError`, one line naming the file and the key.
 
@@ -31,10 +33,12 @@ import inspect
 from collections.abc import Iterable
 from typing import Any
 
+from backbones.budget import MAX_LORA_RANK
 from mirage_gsd.gsd.lora import FINETUNE_MODES, LoRASettings
 from mirage_gsd.gsd.losses import GSDLoss, GSDWeights
+from mirage_gsd.gsd.mask.network import DEFAULT_INPUT_SIZE, DEFAULT_WIDTHS, check_mask_activations
 from mirage_gsd.io import check_structure, plain_values
-from mirage_gsd.registry import get_backbone_class, list_backbones
+from mirage_gsd.registry import FileOptionError, check_file_options, get_backbone_class, list_backbones
 
 #: the one loss ``class_path`` a checkpoint may name (how LightningCLI records a config's loss)
 GSD_LOSS_CLASS = f"{GSDLoss.__module__}.{GSDLoss.__qualname__}"
@@ -90,8 +94,8 @@ MODEL_VALUES = {
 }
 
 #: the largest sizes a checkpoint may ask of the modules built from it (a size is memory: a gate of
-#: 10^9 hidden units or a rank-10^9 adapter takes the machine down before any shape is compared)
-MAX_LORA_RANK = 4096
+#: 10^9 hidden units or a rank-10^9 adapter takes the machine down before any shape is compared);
+#: the LoRA rank's bound is the loader budget's, backbones.budget.MAX_LORA_RANK
 MAX_LOSS_SIZES = {"planes": 64, "gate_hidden": 4096, "ring_size": 255, "guard_size": 255, "seam_size": 255}
 
 
@@ -211,7 +215,9 @@ def loss_from_plain(config: dict, where: str = "model.loss") -> GSDLoss:
 
 def check_backbone_args(backbone: str, backbone_args: dict | None, where: str = "model.backbone_args") -> None:
     """Refuse an option the registered ``backbone``'s adapter does not take, in one line naming
-    ``where`` and the closest option, before the backbone is built."""
+    ``where`` and the closest option, before the backbone is built: the check of a user's own config,
+    which may set anything the adapter takes (a file's arguments go through
+    :func:`~mirage_gsd.registry.check_file_options` instead)."""
     if not backbone_args:
         return
     parameters = inspect.signature(get_backbone_class(backbone).__init__).parameters
@@ -261,8 +267,9 @@ def read_hparams(hparams: Any, source: str) -> dict:
     Checked in this order, so no step walks what an earlier one has not bounded: the structure
     budget (:data:`HPARAMS_MAX_ELEMENTS`, :data:`HPARAMS_MAX_DEPTH`, no cycle), the keys
     (:data:`MODEL_VALUES`; LightningCLI's private keys dropped unread), each value's type, the
-    backbone against the registry and its options against its adapter, the LoRA settings and the
-    loss (:func:`check_loss_config`: no ``class_path`` but the GSD loss's).
+    backbone against the registry and its options against what its adapter declares a file may set
+    (:func:`~mirage_gsd.registry.check_file_options`), the LoRA settings and the loss
+    (:func:`check_loss_config`: no ``class_path`` but the GSD loss's).
     """
     where = f"{source}: hyper_parameters"
     values = _bounded_values(hparams, where)
@@ -273,7 +280,10 @@ def read_hparams(hparams: Any, source: str) -> dict:
             raise CheckpointFormatError(f"{where}.backbone: {values['backbone']!r} is not a registered backbone"
                                         f"{_closest(values['backbone'], registered)}; registered: {', '.join(registered)}")
     if values.get("backbone_args"):
-        check_backbone_args(values.get("backbone", "dpt_dinov2"), values["backbone_args"], f"{where}.backbone_args")
+        try:
+            check_file_options(values.get("backbone", "dpt_dinov2"), values["backbone_args"], f"{where}.backbone_args")
+        except FileOptionError as err:
+            raise CheckpointFormatError(str(err)) from None
     if values.get("lora") is not None:
         values["lora"] = dataclasses.asdict(lora_from_plain(values["lora"], f"{where}.lora"))
     if values.get("loss") is not None:
@@ -360,6 +370,11 @@ def read_mask_hparams(hparams: Any, source: str) -> dict:
     values = {key: list(value) if isinstance(value, tuple) else value
               for key, value in _bounded_values(hparams, where).items()}
     _check_values(values, MASK_MODEL_VALUES, where)
+    try:
+        check_mask_activations(values.get("widths", DEFAULT_WIDTHS), values.get("input_size", DEFAULT_INPUT_SIZE),
+                               f"{where}.widths")
+    except ValueError as err:
+        raise CheckpointFormatError(str(err)) from None
     return values
 
 

@@ -10,7 +10,13 @@ beside it (not as a submodule, so the weights are not registered twice) and give
 - export: :func:`merge_lora` (peft ``merge_and_unload``) leaves plain modules behind, so
   ``backbone.model.save_pretrained(folder)`` writes an ordinary transformers/diffusers checkpoint;
 - small checkpoints: :func:`lora_state_dict` / :func:`load_lora_state_dict` (adapter weights only).
-- sharing the adapter alone: :func:`save_adapter` (peft ``save_pretrained``).
+- sharing the adapter alone: :func:`save_adapter` (peft ``save_pretrained``), and attaching one back
+  (:func:`attach_saved_adapter`) from settings the project reads itself (:func:`read_adapter_config`):
+  peft never reads a file's config, where keys such as ``megatron_core`` (a module to import) or
+  ``init_lora_weights`` (an SVD of every weight) would choose code and memory.
+
+Every adapter is sized before peft builds it (:func:`check_adapter_budget`: its rank and its
+parameters within :mod:`backbones.budget`).
 
 Ablations finetune the whole encoder or decoder instead (``mode="encoder" | "decoder"``); the
 student's own weights then move, so the teacher must be a frozen copy taken before training:
@@ -29,7 +35,8 @@ import torch
 from peft import LoraConfig, PeftModel, get_peft_model, get_peft_model_state_dict, set_peft_model_state_dict
 from torch import nn
 
-from backbones.base import DepthBackbone
+from backbones.base import DepthBackbone, lora_parameter_count
+from backbones.budget import MAX_ADAPTER_PARAMETERS, MAX_LORA_RANK, BudgetExceeded, read_config_file
 
 FinetuneMode = Literal["lora", "encoder", "decoder"]
 FINETUNE_MODES = ("lora", "encoder", "decoder")
@@ -85,18 +92,45 @@ def _peft_model(backbone: DepthBackbone, required: bool = True) -> PeftModel | N
     return peft_model
 
 
+def adapter_parameters(model: nn.Module, config: LoraConfig) -> int:
+    """The parameters peft would add to ``model`` for ``config``: LoRA's ``r (in + out)`` on every
+    targeted Linear (``r (in k k + out)`` on a Conv2d) plus the full copy of each ``modules_to_save``,
+    counted from the modules' shapes before anything is built."""
+    from peft.tuners.tuners_utils import check_target_module_exists
+
+    targets = [name for name, module in model.named_modules()
+               if name and isinstance(module, (nn.Linear, nn.Conv2d)) and check_target_module_exists(config, name)]
+    saved = sum(parameter.numel() for name, module in model.named_modules()
+                if name and any(name == kept or name.endswith(f".{kept}") for kept in config.modules_to_save or ())
+                for parameter in module.parameters())
+    return lora_parameter_count(model, targets, config.r) + saved
+
+
+def check_adapter_budget(model: nn.Module, config: LoraConfig, where: str) -> None:
+    """Refuse, naming ``where``, an adapter whose rank passes :data:`~backbones.budget.MAX_LORA_RANK`
+    or whose parameters (:func:`adapter_parameters`) pass :data:`~backbones.budget.MAX_ADAPTER_PARAMETERS`."""
+    if not 1 <= config.r <= MAX_LORA_RANK:
+        raise BudgetExceeded(f"{where}: r = {config.r} is outside [1, {MAX_LORA_RANK}] (backbones.budget.MAX_LORA_RANK)")
+    count = adapter_parameters(model, config)
+    if count > MAX_ADAPTER_PARAMETERS:
+        raise BudgetExceeded(f"{where}: r = {config.r} on its targets is {count:,} adapter parameters, over the budget "
+                             f"of {MAX_ADAPTER_PARAMETERS:,} (backbones.budget.MAX_ADAPTER_PARAMETERS)")
+
+
 def apply_lora(backbone: DepthBackbone, settings: LoRASettings | None = None) -> DepthBackbone:
     """Inject LoRA adapters into ``backbone.model`` in place and freeze everything else.
 
     Returns the same ``backbone``; only LoRA weights (and biases if ``settings.bias`` says so)
-    require grad afterwards.
+    require grad afterwards. The adapter is sized first (:func:`check_adapter_budget`).
     """
     if has_lora(backbone):
         raise RuntimeError(f"mirage_gsd/gsd/lora.py: {type(backbone).__name__} already has LoRA adapters")
     settings = settings or LoRASettings()
     model = backbone.model
+    config = settings.lora_config(backbone)
+    check_adapter_budget(model, config, "model.lora")
     backbone.requires_grad_(False)  # non-model parameters of the adapter, if any, stay frozen too
-    peft_model = get_peft_model(model, settings.lora_config(backbone))
+    peft_model = get_peft_model(model, config)
     if peft_model.base_model.model is not model:
         raise RuntimeError("mirage_gsd/gsd/lora.py: peft did not inject into backbone.model in place")
     # plain attribute, not a submodule: the wrapper holds the same weights as backbone.model
@@ -139,16 +173,67 @@ def save_adapter(backbone: DepthBackbone, folder: str, base_model: str | None = 
         config.base_model_name_or_path = recorded
 
 
+#: the settings of an ``adapter_config.json`` the project reads (what :func:`save_adapter` writes), each with its check
+ADAPTER_SETTINGS = {
+    "r": (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+    "lora_alpha": (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool), "a number"),
+    "lora_dropout": (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v < 1,
+                     "a number in [0, 1)"),
+    "bias": (lambda v: v in ("none", "all", "lora_only"), "none, all or lora_only"),
+    "target_modules": (lambda v: isinstance(v, str) or (isinstance(v, list) and all(isinstance(n, str) for n in v)),
+                       "a regex or a list of names"),
+    "modules_to_save": (lambda v: v is None or (isinstance(v, list) and all(isinstance(n, str) for n in v)),
+                        "a list of names or null"),
+}
+#: keys that describe the adapter and configure nothing: read past, never handed on
+ADAPTER_RECORD_KEYS = ("base_model_name_or_path", "revision", "peft_version", "inference_mode", "auto_mapping",
+                       "task_type", "peft_type")
+
+
+def read_adapter_config(folder: str) -> LoraConfig:
+    """The :class:`LoraConfig` of a saved adapter, built by the project from ``folder/adapter_config.json``
+    read as data (within the config budget): ``peft_type`` LORA, the settings of
+    :data:`ADAPTER_SETTINGS` checked, every other key at peft's default (a file that sets
+    ``megatron_core``, ``init_lora_weights``, ``rank_pattern``, ... is refused naming the key);
+    a refusal is a ``ValueError`` naming the file."""
+    path = f"{folder}/adapter_config.json"
+    stored = read_config_file(path)
+    if stored.get("peft_type", "LORA") != "LORA" or stored.get("task_type") is not None:
+        raise ValueError(f"{path}: peft_type/task_type: expected a plain LORA adapter, got "
+                         f"{str(stored.get('peft_type'))[:40]!r}/{str(stored.get('task_type'))[:40]!r}")
+    defaults = {key: sorted(value) if isinstance(value, set) else value for key, value in LoraConfig().to_dict().items()}
+    for key in sorted(stored, key=str):
+        if key in ADAPTER_SETTINGS:
+            check, expected = ADAPTER_SETTINGS[key]
+            if not check(stored[key]):
+                raise ValueError(f"{path}: {key}: expected {expected}, got {str(stored[key])[:80]}")
+        elif key not in ADAPTER_RECORD_KEYS and (key not in defaults or stored[key] != defaults[key]):
+            raise ValueError(f"{path}: {key}: refused {str(stored[key])[:80]}: an adapter of this project sets it "
+                             f"at peft's default ({defaults.get(key, 'not a LoRA setting')!r})")
+    settings = {key: stored[key] for key in ADAPTER_SETTINGS if key in stored}
+    return LoraConfig(**settings)
+
+
 def attach_saved_adapter(backbone: DepthBackbone, folder: str, sign: float = 1.0) -> DepthBackbone:
     """Attach the adapter ``save_adapter`` wrote to ``folder`` to ``backbone.model``, frozen, its
     update multiplied by ``sign``: ``-1`` on a merged export gives back the base model with the
-    adapter on and the merged student with it off, one set of weights for a gated student."""
+    adapter on and the merged student with it off, one set of weights for a gated student.
+
+    The folder is checked as data first (:func:`mirage_gsd.io.check_pretrained_folder`), its settings
+    read by :func:`read_adapter_config` and the adapter sized (:func:`check_adapter_budget`) before
+    peft builds it from that config (peft reads only the weights: safetensors, or ``.bin`` with
+    ``weights_only``)."""
     from peft import PeftModel
+
+    from mirage_gsd.io import check_pretrained_folder
 
     if has_lora(backbone):
         raise RuntimeError(f"mirage_gsd/gsd/lora.py: {type(backbone).__name__} already has LoRA adapters")
     model = backbone.model
-    peft_model = PeftModel.from_pretrained(model, folder, is_trainable=False)
+    check_pretrained_folder(folder, adapter=True)
+    config = read_adapter_config(folder)
+    check_adapter_budget(model, config, f"{folder}/adapter_config.json")
+    peft_model = PeftModel.from_pretrained(model, folder, config=config, is_trainable=False)
     if peft_model.base_model.model is not model:
         raise RuntimeError("mirage_gsd/gsd/lora.py: peft did not inject into backbone.model in place")
     if sign != 1.0:

@@ -17,7 +17,6 @@ therefore gives the same depth (tests/inference/test_api.py).
 
 from __future__ import annotations
 
-import json
 from functools import partial
 from pathlib import Path
 from typing import Any, Literal
@@ -100,6 +99,12 @@ def load_model(
     its frozen teacher), a merged export folder (its ``mirage_export.json`` names the backbone)
     or a registered backbone name (``backbone_args`` as in ``model.backbone_args``).
 
+    An export folder is data: its record is read checked (:func:`~mirage_gsd.inference.export.read_export_record`:
+    ``reload.backbone_args`` only what the plugin declares a file may set) and the folder itself is
+    checked before a model library opens it (:func:`mirage_gsd.io.check_pretrained_folder`); a
+    refusal is a ``ValueError`` naming the file and the key. ``backbone_args`` given here are the
+    caller's own and may set anything the adapter takes.
+
     A checkpoint is opened with ``torch.load(weights_only=True)``: one that needs any other object
     unpickled raises :class:`mirage_gsd.io.UnsafeCheckpoint` and none of its code runs;
     ``trust_checkpoint=True`` lifts that, only for a file you wrote yourself.
@@ -130,12 +135,9 @@ def load_model(
     from mirage_gsd.registry import create_backbone, list_backbones
 
     if path.is_dir():
-        from mirage_gsd.inference.export import EXPORT_RECORD
+        from mirage_gsd.inference.export import read_export_record
 
-        record_path = path / EXPORT_RECORD
-        if not record_path.is_file():
-            raise FileNotFoundError(f"{path}: not a mirage_gsd export (no {EXPORT_RECORD}); load a plugin by name instead")
-        record = json.loads(record_path.read_text(encoding="utf-8"))
+        record = read_export_record(path)
         arguments = dict(record.get("reload", {}).get("backbone_args") or {})
         arguments.update(backbone_args, pretrained=str(path))  # the folder itself, wherever it moved
         backbone = create_backbone(record["backbone"], **arguments)

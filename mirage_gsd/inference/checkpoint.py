@@ -18,6 +18,7 @@ def module_from_hparams(hparams: dict[str, Any], source: Path, pretrained: str |
     """``GSDModule(**hparams)`` from a checkpoint's hyper-parameters as
     :func:`~mirage_gsd.gsd.checkpoint_format.read_hparams` returns them (checked plain values);
     ``backbone_args`` update the recorded ones and ``pretrained`` replaces the base model it names."""
+    from backbones.budget import BudgetExceeded
     from mirage_gsd.gsd.module import GSDModule
 
     if not hparams:
@@ -31,6 +32,8 @@ def module_from_hparams(hparams: dict[str, Any], source: Path, pretrained: str |
         return GSDModule(**kwargs)
     except TypeError as err:  # a recorded value of the wrong type for the backbone's adapter
         raise ValueError(f"{source}: its hyper_parameters do not fit GSDModule ({err}); pass --config") from err
+    except BudgetExceeded as err:  # sizes each within bounds that together build too large a model
+        raise BudgetExceeded(f"{source}: hyper_parameters.backbone_args: {err}") from None
 
 
 def module_from_config(config: Path, pretrained: str | None = None):
@@ -83,7 +86,7 @@ def load_trained_student(module, state_dict: dict[str, torch.Tensor], source: Pa
 
 def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: str | None = None,
                 backbone_args: dict[str, Any] | None = None, trust: bool | None = None,
-                pretrained_option: str = "--pretrained"):
+                pretrained_option: str = "--pretrained", args_source: str | None = None):
     """The :class:`GSDModule` of ``ckpt`` with its trained student tensors loaded, in eval mode:
     the one checkpoint -> module loader (export, probe, the API).
 
@@ -92,6 +95,9 @@ def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: 
     checkpoint names (a moved base folder). The file is read by :func:`mirage_gsd.io.read_checkpoint`
     (``weights_only`` unless ``trust``). A base model that is not there is refused naming
     ``pretrained_option``, the caller's way to set it (export's ``--pretrained`` by default).
+    ``args_source`` names the file ``backbone_args`` come from (a models file): they are then a file's
+    arguments, checked against what the checkpoint's backbone declares a file may set
+    (:func:`~mirage_gsd.registry.check_file_options`), as the checkpoint's own are by ``read_hparams``.
     """
     from mirage_gsd.gsd.checkpoint_format import read_hparams, run_record
     from mirage_gsd.io import read_checkpoint
@@ -101,6 +107,11 @@ def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: 
     checkpoint = read_checkpoint(ckpt, trust=trust)
     record = run_record(checkpoint, str(ckpt))
     hparams = read_hparams(checkpoint.get("hyper_parameters"), str(ckpt)) if config is None else {}
+    if backbone_args and args_source is not None:
+        from mirage_gsd.registry import check_file_options
+
+        merged = {**(hparams.get("backbone_args") or {}), **backbone_args}
+        check_file_options(hparams.get("backbone", "dpt_dinov2"), merged, args_source)
     recorded = (hparams.get("backbone_args") or {}).get("pretrained")
     pretrained = pretrained or (backbone_args or {}).get("pretrained")
     try:
@@ -125,10 +136,14 @@ def checkpoint_network(entry, device: str = "cpu"):
     recorded backbone arguments), on ``device`` in eval mode: the probe's
     :data:`~mirage_gsd.benchmark.probe.CheckpointLoader`."""
     from mirage_gsd.benchmark.probe import ProbeError, probe_pretrained_setting
+    from mirage_gsd.registry import FileOptionError
 
     try:
         module = load_module(entry.path, backbone_args=entry.args or None,
-                             pretrained_option=probe_pretrained_setting(entry))
+                             pretrained_option=probe_pretrained_setting(entry),
+                             args_source=f"{entry.models_file}: model {entry.name!r}: args")
+    except FileOptionError as err:  # the models file's arguments, not the checkpoint's
+        raise ProbeError(entry.models_file, str(err).removeprefix(f"{entry.models_file}: ")) from None
     except (KeyError, ValueError, FileNotFoundError) as err:
         text = " ".join(str(err.args[0] if isinstance(err, KeyError) and err.args else err).split())
         raise ProbeError(entry.path, text.removeprefix(f"{entry.path}: ")) from None

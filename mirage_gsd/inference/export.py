@@ -6,7 +6,12 @@ unmerged: merging is exact up to float rounding) and ``reload.max_abs_diff`` (th
 back through the adapter with ``reload.backbone_args``, the arguments to predict or train from it).
 The module comes from :mod:`mirage_gsd.inference.checkpoint`; a randomly initialized base (tiny test
 models) is rebuilt from its arguments, each adapter seeding its own init. The gate is training
-machinery and is not exported."""
+machinery and is not exported.
+
+An export folder is data to whoever loads it: :func:`read_export_record` reads the record back
+checked (its backbone registered, ``reload.backbone_args`` only what the plugin declares a file may
+set, its adapter and mask folders the export's own names), and the export writes no record its
+reader would refuse."""
 
 from __future__ import annotations
 
@@ -154,7 +159,7 @@ def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: i
 
     module = load_module(ckpt, config, pretrained)  # first: a missing base fails before peft loads
     from mirage_gsd.gsd.lora import count_trainable, has_lora, merge_lora, save_adapter
-    from mirage_gsd.registry import create_backbone, portable_pretrained
+    from mirage_gsd.registry import check_file_options, create_backbone, portable_pretrained
 
     student = module.student
     base_model = (module.hparams.get("backbone_args") or {}).get("pretrained")
@@ -179,6 +184,8 @@ def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: i
         raise RuntimeError(f"{out}: the export still holds adapter tensors, e.g. {adapter_leftovers[:2]}")
 
     arguments = reload_arguments(student, out)
+    # what load_model will accept from the record: an export never writes arguments its reader refuses
+    check_file_options(module.backbone_name, arguments, f"{out / EXPORT_RECORD}: reload.backbone_args")
     reloaded = create_backbone(module.backbone_name, **arguments).eval()
     arguments["pretrained"] = _portable_path(out)
     record = {
@@ -198,6 +205,39 @@ def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: i
     }
     (out / EXPORT_RECORD).write_text(json.dumps(record, indent=1) + "\n")
     (out / MODEL_CARD).write_text(model_card(module, record, ckpt))
+    return record
+
+
+# --- reading an export back ------------------------------------------------------------------
+
+
+def read_export_record(folder: Path) -> dict[str, Any]:
+    """``folder/mirage_export.json`` as written by :func:`export_checkpoint`, checked as data before
+    anything is built from it: a JSON mapping within the config budget, ``backbone`` a registered
+    plugin, ``reload.backbone_args`` what that plugin declares a file may set
+    (:func:`~mirage_gsd.registry.check_file_options`), ``adapter`` and ``mirage_mask.folder`` the
+    export's own folder names (nothing outside the folder). A refusal is a ``ValueError`` naming the
+    file and the key."""
+    from backbones.budget import read_config_file
+    from mirage_gsd.registry import check_file_options, list_backbones
+
+    path = folder / EXPORT_RECORD
+    if not path.is_file():
+        raise FileNotFoundError(f"{folder}: not a mirage_gsd export (no {EXPORT_RECORD}); load a plugin by name instead")
+    record = read_config_file(path)
+    registered = list_backbones()
+    if record.get("backbone") not in registered:
+        raise ValueError(f"{path}: backbone: {str(record.get('backbone'))[:80]!r} is not a registered backbone "
+                         f"({', '.join(registered)})")
+    reload = record.get("reload") or {}
+    if not isinstance(reload, dict):
+        raise ValueError(f"{path}: reload: expected a mapping, got a {type(reload).__name__}")
+    check_file_options(record["backbone"], reload.get("backbone_args"), f"{path}: reload.backbone_args")
+    if record.get("adapter") not in (None, ADAPTER_FOLDER):
+        raise ValueError(f"{path}: adapter: expected {ADAPTER_FOLDER!r} or null, got {str(record['adapter'])[:80]!r}")
+    mask = record.get("mirage_mask")
+    if mask is not None and (not isinstance(mask, dict) or mask.get("folder") != MASK_FOLDER):
+        raise ValueError(f"{path}: mirage_mask.folder: expected {MASK_FOLDER!r}, got {str(mask)[:80]}")
     return record
 
 

@@ -5,7 +5,9 @@
 - :mod:`~mirage_gsd.io.maps`: scalar maps (depth, disparity) and binary masks;
 - :mod:`~mirage_gsd.io.photos`: finding photos and reading them upright (EXIF orientation);
 - :mod:`~mirage_gsd.io.checkpoints`: reading a checkpoint without running its code;
-- :mod:`~mirage_gsd.io.files`: a file's digest, a writable output folder.
+- :mod:`~mirage_gsd.io.files`: a file's digest, a writable output folder;
+- :mod:`~mirage_gsd.io.folders`: a model folder (export, base model, adapter, mask) checked as data
+  before a model library opens it.
 
 Every public name is re-exported here, so ``from mirage_gsd.io import load_image`` reads as it
 always did. Every failure is a ``ValueError`` whose message starts with the offending path.
@@ -29,6 +31,11 @@ from mirage_gsd.io.checkpoints import (
 from mirage_gsd.io.files import (
     check_writable_folder,
     file_digest,
+)
+from mirage_gsd.io.folders import (
+    check_pretrained_folder,
+    check_safetensors_file,
+    check_tensor_pickle,
 )
 from mirage_gsd.io.images import (
     DEFAULT_PIXEL_BUDGET,
@@ -86,7 +93,10 @@ __all__ = [
     "TRUST_YES",
     "UnsafeCheckpoint",
     "check_complete",
+    "check_pretrained_folder",
+    "check_safetensors_file",
     "check_structure",
+    "check_tensor_pickle",
     "check_writable_folder",
     "decode_image",
     "exif_orientation",

@@ -11,10 +11,10 @@ import pytest
 import torch
 from torch import nn
 
+from backbones.base import lora_parameter_count
 from backbones.unet_diffusion import (
     EMPTY_TEXT_FILE,
     UNetDiffusion,
-    lora_parameter_count,
     marigold_lora_parameter_count,
 )
 

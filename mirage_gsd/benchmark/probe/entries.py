@@ -13,6 +13,9 @@ the paper and ``table.md`` print it, x1e-4; ``table.csv`` and ``scores.json`` ho
 measured CCS), or ``paper_row`` naming a row of the shipped paper tables
 (:mod:`mirage_gsd.paper`), which gives both and must agree with any given beside it.
 A name is one folder name under ``OUT/cache``; relative paths are read from the YAML's folder.
+An entry's ``args`` are a file's arguments for its backbone: only what the plugin declares a file
+may set (:func:`mirage_gsd.registry.check_file_options`), checked here for ``plugin`` and
+``export`` entries and against the checkpoint's own backbone for ``checkpoint`` entries.
 """
 
 from __future__ import annotations
@@ -109,6 +112,8 @@ class ModelEntry:
     how_to_make: str | None = None
     #: ``kind: checkpoint``: a mirage mask (checkpoint or ``mirage_mask/`` folder) gating the student
     mask: Path | None = None
+    #: the models file the entry was read from: a refusal of its ``args`` names it
+    models_file: Path | None = None
 
     def describe(self) -> dict:
         """JSON-able description (kept in the cache to catch a changed entry under the same name;
@@ -228,9 +233,23 @@ def _read_entry(path: Path, folder: Path, index: int, raw: Any, schemas: dict[st
     if model_path is not None:
         model_path = Path(model_path) if Path(model_path).is_absolute() else (folder / model_path).resolve()
     args = _check_paths(path, where, kind, args, model_path)
+    _check_backbone_args(path, where, kind, checked.get("backbone"), args)
     mask = _mask_path(path, where, folder, checked)
     return ModelEntry(checked["name"], kind, checked.get("backbone"), args, model_path, checked.get("who", "student"),
-                      paper, how_to_make=checked.get("how_to_make"), mask=mask)
+                      paper, how_to_make=checked.get("how_to_make"), mask=mask, models_file=path)
+
+
+def _check_backbone_args(path: Path, where: str, kind: str, backbone: str | None, args: dict) -> None:
+    """A plugin or export entry's ``args`` against what its backbone declares a file may set, before
+    any loader sees them (an unregistered backbone fails when its model is built)."""
+    from mirage_gsd.registry import FileOptionError, check_file_options, list_backbones
+
+    if kind not in ("plugin", "export") or backbone not in list_backbones():
+        return
+    try:
+        check_file_options(backbone, args, "args")
+    except FileOptionError as err:
+        raise ProbeError(path, f"{where}: {err}") from None
 
 
 def _mask_path(path: Path, where: str, folder: Path, checked: dict) -> Path | None:

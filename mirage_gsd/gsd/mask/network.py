@@ -20,9 +20,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from backbones.budget import MAX_MASK_ACTIVATION_ELEMENTS, BudgetExceeded, read_config_file
 from mirage_gsd import geometry as G
 
 MASK_CONFIG = "config.json"
+#: the U-Net's channels per level and its input size when a config or checkpoint names none
+DEFAULT_WIDTHS, DEFAULT_INPUT_SIZE = (16, 32, 48), (96, 128)
 MASK_WEIGHTS = "model.safetensors"
 
 
@@ -53,7 +56,7 @@ class MaskUNet(nn.Module):
         input_size: ``(h, w)`` every image is resized to (bilinear, antialiased) before the network.
     """
 
-    def __init__(self, widths: tuple[int, ...] = (16, 32, 48), input_size: tuple[int, int] = (96, 128)):
+    def __init__(self, widths: tuple[int, ...] = DEFAULT_WIDTHS, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE):
         super().__init__()
         widths = tuple(int(w) for w in widths)
         if len(widths) < 2 or min(widths) < 1:
@@ -132,6 +135,17 @@ def _real(value, low: float, high: float) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and low <= value <= high
 
 
+def check_mask_activations(widths, input_size, where: str = "mirage mask") -> None:
+    """Refuse, naming ``where``, a mask whose activations for one image, ``sum(widths) x h x w``
+    elements, pass :data:`~backbones.budget.MAX_MASK_ACTIVATION_ELEMENTS` (each width and side may be
+    within its own bound and their product still many gigabytes)."""
+    elements = sum(widths) * input_size[0] * input_size[1]
+    if elements > MAX_MASK_ACTIVATION_ELEMENTS:
+        raise BudgetExceeded(f"{where}: widths {list(widths)} at {input_size[0]}x{input_size[1]} are {elements:,} "
+                             f"activation elements per image, over the budget of {MAX_MASK_ACTIVATION_ELEMENTS:,} "
+                             "(backbones.budget.MAX_MASK_ACTIVATION_ELEMENTS)")
+
+
 def check_mask_config(config, where: str = "mirage mask") -> None:
     """Refuse, in one ``ValueError`` naming ``where`` and the key, a mask config that is not what
     :meth:`MaskUNet.config` writes: the config comes from a file (a checkpoint, a ``config.json``),
@@ -143,13 +157,14 @@ def check_mask_config(config, where: str = "mirage mask") -> None:
         raise ValueError(f"{where}: unknown mask config key {unknown[0]!r} (it takes {', '.join(MASK_CONFIG_KEYS)})")
     if config.get("architecture", "unet") != "unet":
         raise ValueError(f"{where}: unknown architecture {config.get('architecture')!r} (this version builds 'unet')")
-    widths = config.get("widths", [16, 32, 48])
+    widths = config.get("widths", list(DEFAULT_WIDTHS))
     if not (isinstance(widths, (list, tuple)) and 1 <= len(widths) <= MAX_MASK_LEVELS
             and all(_whole(width, 1, MAX_MASK_WIDTH) for width in widths)):
         raise ValueError(f"{where}: widths must be 1 to {MAX_MASK_LEVELS} integers in [1, {MAX_MASK_WIDTH}], got {widths!r}")
-    size = config.get("input_size", [96, 128])
+    size = config.get("input_size", list(DEFAULT_INPUT_SIZE))
     if not (isinstance(size, (list, tuple)) and len(size) == 2 and all(_whole(side, 8, MAX_MASK_SIDE) for side in size)):
         raise ValueError(f"{where}: input_size must be two integers in [8, {MAX_MASK_SIDE}], got {size!r}")
+    check_mask_activations(widths, size, where)
     gate = config.get("gate", {})
     checks = {"threshold": lambda v: _real(v, 0.0, 1.0), "dilation": lambda v: _whole(v, 1, 255),
               "sigma": lambda v: _real(v, 0.0, 64.0), "hard": lambda v: isinstance(v, bool)}
@@ -162,7 +177,7 @@ def check_mask_config(config, where: str = "mirage mask") -> None:
 
 def mask_from_config(config: dict, where: str = "mirage mask") -> MaskUNet:
     check_mask_config(config, where)
-    network = MaskUNet(tuple(config.get("widths", (16, 32, 48))), tuple(config.get("input_size", (96, 128))))
+    network = MaskUNet(tuple(config.get("widths", DEFAULT_WIDTHS)), tuple(config.get("input_size", DEFAULT_INPUT_SIZE)))
     if "gate" in config:
         network.set_gate(GateSettings(**config["gate"]))
     return network
@@ -201,8 +216,9 @@ def save_mask(network: MaskUNet, folder: str | Path) -> Path:
 def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
     """A mask network from a ``mirage_mask/`` folder (safetensors + config) or a mask checkpoint
     (``.ckpt`` written by ``fit`` of a mask config, opened with ``weights_only``); a file that is
-    neither is a ``ValueError`` naming ``option`` and the path."""
-    from mirage_gsd.io import read_checkpoint
+    neither is a ``ValueError`` naming ``option`` and the path. A folder's config is read within the
+    config budget and its safetensors header checked against the file before either is used."""
+    from mirage_gsd.io import check_safetensors_file, read_checkpoint
 
     path = Path(source)
     if path.is_dir():
@@ -212,10 +228,14 @@ def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
 
         config_file = path / MASK_CONFIG
         try:
-            config = json.loads(config_file.read_text())
-        except (OSError, UnicodeDecodeError, ValueError) as err:
-            raise ValueError(f"{option}: {config_file}: not a JSON mask config ({err})") from None
+            config = read_config_file(config_file)
+        except (OSError, ValueError) as err:
+            raise ValueError(f"{option}: not a JSON mask config: {err}") from None
         network = mask_from_config(config, f"{option}: {config_file}")
+        try:
+            check_safetensors_file(path / MASK_WEIGHTS)
+        except ValueError as err:
+            raise ValueError(f"{option}: {err}") from None
         try:
             weights = load_file(str(path / MASK_WEIGHTS))
         except Exception as err:  # noqa: BLE001 - safetensors raises its own error types for a bad header
@@ -235,4 +255,5 @@ def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
     return _load_weights(network, state, f"{option}: {path}")
 
 
-__all__ = ["GateSettings", "MaskUNet", "check_mask_config", "load_mask", "mask_from_config", "save_mask"]
+__all__ = ["GateSettings", "MaskUNet", "check_mask_activations", "check_mask_config", "load_mask", "mask_from_config",
+           "save_mask"]
