@@ -113,5 +113,5 @@ def read_config_file(path: Any) -> dict:
     except (UnicodeDecodeError, ValueError, RecursionError) as err:
         raise ValueError(f"{path}: not a readable JSON config ({type(err).__name__}: {str(err)[:120]})") from None
     if not isinstance(value, dict):
-        raise ValueError(f"{path}: expected a JSON mapping, got a {type(value).__name__}")
+        raise ValueError(f"{path}: the file holds a JSON {type(value).__name__}, not a mapping")
     return value

@@ -230,7 +230,7 @@ def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
         try:
             config = read_config_file(config_file)
         except (OSError, ValueError) as err:
-            raise ValueError(f"{option}: not a JSON mask config: {err}") from None
+            raise ValueError(f"{option}: {err}") from None
         network = mask_from_config(config, f"{option}: {config_file}")
         try:
             check_safetensors_file(path / MASK_WEIGHTS)
