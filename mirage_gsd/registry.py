@@ -135,11 +135,9 @@ def _refused_weights(error: BaseException) -> str | None:
 
 #: what a file may give a plugin that declares no ``file_options``: ``pretrained`` (a folder or hub id,
 #: resolved and checked like any other) and, for every other explicit ``__init__`` argument, a plain
-#: bounded scalar: ``null``, a bool, an integer in [-MAX_PROCESSING_SIDE, MAX_PROCESSING_SIDE] or a finite
-#: number within +-1e6; no string, list or mapping (a string may name a file or a class, a mapping may
-#: reach a loader)
-UNDECLARED_RULE = Option.any_of(Option.flag(), Option.integer(-MAX_PROCESSING_SIDE, MAX_PROCESSING_SIDE),
-                                Option.number(-1e6, 1e6), nullable=True)
+#: bounded scalar: ``null``, a bool or a finite number in [-MAX_PROCESSING_SIDE, MAX_PROCESSING_SIDE];
+#: no string, list or mapping (a string may name a file or a class, a mapping may reach a loader)
+UNDECLARED_RULE = Option.any_of(Option.flag(), Option.number(-MAX_PROCESSING_SIDE, MAX_PROCESSING_SIDE), nullable=True)
 
 
 class FileOptionError(ValueError):

@@ -8,14 +8,19 @@ changes the backbone in place.
 
 from __future__ import annotations
 
+import inspect
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
 
+import pytest
 import torch
 from peft import LoraConfig
 from peft.tuners.tuners_utils import BaseTunerLayer, check_target_module_exists
 
 from backbones.base import DepthBackbone
 from mirage_gsd.gsd.lora import adapters_disabled, apply_lora, is_lora_parameter, make_teacher, merge_lora
+from mirage_gsd.registry import get_backbone_class
 
 BackboneFactory = Callable[[], DepthBackbone]
 IMAGE_SIZES = ((56, 70), (42, 84))
@@ -153,6 +158,43 @@ def check_infer(make: BackboneFactory) -> None:
     torch.testing.assert_close(teacher.infer(images)[0], depth)  # zero-initialized LoRA: the base
 
 
+def check_file_options(make: BackboneFactory) -> None:
+    """What a file may set for this adapter is declared (or the undeclared rule) and enforced: every
+    option is an ``__init__`` argument; what an export records of this very instance reads back (an
+    adapter with a ``pretrained`` argument); the
+    loaders' own arguments are refused, top-level and inside ``config``; each number option's upper
+    bound holds; a string is no number."""
+    from mirage_gsd.inference.export import reload_arguments
+    from mirage_gsd.registry import FileOptionError, check_file_options, declared_file_options, list_backbones
+
+    backbone = make()
+    name = next(name for name in list_backbones() if isinstance(backbone, get_backbone_class(name)))
+    declared = declared_file_options(name)
+    arguments = [key for key in inspect.signature(type(backbone).__init__).parameters if key != "self"]
+    assert set(declared) <= set(arguments), f"{name}: declares options __init__ does not take"
+    if "pretrained" in arguments:  # what an export records to reload from its folder
+        with tempfile.TemporaryDirectory() as folder:
+            recorded = reload_arguments(backbone, Path(folder))
+            assert check_file_options(name, recorded, "record") == recorded
+    for key in ("weights_only", "trust_remote_code", "dtype", "device_map"):
+        with pytest.raises(FileOptionError, match=f"takes no option '{key}'"):
+            check_file_options(name, {key: False}, "file")
+    if "config" in declared:
+        for pretrained in (None, "some/folder"):
+            with pytest.raises(FileOptionError, match="config: refused 'weights_only': a loader argument"):
+                check_file_options(name, {"pretrained": pretrained, "config": {"weights_only": False}}, "file")
+    numbers = {key: option for key, option in declared.items() if option.kind in ("int", "float")}
+    numbers.update({key: item for key, option in declared.items() if option.kind == "any_of"
+                    for item in option.items if item.kind in ("int", "float")})
+    assert numbers, f"{name}: no number option to check the bounds of"
+    for key, option in numbers.items():
+        assert check_file_options(name, {key: int(option.high)}, "file") == {key: int(option.high)}
+        with pytest.raises(FileOptionError, match=rf"file\.{key}: expected .*got {int(option.high) + 1}"):
+            check_file_options(name, {key: int(option.high) + 1}, "file")
+        with pytest.raises(FileOptionError, match=rf"file\.{key}: expected"):
+            check_file_options(name, {key: "1"}, "file")
+
+
 CONTRACT_CHECKS = (
     check_forward,
     check_infer,
@@ -161,4 +203,5 @@ CONTRACT_CHECKS = (
     check_lora_gradients,
     check_teacher_and_merge,
     check_parameter_groups,
+    check_file_options,
 )

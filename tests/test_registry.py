@@ -139,3 +139,37 @@ def test_register_backbone_decorator_and_duplicates(fresh_registry):
 def test_unknown_name_lists_the_registered_ones(fresh_registry):
     with pytest.raises(KeyError, match="dpt_dinov2"):
         create_backbone("no_such_backbone")
+
+
+# --- what a file may set ---------------------------------------------------------------------------
+
+
+def test_an_undeclared_plugin_takes_only_plain_bounded_scalars_from_a_file(tmp_path, monkeypatch, fresh_registry):
+    from mirage_gsd.registry import FileOptionError, check_file_options
+
+    install_plugin(tmp_path, {"thirdparty_tiny": f"{PLUGIN_PACKAGE}:TinyConvDepth"})
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert check_file_options("thirdparty_tiny", {"width": 16}, "models.yaml: args") == {"width": 16}
+    for value, shown in ((10**6, "1000000"), ("16", "'16'"), ([16], r"\[16\]"), ({"a": 1}, r"\{'a': 1\}")):
+        with pytest.raises(FileOptionError, match=rf"^models.yaml: args.width: expected .* got {shown}$"):
+            check_file_options("thirdparty_tiny", {"width": value}, "models.yaml: args")
+    with pytest.raises(FileOptionError, match="takes no option 'widht' from a file \\(did you mean 'width'\\?\\)"):
+        check_file_options("thirdparty_tiny", {"widht": 16}, "models.yaml: args")
+
+
+def test_a_config_takes_the_keys_of_its_build(fresh_registry):
+    """``config`` of a tiny build may set the declared sizes; over a pretrained model only what does
+    not change its shapes; nowhere a loader's argument."""
+    from mirage_gsd.registry import FileOptionError, check_file_options
+
+    tiny = {"config": {"backbone_config": {"hidden_size": 48}, "depth_estimation_type": "metric"}}
+    assert check_file_options("dpt_dinov2", tiny, "K.ckpt") == tiny
+    with pytest.raises(FileOptionError, match=r"K.ckpt.config: refused 'backbone_config': not a key a file may set in a "
+                                              r"pretrained model's config; a file may set depth_estimation_type, max_depth"):
+        check_file_options("dpt_dinov2", {**tiny, "pretrained": "base"}, "K.ckpt")
+    with pytest.raises(FileOptionError, match=r"config.backbone_config: refused 'hidden_sise': .*\(did you mean 'hidden_size'\?\)"):
+        check_file_options("dpt_dinov2", {"config": {"backbone_config": {"hidden_sise": 48}}}, "K.ckpt")
+    with pytest.raises(FileOptionError, match=r"config.backbone_config.out_indices\[1\]: expected an integer in \[0, 64\]"):
+        check_file_options("dpt_dinov2", {"config": {"backbone_config": {"out_indices": [1, 99]}}}, "K.ckpt")
+    with pytest.raises(FileOptionError, match=r"K.ckpt.output_size: expected one of 'input', 'native' or a list of 2 to 2"):
+        check_file_options("zoedepth", {"output_size": "everything"}, "K.ckpt")

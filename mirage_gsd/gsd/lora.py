@@ -206,9 +206,9 @@ def read_adapter_config(folder: str) -> LoraConfig:
         if key in ADAPTER_SETTINGS:
             check, expected = ADAPTER_SETTINGS[key]
             if not check(stored[key]):
-                raise ValueError(f"{path}: {key}: expected {expected}, got {str(stored[key])[:80]}")
+                raise ValueError(f"{path}: {key}: expected {expected}, got {repr(stored[key])[:80]}")
         elif key not in ADAPTER_RECORD_KEYS and (key not in defaults or stored[key] != defaults[key]):
-            raise ValueError(f"{path}: {key}: refused {str(stored[key])[:80]}: an adapter of this project sets it "
+            raise ValueError(f"{path}: {key}: refused {repr(stored[key])[:80]}: an adapter of this project sets it "
                              f"at peft's default ({defaults.get(key, 'not a LoRA setting')!r})")
     settings = {key: stored[key] for key in ADAPTER_SETTINGS if key in stored}
     return LoraConfig(**settings)

@@ -423,7 +423,9 @@ def test_the_mask_format_names_every_argument_a_mask_checkpoint_keeps_and_bounds
     defaults = {name: p.default for name, p in parameters.items() if name not in ("self", "optimizer")}
     assert read_mask_hparams(defaults, "K.ckpt")["widths"] == list(defaults["widths"])  # what fit writes reads back
     for bad, named in (({"widths": [10 ** 9]}, "widths"), ({"class_path": "os.system"}, "class_path"),
-                       ({"views": "all"}, "views")):
+                       ({"views": "all"}, "views"),
+                       # each within its bound, 16 GiB of activations for one image together
+                       ({"widths": [256, 4], "input_size": [4096, 4096]}, "widths: widths \\[256, 4\\] at 4096x4096")):
         ckpt = tmp_path / "mask.ckpt"
         torch.save({"mirage_mask": {"widths": [4, 8]}, "hyper_parameters": {**defaults, **bad}, "state_dict": {}}, ckpt)
         with pytest.raises(ValueError, match=named) as caught:

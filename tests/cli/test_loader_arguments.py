@@ -198,7 +198,9 @@ def test_the_adapter_itself_passes_its_own_arguments_only(world):
     assert not world.marker.exists()
     metric = DPTDinoV2(pretrained=str(world.clean), config={"depth_estimation_type": "metric", "max_depth": 20})
     assert metric.output == "depth" and metric.model.config.max_depth == 20
-    assert next(metric.model.parameters()).dtype == torch.float32
+    half = world.root / "half"
+    DPTDinoV2().model.half().save_pretrained(str(half))  # its config.json says float16
+    assert next(DPTDinoV2(pretrained=str(half)).model.parameters()).dtype == torch.float32  # the adapter's dtype
 
 
 # --- 3. weights a library refuses are one line ---------------------------------------------------

@@ -159,3 +159,71 @@ def test_include_attention_widens_the_targets():
     wide = count_trainable(apply_lora(tiny(), LoRASettings(include_attention=True)))[0]
     hidden, layers, r = 32, 4, 16
     assert wide - narrow == layers * 4 * r * (hidden + hidden)  # q, k, v, o: 32 -> 32 each
+
+
+# --- sizing an adapter, and reading a saved one as data --------------------------------------------
+
+
+def test_the_adapter_estimate_is_the_count_peft_builds():
+    from mirage_gsd.gsd.lora import adapter_parameters
+
+    backbone = tiny()
+    settings = LoRASettings(r=4, alpha=8, modules_to_save=["head.conv3"])
+    estimate = adapter_parameters(backbone.model, settings.lora_config(backbone))
+    apply_lora(backbone, settings)
+    assert estimate == count_trainable(backbone)[0] > 0  # peft's own count: LoRA plus the saved copy
+
+
+def test_an_adapter_over_the_budget_is_refused_before_peft_builds_it():
+    """Three 16384-wide linears at r 4096: 3 x 4096 x 32768 = 3 x 2^27 parameters, over 2^28; two fit exactly."""
+    from peft import LoraConfig
+
+    from backbones.budget import MAX_ADAPTER_PARAMETERS, BudgetExceeded
+    from mirage_gsd.gsd.lora import check_adapter_budget
+
+    with torch.device("meta"):  # shapes only: the layers themselves would be 3 GiB
+        layers = nn.Sequential(*(nn.Linear(16384, 16384) for _ in range(3)))
+    assert MAX_ADAPTER_PARAMETERS == 2 * 4096 * 32768
+    check_adapter_budget(layers, LoraConfig(r=4096, target_modules=["0", "1"]), "two")
+    with pytest.raises(BudgetExceeded, match="three: r = 4096 on its targets is 402,653,184 adapter parameters"):
+        check_adapter_budget(layers, LoraConfig(r=4096, target_modules=["0", "1", "2"]), "three")
+    with pytest.raises(BudgetExceeded, match=r"rank: r = 4097 is outside \[1, 4096\]"):
+        check_adapter_budget(layers, LoraConfig(r=4097, target_modules=["0"]), "rank")
+
+
+@pytest.fixture
+def saved_adapter(tmp_path):
+    from mirage_gsd.gsd.lora import save_adapter
+
+    backbone = apply_lora(tiny(), LoRASettings(r=4, alpha=8))
+    save_adapter(backbone, str(tmp_path / "adapter"))
+    return tmp_path / "adapter"
+
+
+def test_a_saved_adapter_reads_back_as_the_projects_own_settings(saved_adapter):
+    from mirage_gsd.gsd.lora import attach_saved_adapter, read_adapter_config
+
+    config = read_adapter_config(str(saved_adapter))
+    assert (config.r, config.lora_alpha, config.lora_dropout, config.bias) == (4, 8, 0.05, "none")
+    backbone = attach_saved_adapter(tiny(), str(saved_adapter))
+    assert sum(is_lora_parameter(name) for name, _ in backbone.named_parameters()) > 0
+
+
+@pytest.mark.parametrize("settings, expected", [
+    ({"megatron_config": {"tensor_model_parallel_size": 1}}, "megatron_config: refused"),  # imports megatron_core
+    ({"init_lora_weights": "pissa"}, "init_lora_weights: refused 'pissa'"),  # an SVD of every weight
+    ({"rank_pattern": {"fc1": 2**27}}, "rank_pattern: refused"),  # ranks past r's bound
+    ({"peft_type": "LOHA"}, "peft_type/task_type: expected a plain LORA adapter"),
+    ({"r": "4"}, "r: expected an integer"),
+    ({"brand_new_option": 1}, "brand_new_option: refused 1: .*not a LoRA setting"),
+])
+def test_a_saved_adapters_config_is_data(saved_adapter, settings, expected):
+    import json
+
+    from mirage_gsd.gsd.lora import attach_saved_adapter
+
+    config_file = saved_adapter / "adapter_config.json"
+    config_file.write_text(json.dumps({**json.loads(config_file.read_text()), **settings}))
+    with pytest.raises(ValueError, match=expected) as refused:
+        attach_saved_adapter(tiny(), str(saved_adapter))
+    assert str(refused.value).startswith(f"{config_file}: ") and "\n" not in str(refused.value)

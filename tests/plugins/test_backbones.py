@@ -20,6 +20,7 @@ from mirage_gsd.registry import create_backbone, list_backbones
 from _backbone_contract import (
     BUILT_INS,
     BackboneFactory,
+    check_file_options,
     check_forward,
     check_infer,
     check_lora_gradients,
@@ -68,6 +69,9 @@ class TestBackboneContract:
 
     def test_parameter_groups(self, name):
         check_parameter_groups(factory(name))
+
+    def test_file_options(self, name):
+        check_file_options(factory(name))
 
 
 # --- dpt_dinov2 specifics ------------------------------------------------------------------------

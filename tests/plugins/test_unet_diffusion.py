@@ -281,3 +281,23 @@ def test_marigold_lora_count_matches_the_paper():
 def test_pretrained_and_config_together_is_an_error(saved):
     with pytest.raises(ValueError, match="unet_diffusion.py"):
         UNetDiffusion(pretrained=saved, config={"unet": {}})
+
+
+@pytest.mark.parametrize("settings, expected", [
+    ({"_class_name": "PNDMScheduler"}, "_class_name: 'PNDMScheduler' is not a one-step scheduler"),
+    ({"_class_name": "load_image"}, "_class_name: 'load_image' is not a one-step scheduler"),  # any diffusers name
+    ({"num_train_timesteps": 10**10}, "num_train_timesteps: expected an integer in \\[1, 10000\\]"),
+    ({"original_inference_steps": 10**10}, "original_inference_steps: expected an integer in \\[1, 10000\\]"),
+])
+def test_a_folders_scheduler_names_no_other_class_and_no_huge_table(saved, tmp_path, settings, expected):
+    """scheduler_config.json is data: its class is one this adapter has a one-step closed form for (a
+    name a file gives is never looked up in diffusers at large), its step tables are bounded."""
+    import shutil
+
+    folder = tmp_path / "marigold"
+    shutil.copytree(saved, folder)
+    config_file = folder / "scheduler" / "scheduler_config.json"
+    config_file.write_text(json.dumps({**json.loads(config_file.read_text()), **settings}))
+    with pytest.raises(ValueError, match=expected) as refused:
+        UNetDiffusion(pretrained=str(folder))
+    assert str(refused.value).startswith(f"{config_file}: ")
