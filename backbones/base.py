@@ -169,12 +169,19 @@ def load_transformers_model(model_class: type, pretrained: str, overrides: Mappi
     - ``use_safetensors=None``: safetensors where the folder has them, a ``.bin`` only where it has
       none (``True`` would refuse legitimate ``.bin``-only hub models; with ``weights_only`` such a
       file cannot run code, and a local folder's pickles are refused before this by the framework);
-    - no ``trust_remote_code``: a concrete model class never runs code from the hub.
+    - no ``trust_remote_code``: a concrete model class never runs code from the hub;
+    - and no ``adapter_config.json`` beside the model (refused here, for a hub repo too): transformers
+      would follow it to the base model it names and build a peft config of the file's choosing,
+      whose ``megatron_core`` peft imports.
     """
     import torch
+    from transformers.utils.peft_utils import find_adapter_config_file
 
-    config = model_class.config_class.from_pretrained(pretrained, **own)
     where = f"{pretrained}/{own['subfolder']}" if own.get("subfolder") else str(pretrained)
+    if find_adapter_config_file(pretrained, **own) is not None:
+        raise ValueError(f"{where}: holds an adapter_config.json, which transformers would follow to another base model "
+                         "and peft settings of the file's choosing; an export keeps its adapter in adapter/")
+    config = model_class.config_class.from_pretrained(pretrained, **own)
     apply_config_overrides(config, overrides, f"{model_class.__name__} from {where}")
     check_model_bytes(lambda: model_class(config), f"{where}/config.json", config)
     return model_class.from_pretrained(pretrained, config=config, dtype=torch.float32, weights_only=True,

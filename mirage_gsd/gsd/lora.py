@@ -214,6 +214,23 @@ def read_adapter_config(folder: str) -> LoraConfig:
     return LoraConfig(**settings)
 
 
+def _check_saved_ranks(folder: str, rank: int) -> None:
+    """The saved LoRA matrices have the config's rank (``lora_A`` (r, in), ``lora_B`` (out, r)), read
+    from the safetensors header: a mismatch is one line, not peft's size-mismatch traceback."""
+    from pathlib import Path
+
+    from mirage_gsd.io import check_safetensors_file
+
+    weights = Path(folder) / "adapter_model.safetensors"
+    if not weights.is_file():
+        return
+    for name, (_, shape) in check_safetensors_file(weights).items():
+        axis = 0 if ".lora_A." in name else 1 if ".lora_B." in name else None
+        if axis is not None and (len(shape) < 2 or shape[axis] != rank):
+            raise ValueError(f"{weights}: tensor {name!r} has shape {list(shape)}, not of rank {rank} "
+                             "as adapter_config.json says")
+
+
 def attach_saved_adapter(backbone: DepthBackbone, folder: str, sign: float = 1.0) -> DepthBackbone:
     """Attach the adapter ``save_adapter`` wrote to ``folder`` to ``backbone.model``, frozen, its
     update multiplied by ``sign``: ``-1`` on a merged export gives back the base model with the
@@ -233,6 +250,7 @@ def attach_saved_adapter(backbone: DepthBackbone, folder: str, sign: float = 1.0
     check_pretrained_folder(folder, adapter=True)
     config = read_adapter_config(folder)
     check_adapter_budget(model, config, f"{folder}/adapter_config.json")
+    _check_saved_ranks(folder, config.r)
     peft_model = PeftModel.from_pretrained(model, folder, config=config, is_trainable=False)
     if peft_model.base_model.model is not model:
         raise RuntimeError("mirage_gsd/gsd/lora.py: peft did not inject into backbone.model in place")

@@ -227,3 +227,14 @@ def test_a_saved_adapters_config_is_data(saved_adapter, settings, expected):
     with pytest.raises(ValueError, match=expected) as refused:
         attach_saved_adapter(tiny(), str(saved_adapter))
     assert str(refused.value).startswith(f"{config_file}: ") and "\n" not in str(refused.value)
+
+
+def test_a_saved_adapter_of_another_rank_than_its_config_is_one_line(saved_adapter):
+    import json
+
+    from mirage_gsd.gsd.lora import attach_saved_adapter
+
+    config_file = saved_adapter / "adapter_config.json"
+    config_file.write_text(json.dumps({**json.loads(config_file.read_text()), "r": 8}))
+    with pytest.raises(ValueError, match=r"adapter_model.safetensors: tensor '.*lora_A.*' has shape \[4, .*not of rank 8"):
+        attach_saved_adapter(tiny(), str(saved_adapter))

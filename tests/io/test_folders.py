@@ -136,3 +136,15 @@ def test_a_library_refusal_of_a_hub_folder_is_one_line(tmp_path, monkeypatch):
         registry.create_backbone("dpt_dinov2", pretrained=str(tmp_path))
     assert str(refused.value).startswith(f"{tmp_path}: ") and "\n" not in str(refused.value)
     assert not (tmp_path / "RAN").exists()
+
+
+def test_a_hub_style_adapter_config_beside_a_model_is_refused_by_the_adapter_too(tmp_path):
+    """transformers would follow it (and peft import its ``megatron_core``): the adapter refuses it
+    whichever way the folder came, before any config is read."""
+    from backbones.dpt_dinov2 import DPTDinoV2
+
+    DPTDinoV2().save_pretrained(str(tmp_path))
+    (tmp_path / "adapter_config.json").write_text(json.dumps({"base_model_name_or_path": "someone/else",
+                                                              "megatron_core": "planted", "peft_type": "LORA"}))
+    with pytest.raises(ValueError, match="holds an adapter_config.json, which transformers would follow"):
+        DPTDinoV2(pretrained=str(tmp_path))
