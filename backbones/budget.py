@@ -36,6 +36,9 @@ MAX_CONFIG_FILE_BYTES = 2**20
 MAX_SAFETENSORS_HEADER_BYTES = 2**24
 
 FLOAT32_BYTES = 4
+#: the count of every (label, config) measured in this process: a tiny default is built hundreds of
+#: times in a test run, and a meta-device build costs most of what the real one does at that size
+_COUNTED: dict[tuple[str, str], int] = {}
 
 
 class BudgetExceeded(ValueError):
@@ -55,8 +58,15 @@ def model_bytes(build: Callable[[], Any]) -> int:
 
 def check_model_bytes(build: Callable[[], Any], where: str, config: Any = None) -> None:
     """Refuse, naming ``where``, a model whose float32 weights would pass :data:`MAX_MODEL_BYTES`;
-    ``config`` (the mapping it is built from) names its largest size as the likely culprit."""
-    size = model_bytes(build)
+    ``config`` (the mapping or config object it is built from) names its largest size as the likely
+    culprit, and keys the count: the same ``where`` and ``config`` are counted once per process."""
+    import json
+
+    settings = config.to_dict() if hasattr(config, "to_dict") else config
+    key = (where, json.dumps(settings, sort_keys=True, default=str))
+    if key not in _COUNTED:
+        _COUNTED[key] = model_bytes(build)
+    size = _COUNTED[key]
     if size > MAX_MODEL_BYTES:
         culprit = largest_size(config)
         hint = f"; its largest size: {culprit[0]} = {culprit[1]}" if culprit else ""
