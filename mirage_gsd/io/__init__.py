@@ -5,7 +5,9 @@
 - :mod:`~mirage_gsd.io.maps`: scalar maps (depth, disparity) and binary masks;
 - :mod:`~mirage_gsd.io.photos`: finding photos and reading them upright (EXIF orientation);
 - :mod:`~mirage_gsd.io.checkpoints`: reading a checkpoint without running its code;
-- :mod:`~mirage_gsd.io.files`: a file's digest, a writable output folder.
+- :mod:`~mirage_gsd.io.files`: the guarded reader of JSON, JSON Lines, LabelMe and ``.npy`` files
+  (regular files only, byte, depth, point and element caps: :func:`read_json`, :func:`read_npy`),
+  the data-root rule for paths a manifest names, a file's digest, a writable output folder.
 
 Every public name is re-exported here, so ``from mirage_gsd.io import load_image`` reads as it
 always did. Every failure is a ``ValueError`` whose message starts with the offending path.
@@ -27,8 +29,24 @@ from mirage_gsd.io.checkpoints import (
     unsafe_checkpoint,
 )
 from mirage_gsd.io.files import (
+    ANNOTATION_MAX_POINTS,
+    JSON_MAX_BYTES,
+    JSON_MAX_DEPTH,
+    NPY_KINDS,
+    NPY_MAX_BYTES,
+    NPY_MAX_ELEMENTS,
+    POLYGON_MAX_POINTS,
+    FileRefused,
     check_writable_folder,
+    confined_path,
     file_digest,
+    json_depth,
+    parse_json,
+    read_bytes,
+    read_json,
+    read_labelme,
+    read_npy,
+    read_text,
 )
 from mirage_gsd.io.images import (
     DEFAULT_PIXEL_BUDGET,
@@ -67,18 +85,26 @@ from mirage_gsd.io.photos import (
 __all__ = [
     "ANNOTATION_FOLDERS",
     "ANNOTATION_FOLDER_WORDS",
+    "ANNOTATION_MAX_POINTS",
     "ANNOTATION_STEM_SUFFIXES",
     "CHECKPOINT_MAX_DEPTH",
     "CHECKPOINT_MAX_ELEMENTS",
     "DEFAULT_PIXEL_BUDGET",
     "EXIF_ORIENTATION",
     "FILE_SLACK_BYTES",
+    "FileRefused",
     "IMAGE_SUFFIXES",
     "ImageDecodeError",
     "ImageHeader",
+    "JSON_MAX_BYTES",
+    "JSON_MAX_DEPTH",
     "MAX_BYTES_PER_PIXEL",
+    "NPY_KINDS",
+    "NPY_MAX_BYTES",
+    "NPY_MAX_ELEMENTS",
     "PIXEL_BUDGET_ENV",
     "PIXEL_BUDGET_FLAG",
+    "POLYGON_MAX_POINTS",
     "PathLike",
     "TRUST_ENV",
     "TRUST_FLAG",
@@ -88,21 +114,29 @@ __all__ = [
     "check_complete",
     "check_structure",
     "check_writable_folder",
+    "confined_path",
     "decode_image",
     "exif_orientation",
     "file_digest",
     "find_images",
     "image_header",
     "image_tensor",
+    "json_depth",
     "load_image",
     "load_map",
     "load_mask",
     "load_photo",
     "orient",
+    "parse_json",
     "photo_size",
     "pixel_budget",
     "plain_values",
+    "read_bytes",
     "read_checkpoint",
+    "read_json",
+    "read_labelme",
+    "read_npy",
+    "read_text",
     "refused_type",
     "resolve_images",
     "trust_checkpoints",
