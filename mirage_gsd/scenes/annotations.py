@@ -9,20 +9,25 @@ names the file and the problem in one line, so callers can skip the scene and co
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+import shapely
 from shapely.geometry import MultiPolygon, Polygon, box
 from shapely.validation import explain_validity
 
-from mirage_gsd.io import IMAGE_SUFFIXES, ImageDecodeError, image_header
+from mirage_gsd.io import IMAGE_SUFFIXES, FileRefused, ImageDecodeError, image_header, read_labelme
 
 ILLUSION_LABEL = "illu"
 EXCLUSION_BUFFER_PX = 2.0
+#: surfaces a ROI is folded from one union at a time (the order real scenes were measured with);
+#: more are merged in one cascaded union
+UNION_FOLD_MAX = 64
+
+
 class AnnotationError(ValueError):
     """A scene that cannot be used; ``str(err)`` is ``"<file>: <problem>"``."""
 
@@ -71,9 +76,12 @@ class Scene:
     def roi_geometry(self) -> Polygon | MultiPolygon:
         """The ROI as one shapely geometry (union of surfaces minus exclusions), clipped to the image."""
         parts = [s.geometry() for s in self.surfaces]
-        roi = parts[0]
-        for part in parts[1:]:
-            roi = roi.union(part)
+        if len(parts) > UNION_FOLD_MAX:  # one cascaded union: folding thousands in one by one is quadratic
+            roi = shapely.union_all(parts)
+        else:
+            roi = parts[0]
+            for part in parts[1:]:
+                roi = roi.union(part)
         return roi.intersection(box(0, 0, self.width, self.height))
 
     def _to_frame(self, crop_box: Iterable[float] | None, size: tuple[int, int] | None):
@@ -151,21 +159,27 @@ def _polygon_points(shape: dict, index: int, path: Path) -> np.ndarray:
     return array
 
 
-def _split_exclusions(polygons: list[np.ndarray]) -> tuple[tuple[Surface, ...], list[int]]:
-    """Group polygons into surfaces: one covered by another's 2-px buffer is that one's exclusion.
+def _split_exclusions(polygons: list[np.ndarray], shapes: np.ndarray) -> tuple[tuple[Surface, ...], list[int]]:
+    """Group polygons (their points and their shapely ``shapes``) into surfaces: one covered by
+    another's 2-px buffer is that one's exclusion.
 
     Two polygons that cover each other are the same shape drawn twice (a common LabelMe slip):
     the later one is dropped and its index returned, so the pair does not cancel out.
     """
-    shapes = [Polygon(p) for p in polygons]
-    buffered = [s.buffer(EXCLUSION_BUFFER_PX) for s in shapes]
-    covers = [[j != i and buffered[j].covers(shapes[i]) for j in range(len(shapes))] for i in range(len(shapes))]
-    duplicates = {i for i in range(len(shapes)) for j in range(i) if covers[i][j] and covers[j][i]}
+    buffered = shapely.buffer(shapes, EXCLUSION_BUFFER_PX)
+    areas = shapely.area(shapes)
+    # the pairs (j covers i) from a tree over the shapes: only boxes that overlap are tested, so a
+    # file of thousands of small polygons costs near-linear time, not a test per pair
+    hosts_of: dict[int, set[int]] = {i: set() for i in range(len(shapes))}
+    for j, i in zip(*shapely.STRtree(shapes).query(buffered, predicate="covers"), strict=True):
+        if i != j:
+            hosts_of[int(i)].add(int(j))
+    duplicates = {i for i, hosts in hosts_of.items() for j in hosts if j < i and i in hosts_of[j]}
     parent: dict[int, int] = {}
-    for i in range(len(shapes)):
-        hosts = [j for j in range(len(shapes)) if covers[i][j] and j not in duplicates and not covers[j][i]]
+    for i, candidates in hosts_of.items():
+        hosts = [j for j in candidates if j not in duplicates and i not in hosts_of[j]]
         if i not in duplicates and hosts:
-            parent[i] = min(hosts, key=lambda j: shapes[j].area)  # the tightest host
+            parent[i] = min(hosts, key=lambda j: (areas[j], j))  # the tightest host
     surfaces = []
     for i, points in enumerate(polygons):
         if i in parent or i in duplicates:
@@ -178,14 +192,10 @@ def _split_exclusions(polygons: list[np.ndarray]) -> tuple[tuple[Surface, ...], 
 def load_scene(annotation_path: Path | str, check_image: bool = True) -> Scene:
     """Parse one LabelMe JSON into a :class:`Scene` (raises :class:`AnnotationError`)."""
     path = Path(annotation_path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise AnnotationError(path, "annotation file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise AnnotationError(path, f"malformed JSON ({err})") from None
-    if not isinstance(data, dict) or not isinstance(data.get("shapes"), list):
-        raise AnnotationError(path, "not a LabelMe annotation (no 'shapes' list)")
+    try:  # regular files only, within the byte, depth and point caps of mirage_gsd.io
+        data = read_labelme(path)
+    except FileRefused as err:
+        raise AnnotationError(path, err.reason) from None
 
     image_path = image_for(path, data.get("imagePath"))
     if check_image:
@@ -197,22 +207,25 @@ def load_scene(annotation_path: Path | str, check_image: bool = True) -> Scene:
     if None not in json_size and tuple(json_size) != (width, height):
         warnings.append(f"{path}: imageWidth/imageHeight {json_size} differ from the image {width}x{height}; using the image")
 
-    polygons = []
+    indices, polygons = [], []
     for index, shape in enumerate(data["shapes"]):
-        if not isinstance(shape, dict) or shape.get("label") != ILLUSION_LABEL:
-            continue
-        points = _polygon_points(shape, index, path)
-        polygon = Polygon(points)
-        if not polygon.is_valid:
-            raise AnnotationError(path, f"shape {index} ('illu') is not a simple polygon: {explain_validity(polygon)}")
-        if polygon.area <= 0:
-            raise AnnotationError(path, f"shape {index} ('illu') has zero area")
-        if not polygon.intersects(box(0, 0, width, height)):
-            raise AnnotationError(path, f"shape {index} ('illu') lies entirely outside the {width}x{height} image")
-        polygons.append(points)
+        if isinstance(shape, dict) and shape.get("label") == ILLUSION_LABEL:
+            indices.append(index)
+            polygons.append(_polygon_points(shape, index, path))
     if not polygons:
         raise NotAScene(path, "no 'illu' polygon: not a scene")
-    surfaces, duplicates = _split_exclusions(polygons)
+    # every check at once over the array of polygons: thousands of them cost one call each, not a loop
+    shapes = np.array([Polygon(points) for points in polygons], dtype=object)
+    valid, areas = shapely.is_valid(shapes), shapely.area(shapes)
+    meets_image = shapely.intersects(shapes, box(0, 0, width, height))
+    for index, polygon, simple, area, meets in zip(indices, shapes, valid, areas, meets_image, strict=True):
+        if not simple:
+            raise AnnotationError(path, f"shape {index} ('illu') is not a simple polygon: {explain_validity(polygon)}")
+        if area <= 0:
+            raise AnnotationError(path, f"shape {index} ('illu') has zero area")
+        if not meets:
+            raise AnnotationError(path, f"shape {index} ('illu') lies entirely outside the {width}x{height} image")
+    surfaces, duplicates = _split_exclusions(polygons, shapes)
     warnings += [f"{path}: 'illu' polygon {i} repeats another one; ignored" for i in duplicates]
     return Scene(path.stem, image_path, path, width, height, surfaces, tuple(warnings))
 
