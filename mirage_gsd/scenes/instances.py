@@ -39,6 +39,8 @@ CONTEXT_SIDE_SHARE = (0.35, 0.85)
 CANDIDATE_BATCH = 256
 GROW_MAX_STEPS = 400
 PROGRESS_MIN_SCENES = 50
+#: a ROI of more disjoint parts than this is measured part by part through a tree (:func:`box_coverage`)
+TREE_MIN_PARTS = 64
 MANIFEST_FIELDS = ("id", "scene", "image", "annotation", "crop_box", "split")
 RESOLVED_FIELDS = ("image_path", "annotation_path")
 
@@ -54,8 +56,56 @@ def box_coverage(roi, boxes: np.ndarray) -> np.ndarray:
         bad = boxes[(width <= 0) | (height <= 0)][0].tolist()
         raise ValueError(f"crop boxes need x2 > x1 and y2 > y1, got {bad}")
     rects = shapely.box(boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3])
+    parts = shapely.get_parts(roi)
+    if len(parts) > TREE_MIN_PARTS:
+        return _area_in_boxes(parts, rects, boxes) / (width * height)
     inside = shapely.area(shapely.intersection(roi, rects))
     return inside / (width * height)
+
+
+def _area_in_boxes(parts: np.ndarray, rects: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """The area of the disjoint ``parts`` inside each of ``rects`` (``boxes`` (K, 4) their bounds).
+
+    A tree of the parts' bounds gives the pairs that can meet; a part whose bounds lie inside the
+    box counts whole and only those crossing its edge are intersected, so a ROI of thousands of
+    small polygons costs near-linear time, where one intersection with all of them per box did not."""
+    box_index, part_index, whole = _meeting_parts(parts, rects, boxes)
+    areas = shapely.area(parts)[part_index]
+    crossing = ~whole
+    areas[crossing] = shapely.area(shapely.intersection(parts[part_index[crossing]], rects[box_index[crossing]]))
+    return np.bincount(box_index, weights=areas, minlength=len(rects))
+
+
+def _meeting_parts(parts: np.ndarray, rects: np.ndarray, boxes: np.ndarray):
+    """``(box_index, part_index, whole)``: every pair of a box and a part whose bounds meet (from a
+    tree of the parts' bounds), and whether the part's bounds lie wholly inside the box."""
+    box_index, part_index = shapely.STRtree(parts).query(rects)
+    bounds, outer = shapely.bounds(parts)[part_index], boxes[box_index]
+    whole = ((bounds[:, 0] >= outer[:, 0]) & (bounds[:, 1] >= outer[:, 1])
+             & (bounds[:, 2] <= outer[:, 2]) & (bounds[:, 3] <= outer[:, 3]))
+    return box_index, part_index, whole
+
+
+def boxes_covered(roi, boxes: np.ndarray, min_coverage: float) -> np.ndarray:
+    """``box_coverage(roi, boxes) >= min_coverage`` as (K,) bool, settled from the parts' bounds
+    where they suffice: for a ROI of many parts, the parts wholly inside a box give a lower bound
+    and those that reach it an upper one, and only a box between the two is intersected exactly
+    (a search among thousands of tiny polygons that no box can cover otherwise takes minutes)."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    parts = shapely.get_parts(roi)
+    if len(parts) <= TREE_MIN_PARTS:
+        return box_coverage(roi, boxes) >= min_coverage
+    rects = shapely.box(boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3])
+    box_index, part_index, whole = _meeting_parts(parts, rects, boxes)
+    areas = shapely.area(parts)[part_index]
+    lower = np.bincount(box_index[whole], weights=areas[whole], minlength=len(boxes))
+    upper = np.bincount(box_index, weights=areas, minlength=len(boxes))
+    needed = min_coverage * (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    covered = lower >= needed
+    undecided = ~covered & (upper >= needed)
+    if undecided.any():
+        covered[undecided] = box_coverage(roi, boxes[undecided]) >= min_coverage
+    return covered
 
 
 def coverage(scene: Scene, crop_box: Sequence[float]) -> float:
@@ -115,7 +165,7 @@ class _Picker:
         return len(self.boxes) >= self.n
 
     def offer(self, candidates: np.ndarray) -> None:
-        accepted = candidates[box_coverage(self.roi, candidates) >= self.min_coverage]
+        accepted = candidates[boxes_covered(self.roi, candidates, self.min_coverage)]
         for candidate in map(tuple, accepted.tolist()):
             if self.full:
                 return
@@ -141,7 +191,7 @@ def _grow(roi, start: np.ndarray, target: tuple[int, int], image_w: int, image_h
         if not grown.any():
             break
         candidates = candidates[grown]
-        ok = box_coverage(roi, candidates) >= min_coverage
+        ok = boxes_covered(roi, candidates, min_coverage)
         if not ok.any():
             break
         current = candidates[rng.choice(np.flatnonzero(ok))]  # a random valid side: crops differ
@@ -205,7 +255,7 @@ def sample_crop_boxes(
         starts = np.concatenate([[[pole.x, pole.y]], centers[rng.permutation(len(centers))[: 4 * n]]])
         squares = np.full(len(starts), side_floor)
         seeds = _boxes_around(starts, squares, squares, image_w, image_h)
-        seed_ok = box_coverage(roi, seeds) >= min_coverage
+        seed_ok = boxes_covered(roi, seeds, min_coverage)
         for seed in seeds[seed_ok]:
             if picker.full:
                 break
