@@ -68,6 +68,13 @@ def _run_instances(args) -> int:
                            test_share=args.test_share, val_share=args.val_share)
 
 
+def _add_root_argument(p) -> None:
+    p.add_argument("--root", type=Path, default=None, metavar="DIR",
+                   help="the data root: every image and annotation the manifest names must lie under it, links "
+                        "resolved (default: the manifest's folder; give it for a manifest written elsewhere with "
+                        "instances --out)")
+
+
 def add_score(sub) -> None:
     p = sub.add_parser(
         "score",
@@ -78,6 +85,7 @@ def add_score(sub) -> None:
         ),
     )
     p.add_argument("--manifest", required=True, type=Path, help="instances.jsonl")
+    _add_root_argument(p)
     p.add_argument("--predictions", required=True, type=Path, help="folder with full/ and crop/ .npy files")
     p.add_argument("--split", default="test", help="train | val | test | all (default: test)")
     p.add_argument("--out", type=Path, default=None, help="write the scores as JSON here")
@@ -97,7 +105,7 @@ def _run_score(args) -> int:
 
     console = _console()
     console.print(f"threads: {threads}", highlight=False)
-    records = read_manifest(args.manifest)
+    records = read_manifest(args.manifest, args.root)
     if not args.predictions.is_dir():
         raise FileNotFoundError(f"{args.predictions}: no such predictions folder (expected full/<scene>.npy and "
                                 "crop/<id>.npy inside)")
@@ -138,6 +146,7 @@ def add_probe(sub) -> None:
                     "Writes OUT/table.md, table.csv, scores.json and plots.",
     )
     p.add_argument("--manifest", required=True, type=Path, help="instances.jsonl")
+    _add_root_argument(p)
     p.add_argument("--models", required=True, type=Path, help="models.yaml: a list of {name, kind, ...}")
     p.add_argument("--split", default="test", help="train | val | test | all (default: test)")
     p.add_argument("--out", type=Path, default=Path("probe"), help="output folder (default: ./probe); holds the cache")
@@ -163,7 +172,7 @@ def _run_probe(args) -> int:
 
     console = _console()
     console.print(f"threads: {threads}", highlight=False)
-    result = run_probe(args.manifest, args.models, args.out, split=args.split, baseline=args.baseline,
+    result = run_probe(args.manifest, args.models, args.out, split=args.split, root=args.root, baseline=args.baseline,
                        device=args.device, size=tuple(args.size), batch_size=args.batch_size,
                        panels=args.panels, console=console, load_checkpoint=checkpoint_network,
                        write_truth=write_truth_predictions, only=args.only)

@@ -30,6 +30,7 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.ops import polylabel
 
+from mirage_gsd.io import confined_path, parse_json, read_labelme, read_text
 from mirage_gsd.scenes.annotations import AnnotationError, Scene, load_scenes
 from mirage_gsd.scenes.protocol import DEFAULT_SEED, MIN_COVERAGE
 from mirage_gsd.scenes.split import split_scenes
@@ -376,33 +377,41 @@ def _check_record(record, where: str) -> None:
         raise ValueError(f"{where}: crop_box {crop_box} needs 0 <= x1 < x2 and 0 <= y1 < y2")
 
 
-def read_manifest(path: Path | str) -> list[dict]:
+#: what a manifest path outside its data root is told to do
+ROOT_HINT = ("a manifest reads files under its data root only: give the folder that holds the data "
+             "(score/probe --root DIR, data.root)")
+
+
+def read_manifest(path: Path | str, root: Path | str | None = None) -> list[dict]:
     """Validated records of an ``instances.jsonl``; blank lines are skipped.
 
     Each record gets ``image_path`` and ``annotation_path``: absolute Paths resolved against the
-    manifest's folder (files are not opened here). Any bad line raises ``ValueError("path:line: ...")``.
+    manifest's folder with every link resolved, which must lie under the data ``root`` (default:
+    the manifest's folder; files are not opened here). The manifest itself is read by the guarded
+    reader (a regular file within :data:`mirage_gsd.io.JSON_MAX_BYTES`, each line within
+    :data:`mirage_gsd.io.JSON_MAX_DEPTH`). Any bad line raises ``ValueError("path:line: ...")``,
+    a path that leaves the root included.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: manifest not found") from None
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: manifest not found")
+    text = read_text(path)
     folder = path.resolve().parent
+    root = folder if root is None else Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: the data root of {path} is not a folder")
     records, first_line = [], {}
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         where = f"{path}:{number}"
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{where}: malformed JSON ({err.msg} at column {err.colno})") from None
+        record = parse_json(line, where)
         _check_record(record, where)
         if record["id"] in first_line:
             raise ValueError(f"{where}: duplicate id {record['id']!r} (first on line {first_line[record['id']]})")
         first_line[record["id"]] = number
-        record["image_path"] = (folder / record["image"]).resolve()
-        record["annotation_path"] = (folder / record["annotation"]).resolve()
+        for key in ("image", "annotation"):
+            record[f"{key}_path"] = confined_path(folder, record[key], root, f"{where}: {key}", ROOT_HINT)
         records.append(record)
     if not records:
         raise ValueError(f"{path}: manifest holds no instance")
@@ -447,9 +456,13 @@ def write_instances(root: Path | str, out: Path | str | None = None, *, seed: in
     scenes = len({r["scene"] for r in records})
     reasons = _write_skip_reasons(skipped, out)
     left_out = left_out_of(root, scenes, test_share=test_share, val_share=val_share)  # not errors, but not silent
+    # a manifest outside the scenes' folder reads them only with a data root that holds them
+    elsewhere = not root.resolve().is_relative_to(out.resolve().parent)
     console.print(f"instances: {scenes} scenes -> {len(records)} instances ({splits}), "
                   f"{len(skipped)} skipped{f' (reasons in {reasons})' if reasons else ''} -> {out}"
-                  + (f"; left out: {'; '.join(left_out)}" if left_out else ""), markup=False)
+                  + (f"; left out: {'; '.join(left_out)}" if left_out else "")
+                  + (f"; its scenes lie outside its folder: read it with --root {root} (score, probe) or "
+                     f"data.root: {root} (fit, test)" if elsewhere else ""), markup=False)
     return 0
 
 
@@ -470,9 +483,9 @@ def left_out_of(root: Path, scenes: int, test_share: float = 0.10, val_share: fl
     not_scenes, other_labels = [], Counter()
     for path in find_annotations(root):
         try:
-            shapes = json.loads(path.read_text(encoding="utf-8")).get("shapes") or []
-        except (OSError, ValueError, AttributeError):
-            continue  # a broken file is among the skipped ones, with its reason
+            shapes = read_labelme(path)["shapes"]
+        except ValueError:
+            continue  # a broken or refused file is among the skipped ones, with its reason
         labels = [shape.get("label") for shape in shapes if isinstance(shape, dict)]
         if ILLUSION_LABEL not in labels:
             not_scenes.append(path.name)

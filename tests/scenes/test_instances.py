@@ -206,7 +206,7 @@ def test_a_bomb_among_good_scenes_is_named_and_the_rest_written(tmp_path, capsys
     assert write_instances(root, out, seed=1337, crops=2, min_coverage=0.4, test_share=0.34, val_share=0.0) == 0
     said = capsys.readouterr().out
     assert "3 scenes" in said and "6 instances" in said and "3 skipped" in said, said
-    assert {r["scene"] for r in read_manifest(out)} == {"s1", "s2", "s3"}
+    assert {r["scene"] for r in read_manifest(out, root=tmp_path)} == {"s1", "s2", "s3"}
     reasons = out.with_suffix(".skipped.txt").read_text().splitlines()
     assert any(line.startswith(f"{root / 'bomb.png'}: ") and "decompression bomb" in line for line in reasons), reasons
     assert any(line.startswith(f"{root / 'big.png'}: ") and "over the pixel budget" in line for line in reasons), reasons
@@ -266,7 +266,7 @@ def test_instances_main(tmp_path, capsys):
     assert len(said.strip().splitlines()) == 1  # one summary line; the reasons go to a file it names
     reasons = out.with_suffix(".skipped.txt")
     assert str(reasons) in said.replace("\n", "") and "broken.json" in reasons.read_text()
-    loaded = read_manifest(out)
+    loaded = read_manifest(out, root=root)
     assert len(loaded) == 6 and loaded[0]["image"] == "../scenes/s1.png" and loaded[0]["image_path"].is_file()
     nothing = tmp_path / "nothing"
     write_scene(nothing, "no_illusion", (64, 64), [], extra_shapes=[{"label": "car", "points": [[1, 1], [9, 1], [9, 9]]}])

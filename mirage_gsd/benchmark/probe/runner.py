@@ -29,6 +29,7 @@ def run_probe(
     models: Path | str,
     out: Path | str,
     split: str = "test",
+    root: Path | str | None = None,
     baseline: str | None = None,
     device: str = "cpu",
     size: tuple[int, int] = DEFAULT_SIZE,
@@ -41,6 +42,7 @@ def run_probe(
 ) -> dict:
     """Predict (or reuse), score and tabulate every model of ``models`` on ``manifest``'s ``split``.
 
+    ``root`` is the data root the manifest's paths must lie under (default: its folder).
     ``load_checkpoint`` and ``write_truth`` serve the ``checkpoint`` and ``ground_truth`` kinds
     (:data:`CheckpointLoader`, :data:`TruthWriter`); an entry of a kind without one is refused.
     ``only`` names the entries to run (all by default). A ``predictions`` entry whose folder is
@@ -60,7 +62,7 @@ def run_probe(
     console = console or Console(stderr=True)
     out = Path(out)
     size = _checked_size(size)
-    chosen = _chosen_records(manifest, split)
+    chosen = _chosen_records(manifest, split, root)
     entries, not_run = _runnable_entries(models, only)
     baseline = _checked_baseline(baseline, entries, models)
 
@@ -98,11 +100,12 @@ def _checked_size(size: Sequence[int]) -> tuple[int, int]:
     return size
 
 
-def _chosen_records(manifest: Path | str, split: str | None) -> list[dict]:
-    """The manifest's records of ``split`` (every record for ``None`` or ``"all"``); none is an error."""
+def _chosen_records(manifest: Path | str, split: str | None, root: Path | str | None = None) -> list[dict]:
+    """The manifest's records of ``split`` (every record for ``None`` or ``"all"``), its paths under the
+    data ``root``; none is an error."""
     from mirage_gsd.scenes.instances import read_manifest
 
-    chosen = [r for r in read_manifest(manifest) if split in (None, "all") or r["split"] == split]
+    chosen = [r for r in read_manifest(manifest, root) if split in (None, "all") or r["split"] == split]
     if not chosen:
         raise ProbeError(manifest, f"no instance in split {split!r}")
     return chosen

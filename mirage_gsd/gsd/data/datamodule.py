@@ -75,7 +75,9 @@ class MirageDataModule(LightningDataModule):
     """3D-Mirage scenes (+ negative folders interleaved ``negative_ratio``:1) as dual-view batches.
 
     ``manifest`` (an ``instances.jsonl``) fixes the split and the val/test crop boxes; without it
-    the instances are made from ``root`` with the released split and seed. A manifest without
+    the instances are made from ``root`` with the released split and seed. With both, ``root`` is
+    the data root: every path the manifest names must lie under it (by default, under the
+    manifest's folder). A manifest without
     ``val_split`` instances gives a deterministic 10% of its train scenes to validation (with a
     warning): checkpoints are never chosen on the test split. Bad scenes are reported in one line
     each and skipped (their messages are kept in :attr:`skipped`).
@@ -143,8 +145,8 @@ class MirageDataModule(LightningDataModule):
         rank_zero_warn(f"skipping scene: {err}")
 
     def _records(self) -> list[dict]:
-        if self.manifest is not None:
-            return read_manifest(self.manifest)
+        if self.manifest is not None:  # root, when given, is the data root the manifest's paths must lie under
+            return read_manifest(self.manifest, self.root)
         records = make_instances(self.root, seed=SPLIT_SEED, crops=self.crops_per_scene,
                                  min_coverage=self.min_coverage, on_error=self._report)
         for record in records:
