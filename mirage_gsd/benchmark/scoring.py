@@ -9,6 +9,7 @@ checked, and scored instance by instance with exactly the protocol of
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +18,7 @@ import numpy as np
 import torch
 
 from mirage_gsd.geometry import resample_to_crop
+from mirage_gsd.io import FileRefused, read_npy
 from mirage_gsd.metrics.functional import MIN_ROI_PIXELS, aggregate_dcs_ccs, instance_dcs_ccs
 from mirage_gsd.scenes.annotations import AnnotationError, Scene, load_scene
 
@@ -31,17 +33,23 @@ class PredictionError(ValueError):
 
 
 def load_prediction(path: Path | str) -> np.ndarray:
-    """A saved prediction as float64 (H, W); singleton leading/trailing axes are dropped."""
+    """A saved prediction as float (H, W); singleton leading/trailing axes are dropped.
+
+    Read by :func:`mirage_gsd.io.read_npy` (its header checked against the per-array budget before
+    anything is allocated) and kept as float32 where that holds every value exactly (float16,
+    float32, 8- and 16-bit integers), else as float64: the functional computes in float64 itself,
+    so a float32 map is not copied to float64 whole (:func:`instance_views` converts the part it samples).
+    """
     path = Path(path)
     if not path.exists():
         raise PredictionError(path, "prediction file not found")
     try:
-        array = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as err:
-        raise PredictionError(path, f"unreadable .npy ({err})") from None
+        array = read_npy(path)
+    except FileRefused as err:
+        raise PredictionError(path, err.reason) from None
     if array.size == 0:
         raise PredictionError(path, f"empty prediction (shape {array.shape})")
-    if not np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.complexfloating):
+    if not np.issubdtype(array.dtype, np.number):
         raise PredictionError(path, f"not a real-valued array (dtype {array.dtype})")
     squeezed = array
     while squeezed.ndim > 2 and squeezed.shape[0] == 1:
@@ -55,7 +63,7 @@ def load_prediction(path: Path | str) -> np.ndarray:
     bad = ~np.isfinite(squeezed)
     if bad.any():
         raise PredictionError(path, f"holds {int(bad.sum())} NaN/inf values")
-    return squeezed.astype(np.float64)
+    return squeezed.astype(np.result_type(squeezed.dtype, np.float32), copy=False)
 
 
 def check_crop_box(scene: Scene, crop_box: list[float]) -> None:
@@ -94,16 +102,50 @@ class ScoreReport:
         }
 
 
+def _sampled_window(full: np.ndarray, crop_box: list[float], width: int, height: int):
+    """The rows and columns of ``full`` (Hf, Wf) that the crop's samples fall between, as float64
+    ``(1, 1, h', w')``, with the crop box and image size that address them as the whole map did.
+
+    :func:`~mirage_gsd.geometry.resample_to_crop` samples ``x * Wf / W0`` for x in the box, so the
+    columns ``c0..c1`` around them are the image strip ``c0 W0 / Wf`` wide ``(c1 - c0 + 1) W0 / Wf``;
+    one column more on each side keeps the rounding of the sample positions inside the window,
+    and the last column stays the border the samples clamp to."""
+    rows, columns = full.shape
+    x1, y1, x2, y2 = (float(v) for v in crop_box)
+
+    def span(low: float, high: float, image_side: int, side: int) -> tuple[int, int]:
+        first = max(0, math.floor(low * side / image_side) - 1)
+        last = min(side - 1, math.floor(high * side / image_side) + 2)
+        return first, max(last, min(first + 1, side - 1))
+
+    c0, c1 = span(x1, x2, width, columns)
+    r0, r1 = span(y1, y2, height, rows)
+    window = torch.from_numpy(np.ascontiguousarray(full[r0 : r1 + 1, c0 : c1 + 1], dtype=np.float64))[None, None]
+    scale_x, scale_y = width / columns, height / rows  # image pixels per map pixel
+    box = [x1 - c0 * scale_x, y1 - r0 * scale_y, x2 - c0 * scale_x, y2 - r0 * scale_y]
+    size = [(c1 - c0 + 1) * scale_x, (r1 - r0 + 1) * scale_y]
+    return window, torch.tensor([box], dtype=torch.float64), torch.tensor([size], dtype=torch.float64)
+
+
 def instance_views(scene: Scene, crop_box: list[float], full: np.ndarray, crop: np.ndarray):
-    """``(full_in_crop, crop_pred, roi)``, each (1, 1, h, w), for one instance at the crop's size."""
+    """``(full_in_crop, crop_pred, roi)``, each (1, 1, h, w), for one instance at the crop's size.
+
+    The full prediction is resampled in float64 from the window of it that the crop box covers, so
+    a float32 map is never copied to float64 whole; ``crop_pred`` is float64 too."""
     check_crop_box(scene, crop_box)
     h, w = crop.shape
     roi = torch.from_numpy(scene.roi_mask(crop_box, (h, w))).bool()[None, None]
-    full_t = torch.from_numpy(full)[None, None]
-    full_in_crop = resample_to_crop(
-        full_t, torch.tensor([crop_box], dtype=full_t.dtype), torch.tensor([[scene.width, scene.height]]), (h, w)
-    )
-    return full_in_crop, torch.from_numpy(crop)[None, None], roi
+    window, box, size = _sampled_window(full, crop_box, scene.width, scene.height)
+    full_in_crop = resample_to_crop(window, box, size, (h, w))
+    return full_in_crop, torch.from_numpy(np.asarray(crop, dtype=np.float64))[None, None], roi
+
+
+def _by_scene(records: list[dict]) -> list[int]:
+    """Indices of ``records``, those of one scene together, scenes in their first order."""
+    groups: dict[str, list[int]] = {}
+    for index, record in enumerate(records):
+        groups.setdefault(record["scene"], []).append(index)
+    return [index for group in groups.values() for index in group]
 
 
 def score_predictions(
@@ -117,22 +159,26 @@ def score_predictions(
 
     ``records`` are manifest entries with ``annotation_path`` resolved (see
     :func:`mirage_gsd.scenes.instances.read_manifest`). ``on_skip(id, reason)`` hears each skip.
+
+    Scene by scene: one scene's full prediction and annotation are held while its instances are
+    scored, then dropped, and only per-instance statistics are kept, so memory does not grow
+    with the number of scenes. The report lists instances and skips in the records' order.
     """
     predictions = Path(predictions)
     chosen = [r for r in records if split in (None, "all") or r.get("split") == split]
-    scenes: dict[Path, Scene | AnnotationError] = {}
-    full_cache: dict[str, np.ndarray | PredictionError] = {}
-    # per-instance statistics, aggregated once: the functionals, so scoring never imports torchmetrics
-    per_instance: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
-    report = ScoreReport(scores={}, n=0)
-    scored: list[tuple[str, tuple[int, int]]] = []
+    order = _by_scene(chosen)
+    # per record index: (top10sum, mean10, valid, crop size), or the reason it was skipped
+    outcomes: dict[int, tuple | str] = {}
+    scene_key, full, scenes = None, None, {}
 
-    def skip(instance_id: str, reason: str) -> None:
-        report.skipped.append({"id": instance_id, "reason": reason})
-        if on_skip is not None:
-            on_skip(instance_id, reason)
-
-    for record in progress(chosen) if progress else chosen:
+    for index in progress(order) if progress else order:
+        record = chosen[index]
+        if record["scene"] != scene_key:  # the previous scene's prediction and annotations are let go here
+            scene_key, scenes = record["scene"], {}
+            try:
+                full = load_prediction(predictions / "full" / f"{scene_key}.npy")
+            except PredictionError as err:
+                full = err
         annotation = Path(record["annotation_path"])
         if annotation not in scenes:
             try:
@@ -140,12 +186,6 @@ def score_predictions(
             except AnnotationError as err:
                 scenes[annotation] = err
         scene = scenes[annotation]
-        if record["scene"] not in full_cache:
-            try:
-                full_cache[record["scene"]] = load_prediction(predictions / "full" / f"{record['scene']}.npy")
-            except PredictionError as err:
-                full_cache[record["scene"]] = err
-        full = full_cache[record["scene"]]
         try:
             if isinstance(scene, Exception):
                 raise scene
@@ -154,16 +194,30 @@ def score_predictions(
             crop = load_prediction(predictions / "crop" / f"{record['id']}.npy")
             views = instance_views(scene, record["crop_box"], full, crop)
         except (AnnotationError, PredictionError) as err:
-            skip(record["id"], str(err))
+            outcomes[index] = str(err)
+        else:
+            if int(views[2].sum()) < MIN_ROI_PIXELS:
+                outcomes[index] = (f"{annotation}: fewer than {MIN_ROI_PIXELS} ROI pixels in crop "
+                                   f"{record['crop_box']} at {crop.shape}")
+            else:
+                outcomes[index] = (*instance_dcs_ccs(*views), tuple(crop.shape))
+            del views, crop
+        if isinstance(outcomes[index], str) and on_skip is not None:
+            on_skip(record["id"], outcomes[index])
+    del full, scenes
+
+    report = ScoreReport(scores={}, n=0)
+    per_instance = []
+    for index, record in enumerate(chosen):
+        outcome = outcomes[index]
+        if isinstance(outcome, str):
+            report.skipped.append({"id": record["id"], "reason": outcome})
             continue
-        if int(views[2].sum()) < MIN_ROI_PIXELS:
-            skip(record["id"], f"{annotation}: fewer than {MIN_ROI_PIXELS} ROI pixels in crop {record['crop_box']} at {crop.shape}")
-            continue
-        per_instance.append(instance_dcs_ccs(*views))
-        scored.append((record["id"], tuple(crop.shape)))
-    for (instance_id, size), (top, mean, _) in zip(scored, per_instance, strict=True):
-        report.instances.append(InstanceScore(instance_id, tuple(top[0].tolist()), tuple(mean[0].tolist()), size))
+        top, mean, valid, size = outcome
+        report.instances.append(InstanceScore(record["id"], tuple(top[0].tolist()), tuple(mean[0].tolist()), size))
+        per_instance.append((top, mean, valid))
     if report.instances:
+        # per-instance statistics, aggregated once: the functionals, so scoring never imports torchmetrics
         result = aggregate_dcs_ccs(*(torch.cat(column) for column in zip(*per_instance, strict=True)))
         report.scores = {k: float(result[k]) for k in SCORE_KEYS}
         report.n = int(result["n"])
