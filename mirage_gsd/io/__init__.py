@@ -1,7 +1,8 @@
 """File readers shared by the data sets and benchmarks, one module per kind of file:
 
 - :mod:`~mirage_gsd.io.images`: the one guarded image decoder (:func:`decode_image`, the pixel
-  budget), :func:`load_image` (float32 RGB in [0, 1]) and the one image-to-tensor conversion;
+  budget), :func:`load_image` (float32 RGB in [0, 1], converted by :func:`rgb_float`) and the one
+  image-to-tensor conversion;
 - :mod:`~mirage_gsd.io.maps`: scalar maps (depth, disparity) and binary masks;
 - :mod:`~mirage_gsd.io.photos`: finding photos and reading them upright (EXIF orientation);
 - :mod:`~mirage_gsd.io.checkpoints`: reading a checkpoint without running its code;
@@ -64,6 +65,7 @@ from mirage_gsd.io.images import (
     image_tensor,
     load_image,
     pixel_budget,
+    rgb_float,
 )
 from mirage_gsd.io.maps import (
     load_map,
@@ -139,6 +141,7 @@ __all__ = [
     "read_text",
     "refused_type",
     "resolve_images",
+    "rgb_float",
     "trust_checkpoints",
     "unsafe_checkpoint",
 ]

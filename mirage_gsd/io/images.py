@@ -254,36 +254,49 @@ def decode_image(path: PathLike, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarra
     return pixels
 
 
-def _to_unit_range(path: PathLike, pixels: np.ndarray) -> np.ndarray:
-    if pixels.dtype == np.uint8:
-        return pixels.astype(np.float32) / 255.0
-    if pixels.dtype == np.uint16:
-        return pixels.astype(np.float32) / 65535.0
-    if pixels.dtype in (np.float32, np.float64):
+#: what an integer image is divided by to reach [0, 1]
+_UNIT_SCALE = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
+
+
+def _rgb_view(path: PathLike, pixels: np.ndarray) -> np.ndarray:
+    """``pixels`` as decoded (gray, BGR or BGRA) seen as (H, W, 3) RGB without a copy: gray
+    broadcast to three channels, BGR(A) read backwards (alpha dropped, not composited)."""
+    if pixels.ndim == 3 and pixels.shape[2] == 1:
+        pixels = pixels[:, :, 0]
+    if pixels.ndim == 2:
+        return np.broadcast_to(pixels[:, :, None], (*pixels.shape, 3))
+    if pixels.ndim == 3 and pixels.shape[2] in (3, 4):
+        return pixels[:, :, 2::-1]
+    raise ImageDecodeError(path, f"unsupported image layout {pixels.shape}")
+
+
+def rgb_float(pixels: np.ndarray, path: PathLike) -> np.ndarray:
+    """Decoded ``pixels`` (gray, BGR or BGRA; 8- or 16-bit or float, as :func:`decode_image` gives
+    them) as float32 (H, W, 3) RGB in [0, 1]: 8-bit divided by 255, 16-bit by 65535, float clipped.
+
+    Written straight into the one float32 array it returns: a 48-MP photo peaks at its decoded
+    pixels plus that array (about 600 MB for 8-bit), where a channel swap, a cast and a division
+    one after another held four full copies (1.7 GB for a 16-bit one)."""
+    rgb = _rgb_view(path, pixels)
+    out = np.empty(rgb.shape, np.float32)
+    if pixels.dtype in _UNIT_SCALE:
+        np.divide(rgb, np.float32(_UNIT_SCALE[pixels.dtype]), out=out, dtype=np.float32)
+    elif pixels.dtype in (np.float32, np.float64):
         # float images (EXR/TIFF) are taken as already in [0, 1]; clip the overshoot of HDR files
-        return np.clip(pixels.astype(np.float32), 0.0, 1.0)
-    raise ImageDecodeError(path, f"unsupported pixel type {pixels.dtype} (expected uint8, uint16 or float)")
+        np.clip(rgb, 0.0, 1.0, out=out, casting="same_kind")
+    else:
+        raise ImageDecodeError(path, f"unsupported pixel type {pixels.dtype} (expected uint8, uint16 or float)")
+    return out
 
 
 def load_image(path: PathLike) -> np.ndarray:
     """Read an image as float32 RGB in [0, 1], shape ``(H, W, 3)``.
 
     Grayscale is repeated to three channels, alpha is dropped (not composited), 16-bit files
-    are divided by 65535, 8-bit by 255. Raises :class:`ImageDecodeError` for a missing,
-    undecodable or truncated file.
+    are divided by 65535, 8-bit by 255 (:func:`rgb_float`). Raises :class:`ImageDecodeError` for
+    a missing, undecodable or truncated file.
     """
-    pixels = decode_image(path)
-    if pixels.ndim == 3 and pixels.shape[2] == 1:
-        pixels = pixels[:, :, 0]
-    if pixels.ndim == 2:
-        rgb = np.repeat(pixels[:, :, None], 3, axis=2)
-    elif pixels.ndim == 3 and pixels.shape[2] == 3:
-        rgb = cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB)
-    elif pixels.ndim == 3 and pixels.shape[2] == 4:
-        rgb = cv2.cvtColor(pixels, cv2.COLOR_BGRA2RGB)
-    else:
-        raise ImageDecodeError(path, f"unsupported image layout {pixels.shape}")
-    return np.ascontiguousarray(_to_unit_range(path, rgb))
+    return rgb_float(decode_image(path), path)
 
 
 def image_tensor(image: np.ndarray):

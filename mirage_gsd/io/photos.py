@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mirage_gsd.io.images import ImageDecodeError, image_header, load_image
+from mirage_gsd.io.images import ImageDecodeError, decode_image, image_header, rgb_float
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 ANNOTATION_FOLDER_WORDS = ("mask", "label")
@@ -115,8 +115,11 @@ def load_photo(path: str | Path) -> np.ndarray:
     """A photo as float32 RGB (H, W, 3) in [0, 1] as a viewer shows it: :func:`mirage_gsd.io.load_image`
     (8/16-bit, gray, alpha; :class:`~mirage_gsd.io.ImageDecodeError` naming the file) with EXIF
     orientation applied. ``load_image`` alone keeps the stored pixels, which point annotations
-    made on them expect; a phone JPEG with Orientation=6 needs this to come out upright."""
-    return orient(load_image(path), exif_orientation(path))
+    made on them expect; a phone JPEG with Orientation=6 needs this to come out upright.
+
+    The decoded pixels are turned before they become float (a turn copies, and a copy of 8-bit
+    pixels is a quarter of a float32 one)."""
+    return rgb_float(orient(decode_image(path), exif_orientation(path)), path)
 
 
 def photo_size(path: str | Path) -> tuple[int, int]:

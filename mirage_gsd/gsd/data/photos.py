@@ -80,8 +80,12 @@ def collate_photos(items: list[dict[str, Any]]) -> dict[str, Any]:
         first = tuple(good[0]["image"].shape)
         good = [item for item in good if tuple(item["image"].shape) == first]
     kept = {item["path"] for item in good}
+    if len(good) == 1:  # a batch of one is a view of its photo: stacking would copy it whole (600 MB at 48 MP)
+        images = good[0]["image"][None]
+    else:
+        images = torch.stack([item["image"] for item in good]) if good else torch.zeros(0, 3, 1, 1)
     return {
-        "image": torch.stack([item["image"] for item in good]) if good else torch.zeros(0, 3, 1, 1),
+        "image": images,
         "path": [item["path"] for item in good],
         "annotation": [item["annotation"] for item in good],
         "skipped": [(item["path"], item["error"] or "its size differs from its header's") for item in items
