@@ -16,7 +16,7 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 
 from mirage_gsd import geometry as G
-from mirage_gsd.io import check_writable_folder
+from mirage_gsd.io import check_writable_folder, read_labelme
 from mirage_gsd.scenes.annotations import ILLUSION_LABEL
 
 UINT16_MAX = 65535
@@ -42,13 +42,8 @@ def roi_outlines(annotation_path: str | Path, size: tuple[int, int]) -> list[np.
     ``imageHeight`` when it names them. Raises ``ValueError`` naming the file.
     """
     path = Path(annotation_path)
-    try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: cannot read it as LabelMe JSON ({err})") from None
-    shapes = document.get("shapes") if isinstance(document, dict) else None
-    if not isinstance(shapes, list):
-        raise ValueError(f"{path}: not a LabelMe annotation (no 'shapes' list)")
+    document = read_labelme(path)  # a regular file within the byte, depth and point caps
+    shapes = document["shapes"]
     height, width = size
     scale = np.array([1.0, 1.0])
     if document.get("imageWidth") and document.get("imageHeight"):
@@ -67,12 +62,29 @@ def roi_outlines(annotation_path: str | Path, size: tuple[int, int]) -> list[np.
     return outlines
 
 
+#: rows colourized at a time: the float index of one band, not of the whole image, is held
+COLORIZE_BAND_ROWS = 256
+
+
 def colorize(values: np.ndarray, colormap: str) -> np.ndarray:
-    """(H, W) values in [0, 1] -> (H, W, 3) uint8 RGB through a matplotlib colormap."""
+    """(H, W) values in [0, 1] -> (H, W, 3) uint8 RGB through a matplotlib colormap.
+
+    The colormap's table is turned to bytes once and indexed as matplotlib indexes it (``value *
+    N`` truncated, 1.0 the last entry, NaN the "bad" colour), band by band: the same bytes as
+    colourizing the whole map, without its float64 RGBA copies (4 GB at 49 MP)."""
     import matplotlib
 
-    rgba = matplotlib.colormaps[colormap](np.clip(values, 0.0, 1.0))
-    return (rgba[..., :3] * 255.0 + 0.5).astype(np.uint8)
+    cmap = matplotlib.colormaps[colormap]
+    entries = cmap.N
+    rgba = np.vstack([cmap(np.arange(entries)), cmap(np.nan)])  # the table, then the "bad" colour
+    table = (rgba[:, :3] * 255.0 + 0.5).astype(np.uint8)
+    out = np.empty((*values.shape, 3), np.uint8)
+    for start in range(0, values.shape[0], COLORIZE_BAND_ROWS):
+        band = np.clip(values[start : start + COLORIZE_BAND_ROWS], 0.0, 1.0)
+        scaled = band * band.dtype.type(entries)  # in the values' own precision, as matplotlib scales them
+        index = np.where(np.isnan(scaled), entries, np.minimum(scaled, entries - 1)).astype(np.intp)
+        out[start : start + COLORIZE_BAND_ROWS] = table[index]
+    return out
 
 
 def draw_outlines(rgb: np.ndarray, outlines: list[np.ndarray]) -> np.ndarray:
@@ -98,8 +110,12 @@ def to_uint16(prediction: np.ndarray) -> tuple[np.ndarray, float, float]:
     """(H, W) float -> (PNG values (H, W) uint16 spanning [0, 65535], min, max); a flat map gives zeros."""
     low, high = float(prediction.min()), float(prediction.max())
     span = high - low
-    scaled = (prediction - low) / span if span > 0 else np.zeros_like(prediction)
-    return np.round(scaled * UINT16_MAX).astype(np.uint16), low, high
+    if span <= 0:
+        return np.zeros(prediction.shape, np.uint16), low, high
+    scaled = prediction - low  # the one float copy, scaled and rounded in place
+    scaled /= span
+    scaled *= UINT16_MAX
+    return np.round(scaled, out=scaled).astype(np.uint16), low, high
 
 
 def second_order_response(prediction: torch.Tensor, size: tuple[int, int] | None = None) -> torch.Tensor:
@@ -192,7 +208,7 @@ class PredictionWriter(BasePredictionWriter):
             raise ValueError(f"{relative}: expected a (1, H, W) prediction, got {tuple(prediction.shape)}")
         native = prediction if native is None else native
         stem = Path(relative).with_suffix("").as_posix()
-        values = prediction[0].numpy().astype(np.float32)
+        values = np.asarray(prediction[0].numpy(), dtype=np.float32)  # no copy of a float32 map
 
         raw = self.out / "raw" / f"{stem}.npy"
         raw.parent.mkdir(parents=True, exist_ok=True)
@@ -216,9 +232,9 @@ class PredictionWriter(BasePredictionWriter):
                 sidecar["gated"] = "(1 - m') * teacher + m' * student, m' the mask's gate"
         (self.out / "depth" / f"{stem}.json").write_text(json.dumps(sidecar, indent=1) + "\n")
 
-        near_high = png.astype(np.float32) / UINT16_MAX
+        near_high = np.divide(png, np.float32(UINT16_MAX), dtype=np.float32)
         if self.prediction_type == "depth":
-            near_high = 1.0 - near_high  # near at the colormap's high end, as for disparity
+            np.subtract(1.0, near_high, out=near_high)  # near at the colormap's high end, as for disparity
         preview = colorize(near_high, self.colormap)
         if annotation:
             try:
