@@ -33,7 +33,6 @@ the 3D-Mirage scores and what the taming cost elsewhere.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -45,7 +44,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, default_collate
 from torchmetrics import Metric
 
-from mirage_gsd.io import IMAGE_SUFFIXES, image_tensor, load_image, load_map, load_mask
+from mirage_gsd.io import IMAGE_SUFFIXES, image_tensor, load_image, load_map, load_mask, read_json, read_text
 from mirage_gsd.metrics.functional.preservation import OUTPUTS, check_output, ordinal_correct
 from mirage_gsd.metrics.preservation import GroundTruthMetric, OrdinalPairMetric
 
@@ -191,10 +190,7 @@ class DA2K(PreservationBenchmark):
         path = self.annotation_path
         if not path.is_file():
             raise ValueError(f"{path}: no such file (DA-2K annotations)")
-        try:
-            raw = json.loads(path.read_text())
-        except json.JSONDecodeError as error:
-            raise ValueError(f"{path}: not valid JSON ({error})") from None
+        raw = read_json(path)
         if not isinstance(raw, dict) or not raw:
             raise ValueError(f"{path}: expected a non-empty object mapping image paths to annotation lists")
         records = []
@@ -282,7 +278,7 @@ class DIW(PreservationBenchmark):
         self.records = self._read_csv()
 
     def _read_csv(self) -> list[tuple[str, tuple[int, int], tuple[int, int]]]:
-        lines = [(number, line.strip()) for number, line in enumerate(self.csv_path.read_text().splitlines(), 1)]
+        lines = [(number, line.strip()) for number, line in enumerate(read_text(self.csv_path).splitlines(), 1)]
         lines = [(number, line) for number, line in lines if line]
         if len(lines) % 2:
             raise ValueError(f"{self.csv_path}: {len(lines)} non-empty lines; DIW records take two lines each")

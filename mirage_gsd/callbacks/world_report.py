@@ -42,7 +42,7 @@ from lightning.pytorch import Callback
 from lightning.pytorch.utilities import rank_zero_only
 
 from mirage_gsd import geometry as G
-from mirage_gsd.io import ImageDecodeError, decode_image, image_tensor, load_image
+from mirage_gsd.io import ImageDecodeError, decode_image, image_tensor, load_image, read_json, read_npy
 from mirage_gsd.metrics.functional import aggregate_dcs_ccs, instance_dcs_ccs
 from mirage_gsd.metrics.functional.depth import align_least_squares, apply_scale_shift, depth_metrics
 from mirage_gsd.metrics.functional.selectivity import roi_energy
@@ -83,7 +83,7 @@ def _painted_uids(world: Path, key: str) -> list[int]:
     meta = world / "meta" / "scenes" / f"{key}.json"
     if not meta.exists():
         raise FileNotFoundError(f"{meta}: scene meta missing (which objects are painted?)")
-    return [int(ill["uid"]) for ill in json.loads(meta.read_text())["illusions"]]
+    return [int(ill["uid"]) for ill in read_json(meta)["illusions"]]
 
 
 def load_world_test_set(world: Path, keys: list[str] | None = None, size: tuple[int, int] | None = None) -> dict:
@@ -107,7 +107,7 @@ def load_world_test_set(world: Path, keys: list[str] | None = None, size: tuple[
         out["twin"].append(_image_view(world / "twins" / f"{key}.png", size))
         out["flat"].append(_image_view(world / "flat" / f"{key}.png", size))
         for name, folder in (("paint_disparity", "scenes"), ("twin_disparity", "twins")):
-            depth = np.load(world / "depth" / folder / f"{key}.npy")
+            depth = read_npy(world / "depth" / folder / f"{key}.npy")
             out[name].append(torch.from_numpy(disparity_view(depth, None, view))[None])
         out["roi"].append(torch.from_numpy(scene.roi_mask(None, view)).bool()[None])
         structure_path = world / "masks" / "twins" / f"{key}.png"
@@ -399,7 +399,7 @@ def write_truth_predictions(records, folder: Path, size: tuple[int, int], plane:
             raise FileNotFoundError(f"{image_path}: no ground-truth depth beside it (is the manifest a Mirage World's?)")
         scene = load_scene(record["annotation_path"])
         item = views.render(load_image(image_path), record["crop_box"], scene, item_id=record["id"],
-                            scene_key=record["scene"], depth=np.load(depth_path))
+                            scene_key=record["scene"], depth=read_npy(depth_path))
         missing = [(view, path) for view, path in targets.items() if not path.exists()]
         for view, path in missing:
             truth = 1.0 / item[f"{view}_depth"][None].clamp_min(1e-3).double()

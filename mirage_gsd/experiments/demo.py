@@ -19,7 +19,6 @@ Every step reuses what an earlier run left, so an interrupted demo resumes.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
@@ -57,11 +56,12 @@ def log(message: str, who: str = "demo") -> None:
 
 def ensure_world(world: Path, scenes: int, seed: int, workers: int, size: tuple[int, int] = WORLD_SIZE) -> dict:
     from mirage_gsd.console import ProgressLines
+    from mirage_gsd.io import read_json
     from mirage_gsd.world import generate_world
 
     info = world / "world.json"
     if info.exists():
-        summary = json.loads(info.read_text())
+        summary = read_json(info)
         made = (summary["counts"]["scenes"], summary["seed"], tuple(summary["size"]))
         if made != (scenes, seed, tuple(size)):
             raise SystemExit(f"demo: {world} holds a world of {made[0]} scenes, seed {made[1]}, size {made[2]}; "
@@ -108,10 +108,12 @@ def ensure_train_twins(world: Path) -> Path:
 
 
 def shipped_teacher_fits(world_summary: dict) -> bool:
+    from mirage_gsd.io import read_json
+
     info = ASSET_TEACHER / "teacher.json"
     if not info.exists():
         return False
-    made_for = json.loads(info.read_text()).get("world_summary", {})
+    made_for = read_json(info).get("world_summary", {})
     keys = ("seed", "size", "generator_version")
     return all(made_for.get(k) == world_summary.get(k) for k in keys) and made_for.get("counts", {}).get(
         "scenes"

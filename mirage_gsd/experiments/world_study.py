@@ -127,9 +127,11 @@ def _inputs(options) -> tuple[Path, ...]:
 
 def _cached(path: Path, fingerprint: str) -> dict | None:
     """The JSON at ``path`` if it was made from ``fingerprint`` (a config edited since is run again)."""
+    from mirage_gsd.io import read_json
+
     if not path.exists():
         return None
-    cached = json.loads(path.read_text())
+    cached = read_json(path)
     return cached if cached.get("fingerprint") == fingerprint else None
 
 
@@ -137,6 +139,7 @@ def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
     """Fit and test one variant in ``OUT/variants/<name>`` unless its ``result.json`` is there."""
     from mirage_gsd.experiments.demo import best_checkpoint
     from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+    from mirage_gsd.io import read_json
 
     folder = options.out / "variants" / variant["name"]
     result_path, fit_path = folder / "result.json", folder / "fit.json"
@@ -162,7 +165,7 @@ def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
     tested = best_checkpoint(folder)  # the best validation checkpoint, as the demo tests
     run_lightning_cli(["test", *configs, *paths, f"--trainer.default_root_dir={folder}", *variant.get("args", []), report,
                        f"--ckpt_path={tested}"])
-    result = json.loads((folder / "study_test.json").read_text())
+    result = read_json(folder / "study_test.json")
     test_s = round(time.perf_counter() - test_start, 1)
     steps = _steps_of(folder)
     result.update(name=variant["name"], note=variant.get("note", ""), steps=steps, fit_s=fit_s,

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mirage_gsd.io import image_tensor, load_image
+from mirage_gsd.io import image_tensor, load_image, read_json, read_npy
 from mirage_gsd.registry import create_backbone
 from mirage_gsd.scenes.protocol import DEFAULT_SEED
 from mirage_gsd.scenes.split import split_scenes
@@ -85,7 +85,7 @@ class ZoomedViews:
     def __init__(self, pairs: list[tuple[Path, Path]], view_size: tuple[int, int] = DEFAULT_VIEW_SIZE,
                  full_share: float = 0.5, zoom: tuple[float, float] = (0.4, 0.9)):
         self.images = [(load_image(i) * 255).round().astype(np.uint8) for i, _ in pairs]
-        self.disparity = [disparity(np.load(d)) for _, d in pairs]  # float32: float16 left a false energy floor
+        self.disparity = [disparity(read_npy(d)) for _, d in pairs]  # float32: float16 left a false energy floor
         self.view_size, self.full_share, self.zoom = tuple(view_size), full_share, zoom
 
     def __len__(self) -> int:
@@ -137,7 +137,7 @@ def ssi_loss(prediction: torch.Tensor, target: torch.Tensor, gradient_weight: fl
 def _world_summary(world: Path) -> dict:
     """What identifies the world a teacher was trained on (the demo reuses shipped weights only there)."""
     info = Path(world) / "world.json"
-    summary = json.loads(info.read_text()) if info.exists() else {}
+    summary = read_json(info) if info.exists() else {}
     return {k: summary.get(k) for k in ("seed", "size", "generator_version", "counts")}
 
 

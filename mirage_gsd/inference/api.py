@@ -17,7 +17,6 @@ therefore gives the same depth (tests/inference/test_api.py).
 
 from __future__ import annotations
 
-import json
 from functools import partial
 from pathlib import Path
 from typing import Any, Literal
@@ -26,7 +25,7 @@ import numpy as np
 import torch
 
 from backbones.base import infer_resized
-from mirage_gsd.io import image_tensor, load_photo
+from mirage_gsd.io import image_tensor, load_photo, read_json
 
 __all__ = ["DepthModel", "load_model", "load_photo", "to_tensor"]
 
@@ -135,7 +134,7 @@ def load_model(
         record_path = path / EXPORT_RECORD
         if not record_path.is_file():
             raise FileNotFoundError(f"{path}: not a mirage_gsd export (no {EXPORT_RECORD}); load a plugin by name instead")
-        record = json.loads(record_path.read_text(encoding="utf-8"))
+        record = read_json(record_path)
         arguments = dict(record.get("reload", {}).get("backbone_args") or {})
         arguments.update(backbone_args, pretrained=str(path))  # the folder itself, wherever it moved
         backbone = create_backbone(record["backbone"], **arguments)

@@ -218,9 +218,12 @@ def _beside_checkpoint(ckpt: Path, name: str) -> Path | None:
 def _sidecar_mapping(path: Path, parse) -> dict:
     """A run folder's side file (``config.yaml``, ``mirage_*.json``) as a mapping, or ``{}`` when it
     cannot be read or is no mapping: the card is written from what it can trust, a folder someone
-    else made included (a list or a broken file there must not stop the export)."""
+    else made included (a list or a broken file there must not stop the export). ``parse(text,
+    where)`` reads the text (:func:`mirage_gsd.io.parse_json` for JSON: its depth is capped)."""
+    from mirage_gsd.io import read_text
+
     try:
-        value = parse(path.read_text())
+        value = parse(read_text(path), str(path))  # a regular file within the text cap: a FIFO cannot hang the export
     except Exception:  # noqa: BLE001 - any unreadable side file is the same as an absent one
         return {}
     return value if isinstance(value, dict) else {}
@@ -234,7 +237,7 @@ def results_for(ckpt: Path) -> Path | None:
     """The result file (``mirage_test.json``, else ``mirage_val.json``; the newest of each) beside the
     checkpoint's run folder that scored this very checkpoint: its ``scored.checkpoint.sha256``
     equals the file's. A result of another checkpoint, or of a running fit, is never quoted."""
-    from mirage_gsd.io import file_digest
+    from mirage_gsd.io import file_digest, parse_json
 
     digest = file_digest(ckpt)
     for name in RESULT_FILES:  # the test table first, else a validation table
@@ -243,7 +246,7 @@ def results_for(ckpt: Path) -> Path | None:
             candidates += [folder / name, *folder.glob(f"lightning_logs/version_*/{name}")]
         matching = []
         for path in candidates:
-            scored = _mapping(_mapping(_sidecar_mapping(path, json.loads).get("scored")).get("checkpoint"))
+            scored = _mapping(_mapping(_sidecar_mapping(path, parse_json).get("scored")).get("checkpoint"))
             if scored.get("sha256") == digest:
                 matching.append(path)
         if matching:
@@ -253,12 +256,13 @@ def results_for(ckpt: Path) -> Path | None:
 
 def _scores_section(ckpt: Path) -> list[str]:
     from mirage_gsd.console import format_change, format_score, score_label
+    from mirage_gsd.io import parse_json
 
     found = results_for(ckpt)
     if found is None:
         return [f"Not measured: no `mirage_test.json` or `mirage_val.json` beside the run scored `{ckpt.name}` "
                 "itself (`python -m mirage_gsd test --ckpt_path CKPT` writes one that records the checkpoint's hash)."]
-    table = _sidecar_mapping(found, json.loads)
+    table = _sidecar_mapping(found, parse_json)
     keys = ("dcs", "ccs", "bg_r2")
     size = table.get("prediction_size")
     size = size if isinstance(size, list) else None
@@ -306,7 +310,7 @@ def _data_section(ckpt: Path) -> list[str]:
     import yaml
 
     config = _beside_checkpoint(ckpt, "config.yaml")
-    data = _mapping(_sidecar_mapping(config, yaml.safe_load).get("data")) if config else None
+    data = _mapping(_sidecar_mapping(config, lambda text, _: yaml.safe_load(text)).get("data")) if config else None
     if not data:
         return ["Training data: not recorded beside the checkpoint (no LightningCLI `config.yaml`)."]
     shown = ("root", "manifest", "negatives", "full_size", "crop_size", "batch_size", "negative_ratio")

@@ -22,10 +22,10 @@ import numpy as np
 
 from mirage_gsd.io.images import PathLike
 
-#: the largest JSON document or JSON Lines manifest read: a released 3D-Mirage LabelMe file is a
-#: few KB (tens of MB with its photo embedded as ``imageData``), a manifest of 400,000 instances
-#: takes 64 MiB; parsing a file of this size costs a few seconds and at most about 1 GB
-JSON_MAX_BYTES = 64 << 20
+#: the largest text file read (JSON, a JSON Lines manifest, a CSV): a released 3D-Mirage LabelMe
+#: file is a few KB (tens of MB with its photo embedded as ``imageData``), a manifest of 400,000
+#: instances or DIW's test CSV (5 MB) fit; parsing a file of this size costs seconds and at most about 1 GB
+TEXT_MAX_BYTES = 64 << 20
 #: the deepest nesting of arrays and objects: LabelMe is 4 deep, a manifest line 2, a result file
 #: 5; a few hundred bytes of brackets 100,000 deep would overflow the parser's recursion
 JSON_MAX_DEPTH = 64
@@ -100,7 +100,7 @@ class _RegularFile:
         self.handle.close()
 
 
-def read_bytes(path: PathLike, max_bytes: int = JSON_MAX_BYTES) -> bytes:
+def read_bytes(path: PathLike, max_bytes: int = TEXT_MAX_BYTES) -> bytes:
     """The bytes of the regular file ``path``, at most ``max_bytes`` of them, or :class:`FileRefused`.
 
     The size is checked before reading, and at most ``max_bytes + 1`` bytes are read, so a file
@@ -117,7 +117,7 @@ def read_bytes(path: PathLike, max_bytes: int = JSON_MAX_BYTES) -> bytes:
     return data
 
 
-def read_text(path: PathLike, max_bytes: int = JSON_MAX_BYTES) -> str:
+def read_text(path: PathLike, max_bytes: int = TEXT_MAX_BYTES) -> str:
     """:func:`read_bytes` decoded as UTF-8 (:class:`FileRefused` naming the first bad byte otherwise)."""
     data = read_bytes(path, max_bytes)
     try:
@@ -164,7 +164,7 @@ def parse_json(text: str, where: str, max_depth: int = JSON_MAX_DEPTH):
         raise FileRefused(where, f"malformed JSON ({err.msg} at line {err.lineno} column {err.colno})") from None
 
 
-def read_json(path: PathLike, max_bytes: int = JSON_MAX_BYTES, max_depth: int = JSON_MAX_DEPTH):
+def read_json(path: PathLike, max_bytes: int = TEXT_MAX_BYTES, max_depth: int = JSON_MAX_DEPTH):
     """A JSON document from the regular file ``path`` within the byte and depth caps
     (:func:`read_text`, :func:`parse_json`); every failure a ``ValueError`` starting with the path."""
     return parse_json(read_text(path, max_bytes), str(path), max_depth)

@@ -1,7 +1,8 @@
 """Scalar maps and binary masks: :func:`load_map` reads depth or disparity as float32 ``(H, W)``
 from ``.npy``, ``.pfm`` or a 16-bit PNG divided by a scale (1000 for NYUv2 millimetres, 256 for
 KITTI); :func:`load_mask` reads bool ``(H, W)``, True where any colour channel is non-zero. Image
-files go through the guarded decoder; every failure is a ``ValueError`` naming the file."""
+files go through the guarded decoder, ``.npy`` files through the guarded reader; every failure is
+a ``ValueError`` naming the file."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mirage_gsd.io.files import read_npy
 from mirage_gsd.io.images import PathLike, decode_image
 
 
@@ -16,7 +18,7 @@ def load_map(path: PathLike, png_scale: float = 1.0, allow_8bit: bool = False) -
     """Read a scalar map (depth, disparity) as float32 ``(H, W)``.
 
     * ``.npy``: taken as is (already in metres / pixels); ``(H, W)``, ``(1, H, W)`` or
-      ``(H, W, 1)`` accepted.
+      ``(H, W, 1)`` accepted; read by :func:`mirage_gsd.io.read_npy` (numeric, within its budget).
     * ``.pfm``: taken as is (Scene Flow-style disparity).
     * image files (PNG, TIFF): integer values divided by ``png_scale`` (NYUv2 1000: mm -> m;
       KITTI 256). An 8-bit file is refused unless ``allow_8bit``: it is almost always a
@@ -25,19 +27,14 @@ def load_map(path: PathLike, png_scale: float = 1.0, allow_8bit: bool = False) -
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".npy":
-        if not path.is_file():
-            raise ValueError(f"{path}: no such file")
-        try:
-            values = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as error:
-            raise ValueError(f"{path}: cannot be read as a .npy array ({error})") from None
+        values = read_npy(path)  # a regular file whose header is within the per-array budget
         if values.ndim == 3 and values.shape[0] == 1:
             values = values[0]
         elif values.ndim == 3 and values.shape[-1] == 1:
             values = values[..., 0]
         if values.ndim != 2:
             raise ValueError(f"{path}: expected a (H, W) array, got shape {values.shape}")
-        return values.astype(np.float32)
+        return values.astype(np.float32, copy=False)
     if suffix == ".pfm":
         # OpenCV reads PFM (either byte order, rows stored bottom to top); a colour PF keeps its first channel
         pixels = decode_image(path)
@@ -51,7 +48,7 @@ def load_map(path: PathLike, png_scale: float = 1.0, allow_8bit: bool = False) -
         raise ValueError(f"{path}: 8-bit map (a visualisation?); expected 16-bit PNG, .npy or .pfm")
     if pixels.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
         raise ValueError(f"{path}: unsupported pixel type {pixels.dtype}")
-    return pixels.astype(np.float32) / np.float32(png_scale)
+    return np.divide(pixels, np.float32(png_scale), dtype=np.float32)  # one float32 copy, not two
 
 
 def load_mask(path: PathLike) -> np.ndarray:

@@ -388,7 +388,7 @@ def read_manifest(path: Path | str, root: Path | str | None = None) -> list[dict
     Each record gets ``image_path`` and ``annotation_path``: absolute Paths resolved against the
     manifest's folder with every link resolved, which must lie under the data ``root`` (default:
     the manifest's folder; files are not opened here). The manifest itself is read by the guarded
-    reader (a regular file within :data:`mirage_gsd.io.JSON_MAX_BYTES`, each line within
+    reader (a regular file within :data:`mirage_gsd.io.TEXT_MAX_BYTES`, each line within
     :data:`mirage_gsd.io.JSON_MAX_DEPTH`). Any bad line raises ``ValueError("path:line: ...")``,
     a path that leaves the root included.
     """

@@ -28,6 +28,7 @@ from mirage_gsd.benchmark.datasets.checked import (
     size_text,
     write_checked,
 )
+from mirage_gsd.io import read_json
 
 MIRAGE_REPO_ID = "hdnndh/3D-Mirage"
 #: scenes in the paper's release (47 test + 421 train)
@@ -199,7 +200,7 @@ def _is_complete(out: Path, repo_id: str, revision: str | None, expected_scenes:
     if not record_path.is_file():
         return expected_scenes is None or len(_paired_stems(names)) >= expected_scenes
     try:
-        record = json.loads(record_path.read_text(encoding="utf-8"))
+        record = read_json(record_path)
     except (OSError, ValueError):
         return False  # an unreadable record proves nothing: fetch again and rewrite it
     if not isinstance(record, dict) or record.get("repo_id") != repo_id:
@@ -211,7 +212,7 @@ def _is_complete(out: Path, repo_id: str, revision: str | None, expected_scenes:
 
 def _recorded_partial(out: Path) -> bool:
     try:
-        return json.loads((out / RECORD_NAME).read_text(encoding="utf-8")).get("partial") is True
+        return read_json(out / RECORD_NAME).get("partial") is True
     except (OSError, ValueError, AttributeError):
         return False
 

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from mirage_gsd.benchmark.probe.errors import ProbeError
+from mirage_gsd.io import read_json
 
 CACHE_META = "probe.json"
 
@@ -31,8 +32,8 @@ def check_cache_meta(folder: Path, meta: dict) -> None:
     path = folder / CACHE_META
     if path.exists():
         try:
-            saved = json.loads(path.read_text())
-        except json.JSONDecodeError:
+            saved = read_json(path)
+        except ValueError:  # unreadable, refused or not JSON: not the meta of this run either
             saved = None
         if saved != meta:
             raise ProbeError(path, f"this cache was made by {saved}, this run asks {meta}; "

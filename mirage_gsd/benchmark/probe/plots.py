@@ -3,7 +3,6 @@ panels, and the boundary-mask figures of a scene folder (for annotation checks).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -48,13 +47,15 @@ def draw_probe_plots(result: dict, records: Sequence[dict], folders: dict[str, P
 
 def scores_for_plot(path: Path | str) -> dict[str, list]:
     """Per-instance values by model from a probe ``scores.json`` or a ``score --out`` JSON."""
+    from mirage_gsd.io import FileRefused, read_json
+
     path = Path(path)
+    if not path.exists():
+        raise ProbeError(path, "scores file not found")
     try:
-        document = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ProbeError(path, "scores file not found") from None
-    except json.JSONDecodeError as err:
-        raise ProbeError(path, f"not valid JSON ({err})") from None
+        document = read_json(path)
+    except FileRefused as err:
+        raise ProbeError(path, err.reason) from None
     if isinstance(document, dict) and isinstance(document.get("models"), list):
         return {m["name"]: m["per_instance"] for m in document["models"]}
     if isinstance(document, dict) and isinstance(document.get("per_instance"), list):
@@ -65,7 +66,7 @@ def scores_for_plot(path: Path | str) -> dict[str, list]:
 def draw_mask_figures(root: Path | str, out: Path | str, limit: int | None = None, size: tuple[int, int] | None = None,
                       predictions: Path | str | None = None, console=None) -> list[Path]:
     """Boundary-mask figures (ROI, ring, guard, edge, seam) of the scenes in ``root``, for annotation checks."""
-    from mirage_gsd.benchmark.scoring import load_prediction
+    from mirage_gsd.benchmark.scoring import PredictionError, load_prediction
     from mirage_gsd.benchmark.viz import plot_boundary_masks
     from mirage_gsd.io import ImageDecodeError, load_image
     from mirage_gsd.pixels import resize_image
@@ -90,7 +91,10 @@ def draw_mask_figures(root: Path | str, out: Path | str, limit: int | None = Non
         roi = scene.roi_mask(None, tuple(image.shape[:2]))
         prediction = None
         if predictions is not None and (Path(predictions) / "full" / f"{scene.key}.npy").exists():
-            prediction = load_prediction(Path(predictions) / "full" / f"{scene.key}.npy")
+            try:
+                prediction = load_prediction(Path(predictions) / "full" / f"{scene.key}.npy")
+            except PredictionError as err:  # the figure splits the ring by luminance instead
+                report(err)
         path = Path(out) / f"{scene.key}_masks.png"
         plot_boundary_masks(image, roi, path, prediction=prediction,
                             title=f"{scene.key}: {image.shape[1]}x{image.shape[0]} px, {len(scene.surfaces)} surface(s)")

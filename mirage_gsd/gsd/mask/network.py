@@ -202,7 +202,7 @@ def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
     """A mask network from a ``mirage_mask/`` folder (safetensors + config) or a mask checkpoint
     (``.ckpt`` written by ``fit`` of a mask config, opened with ``weights_only``); a file that is
     neither is a ``ValueError`` naming ``option`` and the path."""
-    from mirage_gsd.io import read_checkpoint
+    from mirage_gsd.io import read_checkpoint, read_json
 
     path = Path(source)
     if path.is_dir():
@@ -212,9 +212,9 @@ def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
 
         config_file = path / MASK_CONFIG
         try:
-            config = json.loads(config_file.read_text())
-        except (OSError, UnicodeDecodeError, ValueError) as err:
-            raise ValueError(f"{option}: {config_file}: not a JSON mask config ({err})") from None
+            config = read_json(config_file)
+        except ValueError as err:
+            raise ValueError(f"{option}: {err}") from None
         network = mask_from_config(config, f"{option}: {config_file}")
         try:
             weights = load_file(str(path / MASK_WEIGHTS))
