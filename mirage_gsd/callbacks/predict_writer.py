@@ -233,9 +233,11 @@ class PredictionWriter(BasePredictionWriter):
         (self.out / "depth" / f"{stem}.json").write_text(json.dumps(sidecar, indent=1) + "\n")
 
         near_high = np.divide(png, np.float32(UINT16_MAX), dtype=np.float32)
+        del png  # each full-size map is let go once written: a 48-MP photo's maps are 200 MB each
         if self.prediction_type == "depth":
             np.subtract(1.0, near_high, out=near_high)  # near at the colormap's high end, as for disparity
         preview = colorize(near_high, self.colormap)
+        del near_high
         if annotation:
             try:
                 preview = draw_outlines(preview, roi_outlines(annotation, values.shape))
@@ -251,11 +253,12 @@ class PredictionWriter(BasePredictionWriter):
             _write_png(mask_path.with_suffix(".png"), np.round(np.clip(probability, 0, 1) * 255).astype(np.uint8))
             preview = shade_mask(preview, probability)
         _write_png(self.out / "preview" / f"{stem}.png", preview)
+        del preview
 
         response = second_order_response(native[None], values.shape)[0, 0].numpy()
         response_path = self.out / "second_order" / f"{stem}.npy"
         response_path.parent.mkdir(parents=True, exist_ok=True)
         np.save(response_path, response)
         top = float(np.quantile(response, 0.99))
-        scale = top if top > 0 else 1.0
-        _write_png(response_path.with_suffix(".png"), colorize(response / scale, self.response_colormap))
+        response /= top if top > 0 else 1.0  # saved already: scaled in place for its picture
+        _write_png(response_path.with_suffix(".png"), colorize(response, self.response_colormap))
