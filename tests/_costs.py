@@ -1,0 +1,89 @@
+"""What a call costs: :func:`finishes` bounds its time in a thread (a read that blocks for ever
+fails the test instead of hanging it), :func:`forked_cost` measures its time and peak memory in
+a forked copy of the test process, which shares the imports already made (no fresh interpreter,
+no second import of torch); the copy's peak resident memory, read from ``wait4`` when it ends,
+is the call's own peak on top of the process it started from."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import select
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+
+def finishes(call: Callable[[], Any], seconds: float = 10.0) -> Any:
+    """``call()``'s result or the exception it raised, asserting it returned within ``seconds``
+    (run in a daemon thread: one stuck for ever is left behind, and the test fails)."""
+    outcome: dict = {}
+
+    def run() -> None:
+        try:
+            outcome["value"] = call()
+        except BaseException as err:  # noqa: BLE001 - handed back to the test
+            outcome["value"] = err
+
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    worker.join(seconds)
+    assert not worker.is_alive(), f"still running after {seconds} s"
+    return outcome["value"]
+
+
+@dataclass
+class Cost:
+    """``value``: what the call returned, or ``error``: ``"<Type>: <message>"`` of what it raised;
+    ``peak_bytes``: its resident memory at most, above the process at the fork; ``seconds``."""
+
+    value: Any
+    error: str | None
+    peak_bytes: int
+    seconds: float
+
+
+def _resident_bytes() -> int:
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def forked_cost(call: Callable[[], Any], timeout: float = 120.0) -> Cost:
+    """Run ``call()`` in a forked child (its result must pickle); a child still running after
+    ``timeout`` seconds is killed and fails the test."""
+    read_end, write_end = os.pipe()
+    start = time.perf_counter()
+    pid = os.fork()
+    if pid == 0:  # the child: report and leave without running the parent's clean-up
+        try:
+            os.close(read_end)
+            before = _resident_bytes()  # the child's own start: what it shares with the parent
+            try:
+                outcome = (call(), None, before)
+            except BaseException as err:  # noqa: BLE001 - reported to the parent
+                outcome = (None, f"{type(err).__name__}: {err}", before)
+            with os.fdopen(write_end, "wb") as pipe:
+                pipe.write(pickle.dumps(outcome))
+        finally:
+            os._exit(0)
+    os.close(write_end)
+    data = bytearray()
+    with os.fdopen(read_end, "rb") as pipe:
+        while True:
+            left = timeout - (time.perf_counter() - start)
+            ready, _, _ = select.select([pipe], [], [], max(left, 0))
+            if not ready:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                raise AssertionError(f"still running after {timeout} s")
+            chunk = os.read(pipe.fileno(), 1 << 16)
+            if not chunk:
+                break
+            data += chunk
+    _, _, usage = os.wait4(pid, 0)
+    seconds = time.perf_counter() - start
+    value, error, before = pickle.loads(bytes(data))
+    return Cost(value, error, max(usage.ru_maxrss * 1024 - before, 0), seconds)
