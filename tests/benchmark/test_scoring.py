@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from mirage_gsd.cli import main
 from mirage_gsd.scenes.instances import read_manifest, write_manifest
 
 from _mirage_reference import FIXTURE_REL, SCORE_KEYS, aggregate, assert_scores
+from _tiny_runs import one_line_error
 
 torch.set_num_threads(1)
 
@@ -184,6 +186,36 @@ def _nan_full(folder):
     return [f"0005_c{i}" for i in range(4)], [full], r"NaN"
 
 
+def _npy_bomb(path: Path) -> Path:
+    """210 bytes whose header claims (100000, 100000) float64: np.load allocates 80 GB for it."""
+    header = repr({"descr": "<f8", "fortran_order": False, "shape": (100_000, 100_000)})
+    header += " " * (63 - (10 + len(header)) % 64) + "\n"
+    path.write_bytes(b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header.encode() + bytes(82))
+    return path
+
+
+def _npy_bomb_crop(folder):
+    return ["0002_c1"], [_npy_bomb(_crop(folder))], r"10,000,000,000 elements, over the cap"
+
+
+def _npy_bomb_full(folder):
+    full = _npy_bomb(folder / "predictions" / "full" / "0003.npy")
+    return [f"0003_c{i}" for i in range(4)], [full], r"over the cap of [\d,]+ elements per array"
+
+
+def _fifo_annotation(folder):
+    annotation = folder / "images" / "0004.json"
+    annotation.unlink()
+    os.mkfifo(annotation)  # read as before, score waited for a writer for ever
+    return [f"0004_c{i}" for i in range(4)], [annotation], r"FIFO \(named pipe\), not a regular file"
+
+
+def _deep_annotation(folder):
+    annotation = folder / "images" / "0005.json"
+    annotation.write_text('{"shapes": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    return [f"0005_c{i}" for i in range(4)], [annotation], r"100,001 levels deep, over the cap of 64"
+
+
 BROKEN = {
     "missing_crop": _missing_crop,
     "empty_crop": _empty_crop,
@@ -196,6 +228,10 @@ BROKEN = {
     "malformed_annotation": _malformed_annotation,
     "roi_outside_crop": _roi_outside_crop,
     "nan_full": _nan_full,
+    "npy_bomb_crop": _npy_bomb_crop,
+    "npy_bomb_full": _npy_bomb_full,
+    "fifo_annotation": _fifo_annotation,
+    "deep_annotation": _deep_annotation,
 }
 
 
@@ -246,3 +282,86 @@ def test_empty_split_and_missing_manifest_exit_non_zero(mirage_small, tmp_path):
     args = ["--predictions", str(mirage_small / "predictions")]
     assert run_score("--manifest", str(mirage_small / "instances.jsonl"), "--split", "train", *args) != 0
     assert run_score("--manifest", str(tmp_path / "nope.jsonl"), *args) != 0
+
+
+# --- the data root and memory ----------------------------------------------------------------
+
+
+def test_a_manifest_leaving_its_folder_ends_score_and_probe_in_one_line(mirage_small, tmp_path, capsys):
+    import yaml
+
+    records = read_manifest(mirage_small / "instances.jsonl")
+    records[2]["annotation"] = "../../../../../../../../../dev/zero"  # read whole, it never ended
+    escape = write_manifest(records, mirage_small / "escape.jsonl")
+    predictions = str(mirage_small / "predictions")
+    line = one_line_error(["score", "--manifest", str(escape), "--predictions", predictions], capsys)
+    assert line.startswith(f"error: {escape}:3: annotation: '../../") and "resolves to /dev/zero, outside the data root" in line
+    models = tmp_path / "models.yaml"
+    models.write_text(yaml.safe_dump([{"name": "given", "kind": "predictions", "path": predictions}]))
+    with pytest.raises(SystemExit) as stop:
+        main(["probe", "--manifest", str(escape), "--models", str(models), "--out", str(tmp_path / "probe")])
+    assert stop.value.code == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "Traceback" not in err and f"{escape}:3: annotation:" in err and "/dev/zero" in err
+
+
+def test_score_root_reads_a_manifest_written_elsewhere(mirage_small, tmp_path, capsys):
+    expected = load_expected(mirage_small)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    records = read_manifest(mirage_small / "instances.jsonl")
+    for record in records:
+        for key in ("image", "annotation"):
+            record[key] = os.path.relpath(record[f"{key}_path"], elsewhere)
+    manifest = write_manifest(records, elsewhere / "instances.jsonl")
+    args = ["--manifest", str(manifest), "--predictions", str(mirage_small / "predictions")]
+    assert run_score(*args) == 2
+    assert "outside the data root" in capsys.readouterr().err
+    out = tmp_path / "scores.json"
+    assert run_score(*args, "--root", str(mirage_small), "--out", str(out)) == 0
+    report = json.loads(out.read_text())
+    assert (report["n"], report["skipped"]) == (N_FIXTURE, 0)
+    assert_scores(report, expected, FIXTURE_REL)
+
+
+def cv2_png(width: int, height: int) -> bytes:
+    """A blank grayscale PNG: the scene's image, whose header alone is read."""
+    import cv2
+
+    return cv2.imencode(".png", np.zeros((height, width), np.uint8))[1].tobytes()
+
+
+def test_score_memory_does_not_grow_with_the_number_of_scenes(tmp_path, write_scene):
+    """Scenes of 1600x1200 float32 full predictions (14.6 MB each as float64): score held every
+    scene's map as float64 to the end; now one scene at a time, measured in a forked copy."""
+    from _costs import forked_cost
+
+    height, width = 1200, 1600
+    rng = np.random.default_rng(0)
+    annotation = write_scene(tmp_path / "scenes", "shared", [[(200, 150), (1400, 150), (1400, 1050), (200, 1050)]],
+                             (width, height), image=False)
+    (tmp_path / "scenes" / "shared.png").write_bytes(cv2_png(width, height))
+    base = rng.normal(size=(height, width)).cumsum(0).astype(np.float32)
+
+    def benchmark(scenes: int) -> tuple[Path, Path]:
+        folder = tmp_path / f"bench_{scenes}"
+        (folder / "predictions" / "full").mkdir(parents=True)
+        (folder / "predictions" / "crop").mkdir()
+        records = []
+        for k in range(scenes):
+            np.save(folder / "predictions" / "full" / f"s{k}.npy", np.roll(base, 7 * k, axis=1))
+            np.save(folder / "predictions" / "crop" / f"s{k}_c0.npy", rng.normal(size=(60, 80)).cumsum(1).astype(np.float32))
+            records.append({"id": f"s{k}_c0", "scene": f"s{k}", "image": "../scenes/shared.png",
+                            "annotation": "../scenes/shared.json", "crop_box": [300, 200, 1300, 950], "split": "test"})
+        return write_manifest(records, folder / "instances.jsonl"), folder / "predictions"
+
+    peaks = {}
+    for scenes in (2, 10):
+        manifest, predictions = benchmark(scenes)
+        cost = forked_cost(lambda manifest=manifest, predictions=predictions:
+                           score_predictions(read_manifest(manifest, root=tmp_path), predictions).n)
+        assert cost.error is None and cost.value == scenes, cost
+        peaks[scenes] = cost.peak_bytes
+    one_map = height * width * 8
+    assert annotation.is_file() and peaks[2] > one_map / 2  # the measure sees the scene being scored
+    assert peaks[10] < peaks[2] + one_map, {k: v / 2**20 for k, v in peaks.items()}  # 8 more scenes: less than 1 map more

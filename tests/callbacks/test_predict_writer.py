@@ -283,3 +283,44 @@ def test_unwritable_output_fails_before_the_model_loads(setup, tmp_path, capsys)
 def test_predict_writes_no_log_folder(setup, student_run):
     runs = setup[0] / "runs"
     assert not (runs / "lightning_logs").exists() and not any(runs.rglob("config.yaml"))
+
+
+def test_a_16_bit_photo_costs_its_float32_pixels_once(tmp_path):
+    """``predict``'s photo loading and writer, each measured in a forked copy: a 16-bit 7000x7000
+    PNG peaked predict at 5.0 GB, where its float32 RGB takes 0.6 GB. Here at 2400x1800: loading
+    holds the decoded pixels and one float32 array (a channel swap, a cast and a division held four
+    full copies); the writer's colour previews no longer go through float64 RGBA (18 maps' worth)."""
+    from mirage_gsd.gsd.data.photos import ImageFolderDataset, collate_photos
+
+    from _costs import forked_cost
+
+    height, width = 1800, 2400
+    ramp = np.linspace(0, 60000, height, dtype=np.float32)[:, None] + np.linspace(0, 5000, width, dtype=np.float32)
+    stored = np.stack([ramp, ramp[::-1], ramp[:, ::-1]], -1).astype(np.uint16)
+    assert cv2.imwrite(str(tmp_path / "photo16.png"), stored)
+    rgb_bytes = height * width * 3 * 4
+
+    def load() -> tuple:
+        batch = collate_photos([ImageFolderDataset(tmp_path / "photo16.png")[0]])
+        image = batch["image"][0]
+        return tuple(image.shape), float(image[0, 0, 0]), float(image[2, -1, 0]), str(image.dtype)
+
+    loaded = forked_cost(load)
+    red, blue = (float(np.float32(value) / np.float32(65535)) for value in (stored[0, 0, 2], stored[-1, 0, 0]))
+    assert loaded.error is None and loaded.value == ((3, height, width), red, blue, "torch.float32"), loaded
+    assert loaded.peak_bytes < 1.75 * rgb_bytes, f"{loaded.peak_bytes / 2**20:.0f} MiB for {rgb_bytes / 2**20:.0f} MiB of RGB"
+
+    writer = PredictionWriter(out=str(tmp_path / "out"))
+    writer.out, writer.prediction_type = tmp_path / "out", "disparity"
+    prediction = torch.from_numpy(ramp / ramp.max())[None]
+    native = torch.nn.functional.interpolate(prediction[None], size=(392, 518), mode="bilinear")[0]  # a network's size
+    writer.write_one(prediction[:, :64, :64].contiguous(), "warm.png")  # imports and colormaps loaded once, here
+
+    def write() -> list[str]:
+        writer.write_one(prediction, "photo16.png", native=native)
+        return sorted(p.relative_to(tmp_path / "out").as_posix() for p in (tmp_path / "out").rglob("*.*"))
+
+    written = forked_cost(write)
+    map_bytes = height * width * 4
+    assert written.error is None and "preview/photo16.png" in written.value, written
+    assert written.peak_bytes < 6 * map_bytes, f"{written.peak_bytes / 2**20:.0f} MiB for {map_bytes / 2**20:.0f} MiB maps"

@@ -1,8 +1,10 @@
 """Crop boxes, per-scene determinism, make_instances over messy folders, and the manifest reader."""
 
 import json
+import os
 import re
 import shutil
+import time
 from pathlib import Path
 
 import cv2
@@ -21,6 +23,7 @@ from mirage_gsd.scenes.instances import (
 )
 from mirage_gsd.scenes.split import split_scenes
 
+from _costs import finishes
 from _paths import FIXTURE_ROOT
 
 FIXTURE = FIXTURE_ROOT
@@ -296,3 +299,105 @@ def test_instances_says_in_one_line_what_it_left_out(mirage_small, capsys):
                  "9001.json", "8 shape(s) with a label other than 'illu'", "'Illu' x1", "'person' x7",  # 6 in the fixture
                  "1 .json file(s) in subfolders, not read (more/ (1))"):
         assert text in left[0], (text, left[0])
+
+
+# --- hostile files: named skips in bounded time; a manifest's paths stay under its data root ----------
+
+
+def _hostile_folder(root: Path) -> dict[str, str]:
+    """Good scenes s1-s3 beside files the guarded reader refuses; returns {file name: its reason's words}."""
+    messy_folder(root)
+    (root / "broken.json").unlink()
+    os.mkfifo(root / "zz.json")  # opened blocking, a reader waits for a writer for ever
+    (root / "yy.json").symlink_to("/dev/zero")  # read whole, it never ends
+    (root / "deep.json").write_text('{"shapes": ' + "[" * 100_000 + "]" * 100_000 + "}")  # RecursionError in json
+    write_scene(root, "points", (64, 64), [[(1 + i % 60, 1 + (i * 7) % 60) for i in range(100_001)]])
+    return {"zz.json": "FIFO", "yy.json": "a device", "deep.json": "100,001 levels deep",
+            "points.json": "100,001 points, over the cap of 100,000 points per polygon"}
+
+
+def test_refused_files_among_good_scenes_are_named_skips_and_the_rest_written(tmp_path, capsys):
+    root = tmp_path / "scenes"
+    refused = _hostile_folder(root)
+    code = finishes(lambda: write_instances(root, None, seed=1337, crops=2, min_coverage=0.4, test_share=0.34), 60)
+    assert code == 0, code
+    said = capsys.readouterr().out
+    assert "3 scenes -> 6 instances" in said and f"{len(refused)} skipped" in said, said
+    assert {r["scene"] for r in read_manifest(root / "instances.jsonl")} == {"s1", "s2", "s3"}
+    reasons = (root / "instances.skipped.txt").read_text().splitlines()
+    assert len(reasons) == len(refused), reasons
+    for name, words in refused.items():
+        assert any(line.startswith(f"{root / name}: ") and words in line for line in reasons), (name, reasons)
+
+
+def test_thousands_of_tiny_triangles_take_seconds_not_minutes(tmp_path):
+    """4,000 disjoint 20-px triangles on a 21-px grid (45% of the area): every exclusion test and
+    coverage over them went pair by pair (193 s); crops are found and checked against a raster."""
+    root, pitch, leg = tmp_path / "scenes", 21, 20
+    cells = [(c * pitch, r * pitch) for r in range(63) for c in range(64)][:4000]
+    triangles = [[(x, y), (x + leg, y), (x, y + leg)] for x, y in cells]
+    write_scene(root, "tri", (64 * pitch, 63 * pitch), triangles)
+    start = time.process_time()
+    records = make_instances(root, crops=4, test_share=0.0, progress=False)
+    spent = time.process_time() - start
+    scene = load_scene(root / "tri.json")
+    assert len(scene.surfaces) == 4000 and not scene.exclusions
+    assert len({tuple(r["crop_box"]) for r in records}) == 4, records
+    for record in records:
+        assert raster_coverage(triangles, [], (scene.width, scene.height), record["crop_box"]) >= 0.4 - 0.01, record
+    assert spent < 20, f"{spent:.1f} s of CPU"
+
+
+def test_box_coverage_of_many_parts_matches_interval_arithmetic(tmp_path):
+    """The tree path (more than 64 parts) on a grid of squares, whose area in a box is the product
+    of two interval overlaps, and the bounds that settle boxes against the exact coverage."""
+    from mirage_gsd.scenes.instances import TREE_MIN_PARTS, box_coverage, boxes_covered
+
+    corners = [(x, y) for x in range(0, 200, 12) for y in range(0, 160, 12)]
+    squares = [[(x, y), (x + 9, y), (x + 9, y + 9), (x, y + 9)] for x, y in corners]
+    assert len(squares) > TREE_MIN_PARTS
+    write_scene(tmp_path, "grid", (200, 160), squares)
+    scene = load_scene(tmp_path / "grid.json")
+    rng = np.random.default_rng(0)
+    x1, y1 = rng.integers(0, 150, 64), rng.integers(0, 110, 64)
+    boxes = np.stack([x1, y1, x1 + rng.integers(5, 50, 64), y1 + rng.integers(5, 50, 64)], 1)
+    values = box_coverage(scene.roi_geometry(), boxes)
+
+    def overlap(low, high, start):
+        return np.clip(np.minimum(high, start + 9) - np.maximum(low, start), 0, None)
+
+    exact = [sum(overlap(a, c, x) * overlap(b, d, y) for x, y in corners) / ((c - a) * (d - b)) for a, b, c, d in boxes]
+    np.testing.assert_allclose(values, exact, rtol=1e-9, atol=1e-12)
+    for threshold in (0.4, 0.56, 0.65):
+        assert min(exact) < threshold < max(exact)  # each threshold splits the boxes
+        np.testing.assert_array_equal(boxes_covered(scene.roi_geometry(), boxes, threshold), values >= threshold)
+
+
+def _manifest_pointing_at(folder: Path, name: str, key: str = "annotation") -> Path:
+    """The fixture-like manifest of ``folder`` (scenes under ``folder/scenes``) with line 2's ``key`` set to ``name``."""
+    records = make_instances(folder / "scenes", crops=1, test_share=0.0, manifest_dir=folder, on_error=lambda err: None)
+    records[1][key] = name
+    return write_manifest(records, folder / "instances.jsonl")
+
+
+@pytest.mark.parametrize("key", ["annotation", "image"])
+def test_a_manifest_path_outside_its_root_is_refused_naming_the_line(tmp_path, key):
+    folder = tmp_path / "bench"
+    messy_folder(folder / "scenes")
+    secret = tmp_path / "shadow"
+    secret.write_text("root:$6$salt$hash:19000:0:99999:7:::\n")
+    os.mkfifo(tmp_path / "fifo.json")
+    (folder / "scenes" / "link.json").symlink_to(secret)
+    for name in ("/dev/zero", "../../../../../../../../dev/zero", str(secret), "../shadow", "scenes/link.json",
+                 str(tmp_path / "fifo.json")):
+        manifest = _manifest_pointing_at(folder, name, key)
+        with pytest.raises(ValueError) as info:
+            finishes_now = time.perf_counter()
+            read_manifest(manifest)
+        assert time.perf_counter() - finishes_now < 5
+        message = str(info.value)
+        assert message.startswith(f"{manifest}:2: {key}: {name!r} resolves to ") and "outside the data root" in message
+        assert "root:$6$" not in message and "--root" in message
+    # the same manifest read with a data root that holds the file: the path is taken as it resolves
+    manifest = _manifest_pointing_at(folder, "../shadow", key)
+    assert read_manifest(manifest, root=tmp_path)[1][f"{key}_path"] == secret.resolve()

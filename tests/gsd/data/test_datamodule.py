@@ -356,6 +356,50 @@ def test_bad_scene_is_reported_and_skipped(data, tmp_path):
     assert "broken" not in keys and len(keys) == 5  # 5 valid scenes: round(0.5) = 0 test scenes
 
 
+def test_hostile_scene_files_are_named_skips_and_training_goes_on(data, tmp_path):
+    """A LabelMe file 100,000 levels deep (json's RecursionError ended fit), a FIFO and a link to
+    /dev/zero among the scenes: each skipped with its reason, the good scenes kept."""
+    import os
+
+    from _costs import finishes
+
+    root = tmp_path / "scenes"
+    root.mkdir()
+    for source in data["images"].iterdir():
+        shutil.copyfile(source, root / source.name)
+    (root / "deep.json").write_text('{"shapes": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    os.mkfifo(root / "fifo.json")
+    (root / "zero.json").symlink_to("/dev/zero")
+    module = MirageDataModule(root=str(root), full_size=FULL, crop_size=CROP)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        finishes(lambda: module.setup("fit"), 30)
+    reasons = dict(line.split(": ", 1) for line in module.skipped)
+    assert sorted(reasons) == [str(root / name) for name in ("deep.json", "fifo.json", "zero.json")], module.skipped
+    assert "levels deep" in reasons[str(root / "deep.json")] and "FIFO" in reasons[str(root / "fifo.json")]
+    assert "a device" in reasons[str(root / "zero.json")]
+    keys = {s.key for s in module.train_dataset.illusions.scenes}
+    keys |= {r["scene"] for r in module.val_dataset.records + module.test_dataset.records}
+    assert len(keys) == 6
+
+
+def test_a_manifest_written_elsewhere_reads_with_data_root_and_only_under_it(data, tmp_path):
+    elsewhere = tmp_path / "manifests" / "instances.jsonl"
+    write_manifest(make_instances(data["images"], test_share=1 / 6, val_share=1 / 6, manifest_dir=elsewhere.parent),
+                   elsewhere)
+    with pytest.raises(ValueError, match=f"{elsewhere}:1: image: .* outside the data root {tmp_path / 'manifests'}"):
+        MirageDataModule(manifest=str(elsewhere), full_size=FULL, crop_size=CROP).setup("fit")
+    module = MirageDataModule(manifest=str(elsewhere), root=str(data["images"]), full_size=FULL, crop_size=CROP)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        module.setup("fit")
+    assert len(module.train_dataset.illusions.scenes) == 4 and not module.skipped
+    # a data root that does not hold one of the files is refused, naming the line
+    with pytest.raises(ValueError, match=f"{elsewhere}:1: .* outside the data root"):
+        MirageDataModule(manifest=str(elsewhere), root=str(tmp_path / "manifests"), full_size=FULL,
+                         crop_size=CROP).setup("fit")
+
+
 def test_depth_views_resample_the_ground_truth_bilinearly(data, tmp_path):
     images = tmp_path / "world" / "scenes"
     images.mkdir(parents=True)
