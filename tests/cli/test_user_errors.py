@@ -22,11 +22,19 @@ def folder(tmp_path_factory):
     (root / "in_the_way").write_text("a file where a folder should be")
     (root / "garbage.ckpt").write_bytes(b"\x80\x02 this is no checkpoint" * 20)
     (root / "text.ckpt").write_text("not a checkpoint either\n")
+    from mirage_gsd.scenes.instances import read_manifest, write_manifest
+
+    manifest = yaml.safe_load(config.read_text())["data"]["manifest"]
+    records = read_manifest(manifest)
+    records[0]["annotation"] = "/dev/zero"  # read whole, it never ended
+    write_manifest(records, root / "escape.jsonl")
     return root, config
 
 
 CASES = {
     "missing manifest": (["fit", "--data.manifest={root}/nope.jsonl", *FIT], ["nope.jsonl", "not found"]),
+    "manifest path outside its root": (["fit", "--data.manifest={root}/escape.jsonl", *FIT],
+                                       ["escape.jsonl:1: annotation: '/dev/zero'", "outside the data root"]),
     "empty negatives": (["fit", "--data.negatives=[{root}/empty]", *FIT], ["empty", "no image found"]),
     "missing negatives": (["fit", "--data.negatives=[{root}/absent]", *FIT], ["absent", "not a folder"]),
     "unwritable run folder": (["fit", "--trainer.default_root_dir={root}/in_the_way/run", *FIT],
