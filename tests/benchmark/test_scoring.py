@@ -235,8 +235,23 @@ BROKEN = {
 }
 
 
+@pytest.fixture
+def alarm():
+    """A TimeoutError after a minute: a read that blocks (a FIFO opened without O_NONBLOCK) fails the test."""
+    import signal
+
+    def expire(*_):
+        raise TimeoutError("still running after 60 s")
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(60)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, previous)
+
+
 @pytest.mark.parametrize("case", list(BROKEN))
-def test_bad_instance_is_skipped_and_the_rest_scored(mirage_small, tmp_path, case):
+def test_bad_instance_is_skipped_and_the_rest_scored(mirage_small, tmp_path, case, alarm):
     expected = load_expected(mirage_small)
     broken_ids, named_files, problem = BROKEN[case](mirage_small)
     kept = [i for i in expected["by_id"] if i not in broken_ids]
