@@ -113,7 +113,8 @@ def read_bytes(path: PathLike, max_bytes: int = TEXT_MAX_BYTES) -> bytes:
         except OSError as err:
             raise FileRefused(path, f"cannot be read ({err.strerror or err})") from None
     if len(data) > max_bytes:
-        raise FileRefused(path, f"grew past the cap of {_mib(max_bytes)} while it was read")
+        raise FileRefused(path, f"grew past the cap of {_mib(max_bytes)} while it was read (reading stopped at "
+                                f"{len(data):,} bytes)")
     return data
 
 

@@ -87,7 +87,7 @@ def test_the_byte_cap_is_checked_before_reading_and_held_while_reading(tmp_path)
     # a file whose size says nothing (0 for /proc files) is read to the cap + 1 and no further
     maps = Path("/proc/self/maps")
     assert maps.stat().st_size == 0 and len(maps.read_bytes()) > 100
-    refusal(lambda: read_bytes(maps, max_bytes=100), maps, "grew past the cap")
+    refusal(lambda: read_bytes(maps, max_bytes=100), maps, "grew past the cap", "reading stopped at 101 bytes")
 
 
 # --- JSON depth ----------------------------------------------------------------------------------
