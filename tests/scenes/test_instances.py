@@ -331,20 +331,29 @@ def test_refused_files_among_good_scenes_are_named_skips_and_the_rest_written(tm
 
 
 def test_thousands_of_tiny_triangles_take_seconds_not_minutes(tmp_path):
-    """4,000 disjoint 20-px triangles on a 21-px grid (45% of the area): every exclusion test and
-    coverage over them went pair by pair (193 s); crops are found and checked against a raster."""
+    """Exclusion tests and crop coverage went pair by pair over every polygon (instances: 193 s on
+    4,000 triangles). Here two scenes of 4,000 disjoint 20-px triangles: on a 21-px grid (45% of
+    the area) crops are found and checked against a raster; spread over the image (16%) no box
+    can reach 40%, every batch of the search is measured, and the scene is a named skip."""
     root, pitch, leg = tmp_path / "scenes", 21, 20
     cells = [(c * pitch, r * pitch) for r in range(63) for c in range(64)][:4000]
-    triangles = [[(x, y), (x + leg, y), (x, y + leg)] for x, y in cells]
-    write_scene(root, "tri", (64 * pitch, 63 * pitch), triangles)
+    dense = [[(x, y), (x + leg, y), (x, y + leg)] for x, y in cells]
+    write_scene(root, "dense", (64 * pitch, 63 * pitch), dense)
+    sparse = [[(x * 50 / pitch, y * 50 / pitch), (x * 50 / pitch + leg, y * 50 / pitch), (x * 50 / pitch, y * 50 / pitch + leg)]
+              for x, y in cells]
+    write_scene(root, "sparse", (64 * 50, 63 * 50), sparse)
+    skipped = []
     start = time.process_time()
-    records = make_instances(root, crops=4, test_share=0.0, progress=False)
+    records = make_instances(root, crops=4, test_share=0.0, progress=False, on_error=skipped.append)
     spent = time.process_time() - start
-    scene = load_scene(root / "tri.json")
+    scene = load_scene(root / "dense.json")
     assert len(scene.surfaces) == 4000 and not scene.exclusions
-    assert len({tuple(r["crop_box"]) for r in records}) == 4, records
+    assert {r["scene"] for r in records} == {"dense"} and len({tuple(r["crop_box"]) for r in records}) == 4, records
     for record in records:
-        assert raster_coverage(triangles, [], (scene.width, scene.height), record["crop_box"]) >= 0.4 - 0.01, record
+        assert raster_coverage(dense, [], (scene.width, scene.height), record["crop_box"]) >= 0.4 - 0.01, record
+    assert [str(err) for err in skipped] == [f"{root / 'sparse.json'}: no crop box with ROI coverage >= 40% found "
+                                             "(ROI area 800000 px^2, crops at least 32x32 px): the ROI is too small "
+                                             "or too thin"]
     assert spent < 20, f"{spent:.1f} s of CPU"
 
 
