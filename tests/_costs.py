@@ -38,12 +38,14 @@ def finishes(call: Callable[[], Any], seconds: float = 10.0) -> Any:
 @dataclass
 class Cost:
     """``value``: what the call returned, or ``error``: ``"<Type>: <message>"`` of what it raised;
-    ``peak_bytes``: its resident memory at most, above the process at the fork; ``seconds``."""
+    ``peak_bytes``: its resident memory at most, above the process at the fork; ``seconds`` of wall
+    time and ``cpu_seconds`` (user + system: what a loaded machine does not inflate much)."""
 
     value: Any
     error: str | None
     peak_bytes: int
     seconds: float
+    cpu_seconds: float
 
 
 def _resident_bytes() -> int:
@@ -86,4 +88,4 @@ def forked_cost(call: Callable[[], Any], timeout: float = 120.0) -> Cost:
     _, _, usage = os.wait4(pid, 0)
     seconds = time.perf_counter() - start
     value, error, before = pickle.loads(bytes(data))
-    return Cost(value, error, max(usage.ru_maxrss * 1024 - before, 0), seconds)
+    return Cost(value, error, max(usage.ru_maxrss * 1024 - before, 0), seconds, usage.ru_utime + usage.ru_stime)

@@ -7,8 +7,8 @@ nesting deeper than :data:`JSON_MAX_DEPTH` before ``json`` recurses; :func:`read
 polygon points before anything builds geometry from them; :func:`read_npy` checks an array's
 header against an element and byte budget before allocating. :func:`confined_path` resolves a
 path a manifest names under its data root. Every refusal is a :class:`FileRefused` (a
-``ValueError``) whose message starts with the path and names the cap. Also here: the content
-digest a result file records of its checkpoint, and an output folder proven writable.
+``ValueError``) whose message starts with the path and names the cap or the problem. Also here:
+the content digest a result file records of its checkpoint, and an output folder proven writable.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def _kind(mode: int) -> str:
         return "a device"
     if stat.S_ISSOCK(mode):
         return "a socket"
-    return "not a regular file"
+    return "a special file"
 
 
 class _RegularFile:

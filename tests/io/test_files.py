@@ -138,7 +138,7 @@ def test_a_huge_polygon_is_refused_before_any_geometry_in_bounded_memory(tmp_pat
 
     cost = forked_cost(read, timeout=60)  # shapely and GEOS took 81 s and 4.6 GB on it before failing
     assert cost.value == f"{huge}: shape 0 has 2,000,000 points, over the cap of {POLYGON_MAX_POINTS:,} points per polygon"
-    assert cost.peak_bytes < 768 << 20 and cost.seconds < 30, (cost.peak_bytes / 2**20, cost.seconds)
+    assert cost.peak_bytes < 768 << 20 and cost.cpu_seconds < 30, (cost.peak_bytes / 2**20, cost.cpu_seconds)
 
 
 def test_the_points_of_all_shapes_count_towards_the_file_cap(tmp_path):

@@ -354,7 +354,7 @@ def test_thousands_of_tiny_triangles_take_seconds_not_minutes(tmp_path):
     assert [str(err) for err in skipped] == [f"{root / 'sparse.json'}: no crop box with ROI coverage >= 40% found "
                                              "(ROI area 800000 px^2, crops at least 32x32 px): the ROI is too small "
                                              "or too thin"]
-    assert spent < 20, f"{spent:.1f} s of CPU"
+    assert spent < 40, f"{spent:.1f} s of CPU"  # about 4 s; over two minutes without the tree
 
 
 def test_box_coverage_of_many_parts_matches_interval_arithmetic(tmp_path):
