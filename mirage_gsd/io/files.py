@@ -250,7 +250,10 @@ def confined_path(base: Path, name: str, root: Path, where: str, hint: str = "")
     ``file:line``, and ``hint`` after it) when it lies outside ``root``: an absolute path or ``..``
     that leaves it, or a link that points out of it. ``root`` is resolved too, so a data folder
     reached through a link of its own still holds its files."""
-    resolved = (Path(base) / name).resolve()
+    try:
+        resolved = (Path(base) / name).resolve()
+    except (OSError, ValueError) as err:  # a NUL byte, a loop of links
+        raise ValueError(f"{where}: {name!r} is no usable path ({err})") from None
     boundary = Path(root).resolve()
     if not resolved.is_relative_to(boundary):
         raise ValueError(f"{where}: {name!r} resolves to {resolved}, outside the data root {boundary}"

@@ -216,6 +216,8 @@ def test_paths_leaving_the_root_are_refused_links_resolved_first(tmp_path):
             confined_path(root, name, root, "m.jsonl:3: annotation")
         assert str(info.value).startswith(f"m.jsonl:3: annotation: {name!r} resolves to "), info.value
         assert f"outside the data root {root.resolve()}" in str(info.value)
+    with pytest.raises(ValueError, match=r"^m.jsonl:4: image: 'a\\x00b' is no usable path"):
+        confined_path(root, "a\x00b", root, "m.jsonl:4: image")
     # a data folder reached through a link of its own still holds its files
     (tmp_path / "alias").symlink_to(root)
     assert confined_path(tmp_path / "alias", "scenes/a.json", tmp_path / "alias", "m.jsonl:1").is_file()
