@@ -20,7 +20,6 @@ from its ``final.ckpt``); an interrupted step ends the demo there, with exit sta
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
@@ -58,11 +57,12 @@ def log(message: str, who: str = "demo") -> None:
 
 def ensure_world(world: Path, scenes: int, seed: int, workers: int, size: tuple[int, int] = WORLD_SIZE) -> dict:
     from mirage_gsd.console import ProgressLines
+    from mirage_gsd.io import read_json
     from mirage_gsd.world import generate_world
 
     info = world / "world.json"
     if info.exists():
-        summary = json.loads(info.read_text())
+        summary = read_json(info)
         made = (summary["counts"]["scenes"], summary["seed"], tuple(summary["size"]))
         if made != (scenes, seed, tuple(size)):
             raise SystemExit(f"demo: {world} holds a world of {made[0]} scenes, seed {made[1]}, size {made[2]}; "
@@ -109,10 +109,12 @@ def ensure_train_twins(world: Path) -> Path:
 
 
 def shipped_teacher_fits(world_summary: dict) -> bool:
+    from mirage_gsd.io import read_json
+
     info = ASSET_TEACHER / "teacher.json"
     if not info.exists():
         return False
-    made_for = json.loads(info.read_text()).get("world_summary", {})
+    made_for = read_json(info).get("world_summary", {})
     keys = ("seed", "size", "generator_version")
     return all(made_for.get(k) == world_summary.get(k) for k in keys) and made_for.get("counts", {}).get(
         "scenes"

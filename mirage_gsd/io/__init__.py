@@ -1,11 +1,14 @@
 """File readers shared by the data sets and benchmarks, one module per kind of file:
 
 - :mod:`~mirage_gsd.io.images`: the one guarded image decoder (:func:`decode_image`, the pixel
-  budget), :func:`load_image` (float32 RGB in [0, 1]) and the one image-to-tensor conversion;
+  budget), :func:`load_image` (float32 RGB in [0, 1], converted by :func:`rgb_float`) and the one
+  image-to-tensor conversion;
 - :mod:`~mirage_gsd.io.maps`: scalar maps (depth, disparity) and binary masks;
 - :mod:`~mirage_gsd.io.photos`: finding photos and reading them upright (EXIF orientation);
 - :mod:`~mirage_gsd.io.checkpoints`: reading a checkpoint without running its code;
-- :mod:`~mirage_gsd.io.files`: a file's digest, a writable output folder;
+- :mod:`~mirage_gsd.io.files`: the guarded reader of JSON, JSON Lines, LabelMe and ``.npy`` files
+  (regular files only, byte, depth, point and element caps: :func:`read_json`, :func:`read_npy`),
+  the data-root rule for paths a manifest names, a file's digest, a writable output folder.
 - :mod:`~mirage_gsd.io.folders`: a model folder (export, base model, adapter, mask) checked as data
   before a model library opens it.
 
@@ -29,8 +32,24 @@ from mirage_gsd.io.checkpoints import (
     unsafe_checkpoint,
 )
 from mirage_gsd.io.files import (
+    ANNOTATION_MAX_POINTS,
+    JSON_MAX_DEPTH,
+    NPY_KINDS,
+    NPY_MAX_BYTES,
+    NPY_MAX_ELEMENTS,
+    POLYGON_MAX_POINTS,
+    TEXT_MAX_BYTES,
+    FileRefused,
     check_writable_folder,
+    confined_path,
     file_digest,
+    json_depth,
+    parse_json,
+    read_bytes,
+    read_json,
+    read_labelme,
+    read_npy,
+    read_text,
 )
 from mirage_gsd.io.folders import (
     check_pretrained_folder,
@@ -53,6 +72,7 @@ from mirage_gsd.io.images import (
     image_tensor,
     load_image,
     pixel_budget,
+    rgb_float,
 )
 from mirage_gsd.io.maps import (
     load_map,
@@ -74,19 +94,27 @@ from mirage_gsd.io.photos import (
 __all__ = [
     "ANNOTATION_FOLDERS",
     "ANNOTATION_FOLDER_WORDS",
+    "ANNOTATION_MAX_POINTS",
     "ANNOTATION_STEM_SUFFIXES",
     "CHECKPOINT_MAX_DEPTH",
     "CHECKPOINT_MAX_ELEMENTS",
     "DEFAULT_PIXEL_BUDGET",
     "EXIF_ORIENTATION",
     "FILE_SLACK_BYTES",
+    "FileRefused",
     "IMAGE_SUFFIXES",
     "ImageDecodeError",
     "ImageHeader",
+    "JSON_MAX_DEPTH",
     "MAX_BYTES_PER_PIXEL",
+    "NPY_KINDS",
+    "NPY_MAX_BYTES",
+    "NPY_MAX_ELEMENTS",
     "PIXEL_BUDGET_ENV",
     "PIXEL_BUDGET_FLAG",
+    "POLYGON_MAX_POINTS",
     "PathLike",
+    "TEXT_MAX_BYTES",
     "TRUST_ENV",
     "TRUST_FLAG",
     "TRUST_NO",
@@ -98,23 +126,32 @@ __all__ = [
     "check_structure",
     "check_tensor_pickle",
     "check_writable_folder",
+    "confined_path",
     "decode_image",
     "exif_orientation",
     "file_digest",
     "find_images",
     "image_header",
     "image_tensor",
+    "json_depth",
     "load_image",
     "load_map",
     "load_mask",
     "load_photo",
     "orient",
+    "parse_json",
     "photo_size",
     "pixel_budget",
     "plain_values",
+    "read_bytes",
     "read_checkpoint",
+    "read_json",
+    "read_labelme",
+    "read_npy",
+    "read_text",
     "refused_type",
     "resolve_images",
+    "rgb_float",
     "trust_checkpoints",
     "unsafe_checkpoint",
 ]

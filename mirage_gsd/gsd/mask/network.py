@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from backbones.budget import MAX_MASK_ACTIVATION_ELEMENTS, BudgetExceeded, read_config_file
+from backbones.budget import MAX_MASK_ACTIVATION_ELEMENTS, BudgetExceeded
 from mirage_gsd import geometry as G
 
 MASK_CONFIG = "config.json"
@@ -218,7 +218,7 @@ def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
     (``.ckpt`` written by ``fit`` of a mask config, opened with ``weights_only``); a file that is
     neither is a ``ValueError`` naming ``option`` and the path. A folder's config is read within the
     config budget and its safetensors header checked against the file before either is used."""
-    from mirage_gsd.io import check_safetensors_file, read_checkpoint
+    from mirage_gsd.io import check_safetensors_file, read_checkpoint, read_json
 
     path = Path(source)
     if path.is_dir():
@@ -228,8 +228,8 @@ def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
 
         config_file = path / MASK_CONFIG
         try:
-            config = read_config_file(config_file)
-        except (OSError, ValueError) as err:
+            config = read_json(config_file)
+        except ValueError as err:
             raise ValueError(f"{option}: {err}") from None
         network = mask_from_config(config, f"{option}: {config_file}")
         try:
