@@ -359,7 +359,7 @@ def test_a_paper_score_that_is_not_a_number_is_refused_in_one_line(mirage_small,
     assert len(errors) == 1 and str(models) in errors[0] and key in errors[0]
 
 
-def test_the_readme_offline_list_downloads_every_hub_id_the_configs_name():
+def test_the_docs_offline_list_downloads_every_hub_id_the_configs_name():
     def pretrained_values(node):
         if isinstance(node, dict):
             for key, value in node.items():
@@ -374,7 +374,7 @@ def test_the_readme_offline_list_downloads_every_hub_id_the_configs_name():
     # local folders (the world teachers under data/ and the shipped asset) are not hub ids
     hub_ids = {v for v in named if registry.looks_like_hub_id(v) and not v.startswith(("data/", "mirage_gsd/"))}
     assert len(hub_ids) == 14
-    readme = (CONFIGS.parent / "README.md").read_text()
-    offline = readme[readme.index("**Offline (an air-gapped GPU machine).**"):readme.index("**The paper's numbers**")]
+    page = (CONFIGS.parent / "docs" / "paper_path.md").read_text()
+    offline = page[page.index("## Offline (an air-gapped GPU machine)"):page.index("## The paper's numbers")]
     listed = set(offline.split("for id in ")[1].split("; do")[0].replace("\\", " ").split())
     assert listed == hub_ids
