@@ -1,6 +1,6 @@
 # python -m mirage_gsd world-study --study configs/world_study.yaml --out runs/world_study --jobs 2
 # Every variant fitted for max_steps on the same world and teacher, tested on the held-out scenes;
-# each variant's overlays (and args) go on top of `base`. Measured table: README, "Studying GSD in the world".
+# each variant's overlays (and args) go on top of `base`. Measured table: docs/world_study.md.
 base: configs/quickstart.yaml
 max_steps: 200  # the quickstart's 3 epochs
 variants:

@@ -18,7 +18,7 @@ from mirage_gsd import console
 from mirage_gsd.gsd.tables import TABLE_KEYS, teacher_student_table
 
 REPO = Path(__file__).resolve().parents[1]
-# what must never reach a default run's console (the noise the README's console section lists)
+# what must never reach a default run's console (the noise docs/usage.md's console section lists)
 NOISE = ("No seed found", "Tip:", "tensorboardX", "LeafSpec", "dirpath has changed", "weights_only",
          "Loading weights", "GPU available", "Test metric", "DataLoader 0")
 

@@ -1,5 +1,5 @@
 # Beyond the paper: fit the ring planes (and the gate's residuals) only on ring pixels 3 px from the ROI,
-# past a blurred teacher's hallucination leaking into the ring's inner pixels (a candidate cause of the student's remaining DCS; README, "What held the student up").
+# past a blurred teacher's hallucination leaking into the ring's inner pixels (a candidate cause of the student's remaining DCS; docs/world_study.md, "What held the student up").
 # Overlay on a recipe: python -m mirage_gsd fit --config configs/quickstart.yaml --config configs/ablations/fit_margin.yaml
 model:
   loss:

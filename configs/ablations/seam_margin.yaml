@@ -1,5 +1,5 @@
 # Beyond the paper: free the ring pixel next to the ROI from the seam and edge terms, so the flattened ROI
-# is not tied to the teacher's step at the ROI edge (a candidate cause of the student's remaining DCS; README, "What held the student up").
+# is not tied to the teacher's step at the ROI edge (a candidate cause of the student's remaining DCS; docs/world_study.md, "What held the student up").
 # Overlay on a recipe: python -m mirage_gsd fit --config configs/quickstart.yaml --config configs/ablations/seam_margin.yaml
 model:
   loss:

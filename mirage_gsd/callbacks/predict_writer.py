@@ -1,6 +1,6 @@
 """``predict``'s writer: for every photo the depth as a 16-bit PNG with its range, the raw float
 map, a colourized preview (ROI outlines drawn when LabelMe files are given) and the second-order
-map the score sees, under ``--writer.out`` (the layout is in the README and ``predict --help``).
+map the score sees, under ``--writer.out`` (the layout is in docs/usage.md and ``predict --help``).
 The photos come from :mod:`mirage_gsd.gsd.data.photos`; the depth from the network's own ``infer``."""
 
 from __future__ import annotations

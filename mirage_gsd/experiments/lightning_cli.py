@@ -222,7 +222,7 @@ def _keep_finished_run(root: Path, ckpt_path: str | None, overwrite: bool) -> No
     line unless it resumes that run (``--ckpt_path`` to a checkpoint of that folder: another run's
     checkpoint would replace this one's ``final.ckpt``) or ``--overwrite_run=true`` replaces it.
 
-    A ``fast_dev_run`` try-out (one batch, the README's plugin check) leaves a ``final.ckpt`` marked
+    A ``fast_dev_run`` try-out (one batch, docs/plugins.md's plugin check) leaves a ``final.ckpt`` marked
     as such: the next fit replaces it without a flag, so a try-out can be repeated, while a trained
     run stays protected from a try-out too. When a run is replaced, its checkpoints go first
     (Lightning would write ``last-v1.ckpt`` beside them)."""

@@ -47,7 +47,7 @@ def test_a_model_card_quotes_only_its_own_checkpoints_scores(folder, capsys):
     assert _fit(config, first) == 0
     assert _fit(config, other, "--seed_everything=11") == 0
     mine, theirs = other / "checkpoints" / "final.ckpt", first / "checkpoints" / "final.ckpt"
-    # the README's trap: the first run's checkpoint tested into the other run's folder
+    # the trap a newcomer following the docs fell into: the first run's checkpoint tested into the other run's folder
     assert _exit(["test", "--config", str(config), f"--ckpt_path={theirs}", f"--trainer.default_root_dir={other}"]) == 0
     scored = json.loads((other / "mirage_test.json").read_text())["scored"]
     assert scored["checkpoint"]["path"] == str(theirs) and scored["split"] == "test"
@@ -189,7 +189,7 @@ def test_a_budget_that_ends_before_the_first_validation_writes_no_unscored_best(
 
 
 def test_the_readme_tiny_plugin_command_runs(folder):
-    """README 'Trying a plugin without weights', on zoedepth."""
+    """docs/plugins.md 'Try a plugin without weights', on zoedepth."""
     root, config = folder
     runs = root / "try_zoedepth"
     assert _fit(config, runs, "--model.backbone=zoedepth", "--model.backbone_args={}") == 0

@@ -1,7 +1,7 @@
-"""The README's paper path as written (data -> instances -> probe -> fit -> test), with tiny random
-plugins in place of the hub ids, and what a run keeps: another run's checkpoint never replaces a
-finished run's ``final.ckpt``, a ``fast_dev_run`` try-out can be repeated, a table scored without a
-checkpoint says the student is untrained, a device this torch lacks is one line."""
+"""The paper path as docs/paper_path.md writes it (data -> instances -> probe -> fit -> test), with
+tiny random plugins in place of the hub ids, and what a run keeps: another run's checkpoint never
+replaces a finished run's ``final.ckpt``, a ``fast_dev_run`` try-out can be repeated, a table scored
+without a checkpoint says the student is untrained, a device this torch lacks is one line."""
 
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def folder(tmp_path_factory):
     return root, make_run_folder(root)
 
 
-# --- the README's "From a GPU machine to the paper's tables", on tiny plugins ------------------------
+# --- docs/paper_path.md's five commands, on tiny plugins --------------------------------------------
 
 
 def _pennfudan_zip(path: Path) -> Path:
@@ -56,9 +56,9 @@ def _pennfudan_zip(path: Path) -> Path:
 
 
 def test_the_readme_paper_path_runs_from_data_to_the_test_table(tmp_path, capsys, monkeypatch):
-    """Each README step as written, with paths here, a tiny random network for each hub id, 42x56
+    """Each docs/paper_path.md step as written, with paths here, a tiny random network for each hub id, 42x56
     views and a two-batch epoch; the test table quotes the paper's rows its config names."""
-    monkeypatch.chdir(REPO)  # configs/... as the README gives them
+    monkeypatch.chdir(REPO)  # configs/... as docs/paper_path.md gives them
     data, negatives = tmp_path / "3d-mirage", tmp_path / "negatives"
     # 1. the data (a 6-scene copy of the release: --allow-partial), the negatives from their archive
     assert _exit(["data", "3d-mirage", "--out", data, "--source", FIXTURE_ROOT / "images", "--allow-partial"]) == 0
@@ -149,7 +149,7 @@ def test_another_runs_checkpoint_never_replaces_a_finished_runs_final(folder, ca
 
 
 def test_a_fast_dev_run_try_out_can_be_repeated(folder, capsys):
-    """The README's plugin try-out, twice: fast_dev_run's final.ckpt is a smoke test, marked as one,
+    """docs/plugins.md's plugin try-out, twice: fast_dev_run's final.ckpt is a smoke test, marked as one,
     which the next fit replaces; a trained run stays protected from a try-out."""
     root, config = folder
     try_out = root / "try_zoedepth"

@@ -33,7 +33,7 @@ SAFE_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]*\Z"
 OWN_KEYS = (*PAPER_KEYS, "paper_row")
 #: what a ``kind: predictions`` entry whose folder is absent says it needs, unless it says ``how_to_make``
 DEFAULT_HOW_TO_MAKE = ("save one float32 prediction per view in the score layout (full/<scene>.npy, crop/<id>.npy; "
-                       "README: 'Scoring a model that is not a plugin')")
+                       "docs/usage.md: 'Scoring a model that is not a plugin')")
 
 
 def _check_name(name: Any) -> str:
