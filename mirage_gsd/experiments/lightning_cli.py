@@ -242,7 +242,7 @@ def _keep_finished_run(root: Path, ckpt_path: str | None, overwrite: bool) -> No
     The line says whether the run finished or was stopped (Ctrl-C, SIGTERM, an error) and how to
     resume the latter.
 
-    A ``fast_dev_run`` try-out (one batch, the README's plugin check) leaves a ``final.ckpt`` marked
+    A ``fast_dev_run`` try-out (one batch, docs/plugins.md's plugin check) leaves a ``final.ckpt`` marked
     as such: the next fit replaces it without a flag, so a try-out can be repeated, while a trained
     run stays protected from a try-out too. When a run is replaced, its checkpoints go first
     (Lightning would write ``last-v1.ckpt`` beside them)."""
