@@ -16,7 +16,8 @@
    figures with 95% intervals, each answer's change against the teacher on the full views and on
    the crop views, and the mask's quality by view, and saving a picture.
 
-Every step reuses what an earlier run left, so an interrupted demo resumes.
+Every step reuses what an earlier run left, so an interrupted demo resumes (an interrupted fit
+from its ``final.ckpt``); an interrupted step ends the demo there, with exit status 130 or 143.
 """
 
 from __future__ import annotations
@@ -60,11 +61,12 @@ def log(message: str, who: str = "demo") -> None:
 
 def ensure_world(world: Path, scenes: int, seed: int, workers: int, size: tuple[int, int] = WORLD_SIZE) -> dict:
     from mirage_gsd.console import ProgressLines
+    from mirage_gsd.io import read_json
     from mirage_gsd.world import generate_world
 
     info = world / "world.json"
     if info.exists():
-        summary = json.loads(info.read_text())
+        summary = read_json(info)
         made = (summary["counts"]["scenes"], summary["seed"], tuple(summary["size"]))
         if made != (scenes, seed, tuple(size)):
             raise SystemExit(f"demo: {world} holds a world of {made[0]} scenes, seed {made[1]}, size {made[2]}; "
@@ -113,10 +115,12 @@ def ensure_train_twins(world: Path) -> Path:
 def shipped_teacher_fits(world_summary: dict, record: Path = ASSET_TEACHER / "teacher.json") -> bool:
     """Whether the shipped asset whose record is ``record`` (``teacher.json``, ``mask.json``) was made
     for the world ``world_summary`` describes (same seed, size, generator and scene count)."""
+    from mirage_gsd.io import read_json
+
     info = record
     if not info.exists():
         return False
-    made_for = json.loads(info.read_text()).get("world_summary", {})
+    made_for = read_json(info).get("world_summary", {})
     keys = ("seed", "size", "generator_version")
     return all(made_for.get(k) == world_summary.get(k) for k in keys) and made_for.get("counts", {}).get(
         "scenes"
@@ -147,6 +151,21 @@ def world_run_args(world: Path, manifest: Path, twins: Path, teacher: Path, runs
     ]
 
 
+def fit_start(runs: Path) -> list[str]:
+    """How the demo's fit starts: from where an interrupted fit of ``runs`` stopped (``--ckpt_path``
+    to its ``final.ckpt``), else afresh: the demo owns its run folder, so a rerun replaces a run it
+    finished before."""
+    from mirage_gsd.callbacks.run import FINISHED
+    from mirage_gsd.experiments.lightning_cli import final_state
+
+    final = runs / "checkpoints" / "final.ckpt"
+    state = final_state(final) if final.is_file() else {}
+    if state.get("ended") not in (None, FINISHED) and not state.get("try_out"):
+        log(f"fit: resuming the run stopped by {state['ended']} after step {state['step']} ({final})")
+        return [f"--ckpt_path={final}"]
+    return ["--overwrite_run=true"]
+
+
 def best_checkpoint(runs: Path) -> Path:
     candidates = sorted(runs.rglob("gsd-*.ckpt"), key=lambda p: p.stat().st_mtime)
     if candidates:
@@ -172,8 +191,7 @@ def run_demo(args: DemoOptions) -> int:
               "init_args": {"world": str(args.world), **({"mask": str(mask)} if mask else {})}}
     world_callback = f"--trainer.callbacks+={json.dumps(report)}"
     log("fit: Grounded Self-Distillation")
-    # the demo owns its run folder: a rerun of the demo replaces the run it made before
-    run_lightning_cli(["fit", "--config", str(args.config), *paths, "--overwrite_run=true"])
+    run_lightning_cli(["fit", "--config", str(args.config), *paths, *fit_start(args.runs)])
     checkpoint = best_checkpoint(args.runs)
     log(f"test: {checkpoint}" + (f", gated and repaired by the shipped mask {mask}" if mask else
                                  " (no shipped mask for this world: plain student only)"))

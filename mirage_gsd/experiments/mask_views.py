@@ -32,6 +32,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from mirage_gsd.io import read_json
+
 #: the columns of ``mask_views.csv``
 CSV_COLUMNS = ("design", "seed", "view", "row", "shipped", "dcs", "dcs_low", "dcs_high", "bg_r2", "paint_drop_pct",
                "twin_energy_change_pct", "selectivity_pp", "selectivity_low", "selectivity_high", "relief_kept_pct",
@@ -160,29 +162,16 @@ def _job(study: dict, design: dict, seed: int, out: Path) -> str:
 
 
 def _run_all(study: dict, out: Path, jobs: int) -> list[str]:
-    """Every (design, seed), base designs before the ones that reuse their fits; returns what failed."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from mirage_gsd.experiments.world_study import init_job
+    """Every (design, seed) in worker processes (:mod:`mirage_gsd.experiments.jobs`), the base designs
+    before the ones that reuse their fits; returns what failed."""
+    from mirage_gsd.experiments.jobs import run_in_workers
 
     failed: list[str] = []
-    phases = [[d for d in study["designs"] if not d.get("from")], [d for d in study["designs"] if d.get("from")]]
-    threads = max(1, (os.cpu_count() or 1) // max(1, jobs))
-    start = time.perf_counter()
-    with ProcessPoolExecutor(max(1, jobs), mp_context=multiprocessing.get_context("spawn"), initializer=init_job,
-                             initargs=(threads,)) as pool:
-        for phase in phases:
-            futures = {pool.submit(_job, study, d, s, out): f"{d['name']} s{s}" for d in phase for s in study["seeds"]}
-            for k, future in enumerate(as_completed(futures), 1):
-                name = futures[future]
-                try:
-                    future.result()
-                except Exception as err:  # the others go on; a rerun resumes this one
-                    failed.append(name)
-                    _log(f"{name}: FAILED ({err})")
-                    continue
-                _log(f"[{k}/{len(futures)}] {name}: done ({time.perf_counter() - start:.0f} s so far)")
+    for phase in ([d for d in study["designs"] if not d.get("from")], [d for d in study["designs"] if d.get("from")]):
+        tasks = {f"{d['name']} s{s}": (_job, (study, d, s, out)) for d in phase for s in study["seeds"]}
+        if tasks:
+            failed += run_in_workers(tasks, max(1, jobs), _log, where=lambda name: f"; see {out}/"
+                                     f"{name.replace(' s', '/s')}/job.log")
     return failed
 
 
@@ -198,7 +187,7 @@ def _results(study: dict, out: Path) -> list[dict]:
             gate, report = folder / "gate" / "mask_gate.json", folder / "study" / "mask_study.json"
             if gate.is_file() and report.is_file():
                 found.append({"design": design["name"], "seed": seed, "folder": folder,
-                              "gate": json.loads(gate.read_text()), "study": json.loads(report.read_text())})
+                              "gate": read_json(gate), "study": read_json(report)})
     return found
 
 
@@ -284,9 +273,9 @@ def ship_mask(study: dict, shipped: dict, out: Path, target: Path, study_path: P
                      f"python -m mirage_gsd mask-views --study {study_path} --out {out} --ship {target}"],
         "gsd_checkpoint": study["ckpt_path"], "world": study["world"], "view_size": study["size"],
         # what the demo checks before it uses the mask: made for this world (seed, size, generator, scenes)
-        "world_summary": json.loads((Path(study["world"]) / "world.json").read_text()),
+        "world_summary": read_json(Path(study["world"]) / "world.json"),
         "scales": design.get("scales", [1.0]), "gate": shipped["gate"]["chosen"]["gate"],
-        "validation": json.loads((Path(out) / "mask_views.json").read_text())["validation"],
+        "validation": read_json(Path(out) / "mask_views.json")["validation"],
         "test": {"reference_rows": {k: {f: v.get(f) for f in ("dcs", "ccs", "bg_r2", "t_full", "t_crop")}
                                     for k, v in report["reference_rows"].items()},
                  "views": {view: {row: {"selectivity": figures.get("selectivity"), "relief_kept_pct": figures.get("relief_kept_pct"),

@@ -127,9 +127,11 @@ def _inputs(options) -> tuple[Path, ...]:
 
 def _cached(path: Path, fingerprint: str) -> dict | None:
     """The JSON at ``path`` if it was made from ``fingerprint`` (a config edited since is run again)."""
+    from mirage_gsd.io import read_json
+
     if not path.exists():
         return None
-    cached = json.loads(path.read_text())
+    cached = read_json(path)
     return cached if cached.get("fingerprint") == fingerprint else None
 
 
@@ -137,6 +139,7 @@ def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
     """Fit and test one variant in ``OUT/variants/<name>`` unless its ``result.json`` is there."""
     from mirage_gsd.experiments.demo import best_checkpoint
     from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+    from mirage_gsd.io import read_json
 
     folder = options.out / "variants" / variant["name"]
     result_path, fit_path = folder / "result.json", folder / "fit.json"
@@ -162,7 +165,7 @@ def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
     tested = best_checkpoint(folder)  # the best validation checkpoint, as the demo tests
     run_lightning_cli(["test", *configs, *paths, f"--trainer.default_root_dir={folder}", *variant.get("args", []), report,
                        f"--ckpt_path={tested}"])
-    result = json.loads((folder / "study_test.json").read_text())
+    result = read_json(folder / "study_test.json")
     test_s = round(time.perf_counter() - test_start, 1)
     steps = _steps_of(folder)
     result.update(name=variant["name"], note=variant.get("note", ""), steps=steps, fit_s=fit_s,
@@ -170,17 +173,6 @@ def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
                   test_s=test_s, wall_s=round(fit_s + test_s, 1), fingerprint=fingerprint)
     result_path.write_text(json.dumps(result, indent=1))
     return result
-
-
-def init_job(threads: int) -> None:
-    """A ``--jobs`` worker: ``threads`` intra-op threads that sleep when idle (this box is 2 shared cores)."""
-    os.environ["OMP_NUM_THREADS"] = str(threads)
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    import torch
-
-    torch.set_num_threads(threads)
-    if not torch.cuda.is_available():
-        torch.backends.mkldnn.enabled = False
 
 
 def _run_job(variant: dict, study: dict, options, paths: list[str]) -> str:
@@ -196,27 +188,14 @@ def _run_job(variant: dict, study: dict, options, paths: list[str]) -> str:
 
 def run_variants_in_parallel(todo: list[dict], study: dict, options, paths: list[str], jobs: int, start: float,
                              job=_run_job) -> list[str]:
-    """Fit and test ``todo`` in ``jobs`` spawned processes (each variant still cached on its own); a
-    variant that fails is named and left out, the others go on. Returns the names that failed."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    """Fit and test ``todo`` in ``jobs`` worker processes (:mod:`mirage_gsd.experiments.jobs`; each
+    variant still cached on its own); a variant that fails is named and left out, the others go on.
+    Returns the names that failed."""
+    from mirage_gsd.experiments.jobs import run_in_workers
 
-    threads = max(1, (os.cpu_count() or 1) // jobs)
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=init_job,
-                             initargs=(threads,)) as pool:
-        futures = {pool.submit(job, v, study, options, paths): v["name"] for v in todo}
-        _log(f"{len(todo)} variants in {jobs} processes x {threads} thread(s); logs in {options.out / 'variants'}")
-        failed = []
-        for k, future in enumerate(as_completed(futures), 1):
-            name = futures[future]
-            try:
-                future.result()
-            except Exception as err:  # the others go on; a rerun resumes this one
-                failed.append(name)
-                _log(f"[{k}/{len(todo)}] {name}: FAILED ({err}); see {options.out / 'variants' / (name + '.log')}")
-                continue
-            _log(f"[{k}/{len(todo)}] {name}: done ({time.perf_counter() - start:.0f} s so far)")
-    return failed
+    _log(f"logs in {options.out / 'variants'}")
+    return run_in_workers({v["name"]: (job, (v, study, options, paths)) for v in todo}, jobs, _log,
+                          where=lambda name: f"; see {options.out / 'variants' / (name + '.log')}")
 
 
 # --- the table and the figure ------------------------------------------------------------------

@@ -6,7 +6,12 @@ unmerged: merging is exact up to float rounding) and ``reload.max_abs_diff`` (th
 back through the adapter with ``reload.backbone_args``, the arguments to predict or train from it).
 The module comes from :mod:`mirage_gsd.inference.checkpoint`; a randomly initialized base (tiny test
 models) is rebuilt from its arguments, each adapter seeding its own init. The gate is training
-machinery and is not exported."""
+machinery and is not exported.
+
+An export folder is data to whoever loads it: :func:`read_export_record` reads the record back
+checked (its backbone registered, ``reload.backbone_args`` only what the plugin declares a file may
+set, its adapter and mask folders the export's own names), and the export writes no record its
+reader would refuse."""
 
 from __future__ import annotations
 
@@ -154,7 +159,7 @@ def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: i
 
     module = load_module(ckpt, config, pretrained)  # first: a missing base fails before peft loads
     from mirage_gsd.gsd.lora import count_trainable, has_lora, merge_lora, save_adapter
-    from mirage_gsd.registry import create_backbone, portable_pretrained
+    from mirage_gsd.registry import check_file_options, create_backbone, portable_pretrained
 
     student = module.student
     base_model = (module.hparams.get("backbone_args") or {}).get("pretrained")
@@ -179,6 +184,8 @@ def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: i
         raise RuntimeError(f"{out}: the export still holds adapter tensors, e.g. {adapter_leftovers[:2]}")
 
     arguments = reload_arguments(student, out)
+    # what load_model will accept from the record: an export never writes arguments its reader refuses
+    check_file_options(module.backbone_name, arguments, f"{out / EXPORT_RECORD}: reload.backbone_args")
     reloaded = create_backbone(module.backbone_name, **arguments).eval()
     arguments["pretrained"] = _portable_path(out)
     record = {
@@ -201,6 +208,39 @@ def _export(ckpt: Path, out: Path, config, probe_size, probe_batch: int, seed: i
     return record
 
 
+# --- reading an export back ------------------------------------------------------------------
+
+
+def read_export_record(folder: Path) -> dict[str, Any]:
+    """``folder/mirage_export.json`` as written by :func:`export_checkpoint`, checked as data before
+    anything is built from it: a JSON mapping within the config budget, ``backbone`` a registered
+    plugin, ``reload.backbone_args`` what that plugin declares a file may set
+    (:func:`~mirage_gsd.registry.check_file_options`), ``adapter`` and ``mirage_mask.folder`` the
+    export's own folder names (nothing outside the folder). A refusal is a ``ValueError`` naming the
+    file and the key."""
+    from backbones.budget import read_config_file
+    from mirage_gsd.registry import check_file_options, list_backbones
+
+    path = folder / EXPORT_RECORD
+    if not path.is_file():
+        raise FileNotFoundError(f"{folder}: not a mirage_gsd export (no {EXPORT_RECORD}); load a plugin by name instead")
+    record = read_config_file(path)
+    registered = list_backbones()
+    if record.get("backbone") not in registered:
+        raise ValueError(f"{path}: backbone: {str(record.get('backbone'))[:80]!r} is not a registered backbone "
+                         f"({', '.join(registered)})")
+    reload = record.get("reload") or {}
+    if not isinstance(reload, dict):
+        raise ValueError(f"{path}: reload: expected a mapping, got a {type(reload).__name__}")
+    check_file_options(record["backbone"], reload.get("backbone_args"), f"{path}: reload.backbone_args")
+    if record.get("adapter") not in (None, ADAPTER_FOLDER):
+        raise ValueError(f"{path}: adapter: expected {ADAPTER_FOLDER!r} or null, got {str(record['adapter'])[:80]!r}")
+    mask = record.get("mirage_mask")
+    if mask is not None and (not isinstance(mask, dict) or mask.get("folder") != MASK_FOLDER):
+        raise ValueError(f"{path}: mirage_mask.folder: expected {MASK_FOLDER!r}, got {str(mask)[:80]}")
+    return record
+
+
 # --- model card ------------------------------------------------------------------------------
 
 
@@ -218,9 +258,12 @@ def _beside_checkpoint(ckpt: Path, name: str) -> Path | None:
 def _sidecar_mapping(path: Path, parse) -> dict:
     """A run folder's side file (``config.yaml``, ``mirage_*.json``) as a mapping, or ``{}`` when it
     cannot be read or is no mapping: the card is written from what it can trust, a folder someone
-    else made included (a list or a broken file there must not stop the export)."""
+    else made included (a list or a broken file there must not stop the export). ``parse(text,
+    where)`` reads the text (:func:`mirage_gsd.io.parse_json` for JSON: its depth is capped)."""
+    from mirage_gsd.io import read_text
+
     try:
-        value = parse(path.read_text())
+        value = parse(read_text(path), str(path))  # a regular file within the text cap: a FIFO cannot hang the export
     except Exception:  # noqa: BLE001 - any unreadable side file is the same as an absent one
         return {}
     return value if isinstance(value, dict) else {}
@@ -234,7 +277,7 @@ def results_for(ckpt: Path) -> Path | None:
     """The result file (``mirage_test.json``, else ``mirage_val.json``; the newest of each) beside the
     checkpoint's run folder that scored this very checkpoint: its ``scored.checkpoint.sha256``
     equals the file's. A result of another checkpoint, or of a running fit, is never quoted."""
-    from mirage_gsd.io import file_digest
+    from mirage_gsd.io import file_digest, parse_json
 
     digest = file_digest(ckpt)
     for name in RESULT_FILES:  # the test table first, else a validation table
@@ -243,7 +286,7 @@ def results_for(ckpt: Path) -> Path | None:
             candidates += [folder / name, *folder.glob(f"lightning_logs/version_*/{name}")]
         matching = []
         for path in candidates:
-            scored = _mapping(_mapping(_sidecar_mapping(path, json.loads).get("scored")).get("checkpoint"))
+            scored = _mapping(_mapping(_sidecar_mapping(path, parse_json).get("scored")).get("checkpoint"))
             if scored.get("sha256") == digest:
                 matching.append(path)
         if matching:
@@ -253,12 +296,13 @@ def results_for(ckpt: Path) -> Path | None:
 
 def _scores_section(ckpt: Path) -> list[str]:
     from mirage_gsd.console import format_change, format_score, score_label
+    from mirage_gsd.io import parse_json
 
     found = results_for(ckpt)
     if found is None:
         return [f"Not measured: no `mirage_test.json` or `mirage_val.json` beside the run scored `{ckpt.name}` "
                 "itself (`python -m mirage_gsd test --ckpt_path CKPT` writes one that records the checkpoint's hash)."]
-    table = _sidecar_mapping(found, json.loads)
+    table = _sidecar_mapping(found, parse_json)
     keys = ("dcs", "ccs", "bg_r2")
     size = table.get("prediction_size")
     size = size if isinstance(size, list) else None
@@ -306,7 +350,7 @@ def _data_section(ckpt: Path) -> list[str]:
     import yaml
 
     config = _beside_checkpoint(ckpt, "config.yaml")
-    data = _mapping(_sidecar_mapping(config, yaml.safe_load).get("data")) if config else None
+    data = _mapping(_sidecar_mapping(config, lambda text, _: yaml.safe_load(text)).get("data")) if config else None
     if not data:
         return ["Training data: not recorded beside the checkpoint (no LightningCLI `config.yaml`)."]
     shown = ("root", "manifest", "negatives", "full_size", "crop_size", "batch_size", "negative_ratio")

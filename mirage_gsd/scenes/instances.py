@@ -30,6 +30,7 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.ops import polylabel
 
+from mirage_gsd.io import confined_path, parse_json, read_labelme, read_text
 from mirage_gsd.scenes.annotations import AnnotationError, Scene, load_scenes
 from mirage_gsd.scenes.protocol import DEFAULT_SEED, MIN_COVERAGE
 from mirage_gsd.scenes.split import split_scenes
@@ -39,6 +40,8 @@ CONTEXT_SIDE_SHARE = (0.35, 0.85)
 CANDIDATE_BATCH = 256
 GROW_MAX_STEPS = 400
 PROGRESS_MIN_SCENES = 50
+#: a ROI of more disjoint parts than this is measured part by part through a tree (:func:`box_coverage`)
+TREE_MIN_PARTS = 64
 MANIFEST_FIELDS = ("id", "scene", "image", "annotation", "crop_box", "split")
 RESOLVED_FIELDS = ("image_path", "annotation_path")
 
@@ -54,8 +57,56 @@ def box_coverage(roi, boxes: np.ndarray) -> np.ndarray:
         bad = boxes[(width <= 0) | (height <= 0)][0].tolist()
         raise ValueError(f"crop boxes need x2 > x1 and y2 > y1, got {bad}")
     rects = shapely.box(boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3])
+    parts = shapely.get_parts(roi)
+    if len(parts) > TREE_MIN_PARTS:
+        return _area_in_boxes(parts, rects, boxes) / (width * height)
     inside = shapely.area(shapely.intersection(roi, rects))
     return inside / (width * height)
+
+
+def _area_in_boxes(parts: np.ndarray, rects: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """The area of the disjoint ``parts`` inside each of ``rects`` (``boxes`` (K, 4) their bounds).
+
+    A tree of the parts' bounds gives the pairs that can meet; a part whose bounds lie inside the
+    box counts whole and only those crossing its edge are intersected, so a ROI of thousands of
+    small polygons costs near-linear time, where one intersection with all of them per box did not."""
+    box_index, part_index, whole = _meeting_parts(parts, rects, boxes)
+    areas = shapely.area(parts)[part_index]
+    crossing = ~whole
+    areas[crossing] = shapely.area(shapely.intersection(parts[part_index[crossing]], rects[box_index[crossing]]))
+    return np.bincount(box_index, weights=areas, minlength=len(rects))
+
+
+def _meeting_parts(parts: np.ndarray, rects: np.ndarray, boxes: np.ndarray):
+    """``(box_index, part_index, whole)``: every pair of a box and a part whose bounds meet (from a
+    tree of the parts' bounds), and whether the part's bounds lie wholly inside the box."""
+    box_index, part_index = shapely.STRtree(parts).query(rects)
+    bounds, outer = shapely.bounds(parts)[part_index], boxes[box_index]
+    whole = ((bounds[:, 0] >= outer[:, 0]) & (bounds[:, 1] >= outer[:, 1])
+             & (bounds[:, 2] <= outer[:, 2]) & (bounds[:, 3] <= outer[:, 3]))
+    return box_index, part_index, whole
+
+
+def boxes_covered(roi, boxes: np.ndarray, min_coverage: float) -> np.ndarray:
+    """``box_coverage(roi, boxes) >= min_coverage`` as (K,) bool, settled from the parts' bounds
+    where they suffice: for a ROI of many parts, the parts wholly inside a box give a lower bound
+    and those that reach it an upper one, and only a box between the two is intersected exactly
+    (a search among thousands of tiny polygons that no box can cover otherwise takes minutes)."""
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    parts = shapely.get_parts(roi)
+    if len(parts) <= TREE_MIN_PARTS:
+        return box_coverage(roi, boxes) >= min_coverage
+    rects = shapely.box(boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3])
+    box_index, part_index, whole = _meeting_parts(parts, rects, boxes)
+    areas = shapely.area(parts)[part_index]
+    lower = np.bincount(box_index[whole], weights=areas[whole], minlength=len(boxes))
+    upper = np.bincount(box_index, weights=areas, minlength=len(boxes))
+    needed = min_coverage * (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    covered = lower >= needed
+    undecided = ~covered & (upper >= needed)
+    if undecided.any():
+        covered[undecided] = box_coverage(roi, boxes[undecided]) >= min_coverage
+    return covered
 
 
 def coverage(scene: Scene, crop_box: Sequence[float]) -> float:
@@ -115,7 +166,7 @@ class _Picker:
         return len(self.boxes) >= self.n
 
     def offer(self, candidates: np.ndarray) -> None:
-        accepted = candidates[box_coverage(self.roi, candidates) >= self.min_coverage]
+        accepted = candidates[boxes_covered(self.roi, candidates, self.min_coverage)]
         for candidate in map(tuple, accepted.tolist()):
             if self.full:
                 return
@@ -141,7 +192,7 @@ def _grow(roi, start: np.ndarray, target: tuple[int, int], image_w: int, image_h
         if not grown.any():
             break
         candidates = candidates[grown]
-        ok = box_coverage(roi, candidates) >= min_coverage
+        ok = boxes_covered(roi, candidates, min_coverage)
         if not ok.any():
             break
         current = candidates[rng.choice(np.flatnonzero(ok))]  # a random valid side: crops differ
@@ -205,7 +256,7 @@ def sample_crop_boxes(
         starts = np.concatenate([[[pole.x, pole.y]], centers[rng.permutation(len(centers))[: 4 * n]]])
         squares = np.full(len(starts), side_floor)
         seeds = _boxes_around(starts, squares, squares, image_w, image_h)
-        seed_ok = box_coverage(roi, seeds) >= min_coverage
+        seed_ok = boxes_covered(roi, seeds, min_coverage)
         for seed in seeds[seed_ok]:
             if picker.full:
                 break
@@ -326,33 +377,41 @@ def _check_record(record, where: str) -> None:
         raise ValueError(f"{where}: crop_box {crop_box} needs 0 <= x1 < x2 and 0 <= y1 < y2")
 
 
-def read_manifest(path: Path | str) -> list[dict]:
+#: what a manifest path outside its data root is told to do
+ROOT_HINT = ("a manifest reads files under its data root only: give the folder that holds the data "
+             "(score/probe --root DIR, data.root)")
+
+
+def read_manifest(path: Path | str, root: Path | str | None = None) -> list[dict]:
     """Validated records of an ``instances.jsonl``; blank lines are skipped.
 
     Each record gets ``image_path`` and ``annotation_path``: absolute Paths resolved against the
-    manifest's folder (files are not opened here). Any bad line raises ``ValueError("path:line: ...")``.
+    manifest's folder with every link resolved, which must lie under the data ``root`` (default:
+    the manifest's folder; files are not opened here). The manifest itself is read by the guarded
+    reader (a regular file within :data:`mirage_gsd.io.TEXT_MAX_BYTES`, each line within
+    :data:`mirage_gsd.io.JSON_MAX_DEPTH`). Any bad line raises ``ValueError("path:line: ...")``,
+    a path that leaves the root included.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: manifest not found") from None
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: manifest not found")
+    text = read_text(path)
     folder = path.resolve().parent
+    root = folder if root is None else Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: the data root of {path} is not a folder")
     records, first_line = [], {}
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         where = f"{path}:{number}"
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{where}: malformed JSON ({err.msg} at column {err.colno})") from None
+        record = parse_json(line, where)
         _check_record(record, where)
         if record["id"] in first_line:
             raise ValueError(f"{where}: duplicate id {record['id']!r} (first on line {first_line[record['id']]})")
         first_line[record["id"]] = number
-        record["image_path"] = (folder / record["image"]).resolve()
-        record["annotation_path"] = (folder / record["annotation"]).resolve()
+        for key in ("image", "annotation"):
+            record[f"{key}_path"] = confined_path(folder, record[key], root, f"{where}: {key}", ROOT_HINT)
         records.append(record)
     if not records:
         raise ValueError(f"{path}: manifest holds no instance")
@@ -397,9 +456,13 @@ def write_instances(root: Path | str, out: Path | str | None = None, *, seed: in
     scenes = len({r["scene"] for r in records})
     reasons = _write_skip_reasons(skipped, out)
     left_out = left_out_of(root, scenes, test_share=test_share, val_share=val_share)  # not errors, but not silent
+    # a manifest outside the scenes' folder reads them only with a data root that holds them
+    elsewhere = not root.resolve().is_relative_to(out.resolve().parent)
     console.print(f"instances: {scenes} scenes -> {len(records)} instances ({splits}), "
                   f"{len(skipped)} skipped{f' (reasons in {reasons})' if reasons else ''} -> {out}"
-                  + (f"; left out: {'; '.join(left_out)}" if left_out else ""), markup=False)
+                  + (f"; left out: {'; '.join(left_out)}" if left_out else "")
+                  + (f"; its scenes lie outside its folder: read it with --root {root} (score, probe) or "
+                     f"data.root: {root} (fit, test)" if elsewhere else ""), markup=False)
     return 0
 
 
@@ -420,9 +483,9 @@ def left_out_of(root: Path, scenes: int, test_share: float = 0.10, val_share: fl
     not_scenes, other_labels = [], Counter()
     for path in find_annotations(root):
         try:
-            shapes = json.loads(path.read_text(encoding="utf-8")).get("shapes") or []
-        except (OSError, ValueError, AttributeError):
-            continue  # a broken file is among the skipped ones, with its reason
+            shapes = read_labelme(path)["shapes"]
+        except ValueError:
+            continue  # a broken or refused file is among the skipped ones, with its reason
         labels = [shape.get("label") for shape in shapes if isinstance(shape, dict)]
         if ILLUSION_LABEL not in labels:
             not_scenes.append(path.name)

@@ -145,7 +145,7 @@ def write_truth_predictions(records, folder: Path, size: tuple[int, int], plane:
     ``crop/<id>.npy``, float32 at ``size``), the views made as the data module makes them; with
     ``plane`` each ROI holds its plane (:func:`plane_filled`). Files already there are kept
     (the probe's cache). Returns how many files were written; ``on_saved(count)`` hears each."""
-    from mirage_gsd.io import load_image
+    from mirage_gsd.io import load_image, read_npy
     from mirage_gsd.scenes.annotations import load_scene
     from mirage_gsd.scenes.views import DepthPattern, ViewRenderer
 
@@ -163,7 +163,7 @@ def write_truth_predictions(records, folder: Path, size: tuple[int, int], plane:
             raise FileNotFoundError(f"{image_path}: no ground-truth depth beside it (is the manifest a Mirage World's?)")
         scene = load_scene(record["annotation_path"])
         item = views.render(load_image(image_path), record["crop_box"], scene, item_id=record["id"],
-                            scene_key=record["scene"], depth=np.load(depth_path))
+                            scene_key=record["scene"], depth=read_npy(depth_path))
         missing = [(view, path) for view, path in targets.items() if not path.exists()]
         for view, path in missing:
             truth = G.to_disparity(item[f"{view}_depth"][None].double(), "depth")

@@ -9,14 +9,13 @@ resampled bilinearly as disparity, masks nearest-neighbour (labels are not blend
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from mirage_gsd.io import ImageDecodeError, decode_image, image_tensor, load_image
+from mirage_gsd.io import ImageDecodeError, decode_image, image_tensor, load_image, read_json, read_npy
 from mirage_gsd.pixels import pixel_box
 from mirage_gsd.scenes.annotations import load_scene
 from mirage_gsd.scenes.protocol import DEFAULT_SEED, VIEWS
@@ -60,7 +59,7 @@ def _painted_uids(world: Path, key: str) -> list[int]:
     meta = world / "meta" / "scenes" / f"{key}.json"
     if not meta.exists():
         raise FileNotFoundError(f"{meta}: scene meta missing (which objects are painted?)")
-    return [int(ill["uid"]) for ill in json.loads(meta.read_text())["illusions"]]
+    return [int(ill["uid"]) for ill in read_json(meta)["illusions"]]
 
 
 class _Scene:
@@ -72,8 +71,8 @@ class _Scene:
         self.images = {"paint": load_image(world / "scenes" / f"{key}.png"),
                        "twin": load_image(world / "twins" / f"{key}.png"),
                        "flat": load_image(world / "flat" / f"{key}.png")}
-        self.depth = {"paint": np.load(world / "depth" / "scenes" / f"{key}.npy"),
-                      "twin": np.load(world / "depth" / "twins" / f"{key}.npy")}
+        self.depth = {"paint": read_npy(world / "depth" / "scenes" / f"{key}.npy"),
+                      "twin": read_npy(world / "depth" / "twins" / f"{key}.npy")}
         structure_path = world / "masks" / "twins" / f"{key}.png"
         try:
             self.structure = decode_image(structure_path)  # object ids as stored (8- or 16-bit)
