@@ -168,13 +168,13 @@ def _run_probe(args) -> int:
     check_device(args.device, "--device")  # before any model loads
     from mirage_gsd.benchmark.probe import not_run_lines, run_probe
     from mirage_gsd.benchmark.world_truth import write_truth_predictions
-    from mirage_gsd.inference.checkpoint import checkpoint_network
+    from mirage_gsd.inference.probe_loader import probe_network
 
     console = _console()
     console.print(f"threads: {threads}", highlight=False)
     result = run_probe(args.manifest, args.models, args.out, split=args.split, root=args.root, baseline=args.baseline,
                        device=args.device, size=tuple(args.size), batch_size=args.batch_size,
-                       panels=args.panels, console=console, load_checkpoint=checkpoint_network,
+                       panels=args.panels, console=console, load_checkpoint=probe_network,
                        write_truth=write_truth_predictions, only=args.only)
     console.print(f"wrote {args.out / 'table.md'}, table.csv, scores.json and plots", highlight=False)
     for line in not_run_lines(result):  # last, where a reader of the run looks: what is missing and how to make it
@@ -319,6 +319,9 @@ def add_export(sub) -> None:
                         f"{DEFAULT_EXPORT_PROBE_SIZE[1]})")
     p.add_argument("--mask", type=Path, default=None,
                    help="a mirage-mask checkpoint or folder: written as DIR/mirage_mask/, the blend in the model card")
+    p.add_argument("--repair", choices=("plane",), default=None,
+                   help="with --mask: the export answers with detect-and-repair (the teacher, a ring-plane fill "
+                        "inside the mask's gate) instead of the gated student")
     p.set_defaults(handler=_run_export)
 
 
@@ -328,7 +331,7 @@ def _run_export(args) -> int:
     from mirage_gsd.inference.export import export_checkpoint
 
     record = export_checkpoint(args.ckpt_path, args.out, args.config, probe_size=tuple(args.probe_size),
-                               pretrained=args.pretrained, mask=args.mask)
+                               pretrained=args.pretrained, mask=args.mask, repair=args.repair)
     print(f"max |merged - unmerged| = {record['max_abs_diff']:.3g} (prediction scale {record['prediction_scale']:.3g})")
     print(f"max |reloaded - merged| = {record['reload']['max_abs_diff']:.3g}")
     print(f"exported {record['backbone']} ({record['prediction_type']}) to {args.out}")

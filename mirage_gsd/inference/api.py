@@ -68,20 +68,23 @@ class DepthModel:
         self.output: str = getattr(network, "output", "unknown")
 
     @torch.no_grad()
-    def infer(self, image: str | Path | np.ndarray, return_mask: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    def infer(self, image: str | Path | np.ndarray, return_mask: bool = False):
         """Depth of one photo, float32 (H, W) at its resolution; ``image`` is a path (EXIF
         orientation applied) or an (H, W, 3) RGB array (uint8, uint16 or float in [0, 1]).
-        ``return_mask``: ``(depth, mask)``, the mirage mask's probability (H, W) in [0, 1] beside it
-        (the model needs a ``mask``)."""
+        ``return_mask``: ``(depth, (m, m'))``, the mirage mask's probability and its gate (H, W) in
+        [0, 1] beside it (the model needs a ``mask``); a model the mask tames gives the ones its
+        answer used, from the same pass of the mask."""
         pixels = load_photo(image) if isinstance(image, (str, Path)) else image
         tensor = to_tensor(pixels).to(self.device)
-        depth, _ = self._infer(tensor)
-        depth = depth[0, 0].float().cpu().numpy()
         if not return_mask:
-            return depth
+            return self._infer(tensor)[0][0, 0].float().cpu().numpy()
         if self.mask is None:
             raise ValueError("mirage_gsd.inference.api: this model has no mirage mask; load it with load_model(..., mask=...)")
-        return depth, self.mask.probability(tensor)[0, 0].float().cpu().numpy()
+        if getattr(self.network, "mask", None) is self.mask:  # the tamed model: one pass gives depth and mask
+            depth, _, maps = self.network.infer(tensor, return_mask=True)
+        else:
+            depth, maps = self._infer(tensor)[0], self.mask.gate_map(tensor)
+        return depth[0, 0].float().cpu().numpy(), tuple(m[0, 0].float().cpu().numpy() for m in maps)
 
     def __call__(self, image: str | Path | np.ndarray) -> np.ndarray:
         return self.infer(image)
@@ -93,11 +96,13 @@ def load_model(
     device: str | torch.device = "cpu",
     trust_checkpoint: bool = False,
     mask: str | Path | None = None,
+    repair: str | None = None,
     **backbone_args: Any,
 ) -> DepthModel:
     """A :class:`DepthModel` from an adapter checkpoint (``.ckpt``: ``who`` picks the student or
-    its frozen teacher), a merged export folder (its ``mirage_export.json`` names the backbone)
-    or a registered backbone name (``backbone_args`` as in ``model.backbone_args``).
+    its frozen teacher), a merged export folder (its ``mirage_export.json`` names the backbone;
+    ``who="teacher"``: the merged weights minus the saved adapter, the base model) or a registered
+    backbone name (``backbone_args`` as in ``model.backbone_args``).
 
     An export folder is data: its record is read checked (:func:`~mirage_gsd.inference.export.read_export_record`:
     ``reload.backbone_args`` only what the plugin declares a file may set) and the folder itself is
@@ -109,53 +114,84 @@ def load_model(
     unpickled raises :class:`mirage_gsd.io.UnsafeCheckpoint` and none of its code runs;
     ``trust_checkpoint=True`` lifts that, only for a file you wrote yourself.
 
-    ``mask`` (a mirage-mask checkpoint or ``mirage_mask/`` folder): with an adapter checkpoint and
-    ``who="student"`` the model is the gated student (the teacher outside the mask, the student
-    inside, :class:`mirage_gsd.gsd.mask.gate.GatedStudent`); with any model ``infer(...,
-    return_mask=True)`` returns the mask beside the depth."""
-    mask_network = None
-    if mask is not None:
-        from mirage_gsd.gsd.mask.network import load_mask
+    ``mask`` (a mirage-mask checkpoint or ``mirage_mask/`` folder; an export's own ``mirage_mask/`` by
+    default): with ``who="student"`` the model is tamed inside the mask's gate
+    (:class:`mirage_gsd.gsd.mask.gate.GatedStudent`): the gated student, or with ``repair="plane"``
+    (an export's recorded repair by default) detect-and-repair, the teacher with a ring-plane fill
+    there (a backbone by name with a mask and ``repair``: the base model repaired, no student at all);
+    with any model ``infer(..., return_mask=True)`` returns the mask beside the depth."""
+    from mirage_gsd.gsd.mask.gate import check_repair
 
-        mask_network = load_mask(mask, option="mask")
+    if who not in ("student", "teacher"):
+        raise ValueError(f"mirage_gsd.inference.api.load_model: who must be 'student' or 'teacher', got {who!r}")
+    if repair is not None and who == "teacher":
+        raise ValueError("mirage_gsd.inference.api.load_model: repair tames the student's slot; the teacher is the "
+                         "base model as it is (leave repair out, or who='student')")
+    mask_network = _mask(mask)
     path = Path(source)
     if path.suffix == ".ckpt" or path.is_file():
         from mirage_gsd.inference.checkpoint import load_module
 
-        if who not in ("student", "teacher"):
-            raise ValueError(f"mirage_gsd.inference.api.load_model: who must be 'student' or 'teacher', got {who!r}")
+        check_repair(repair, mask_network, "repair")
         module = load_module(path, trust=trust_checkpoint or None)
-        if who == "teacher":
-            return DepthModel(module.teacher, device, mask_network)
-        if mask_network is None:
-            return DepthModel(module.student, device)
+        if who == "teacher" or mask_network is None:
+            return DepthModel(module.teacher if who == "teacher" else module.student, device, mask_network)
         from mirage_gsd.gsd.mask.gate import GatedStudent
 
-        return DepthModel(GatedStudent(module.student, module.teacher, mask_network), device, mask_network)
+        return DepthModel(GatedStudent(module.student, module.teacher, mask_network, repair=repair), device, mask_network)
     from mirage_gsd.registry import create_backbone, list_backbones
 
     if path.is_dir():
-        from mirage_gsd.inference.export import read_export_record
-
-        record = read_export_record(path)
-        arguments = dict(record.get("reload", {}).get("backbone_args") or {})
-        arguments.update(backbone_args, pretrained=str(path))  # the folder itself, wherever it moved
-        backbone = create_backbone(record["backbone"], **arguments)
-        if mask_network is None and record.get("mirage_mask") and who == "student":
-            from mirage_gsd.gsd.mask.network import load_mask
-
-            mask_network = load_mask(path / record["mirage_mask"]["folder"], option="mask")
-        if mask_network is None or who != "student" or not record.get("adapter"):
+        return _load_export(path, who, device, mask_network, repair, backbone_args)
+    if str(source) in list_backbones():
+        check_repair(repair, mask_network, "repair")
+        backbone = create_backbone(str(source), **backbone_args)
+        if repair is None or mask_network is None:
             return DepthModel(backbone, device, mask_network)
-        from mirage_gsd.gsd.lora import attach_saved_adapter, make_teacher
         from mirage_gsd.gsd.mask.gate import GatedStudent
 
-        # one set of weights: the merged student with the adapter off, the base (merged minus it) with it on
-        attach_saved_adapter(backbone, str(path / record["adapter"]), sign=-1.0)
-        student = make_teacher(backbone, "lora")  # "adapters off", here the merged student
-        return DepthModel(GatedStudent(student, backbone, mask_network, adapter=backbone), device, mask_network)
-    if str(source) in list_backbones():
-        return DepthModel(create_backbone(str(source), **backbone_args), device, mask_network)
+        # detect-and-repair needs no student: the base model, repaired inside the mask's gate
+        return DepthModel(GatedStudent(backbone, backbone, mask_network, repair=repair), device, mask_network)
     raise FileNotFoundError(
         f"{source}: not a checkpoint, an export folder or a backbone name ({', '.join(list_backbones())})"
     )
+
+
+def _mask(mask: str | Path | None):
+    if mask is None:
+        return None
+    from mirage_gsd.gsd.mask.network import load_mask
+
+    return load_mask(mask, option="mask")
+
+
+def _load_export(path: Path, who: str, device, mask_network, repair: str | None, backbone_args: dict) -> DepthModel:
+    """:func:`load_model` of an export folder (its docstring): one set of weights, the merged student
+    with the saved adapter off and the base (merged minus the adapter) with it on."""
+    from mirage_gsd.gsd.lora import attach_saved_adapter, make_teacher
+    from mirage_gsd.gsd.mask.gate import GatedStudent, check_repair
+    from mirage_gsd.inference.export import read_export_record
+    from mirage_gsd.registry import create_backbone
+
+    record = read_export_record(path)
+    saved = record.get("mirage_mask")
+    if mask_network is None and saved and who == "student":
+        mask_network = _mask(path / saved["folder"])
+        repair = repair or saved.get("repair")
+    check_repair(repair, mask_network, "repair")
+    arguments = dict(record.get("reload", {}).get("backbone_args") or {})
+    arguments.update(backbone_args, pretrained=str(path))  # the folder itself, wherever it moved
+    backbone = create_backbone(record["backbone"], **arguments)
+    if who == "teacher" or mask_network is not None:
+        if not record.get("adapter"):
+            raise ValueError(f"{path}: the export holds no adapter (trained without LoRA): its teacher is not in the "
+                             "folder; load the base model by name" + (" (a mirage mask tames the student against it)"
+                                                                      if mask_network is not None else ""))
+        attach_saved_adapter(backbone, str(path / record["adapter"]), sign=-1.0)
+        if who == "teacher":
+            return DepthModel(backbone, device, mask_network)
+        student = make_teacher(backbone, "lora")  # "adapters off", here the merged student
+        return DepthModel(GatedStudent(student, backbone, mask_network, adapter=backbone, repair=repair), device,
+                          mask_network)
+    return DepthModel(backbone, device)
+

@@ -128,34 +128,3 @@ def load_module(ckpt: str | Path, config: str | Path | None = None, pretrained: 
         raise ValueError(f"{ckpt}: written for backbone {written_for!r}, but the model is {module.backbone_name!r}")
     load_trained_student(module, checkpoint["state_dict"], ckpt)
     return module.eval()
-
-
-
-def checkpoint_network(entry, device: str = "cpu"):
-    """The student or teacher network of a probe ``kind: checkpoint`` entry (its ``args`` update the
-    recorded backbone arguments), on ``device`` in eval mode: the probe's
-    :data:`~mirage_gsd.benchmark.probe.CheckpointLoader`."""
-    from mirage_gsd.benchmark.probe import ProbeError, probe_pretrained_setting
-    from mirage_gsd.registry import FileOptionError
-
-    try:
-        module = load_module(entry.path, backbone_args=entry.args or None,
-                             pretrained_option=probe_pretrained_setting(entry),
-                             args_source=f"{entry.models_file}: model {entry.name!r}: args")
-    except FileOptionError as err:  # the models file's arguments, not the checkpoint's
-        raise ProbeError(entry.models_file, str(err).removeprefix(f"{entry.models_file}: ")) from None
-    except (KeyError, ValueError, FileNotFoundError) as err:
-        text = " ".join(str(err.args[0] if isinstance(err, KeyError) and err.args else err).split())
-        raise ProbeError(entry.path, text.removeprefix(f"{entry.path}: ")) from None
-    # move the whole module: a LoRA teacher runs the student's weights without registering them
-    module.to(device).eval()
-    if getattr(entry, "mask", None) is not None:  # the gated student: teacher outside the mask, student inside
-        from mirage_gsd.gsd.mask.gate import GatedStudent
-        from mirage_gsd.gsd.mask.network import load_mask
-
-        try:
-            network = load_mask(entry.mask, option="mask")
-        except ValueError as err:
-            raise ProbeError(entry.path, f"model {entry.name!r}: {err}") from None
-        return GatedStudent(module.student, module.teacher, network.to(device)).eval()
-    return module.student if entry.who == "student" else module.teacher

@@ -97,6 +97,7 @@ def export_checkpoint(
     seed: int = 0,
     pretrained: str | None = None,
     mask: str | Path | None = None,
+    repair: str | None = None,
 ) -> dict[str, Any]:
     """Merge the adapter of ``ckpt`` into its backbone and save it to ``out`` (library format),
     with the model card and (LoRA) the adapter alone in ``out/adapter``.
@@ -108,27 +109,32 @@ def export_checkpoint(
     ``pretrained`` replaces the base model the checkpoint names. ``mask`` (a mirage-mask checkpoint
     or folder) is written beside the model as ``out/mirage_mask/`` (safetensors + config) and the
     gated blend goes into the model card; :func:`mirage_gsd.inference.api.load_model` on the folder
-    then gates the student (its teacher: the merged weights minus the saved adapter).
+    then gates the student (its teacher: the merged weights minus the saved adapter); with ``repair``
+    (``"plane"``) it repairs the teacher inside the mask's gate instead (detect-and-repair).
     """
     import torch
 
     with torch.no_grad():
         record = _export(Path(ckpt), Path(out), config, probe_size, probe_batch, seed, pretrained)
         if mask is not None:
-            record = _export_mask(Path(out), Path(mask), record)
+            record = _export_mask(Path(out), Path(mask), record, repair)
     return record
 
 
-def _export_mask(out: Path, mask: Path, record: dict[str, Any]) -> dict[str, Any]:
+def _export_mask(out: Path, mask: Path, record: dict[str, Any], repair: str | None = None) -> dict[str, Any]:
+    from mirage_gsd.gsd.mask.gate import check_repair
     from mirage_gsd.gsd.mask.network import load_mask, save_mask
 
+    check_repair(repair, mask, "--repair")
     if not record["adapter"]:
         raise ValueError(f"--mask: {record['source_checkpoint']} was trained without LoRA: a gated export needs "
                          "the adapter (its teacher is the merged weights minus it)")
     network = load_mask(mask, option="--mask")
     save_mask(network, out / MASK_FOLDER)
+    blend = ("the teacher, its disparity inside m' replaced by the plane of the ring around it (no student)"
+             if repair == "plane" else "(1 - m') * teacher + m' * student, in disparity")
     record["mirage_mask"] = {"folder": MASK_FOLDER, "source": _portable_path(mask), **network.config(),
-                             "blend": "(1 - m') * teacher + m' * student, in disparity"}
+                             "repair": repair, "blend": blend}
     (out / EXPORT_RECORD).write_text(json.dumps(record, indent=1) + "\n")
     card = (out / MODEL_CARD).read_text()
     gate = network.gate
@@ -136,12 +142,15 @@ def _export_mask(out: Path, mask: Path, record: dict[str, Any]) -> dict[str, Any
         "", "## Gated inference: the mirage mask", "",
         f"`{MASK_FOLDER}/` holds a small U-Net ({sum(p.numel() for p in network.parameters()):,} parameters, "
         f"RGB at {network.input_size[0]}x{network.input_size[1]}) giving the probability `m` that a pixel is "
-        "painted illusion. The gated prediction is `(1 - m') * teacher + m' * student` in disparity, `m'` = `m` "
-        f"floored at {gate.threshold:g}, dilated by a {gate.dilation}x{gate.dilation} square and blurred with "
-        f"sigma {gate.sigma:g} px (chosen on validation scenes); the teacher is this model without the adapter.",
-        "", "```python", "from mirage_gsd.inference.api import load_model",
-        'model = load_model("EXPORT")            # gated: the folder holds mirage_mask/',
-        'depth, mask = model.infer(image, return_mask=True)', "```", ""])
+        f"painted illusion. The answer: {blend}; `m'` is `m` from {gate.threshold:g} on"
+        f"{' (1 there)' if gate.hard else ''}, dilated by a {gate.dilation}x{gate.dilation} square"
+        + (f" plus {gate.dilation_share:g} of the detected region's size" if gate.dilation_share else "")
+        + f" and blurred with sigma {gate.sigma:g} px" + (f" plus {gate.sigma_share:g} of it" if gate.sigma_share else "")
+        + " (chosen on validation scenes); the teacher is this model without the adapter.",
+        "", "```python", "from mirage_gsd.api import load_model",
+        'model = load_model("EXPORT")              # tamed by the mask: the folder holds mirage_mask/',
+        'teacher = load_model("EXPORT", who="teacher")   # the base model: the merged weights minus the adapter',
+        'depth, (m, gate) = model.infer(image, return_mask=True)', "```", ""])
     (out / MODEL_CARD).write_text(card)
     return record
 
@@ -238,6 +247,8 @@ def read_export_record(folder: Path) -> dict[str, Any]:
     mask = record.get("mirage_mask")
     if mask is not None and (not isinstance(mask, dict) or mask.get("folder") != MASK_FOLDER):
         raise ValueError(f"{path}: mirage_mask.folder: expected {MASK_FOLDER!r}, got {str(mask)[:80]}")
+    if mask is not None and mask.get("repair") not in (None, "plane"):
+        raise ValueError(f"{path}: mirage_mask.repair: expected 'plane' or null, got {str(mask.get('repair'))[:80]!r}")
     return record
 
 

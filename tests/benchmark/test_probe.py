@@ -19,7 +19,7 @@ import mirage_gsd.benchmark.probe.runner as probe_runner  # run_probe looks load
 from mirage_gsd.benchmark.scoring import instance_views, load_prediction
 from mirage_gsd.benchmark.viz import plot_second_order_space
 from mirage_gsd.cli import main
-from mirage_gsd.inference.checkpoint import checkpoint_network
+from mirage_gsd.inference.probe_loader import probe_network
 from mirage_gsd.scenes.annotations import load_scene
 from mirage_gsd.scenes.instances import read_manifest
 
@@ -253,12 +253,12 @@ def test_export_and_checkpoint_entries_rebuild_the_same_networks(tmp_path):
     assert gated_entry.mask == (tmp_path / "mirage_mask").resolve() and gated_entry.describe()["mask"]
     with torch.no_grad():
         torch.testing.assert_close(probe.load_model(merged)(images), model(images))
-        student = probe.load_model(student_entry, load_checkpoint=checkpoint_network)
+        student = probe.load_model(student_entry, load_checkpoint=probe_network)
         torch.testing.assert_close(student(images), module.student(images))
-        teacher = probe.load_model(teacher_entry, load_checkpoint=checkpoint_network)
+        teacher = probe.load_model(teacher_entry, load_checkpoint=probe_network)
         torch.testing.assert_close(teacher(images), module.teacher(images))
         assert not torch.allclose(student(images), teacher(images))
-        gated = probe.load_model(gated_entry, load_checkpoint=checkpoint_network)
+        gated = probe.load_model(gated_entry, load_checkpoint=probe_network)
         torch.testing.assert_close(gated(images), module.teacher(images))  # a closed mask: the teacher everywhere
         gated.mask.head.bias.fill_(30.0)
         torch.testing.assert_close(gated(images), module.student(images))  # an open one: the student
@@ -266,7 +266,7 @@ def test_export_and_checkpoint_entries_rebuild_the_same_networks(tmp_path):
     broken.pop(next(k for k in sorted(broken) if is_lora_parameter(k)))
     torch.save({"hyper_parameters": dict(module.hparams), "state_dict": broken}, tmp_path / "gsd.ckpt")
     with pytest.raises(probe.ProbeError, match="gsd.ckpt.*missing"):
-        probe.load_model(student_entry, load_checkpoint=checkpoint_network)
+        probe.load_model(student_entry, load_checkpoint=probe_network)
 
 
 def test_plot_command_redraws_scores_and_draws_masks(probed, tmp_path):

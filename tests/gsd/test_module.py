@@ -145,7 +145,7 @@ def test_gradients_reach_only_what_the_mode_trains(finetune):
 def test_the_test_loop_and_probe_of_saved_predictions_agree(tiny_setup, tmp_path):
     """The Lightning test loop and `probe` (predictions saved, then scored like `score`) give one number."""
     from mirage_gsd.benchmark.probe import run_probe
-    from mirage_gsd.inference.checkpoint import checkpoint_network
+    from mirage_gsd.inference.probe_loader import probe_network
 
     root, config = tiny_setup
     final = root / "runs" / "checkpoints" / "final.ckpt"
@@ -160,7 +160,7 @@ def test_the_test_loop_and_probe_of_saved_predictions_agree(tiny_setup, tmp_path
         {"name": "student", "kind": "checkpoint", "path": str(final), "who": "student"},
     ]))
     probe = run_probe(root / "instances.jsonl", models, tmp_path / "probe", size=(42, 56), panels=0,
-                      load_checkpoint=checkpoint_network)
+                      load_checkpoint=probe_network)
     by_name = {entry["name"]: entry for entry in probe["models"]}
     for who in ("teacher", "student"):
         scores = by_name[who]["scores"]

@@ -5,6 +5,8 @@ The file is a list of entries (or ``{models: [...]}``), each ``{name, kind, ...}
     - {name: dav2-small, kind: plugin, backbone: dpt_dinov2, args: {pretrained: /weights/dav2-s}}
     - {name: gsd-merged, kind: export, path: runs/export}           # backbone: dpt_dinov2 by default
     - {name: gsd-lora, kind: checkpoint, path: runs/checkpoints/final.ckpt, who: student}
+    - {name: gsd-gated, kind: checkpoint, path: runs/checkpoints/final.ckpt, mask: runs/mask/mirage_mask}
+    - {name: repaired, kind: checkpoint, path: runs/checkpoints/final.ckpt, mask: M, repair: plane}
     - {name: depthpro, kind: predictions, path: preds/depthpro}      # full/<scene>.npy, crop/<id>.npy
     - {name: truth-plane, kind: ground_truth, args: {plane: true}}    # Mirage World reference rows
 
@@ -62,12 +64,14 @@ def _entry_schemas() -> dict[str, type]:
 
     name = ("name", restricted_string_type("FileNameSafe", SAFE_NAME))
     args = ("args", dict, field(default_factory=dict))
+    who = ("who", Literal["student", "teacher"], field(default="student"))
+    mask = ("mask", str | None, field(default=None))
+    repair = ("repair", Literal["plane"] | None, field(default=None))
     fields = {
         "plugin": [name, ("backbone", str), args],
         "export": [name, ("path", str | None, field(default=None)),
-                   ("backbone", str, field(default=DEFAULT_EXPORT_BACKBONE)), args],
-        "checkpoint": [name, ("path", str), ("who", Literal["student", "teacher"], field(default="student")),
-                       ("mask", str | None, field(default=None)), args],
+                   ("backbone", str, field(default=DEFAULT_EXPORT_BACKBONE)), who, mask, repair, args],
+        "checkpoint": [name, ("path", str), who, mask, repair, args],
         "predictions": [name, ("path", str), ("how_to_make", str | None, field(default=None))],
         "ground_truth": [name, args],  # a Mirage World's true disparity; args {plane: true} flattens each ROI
     }
@@ -110,8 +114,10 @@ class ModelEntry:
     paper: dict = field(default_factory=dict)
     #: ``kind: predictions``: what makes the folder, said when it is absent (the entry is then not run)
     how_to_make: str | None = None
-    #: ``kind: checkpoint``: a mirage mask (checkpoint or ``mirage_mask/`` folder) gating the student
+    #: ``kind: checkpoint`` / ``export``: a mirage mask (checkpoint or ``mirage_mask/`` folder) taming the
+    #: student (an export's own ``mirage_mask/`` by default), and ``repair: plane`` for detect-and-repair
     mask: Path | None = None
+    repair: str | None = None
     #: the models file the entry was read from: a refusal of its ``args`` names it
     models_file: Path | None = None
 
@@ -125,10 +131,12 @@ class ModelEntry:
             out["args"] = {k: str(v) if isinstance(v, Path) else v for k, v in self.args.items()}
         if self.path is not None:
             out["path"] = str(self.path)
-        if self.kind == "checkpoint":
+        if self.kind in ("checkpoint", "export"):
             out["who"] = self.who
         if self.mask is not None:
             out["mask"] = str(self.mask)
+        if self.repair is not None:
+            out["repair"] = self.repair
         return out
 
 
@@ -235,8 +243,14 @@ def _read_entry(path: Path, folder: Path, index: int, raw: Any, schemas: dict[st
     args = _check_paths(path, where, kind, args, model_path)
     _check_backbone_args(path, where, kind, checked.get("backbone"), args)
     mask = _mask_path(path, where, folder, checked)
+    if checked.get("repair") is not None and checked.get("who", "student") != "student":
+        raise ProbeError(path, f"{where}: a repair tames the student's slot (who: student); the teacher is the base "
+                               "model as it is")
+    if kind == "checkpoint" and checked.get("repair") is not None and mask is None:
+        raise ProbeError(path, f"{where}: repair: plane repairs the teacher inside a mirage mask's gate: give 'mask'")
     return ModelEntry(checked["name"], kind, checked.get("backbone"), args, model_path, checked.get("who", "student"),
-                      paper, how_to_make=checked.get("how_to_make"), mask=mask, models_file=path)
+                      paper, how_to_make=checked.get("how_to_make"), mask=mask, repair=checked.get("repair"),
+                      models_file=path)
 
 
 def _check_backbone_args(path: Path, where: str, kind: str, backbone: str | None, args: dict) -> None:
@@ -253,8 +267,8 @@ def _check_backbone_args(path: Path, where: str, kind: str, backbone: str | None
 
 
 def _mask_path(path: Path, where: str, folder: Path, checked: dict) -> Path | None:
-    """A checkpoint entry's ``mask``, resolved against ``folder``; it gates the student, so ``who: teacher``
-    with a mask is refused, and so is a mask that is not there."""
+    """A checkpoint or export entry's ``mask``, resolved against ``folder``; it tames the student, so
+    ``who: teacher`` with a mask is refused, and so is a mask that is not there."""
     mask = checked.get("mask")
     if mask is None:
         return None

@@ -17,7 +17,7 @@ MODEL_SEED = 0  # random-init weights are drawn from this seed (see load_model)
 
 #: builds the network of a ``kind: checkpoint`` entry: ``(entry, device) -> network``. A GSD
 #: checkpoint needs the taming method's module, which lives above the benchmark: the caller passes
-#: it (``python -m mirage_gsd probe`` passes :func:`mirage_gsd.inference.checkpoint.checkpoint_network`).
+#: it (``python -m mirage_gsd probe`` passes :func:`mirage_gsd.inference.probe_loader.probe_network`).
 CheckpointLoader = Callable[["ModelEntry", str], Any]
 #: writes a ``kind: ground_truth`` entry's predictions: ``(records, folder, size, plane, on_saved)``
 #: (Mirage World's reference rows: :func:`mirage_gsd.callbacks.world_report.write_truth_predictions`)
@@ -26,7 +26,8 @@ TruthWriter = Callable[..., None]
 
 def load_model(entry: ModelEntry, device: str = "cpu", load_checkpoint: CheckpointLoader | None = None):
     """The entry's network on ``device`` in eval mode: ``images (B, 3, H, W) in [0, 1] -> (B, 1, h, w)``;
-    a checkpoint entry is built by ``load_checkpoint`` (see :data:`CheckpointLoader`).
+    a checkpoint entry is built by ``load_checkpoint`` (see :data:`CheckpointLoader`), and an export entry
+    too where it is given (the export as ``load_model`` reads it: its mask, its repair, ``who``).
 
     Built under ``torch.manual_seed(MODEL_SEED)`` inside a forked RNG: a randomly initialized
     model (a tiny plugin, a checkpoint's random base) is the same on every load, so a resumed
@@ -36,6 +37,8 @@ def load_model(entry: ModelEntry, device: str = "cpu", load_checkpoint: Checkpoi
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(MODEL_SEED)
+        if entry.kind == "export" and load_checkpoint is not None:  # as load_model reads it: tamed, or its teacher
+            return load_checkpoint(entry, device)
         if entry.kind in ("plugin", "export"):
             from mirage_gsd.registry import PRETRAINED_FLAG, BaseModelNotFound, create_backbone
 
