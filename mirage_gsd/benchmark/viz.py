@@ -394,3 +394,43 @@ def plot_boundary_masks(
         figure.suptitle(title, y=0.99)
     _save(figure, out_png, dpi=100)
     return drawn
+
+
+def plot_mask_examples(examples: Sequence[Mapping[str, Any]], threshold: float, out_png: Path | str,
+                       title: str | None = None) -> Path:
+    """A mirage mask on a few instances, one row per instance and view: the image with the painted ROI
+    outlined (yellow), the probability ``m`` and the gate ``m'`` with the outline of ``m >= threshold``
+    (white: where the gate starts), and a legend. ``examples``: ``{"id", "full": {...}, "crop": {...}}``
+    with ``image`` (3, H, W), ``mask`` and ``gate`` (1, H, W) in [0, 1] and ``roi`` (1, H, W) tensors."""
+    from matplotlib.lines import Line2D
+
+    views = [view for view in ("full", "crop") if examples and view in examples[0]]
+    rows = [(example, view) for example in examples for view in views]
+    figure = Figure(figsize=(7.2, 1.9 * max(1, len(rows)) + 0.6))
+    FigureCanvasAgg(figure)
+    axes = np.atleast_2d(figure.subplots(max(1, len(rows)), 3, squeeze=False))
+    for row, (example, view) in zip(axes, rows, strict=False):
+        maps = example[view]
+        roi = maps["roi"][0].numpy() > 0.5
+        mask = maps["mask"][0].numpy()
+        row[0].imshow(maps["image"].permute(1, 2, 0).clamp(0, 1).numpy())
+        _outline(row[0], roi)
+        row[0].set_ylabel(f"{example['id']}\n{view}", fontsize=7)
+        row[1].imshow(mask, cmap="viridis", vmin=0, vmax=1)
+        row[2].imshow(maps.get("gate", maps["mask"])[0].numpy(), cmap="viridis", vmin=0, vmax=1)
+        if mask.max() >= threshold:
+            row[2].contour(mask, levels=[threshold], colors="white", linewidths=0.8)
+        _outline(row[2], roi)
+    for axis, label in zip(axes[0], ("image, painted ROI", "m (the mask)", f"m' (the gate), m >= {threshold:g}"),
+                           strict=True):
+        axis.set_title(label, fontsize=8)
+    for axis in axes.flat:
+        axis.set_xticks([])
+        axis.set_yticks([])
+    figure.legend(handles=[Line2D([], [], color="yellow", lw=1, label="painted ROI (truth)"),
+                           Line2D([], [], color="white", lw=1, label=f"m >= {threshold:g}: the tamed answer")],
+                  loc="lower center", ncol=2, fontsize=7, facecolor="0.3", labelcolor="white")
+    if title:
+        figure.suptitle(title, fontsize=8)
+    figure.tight_layout(rect=(0, 0.05, 1, 0.97 if title else 1))
+    return _save(figure, out_png)

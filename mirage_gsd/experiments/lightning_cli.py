@@ -352,6 +352,11 @@ class MirageCLI(LightningCLI):
         accelerator = config["trainer"].get("accelerator")
         if isinstance(accelerator, str):  # Lightning's own refusal is a MisconfigurationException traceback
             check_device(accelerator, "--trainer.accelerator")
+        model = config.get("model") or {}
+        if subcommand != "fit" and model.get("mask") and not model.get("repair") and not config.get("ckpt_path"):
+            # the gated student of an untrained student is the teacher under another name
+            raise ValueError(f"{subcommand}: --model.mask gates a trained student: give its checkpoint (--ckpt_path "
+                             "CKPT), or --model.repair plane, which repairs the teacher inside the mask and needs none")
         if subcommand == "predict":
             # a bad --writer.out or --data.predict_root fails before the model loads
             check_output_folder(config["writer"]["out"])

@@ -64,6 +64,12 @@ def mask_cli_class(base: type) -> type:
         def _parse_ckpt_path(self) -> None:
             """A mask checkpoint's settings are its own tensors and buffers: nothing to reconcile."""
 
+        def _instantiate_trainer(self, config: dict, callbacks: list):
+            from mirage_gsd.callbacks.mask_pictures import MaskPictures
+
+            # the mask's own pictures at each validation (GSD's teacher/student panels are off)
+            return super()._instantiate_trainer(config, [*callbacks, MaskPictures()])
+
         def before_instantiate_classes(self) -> None:
             if self.config.get("subcommand") == "predict":
                 raise ValueError("predict: a mask config predicts through GSD: "

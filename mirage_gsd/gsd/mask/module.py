@@ -32,14 +32,18 @@ from mirage_gsd.gsd.mask.network import (
     GRID_THRESHOLDS,
     GateSettings,
     MaskUNet,
+    MASK_FIT_RECORD,
     complete_gate_buffer,
     gate_grid,
 )
 from mirage_gsd.gsd.mask.zoom import draw_zoom, zoom_views
 from mirage_gsd.io import plain_values
 from mirage_gsd.metrics.mask_quality import MaskQuality
+from mirage_gsd.scenes.protocol import VIEWS
 
 OptimizerFactory = Callable[[Iterable[torch.nn.Parameter]], torch.optim.Optimizer]
+#: validation instances kept for the pictures of each validation
+EXAMPLES = 4
 QUALITY_KEYS = ("iou", "recall", "precision", "twin_mean", "twin_share", "flat_mean", "flat_share",
                 "negative_mean", "negative_share", "people_mean", "people_share")
 
@@ -131,10 +135,12 @@ class MaskModule(LightningModule):
         if not self.candidates:
             raise ValueError("model.thresholds, model.dilations and model.sigmas must each list at least one value")
         self.results_dir = results_dir
-        self.quality = torch.nn.ModuleDict({stage: MaskQuality(groups=("twin", "flat", "negative", "people"))
-                                            for stage in ("val", "test")})
-        self._seen: list[tuple[str, torch.Tensor, torch.Tensor]] = []  # validation (group, m, region), on the CPU
+        self.quality = torch.nn.ModuleDict({f"{stage}_{view}": MaskQuality(groups=("twin", "flat", "negative", "people"))
+                                            for stage in ("val", "test") for view in ("pooled", *VIEWS)})
+        self._seen: list[tuple] = []  # validation (group, view, m, region), on the CPU
         self.last_results: dict[str, dict] = {}
+        #: the first validation instances' images, m, m' and ROI by view (for the pictures)
+        self.last_examples: list[dict] = []
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """The mask probability ``m`` (B, 1, H, W) of images (B, 3, H, W) in [0, 1], at their size."""
@@ -183,46 +189,76 @@ class MaskModule(LightningModule):
 
     # --- evaluation --------------------------------------------------------------------------
 
-    def _maps(self, batch: dict, dataloader_idx: int) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
-        """``(group, m, label-or-region)`` for every view of the batch, at the network's size."""
+    def _maps(self, batch: dict) -> list[tuple[str, str, torch.Tensor, torch.Tensor]]:
+        """``(group, view, m, label-or-region)`` for every view of the batch, at the network's size."""
         out = []
         kind = batch.get("kind")
         if kind == "people":  # held-out real people: measured inside the pedestrians, full views
             region = self._label(batch["full_people"])
-            return [("people", self.network.probability(batch["full"], region.shape[-2:]), region)]
-        for view in ("full", "crop"):
+            return [("people", "full", self.network.probability(batch["full"], region.shape[-2:]), region)]
+        for view in VIEWS:
             roi = self._label(batch[f"{view}_roi"])
             if kind == "negative":  # held-out negatives: the whole image should stay unmasked
-                out.append(("negative", self.network.probability(batch[view], roi.shape[-2:]), torch.ones_like(roi)))
+                out.append(("negative", view, self.network.probability(batch[view], roi.shape[-2:]), torch.ones_like(roi)))
                 continue
-            out.append(("paint", self.network.probability(batch[view], roi.shape[-2:]), roi))
+            out.append(("paint", view, self.network.probability(batch[view], roi.shape[-2:]), roi))
             for group in ("twin", "flat"):
                 if f"{view}_{group}" in batch:
-                    out.append((group, self.network.probability(batch[f"{view}_{group}"], roi.shape[-2:]), roi))
+                    out.append((group, view, self.network.probability(batch[f"{view}_{group}"], roi.shape[-2:]), roi))
         return out
 
-    def _eval_step(self, batch: dict, stage: str, dataloader_idx: int) -> None:
+    def _update_quality(self, stage: str, maps, threshold: float) -> None:
+        """Each map into its view's quality and into the pooled one (both views together)."""
+        for group, view, mask, region in maps:
+            for key in (view, "pooled"):
+                self.quality[f"{stage}_{key}"].update(group, mask, region, threshold)
+
+    def _quality(self, stage: str) -> dict:
+        """The pooled figures at the top level and each view's under ``"views"``; reset after."""
+        out: dict = {}
+        for key in ("pooled", *VIEWS):
+            metric = self.quality[f"{stage}_{key}"]
+            scores = {k: float(v) for k, v in metric.compute().items() if v == v} if metric.update_count else {}
+            metric.reset()
+            if key == "pooled":
+                out.update(scores)
+            else:
+                out.setdefault("views", {})[key] = scores
+        return out
+
+    def _eval_step(self, batch: dict, stage: str) -> None:
         if not batch["id"]:
             return
-        threshold = self.network.gate.threshold
-        quality = self.quality[stage]
-        for group, mask, region in self._maps(batch, dataloader_idx):
-            if stage == "val":  # scored once the gate is chosen, at the epoch's end
-                self._seen.append((group, mask.detach().cpu(), region.detach().cpu()))
-            else:
-                quality.update(group, mask, region, threshold)
+        maps = self._maps(batch)
+        if stage == "val":  # scored once the gate is chosen, at the epoch's end
+            self._seen += [(group, view, mask.detach().cpu(), region.detach().cpu()) for group, view, mask, region in maps]
+            if len(self.last_examples) < EXAMPLES and batch.get("kind") is None:
+                self._keep_examples(batch)
+        else:
+            self._update_quality(stage, maps, self.network.gate.threshold)
+
+    @torch.no_grad()
+    def _keep_examples(self, batch: dict) -> None:
+        """The first validation instances' images, ``m`` and ROI by view, for the pictures a callback
+        draws (:class:`mirage_gsd.callbacks.mask_pictures.MaskPictures`); their gates once it is chosen."""
+        for k in range(min(EXAMPLES - len(self.last_examples), len(batch["id"]))):
+            self.last_examples.append({"id": batch["id"][k], **{
+                view: {"image": batch[view][k].detach().cpu(),
+                       "mask": self.network.probability(batch[view][k : k + 1])[0].detach().cpu(),
+                       "roi": batch[f"{view}_roi"][k].detach().cpu()} for view in VIEWS}})
 
     def validation_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
-        self._eval_step(batch, "val", dataloader_idx)
+        self._eval_step(batch, "val")
 
     def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
-        self._eval_step(batch, "test", dataloader_idx)
+        self._eval_step(batch, "test")
 
-    def choose_gate(self, seen: list[tuple[str, torch.Tensor, torch.Tensor]]) -> tuple[GateSettings, float]:
-        """The candidate gate with the highest pooled soft IoU on ``seen`` ``(group, m, region)`` maps:
+    def choose_gate(self, seen: list[tuple]) -> tuple[GateSettings, float]:
+        """The candidate gate with the highest pooled soft IoU on ``seen`` ``(group, view, m, region)`` maps:
         the label is the ROI on paintings and 0 on every pixel of any other group."""
-        masks = torch.cat([m for _, m, _ in seen])
-        labels = torch.cat([G.mask_to_float(y) if group == "paint" else torch.zeros_like(m) for group, m, y in seen])
+        masks = torch.cat([entry[2] for entry in seen])
+        labels = torch.cat([G.mask_to_float(entry[3]) if entry[0] == "paint" else torch.zeros_like(entry[2])
+                            for entry in seen])
         best, best_iou = self.candidates[0], -1.0
         for candidate in self.candidates:
             overlap = total = 0.0
@@ -237,40 +273,48 @@ class MaskModule(LightningModule):
                 best, best_iou = candidate, iou
         return best, best_iou
 
+    def on_validation_epoch_start(self) -> None:
+        self.last_examples = []
+
     def on_validation_epoch_end(self) -> None:
         seen, self._seen = self._seen, []
-        quality = self.quality["val"]
         if self.trainer.sanity_checking or not seen:
-            quality.reset()
+            for key in ("pooled", *VIEWS):
+                self.quality[f"val_{key}"].reset()
             return
         gate, iou = self.choose_gate(seen)
         self.network.set_gate(gate)
-        # the quality figures at the chosen threshold (the steps' were at the previous one)
-        quality.reset()
-        for group, mask, region in seen:
-            quality.update(group, mask, region, gate.threshold)
-        scores = {k: float(v) for k, v in quality.compute().items() if v == v}
-        quality.reset()
+        # the quality figures at the chosen threshold, by view
+        self._update_quality("val", seen, gate.threshold)
+        scores = self._quality("val")
         self.log("val/mask_iou", iou, prog_bar=True)
         for key, value in scores.items():
-            self.log(f"val/mask/{key}", value)
+            if key != "views":
+                self.log(f"val/mask/{key}", value)
+        for view, figures in scores["views"].items():
+            for key, value in figures.items():
+                self.log(f"val/mask/{view}/{key}", value)
         for key, value in zip(("threshold", "dilation", "sigma"), (gate.threshold, gate.dilation, gate.sigma), strict=True):
             self.log(f"val/gate/{key}", float(value))
-        self.last_results["val"] = {"gate": gate.__dict__, "soft_iou": iou, **scores}
-        if self.trainer.state.fn == "validate" and self.global_rank == 0:
-            # `validate` re-chooses the gate (other candidates, the same weights): keep it with the mask
-            from mirage_gsd.gsd.mask.network import save_mask
+        self.last_results["val"] = {"gate": gate.__dict__, "soft_iou": iou, "step": self.global_step, **scores}
+        for example in self.last_examples:  # the gate the pictures show is the one just chosen
+            for view in VIEWS:
+                example[view]["gate"] = gate.soften(example[view]["mask"][None])[0]
+        folder = Path(self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir)
+        if self.global_rank == 0:
+            title = f"mirage mask on the validation split, step {self.global_step} (gate chosen: {_gate_text(gate)}, " \
+                    f"soft IoU {iou:.3f})"
+            if self.trainer.state.fn == "validate":
+                # `validate` re-chooses the gate (other candidates, the same weights): keep it with the mask
+                from mirage_gsd.gsd.mask.network import save_mask
 
-            folder = Path(self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir)
-            save_mask(self.network, folder / "mirage_mask")
-            (folder / "mirage_mask_val.json").write_text(json.dumps(self.last_results["val"], indent=1))
-            print(format_quality(self.last_results["val"], f"mirage mask on the validation split (gate chosen: "
-                                 f"{_gate_text(gate)}, soft IoU {iou:.3f}) -> {folder / 'mirage_mask'}"))
+                save_mask(self.network, folder / "mirage_mask")
+                (folder / "mirage_mask_val.json").write_text(json.dumps(self.last_results["val"], indent=1))
+                title += f" -> {folder / 'mirage_mask'}"
+            rank_zero_info(format_quality(self.last_results["val"], title))
 
     def on_test_epoch_end(self) -> None:
-        quality = self.quality["test"]
-        scores = {k: float(v) for k, v in quality.compute().items()}
-        quality.reset()
+        scores = self._quality("test")
         table = {"gate": self.network.gate.__dict__, "gate_chosen_on": "validation scenes", **scores}
         self.last_results["test"] = table
         folder = Path(self.results_dir or self.trainer.log_dir or self.trainer.default_root_dir)
@@ -293,6 +337,9 @@ class MaskModule(LightningModule):
         if "hyper_parameters" in checkpoint:
             checkpoint["hyper_parameters"] = plain_values(dict(checkpoint["hyper_parameters"]))
         checkpoint["mirage_mask"] = self.network.config()
+        # how long it trained: a fast_dev_run try-out is a check of the set-up, never a mask (load_mask refuses it)
+        try_out = bool(self._trainer is not None and self.trainer.fast_dev_run)
+        checkpoint[MASK_FIT_RECORD] = {"steps": int(self.global_step), "fast_dev_run": try_out}
 
 
 def _gate_text(gate: GateSettings) -> str:
@@ -300,18 +347,19 @@ def _gate_text(gate: GateSettings) -> str:
 
 
 def format_quality(table: dict, title: str) -> str:
-    """Mask quality as a few aligned lines (NaN where a group had no image)."""
-    def cell(key):
-        value = table.get(key, float("nan"))
+    """Mask quality as a few aligned lines, each view's and both together ("-" where a group had no image)."""
+    def cell(figures, key):
+        value = figures.get(key, float("nan"))
         return "-" if value != value else f"{value:.3f}"
 
-    lines = [title,
-             f"  paintings  IoU {cell('iou')}  recall {cell('recall')}  precision {cell('precision')}",
-             "  mean m / share > 0.5:",
-             f"    twin objects {cell('twin_mean')} / {cell('twin_share')}   flat renders {cell('flat_mean')} / "
-             f"{cell('flat_share')}   negatives {cell('negative_mean')} / {cell('negative_share')}"]
-    if cell("people_mean") != "-":  # held-out real people (data.people)
-        lines[-1] += f"   people {cell('people_mean')} / {cell('people_share')}"
+    lines = [title, f"  {'':<8}{'IoU':>7}{'recall':>8}{'prec.':>7}{'m paint':>9}   mean m / share > 0.5 on"]
+    rows = [*((view, table.get("views", {}).get(view, {})) for view in VIEWS), ("both", table)]
+    for name, figures in rows:
+        groups = "  ".join(f"{label} {cell(figures, group + '_mean')}/{cell(figures, group + '_share')}"
+                           for group, label in (("twin", "twins"), ("flat", "flats"), ("negative", "negatives"),
+                                                ("people", "people")) if cell(figures, group + "_mean") != "-")
+        lines.append(f"  {name:<8}{cell(figures, 'iou'):>7}{cell(figures, 'recall'):>8}{cell(figures, 'precision'):>7}"
+                     f"{cell(figures, 'paint_mean'):>9}   {groups}")
     return "\n".join(lines)
 
 

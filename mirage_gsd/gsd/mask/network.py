@@ -26,6 +26,8 @@ from backbones.budget import MAX_MASK_ACTIVATION_ELEMENTS, BudgetExceeded
 from mirage_gsd import geometry as G
 
 MASK_CONFIG = "config.json"
+#: the record a mask checkpoint keeps of its fit: ``{"steps": N, "fast_dev_run": bool}``
+MASK_FIT_RECORD = "mirage_mask_fit"
 #: the U-Net's channels per level and its input size when a config or checkpoint names none
 DEFAULT_WIDTHS, DEFAULT_INPUT_SIZE = (16, 32, 48), (96, 128)
 MASK_WEIGHTS = "model.safetensors"
@@ -354,6 +356,10 @@ def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
     if not isinstance(record, dict):
         raise ValueError(f"{option}: {path} is not a mirage mask checkpoint (no 'mirage_mask' record; "
                          "a GSD checkpoint goes to --ckpt_path)")
+    fit = checkpoint.get(MASK_FIT_RECORD)
+    if isinstance(fit, dict) and fit.get("fast_dev_run") is True:
+        raise ValueError(f"{option}: {path} is a fast_dev_run try-out ({fit.get('steps')} step(s)): it checks the "
+                         "set-up and has learned nothing; fit the mask without --trainer.fast_dev_run")
     network = mask_from_config(record, f"{option}: {path}")
     tensors = checkpoint.get("state_dict")
     if not isinstance(tensors, dict):
