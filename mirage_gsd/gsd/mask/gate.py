@@ -3,7 +3,8 @@
 Two ways a mask tames a teacher, in disparity (planes are affine there; a depth backbone's output
 is inverted before and after, :func:`mirage_gsd.geometry.to_disparity`):
 
-- ``repair=None``, the **gated student**: ``(1 - m') * teacher + m' * student``;
+- ``repair=None``, the **gated student**: ``(1 - m') * teacher + m' * student`` (the student runs only
+  on the images whose gate opens somewhere: elsewhere the answer is the teacher's);
 - ``repair="plane"``, **detect-and-repair**: the teacher with the gated region filled by the plane
   of the ring around it (:func:`mirage_gsd.geometry.ring_plane_fill`); no student runs.
 
@@ -79,7 +80,14 @@ class GatedStudent(nn.Module):
         if self.repair == "plane":
             blended = G.ring_plane_fill(teacher_disparity, gate)
         else:
-            blended = G.gated_blend(teacher_disparity, G.to_disparity(self.student(images).float(), self.output), gate)
+            # the student runs only on the images whose gate opens anywhere: elsewhere the answer is the teacher's
+            opened = gate.flatten(1).amax(1) > 0
+            blended = teacher_disparity
+            if bool(opened.any()):
+                chosen = opened.nonzero().flatten()
+                student = G.to_disparity(self.student(images[chosen]).float(), self.output)
+                blended = teacher_disparity.clone()
+                blended[chosen] = G.gated_blend(teacher_disparity[chosen], student, gate[chosen])
         prediction = G.to_disparity(blended, self.output).to(teacher.dtype)  # the inverse of an inverse: back to depth
         return prediction, mask, gate
 

@@ -157,12 +157,12 @@ class MaskModule(LightningModule):
         # one view a step, full and crop in turn: half the cost of both, and twice the scenes for the same time
         view = ("full", "crop")[batch_idx % 2] if self.views == "alternate" else None
         views = (view,) if view else ("full", "crop")
-        losses = [balanced_bce(*self._step_views(batch, v), self.object_weight) for v in views]
+        losses = [balanced_bce(*self.step_views(batch, v), self.object_weight) for v in views]
         loss = sum(losses) / len(losses)
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["full"].shape[0])
         return loss
 
-    def _step_views(self, batch: dict, view: str) -> tuple:
+    def step_views(self, batch: dict, view: str) -> tuple:
         """``(logits, label, objects)`` of one view of a training batch, zoomed where scale
         augmentation draws it (labels and objects at the network's size, zoomed alike)."""
         images, label, objects = batch[view], self._label(batch[f"{view}_roi"]), self._objects(batch, view)
