@@ -30,9 +30,9 @@ from mirage_gsd.gsd.mask.network import (
     GRID_DILATIONS,
     GRID_SIGMAS,
     GRID_THRESHOLDS,
+    MASK_FIT_RECORD,
     GateSettings,
     MaskUNet,
-    MASK_FIT_RECORD,
     complete_gate_buffer,
     gate_grid,
 )

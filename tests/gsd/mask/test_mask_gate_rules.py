@@ -4,7 +4,6 @@ by older versions load, the one gate grid, multi-scale looking, and an image's a
 
 import math
 
-import pytest
 import torch
 
 from mirage_gsd import geometry as G
