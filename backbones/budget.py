@@ -104,22 +104,27 @@ def check_side(value: Any, where: str, low: int = 1) -> int:
 
 def read_config_file(path: Any) -> dict:
     """A loader's JSON config file as a mapping, within :data:`MAX_CONFIG_FILE_BYTES`, or a ``ValueError``
-    naming the file: too large, not UTF-8 JSON (``NaN`` and ``Infinity`` included), nested too deep
-    for the parser, or not a mapping."""
+    naming the file: not a regular file (a FIFO, a device), too large, not UTF-8 JSON (``NaN`` and
+    ``Infinity`` included), nested too deep for the parser, or not a mapping."""
     import json
     import os
+    import stat
 
-    size = os.path.getsize(path)
-    if size > MAX_CONFIG_FILE_BYTES:
-        raise BudgetExceeded(f"{path}: {size:,} bytes, over the {MAX_CONFIG_FILE_BYTES:,} bytes a config file may "
-                             "hold (backbones.budget.MAX_CONFIG_FILE_BYTES)")
+    # O_NONBLOCK: a FIFO named config.json opens at once (and is refused) instead of waiting for a writer
+    with os.fdopen(os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)), "rb") as handle:
+        status = os.fstat(handle.fileno())
+        if not stat.S_ISREG(status.st_mode):
+            raise ValueError(f"{path}: not a regular file (a FIFO, a device or a folder): refused unread")
+        if status.st_size > MAX_CONFIG_FILE_BYTES:
+            raise BudgetExceeded(f"{path}: {status.st_size:,} bytes, over the {MAX_CONFIG_FILE_BYTES:,} bytes a config "
+                                 "file may hold (backbones.budget.MAX_CONFIG_FILE_BYTES)")
+        data = handle.read(MAX_CONFIG_FILE_BYTES + 1)
 
     def refuse_constant(name: str):
         raise ValueError(f"{name} is not a JSON number")
 
     try:
-        with open(path, "rb") as handle:
-            value = json.loads(handle.read(MAX_CONFIG_FILE_BYTES + 1).decode("utf-8"), parse_constant=refuse_constant)
+        value = json.loads(data.decode("utf-8"), parse_constant=refuse_constant)
     except (UnicodeDecodeError, ValueError, RecursionError) as err:
         raise ValueError(f"{path}: not a readable JSON config ({type(err).__name__}: {str(err)[:120]})") from None
     if not isinstance(value, dict):

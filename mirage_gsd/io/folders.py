@@ -3,7 +3,8 @@ adapter or a mask folder comes from whoever shared it, and transformers, diffuse
 what they find there.
 
 :func:`check_pretrained_folder` walks the folder and its subfolders (the diffusers layout is one
-level deep) and refuses, in one ``ValueError`` naming the file: a JSON config over its size budget
+level deep) and refuses, in one ``ValueError`` naming the file: anything but regular files and
+folders (a FIFO would hang the library that opens it); a JSON config over its size budget
 or unreadable (read by :func:`backbones.budget.read_config_file`, the reader the adapters use too);
 a ``.safetensors`` file whose header is over budget or claims other bytes than the file holds
 (:func:`check_safetensors_file`); a ``.bin`` / ``.pt`` whose unpickling would need more than tensors
@@ -61,6 +62,9 @@ def check_pretrained_folder(folder: str | os.PathLike, adapter: bool = False) ->
         raise ValueError(f"{root / ADAPTER_CONFIG}: a model folder holds no adapter config at its top (transformers "
                          "would load the base model and the peft settings it names); an export keeps it in adapter/")
     for path in _files(root):
+        if not path.is_file():  # a FIFO would hang the library that opens it, a device would never end
+            raise ValueError(f"{path}: not a regular file (a FIFO, a device or a broken link): a model folder holds "
+                             "regular files and folders only")
         if is_config_file(path):
             read_config_file(path)
         elif path.suffix == ".safetensors":

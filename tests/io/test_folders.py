@@ -122,6 +122,30 @@ def test_a_model_folder_is_checked_file_by_file_one_level_down(tmp_path):
     assert not (tmp_path / "RAN").exists()
 
 
+def test_a_fifo_or_a_device_in_a_model_folder_is_refused_without_waiting(tmp_path):
+    """A FIFO named config.json or model.safetensors hung the check (open waits for a writer), and a
+    link to /dev/zero never ends; each is refused unread, naming the file."""
+    from _costs import finishes
+
+    for index, name in enumerate(("config.json", "unet/diffusion_pytorch_model.safetensors", "pytorch_model.bin")):
+        folder = tmp_path / f"model_{index}"
+        (folder / name).parent.mkdir(parents=True)
+        (folder / "model_index.json").write_text("{}")
+        check_pretrained_folder(folder)
+        os.mkfifo(folder / name)
+        refused = finishes(lambda folder=folder: check_pretrained_folder(folder), 10)
+        assert isinstance(refused, ValueError) and str(refused).startswith(f"{folder / name}: not a regular file"), refused
+    (tmp_path / "zero").mkdir()
+    (tmp_path / "zero" / "model.safetensors").symlink_to("/dev/zero")
+    refused = finishes(lambda: check_pretrained_folder(tmp_path / "zero"), 10)
+    assert isinstance(refused, ValueError) and "model.safetensors: not a regular file" in str(refused), refused
+    # the reader of a loader's config refuses a FIFO on its own too (an export's mirage_export.json, a
+    # preprocessor_config.json an adapter reads)
+    refused = finishes(lambda: read_config_file(tmp_path / "model_0" / "config.json"), 10)
+    assert isinstance(refused, ValueError) and str(refused).startswith(f"{tmp_path / 'model_0' / 'config.json'}: not a "
+                                                                       "regular file"), refused
+
+
 def test_a_library_refusal_of_a_hub_folder_is_one_line(tmp_path, monkeypatch):
     """What the folder check cannot see before the library opens a file (a hub download) ends as a
     ValueError naming the base model, not the library's traceback."""
