@@ -81,7 +81,10 @@ def _ratio(a: float, b: float) -> float:
 def figures(stats: dict[str, np.ndarray], index: np.ndarray) -> dict[str, float]:
     """The report's figures from the entries ``index`` (a bootstrap draw or all of them)."""
     mean = {k: float(np.nanmean(v[index])) if len(index) else float("nan") for k, v in stats.items()}
-    total = {k: float(stats[k][index].sum()) for k in _SUMS}
+    # an entry whose twin has no pixel off real structure to align on (a close-up filled by the painting
+    # and its objects) has no relief figure: its predicted sums are NaN, and all its sums are left out
+    aligned = index[np.isfinite(stats["s_pt"][index]) & np.isfinite(stats["s_pp"][index])]
+    total = {k: float(stats[k][aligned].sum()) for k in _SUMS}
     n = max(total["s_n"], 1.0)
     cov = total["s_pt"] / n - total["s_p"] * total["s_t"] / n**2
     var_p, var_t = total["s_pp"] / n - (total["s_p"] / n) ** 2, total["s_tt"] / n - (total["s_t"] / n) ** 2
