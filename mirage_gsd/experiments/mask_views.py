@@ -71,7 +71,18 @@ def load_views_study(path: Path) -> dict:
         parent = design.get("from")
         if parent is not None and parent not in names[: names.index(design["name"])]:
             raise ValueError(f"{path}: design {design['name']!r} reuses {parent!r}, which is not a design listed before it")
+        if parent is not None:
+            fitted = design_seeds(study, study["designs"][names.index(parent)])
+            missing = [s for s in design_seeds(study, design) if s not in fitted]
+            if missing:
+                raise ValueError(f"{path}: design {design['name']!r} reuses {parent!r} for seeds {missing}, "
+                                 f"which {parent!r} is not fitted on")
     return study
+
+
+def design_seeds(study: dict, design: dict) -> list[int]:
+    """The seeds a design is fitted on: its own ``seeds`` where it names them, else the study's."""
+    return [int(s) for s in design.get("seeds", study["seeds"])]
 
 
 def _folder(out: Path, design: str, seed: int) -> Path:
@@ -168,7 +179,7 @@ def _run_all(study: dict, out: Path, jobs: int) -> list[str]:
 
     failed: list[str] = []
     for phase in ([d for d in study["designs"] if not d.get("from")], [d for d in study["designs"] if d.get("from")]):
-        tasks = {f"{d['name']} s{s}": (_job, (study, d, s, out)) for d in phase for s in study["seeds"]}
+        tasks = {f"{d['name']} s{s}": (_job, (study, d, s, out)) for d in phase for s in design_seeds(study, d)}
         if tasks:
             failed += run_in_workers(tasks, max(1, jobs), _log, where=lambda name: f"; see {out}/"
                                      f"{name.replace(' s', '/s')}/job.log")
@@ -182,7 +193,7 @@ def _results(study: dict, out: Path) -> list[dict]:
     """``{design, seed, gate: mask_gate.json, study: mask_study.json}`` of every finished (design, seed)."""
     found = []
     for design in study["designs"]:
-        for seed in study["seeds"]:
+        for seed in design_seeds(study, design):
             folder = _folder(out, design["name"], seed)
             gate, report = folder / "gate" / "mask_gate.json", folder / "study" / "mask_study.json"
             if gate.is_file() and report.is_file():
@@ -291,7 +302,8 @@ def run_mask_views(options: MaskViewsOptions) -> int:
     study = load_views_study(options.study)
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
-    _log(f"{len(study['designs'])} designs x {len(study['seeds'])} seeds in {options.jobs} process(es); "
+    runs = sum(len(design_seeds(study, d)) for d in study["designs"])
+    _log(f"{len(study['designs'])} designs, {runs} (design, seed) runs in {options.jobs} process(es); "
          f"each job's log in {out}/<design>/s<seed>/job.log")
     failed = _run_all(study, out, options.jobs)
     rows, shipped = write_tables(study, out)
