@@ -549,15 +549,3 @@ def print_preservation(results: dict[str, dict]) -> None:
                          f"{delta:+.1f}" if delta == delta else "nan")
     Console().print(view)
 
-
-def __getattr__(name: str):
-    # the callback's old address, kept for configs that name it (class_path): an alias, with a warning
-    if name == "PreservationCallback":
-        import warnings
-
-        from mirage_gsd.callbacks.preservation import PreservationCallback
-
-        warnings.warn("mirage_gsd.benchmark.preservation.PreservationCallback moved to "
-                      "mirage_gsd.callbacks.preservation.PreservationCallback", DeprecationWarning, stacklevel=2)
-        return PreservationCallback
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

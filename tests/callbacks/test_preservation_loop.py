@@ -117,12 +117,3 @@ def test_build_benchmark_specs(tmp_path):
     with pytest.raises(ValueError, match="labels must differ"):
         PreservationCallback([{"name": "da2k", "root": str(tmp_path / "d")}] * 2)
 
-
-def test_the_old_address_of_the_callback_is_an_alias_that_warns():
-    import mirage_gsd.benchmark.preservation as readers
-
-    with pytest.warns(DeprecationWarning, match="mirage_gsd.callbacks.preservation.PreservationCallback"):
-        alias = readers.PreservationCallback
-    assert alias is PreservationCallback
-    with pytest.raises(AttributeError, match="no attribute 'NoSuchName'"):
-        _ = readers.NoSuchName
