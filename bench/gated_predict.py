@@ -62,11 +62,11 @@ SHIPPED_MASK = Path(__file__).resolve().parents[1] / "mirage_gsd" / "assets" / "
 
 
 def _mask(path: str | None):
-    from mirage_gsd.gsd.mask.network import MaskUNet, load_mask
+    from mirage_gsd.gsd.mask.network import MaskUNet, load_mask_network
 
     if path is None and (SHIPPED_MASK / "config.json").is_file():
         path = str(SHIPPED_MASK)
-    return load_mask(path) if path else MaskUNet(input_size=(96, 128)).eval()
+    return load_mask_network(path) if path else MaskUNet(input_size=(96, 128)).eval()
 
 
 def _photo(size: tuple[int, int], world: str | None) -> torch.Tensor:

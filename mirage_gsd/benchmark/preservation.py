@@ -44,7 +44,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, default_collate
 from torchmetrics import Metric
 
-from mirage_gsd.io import IMAGE_SUFFIXES, image_tensor, load_image, load_map, load_mask, read_json, read_text
+from mirage_gsd.io import IMAGE_SUFFIXES, image_tensor, load_binary_mask, load_image, load_map, read_json, read_text
 from mirage_gsd.metrics.functional.preservation import OUTPUTS, check_output, ordinal_correct
 from mirage_gsd.metrics.preservation import GroundTruthMetric, OrdinalPairMetric
 
@@ -471,7 +471,7 @@ class IllusionDisparity(PreservationBenchmark):
         image_path, disparity_path, mask_path = self.records[index]
         image = _image_tensor(image_path)
         disparity = load_map(disparity_path, png_scale=self.disparity_scale)
-        illusion = load_mask(mask_path)
+        illusion = load_binary_mask(mask_path)
         _check_same_size(image, disparity, image_path, disparity_path)
         _check_same_size(image, illusion, image_path, mask_path)
         with np.errstate(invalid="ignore"):

@@ -48,9 +48,9 @@ class WorldGroundTruth(Callback):
         # after the module's own epoch end, so its DCS/CCS table is there to join
         mask = None
         if self.mask_source is not None:
-            from mirage_gsd.gsd.mask.network import load_mask
+            from mirage_gsd.gsd.mask.network import load_mask_network
 
-            mask = load_mask(self.mask_source, option="WorldGroundTruth.mask").to(pl_module.device)
+            mask = load_mask_network(self.mask_source, option="WorldGroundTruth.mask").to(pl_module.device)
         datamodule = getattr(trainer, "datamodule", None)
         pictures: dict = {}
         report = evaluate_answers(

@@ -44,14 +44,14 @@ def load_study_inputs(ckpt: Path, mask: Path, world: Path, size: tuple[int, int]
     """``(module, mask network, batches)`` for a study of a GSD checkpoint and a mask on the world's
     ``stage`` instances (``"test"`` or ``"validate"``), the views at ``size``; one-line errors name the option."""
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
-    from mirage_gsd.gsd.mask.network import load_mask
+    from mirage_gsd.gsd.mask.network import load_mask_network
     from mirage_gsd.inference.checkpoint import load_module
 
     manifest = Path(world) / "instances.jsonl"
     if not manifest.is_file():
         raise ValueError(f"--world: {world} has no instances.jsonl (run `python -m mirage_gsd demo` once)")
     module = load_module(Path(ckpt))
-    network = load_mask(mask, option="--mask")
+    network = load_mask_network(mask, option="--mask")
     # the world's depth rides along: the ground-truth reference rows and the flat answer's DCS need it
     datamodule = MirageDataModule(manifest=str(manifest), full_size=size, crop_size=size, batch_size=16)
     datamodule.setup(stage)

@@ -100,7 +100,7 @@ def _wait_for_running_fit(fit: Path, every: float = 30.0) -> None:
 
 def _fit(study: dict, design: dict, seed: int, folder: Path) -> Path:
     """The design's mask for ``seed`` in ``folder/mask`` (fitted first unless done)."""
-    from mirage_gsd.gsd.mask.network import load_mask, save_mask
+    from mirage_gsd.gsd.mask.network import load_mask_network, save_mask
 
     mask = folder / "mask"
     if (mask / "config.json").is_file():
@@ -122,7 +122,7 @@ def _fit(study: dict, design: dict, seed: int, folder: Path) -> Path:
         if done.returncode != 0:
             raise RuntimeError(f"fit exited {done.returncode}; see {folder / 'fit.log'}")
         (folder / "fit" / "FINISHED").write_text(time.strftime("%Y-%m-%d %H:%M:%S") + "\n")
-    network = load_mask(final, option="mask-views")
+    network = load_mask_network(final, option="mask-views")
     if design.get("scales"):
         network.scales = tuple(float(s) for s in design["scales"])
     save_mask(network, mask)

@@ -38,7 +38,7 @@ from mirage_gsd.gsd.checkpoint_format import (
 from mirage_gsd.gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.gsd.losses import GSDLoss, autocast_disabled
 from mirage_gsd.gsd.mask.gate import GatedStudent, check_repair
-from mirage_gsd.gsd.mask.network import load_mask
+from mirage_gsd.gsd.mask.network import load_mask_network
 from mirage_gsd.gsd.paint_head import PaintProbe
 from mirage_gsd.gsd.selective import FeatureTap, feature_gap_hinge, feature_gap_stats
 from mirage_gsd.gsd.tables import TABLE_KEYS, paper_reference, print_table, what_was_scored
@@ -197,7 +197,7 @@ class GSDModule(LightningModule):
                 self._metrics[f"{stage}_{who}_bg"] = BackgroundPreservation()
         self._metrics["val_selectivity"] = SelectivityScore()  # fed only by val batches with twins (data.val_twins)
         # the mirage mask: loaded frozen, never trained here and never part of this module's checkpoints
-        self.mirage_mask = None if mask is None else load_mask(mask, option="model.mask").requires_grad_(False)
+        self.mirage_mask = None if mask is None else load_mask_network(mask, option="model.mask").requires_grad_(False)
         self.mask_source = mask
         if self.mirage_mask is not None:  # the mask's own quality on the evaluated paintings (and twins, with data.val_twins)
             for stage, view in itertools.product(("val", "test"), VIEWS):

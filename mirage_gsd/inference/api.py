@@ -160,9 +160,9 @@ def load_model(
 def _mask(mask: str | Path | None):
     if mask is None:
         return None
-    from mirage_gsd.gsd.mask.network import load_mask
+    from mirage_gsd.gsd.mask.network import load_mask_network
 
-    return load_mask(mask, option="mask")
+    return load_mask_network(mask, option="mask")
 
 
 def _load_export(path: Path, who: str, device, mask_network, repair: str | None, backbone_args: dict) -> DepthModel:

@@ -123,13 +123,13 @@ def export_checkpoint(
 
 def _export_mask(out: Path, mask: Path, record: dict[str, Any], repair: str | None = None) -> dict[str, Any]:
     from mirage_gsd.gsd.mask.gate import check_repair
-    from mirage_gsd.gsd.mask.network import load_mask, save_mask
+    from mirage_gsd.gsd.mask.network import load_mask_network, save_mask
 
     check_repair(repair, mask, "--repair")
     if not record["adapter"]:
         raise ValueError(f"--mask: {record['source_checkpoint']} was trained without LoRA: a gated export needs "
                          "the adapter (its teacher is the merged weights minus it)")
-    network = load_mask(mask, option="--mask")
+    network = load_mask_network(mask, option="--mask")
     save_mask(network, out / MASK_FOLDER)
     blend = ("the teacher, its disparity inside m' replaced by the plane of the ring around it (no student)"
              if repair == "plane" else "(1 - m') * teacher + m' * student, in disparity")

@@ -15,11 +15,11 @@ def probe_network(entry, device: str = "cpu"):
     ``mask`` tames the student (the gated student, or with ``repair: plane`` detect-and-repair)."""
     from mirage_gsd.benchmark.probe import ProbeError, probe_pretrained_setting
     from mirage_gsd.gsd.mask.gate import GatedStudent
-    from mirage_gsd.gsd.mask.network import load_mask
+    from mirage_gsd.gsd.mask.network import load_mask_network
     from mirage_gsd.registry import FileOptionError
 
     try:
-        network = None if entry.mask is None else load_mask(entry.mask, option="mask").to(device)
+        network = None if entry.mask is None else load_mask_network(entry.mask, option="mask").to(device)
     except ValueError as err:
         raise ProbeError(entry.models_file or entry.path, f"model {entry.name!r}: {err}") from None
     if entry.kind == "export":

@@ -75,8 +75,8 @@ from mirage_gsd.io.images import (
     rgb_float,
 )
 from mirage_gsd.io.maps import (
+    load_binary_mask,
     load_map,
-    load_mask,
 )
 from mirage_gsd.io.photos import (
     ANNOTATION_FOLDER_WORDS,
@@ -134,9 +134,9 @@ __all__ = [
     "image_header",
     "image_tensor",
     "json_depth",
+    "load_binary_mask",
     "load_image",
     "load_map",
-    "load_mask",
     "load_photo",
     "orient",
     "parse_json",

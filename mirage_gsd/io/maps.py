@@ -1,6 +1,6 @@
 """Scalar maps and binary masks: :func:`load_map` reads depth or disparity as float32 ``(H, W)``
 from ``.npy``, ``.pfm`` or a 16-bit PNG divided by a scale (1000 for NYUv2 millimetres, 256 for
-KITTI); :func:`load_mask` reads bool ``(H, W)``, True where any colour channel is non-zero. Image
+KITTI); :func:`load_binary_mask` reads bool ``(H, W)``, True where any colour channel is non-zero. Image
 files go through the guarded decoder, ``.npy`` files through the guarded reader; every failure is
 a ``ValueError`` naming the file."""
 
@@ -51,7 +51,7 @@ def load_map(path: PathLike, png_scale: float = 1.0, allow_8bit: bool = False) -
     return np.divide(pixels, np.float32(png_scale), dtype=np.float32)  # one float32 copy, not two
 
 
-def load_mask(path: PathLike) -> np.ndarray:
+def load_binary_mask(path: PathLike) -> np.ndarray:
     """Read a binary mask as bool ``(H, W)``: True where any colour channel is non-zero (alpha ignored).
 
     ``.npy`` masks are accepted too (non-zero is True).

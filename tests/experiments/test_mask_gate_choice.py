@@ -16,7 +16,7 @@ from mirage_gsd.experiments.mask_gate import (
     validation_scene_keys,
 )
 from mirage_gsd.gsd.lora import LoRASettings
-from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, gate_grid, load_mask, save_mask
+from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, gate_grid, load_mask_network, save_mask
 from mirage_gsd.gsd.module import GSDModule
 from mirage_gsd.world import generate_world
 
@@ -86,7 +86,7 @@ def test_open_and_closed_gates_are_the_student_and_the_teacher_on_both_views(set
     batches = list(datamodule.val_dataloader())
     rows = {}
     for name, bias in (("open", 30.0), ("closed", -30.0)):
-        mask = load_mask(_mask(tmp_path / name, bias))
+        mask = load_mask_network(_mask(tmp_path / name, bias))
         landscape = GateLandscape(module.student, module.teacher, mask, module.student.output, views, batches)
         rows[name] = landscape.score(GateSettings(0.5, 1, 1.0, hard=True))
     student_dcs = landscape.dcs(lambda t, s, m: s)
@@ -112,7 +112,7 @@ def test_run_mask_gate_writes_the_mask_with_the_chosen_gate(setting, tmp_path):
     report = run_mask_gate(ckpt, source, world, SIZE, tmp_path / "out", candidates=candidates)
     assert len(report["rows"]) == len(candidates) == 10
     chosen = GateSettings(**report["chosen"]["gate"])
-    assert load_mask(tmp_path / "out" / "mirage_mask").gate == chosen
+    assert load_mask_network(tmp_path / "out" / "mirage_mask").gate == chosen
     # the default limit is twice the flat answer's DCS on the validation instances
     assert report["max_dcs"] == pytest.approx(2 * report["references"]["flat_dcs"])
     allowed = [row for row in report["rows"] if row["dcs"] <= report["max_dcs"]]
@@ -155,5 +155,5 @@ def test_cli_scores_the_whole_grid_and_writes_the_mask(setting, tmp_path, capsys
     report = json.loads((tmp_path / "out" / "mask_gate.json").read_text())
     assert len(report["rows"]) == len(gate_grid()) and report["max_dcs"] is None
     assert report["chosen"]["two_sided_pp"] == max(row["two_sided_pp"] for row in report["rows"])  # no DCS limit
-    assert load_mask(tmp_path / "out" / "mirage_mask").gate == GateSettings(**report["chosen"]["gate"])
+    assert load_mask_network(tmp_path / "out" / "mirage_mask").gate == GateSettings(**report["chosen"]["gate"])
     assert "chosen on" in capsys.readouterr().err  # the console is stderr; stdout stays for data

@@ -20,7 +20,7 @@ from mirage_gsd.experiments.mask_views import (
 )
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.mask.module import MaskModule
-from mirage_gsd.gsd.mask.network import load_mask
+from mirage_gsd.gsd.mask.network import load_mask_network
 from mirage_gsd.gsd.module import GSDModule
 from mirage_gsd.world import generate_world
 
@@ -72,11 +72,11 @@ def test_every_design_and_seed_is_gated_and_studied(study):
         for seed in spec["seeds"]:
             folder = out / design / f"s{seed}"
             assert (folder / "gate" / "mask_gate.json").is_file() and (folder / "study" / "mask_study.json").is_file()
-    assert load_mask(out / "plain_half" / "s1" / "mask").scales == (1.0, 0.5)
-    assert load_mask(out / "plain" / "s1" / "mask").scales == (1.0,)
+    assert load_mask_network(out / "plain_half" / "s1" / "mask").scales == (1.0, 0.5)
+    assert load_mask_network(out / "plain" / "s1" / "mask").scales == (1.0,)
     # the gated mask carries the gate mask-gate chose
     chosen = json.loads((out / "plain" / "s2" / "gate" / "mask_gate.json").read_text())["chosen"]["gate"]
-    assert load_mask(out / "plain" / "s2" / "gate" / "mirage_mask").gate.__dict__ == chosen
+    assert load_mask_network(out / "plain" / "s2" / "gate" / "mirage_mask").gate.__dict__ == chosen
 
 
 def test_the_csv_is_the_studies_own_json(study):
@@ -106,7 +106,7 @@ def test_the_shipped_mask_is_the_validation_rules_pick_with_its_record(study):
     assert record["shipped"] == {"design": best["design"], "seed": best["seed"]}
     shipped = json.loads((root / "shipped" / "mask.json").read_text())
     assert (shipped["design"], shipped["seed"]) == (best["design"], best["seed"])
-    assert load_mask(root / "shipped").gate.__dict__ == best["gate"]
+    assert load_mask_network(root / "shipped").gate.__dict__ == best["gate"]
     assert shipped["commands"][0] == " ".join(fit_command(load_views_study(path), spec["designs"][0], best["seed"],
                                                           out / "plain" / f"s{best['seed']}"))
     assert set(shipped["test"]["views"]) == {"full", "crop"} and set(shipped["test"]["mask_quality"]) == {"full", "crop"}

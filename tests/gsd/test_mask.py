@@ -13,7 +13,7 @@ from mirage_gsd import geometry as G
 from mirage_gsd.experiments.mask_cli import task_of
 from mirage_gsd.gsd.mask.data import MaskDataModule
 from mirage_gsd.gsd.mask.module import MaskModule, balanced_bce
-from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, load_mask, save_mask
+from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, load_mask_network, save_mask
 from mirage_gsd.world import generate_world
 
 VIEW = (48, 64)
@@ -144,7 +144,7 @@ def test_a_mask_saved_before_hard_gates_loads_with_a_soft_gate(tmp_path):
 
     network = MaskUNet(widths=(4, 8), input_size=(24, 32))
     network.set_gate(GateSettings(0.6, 5, 2.0, hard=True))
-    assert load_mask(save_mask(network, tmp_path / "new")).gate == GateSettings(0.6, 5, 2.0, True)
+    assert load_mask_network(save_mask(network, tmp_path / "new")).gate == GateSettings(0.6, 5, 2.0, True)
     folder = save_mask(network, tmp_path / "old")
     weights = load_file(str(folder / "model.safetensors"))
     weights["gate_settings"] = torch.tensor([0.6, 5.0, 2.0], dtype=torch.float64)  # the three values of old files
@@ -152,7 +152,7 @@ def test_a_mask_saved_before_hard_gates_loads_with_a_soft_gate(tmp_path):
     config = json.loads((folder / "config.json").read_text())
     del config["gate"]["hard"]
     (folder / "config.json").write_text(json.dumps(config))
-    assert load_mask(folder).gate == GateSettings(0.6, 5, 2.0, False)
+    assert load_mask_network(folder).gate == GateSettings(0.6, 5, 2.0, False)
 
 
 def test_object_weight_shifts_the_negatives_weight_onto_real_objects():
@@ -194,12 +194,12 @@ def test_mask_folder_round_trip_keeps_weights_and_gate(tmp_path):
     network = MaskUNet(widths=(4, 8), input_size=(24, 32))
     network.set_gate(GateSettings(0.6, 5, 2.0))
     save_mask(network, tmp_path / "mirage_mask")
-    again = load_mask(tmp_path / "mirage_mask")
+    again = load_mask_network(tmp_path / "mirage_mask")
     images = torch.rand(2, 3, 30, 40)
     torch.testing.assert_close(again.probability(images), network.eval().probability(images))
     assert again.gate == GateSettings(0.6, 5, 2.0)
     with pytest.raises(ValueError, match="not a mirage mask folder"):
-        load_mask(tmp_path)
+        load_mask_network(tmp_path)
 
 
 def test_fit_then_test_of_a_mask_config(world, tmp_path):
@@ -224,7 +224,7 @@ def test_fit_then_test_of_a_mask_config(world, tmp_path):
     assert len(checkpoints) == 1
     record = read_checkpoint(checkpoints[0])["mirage_mask"]
     assert record["gate"] == chosen and record["widths"] == [4, 8]
-    assert load_mask(checkpoints[0]).gate == GateSettings(**chosen)
+    assert load_mask_network(checkpoints[0]).gate == GateSettings(**chosen)
     people = tmp_path / "people"  # held-out real people: a negative image with a pedestrian mask
     (people / "masks").mkdir(parents=True)
     (people / "images").mkdir()
@@ -269,7 +269,7 @@ def test_a_strangers_mask_folder_is_refused_in_one_line_naming_the_file(tmp_path
     config_file = folder / "config.json"
     config_file.write_text(json.dumps(tamper(json.loads(config_file.read_text()), folder)))
     with pytest.raises(ValueError, match=expected) as caught:
-        load_mask(folder, option="--model.mask")
+        load_mask_network(folder, option="--model.mask")
     message = str(caught.value)
     assert message.startswith("--model.mask: ") and str(folder) in message and "\n" not in message
 
@@ -283,5 +283,5 @@ def test_a_mask_checkpoint_with_a_foreign_record_is_refused(tmp_path):
     torch.save({"mirage_mask": {"widths": [4, 8], "input_size": [24, 32]}, "state_dict": {"network.x": torch.ones(1)}},
                ckpt)
     with pytest.raises(ValueError, match="lack|unknown tensor") as caught:
-        load_mask(ckpt)
+        load_mask_network(ckpt)
     assert str(ckpt) in str(caught.value)

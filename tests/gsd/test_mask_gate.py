@@ -331,7 +331,7 @@ def test_repair_reaches_the_api_predict_test_probe_and_the_export(trained, tmp_p
 def test_a_gated_run_without_a_trained_student_and_a_try_out_mask_are_refused(trained, tmp_path, capsys):
     from mirage_gsd.cli import main
     from mirage_gsd.gsd.mask.module import MaskModule
-    from mirage_gsd.gsd.mask.network import load_mask
+    from mirage_gsd.gsd.mask.network import load_mask_network
 
     from _tiny_runs import make_run_folder
 
@@ -350,10 +350,10 @@ def test_a_gated_run_without_a_trained_student_and_a_try_out_mask_are_refused(tr
     checkpoint["mirage_mask_fit"]["fast_dev_run"] = True
     torch.save(checkpoint, tmp_path / "try.ckpt")
     with pytest.raises(ValueError, match="fast_dev_run try-out"):
-        load_mask(tmp_path / "try.ckpt")
+        load_mask_network(tmp_path / "try.ckpt")
     checkpoint["mirage_mask_fit"]["fast_dev_run"] = False
     torch.save(checkpoint, tmp_path / "real.ckpt")
-    assert load_mask(tmp_path / "real.ckpt").widths == (4, 8)
+    assert load_mask_network(tmp_path / "real.ckpt").widths == (4, 8)
 
 
 def test_the_student_runs_only_on_images_whose_gate_opens(trained):

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from mirage_gsd.io import load_image, load_map, load_mask
+from mirage_gsd.io import load_binary_mask, load_image, load_map
 
 
 def test_load_image_grayscale(tmp_path):
@@ -71,4 +71,4 @@ def test_load_mask_any_colour_channel(tmp_path):
     pixels[..., 3] = 255  # opaque alpha must not count
     pixels[0, 1, 2] = 255
     cv2.imwrite(str(path), pixels)
-    np.testing.assert_array_equal(load_mask(path), [[False, True], [False, False]])
+    np.testing.assert_array_equal(load_binary_mask(path), [[False, True], [False, False]])

@@ -34,7 +34,7 @@ from torch.utils.data import Dataset
 
 from mirage_gsd.gsd.data.datasets import TrainDataset, collate_views
 from mirage_gsd.gsd.data.skips import load_or_replace
-from mirage_gsd.io import load_image, load_mask
+from mirage_gsd.io import load_binary_mask, load_image
 from mirage_gsd.pixels import pixel_box
 from mirage_gsd.scenes.instances import scene_rng
 from mirage_gsd.scenes.views import DepthPattern, mirror_box
@@ -82,7 +82,7 @@ class PairedTrainDataset(Dataset):
 
     def _objects(self, image_path: Path, box: Sequence[int], flip: bool, views) -> dict[str, torch.Tensor]:
         path = self.objects_for(image_path)
-        mask = load_mask(path) if path is not None else None
+        mask = load_binary_mask(path) if path is not None else None
         out = {}
         for key, size in zip(OBJECT_KEYS, (views.full_size, views.crop_size), strict=True):
             if mask is None:

@@ -145,14 +145,14 @@ class PeopleDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict:
         from mirage_gsd.gsd.data.paired import label_view
-        from mirage_gsd.io import load_mask
+        from mirage_gsd.io import load_binary_mask
 
         image_path, mask_path = self.items[index]
         image = load_image(image_path)
         height, width = image.shape[:2]
         item = self.views.render(image, [0, 0, width, height], None, item_id=f"people/{image_path.stem}",
                                  scene_key=f"people/{image_path.stem}")
-        people = label_view(load_mask(mask_path) > 0, [0, 0, width, height], self.views.full_size)
+        people = label_view(load_binary_mask(mask_path) > 0, [0, 0, width, height], self.views.full_size)
         item["full_people"] = torch.from_numpy(people.astype("float32"))[None]
         return item
 

@@ -333,11 +333,11 @@ class MaskModule(LightningModule):
             checkpoint["state_dict"] = complete_gate_buffer(checkpoint["state_dict"], "network.gate_settings")
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        """Plain hyper-parameters (the file opens with ``weights_only``) and the record :func:`load_mask` reads."""
+        """Plain hyper-parameters (the file opens with ``weights_only``) and the record :func:`load_mask_network` reads."""
         if "hyper_parameters" in checkpoint:
             checkpoint["hyper_parameters"] = plain_values(dict(checkpoint["hyper_parameters"]))
         checkpoint["mirage_mask"] = self.network.config()
-        # how long it trained: a fast_dev_run try-out is a check of the set-up, never a mask (load_mask refuses it)
+        # how long it trained: a fast_dev_run try-out is a check of the set-up, never a mask (load_mask_network refuses it)
         try_out = bool(self._trainer is not None and self.trainer.fast_dev_run)
         checkpoint[MASK_FIT_RECORD] = {"steps": int(self.global_step), "fast_dev_run": try_out}
 

@@ -1,5 +1,5 @@
 """The mirage-mask network and its gate settings: what a mask checkpoint and a ``mirage_mask/``
-export hold (:func:`load_mask` reads both).
+export hold (:func:`load_mask_network` reads both).
 
 :class:`MaskUNet` is a small U-Net on RGB (about 93k parameters at the default widths) that sees
 every image at its own ``input_size`` (the world's 96x128 views) and returns the per-pixel
@@ -323,7 +323,7 @@ def save_mask(network: MaskUNet, folder: str | Path) -> Path:
     return folder
 
 
-def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
+def load_mask_network(source: str | Path, option: str = "mask") -> MaskUNet:
     """A mask network from a ``mirage_mask/`` folder (safetensors + config) or a mask checkpoint
     (``.ckpt`` written by ``fit`` of a mask config, opened with ``weights_only``); a file that is
     neither is a ``ValueError`` naming ``option`` and the path. A folder's config is read within the
@@ -370,5 +370,5 @@ def load_mask(source: str | Path, option: str = "mask") -> MaskUNet:
 
 
 __all__ = ["GRID_DILATIONS", "GRID_SHARES", "GRID_SIGMAS", "GRID_THRESHOLDS", "GateSettings", "MaskUNet",
-           "check_mask_activations", "check_mask_config", "complete_gate_buffer", "gate_grid", "load_mask", "mask_from_config",
+           "check_mask_activations", "check_mask_config", "complete_gate_buffer", "gate_grid", "load_mask_network", "mask_from_config",
            "save_mask"]

@@ -16,7 +16,7 @@ from mirage_gsd.gsd.mask.network import (
     MaskUNet,
     complete_gate_buffer,
     gate_grid,
-    load_mask,
+    load_mask_network,
     save_mask,
 )
 
@@ -88,7 +88,7 @@ def test_multiscale_looking_takes_the_largest_answer_and_travels_with_the_mask(t
             (48, 64), mode="bilinear"))
     torch.testing.assert_close(two, torch.maximum(one, half))
     save_mask(both, tmp_path / "m")
-    assert load_mask(tmp_path / "m").scales == (1.0, 0.5)
+    assert load_mask_network(tmp_path / "m").scales == (1.0, 0.5)
 
 
 def test_an_image_of_another_aspect_keeps_its_aspect():
