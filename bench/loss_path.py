@@ -52,7 +52,7 @@ def collect(world: Path, teacher_dir: Path, size: tuple[int, int], limit: int) -
         views = {}
         for view in ("full", "crop"):
             teacher = module._to_loss_space(module.teacher(batch[view]))
-            full_truth = 1.0 / batch["full_depth"].clamp_min(1e-3)
+            full_truth = G.to_disparity(batch["full_depth"], "depth")
             truth = full_truth if view == "full" else G.resample_to_crop(
                 full_truth.double(), batch["crop_box"].double(), batch["image_size"].double(), size).float()
             roi = batch[f"{view}_roi"]

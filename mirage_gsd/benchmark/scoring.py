@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mirage_gsd.geometry import resample_to_crop
+from mirage_gsd.geometry import crop_pair
 from mirage_gsd.io import FileRefused, read_npy
 from mirage_gsd.metrics.functional import MIN_ROI_PIXELS, aggregate_dcs_ccs, instance_dcs_ccs
 from mirage_gsd.scenes.annotations import AnnotationError, Scene, load_scene
@@ -128,7 +128,8 @@ def _sampled_window(full: np.ndarray, crop_box: list[float], width: int, height:
 
 
 def instance_views(scene: Scene, crop_box: list[float], full: np.ndarray, crop: np.ndarray):
-    """``(full_in_crop, crop_pred, roi)``, each (1, 1, h, w), for one instance at the crop's size.
+    """``(full_in_crop, crop_pred, roi)``, each (1, 1, h, w), for one instance at the crop's size:
+    the protocol's pair (:func:`~mirage_gsd.geometry.crop_pair`, the crop map already at its own size).
 
     The full prediction is resampled in float64 from the window of it that the crop box covers, so
     a float32 map is never copied to float64 whole; ``crop_pred`` is float64 too."""
@@ -136,8 +137,8 @@ def instance_views(scene: Scene, crop_box: list[float], full: np.ndarray, crop: 
     h, w = crop.shape
     roi = torch.from_numpy(scene.roi_mask(crop_box, (h, w))).bool()[None, None]
     window, box, size = _sampled_window(full, crop_box, scene.width, scene.height)
-    full_in_crop = resample_to_crop(window, box, size, (h, w))
-    return full_in_crop, torch.from_numpy(np.asarray(crop, dtype=np.float64))[None, None], roi
+    crop_pred = torch.from_numpy(np.asarray(crop, dtype=np.float64))[None, None]
+    return (*crop_pair(window, crop_pred, box, size, (h, w)), roi)
 
 
 def _by_scene(records: list[dict]) -> list[int]:

@@ -206,9 +206,7 @@ class GSDModule(LightningModule):
     # --- predictions -------------------------------------------------------------------------
 
     def _to_loss_space(self, prediction: torch.Tensor) -> torch.Tensor:
-        if self.loss_space == "disparity" and self.student.output == "depth":
-            return 1.0 / prediction.clamp_min(1e-3)
-        return prediction
+        return G.to_disparity(prediction, self.student.output) if self.loss_space == "disparity" else prediction
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """The student's prediction for images (B, 3, H, W) in [0, 1]."""
@@ -383,8 +381,7 @@ class GSDModule(LightningModule):
             raw[who] = (full, crop)
             # the networks run under the trainer's autocast; resampling and scores never do
             with autocast_disabled(batch["crop"].device.type):
-                full_in_crop = G.resample_to_crop(full, batch["crop_box"].to(exact), batch["image_size"].to(exact), crop_size)
-                crop = crop if crop.shape[-2:] == crop_size else torch.nn.functional.interpolate(crop, crop_size, mode="bilinear")
+                full_in_crop, crop = G.crop_pair(full, crop, batch["crop_box"].to(exact), batch["image_size"].to(exact), crop_size)
                 preds[who] = (full_in_crop, crop)
                 self._metrics[f"{stage}_{who}_dcs"].update(full_in_crop, crop, roi)
         # background preservation: the crop prediction against the teacher's full view
