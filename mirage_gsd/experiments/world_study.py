@@ -208,7 +208,7 @@ COLUMNS = ("variant", "steps", "wall min", "DCS", "DCS chg", "CCS x1e-4", "CCS c
 
 def _feature_gap_cell(result: dict) -> str:
     """The student's and the teacher's relative painting-vs-twin feature gap and the share of the
-    teacher's gap the student keeps (:func:`mirage_gsd.callbacks.study_report.feature_gap_rows`)."""
+    teacher's gap the student keeps (:func:`mirage_gsd.gsd.selective.feature_gap_rows`)."""
     gap = result.get("feature_gap")
     if not gap:
         return "-"

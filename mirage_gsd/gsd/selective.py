@@ -16,6 +16,8 @@ encoder's 10x14 token grid is too coarse for a ROI of a few tokens).
 - :func:`feature_gap_hinge`: ``mean_pairs relu(share - gap_S / gap_T)``: zero once the student keeps at
   least ``share`` of the teacher's gap, positive below; its gradient pushes the two images' student
   features apart, in opposite directions.
+- :func:`feature_gap_rows`: the gap of a module's teacher and student on the world's held-out pairs
+  and the share the student keeps (the world study's report).
 """
 
 from __future__ import annotations
@@ -92,4 +94,38 @@ def feature_gap_hinge(student_gap: torch.Tensor, teacher_gap: torch.Tensor, vali
     return shortfall.sum() / valid.sum().clamp_min(1).to(kept.dtype)
 
 
-__all__ = ["FeatureTap", "feature_gap_hinge", "feature_gap_stats", "roi_at"]
+@torch.no_grad()
+def feature_gap_rows(module, data: dict, batch_size: int = 16) -> dict | None:
+    """The painting-vs-twin feature gap of ``module``'s teacher and student (a ``GSDModule``) on the
+    world's held-out pairs (:func:`~mirage_gsd.benchmark.world_truth.load_world_views` data: ``paint``,
+    ``twin`` images and the paint's ``roi``), the world study's selectivity diagnosis.
+
+    Returns ``{"teacher": {...}, "student": {...}, "kept": gap_S / gap_T}`` with each network's mean
+    ``gap`` and ``relative`` gap over the valid pairs (:func:`feature_gap_stats`), or ``None`` where
+    the backbone names no probe features."""
+    probe_features = getattr(module.student, "probe_features", None)  # a network that is no DepthBackbone names none
+    named = probe_features() if probe_features is not None else None
+    if named is None:
+        return None
+    tap = FeatureTap(named[0])
+    values = {who: {"gap": [], "relative": []} for who in ("teacher", "student")}
+    try:
+        for start in range(0, len(data["paint"]), batch_size):
+            roi = data["roi"][start : start + batch_size]
+            for who, net in (("teacher", module.teacher), ("student", module.student)):
+                features = {}
+                for view in ("paint", "twin"):
+                    with tap.capturing(view):
+                        net(data[view][start : start + batch_size])
+                    features[view] = tap.take(view)
+                stats = feature_gap_stats(features["paint"], features["twin"], roi)
+                for key in ("gap", "relative"):
+                    values[who][key].append(stats[key][stats["valid"]])
+    finally:
+        tap.remove()
+    rows = {who: {key: float(torch.cat(v).mean()) for key, v in keys.items()} for who, keys in values.items()}
+    rows["kept"] = rows["student"]["gap"] / max(rows["teacher"]["gap"], 1e-12)
+    return rows
+
+
+__all__ = ["FeatureTap", "feature_gap_hinge", "feature_gap_rows", "feature_gap_stats", "roi_at"]

@@ -169,7 +169,7 @@ def test_an_export_with_its_mask_reproduces_the_gated_predictions(trained, tmp_p
 
 
 def test_real_people_kept_compares_plain_and_gated_students_inside_the_pedestrians(trained, tmp_path):
-    from mirage_gsd.callbacks.people import people_kept
+    from mirage_gsd.gsd.mask.people import people_kept
     from mirage_gsd.scenes.views import ViewRenderer
 
     root, ckpt, _ = trained

@@ -5,12 +5,15 @@ student's twin-minus-painting difference is the target and pushes the two images
 zero above its share; the selectivity score picks the selective checkpoint, where the DCS-like score
 picks the one that flattens everything."""
 
+from types import SimpleNamespace
+
+import numpy as np
 import pytest
 import torch
 
 from mirage_gsd import geometry as G
 from mirage_gsd.gsd.losses import GSDLoss, GSDWeights
-from mirage_gsd.gsd.selective import feature_gap_hinge, feature_gap_stats
+from mirage_gsd.gsd.selective import feature_gap_hinge, feature_gap_rows, feature_gap_stats
 from mirage_gsd.metrics.selectivity import SelectivityScore
 
 H, W = 32, 40
@@ -124,6 +127,56 @@ def test_feature_gap_stats_measure_the_roi_only():
     assert stats["valid"].item()
     assert stats["gap"].item() == pytest.approx(1.0, rel=1e-5) and stats["relative"].item() == pytest.approx(0.5, rel=1e-5)
 
+
+
+class _OneByOne(torch.nn.Module):
+    """A depth network whose probe features are a 1x1 convolution of the image (known in closed form)."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(2)
+        self.features = torch.nn.Conv2d(3, 4, 1)
+        self.head = torch.nn.Conv2d(4, 1, 1)
+
+    def forward(self, images):
+        return self.head(self.features(images))
+
+    def probe_features(self):
+        return self.features, 4
+
+
+def test_feature_gap_rows_are_the_gap_of_each_networks_features_on_the_pairs():
+    student = _OneByOne()
+    # the teacher runs through the same hooked module (as the LoRA teacher is the student, adapters off)
+    module = SimpleNamespace(student=student, teacher=lambda images: student(2.0 * images))
+    torch.manual_seed(4)
+    paint, twin = torch.rand(3, 3, 8, 10), torch.rand(3, 3, 8, 10)
+    roi = torch.zeros(3, 1, 8, 10)
+    roi[0, :, 2:6, 3:8] = 1.0
+    roi[1, :, 1:4, 1:9] = 1.0  # pair 2 has no ROI: left out
+    data = {"paint": paint, "twin": twin, "roi": roi}
+    rows = feature_gap_rows(module, data, batch_size=2)  # two batches, the second of one pair
+
+    weight = student.features.weight.detach().numpy()[:, :, 0, 0]
+    bias = student.features.bias.detach().numpy()
+
+    def features(images):  # (P, 3, H, W) -> (P, 4, H, W)
+        return np.einsum("oc,pchw->pohw", weight, images.numpy()) + bias[None, :, None, None]
+
+    for who, scale in (("student", 1.0), ("teacher", 2.0)):
+        f_paint, f_twin = features(scale * paint), features(scale * twin)
+        gaps, relatives = [], []
+        for pair in (0, 1):
+            inside = roi[pair, 0].numpy() > 0
+            distance = np.linalg.norm(f_paint[pair] - f_twin[pair], axis=0)[inside].mean()
+            gaps.append(distance)
+            relatives.append(distance / np.linalg.norm(f_twin[pair], axis=0)[inside].mean())
+        assert rows[who]["gap"] == pytest.approx(np.mean(gaps), rel=1e-5), who
+        assert rows[who]["relative"] == pytest.approx(np.mean(relatives), rel=1e-5), who
+    assert rows["kept"] == pytest.approx(rows["student"]["gap"] / rows["teacher"]["gap"], rel=1e-12)
+    assert rows["kept"] < 0.9  # the student's features (of x, not 2x) differ less: a gap it did not keep
+    # a network that names no probe features has no row
+    assert feature_gap_rows(SimpleNamespace(student=torch.nn.Identity(), teacher=torch.nn.Identity()), data) is None
 
 def _paired_module_batch():
     roi = torch.zeros(2, 1, 42, 56)

@@ -13,6 +13,8 @@ order they build on each other:
 - :mod:`~.references`: DCS / CCS / BG R^2 of answers on the test loop's instances, beside the
   ground truth, its ROI planes and a tilted plane;
 - :mod:`~.evaluate`: the whole report of a teacher, a student and a mirage mask's gate, by view;
+- :mod:`~.study`: what the world study adds per variant (the part of DCS on the ROI's border band,
+  the selectivity in the study table's keys);
 - :mod:`~.table` and :mod:`~.panels`: the printed report (80 columns) and its picture.
 """
 
@@ -51,14 +53,27 @@ from mirage_gsd.benchmark.world_truth.sets import (
     load_world_views,
     reference_predictions,
 )
+from mirage_gsd.benchmark.world_truth.study import (
+    BAND_PX,
+    BorderBandTally,
+    border_band_rows,
+    border_band_share,
+    dcs_of_top_sums,
+    study_selectivity,
+)
 
 __all__ = [
+    "BAND_PX",
     "BOOTSTRAP_DRAWS",
     "FIGURES",
     "INTERIOR_PX",
     "VIEWS",
+    "BorderBandTally",
     "answers_of",
     "bootstrap",
+    "border_band_rows",
+    "border_band_share",
+    "dcs_of_top_sums",
     "dcs_rows",
     "energy_change",
     "entry_statistics",
@@ -78,6 +93,7 @@ __all__ = [
     "row_report",
     "scene_draws",
     "selectivity_figures",
+    "study_selectivity",
     "view_report",
     "write_truth_predictions",
 ]
