@@ -290,6 +290,8 @@ class MirageCLI(LightningCLI):
         parser.add_lightning_class_args(RunCheckpoint, "checkpoint")
         # --writer.out / --writer.who: inert outside `predict` (it only hooks prediction batches)
         parser.add_lightning_class_args(PredictionWriter, "writer")
+        if issubclass(self.model_class, GSDModule):  # predict's network, given once: the writer's choice is the module's
+            parser.link_arguments("writer.who", "model.predict_who", apply_on="parse")
         parser.add_argument("--overwrite_run", type=bool, default=False,
                             help="fit: replace the finished run in trainer.default_root_dir (its checkpoints/*.ckpt); "
                                  "without it a fit into a folder holding checkpoints/final.ckpt is refused unless it "

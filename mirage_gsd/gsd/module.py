@@ -104,6 +104,9 @@ class GSDModule(LightningModule):
         repair: (beyond the paper, with ``mask``) ``"plane"``: detect-and-repair instead of the gated
             student: evaluation and predict answer with the teacher, its disparity inside the mask's gate
             replaced by the plane of the ring around it (no student runs).
+        predict_who: the network :meth:`predict_step` answers with: ``"student"`` (the evaluated
+            student) or ``"teacher"`` (the frozen base). The CLI links it from ``--writer.who``; a run's
+            choice, not the model's, so checkpoints never keep it.
     """
 
     def __init__(
@@ -125,12 +128,16 @@ class GSDModule(LightningModule):
         paper_rows: dict[str, str] | None = None,
         mask: str | None = None,
         repair: str | None = None,
+        predict_who: Literal["student", "teacher"] = "student",
     ):
         super().__init__()
+        if predict_who not in ("student", "teacher"):
+            raise ValueError(f"model.predict_who must be 'student' or 'teacher', got {predict_who!r}")
+        self.predict_who = predict_who
         if view_backward not in ("joint", "sequential"):
             raise ValueError(f"model.view_backward must be 'joint' or 'sequential', got {view_backward!r}")
         self.view_backward = view_backward
-        self.save_hyperparameters(ignore=["loss", "optimizer"])
+        self.save_hyperparameters(ignore=["loss", "optimizer", "predict_who"])
         if isinstance((backbone_args or {}).get("pretrained"), str):
             # the checkpoint names the base as given, a shipped asset relative to the package: runs stay portable
             self.hparams["backbone_args"] = {**backbone_args, "pretrained": portable_pretrained(backbone_args["pretrained"])}
@@ -464,12 +471,12 @@ class GSDModule(LightningModule):
         ``batch`` holds photos of one size at their own resolution
         (:func:`mirage_gsd.gsd.data.photos.photo_loader`); the network's own ``infer`` (the adapter's
         post-processing, :meth:`backbones.base.DepthBackbone.infer`) is the inference path the
-        Python API and the exports share. ``self.predict_who`` (``"student"``
-        unless the prediction writer says ``"teacher"``) picks the network.
+        Python API and the exports share. ``predict_who`` (the module's argument, ``--writer.who``
+        on the command line) picks the network.
         """
         if batch["image"].shape[0] == 0:  # every photo of the batch was undecodable
             return {"prediction": [], "native": [], "path": []}
-        net = self.teacher if getattr(self, "predict_who", "student") == "teacher" else self.evaluated_student()
+        net = self.teacher if self.predict_who == "teacher" else self.evaluated_student()
         gates = None
         if isinstance(net, GatedStudent):  # the mask written is the one the prediction used: one pass
             depth, native, gates = net.infer(batch["image"], return_mask=True)

@@ -188,6 +188,17 @@ def test_teacher_is_the_frozen_base_and_differs_from_the_student(setup, student_
         assert json.loads((out / "depth" / f"{stem}.json").read_text())["who"] == "teacher"
 
 
+
+def test_the_writer_sets_no_module_state_and_refuses_to_name_a_network_the_module_does_not_use(setup, tmp_path):
+    module = setup[3]  # built in Python: predicts with the student unless told otherwise
+    writer = PredictionWriter(out=str(tmp_path / "out"), who="teacher")
+    with pytest.raises(ValueError, match="who='teacher' but the module predicts with the student"):
+        writer.setup(None, module, "predict")
+    assert module.predict_who == "student"  # the writer read it and left it
+    told = GSDModule(backbone="zoedepth", lora=LoRASettings(r=4, alpha=8), predict_who="teacher")
+    writer.setup(None, told, "predict")
+    assert told.predict_who == "teacher" and writer.prediction_type == "depth"
+
 def test_merged_export_predicts_what_the_adapter_checkpoint_does(setup, student_run):
     root, config, ckpt, _ = setup
     record = export_checkpoint(ckpt, root / "export")

@@ -217,16 +217,16 @@ def test_hyper_parameters_outside_the_format_are_refused_naming_the_key(hparams,
 
 
 def test_the_format_names_every_argument_a_checkpoint_keeps():
-    """The checked keys are GSDModule's arguments (its optimizer, a callable, is never kept), and
-    each literal's choices are the signature's."""
+    """The checked keys are GSDModule's arguments (its optimizer, a callable, is never kept, nor
+    predict_who, a run's choice of network), and each literal's choices are the signature's."""
     import inspect
     import typing
 
     parameters = inspect.signature(GSDModule.__init__).parameters
-    assert set(MODEL_VALUES) == set(parameters) - {"self", "optimizer"}
+    assert set(MODEL_VALUES) == set(parameters) - {"self", "optimizer", "predict_who"}
     hints = typing.get_type_hints(GSDModule.__init__)
     for key, hint in hints.items():
-        if typing.get_origin(hint) is typing.Literal:
+        if typing.get_origin(hint) is typing.Literal and key in MODEL_VALUES:
             check = MODEL_VALUES[key][0]
             assert all(check(choice) for choice in typing.get_args(hint)) and not check("other"), key
 
