@@ -31,9 +31,9 @@ class PreservationCallback(Callback):
 
     The benchmarks are read when the callback is built, so a wrong folder fails before a run.
     At ``on_test_end`` each one runs through ``pl_module.student`` and ``pl_module.teacher``
-    (items sharded over ranks, the metrics sync), the results go to :attr:`results` and into
-    ``pl_module.last_results["test"]["preservation"]``, which the module's table writer saves
-    again to ``mirage_test.json``, and a table is printed:
+    (items sharded over ranks, the metrics sync), the results go to :attr:`results` and, through
+    ``pl_module.add_to_table``, into the module's test table under ``preservation`` (written again
+    to ``mirage_test.json``), and a table is printed:
     ``{label: {"teacher": {...}, "student": {...}, "delta_pct": {...}, "n": items, "skipped": k}}``.
     An unreadable item (a truncated image, a wrong-size map) is named on stderr, left out and
     counted in ``skipped``; ``n`` counts the items scored.
@@ -74,10 +74,8 @@ class PreservationCallback(Callback):
             label: self._evaluate(trainer, pl_module, label, benchmark, spec)
             for label, benchmark, spec in zip(self.labels, self.benchmarks, self.specs, strict=True)
         }
-        table = getattr(pl_module, "last_results", {}).get("test")
-        if table is not None and hasattr(pl_module, "_write_table"):
-            table["preservation"] = self.results
-            pl_module._write_table("test", table)
+        if "test" in getattr(pl_module, "last_results", {}) and hasattr(pl_module, "add_to_table"):
+            pl_module.add_to_table("test", "preservation", self.results)
         flat = {
             f"test/preservation/{label}/{who}/{key}": value
             for label, result in self.results.items() for who in ("teacher", "student") for key, value in result[who].items()

@@ -563,6 +563,14 @@ class GSDModule(LightningModule):
             print_table(table, title=f"3D-Mirage test ({table['student']['n']} instances)",
                         json_path=Path(folder) / "mirage_test.json")
 
+    def add_to_table(self, stage: str, key: str, rows: dict) -> None:
+        """Add a callback's ``rows`` to the last ``stage`` table under ``key`` (the preservation
+        benchmarks' after the test loop) and write ``mirage_<stage>.json`` again; call it on every rank."""
+        if stage not in self.last_results:
+            raise KeyError(f"add_to_table: no {stage} table yet (it is made at the {stage} epoch's end)")
+        self.last_results[stage][key] = rows
+        self._write_table(stage, self.last_results[stage])
+
     def _write_table(self, stage: str, table: dict) -> None:
         """Write ``mirage_<stage>.json``; call it on every rank."""
         # the folder on every rank: trainer.log_dir broadcasts, so it must not be read in rank-zero-only code
