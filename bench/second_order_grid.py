@@ -79,7 +79,7 @@ def main() -> None:
     import yaml
 
     from mirage_gsd import geometry as G
-    from mirage_gsd.callbacks.val_images import second_order_maps
+    from mirage_gsd.benchmark.score_panels import second_order_maps
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.registry import create_backbone
 
