@@ -34,12 +34,11 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from mirage_gsd import interrupts
 from mirage_gsd.callbacks.predict_writer import PredictionWriter, check_output_folder
+from mirage_gsd.callbacks.progress import LoopProgressLines, QuietProgressBar
 from mirage_gsd.callbacks.run import (
     FINISHED,
     BadDataReport,
     FinalCheckpoint,
-    LoopProgressLines,
-    QuietProgressBar,
     RunCheckpoint,
     StopAtStepEnd,
     fit_ended,

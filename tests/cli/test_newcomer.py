@@ -94,7 +94,7 @@ def test_predict_that_wrote_nothing_fails(folder, tmp_path, capsys):
 def test_world_study_counts_steps_from_the_trainer(tmp_path):
     from lightning.pytorch.callbacks import RichProgressBar
 
-    from mirage_gsd.callbacks.run import QuietProgressBar
+    from mirage_gsd.callbacks.progress import QuietProgressBar
     from mirage_gsd.experiments import world_study
 
     (tmp_path / "checkpoints").mkdir()
