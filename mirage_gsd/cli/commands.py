@@ -14,11 +14,10 @@ import os
 import sys
 from pathlib import Path
 
+from mirage_gsd.experiments.demo import WORLD_SIZE  # the demo module imports no library at its top: --help stays fast
 from mirage_gsd.scenes.protocol import DEFAULT_SEED, MIN_COVERAGE, PAPER_VIEW_SIZE
 from mirage_gsd.threads import add_threads_argument, check_device, set_threads
 
-#: the demo's and the study's world: native renders twice the quickstart's 96x128 views
-WORLD_SIZE = (192, 256)
 DEFAULT_PROBE_SIZE = PAPER_VIEW_SIZE
 DEFAULT_EXPORT_PROBE_SIZE = (64, 96)
 

@@ -33,7 +33,9 @@ from mirage_gsd.threads import aten_convolutions
 
 ASSET_TEACHER = Path(__file__).resolve().parents[1] / "assets" / "world_teacher"
 ASSET_MASK = Path(__file__).resolve().parents[1] / "assets" / "world_mask"
-WORLD_SIZE = (192, 256)  # native renders twice the quickstart's 96x128 views
+#: the demo's and the world study's world (the shipped teacher's): native renders twice the quickstart's
+#: 96x128 views; the demo's choice, not the generator's default, and the CLI's --size default reads it here
+WORLD_SIZE = (192, 256)
 
 
 @dataclass
