@@ -15,6 +15,10 @@ def test_the_report_scores_the_test_loops_own_predictions_as_a_second_pass_would
 
     torch.manual_seed(0)
     module = GSDModule(lora={"r": 2, "alpha": 4}).eval()
+    with torch.no_grad():  # a student unlike its teacher, so no row can stand in for another
+        for name, parameter in module.student.named_parameters():
+            if "lora_B" in name:
+                parameter.normal_(0.0, 0.5)
     roi = torch.zeros(2, 1, H, W)
     roi[..., 8:32, 10:38] = 1.0
     batch = {"id": ["a", "b"], "full": torch.rand(2, 3, H, W), "crop": torch.rand(2, 3, H, W), "crop_roi": roi,
@@ -27,6 +31,7 @@ def test_the_report_scores_the_test_loops_own_predictions_as_a_second_pass_would
         report.on_test_batch_end(trainer, module, module.test_step(batch, 0), batch, 0)
     from_the_loop = report.border_band(trainer, module)
     assert set(from_the_loop) == {"teacher", "student", "ground_truth"}
+    assert from_the_loop["student"]["dcs"] != from_the_loop["teacher"]["dcs"]
     # the pass it replaces, to the bit
     assert from_the_loop == border_band_rows([batch], {"teacher": module.teacher, "student": module.student})
     silent = StudyReport("unused")
