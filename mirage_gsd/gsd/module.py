@@ -38,7 +38,7 @@ from mirage_gsd.gsd.checkpoint_format import (
 from mirage_gsd.gsd.lora import LoRASettings, configure_finetuning, make_teacher, trainable_summary
 from mirage_gsd.gsd.losses import GSDLoss, autocast_disabled
 from mirage_gsd.gsd.mask.gate import GatedStudent, check_repair
-from mirage_gsd.gsd.mask.network import load_mask
+from mirage_gsd.gsd.mask.network import load_mask_network
 from mirage_gsd.gsd.paint_head import PaintProbe
 from mirage_gsd.gsd.selective import FeatureTap, feature_gap_hinge, feature_gap_stats
 from mirage_gsd.gsd.tables import TABLE_KEYS, paper_reference, print_table, what_was_scored
@@ -104,6 +104,9 @@ class GSDModule(LightningModule):
         repair: (beyond the paper, with ``mask``) ``"plane"``: detect-and-repair instead of the gated
             student: evaluation and predict answer with the teacher, its disparity inside the mask's gate
             replaced by the plane of the ring around it (no student runs).
+        predict_who: the network :meth:`predict_step` answers with: ``"student"`` (the evaluated
+            student) or ``"teacher"`` (the frozen base). The CLI links it from ``--writer.who``; a run's
+            choice, not the model's, so checkpoints never keep it.
     """
 
     def __init__(
@@ -125,12 +128,16 @@ class GSDModule(LightningModule):
         paper_rows: dict[str, str] | None = None,
         mask: str | None = None,
         repair: str | None = None,
+        predict_who: Literal["student", "teacher"] = "student",
     ):
         super().__init__()
+        if predict_who not in ("student", "teacher"):
+            raise ValueError(f"model.predict_who must be 'student' or 'teacher', got {predict_who!r}")
+        self.predict_who = predict_who
         if view_backward not in ("joint", "sequential"):
             raise ValueError(f"model.view_backward must be 'joint' or 'sequential', got {view_backward!r}")
         self.view_backward = view_backward
-        self.save_hyperparameters(ignore=["loss", "optimizer"])
+        self.save_hyperparameters(ignore=["loss", "optimizer", "predict_who"])
         if isinstance((backbone_args or {}).get("pretrained"), str):
             # the checkpoint names the base as given, a shipped asset relative to the package: runs stay portable
             self.hparams["backbone_args"] = {**backbone_args, "pretrained": portable_pretrained(backbone_args["pretrained"])}
@@ -197,7 +204,7 @@ class GSDModule(LightningModule):
                 self._metrics[f"{stage}_{who}_bg"] = BackgroundPreservation()
         self._metrics["val_selectivity"] = SelectivityScore()  # fed only by val batches with twins (data.val_twins)
         # the mirage mask: loaded frozen, never trained here and never part of this module's checkpoints
-        self.mirage_mask = None if mask is None else load_mask(mask, option="model.mask").requires_grad_(False)
+        self.mirage_mask = None if mask is None else load_mask_network(mask, option="model.mask").requires_grad_(False)
         self.mask_source = mask
         if self.mirage_mask is not None:  # the mask's own quality on the evaluated paintings (and twins, with data.val_twins)
             for stage, view in itertools.product(("val", "test"), VIEWS):
@@ -206,9 +213,7 @@ class GSDModule(LightningModule):
     # --- predictions -------------------------------------------------------------------------
 
     def _to_loss_space(self, prediction: torch.Tensor) -> torch.Tensor:
-        if self.loss_space == "disparity" and self.student.output == "depth":
-            return 1.0 / prediction.clamp_min(1e-3)
-        return prediction
+        return G.to_disparity(prediction, self.student.output) if self.loss_space == "disparity" else prediction
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """The student's prediction for images (B, 3, H, W) in [0, 1]."""
@@ -383,8 +388,7 @@ class GSDModule(LightningModule):
             raw[who] = (full, crop)
             # the networks run under the trainer's autocast; resampling and scores never do
             with autocast_disabled(batch["crop"].device.type):
-                full_in_crop = G.resample_to_crop(full, batch["crop_box"].to(exact), batch["image_size"].to(exact), crop_size)
-                crop = crop if crop.shape[-2:] == crop_size else torch.nn.functional.interpolate(crop, crop_size, mode="bilinear")
+                full_in_crop, crop = G.crop_pair(full, crop, batch["crop_box"].to(exact), batch["image_size"].to(exact), crop_size)
                 preds[who] = (full_in_crop, crop)
                 self._metrics[f"{stage}_{who}_dcs"].update(full_in_crop, crop, roi)
         # background preservation: the crop prediction against the teacher's full view
@@ -467,12 +471,12 @@ class GSDModule(LightningModule):
         ``batch`` holds photos of one size at their own resolution
         (:func:`mirage_gsd.gsd.data.photos.photo_loader`); the network's own ``infer`` (the adapter's
         post-processing, :meth:`backbones.base.DepthBackbone.infer`) is the inference path the
-        Python API and the exports share. ``self.predict_who`` (``"student"``
-        unless the prediction writer says ``"teacher"``) picks the network.
+        Python API and the exports share. ``predict_who`` (the module's argument, ``--writer.who``
+        on the command line) picks the network.
         """
         if batch["image"].shape[0] == 0:  # every photo of the batch was undecodable
             return {"prediction": [], "native": [], "path": []}
-        net = self.teacher if getattr(self, "predict_who", "student") == "teacher" else self.evaluated_student()
+        net = self.teacher if self.predict_who == "teacher" else self.evaluated_student()
         gates = None
         if isinstance(net, GatedStudent):  # the mask written is the one the prediction used: one pass
             depth, native, gates = net.infer(batch["image"], return_mask=True)
@@ -558,6 +562,14 @@ class GSDModule(LightningModule):
         if self.global_rank == 0:
             print_table(table, title=f"3D-Mirage test ({table['student']['n']} instances)",
                         json_path=Path(folder) / "mirage_test.json")
+
+    def add_to_table(self, stage: str, key: str, rows: dict) -> None:
+        """Add a callback's ``rows`` to the last ``stage`` table under ``key`` (the preservation
+        benchmarks' after the test loop) and write ``mirage_<stage>.json`` again; call it on every rank."""
+        if stage not in self.last_results:
+            raise KeyError(f"add_to_table: no {stage} table yet (it is made at the {stage} epoch's end)")
+        self.last_results[stage][key] = rows
+        self._write_table(stage, self.last_results[stage])
 
     def _write_table(self, stage: str, table: dict) -> None:
         """Write ``mirage_<stage>.json``; call it on every rank."""
