@@ -99,7 +99,7 @@ def run_one(name: str, size: tuple[int, int], batch: int, work: Path, view_backw
     from lightning.pytorch.callbacks import Callback
 
     from mirage_gsd.callbacks.run import FinalCheckpoint
-    from mirage_gsd.experiments.lightning_cli import MirageCLI
+    from mirage_gsd.experiments.lightning.cli import MirageCLI
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.gsd.module import GSDModule
     from mirage_gsd.inference.export import export_checkpoint

@@ -1,7 +1,7 @@
 # The mirage mask on both views: designs of the mask, each fitted on three seeds from
 # configs/mask_world.yaml, its gate chosen by `mask-gate` on the validation scenes (both views, the DCS
 # limit twice the flat answer's), then `mask-study` on the held-out scenes. The shipped mask is chosen
-# among every design and seed by the validation figures alone (mirage_gsd/experiments/mask_views.py):
+# among every design and seed by the validation figures alone (mirage_gsd/experiments/studies/mask_views.py):
 #   python -m mirage_gsd mask-views --study configs/mask_views.yaml --out runs/mask_views --jobs 2
 # (after `make demo`, which renders data/world and trains the student the mask gates). A design's
 # `args` are fit options (LightningCLI); `from` reuses another design's fits with `scales` changed

@@ -169,7 +169,7 @@ class ProgressLines:
     A terminal has the rich bars, which redraw in place; a file or pipe (SLURM, CI, ``> log``) gets
     nothing from them until the end, so these lines are written only when ``stream`` (default
     stdout) is not a terminal. Loops call :meth:`update` with what is done; the Lightning loops get
-    the same lines from :class:`mirage_gsd.experiments.lightning_cli.LoopProgressLines`.
+    the same lines from :class:`mirage_gsd.callbacks.run.LoopProgressLines`.
     """
 
     def __init__(self, what: str, total: int | None = None, seconds: float | None = None,

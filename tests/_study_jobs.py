@@ -10,7 +10,7 @@ import os
 
 import torch
 
-from mirage_gsd.experiments import world_study as study
+from mirage_gsd.experiments.studies import world_study as study
 
 
 def fake_job(variant, spec, args, paths):

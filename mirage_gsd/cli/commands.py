@@ -410,7 +410,7 @@ def add_world_teacher(sub) -> None:
 
 
 def _run_world_teacher(args) -> int:
-    from mirage_gsd.experiments.world_teacher import run_world_teacher
+    from mirage_gsd.experiments.pipelines.world_teacher import run_world_teacher
 
     command = "python -m mirage_gsd " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["world-teacher"] else None
     # sizes left unset take the library's defaults (they live beside the teacher's config)
@@ -440,7 +440,7 @@ def add_world_study(sub) -> None:
 
 
 def _run_world_study(args) -> int:
-    from mirage_gsd.experiments.world_study import StudyOptions, run_world_study
+    from mirage_gsd.experiments.studies.world_study import StudyOptions, run_world_study
 
     return run_world_study(StudyOptions(study=args.study, out=args.out, world=args.world, teacher=args.teacher,
                                         max_steps=args.max_steps, only=args.only, jobs=args.jobs))
@@ -468,7 +468,7 @@ def add_demo(sub) -> None:
 
 
 def _run_demo(args) -> int:
-    from mirage_gsd.experiments.demo import DemoOptions, run_demo
+    from mirage_gsd.experiments.pipelines.demo import DemoOptions, run_demo
 
     return run_demo(DemoOptions(config=args.config, world=args.world, scenes=args.scenes, seed=args.seed,
                                 size=tuple(args.size), teacher=args.teacher, teacher_steps=args.teacher_steps,
@@ -531,7 +531,7 @@ def add_mask_study(sub) -> None:
 def _run_mask_study(args) -> int:
     set_threads(args.threads)
     _check_study_inputs(args)
-    from mirage_gsd.experiments.mask_study import run_mask_study, study_lines
+    from mirage_gsd.experiments.studies.mask_study import run_mask_study, study_lines
 
     bars, progress = _stage_bars("mask-study:")
     with bars:
@@ -560,7 +560,7 @@ def add_mask_gate(sub) -> None:
 
 
 def _max_dcs(text: str) -> float | str | None:
-    from mirage_gsd.experiments.mask_gate import DCS_LIMITS
+    from mirage_gsd.experiments.studies.mask_gate import DCS_LIMITS
 
     if text in DCS_LIMITS:
         return None if text == "none" else text
@@ -577,7 +577,7 @@ def _run_mask_gate(args) -> int:
     set_threads(args.threads)
     limit = _max_dcs(str(args.max_dcs))
     _check_study_inputs(args)
-    from mirage_gsd.experiments.mask_gate import landscape_lines, run_mask_gate
+    from mirage_gsd.experiments.studies.mask_gate import landscape_lines, run_mask_gate
 
     bars, progress = _stage_bars("mask-gate:")
     with bars:
@@ -603,7 +603,7 @@ def add_mask_views(sub) -> None:
 
 
 def _run_mask_views(args) -> int:
-    from mirage_gsd.experiments.mask_views import MaskViewsOptions, run_mask_views
+    from mirage_gsd.experiments.studies.mask_views import MaskViewsOptions, run_mask_views
 
     return run_mask_views(MaskViewsOptions(args.study, args.out, args.jobs, args.ship))
 

@@ -1,7 +1,7 @@
 """``python -m mirage_gsd``: the dispatcher, the top-level flags and the one-line error rule.
 
 ``fit``, ``validate``, ``test`` and ``predict`` go to the LightningCLI
-(:mod:`mirage_gsd.experiments.lightning_cli`: configs, ``class_path`` injection, ``--trainer.*``);
+(:mod:`mirage_gsd.experiments.lightning.cli`: configs, ``class_path`` injection, ``--trainer.*``);
 the other commands are registered in :mod:`mirage_gsd.cli.commands`. Nothing here imports torch,
 so ``python -m mirage_gsd --help`` starts fast. Ctrl-C and SIGTERM end every command with exit
 status 130 / 143 and one line saying what stopped and how to go on (:mod:`mirage_gsd.interrupts`).
@@ -162,7 +162,7 @@ def _unknown_command(argv: list[str]) -> str | None:
 
 def _run(argv: list[str]) -> int:
     if argv and argv[0] in LIGHTNING_COMMANDS:
-        from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+        from mirage_gsd.experiments.lightning.cli import run_lightning_cli
 
         run_lightning_cli(argv)
         return 0

@@ -1,5 +1,6 @@
-"""Runs that compose the packages below: the LightningCLI of ``fit`` / ``validate`` / ``test`` /
-``predict`` (``lightning_cli``) and the mirage mask's (``mask_cli``), the quickstart demo (``demo``),
-the world study of GSD variants (``world_study``), the world teacher's training (``world_teacher``),
-a mask's gate chosen for its student (``mask_gate``) and the mask study (``mask_study``). Their
-place among the layers is in docs/design.md."""
+"""Runs that compose the packages below, one subpackage per kind: ``lightning``, the LightningCLI of
+``fit`` / ``validate`` / ``test`` / ``predict`` (GSD or the mirage mask, chosen by the config's model
+class); ``studies``, the comparisons that run it many times and tabulate (the world study, the mask
+study, the gate chosen for a student, the mask designs, their worker processes); ``pipelines``, the
+end-to-end recipes (the quickstart demo, the world teacher's training). Imports run studies ->
+pipelines -> lightning; their place among the layers is in docs/design.md."""

@@ -185,7 +185,7 @@ def test_the_api_refuses_a_foreign_class_path(bundle, planted_on_path):
 def test_lightning_restore_checks_the_hyper_parameters_too(bundle, planted_on_path, capsys, monkeypatch):
     """Past the config merge (which reads the file first), Lightning's own restore reads it through
     the same checks."""
-    import mirage_gsd.experiments.lightning_cli as lightning_cli
+    import mirage_gsd.experiments.lightning.cli as lightning_cli
 
     root, config, good, _ = bundle
     ckpt = _variant(good, root / "restore_foreign.ckpt", {"loss": {"class_path": "mirage_planted.Loss"}})
@@ -338,7 +338,7 @@ def test_a_structure_bomb_is_one_line_in_bounded_memory(bundle, bombs, capsys, c
 def test_a_command_line_checkpoint_is_refused_before_the_parser_is_built(bundle, bombs, capsys, monkeypatch):
     """``--ckpt_path`` is read before LightningCLI builds its parser; a ``ckpt_path`` a config file
     gives (or may give: a ``--config`` after the flag) is read after parsing, with the same checks."""
-    from mirage_gsd.experiments.lightning_cli import MirageCLI
+    from mirage_gsd.experiments.lightning.cli import MirageCLI
 
     root, config, _, _ = bundle
     bomb = bombs["a self-referencing list"]
@@ -414,7 +414,7 @@ def test_the_mask_format_names_every_argument_a_mask_checkpoint_keeps_and_bounds
     Lightning's own restore: a width of 10^9 or an unknown key is one line naming the file."""
     import inspect
 
-    from mirage_gsd.experiments.lightning_cli import CheckedCheckpointIO
+    from mirage_gsd.experiments.lightning.cli import CheckedCheckpointIO
     from mirage_gsd.gsd.checkpoint_format import MASK_MODEL_VALUES, read_mask_hparams
     from mirage_gsd.gsd.mask.module import MaskModule
 

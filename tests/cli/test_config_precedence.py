@@ -68,7 +68,7 @@ def _args(pretrained=None, **other):
 def test_a_moved_base_model_may_be_given_but_its_architecture_may_not_change(tmp_path):
     from jsonargparse import Namespace
 
-    from mirage_gsd.experiments.lightning_cli import reconcile_checkpoint
+    from mirage_gsd.experiments.lightning.cli import reconcile_checkpoint
 
     saved = {"backbone_args": _args(str(tmp_path / "old_base"), size="tiny")}
     defaults = Namespace(backbone_args=None)

@@ -71,13 +71,13 @@ COMMANDS = {
     "data negatives": (["--out", "{tmp}/negatives"], "mirage_gsd.benchmark.datasets", "unpack_negatives"),
     "export": (["--ckpt_path", "{tmp}/a.ckpt", "--out", "{tmp}/export"], "mirage_gsd.inference.export",
                "export_checkpoint"),
-    "world-teacher": (["--world", "{tmp}", "--out", "{tmp}/teacher"], "mirage_gsd.experiments.world_teacher",
+    "world-teacher": (["--world", "{tmp}", "--out", "{tmp}/teacher"], "mirage_gsd.experiments.pipelines.world_teacher",
                       "run_world_teacher"),
-    "world-study": (["--out", "{tmp}/study"], "mirage_gsd.experiments.world_study", "run_world_study"),
+    "world-study": (["--out", "{tmp}/study"], "mirage_gsd.experiments.studies.world_study", "run_world_study"),
     "mask-study": (["--ckpt_path", "{tmp}/a.ckpt", "--mask", "{tmp}/m", "--out", "{tmp}/ms"],
-                   "mirage_gsd.experiments.mask_study", "run_mask_study"),
+                   "mirage_gsd.experiments.studies.mask_study", "run_mask_study"),
     "mask-gate": (["--ckpt_path", "{tmp}/a.ckpt", "--mask", "{tmp}/m", "--out", "{tmp}/mg"],
-                  "mirage_gsd.experiments.mask_gate", "run_mask_gate"),
+                  "mirage_gsd.experiments.studies.mask_gate", "run_mask_gate"),
 }
 
 
@@ -116,7 +116,7 @@ def test_a_plain_keyboard_interrupt_is_ctrl_c_and_verbose_shows_its_traceback(tm
 def test_a_checkpoint_being_written_is_written_whole_before_the_stop(tmp_path, monkeypatch):
     from lightning.pytorch.plugins.io import TorchCheckpointIO
 
-    from mirage_gsd.experiments.lightning_cli import CheckedCheckpointIO
+    from mirage_gsd.experiments.lightning.cli import CheckedCheckpointIO
 
     write = TorchCheckpointIO.save_checkpoint
 
@@ -160,7 +160,7 @@ def test_an_interrupted_world_render_stops_at_the_items_under_way(tmp_path, monk
 def test_an_interrupted_world_study_stops_its_workers_and_starts_no_other_variant(tmp_path):
     from _study_jobs import stoppable_job
 
-    from mirage_gsd.experiments import world_study as study
+    from mirage_gsd.experiments.studies import world_study as study
 
     spec = {"base": str(tmp_path / "base.yaml"), "max_steps": 5}
     options = study.StudyOptions(out=tmp_path, world=tmp_path, teacher=None)
@@ -191,7 +191,8 @@ def test_an_interrupted_world_study_stops_its_workers_and_starts_no_other_varian
 
 
 def test_an_interrupted_demo_fit_ends_the_demo_and_its_rerun_resumes_the_fit(tmp_path, monkeypatch, capsys):
-    from mirage_gsd.experiments import demo, lightning_cli
+    from mirage_gsd.experiments.lightning import cli as lightning_cli
+    from mirage_gsd.experiments.pipelines import demo
 
     runs = tmp_path / "runs"
     final = runs / "checkpoints" / "final.ckpt"
@@ -223,7 +224,7 @@ def test_an_interrupted_demo_fit_ends_the_demo_and_its_rerun_resumes_the_fit(tmp
 
 
 def test_a_finished_demo_fit_is_replaced_by_the_next_demo(tmp_path):
-    from mirage_gsd.experiments.demo import fit_start
+    from mirage_gsd.experiments.pipelines.demo import fit_start
 
     final = tmp_path / "checkpoints" / "final.ckpt"
     assert fit_start(tmp_path) == ["--overwrite_run=true"]  # no run yet

@@ -95,7 +95,7 @@ def test_world_study_counts_steps_from_the_trainer(tmp_path):
     from lightning.pytorch.callbacks import RichProgressBar
 
     from mirage_gsd.callbacks.run import QuietProgressBar
-    from mirage_gsd.experiments import world_study
+    from mirage_gsd.experiments.studies import world_study
 
     (tmp_path / "checkpoints").mkdir()
     torch.save({"state_dict": {}, "global_step": 2}, tmp_path / "checkpoints" / "final.ckpt")
@@ -200,7 +200,7 @@ def test_evaluation_runs_under_no_grad_not_inference_mode(folder):
     """A tensor a backbone caches while evaluating under inference_mode cannot be saved for backward
     later (BEiT's relative-position index in ZoeDepth broke a gradient step after a test loop in
     the same process); the project's trainer evaluates under no_grad."""
-    from mirage_gsd.experiments.lightning_cli import MirageCLI
+    from mirage_gsd.experiments.lightning.cli import MirageCLI
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.gsd.module import GSDModule
 

@@ -82,7 +82,7 @@ def test_the_api_refuses_a_hostile_checkpoint(folder):
 
 def test_lightning_restore_is_weights_only_too(folder, capsys, monkeypatch):
     """Past the config merge (which reads the file first), Lightning's own restore refuses it."""
-    import mirage_gsd.experiments.lightning_cli as lightning_cli
+    import mirage_gsd.experiments.lightning.cli as lightning_cli
 
     root, config, hostile, marker = folder
     monkeypatch.setattr(lightning_cli, "read_checkpoint", lambda *args, **kwargs: {"state_dict": {}})

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mirage_gsd.benchmark.world_truth import held_out_scene_keys, instance_records, load_world_views
-from mirage_gsd.experiments.mask_gate import (
+from mirage_gsd.experiments.studies.mask_gate import (
     GateLandscape,
     choose_gate,
     landscape_lines,

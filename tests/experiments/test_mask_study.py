@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from mirage_gsd import geometry as G
-from mirage_gsd.experiments.mask_study import CSV_COLUMNS, ROWS, run_mask_study, study_lines
+from mirage_gsd.experiments.studies.mask_study import CSV_COLUMNS, ROWS, run_mask_study, study_lines
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, save_mask
 from mirage_gsd.gsd.module import GSDModule
@@ -23,7 +23,7 @@ SIZE = (48, 64)
 
 @pytest.fixture(scope="module")
 def setting(tmp_path_factory):
-    from mirage_gsd.experiments.demo import ensure_manifest
+    from mirage_gsd.experiments.pipelines.demo import ensure_manifest
 
     root = tmp_path_factory.mktemp("mask_study")
     world = root / "world"

@@ -10,7 +10,7 @@ import pytest
 import torch
 import yaml
 
-from mirage_gsd.experiments.mask_views import (
+from mirage_gsd.experiments.studies.mask_views import (
     CSV_COLUMNS,
     MaskViewsOptions,
     choose_shipped,

@@ -15,8 +15,8 @@ from mirage_gsd.callbacks.world_report import (
     roi_energy,
     selectivity,
 )
-from mirage_gsd.experiments.demo import ensure_manifest, ensure_train_twins
-from mirage_gsd.experiments.world_teacher import ssi_loss, train_world_teacher, world_depth_pairs
+from mirage_gsd.experiments.pipelines.demo import ensure_manifest, ensure_train_twins
+from mirage_gsd.experiments.pipelines.world_teacher import ssi_loss, train_world_teacher, world_depth_pairs
 from mirage_gsd.world import generate_world
 
 

@@ -12,7 +12,7 @@ import torch
 from mirage_gsd import geometry as G
 from mirage_gsd.callbacks.study_report import border_band_share, dcs_of_top_sums, study_selectivity
 from mirage_gsd.callbacks.world_report import bootstrap
-from mirage_gsd.experiments import world_study as study
+from mirage_gsd.experiments.studies import world_study as study
 from mirage_gsd.metrics.functional import dcs_ccs, instance_dcs_ccs
 
 H, W = 40, 48
@@ -173,7 +173,7 @@ def test_table_has_reference_rows_then_one_row_per_variant_and_the_figure_is_wri
 
 
 def test_a_variants_own_arguments_reach_its_fit_and_its_test(tmp_path, monkeypatch):
-    import mirage_gsd.experiments.lightning_cli as lightning_cli
+    import mirage_gsd.experiments.lightning.cli as lightning_cli
 
     base = tmp_path / "base.yaml"
     base.write_text("trainer: {max_epochs: 1}\n")
@@ -196,7 +196,7 @@ def test_a_variants_own_arguments_reach_its_fit_and_its_test(tmp_path, monkeypat
 
 
 def test_a_cached_variant_is_not_fitted_again_unless_its_configs_changed(tmp_path, monkeypatch):
-    import mirage_gsd.experiments.lightning_cli as lightning_cli
+    import mirage_gsd.experiments.lightning.cli as lightning_cli
 
     base = tmp_path / "base.yaml"
     base.write_text("trainer: {max_epochs: 1}\n")
@@ -240,7 +240,7 @@ def test_paired_overlays_reach_the_datamodule_and_the_loss(tmp_path, overlay):
 
     import yaml
 
-    from mirage_gsd.experiments.lightning_cli import MirageCLI
+    from mirage_gsd.experiments.lightning.cli import MirageCLI
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.gsd.module import GSDModule
 
@@ -258,7 +258,7 @@ def test_paired_overlays_reach_the_datamodule_and_the_loss(tmp_path, overlay):
 
 
 def test_a_study_of_cached_variants_only_writes_the_table_in_the_studys_order(tmp_path, monkeypatch):
-    import mirage_gsd.experiments.lightning_cli as lightning_cli
+    import mirage_gsd.experiments.lightning.cli as lightning_cli
 
     world, teacher, out = tmp_path / "world", tmp_path / "teacher", tmp_path / "out"
     (world / "train_twins").mkdir(parents=True)
@@ -305,7 +305,7 @@ def test_jobs_run_variants_in_their_own_processes_and_a_failure_spares_the_other
 
 
 def test_study_validation_must_divide_the_step_budget():
-    from mirage_gsd.experiments.world_study import budget_args, check_val_every
+    from mirage_gsd.experiments.studies.world_study import budget_args, check_val_every
 
     assert budget_args({}, 200) == ["--trainer.max_steps=200", "--trainer.max_epochs=-1"]  # the first study: unchanged
     assert "--trainer.val_check_interval=50" in budget_args({"val_every": 50}, 200)
@@ -316,7 +316,7 @@ def test_study_validation_must_divide_the_step_budget():
 def test_the_selective_study_validates_every_trained_step_and_its_overlays_reach_the_module(tmp_path):
     import yaml
 
-    from mirage_gsd.experiments.lightning_cli import MirageCLI
+    from mirage_gsd.experiments.lightning.cli import MirageCLI
     from mirage_gsd.gsd.data.datamodule import MirageDataModule
     from mirage_gsd.gsd.module import GSDModule
 

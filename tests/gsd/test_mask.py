@@ -10,7 +10,7 @@ import torch
 import yaml
 
 from mirage_gsd import geometry as G
-from mirage_gsd.experiments.mask_cli import task_of
+from mirage_gsd.experiments.lightning.mask_cli import task_of
 from mirage_gsd.gsd.mask.data import MaskDataModule
 from mirage_gsd.gsd.mask.module import MaskModule, balanced_bce
 from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, load_mask, save_mask
@@ -21,7 +21,7 @@ VIEW = (48, 64)
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
-    from mirage_gsd.experiments.demo import ensure_manifest
+    from mirage_gsd.experiments.pipelines.demo import ensure_manifest
 
     out = tmp_path_factory.mktemp("mask_world")
     generate_world(out, scenes=16, seed=3, size=(96, 128), progress=False)
@@ -203,7 +203,7 @@ def test_mask_folder_round_trip_keeps_weights_and_gate(tmp_path):
 
 
 def test_fit_then_test_of_a_mask_config(world, tmp_path):
-    from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+    from mirage_gsd.experiments.lightning.cli import run_lightning_cli
     from mirage_gsd.io import read_checkpoint
 
     repo = Path(__file__).resolve().parents[2]
@@ -245,7 +245,7 @@ def test_fit_then_test_of_a_mask_config(world, tmp_path):
 
 @pytest.mark.parametrize("name", ["mask_world.yaml", "mask_3d_mirage.yaml"])
 def test_the_shipped_mask_configs_parse_as_mask_tasks(name):
-    from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+    from mirage_gsd.experiments.lightning.cli import run_lightning_cli
 
     config = Path(__file__).resolve().parents[2] / "configs" / name
     assert task_of(["fit", "--config", str(config)]) == "mask"

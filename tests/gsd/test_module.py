@@ -70,7 +70,7 @@ def test_fit_fast_dev_run_then_test_from_its_checkpoint(tiny_setup):
 
 @pytest.mark.parametrize("ablation", ABLATIONS, ids=[p.stem for p in ABLATIONS])
 def test_every_ablation_config_runs_one_step(tiny_setup, ablation):
-    from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+    from mirage_gsd.experiments.lightning.cli import run_lightning_cli
 
     root, config = tiny_setup
     overlay = yaml.safe_load(ablation.read_text())["model"]

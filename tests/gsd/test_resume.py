@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from mirage_gsd import interrupts
-from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+from mirage_gsd.experiments.lightning.cli import run_lightning_cli
 
 from _paths import run_cli
 from _tiny_runs import assert_same_tensors, make_run_folder, trained_tensors

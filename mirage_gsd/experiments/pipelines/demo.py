@@ -31,8 +31,9 @@ from pathlib import Path
 
 from mirage_gsd.threads import aten_convolutions
 
-ASSET_TEACHER = Path(__file__).resolve().parents[1] / "assets" / "world_teacher"
-ASSET_MASK = Path(__file__).resolve().parents[1] / "assets" / "world_mask"
+ASSETS = Path(__file__).resolve().parents[2] / "assets"  # mirage_gsd/assets, shipped with the package
+ASSET_TEACHER = ASSETS / "world_teacher"
+ASSET_MASK = ASSETS / "world_mask"
 WORLD_SIZE = (192, 256)  # native renders twice the quickstart's 96x128 views
 
 
@@ -128,7 +129,7 @@ def shipped_teacher_fits(world_summary: dict, record: Path = ASSET_TEACHER / "te
 
 
 def ensure_teacher(world: Path, world_summary: dict, teacher: Path, steps: int, retrain: bool) -> Path:
-    from mirage_gsd.experiments.world_teacher import train_world_teacher
+    from mirage_gsd.experiments.pipelines.world_teacher import train_world_teacher
 
     if (teacher / "config.json").exists():
         log(f"teacher: reusing {teacher}")
@@ -156,7 +157,7 @@ def fit_start(runs: Path) -> list[str]:
     to its ``final.ckpt``), else afresh: the demo owns its run folder, so a rerun replaces a run it
     finished before."""
     from mirage_gsd.callbacks.run import FINISHED
-    from mirage_gsd.experiments.lightning_cli import final_state
+    from mirage_gsd.experiments.lightning.cli import final_state
 
     final = runs / "checkpoints" / "final.ckpt"
     state = final_state(final) if final.is_file() else {}
@@ -178,7 +179,7 @@ def best_checkpoint(runs: Path) -> Path:
 
 @aten_convolutions
 def run_demo(args: DemoOptions) -> int:
-    from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+    from mirage_gsd.experiments.lightning.cli import run_lightning_cli
 
     start = time.perf_counter()
     summary = ensure_world(args.world, args.scenes, args.seed, args.workers, tuple(args.size))

@@ -31,7 +31,7 @@ from mirage_gsd.threads import aten_convolutions
 
 
 def _log(message: str) -> None:
-    from mirage_gsd.experiments.demo import log
+    from mirage_gsd.experiments.pipelines.demo import log
 
     log(message, who="world-study")
 
@@ -137,8 +137,8 @@ def _cached(path: Path, fingerprint: str) -> dict | None:
 
 def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
     """Fit and test one variant in ``OUT/variants/<name>`` unless its ``result.json`` is there."""
-    from mirage_gsd.experiments.demo import best_checkpoint
-    from mirage_gsd.experiments.lightning_cli import run_lightning_cli
+    from mirage_gsd.experiments.lightning.cli import run_lightning_cli
+    from mirage_gsd.experiments.pipelines.demo import best_checkpoint
     from mirage_gsd.io import read_json
 
     folder = options.out / "variants" / variant["name"]
@@ -188,10 +188,10 @@ def _run_job(variant: dict, study: dict, options, paths: list[str]) -> str:
 
 def run_variants_in_parallel(todo: list[dict], study: dict, options, paths: list[str], jobs: int, start: float,
                              job=_run_job) -> list[str]:
-    """Fit and test ``todo`` in ``jobs`` worker processes (:mod:`mirage_gsd.experiments.jobs`; each
+    """Fit and test ``todo`` in ``jobs`` worker processes (:mod:`mirage_gsd.experiments.studies.jobs`; each
     variant still cached on its own); a variant that fails is named and left out, the others go on.
     Returns the names that failed."""
-    from mirage_gsd.experiments.jobs import run_in_workers
+    from mirage_gsd.experiments.studies.jobs import run_in_workers
 
     _log(f"logs in {options.out / 'variants'}")
     return run_in_workers({v["name"]: (job, (v, study, options, paths)) for v in todo}, jobs, _log,
@@ -347,7 +347,7 @@ def plot_paint_vs_twin(results: list[dict], out_png: Path) -> Path:
 
 @aten_convolutions  # as the demo
 def run_world_study(options: StudyOptions) -> int:
-    from mirage_gsd.experiments.demo import (
+    from mirage_gsd.experiments.pipelines.demo import (
         ensure_manifest,
         ensure_teacher,
         ensure_train_twins,

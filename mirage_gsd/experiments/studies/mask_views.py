@@ -54,7 +54,7 @@ class MaskViewsOptions:
 
 
 def _log(message: str) -> None:
-    from mirage_gsd.experiments.demo import log
+    from mirage_gsd.experiments.pipelines.demo import log
 
     log(message, who="mask-views")
 
@@ -131,8 +131,8 @@ def _fit(study: dict, design: dict, seed: int, folder: Path) -> Path:
 
 def run_design_seed(study: dict, design: dict, seed: int, out: Path) -> dict:
     """Fit, gate and study one (design, seed) (module docstring), each step skipped when done."""
-    from mirage_gsd.experiments.mask_gate import run_mask_gate
-    from mirage_gsd.experiments.mask_study import run_mask_study
+    from mirage_gsd.experiments.studies.mask_gate import run_mask_gate
+    from mirage_gsd.experiments.studies.mask_study import run_mask_study
     from mirage_gsd.gsd.mask.network import gate_grid
 
     folder = _folder(out, design["name"], seed)
@@ -162,9 +162,9 @@ def _job(study: dict, design: dict, seed: int, out: Path) -> str:
 
 
 def _run_all(study: dict, out: Path, jobs: int) -> list[str]:
-    """Every (design, seed) in worker processes (:mod:`mirage_gsd.experiments.jobs`), the base designs
+    """Every (design, seed) in worker processes (:mod:`mirage_gsd.experiments.studies.jobs`), the base designs
     before the ones that reuse their fits; returns what failed."""
-    from mirage_gsd.experiments.jobs import run_in_workers
+    from mirage_gsd.experiments.studies.jobs import run_in_workers
 
     failed: list[str] = []
     for phase in ([d for d in study["designs"] if not d.get("from")], [d for d in study["designs"] if d.get("from")]):
@@ -203,7 +203,7 @@ def choose_shipped(results: list[dict]) -> dict | None:
 
 def csv_rows(results: list[dict], shipped: dict | None) -> list[dict]:
     """:data:`CSV_COLUMNS` rows, each figure read from the study's own ``mask_study.json``."""
-    from mirage_gsd.experiments.mask_study import study_rows
+    from mirage_gsd.experiments.studies.mask_study import study_rows
 
     rows = []
     for result in results:

@@ -33,7 +33,7 @@ import torch
 from mirage_gsd import geometry as G
 from mirage_gsd.benchmark.world_truth import VIEWS, instance_records, load_world_views, predict_disparity
 from mirage_gsd.benchmark.world_truth.references import reference_answers
-from mirage_gsd.experiments.mask_study import load_study_inputs
+from mirage_gsd.experiments.studies.mask_study import load_study_inputs
 from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, gate_grid
 from mirage_gsd.metrics.functional import aggregate_dcs_ccs, instance_dcs_ccs
 from mirage_gsd.metrics.functional.selectivity import roi_energy

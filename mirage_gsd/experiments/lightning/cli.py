@@ -47,7 +47,7 @@ from mirage_gsd.callbacks.run import (
 from mirage_gsd.callbacks.second_order_plot import SecondOrderPlot
 from mirage_gsd.callbacks.val_images import ValidationImages
 from mirage_gsd.console import install_noise_filters, verbose
-from mirage_gsd.experiments.mask_cli import add_task_argument, mask_cli_class, task_of
+from mirage_gsd.experiments.lightning.mask_cli import add_task_argument, mask_cli_class, task_of
 from mirage_gsd.gsd.checkpoint_format import GSD_LOSS_CLASS, loss_for_checkpoint, read_hparams, read_task_hparams
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
 from mirage_gsd.gsd.lora import LoRASettings
