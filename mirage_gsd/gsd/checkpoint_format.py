@@ -20,7 +20,8 @@ imported and built by LightningCLI), so :meth:`GSDModule.__init__` takes a confi
 dicts through the same builders but never reads a file here.
 
 Every reader goes through this module: LightningCLI's ``--ckpt_path`` merge
-(:mod:`mirage_gsd.experiments.lightning.cli`), Lightning's own restore (``GSDModule.on_load_checkpoint``)
+(:mod:`mirage_gsd.experiments.lightning.cli`, by the rule of :mod:`mirage_gsd.gsd.checkpoint_reconcile`),
+Lightning's own restore (``GSDModule.on_load_checkpoint``)
 and the one checkpoint loader behind ``export``, ``probe`` and ``load_model``
 (:mod:`mirage_gsd.inference.checkpoint`).
 """

@@ -56,27 +56,3 @@ def test_a_conflicting_loss_shape_is_refused_naming_both_values(gate16, capsys):
     line = _refused(["test", "--config", str(config), "--ckpt_path", str(checkpoint),
                      "--model.loss=mirage_gsd.gsd.losses.GSDLoss", "--model.loss.gate_hidden=8"], capsys)
     assert "model.loss.gate_hidden" in line and "with 16" in line and "asks for 8" in line
-
-
-def _args(pretrained=None, **other):
-    args = dict(other)
-    if pretrained is not None:
-        args["pretrained"] = pretrained
-    return args
-
-
-def test_a_moved_base_model_may_be_given_but_its_architecture_may_not_change(tmp_path):
-    from jsonargparse import Namespace
-
-    from mirage_gsd.experiments.lightning.cli import reconcile_checkpoint
-
-    saved = {"backbone_args": _args(str(tmp_path / "old_base"), size="tiny")}
-    defaults = Namespace(backbone_args=None)
-    moved = str(tmp_path / "new_base")
-    updates = reconcile_checkpoint("K.ckpt", saved, Namespace(backbone_args=_args(moved)), defaults)
-    assert updates["backbone_args"] == {"pretrained": moved, "size": "tiny"}
-    # nothing given: the checkpoint's base, as recorded
-    updates = reconcile_checkpoint("K.ckpt", saved, Namespace(backbone_args=None), defaults)
-    assert updates["backbone_args"] == saved["backbone_args"]
-    with pytest.raises(ValueError, match=r"model\.backbone_args\.size.*'tiny'.*'large'"):
-        reconcile_checkpoint("K.ckpt", saved, Namespace(backbone_args=_args(moved, size="large")), defaults)

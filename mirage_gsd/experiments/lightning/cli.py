@@ -5,11 +5,10 @@ Configs inject the backbone, LoRA settings, loss weights, optimizer and data (``
 weight decay 0.01 (the module's default optimizer), gradient clipping at 1.0, one epoch, a rich
 progress bar and the best checkpoint chosen on the validation split's student DCS.
 
-With ``--ckpt_path`` the checkpoint and the config meet by one rule (:meth:`MirageCLI._parse_ckpt_path`):
-what the trained tensors depend on (backbone and its arguments, finetuning mode, LoRA settings,
-the loss's gate shape) comes from the checkpoint, and a config that asks for something else is
-refused in one line naming both values; everything else (output folders, evaluation options,
-loss weights) is the config's. The loss settings travel in the checkpoint's hyper-parameters.
+With ``--ckpt_path`` the checkpoint and the config meet by the rule of
+:mod:`mirage_gsd.gsd.checkpoint_reconcile`: what the trained tensors depend on comes from the
+checkpoint, a config that asks for something else is refused in one line naming both values, the
+rest is the config's. The loss settings travel in the checkpoint's hyper-parameters.
 A checkpoint's values are data: they are checked by :mod:`mirage_gsd.gsd.checkpoint_format` (no
 ``class_path`` but the GSD loss's, registered backbones only, known keys) before they meet the
 config, and Lightning's own restore reads the file through the same checks
@@ -21,13 +20,10 @@ Under DDP, Lightning relaunches ``python -m mirage_gsd`` once per extra rank wit
 
 from __future__ import annotations
 
-import dataclasses
 import inspect
 import sys
 from pathlib import Path
-from typing import Any
 
-from jsonargparse import Namespace
 from lightning.pytorch.callbacks import ProgressBar
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.plugins.io import TorchCheckpointIO
@@ -48,26 +44,18 @@ from mirage_gsd.callbacks.second_order_plot import SecondOrderPlot
 from mirage_gsd.callbacks.val_images import ValidationImages
 from mirage_gsd.console import install_noise_filters, verbose
 from mirage_gsd.experiments.lightning.mask_cli import add_task_argument, mask_cli_class, task_of
-from mirage_gsd.gsd.checkpoint_format import GSD_LOSS_CLASS, loss_for_checkpoint, read_hparams, read_task_hparams
+from mirage_gsd.gsd.checkpoint_format import loss_for_checkpoint, read_hparams, read_task_hparams
+from mirage_gsd.gsd.checkpoint_reconcile import reconcile_checkpoint
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
-from mirage_gsd.gsd.lora import LoRASettings
-from mirage_gsd.gsd.losses import GSDLoss
 from mirage_gsd.gsd.module import GSDModule
 from mirage_gsd.io import (
     check_writable_folder,
-    plain_values,
     read_checkpoint,
     resolve_images,
     trust_checkpoints,
     unsafe_checkpoint,
 )
-from mirage_gsd.registry import portable_pretrained
 from mirage_gsd.threads import check_device
-
-#: model options the checkpoint's tensors depend on: taken from the checkpoint, never overridden
-FIXED_MODEL_KEYS = ("backbone", "backbone_args", "finetune", "lora", "separate_teacher")
-#: loss options that shape the plane gate's tensors
-LOSS_SHAPE_KEYS = ("mode", "planes", "gate_hidden")
 
 
 class CheckedCheckpointIO(TorchCheckpointIO):
@@ -111,101 +99,6 @@ def _restore_errors_in_one_line(trainer) -> None:
                 raise ValueError(f"ckpt_path: {path}: cannot be restored ({type(error).__name__}: {text[:160]})") from None
 
         setattr(connector, name, checked)
-
-
-# --- checkpoint vs config ------------------------------------------------------------------------
-
-
-def _normalized(key: str, value: Any) -> Any:
-    """A fixed model option in one form: LoRA settings with their defaults filled in, the base
-    model's path as a checkpoint records it."""
-    value = plain_values(value)
-    if key == "lora":
-        return dataclasses.asdict(LoRASettings(**(value or {})))
-    if key == "backbone_args":
-        value = dict(value or {})
-        if isinstance(value.get("pretrained"), str):
-            value["pretrained"] = portable_pretrained(value["pretrained"])
-        return value
-    return value
-
-
-def _loss_shape(config: Any) -> dict:
-    """``class_path`` and the gate-shaping options of a loss config (None = the default GSDLoss)."""
-    config = plain_values(config) or {}
-    class_path = config.get("class_path", GSD_LOSS_CLASS)
-    given = config.get("init_args") or {}
-    shape = {"class_path": class_path}
-    if class_path == GSD_LOSS_CLASS:
-        defaults = inspect.signature(GSDLoss.__init__).parameters
-        shape.update({k: given.get(k, defaults[k].default) for k in LOSS_SHAPE_KEYS})
-    else:
-        shape.update({k: given[k] for k in LOSS_SHAPE_KEYS if k in given})
-    return shape
-
-
-def _first_difference(saved: Any, given: Any, name: str) -> tuple[str, Any, Any]:
-    """The dotted option name and the two values where ``saved`` and ``given`` first differ."""
-    if isinstance(saved, dict) and isinstance(given, dict):
-        for key in sorted(set(saved) | set(given)):
-            if saved.get(key) != given.get(key):
-                return _first_difference(saved.get(key), given.get(key), f"{name}.{key}")
-    return name, saved, given
-
-
-def _refuse(ckpt_path: str, name: str, saved: Any, given: Any) -> None:
-    raise ValueError(f"{name}: {ckpt_path} was trained with {saved!r} but the config asks for {given!r}; "
-                     f"drop the option or use a checkpoint trained with it")
-
-
-def _reconcile_backbone_args(ckpt_path: str, saved_args: Any, given_args: Any, default_args: Any, updates: dict) -> None:
-    """``backbone_args`` by the fixed-option rule, except ``pretrained``: where the base weights lie
-    may change (a moved clone, a re-downloaded base), so a given one wins over the recorded one."""
-    saved, given = _normalized("backbone_args", saved_args), _normalized("backbone_args", given_args)
-    location = given.pop("pretrained", None)
-    saved_location = saved.pop("pretrained", None)
-    default = _normalized("backbone_args", default_args)
-    default.pop("pretrained", None)
-    if saved != given and given != default:
-        _refuse(ckpt_path, *_first_difference(saved, given, "model.backbone_args"))
-    if saved != given or (location is not None and location != saved_location):
-        merged = plain_values(saved_args) or {}
-        if location is not None:
-            merged["pretrained"] = plain_values(given_args)["pretrained"]
-        updates["backbone_args"] = merged
-
-
-def reconcile_checkpoint(ckpt_path: str, hparams: dict, model: Namespace, defaults: Namespace) -> dict:
-    """The model options a checkpoint's ``hparams`` (checked plain values,
-    :func:`~mirage_gsd.gsd.checkpoint_format.read_hparams`) must set in the user's ``model`` config.
-
-    A fixed option left at its default takes the checkpoint's value; one the user set to something
-    else is refused (``ValueError`` naming the option and both values). Options that may change
-    (output folders, evaluation settings) are never taken from the checkpoint.
-    """
-    updates: dict[str, Any] = {}
-    for key in FIXED_MODEL_KEYS:
-        if key not in hparams:
-            continue
-        if key == "backbone_args":
-            _reconcile_backbone_args(ckpt_path, hparams[key], model.get(key), defaults.get(key), updates)
-            continue
-        saved, given = _normalized(key, hparams[key]), _normalized(key, model.get(key))
-        if saved == given:
-            continue
-        if given == _normalized(key, defaults.get(key)):
-            updates[key] = plain_values(hparams[key])
-            continue
-        _refuse(ckpt_path, *_first_difference(saved, given, f"model.{key}"))
-    if "loss" in hparams:
-        saved_loss = plain_values(hparams["loss"])
-        given_loss = plain_values(model.get("loss"))
-        if given_loss is None:  # the default config: the checkpoint's loss, weights and all
-            if saved_loss is not None:
-                updates["loss"] = saved_loss
-        elif _loss_shape(saved_loss) != _loss_shape(given_loss):
-            _refuse(ckpt_path, *_first_difference(_loss_shape(saved_loss), _loss_shape(given_loss), "model.loss"))
-    return updates
 
 
 #: ``--ckpt_path`` values Lightning resolves inside the run's own folder
