@@ -1,4 +1,4 @@
-"""Choosing a mask's gate for its student (mirage_gsd/experiments/mask_gate.py): on validation scenes
+"""Choosing a mask's gate for its student (mirage_gsd/experiments/studies/mask_gate.py): on validation scenes
 only, both views scored, an open hard gate is the student and a closed one the teacher, the choice is
 the best worse view within the DCS limit, and the written mask carries the chosen gate."""
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mirage_gsd.benchmark.world_truth import held_out_scene_keys, instance_records, load_world_views
-from mirage_gsd.experiments.mask_gate import (
+from mirage_gsd.experiments.studies.mask_gate import (
     GateLandscape,
     choose_gate,
     landscape_lines,

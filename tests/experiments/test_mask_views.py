@@ -1,4 +1,4 @@
-"""The mask-views study (mirage_gsd/experiments/mask_views.py): each (design, seed) is gated on the
+"""The mask-views study (mirage_gsd/experiments/studies/mask_views.py): each (design, seed) is gated on the
 validation scenes and studied on the held-out ones, a design that reuses another's fits changes only
 the scales, the CSV's figures are the studies' own JSON, and the shipped mask is the one the
 validation figures pick, with a record of how to remake it."""
@@ -10,7 +10,7 @@ import pytest
 import torch
 import yaml
 
-from mirage_gsd.experiments.mask_views import (
+from mirage_gsd.experiments.studies.mask_views import (
     CSV_COLUMNS,
     MaskViewsOptions,
     choose_shipped,
