@@ -14,7 +14,8 @@ import os
 import sys
 from pathlib import Path
 
-from mirage_gsd.experiments.pipelines.demo import WORLD_SIZE  # the demo module imports no library at its top: --help stays fast
+# the demo module imports no library at its top: --help stays fast
+from mirage_gsd.experiments.pipelines.demo import WORLD_SIZE
 from mirage_gsd.scenes.protocol import DEFAULT_SEED, MIN_COVERAGE, PAPER_VIEW_SIZE
 from mirage_gsd.threads import add_threads_argument, check_device, set_threads
 
