@@ -165,7 +165,7 @@ def _job(study: dict, design: dict, seed: int, out: Path) -> str:
     """One (design, seed) in a worker process, its console in ``OUT/<design>/s<seed>/job.log``."""
     folder = _folder(out, design["name"], seed)
     folder.mkdir(parents=True, exist_ok=True)
-    with (folder / "job.log").open("a") as handle:
+    with (folder / "job.log").open("a", buffering=1) as handle:  # line-buffered: the log shows progress as it comes
         sys.stdout = sys.stderr = handle
         os.environ["COLUMNS"] = "100"
         run_design_seed(study, design, seed, out)

@@ -179,7 +179,7 @@ def _run_job(variant: dict, study: dict, options, paths: list[str]) -> str:
     """One variant in a worker process, its console output in ``OUT/variants/<name>.log``."""
     log = options.out / "variants" / f"{variant['name']}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("w") as handle:
+    with log.open("w", buffering=1) as handle:  # line-buffered: the log shows progress as it comes
         sys.stdout = sys.stderr = handle
         os.environ["COLUMNS"] = "100"
         run_variant(variant, study, options, paths)
