@@ -233,6 +233,36 @@ def contract_layers() -> list[set[str]]:
     return [{name.strip() for name in layer.split("|")} for layer in re.findall(r'"([^"]*)"', layers)]
 
 
+def layer_texts(design: str) -> list[str]:
+    """The whole text of each row of the table under "Packages and layers"."""
+    section = split_fences(design)[0].split("### Packages and layers", 1)[1]
+    lines = [line.strip() for line in section.splitlines()]
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    table = []
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        table.append(line)
+    return table[2:]  # after the header and its rule
+
+
+def module_problems(texts: list[str], package_root: Path) -> list[str]:
+    """What the table's rows say of the modules that differs from the package: a ``name.py`` no
+    module of the package has, a sub-package a row leaves out (named ``name/``)."""
+    modules = {f.name for f in package_root.rglob("*.py")}
+    code = [re.sub(r"\btests/[\w/]+\.py", "", text) for text in texts]  # a test the row cites is no module
+    problems = [f"{name}: named in the layer table, no such module under {package_root.name}/"
+                for text in code for name in sorted(set(re.findall(r"(\w+\.py)\b", text)) - modules)]
+    for text in texts:
+        layers = re.findall(r"`([\w.]+)`", re.split(r"(?<!\\)\|", text)[1])
+        for layer in layers:
+            for init in sorted((package_root / layer).rglob("__init__.py")) if (package_root / layer).is_dir() else []:
+                folder = init.parent
+                if folder != package_root / layer and f"{folder.name}/" not in text:
+                    problems.append(f"{folder.relative_to(package_root)}/: a sub-package the {layer!r} row leaves out")
+    return problems
+
+
 def layer_problems(rows: list[list[str]], package_root: Path, layers: list[set[str]]) -> list[str]:
     """How the table and the package differ: a name with no package or module, a package or module
     the table leaves out, rows that are not the contract's layers."""
@@ -296,6 +326,12 @@ def test_the_layer_table_names_every_package_and_the_contracts_layers():
     assert not layer_problems(rows, REPO / "mirage_gsd", contract_layers())
 
 
+def test_the_layer_table_names_only_modules_that_exist_and_every_sub_package():
+    texts = layer_texts(DESIGN.read_text())
+    assert len(texts) == len(layer_rows(DESIGN.read_text()))
+    assert not module_problems(texts, REPO / "mirage_gsd")
+
+
 # --- the checks fail where they should -------------------------------------------------------------
 
 
@@ -328,6 +364,16 @@ def test_the_make_and_path_patterns_find_what_the_docs_quote():
     assert sorted(target for c in code for target in MAKE.findall(c)) == ["demo", "tset"]
     assert PATH.findall("see `configs/nope.yaml`, bench/score.py and runs/x.py, not tests/test_<module>.py") == [
         "configs/nope.yaml", "bench/score.py"]
+
+
+def test_the_module_check_names_a_stale_module_and_a_left_out_sub_package():
+    texts = layer_texts(DESIGN.read_text())
+    stale = [texts[0] + " (`ghost_module.py`)", *texts[1:]]
+    assert module_problems(stale, REPO / "mirage_gsd") == [
+        "ghost_module.py: named in the layer table, no such module under mirage_gsd/"]
+    (gsd,) = [i for i, text in enumerate(texts) if "`gsd`" in text.split("|")[1]]
+    without = [*texts[:gsd], texts[gsd].replace("gsd/mask/", "gsd/the-mask"), *texts[gsd + 1:]]
+    assert "gsd/mask/: a sub-package the 'gsd' row leaves out" in module_problems(without, REPO / "mirage_gsd")
 
 
 def test_the_layer_check_names_a_fake_package_and_a_missing_one(tmp_path):
