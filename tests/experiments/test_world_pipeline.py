@@ -8,15 +8,21 @@ import pytest
 import torch
 
 from mirage_gsd import geometry as G
-from mirage_gsd.callbacks.world_report import (
+from mirage_gsd.benchmark.world_truth import (
+    dcs_rows,
+    entry_statistics,
     evaluate_world,
+    figures,
     held_out_scene_keys,
-    load_world_test_set,
-    roi_energy,
-    selectivity,
+    instance_statistics,
+    load_world_views,
+    reference_predictions,
+    selectivity_figures,
+    write_truth_predictions,
 )
 from mirage_gsd.experiments.pipelines.demo import ensure_manifest, ensure_train_twins
 from mirage_gsd.experiments.pipelines.world_teacher import ssi_loss, train_world_teacher, world_depth_pairs
+from mirage_gsd.metrics.functional.selectivity import roi_energy
 from mirage_gsd.world import generate_world
 
 
@@ -58,7 +64,7 @@ def test_roi_energy_is_zero_for_a_plane_and_grows_with_a_bump():
 
 
 def test_ground_truth_report_of_a_perfect_model(world):
-    data = load_world_test_set(world)
+    data = load_world_views(world)
 
     class GroundTruth(torch.nn.Module):
         """Looks its images up and answers the true disparity: paint is flat, twins are real."""
@@ -81,14 +87,13 @@ def test_ground_truth_report_of_a_perfect_model(world):
 
 
 def test_selectivity_is_the_difference_of_the_two_drops():
-    report = {
-        "teacher": {"roi_energy": 2.0, "twin_energy": 4.0},
-        "student": {"roi_energy": 0.5, "twin_energy": 3.0},
-    }
-    result = selectivity(report)
+    teacher = {"roi_energy": 2.0, "twin_energy": 4.0}
+    student = {"roi_energy": 0.5, "twin_energy": 3.0}
+    result = selectivity_figures(student, teacher)
     assert result["paint_energy_drop_pct"] == pytest.approx(75.0)
     assert result["twin_energy_drop_pct"] == pytest.approx(25.0)
     assert result["selectivity_pp"] == pytest.approx(50.0)
+    assert result["twin_energy_change_pct"] == pytest.approx(-25.0)  # two-sided: a rise would be positive
 
 
 def test_demo_keeps_test_twins_out_of_the_training_negatives(world):
@@ -138,10 +143,9 @@ def test_batches(crop_world) -> list[dict]:
 
 
 def test_flat_answer_scores_like_a_plane_and_a_staircase_does_not(test_batches):
-    from mirage_gsd.callbacks.world_report import dcs_rows, instance_rows
     from mirage_gsd.metrics.mirage import dcs_ccs
 
-    rows, scenes = instance_rows(test_batches, {})
+    rows, scenes = instance_statistics(test_batches, lambda batch: {})
     scores = dcs_rows(rows, scenes, draws=20)
     floor, truth, flat = (scores[k]["dcs"] for k in ("tilted_plane", "ground_truth", "ground_truth_plane"))
     assert scores["ground_truth"]["scenes"] == len(set(scenes)) >= 2
@@ -157,9 +161,7 @@ def test_flat_answer_scores_like_a_plane_and_a_staircase_does_not(test_batches):
 
 
 def test_relief_gain_is_one_for_the_truth_zero_without_objects_and_half_for_half(crop_world):
-    from mirage_gsd.callbacks.world_report import figures, reference_predictions, scene_statistics
-
-    data = load_world_test_set(crop_world, size=VIEW)
+    data = load_world_views(crop_world, size=VIEW)
     report = evaluate_world({}, data, draws=50)
     truth, oracle = report["ground_truth"], report["no_object_oracle"]
     assert truth["relief_gain"] == pytest.approx(1.0, abs=1e-6) and truth["relief_corr"] == pytest.approx(1.0, abs=1e-6)
@@ -170,13 +172,12 @@ def test_relief_gain_is_one_for_the_truth_zero_without_objects_and_half_for_half
     # half the relief over the flat ground, any scale and shift: gain 0.5, correlation 1
     flat, twin = data["paint_disparity"], data["twin_disparity"]
     half = dict(reference_predictions(data)["ground_truth"], twin=3.0 * (flat + 0.5 * (twin - flat)) + 2.0)
-    values = figures(scene_statistics(half, data), np.arange(len(data["keys"])))
+    values = figures(entry_statistics(half, data), np.arange(len(data["keys"])))
     assert values["relief_gain"] == pytest.approx(0.5, abs=1e-4) and values["relief_corr"] == pytest.approx(1.0, abs=1e-4)
 
 
 def test_probe_prints_the_reference_rows(crop_world, tmp_path):
     from mirage_gsd.benchmark.probe import run_probe
-    from mirage_gsd.callbacks.world_report import write_truth_predictions
 
     models = tmp_path / "models.yaml"
     models.write_text("- {name: truth, kind: ground_truth}\n- {name: truth_plane, kind: ground_truth, args: {plane: true}}\n")
