@@ -599,13 +599,16 @@ def add_mask_views(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("runs/mask_views"), help="where every (design, seed) goes")
     p.add_argument("--jobs", type=int, default=1, help="(design, seed) pipelines run side by side")
     p.add_argument("--ship", type=Path, default=None, help="write the shipped mask there (e.g. mirage_gsd/assets/world_mask)")
+    p.add_argument("--record", type=Path, default=None,
+                   help="copy the tables and every study's own JSON there (e.g. docs/world_study): the record a "
+                        "test checks the table against")
     p.set_defaults(handler=_run_mask_views)
 
 
 def _run_mask_views(args) -> int:
     from mirage_gsd.experiments.studies.mask_views import MaskViewsOptions, run_mask_views
 
-    return run_mask_views(MaskViewsOptions(args.study, args.out, args.jobs, args.ship))
+    return run_mask_views(MaskViewsOptions(args.study, args.out, args.jobs, args.ship, args.record))
 
 
 #: the order ``--help`` lists them in

@@ -5,13 +5,16 @@ validation figures pick, with a record of how to remake it."""
 
 import csv
 import json
+from pathlib import Path
 
 import pytest
 import torch
 import yaml
 
+from mirage_gsd.experiments.studies.mask_study import study_rows
 from mirage_gsd.experiments.studies.mask_views import (
     CSV_COLUMNS,
+    RECORD_STUDIES,
     MaskViewsOptions,
     choose_shipped,
     fit_command,
@@ -27,6 +30,7 @@ from mirage_gsd.world import generate_world
 from _paths import save_trained_checkpoint
 
 SIZE = (48, 64)
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _fitted(folder, seed):
@@ -61,7 +65,7 @@ def study(tmp_path_factory):
     out = root / "out"
     for seed in spec["seeds"]:
         _fitted(out / "plain" / f"s{seed}", seed)
-    code = run_mask_views(MaskViewsOptions(path, out, jobs=1, ship=root / "shipped"))
+    code = run_mask_views(MaskViewsOptions(path, out, jobs=1, ship=root / "shipped", record=root / "record"))
     return spec, path, out, root, code
 
 
@@ -95,6 +99,53 @@ def test_the_csv_is_the_studies_own_json(study):
             assert float(r["selectivity_pp"]) == pytest.approx(figures["selectivity"]["selectivity_pp"], rel=1e-5, abs=1e-6)
         assert float(r["mask_recall"]) == pytest.approx(report["mask_quality"][r["view"]]["recall"], rel=1e-5, abs=1e-9)
     assert len({(r["design"], r["seed"]) for r in rows if r["shipped"] == "yes"}) == 1
+
+
+def record_mismatches(record) -> tuple[int, list[str]]:
+    """``(rows, problems)``: each row of a record's ``mask_views.csv`` against the figures of its own
+    study JSON (``RECORD_STUDIES/<design>_s<seed>.json``), and its ``shipped`` column against the
+    validation rule applied to ``mask_views.json``."""
+    with (record / "mask_views.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    validation = json.loads((record / "mask_views.json").read_text())["validation"]
+    best = choose_shipped([{"gate": {"chosen": v, "max_dcs": v["max_dcs"]}, **v} for v in validation])
+    problems = []
+    for row in rows:
+        report = json.loads((record / RECORD_STUDIES / f"{row['design']}_s{row['seed']}.json").read_text())
+        (source,) = [r for r in study_rows(report) if (r["view"], r["row"]) == (row["view"], row["row"])]
+        for column in CSV_COLUMNS[5:]:
+            want, got = source.get(column), row[column]
+            if want is None or (isinstance(want, float) and want != want):
+                continue  # not defined for this row (the teacher's own change)
+            if float(got) != pytest.approx(want, rel=1e-5, abs=1e-6):
+                problems.append(f"{row['design']} s{row['seed']} {row['view']} {row['row']} {column}: {got} != {want}")
+        shipped = (row["design"], int(row["seed"])) == (best["design"], int(best["seed"]))
+        if (row["shipped"] == "yes") != shipped:
+            problems.append(f"{row['design']} s{row['seed']}: shipped={row['shipped']}, the rule says {shipped}")
+    return len(rows), problems
+
+
+def test_the_record_holds_the_table_and_the_json_it_comes_from(study):
+    *_, root, _ = study
+    count, problems = record_mismatches(root / "record")
+    assert count > 0 and not problems
+    # a figure changed in the table is caught
+    table = (root / "record" / "mask_views.csv").read_text().splitlines()
+    header, first = table[0].split(","), table[1].split(",")
+    first[header.index("object_absrel")] = "9.99"
+    broken = root / "broken"
+    import shutil
+
+    shutil.copytree(root / "record", broken)
+    (broken / "mask_views.csv").write_text("\n".join([table[0], ",".join(first), *table[2:]]) + "\n")
+    assert any("object_absrel" in p for p in record_mismatches(broken)[1])
+
+
+def test_the_committed_mask_views_table_is_its_studies_own_json():
+    """docs/world_study/mask_views.csv, as `mask-views --record docs/world_study` wrote it, holds the
+    figures of the study JSONs committed beside it, and marks the rule's pick as shipped."""
+    count, problems = record_mismatches(REPO / "docs" / "world_study")
+    assert count >= 8 * 8 and not problems  # every (design, seed): teacher to repair oracle on both views
 
 
 def test_the_shipped_mask_is_the_validation_rules_pick_with_its_record(study):

@@ -51,6 +51,7 @@ class MaskViewsOptions:
     out: Path
     jobs: int = 1
     ship: Path | None = None
+    record: Path | None = None
 
 
 def _log(message: str) -> None:
@@ -311,8 +312,28 @@ def run_mask_views(options: MaskViewsOptions) -> int:
          f"{'none' if shipped is None else str(shipped['design']) + ' seed ' + str(shipped['seed'])}")
     if options.ship is not None and shipped is not None:
         _log(f"shipped mask -> {ship_mask(study, shipped, out, options.ship, options.study)}")
+    if options.record is not None:
+        _log(f"record -> {write_record(study, out, options.record)}")
     return 1 if failed else 0
 
 
+#: the record's folder of study JSONs, beside its ``mask_views.{csv,md,json}``
+RECORD_STUDIES = "mask_views"
+
+
+def write_record(study: dict, out: Path, record: Path) -> Path:
+    """The study's tables and each finished (design, seed)'s own ``mask_study.json`` (as
+    ``RECORD_STUDIES/<design>_s<seed>.json``) copied to ``record``: what the CSV's figures come from,
+    small enough to keep beside it."""
+    record = Path(record)
+    (record / RECORD_STUDIES).mkdir(parents=True, exist_ok=True)
+    for name in ("mask_views.csv", "mask_views.md", "mask_views.json"):
+        shutil.copy2(Path(out) / name, record / name)
+    for result in _results(study, out):
+        shutil.copy2(result["folder"] / "study" / "mask_study.json",
+                     record / RECORD_STUDIES / f"{result['design']}_s{result['seed']}.json")
+    return record
+
+
 __all__ = ["CSV_COLUMNS", "SHIP_RULE", "MaskViewsOptions", "choose_shipped", "csv_rows", "fit_command",
-           "load_views_study", "run_design_seed", "run_mask_views", "ship_mask", "write_tables"]
+           "load_views_study", "run_design_seed", "run_mask_views", "ship_mask", "write_record", "write_tables"]
