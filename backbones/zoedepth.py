@@ -224,18 +224,31 @@ def _read_preprocessing(pretrained: str) -> dict[str, Any]:
     """Preprocessing from the checkpoint's ``preprocessor_config.json``, defaults where absent; the file
     read within its budget and each value checked (sides within :data:`~backbones.budget.MAX_PROCESSING_SIDE`),
     a bad one a ``ValueError`` naming the file and key."""
-    path = Path(pretrained) / PREPROCESSOR_CONFIG
-    if not path.is_file():
-        if Path(pretrained).is_dir():
-            return dict(DEFAULT_PREPROCESSING)
-        from huggingface_hub import hf_hub_download
-        from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+    path = _preprocessor_file(pretrained)
+    if path is None:
+        return dict(DEFAULT_PREPROCESSING)
+    return _checked_preprocessing(read_config_file(path), path)
 
-        try:
-            path = Path(hf_hub_download(pretrained, PREPROCESSOR_CONFIG))
-        except (EntryNotFoundError, LocalEntryNotFoundError, OSError):
-            return dict(DEFAULT_PREPROCESSING)
-    stored = read_config_file(path)
+
+def _preprocessor_file(pretrained: str) -> Path | None:
+    """The checkpoint's ``preprocessor_config.json``: in the local folder, else from the hub; ``None``
+    where it has none (a local folder without the file, a hub repository without it, no network)."""
+    path = Path(pretrained) / PREPROCESSOR_CONFIG
+    if path.is_file():
+        return path
+    if Path(pretrained).is_dir():
+        return None
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+
+    try:
+        return Path(hf_hub_download(pretrained, PREPROCESSOR_CONFIG))
+    except (EntryNotFoundError, LocalEntryNotFoundError, OSError):
+        return None
+
+
+def _checked_preprocessing(stored: dict[str, Any], path: Path) -> dict[str, Any]:
+    """The defaults with each value ``stored`` in ``path`` checked and laid over them."""
     preprocessing = dict(DEFAULT_PREPROCESSING)
     size = stored.get("size")
     if isinstance(size, dict) and "height" in size and "width" in size:

@@ -163,7 +163,7 @@ def main() -> None:
 
     # (c) host reads, with the loss on the device path
     log = HostReadLog()
-    with mock.patch.object(G.checks, "host_reads_are_free", lambda x: False), log:
+    with mock.patch.object(G.checks, "host_reads_are_free", return_value=False), log:
         step()
     in_loss = {key: n for key, n in log.reads.items() if key[1].startswith("mirage_gsd/")}
     print(f"(c) host reads in one step with the loss on the device path: {sum(log.reads.values())} "

@@ -34,27 +34,12 @@ sys.path[:0] = [str(REPO), str(REPO / "tests")]  # the checkout's package and th
 from mirage_gsd.threads import add_threads_argument, set_threads
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=15)
-    parser.add_argument("--count", type=int, default=4, help="instances drawn when the callback is on")
-    parser.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
-                        help="view size (default: the tiny run's 42x56)")
-    add_threads_argument(parser)
-    args = parser.parse_args()
-    set_threads(args.threads)
-
-    import torch
-    import yaml
-    from lightning.pytorch import Trainer, seed_everything
+def _timing_callbacks(counts: dict[str, int]) -> tuple[dict, dict]:
+    """A pass timer and a timed picture callback drawing ``counts[name]`` instances, for each name
+    (imported here, as in :func:`main`, once the thread count is set)."""
     from lightning.pytorch.callbacks import Callback
 
     from mirage_gsd.callbacks import val_images
-    from mirage_gsd.console import install_noise_filters
-    from mirage_gsd.gsd.data.datamodule import MirageDataModule
-    from mirage_gsd.gsd.module import GSDModule
-
-    from _tiny_runs import make_run_folder
 
     class PassTimer(Callback):
         """Wall and loop-thread CPU seconds of each validation pass."""
@@ -92,6 +77,30 @@ def main() -> None:
             hook(*hook_args, **hook_kwargs)
             self.cpu[-1] += time.thread_time() - start
 
+    return {name: PassTimer() for name in counts}, {name: TimedImages(count) for name, count in counts.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--count", type=int, default=4, help="instances drawn when the callback is on")
+    parser.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                        help="view size (default: the tiny run's 42x56)")
+    add_threads_argument(parser)
+    args = parser.parse_args()
+    set_threads(args.threads)
+
+    import torch
+    import yaml
+    from lightning.pytorch import Trainer, seed_everything
+
+    from mirage_gsd.callbacks import val_images
+    from mirage_gsd.console import install_noise_filters
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
+    from mirage_gsd.gsd.module import GSDModule
+
+    from _tiny_runs import make_run_folder
+
     publish_cpu: list[float] = []
     publish = val_images._publish
 
@@ -109,8 +118,7 @@ def main() -> None:
         seed_everything(config["seed_everything"], verbose=False)
         model = GSDModule(**config["model"])
         datamodule = MirageDataModule(**config["data"])
-        timers = {"off": PassTimer(), "on": PassTimer()}
-        images = {"off": TimedImages(0), "on": TimedImages(args.count)}
+        timers, images = _timing_callbacks({"off": 0, "on": args.count})
         trainers = {
             name: Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
                           enable_model_summary=False, default_root_dir=str(Path(folder) / name),

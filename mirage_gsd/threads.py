@@ -13,6 +13,7 @@ memory is kept for reuse rather than returned to the system at every step (:func
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 
@@ -51,10 +52,9 @@ def set_threads(threads: int) -> int:
     import torch
 
     torch.set_num_threads(threads)
-    try:
+    # already fixed once any parallel work ran; the intra-op count is what matters
+    with contextlib.suppress(RuntimeError):
         torch.set_num_interop_threads(1)
-    except RuntimeError:  # already fixed once any parallel work ran; the intra-op count is what matters
-        pass
     return torch.get_num_threads()
 
 

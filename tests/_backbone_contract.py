@@ -59,9 +59,8 @@ def check_forward(make: BackboneFactory) -> None:
         flat = prediction.flatten(1).double()
         scale = flat.abs().mean(dim=1) + 1e-12
         spread = flat.std(dim=1)
-        assert (spread > 1e-6).all() and (spread / scale > 1e-4).all(), (
-            f"{type(backbone).__name__}: prediction is (nearly) constant, std {spread.tolist()} at mean |x| {scale.tolist()}"
-        )
+        assert (spread > 1e-6).all(), f"{type(backbone).__name__}: prediction is (nearly) constant, std {spread.tolist()} at mean |x| {scale.tolist()}"
+        assert (spread / scale > 1e-4).all(), f"{type(backbone).__name__}: prediction is (nearly) constant, std {spread.tolist()} at mean |x| {scale.tolist()}"
         assert (flat[0] - flat[1]).abs().max() > 1e-4 * scale.max(), "two different images gave the same prediction"
 
 
@@ -137,7 +136,8 @@ def check_parameter_groups(make: BackboneFactory) -> None:
     owned = {id(parameter) for parameter in backbone.parameters()}
     encoder = {id(parameter) for parameter in backbone.encoder_parameters()}
     decoder = {id(parameter) for parameter in backbone.decoder_parameters()}
-    assert encoder and decoder, "encoder and decoder parameter groups must both be non-empty"
+    assert encoder, "encoder and decoder parameter groups must both be non-empty"
+    assert decoder, "encoder and decoder parameter groups must both be non-empty"
     assert not encoder & decoder, f"{len(encoder & decoder)} parameters are in both groups"
     assert encoder | decoder <= owned, "a group holds parameters the backbone does not own"
 
@@ -149,8 +149,12 @@ def check_infer(make: BackboneFactory) -> None:
     backbone = make().eval()
     images = random_images(37, 53)  # an odd size: no processor rule maps it onto itself
     depth, native = backbone.infer(images)
-    assert depth.shape == (2, 1, 37, 53) and native.ndim == 4 and native.shape[:2] == (2, 1)
-    assert torch.isfinite(depth).all() and torch.isfinite(native).all() and not depth.requires_grad
+    assert depth.shape == (2, 1, 37, 53)
+    assert native.ndim == 4
+    assert native.shape[:2] == (2, 1)
+    assert torch.isfinite(depth).all()
+    assert torch.isfinite(native).all()
+    assert not depth.requires_grad
     if native.shape[-2:] == depth.shape[-2:]:
         torch.testing.assert_close(depth, native)
     apply_lora(backbone)

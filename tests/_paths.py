@@ -29,10 +29,12 @@ def run_cli(args: list[str]) -> None:
     """``python -m mirage_gsd ARGS`` in-process; LightningCLI and the tools exit after running."""
     from mirage_gsd.cli import main
 
+    code = None
     try:
         main(args)
     except SystemExit as exit_:
-        assert exit_.code in (0, None), f"{args[0]} exited with {exit_.code}"
+        code = exit_.code
+    assert code in (0, None), f"{args[0]} exited with {code}"
 
 
 def save_trained_checkpoint(module, ckpt: Path, seed: int = 1) -> Path:

@@ -101,7 +101,8 @@ def trained_tensors(checkpoint: Path) -> dict[str, torch.Tensor]:
 
 
 def assert_same_tensors(first: dict[str, torch.Tensor], second: dict[str, torch.Tensor]) -> None:
-    assert first.keys() == second.keys() and first
+    assert first.keys() == second.keys()
+    assert first
     for key in first:
         assert torch.equal(first[key], second[key]), key
 
@@ -121,7 +122,8 @@ class SignalMidStep(Callback):
         if trainer.global_step != self.step or self.sent:
             return
         handler = signal.getsignal(self.signum)
-        assert callable(handler) and handler is not signal.default_int_handler, f"no handler for {self.signum}: {handler}"
+        assert callable(handler), f"no handler for {self.signum}: {handler}"
+        assert handler is not signal.default_int_handler, f"no handler for {self.signum}: {handler}"
         self.sent = True
         os.kill(os.getpid(), self.signum)
 
@@ -139,7 +141,8 @@ class SignalInEvaluation(Callback):
         if self.sent or trainer.sanity_checking:
             return
         handler = signal.getsignal(self.signum)
-        assert callable(handler) and handler is not signal.default_int_handler, f"no handler for {self.signum}: {handler}"
+        assert callable(handler), f"no handler for {self.signum}: {handler}"
+        assert handler is not signal.default_int_handler, f"no handler for {self.signum}: {handler}"
         self.sent = True
         os.kill(os.getpid(), self.signum)
 

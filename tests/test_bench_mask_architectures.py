@@ -41,7 +41,8 @@ def test_training_moves_the_head_and_leaves_the_teacher_frozen(bench, head):
     trained = {id(p) for group in optimizer.param_groups for p in group["params"]}
     assert trained == {id(p) for p in network.head.parameters()}  # the optimizer never sees the teacher
     module.train()
-    assert not network.teacher.training and network.head.training  # Lightning's train() stops at the head
+    assert not network.teacher.training
+    assert network.head.training
     images, roi = _batch()
     for _ in range(3):
         optimizer.zero_grad()
@@ -62,7 +63,9 @@ def test_the_head_answers_the_unet_calls_the_mask_task_makes(bench):
     images, _ = _batch()
     assert network(images).shape == (4, 1, 24, 32)
     probability = network.probability(images, (96, 128))
-    assert probability.shape == (4, 1, 96, 128) and probability.min() >= 0 and probability.max() <= 1
+    assert probability.shape == (4, 1, 96, 128)
+    assert probability.min() >= 0
+    assert probability.max() <= 1
     network.set_gate(GateSettings(0.4, 5, 2.0))
     assert network.gate == GateSettings(0.4, 5, 2.0)
     mask, gate = network.gate_map(images)

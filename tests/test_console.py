@@ -3,6 +3,7 @@ progress bar, and third-party noise off unless --verbose (in-process filters and
 
 from __future__ import annotations
 
+import io
 import logging
 import math
 import os
@@ -30,9 +31,11 @@ def test_small_scores_are_shown_x1e4_and_the_rest_as_the_tables_print_them():
     assert console.format_score("bg_r2", 0.97312) == "0.973"
     assert console.format_score("roi_absrel", 0.05703) == "0.05703"
     assert console.format_score("ccs", math.nan) == "-"
-    assert console.score_label("ccs") == "CCS x1e-4" and console.score_label("dcs") == "DCS"
+    assert console.score_label("ccs") == "CCS x1e-4"
+    assert console.score_label("dcs") == "DCS"
     assert console.score_label("D_avg", multiline=True) == "D_avg\nx1e-4"
-    assert console.format_change(-47.66) == "-47.7%" and console.format_change(math.inf) == "-"
+    assert console.format_change(-47.66) == "-47.7%"
+    assert console.format_change(math.inf) == "-"
 
 
 def test_progress_bar_items_are_short_and_scaled():
@@ -47,12 +50,15 @@ def test_teacher_student_table_fits_80_columns():
     table = {"teacher": row, "student": {k: v / 2 for k, v in row.items()}}
     view = teacher_student_table("3D-Mirage test (196 instances)", table, TABLE_KEYS, ["-50.0%"] * len(TABLE_KEYS),
                                  caption="144x192 predictions; full precision: runs/x/mirage_test.json")
-    screen = Console(width=80, record=True, file=open(os.devnull, "w"))
+    screen = Console(width=80, record=True, file=io.StringIO())
     screen.print(view)
     lines = screen.export_text().splitlines()
     assert max(len(line) for line in lines) <= 80
     text = "\n".join(lines)
-    assert "…" not in text and "x1e-4" in text and "8.58" in text and "4.29" in text  # CCS teacher, student
+    assert "…" not in text
+    assert "x1e-4" in text
+    assert "8.58" in text
+    assert "4.29" in text
 
 
 @pytest.fixture
@@ -148,10 +154,13 @@ def test_a_cli_run_prints_no_third_party_noise_and_an_80_column_table(piped_runs
     # one checkpoints folder for the run: best, last and final side by side, under a logger too
     runs = piped_runs["runs"]
     final, best, last = sorted(p.name for p in (runs / "checkpoints").iterdir())
-    assert (final, last) == ("final.ckpt", "last.ckpt") and best.startswith("gsd-epoch=0-"), best
-    assert list(runs.rglob("lightning_logs/*")) and not list(runs.rglob("lightning_logs/*/checkpoints"))
+    assert (final, last) == ("final.ckpt", "last.ckpt"), best
+    assert best.startswith("gsd-epoch=0-"), best
+    assert list(runs.rglob("lightning_logs/*"))
+    assert not list(runs.rglob("lightning_logs/*/checkpoints"))
     table = [line for line in piped_runs["test"] if line.startswith(("┃", "│", "┏", "└"))]
-    assert table and max(len(line) for line in table) <= 80
+    assert table
+    assert max(len(line) for line in table) <= 80
     assert any("x1e-4" in line for line in table)
 
 
@@ -165,7 +174,8 @@ def test_score_prints_ccs_x1e4_and_keeps_full_precision_in_json(tmp_path, capsys
              str(FIXTURE_ROOT / "predictions"), "--out", str(out)])
     printed = capsys.readouterr().out
     expected = json.loads((FIXTURE_ROOT / "expected.json").read_text())
-    assert "x1e-4" in printed and f"{expected['ccs'] * 1e4:.2f}" in printed
+    assert "x1e-4" in printed
+    assert f"{expected['ccs'] * 1e4:.2f}" in printed
     assert json.loads(out.read_text())["ccs"] == pytest.approx(expected["ccs"], rel=1e-10)
 
 
@@ -183,7 +193,7 @@ def test_the_torchvision_fallback_note_of_an_export_is_filtered(quiet, tmp_path)
     assert collect.lines == ["a transformers warning that matters"]
 
 
-@pytest.mark.parametrize("value, expected", [("1", True), ("TRUE", True), (" on ", True), ("yes", True),
+@pytest.mark.parametrize(("value", "expected"), [("1", True), ("TRUE", True), (" on ", True), ("yes", True),
                                              ("false", False), ("no", False), ("off", False), ("0", False),
                                              ("", False)])
 def test_verbose_reads_the_same_yes_words_as_the_trust_switch(monkeypatch, value, expected):
@@ -219,10 +229,12 @@ def test_progress_lines_come_at_the_interval_in_a_log_and_never_on_a_terminal(mo
     written = log.text.splitlines()
     assert len(written) == 10
     assert written[0] == "world: rendered: 60/600 (10%), 30 s, about 4.5 min left"
-    assert written[-1].startswith("world: rendered: 600/600 (100%), 5.0 min") and "left" not in written[-1]
+    assert written[-1].startswith("world: rendered: 600/600 (100%), 5.0 min")
+    assert "left" not in written[-1]
     terminal = _Log(terminal=True)
     quiet = console.ProgressLines("fit", 10, seconds=0, stream=terminal, clock=lambda: now[0])
-    assert not any(quiet.update(k) for k in range(10)) and terminal.text == ""
+    assert not any(quiet.update(k) for k in range(10))
+    assert terminal.text == ""
     monkeypatch.setenv(console.PROGRESS_SECONDS_ENV, "5")
     assert console.ProgressLines("x").seconds == 5.0
     monkeypatch.setenv(console.PROGRESS_SECONDS_ENV, "soon")
@@ -239,7 +251,8 @@ def test_a_run_writing_to_a_log_shows_progress_before_it_ends(piped_runs):
     assert first < next(k for k, line in enumerate(world) if line.startswith("mirage world: 3 scenes"))
     fit = piped_runs["fit"]
     first = next(k for k, line in enumerate(fit) if line.startswith("fit: epoch 1/1: 1/"))
-    assert "step 1" in fit[first] and "loss" in fit[first]
+    assert "step 1" in fit[first]
+    assert "loss" in fit[first]
     assert any(line.startswith("fit: validation: 1/") for line in fit)
     assert first < next(k for k, line in enumerate(fit) if "final.ckpt" in line)
 

@@ -287,7 +287,8 @@ def test_every_make_target_and_quoted_path_exists():
     missing += [f"make {target}" for target in sorted(made - targets)]
     missing += [path for path in sorted(paths) if not any(REPO.glob(path)) and not (REPO / path).exists()]
     assert not missing, missing
-    assert {"demo", "test", "lint"} <= made and len(paths) >= 50
+    assert {"demo", "test", "lint"} <= made
+    assert len(paths) >= 50
 
 
 def test_the_layer_table_names_every_package_and_the_contracts_layers():

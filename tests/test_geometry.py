@@ -171,7 +171,8 @@ def test_quantile_normalize():
     mask[2] = torch.from_numpy(rng.random((12, 12)) < 0.5)
     out = G.quantile_normalize(x, mask)
     assert out.shape == x.shape
-    assert out.min() >= 0.0 and out.max() <= 1.0
+    assert out.min() >= 0.0
+    assert out.max() <= 1.0
     np.testing.assert_array_equal(out[1].numpy(), 0.0)
     for i in (0, 2):
         q1, q99 = np.quantile(masked_values(x, mask, i), [0.01, 0.99])
@@ -229,7 +230,8 @@ def test_boundary_masks_match_opencv_and_partition_the_image():
         np.testing.assert_array_equal(parts["ring"][i, 0].numpy(), ring)
         np.testing.assert_array_equal(parts["guard"][i, 0].numpy(), guard)
         np.testing.assert_array_equal(parts["background"][i, 0].numpy(), (1 - roi) * (1 - ring) * (1 - guard))
-    assert parts["ring"].sum() > 0 and parts["guard"].sum() > 0
+    assert parts["ring"].sum() > 0
+    assert parts["guard"].sum() > 0
 
 
 def test_edge_seam_partition_the_ring():
@@ -290,9 +292,11 @@ def test_background_zstats():
     mu, sigma = G.background_zstats(x, background)
     assert mu.shape == sigma.shape == (2, 1, 1, 1)
     values = masked_values(x, background, 0)
-    assert mu[0].item() == pytest.approx(values.mean()) and sigma[0].item() == pytest.approx(values.std())
+    assert mu[0].item() == pytest.approx(values.mean())
+    assert sigma[0].item() == pytest.approx(values.std())
     whole = x[1, 0].numpy()
-    assert mu[1].item() == pytest.approx(whole.mean()) and sigma[1].item() == pytest.approx(whole.std())
+    assert mu[1].item() == pytest.approx(whole.mean())
+    assert sigma[1].item() == pytest.approx(whole.std())
     z = G.zscore(x, mu, sigma)
     assert masked_values(z, background, 0).mean() == pytest.approx(0.0, abs=1e-12)
     assert masked_values(z, background, 0).std() == pytest.approx(1.0)

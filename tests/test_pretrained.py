@@ -47,7 +47,9 @@ def test_a_missing_path_fails_at_once_without_the_hub(name, monkeypatch):
     with pytest.raises(BaseModelNotFound) as error:
         resolve_pretrained(name)
     message = str(error.value)
-    assert name in message and PRETRAINED_FLAG in message and "\n" not in message
+    assert name in message
+    assert PRETRAINED_FLAG in message
+    assert "\n" not in message
 
 
 def test_a_missing_hub_id_fails_in_one_quick_line(tmp_path, monkeypatch):
@@ -60,7 +62,9 @@ def test_a_missing_hub_id_fails_in_one_quick_line(tmp_path, monkeypatch):
         create_backbone("dpt_dinov2", pretrained="mirage-gsd-tests/no-such-model-7f3a")
     assert time.perf_counter() - start < 5.0
     message = str(error.value)
-    assert "mirage-gsd-tests/no-such-model-7f3a" in message and PRETRAINED_FLAG in message and "\n" not in message
+    assert "mirage-gsd-tests/no-such-model-7f3a" in message
+    assert PRETRAINED_FLAG in message
+    assert "\n" not in message
 
 
 def test_offline_mode_uses_the_cached_snapshot_and_never_the_network(tmp_path, monkeypatch):
@@ -96,4 +100,5 @@ def test_a_checkpoint_of_the_shipped_teacher_exports_from_any_directory(tmp_path
     monkeypatch.chdir(tmp_path)  # no checkout here: the package's own folder provides the asset
     record = export_checkpoint("teacher_run.ckpt", "export", probe_size=(42, 56))
     assert record["base_model"] == "mirage_gsd/assets/world_teacher"
-    assert record["source_checkpoint"] == "teacher_run.ckpt" and record["reload"]["backbone_args"]["pretrained"] == "export"
+    assert record["source_checkpoint"] == "teacher_run.ckpt"
+    assert record["reload"]["backbone_args"]["pretrained"] == "export"

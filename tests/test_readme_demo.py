@@ -59,7 +59,8 @@ def output() -> str:
 def test_the_readme_block_is_the_committed_demo_output(output):
     block, _ = _readme_parts(README.read_text())
     lines = output.splitlines()
-    assert len(block) >= 3 and block[0] in lines, "the README's demo table is not in docs/demo_output.txt"
+    assert len(block) >= 3, "the README's demo table is not in docs/demo_output.txt"
+    assert block[0] in lines, "the README's demo table is not in docs/demo_output.txt"
     start = lines.index(block[0])
     assert lines[start:start + len(block)] == block
 

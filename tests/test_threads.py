@@ -15,7 +15,8 @@ from _paths import FIXTURE_ROOT, run_cli
 def test_set_threads_sets_torch_and_returns_the_count():
     before = torch.get_num_threads()
     try:
-        assert set_threads(1) == 1 and torch.get_num_threads() == 1
+        assert set_threads(1) == 1
+        assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
 
@@ -51,7 +52,8 @@ def test_metric_classes_and_functionals_share_one_pair():
     from mirage_gsd.metrics import functional, mirage
 
     # the classes' module names the functionals it aggregates with: one implementation, two doors
-    assert mirage.dcs_ccs is functional.dcs_ccs and mirage.instance_dcs_ccs is functional.instance_dcs_ccs
+    assert mirage.dcs_ccs is functional.dcs_ccs
+    assert mirage.instance_dcs_ccs is functional.instance_dcs_ccs
     assert not hasattr(functional, "DCSCCS")  # the functional half never loads torchmetrics
 
 
@@ -75,4 +77,5 @@ def test_aten_convolutions_switches_onednn_off_inside_only():
     with pytest.raises(RuntimeError):
         run(True)
     inside = before if torch.cuda.is_available() else False  # on a GPU machine the switch is left alone
-    assert seen == [inside, inside] and torch.backends.mkldnn.enabled == before
+    assert seen == [inside, inside]
+    assert torch.backends.mkldnn.enabled == before

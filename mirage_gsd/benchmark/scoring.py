@@ -186,27 +186,34 @@ def score_predictions(
                 scenes[annotation] = load_scene(annotation)
             except AnnotationError as err:
                 scenes[annotation] = err
-        scene = scenes[annotation]
-        try:
-            if isinstance(scene, Exception):
-                raise scene
-            if isinstance(full, Exception):
-                raise full
-            crop = load_prediction(predictions / "crop" / f"{record['id']}.npy")
-            views = instance_views(scene, record["crop_box"], full, crop)
-        except (AnnotationError, PredictionError) as err:
-            outcomes[index] = str(err)
-        else:
-            if int(views[2].sum()) < MIN_ROI_PIXELS:
-                outcomes[index] = (f"{annotation}: fewer than {MIN_ROI_PIXELS} ROI pixels in crop "
-                                   f"{record['crop_box']} at {crop.shape}")
-            else:
-                outcomes[index] = (*instance_dcs_ccs(*views), tuple(crop.shape))
-            del views, crop
+        outcomes[index] = _instance_outcome(record, scenes[annotation], full, predictions)
         if isinstance(outcomes[index], str) and on_skip is not None:
             on_skip(record["id"], outcomes[index])
     del full, scenes
+    return _report(chosen, outcomes)
 
+
+def _instance_outcome(record: dict, scene: Scene | AnnotationError, full: np.ndarray | PredictionError,
+                      predictions: Path) -> tuple | str:
+    """(top10sum, mean10, valid, crop size) of one record's instance, or the reason it is skipped
+    (a scene or full prediction that failed to load is passed as its error)."""
+    try:
+        if isinstance(scene, Exception):
+            raise scene
+        if isinstance(full, Exception):
+            raise full
+        crop = load_prediction(predictions / "crop" / f"{record['id']}.npy")
+        views = instance_views(scene, record["crop_box"], full, crop)
+    except (AnnotationError, PredictionError) as err:
+        return str(err)
+    if int(views[2].sum()) < MIN_ROI_PIXELS:
+        return (f"{Path(record['annotation_path'])}: fewer than {MIN_ROI_PIXELS} ROI pixels in crop "
+                f"{record['crop_box']} at {crop.shape}")
+    return (*instance_dcs_ccs(*views), tuple(crop.shape))
+
+
+def _report(chosen: list[dict], outcomes: dict[int, tuple | str]) -> ScoreReport:
+    """The report of ``chosen`` records in their order: skips with reasons, instances, the aggregate."""
     report = ScoreReport(scores={}, n=0)
     per_instance = []
     for index, record in enumerate(chosen):

@@ -188,7 +188,7 @@ def check_loss_config(config: dict, where: str = "model.loss") -> dict:
                 fields = [f.name for f in dataclasses.fields(GSDWeights)]
                 if not isinstance(value, dict):
                     raise CheckpointFormatError(f"{where}.init_args.weights: expected a mapping, got {_short(value)}")
-                _check_values(value, {name: (_number, "a number") for name in fields}, f"{where}.init_args.weights")
+                _check_values(value, dict.fromkeys(fields, (_number, "a number")), f"{where}.init_args.weights")
             continue
         if key in MAX_LOSS_SIZES:
             fits, kind = _size(MAX_LOSS_SIZES[key])(value), f"an integer in [1, {MAX_LOSS_SIZES[key]}]"

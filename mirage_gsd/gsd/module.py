@@ -189,7 +189,7 @@ class GSDModule(LightningModule):
                                  "(DepthBackbone.probe_features); use 0 or a backbone that does (dpt_dinov2)")
             self.paint_probe = PaintProbe(*named)
         self.feature_gap_weight, self.feature_gap_share = float(feature_gap), float(feature_gap_share)
-        if self.feature_gap_weight < 0 or not 0 < self.feature_gap_share:
+        if self.feature_gap_weight < 0 or not self.feature_gap_share > 0:
             raise ValueError(f"model.feature_gap must be >= 0 and model.feature_gap_share > 0, got {feature_gap}, "
                              f"{feature_gap_share}")
         self._feature_taps = self._make_feature_taps(backbone, self.feature_gap_weight > 0)

@@ -200,49 +200,66 @@ def read_npy(path: PathLike, max_elements: int = NPY_MAX_ELEMENTS, max_bytes: in
     nothing is unpickled) and at most ``max_elements`` elements and ``max_bytes`` bytes; then
     exactly the declared bytes are read (a file shorter than its header says is refused).
     Every failure is a :class:`FileRefused` naming the file."""
-    from numpy.lib import format as npy
-
     with _RegularFile(path) as opened:
         handle = opened.handle
-        try:
-            version = npy.read_magic(handle)
-            if version == (1, 0):
-                shape, fortran, dtype = npy.read_array_header_1_0(handle)
-            elif version == (2, 0):
-                shape, fortran, dtype = npy.read_array_header_2_0(handle)
-            else:
-                raise FileRefused(path, f".npy format {version[0]}.{version[1]} is not read (1.0 and 2.0 are)")
-        except FileRefused:
-            raise
-        except (ValueError, OSError, EOFError, SyntaxError) as err:
-            raise FileRefused(path, f"unreadable .npy header ({err})") from None
-        if dtype.hasobject or dtype.fields is not None or dtype.kind not in NPY_KINDS:
-            raise FileRefused(path, f"dtype {dtype} refused: only bool, integer and float arrays are read")
-        elements = 1
-        for side in shape:
-            elements *= int(side)
-        if elements > max_elements:
-            raise FileRefused(path, f"its header declares shape {tuple(shape)} = {elements:,} elements, over the "
-                                    f"cap of {max_elements:,} elements per array (refused before reading)")
-        needed = elements * dtype.itemsize
-        if needed > max_bytes:
-            raise FileRefused(path, f"its header declares {needed:,} bytes of {dtype}, over the cap of "
-                                    f"{_mib(max_bytes)} per array (refused before reading)")
+        shape, fortran, dtype = _npy_header(path, handle)
+        elements, needed = _npy_size(path, shape, dtype, max_elements, max_bytes)
         available = opened.size - handle.tell()
         if available < needed:
             raise FileRefused(path, f"truncated .npy: its header declares {needed:,} bytes of data, the file holds "
                                     f"{max(available, 0):,}")
         flat = np.empty(elements, dtype)
-        view = memoryview(flat.view(np.uint8))
-        filled = 0
-        while filled < needed:
-            count = handle.readinto(view[filled:])
-            if not count:
-                raise FileRefused(path, f"truncated .npy: ended after {filled:,} of {needed:,} bytes of data")
-            filled += count
+        _read_into(path, handle, memoryview(flat.view(np.uint8)), needed)
     if fortran:
         return flat.reshape(shape[::-1]).transpose()
     return flat.reshape(shape)
+
+
+def _npy_header(path: PathLike, handle) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """``(shape, fortran_order, dtype)`` of a format 1.0 or 2.0 header, the dtype a numeric one."""
+    from numpy.lib import format as npy
+
+    try:
+        version = npy.read_magic(handle)
+        if version == (1, 0):
+            shape, fortran, dtype = npy.read_array_header_1_0(handle)
+        elif version == (2, 0):
+            shape, fortran, dtype = npy.read_array_header_2_0(handle)
+        else:
+            raise FileRefused(path, f".npy format {version[0]}.{version[1]} is not read (1.0 and 2.0 are)")
+    except FileRefused:
+        raise
+    except (ValueError, OSError, EOFError, SyntaxError) as err:
+        raise FileRefused(path, f"unreadable .npy header ({err})") from None
+    if dtype.hasobject or dtype.fields is not None or dtype.kind not in NPY_KINDS:
+        raise FileRefused(path, f"dtype {dtype} refused: only bool, integer and float arrays are read")
+    return shape, fortran, dtype
+
+
+def _npy_size(path: PathLike, shape: tuple[int, ...], dtype: np.dtype, max_elements: int,
+              max_bytes: int) -> tuple[int, int]:
+    """``(elements, bytes)`` the header declares, each within its cap."""
+    elements = 1
+    for side in shape:
+        elements *= int(side)
+    if elements > max_elements:
+        raise FileRefused(path, f"its header declares shape {tuple(shape)} = {elements:,} elements, over the "
+                                f"cap of {max_elements:,} elements per array (refused before reading)")
+    needed = elements * dtype.itemsize
+    if needed > max_bytes:
+        raise FileRefused(path, f"its header declares {needed:,} bytes of {dtype}, over the cap of "
+                                f"{_mib(max_bytes)} per array (refused before reading)")
+    return elements, needed
+
+
+def _read_into(path: PathLike, handle, view: memoryview, needed: int) -> None:
+    """Exactly ``needed`` bytes from ``handle`` into ``view``; a file that ends first is refused."""
+    filled = 0
+    while filled < needed:
+        count = handle.readinto(view[filled:])
+        if not count:
+            raise FileRefused(path, f"truncated .npy: ended after {filled:,} of {needed:,} bytes of data")
+        filled += count
 
 
 def confined_path(base: Path, name: str, root: Path, where: str, hint: str = "") -> Path:

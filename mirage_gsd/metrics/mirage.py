@@ -84,7 +84,7 @@ class BackgroundPreservation(Metric):
         if isinstance(self.valid, list) and not self.valid:
             empty = torch.zeros(0, device=self.device)
             names = ("bg_r2", "bg_pearson", "bg_mae_iqr")
-            return aggregate_background({name: empty for name in names}, empty.bool())
+            return aggregate_background(dict.fromkeys(names, empty), empty.bool())
         values = {name: cat(getattr(self, name)) for name in ("bg_r2", "bg_pearson", "bg_mae_iqr")}
         return aggregate_background(values, cat(self.valid).bool())
 

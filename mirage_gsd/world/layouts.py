@@ -286,9 +286,9 @@ def fits(layout: Layout, obj: WorldObject, margin: float) -> bool:
     """The footprint (plus ``margin``) lies on its support and clear of every other object's."""
     support = layout.supports[obj.support]
     for other in layout.objects:
-        if other.frame is not None and other.uid != obj.uid and other.kind != "plinth":
-            if np.linalg.norm(other.frame.origin - obj.frame.origin) < other.footprint + obj.footprint + margin:
-                return False
+        if (other.frame is not None and other.uid != obj.uid and other.kind != "plinth"
+                and np.linalg.norm(other.frame.origin - obj.frame.origin) < other.footprint + obj.footprint + margin):
+            return False
     angles = np.linspace(0, 2 * math.pi, 12, endpoint=False)
     radius = obj.footprint + margin
     ring = np.stack([radius * np.cos(angles), np.zeros(12), radius * np.sin(angles)], 1)

@@ -93,39 +93,55 @@ def painted_parts(layout: Layout, twin: Render, flat: Render, illusion: Illusion
 
 def check_scene(layout: Layout, twin: Render, flat: Render, illusions: list[Illusion], parts) -> str | None:
     """Why these painted regions are unusable (None: usable)."""
-    height, width = twin.depth.shape
     kernel = np.ones((7, 7), np.uint8)
     regions = [body | shadow for body, shadow in parts]
     tracked = {ill.uid for ill in illusions} | {ill.nested_uid for ill in illusions if ill.nested_uid is not None}
     for j, (illusion, (body, _shadow)) in enumerate(zip(illusions, parts, strict=True)):
         region = regions[j]
-        area = int(region.sum())
-        if area < max(64, 0.004 * height * width) or area > 0.3 * height * width:
-            return "size"
-        if body.sum() < 0.7 * (twin.uid == illusion.uid).sum():
-            return "cut"
-        if region[:2].any() or region[-2:].any() or region[:, :2].any() or region[:, -2:].any():
-            return "image border"
+        problem = _region_problem(region, body, twin, illusion)
+        if problem:
+            return problem
         near = cv2.dilate(region.astype(np.uint8), kernel).astype(bool)
         allowed = {illusion.uid, illusion.support.surface // FACES}
         if illusion.nested_uid is not None:
             allowed.add(illusion.nested_uid)
-        allowed_list = sorted(allowed)
         for view in (twin, flat):
-            foreign = ~np.isin(view.uid[near], allowed_list)
-            if (view.structure[near] & foreign).any():
-                return "occluded"
-            own_shadows = np.zeros(near.sum(), dtype=bool)
-            for uid in tracked & allowed:
-                if uid in view.shadow_by:
-                    own_shadows |= view.shadow_by[uid][near]
-            if (view.shadow_any[near] & ~own_shadows).any():
-                return "shadowed"
+            problem = _surroundings_problem(view, near, allowed, tracked)
+            if problem:
+                return problem
         for k, other in enumerate(illusions):
             if k != j and (near & regions[k]).any():
                 return "touching"
             if k != j and twin.shadow_by[other.uid][near].any():
                 return "cross shadow"
+    return None
+
+
+def _region_problem(region: np.ndarray, body: np.ndarray, twin: Render, illusion: Illusion) -> str | None:
+    """Why one painted region is unusable on its own: its size, its body cut, the image border."""
+    height, width = twin.depth.shape
+    area = int(region.sum())
+    if area < max(64, 0.004 * height * width) or area > 0.3 * height * width:
+        return "size"
+    if body.sum() < 0.7 * (twin.uid == illusion.uid).sum():
+        return "cut"
+    if region[:2].any() or region[-2:].any() or region[:, :2].any() or region[:, -2:].any():
+        return "image border"
+    return None
+
+
+def _surroundings_problem(view: Render, near: np.ndarray, allowed: set[int], tracked: set[int]) -> str | None:
+    """Why a region's surroundings ``near`` in ``view`` make it unusable: structure other than the
+    ``allowed`` objects, or shadow other than their own."""
+    foreign = ~np.isin(view.uid[near], sorted(allowed))
+    if (view.structure[near] & foreign).any():
+        return "occluded"
+    own_shadows = np.zeros(near.sum(), dtype=bool)
+    for uid in tracked & allowed:
+        if uid in view.shadow_by:
+            own_shadows |= view.shadow_by[uid][near]
+    if (view.shadow_any[near] & ~own_shadows).any():
+        return "shadowed"
     return None
 
 

@@ -89,7 +89,8 @@ def test_source_copies_exactly_the_pattern_files(hub_copy: Path, tmp_path: Path,
     assert summary == {"out": str(out), "scenes": 3, "images": 3, "annotations": 3, "copied": 6, "kept": 0,
                        "refused": [], "expected": None, "partial": False}
     record = json.loads((out / RECORD_NAME).read_text(encoding="utf-8"))
-    assert record["names"] == sorted(SCENE_FILES) and record["files"] == 6
+    assert record["names"] == sorted(SCENE_FILES)
+    assert record["files"] == 6
     assert record["repo_id"] == "hdnndh/3D-Mirage"
     assert describe(summary) == f"3D-Mirage: 3 scenes (3 images, 3 annotations) in {out}; 6 file(s) copied, 0 kept"
 
@@ -123,7 +124,8 @@ def test_unpaired_source_is_refused_before_copying(hub_copy: Path, tmp_path: Pat
     with pytest.raises(ValueError) as caught:
         fetch_3d_mirage(out, source=hub_copy)
     message = str(caught.value)
-    assert message.startswith(f"{hub_copy}: 1 file(s) without their partner (0004.json)") and "\n" not in message
+    assert message.startswith(f"{hub_copy}: 1 file(s) without their partner (0004.json)")
+    assert "\n" not in message
     assert not out.exists()
 
 
@@ -195,7 +197,8 @@ def test_unreachable_hub_is_one_line_error_that_keeps_partial_files(
                               f"({type(error).__name__}: ")
     assert message.endswith("download it on a machine with network (hf download hdnndh/3D-Mirage --repo-type dataset "
                             "--local-dir DIR) and pass --source DIR")
-    assert (out / "0001.jpg").is_file() and not (out / RECORD_NAME).exists()
+    assert (out / "0001.jpg").is_file()
+    assert not (out / RECORD_NAME).exists()
 
 
 # --- negatives -----------------------------------------------------------------------------------
@@ -291,7 +294,7 @@ def _masks_only(tmp_path: Path) -> Path:
     return path
 
 
-@pytest.mark.parametrize("make, problem", [
+@pytest.mark.parametrize(("make", "problem"), [
     (lambda tmp: tmp / "missing" / "PennFudanPed.zip", "no such file"),
     (_not_a_zip, "not a zip archive"),
     (_masks_only, "no image under PennFudanPed/PNGImages/ inside"),
@@ -302,7 +305,8 @@ def test_bad_archive_is_a_value_error_naming_it(make, problem: str, camvid_zip: 
     with pytest.raises(ValueError) as caught:
         unpack_negatives(out, pennfudan=archive, camvid=camvid_zip)
     message = str(caught.value)
-    assert message.startswith(f"{archive}: {problem}") and "\n" not in message
+    assert message.startswith(f"{archive}: {problem}")
+    assert "\n" not in message
     assert message.endswith("expected the Penn-Fudan archive PennFudanPed.zip with PennFudanPed/PNGImages/*.png")
     assert not out.exists()  # every archive is checked before anything is written
 
@@ -354,7 +358,7 @@ def count_writes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
             return self.handle.__exit__(*exc)
 
     def counting_open(path, mode="r", *args, **kwargs):
-        handle = builtins.open(path, mode, *args, **kwargs)
+        handle = builtins.open(path, mode, *args, **kwargs)  # noqa: SIM115 - this is open(): the caller closes it
         return Counting(handle) if "w" in mode else handle
 
     monkeypatch.setattr(checked, "open", counting_open, raising=False)
@@ -376,7 +380,7 @@ def zeros_2gib() -> tuple[bytes, int]:
     return zero_stream(2 * GIB)  # ~2 MB of deflate data
 
 
-@pytest.mark.parametrize("member_cap, reason", [(None, "2.0 GiB, over the cap of 256.0 MiB per file"),
+@pytest.mark.parametrize(("member_cap", "reason"), [(None, "2.0 GiB, over the cap of 256.0 MiB per file"),
                                                 (4 * GIB, "not an image")], ids=["default-cap", "raised-cap"])
 def test_a_zip_bomb_writes_nothing_and_is_named(zeros_2gib, member_cap, reason, tmp_path: Path, count_writes) -> None:
     import tracemalloc
@@ -449,7 +453,8 @@ def test_links_and_members_that_are_no_image_are_refused_and_named(tmp_path: Pat
     main, refusals = describe(summary).split("\n")
     assert main == f"negatives: 1 Penn-Fudan and 0 CamVid photos in {out}; 1 written, 0 kept"
     assert refusals.startswith("refused 5: PennFudanPed.zip/PennFudanPed/PNGImages/FudanPed00002.png: a symbolic link")
-    assert refusals.count("PennFudanPed.zip/") == 3 and refusals.endswith("; and 2 more")
+    assert refusals.count("PennFudanPed.zip/") == 3
+    assert refusals.endswith("; and 2 more")
     assert _tree(tmp_path, out) == {"PennFudanPed.zip"}
 
 
@@ -469,7 +474,8 @@ def test_the_total_cap_refuses_what_would_pass_it(pennfudan_zip: Path, tmp_path:
     summary = unpack_negatives(out, pennfudan=pennfudan_zip, max_total_bytes=len(_png(10)) + 10)
     assert _files(out) == {"pennfudan/FudanPed00001.png"}
     [refused] = summary["refused"]
-    assert "PennPed00001.png" in refused and "past its total cap" in refused
+    assert "PennPed00001.png" in refused
+    assert "past its total cap" in refused
 
 
 def test_a_stream_longer_than_its_size_is_cut_off(tmp_path: Path) -> None:
@@ -522,13 +528,17 @@ def test_a_short_copy_is_not_complete_without_allow_partial(hub_copy: Path, tmp_
         main(["data", "3d-mirage", "--out", str(out), "--source", str(hub_copy)])
     assert stop.value.code == 2
     errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and "3 of the release's 468 scenes" in errors[0] and "--allow-partial" in errors[0]
-    assert not (out / RECORD_NAME).exists() and (out / SCENE_FILES[0]).is_file()
+    assert len(errors) == 1
+    assert "3 of the release's 468 scenes" in errors[0]
+    assert "--allow-partial" in errors[0]
+    assert not (out / RECORD_NAME).exists()
+    assert (out / SCENE_FILES[0]).is_file()
     asked = []
     monkeypatch.setattr(huggingface_hub, "snapshot_download", lambda **kwargs: asked.append(kwargs) or str(out))
     with pytest.raises(SystemExit) as stop:  # nor is the short copy reused as complete by a plain rerun: it asks the hub
         main(["data", "3d-mirage", "--out", str(out)])
-    assert stop.value.code == 2 and len(asked) == 1
+    assert stop.value.code == 2
+    assert len(asked) == 1
     capsys.readouterr()
     with pytest.raises(SystemExit) as stop:
         main(["data", "3d-mirage", "--out", str(out), "--source", str(hub_copy), "--allow-partial"])
@@ -537,4 +547,5 @@ def test_a_short_copy_is_not_complete_without_allow_partial(hub_copy: Path, tmp_
     assert json.loads((out / RECORD_NAME).read_text(encoding="utf-8"))["partial"] is True
     with pytest.raises(SystemExit) as stop:  # recorded: used as it is, no hub call
         main(["data", "3d-mirage", "--out", str(out)])
-    assert stop.value.code == 0 and len(asked) == 1
+    assert stop.value.code == 0
+    assert len(asked) == 1

@@ -40,9 +40,12 @@ def test_a_fifth_of_penn_fudan_is_held_out_with_its_masks(pennfudan_zip, tmp_pat
     summary = unpack_negatives(out, pennfudan=pennfudan_zip, people=people)
     trained = {p.stem for p in (out / "pennfudan").glob("*.png")}
     held = {p.stem for p in (people / "images").glob("*.png")}
-    assert len(held) == len(NAMES) // PEOPLE_EVERY and not trained & held and trained | held == set(NAMES)
+    assert len(held) == len(NAMES) // PEOPLE_EVERY
+    assert not trained & held
+    assert trained | held == set(NAMES)
     assert {p.name for p in (people / "masks").glob("*.png")} == {f"{stem}_mask.png" for stem in held}
-    assert summary["people"] == len(held) and "held-out people" in describe(summary)
+    assert summary["people"] == len(held)
+    assert "held-out people" in describe(summary)
     with pytest.raises(ValueError, match="outside"):
         unpack_negatives(out, pennfudan=pennfudan_zip, people=out / "people")
 
@@ -52,7 +55,8 @@ def test_the_people_views_carry_their_pedestrians(pennfudan_zip, tmp_path):
     unpack_negatives(tmp_path / "negatives", pennfudan=pennfudan_zip, people=people)
     dataset = PeopleDataset(people, ViewRenderer((40, 60), (40, 60)))
     batch = collate_people([dataset[i] for i in range(len(dataset))])
-    assert batch["kind"] == "people" and batch["full_people"].shape == (len(dataset), 1, 40, 60)
+    assert batch["kind"] == "people"
+    assert batch["full_people"].shape == (len(dataset), 1, 40, 60)
     stem = dataset.items[0][0].stem
     expected = cv2.imread(str(people / "masks" / f"{stem}_mask.png"), cv2.IMREAD_UNCHANGED) > 0
     torch.testing.assert_close(batch["full_people"][0, 0], torch.from_numpy(expected.astype(np.float32)))

@@ -107,7 +107,8 @@ def test_an_unreadable_item_is_named_and_left_out_of_the_score(tmp_path, capsys)
     (tmp_path / "annotations.json").write_text(json.dumps(annotations))
     with_bad = DA2K(tmp_path)
     cols = lambda im: torch.arange(float(WIDTH)).view(1, 1, 1, WIDTH).expand(1, 1, HEIGHT, WIDTH)
-    assert len(with_bad) == 3 and with_bad.evaluate(cols) == bench.evaluate(cols)  # the two readable items' 1 of 3
+    assert len(with_bad) == 3
+    assert with_bad.evaluate(cols) == bench.evaluate(cols)
     err = capsys.readouterr().err.splitlines()
     assert len([line for line in err if "skipped" in line and "c.png" in line]) == 1, err
     assert err[-1] == "preservation DA2K: 1 of 3 items unreadable, scored without them"
@@ -131,9 +132,11 @@ def test_diw_reader(tmp_path):
     bench = _diw(tmp_path)
     assert len(bench) == 2
     first = bench[0]
-    assert first["closer"].tolist() == [[1, 3]] and first["further"].tolist() == [[5, 2]]
+    assert first["closer"].tolist() == [[1, 3]]
+    assert first["further"].tolist() == [[5, 2]]
     second = bench[1]  # found under image_root: the listed absolute folder does not exist
-    assert second["closer"].tolist() == [[1, 7]] and second["further"].tolist() == [[4, 0]]
+    assert second["closer"].tolist() == [[1, 7]]
+    assert second["further"].tolist() == [[4, 0]]
 
 
 def test_diw_whdr_perfect_reversed_and_ties(tmp_path):
@@ -154,7 +157,8 @@ def test_diw_malformed_lines_name_file_and_line(tmp_path):
         DIW(csv)
     csv.write_text("a.png\n1,1,2,2,=,8,6\nb.png\n1,1,2,2,>,8,6\n")
     bench = DIW(csv)
-    assert len(bench) == 1 and bench.skipped_equal == 1
+    assert len(bench) == 1
+    assert bench.skipped_equal == 1
     with pytest.raises(ValueError, match="b.png"):
         bench[0]
 
@@ -178,9 +182,11 @@ def test_depth_folder_reader(tmp_path):
     bench = _depth_folder(tmp_path)
     assert [pair[0].name for pair in bench.pairs] == ["a.png", "b.jpg"]
     item = bench[0]
-    assert item["depth"].shape == (1, HEIGHT, WIDTH) and item["valid"].dtype == torch.bool
+    assert item["depth"].shape == (1, HEIGHT, WIDTH)
+    assert item["valid"].dtype == torch.bool
     assert item["depth"][0, 0, 2].item() == pytest.approx(int(np.linspace(1000, 3000, WIDTH)[2]) / 1000.0)
-    assert not item["valid"][0, 0, 0] and not item["valid"][0, 0, 1]  # hole, beyond max_depth
+    assert not item["valid"][0, 0, 0]
+    assert not item["valid"][0, 0, 1]
     assert item["valid"].sum().item() == HEIGHT * WIDTH - 2
     assert bench[1]["depth"][0, 5, 0].item() == pytest.approx(6.0)
 
@@ -209,7 +215,8 @@ def test_depth_folder_eval_crop(tmp_path):
     item = DepthFolder.nyuv2(root)[0]
     # Eigen crop rows 45:471, cols 41:601 of 480x640, scaled to 48x64: rows 4:47, cols 4:60
     assert item["valid"].sum().item() == (47 - 4) * (60 - 4)
-    assert not item["valid"][0, 3].any() and item["valid"][0, 4, 4]
+    assert not item["valid"][0, 3].any()
+    assert item["valid"][0, 4, 4]
 
 
 def test_depth_folder_errors_name_the_file(tmp_path):

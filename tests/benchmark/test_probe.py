@@ -1,6 +1,7 @@
 """``probe`` on the small benchmark with three models, its cache, its tables and plots; ``plot``."""
 
 import csv
+import io
 import json
 import math
 import os
@@ -109,7 +110,9 @@ def test_tables_one_row_per_model_and_fixture_matches_expected(probed):
     markdown = (probed["out"] / "table.md").read_text()
     table_lines = [line for line in markdown.splitlines() if line.startswith("| ")]
     assert len(table_lines) == 1 + 3  # header + one row per model
-    assert "DCS" in table_lines[0] and "CCS" in table_lines[0] and "42x56" in markdown
+    assert "DCS" in table_lines[0]
+    assert "CCS" in table_lines[0]
+    assert "42x56" in markdown
 
 
 def test_consistent_model_has_zero_ccs_and_known_dcs(probed):
@@ -133,11 +136,14 @@ def test_plugin_predictions_are_cached_in_the_score_layout(probed):
     crops = sorted(p.stem for p in (cache / "crop").glob("*.npy"))
     assert crops == sorted(r["id"] for r in probed["records"])
     array = np.load(cache / "crop" / "0003_c2.npy")
-    assert array.shape == SIZE and array.dtype == np.float32 and np.isfinite(array).all()
+    assert array.shape == SIZE
+    assert array.dtype == np.float32
+    assert np.isfinite(array).all()
     assert not list(cache.rglob("*.partial"))
     assert probed["loads"] == ["tiny"]  # predictions entries are never loaded
     tiny = next(m for m in json.loads((probed["out"] / "scores.json").read_text())["models"] if m["name"] == "tiny")
-    assert tiny["n"] == 24 and tiny["prediction_size"] == "42x56"
+    assert tiny["n"] == 24
+    assert tiny["prediction_size"] == "42x56"
     assert all(item["crop_size"] == list(SIZE) for item in tiny["per_instance"])
 
 
@@ -154,7 +160,9 @@ def test_plots_have_every_instance_and_are_drawn(probed, tmp_path):
                            (out / "panels" / "tiny" / f"{first}.png", 1200)):
         assert png.stat().st_size > 30_000, png
         pixels = mpimg.imread(png)
-        assert pixels.shape[1] >= min_width and pixels.shape[0] >= 300 and pixels[..., :3].std() > 0.05, png
+        assert pixels.shape[1] >= min_width, png
+        assert pixels.shape[0] >= 300, png
+        assert pixels[..., :3].std() > 0.05, png
     assert len(list((out / "panels" / "tiny").glob("*.png"))) == 1  # --panels 1
 
 
@@ -213,7 +221,8 @@ def test_models_yaml_errors_name_the_file_and_entry(tmp_path):
         path.write_text(yaml.safe_dump(document))
         with pytest.raises(probe.ProbeError, match=message) as error:
             probe.read_models(path)
-        assert str(path) in str(error.value) and "\n" not in str(error.value)  # one line naming the file
+        assert str(path) in str(error.value)
+        assert "\n" not in str(error.value)
 
 
 def test_export_and_checkpoint_entries_rebuild_the_same_networks(tmp_path):
@@ -250,7 +259,8 @@ def test_export_and_checkpoint_entries_rebuild_the_same_networks(tmp_path):
     torch.save({"hyper_parameters": {**dict(module.hparams), "_instantiator": "x"}, "state_dict": state}, tmp_path / "gsd.ckpt")
 
     merged, student_entry, teacher_entry, gated_entry = probe.read_models(tmp_path / "models.yaml")
-    assert gated_entry.mask == (tmp_path / "mirage_mask").resolve() and gated_entry.describe()["mask"]
+    assert gated_entry.mask == (tmp_path / "mirage_mask").resolve()
+    assert gated_entry.describe()["mask"]
     with torch.no_grad():
         torch.testing.assert_close(probe.load_model(merged)(images), model(images))
         student = probe.load_model(student_entry, load_checkpoint=probe_network)
@@ -288,13 +298,15 @@ def test_console_and_markdown_show_ccs_x1e4_and_whole_names(probed):
     assert expected_ccs in fixture_row.split(" | ")
     result = json.loads((probed["out"] / "scores.json").read_text())
     result["models"][2]["name"] = "final_student_of_a_rather_long_run_name"
-    screen = Console(width=80, record=True, file=open(os.devnull, "w"))
+    screen = Console(width=80, record=True, file=io.StringIO())
     probe.print_probe_table(result, screen)
     lines = screen.export_text().splitlines()
-    assert max(len(line) for line in lines) <= 80 and "…" not in "".join(lines)
+    assert max(len(line) for line in lines) <= 80
+    assert "…" not in "".join(lines)
     cells = "".join(line.split("│")[1].strip() for line in lines if line.startswith("│"))
     assert "final_student_of_a_rather_long_run_name" in cells  # folded over lines, never cut
-    assert any(expected_ccs in line for line in lines) and any("x1e-4" in line for line in lines)
+    assert any(expected_ccs in line for line in lines)
+    assert any("x1e-4" in line for line in lines)
 
 
 @pytest.mark.parametrize("name", ["ok\n", "../x", "/abs", "", "a b", "x/../../y"])
@@ -303,7 +315,8 @@ def test_a_model_name_is_checked_like_a_folder_name(tmp_path, capsys, name):
     models.write_text(yaml.safe_dump([{"name": name, "kind": "plugin", "backbone": "dpt_dinov2"}]))
     with pytest.raises(probe.ProbeError, match="cannot name a cache folder") as error:
         probe.read_models(models)
-    assert "\n" not in str(error.value) and repr(name) in str(error.value)  # the name quoted, its newline visible
+    assert "\n" not in str(error.value)
+    assert repr(name) in str(error.value)
     assert run(["probe", "--manifest", FIXTURE / "instances.jsonl", "--models", models, "--out", tmp_path / "out"]) == 2
     assert not (tmp_path / "out").exists()  # no folder made from the name
 
@@ -327,8 +340,10 @@ def test_an_absent_predictions_folder_is_listed_as_not_run(tmp_path, capsys, mon
     assert counter.calls == []  # --only: tiny is not in the subset
     assert [r["model"] for r in _csv_rows(out)] == ["fixture"]
     err = " ".join(capsys.readouterr().err.split())  # rich wraps at the console width
-    assert "not run: depth-pro:" in err and "to run it, run make_depth_pro.py into it" in err
-    assert "not run: bare:" in err and "crop/<id>.npy" in err  # the default line says the score layout
+    assert "not run: depth-pro:" in err
+    assert "to run it, run make_depth_pro.py into it" in err
+    assert "not run: bare:" in err
+    assert "crop/<id>.npy" in err
     assert err.rstrip().endswith(probe.DEFAULT_HOW_TO_MAKE.split()[-1])  # the not-run lines come last
     scores = json.loads((out / "scores.json").read_text())
     assert [m["name"] for m in scores["not_run"]] == ["depth-pro", "bare"]
@@ -348,5 +363,6 @@ def test_an_unreachable_base_names_the_probes_own_setting(tmp_path, capsys, monk
     assert run(["probe", "--manifest", FIXTURE / "instances.jsonl", "--models", models, "--out", tmp_path / "out",
                 "--size", *SIZE]) == 2
     err = " ".join(capsys.readouterr().err.split())
-    assert "no-such-model-hf" in err and "--model.backbone_args" not in err
+    assert "no-such-model-hf" in err
+    assert "--model.backbone_args" not in err
     assert "'pretrained' in the args of entry 'hub-model'" in err

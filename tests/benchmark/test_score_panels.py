@@ -68,7 +68,8 @@ def test_every_tile_is_titled_and_each_map_kind_has_a_labelled_colour_bar(monkey
     assert "0007_c2: teacher vs student" in texts
     for title in ("image", "teacher depth", "student depth", "depth", "teacher L", "student L", "L", "crop", "full", "view"):
         assert title in texts, title
-    assert any("second-order" in text for text in texts) and any("crop box (cyan)" in text for text in texts)
+    assert any("second-order" in text for text in texts)
+    assert any("crop box (cyan)" in text for text in texts)
     layout = panel_layout(*SIZE)
     height = layout.tile[0]
     for row, view in enumerate((1, 0)):  # crop row: the crop predictions; full row: the full ones
@@ -78,14 +79,16 @@ def test_every_tile_is_titled_and_each_map_kind_has_a_labelled_colour_bar(monkey
                                               (score_panels.SECOND_ORDER_COLORMAP, (l_top, l_left))):
             bar = panel[bar_top:bar_top + height, bar_left + score_panels.BAR_WIDTH // 2]
             table = score_panels.colour_table(colormap)[0]
-            assert np.array_equal(bar[0], table[255]) and np.array_equal(bar[-1], table[0])
+            assert np.array_equal(bar[0], table[255])
+            assert np.array_equal(bar[-1], table[0])
         # the depth bar's labels are the row's 2-98% range over teacher and student
         ticks = sorted(float(text) for text, x, y in said
                        if x == left + score_panels.BAR_WIDTH + 5 and top <= y <= top + height)
         shown = torch.cat([arguments[6][view], arguments[7][view]]).numpy()
         assert ticks == pytest.approx(np.quantile(shown, [0.02, 0.98]), rel=0.01)
         l_ticks = [text for text, x, y in said if x == l_left + score_panels.BAR_WIDTH + 5 and l_top <= y <= l_top + height]
-        assert len(l_ticks) == 3 and "0" in l_ticks
+        assert len(l_ticks) == 3
+        assert "0" in l_ticks
     monkeypatch.undo()
     (drawn,) = draw_panels(*arguments, ids=["0007_c2"])
     first_tile_top = layout.tiles[0][0][0]
@@ -93,10 +96,12 @@ def test_every_tile_is_titled_and_each_map_kind_has_a_labelled_colour_bar(monkey
 
 
 def test_small_maps_are_enlarged_by_whole_pixels_and_full_size_ones_shrunk():
-    assert panel_layout(42, 56).tile == (84, 112) and panel_layout(96, 128).tile == (96, 128)
+    assert panel_layout(42, 56).tile == (84, 112)
+    assert panel_layout(96, 128).tile == (96, 128)
     assert panel_layout(480, 640).tile == (192, 256)
     height, width, _ = panel_shape(480, 640)
-    assert height <= 480 and width <= 1600  # 960x3200 when every tile was drawn at its native size
+    assert height <= 480
+    assert width <= 1600
     (panel,) = draw_panels(*_instance(torch.Generator().manual_seed(4)))
     teacher_depth = tiles(panel)[0, 1]
     assert np.array_equal(teacher_depth, np.repeat(np.repeat(teacher_depth[::2, ::2], 2, 0), 2, 1))  # nearest, no smoothing

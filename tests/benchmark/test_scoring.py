@@ -61,7 +61,8 @@ def test_expected_json_follows_the_formulas(mirage_small):
     tops = [p["top10sum"] for p in expected["per_instance"]]
     means = [p["mean10"] for p in expected["per_instance"]]
     assert_scores(aggregate(tops, means), expected, FIXTURE_REL)
-    assert expected["n"] == len(tops) == N_FIXTURE and expected["skipped"] == 0
+    assert expected["n"] == len(tops) == N_FIXTURE
+    assert expected["skipped"] == 0
 
 
 def test_cli_score_reproduces_expected_json(mirage_small, tmp_path, capsys):
@@ -76,7 +77,8 @@ def test_cli_score_reproduces_expected_json(mirage_small, tmp_path, capsys):
     assert (report["n"], report["skipped"]) == (N_FIXTURE, 0)
     for entry in report["per_instance"]:
         assert {"id", "top10sum", "mean10"} <= set(entry)
-        assert len(entry["top10sum"]) == 2 and len(entry["mean10"]) == 2
+        assert len(entry["top10sum"]) == 2
+        assert len(entry["mean10"]) == 2
     assert_instances({e["id"]: (e["top10sum"], e["mean10"]) for e in report["per_instance"]},
                      expected["by_id"], list(expected["by_id"]))
     assert "DCS" in capsys.readouterr().out  # the table is printed (display labels)
@@ -85,7 +87,8 @@ def test_cli_score_reproduces_expected_json(mirage_small, tmp_path, capsys):
 def test_score_predictions_reproduces_expected_json(mirage_small):
     expected = load_expected(mirage_small)
     report = score_folder(mirage_small)
-    assert report.n == N_FIXTURE and report.skipped == []
+    assert report.n == N_FIXTURE
+    assert report.skipped == []
     assert_scores(report.scores, expected, FIXTURE_REL)
     assert_instances({s.id: (s.top10sum, s.mean10) for s in report.instances}, expected["by_id"], list(expected["by_id"]))
     json_report = report.to_json()
@@ -99,7 +102,8 @@ def test_singleton_axis_predictions_are_squeezed(mirage_small):
         np.save(path, np.load(path)[None])  # (1, H, W)
     assert np.load(mirage_small / "predictions" / "crop" / "0000_c0.npy").ndim == 3
     report = score_folder(mirage_small)
-    assert report.n == N_FIXTURE and report.skipped == []
+    assert report.n == N_FIXTURE
+    assert report.skipped == []
     assert_scores(report.scores, expected, FIXTURE_REL)
     assert_instances({s.id: (s.top10sum, s.mean10) for s in report.instances}, expected["by_id"], list(expected["by_id"]))
 
@@ -289,7 +293,8 @@ def test_nothing_valid_exits_non_zero(mirage_small, tmp_path):
                      "--predictions", str(mirage_small / "predictions"), "--out", str(tmp_path / "s.json"))
     assert code != 0
     report = score_folder(mirage_small)
-    assert report.n == 0 and len(report.skipped) == N_FIXTURE
+    assert report.n == 0
+    assert len(report.skipped) == N_FIXTURE
     assert all(math.isnan(report.scores[k]) for k in SCORE_KEYS)
 
 
@@ -310,14 +315,17 @@ def test_a_manifest_leaving_its_folder_ends_score_and_probe_in_one_line(mirage_s
     escape = write_manifest(records, mirage_small / "escape.jsonl")
     predictions = str(mirage_small / "predictions")
     line = one_line_error(["score", "--manifest", str(escape), "--predictions", predictions], capsys)
-    assert line.startswith(f"error: {escape}:3: annotation: '../../") and "resolves to /dev/zero, outside the data root" in line
+    assert line.startswith(f"error: {escape}:3: annotation: '../../")
+    assert "resolves to /dev/zero, outside the data root" in line
     models = tmp_path / "models.yaml"
     models.write_text(yaml.safe_dump([{"name": "given", "kind": "predictions", "path": predictions}]))
     with pytest.raises(SystemExit) as stop:
         main(["probe", "--manifest", str(escape), "--models", str(models), "--out", str(tmp_path / "probe")])
     assert stop.value.code == 2
     err = " ".join(capsys.readouterr().err.split())
-    assert "Traceback" not in err and f"{escape}:3: annotation:" in err and "/dev/zero" in err
+    assert "Traceback" not in err
+    assert f"{escape}:3: annotation:" in err
+    assert "/dev/zero" in err
 
 
 def test_score_root_reads_a_manifest_written_elsewhere(mirage_small, tmp_path, capsys):
@@ -375,8 +383,10 @@ def test_score_memory_does_not_grow_with_the_number_of_scenes(tmp_path, write_sc
         manifest, predictions = benchmark(scenes)
         cost = forked_cost(lambda manifest=manifest, predictions=predictions:
                            score_predictions(read_manifest(manifest, root=tmp_path), predictions).n)
-        assert cost.error is None and cost.value == scenes, cost
+        assert cost.error is None, cost
+        assert cost.value == scenes, cost
         peaks[scenes] = cost.peak_bytes
     one_map = height * width * 8
-    assert annotation.is_file() and peaks[2] > one_map / 2  # the measure sees the scene being scored
+    assert annotation.is_file()
+    assert peaks[2] > one_map / 2
     assert peaks[10] < peaks[2] + one_map, {k: v / 2**20 for k, v in peaks.items()}  # 8 more scenes: less than 1 map more

@@ -14,7 +14,8 @@ def _check_png(path, min_bytes=8_000, min_height=200, min_width=300):
     assert path.is_file(), path
     assert path.stat().st_size > min_bytes, f"{path} is only {path.stat().st_size} bytes"
     pixels = mpimg.imread(path)
-    assert pixels.shape[0] >= min_height and pixels.shape[1] >= min_width, pixels.shape
+    assert pixels.shape[0] >= min_height, pixels.shape
+    assert pixels.shape[1] >= min_width, pixels.shape
     # not one flat colour
     assert pixels[..., :3].std() > 0.01
     return pixels

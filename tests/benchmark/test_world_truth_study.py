@@ -41,7 +41,8 @@ def test_a_bump_in_the_middle_has_no_band_share_and_a_step_at_the_edge_has_most_
     ys, xs = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
     bump = torch.exp(-((ys - 20.0) ** 2 + (xs - 24.0) ** 2) / 8.0).view(1, 1, H, W)  # 12+ px from the ROI's edge
     middle = border_band_share(bump, bump, roi)
-    assert middle["t"].min() > 0 and middle["t_band"].abs().max() == 0
+    assert middle["t"].min() > 0
+    assert middle["t_band"].abs().max() == 0
     # a one-pixel rim raised at the ROI's edge: the curvature sits on the band
     inner = torch.zeros_like(roi)
     inner[..., 9:31, 11:37] = 1.0
@@ -94,14 +95,17 @@ def _world(paint_factor, twin_factor, n=30, seed=0, paint_noise=None, draws=200)
 
 def test_study_selectivity_of_a_uniform_scaling_is_exact():
     out = study_selectivity(_world(0.4, 0.9), 200)
-    assert out["paint_drop_pct"] == pytest.approx(60.0) and out["twin_drop_pct"] == pytest.approx(10.0)
+    assert out["paint_drop_pct"] == pytest.approx(60.0)
+    assert out["twin_drop_pct"] == pytest.approx(10.0)
     assert out["selectivity_pp"] == pytest.approx(50.0)
     assert out["selectivity_ci95"] == pytest.approx([50.0, 50.0])
-    assert out["scenes"] == 30 and out["draws"] == 200
+    assert out["scenes"] == 30
+    assert out["draws"] == 200
 
 
 def test_bootstrap_interval_widens_with_scene_noise_and_holds_the_estimate():
     noise = np.random.default_rng(1).uniform(0.2, 1.8, 30)
     out = study_selectivity(_world(0.5, 0.5, paint_noise=noise, draws=500), 500)
     low, high = out["selectivity_ci95"]
-    assert low < out["selectivity_pp"] < high and high - low > 5.0
+    assert low < out["selectivity_pp"] < high
+    assert high - low > 5.0

@@ -65,10 +65,12 @@ def setup(tmp_path_factory):
 
 def run_predict(config: Path, out: Path, *extra: str, images: Path | str | None = None) -> Path:
     images = config.parent / "images" if images is None else images
+    code = None
     try:
         main(["predict", "--config", str(config), "--data.predict_root", str(images), "--writer.out", str(out), *extra])
     except SystemExit as exit_:
-        assert exit_.code in (0, None)
+        code = exit_.code
+    assert code in (0, None), f"predict exited with {code}"
     return out
 
 
@@ -105,7 +107,8 @@ def test_image_folder_is_recursive_sorted_and_keeps_the_original_size(setup):
     for i in range(len(dataset)):
         item = dataset[i]
         height, width, _ = IMAGES[item["path"]]
-        assert tuple(item["image"].shape) == (3, height, width) and item["image"].dtype == torch.float32
+        assert tuple(item["image"].shape) == (3, height, width)
+        assert item["image"].dtype == torch.float32
         assert item["annotation"] == (str(root / "labelme" / "a_rgb.json") if item["path"] == "a_rgb.png" else "")
     assert dataset.sizes() == [IMAGES[p][:2] for p in sorted(IMAGES)]
 
@@ -114,9 +117,11 @@ def test_one_photo_a_folder_or_a_glob(setup, tmp_path):
     images = setup[0] / "images"
     assert resolve_images(images / "sub" / "b_gray.png") == (images / "sub", [Path("b_gray.png")])
     root, found = resolve_images(str(images / "**" / "*_r*.png"))
-    assert root == images and found == [Path("a_rgb.png"), Path("c_rgba.png")]
+    assert root == images
+    assert found == [Path("a_rgb.png"), Path("c_rgba.png")]
     root, found = resolve_images(str(images / "sub" / "*.png"))
-    assert root == images / "sub" and found == [Path("b_gray.png")]
+    assert root == images / "sub"
+    assert found == [Path("b_gray.png")]
     with pytest.raises(FileNotFoundError, match="predict_root"):
         resolve_images(tmp_path / "missing.jpg")
     with pytest.raises(FileNotFoundError, match="glob"):
@@ -140,24 +145,30 @@ def test_photos_of_equal_size_share_a_batch(tmp_path):
     batches = list(photo_loader(tmp_path, batch_size=8))
     assert [tuple(b["image"].shape) for b in batches] == [(3, 3, 4, 6), (2, 3, 5, 5), (0, 3, 1, 1)]
     assert batches[0]["path"] == ["0.png", "2.png", "3.png"]
-    assert batches[2]["skipped"][0][0] == "9_broken.png" and batches[2]["path"] == []
+    assert batches[2]["skipped"][0][0] == "9_broken.png"
+    assert batches[2]["path"] == []
 
 
 def test_every_output_is_written_at_the_original_size(student_run):
     for relative, (height, width, _) in IMAGES.items():
         stem = relative.removesuffix(".png")
         depth = cv2.imread(str(student_run / "depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
-        assert depth.dtype == np.uint16 and depth.shape == (height, width)
-        assert depth.min() == 0 and depth.max() == 65535  # min-max normalized per image
+        assert depth.dtype == np.uint16
+        assert depth.shape == (height, width)
+        assert depth.min() == 0
+        assert depth.max() == 65535
         raw = np.load(student_run / "raw" / f"{stem}.npy")
-        assert raw.dtype == np.float32 and raw.shape == (height, width)
+        assert raw.dtype == np.float32
+        assert raw.shape == (height, width)
         sidecar = json.loads((student_run / "depth" / f"{stem}.json").read_text())
-        assert sidecar["prediction_type"] == "depth" and sidecar["who"] == "student"
+        assert sidecar["prediction_type"] == "depth"
+        assert sidecar["who"] == "student"
         assert sidecar["second_order_size"] == [height, width]  # zoedepth: the adapter's own output size
         decoded = sidecar["min"] + depth / 65535.0 * (sidecar["max"] - sidecar["min"])
         assert np.abs(decoded - raw).max() <= (raw.max() - raw.min()) / 65535.0  # half a step, with margin
         preview = cv2.imread(str(student_run / "preview" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
-        assert preview.shape == (height, width, 3) and preview.dtype == np.uint8
+        assert preview.shape == (height, width, 3)
+        assert preview.dtype == np.uint8
         response = np.load(student_run / "second_order" / f"{stem}.npy")
         assert response.shape == (height, width)
         assert cv2.imread(str(student_run / "second_order" / f"{stem}.png")).shape == (height, width, 3)
@@ -197,7 +208,8 @@ def test_the_writer_sets_no_module_state_and_refuses_to_name_a_network_the_modul
     assert module.predict_who == "student"  # the writer read it and left it
     told = GSDModule(backbone="zoedepth", lora=LoRASettings(r=4, alpha=8), predict_who="teacher")
     writer.setup(None, told, "predict")
-    assert told.predict_who == "teacher" and writer.prediction_type == "depth"
+    assert told.predict_who == "teacher"
+    assert writer.prediction_type == "depth"
 
 def test_merged_export_predicts_what_the_adapter_checkpoint_does(setup, student_run):
     root, config, ckpt, _ = setup
@@ -288,12 +300,14 @@ def test_unwritable_output_fails_before_the_model_loads(setup, tmp_path, capsys)
         main(["predict", "--config", str(broken_path), "--data.predict_root", str(root / "images"),
               "--writer.out", str(blocker / "out")])
     message = str(error.value) if error.type is ValueError else capsys.readouterr().err
-    assert "writer.out" in message and "no_such_weights" not in message
+    assert "writer.out" in message
+    assert "no_such_weights" not in message
 
 
 def test_predict_writes_no_log_folder(setup, student_run):
     runs = setup[0] / "runs"
-    assert not (runs / "lightning_logs").exists() and not any(runs.rglob("config.yaml"))
+    assert not (runs / "lightning_logs").exists()
+    assert not any(runs.rglob("config.yaml"))
 
 
 def test_a_16_bit_photo_costs_its_float32_pixels_once(tmp_path):
@@ -318,7 +332,8 @@ def test_a_16_bit_photo_costs_its_float32_pixels_once(tmp_path):
 
     loaded = forked_cost(load)
     red, blue = (float(np.float32(value) / np.float32(65535)) for value in (stored[0, 0, 2], stored[-1, 0, 0]))
-    assert loaded.error is None and loaded.value == ((3, height, width), red, blue, "torch.float32"), loaded
+    assert loaded.error is None, loaded
+    assert loaded.value == ((3, height, width), red, blue, "torch.float32"), loaded
     assert loaded.peak_bytes < 1.75 * rgb_bytes, f"{loaded.peak_bytes / 2**20:.0f} MiB for {rgb_bytes / 2**20:.0f} MiB of RGB"
 
     writer = PredictionWriter(out=str(tmp_path / "out"))
@@ -333,5 +348,6 @@ def test_a_16_bit_photo_costs_its_float32_pixels_once(tmp_path):
 
     written = forked_cost(write)
     map_bytes = height * width * 4
-    assert written.error is None and "preview/photo16.png" in written.value, written
+    assert written.error is None, written
+    assert "preview/photo16.png" in written.value, written
     assert written.peak_bytes < 6 * map_bytes, f"{written.peak_bytes / 2**20:.0f} MiB for {map_bytes / 2**20:.0f} MiB maps"

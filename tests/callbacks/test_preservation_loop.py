@@ -78,12 +78,15 @@ def test_one_test_run_reports_mirage_and_preservation(tmp_path, capsys):
     trainer.test(module, datamodule=data)
 
     table = json.loads((tmp_path / "results" / "mirage_test.json").read_text())
-    assert table["student"]["n"] == 4 and np.isfinite(table["student"]["dcs"])  # the mirage half is still there
+    assert table["student"]["n"] == 4
+    assert np.isfinite(table["student"]["dcs"])
     assert (tmp_path / "results" / "mirage_test_second_order.png").stat().st_size > 10_000
     preservation = table["preservation"]
     assert set(preservation) == {"da2k", "3dvi"}
-    assert preservation["da2k"]["n"] == 2 and preservation["3dvi"]["n"] == 1
-    assert preservation["da2k"]["skipped"] == 1 and preservation["3dvi"]["skipped"] == 0
+    assert preservation["da2k"]["n"] == 2
+    assert preservation["3dvi"]["n"] == 1
+    assert preservation["da2k"]["skipped"] == 1
+    assert preservation["3dvi"]["skipped"] == 0
 
     # the same numbers straight from each benchmark's own evaluate()
     module.eval()
@@ -99,7 +102,9 @@ def test_one_test_run_reports_mirage_and_preservation(tmp_path, capsys):
     assert callback.results == preservation
 
     said = capsys.readouterr()
-    assert "Preservation" in said.out and "3dvi" in said.out and "3D-Mirage test" in said.out
+    assert "Preservation" in said.out
+    assert "3dvi" in said.out
+    assert "3D-Mirage test" in said.out
     assert "da2k (2, 1 unreadable)" in said.out
     # named once by the test loop, then once by each evaluate() above (teacher, student)
     assert len([line for line in said.err.splitlines() if "skipped" in line and "c.png" in line]) == 3
@@ -107,7 +112,8 @@ def test_one_test_run_reports_mirage_and_preservation(tmp_path, capsys):
 
 def test_build_benchmark_specs(tmp_path):
     bench = build_benchmark({"name": "da2k", "root": str(_da2k(tmp_path / "d")), "label": "x", "limit": 3})
-    assert isinstance(bench, DA2K) and len(bench) == 2
+    assert isinstance(bench, DA2K)
+    assert len(bench) == 2
     with pytest.raises(ValueError, match="unknown preservation benchmark 'nyu'.*da2k"):
         build_benchmark({"name": "nyu", "root": "x"})
     with pytest.raises(ValueError, match="needs 'root'"):

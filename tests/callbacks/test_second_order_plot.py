@@ -17,7 +17,8 @@ def test_the_plot_lands_in_the_modules_results_folder(tmp_path):
     trainer = SimpleNamespace(log_dir=str(tmp_path / "logs"), default_root_dir=str(tmp_path))
     SecondOrderPlot().on_test_end(trainer, module)
     picture = mpimg.imread(tmp_path / "results" / "mirage_test_second_order.png")
-    assert picture.shape[0] > 100 and picture.shape[1] > 100
+    assert picture.shape[0] > 100
+    assert picture.shape[1] > 100
     assert not (tmp_path / "logs").exists()
 
 

@@ -51,7 +51,8 @@ def test_a_fit_writes_the_fixed_instances_every_nth_validation(config, tmp_path)
         assert sorted(p.stem for p in (root / "val_images" / folder).glob("*.png")) == sorted(first_two)
     for instance in first_two:
         panel = cv2.imread(str(root / "val_images" / "step_000006" / f"{instance}.png"))
-        assert panel is not None and panel.shape == panel_shape(*SIZE)
+        assert panel is not None
+        assert panel.shape == panel_shape(*SIZE)
         drawn = tiles(panel).astype(np.int16)
         (top, left), (below, _) = panel_layout(*SIZE).tiles[0][0], panel_layout(*SIZE).tiles[1][0]
         height = panel_layout(*SIZE).tile[0]
@@ -60,7 +61,8 @@ def test_a_fit_writes_the_fixed_instances_every_nth_validation(config, tmp_path)
             for tile in row:
                 assert tile.std() > 1  # a picture, not a flat fill
             # LoRA moved the student: its output and its L differ from the teacher's
-            assert np.abs(row[1] - row[2]).mean() > 1 and np.abs(row[3] - row[4]).mean() > 1
+            assert np.abs(row[1] - row[2]).mean() > 1
+            assert np.abs(row[3] - row[4]).mean() > 1
     earlier = cv2.imread(str(root / "val_images" / "step_000002" / f"{first_two[0]}.png"))
     later = cv2.imread(str(root / "val_images" / "step_000006" / f"{first_two[0]}.png"))
     assert np.array_equal(tiles(earlier)[:, 0], tiles(later)[:, 0])  # the same instance: the same image tiles
@@ -69,7 +71,8 @@ def test_a_fit_writes_the_fixed_instances_every_nth_validation(config, tmp_path)
 def test_count_zero_writes_nothing(config, tmp_path):
     root = fit(config, tmp_path / "off", "--val_images.count=0")
     assert (root / "checkpoints" / "final.ckpt").is_file()
-    assert not list(root.rglob("val_images")) and not list(root.rglob("*.png"))
+    assert not list(root.rglob("val_images"))
+    assert not list(root.rglob("*.png"))
 
 
 def test_under_bf16_autocast_a_csv_run_writes_pngs_beside_metrics_csv(config, tmp_path):
@@ -139,7 +142,10 @@ def test_the_tensorboard_branch_sends_each_panel_to_the_board(config, tmp_path, 
     tags = [tag for tag, *_ in BoardLogger.board.images]
     assert sorted(tags) == sorted(f"val_images/{i}" for i in val_ids(config)[:2])
     for _, image, step, layout in BoardLogger.board.images:
-        assert step == 0 and layout == "HWC" and image.shape == panel_shape(*SIZE) and image.std() > 1
+        assert step == 0
+        assert layout == "HWC"
+        assert image.shape == panel_shape(*SIZE)
+        assert image.std() > 1
     assert not list(tmp_path.rglob("*.png"))
 
 
@@ -156,9 +162,11 @@ def test_a_tensorboard_run_logs_image_summaries(config, tmp_path):
     assert sorted(tags) == sorted(f"val_images/{i}" for i in val_ids(config)[:2])
     for tag in tags:
         (image,) = board.Images(tag)
-        assert image.step == 2 and (image.height, image.width) == panel_shape(*SIZE)[:2]
+        assert image.step == 2
+        assert (image.height, image.width) == panel_shape(*SIZE)[:2]
         decoded = cv2.imdecode(np.frombuffer(image.encoded_image_string, np.uint8), cv2.IMREAD_COLOR)
-        assert decoded.shape == panel_shape(*SIZE) and decoded.std() > 1
+        assert decoded.shape == panel_shape(*SIZE)
+        assert decoded.std() > 1
     assert not list(root.rglob("*.png"))  # TensorBoard has them: no PNG files as well
 
 

@@ -130,7 +130,8 @@ def fresh_process(bundle, bombs):
     report = root / "fresh_process.json"
     done = subprocess.run([sys.executable, "-c", FRESH_PROCESS, str(marker), str(report), json.dumps(commands)],
                           capture_output=True, text=True, timeout=600, env=env, cwd=str(root))
-    assert done.returncode == 0 and report.is_file(), done.stderr[-3000:]
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert report.is_file(), done.stderr[-3000:]
     results = json.loads(report.read_text())
     said = dict(part.split("\n", 1) for part in done.stderr.split("@@@ ")[1:])
     assert list(results) == list(said) == [name for name, _ in commands], done.stderr[-3000:]
@@ -143,12 +144,15 @@ def fresh_process(bundle, bombs):
 def test_a_module_planted_beside_the_checkpoint_never_runs(fresh_process, command):
     code, stderr, imported, _ = fresh_process[command]
     assert not imported, f"{command} imported {PLANTED}.py from the checkpoint's folder"
-    assert f"{PLANTED}.GSDLoss" in stderr and GSD_LOSS_CLASS in stderr, stderr[-2000:]
+    assert f"{PLANTED}.GSDLoss" in stderr, stderr[-2000:]
+    assert GSD_LOSS_CLASS in stderr, stderr[-2000:]
     if command != "load_model":  # the API raises; the commands end in one line
-        assert code == 2 and "Traceback" not in stderr, stderr[-2000:]
+        assert code == 2, stderr[-2000:]
+        assert "Traceback" not in stderr, stderr[-2000:]
         assert len([line for line in stderr.splitlines() if line.startswith("error:")]) == 1, stderr[-2000:]
     else:
-        assert "CheckpointFormatError" in stderr and "model.ckpt" in stderr, stderr[-2000:]
+        assert "CheckpointFormatError" in stderr, stderr[-2000:]
+        assert "model.ckpt" in stderr, stderr[-2000:]
 
 
 @pytest.fixture
@@ -168,8 +172,10 @@ def test_a_foreign_class_path_is_refused_before_any_import(bundle, planted_on_pa
     ckpt = _variant(good, root / f"foreign_{class_path.split('.')[0]}.ckpt",
                     {"loss": {"class_path": class_path, "init_args": {}}})
     line = one_line_error(_commands(root, config, ckpt)[command], capsys)
-    assert not planted_on_path.exists() and "mirage_planted" not in sys.modules
-    assert ckpt.name in line and f"hyper_parameters.loss.class_path: refused '{class_path}'" in line, line
+    assert not planted_on_path.exists()
+    assert "mirage_planted" not in sys.modules
+    assert ckpt.name in line, line
+    assert f"hyper_parameters.loss.class_path: refused '{class_path}'" in line, line
 
 
 def test_the_api_refuses_a_foreign_class_path(bundle, planted_on_path):
@@ -192,10 +198,12 @@ def test_lightning_restore_checks_the_hyper_parameters_too(bundle, planted_on_pa
     monkeypatch.setattr(lightning_cli, "read_checkpoint", lambda *args, **kwargs: {"state_dict": {}})
     line = one_line_error(["test", "--config", str(config), f"--ckpt_path={ckpt}"], capsys)
     assert not planted_on_path.exists()
-    assert "ckpt_path" in line and "restore_foreign.ckpt" in line and "mirage_planted.Loss" in line, line
+    assert "ckpt_path" in line, line
+    assert "restore_foreign.ckpt" in line, line
+    assert "mirage_planted.Loss" in line, line
 
 
-@pytest.mark.parametrize("hparams, expected", [
+@pytest.mark.parametrize(("hparams", "expected"), [
     ({"lorra": {"r": 4}}, "unknown option 'lorra' (did you mean 'lora'?)"),
     ({"lora": {"r": 4, "alpah": 8}}, "hyper_parameters.lora: unknown option 'alpah' (did you mean 'alpha'?)"),
     ({"loss": {"class_path": GSD_LOSS_CLASS, "init_args": {"gate_hiden": 16}}},
@@ -212,7 +220,8 @@ def test_hyper_parameters_outside_the_format_are_refused_naming_the_key(hparams,
     base = {"backbone": "dpt_dinov2", "lora": {"r": 4, "alpha": 8}, "_instantiator": "x.y"}
     with pytest.raises(CheckpointFormatError) as refused:
         read_hparams({**base, **hparams}, "shared.ckpt")
-    assert str(refused.value).startswith("shared.ckpt: hyper_parameters") and expected in str(refused.value)
+    assert str(refused.value).startswith("shared.ckpt: hyper_parameters")
+    assert expected in str(refused.value)
     assert "\n" not in str(refused.value)
 
 
@@ -228,7 +237,8 @@ def test_the_format_names_every_argument_a_checkpoint_keeps():
     for key, hint in hints.items():
         if typing.get_origin(hint) is typing.Literal and key in MODEL_VALUES:
             check = MODEL_VALUES[key][0]
-            assert all(check(choice) for choice in typing.get_args(hint)) and not check("other"), key
+            assert all(check(choice) for choice in typing.get_args(hint)), key
+            assert not check("other"), key
 
 
 def test_a_projects_own_hyper_parameters_read_back(bundle):
@@ -236,15 +246,18 @@ def test_a_projects_own_hyper_parameters_read_back(bundle):
     saved = torch.load(good, map_location="cpu", weights_only=True)["hyper_parameters"]
     loss = {"class_path": GSD_LOSS_CLASS, "init_args": {"gate_hidden": 16, "weights": {"objects": 0.5}}}
     hparams = read_hparams({**saved, "loss": loss}, "good.ckpt")
-    assert "_instantiator" not in hparams and hparams["lora"]["r"] == 4 and hparams["loss"] == loss
+    assert "_instantiator" not in hparams
+    assert hparams["lora"]["r"] == 4
+    assert hparams["loss"] == loss
     module = GSDModule(**hparams)
-    assert module.loss.gate.net[0].out_features == 16 and module.loss.weights.objects == 0.5
+    assert module.loss.gate.net[0].out_features == 16
+    assert module.loss.weights.objects == 0.5
 
 
 # --- MIRAGE_TRUST_CHECKPOINT ----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("value, trusted", [("1", True), ("TRUE", True), ("yes", True), ("On", True),
+@pytest.mark.parametrize(("value", "trusted"), [("1", True), ("TRUE", True), ("yes", True), ("On", True),
                                             ("", False), ("0", False), ("false", False), ("No", False), ("off", False)])
 def test_the_trust_variable_reads_yes_and_no(monkeypatch, value, trusted):
     monkeypatch.setenv(TRUST_ENV, value)
@@ -269,7 +282,8 @@ def test_false_means_no_trust_and_maybe_is_refused(tmp_path, monkeypatch, capsys
     assert not marker.exists()
     monkeypatch.setenv(TRUST_ENV, "maybe")
     line = one_line_error(["export", "--ckpt_path", str(hostile), "--out", str(tmp_path / "x")], capsys)
-    assert f"{TRUST_ENV}='maybe'" in line and "not understood" in line, line
+    assert f"{TRUST_ENV}='maybe'" in line, line
+    assert "not understood" in line, line
     assert not marker.exists()
 
 
@@ -331,7 +345,8 @@ def test_a_structure_bomb_is_one_line_in_bounded_memory(bundle, bombs, capsys, c
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert ckpt.name in line and "refused" in line, line
+    assert ckpt.name in line, line
+    assert "refused" in line, line
     assert peak < 200 * 2**20, f"{command} on {bomb}: {peak / 2**20:.0f} MiB of Python allocations"
 
 
@@ -345,13 +360,16 @@ def test_a_command_line_checkpoint_is_refused_before_the_parser_is_built(bundle,
     built = []
     monkeypatch.setattr(MirageCLI, "setup_parser", lambda self, *a, **k: built.append(1) or pytest.fail("parser built"))
     line = one_line_error(["test", "--config", str(config), f"--ckpt_path={bomb}"], capsys)
-    assert line.startswith(f"error: ckpt_path: {bomb}: ") and "refused" in line and not built, line
+    assert line.startswith(f"error: ckpt_path: {bomb}: "), line
+    assert "refused" in line, line
+    assert not built, line
     monkeypatch.undo()
     with_ckpt = root / "names_the_bomb.yaml"
     with_ckpt.write_text(yaml.safe_dump({"ckpt_path": str(bomb)}))
     for args in (["--config", str(with_ckpt)], [f"--ckpt_path={bombs['40 levels of [x, x]']}", "--config", str(with_ckpt)]):
         line = one_line_error(["test", "--config", str(config), *args], capsys)
-        assert line.startswith(f"error: ckpt_path: {bomb}: ") and "refused" in line, line
+        assert line.startswith(f"error: ckpt_path: {bomb}: "), line
+        assert "refused" in line, line
 
 
 @pytest.mark.slow
@@ -359,7 +377,9 @@ def test_the_command_that_grew_past_3_gb_stays_small(fresh_process):
     """``test`` on the 2^28 list as a fresh process's first command: the process's whole peak
     (imports included) stays near a bare start's, measured with ``resource.getrusage``."""
     code, stderr, _, peak_kb = fresh_process["bomb"]
-    assert code == 2 and "Traceback" not in stderr and "bomb_0.ckpt" in stderr, stderr[-2000:]
+    assert code == 2, stderr[-2000:]
+    assert "Traceback" not in stderr, stderr[-2000:]
+    assert "bomb_0.ckpt" in stderr, stderr[-2000:]
     assert peak_kb < 2 * 2**20, f"peak {peak_kb / 2**10:.0f} MiB"  # a bare import of torch + Lightning: ~0.6 GiB
 
 
@@ -385,16 +405,18 @@ def _not_a_tensor(state: dict) -> dict:
 
 
 @pytest.mark.parametrize("command", ["export", "test", "probe"])
-@pytest.mark.parametrize("damage, expected", [(_wrong_shape, "has shape (5, "), (_unknown_key, "lora_C"),
+@pytest.mark.parametrize(("damage", "expected"), [(_wrong_shape, "has shape (5, "), (_unknown_key, "lora_C"),
                                               (_not_a_tensor, "is a list, not a tensor")])
 def test_tensors_that_do_not_fit_are_one_line_naming_the_key(bundle, capsys, command, damage, expected):
     root, config, good, _ = bundle
     ckpt = _variant(good, root / f"{damage.__name__.strip('_')}.ckpt", state=damage)
     line = one_line_error(_commands(root, config, ckpt)[command], capsys)
-    assert ckpt.name in line and expected in line and "state_dict" in line, line
+    assert ckpt.name in line, line
+    assert expected in line, line
+    assert "state_dict" in line, line
 
 
-@pytest.mark.parametrize("command, damage", [("test", "no Lightning version"), ("fit", "loop state of the wrong type")])
+@pytest.mark.parametrize(("command", "damage"), [("test", "no Lightning version"), ("fit", "loop state of the wrong type")])
 def test_malformed_lightning_state_is_one_line_naming_the_file(bundle, capsys, command, damage):
     """What Lightning's own restore reads (its version key, loop and optimizer state) ends in one line too."""
     root, config, good, _ = bundle
@@ -430,4 +452,5 @@ def test_the_mask_format_names_every_argument_a_mask_checkpoint_keeps_and_bounds
         torch.save({"mirage_mask": {"widths": [4, 8]}, "hyper_parameters": {**defaults, **bad}, "state_dict": {}}, ckpt)
         with pytest.raises(ValueError, match=named) as caught:
             CheckedCheckpointIO().load_checkpoint(ckpt)
-        assert str(ckpt) in str(caught.value) and "\n" not in str(caught.value)
+        assert str(ckpt) in str(caught.value)
+        assert "\n" not in str(caught.value)

@@ -34,5 +34,6 @@ def test_top_level_help_does_not_import_torch():
     code = ("import sys\nfrom mirage_gsd.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
             "print(sorted(m for m in ('torch', 'lightning', 'transformers') if m in sys.modules))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert "world-study" in done.stdout and "export" in done.stdout  # the help itself was printed
+    assert "world-study" in done.stdout
+    assert "export" in done.stdout
     assert done.stdout.strip().splitlines()[-1] == "[]", done.stdout[-500:]

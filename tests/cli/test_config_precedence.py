@@ -48,11 +48,16 @@ def test_default_config_tests_a_non_default_loss_and_writes_to_the_given_folder(
 def test_a_conflicting_lora_rank_is_refused_naming_both_values(gate16, capsys):
     root, config, checkpoint = gate16
     line = _refused(["test", "--config", str(config), "--ckpt_path", str(checkpoint), "--model.lora.r=8"], capsys)
-    assert "model.lora.r" in line and str(checkpoint) in line and "with 4" in line and "asks for 8" in line
+    assert "model.lora.r" in line
+    assert str(checkpoint) in line
+    assert "with 4" in line
+    assert "asks for 8" in line
 
 
 def test_a_conflicting_loss_shape_is_refused_naming_both_values(gate16, capsys):
     root, config, checkpoint = gate16
     line = _refused(["test", "--config", str(config), "--ckpt_path", str(checkpoint),
                      "--model.loss=mirage_gsd.gsd.losses.GSDLoss", "--model.loss.gate_hidden=8"], capsys)
-    assert "model.loss.gate_hidden" in line and "with 16" in line and "asks for 8" in line
+    assert "model.loss.gate_hidden" in line
+    assert "with 16" in line
+    assert "asks for 8" in line

@@ -109,7 +109,9 @@ def test_a_plain_keyboard_interrupt_is_ctrl_c_and_verbose_shows_its_traceback(tm
     with pytest.raises(SystemExit) as stop:
         main(["--verbose", "instances", "--root", str(tmp_path)])
     err = capsys.readouterr().err
-    assert stop.value.code == 130 and "Traceback" in err and "ctrl_c" in err, err[-2000:]
+    assert stop.value.code == 130, err[-2000:]
+    assert "Traceback" in err, err[-2000:]
+    assert "ctrl_c" in err, err[-2000:]
     assert err.strip().splitlines()[-1].startswith("interrupted by SIGINT: instances stopped")
 
 
@@ -175,9 +177,10 @@ def test_an_interrupted_world_study_stops_its_workers_and_starts_no_other_varian
 
     sender = threading.Thread(target=send_sigterm_once_both_run, daemon=True)
     start = time.monotonic()
-    with interrupts.handled(), pytest.raises(interrupts.Interrupted) as stop:
+    with interrupts.handled():
         sender.start()
-        study.run_variants_in_parallel(todo, spec, options, [], 2, 0.0, job=stoppable_job)
+        with pytest.raises(interrupts.Interrupted) as stop:
+            study.run_variants_in_parallel(todo, spec, options, [], 2, 0.0, job=stoppable_job)
     assert stop.value.signum == signal.SIGTERM
     assert time.monotonic() - start < 80  # a worker that kept going would run for 90 s
     pids = []
@@ -219,7 +222,8 @@ def test_an_interrupted_demo_fit_ends_the_demo_and_its_rerun_resumes_the_fit(tmp
 
     run_cli(args)
     assert [argv[0] for argv in calls] == ["fit", "fit", "test"]
-    assert f"--ckpt_path={final}" in calls[1] and "--overwrite_run=true" not in calls[1]  # resumed, not replaced
+    assert f"--ckpt_path={final}" in calls[1]
+    assert "--overwrite_run=true" not in calls[1]
     assert f"--ckpt_path={final}" in calls[2]
 
 
@@ -278,7 +282,8 @@ def test_sigterm_stops_a_fresh_fit_mid_run_and_its_resume_line_continues_it(conf
     final = root / "checkpoints" / "final.ckpt"
     checkpoint = torch.load(final, map_location="cpu", weights_only=True)
     step = checkpoint["global_step"]
-    assert 2 <= step < 12 and checkpoint["callbacks"]["FinalCheckpoint"] == {"ended": "SIGTERM"}
+    assert 2 <= step < 12
+    assert checkpoint["callbacks"]["FinalCheckpoint"] == {"ended": "SIGTERM"}
     resume = shlex.join(["python", "-m", "mirage_gsd", *args, "--ckpt_path", str(final)])
     said = [line for line in err.splitlines() if line.startswith("interrupted")]
     assert said == [f"interrupted by SIGTERM: fit stopped after step {step}, its state saved in {final}; "
@@ -286,7 +291,8 @@ def test_sigterm_stops_a_fresh_fit_mid_run_and_its_resume_line_continues_it(conf
 
     # the folder holds a run to resume, which a plain rerun is told, not a finished one
     refused = one_line_error(args, capsys)
-    assert f"holds a run stopped by SIGTERM after step {step}" in refused and f"--ckpt_path {final}" in refused
+    assert f"holds a run stopped by SIGTERM after step {step}" in refused
+    assert f"--ckpt_path {final}" in refused
 
     before = len(read_marks(marks))
     run_cli(shlex.split(resume)[3:])
@@ -294,4 +300,5 @@ def test_sigterm_stops_a_fresh_fit_mid_run_and_its_resume_line_continues_it(conf
     assert resumed[0][2] == step  # the resumed fit started where the stopped one ended, not at 0
     assert [s for _, _, s in resumed[1:]] == list(range(step + 1, 13))
     finished = torch.load(final, map_location="cpu", weights_only=True)
-    assert finished["global_step"] == 12 and finished["callbacks"]["FinalCheckpoint"] == {"ended": "finished"}
+    assert finished["global_step"] == 12
+    assert finished["callbacks"]["FinalCheckpoint"] == {"ended": "finished"}

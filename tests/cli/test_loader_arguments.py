@@ -143,7 +143,8 @@ def test_an_export_record_cannot_hand_the_loader_its_arguments(world, tmp_path, 
         load_model(folder)
     message = str(refused.value)
     assert message.startswith(f"{folder / EXPORT_RECORD}: reload.backbone_args.config: refused 'dtype'"), message
-    assert "a loader argument only the adapter sets" in message and "\n" not in message
+    assert "a loader argument only the adapter sets" in message
+    assert "\n" not in message
     assert not world.marker.exists()
 
 
@@ -197,7 +198,8 @@ def test_the_adapter_itself_passes_its_own_arguments_only(world):
         DPTDinoV2(pretrained=str(world.pickled))
     assert not world.marker.exists()
     metric = DPTDinoV2(pretrained=str(world.clean), config={"depth_estimation_type": "metric", "max_depth": 20})
-    assert metric.output == "depth" and metric.model.config.max_depth == 20
+    assert metric.output == "depth"
+    assert metric.model.config.max_depth == 20
     half = world.root / "half"
     DPTDinoV2().model.half().save_pretrained(str(half))  # its config.json says float16
     assert next(DPTDinoV2(pretrained=str(half)).model.parameters()).dtype == torch.float32  # the adapter's dtype
@@ -223,7 +225,8 @@ def test_a_lying_safetensors_header_is_one_line_naming_it(world, capsys):
     weights.write_bytes(weights.read_bytes()[:-64])  # the header still claims the cut bytes
     command, _ = _probe(world, "lying", [{"name": "shared", "kind": "export", "path": str(folder)}])
     line = one_line_error(command, capsys)
-    assert f"{weights}: " in line and "do not hold" in line, line
+    assert f"{weights}: " in line, line
+    assert "do not hold" in line, line
     with pytest.raises(ValueError, match="model.safetensors: .*do not hold"):
         load_model(folder)
 
@@ -322,7 +325,8 @@ def bombs(world):
     done = subprocess.run([sys.executable, "-c", FRESH_PROCESS, str(report),
                            json.dumps([(name, args) for name, (args, _) in commands.items()]), str(ADDRESS_SPACE)],
                           capture_output=True, text=True, timeout=600, env=env, cwd=str(world.root))
-    assert done.returncode == 0 and report.is_file(), done.stderr[-3000:]
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert report.is_file(), done.stderr[-3000:]
     results = json.loads(report.read_text())
     said = dict(part.split("\n", 1) for part in done.stderr.split("@@@ ")[1:])
     assert list(results) == list(said) == list(commands), done.stderr[-3000:]
@@ -336,11 +340,15 @@ def bombs(world):
 def test_a_size_bomb_is_refused_before_it_allocates(bombs, bomb):
     result, stderr, expected = bombs[bomb]
     if bomb.endswith("load_model"):  # the API raises the library's one-line ValueError
-        assert result["code"] == 0 and result["refused"] is not None, stderr[-2000:]
-        assert expected in result["refused"] and "\n" not in result["refused"], result["refused"]
+        assert result["code"] == 0, stderr[-2000:]
+        assert result["refused"] is not None, stderr[-2000:]
+        assert expected in result["refused"], result["refused"]
+        assert "\n" not in result["refused"], result["refused"]
     else:
         errors = [line for line in stderr.splitlines() if line.startswith("error:")]
-        assert result["code"] == 2 and "Traceback" not in stderr and len(errors) == 1, stderr[-2000:]
+        assert result["code"] == 2, stderr[-2000:]
+        assert "Traceback" not in stderr, stderr[-2000:]
+        assert len(errors) == 1, stderr[-2000:]
         assert expected in errors[0], errors[0]
     # the process's whole peak so far (imports and every earlier bomb included): a bare torch + Lightning
     # start is ~0.6 GiB, and each bomb asked for 16 GiB to 4 TB

@@ -50,14 +50,18 @@ def test_a_model_card_quotes_only_its_own_checkpoints_scores(folder, capsys):
     # the trap a newcomer following the docs fell into: the first run's checkpoint tested into the other run's folder
     assert _exit(["test", "--config", str(config), f"--ckpt_path={theirs}", f"--trainer.default_root_dir={other}"]) == 0
     scored = json.loads((other / "mirage_test.json").read_text())["scored"]
-    assert scored["checkpoint"]["path"] == str(theirs) and scored["split"] == "test"
+    assert scored["checkpoint"]["path"] == str(theirs)
+    assert scored["split"] == "test"
     assert _exit(["export", "--ckpt_path", str(mine), "--out", str(root / "export_before")]) == 0
     card = (root / "export_before" / "README.md").read_text()
-    assert "Not measured" in card and "| student |" not in card
+    assert "Not measured" in card
+    assert "| student |" not in card
     assert _exit(["test", "--config", str(config), f"--ckpt_path={mine}", f"--trainer.default_root_dir={other}"]) == 0
     assert _exit(["export", "--ckpt_path", str(mine), "--out", str(root / "export_after")]) == 0
     card = (root / "export_after" / "README.md").read_text()
-    assert "scored on this checkpoint" in card and "| student |" in card and "Not measured" not in card
+    assert "scored on this checkpoint" in card
+    assert "| student |" in card
+    assert "Not measured" not in card
     assert "random init of the `dpt_dinov2` adapter" in card  # the base, as a reader can take it
     capsys.readouterr()
 
@@ -72,11 +76,14 @@ def test_a_second_fit_into_a_finished_run_keeps_it(folder, capsys):
     capsys.readouterr()
     assert _fit(config, runs) == 2
     errors = _error_lines(capsys.readouterr().err)
-    assert len(errors) == 1 and "finished run" in errors[0] and "--overwrite_run=true" in errors[0], errors
+    assert len(errors) == 1, errors
+    assert "finished run" in errors[0], errors
+    assert "--overwrite_run=true" in errors[0], errors
     assert final.read_bytes() == before
     assert _fit(config, runs, "--overwrite_run=true") == 0  # the explicit way to replace it
     names = sorted(p.name for p in (runs / "checkpoints").glob("*.ckpt"))
-    assert "final.ckpt" in names and not [n for n in names if "-v" in n], names  # no last-v1.ckpt beside old files
+    assert "final.ckpt" in names, names
+    assert not [n for n in names if "-v" in n], names  # no last-v1.ckpt beside old files
 
 
 def test_predict_that_wrote_nothing_fails(folder, tmp_path, capsys):
@@ -88,7 +95,9 @@ def test_predict_that_wrote_nothing_fails(folder, tmp_path, capsys):
                   f"--writer.out={tmp_path / 'out'}"])
     assert code != 0
     errors = _error_lines(capsys.readouterr().err)
-    assert len(errors) == 1 and "no depth map written" in errors[0] and "1 photo(s) skipped" in errors[0]
+    assert len(errors) == 1
+    assert "no depth map written" in errors[0]
+    assert "1 photo(s) skipped" in errors[0]
 
 
 def test_world_study_counts_steps_from_the_trainer(tmp_path):
@@ -111,7 +120,7 @@ def test_world_study_counts_steps_from_the_trainer(tmp_path):
     assert len(bar._get_train_description(1)) == len(RichProgressBar._get_train_description(bar, 1))  # same padding
 
 
-@pytest.mark.parametrize("args, expected", [
+@pytest.mark.parametrize(("args", "expected"), [
     (["--bogus"], ["python -m mirage_gsd:", "--bogus"]),
     (["score", "--manifest", "m", "--predictions", "p", "--thread", "2"], ["--thread", "did you mean --threads?"]),
     (["fit", "--trainer.max_stepz=5"], ["python -m mirage_gsd fit --help", "did you mean --trainer.max_steps?"]),
@@ -129,10 +138,13 @@ def test_a_bad_flag_is_one_line_naming_it(folder, capsys, args, expected):
         args = ["fit", "--config", str(config), *args[1:], *FIT]
     assert _exit(args) == 2
     err = capsys.readouterr().err
-    assert "usage:" not in err and "__main__.py" not in err
+    assert "usage:" not in err
+    assert "__main__.py" not in err
     errors = _error_lines(err)
-    assert len(errors) == 1 and len(err.strip().splitlines()) == 1, err[-1500:]
-    assert "Union" not in errors[0] and "Subtypes" not in errors[0]
+    assert len(errors) == 1, err[-1500:]
+    assert len(err.strip().splitlines()) == 1, err[-1500:]
+    assert "Union" not in errors[0]
+    assert "Subtypes" not in errors[0]
     for text in expected:
         assert text in errors[0], (text, errors[0])
 
@@ -142,7 +154,8 @@ def test_score_names_a_missing_folder_and_sums_up_its_skips(tmp_path, capsys):
     assert _exit(["score", "--manifest", str(manifest), "--predictions", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err
     assert _error_lines(err) == [line for line in err.splitlines() if line.startswith("error:")]
-    assert len(_error_lines(err)) == 1 and "nowhere: no such predictions folder" in _error_lines(err)[0]
+    assert len(_error_lines(err)) == 1
+    assert "nowhere: no such predictions folder" in _error_lines(err)[0]
     assert "prediction file not found" not in err
     predictions = tmp_path / "predictions"
     shutil.copytree(FIXTURE_ROOT / "predictions", predictions)
@@ -153,7 +166,8 @@ def test_score_names_a_missing_folder_and_sums_up_its_skips(tmp_path, capsys):
                   "--out", str(out)]) == 0
     err = capsys.readouterr().err
     skip_lines = [line for line in err.splitlines() if "skipped" in line]
-    assert len(skip_lines) == 1 and "skipped 5 of" in skip_lines[0], err
+    assert len(skip_lines) == 1, err
+    assert "skipped 5 of" in skip_lines[0], err
     assert len(json.loads(out.read_text())["skipped_instances"]) == 5
 
 
@@ -161,7 +175,8 @@ def test_validate_prints_its_table_and_where_it_went(folder, capsys):
     root, config = folder
     assert _exit(["validate", "--config", str(config), f"--trainer.default_root_dir={root / 'validated'}"]) == 0
     out = " ".join(capsys.readouterr().out.split())
-    assert "3D-Mirage validation" in out and "mirage_val.json" in out
+    assert "3D-Mirage validation" in out
+    assert "mirage_val.json" in out
     assert (root / "validated" / "mirage_val.json").is_file()
 
 
@@ -206,7 +221,8 @@ def test_evaluation_runs_under_no_grad_not_inference_mode(folder):
 
     root, config = folder
     cli = MirageCLI(GSDModule, MirageDataModule, args=["--config", str(config)], run=False)
-    assert cli.trainer.test_loop.inference_mode is False and cli.trainer.predict_loop.inference_mode is False
+    assert cli.trainer.test_loop.inference_mode is False
+    assert cli.trainer.predict_loop.inference_mode is False
 
 
 @pytest.mark.parametrize("command", ["score", "export"])

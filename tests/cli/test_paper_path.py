@@ -93,7 +93,8 @@ def test_the_readme_paper_path_runs_from_data_to_the_test_table(tmp_path, capsys
     assert len(best) == 1
     assert _exit(["test", "--config", "configs/dav2_large_gsd.yaml", *tiny_recipe, f"--ckpt_path={best[0]}"]) == 0
     out = " ".join(capsys.readouterr().out.split())
-    assert "3D-Mirage test" in out and "the paper's rows (teacher: dav2l_teacher, student: dav2l_gsd)" in out
+    assert "3D-Mirage test" in out
+    assert "the paper's rows (teacher: dav2l_teacher, student: dav2l_gsd)" in out
     assert "untrained" not in out
     table = json.loads(next(runs.rglob("mirage_test.json")).read_text())
     assert table["paper"]["student"]["dcs"] == pytest.approx(58.64)
@@ -115,14 +116,17 @@ def test_test_without_a_checkpoint_says_the_student_is_untrained(folder, capsys)
     # the paper's transfer rows beside the measured ones, measured / paper printed as the JSON has it
     assert table["paper"]["teacher"] == {"row": "zoedepth_teacher", "dcs": 589.27, "ccs": 1.505e-3}
     ratio = table["paper_ratio"]["teacher"]["dcs"]
-    assert ratio == pytest.approx(table["teacher"]["dcs"] / 589.27) and f"{ratio:.2f}" in out
-    assert "589.27" in out and "335.12" in out
+    assert ratio == pytest.approx(table["teacher"]["dcs"] / 589.27)
+    assert f"{ratio:.2f}" in out
+    assert "589.27" in out
+    assert "335.12" in out
 
 
 def test_an_unknown_paper_row_is_one_line(folder, capsys):
     root, config = folder
     line = one_line_error(["test", "--config", str(config), "--model.paper_rows={teacher: dav2l_teachr}"], capsys)
-    assert "model.paper_rows.teacher" in line and "did you mean 'dav2l_teacher'?" in line
+    assert "model.paper_rows.teacher" in line
+    assert "did you mean 'dav2l_teacher'?" in line
 
 
 # --- runs that keep what they made ----------------------------------------------------------------
@@ -142,7 +146,8 @@ def test_another_runs_checkpoint_never_replaces_a_finished_runs_final(folder, ca
     capsys.readouterr()
     line = one_line_error(["fit", "--config", str(config), f"--trainer.default_root_dir={mine}", *SHORT_FIT,
                            f"--ckpt_path={other / 'checkpoints' / 'final.ckpt'}"], capsys)
-    assert "finished run" in line and "another run's checkpoint" in line
+    assert "finished run" in line
+    assert "another run's checkpoint" in line
     assert _sha256(final) == before
     # a resume of the folder's own run may write there
     assert _fit(config, mine, *SHORT_FIT, f"--ckpt_path={mine / 'checkpoints' / 'last.ckpt'}") == 0
@@ -157,14 +162,16 @@ def test_a_fast_dev_run_try_out_can_be_repeated(folder, capsys):
     assert _fit(config, try_out, *plugin) == 0
     assert _fit(config, try_out, *plugin) == 0
     names = sorted(p.name for p in (try_out / "checkpoints").glob("*.ckpt"))
-    assert "final.ckpt" in names and not [n for n in names if "-v" in n], names  # the try-out's files replaced
+    assert "final.ckpt" in names, names
+    assert not [n for n in names if "-v" in n], names  # the try-out's files replaced
     trained = root / "trained"
     assert _fit(config, trained, *SHORT_FIT) == 0
     final = trained / "checkpoints" / "final.ckpt"
     before = _sha256(final)
     capsys.readouterr()
     line = one_line_error(["fit", "--config", str(config), f"--trainer.default_root_dir={trained}", *FIT], capsys)
-    assert "finished run" in line and _sha256(final) == before
+    assert "finished run" in line
+    assert _sha256(final) == before
 
 
 # --- a device this torch does not have --------------------------------------------------------------
@@ -187,4 +194,6 @@ def test_a_cuda_device_on_a_cpu_torch_is_one_line(folder, capsys, command, devic
             args += [f"--data.predict_root={root / 'negatives'}", f"--writer.out={root / 'predicted'}"]
         flag = "--trainer.accelerator"
     line = one_line_error(args, capsys)
-    assert f"{flag}={device}" in line and "without CUDA" in line and "available: cpu" in line
+    assert f"{flag}={device}" in line
+    assert "without CUDA" in line
+    assert "available: cpu" in line

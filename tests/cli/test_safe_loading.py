@@ -68,7 +68,9 @@ def test_a_hostile_checkpoint_is_refused_in_one_line_and_never_runs(folder, caps
     root, config, hostile, marker = folder
     line = one_line_error(_commands(root, config, hostile)[command], capsys)
     assert not marker.exists(), f"{command} ran the checkpoint's code"
-    assert "evil.ckpt" in line and "posix.system" in line and "--trust-checkpoint" in line, line
+    assert "evil.ckpt" in line, line
+    assert "posix.system" in line, line
+    assert "--trust-checkpoint" in line, line
 
 
 def test_the_api_refuses_a_hostile_checkpoint(folder):
@@ -88,7 +90,9 @@ def test_lightning_restore_is_weights_only_too(folder, capsys, monkeypatch):
     monkeypatch.setattr(lightning_cli, "read_checkpoint", lambda *args, **kwargs: {"state_dict": {}})
     line = one_line_error(["test", "--config", str(config), f"--ckpt_path={hostile}"], capsys)
     assert not marker.exists()
-    assert "ckpt_path" in line and "evil.ckpt" in line and "posix.system" in line, line
+    assert "ckpt_path" in line, line
+    assert "evil.ckpt" in line, line
+    assert "posix.system" in line, line
 
 
 def test_trust_checkpoint_is_the_opt_in(folder, capsys, tmp_path):

@@ -64,7 +64,8 @@ def test_lightning_commands_fail_in_one_line(folder, capsys, case):
 def test_export_and_probe_name_a_garbage_checkpoint(folder, capsys, name):
     root, config = folder
     line = one_line_error(["export", "--ckpt", str(root / name), "--out", str(root / "export")], capsys)
-    assert name in line and "checkpoint" in line
+    assert name in line
+    assert "checkpoint" in line
     models = root / "models.yaml"
     models.write_text(yaml.safe_dump([{"name": "student", "kind": "checkpoint", "path": str(root / name)}]))
     manifest = yaml.safe_load(config.read_text())["data"]["manifest"]
@@ -73,7 +74,8 @@ def test_export_and_probe_name_a_garbage_checkpoint(folder, capsys, name):
     assert stop.value.code == 2
     # probe prints its own error through rich, which wraps at the console width: compare unwrapped
     err = " ".join(capsys.readouterr().err.split())
-    assert "Traceback" not in err and f"{name}: not a readable checkpoint" in err
+    assert "Traceback" not in err
+    assert f"{name}: not a readable checkpoint" in err
 
 
 def test_verbose_shows_the_traceback(folder, monkeypatch):

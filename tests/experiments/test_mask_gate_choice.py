@@ -55,7 +55,8 @@ def _mask(folder, bias):
 def test_the_gate_is_chosen_on_validation_scenes_never_on_test(setting, tmp_path):
     _, world, _ = setting
     val = validation_scene_keys(world)
-    assert val and not set(val) & set(held_out_scene_keys(world))
+    assert val
+    assert not set(val) & set(held_out_scene_keys(world))
     manifest = tmp_path / "w" / "instances.jsonl"
     manifest.parent.mkdir()
     manifest.write_text("\n".join(line for line in (world / "instances.jsonl").read_text().splitlines()
@@ -119,7 +120,8 @@ def test_run_mask_gate_writes_the_mask_with_the_chosen_gate(setting, tmp_path):
     expected = max(allowed, key=lambda row: row["two_sided_pp"]) if allowed else min(report["rows"], key=lambda r: r["dcs"])
     assert report["chosen"] == expected
     table = (tmp_path / "out" / "mask_gate.md").read_text()
-    assert "**chosen**" in table and "**own**" in table
+    assert "**chosen**" in table
+    assert "**own**" in table
     saved = json.loads((tmp_path / "out" / "mask_gate.json").read_text())
     assert saved["chosen"]["gate"] == report["chosen"]["gate"]
     lines = landscape_lines(report, top=len(candidates))
@@ -139,7 +141,8 @@ def test_cli_refuses_a_bad_dcs_limit_in_one_line(setting, capsys):
         main(["mask-gate", "--ckpt_path", str(ckpt), "--mask", "m", "--out", "o", "--max-dcs", "lots"])
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--max-dcs" in err[0]
+    assert len(err) == 1
+    assert "--max-dcs" in err[0]
 
 
 def test_cli_scores_the_whole_grid_and_writes_the_mask(setting, tmp_path, capsys):
@@ -153,7 +156,8 @@ def test_cli_scores_the_whole_grid_and_writes_the_mask(setting, tmp_path, capsys
               "--out", str(tmp_path / "out"), "--max-dcs", "none", "--threads", "1"])
     assert exit_.value.code == 0
     report = json.loads((tmp_path / "out" / "mask_gate.json").read_text())
-    assert len(report["rows"]) == len(gate_grid()) and report["max_dcs"] is None
+    assert len(report["rows"]) == len(gate_grid())
+    assert report["max_dcs"] is None
     assert report["chosen"]["two_sided_pp"] == max(row["two_sided_pp"] for row in report["rows"])  # no DCS limit
     assert load_mask_network(tmp_path / "out" / "mirage_mask").gate == GateSettings(**report["chosen"]["gate"])
     assert "chosen on" in capsys.readouterr().err  # the console is stderr; stdout stays for data

@@ -66,7 +66,8 @@ def studies(setting, tmp_path_factory):
 
 def test_every_answer_is_scored_on_both_views_and_the_oracles_leave_the_twins_alone(studies):
     report, _ = studies["some"]
-    assert set(report["views"]) == {"full", "crop"} and set(report["mask_quality"]) == {"full", "crop"}
+    assert set(report["views"]) == {"full", "crop"}
+    assert set(report["mask_quality"]) == {"full", "crop"}
     assert report["views"]["crop"]["teacher"]["n"] > report["views"]["full"]["teacher"]["n"]  # several crops a scene
     for view in ("full", "crop"):
         rows = report["views"][view]
@@ -85,7 +86,8 @@ def test_open_and_closed_gates_are_the_student_and_the_teacher_in_every_figure(s
             assert closed["views"][view]["gated"][key] == pytest.approx(closed["views"][view]["teacher"][key], rel=1e-6)
             assert closed["views"][view]["repair"][key] == pytest.approx(closed["views"][view]["teacher"][key], rel=1e-6)
         assert closed["views"][view]["gated"]["selectivity"]["paint_energy_drop_pct"] == pytest.approx(0.0, abs=1e-6)
-        assert closed["mask_quality"][view]["recall"] == 0.0 and opened["mask_quality"][view]["recall"] == 1.0
+        assert closed["mask_quality"][view]["recall"] == 0.0
+        assert opened["mask_quality"][view]["recall"] == 1.0
     assert opened["reference_rows"]["gated"]["dcs"] == pytest.approx(opened["reference_rows"]["student"]["dcs"], rel=1e-6)
     assert closed["reference_rows"]["gated"]["dcs"] == pytest.approx(closed["reference_rows"]["teacher"]["dcs"], rel=1e-9)
     # an open hard gate repairs the whole view: the ring is empty, so the teacher stays
@@ -95,7 +97,8 @@ def test_open_and_closed_gates_are_the_student_and_the_teacher_in_every_figure(s
 def test_the_dcs_rows_split_into_each_views_share(studies):
     rows = studies["some"][0]["reference_rows"]
     for row in rows.values():
-        assert row["t_full"] > 0 and row["t_crop"] > 0
+        assert row["t_full"] > 0
+        assert row["t_crop"] > 0
         # d_cluster is the norm of the mean (t_full, t_crop) pair
         assert row["d_cluster"] == pytest.approx((row["t_full"] ** 2 + row["t_crop"] ** 2) ** 0.5, rel=1e-9)
 
@@ -107,7 +110,8 @@ def test_the_files_carry_the_report(studies):
     assert all(f"| {view} | {row} |" in table for view in ("full", "crop") for row in ROWS)
     with (out / "mask_study.csv").open() as handle:
         rows = list(csv.DictReader(handle))
-    assert tuple(rows[0]) == CSV_COLUMNS and len(rows) == 2 * len(ROWS)
+    assert tuple(rows[0]) == CSV_COLUMNS
+    assert len(rows) == 2 * len(ROWS)
     by_key = {(r["view"], r["row"]): r for r in rows}
     crop_gated = report["views"]["crop"]["gated"]["selectivity"]
     assert float(by_key["crop", "gated"]["selectivity_pp"]) == pytest.approx(crop_gated["selectivity_pp"], rel=1e-5)
@@ -143,4 +147,6 @@ def test_a_mask_given_as_the_gsd_checkpoint_is_named_in_one_line(setting, tmp_pa
                   "--out", str(tmp_path / command)])
         assert exit_.value.code == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "is a mirage mask" in err[0] and "--mask" in err[0]
+        assert len(err) == 1
+        assert "is a mirage mask" in err[0]
+        assert "--mask" in err[0]

@@ -71,7 +71,8 @@ def test_every_design_and_seed_is_gated_and_studied(study):
     for design in ("plain", "plain_half"):
         for seed in spec["seeds"]:
             folder = out / design / f"s{seed}"
-            assert (folder / "gate" / "mask_gate.json").is_file() and (folder / "study" / "mask_study.json").is_file()
+            assert (folder / "gate" / "mask_gate.json").is_file()
+            assert (folder / "study" / "mask_study.json").is_file()
     assert load_mask_network(out / "plain_half" / "s1" / "mask").scales == (1.0, 0.5)
     assert load_mask_network(out / "plain" / "s1" / "mask").scales == (1.0,)
     # the gated mask carries the gate mask-gate chose
@@ -109,7 +110,8 @@ def test_the_shipped_mask_is_the_validation_rules_pick_with_its_record(study):
     assert load_mask_network(root / "shipped").gate.__dict__ == best["gate"]
     assert shipped["commands"][0] == " ".join(fit_command(load_views_study(path), spec["designs"][0], best["seed"],
                                                           out / "plain" / f"s{best['seed']}"))
-    assert set(shipped["test"]["views"]) == {"full", "crop"} and set(shipped["test"]["mask_quality"]) == {"full", "crop"}
+    assert set(shipped["test"]["views"]) == {"full", "crop"}
+    assert set(shipped["test"]["mask_quality"]) == {"full", "crop"}
 
 
 def test_choice_prefers_a_gate_within_the_limit():

@@ -87,7 +87,8 @@ def test_probe_paper_reads_on_a_fresh_machine_and_quotes_table_1(tmp_path, no_ne
     # Table 1 rows without an entry: the GSD student (it needs a trained checkpoint) and Marigold's own setting
     assert set(table1) - set(rows.values()) == {"GSD (DAv2-L student)", "Marigold"}
     # the one-step LCM adapter reproduces the transfer table's teacher, not Table 1's Marigold setting
-    assert rows["marigold-lcm"] == "marigold_lcm_teacher" and "Marigold" not in rows.values()
+    assert rows["marigold-lcm"] == "marigold_lcm_teacher"
+    assert "Marigold" not in rows.values()
 
 
 def probe_paper_data() -> Path:
@@ -126,12 +127,14 @@ def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, n
 
     config = _print_config(TRANSFER_CONFIGS[backbone])
     model = config["model"]
-    assert model["backbone"] == backbone and model["finetune"] == "lora"
+    assert model["backbone"] == backbone
+    assert model["finetune"] == "lora"
     assert registry.looks_like_hub_id(model["backbone_args"]["pretrained"])
     check_backbone_args(backbone, model["backbone_args"])  # fit's own check of the adapter's options
     lora = model["lora"]
     assert (lora["r"], lora["alpha"], lora["dropout"], lora["bias"]) == (16, 32, 0.05, "none")
-    assert lora["target_modules"] is None and not lora["include_attention"]  # the adapter's own targets
+    assert lora["target_modules"] is None
+    assert not lora["include_attention"]
     # everything but the backbone, its loss space, the paper rows it compares with and the run folder is the DAv2-L recipe
     recipe = _print_config(PAPER_RECIPE)
     for section in (config, recipe):
@@ -150,7 +153,8 @@ def test_each_recipe_names_the_paper_rows_it_reproduces(no_network):
                     "zoedepth": {"teacher": "zoedepth_teacher", "student": "zoedepth_gsd"},
                     # the one-step LCM teacher of the transfer table (2009), not Table 1's Marigold setting (1427)
                     "unet_diffusion": {"teacher": "marigold_lcm_teacher", "student": "marigold_gsd"}}
-    assert paper_row("marigold_lcm_teacher", "test")["dcs"] == 2009 and paper_row("Marigold", "test")["dcs"] == 1427
+    assert paper_row("marigold_lcm_teacher", "test")["dcs"] == 2009
+    assert paper_row("Marigold", "test")["dcs"] == 1427
     assert paper_row("dav2l_gsd", "test")["bg_r2"] == pytest.approx(0.9395)
 
 
@@ -255,7 +259,8 @@ def test_zoedepth_recipe_lora_count_on_the_real_architecture():
     assert trainable == lora_count(backbone) == expected == 4_747_264  # the figure in zoedepth_gsd.yaml
     assert base == 345_073_307  # ZoeDepth's paper: 345M for the BEiT-L-384 models
     adapted = {name.split(".lora_")[0] for name, _ in backbone.model.named_parameters() if is_lora_parameter(name)}
-    assert len(adapted) == 1 + 24 * 3 and all(name.startswith("backbone.") for name in adapted)  # the encoder only
+    assert len(adapted) == 1 + 24 * 3
+    assert all(name.startswith("backbone.") for name in adapted)
 
 
 @pytest.mark.slow
@@ -279,7 +284,8 @@ def test_marigold_recipe_lora_count_is_the_papers_16_2m():
     assert base == 865_922_244  # SD2's 865,910,724 + 4 more input channels of conv_in (4 x 320 x 9)
     measured = lora_count(recipe.model)
     assert measured == sd2_unet_lora_count(16) == 16_223_424  # the figure in marigold_gsd.yaml
-    assert round(measured / 1e6, 1) == 16.2 and round(100 * measured / base, 2) == 1.87  # the paper's 16.2M, 1.87%
+    assert round(measured / 1e6, 1) == 16.2
+    assert round(100 * measured / base, 2) == 1.87
 
     # literally every Linear and Conv2d, timestep embedding included, is not the paper's count
     everything = adapter_with_marigold_unet()
@@ -332,12 +338,15 @@ def test_probe_tables_show_paper_numbers_and_the_ratio(mirage_small, capsys):
     assert scores["models"][1]["paper"] == scores["models"][1]["paper_ratio"] == {}
 
     printed = capsys.readouterr().out
-    assert "paper" in printed and "0.50" in printed and "0.25" in printed
+    assert "paper" in printed
+    assert "0.50" in printed
+    assert "0.25" in printed
     scores["models"][1]["name"] = "final_student_of_a_rather_long_run_name"
     screen = Console(width=80, record=True, file=io.StringIO())
     probe.print_probe_table(scores, screen)
     text = screen.export_text().splitlines()
-    assert max(len(line) for line in text) <= 80 and "…" not in "".join(text)  # the ratio columns still fit
+    assert max(len(line) for line in text) <= 80
+    assert "…" not in "".join(text)
 
 
 @pytest.mark.parametrize(("key", "value"), [
@@ -349,14 +358,17 @@ def test_a_paper_score_that_is_not_a_number_is_refused_in_one_line(mirage_small,
     models.write_text(yaml.safe_dump([{"name": "fixture", "kind": "predictions", "path": "predictions", key: value}]))
     with pytest.raises(probe.ProbeError, match=f"entry 0 \\(fixture\\): {key} must be a finite number") as error:
         probe.read_models(models)
-    assert str(error.value).startswith(f"{models}: ") and "\n" not in str(error.value)
+    assert str(error.value).startswith(f"{models}: ")
+    assert "\n" not in str(error.value)
 
     with pytest.raises(SystemExit) as exit_:
         main(["probe", "--manifest", str(mirage_small / "instances.jsonl"), "--models", str(models),
               "--out", str(mirage_small / "out")])
     assert exit_.value.code == 2
     errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and str(models) in errors[0] and key in errors[0]
+    assert len(errors) == 1
+    assert str(models) in errors[0]
+    assert key in errors[0]
 
 
 def test_the_docs_offline_list_downloads_every_hub_id_the_configs_name():

@@ -30,7 +30,8 @@ def world(tmp_path_factory) -> Path:
 def test_teacher_never_sees_paintings_or_test_twins(world):
     pairs, held_out = world_depth_pairs(world)
     images = {p.parent.name + "/" + p.stem for p, _ in pairs}
-    assert held_out and all(f"twins/{k}" not in images for k in held_out)
+    assert held_out
+    assert all(f"twins/{k}" not in images for k in held_out)
     assert not any(name.startswith("scenes/") for name in images)
     assert any(name.startswith("negatives/") for name in images)
     assert len(pairs) == len(list((world / "negatives").glob("*.png"))) + 20 - len(held_out)
@@ -74,7 +75,8 @@ def test_ground_truth_report_of_a_perfect_model(world):
             return torch.stack([self.table[i.sum().item()] for i in images])
 
     report = evaluate_world({"truth": (GroundTruth(), "disparity")}, data)["truth"]
-    assert report["roi_gt_absrel"] < 1e-4 and report["real_absrel"] < 1e-4
+    assert report["roi_gt_absrel"] < 1e-4
+    assert report["real_absrel"] < 1e-4
     # ground truth: paint is as flat as the flat control, the real twin has the structure
     assert report["flat_ratio"] == pytest.approx(1.0, abs=1e-3)
     assert report["twin_energy"] > 3 * report["roi_energy"]
@@ -97,7 +99,8 @@ def test_demo_keeps_test_twins_out_of_the_training_negatives(world):
     twins = ensure_train_twins(world)
     names = {p.stem for p in twins.glob("*.png")}
     held_out = set(held_out_scene_keys(world))
-    assert names and not names & held_out
+    assert names
+    assert not names & held_out
     assert names | held_out == {p.stem for p in (world / "twins").glob("*.png")}
 
 
@@ -105,7 +108,8 @@ def test_world_teacher_trains_and_saves_a_plain_transformers_folder(world, tmp_p
     from transformers import DepthAnythingForDepthEstimation
 
     summary = train_world_teacher(world, tmp_path / "teacher", steps=3, batch_size=4, input_size=56, progress=False)
-    assert summary["steps"] == 3 and np.isfinite(summary["final_loss"])
+    assert summary["steps"] == 3
+    assert np.isfinite(summary["final_loss"])
     model = DepthAnythingForDepthEstimation.from_pretrained(tmp_path / "teacher")
     assert model.config.backbone_config.hidden_size == 96
 
@@ -146,7 +150,8 @@ def test_flat_answer_scores_like_a_plane_and_a_staircase_does_not(test_batches):
     floor, truth, flat = (scores[k]["dcs"] for k in ("tilted_plane", "ground_truth", "ground_truth_plane"))
     assert scores["ground_truth"]["scenes"] == len(set(scenes)) >= 2
     assert flat == pytest.approx(floor, rel=0.25)  # the ROI's true plane scores the metric's floor
-    assert math.isfinite(truth) and truth >= 0.9 * flat
+    assert math.isfinite(truth)
+    assert truth >= 0.9 * flat
     # the old rule: crop ground truth upsampled nearest-neighbour from a coarse view is a staircase
     batch = test_batches[0]
     full = 1.0 / batch["full_depth"].double()
@@ -162,16 +167,19 @@ def test_relief_gain_is_one_for_the_truth_zero_without_objects_and_half_for_half
     data = load_world_test_set(crop_world, size=VIEW)
     report = evaluate_world({}, data, draws=50)
     truth, oracle = report["ground_truth"], report["no_object_oracle"]
-    assert truth["relief_gain"] == pytest.approx(1.0, abs=1e-6) and truth["relief_corr"] == pytest.approx(1.0, abs=1e-6)
+    assert truth["relief_gain"] == pytest.approx(1.0, abs=1e-6)
+    assert truth["relief_corr"] == pytest.approx(1.0, abs=1e-6)
     assert abs(oracle["relief_gain"]) < 1e-6
     # seeing no object costs AbsRel on the painted objects' own pixels; the perfect model pays none
-    assert truth["object_absrel"] < 1e-5 and oracle["object_absrel"] > 0.01
+    assert truth["object_absrel"] < 1e-5
+    assert oracle["object_absrel"] > 0.01
     assert oracle["ci95"]["object_absrel"][0] <= oracle["object_absrel"] <= oracle["ci95"]["object_absrel"][1]
     # half the relief over the flat ground, any scale and shift: gain 0.5, correlation 1
     flat, twin = data["paint_disparity"], data["twin_disparity"]
     half = dict(reference_predictions(data)["ground_truth"], twin=3.0 * (flat + 0.5 * (twin - flat)) + 2.0)
     values = figures(scene_statistics(half, data), np.arange(len(data["keys"])))
-    assert values["relief_gain"] == pytest.approx(0.5, abs=1e-4) and values["relief_corr"] == pytest.approx(1.0, abs=1e-4)
+    assert values["relief_gain"] == pytest.approx(0.5, abs=1e-4)
+    assert values["relief_corr"] == pytest.approx(1.0, abs=1e-4)
 
 
 def test_probe_prints_the_reference_rows(crop_world, tmp_path):

@@ -41,12 +41,16 @@ def test_table_has_reference_rows_then_one_row_per_variant_and_the_figure_is_wri
     assert [r[0] for r in rows[1:]] == ["ref: a tilted plane (the metric's floor)", "ref: ground truth",
                                         "ref: ground truth, ROI = plane (flat answer)", "ref: teacher", "paper", "paired"]
     flat = dict(zip(rows[0], rows[3], strict=True))
-    assert flat["DCS"] == "4.50 [4.00, 5.00]" and flat["CCS x1e-4"] == "0.30"
+    assert flat["DCS"] == "4.50 [4.00, 5.00]"
+    assert flat["CCS x1e-4"] == "0.30"
     assert dict(zip(rows[0], rows[4], strict=True))["DCS"] == "10.00"  # the teacher's own test-loop DCS
     paired = dict(zip(rows[0], rows[6], strict=True))
-    assert paired["selectivity pp [95%]"] == "+30.0 [+27.0, +33.0]" and paired["DCS chg"] == "-40.0%"
-    assert paired["ROI GT AbsRel chg"] == "-50.0%" and paired["real AbsRel chg"] == "+20.0%"
-    assert paired["object AbsRel chg"] == "+50.0%" and paired["relief kept"] == "40%"
+    assert paired["selectivity pp [95%]"] == "+30.0 [+27.0, +33.0]"
+    assert paired["DCS chg"] == "-40.0%"
+    assert paired["ROI GT AbsRel chg"] == "-50.0%"
+    assert paired["real AbsRel chg"] == "+20.0%"
+    assert paired["object AbsRel chg"] == "+50.0%"
+    assert paired["relief kept"] == "40%"
     assert paired["steps"] == "20"  # the final checkpoint was tested
     assert all(len(row) == len(rows[0]) for row in rows)
     best = {**_result("paper", 54.0, 58.0), "steps": 200, "tested_step": 77}
@@ -165,7 +169,8 @@ def test_a_study_of_cached_variants_only_writes_the_table_in_the_studys_order(tm
     assert study.run_world_study(args) == 0
     rows = list(csv.reader((out / "study.csv").open()))
     assert [r[0] for r in rows[5:]] == ["first", "second"]
-    assert (out / "paint_vs_twin.png").exists() and (out / "study.md").exists()
+    assert (out / "paint_vs_twin.png").exists()
+    assert (out / "study.md").exists()
     (teacher / "config.json").write_text('{"hidden_size": 2}')  # another teacher: every cached variant is stale
     with pytest.raises(AssertionError, match="ran"):
         study.run_world_study(args)
@@ -221,7 +226,8 @@ def test_the_selective_study_validates_every_trained_step_and_its_overlays_reach
     selective = variants["difference_gap_selective"]
     args = ["--config", str(base), *(a for c in selective["configs"] for a in ("--config", str(root / c))), *selective["args"]]
     cli = MirageCLI(GSDModule, MirageDataModule, args=args, run=False)
-    assert cli.datamodule.paired_twins and cli.datamodule.val_twins
+    assert cli.datamodule.paired_twins
+    assert cli.datamodule.val_twins
     weights = cli.model.loss.weights
     assert (weights.difference, weights.objects, cli.model.feature_gap_weight) == (3.0, 0.5, 1.0)
     assert cli.config["checkpoint"]["monitor"] == "val/selective"
@@ -232,7 +238,8 @@ def test_the_selective_study_validates_every_trained_step_and_its_overlays_reach
         built[name] = MirageCLI(GSDModule, MirageDataModule, args=args, run=False)
     for seed in (1, 2):  # a replicate draws the model's and the data's randomness anew
         replicate = built[f"difference_gap_seed{seed}"]
-        assert replicate.config["seed_everything"] == seed and replicate.datamodule.seed == seed
+        assert replicate.config["seed_everything"] == seed
+        assert replicate.datamodule.seed == seed
     assert built["gap_share_1.5"].model.feature_gap_share == 1.5
     assert built["difference_6_gap"].model.loss.weights.difference == 6.0
     assert built["difference_6_gap"].model.feature_gap_weight == 1.0
@@ -256,12 +263,19 @@ def test_the_console_table_keeps_the_key_columns_in_80_characters_and_the_csv_ke
     lines = study.console_table(results)
     assert max(map(len, lines)) <= 80
     header = lines[2].split()
-    assert header[:2] == ["variant", "ckpt"] and "selectivity" in header and "R²" in header
+    assert header[:2] == ["variant", "ckpt"]
+    assert "selectivity" in header
+    assert "R²" in header
     paper = lines[3].split()
-    assert paper[0] == "paper" and paper[1] == "20" and paper[2:4] == ["6.00", "(-40.0%)"]
-    assert lines[4].split()[1] == "155" and lines[4].startswith("paired_objects_") and "\u2026" in lines[4]
+    assert paper[0] == "paper"
+    assert paper[1] == "20"
+    assert paper[2:4] == ["6.00", "(-40.0%)"]
+    assert lines[4].split()[1] == "155"
+    assert lines[4].startswith("paired_objects_")
+    assert "\u2026" in lines[4]
     assert "+30.0 [+27.0,+33.0]" in lines[4]
     _, csv_path = study.write_table(results, tmp_path)
     rows = list(csv.reader(csv_path.open()))
-    assert tuple(rows[0]) == study.COLUMNS and len(study.COLUMNS) > len(study.CONSOLE_COLUMNS)
+    assert tuple(rows[0]) == study.COLUMNS
+    assert len(study.COLUMNS) > len(study.CONSOLE_COLUMNS)
     assert rows[-1][0] == long_name  # the CSV keeps the full name and every column

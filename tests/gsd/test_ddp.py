@@ -93,8 +93,9 @@ def test_ctrl_c_to_the_launching_rank_stops_both_ranks_at_one_step_and_leaves_no
     checkpoint = torch.load(final, map_location="cpu", weights_only=True)
     assert checkpoint["callbacks"]["FinalCheckpoint"] == {"ended": "SIGINT"}
     said = [line for line in err.splitlines() if line.startswith("interrupted")]
-    assert len(said) == 1 and said[0].startswith(f"interrupted by SIGINT: fit stopped after step {checkpoint['global_step']}, "
-                                                 f"its state saved in {final}; resume with: "), err[-3000:]
+    assert len(said) == 1, err[-3000:]
+    assert (said[0].startswith(f"interrupted by SIGINT: fit stopped after step {checkpoint['global_step']}, "
+                                                 f"its state saved in {final}; resume with: ")), err[-3000:]
     (_, child, _), *_ = read_marks(marks, rank=1)
     deadline = time.monotonic() + 30
     while _running(child):

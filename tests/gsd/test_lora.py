@@ -85,7 +85,8 @@ def test_lora_state_dict_round_trip():
     source = apply_lora(tiny())
     randomize_lora_up(source)
     state = lora_state_dict(source)
-    assert state and all(is_lora_parameter(key) for key in state)
+    assert state
+    assert all(is_lora_parameter(key) for key in state)
     assert sum(value.numel() for value in state.values()) == count_trainable(source)[0]
 
     target = apply_lora(tiny())  # same base weights, zero lora_B
@@ -118,7 +119,8 @@ def test_lora_teacher_shares_weights_and_restores_the_mode():
     teacher_prediction = teacher(images())
     assert not teacher_prediction.requires_grad
     torch.testing.assert_close(teacher_prediction, reference)
-    assert student.training and all(module.training for module in student.modules())
+    assert student.training
+    assert all(module.training for module in student.modules())
     with adapters_disabled(student), adapters_disabled(student):  # nesting leaves adapters off, then on
         pass
     assert not torch.allclose(predict(student.eval(), images()), reference)
@@ -132,7 +134,8 @@ def test_full_finetuning_modes_train_one_group_against_a_frozen_copy(mode):
 
     teacher = make_teacher(student, mode)
     teacher.train()
-    assert not teacher.training and not any(p.requires_grad for p in teacher.parameters())
+    assert not teacher.training
+    assert not any(p.requires_grad for p in teacher.parameters())
     before = predict(teacher, images())
     optimizer = torch.optim.SGD([p for p in student.parameters() if p.requires_grad], lr=0.5)
     student(images()).mean().backward()
@@ -142,9 +145,8 @@ def test_full_finetuning_modes_train_one_group_against_a_frozen_copy(mode):
 
 
 def test_errors_name_the_problem():
-    with pytest.raises(RuntimeError, match="apply_lora first"):
-        with adapters_disabled(tiny()):
-            pass
+    with pytest.raises(RuntimeError, match="apply_lora first"), adapters_disabled(tiny()):
+        pass
     with pytest.raises(RuntimeError, match="apply_lora first"):
         make_teacher(tiny(), "lora")
     backbone = apply_lora(tiny())
@@ -209,7 +211,7 @@ def test_a_saved_adapter_reads_back_as_the_projects_own_settings(saved_adapter):
     assert sum(is_lora_parameter(name) for name, _ in backbone.named_parameters()) > 0
 
 
-@pytest.mark.parametrize("settings, expected", [
+@pytest.mark.parametrize(("settings", "expected"), [
     ({"megatron_config": {"tensor_model_parallel_size": 1}}, "megatron_config: refused"),  # imports megatron_core
     ({"init_lora_weights": "pissa"}, "init_lora_weights: refused 'pissa'"),  # an SVD of every weight
     ({"rank_pattern": {"fc1": 2**27}}, "rank_pattern: refused"),  # ranks past r's bound
@@ -226,7 +228,8 @@ def test_a_saved_adapters_config_is_data(saved_adapter, settings, expected):
     config_file.write_text(json.dumps({**json.loads(config_file.read_text()), **settings}))
     with pytest.raises(ValueError, match=expected) as refused:
         attach_saved_adapter(tiny(), str(saved_adapter))
-    assert str(refused.value).startswith(f"{config_file}: ") and "\n" not in str(refused.value)
+    assert str(refused.value).startswith(f"{config_file}: ")
+    assert "\n" not in str(refused.value)
 
 
 def test_a_saved_adapter_of_another_rank_than_its_config_is_one_line(saved_adapter):

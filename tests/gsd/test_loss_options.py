@@ -31,7 +31,9 @@ def _branch(loss, student, teacher, roi, negative=False, objects=None):
 
 def test_defaults_are_the_paper_recipe():
     loss = GSDLoss()
-    assert loss.fit_margin == 0 and loss.seam_margin == 0 and loss.weights.objects == 0.0
+    assert loss.fit_margin == 0
+    assert loss.seam_margin == 0
+    assert loss.weights.objects == 0.0
 
 
 @pytest.mark.parametrize("margin", [-1, 3])

@@ -83,7 +83,8 @@ def test_gradients_reach_the_student_and_the_gate_only():
     view = {"student": student, "teacher": teacher, "roi": roi, "instances": roi.clone()}
     out = loss(view, view, negatives())
     out["loss"].backward()
-    assert student.grad is not None and student.grad.abs().sum() > 0
+    assert student.grad is not None
+    assert student.grad.abs().sum() > 0
     assert teacher.grad is None  # the teacher is detached inside the loss
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in loss.gate.parameters())
     assert sum(p.grad.abs().sum() for p in loss.gate.parameters()) > 0
@@ -131,7 +132,8 @@ def test_simple_l1_ablation_has_one_plane_and_no_gate_terms():
     loss = GSDLoss(mode="simple_l1")
     terms = loss.branch(plane() + 0.2 * roi, teacher, roi, roi.clone(), negatives())
     assert loss.planes == 1
-    assert torch.equal(terms["gate"], torch.zeros(2)) and torch.equal(terms["curvature"], torch.zeros(2))
+    assert torch.equal(terms["gate"], torch.zeros(2))
+    assert torch.equal(terms["curvature"], torch.zeros(2))
     assert (terms["plane"] > 0).all()
 
 
@@ -329,7 +331,8 @@ def test_branch_matches_a_literal_reference(mode, seed):
     for key, value in ref.items():
         torch.testing.assert_close(got[key], value, rtol=1e-9, atol=1e-11, msg=key)
     torch.testing.assert_close(grad_got, grad_ref, rtol=1e-8, atol=1e-11)
-    assert (ref["plane"][:2] > 0).all() and (ref["seam"][:2] > 0).all()  # the case exercises the terms
+    assert (ref["plane"][:2] > 0).all()
+    assert (ref["seam"][:2] > 0).all()
 
 
 def test_overlapping_instances_are_each_fitted_and_scored_on_their_own_pixels():
@@ -404,7 +407,8 @@ def test_loss_runs_on_the_meta_device():
     loss = GSDLoss().to("meta")
     out = loss(view, view, torch.zeros(b, dtype=torch.bool, device="meta"))
     out["loss"].backward()
-    assert student.grad.shape == student.shape and student.grad.device.type == "meta"
+    assert student.grad.shape == student.shape
+    assert student.grad.device.type == "meta"
 
 
 # --- the fast geometry the loss relies on ---------------------------------------------------------
@@ -432,7 +436,8 @@ def test_masked_smooth_at_equals_the_dense_smoothing_on_the_listed_pixels(tile):
     listed[1] = False
     listed[1, 0, 36, 44] = True  # one pixel in the far corner
     index, valid = G.mask_samples(listed)
-    assert index.shape[1] == int(listed[0].sum()) and valid.sum() == listed.sum()
+    assert index.shape[1] == int(listed[0].sum())
+    assert valid.sum() == listed.sum()
     got = G.masked_smooth_at(x, mask, index, tile=tile)
     expected = G.take_samples(G.masked_smooth(x, mask), index)[:, 0]
     torch.testing.assert_close(got[valid], expected[valid], rtol=1e-12, atol=1e-12)

@@ -30,10 +30,10 @@ def world(tmp_path_factory) -> Path:
 
 
 def _datamodule(world, **kwargs):
-    options = dict(root=str(world / "scenes"), manifest=str(world / "instances.jsonl"),
-                   negatives=[str(world / "negatives")], batch_size=6, full_size=VIEW, crop_size=VIEW,
-                   crops_per_scene=1, negative_ratio=1, hflip=0.5, jitter=0.0, paired_twins=True,
-                   val_twins=True, flats=True, depth=None)
+    options = {"root": str(world / "scenes"), "manifest": str(world / "instances.jsonl"),
+               "negatives": [str(world / "negatives")], "batch_size": 6, "full_size": VIEW, "crop_size": VIEW,
+               "crops_per_scene": 1, "negative_ratio": 1, "hflip": 0.5, "jitter": 0.0, "paired_twins": True,
+               "val_twins": True, "flats": True, "depth": None}
     options.update(kwargs)
     return MaskDataModule(**options)
 
@@ -50,8 +50,10 @@ def test_training_groups_are_a_painting_its_twin_and_its_flat_control_with_only_
             key = batch["scene"][k]
             assert batch["scene"][k + 1] == batch["scene"][k + 2] == key
             assert batch["full_roi"][k].sum() > 0
-            assert batch["full_roi"][k + 1].sum() == 0 and batch["full_roi"][k + 2].sum() == 0
-            assert batch["crop_roi"][k + 1].sum() == 0 and batch["crop_roi"][k + 2].sum() == 0
+            assert batch["full_roi"][k + 1].sum() == 0
+            assert batch["full_roi"][k + 2].sum() == 0
+            assert batch["crop_roi"][k + 1].sum() == 0
+            assert batch["crop_roi"][k + 2].sum() == 0
             for j in (1, 2):
                 torch.testing.assert_close(batch["crop_box"][k + j], batch["crop_box"][k])  # same crop and flip
             # the flat control is the painting without its paint: equal outside the ROI, different inside
@@ -77,7 +79,9 @@ def test_nested_real_objects_inside_a_painting_are_labelled_zero(tmp_path, write
     datamodule.setup("fit")
     item = datamodule.train_dataset[0]
     roi = item["full_roi"][0]
-    assert roi[15, 15] == 1 and roi[30, 40] == 0 and roi[5, 5] == 0
+    assert roi[15, 15] == 1
+    assert roi[30, 40] == 0
+    assert roi[5, 5] == 0
 
 
 def test_held_out_negatives_are_never_trained_on_and_are_evaluated(world):
@@ -85,7 +89,9 @@ def test_held_out_negatives_are_never_trained_on_and_are_evaluated(world):
     datamodule.setup("fit")
     trained = {str(path) for _, path in datamodule.train_dataset.negatives.items}
     val, test = ({str(path) for _, path in datamodule.eval_negatives[stage].items} for stage in ("val", "test"))
-    assert val and test and not trained & (val | test)
+    assert val
+    assert test
+    assert not trained & (val | test)
     assert not val & test  # the gate is chosen on validation negatives, the test's false positives are others
     assert len(datamodule.val_dataloader()) == 2
 
@@ -109,7 +115,8 @@ def test_the_gate_chosen_on_validation_keeps_out_a_weak_response_on_twins():
     twin = 0.45 * roi  # the prototype's failure: a real object half-masked
     seen = [("paint", paint, roi), ("twin", twin, roi), ("negative", torch.full_like(roi, 0.05), torch.ones_like(roi))]
     gate, iou = module.choose_gate(seen)
-    assert gate.threshold > 0.45 and iou > 0.8
+    assert gate.threshold > 0.45
+    assert iou > 0.8
     gate_low, _ = module.choose_gate([("paint", paint, roi)])  # no twins to keep out: any floor under 0.9 will do
     assert gate_low.threshold <= 0.7
 
@@ -123,7 +130,9 @@ def test_soften_mask_floors_dilates_with_kornia_and_blurs():
     expected[0, 0, 6:9, 6:9] = 0.8
     torch.testing.assert_close(hard, expected)
     soft = G.soften_mask(mask, dilation=3, sigma=1.0, floor=0.5)
-    assert soft[0, 0, 7, 7] < 0.8 and soft[0, 0, 4, 7] > 0 and soft[0, 0, 2, 2] == 0
+    assert soft[0, 0, 7, 7] < 0.8
+    assert soft[0, 0, 4, 7] > 0
+    assert soft[0, 0, 2, 2] == 0
     torch.testing.assert_close(soft.sum(), hard.sum(), rtol=0.02, atol=0)  # a blur moves mass, keeps it
     with pytest.raises(ValueError, match="dilation"):
         G.soften_mask(mask, dilation=2)
@@ -223,7 +232,8 @@ def test_fit_then_test_of_a_mask_config(world, tmp_path):
     checkpoints = sorted((tmp_path / "run" / "checkpoints").glob("mask-*.ckpt"))
     assert len(checkpoints) == 1
     record = read_checkpoint(checkpoints[0])["mirage_mask"]
-    assert record["gate"] == chosen and record["widths"] == [4, 8]
+    assert record["gate"] == chosen
+    assert record["widths"] == [4, 8]
     assert load_mask_network(checkpoints[0]).gate == GateSettings(**chosen)
     people = tmp_path / "people"  # held-out real people: a negative image with a pedestrian mask
     (people / "masks").mkdir(parents=True)
@@ -238,7 +248,8 @@ def test_fit_then_test_of_a_mask_config(world, tmp_path):
     run_lightning_cli(["test", "--config", str(path), "--ckpt_path", str(checkpoints[0]),
                        "--model.results_dir", str(tmp_path / "results"), "--data.people", str(people)])
     table = json.loads((tmp_path / "results" / "mirage_mask_test.json").read_text())
-    assert table["gate"] == chosen and table["gate_chosen_on"] == "validation scenes"
+    assert table["gate"] == chosen
+    assert table["gate_chosen_on"] == "validation scenes"
     for key in ("iou", "recall", "precision", "twin_mean", "twin_share", "flat_mean", "negative_mean", "people_mean"):
         assert np.isfinite(table[key]), key
 
@@ -254,7 +265,7 @@ def test_the_shipped_mask_configs_parse_as_mask_tasks(name):
     assert done.value.code in (0, None)
 
 
-@pytest.mark.parametrize("tamper, expected", [
+@pytest.mark.parametrize(("tamper", "expected"), [
     (lambda config, folder: ["not", "a", "mapping"], "not a mapping"),
     (lambda config, folder: {**config, "widths": [10 ** 9, 8]}, "widths must be"),
     (lambda config, folder: {**config, "input_size": [24]}, "input_size must be"),
@@ -271,7 +282,9 @@ def test_a_strangers_mask_folder_is_refused_in_one_line_naming_the_file(tmp_path
     with pytest.raises(ValueError, match=expected) as caught:
         load_mask_network(folder, option="--model.mask")
     message = str(caught.value)
-    assert message.startswith("--model.mask: ") and str(folder) in message and "\n" not in message
+    assert message.startswith("--model.mask: ")
+    assert str(folder) in message
+    assert "\n" not in message
 
 
 def test_a_mask_checkpoint_with_a_foreign_record_is_refused(tmp_path):

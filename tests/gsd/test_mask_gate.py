@@ -61,7 +61,8 @@ def test_a_partial_gate_blends_pixel_by_pixel_between_teacher_and_student(traine
         _, gate = gated.mask.gate_map(images, size=tuple(student.shape[-2:]))
     torch.testing.assert_close(prediction, teacher + gate * (student - teacher))
     torch.testing.assert_close(used, gate)
-    assert probability.shape == student.shape and 0 < gate.mean() < 1
+    assert probability.shape == student.shape
+    assert 0 < gate.mean() < 1
 
 
 def test_the_api_gates_a_checkpoint_and_returns_the_mask(trained, tmp_path):
@@ -71,7 +72,8 @@ def test_the_api_gates_a_checkpoint_and_returns_the_mask(trained, tmp_path):
     photo = rng.integers(0, 255, (45, 60, 3), dtype=np.uint8)
     model = load_model(ckpt, mask=folder)
     depth, (mask, gate) = model.infer(photo, return_mask=True)
-    assert depth.shape == mask.shape == gate.shape == (45, 60) and 0 <= mask.min() <= mask.max() <= 1
+    assert depth.shape == mask.shape == gate.shape == (45, 60)
+    assert 0 <= mask.min() <= mask.max() <= 1
     # the U-Net runs once: the depth and the mask come from the same pass
     calls = []
     hook = model.mask.register_forward_hook(lambda *_: calls.append(1))
@@ -81,7 +83,8 @@ def test_the_api_gates_a_checkpoint_and_returns_the_mask(trained, tmp_path):
     plain = load_model(ckpt).infer(photo)
     teacher = load_model(ckpt, who="teacher").infer(photo)
     # a pixel the gate leaves shut is the teacher's, a fully open one the student's
-    assert not np.allclose(depth, plain) and not np.allclose(depth, teacher)
+    assert not np.allclose(depth, plain)
+    assert not np.allclose(depth, teacher)
     lower, upper = np.minimum(plain, teacher) - 1e-5, np.maximum(plain, teacher) + 1e-5
     assert ((depth >= lower) & (depth <= upper)).mean() > 0.95  # a blend lies between its two ends (resize aside)
     with pytest.raises(ValueError, match="no mirage mask"):
@@ -111,14 +114,17 @@ def test_predict_writes_the_mask_and_shades_the_preview(trained, tmp_path):
     np.testing.assert_allclose(np.load(gated / "gate" / "street.npy"), expected[1][1], atol=1e-5)
     np.testing.assert_allclose(np.load(gated / "raw" / "street.npy"), expected[0], rtol=1e-5, atol=1e-6)
     png = cv2.imread(str(gated / "mask" / "street.png"), cv2.IMREAD_UNCHANGED)
-    assert png.shape == (45, 60) and abs(png / 255.0 - mask).max() <= 0.5 / 255 + 1e-6
+    assert png.shape == (45, 60)
+    assert abs(png / 255.0 - mask).max() <= 0.5 / 255 + 1e-6
     assert not (outputs["plain"] / "mask").exists()
     preview_plain = cv2.imread(str(outputs["plain"] / "preview" / "street.png")).astype(float)
     preview_gated = cv2.imread(str(gated / "preview" / "street.png")).astype(float)
     assert np.abs(preview_plain - preview_gated).mean() > 1.0  # the mask is drawn on it
     sidecar = json.loads((gated / "depth" / "street.json").read_text())
-    assert sidecar["mirage_mask"] == "mask/street.png" and "gated" in sidecar
-    assert sidecar["mirage_gate"] == "gate/street.png" and sidecar["gate_threshold"] == pytest.approx(0.3)
+    assert sidecar["mirage_mask"] == "mask/street.png"
+    assert "gated" in sidecar
+    assert sidecar["mirage_gate"] == "gate/street.png"
+    assert sidecar["gate_threshold"] == pytest.approx(0.3)
 
 
 def test_the_test_loop_scores_the_gated_student(trained, tmp_path):
@@ -142,7 +148,9 @@ def test_the_test_loop_scores_the_gated_student(trained, tmp_path):
     # the mask's own quality on the test paintings: an everywhere-open mask finds every ROI pixel, precisely the ROI share
     for view in ("full", "crop"):  # the mask's quality by view
         opened = results["open"]["mirage_mask"][view]
-        assert opened["recall"] == pytest.approx(1.0) and 0 < opened["precision"] < 1 and "mirage_mask" not in plain
+        assert opened["recall"] == pytest.approx(1.0)
+        assert 0 < opened["precision"] < 1
+        assert "mirage_mask" not in plain
         assert results["closed"]["mirage_mask"][view]["recall"] == pytest.approx(0.0)
         assert "twin_mean" not in opened  # no validation twins in a test: left out, not NaN
 
@@ -154,7 +162,8 @@ def test_an_export_with_its_mask_reproduces_the_gated_predictions(trained, tmp_p
     folder = save_mask(_mask(seed=6), tmp_path / "mask")
     export = tmp_path / "export"
     record = export_checkpoint(ckpt, export, mask=folder)
-    assert (export / "mirage_mask" / "model.safetensors").is_file() and record["mirage_mask"]["gate"]["dilation"] == 3
+    assert (export / "mirage_mask" / "model.safetensors").is_file()
+    assert record["mirage_mask"]["gate"]["dilation"] == 3
     assert "Gated inference" in (export / "README.md").read_text()
     rng = np.random.default_rng(2)
     photo = rng.integers(0, 255, (45, 60, 3), dtype=np.uint8)
@@ -187,10 +196,13 @@ def test_real_people_kept_compares_plain_and_gated_students_inside_the_pedestria
 
     module = load_module(ckpt)
     plain = people_kept(module, people, views)
-    assert plain["people"] == 3 and "kept_gated" not in plain and plain["kept_plain"] != pytest.approx(1.0, abs=1e-3)
+    assert plain["people"] == 3
+    assert "kept_gated" not in plain
+    assert plain["kept_plain"] != pytest.approx(1.0, abs=1e-3)
     module.mirage_mask = _mask(bias=-30.0)  # a mask that never fires: the gated student is the teacher there
     closed = people_kept(module, people, views)
-    assert closed["kept_gated"] == pytest.approx(1.0, rel=1e-6) and closed["mask_mean"] < 1e-6
+    assert closed["kept_gated"] == pytest.approx(1.0, rel=1e-6)
+    assert closed["mask_mean"] < 1e-6
     assert closed["kept_plain"] == pytest.approx(plain["kept_plain"], rel=1e-9)
 
 
@@ -206,7 +218,8 @@ def test_a_gated_variant_fits_and_tests_with_its_mask_and_keeps_the_mask_out_of_
              "--trainer.limit_val_batches=1"])
     ckpt = tmp_path / "runs" / "checkpoints" / "final.ckpt"
     state = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
-    assert state and not any(key.startswith("mirage_mask") for key in state)
+    assert state
+    assert not any(key.startswith("mirage_mask") for key in state)
     run_cli(["test", "--config", str(config), "--model.mask", str(folder), "--ckpt_path", str(ckpt),
              "--model.results_dir", str(tmp_path / "gated")])
     result = json.loads((tmp_path / "gated" / "mirage_test.json").read_text())
@@ -277,7 +290,8 @@ def test_repair_reaches_the_api_predict_test_probe_and_the_export(trained, tmp_p
     assert 0.05 < float((gate > 0.5).mean()) < 0.95
     gated = load_model(ckpt, mask=folder).infer(photo)
     teacher = load_model(ckpt, who="teacher").infer(photo)
-    assert not np.allclose(depth, gated) and not np.allclose(depth, teacher)
+    assert not np.allclose(depth, gated)
+    assert not np.allclose(depth, teacher)
     # the API's repaired depth is the teacher's network output repaired, post-processed alike
     network = GatedStudent(module.student, module.teacher, load_model(ckpt, mask=folder).mask, repair="plane")
     from mirage_gsd.inference.api import to_tensor
@@ -287,7 +301,8 @@ def test_repair_reaches_the_api_predict_test_probe_and_the_export(trained, tmp_p
     np.testing.assert_allclose(depth, expected, rtol=1e-5, atol=1e-6)
     # a backbone by name repairs with no student at all
     plugin = load_model("dpt_dinov2", mask=folder, repair="plane")
-    assert isinstance(plugin.network, GatedStudent) and plugin.network.repair == "plane"
+    assert isinstance(plugin.network, GatedStudent)
+    assert plugin.network.repair == "plane"
     with pytest.raises(ValueError, match="mirage mask"):
         load_model(ckpt, repair="plane")
     with pytest.raises(ValueError, match="teacher is the base model"):
@@ -295,7 +310,8 @@ def test_repair_reaches_the_api_predict_test_probe_and_the_export(trained, tmp_p
     # the export records the repair and load_model honours it; its teacher is the base, not the merged student
     export = tmp_path / "export"
     record = export_checkpoint(ckpt, export, mask=folder, repair="plane")
-    assert record["mirage_mask"]["repair"] == "plane" and "ring around it" in (export / "README.md").read_text()
+    assert record["mirage_mask"]["repair"] == "plane"
+    assert "ring around it" in (export / "README.md").read_text()
     exported = load_model(export)
     assert exported.network.repair == "plane"
     scale = np.abs(depth).max()
@@ -315,8 +331,8 @@ def test_repair_reaches_the_api_predict_test_probe_and_the_export(trained, tmp_p
     torch.testing.assert_close(answers["repaired"], network(images))
     assert (answers["exported"] - answers["repaired"]).abs().max() <= 1e-4 * float(answers["repaired"].abs().max())
     assert (answers["exported-teacher"] - base).abs().max() <= 1e-4 * float(base.abs().max())
+    models.write_text(yaml.safe_dump([{"name": "r", "kind": "checkpoint", "path": str(ckpt), "repair": "plane"}]))
     with pytest.raises(probe.ProbeError, match="give 'mask'"):
-        models.write_text(yaml.safe_dump([{"name": "r", "kind": "checkpoint", "path": str(ckpt), "repair": "plane"}]))
         probe.read_models(models)
     # test: the table's student row is the repaired teacher
     config = make_run_folder(tmp_path / "run", crops=1)
@@ -342,7 +358,9 @@ def test_a_gated_run_without_a_trained_student_and_a_try_out_mask_are_refused(tr
         main(["test", "--config", str(config), "--model.mask", str(folder)])
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--ckpt_path" in err[0] and "--model.repair plane" in err[0]
+    assert len(err) == 1
+    assert "--ckpt_path" in err[0]
+    assert "--model.repair plane" in err[0]
     # a fast_dev_run try-out of a mask fit is no mask
     module = MaskModule(widths=(4, 8), input_size=(24, 32))
     checkpoint = {"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}

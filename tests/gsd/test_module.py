@@ -51,8 +51,10 @@ def test_fit_fast_dev_run_then_test_from_its_checkpoint(tiny_setup):
     assert final.exists()
     checkpoint = torch.load(final, map_location="cpu", weights_only=True)
     keys = list(checkpoint["state_dict"])
-    assert keys and all(is_lora_parameter(k) or k.startswith("loss.gate.") for k in keys)
-    assert any(k.startswith("loss.gate.") for k in keys) and any(is_lora_parameter(k) for k in keys)
+    assert keys
+    assert all(is_lora_parameter(k) or k.startswith("loss.gate.") for k in keys)
+    assert any(k.startswith("loss.gate.") for k in keys)
+    assert any(is_lora_parameter(k) for k in keys)
 
     run_cli(["test", "--config", str(config), "--ckpt_path", str(final)])
     tables = sorted((root / "runs").rglob("mirage_test.json"))
@@ -97,9 +99,11 @@ def test_paper_recipe_parses():
     parser.add_class_arguments(GSDModule, "model")
     recipe = yaml.safe_load((REPO / "configs" / "dav2_large_gsd.yaml").read_text())
     parsed = parser.parse_object({"model": recipe["model"]})
-    assert parsed.model.lora.r == 16 and parsed.model.lora.alpha == 32
+    assert parsed.model.lora.r == 16
+    assert parsed.model.lora.alpha == 32
     assert parsed.model.loss.init_args.weights.plane == 0.4
-    assert recipe["trainer"]["gradient_clip_val"] == 1.0 and recipe["data"]["batch_size"] == 8
+    assert recipe["trainer"]["gradient_clip_val"] == 1.0
+    assert recipe["data"]["batch_size"] == 8
 
 
 def tiny_batch(batch=2, size=(42, 56)):

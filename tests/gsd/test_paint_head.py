@@ -24,7 +24,8 @@ def _paired_batch():
 def test_off_by_default_and_the_paper_step_is_unchanged():
     torch.manual_seed(0)
     paper = GSDModule(lora={"r": 2, "alpha": 4})
-    assert paper.paint_probe is None and not any("paint_probe" in n for n, _ in paper.named_parameters())
+    assert paper.paint_probe is None
+    assert not any("paint_probe" in n for n, _ in paper.named_parameters())
     batch = _paired_batch()
     torch.manual_seed(1)
     expected = paper.training_step(batch, 0)
@@ -54,7 +55,8 @@ def test_balanced_loss_labels_paint_and_real_pixels_only():
     assert probe.loss(-features, roi, objects, torch.tensor([False])).item() > 10  # inverted: wrong on both
     # a negative image has no paint: its ROI-shaped mask is not labelled paint
     only_real = probe.loss(features, roi, objects, torch.tensor([True])).item()
-    assert only_real < 1e-6 and probe.loss(-features, roi, objects, torch.tensor([True])).item() > 5
+    assert only_real < 1e-6
+    assert probe.loss(-features, roi, objects, torch.tensor([True])).item() > 5
 
 
 def test_the_probe_sees_the_students_features_and_its_gradient_reaches_the_lora():

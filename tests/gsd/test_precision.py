@@ -67,9 +67,11 @@ def test_fit_step_and_test_batch(benchmark, tmp_path, monkeypatch, backbone, pre
                       default_root_dir=str(tmp_path), **_precision_args(precision))
     trainer.fit(module, data)
     assert trainer.global_step == 1
-    assert layer_dtypes and set(layer_dtypes) == {LAYER_DTYPE[precision]}, "autocast did not run as asked"
+    assert layer_dtypes, "autocast did not run as asked"
+    assert set(layer_dtypes) == {LAYER_DTYPE[precision]}, "autocast did not run as asked"
     loss = trainer.callback_metrics["train/loss"]
-    assert loss.dtype == torch.float32 and math.isfinite(float(loss))
+    assert loss.dtype == torch.float32
+    assert math.isfinite(float(loss))
 
     layer_dtypes.clear()
     trainer.test(module, data, verbose=False)
@@ -169,8 +171,10 @@ def test_gradient_checkpointing_gives_the_same_gradients_and_recomputes_only_whe
         module.training_step(batch, 0).backward()
         grads[checkpointing], calls[checkpointing] = _lora_gradients(module), max(layer_calls.values())
     # student and teacher pass each layer once per view; checkpointing re-runs the student's passes in backward
-    assert calls[False] == 4 and calls[True] == 6, calls
-    assert grads[False].keys() == grads[True].keys() and grads[False]
+    assert calls[False] == 4, calls
+    assert calls[True] == 6, calls
+    assert grads[False].keys() == grads[True].keys()
+    assert grads[False]
     for name, grad in grads[False].items():
         torch.testing.assert_close(grads[True][name], grad, rtol=1e-4, atol=1e-6, msg=name)
 
@@ -208,7 +212,8 @@ def test_sequential_view_backward_takes_the_joint_step(benchmark, tmp_path, prec
     """Same clipped, accumulated SGD step as the joint loss, with two backward passes per batch instead of one."""
     joint, joint_backwards = _fit_one_step(benchmark, tmp_path / "joint", "joint", precision)
     sequential, sequential_backwards = _fit_one_step(benchmark, tmp_path / "sequential", "sequential", precision)
-    assert joint_backwards == 2 and sequential_backwards == 4  # 2 accumulated batches
+    assert joint_backwards == 2
+    assert sequential_backwards == 4
     total = torch.sqrt(sum(step.square().sum() for step in joint.values()))
     assert float(total) == pytest.approx(1e-2, rel=1e-3)  # the clip binds: the test sees the clipping too
     tolerance = {"32": 1e-5, "16-mixed": 2e-3}[precision]

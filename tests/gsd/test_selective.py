@@ -60,7 +60,8 @@ def test_difference_term_is_zero_when_the_students_difference_is_the_target(leve
     loss = GSDLoss(GSDWeights(difference=1.0)).double()
     student = _target_student(loss, teacher, roi, negative, level)
     term = loss.pair_difference(_context(loss, student, teacher, roi, negative), pairs)
-    assert term.shape == (1,) and term.item() < 1e-9
+    assert term.shape == (1,)
+    assert term.item() < 1e-9
     # a student that flattens both alike (the twin = the painting) misses the twin's relief
     flat_both = torch.cat([student[:1], student[:1]])
     assert loss.pair_difference(_context(loss, flat_both, teacher, roi, negative), pairs).item() > 0.1
@@ -97,7 +98,8 @@ def test_difference_reaches_the_loss_only_when_its_weight_is_on():
     assert GSDLoss().weights.difference == 0.0  # the paper's recipe
     paper = run(None, False)
     off = run(None, True)
-    assert torch.equal(off["loss"], paper["loss"]) and "crop/difference" not in off  # bitwise, pairs or not
+    assert torch.equal(off["loss"], paper["loss"])
+    assert "crop/difference" not in off
     on = run(GSDWeights(difference=2.0), True)
     added = 2.0 * (on["crop/difference"] + on["full/difference"]) / 2  # joins the painting's row of a batch of 2
     torch.testing.assert_close(on["loss"] - paper["loss"], added, rtol=1e-9, atol=1e-12)
@@ -125,7 +127,8 @@ def test_feature_gap_stats_measure_the_roi_only():
     roi[..., 4:12, 4:12] = 1
     stats = feature_gap_stats(paint, twin, roi)
     assert stats["valid"].item()
-    assert stats["gap"].item() == pytest.approx(1.0, rel=1e-5) and stats["relative"].item() == pytest.approx(0.5, rel=1e-5)
+    assert stats["gap"].item() == pytest.approx(1.0, rel=1e-5)
+    assert stats["relative"].item() == pytest.approx(0.5, rel=1e-5)
 
 
 
@@ -208,7 +211,8 @@ def test_feature_gap_reaches_the_loss_only_when_on_and_is_logged(monkeypatch):
     before, _ = _step(monkeypatch, unpaired)
     off, logged = _step(monkeypatch, batch)
     assert torch.equal(off, before)  # bitwise: the hooks only read
-    assert logged["train/crop/feature_gap_teacher"] > 0 and "train/crop/feature_gap_hinge" not in logged
+    assert logged["train/crop/feature_gap_teacher"] > 0
+    assert "train/crop/feature_gap_hinge" not in logged
     assert logged["train/crop/feature_gap_kept"] == pytest.approx(1.0)  # LoRA B starts at zero: the student is the teacher
     # asked to keep twice the teacher's gap, the untrained student falls short by 1.0 in each view
     on, logged = _step(monkeypatch, batch, feature_gap=1.0, feature_gap_share=2.0)
@@ -221,8 +225,7 @@ def test_feature_gap_gradient_reaches_the_lora(monkeypatch):
 
     torch.manual_seed(0)
     module = GSDModule(lora={"r": 2, "alpha": 4}, feature_gap=1.0, feature_gap_share=2.0,
-                       loss=GSDLoss(GSDWeights(**{k: 0.0 for k in ("curvature", "plane", "bg_depth", "bg_curvature",
-                                                                  "seam", "edge", "guard", "gate", "anchor")})))
+                       loss=GSDLoss(GSDWeights(**dict.fromkeys(("curvature", "plane", "bg_depth", "bg_curvature", "seam", "edge", "guard", "gate", "anchor"), 0.0))))
     monkeypatch.setattr(module, "log", lambda *a, **k: None)
     module.training_step(_paired_module_batch(), 0).backward()
     grads = [p.grad for n, p in module.student.named_parameters() if "lora_A" in n or "lora_B" in n]
@@ -306,4 +309,5 @@ def test_selectivity_scores_of_the_reference_students():
     assert score(1.0, 1.0)["selective"].item() == pytest.approx(1.0)  # the teacher
     assert score(0.0, 0.0)["selective"].item() == pytest.approx(1.0, abs=1e-4)  # flattens both alike
     ideal = score(0.0, 1.0)
-    assert ideal["selective"].item() == pytest.approx(0.0, abs=1e-4) and ideal["selectivity_pp"].item() == pytest.approx(100.0, abs=0.01)
+    assert ideal["selective"].item() == pytest.approx(0.0, abs=1e-4)
+    assert ideal["selectivity_pp"].item() == pytest.approx(100.0, abs=0.01)

@@ -23,8 +23,10 @@ def test_memo_computes_each_input_once_and_returns_its_answer():
     first = memo(teacher, a)
     again = memo(teacher, a.clone())
     other = memo(teacher, b)
-    assert teacher.calls == 2 and (memo.hits, memo.misses) == (1, 2)
-    assert torch.equal(first, again) and torch.equal(other, teacher(b))
+    assert teacher.calls == 2
+    assert (memo.hits, memo.misses) == (1, 2)
+    assert torch.equal(first, again)
+    assert torch.equal(other, teacher(b))
     nudged = a.clone()
     nudged[0, 0, 0, 0] = torch.nextafter(nudged[0, 0, 0, 0], torch.tensor(2.0))  # one ulp on one pixel
     memo(teacher, nudged)
@@ -44,10 +46,12 @@ def test_memo_budget():
     off = TeacherMemo(0)
     x = torch.rand(1, 3, 8, 8)
     off(teacher, x), off(teacher, x)
-    assert teacher.calls == 2 and off.held == 0
+    assert teacher.calls == 2
+    assert off.held == 0
     small = TeacherMemo(budget_mb=(64 * 4 * 1.5) / 2**20)  # room for one (1, 1, 8, 8) float32 answer
     small(teacher, x), small(teacher, x + 1), small(teacher, x + 1)
-    assert small.held == 64 * 4 and teacher.calls == 5  # the second answer was returned, never kept
+    assert small.held == 64 * 4
+    assert teacher.calls == 5
 
 
 def test_the_default_budget_holds_cpu_inputs_only():
@@ -105,7 +109,8 @@ def test_validation_rounds_reuse_the_teacher_and_score_the_same():
     memo_on.eval()
     with torch.no_grad():
         fresh = memo_on._eval_step(batch, "val")
-    assert torch.equal(fresh["teacher"][0], on["teacher"][0]) and not torch.equal(fresh["student"][0], on["student"][0])
+    assert torch.equal(fresh["teacher"][0], on["teacher"][0])
+    assert not torch.equal(fresh["student"][0], on["student"][0])
     assert memo_off._teacher_memo.held == 0
 
 

@@ -70,7 +70,8 @@ def test_load_photo_turns_every_exif_orientation_like_pil(tmp_path, orientation)
     Image.fromarray(stored).save(path, exif=exif)
     expected = np.asarray(ImageOps.exif_transpose(Image.open(path)).convert("RGB"))
     got = load_photo(path)
-    assert got.dtype == np.float32 and got.shape == expected.shape
+    assert got.dtype == np.float32
+    assert got.shape == expected.shape
     np.testing.assert_array_equal(np.round(got * 255).astype(np.uint8), expected)
     assert photo_size(path) == expected.shape[:2]
 
@@ -121,7 +122,8 @@ def test_teacher_and_plugin_by_name(trained):
     assert np.abs(teacher - student).max() > 1e-3  # the adapters change the prediction
     # the plugin by name with no weights is the same tiny random base as the checkpoint's teacher
     plugin = load_model("dpt_dinov2")
-    assert isinstance(plugin, DepthModel) and plugin.output == "disparity"
+    assert isinstance(plugin, DepthModel)
+    assert plugin.output == "disparity"
     np.testing.assert_allclose(plugin.infer(photos["wide"]), teacher, rtol=1e-5, atol=1e-6)
 
 
@@ -139,7 +141,8 @@ def test_every_backbone_gives_depth_at_the_photo_size_through_its_own_rule(name)
         adapter = create_backbone(name).eval()
     photos = torch.rand(2, 3, 50, 74, generator=torch.Generator().manual_seed(2))  # not a multiple of 14 or 8
     depth, native = adapter.infer(photos)
-    assert depth.shape == (2, 1, 50, 74) and native.shape[:2] == (2, 1)
+    assert depth.shape == (2, 1, 50, 74)
+    assert native.shape[:2] == (2, 1)
     with torch.no_grad():
         own = adapter(photos)  # the adapter's own resize back to the input size (bilinear)
     scale = float(own.abs().max())

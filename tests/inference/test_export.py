@@ -128,13 +128,16 @@ def test_plain_library_model_equals_the_unmerged_student(exports, backbone):
 def test_export_folder_holds_no_adapter_and_no_gate(exports, backbone):
     _, folder, record = exports[backbone]
     names = saved_tensor_names(folder)
-    assert names and not [n for n in names if "lora" in n.lower() or "gate" in n.lower()]
+    assert names
+    assert not [n for n in names if "lora" in n.lower() or "gate" in n.lower()]
     for config in folder.rglob("config.json"):
         assert "auto_map" not in json.loads(config.read_text())  # no custom code to import
     stored = json.loads((folder / EXPORT_RECORD).read_text())
     assert stored == json.loads(json.dumps(record))
-    assert stored["backbone"] == backbone and stored["prediction_type"] == PREDICTION_TYPE[backbone]
-    assert stored["gate_exported"] is False and stored["reload"]["backbone_args"]["pretrained"] == str(folder)
+    assert stored["backbone"] == backbone
+    assert stored["prediction_type"] == PREDICTION_TYPE[backbone]
+    assert stored["gate_exported"] is False
+    assert stored["reload"]["backbone_args"]["pretrained"] == str(folder)
 
 
 @pytest.mark.slow
@@ -142,7 +145,7 @@ def test_exports_load_without_importing_mirage_gsd(plain_process):
     assert not plain_process["api exports"], plain_process["api exports"]
 
 
-@pytest.mark.parametrize("backbone,finetune", [("dpt_dinov2", "encoder"), ("zoedepth", "decoder")])
+@pytest.mark.parametrize(("backbone", "finetune"), [("dpt_dinov2", "encoder"), ("zoedepth", "decoder")])
 def test_finetuned_group_is_saved_as_it_is(tmp_path, backbone, finetune):
     module = tiny_module(backbone, finetune)
     perturb_trained(module, std=0.01)
@@ -222,9 +225,11 @@ def test_cli_fit_test_export(clone, backbone):
     assert run["hparams"]["backbone_args"]["pretrained"] == f"base/{backbone}"  # as given, not absolute
 
     record = json.loads((root / run["export"] / EXPORT_RECORD).read_text())
-    assert record["backbone"] == backbone and record["base_model"] == f"base/{backbone}"
+    assert record["backbone"] == backbone
+    assert record["base_model"] == f"base/{backbone}"
     band = TOLERANCE * max(1.0, record["prediction_scale"])
-    assert record["max_abs_diff"] < band and record["reload"]["max_abs_diff"] < band
+    assert record["max_abs_diff"] < band
+    assert record["reload"]["max_abs_diff"] < band
     # nothing in the export points at the folder the clone happens to be in
     for text_file in (root / run["export"]).rglob("*"):
         if text_file.suffix in (".json", ".md", ".txt", ".yaml"):
@@ -232,11 +237,14 @@ def test_cli_fit_test_export(clone, backbone):
     assert record["source_checkpoint"] == run["ckpt"].as_posix()
 
     card = (root / run["export"] / "README.md").read_text()
-    assert f"base/{backbone}" in card and "LoRA r=4, alpha=8" in card
-    assert "mirage_test.json" in card and "CCS x1e-4" in card  # the test table written beside the run
+    assert f"base/{backbone}" in card
+    assert "LoRA r=4, alpha=8" in card
+    assert "mirage_test.json" in card
+    assert "CCS x1e-4" in card
     assert "data/images" in card  # the run's LightningCLI config
     adapter_config = json.loads((root / run["export"] / "adapter" / "adapter_config.json").read_text())
-    assert adapter_config["base_model_name_or_path"] == f"base/{backbone}" and adapter_config["r"] == 4
+    assert adapter_config["base_model_name_or_path"] == f"base/{backbone}"
+    assert adapter_config["r"] == 4
 
 
 def _expected_outputs(root: Path, made: dict) -> Path:
@@ -351,7 +359,8 @@ def plain_process(exports, clone) -> dict[str, str]:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
     done = subprocess.run([sys.executable, "-c", PLAIN_PROCESS, json.dumps(parts)], cwd=root, env=env,
                           capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0 and "@@@ " in done.stdout, done.stderr[-3000:]
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "@@@ " in done.stdout, done.stderr[-3000:]
     return json.loads(done.stdout.rsplit("@@@ ", 1)[1])
 
 
@@ -380,9 +389,12 @@ def test_a_moved_clone_still_tests_and_exports(clone, tmp_path, monkeypatch, cap
         start = time.perf_counter()
         with pytest.raises(SystemExit) as exit_:
             main(["export", "--ckpt_path", str(final), "--out", "exports/again"])
-        assert exit_.value.code == 2 and time.perf_counter() - start < 5.0
+        assert exit_.value.code == 2
+        assert time.perf_counter() - start < 5.0
         error = capsys.readouterr().err.strip()
-        assert len(error.splitlines()) == 1 and "base/dpt_dinov2" in error and "--pretrained" in error
+        assert len(error.splitlines()) == 1
+        assert "base/dpt_dinov2" in error
+        assert "--pretrained" in error
         run_cli(["export", "--ckpt_path", str(final), "--out", "exports/again", "--pretrained", "elsewhere"])
         assert json.loads(Path("exports/again", EXPORT_RECORD).read_text())["base_model"] == "elsewhere"
     finally:
@@ -402,7 +414,7 @@ def test_cli_export_names_a_missing_checkpoint(tmp_path, capsys, flag):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("config_text, result", [
+@pytest.mark.parametrize(("config_text", "result"), [
     ("- a list\n- not a mapping\n", ["a list"]),
     ("data: [1, 2]\n", {"scored": {"checkpoint": "not a mapping"}}),
     ("data: {root: [unclosed\n", {"scored": {"checkpoint": {"sha256": "SHA"}, "split": "test"},
@@ -430,7 +442,9 @@ def test_the_card_reads_a_strangers_side_files_without_failing(tmp_path, config_
     scores = export._scores_section(ckpt)
     if isinstance(result, dict) and isinstance(result["scored"]["checkpoint"], dict):
         # the hash matches, so the table is quoted; its malformed cells read as not measured
-        assert "scored on this checkpoint" in scores[0] and "an unrecorded size" in scores[0], scores
-        assert "| teacher | - | - | - |" in scores and not any(line.startswith("| change") for line in scores)
+        assert "scored on this checkpoint" in scores[0], scores
+        assert "an unrecorded size" in scores[0], scores
+        assert "| teacher | - | - | - |" in scores
+        assert not any(line.startswith("| change") for line in scores)
     else:
         assert scores[0].startswith("Not measured"), scores

@@ -15,12 +15,15 @@ from mirage_gsd.inference.prediction_files import colorize, to_uint16, write_pre
 def test_uint16_spans_the_range_and_decodes_within_half_a_step():
     values = np.linspace(-2.0, 5.0, 7 * 9, dtype=np.float32).reshape(7, 9) ** 2
     png, low, high = to_uint16(values)
-    assert png.dtype == np.uint16 and png.min() == 0 and png.max() == 65535
+    assert png.dtype == np.uint16
+    assert png.min() == 0
+    assert png.max() == 65535
     assert (low, high) == (float(values.min()), float(values.max()))
     decoded = low + png / 65535.0 * (high - low)
     assert np.abs(decoded - values).max() <= 0.5 * (high - low) / 65535.0 * 1.0001
     flat, low, high = to_uint16(np.full((3, 4), 2.5, np.float32))
-    assert not flat.any() and low == high == 2.5
+    assert not flat.any()
+    assert low == high == 2.5
 
 
 def test_colorize_gives_matplotlibs_colours_band_by_band(monkeypatch):
@@ -40,8 +43,11 @@ def test_a_mirage_mask_and_its_gate_are_written_beside_the_depth(tmp_path):
     np.testing.assert_array_equal(np.load(tmp_path / "mask" / "sub" / "photo.npy"), mask[0].numpy())
     np.testing.assert_array_equal(np.load(tmp_path / "gate" / "sub" / "photo.npy"), gate[0].numpy())
     sidecar = json.loads((tmp_path / "depth" / "sub" / "photo.json").read_text())
-    assert sidecar["who"] == "student" and sidecar["gate_threshold"] == 0.3 and "gated" in sidecar
-    assert sidecar["mirage_mask"] == "mask/sub/photo.png" and sidecar["mirage_gate"] == "gate/sub/photo.png"
+    assert sidecar["who"] == "student"
+    assert sidecar["gate_threshold"] == 0.3
+    assert "gated" in sidecar
+    assert sidecar["mirage_mask"] == "mask/sub/photo.png"
+    assert sidecar["mirage_gate"] == "gate/sub/photo.png"
     for folder in ("depth", "preview", "second_order", "mask", "gate"):
         assert (tmp_path / folder / "sub" / "photo.png").is_file(), folder
     with pytest.raises(ValueError, match="other.png: mask"):

@@ -3,6 +3,7 @@ byte, depth, point and element caps checked before the work they bound, and the 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tracemalloc
@@ -52,10 +53,8 @@ def fifo(tmp_path):
     path = tmp_path / "zz.json"
     os.mkfifo(path)
     yield path
-    try:  # a reader stuck in open() (the bug under test) is let go by a writer
+    with contextlib.suppress(OSError):  # a reader stuck in open() (the bug under test) is let go by a writer
         os.close(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
-    except OSError:
-        pass
 
 
 # --- regular files only ---------------------------------------------------------------------------
@@ -86,7 +85,8 @@ def test_the_byte_cap_is_checked_before_reading_and_held_while_reading(tmp_path)
     assert read_bytes(big, max_bytes=1001) == b" " * 1001
     # a file whose size says nothing (0 for /proc files) is read to the cap + 1 and no further
     maps = Path("/proc/self/maps")
-    assert maps.stat().st_size == 0 and len(maps.read_bytes()) > 100
+    assert maps.stat().st_size == 0
+    assert len(maps.read_bytes()) > 100
     refusal(lambda: read_bytes(maps, max_bytes=100), maps, "grew past the cap", "reading stopped at 101 bytes")
 
 
@@ -104,12 +104,14 @@ def test_a_deep_document_is_refused_before_json_recurses(tmp_path):
 
 def test_the_depth_scan_counts_brackets_outside_strings_only():
     inside = json.dumps({"a": ["[[[{{{", "\\[", 'say "[[["', "\\\\", "]]]"], "b": {"c": [[1]]}})
-    assert json.loads(inside) and json_depth(inside) == 4
+    assert json.loads(inside)
+    assert json_depth(inside) == 4
     at_cap = "[" * JSON_MAX_DEPTH + "]" * JSON_MAX_DEPTH
     assert json_depth(at_cap) == JSON_MAX_DEPTH
     # bracket runs longer than the scan's block, and a string crossing a block boundary
     long = "[" * 3 + '"' + "[" * (5 << 20) + '"' + "]" * 3
-    assert json_depth(long) == 3 and json_depth("[" * (5 << 20)) == 5 << 20
+    assert json_depth(long) == 3
+    assert json_depth("[" * (5 << 20)) == 5 << 20
 
 
 def test_json_at_the_cap_reads_and_one_level_more_is_refused(tmp_path):
@@ -138,7 +140,8 @@ def test_a_huge_polygon_is_refused_before_any_geometry_in_bounded_memory(tmp_pat
 
     cost = forked_cost(read, timeout=60)  # shapely and GEOS took 81 s and 4.6 GB on it before failing
     assert cost.value == f"{huge}: shape 0 has 2,000,000 points, over the cap of {POLYGON_MAX_POINTS:,} points per polygon"
-    assert cost.peak_bytes < 768 << 20 and cost.cpu_seconds < 30, (cost.peak_bytes / 2**20, cost.cpu_seconds)
+    assert cost.peak_bytes < 768 << 20, (cost.peak_bytes / 2**20, cost.cpu_seconds)
+    assert cost.cpu_seconds < 30, (cost.peak_bytes / 2**20, cost.cpu_seconds)
 
 
 def test_the_points_of_all_shapes_count_towards_the_file_cap(tmp_path):
@@ -195,7 +198,8 @@ def test_ordinary_arrays_read_back_exactly(tmp_path, array):
     path = tmp_path / "a.npy"
     np.save(path, array)
     back = read_npy(path)
-    assert back.dtype == array.dtype and back.shape == array.shape
+    assert back.dtype == array.dtype
+    assert back.shape == array.shape
     np.testing.assert_array_equal(back, array)
 
 

@@ -28,7 +28,7 @@ def test_a_true_safetensors_header_reads_back_its_tensors(tmp_path):
     assert check_safetensors_file(path) == {"a": ("F32", (2, 3)), "b": ("F16", (4,))}
 
 
-@pytest.mark.parametrize("header, data, expected", [
+@pytest.mark.parametrize(("header", "data", "expected"), [
     ({"a": {"dtype": "F32", "shape": [1000, 1000], "data_offsets": [0, 4_000_000]}}, b"\0" * 16, "do not hold"),
     ({"a": {"dtype": "F32", "shape": [2, 2], "data_offsets": [0, 8]}}, b"\0" * 8, "claims F32 \\[2, 2\\] \\(16 bytes\\)"),
     ({"a": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]},
@@ -43,7 +43,8 @@ def test_a_lying_safetensors_header_is_refused_naming_the_file(tmp_path, header,
     _safetensors(path, header, data)
     with pytest.raises(ValueError, match=expected) as refused:
         check_safetensors_file(path)
-    assert str(refused.value).startswith(f"{path}: ") and "\n" not in str(refused.value)
+    assert str(refused.value).startswith(f"{path}: ")
+    assert "\n" not in str(refused.value)
 
 
 def test_a_header_length_past_the_file_or_the_budget_is_refused_before_it_is_read(tmp_path):
@@ -98,7 +99,8 @@ def test_a_config_file_is_read_within_its_budget(tmp_path):
         path.write_text(text)
         with pytest.raises(ValueError, match=expected) as refused:
             read_config_file(path)
-        assert str(refused.value).startswith(f"{path}: ") and "\n" not in str(refused.value)
+        assert str(refused.value).startswith(f"{path}: ")
+        assert "\n" not in str(refused.value)
 
 
 def test_a_model_folder_is_checked_file_by_file_one_level_down(tmp_path):
@@ -134,16 +136,19 @@ def test_a_fifo_or_a_device_in_a_model_folder_is_refused_without_waiting(tmp_pat
         check_pretrained_folder(folder)
         os.mkfifo(folder / name)
         refused = finishes(lambda folder=folder: check_pretrained_folder(folder), 10)
-        assert isinstance(refused, ValueError) and str(refused).startswith(f"{folder / name}: not a regular file"), refused
+        assert isinstance(refused, ValueError), refused
+        assert str(refused).startswith(f"{folder / name}: not a regular file"), refused
     (tmp_path / "zero").mkdir()
     (tmp_path / "zero" / "model.safetensors").symlink_to("/dev/zero")
     refused = finishes(lambda: check_pretrained_folder(tmp_path / "zero"), 10)
-    assert isinstance(refused, ValueError) and "model.safetensors: not a regular file" in str(refused), refused
+    assert isinstance(refused, ValueError), refused
+    assert "model.safetensors: not a regular file" in str(refused), refused
     # the reader of a loader's config refuses a FIFO on its own too (an export's mirage_export.json, a
     # preprocessor_config.json an adapter reads)
     refused = finishes(lambda: read_config_file(tmp_path / "model_0" / "config.json"), 10)
-    assert isinstance(refused, ValueError) and str(refused).startswith(f"{tmp_path / 'model_0' / 'config.json'}: not a "
-                                                                       "regular file"), refused
+    assert isinstance(refused, ValueError), refused
+    assert (str(refused).startswith(f"{tmp_path / 'model_0' / 'config.json'}: not a "
+                                                                       "regular file")), refused
 
 
 def test_a_library_refusal_of_a_hub_folder_is_one_line(tmp_path, monkeypatch):
@@ -158,7 +163,8 @@ def test_a_library_refusal_of_a_hub_folder_is_one_line(tmp_path, monkeypatch):
     monkeypatch.setattr("mirage_gsd.io.check_pretrained_folder", lambda folder: None)
     with pytest.raises(ValueError, match="a weights file needs unpickling.*only safetensors and weights-only") as refused:
         registry.create_backbone("dpt_dinov2", pretrained=str(tmp_path))
-    assert str(refused.value).startswith(f"{tmp_path}: ") and "\n" not in str(refused.value)
+    assert str(refused.value).startswith(f"{tmp_path}: ")
+    assert "\n" not in str(refused.value)
     assert not (tmp_path / "RAN").exists()
 
 

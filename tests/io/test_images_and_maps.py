@@ -12,7 +12,8 @@ def test_load_image_grayscale(tmp_path):
     path = tmp_path / "gray.png"
     cv2.imwrite(str(path), np.full((3, 4), 51, np.uint8))
     image = load_image(path)
-    assert image.shape == (3, 4, 3) and image.dtype == np.float32
+    assert image.shape == (3, 4, 3)
+    assert image.dtype == np.float32
     np.testing.assert_allclose(image, 51 / 255)
 
 

@@ -39,7 +39,7 @@ def _peak_bytes(call) -> tuple[int, BaseException | None]:
     return peak, raised
 
 
-@pytest.mark.parametrize("side, words", [(30000, "decompression bomb"), (13000, "over the pixel budget")],
+@pytest.mark.parametrize(("side", "words"), [(30000, "decompression bomb"), (13000, "over the pixel budget")],
                          ids=["over-PILs-limit", "under-PILs-limit"])
 def test_a_header_only_bomb_is_refused_from_its_header(tmp_path, side, words):
     path = tmp_path / "bomb.png"
@@ -48,11 +48,14 @@ def test_a_header_only_bomb_is_refused_from_its_header(tmp_path, side, words):
     for read in (load_image, load_photo, decode_image):
         peak, raised = _peak_bytes(lambda read=read: read(path))
         assert isinstance(raised, ImageDecodeError), raised
-        assert str(raised).startswith(f"{path}: ") and words in raised.reason, raised
-        assert "50.0 MP" in raised.reason and "\n" not in str(raised)
+        assert str(raised).startswith(f"{path}: "), raised
+        assert words in raised.reason, raised
+        assert "50.0 MP" in raised.reason
+        assert "\n" not in str(raised)
         assert peak < 2 << 20, peak
     # the header readers that only size a batch or turn a photo do not raise: load_photo names it later
-    assert photo_size(path) == (0, 0) and exif_orientation(path) == 1
+    assert photo_size(path) == (0, 0)
+    assert exif_orientation(path) == 1
 
 
 def test_the_budget_stops_the_allocation_a_decode_would_make(tmp_path, monkeypatch):
@@ -60,11 +63,13 @@ def test_the_budget_stops_the_allocation_a_decode_would_make(tmp_path, monkeypat
     path.write_bytes(zeros_png(2000, 2000))  # 4 MP, a few KB on disk
     monkeypatch.setenv(PIXEL_BUDGET_ENV, "1000000")
     peak, raised = _peak_bytes(lambda: load_image(path))
-    assert isinstance(raised, ImageDecodeError) and "2000x2000 = 4.0 MP is over the pixel budget of 1.0 MP" in str(raised)
+    assert isinstance(raised, ImageDecodeError)
+    assert "2000x2000 = 4.0 MP is over the pixel budget of 1.0 MP" in str(raised)
     assert peak < 1 << 20, peak
     monkeypatch.setenv(PIXEL_BUDGET_ENV, "4000000")  # the same file within the budget: decoded, and traced
     peak, raised = _peak_bytes(lambda: load_image(path))
-    assert raised is None and peak > 4_000_000 * 12  # float32 RGB of every pixel
+    assert raised is None
+    assert peak > 4_000_000 * 12
 
 
 def test_a_raised_budget_lets_a_large_header_through_to_the_decoder(tmp_path, monkeypatch):

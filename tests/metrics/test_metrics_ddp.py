@@ -51,6 +51,7 @@ def test_metrics_synced_over_two_gloo_ranks_equal_one_process(tmp_path):
     os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
     mp.spawn(_worker, args=(2, str(tmp_path / "init"), str(out_file)), nprocs=2, join=True)
     synced = torch.load(out_file)
-    assert int(synced["n"]) == N - 1 and int(synced["skipped"]) == 1
+    assert int(synced["n"]) == N - 1
+    assert int(synced["skipped"]) == 1
     for key, value in expected.items():
         torch.testing.assert_close(synced[key].to(value.dtype), value, rtol=1e-6, atol=1e-8, msg=key)

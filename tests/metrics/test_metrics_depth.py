@@ -77,9 +77,11 @@ def test_lsq_two_points_by_hand():
 def test_lsq_constant_prediction_and_empty_mask():
     pred, target = _map([[3.0, 3.0, 3.0]]), _map([[1.0, 2.0, 6.0]])
     scale, shift = align_least_squares(pred, target, _all(pred))
-    assert scale.item() == 0.0 and shift.item() == pytest.approx(3.0)  # best constant = mean
+    assert scale.item() == 0.0
+    assert shift.item() == pytest.approx(3.0)
     scale, shift = align_least_squares(pred, target, torch.zeros_like(pred, dtype=torch.bool))
-    assert math.isnan(scale.item()) and math.isnan(shift.item())
+    assert math.isnan(scale.item())
+    assert math.isnan(shift.item())
 
 
 def test_lsq_disparity_clamps_before_inversion():
@@ -269,7 +271,8 @@ def test_an_empty_region_has_no_value_and_the_others_are_unchanged():
     roi = torch.zeros(1, 1, 2, 2, dtype=torch.bool)
     out = depth_metrics(pred, target, _all(target), roi=roi, alignment="none")
     assert math.isnan(out["absrel_roi"].item())
-    assert out["absrel"].item() == pytest.approx(0.5) and out["absrel_nonroi"].item() == pytest.approx(0.5)
+    assert out["absrel"].item() == pytest.approx(0.5)
+    assert out["absrel_nonroi"].item() == pytest.approx(0.5)
 
 
 # --------------------------------------------------------------------------- Metric

@@ -44,7 +44,7 @@ def factory(name: str) -> BackboneFactory:
 
 
 def test_built_in_backbones_are_registered():
-    assert BUILT_INS <= set(list_backbones())
+    assert set(list_backbones()) >= BUILT_INS
 
 
 @pytest.mark.parametrize("name", list_backbones())
@@ -99,7 +99,8 @@ def test_dpt_export_has_an_image_processor_transformers_can_load(tmp_path):
 
     _tiny_dpt(input_size=70).save_pretrained(str(tmp_path))
     processor = AutoImageProcessor.from_pretrained(str(tmp_path))
-    assert processor.size == {"height": 70, "width": 70} and processor.ensure_multiple_of == 14
+    assert processor.size == {"height": 70, "width": 70}
+    assert processor.ensure_multiple_of == 14
 
 
 def test_tiny_dpt_is_the_same_model_every_time_and_leaves_the_global_rng_alone():
@@ -115,7 +116,7 @@ def test_tiny_dpt_is_the_same_model_every_time_and_leaves_the_global_rng_alone()
 
 
 @pytest.mark.parametrize(
-    "size, rule, expected",
+    ("size", "rule", "expected"),
     [
         # worked by hand: 480x640 -> scales 1.079 (height) and 0.809 (width); 1.079 is closer to
         # 1, so height 518 and width 690.7 -> nearest multiple of 14 = 686
@@ -153,7 +154,8 @@ def test_dpt_preprocessing_matches_transformers_processor(size):
     assert ours.shape == reference.shape
     # PIL's bicubic kernel (a=-0.5) vs torch's (a=-0.75) and uint8 rounding: small, local differences
     difference = (ours - reference).abs()
-    assert float(difference.mean()) < 0.01 and float(difference.max()) < 0.05
+    assert float(difference.mean()) < 0.01
+    assert float(difference.max()) < 0.05
 
 
 def test_dpt_output_follows_processed_size_when_not_resized():
@@ -175,7 +177,8 @@ def test_dpt_metric_variant_predicts_depth(tmp_path):
     metric = _tiny_dpt(config={"depth_estimation_type": "metric", "max_depth": 20})
     assert metric.output == "depth"
     prediction = predict_no_grad(metric, random_images(56, 70))
-    assert float(prediction.min()) > 0.0 and float(prediction.max()) < 20.0  # sigmoid * max_depth
+    assert float(prediction.min()) > 0.0
+    assert float(prediction.max()) < 20.0
     metric.save_pretrained(str(tmp_path))
     assert DPTDinoV2(pretrained=str(tmp_path), local_files_only=True).output == "depth"
     assert _tiny_dpt().output == "disparity"
@@ -209,7 +212,8 @@ def test_dpt_lora_targets_are_exactly_the_encoder_layers():
     patch = {"backbone.embeddings.patch_embeddings.projection"}
     mlp, attention = _encoder_linear_names(adapter, "mlp"), _encoder_linear_names(adapter, "attention")
     layers = adapter.model.config.backbone_config.num_hidden_layers
-    assert len(mlp) == 2 * layers and len(attention) == 4 * layers
+    assert len(mlp) == 2 * layers
+    assert len(attention) == 4 * layers
     assert _matched(adapter, adapter.lora_target_modules()) == patch | mlp
     assert _matched(adapter, adapter.lora_target_modules(include_attention=True)) == patch | mlp | attention
     encoder = {id(parameter) for parameter in adapter.encoder_parameters()}
@@ -220,6 +224,7 @@ def test_dpt_lora_targets_are_exactly_the_encoder_layers():
 def test_dpt_tiny_config_overrides_keep_widths_consistent():
     adapter = _tiny_dpt(config={"backbone_config": {"hidden_size": 48, "num_hidden_layers": 8}})
     backbone_config = adapter.model.config.backbone_config
-    assert backbone_config.hidden_size == 48 and backbone_config.out_indices == [2, 4, 6, 8]
+    assert backbone_config.hidden_size == 48
+    assert backbone_config.out_indices == [2, 4, 6, 8]
     assert adapter.model.config.reassemble_hidden_size == 48
     assert math.isfinite(float(predict_no_grad(adapter, random_images(56, 70)).mean()))

@@ -74,7 +74,8 @@ def test_noise_start_matches_the_pipeline_generator_and_explains_its_default(ada
     torch.testing.assert_close(prediction, seeded, atol=1e-5, rtol=0)
     # the pipeline's default start is fresh noise: it differs from the zeros start and from call to call
     first, second = _one_step(pipe, images), _one_step(pipe, images)
-    assert (first - from_zeros).abs().max() > 1e-3 and (first - second).abs().max() > 1e-3
+    assert (first - from_zeros).abs().max() > 1e-3
+    assert (first - second).abs().max() > 1e-3
 
 
 @pytest.mark.parametrize("scheduler", [
@@ -143,8 +144,10 @@ def test_prediction_is_affine_depth_and_varies(adapter):
     with torch.no_grad():
         depth = adapter(_images(2, 64, 48, seed=5))
     assert adapter.output == "depth"
-    assert depth.shape == (2, 1, 64, 48) and torch.isfinite(depth).all()
-    assert depth.min() >= 0 and depth.max() <= 1
+    assert depth.shape == (2, 1, 64, 48)
+    assert torch.isfinite(depth).all()
+    assert depth.min() >= 0
+    assert depth.max() <= 1
     assert (depth.flatten(1).std(dim=1) > 1e-2).all()
 
 
@@ -221,7 +224,8 @@ def test_output_size_option(adapter):
     with torch.no_grad():
         assert fixed(images).shape == (1, 1, 20, 30)
         assert native(images).shape == (1, 1, 51, 64)  # longer side 64: 56 * 64 / 70 = 51.2
-    assert fixed.prediction_size == (20, 30) and adapter.prediction_size is None
+    assert fixed.prediction_size == (20, 30)
+    assert adapter.prediction_size is None
     with pytest.raises(ValueError, match="output_size"):
         UNetDiffusion(output_size="full")
 
@@ -251,12 +255,15 @@ def test_lora_targets_groups_and_gradients(adapter):
     layers = {name: m for name, m in adapter.unet.named_modules() if isinstance(m, (nn.Linear, nn.Conv2d))}
     time_layers = {name for name in layers if "time_emb" in name}
     targets = adapter.lora_target_modules()
-    assert set(targets) == set(layers) - time_layers and time_layers
+    assert set(targets) == set(layers) - time_layers
+    assert time_layers
     assert set(adapter.lora_target_modules(include_time_embedding=True)) == set(layers)
 
     encoder = {id(p) for p in adapter.encoder_parameters()}
     decoder = {id(p) for p in adapter.decoder_parameters()}
-    assert encoder and decoder and not encoder & decoder
+    assert encoder
+    assert decoder
+    assert not encoder & decoder
     assert encoder | decoder == {id(p) for p in adapter.unet.parameters()}
     assert not {id(p) for p in adapter.vae.parameters()} & (encoder | decoder)
     assert not any(p.requires_grad for p in adapter.vae.parameters())
@@ -267,7 +274,8 @@ def test_lora_targets_groups_and_gradients(adapter):
     assert lora_count == lora_parameter_count(adapter.unet, targets, rank=4)
     student(_images(2, 32, 40)).mean().backward()
     with_grad = [name for name, p in student.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0]
-    assert with_grad and all("lora_" in name for name in with_grad)
+    assert with_grad
+    assert all("lora_" in name for name in with_grad)
 
 
 def test_marigold_lora_count_matches_the_paper():
@@ -283,7 +291,7 @@ def test_pretrained_and_config_together_is_an_error(saved):
         UNetDiffusion(pretrained=saved, config={"unet": {}})
 
 
-@pytest.mark.parametrize("settings, expected", [
+@pytest.mark.parametrize(("settings", "expected"), [
     ({"_class_name": "PNDMScheduler"}, "_class_name: 'PNDMScheduler' is not a one-step scheduler"),
     ({"_class_name": "load_image"}, "_class_name: 'load_image' is not a one-step scheduler"),  # any diffusers name
     ({"num_train_timesteps": 10**10}, "num_train_timesteps: expected an integer in \\[1, 10000\\]"),

@@ -94,7 +94,8 @@ def test_tiny_prediction_is_metric_and_varies(adapter):
         depth = adapter(images)
     assert adapter.output == "depth"
     assert depth.shape == (2, 1, 56, 70)
-    assert torch.isfinite(depth).all() and (depth > 0).all()
+    assert torch.isfinite(depth).all()
+    assert (depth > 0).all()
     # Spatial variation well above float noise, and two images give two different maps.
     assert (depth.flatten(1).std(dim=1) > 0.05 * depth.mean()).all()
     assert (depth[0] - depth[1]).abs().mean() > 0.05 * depth.mean()
@@ -111,7 +112,8 @@ def test_output_size_option(adapter):
         assert fixed(images).shape == (1, 1, 20, 30)
         native_depth = native(images)
         raw = adapter.model(pixel_values=adapter.preprocess(images)[0]).predicted_depth
-    assert fixed.prediction_size == (20, 30) and adapter.prediction_size is None
+    assert fixed.prediction_size == (20, 30)
+    assert adapter.prediction_size is None
     # "native" keeps the network's grid, less the share of it that the 86 x 104 padded frame
     # spends on padding: the interior is 56/86 of the rows and 70/104 of the columns.
     assert abs(native_depth.shape[-2] - raw.shape[-2] * 56 / 86) <= 1
@@ -157,10 +159,13 @@ def test_lora_targets_are_the_encoder_projections(adapter):
     assert all(name.startswith("backbone.") for name in targets)
     assert sum(name.endswith("patch_embeddings.projection") for name in targets) == 1
     with_attention = adapter.lora_target_modules(include_attention=True)
-    assert len(with_attention) == len(targets) + 3 * layers and set(targets) < set(with_attention)
+    assert len(with_attention) == len(targets) + 3 * layers
+    assert set(targets) < set(with_attention)
     encoder = {id(p) for p in adapter.encoder_parameters()}
     decoder = {id(p) for p in adapter.decoder_parameters()}
-    assert encoder and decoder and not encoder & decoder
+    assert encoder
+    assert decoder
+    assert not encoder & decoder
     assert encoder | decoder == {id(p) for p in adapter.model.parameters()}
 
 
@@ -172,7 +177,8 @@ def test_lora_gradients_reach_only_adapters_and_merge(adapter):
     images = torch.rand(2, 3, 56, 70, generator=torch.Generator().manual_seed(1))
     student(images).mean().backward()
     with_grad = [name for name, p in student.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0]
-    assert with_grad and all("lora_" in name for name in with_grad)
+    assert with_grad
+    assert all("lora_" in name for name in with_grad)
 
     with torch.no_grad():
         for name, parameter in student.named_parameters():
@@ -192,8 +198,11 @@ def test_dinov2_encoder_variant():
     assert variant.ensure_multiple_of == 14  # patch 14 does not divide 32
     with torch.no_grad():
         depth = variant(torch.rand(2, 3, 64, 48))
-    assert depth.shape == (2, 1, 64, 48) and torch.isfinite(depth).all() and depth.std() > 1e-3
+    assert depth.shape == (2, 1, 64, 48)
+    assert torch.isfinite(depth).all()
+    assert depth.std() > 1e-3
     targets = variant.lora_target_modules()
-    assert len(targets) == 1 + 3 * 4 and all(name.startswith("backbone.") for name in targets)
+    assert len(targets) == 1 + 3 * 4
+    assert all(name.startswith("backbone.") for name in targets)
     with pytest.raises(ValueError, match="tiny defaults"):
         ZoeDepth(config={"backbone_config": {"model_type": "swinv2"}})

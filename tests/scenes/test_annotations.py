@@ -54,10 +54,12 @@ def test_fixture_scene_keeps_illu_polygons_and_ignores_person(mirage_small):
     document = json.loads(annotation.read_text())
     illu = [s["points"] for s in document["shapes"] if s["label"] == "illu"]
     person = [s["points"] for s in document["shapes"] if s["label"] == "person"]
-    assert len(illu) == 3 and len(person) == 1  # the fixture is what this test assumes
+    assert len(illu) == 3
+    assert len(person) == 1
 
     scene = load_scene(annotation)
-    assert scene.key == "0000" and (scene.width, scene.height) == (640, 480)
+    assert scene.key == "0000"
+    assert (scene.width, scene.height) == (640, 480)
     assert same_polygons(scene.polygons + scene.exclusions, illu)
     assert not any(np.allclose(p, person[0]) for p in scene.polygons + scene.exclusions if len(p) == 3)
 
@@ -83,7 +85,8 @@ def test_fixture_scene_keeps_illu_polygons_and_ignores_person(mirage_small):
 def test_non_illu_label_inside_an_illusion_cuts_no_hole(tmp_path, write_scene):
     path = write_scene(tmp_path, "s", [SQUARE, INNER], (100, 100), labels=["illu", "person"])
     scene = load_scene(path)
-    assert len(scene.surfaces) == 1 and scene.exclusions == []
+    assert len(scene.surfaces) == 1
+    assert scene.exclusions == []
     np.testing.assert_array_equal(scene.roi_mask(), rasterize([SQUARE], [], (100, 100)))
 
 
@@ -108,7 +111,7 @@ def test_nested_polygon_becomes_a_hole(tmp_path, write_scene):
 
 
 @pytest.mark.parametrize(
-    "left, nested",
+    ("left", "nested"),
     [(30.0, True), (10.0, True), (8.5, True), (5.0, False)],  # 8.5: 1.5 px out, inside the 2-px buffer
     ids=["inside", "touching", "1.5px-out", "5px-out"],
 )
@@ -116,10 +119,12 @@ def test_two_pixel_buffer_rule(tmp_path, write_scene, left, nested):
     inner = [(left, 30), (60, 30), (60, 60), (left, 60)]
     scene = load_scene(write_scene(tmp_path, "s", [SQUARE, inner], (100, 100)))
     if nested:
-        assert len(scene.surfaces) == 1 and same_polygons(scene.exclusions, [inner])
+        assert len(scene.surfaces) == 1
+        assert same_polygons(scene.exclusions, [inner])
         np.testing.assert_array_equal(scene.roi_mask(), rasterize([SQUARE], [inner], (100, 100)))
     else:
-        assert len(scene.surfaces) == 2 and scene.exclusions == []
+        assert len(scene.surfaces) == 2
+        assert scene.exclusions == []
         np.testing.assert_array_equal(scene.roi_mask(), rasterize([SQUARE, inner], [], (100, 100)))
 
 
@@ -138,15 +143,11 @@ def test_second_illusion_is_a_separate_surface_with_its_own_hole(tmp_path, write
 
 @pytest.mark.parametrize("second", [SQUARE, [(10.5, 10), (90, 10.5), (90, 90), (10, 90)]], ids=["duplicate", "near_duplicate"])
 def test_duplicate_polygons_do_not_cancel_each_other(tmp_path, write_scene, second):
-    path = write_scene(tmp_path, "s", [SQUARE, second], (100, 100))
-    try:
-        scene = load_scene(path)
-    except AnnotationError as err:  # refusing the file is fine too, if it says why
-        assert str(path) in str(err)
-        return
-    assert len(scene.surfaces) >= 1
+    # the copies merge into one surface (even-odd filling would have cut the square out)
+    scene = load_scene(write_scene(tmp_path, "s", [SQUARE, second], (100, 100)))
+    assert len(scene.surfaces) == 1
     assert scene.roi_mask().sum() >= rasterize([SQUARE], [], (100, 100)).sum() * 0.95
-    assert scene.roi_geometry().area > 0
+    assert scene.roi_geometry().area == pytest.approx(80 * 80, rel=0.01)
 
 
 # --- not a scene -----------------------------------------------------------------------------
@@ -160,11 +161,13 @@ def test_file_without_illu_is_not_a_scene_and_is_skipped_silently(tmp_path, writ
 
     with pytest.raises(NotAScene) as info:
         load_scene(other)
-    assert isinstance(info.value, AnnotationError) and str(other) in str(info.value)
+    assert isinstance(info.value, AnnotationError)
+    assert str(other) in str(info.value)
 
     errors = []
     scenes = load_scenes(tmp_path, on_error=errors.append)
-    assert [s.key for s in scenes] == ["a_scene"] and errors == []
+    assert [s.key for s in scenes] == ["a_scene"]
+    assert errors == []
     assert [s.key for s in load_scenes(tmp_path)] == ["a_scene"]  # on_error=None must not raise either
 
 
@@ -173,7 +176,8 @@ def test_load_scenes_reports_bad_files(tmp_path, write_scene):
     (tmp_path / "b.json").write_text("{not json")
     errors = []
     assert [s.key for s in load_scenes(tmp_path, on_error=errors.append)] == ["a"]
-    assert len(errors) == 1 and str(tmp_path / "b.json") in str(errors[0])
+    assert len(errors) == 1
+    assert str(tmp_path / "b.json") in str(errors[0])
     with pytest.raises(AnnotationError, match=re.escape(str(tmp_path / "b.json"))):
         load_scenes(tmp_path)
 
@@ -258,21 +262,24 @@ def test_polygon_crossing_the_border_is_accepted(tmp_path, write_scene):
 
 
 @pytest.mark.parametrize(
-    "image_mode, stored_shape, stored_dtype",
+    ("image_mode", "stored_shape", "stored_dtype"),
     [("rgb", (30, 40, 3), np.uint8), ("gray", (30, 40), np.uint8),
      ("rgba", (30, 40, 4), np.uint8), ("16bit", (30, 40, 3), np.uint16)],
 )
 def test_image_modes_load(tmp_path, write_scene, scene_pixels, image_mode, stored_shape, stored_dtype):
     path = write_scene(tmp_path, "s", [[(5, 5), (30, 5), (30, 25)]], (40, 30), image_mode=image_mode)
     on_disk = cv2.imread(str(tmp_path / "s.png"), cv2.IMREAD_UNCHANGED)
-    assert on_disk.shape == stored_shape and on_disk.dtype == stored_dtype  # the mode really is exercised
+    assert on_disk.shape == stored_shape
+    assert on_disk.dtype == stored_dtype
 
     scene = load_scene(path)
     assert (scene.width, scene.height) == (40, 30)
     assert scene.roi_mask().shape == (30, 40)
     rgb = load_image(scene.image_path)
-    assert rgb.shape == (30, 40, 3) and rgb.dtype == np.float32
-    assert rgb.min() >= 0.0 and rgb.max() <= 1.0
+    assert rgb.shape == (30, 40, 3)
+    assert rgb.dtype == np.float32
+    assert rgb.min() >= 0.0
+    assert rgb.max() <= 1.0
     np.testing.assert_allclose(rgb, scene_pixels((40, 30), image_mode)[1], atol=1e-6)
 
 
@@ -284,7 +291,8 @@ def test_roi_mask_in_a_crop_frame_at_another_resolution(tmp_path, write_scene):
     hole = [(50.3, 30.8), (70.9, 33.1), (66.2, 52.7), (48.4, 49.9)]
     second = [(2.5, 70.5), (25.7, 72.2), (22.1, 88.9), (0.5, 86.3)]  # partly left of the crop
     scene = load_scene(write_scene(tmp_path, "s", [outer, hole, second], (120, 90)))
-    assert same_polygons(scene.exclusions, [hole]) and len(scene.surfaces) == 2
+    assert same_polygons(scene.exclusions, [hole])
+    assert len(scene.surfaces) == 2
 
     crop_box = [17, 9, 101, 77]
     for out_size in [(41, 55), (68, 84), (100, 130)]:

@@ -69,8 +69,10 @@ def check_boxes(boxes, scene, n=4, min_side=32):
     for box in boxes:
         assert all(isinstance(v, int) for v in box), box
         x1, y1, x2, y2 = box
-        assert 0 <= x1 < x2 <= scene.width and 0 <= y1 < y2 <= scene.height, box
-        assert x2 - x1 >= min(min_side, scene.width) and y2 - y1 >= min(min_side, scene.height), box
+        assert 0 <= x1 < x2 <= scene.width, box
+        assert 0 <= y1 < y2 <= scene.height, box
+        assert x2 - x1 >= min(min_side, scene.width), box
+        assert y2 - y1 >= min(min_side, scene.height), box
         assert coverage(scene, box) >= 0.4, (box, coverage(scene, box))
 
 
@@ -168,16 +170,20 @@ def test_make_instances_skips_bad_files(tmp_path):
     messy_folder(root)
     errors = []
     records = make_instances(root, on_error=errors.append, manifest_dir=tmp_path, test_share=0.34)
-    assert len(errors) == 1 and "broken.json" in str(errors[0]) and "malformed JSON" in str(errors[0])
+    assert len(errors) == 1
+    assert "broken.json" in str(errors[0])
+    assert "malformed JSON" in str(errors[0])
     assert len(records) == 12
     assert [r["id"] for r in records] == [f"s{k}_c{i}" for k in (1, 2, 3) for i in range(4)]
     expected_split = split_scenes(["s1", "s2", "s3"], test_share=0.34)
     for record in records:
         key = record["scene"]
-        assert record["image"] == f"scenes/{key}.png" and record["annotation"] == f"scenes/{key}.json"
+        assert record["image"] == f"scenes/{key}.png"
+        assert record["annotation"] == f"scenes/{key}.json"
         assert record["split"] == expected_split[key]
         x1, y1, x2, y2 = record["crop_box"]
-        assert x2 > x1 and y2 > y1
+        assert x2 > x1
+        assert y2 > y1
     with pytest.raises(AnnotationError, match="broken.json"):
         make_instances(root)  # no on_error: the first bad file raises
 
@@ -187,8 +193,10 @@ def test_make_instances_reports_uncroppable_scene_and_needs_one_valid(tmp_path):
     write_scene(tmp_path, "tiny", (256, 256), [[(100, 100), (110, 100), (105, 110)]])
     errors = []
     records = make_instances(tmp_path, on_error=errors.append, progress=True)
-    assert {r["scene"] for r in records} == {"good"} and records[0]["image"] == "good.png"
-    assert len(errors) == 1 and "tiny.json" in str(errors[0])
+    assert {r["scene"] for r in records} == {"good"}
+    assert records[0]["image"] == "good.png"
+    assert len(errors) == 1
+    assert "tiny.json" in str(errors[0])
     empty = tmp_path / "empty"
     write_scene(empty, "tiny", (256, 256), [[(100, 100), (110, 100), (105, 110)]])
     with pytest.raises(AnnotationError, match="no valid 3D-Mirage scene"):
@@ -208,7 +216,9 @@ def test_a_bomb_among_good_scenes_is_named_and_the_rest_written(tmp_path, capsys
     out = tmp_path / "bench" / "instances.jsonl"
     assert write_instances(root, out, seed=1337, crops=2, min_coverage=0.4, test_share=0.34, val_share=0.0) == 0
     said = capsys.readouterr().out
-    assert "3 scenes" in said and "6 instances" in said and "3 skipped" in said, said
+    assert "3 scenes" in said, said
+    assert "6 instances" in said, said
+    assert "3 skipped" in said, said
     assert {r["scene"] for r in read_manifest(out, root=tmp_path)} == {"s1", "s2", "s3"}
     reasons = out.with_suffix(".skipped.txt").read_text().splitlines()
     assert any(line.startswith(f"{root / 'bomb.png'}: ") and "decompression bomb" in line for line in reasons), reasons
@@ -221,10 +231,12 @@ def test_manifest_round_trip(tmp_path):
     records = make_instances(root, on_error=lambda err: None, manifest_dir=tmp_path)
     path = write_manifest(records, tmp_path / "instances.jsonl")
     lines = path.read_text().splitlines()
-    assert len(lines) == 12 and list(json.loads(lines[0])) == ["id", "scene", "image", "annotation", "crop_box", "split"]
+    assert len(lines) == 12
+    assert list(json.loads(lines[0])) == ["id", "scene", "image", "annotation", "crop_box", "split"]
     loaded = read_manifest(path)
     assert [{k: r[k] for k in records[0]} for r in loaded] == records
-    assert loaded[0]["image_path"] == (root / "s1.png").resolve() and loaded[0]["image_path"].is_file()
+    assert loaded[0]["image_path"] == (root / "s1.png").resolve()
+    assert loaded[0]["image_path"].is_file()
     assert loaded[0]["annotation_path"] == (root / "s1.json").resolve()
     write_manifest(loaded, tmp_path / "again.jsonl")  # resolved Paths are not written back
     assert (tmp_path / "again.jsonl").read_text() == path.read_text()
@@ -233,14 +245,15 @@ def test_manifest_round_trip(tmp_path):
 def test_fixture_manifest_reads(tmp_path):
     shutil.copytree(FIXTURE, tmp_path / "bench", ignore=shutil.ignore_patterns("predictions"))
     loaded = read_manifest(tmp_path / "bench" / "instances.jsonl")
-    assert len(loaded) == 24 and all(r["image_path"].is_file() and r["annotation_path"].is_file() for r in loaded)
+    assert len(loaded) == 24
+    assert all(r["image_path"].is_file() and r["annotation_path"].is_file() for r in loaded)
 
 
 GOOD = {"id": "a_c0", "scene": "a", "image": "a.png", "annotation": "a.json", "crop_box": [0, 0, 10, 10], "split": "test"}
 
 
 @pytest.mark.parametrize(
-    "bad_line, problem",
+    ("bad_line", "problem"),
     [
         ('{"id": "a_c1", ', "malformed JSON"),
         (json.dumps({k: v for k, v in GOOD.items() if k != "crop_box"} | {"id": "a_c1"}), "missing key.*crop_box"),
@@ -265,12 +278,17 @@ def test_instances_main(tmp_path, capsys):
     out = tmp_path / "bench" / "instances.jsonl"
     assert write_instances(root, out, seed=1337, crops=2, min_coverage=0.4, test_share=0.34, val_share=0.0) == 0
     said = capsys.readouterr().out
-    assert "3 scenes" in said and "6 instances" in said and "1 skipped" in said
+    assert "3 scenes" in said
+    assert "6 instances" in said
+    assert "1 skipped" in said
     assert len(said.strip().splitlines()) == 1  # one summary line; the reasons go to a file it names
     reasons = out.with_suffix(".skipped.txt")
-    assert str(reasons) in said.replace("\n", "") and "broken.json" in reasons.read_text()
+    assert str(reasons) in said.replace("\n", "")
+    assert "broken.json" in reasons.read_text()
     loaded = read_manifest(out, root=root)
-    assert len(loaded) == 6 and loaded[0]["image"] == "../scenes/s1.png" and loaded[0]["image_path"].is_file()
+    assert len(loaded) == 6
+    assert loaded[0]["image"] == "../scenes/s1.png"
+    assert loaded[0]["image_path"].is_file()
     nothing = tmp_path / "nothing"
     write_scene(nothing, "no_illusion", (64, 64), [], extra_shapes=[{"label": "car", "points": [[1, 1], [9, 1], [9, 9]]}])
     assert write_instances(nothing, None, seed=1, crops=4, min_coverage=0.4, test_share=0.1, val_share=0.0) == 1
@@ -294,7 +312,8 @@ def test_instances_says_in_one_line_what_it_left_out(mirage_small, capsys):
     assert stop.value.code == 0
     lines = capsys.readouterr().out.splitlines()
     left = [line.split("; left out: ")[1] for line in lines if "; left out: " in line]
-    assert len(left) == 1 and len(lines) == 1, lines  # the one summary line
+    assert len(left) == 1, lines
+    assert len(lines) == 1, lines  # the one summary line
     for text in ("val split is empty (--val-share 0.05 of 7 scenes rounds to 0)", "1 file(s) without an 'illu' polygon",
                  "9001.json", "8 shape(s) with a label other than 'illu'", "'Illu' x1", "'person' x7",  # 6 in the fixture
                  "1 .json file(s) in subfolders, not read (more/ (1))"):
@@ -322,7 +341,8 @@ def test_refused_files_among_good_scenes_are_named_skips_and_the_rest_written(tm
     code = finishes(lambda: write_instances(root, None, seed=1337, crops=2, min_coverage=0.4, test_share=0.34), 60)
     assert code == 0, code
     said = capsys.readouterr().out
-    assert "3 scenes -> 6 instances" in said and f"{len(refused)} skipped" in said, said
+    assert "3 scenes -> 6 instances" in said, said
+    assert f"{len(refused)} skipped" in said, said
     assert {r["scene"] for r in read_manifest(root / "instances.jsonl")} == {"s1", "s2", "s3"}
     reasons = (root / "instances.skipped.txt").read_text().splitlines()
     assert len(reasons) == len(refused), reasons
@@ -347,8 +367,10 @@ def test_thousands_of_tiny_triangles_take_seconds_not_minutes(tmp_path):
     records = make_instances(root, crops=4, test_share=0.0, progress=False, on_error=skipped.append)
     spent = time.process_time() - start
     scene = load_scene(root / "dense.json")
-    assert len(scene.surfaces) == 4000 and not scene.exclusions
-    assert {r["scene"] for r in records} == {"dense"} and len({tuple(r["crop_box"]) for r in records}) == 4, records
+    assert len(scene.surfaces) == 4000
+    assert not scene.exclusions
+    assert {r["scene"] for r in records} == {"dense"}, records
+    assert len({tuple(r["crop_box"]) for r in records}) == 4, records
     for record in records:
         assert raster_coverage(dense, [], (scene.width, scene.height), record["crop_box"]) >= 0.4 - 0.01, record
     assert [str(err) for err in skipped] == [f"{root / 'sparse.json'}: no crop box with ROI coverage >= 40% found "
@@ -400,13 +422,15 @@ def test_a_manifest_path_outside_its_root_is_refused_naming_the_line(tmp_path, k
     for name in ("/dev/zero", "../../../../../../../../dev/zero", str(secret), "../shadow", "scenes/link.json",
                  str(tmp_path / "fifo.json")):
         manifest = _manifest_pointing_at(folder, name, key)
+        finishes_now = time.perf_counter()
         with pytest.raises(ValueError) as info:
-            finishes_now = time.perf_counter()
             read_manifest(manifest)
         assert time.perf_counter() - finishes_now < 5
         message = str(info.value)
-        assert message.startswith(f"{manifest}:2: {key}: {name!r} resolves to ") and "outside the data root" in message
-        assert "root:$6$" not in message and "--root" in message
+        assert message.startswith(f"{manifest}:2: {key}: {name!r} resolves to ")
+        assert "outside the data root" in message
+        assert "root:$6$" not in message
+        assert "--root" in message
     # the same manifest read with a data root that holds the file: the path is taken as it resolves
     manifest = _manifest_pointing_at(folder, "../shadow", key)
     assert read_manifest(manifest, root=tmp_path)[1][f"{key}_path"] == secret.resolve()

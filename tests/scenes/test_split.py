@@ -48,7 +48,8 @@ def test_scene_level_and_order_free():
     assert set(split) == set(keys)
     assert set(split.values()) == {"train", "val", "test"}
     groups = [{k for k, s in split.items() if s == name} for name in ("train", "val", "test")]
-    assert sum(len(g) for g in groups) == len(keys) and len(set.union(*groups)) == len(keys)
+    assert sum(len(g) for g in groups) == len(keys)
+    assert len(set.union(*groups)) == len(keys)
     assert [len(g) for g in groups] == [70, 10, 20]
     assert split_scenes(list(reversed(keys)), seed=5, test_share=0.2, val_share=0.1) == split
 
@@ -57,7 +58,8 @@ def test_seed_changes_the_test_set():
     keys = release_keys()
     first = {k for k, s in split_scenes(keys, seed=1337).items() if s == "test"}
     other = {k for k, s in split_scenes(keys, seed=1).items() if s == "test"}
-    assert first != other and len(other) == 47
+    assert first != other
+    assert len(other) == 47
 
 
 @pytest.mark.parametrize("n", [0, 1, 9, 10, 15, 468])

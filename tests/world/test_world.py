@@ -56,7 +56,8 @@ def test_same_seed_same_bytes_in_any_process_count(small_world, tmp_path):
     world.generate_world(again, scenes=3, seed=SEED, size=SIZE, negatives=2, workers=2, progress=False)
     first, second = _files(small_world), _files(again)
     assert first.keys() == second.keys()
-    assert any(name.endswith(".npy") for name in first) and any(name.endswith(".png") for name in first)
+    assert any(name.endswith(".npy") for name in first)
+    assert any(name.endswith(".png") for name in first)
     for name in first:
         assert first[name] == second[name], f"{name} differs between two runs with seed {SEED}"
 
@@ -82,8 +83,10 @@ def test_different_seed_differs():
 
 def test_layout_and_world_json(small_world):
     summary = json.loads((small_world / "world.json").read_text())
-    assert summary["seed"] == SEED and summary["size"] == list(SIZE)
-    assert summary["counts"]["scenes"] == 3 and summary["counts"]["negatives"] == 2
+    assert summary["seed"] == SEED
+    assert summary["size"] == list(SIZE)
+    assert summary["counts"]["scenes"] == 3
+    assert summary["counts"]["negatives"] == 2
     for folder, suffix in [("scenes", ".png"), ("scenes", ".json"), ("twins", ".png"), ("flat", ".png"),
                            ("depth/scenes", ".npy"), ("depth/twins", ".npy"), ("masks/paint", ".png")]:
         assert sorted(p.name for p in (small_world / folder).glob(f"*{suffix}")) == \
@@ -102,10 +105,15 @@ def test_labelme_is_valid(small_world):
         assert doc["shapes"], f"{annotation}: no illusion polygon"
         for shape in doc["shapes"]:
             points = np.asarray(shape["points"], dtype=np.float64)
-            assert shape["label"] == "illu" and shape["shape_type"] == "polygon"
-            assert points.ndim == 2 and points.shape[1] == 2 and len(points) >= 3
-            assert points[:, 0].min() >= 0 and points[:, 0].max() <= SIZE[1] - 1
-            assert points[:, 1].min() >= 0 and points[:, 1].max() <= SIZE[0] - 1
+            assert shape["label"] == "illu"
+            assert shape["shape_type"] == "polygon"
+            assert points.ndim == 2
+            assert points.shape[1] == 2
+            assert len(points) >= 3
+            assert points[:, 0].min() >= 0
+            assert points[:, 0].max() <= SIZE[1] - 1
+            assert points[:, 1].min() >= 0
+            assert points[:, 1].max() <= SIZE[0] - 1
             assert Polygon(points).buffer(0).area >= 10
 
 
@@ -116,7 +124,10 @@ def test_painted_roi_is_planar_and_twin_is_not(small_world):
         roi = cv2.erode(_roi_mask(doc["shapes"], SIZE).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
         depth = np.load(small_world / "depth/scenes" / f"{key}.npy")
         twin_depth = np.load(small_world / "depth/twins" / f"{key}.npy")
-        assert depth.dtype == np.float32 and depth.shape == SIZE and np.isfinite(depth).all() and depth.min() > 0
+        assert depth.dtype == np.float32
+        assert depth.shape == SIZE
+        assert np.isfinite(depth).all()
+        assert depth.min() > 0
         meta = json.loads((small_world / "meta/scenes" / f"{key}.json").read_text())
         paint = cv2.imread(str(small_world / "masks/paint" / f"{key}.png"), cv2.IMREAD_UNCHANGED)
         for j in range(1, len(meta["illusions"]) + 1):
@@ -125,7 +136,8 @@ def test_painted_roi_is_planar_and_twin_is_not(small_world):
             painted, real = _plane_residual(depth, region), _plane_residual(twin_depth, region)
             assert painted < 1e-4, f"{key}: painted ROI {j} is not a plane"
             # a shallow dent 7 m away bends disparity by < 1%, float32 noise is ~1e-6
-            assert real > 2e-3 and real > 100 * painted, f"{key}: twin ROI {j} is flat"
+            assert real > 2e-3, f"{key}: twin ROI {j} is flat"
+            assert real > 100 * painted, f"{key}: twin ROI {j} is flat"
 
 
 def _ground_depth(camera: dict, shape) -> np.ndarray:
@@ -181,8 +193,11 @@ def test_negatives_have_real_structure(small_world):
         key = image_path.stem
         mask = cv2.imread(str(small_world / "masks/negatives" / f"{key}.png"), cv2.IMREAD_UNCHANGED)
         depth = np.load(small_world / "depth/negatives" / f"{key}.npy")
-        assert mask.shape == depth.shape == SIZE and (mask > 0).sum() >= 64
-        assert depth.dtype == np.float32 and np.isfinite(depth).all() and depth.min() > 0
+        assert mask.shape == depth.shape == SIZE
+        assert (mask > 0).sum() >= 64
+        assert depth.dtype == np.float32
+        assert np.isfinite(depth).all()
+        assert depth.min() > 0
         # real structure breaks the plane: its disparity is not affine in pixel coordinates
         assert _plane_residual(depth, mask > 0) > 1e-2
 
@@ -194,7 +209,8 @@ def test_nested_exclusion_lies_inside_the_painting():
     polygons = [Polygon(s["points"]) for s in shapes]
     inner = [i for i, p in enumerate(polygons)
              if any(q.buffer(2).covers(p) for j, q in enumerate(polygons) if j != i)]
-    assert len(shapes) >= 2 and len(inner) >= 1
+    assert len(shapes) >= 2
+    assert len(inner) >= 1
     nested_uid = scene.illusions[0].nested_uid
     nested_pixels = scene.structure == nested_uid
     roi = _roi_mask(shapes, SIZE)
@@ -206,10 +222,12 @@ def test_nested_exclusion_lies_inside_the_painting():
 
 def test_two_surface_paintings_are_disjoint():
     scene = world.make_scene(SEED, 1, SIZE, two_surface_share=1.0, nested_share=0.0)
-    assert scene.two_surface and len(scene.illusions) == 2
+    assert scene.two_surface
+    assert len(scene.illusions) == 2
     assert scene.illusions[0].support.name != scene.illusions[1].support.name
     first, second = scene.paint_mask == 1, scene.paint_mask == 2
-    assert first.sum() > 0 and second.sum() > 0
+    assert first.sum() > 0
+    assert second.sum() > 0
     for region in (first, second):
         assert _plane_residual(scene.depth, region) < 1e-4
 
@@ -219,7 +237,8 @@ def test_cue_free_paint_copies_the_twin_and_the_cue_changes_it():
     scene = world.make_scene(SEED, 2, SIZE, cue=plain, nested_share=0.0, two_surface_share=0.0)
     roi = scene.paint_mask > 0
     diff = np.abs(scene.painting[roi].astype(int) - scene.twin[roi].astype(int))
-    assert diff.max() <= 1 and (diff == 0).mean() > 0.99
+    assert diff.max() <= 1
+    assert (diff == 0).mean() > 0.99
     cued = world.make_scene(SEED, 2, SIZE, cue=world.PaintCue(), nested_share=0.0, two_surface_share=0.0)
     roi = cued.paint_mask > 0
     assert np.abs(cued.painting[roi].astype(int) - cued.twin[roi].astype(int)).mean() > 3
@@ -237,7 +256,8 @@ def test_crop_view_matches_the_scoring_sampling():
     # a 2x zoom samples linspace(x1, x2, w): every other crop pixel lands on a full-view pixel
     zoom = world.render_view(scene, (30, 20, 30 + 40, 20 + 30), (61, 81))
     np.testing.assert_allclose(zoom["depth"][::2, ::2], scene.depth[20:51, 30:71], rtol=1e-6)
-    assert zoom["painting"].shape == (61, 81, 3) and zoom["paint_mask"].shape == (61, 81)
+    assert zoom["painting"].shape == (61, 81, 3)
+    assert zoom["paint_mask"].shape == (61, 81)
 
 
 def test_crop_views_cut_from_the_native_render_equal_a_native_render_of_the_crop():
@@ -253,7 +273,9 @@ def test_crop_views_cut_from_the_native_render_equal_a_native_render_of_the_crop
     # the painting too, but for a few painted pixels whose outline and grain the crop camera redraws
     same = (crop_view(scene.painting, pixel_box, (h, w)) == native["painting"]).all(-1)
     painted = native["paint_mask"] > 0
-    assert painted.any() and same[~painted].all() and same[painted].mean() > 0.9
+    assert painted.any()
+    assert same[~painted].all()
+    assert same[painted].mean() > 0.9
     np.testing.assert_allclose(disparity_view(scene.depth, pixel_box, (h, w)), 1.0 / native["depth"], rtol=1e-6)
     # the data module cuts the same pixels from the image file the world writes
     item = ViewRenderer(full_size=(SIZE[0] // 2, SIZE[1] // 2), crop_size=(h, w)).render(
@@ -274,4 +296,5 @@ def test_cli_writes_a_world(tmp_path):
               "--size", "96", "128", "--seed", "3", "--no-progress"])
     assert done.value.code == 0
     assert json.loads((tmp_path / "cli/world.json").read_text())["counts"]["scenes"] == 1
-    assert (tmp_path / "cli/scenes/00000.json").is_file() and (tmp_path / "cli/world.json").is_file()
+    assert (tmp_path / "cli/scenes/00000.json").is_file()
+    assert (tmp_path / "cli/world.json").is_file()

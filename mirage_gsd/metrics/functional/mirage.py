@@ -65,7 +65,7 @@ def _aggregate_dcs_ccs(top10sum: torch.Tensor, mean10: torch.Tensor) -> dict[str
     n = top10sum.shape[0]
     if n == 0:
         nan = torch.tensor(float("nan"))
-        return {k: nan for k in ("dcs", "d_cluster", "d_avg", "ccs", "D_cluster", "D_avg")} | {"n": torch.tensor(0)}
+        return dict.fromkeys(("dcs", "d_cluster", "d_avg", "ccs", "D_cluster", "D_avg"), nan) | {"n": torch.tensor(0)}
     d_cluster = top10sum.mean(0).norm()
     d_avg = top10sum.norm(dim=1).mean()
     proj = mean10 @ u

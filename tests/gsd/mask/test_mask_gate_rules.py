@@ -52,7 +52,8 @@ def test_inside_keeps_the_detected_region_whole_under_the_blur():
     kept = G.soften_mask(mask, 1, 3.0, floor=0.5, hard=True, inside=True)
     region = mask >= 0.5
     assert float(blurred[region].min()) < 0.9  # a blur alone lets the teacher back in at the region's edge
-    assert float(kept[region].min()) == 1.0 and torch.all(kept >= blurred)
+    assert float(kept[region].min()) == 1.0
+    assert torch.all(kept >= blurred)
 
 
 def test_gate_buffers_of_every_version_load():
@@ -68,11 +69,12 @@ def test_the_one_grid_holds_soft_hard_and_region_relative_gates():
     grid = gate_grid()
     fixed = len(GRID_THRESHOLDS) * len(GRID_DILATIONS) * len(GRID_SIGMAS)
     assert len(grid) == 2 * fixed + len(GRID_SHARES) * len(GRID_THRESHOLDS)
-    assert len({g for g in grid}) == len(grid)
+    assert len(set(grid)) == len(grid)
     relative = [g for g in grid if g.dilation_share]
     assert all(g.hard and g.inside for g in relative)
     soft_only = gate_grid(hard=(False,))
-    assert len(soft_only) == fixed and not any(g.hard or g.dilation_share for g in soft_only)
+    assert len(soft_only) == fixed
+    assert not any(g.hard or g.dilation_share for g in soft_only)
 
 
 def test_multiscale_looking_takes_the_largest_answer_and_travels_with_the_mask(tmp_path):
@@ -95,7 +97,9 @@ def test_an_image_of_another_aspect_keeps_its_aspect():
     network = MaskUNet(widths=(4, 8, 8), input_size=(96, 128))
     assert network.processed_size(192, 256) == (96, 128)  # the trained aspect: the input size
     h, w = network.processed_size(1080, 1920)
-    assert h % 4 == 0 and w % 4 == 0 and abs(w / h - 1920 / 1080) < 0.06
+    assert h % 4 == 0
+    assert w % 4 == 0
+    assert abs(w / h - 1920 / 1080) < 0.06
     assert abs(h * w - 96 * 128) / (96 * 128) < 0.1
     with torch.no_grad():
         assert network(torch.rand(1, 3, 108, 192)).shape[-2:] == network.processed_size(108, 192)

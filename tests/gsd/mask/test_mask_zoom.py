@@ -48,7 +48,8 @@ def test_image_and_label_stay_aligned_at_every_scale(scale):
 def test_scale_one_returns_the_sample_untouched():
     image, label = _square_scene()
     zoomed, (zlabel,) = zoom_views(image, [label], torch.ones(1, 2, dtype=torch.float64))
-    assert torch.equal(zoomed, image) and torch.equal(zlabel, label)
+    assert torch.equal(zoomed, image)
+    assert torch.equal(zlabel, label)
 
 
 def test_draws_stay_within_the_crops_full_view_scale_and_the_zoom_in_bound():
@@ -59,11 +60,14 @@ def test_draws_stay_within_the_crops_full_view_scale_and_the_zoom_in_bound():
     torch.testing.assert_close(magnification[0], torch.tensor([4.0, 2.0], dtype=torch.float64))
     generator = torch.Generator().manual_seed(1)
     out = draw_zoom(batch, "crop", 1.0, 0.0, 2.0, generator)
-    assert bool((out >= 1.0).all()) and bool((out[:, 0] <= 4.0 + 1e-9).all()) and bool((out[:, 1] <= 2.0 + 1e-9).all())
+    assert bool((out >= 1.0).all())
+    assert bool((out[:, 0] <= 4.0 + 1e-9).all())
+    assert bool((out[:, 1] <= 2.0 + 1e-9).all())
     # log-uniform: the same power on both axes, so the aspect of the zoom follows the box's
     torch.testing.assert_close(torch.log(out[:, 0]) / np.log(4.0), torch.log(out[:, 1]) / np.log(2.0))
     inward = draw_zoom(batch, "full", 0.0, 1.0, 2.5, generator)
-    assert bool((inward <= 1.0).all()) and bool((inward >= 1 / 2.5 - 1e-9).all())
+    assert bool((inward <= 1.0).all())
+    assert bool((inward >= 1 / 2.5 - 1e-9).all())
     assert draw_zoom(batch, "full", 1.0, 0.0, 2.0, generator) is None  # crops zoom out, full views zoom in
     half = draw_zoom(batch, "crop", 0.5, 0.0, 2.0, torch.Generator().manual_seed(2))
     untouched = (half == 1.0).all(1).float().mean()
