@@ -143,17 +143,22 @@ def test_fit_and_test_skip_count_and_name_bad_items(bad_world, capfd):
     for key in ("png", "jpeg", "val"):
         # named once when first met (each bad image is drawn once per epoch, in both epochs)
         assert sum("skipped a bad" in line and names[key] in line for line in err.splitlines()) == 1, (key, err[-3000:])
-    assert "truncated PNG" in err and "truncated JPEG" in err and re.search(r"is outside the \d+x\d+ image", err), err
+    assert "truncated PNG" in err, err
+    assert "truncated JPEG" in err, err
+    assert re.search(r"is outside the \d+x\d+ image", err), err
     train_summaries = [line for line in err.splitlines() if "train: " in line and "bad item(s) skipped" in line]
     # one summary per epoch naming both images (a replacement that is bad too counts as another skip)
     assert len(train_summaries) == 2, train_summaries
     for line in train_summaries:
-        assert "(2 distinct)" in line and names["png"] in line and names["jpeg"] in line, line
+        assert "(2 distinct)" in line, line
+        assert names["png"] in line, line
+        assert names["jpeg"] in line, line
 
     run_cli(["test", "--config", str(config), "--ckpt_path", str(root / "runs" / "checkpoints" / "final.ckpt"),
              f"--model.results_dir={root / 'results'}"])
     err = capfd.readouterr().err
-    assert names["test"] in err and "test: 1 bad item(s) skipped" in err, err[-3000:]
+    assert names["test"] in err, err[-3000:]
+    assert "test: 1 bad item(s) skipped" in err, err[-3000:]
     table = json.loads((root / "results" / "mirage_test.json").read_text())
     assert table["student"]["n"] == sum(r["split"] == "test" for r in records) - 1
 
@@ -167,20 +172,23 @@ def test_training_replaces_and_evaluation_drops_an_unreadable_item(capsys):
         return {"id": str(index)}
 
     replaced = load_or_replace(load, 1, length=4)
-    assert replaced["id"] == "3" and [m.split(":")[0] for m in replaced["skipped"]] == ["/data/1.png", "/data/2.png"]
+    assert replaced["id"] == "3"
+    assert [m.split(":")[0] for m in replaced["skipped"]] == ["/data/1.png", "/data/2.png"]
     assert load_or_replace(load, 3, length=4)["skipped"] == []
     with pytest.raises(ValueError, match="unreadable training items in a row"):
         load_or_replace(lambda i: load(1), 0, length=4)
 
     items = [load_or_mark(load, i, f"id{i}") for i in range(4)]
     kept, messages = drop_unreadable(items)
-    assert [item["id"] for item in kept] == ["0", "3"] and len(messages) == 2
+    assert [item["id"] for item in kept] == ["0", "3"]
+    assert len(messages) == 2
 
     log = SkipLog()
     log.record("test", messages)
     log.record("test", messages[:1])  # met again: counted, not named again
     err = capsys.readouterr().err
-    assert err.count("/data/1.png") == 1 and err.count("/data/2.png") == 1
+    assert err.count("/data/1.png") == 1
+    assert err.count("/data/2.png") == 1
     assert log.summarize("test").startswith("test: 3 bad item(s) skipped (2 distinct)")
     assert log.summary("test") is None  # counting starts afresh after a summary
 
@@ -201,5 +209,7 @@ def test_training_replaces_a_bomb_and_names_it(tmp_path):
     item = dataset[1]  # the bomb: replaced by the next readable photo, both bad ones named
     assert item["id"] == "neg/negatives/d_good.png"
     assert len(item["skipped"]) == 2
-    assert item["skipped"][0].startswith(str(photos / "b_bomb.png")) and "decompression bomb" in item["skipped"][0]
-    assert item["skipped"][1].startswith(str(photos / "c_big.png")) and "over the pixel budget" in item["skipped"][1]
+    assert item["skipped"][0].startswith(str(photos / "b_bomb.png"))
+    assert "decompression bomb" in item["skipped"][0]
+    assert item["skipped"][1].startswith(str(photos / "c_big.png"))
+    assert "over the pixel budget" in item["skipped"][1]

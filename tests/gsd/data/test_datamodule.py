@@ -57,8 +57,8 @@ def data(tmp_path_factory) -> dict:
 
 
 def _module(data, **kwargs) -> MirageDataModule:
-    options = dict(manifest=str(data["manifest"]), negatives=[str(data["negatives"])], batch_size=2,
-                   full_size=FULL, crop_size=CROP, negative_ratio=4)
+    options = {"manifest": str(data["manifest"]), "negatives": [str(data["negatives"])], "batch_size": 2,
+                   "full_size": FULL, "crop_size": CROP, "negative_ratio": 4}
     options.update(kwargs)
     module = MirageDataModule(**options)
     with warnings.catch_warnings():
@@ -110,9 +110,13 @@ def test_negative_items_have_empty_masks_and_a_context_crop(data):
     width, height = item["image_size"].tolist()
     x1, y1, x2, y2 = item["crop_box"].tolist()
     assert (width, height) == (46, 38)
-    assert 0.4 * width - 1 <= x2 - x1 <= 0.8 * width + 1 and 0.4 * height - 1 <= y2 - y1 <= 0.8 * height + 1
-    assert item["full_roi"].sum() == 0 and item["crop_roi"].sum() == 0 and item["full_instances"].shape[0] == 0
-    assert item["is_negative"] and item["id"] == "neg/negatives/PNGImages/FudanPed00002.png"
+    assert 0.4 * width - 1 <= x2 - x1 <= 0.8 * width + 1
+    assert 0.4 * height - 1 <= y2 - y1 <= 0.8 * height + 1
+    assert item["full_roi"].sum() == 0
+    assert item["crop_roi"].sum() == 0
+    assert item["full_instances"].shape[0] == 0
+    assert item["is_negative"]
+    assert item["id"] == "neg/negatives/PNGImages/FudanPed00002.png"
 
 
 # --------------------------------------------------------------------------------------------- sampler
@@ -131,20 +135,23 @@ def test_sampler_interleaves_ratio_to_one_and_covers_every_illusion():
         expected.append("I")
         if (index + 1) % 3 == 0:
             expected.append("N")
-    assert _pattern(batches, 37) == expected and len(sampler) == len(expected) == 13
+    assert _pattern(batches, 37) == expected
+    assert len(sampler) == len(expected) == 13
     illusions = [i for b in batches for i in b if i < 37]
     assert sorted(illusions) == list(range(37))
     negatives = [i for b in batches for i in b if i >= 37]
-    assert len(negatives) == 12 and set(negatives) == set(range(37, 42))  # 12 draws cycle all 5
+    assert len(negatives) == 12
+    assert set(negatives) == set(range(37, 42))
     assert all(len(b) == 4 for b, kind in zip(batches, expected, strict=True) if kind == "N")
 
 
 def test_sampler_without_negatives_yields_only_illusion_batches():
     sampler = InterleavedBatchSampler(10, 0, batch_size=3, ratio=2)
-    assert _pattern(list(sampler), 10) == ["I"] * 4 and len(sampler) == 4
+    assert _pattern(list(sampler), 10) == ["I"] * 4
+    assert len(sampler) == 4
 
 
-@pytest.mark.parametrize("n_illusion,drop_last", [(40, False), (41, False), (41, True)])
+@pytest.mark.parametrize(("n_illusion", "drop_last"), [(40, False), (41, False), (41, True)])
 def test_sampler_rank_shards_are_disjoint_and_aligned(n_illusion, drop_last):
     shards = [InterleavedBatchSampler(n_illusion, 9, batch_size=4, ratio=2, seed=3, drop_last=drop_last,
                                       num_replicas=2, rank=rank) for rank in (0, 1)]
@@ -154,7 +161,8 @@ def test_sampler_rank_shards_are_disjoint_and_aligned(n_illusion, drop_last):
     assert [len(b) for b in batches[0]] == [len(b) for b in batches[1]]
     illusion_sets = [{i for b in bs for i in b if i < n_illusion} for bs in batches]
     negative_sets = [{i for b in bs for i in b if i >= n_illusion} for bs in batches]
-    assert not illusion_sets[0] & illusion_sets[1] and not negative_sets[0] & negative_sets[1]
+    assert not illusion_sets[0] & illusion_sets[1]
+    assert not negative_sets[0] & negative_sets[1]
     covered = len(illusion_sets[0] | illusion_sets[1])
     assert covered == (n_illusion // 2 * 2 if drop_last else n_illusion)
 
@@ -167,7 +175,9 @@ def test_sampler_set_epoch_reshuffles_deterministically():
     second = list(sampler)
     again = InterleavedBatchSampler(20, 6, batch_size=4, seed=5)
     again.set_epoch(1)
-    assert first != second and second == list(again) and seen == [1]
+    assert first != second
+    assert second == list(again)
+    assert seen == [1]
     assert sampler.sampler is sampler  # where Lightning looks for set_epoch
 
 
@@ -182,21 +192,31 @@ def test_batches_follow_the_contract_and_the_four_to_one_pattern(data):
     assert [bool(b["is_negative"].all()) for b in batches] == [False] * 4 + [True] + [False] * 4 + [True]
     for batch in batches:
         assert set(batch) == CONTRACT_KEYS
-        assert batch["is_negative"].dtype == torch.bool and batch["is_negative"].all() == batch["is_negative"].any()
-        assert batch["full"].shape == (2, 3, *FULL) and batch["crop"].shape == (2, 3, *CROP)
-        assert batch["full_roi"].shape == (2, 1, *FULL) and batch["crop_roi"].shape == (2, 1, *CROP)
+        assert batch["is_negative"].dtype == torch.bool
+        assert batch["is_negative"].all() == batch["is_negative"].any()
+        assert batch["full"].shape == (2, 3, *FULL)
+        assert batch["crop"].shape == (2, 3, *CROP)
+        assert batch["full_roi"].shape == (2, 1, *FULL)
+        assert batch["crop_roi"].shape == (2, 1, *CROP)
         surfaces = batch["full_instances"].shape[1]
-        assert surfaces >= 1 and batch["full_instances"].shape == (2, surfaces, *FULL)
+        assert surfaces >= 1
+        assert batch["full_instances"].shape == (2, surfaces, *FULL)
         assert batch["crop_instances"].shape == (2, surfaces, *CROP)
         for key in ("full", "crop", "full_roi", "crop_roi", "full_instances", "crop_instances", "crop_box", "image_size"):
             assert batch[key].dtype == torch.float32, key
-        assert 0 <= batch["full"].min() and batch["full"].max() <= 1 and 0 <= batch["crop"].min() and batch["crop"].max() <= 1
+        assert batch["full"].min() >= 0
+        assert batch["full"].max() <= 1
+        assert batch["crop"].min() >= 0
+        assert batch["crop"].max() <= 1
         for key in ("full_roi", "crop_roi", "full_instances", "crop_instances"):
             assert set(batch[key].unique().tolist()) <= {0.0, 1.0}, key
         boxes, sizes = batch["crop_box"], batch["image_size"]
-        assert (boxes[:, :2] >= 0).all() and (boxes[:, 2] <= sizes[:, 0]).all() and (boxes[:, 3] <= sizes[:, 1]).all()
+        assert (boxes[:, :2] >= 0).all()
+        assert (boxes[:, 2] <= sizes[:, 0]).all()
+        assert (boxes[:, 3] <= sizes[:, 1]).all()
         if batch["is_negative"].all():
-            assert batch["full_roi"].sum() == 0 and batch["crop_instances"].sum() == 0
+            assert batch["full_roi"].sum() == 0
+            assert batch["crop_instances"].sum() == 0
             assert all(i.startswith("neg/") for i in batch["id"])
         else:
             assert (batch["crop_roi"].flatten(1).sum(1) > 0).all()
@@ -219,10 +239,14 @@ def test_instances_are_one_mask_per_surface_with_its_own_exclusions():
     first[15:21, 15:21] = 0
     second = np.zeros((32, 40), np.uint8)
     second[2:6, 35:39] = 1
-    assert masks.shape == (2, 32, 40) and (masks[0] == first).all() and (masks[1] == second).all()
+    assert masks.shape == (2, 32, 40)
+    assert (masks[0] == first).all()
+    assert (masks[1] == second).all()
     # a crop frame at twice the resolution: the hole's corner (15, 15) lands on (2 * (15 - 10), 2 * (15 - 8))
     crop = surface_masks(scene, [10, 8, 30, 28], (40, 40))
-    assert crop[0, 2 * 7 - 1, 2 * 5 - 1] == 1 and crop[0, 2 * 7 + 1, 2 * 5 + 1] == 0 and crop[1].sum() == 0
+    assert crop[0, 2 * 7 - 1, 2 * 5 - 1] == 1
+    assert crop[0, 2 * 7 + 1, 2 * 5 + 1] == 0
+    assert crop[1].sum() == 0
 
 
 def test_collate_pads_instances_and_keeps_depth_only_when_all_have_it():
@@ -233,8 +257,10 @@ def test_collate_pads_instances_and_keeps_depth_only_when_all_have_it():
     illusion = views.render(image, [0, 0, 8, 8], scene, item_id="s_c0", scene_key="s", depth=np.ones((16, 16), np.float32))
     negative = views.render(image, [4, 4, 12, 12], None, item_id="neg/x", scene_key="neg/x")
     batch = collate_views([illusion, negative])
-    assert batch["full_instances"].shape == (2, 2, 8, 8) and batch["full_instances"][1].sum() == 0
-    assert "full_depth" not in batch and batch["is_negative"].tolist() == [False, True]
+    assert batch["full_instances"].shape == (2, 2, 8, 8)
+    assert batch["full_instances"][1].sum() == 0
+    assert "full_depth" not in batch
+    assert batch["is_negative"].tolist() == [False, True]
     assert "crop_depth" in collate_views([illusion, illusion])
     assert collate_views([negative])["crop_instances"].shape == (1, 1, 4, 4)  # J >= 1 always
 
@@ -275,7 +301,8 @@ def test_hflip_mirrors_views_box_and_masks_consistently(data):
     assert _only_on_boundary(item["crop_roi"][0].numpy().astype(np.uint8), mirror.roi_mask(mirrored_box, CROP))
     assert _only_on_boundary(item["full_roi"][0].numpy().astype(np.uint8), mirror.roi_mask(None, FULL))
     expected_instances = surface_masks(mirror, mirrored_box, CROP)
-    assert item["crop_instances"].shape[0] == len(scene.surfaces) and expected_instances.sum() > 0
+    assert item["crop_instances"].shape[0] == len(scene.surfaces)
+    assert expected_instances.sum() > 0
     for actual, expected in zip(item["crop_instances"].numpy().astype(np.uint8), expected_instances, strict=True):
         assert _only_on_boundary(actual, expected)
     unflipped = ViewRenderer(FULL, CROP).render(image, box, scene, item_id="x", scene_key=scene.key)
@@ -312,7 +339,8 @@ def test_train_crops_change_across_epochs_and_eval_crops_stay_fixed(data):
     val_boxes = {r["id"]: r["crop_box"] for r in data["records"] if r["split"] == "val"}
     assert [i for b in first for i in b[0]] == sorted(val_boxes)
     for (ids, boxes), (ids2, boxes2) in zip(first, second, strict=True):
-        assert ids == ids2 and torch.equal(boxes, boxes2)
+        assert ids == ids2
+        assert torch.equal(boxes, boxes2)
         assert boxes.tolist() == [val_boxes[i] for i in ids]
     test_ids = [i for b in module.test_dataloader() for i in b["id"]]
     assert test_ids == sorted(r["id"] for r in data["records"] if r["split"] == "test")
@@ -323,7 +351,8 @@ def test_runs_without_negatives_with_a_warning(data):
     with pytest.warns(UserWarning, match="no negative"):
         module.setup("fit")
     batches = list(module.train_dataloader())
-    assert len(batches) == 4 and not any(b["is_negative"].any() for b in batches)
+    assert len(batches) == 4
+    assert not any(b["is_negative"].any() for b in batches)
 
 
 def test_missing_val_split_holds_out_train_scenes_never_test(data, tmp_path):
@@ -336,8 +365,11 @@ def test_missing_val_split_holds_out_train_scenes_never_test(data, tmp_path):
     val_scenes = {r["scene"] for r in module.val_dataset.records}
     train_scenes = {s.key for s in module.train_dataset.illusions.scenes}
     test_scenes = {r["scene"] for r in records if r["split"] == "test"}
-    assert len(val_scenes) == 1 and len(train_scenes) == 4
-    assert not val_scenes & train_scenes and not val_scenes & test_scenes and not train_scenes & test_scenes
+    assert len(val_scenes) == 1
+    assert len(train_scenes) == 4
+    assert not val_scenes & train_scenes
+    assert not val_scenes & test_scenes
+    assert not train_scenes & test_scenes
 
 
 def test_bad_scene_is_reported_and_skipped(data, tmp_path):
@@ -350,10 +382,12 @@ def test_bad_scene_is_reported_and_skipped(data, tmp_path):
     module = MirageDataModule(root=str(root), full_size=FULL, crop_size=CROP)
     with pytest.warns(UserWarning, match="broken.json") as caught:
         module.setup("fit")
-    assert len(module.skipped) == 1 and "broken.json" in module.skipped[0]
+    assert len(module.skipped) == 1
+    assert "broken.json" in module.skipped[0]
     assert sum("broken.json" in str(w.message) and "\n" not in str(w.message) for w in caught) == 1
     keys = {s.key for s in module.train_dataset.illusions.scenes} | {r["scene"] for r in module.val_dataset.records}
-    assert "broken" not in keys and len(keys) == 5  # 5 valid scenes: round(0.5) = 0 test scenes
+    assert "broken" not in keys
+    assert len(keys) == 5
 
 
 def test_hostile_scene_files_are_named_skips_and_training_goes_on(data, tmp_path):
@@ -376,7 +410,8 @@ def test_hostile_scene_files_are_named_skips_and_training_goes_on(data, tmp_path
         finishes(lambda: module.setup("fit"), 30)
     reasons = dict(line.split(": ", 1) for line in module.skipped)
     assert sorted(reasons) == [str(root / name) for name in ("deep.json", "fifo.json", "zero.json")], module.skipped
-    assert "levels deep" in reasons[str(root / "deep.json")] and "FIFO" in reasons[str(root / "fifo.json")]
+    assert "levels deep" in reasons[str(root / "deep.json")]
+    assert "FIFO" in reasons[str(root / "fifo.json")]
     assert "a device" in reasons[str(root / "zero.json")]
     keys = {s.key for s in module.train_dataset.illusions.scenes}
     keys |= {r["scene"] for r in module.val_dataset.records + module.test_dataset.records}
@@ -393,7 +428,8 @@ def test_a_manifest_written_elsewhere_reads_with_data_root_and_only_under_it(dat
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         module.setup("fit")
-    assert len(module.train_dataset.illusions.scenes) == 4 and not module.skipped
+    assert len(module.train_dataset.illusions.scenes) == 4
+    assert not module.skipped
     # a data root that does not hold one of the files is refused, naming the line
     with pytest.raises(ValueError, match=f"{elsewhere}:1: .* outside the data root"):
         MirageDataModule(manifest=str(elsewhere), root=str(tmp_path / "manifests"), full_size=FULL,
@@ -464,7 +500,8 @@ def test_lightning_sets_the_epoch_through_persistent_workers(data):
         seen = [s for s in recorder.seen if s[0] == epoch]
         assert [negative for _, _, negative in seen] == [False] * 4 + [True] + [False] * 4 + [True]
         illusion_ids = [i for _, ids, negative in seen if not negative for i in ids]
-        assert len(illusion_ids) == 16 and all(f"_e{epoch}_" in i for i in illusion_ids)
+        assert len(illusion_ids) == 16
+        assert all(f"_e{epoch}_" in i for i in illusion_ids)
 
 
 class _FakeTrainer:
@@ -482,7 +519,8 @@ def test_ddp_shards_by_rank_and_refuses_lightning_sampler_injection(data):
         module.train_dataloader()
     module.trainer = _FakeTrainer(2, 1, use_distributed_sampler=False)
     loader = module.train_dataloader()
-    assert (loader.batch_sampler.num_replicas, loader.batch_sampler.rank) == (2, 1) and len(loader) == 5
+    assert (loader.batch_sampler.num_replicas, loader.batch_sampler.rank) == (2, 1)
+    assert len(loader) == 5
     val = module.val_dataloader()
     # rank 1 of 2 gets every second instance and no padded duplicate (a synced score counts each once)
     assert isinstance(val.sampler, ShardSampler)
@@ -536,5 +574,7 @@ def test_the_fork_server_preloads_what_every_loader_hands_its_workers(monkeypatc
     handed = [mask_data.MaskTrainDataset, mask_data.MaskInstanceDataset, mask_data.PeopleDataset,
               mask_data.collate_groups, mask_data.collate_instances, mask_data.collate_negatives,
               mask_data.collate_people]
-    assert gsd_reach < mask_reach and not [thing for thing in handed if thing.__module__ not in mask_reach]
-    assert sampler.worker_options(0) == {"num_workers": 0} and len(asked) == 3  # no workers: no server
+    assert gsd_reach < mask_reach
+    assert not [thing for thing in handed if thing.__module__ not in mask_reach]
+    assert sampler.worker_options(0) == {"num_workers": 0}
+    assert len(asked) == 3

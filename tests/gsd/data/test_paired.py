@@ -58,12 +58,16 @@ def test_a_paired_batch_holds_each_painting_and_its_own_twin_with_the_twins_obje
     flips = set()
     for batch in batches:
         n = len(batch["scene"])
-        assert n % 2 == 0 and batch["full_objects"].shape == (n, 1, *VIEW) and batch["crop_objects"].shape == (n, 1, *VIEW)
+        assert n % 2 == 0
+        assert batch["full_objects"].shape == (n, 1, *VIEW)
+        assert batch["crop_objects"].shape == (n, 1, *VIEW)
         for k in range(0, n, 2):
             key = batch["scene"][k]
             assert batch["scene"][k + 1] == key  # the painting's own twin, not another scene's
-            assert not batch["is_negative"][k] and batch["is_negative"][k + 1]  # the twin: preservation only
-            assert batch["crop_roi"][k].sum() > 0 and batch["crop_roi"][k + 1].sum() == 0
+            assert not batch["is_negative"][k]
+            assert batch["is_negative"][k + 1]
+            assert batch["crop_roi"][k].sum() > 0
+            assert batch["crop_roi"][k + 1].sum() == 0
             torch.testing.assert_close(batch["crop_box"][k], batch["crop_box"][k + 1])  # the same crop
             view, mask = _twin_view(tiny_world, key), _mask_view(tiny_world, key)
             flipped = torch.allclose(batch["full"][k + 1], view.flip(-1), atol=1e-6)
@@ -100,7 +104,8 @@ def test_without_the_option_batches_carry_no_object_masks(tiny_world):
     datamodule = _datamodule(tiny_world, paired=False)
     datamodule.setup("fit")
     batch = next(iter(datamodule.train_dataloader()))
-    assert "full_objects" not in batch and "crop_objects" not in batch
+    assert "full_objects" not in batch
+    assert "crop_objects" not in batch
     assert not batch["is_negative"].any()
 
 
@@ -119,14 +124,16 @@ def test_an_unreadable_twin_or_painting_replaces_the_whole_pair_and_is_named(tin
     bad.write_bytes(bad.read_bytes()[:40])  # a truncated PNG
     items = [dataset[i] for i in range(dataset.n_illusion)]
     messages = [m for painting, _ in items for m in painting["skipped"]]
-    assert messages and all(str(bad) in m for m in messages)
+    assert messages
+    assert all(str(bad) in m for m in messages)
     scenes = []
     for painting, twin in items:
         assert painting["scene"] == twin["scene"] != key  # the replacement pair is a real pair
         torch.testing.assert_close(twin["full"].flip(-1) if not torch.allclose(twin["full"], _twin_view(tiny_world, twin["scene"]), atol=1e-6)
                                    else twin["full"], _twin_view(tiny_world, twin["scene"]), atol=1e-6, rtol=0)
         scenes.append(painting["scene"])
-    assert key not in scenes and len(scenes) == dataset.n_illusion
+    assert key not in scenes
+    assert len(scenes) == dataset.n_illusion
     batch = next(iter(datamodule.train_dataloader()))
     assert batch["full"].shape[0] == 4  # batches keep their size
 
@@ -149,9 +156,11 @@ def test_val_twins_stay_out_of_the_training_negatives(tiny_world):
 
     selective = setup(True)
     val_keys = {r["scene"] for r in selective.val_dataset.records}
-    assert val_keys and val_keys < set(KEYS)
+    assert val_keys
+    assert val_keys < set(KEYS)
     kept = {path.stem.removeprefix("copy_") for _, path in selective.train_dataset.negatives.items}
     assert kept == set(KEYS) - val_keys  # linked or copied, a validation twin is not trained on
     assert {p.stem.removeprefix("copy_") for p in selective.train_dataset.negatives.excluded} == val_keys
     plain = setup(False)  # without val twins nothing is left out
-    assert len(plain.train_dataset.negatives.items) == len(KEYS) and not plain.train_dataset.negatives.excluded
+    assert len(plain.train_dataset.negatives.items) == len(KEYS)
+    assert not plain.train_dataset.negatives.excluded
