@@ -215,7 +215,7 @@ def test_fit_then_test_of_a_mask_config(world, tmp_path):
     from mirage_gsd.experiments.lightning.cli import run_lightning_cli
     from mirage_gsd.io import read_checkpoint
 
-    repo = Path(__file__).resolve().parents[2]
+    repo = Path(__file__).resolve().parents[3]
     config = yaml.safe_load((repo / "configs" / "mask_world.yaml").read_text())
     assert config["task"] == "mask"
     config["model"]["input_size"] = list(VIEW)
@@ -258,7 +258,7 @@ def test_fit_then_test_of_a_mask_config(world, tmp_path):
 def test_the_shipped_mask_configs_parse_as_mask_tasks(name):
     from mirage_gsd.experiments.lightning.cli import run_lightning_cli
 
-    config = Path(__file__).resolve().parents[2] / "configs" / name
+    config = Path(__file__).resolve().parents[3] / "configs" / name
     assert task_of(["fit", "--config", str(config)]) == "mask"
     with pytest.raises(SystemExit) as done:  # --print_config parses every option and exits
         run_lightning_cli(["fit", "--config", str(config), "--print_config"])
