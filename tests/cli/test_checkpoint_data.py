@@ -234,11 +234,12 @@ def test_the_format_names_every_argument_a_checkpoint_keeps():
     parameters = inspect.signature(GSDModule.__init__).parameters
     assert set(MODEL_VALUES) == set(parameters) - {"self", "optimizer", "predict_who"}
     hints = typing.get_type_hints(GSDModule.__init__)
-    for key, hint in hints.items():
-        if typing.get_origin(hint) is typing.Literal and key in MODEL_VALUES:
-            check = MODEL_VALUES[key][0]
-            assert all(check(choice) for choice in typing.get_args(hint)), key
-            assert not check("other"), key
+    literals = [key for key, hint in hints.items() if typing.get_origin(hint) is typing.Literal and key in MODEL_VALUES]
+    assert literals  # the signature has literal choices to compare, or the loop below checks nothing
+    for key in literals:
+        check = MODEL_VALUES[key][0]
+        assert all(check(choice) for choice in typing.get_args(hints[key])), key
+        assert not check("other"), key
 
 
 def test_a_projects_own_hyper_parameters_read_back(bundle):

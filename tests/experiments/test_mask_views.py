@@ -87,6 +87,7 @@ def test_the_csv_is_the_studies_own_json(study):
     assert tuple(rows[0]) == CSV_COLUMNS
     assert {(r["design"], r["seed"]) for r in rows} == {(d, str(s)) for d in ("plain", "plain_half") for s in (1, 2)}
     assert {r["view"] for r in rows} == {"full", "crop"}
+    assert {r["row"] for r in rows} - {"teacher"}  # student rows, whose selectivity the loop compares
     for r in rows:
         report = json.loads((out / r["design"] / f"s{r['seed']}" / "study" / "mask_study.json").read_text())
         figures = report["views"][r["view"]][r["row"]]

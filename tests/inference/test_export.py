@@ -231,9 +231,10 @@ def test_cli_fit_test_export(clone, backbone):
     assert record["max_abs_diff"] < band
     assert record["reload"]["max_abs_diff"] < band
     # nothing in the export points at the folder the clone happens to be in
-    for text_file in (root / run["export"]).rglob("*"):
-        if text_file.suffix in (".json", ".md", ".txt", ".yaml"):
-            assert str(root.resolve()) not in text_file.read_text(), text_file
+    text_files = [f for f in (root / run["export"]).rglob("*") if f.suffix in (".json", ".md", ".txt", ".yaml")]
+    assert text_files  # the export's record and card at least
+    for text_file in text_files:
+        assert str(root.resolve()) not in text_file.read_text(), text_file
     assert record["source_checkpoint"] == run["ckpt"].as_posix()
 
     card = (root / run["export"] / "README.md").read_text()

@@ -222,10 +222,13 @@ def test_batches_follow_the_contract_and_the_four_to_one_pattern(data):
             assert (batch["crop_roi"].flatten(1).sum(1) > 0).all()
             assert all(i.startswith(f"{s}_e0_") for i, s in zip(batch["id"], batch["scene"], strict=True))
     scenes = {s: load_scene(data["images"] / f"{s}.json") for b in batches if not b["is_negative"].any() for s in b["scene"]}
+    sized = 0
     for batch in batches:
         for scene_key, size in zip(batch["scene"], batch["image_size"].tolist(), strict=True):
             if scene_key in scenes:
                 assert size == [scenes[scene_key].width, scenes[scene_key].height]
+                sized += 1
+    assert sized >= 1  # some batch held scenes only, so some image size was compared
 
 
 def test_instances_are_one_mask_per_surface_with_its_own_exclusions():
