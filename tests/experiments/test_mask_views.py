@@ -5,6 +5,7 @@ validation figures pick, with a record of how to remake it."""
 
 import csv
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -130,14 +131,13 @@ def record_mismatches(record) -> tuple[int, list[str]]:
 def test_the_record_holds_the_table_and_the_json_it_comes_from(study):
     *_, root, _ = study
     count, problems = record_mismatches(root / "record")
-    assert count > 0 and not problems
+    assert count > 0
+    assert not problems
     # a figure changed in the table is caught
     table = (root / "record" / "mask_views.csv").read_text().splitlines()
     header, first = table[0].split(","), table[1].split(",")
     first[header.index("object_absrel")] = "9.99"
     broken = root / "broken"
-    import shutil
-
     shutil.copytree(root / "record", broken)
     (broken / "mask_views.csv").write_text("\n".join([table[0], ",".join(first), *table[2:]]) + "\n")
     assert any("object_absrel" in p for p in record_mismatches(broken)[1])
@@ -147,7 +147,8 @@ def test_the_committed_mask_views_table_is_its_studies_own_json():
     """docs/world_study/mask_views.csv, as `mask-views --record docs/world_study` wrote it, holds the
     figures of the study JSONs committed beside it, and marks the rule's pick as shipped."""
     count, problems = record_mismatches(REPO / "docs" / "world_study")
-    assert count >= 8 * 8 and not problems  # every (design, seed): teacher to repair oracle on both views
+    assert count >= 8 * 8
+    assert not problems
 
 
 def test_the_shipped_mask_is_the_validation_rules_pick_with_its_record(study):
