@@ -40,13 +40,13 @@ def _interrupted(args: list[str], capsys, code: int) -> str:
 
 def _signalling(signum: int, again: list | None = None, progress: bool = False):
     """A stand-in for a command's slow step: it sends ``signum`` to this process (after one step of its
-    ``progress(done, total)`` callback with ``progress``: a live bar) and would take 30 s more if the
+    ``progress(what, done, total)`` callback with ``progress``: a live bar) and would take 30 s more if the
     signal did not stop it. With ``again``, Ctrl-C comes once more while it cleans up (during the
     shutdown), and the clean-up appends to ``again`` once it has run to its end."""
 
     def slow_step(*args, **kwargs):
         if progress:
-            kwargs["progress"](1, 4)
+            kwargs["progress"]("gates scored", 1, 4)
         assert callable(signal.getsignal(signum)), "no handler: the signal would end the test process"
         try:
             os.kill(os.getpid(), signum)
