@@ -111,7 +111,7 @@ def record_mismatches(record) -> tuple[int, list[str]]:
     with (record / "mask_views.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     validation = json.loads((record / "mask_views.json").read_text())["validation"]
-    best = choose_shipped([{"gate": {"chosen": v, "max_dcs": v["max_dcs"]}, **v} for v in validation])
+    best = choose_shipped([{**v, "gate": {"chosen": v, "max_dcs": v["max_dcs"]}} for v in validation])
     problems = []
     for row in rows:
         report = json.loads((record / RECORD_STUDIES / f"{row['design']}_s{row['seed']}.json").read_text())
