@@ -107,10 +107,12 @@ def test_the_gate_chosen_on_validation_keeps_out_a_weak_response_on_twins():
     roi[..., 10:30, 10:40] = 1
     paint = 0.9 * roi + 0.02
     twin = 0.45 * roi  # the prototype's failure: a real object half-masked
-    seen = [("paint", paint, roi), ("twin", twin, roi), ("negative", torch.full_like(roi, 0.05), torch.ones_like(roi))]
+    # (group, view, m, region), as validation keeps them
+    seen = [("paint", "full", paint, roi), ("twin", "full", twin, roi),
+            ("negative", "full", torch.full_like(roi, 0.05), torch.ones_like(roi))]
     gate, iou = module.choose_gate(seen)
     assert gate.threshold > 0.45 and iou > 0.8
-    gate_low, _ = module.choose_gate([("paint", paint, roi)])  # no twins to keep out: any floor under 0.9 will do
+    gate_low, _ = module.choose_gate([("paint", "full", paint, roi)])  # no twins to keep out: any floor under 0.9 will do
     assert gate_low.threshold <= 0.7
 
 
