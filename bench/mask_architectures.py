@@ -179,9 +179,11 @@ def progress_callback(every: int):
 
 
 def read_config() -> dict:
+    """The mask config, its ``model`` and ``data`` sections as their ``init_args`` (its classes are the mask's)."""
     import yaml
 
-    return yaml.safe_load(CONFIG.read_text())
+    config = yaml.safe_load(CONFIG.read_text())
+    return {**config, "model": config["model"]["init_args"], "data": config["data"]["init_args"]}
 
 
 def make_datamodule(config: dict, world: Path):

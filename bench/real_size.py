@@ -100,8 +100,6 @@ def run_one(name: str, size: tuple[int, int], batch: int, work: Path, view_backw
 
     from mirage_gsd.callbacks.run import FinalCheckpoint
     from mirage_gsd.experiments.lightning.cli import MirageCLI
-    from mirage_gsd.gsd.data.datamodule import MirageDataModule
-    from mirage_gsd.gsd.module import GSDModule
     from mirage_gsd.inference.export import export_checkpoint
     from mirage_gsd.registry import create_backbone
 
@@ -127,7 +125,7 @@ def run_one(name: str, size: tuple[int, int], batch: int, work: Path, view_backw
     overlay_path.write_text(yaml.safe_dump(overlay))
     timer = StepTimer()
     built = time.perf_counter()
-    cli = MirageCLI(GSDModule, MirageDataModule, args=["--config", str(PAPER_CONFIG), "--config", str(overlay_path)],
+    cli = MirageCLI(args=["--config", str(PAPER_CONFIG), "--config", str(overlay_path)],
                     run=False, trainer_defaults={"callbacks": [FinalCheckpoint(), timer]}, auto_configure_optimizers=False,
                     save_config_kwargs={"overwrite": True})
     build_seconds = time.perf_counter() - built

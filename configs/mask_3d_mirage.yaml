@@ -9,31 +9,35 @@
 #   python -m mirage_gsd test --config configs/dav2_large_gsd.yaml --ckpt_path runs/dav2_large_gsd/checkpoints/gsd-*.ckpt \
 #       --model.mask runs/mask_3d_mirage/checkpoints/mask-*.ckpt
 # Not yet measured: no session of this project has had the data or a GPU.
-task: mask
 seed_everything: 1337
+# the mask's classes make this the mirage mask's task (best checkpoint: the highest val/mask_iou, mask-*.ckpt)
 model:
-  widths: [16, 32, 48]
-  input_size: [192, 256]   # the network's own resolution; views are resized to it and m back to theirs
-  views: both
-  optimizer:
-    class_path: torch.optim.AdamW
-    init_args:
-      lr: 3.0e-3
-      weight_decay: 1.0e-4
+  class_path: mirage_gsd.gsd.mask.module.MaskModule
+  init_args:
+    widths: [16, 32, 48]
+    input_size: [192, 256]   # the network's own resolution; views are resized to it and m back to theirs
+    views: both
+    optimizer:
+      class_path: torch.optim.AdamW
+      init_args:
+        lr: 3.0e-3
+        weight_decay: 1.0e-4
 data:
-  root: /data/3d-mirage
-  manifest: /data/3d-mirage/instances.jsonl
-  negatives: [/data/negatives]   # `python -m mirage_gsd data negatives --out /data/negatives`
-  batch_size: 16
-  num_workers: 4
-  full_size: [480, 640]
-  crop_size: [480, 640]
-  crops_per_scene: 4
-  negative_ratio: 4
-  hflip: 0.5
-  jitter: 0.05
-  held_out_negatives: 0.1
-  depth: null
+  class_path: mirage_gsd.gsd.mask.data.MaskDataModule
+  init_args:
+    root: /data/3d-mirage
+    manifest: /data/3d-mirage/instances.jsonl
+    negatives: [/data/negatives]   # `python -m mirage_gsd data negatives --out /data/negatives`
+    batch_size: 16
+    num_workers: 4
+    full_size: [480, 640]
+    crop_size: [480, 640]
+    crops_per_scene: 4
+    negative_ratio: 4
+    hflip: 0.5
+    jitter: 0.05
+    held_out_negatives: 0.1
+    depth: null
 trainer:
   max_epochs: 20
   gradient_clip_val: 1.0

@@ -11,35 +11,39 @@
 # a negative pixel on a real object (a twin's, a scene's own) weighs 4x another negative pixel; the
 # masks trained without it fired on the twins' objects (mean m 0.37-0.58), which cost the gated
 # student most of the twins' relief (docs/world_study/mask.md, "Second round").
-task: mask
 seed_everything: 1337
+# the mask's classes make this the mirage mask's task (best checkpoint: the highest val/mask_iou, mask-*.ckpt)
 model:
-  widths: [16, 32, 48]
-  views: alternate
-  object_weight: 4.0
-  input_size: [96, 128]
-  optimizer:
-    class_path: torch.optim.AdamW
-    init_args:
-      lr: 1.0e-3
-      weight_decay: 1.0e-4
+  class_path: mirage_gsd.gsd.mask.module.MaskModule
+  init_args:
+    widths: [16, 32, 48]
+    views: alternate
+    object_weight: 4.0
+    input_size: [96, 128]
+    optimizer:
+      class_path: torch.optim.AdamW
+      init_args:
+        lr: 1.0e-3
+        weight_decay: 1.0e-4
 data:
-  root: data/world/scenes
-  manifest: data/world/instances.jsonl
-  # the twins come paired with their paintings; the world's negatives are the rest of the zeros
-  negatives: [data/world/negatives]
-  batch_size: 24
-  full_size: [96, 128]
-  crop_size: [96, 128]
-  crops_per_scene: 1
-  negative_ratio: 4
-  hflip: 0.5
-  jitter: 0.05
-  paired_twins: true
-  val_twins: true
-  flats: true
-  held_out_negatives: 0.1
-  depth: null
+  class_path: mirage_gsd.gsd.mask.data.MaskDataModule
+  init_args:
+    root: data/world/scenes
+    manifest: data/world/instances.jsonl
+    # the twins come paired with their paintings; the world's negatives are the rest of the zeros
+    negatives: [data/world/negatives]
+    batch_size: 24
+    full_size: [96, 128]
+    crop_size: [96, 128]
+    crops_per_scene: 1
+    negative_ratio: 4
+    hflip: 0.5
+    jitter: 0.05
+    paired_twins: true
+    val_twins: true
+    flats: true
+    held_out_negatives: 0.1
+    depth: null
 trainer:
   accelerator: cpu
   max_epochs: 6

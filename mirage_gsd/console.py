@@ -146,6 +146,13 @@ PROGRESS_SECONDS_ENV = "MIRAGE_PROGRESS_SECONDS"
 DEFAULT_PROGRESS_SECONDS = 30.0
 
 
+def say(who: str, message: str) -> None:
+    """One progress line on stderr, prefixed with who says it (``demo``, ``world-study``, ``mask-views``)."""
+    from rich.console import Console
+
+    Console(stderr=True).print(f"[bold cyan]{who}[/bold cyan] {message}", highlight=False)
+
+
 def progress_seconds() -> float:
     """The interval of :class:`ProgressLines`: ``MIRAGE_PROGRESS_SECONDS`` (default 30 s)."""
     text = os.environ.get(PROGRESS_SECONDS_ENV, "").strip()

@@ -3,7 +3,7 @@
 when LabelMe files are given, the second-order map the score sees) under ``--writer.out`` (the layout
 is in docs/usage.md and ``predict --help``). The photos come from :mod:`mirage_gsd.gsd.data.photos`;
 the depth from the network ``GSDModule.predict_step`` picks (``model.predict_who``, which the CLI
-links from ``--writer.who``)."""
+sets from ``--writer.who``)."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ class PredictionWriter(BasePredictionWriter):
     Args:
         out: output folder (required for ``predict``; unused by the other subcommands).
         who: ``"student"`` (the adapted model) or ``"teacher"`` (the frozen base): what the sidecars
-            say, and, through the CLI's link, the module's ``predict_who``.
+            say, and, through the CLI, the module's ``predict_who``.
         colormap: matplotlib colormap of the depth preview.
         response_colormap: matplotlib colormap of the second-order PNG.
     """

@@ -385,9 +385,15 @@ def read_mask_hparams(hparams: Any, source: str) -> dict:
     return values
 
 
+def is_mask_checkpoint(checkpoint: dict) -> bool:
+    """Whether a checkpoint is the mirage mask's: it carries its network's record (``mirage_mask``),
+    a GSD checkpoint does not."""
+    return isinstance(checkpoint.get("mirage_mask"), dict)
+
+
 def read_task_hparams(checkpoint: dict, source: str) -> dict:
-    """The hyper-parameters of either task's checkpoint, checked by its own format: a mask
-    checkpoint carries its network's record (``mirage_mask``), a GSD checkpoint does not."""
-    if isinstance(checkpoint.get("mirage_mask"), dict):
+    """The hyper-parameters of either task's checkpoint, checked by its own format
+    (:func:`is_mask_checkpoint` tells which)."""
+    if is_mask_checkpoint(checkpoint):
         return read_mask_hparams(checkpoint.get("hyper_parameters"), source)
     return read_hparams(checkpoint.get("hyper_parameters"), source)

@@ -50,6 +50,10 @@ def module_from_config(config: Path, pretrained: str | None = None):
     if not isinstance(document, dict):
         raise ValueError(f"{config}: expected a YAML mapping with a 'model' section")
     model = dict(document.get("model") or {})
+    if "class_path" in model:  # a run's saved config.yaml names the model's class (LightningCLI's subclass form)
+        if model["class_path"] != f"{GSDModule.__module__}.{GSDModule.__qualname__}":
+            raise ValueError(f"{config}: model.class_path: {model['class_path']} is not a GSD model (GSDModule)")
+        model = dict(model.get("init_args") or {})
     if pretrained is not None:
         model["backbone_args"] = {**(model.get("backbone_args") or {}), "pretrained": pretrained}
     parser = ArgumentParser(exit_on_error=False)

@@ -414,7 +414,7 @@ def test_the_mask_format_names_every_argument_a_mask_checkpoint_keeps_and_bounds
     Lightning's own restore: a width of 10^9 or an unknown key is one line naming the file."""
     import inspect
 
-    from mirage_gsd.experiments.lightning.cli import CheckedCheckpointIO
+    from mirage_gsd.experiments.lightning.restore import CheckedCheckpointIO
     from mirage_gsd.gsd.checkpoint_format import MASK_MODEL_VALUES, read_mask_hparams
     from mirage_gsd.gsd.mask.module import MaskModule
 

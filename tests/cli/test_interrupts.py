@@ -116,7 +116,7 @@ def test_a_plain_keyboard_interrupt_is_ctrl_c_and_verbose_shows_its_traceback(tm
 def test_a_checkpoint_being_written_is_written_whole_before_the_stop(tmp_path, monkeypatch):
     from lightning.pytorch.plugins.io import TorchCheckpointIO
 
-    from mirage_gsd.experiments.lightning.cli import CheckedCheckpointIO
+    from mirage_gsd.experiments.lightning.restore import CheckedCheckpointIO
 
     write = TorchCheckpointIO.save_checkpoint
 

@@ -122,6 +122,8 @@ def test_world_study_counts_steps_from_the_trainer(tmp_path):
     # an init arg of a class option: jsonargparse's answer is a paragraph on every subtype of the Union
     (["fit", "--model.loss.init_args.planez=3"], ["'planez'", "did you mean --model.loss.init_args.planes?"]),
     (["fit", "--model.lora.alpah=8"], ["'alpah'", "did you mean --model.lora.alpha?"]),
+    # the model is chosen by class: its options are listed by --model.help, not --help
+    (["fit", "--model.backbon=x"], ["'backbon'", "did you mean --model.backbone?", "fit --model.help GSDModule"]),
 ])
 def test_a_bad_flag_is_one_line_naming_it(folder, capsys, args, expected):
     root, config = folder
@@ -201,11 +203,9 @@ def test_evaluation_runs_under_no_grad_not_inference_mode(folder):
     later (BEiT's relative-position index in ZoeDepth broke a gradient step after a test loop in
     the same process); the project's trainer evaluates under no_grad."""
     from mirage_gsd.experiments.lightning.cli import MirageCLI
-    from mirage_gsd.gsd.data.datamodule import MirageDataModule
-    from mirage_gsd.gsd.module import GSDModule
 
     root, config = folder
-    cli = MirageCLI(GSDModule, MirageDataModule, args=["--config", str(config)], run=False)
+    cli = MirageCLI(args=["--config", str(config)], run=False)
     assert cli.trainer.test_loop.inference_mode is False and cli.trainer.predict_loop.inference_mode is False
 
 

@@ -125,7 +125,8 @@ def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, n
     from mirage_gsd.gsd.checkpoint_format import check_backbone_args
 
     config = _print_config(TRANSFER_CONFIGS[backbone])
-    model = config["model"]
+    assert config["model"]["class_path"] == "mirage_gsd.gsd.module.GSDModule"  # a config without class_path is GSD
+    model = config["model"]["init_args"]
     assert model["backbone"] == backbone and model["finetune"] == "lora"
     assert registry.looks_like_hub_id(model["backbone_args"]["pretrained"])
     check_backbone_args(backbone, model["backbone_args"])  # fit's own check of the adapter's options
@@ -137,14 +138,14 @@ def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, n
     for section in (config, recipe):
         section["trainer"].pop("default_root_dir")
         for key in ("backbone", "backbone_args", "loss_space", "paper_rows"):
-            section["model"].pop(key)
+            section["model"]["init_args"].pop(key)
     assert config == recipe
 
 
 def test_each_recipe_names_the_paper_rows_it_reproduces(no_network):
     from mirage_gsd.paper import paper_row
 
-    rows = {name: _print_config(path)["model"]["paper_rows"]
+    rows = {name: _print_config(path)["model"]["init_args"]["paper_rows"]
             for name, path in {"dpt_dinov2": PAPER_RECIPE, **TRANSFER_CONFIGS}.items()}
     assert rows == {"dpt_dinov2": {"teacher": "dav2l_teacher", "student": "dav2l_gsd"},
                     "zoedepth": {"teacher": "zoedepth_teacher", "student": "zoedepth_gsd"},

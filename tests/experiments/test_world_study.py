@@ -127,8 +127,6 @@ def test_paired_overlays_reach_the_datamodule_and_the_loss(tmp_path, overlay):
     import yaml
 
     from mirage_gsd.experiments.lightning.cli import MirageCLI
-    from mirage_gsd.gsd.data.datamodule import MirageDataModule
-    from mirage_gsd.gsd.module import GSDModule
 
     from _paths import split_benchmark
 
@@ -138,7 +136,7 @@ def test_paired_overlays_reach_the_datamodule_and_the_loss(tmp_path, overlay):
                                     "data": {"root": str(images), "manifest": str(manifest)},
                                     "trainer": {"accelerator": "cpu", "default_root_dir": str(tmp_path / "runs")}}))
     config = Path(__file__).resolve().parents[2] / "configs" / overlay
-    cli = MirageCLI(GSDModule, MirageDataModule, args=["--config", str(base), "--config", str(config)], run=False)
+    cli = MirageCLI(args=["--config", str(base), "--config", str(config)], run=False)
     assert cli.datamodule.paired_twins is True
     assert cli.model.loss.weights.objects == (1.0 if "objects" in overlay else 0.0)
 
@@ -203,8 +201,6 @@ def test_the_selective_study_validates_every_trained_step_and_its_overlays_reach
     import yaml
 
     from mirage_gsd.experiments.lightning.cli import MirageCLI
-    from mirage_gsd.gsd.data.datamodule import MirageDataModule
-    from mirage_gsd.gsd.module import GSDModule
 
     from _paths import split_benchmark
 
@@ -220,7 +216,7 @@ def test_the_selective_study_validates_every_trained_step_and_its_overlays_reach
                                     "trainer": {"accelerator": "cpu", "default_root_dir": str(tmp_path / "runs")}}))
     selective = variants["difference_gap_selective"]
     args = ["--config", str(base), *(a for c in selective["configs"] for a in ("--config", str(root / c))), *selective["args"]]
-    cli = MirageCLI(GSDModule, MirageDataModule, args=args, run=False)
+    cli = MirageCLI(args=args, run=False)
     assert cli.datamodule.paired_twins and cli.datamodule.val_twins
     weights = cli.model.loss.weights
     assert (weights.difference, weights.objects, cli.model.feature_gap_weight) == (3.0, 0.5, 1.0)
@@ -229,7 +225,7 @@ def test_the_selective_study_validates_every_trained_step_and_its_overlays_reach
     built = {}
     for name, variant in variants.items():
         args = ["--config", str(base), *(a for c in variant["configs"] for a in ("--config", str(root / c))), *variant.get("args", [])]
-        built[name] = MirageCLI(GSDModule, MirageDataModule, args=args, run=False)
+        built[name] = MirageCLI(args=args, run=False)
     for seed in (1, 2):  # a replicate draws the model's and the data's randomness anew
         replicate = built[f"difference_gap_seed{seed}"]
         assert replicate.config["seed_everything"] == seed and replicate.datamodule.seed == seed

@@ -10,9 +10,8 @@ import torch
 import yaml
 
 from mirage_gsd import geometry as G
-from mirage_gsd.experiments.lightning.mask_cli import task_of
 from mirage_gsd.gsd.mask.data import MaskDataModule
-from mirage_gsd.gsd.mask.module import MaskModule, balanced_bce
+from mirage_gsd.gsd.mask.module import MaskModule, balanced_bce, default_mask_optimizer
 from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, load_mask_network, save_mask
 from mirage_gsd.world import generate_world
 
@@ -181,15 +180,86 @@ def test_gated_blend_is_teacher_outside_and_student_inside():
     torch.testing.assert_close(out[..., :, 5:], teacher[..., :, 5:])
 
 
-def test_task_is_read_from_the_config_and_the_command_line(tmp_path):
-    config = tmp_path / "m.yaml"
-    config.write_text("task: mask\n")
-    assert task_of(["fit", "--config", str(config)]) == "mask"
-    assert task_of(["fit", f"--config={config}"]) == "mask"
-    assert task_of(["fit", "--config", str(config), "--task", "gsd"]) == "gsd"
-    assert task_of(["fit", "--trainer.max_steps", "3"]) == "gsd"
-    with pytest.raises(ValueError, match="task"):
-        task_of(["fit", "--task=nope"])
+MASK_CLASSES = {"model": "mirage_gsd.gsd.mask.module.MaskModule", "data": "mirage_gsd.gsd.mask.data.MaskDataModule"}
+
+
+def _built(argv: list[str]):
+    """The LightningCLI of ``argv`` with its model, data, callbacks and trainer built, nothing run."""
+    from mirage_gsd.experiments.lightning.cli import MirageCLI
+    from mirage_gsd.experiments.lightning.parsing import parser_kwargs
+
+    class Built(MirageCLI):
+        def fit(self, model, datamodule=None, **kwargs):
+            return None
+
+    return Built(args=argv, parser_kwargs=parser_kwargs(), save_config_kwargs={"overwrite": True},
+                 auto_configure_optimizers=False)
+
+
+def _mask_config(world, folder, **sections) -> Path:
+    config = {"model": {"class_path": MASK_CLASSES["model"], "init_args": {"widths": [4, 8], "input_size": list(VIEW)}},
+              "data": {"class_path": MASK_CLASSES["data"],
+                       "init_args": {"root": str(world / "scenes"), "manifest": str(world / "instances.jsonl"),
+                                     "batch_size": 6, "full_size": list(VIEW), "crop_size": list(VIEW), "depth": None}},
+              "trainer": {"accelerator": "cpu", "default_root_dir": str(folder / "run"), "logger": False}, **sections}
+    path = folder / "mask.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def test_the_model_class_picks_the_mask_task_and_its_checkpoint_rule(world, tmp_path):
+    """A config naming the mask's classes builds them with the mask's own checkpoint rule (highest
+    val/mask_iou, mask-*.ckpt), its pictures and no GSD teacher/student panels; what the config sets
+    itself stays its own, and the run's saved config says what ran."""
+    from mirage_gsd.callbacks.mask_pictures import MaskPictures
+    from mirage_gsd.callbacks.run import RunCheckpoint
+    from mirage_gsd.callbacks.val_images import ValidationImages
+
+    cli = _built(["fit", "--config", str(_mask_config(world, tmp_path))])
+    assert type(cli.model) is MaskModule and type(cli.datamodule) is MaskDataModule
+    (checkpoint,) = [c for c in cli.trainer.callbacks if isinstance(c, RunCheckpoint)]
+    assert (checkpoint.monitor, checkpoint.mode, checkpoint.filename) == ("val/mask_iou", "max", "mask-{epoch}-{step}")
+    assert sum(isinstance(c, MaskPictures) for c in cli.trainer.callbacks) == 1
+    assert [c.count for c in cli.trainer.callbacks if isinstance(c, ValidationImages)] == [0]
+    assert cli.config.fit.checkpoint.monitor == "val/mask_iou"  # what SaveConfigCallback writes
+    # the mask's own defaults, not the GSD defaults of the model class it replaced
+    assert cli.model.optimizer_factory is default_mask_optimizer
+    # what the command line sets wins, GSD's own values included
+    own = _built(["fit", "--config", str(_mask_config(world, tmp_path)), "--checkpoint.monitor=val/mask_recall",
+                  "--checkpoint.mode=min", "--checkpoint.filename=gsd-{epoch}-{step}"])
+    (checkpoint,) = [c for c in own.trainer.callbacks if isinstance(c, RunCheckpoint)]
+    assert (checkpoint.monitor, checkpoint.mode, checkpoint.filename) == ("val/mask_recall", "min", "gsd-{epoch}-{step}")
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["--data.class_path=mirage_gsd.gsd.data.datamodule.MirageDataModule"],
+     "data.class_path: mirage_gsd.gsd.data.datamodule.MirageDataModule is not the data MaskModule trains on; use "
+     "data: {class_path: mirage_gsd.gsd.mask.data.MaskDataModule"),
+    (["--model=lightning.pytorch.demos.boring_classes.BoringModel"],
+     "model.class_path: lightning.pytorch.demos.boring_classes.BoringModel is not a model this command runs"),
+])
+def test_a_model_beside_the_other_tasks_data_or_neither_task_is_refused_in_one_line(world, tmp_path, argv, expected):
+    config = _mask_config(world, tmp_path)
+    with pytest.raises(ValueError) as refused:
+        _built(["fit", "--config", str(config), *argv])
+    assert str(refused.value).startswith(expected) and "\n" not in str(refused.value)
+
+
+def test_a_task_key_of_the_earlier_configs_is_refused_saying_what_to_write(tmp_path):
+    """``task: mask`` (a config's key, or ``--task``) picked the mask before the classes did: no
+    silent alias, one line naming the file and the classes to write instead."""
+    old = tmp_path / "old_mask.yaml"
+    old.write_text(yaml.safe_dump({"task": "mask", "model": {"widths": [4, 8]}}))
+    with pytest.raises(ValueError) as refused:
+        _built(["fit", "--config", str(old)])
+    message = str(refused.value)
+    assert message.startswith(f"{old}: task: mask is no longer a key") and "\n" not in message
+    assert f"model: {{class_path: {MASK_CLASSES['model']}" in message
+    assert f"data: {{class_path: {MASK_CLASSES['data']}" in message
+    with pytest.raises(ValueError, match=r"^--task: mask is no longer a flag: name the mask's classes"):
+        _built(["fit", "--task=mask"])
+    with pytest.raises(ValueError, match=r"^--task: gsd is no longer a flag: .* one without class_path is GSD$"):
+        _built(["fit", "--task", "gsd"])
 
 
 def test_mask_folder_round_trip_keeps_weights_and_gate(tmp_path):
@@ -210,10 +280,10 @@ def test_fit_then_test_of_a_mask_config(world, tmp_path):
 
     repo = Path(__file__).resolve().parents[2]
     config = yaml.safe_load((repo / "configs" / "mask_world.yaml").read_text())
-    assert config["task"] == "mask"
-    config["model"]["input_size"] = list(VIEW)
-    config["model"]["widths"] = [4, 8]
-    config["data"].update(root=str(world / "scenes"), manifest=str(world / "instances.jsonl"),
+    assert (config["model"]["class_path"], config["data"]["class_path"]) == (MASK_CLASSES["model"], MASK_CLASSES["data"])
+    config["model"]["init_args"]["input_size"] = list(VIEW)
+    config["model"]["init_args"]["widths"] = [4, 8]
+    config["data"]["init_args"].update(root=str(world / "scenes"), manifest=str(world / "instances.jsonl"),
                           negatives=[str(world / "negatives")], batch_size=6, full_size=list(VIEW),
                           crop_size=list(VIEW), held_out_negatives=0.5)
     config["trainer"].update(max_epochs=1, check_val_every_n_epoch=1, default_root_dir=str(tmp_path / "run"),
@@ -243,17 +313,34 @@ def test_fit_then_test_of_a_mask_config(world, tmp_path):
     assert table["gate"] == chosen and table["gate_chosen_on"] == "validation scenes"
     for key in ("iou", "recall", "precision", "twin_mean", "twin_share", "flat_mean", "negative_mean", "people_mean"):
         assert np.isfinite(table[key]), key
+    # the mask predicts through GSD, and a checkpoint meets only its own task's model: one line each
+    with pytest.raises(ValueError, match=r"^predict: a mask config predicts through GSD: python -m mirage_gsd predict "
+                                         r"--config GSD\.yaml --model\.mask MASK\.ckpt"):
+        run_lightning_cli(["predict", "--config", str(path), "--ckpt_path", str(checkpoints[0])])
+    with pytest.raises(ValueError, match=rf"^ckpt_path: {checkpoints[0]} is a mirage mask checkpoint but the config's "
+                                         r"model is mirage_gsd\.gsd\.module\.GSDModule; give the config it was trained with"):
+        run_lightning_cli(["test", "--ckpt_path", str(checkpoints[0])])
 
 
 @pytest.mark.parametrize("name", ["mask_world.yaml", "mask_3d_mirage.yaml"])
-def test_the_shipped_mask_configs_parse_as_mask_tasks(name):
+def test_the_shipped_mask_configs_parse_as_mask_tasks(name, capsys):
     from mirage_gsd.experiments.lightning.cli import run_lightning_cli
 
     config = Path(__file__).resolve().parents[2] / "configs" / name
-    assert task_of(["fit", "--config", str(config)]) == "mask"
     with pytest.raises(SystemExit) as done:  # --print_config parses every option and exits
         run_lightning_cli(["fit", "--config", str(config), "--print_config"])
     assert done.value.code in (0, None)
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert (printed["model"]["class_path"], printed["data"]["class_path"]) == (MASK_CLASSES["model"], MASK_CLASSES["data"])
+    # printed with the mask's own defaults: the parse that prints is the one with the task's defaults
+    checkpoint = printed["checkpoint"]
+    assert (checkpoint["monitor"], checkpoint["mode"], checkpoint["filename"]) == ("val/mask_iou", "max", "mask-{epoch}-{step}")
+    assert printed["val_images"]["count"] == 0
+    with pytest.raises(SystemExit) as done:
+        run_lightning_cli(["fit", "--config", str(config), "--help"])
+    assert done.value.code in (0, None)
+    shown = " ".join(capsys.readouterr().out.split())
+    assert "--model.help" in shown and "val/mask_iou" in shown and "val/student/dcs" not in shown
 
 
 @pytest.mark.parametrize("tamper, expected", [
@@ -287,3 +374,23 @@ def test_a_mask_checkpoint_with_a_foreign_record_is_refused(tmp_path):
     with pytest.raises(ValueError, match="lack|unknown tensor") as caught:
         load_mask_network(ckpt)
     assert str(ckpt) in str(caught.value)
+
+
+def test_the_mask_views_studys_fit_commands_parse_with_the_mask_config(capsys, monkeypatch):
+    """Each design of configs/mask_views.yaml is a `fit` of configs/mask_world.yaml with its own
+    options: they reach the mask's model under its class (printed, not trained)."""
+    from mirage_gsd.experiments.lightning.cli import run_lightning_cli
+    from mirage_gsd.experiments.studies.mask_views import fit_command, load_views_study
+
+    root = Path(__file__).resolve().parents[2]
+    monkeypatch.chdir(root)  # the study names its config from the repository's root, as `make` runs it
+    study = load_views_study(root / "configs" / "mask_views.yaml")
+    (zoom,) = [design for design in study["designs"] if design["name"] == "zoom"]
+    command = fit_command(study, zoom, 7, Path("runs/views"))
+    assert command[:4] == ["python", "-m", "mirage_gsd", "fit"]
+    with pytest.raises(SystemExit) as done:
+        run_lightning_cli([*command[3:], "--print_config"])
+    assert done.value.code in (0, None)
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["model"]["class_path"] == MASK_CLASSES["model"] and printed["seed_everything"] == 7
+    assert (printed["model"]["init_args"]["zoom_out"], printed["model"]["init_args"]["zoom_in"]) == (0.5, 0.25)

@@ -1,2 +1,4 @@
-"""The LightningCLI of ``fit`` / ``validate`` / ``test`` / ``predict``: the parser, its defaults and its
-one-line errors (``cli``), the mirage mask's task (``mask_cli``)."""
+"""The LightningCLI of ``fit`` / ``validate`` / ``test`` / ``predict``: the CLI and its hooks (``cli``), the
+two tasks chosen by the config's model and data classes (``tasks``), the parsers and their one-line
+errors (``parsing``), Lightning's restore through the checked reader (``restore``) and the run
+folder's rules (``run_folder``)."""

@@ -1,9 +1,13 @@
-"""LightningCLI for ``fit``, ``validate``, ``test`` and ``predict``.
+"""LightningCLI for ``fit``, ``validate``, ``test`` and ``predict``: :class:`MirageCLI` and
+:func:`run_lightning_cli`.
 
 Configs inject the backbone, LoRA settings, loss weights, optimizer and data (``class_path`` /
-``init_args``); an ablation is a YAML file. Defaults that reproduce the paper: AdamW 1e-4 with
-weight decay 0.01 (the module's default optimizer), gradient clipping at 1.0, one epoch, a rich
-progress bar and the best checkpoint chosen on the validation split's student DCS.
+``init_args``); an ablation is a YAML file. The model and the data are chosen by class (LightningCLI's
+subclass mode): a config without ``class_path`` builds GSD, ``GSDModule`` on ``MirageDataModule``; one
+naming ``MaskModule`` and ``MaskDataModule`` trains the mirage mask (:mod:`.tasks`). Defaults that
+reproduce the paper: AdamW 1e-4 with weight decay 0.01 (the module's default optimizer), gradient
+clipping at 1.0, one epoch, a rich progress bar and the best checkpoint chosen on the validation
+split's student DCS.
 
 With ``--ckpt_path`` the checkpoint and the config meet by the rule of
 :mod:`mirage_gsd.gsd.checkpoint_reconcile`: what the trained tensors depend on comes from the
@@ -12,7 +16,7 @@ rest is the config's. The loss settings travel in the checkpoint's hyper-paramet
 A checkpoint's values are data: they are checked by :mod:`mirage_gsd.gsd.checkpoint_format` (no
 ``class_path`` but the GSD loss's, registered backbones only, known keys) before they meet the
 config, and Lightning's own restore reads the file through the same checks
-(:class:`CheckedCheckpointIO`).
+(:class:`~mirage_gsd.experiments.lightning.restore.CheckedCheckpointIO`).
 
 Under DDP, Lightning relaunches ``python -m mirage_gsd`` once per extra rank with ``sys.argv``:
 :func:`run_lightning_cli` puts the user's arguments there for the run.
@@ -20,32 +24,40 @@ Under DDP, Lightning relaunches ``python -m mirage_gsd`` once per extra rank wit
 
 from __future__ import annotations
 
-import inspect
 import sys
 from pathlib import Path
 
+from jsonargparse import Namespace
 from lightning.pytorch.callbacks import ProgressBar
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
-from mirage_gsd import interrupts
+from mirage_gsd.callbacks.mask_pictures import MaskPictures
 from mirage_gsd.callbacks.predict_writer import PredictionWriter, check_output_folder
 from mirage_gsd.callbacks.progress import LoopProgressLines, QuietProgressBar
 from mirage_gsd.callbacks.run import (
-    FINISHED,
     BadDataReport,
     FinalCheckpoint,
     RunCheckpoint,
     StopAtStepEnd,
-    fit_ended,
 )
 from mirage_gsd.callbacks.second_order_plot import SecondOrderPlot
 from mirage_gsd.callbacks.val_images import ValidationImages
 from mirage_gsd.console import install_noise_filters, verbose
-from mirage_gsd.experiments.lightning.mask_cli import add_task_argument, mask_cli_class, task_of
-from mirage_gsd.gsd.checkpoint_format import loss_for_checkpoint, read_hparams, read_task_hparams
+from mirage_gsd.experiments.lightning.parsing import one_line_parse_error, parser_kwargs
+from mirage_gsd.experiments.lightning.restore import CheckedCheckpointIO, restore_errors_in_one_line
+from mirage_gsd.experiments.lightning.run_folder import keep_finished_run
+from mirage_gsd.experiments.lightning.tasks import TASK_DEFAULTS, retired_task_key, task_of
+from mirage_gsd.gsd.checkpoint_format import (
+    is_mask_checkpoint,
+    loss_for_checkpoint,
+    read_hparams,
+    read_mask_hparams,
+    read_task_hparams,
+)
 from mirage_gsd.gsd.checkpoint_reconcile import reconcile_checkpoint
 from mirage_gsd.gsd.data.datamodule import MirageDataModule
+from mirage_gsd.gsd.mask.module import MaskModule
 from mirage_gsd.gsd.module import GSDModule
 from mirage_gsd.io import (
     check_writable_folder,
@@ -56,112 +68,25 @@ from mirage_gsd.io import (
 )
 from mirage_gsd.threads import check_device
 
-
-class CheckedCheckpointIO(TorchCheckpointIO):
-    """Lightning's own ``--ckpt_path`` restore reads the file as every other reader does: through
-    :func:`mirage_gsd.io.read_checkpoint` (``weights_only`` unless trusted, the structure budget, one
-    line for a bad file) and :func:`~mirage_gsd.gsd.checkpoint_format.read_hparams`."""
-
-    def load_checkpoint(self, path, map_location=None, weights_only=None) -> dict:
-        from mirage_gsd import io
-
-        checkpoint = io.read_checkpoint(path, option="ckpt_path", trust=None if weights_only is None else not weights_only)
-        read_task_hparams(checkpoint, f"ckpt_path: {path}")
-        return checkpoint
-
-    def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
-        with interrupts.held():  # Ctrl-C waits for the file to be whole: half a checkpoint would pass for one
-            super().save_checkpoint(checkpoint, path, storage_options)
-
-
-def _restore_errors_in_one_line(trainer) -> None:
-    """Whatever Lightning's restore meets in a malformed checkpoint (loop or optimizer state of the
-    wrong shape, a missing version key) becomes one line naming the file: the connector's two
-    restore steps are wrapped on this trainer; errors of the run after the restore are untouched."""
-    import functools
-
-    connector = getattr(trainer, "_checkpoint_connector", None)
-    for name in ("_restore_modules_and_callbacks", "restore_training_state"):
-        step = getattr(connector, name, None)
-        if step is None:
-            continue
-
-        @functools.wraps(step)
-        def checked(*args, _step=step, **kwargs):
-            try:
-                return _step(*args, **kwargs)
-            except Exception as error:  # noqa: BLE001 - any failure here is the file's
-                path = connector._ckpt_path
-                text = " ".join(str(error.args[0] if isinstance(error, KeyError) and error.args else error).split())
-                if path is None or (isinstance(error, (ValueError, KeyError)) and text.startswith("ckpt_path:")):
-                    raise  # not a checkpoint restore, or already the project's one line naming the file
-                raise ValueError(f"ckpt_path: {path}: cannot be restored ({type(error).__name__}: {text[:160]})") from None
-
-        setattr(connector, name, checked)
-
-
-#: ``--ckpt_path`` values Lightning resolves inside the run's own folder
-LIGHTNING_CKPT_NAMES = ("last", "best", "hpc", "registry")
-
-
-def _resumes_own_run(root: Path, ckpt_path: str | None) -> bool:
-    """Whether ``--ckpt_path`` continues the run of the folder ``root`` (a file inside it, or a name
-    Lightning looks up there), not another run's checkpoint."""
-    if not ckpt_path:
-        return False
-    if str(ckpt_path) in LIGHTNING_CKPT_NAMES:
-        return True
-    return Path(root).resolve() in Path(ckpt_path).resolve().parents
-
-
-def final_state(final: Path) -> dict:
-    """What a run's ``final.ckpt`` says of its fit: ``ended`` (:func:`~mirage_gsd.callbacks.run.fit_ended`:
-    ``"finished"``, the signal or error that stopped it, ``None`` when not recorded), ``step`` and
-    ``try_out`` (written by a ``fast_dev_run``: a smoke test of the set-up, not a run worth keeping);
-    ``{}`` when it cannot be read."""
-    try:
-        checkpoint = read_checkpoint(final)
-    except (OSError, ValueError):
-        return {}  # unreadable: kept, the user decides
-    return {"ended": fit_ended(checkpoint), "step": checkpoint.get("global_step"),
-            "try_out": bool(checkpoint.get("mirage_gsd", {}).get("fast_dev_run"))}
-
-
-def _keep_finished_run(root: Path, ckpt_path: str | None, overwrite: bool) -> None:
-    """A fit into a folder that holds a run (``checkpoints/final.ckpt``) is refused in one line
-    unless it resumes that run (``--ckpt_path`` to a checkpoint of that folder: another run's
-    checkpoint would replace this one's ``final.ckpt``) or ``--overwrite_run=true`` replaces it.
-    The line says whether the run finished or was stopped (Ctrl-C, SIGTERM, an error) and how to
-    resume the latter.
-
-    A ``fast_dev_run`` try-out (one batch, docs/plugins.md's plugin check) leaves a ``final.ckpt`` marked
-    as such: the next fit replaces it without a flag, so a try-out can be repeated, while a trained
-    run stays protected from a try-out too. When a run is replaced, its checkpoints go first
-    (Lightning would write ``last-v1.ckpt`` beside them)."""
-    checkpoints = root / "checkpoints"
-    final = checkpoints / "final.ckpt"
-    if not final.is_file() or _resumes_own_run(root, ckpt_path):
-        return
-    state = final_state(final)
-    if not overwrite and not state.get("try_out"):
-        other = f" (--ckpt_path {ckpt_path} is another run's checkpoint)" if ckpt_path else ""
-        ended = state.get("ended")
-        if ended not in (None, FINISHED):
-            raise ValueError(f"trainer.default_root_dir: {root} holds a run stopped by {ended} after step "
-                             f"{state.get('step')} ({final}){other}; resume it with --ckpt_path {final}, pick another "
-                             "--trainer.default_root_dir, or replace it with --overwrite_run=true")
-        raise ValueError(f"trainer.default_root_dir: {root} holds a finished run ({final}){other}; "
-                         "pick another --trainer.default_root_dir, resume it with --ckpt_path to its own "
-                         "checkpoints, or replace it with --overwrite_run=true")
-    for old in checkpoints.glob("*.ckpt"):
-        old.unlink()
+#: how a refusal names each task's checkpoints
+TASK_NAMES = {"gsd": "GSD", "mask": "mirage mask"}
+#: the options that print and exit while parsing (argparse's help, jsonargparse's --print_config[=flags])
+HELP_FLAGS = ("-h", "--help")
+PRINT_CONFIG = "--print_config"
+#: how jsonargparse begins the paragraph it wraps around an error of a Union type's class
+UNION_ERROR = "Does not validate against any of the Union subtypes"
 
 
 class MirageCLI(LightningCLI):
-    def __init__(self, *args, read_checkpoints: dict[str, dict] | None = None, **kwargs):
-        """LightningCLI's arguments; ``read_checkpoints``: checkpoints already read and checked, by
-        the path the command line gave (see :func:`read_command_line_checkpoint`)."""
+    """LightningCLI with the model and the data chosen by class, GSD's the defaults (module docstring)."""
+
+    def __init__(self, read_checkpoints: dict[str, dict] | None = None, **kwargs):
+        """LightningCLI's keyword arguments but the model and data classes, which are any
+        ``LightningModule`` and any ``MirageDataModule`` (:mod:`.tasks` keeps the two pairs it runs);
+        ``read_checkpoints``: checkpoints already read and checked, by the path the command line gave
+        (see :func:`read_command_line_checkpoint`)."""
         self._read_checkpoints = dict(read_checkpoints or {})
+        self.task: str | None = None
         given = kwargs.get("args")
         given = sys.argv[1:] if given is None else given
         named = given[0] if isinstance(given, (list, tuple)) and given else None
@@ -170,7 +95,7 @@ class MirageCLI(LightningCLI):
         # the options of a subcommand that gets no parser would reach the main parser
         kwargs["parser_kwargs"] = {key: value for key, value in (kwargs.get("parser_kwargs") or {}).items()
                                    if key not in every or key in self._subcommands}
-        super().__init__(*args, **kwargs)
+        super().__init__(None, MirageDataModule, subclass_mode_model=True, subclass_mode_data=True, **kwargs)
 
     def subcommands(self) -> dict[str, set[str]]:
         """Lightning's subcommands, cut to the one this run names: a parser of every Trainer,
@@ -182,20 +107,16 @@ class MirageCLI(LightningCLI):
         parser.add_lightning_class_args(RunCheckpoint, "checkpoint")
         # --writer.out / --writer.who: inert outside `predict` (it only hooks prediction batches)
         parser.add_lightning_class_args(PredictionWriter, "writer")
-        if issubclass(self.model_class, GSDModule):  # predict's network, given once: the writer's choice is the module's
-            parser.link_arguments("writer.who", "model.predict_who", apply_on="parse")
         parser.add_argument("--overwrite_run", type=bool, default=False,
                             help="fit: replace the finished run in trainer.default_root_dir (its checkpoints/*.ckpt); "
                                  "without it a fit into a folder holding checkpoints/final.ckpt is refused unless it "
                                  "resumes that folder's own checkpoint (a fast_dev_run try-out's is replaced)")
         # teacher vs student pictures of the first validation instances; --val_images.count=0 turns them off
         parser.add_lightning_class_args(ValidationImages, "val_images")
-        add_task_argument(parser)  # `task: mask` trains the mirage mask instead (experiments/mask_cli.py)
         parser.set_defaults(
             {
-                "checkpoint.monitor": "val/student/dcs",
-                "checkpoint.mode": "min",
-                "checkpoint.filename": "gsd-{epoch}-{step}",
+                # a config without class_path builds GSD (the mask's are set when a config names its classes)
+                **TASK_DEFAULTS["gsd"],
                 "checkpoint.save_last": True,
                 "checkpoint.save_top_k": 1,
                 "trainer.max_epochs": 1,
@@ -209,18 +130,50 @@ class MirageCLI(LightningCLI):
         )
 
     def parse_arguments(self, parser, args) -> None:
-        """Parse as LightningCLI does; a bad flag is one line naming it and its closest valid
-        spelling (not argparse's usage dump of every option), abbreviations are never expanded."""
+        """Parse as LightningCLI does, with the defaults of the task the parsed model class names
+        (:mod:`.tasks`): a command line whose model is not GSD's is parsed again with its task's
+        defaults, its own options winning as ever. The first parse prints nothing: ``--help`` and
+        ``--print_config`` are left to the parse with the task's defaults (or to the plain parse, when
+        the first one fails). A bad flag is one line naming it and its closest valid spelling (not
+        argparse's usage dump of every option); abbreviations are never expanded."""
+        if isinstance(args, (dict, Namespace)):  # LightningCLI's Python-side form: nothing prints
+            self.config = parser.parse_object(args)
+            self.task = self._task_of_config()
+            return
+        args = list(sys.argv[1:] if args is None else args)
+        quiet = [arg for arg in args if not (arg in HELP_FLAGS or arg == PRINT_CONFIG or arg.startswith(f"{PRINT_CONFIG}="))]
+        try:
+            self._parse(parser, quiet)
+            self.task = self._task_of_config()
+        except ValueError:
+            if len(quiet) == len(args):
+                raise
+            self._parse(parser, args)  # the help or the printed config, with GSD's defaults
+            raise
+        if self.task != "gsd":
+            subcommand = self.config.get("subcommand")
+            (self._subcommand_parsers[subcommand] if subcommand else parser).set_defaults(TASK_DEFAULTS[self.task])
+        if self.task != "gsd" or len(quiet) != len(args):
+            self._parse(parser, args)
+            self.task = self._task_of_config()
+
+    def _parse(self, parser, args: list[str]) -> None:
         import argparse
 
         try:
-            super().parse_arguments(parser, args)
+            self.config = parser.parse_args(args)
         except argparse.ArgumentError as error:
-            raise ValueError(_one_line_parse_error(parser, str(error))) from None
+            raise ValueError(retired_task_key(args) or one_line_parse_error(parser, str(error))) from None
+
+    def _task_of_config(self) -> str:
+        subcommand = self.config.get("subcommand")
+        return task_of(self.config[subcommand] if subcommand else self.config)
 
     def _parse_ckpt_path(self) -> None:
         """Merge ``--ckpt_path``'s hyper-parameters into the config by the module docstring's rule
-        (Lightning's own version lets the checkpoint override every model option silently)."""
+        (Lightning's own version lets the checkpoint override every model option silently). A mask
+        checkpoint's settings are its own tensors and buffers: checked, nothing to merge; a checkpoint
+        of the other task than the config's model is refused in one line."""
         subcommand = self.config.get("subcommand")
         if not subcommand:
             return
@@ -229,29 +182,46 @@ class MirageCLI(LightningCLI):
             return
         # popped: a run does not hold a second copy of the file's tensors while it trains
         checkpoint = self._read_checkpoints.pop(str(ckpt_path), None) or read_checkpoint(ckpt_path, option="ckpt_path")
+        saved_task = "mask" if is_mask_checkpoint(checkpoint) else "gsd"
+        if saved_task != self.task:
+            model = self.config[subcommand].model.class_path
+            raise ValueError(f"ckpt_path: {ckpt_path} is a {TASK_NAMES[saved_task]} checkpoint but the config's model is "
+                             f"{model}; give the config it was trained with")
+        if self.task == "mask":
+            read_mask_hparams(checkpoint.get("hyper_parameters"), f"ckpt_path: {ckpt_path}")
+            return
         # checked before any of it meets jsonargparse, which would import a class_path it names
         hparams = read_hparams(checkpoint.get("hyper_parameters"), f"ckpt_path: {ckpt_path}")
         if not hparams:
             return
-        defaults = self._subcommand_parsers[subcommand].get_defaults().model
-        updates = reconcile_checkpoint(str(ckpt_path), hparams, self.config[subcommand].model, defaults)
+        defaults = self._subcommand_parsers[subcommand].get_defaults().model.init_args
+        updates = reconcile_checkpoint(str(ckpt_path), hparams, self.config[subcommand].model.init_args, defaults)
         if updates:
-            self.config = self.parser.parse_object({subcommand: {"model": updates}}, self.config)
+            self.config = self.parser.parse_object({subcommand: {"model": {"init_args": updates}}}, self.config)
 
     def before_instantiate_classes(self) -> None:
         subcommand = self.config.get("subcommand")
         if not subcommand:
             return
         config = self.config[subcommand]
+        if self.task == "mask" and subcommand == "predict":
+            raise ValueError("predict: a mask config predicts through GSD: "
+                             "python -m mirage_gsd predict --config GSD.yaml --model.mask MASK.ckpt ...")
         accelerator = config["trainer"].get("accelerator")
         if isinstance(accelerator, str):  # Lightning's own refusal is a MisconfigurationException traceback
             check_device(accelerator, "--trainer.accelerator")
-        model = config.get("model") or {}
+        model = config.model.init_args
         if subcommand != "fit" and model.get("mask") and not model.get("repair") and not config.get("ckpt_path"):
             # the gated student of an untrained student is the teacher under another name
             raise ValueError(f"{subcommand}: --model.mask gates a trained student: give its checkpoint (--ckpt_path "
                              "CKPT), or --model.repair plane, which repairs the teacher inside the mask and needs none")
         if subcommand == "predict":
+            # predict's network, given once: the writer's choice is the module's (the model class is
+            # the config's, so this is not a parser link, which every model class would have to take)
+            who = model.get("predict_who")
+            if who not in (None, "student", config["writer"]["who"]):
+                raise ValueError(f"model.predict_who: {who!r} is set by --writer.who (the sidecars name the network)")
+            model["predict_who"] = config["writer"]["who"]
             # a bad --writer.out or --data.predict_root fails before the model loads
             check_output_folder(config["writer"]["out"])
             if config["data"].get("predict_root") is not None:
@@ -262,16 +232,30 @@ class MirageCLI(LightningCLI):
             return
         root = check_writable_folder(config.trainer.get("default_root_dir") or Path.cwd(), "trainer.default_root_dir")
         if subcommand == "fit":
-            _keep_finished_run(root, config.get("ckpt_path"), overwrite=bool(config.get("overwrite_run")))
-        if config.model.get("results_dir"):
-            check_writable_folder(config.model.results_dir, "model.results_dir")
+            keep_finished_run(root, config.get("ckpt_path"), overwrite=bool(config.get("overwrite_run")))
+        if model.get("results_dir"):
+            check_writable_folder(model.results_dir, "model.results_dir")
+
+    def instantiate_classes(self) -> None:
+        """LightningCLI's, with a model's or data module's own refusal (its ``__init__``'s one line)
+        raised as itself: jsonargparse wraps an error in a class of a Union type (subclass mode) in a
+        paragraph on every subtype."""
+        try:
+            super().instantiate_classes()
+        except ValueError as error:
+            cause = error
+            while str(cause).startswith(UNION_ERROR) and isinstance(cause.__cause__, (ValueError, KeyError, OSError)):
+                cause = cause.__cause__
+            if cause is error:
+                raise
+            raise cause from None
 
     def after_instantiate_classes(self) -> None:
         super().after_instantiate_classes()
         subcommand = self.config.get("subcommand")
-        if subcommand and self.model is not None:
+        if subcommand and isinstance(self.model, GSDModule):
             # the loss settings travel in the checkpoint: `test` rebuilds the gate the adapters were trained with
-            self.model.hparams["loss"] = loss_for_checkpoint(self.config[subcommand].model.get("loss"))
+            self.model.hparams["loss"] = loss_for_checkpoint(self.config[subcommand].model.init_args.get("loss"))
 
     def _restore_safely(self, run, **kwargs):
         """Run a trainer method with Lightning's checkpoint restore limited to ``weights_only``
@@ -302,7 +286,10 @@ class MirageCLI(LightningCLI):
 
     def _instantiate_trainer(self, config: dict, callbacks: list):
         """The trainer, without the project's progress bar when ``--trainer.enable_progress_bar=false``
-        (Lightning refuses a progress-bar callback then)."""
+        (Lightning refuses a progress-bar callback then); a mask run draws the mask's own pictures
+        at each validation."""
+        if isinstance(self.model, MaskModule):
+            callbacks = [*callbacks, MaskPictures()]
         if config.get("enable_progress_bar") is False:  # nor its plain lines for a log
             defaults = self.trainer_defaults.get("callbacks", [])
             self.trainer_defaults = {**self.trainer_defaults, "callbacks": [
@@ -310,7 +297,7 @@ class MirageCLI(LightningCLI):
         trainer = super()._instantiate_trainer(config, callbacks)
         if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:  # a plugin the config chose is kept
             trainer.strategy.checkpoint_io = CheckedCheckpointIO()
-        _restore_errors_in_one_line(trainer)
+        restore_errors_in_one_line(trainer)
         return trainer
 
     def validate(self, model, datamodule=None, **kwargs):
@@ -340,66 +327,10 @@ class MirageCLI(LightningCLI):
         return result
 
 
-PROG = "python -m mirage_gsd"
-SUBCOMMANDS = ("fit", "validate", "test", "predict")
-
-
-def _parser_kwargs() -> dict:
-    """Every parser raises instead of printing its usage, takes no abbreviation
-    (``--trainer.max_step`` is not ``--trainer.max_steps``) and is named as the user runs it."""
-    common = {"exit_on_error": False, "allow_abbrev": False}
-    return {**common, "prog": PROG, **{name: {**common, "prog": f"{PROG} {name}"} for name in SUBCOMMANDS}}
-
-
-def _one_line_parse_error(parser, message: str) -> str:
-    """``message`` on one line, with the closest valid option for an unknown one."""
-    import difflib
-    import re
-
-    text = " ".join(message.split())
-    subcommand = next((a for a in sys.argv[1:] if a in SUBCOMMANDS), None)
-    action = getattr(parser, "_subcommands_action", None)
-    sub_parser = action._name_parser_map.get(subcommand) if action is not None and subcommand else None
-    unknown = re.search(r"(--[\w.\-]+)", text)
-    hint = ""
-    if sub_parser is not None and unknown and ("nrecognized" in text or "not expected" in text or "No action" in text):
-        options = [o for a in sub_parser._actions for o in a.option_strings if o.startswith("--")]
-        close = difflib.get_close_matches(unknown.group(1), options, n=1, cutoff=0.75)
-        hint = f" (did you mean {close[0]}?)" if close else ""
-    where = f"{PROG} {subcommand}" if subcommand else PROG
-    rejected = _rejected_init_arg(text)
-    if rejected is not None:  # jsonargparse's paragraph on a Union of class types, for one misspelt init arg
-        return f"{subcommand or 'command'}: {rejected}; {where} --help lists the options"
-    return f"{subcommand or 'command'}: {text}{hint}; {where} --help lists the options"
-
-
-def _rejected_init_arg(text: str) -> str | None:
-    """``--model.loss.init_args.planez``: jsonargparse says every subtype of the Union failed, with
-    "Option 'planez' is not accepted" inside; this says that alone, with the class's closest parameter."""
-    import difflib
-    import importlib
-    import re
-
-    key = re.search(r'Parser key "([\w.]+)"', text)
-    class_path = re.search(r"class_path '([\w.]+)'", text)
-    option = re.search(r"Option '([\w.]+)' is not accepted", text)
-    if not (key and class_path and option):
-        return None
-    module, _, name = class_path.group(1).rpartition(".")
-    try:
-        parameters = [p for p in inspect.signature(getattr(importlib.import_module(module), name).__init__).parameters
-                      if p not in ("self", "args", "kwargs")]
-    except (ImportError, AttributeError, TypeError, ValueError):
-        parameters = []
-    close = difflib.get_close_matches(option.group(1), parameters, n=1, cutoff=0.6)
-    hint = f" (did you mean --{key.group(1)}.init_args.{close[0]}?)" if close else ""
-    return f"{key.group(1)}: {class_path.group(1)} takes no option {option.group(1)!r}{hint}"
-
-
 def read_command_line_checkpoint(argv: list[str]) -> dict[str, dict]:
-    """``{path: checkpoint}`` for the ``--ckpt_path`` of a GSD command line, read and its
-    hyper-parameters checked before LightningCLI builds its parser: a file the checkpoint format
-    refuses is refused at once, with the message the parsed config would give.
+    """``{path: checkpoint}`` for the ``--ckpt_path`` of a command line, read and its
+    hyper-parameters checked by its own task's format before LightningCLI builds its parser: a file
+    the checkpoint format refuses is refused at once, with the message the parsed config would give.
 
     Nothing when the command line names no file, or when a ``--config`` after the last
     ``--ckpt_path`` may replace it: a ``ckpt_path`` from a config is read once the config is parsed.
@@ -415,7 +346,7 @@ def read_command_line_checkpoint(argv: list[str]) -> dict[str, dict]:
     if not path or after or path in ("null", "None"):
         return {}
     checkpoint = read_checkpoint(path, option="ckpt_path")
-    read_hparams(checkpoint.get("hyper_parameters"), f"ckpt_path: {path}")
+    read_task_hparams(checkpoint, f"ckpt_path: {path}")
     return {path: checkpoint}
 
 
@@ -426,25 +357,15 @@ def run_lightning_cli(argv: list[str]) -> MirageCLI:
     ``python -m mirage_gsd`` with ``sys.argv[1:]``, and LightningCLI then reads only that.
     """
     install_noise_filters()
-    mask = task_of(argv) == "mask"
     saved, sys.argv = sys.argv, [sys.argv[0], *argv]
     try:
-        if mask:
-            from mirage_gsd.gsd.mask.data import MaskDataModule
-            from mirage_gsd.gsd.mask.module import MaskModule
-
-            cli, module, datamodule, checked = mask_cli_class(MirageCLI), MaskModule, MaskDataModule, {}
-        else:
-            cli, module, datamodule = MirageCLI, GSDModule, MirageDataModule
-            checked = read_command_line_checkpoint(argv)
-        return cli(
-            module,
-            datamodule,
+        checked = read_command_line_checkpoint(argv)
+        return MirageCLI(
             # the stop first: a signal is held from the first batch-start hook to the first batch-end hook
             trainer_defaults={"callbacks": [StopAtStepEnd(), QuietProgressBar(), LoopProgressLines(), FinalCheckpoint(),
                                             BadDataReport(), SecondOrderPlot()]},
             save_config_kwargs={"overwrite": True},
-            parser_kwargs=_parser_kwargs(),
+            parser_kwargs=parser_kwargs(),
             auto_configure_optimizers=False,
             read_checkpoints=checked,
         )

@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mirage_gsd.console import say
 from mirage_gsd.threads import aten_convolutions
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets"  # mirage_gsd/assets, shipped with the package
@@ -55,11 +56,8 @@ class DemoOptions:
     workers: int = field(default_factory=lambda: min(2, os.cpu_count() or 1))
 
 
-def log(message: str, who: str = "demo") -> None:
-    """One progress line on stderr, prefixed with who says it (``demo``, ``world-study``)."""
-    from rich.console import Console
-
-    Console(stderr=True).print(f"[bold cyan]{who}[/bold cyan] {message}", highlight=False)
+def _log(message: str) -> None:
+    say("demo", message)
 
 
 def ensure_world(world: Path, scenes: int, seed: int, workers: int, size: tuple[int, int] = WORLD_SIZE) -> dict:
@@ -74,9 +72,9 @@ def ensure_world(world: Path, scenes: int, seed: int, workers: int, size: tuple[
         if made != (scenes, seed, tuple(size)):
             raise SystemExit(f"demo: {world} holds a world of {made[0]} scenes, seed {made[1]}, size {made[2]}; "
                              f"asked for {scenes}, {seed}, {tuple(size)}: pass another --world or remove it")
-        log(f"world: reusing {world} ({summary['counts']['scenes']} scenes, seed {summary['seed']})")
+        _log(f"world: reusing {world} ({summary['counts']['scenes']} scenes, seed {summary['seed']})")
         return summary
-    log(f"world: rendering {scenes} scenes at {size[0]}x{size[1]} into {world}")
+    _log(f"world: rendering {scenes} scenes at {size[0]}x{size[1]} into {world}")
     return generate_world(world, scenes=scenes, seed=seed, size=tuple(size), workers=workers,
                           on_rendered=ProgressLines("world: rendered").update)
 
@@ -89,7 +87,7 @@ def ensure_manifest(world: Path) -> Path:
         skipped = []
         records = make_instances(world / "scenes", val_share=0.05, manifest_dir=world, on_error=skipped.append)
         write_manifest(records, manifest)
-        log(f"manifest: {len(records)} instances -> {manifest} ({len(skipped)} scenes without a valid crop skipped)")
+        _log(f"manifest: {len(records)} instances -> {manifest} ({len(skipped)} scenes without a valid crop skipped)")
     return manifest
 
 
@@ -134,12 +132,12 @@ def ensure_teacher(world: Path, world_summary: dict, teacher: Path, steps: int, 
     from mirage_gsd.experiments.pipelines.world_teacher import train_world_teacher
 
     if (teacher / "config.json").exists():
-        log(f"teacher: reusing {teacher}")
+        _log(f"teacher: reusing {teacher}")
         return teacher
     if not retrain and shipped_teacher_fits(world_summary):
-        log(f"teacher: shipped weights {ASSET_TEACHER}")
+        _log(f"teacher: shipped weights {ASSET_TEACHER}")
         return ASSET_TEACHER
-    log(f"teacher: training on real objects only ({steps} steps) -> {teacher}")
+    _log(f"teacher: training on real objects only ({steps} steps) -> {teacher}")
     train_world_teacher(world, teacher, steps=steps, batch_size=8)
     return teacher
 
@@ -159,29 +157,20 @@ def fit_start(runs: Path) -> list[str]:
     to its ``final.ckpt``), else afresh: the demo owns its run folder, so a rerun replaces a run it
     finished before."""
     from mirage_gsd.callbacks.run import FINISHED
-    from mirage_gsd.experiments.lightning.cli import final_state
+    from mirage_gsd.experiments.lightning.run_folder import final_state
 
     final = runs / "checkpoints" / "final.ckpt"
     state = final_state(final) if final.is_file() else {}
     if state.get("ended") not in (None, FINISHED) and not state.get("try_out"):
-        log(f"fit: resuming the run stopped by {state['ended']} after step {state['step']} ({final})")
+        _log(f"fit: resuming the run stopped by {state['ended']} after step {state['step']} ({final})")
         return [f"--ckpt_path={final}"]
     return ["--overwrite_run=true"]
-
-
-def best_checkpoint(runs: Path) -> Path:
-    candidates = sorted(runs.rglob("gsd-*.ckpt"), key=lambda p: p.stat().st_mtime)
-    if candidates:
-        return candidates[-1]
-    final = runs / "checkpoints" / "final.ckpt"
-    if final.exists():
-        return final
-    raise FileNotFoundError(f"{runs}: no checkpoint written by fit")
 
 
 @aten_convolutions
 def run_demo(args: DemoOptions) -> int:
     from mirage_gsd.experiments.lightning.cli import run_lightning_cli
+    from mirage_gsd.experiments.lightning.run_folder import best_checkpoint
 
     start = time.perf_counter()
     summary = ensure_world(args.world, args.scenes, args.seed, args.workers, tuple(args.size))
@@ -193,11 +182,11 @@ def run_demo(args: DemoOptions) -> int:
     report = {"class_path": "mirage_gsd.callbacks.world_report.WorldGroundTruth",
               "init_args": {"world": str(args.world), **({"mask": str(mask)} if mask else {})}}
     world_callback = f"--trainer.callbacks+={json.dumps(report)}"
-    log("fit: Grounded Self-Distillation")
+    _log("fit: Grounded Self-Distillation")
     run_lightning_cli(["fit", "--config", str(args.config), *paths, *fit_start(args.runs)])
     checkpoint = best_checkpoint(args.runs)
-    log(f"test: {checkpoint}" + (f", gated and repaired by the shipped mask {mask}" if mask else
+    _log(f"test: {checkpoint}" + (f", gated and repaired by the shipped mask {mask}" if mask else
                                  " (no shipped mask for this world: plain student only)"))
     run_lightning_cli(["test", "--config", str(args.config), *paths, world_callback, f"--ckpt_path={checkpoint}"])
-    log(f"done in {time.perf_counter() - start:.0f} s; tables and pictures under {args.runs}")
+    _log(f"done in {time.perf_counter() - start:.0f} s; tables and pictures under {args.runs}")
     return 0

@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from mirage_gsd.console import say
 from mirage_gsd.io import read_json
 
 #: the columns of ``mask_views.csv``
@@ -54,9 +55,7 @@ class MaskViewsOptions:
 
 
 def _log(message: str) -> None:
-    from mirage_gsd.experiments.pipelines.demo import log
-
-    log(message, who="mask-views")
+    say("mask-views", message)
 
 
 def load_views_study(path: Path) -> dict:

@@ -26,14 +26,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from mirage_gsd.console import format_change, format_score
+from mirage_gsd.console import format_change, format_score, say
 from mirage_gsd.threads import aten_convolutions
 
 
 def _log(message: str) -> None:
-    from mirage_gsd.experiments.pipelines.demo import log
-
-    log(message, who="world-study")
+    say("world-study", message)
 
 
 # --- running the variants --------------------------------------------------------------------
@@ -138,7 +136,7 @@ def _cached(path: Path, fingerprint: str) -> dict | None:
 def run_variant(variant: dict, study: dict, options, paths: list[str]) -> dict:
     """Fit and test one variant in ``OUT/variants/<name>`` unless its ``result.json`` is there."""
     from mirage_gsd.experiments.lightning.cli import run_lightning_cli
-    from mirage_gsd.experiments.pipelines.demo import best_checkpoint
+    from mirage_gsd.experiments.lightning.run_folder import best_checkpoint
     from mirage_gsd.io import read_json
 
     folder = options.out / "variants" / variant["name"]
