@@ -362,6 +362,8 @@ def _data_section(ckpt: Path) -> list[str]:
 
     config = _beside_checkpoint(ckpt, "config.yaml")
     data = _mapping(_sidecar_mapping(config, lambda text, _: yaml.safe_load(text)).get("data")) if config else None
+    if data and "class_path" in data:  # the data class's values, as LightningCLI's subclass mode saves them
+        data = _mapping(data.get("init_args"))
     if not data:
         return ["Training data: not recorded beside the checkpoint (no LightningCLI `config.yaml`)."]
     shown = ("root", "manifest", "negatives", "full_size", "crop_size", "batch_size", "negative_ratio")
