@@ -113,6 +113,12 @@ def build_head_network(teacher, head: str, input_size: tuple[int, int] = (96, 12
                 raise ValueError(f"mask head: images must be (B, 3, H, W), got {tuple(images.shape)}")
             return self.head_logits(self.features(images))
 
+        scales = (1.0,)  # one look at an image, as the U-Net's default
+
+        def grid_probability(self, images: torch.Tensor) -> torch.Tensor:
+            """``m`` (B, 1, h, w) at ``input_size``: the grid its gate is made on, as the U-Net's."""
+            return torch.sigmoid(self(images).float())
+
     return TeacherFeatureMask()
 
 

@@ -4,7 +4,7 @@ from mirage_gsd.cli import main
 from mirage_gsd.cli.main import build_parser
 
 COMMANDS = {"fit", "validate", "test", "predict", "instances", "score", "probe", "plot", "export", "world",
-            "world-teacher", "world-study", "mask-study", "mask-gate", "demo", "backbones", "data"}
+            "world-teacher", "world-study", "mask-study", "mask-gate", "mask-views", "demo", "backbones", "data"}
 
 
 def test_help_lists_every_subcommand(capsys):

@@ -295,18 +295,18 @@ def test_instances_main(tmp_path, capsys):
     assert not (nothing / "instances.jsonl").exists()
 
 
-def test_instances_says_in_one_line_what_it_left_out(mirage_small, capsys):
+def test_instances_says_in_one_line_what_it_left_out(mirage_small, capsys, request):
     """A small folder (val share rounds to 0), a file labelled only 'Illu', a shape labelled 'person'
     and scenes in a subfolder are not errors; one summary line names each with why."""
-    from conftest import write_scene
-
     from mirage_gsd.cli import main
+
+    labelled = request.getfixturevalue("write_scene")  # the shared writer with labels (this module's has none)
 
     images = mirage_small / "images"
     square = [(10, 10), (40, 10), (40, 40), (10, 40)]
-    write_scene(images, "9001", [square], (64, 48), labels=["Illu"])
-    write_scene(images, "9002", [square, [(45, 5), (60, 5), (60, 20)]], (64, 48), labels=["illu", "person"])
-    write_scene(images / "more", "9003", [square], (64, 48))
+    labelled(images, "9001", [square], (64, 48), labels=["Illu"])
+    labelled(images, "9002", [square, [(45, 5), (60, 5), (60, 20)]], (64, 48), labels=["illu", "person"])
+    labelled(images / "more", "9003", [square], (64, 48))
     with pytest.raises(SystemExit) as stop:
         main(["instances", "--root", str(images), "--out", str(mirage_small / "m.jsonl"), "--val-share", "0.05"])
     assert stop.value.code == 0
