@@ -61,7 +61,7 @@ def build_head_network(teacher, head: str, input_size: tuple[int, int] = (96, 12
     import torch
     from torch import nn
 
-    from mirage_gsd.gsd.mask.network import MaskUNet
+    from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet
     from mirage_gsd.gsd.selective import FeatureTap
 
     class TeacherFeatureMask(nn.Module):
@@ -90,7 +90,7 @@ def build_head_network(teacher, head: str, input_size: tuple[int, int] = (96, 12
                 raise ValueError(f"--heads: unknown head {head!r} (use {', '.join(HEADS)})")
             last = self.head if head == "1x1" else self.head[-1]
             nn.init.constant_(last.bias, -2.0)  # the U-Net's start: nothing is paint
-            self.register_buffer("gate_settings", torch.tensor([0.5, 3.0, 1.0, 0.0], dtype=torch.float64))
+            self.register_buffer("gate_settings", torch.tensor(GateSettings().values(), dtype=torch.float64))
 
         def train(self, mode: bool = True):
             super().train(mode)

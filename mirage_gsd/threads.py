@@ -73,6 +73,17 @@ def keep_freed_memory() -> bool:
     one thread, the 2-core CPU machine under load, ``/usr/bin/time -v``): 3.77 M minor page faults and
     9.5 s of system time by default, 0.28 M and 1.7 s with blocks up to 32 MiB kept on the heap and the
     heap never trimmed (user time 97 -> 93 s). Returns whether the settings took (glibc only)."""
+    return _mallopt(((_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX), (_M_TRIM_THRESHOLD, 1 << 30), (_M_TOP_PAD, 64 << 20)))
+
+
+def return_freed_memory() -> bool:
+    """glibc's starting rules again (blocks over 128 KiB mapped and unmapped, the heap trimmed past
+    128 KiB free): for work whose peak memory matters more than its page faults (a huge photo's
+    predict), and for measuring that peak as a command run without :func:`keep_freed_memory` has it."""
+    return _mallopt(((_M_MMAP_THRESHOLD, 128 << 10), (_M_TRIM_THRESHOLD, 128 << 10), (_M_TOP_PAD, 128 << 10)))
+
+
+def _mallopt(settings) -> bool:
     import ctypes
     import ctypes.util
 
@@ -84,8 +95,7 @@ def keep_freed_memory() -> bool:
         mallopt = None
     if mallopt is None:  # not glibc (macOS, musl): their allocators keep their own rules
         return False
-    return all(mallopt(option, value) == 1 for option, value in
-               ((_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX), (_M_TRIM_THRESHOLD, 1 << 30), (_M_TOP_PAD, 64 << 20)))
+    return all(mallopt(option, value) == 1 for option, value in settings)
 
 
 def aten_convolutions(function):

@@ -62,6 +62,9 @@ def forked_cost(call: Callable[[], Any], timeout: float = 120.0) -> Cost:
     if pid == 0:  # the child: report and leave without running the parent's clean-up
         try:
             os.close(read_end)
+            from mirage_gsd.threads import return_freed_memory
+
+            return_freed_memory()  # as a command that is no step loop runs (an earlier test may have run fit)
             before = _resident_bytes()  # the child's own start: what it shares with the parent
             try:
                 outcome = (call(), None, before)

@@ -54,3 +54,16 @@ def save_trained_checkpoint(module, ckpt: Path, seed: int = 1) -> Path:
     trainer.strategy.connect(module)
     trainer.save_checkpoint(ckpt)
     return ckpt
+
+
+def world_with_validation(root: Path, scenes: int = 16) -> Path:
+    """A small Mirage World under ``root/world`` (96x128 renders) whose manifest keeps 30% of the train
+    scenes for validation: what a gate chosen on validation scenes needs."""
+    from mirage_gsd.scenes.instances import make_instances, write_manifest
+    from mirage_gsd.world import generate_world
+
+    world = root / "world"
+    generate_world(world, scenes=scenes, seed=3, size=(96, 128), progress=False)
+    write_manifest(make_instances(world / "scenes", val_share=0.3, manifest_dir=world, on_error=lambda _: None),
+                   world / "instances.jsonl")
+    return world

@@ -220,6 +220,12 @@ def _is_ddp_child() -> bool:
     return os.environ.get("LOCAL_RANK", "0") != "0"
 
 
+#: the commands that run model steps in a loop, where freed memory is kept for the next step; the rest
+#: (predict of a huge photo, score, probe, ...) hand it back, so their peak is what they hold
+STEP_COMMANDS = ("fit", "validate", "test", "demo", "world-teacher", "world-study", "mask-gate", "mask-study",
+                 "mask-views")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run one command; a user error ends it with one line on stderr and exit 2, Ctrl-C / SIGTERM
     with one line and 130 / 143 (``--verbose``: the full traceback too)."""
@@ -237,7 +243,8 @@ def main(argv: list[str] | None = None) -> None:
         print(unknown, file=sys.stderr)
         sys.exit(USER_ERROR_EXIT)
     install_noise_filters()  # known third-party tips, banners and bars off unless --verbose
-    keep_freed_memory()  # a step's activations reuse the last step's memory instead of faulting fresh pages in
+    if argv and argv[0] in STEP_COMMANDS:
+        keep_freed_memory()  # a step's activations reuse the last step's memory instead of faulting fresh pages in
     with interrupts.handled():
         try:
             _check_global_values()

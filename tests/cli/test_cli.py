@@ -37,3 +37,23 @@ def test_top_level_help_does_not_import_torch():
     assert "world-study" in done.stdout
     assert "export" in done.stdout
     assert done.stdout.strip().splitlines()[-1] == "[]", done.stdout[-500:]
+
+
+@pytest.mark.parametrize(("command", "kept"), [("backbones", False), ("fit", True)])
+def test_freed_memory_is_kept_only_for_commands_that_loop_over_steps(command, kept, monkeypatch):
+    """A step loop keeps freed memory for its next step; a one-shot command (a huge photo's predict)
+    hands it back, so its peak is what it holds."""
+    import importlib
+
+    import mirage_gsd.threads as threads
+
+    cli_main = importlib.import_module("mirage_gsd.cli.main")  # the module: the package's `main` is the function
+
+    calls = []
+    monkeypatch.setattr(threads, "keep_freed_memory", lambda: calls.append("kept"))
+    monkeypatch.setattr(cli_main, "_run", lambda argv: 0)
+    with pytest.raises(SystemExit):
+        main([command])
+    assert calls == (["kept"] if kept else [])
+    assert "predict" not in cli_main.STEP_COMMANDS
+    assert "fit" in cli_main.STEP_COMMANDS

@@ -18,29 +18,19 @@ from mirage_gsd.experiments.studies.mask_gate import (
 from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.mask.network import GateSettings, MaskUNet, gate_grid, load_mask_network, save_mask
 from mirage_gsd.gsd.module import GSDModule
-from mirage_gsd.world import generate_world
 
-from _paths import save_trained_checkpoint
+from _paths import save_trained_checkpoint, world_with_validation
 
 SIZE = (48, 64)
 
 
 @pytest.fixture(scope="module")
 def setting(tmp_path_factory):
-    from mirage_gsd.scenes.instances import make_instances, write_manifest
-
     root = tmp_path_factory.mktemp("mask_gate")
-    world = root / "world"
-    generate_world(world, scenes=16, seed=3, size=(96, 128), progress=False)
-    write_manifest(make_instances(world / "scenes", val_share=0.3, manifest_dir=world, on_error=lambda _: None),
-                   world / "instances.jsonl")
+    world = world_with_validation(root)
     torch.manual_seed(0)
     module = GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=4, alpha=8))
-    with torch.no_grad():  # a student that differs from its teacher
-        for name, parameter in module.student.named_parameters():
-            if "lora_B" in name:
-                parameter.normal_(0, 0.5)
-    ckpt = save_trained_checkpoint(module, root / "a.ckpt")
+    ckpt = save_trained_checkpoint(module, root / "a.ckpt")  # its LoRA B random: a student unlike its teacher
     return root, world, ckpt
 
 

@@ -31,11 +31,7 @@ def setting(tmp_path_factory):
     ensure_manifest(world)
     torch.manual_seed(0)
     module = GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=4, alpha=8))
-    with torch.no_grad():  # a student that differs from its teacher
-        for name, parameter in module.student.named_parameters():
-            if "lora_B" in name:
-                parameter.normal_(0, 0.5)
-    ckpt = save_trained_checkpoint(module, root / "a.ckpt")
+    ckpt = save_trained_checkpoint(module, root / "a.ckpt")  # its LoRA B random: a student unlike its teacher
     return root, world, ckpt
 
 

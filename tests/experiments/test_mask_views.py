@@ -26,9 +26,8 @@ from mirage_gsd.gsd.lora import LoRASettings
 from mirage_gsd.gsd.mask.module import MaskModule
 from mirage_gsd.gsd.mask.network import load_mask_network
 from mirage_gsd.gsd.module import GSDModule
-from mirage_gsd.world import generate_world
 
-from _paths import save_trained_checkpoint
+from _paths import save_trained_checkpoint, world_with_validation
 
 SIZE = (48, 64)
 REPO = Path(__file__).resolve().parents[2]
@@ -47,13 +46,8 @@ def _fitted(folder, seed):
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    from mirage_gsd.scenes.instances import make_instances, write_manifest
-
     root = tmp_path_factory.mktemp("mask_views")
-    world = root / "world"
-    generate_world(world, scenes=16, seed=3, size=(96, 128), progress=False)
-    write_manifest(make_instances(world / "scenes", val_share=0.3, manifest_dir=world, on_error=lambda _: None),
-                   world / "instances.jsonl")
+    world = world_with_validation(root)
     torch.manual_seed(0)
     ckpt = save_trained_checkpoint(GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=4, alpha=8)), root / "a.ckpt")
     spec = {"ckpt_path": str(ckpt), "world": str(world), "size": list(SIZE), "config": "configs/mask_world.yaml",
