@@ -78,21 +78,29 @@ def keep_freed_memory() -> bool:
 
 def return_freed_memory() -> bool:
     """glibc's starting rules again (blocks over 128 KiB mapped and unmapped, the heap trimmed past
-    128 KiB free): for work whose peak memory matters more than its page faults (a huge photo's
-    predict), and for measuring that peak as a command run without :func:`keep_freed_memory` has it."""
-    return _mallopt(((_M_MMAP_THRESHOLD, 128 << 10), (_M_TRIM_THRESHOLD, 128 << 10), (_M_TOP_PAD, 128 << 10)))
+    128 KiB free) and what is kept now handed back (``malloc_trim``): for work whose peak memory
+    matters more than its page faults (a huge photo's predict), and for measuring that peak as a
+    command run without :func:`keep_freed_memory` has it (kept pages would be reused unseen)."""
+    done = _mallopt(((_M_MMAP_THRESHOLD, 128 << 10), (_M_TRIM_THRESHOLD, 128 << 10), (_M_TOP_PAD, 128 << 10)))
+    trim = getattr(_libc(), "malloc_trim", None)
+    if done and trim is not None:
+        trim(0)
+    return done
 
 
-def _mallopt(settings) -> bool:
+def _libc():
     import ctypes
     import ctypes.util
 
     name = ctypes.util.find_library("c")
     try:
-        libc = ctypes.CDLL(name) if name else None
-        mallopt = getattr(libc, "mallopt", None)
+        return ctypes.CDLL(name) if name else None
     except OSError:
-        mallopt = None
+        return None
+
+
+def _mallopt(settings) -> bool:
+    mallopt = getattr(_libc(), "mallopt", None)
     if mallopt is None:  # not glibc (macOS, musl): their allocators keep their own rules
         return False
     return all(mallopt(option, value) == 1 for option, value in settings)

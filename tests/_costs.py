@@ -53,6 +53,16 @@ def _resident_bytes() -> int:
         return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
+def _peak_bytes() -> int:
+    """This process's resident peak since its last ``clear_refs`` reset (``VmHWM``): the rusage
+    maximum a parent reads keeps the peak from the fork on, pages the child handed back included."""
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    raise OSError("/proc/self/status: no VmHWM line")
+
+
 def forked_cost(call: Callable[[], Any], timeout: float = 120.0) -> Cost:
     """Run ``call()`` in a forked child (its result must pickle); a child still running after
     ``timeout`` seconds is killed and fails the test."""
@@ -65,11 +75,13 @@ def forked_cost(call: Callable[[], Any], timeout: float = 120.0) -> Cost:
             from mirage_gsd.threads import return_freed_memory
 
             return_freed_memory()  # as a command that is no step loop runs (an earlier test may have run fit)
+            with open("/proc/self/clear_refs", "w") as refs:
+                refs.write("5")  # the peak starts from here: what the parent kept and the child handed back is no peak
             before = _resident_bytes()  # the child's own start: what it shares with the parent
             try:
-                outcome = (call(), None, before)
+                outcome = (call(), None, before, _peak_bytes())
             except BaseException as err:  # noqa: BLE001 - reported to the parent
-                outcome = (None, f"{type(err).__name__}: {err}", before)
+                outcome = (None, f"{type(err).__name__}: {err}", before, _peak_bytes())
             with os.fdopen(write_end, "wb") as pipe:
                 pipe.write(pickle.dumps(outcome))
         finally:
@@ -90,5 +102,5 @@ def forked_cost(call: Callable[[], Any], timeout: float = 120.0) -> Cost:
             data += chunk
     _, _, usage = os.wait4(pid, 0)
     seconds = time.perf_counter() - start
-    value, error, before = pickle.loads(bytes(data))
-    return Cost(value, error, max(usage.ru_maxrss * 1024 - before, 0), seconds, usage.ru_utime + usage.ru_stime)
+    value, error, before, peak = pickle.loads(bytes(data))
+    return Cost(value, error, max(peak - before, 0), seconds, usage.ru_utime + usage.ru_stime)
