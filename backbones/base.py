@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import torch
@@ -200,3 +201,20 @@ def load_diffusers_model(model_class: type, pretrained: str, subfolder: str) -> 
     config = model_class.load_config(pretrained, subfolder=subfolder)
     check_model_bytes(lambda: model_class.from_config(config), f"{pretrained}/{subfolder}/config.json", config)
     return model_class.from_pretrained(pretrained, subfolder=subfolder, torch_dtype=torch.float32, use_safetensors=None)
+
+
+def resolve_pretrained_file(pretrained: str, filename: str) -> Path | None:
+    """``filename`` inside a local folder or a hub repository (the hub's cache or a download), ``None``
+    where it is not there (a local folder without it, a repository without it, no network)."""
+    local = Path(pretrained) / filename
+    if local.is_file():
+        return local
+    if Path(pretrained).is_dir():
+        return None
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+
+    try:
+        return Path(hf_hub_download(pretrained, filename))
+    except (EntryNotFoundError, LocalEntryNotFoundError, OSError):
+        return None

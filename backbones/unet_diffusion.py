@@ -75,6 +75,7 @@ from backbones.base import (
     load_diffusers_model,
     load_transformers_model,
     lora_parameter_count,
+    resolve_pretrained_file,
 )
 from backbones.budget import MAX_PROCESSING_SIDE, check_model_bytes, check_side, read_config_file
 from backbones.options import PRETRAINED, SEED, Option
@@ -226,28 +227,12 @@ def _merge(base: dict[str, Any], overrides: dict[str, Any] | None) -> dict[str, 
     return merged
 
 
-def _resolve_file(pretrained: str, filename: str) -> Path | None:
-    """``filename`` inside a local folder or a hub repo, ``None`` when it is not there."""
-    local = Path(pretrained) / filename
-    if local.is_file():
-        return local
-    if Path(pretrained).is_dir():
-        return None
-    from huggingface_hub import hf_hub_download
-    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
-
-    try:
-        return Path(hf_hub_download(pretrained, filename))
-    except (EntryNotFoundError, LocalEntryNotFoundError, OSError):
-        return None
-
-
 def _scheduler_from_pretrained(pretrained: str):
     """The folder's scheduler: its config read within budget, its class one of :data:`SCHEDULERS` (a file
     names no other code), its step tables bounded by :data:`MAX_SCHEDULER_STEPS`, built from the checked config."""
     import diffusers
 
-    config_file = _resolve_file(pretrained, "scheduler/scheduler_config.json")
+    config_file = resolve_pretrained_file(pretrained, "scheduler/scheduler_config.json")
     if config_file is None:
         raise FileNotFoundError(f"{pretrained}: no scheduler/scheduler_config.json (a diffusers Marigold folder has one)")
     config = read_config_file(config_file)
@@ -265,7 +250,7 @@ def _scheduler_from_pretrained(pretrained: str):
 
 def _empty_text_from_encoder(pretrained: str) -> torch.Tensor | None:
     """The pipeline's empty-prompt embedding, from ``text_encoder/`` + ``tokenizer/`` if present."""
-    if _resolve_file(pretrained, "text_encoder/config.json") is None:
+    if resolve_pretrained_file(pretrained, "text_encoder/config.json") is None:
         return None
     from transformers import AutoTokenizer, CLIPTextModel
 
@@ -424,7 +409,7 @@ class UNetDiffusion(DepthBackbone):
         the folder's default processing resolution."""
         from diffusers import AutoencoderKL, UNet2DConditionModel
 
-        index_file = _resolve_file(pretrained, MODEL_INDEX)  # first: a bad index fails before the weights load
+        index_file = resolve_pretrained_file(pretrained, MODEL_INDEX)  # first: a bad index fails before the weights load
         index = read_config_file(index_file) if index_file else {}
         resolution = index.get("default_processing_resolution")
         if resolution is not None:
@@ -433,8 +418,8 @@ class UNetDiffusion(DepthBackbone):
         self.model = load_diffusers_model(UNet2DConditionModel, pretrained, "unet")
         self.vae = load_diffusers_model(AutoencoderKL, pretrained, "vae")
         embedding = self._pretrained_empty_text(pretrained, empty_text_embedding)
-        has_encoder = _resolve_file(pretrained, "tokenizer/tokenizer_config.json") is not None and (
-            _resolve_file(pretrained, "text_encoder/config.json") is not None
+        has_encoder = resolve_pretrained_file(pretrained, "tokenizer/tokenizer_config.json") is not None and (
+            resolve_pretrained_file(pretrained, "text_encoder/config.json") is not None
         )
         # exports carry the base's own text encoder when the embedding is what it computes
         self.text_encoder_source = pretrained if has_encoder and empty_text_embedding is None else None
@@ -533,7 +518,7 @@ class UNetDiffusion(DepthBackbone):
     def _pretrained_empty_text(pretrained: str, override: str | None) -> torch.Tensor:
         if override is not None:
             return _load_embedding(override)
-        saved = _resolve_file(pretrained, EMPTY_TEXT_FILE)
+        saved = resolve_pretrained_file(pretrained, EMPTY_TEXT_FILE)
         if saved is not None:
             return _load_embedding(saved)
         encoded = _empty_text_from_encoder(pretrained)

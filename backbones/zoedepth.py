@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from backbones.base import DepthBackbone, checkpoint_activations, load_transformers_model
+from backbones.base import DepthBackbone, checkpoint_activations, load_transformers_model, resolve_pretrained_file
 from backbones.budget import MAX_PROCESSING_SIDE, check_model_bytes, check_side, read_config_file
 from backbones.options import PRETRAINED, SEED, Option
 
@@ -224,27 +224,10 @@ def _read_preprocessing(pretrained: str) -> dict[str, Any]:
     """Preprocessing from the checkpoint's ``preprocessor_config.json``, defaults where absent; the file
     read within its budget and each value checked (sides within :data:`~backbones.budget.MAX_PROCESSING_SIDE`),
     a bad one a ``ValueError`` naming the file and key."""
-    path = _preprocessor_file(pretrained)
+    path = resolve_pretrained_file(pretrained, PREPROCESSOR_CONFIG)
     if path is None:
         return dict(DEFAULT_PREPROCESSING)
     return _checked_preprocessing(read_config_file(path), path)
-
-
-def _preprocessor_file(pretrained: str) -> Path | None:
-    """The checkpoint's ``preprocessor_config.json``: in the local folder, else from the hub; ``None``
-    where it has none (a local folder without the file, a hub repository without it, no network)."""
-    path = Path(pretrained) / PREPROCESSOR_CONFIG
-    if path.is_file():
-        return path
-    if Path(pretrained).is_dir():
-        return None
-    from huggingface_hub import hf_hub_download
-    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
-
-    try:
-        return Path(hf_hub_download(pretrained, PREPROCESSOR_CONFIG))
-    except (EntryNotFoundError, LocalEntryNotFoundError, OSError):
-        return None
 
 
 def _checked_preprocessing(stored: dict[str, Any], path: Path) -> dict[str, Any]:
