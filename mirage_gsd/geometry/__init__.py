@@ -24,6 +24,7 @@ from mirage_gsd.geometry.morphology import (
     edge_seam,
     edge_seam_regions,
     gaussian_kernel1d,
+    grey_dilate,
     masked_smooth,
 )
 from mirage_gsd.geometry.normalization import MIN_DEPTH, background_zstats, to_disparity, zscore
@@ -56,6 +57,7 @@ __all__ = [
     "check_map",
     "crop_pair",
     "dilate",
+    "grey_dilate",
     "edge_seam",
     "edge_seam_regions",
     "eval_planes",

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from mirage_gsd.geometry.checks import check_map
-from mirage_gsd.geometry.morphology import boundary_regions
+from mirage_gsd.geometry.morphology import boundary_regions, grey_dilate
 from mirage_gsd.geometry.planes import eval_planes, fit_planes
 
 
@@ -16,8 +16,7 @@ def _dilate_and_blur(soft: torch.Tensor, dilation: int, sigma: float) -> torch.T
     import kornia
 
     if dilation > 1:
-        kernel = torch.ones(dilation, dilation, device=soft.device, dtype=soft.dtype)
-        soft = kornia.morphology.dilation(soft, kernel, border_type="constant", border_value=0.0)
+        soft = grey_dilate(soft, dilation)
     if sigma > 0:
         size = 2 * math.ceil(3.0 * sigma) + 1
         soft = kornia.filters.gaussian_blur2d(soft, (size, size), (sigma, sigma), border_type="replicate")
@@ -37,14 +36,14 @@ def soften_mask(mask: torch.Tensor, dilation: int = 3, sigma: float = 1.0, floor
     Values under ``floor`` go to 0 (a weak response on a real object would otherwise let the
     student in there) and, with ``hard``, those at or above it to 1 (the student wholly where the
     mask is sure enough, as on the true paint); then a grey dilation by a ``dilation x dilation`` square
-    (``kornia.morphology.dilation``; 0 or 1 = none) widens the mask over the ROI's edge and a
+    (:func:`~mirage_gsd.geometry.morphology.grey_dilate`, kornia's flat-square dilation computed
+    separably; 0 or 1 = none) widens the mask over the ROI's edge and a
     Gaussian blur of ``sigma`` px (``kornia.filters.gaussian_blur2d``, 0 = none) removes the seam
     a hard edge would leave between teacher and student. ``dilation_share`` and ``sigma_share`` add
     that share of each sample's detected region size (the square root of its count of pixels at or
     above ``floor``) to the two, so the margin follows the region's scale in the view (a close-up's
     painting is large); ``inside`` keeps the gate at its pre-dilation value on the detected region,
-    so the blur moves the seam outward only. At 96x128 and a small square kornia's dilation is
-    cheap; the doubling-window OR of :func:`binary_dilate` is for binary masks only.
+    so the blur moves the seam outward only.
     """
     check_map(mask, "mask")
     if dilation < 0 or (dilation > 1 and dilation % 2 != 1):

@@ -9,23 +9,27 @@ from mirage_gsd.geometry.checks import as_bool, check_map
 from mirage_gsd.geometry.reductions import masked_quantile
 
 
-def _running_or(mask: torch.Tensor, size: int, dim: int) -> torch.Tensor:
-    """OR over a centred window of ``size`` along ``dim`` with False beyond the border."""
-    n = mask.shape[dim]
-    pad_shape = list(mask.shape)
+def _running_reduce(values: torch.Tensor, size: int, dim: int, combine) -> torch.Tensor:
+    """``combine`` (OR, max) over a centred window of ``size`` along ``dim``, zeros (False) beyond the border."""
+    n = values.shape[dim]
+    pad_shape = list(values.shape)
     pad_shape[dim] = size // 2
-    pad = mask.new_zeros(pad_shape)
-    span = torch.cat([pad, mask, pad], dim)
-    # doubling windows: after the loop each entry holds the OR of the `width` entries from it on
+    pad = values.new_zeros(pad_shape)
+    span = torch.cat([pad, values, pad], dim)
+    # doubling windows: after the loop each entry holds the reduction of the `width` entries from it on
     width = 1
     while 2 * width <= size:
         length = span.shape[dim] - width
-        span = span.narrow(dim, 0, length) | span.narrow(dim, width, length)
+        span = combine(span.narrow(dim, 0, length), span.narrow(dim, width, length))
         width *= 2
     if width < size:  # two overlapping windows of `width` cover `size`
         length = span.shape[dim] - (size - width)
-        span = span.narrow(dim, 0, length) | span.narrow(dim, size - width, length)
+        span = combine(span.narrow(dim, 0, length), span.narrow(dim, size - width, length))
     return span.narrow(dim, 0, n)
+
+
+def _running_or(mask: torch.Tensor, size: int, dim: int) -> torch.Tensor:
+    return _running_reduce(mask, size, dim, torch.logical_or)
 
 
 def binary_dilate(mask: torch.Tensor, size: int) -> torch.Tensor:
@@ -44,6 +48,24 @@ def binary_dilate(mask: torch.Tensor, size: int) -> torch.Tensor:
         raise ValueError(f"dilation size must be odd, got {size}")
     rows = _running_or(as_bool(mask), size, -1)
     return _running_or(rows, size, -2)
+
+
+def grey_dilate(values: torch.Tensor, size: int) -> torch.Tensor:
+    """Grey dilation of ``values`` (B, C, H, W) >= 0 by a flat ``size x size`` square, zero beyond the border.
+
+    Equal to ``kornia.morphology.dilation`` with a ones kernel and ``border_type="constant",
+    border_value=0`` (a test checks it), as a row max then a column max over doubling windows: the
+    mirage mask's gate widens each detected region by a share of its size, squares of 20-40 px at
+    96x128, where kornia's unfolded windows cost seconds a batch. ``size`` is odd.
+    """
+    if not isinstance(values, torch.Tensor) or values.ndim != 4:
+        shape = tuple(values.shape) if isinstance(values, torch.Tensor) else type(values).__name__
+        raise ValueError(f"values must be a (B, C, H, W) tensor, got {shape}")
+    if size % 2 != 1 or size < 1:
+        raise ValueError(f"dilation size must be odd, got {size}")
+    if bool((values < 0).any()):
+        raise ValueError("grey dilation here pads with zeros: values must be >= 0")
+    return _running_reduce(_running_reduce(values, size, -1, torch.maximum), size, -2, torch.maximum)
 
 
 def dilate(mask: torch.Tensor, size: int) -> torch.Tensor:

@@ -49,13 +49,19 @@ RESOLVED_FIELDS = ("image_path", "annotation_path")
 # --------------------------------------------------------------------------------------------- coverage
 
 
-def box_coverage(roi, boxes: np.ndarray) -> np.ndarray:
-    """ROI share of each box: ``boxes`` (K, 4) x1, y1, x2, y2 -> (K,) float64 in [0, 1]."""
+def _checked_boxes(boxes) -> np.ndarray:
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     width, height = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
     if ((width <= 0) | (height <= 0)).any():
         bad = boxes[(width <= 0) | (height <= 0)][0].tolist()
         raise ValueError(f"crop boxes need x2 > x1 and y2 > y1, got {bad}")
+    return boxes
+
+
+def box_coverage(roi, boxes: np.ndarray) -> np.ndarray:
+    """ROI share of each box: ``boxes`` (K, 4) x1, y1, x2, y2 -> (K,) float64 in [0, 1]."""
+    boxes = _checked_boxes(boxes)
+    width, height = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
     rects = shapely.box(boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3])
     parts = shapely.get_parts(roi)
     if len(parts) > TREE_MIN_PARTS:
@@ -87,15 +93,32 @@ def _meeting_parts(parts: np.ndarray, rects: np.ndarray, boxes: np.ndarray):
     return box_index, part_index, whole
 
 
+def _bounded_area(parts: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(K,) an upper bound of the area of ``parts`` inside each box: per part, the smaller of its
+    area and its bounds' overlap with the box."""
+    bounds = shapely.bounds(parts)  # (P, 4)
+    overlap_w = np.minimum(boxes[:, None, 2], bounds[None, :, 2]) - np.maximum(boxes[:, None, 0], bounds[None, :, 0])
+    overlap_h = np.minimum(boxes[:, None, 3], bounds[None, :, 3]) - np.maximum(boxes[:, None, 1], bounds[None, :, 1])
+    overlap = np.clip(overlap_w, 0, None) * np.clip(overlap_h, 0, None)
+    return np.minimum(overlap, shapely.area(parts)[None, :]).sum(1)
+
+
 def boxes_covered(roi, boxes: np.ndarray, min_coverage: float) -> np.ndarray:
     """``box_coverage(roi, boxes) >= min_coverage`` as (K,) bool, settled from the parts' bounds
     where they suffice: for a ROI of many parts, the parts wholly inside a box give a lower bound
     and those that reach it an upper one, and only a box between the two is intersected exactly
     (a search among thousands of tiny polygons that no box can cover otherwise takes minutes)."""
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    boxes = _checked_boxes(boxes)
     parts = shapely.get_parts(roi)
     if len(parts) <= TREE_MIN_PARTS:
-        return box_coverage(roi, boxes) >= min_coverage
+        # each part's area inside a box is at most its bounds' overlap with the box (and its own area):
+        # a box that even this cannot cover is refused unintersected (most of a draw's candidates);
+        # the margin keeps a near tie for shapely's exact answer
+        needed = min_coverage * (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+        covered = _bounded_area(parts, boxes) >= needed * (1.0 - 1e-9)
+        if covered.any():
+            covered[covered] = box_coverage(roi, boxes[covered]) >= min_coverage
+        return covered
     rects = shapely.box(boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3])
     box_index, part_index, whole = _meeting_parts(parts, rects, boxes)
     areas = shapely.area(parts)[part_index]

@@ -105,3 +105,20 @@ def test_binary_dilate_equals_kornia_morphology_dilation(size):
     masks = torch.rand(2, 1, 31, 40, generator=torch.Generator().manual_seed(size)) > 0.9
     expected = kornia.morphology.dilation(masks.float(), torch.ones(size, size)) > 0.5
     assert torch.equal(G.binary_dilate(masks, size), expected)
+
+
+@pytest.mark.parametrize("size", [3, 9, 23, 45])
+def test_grey_dilate_equals_kornia_with_a_zero_border(size):
+    import kornia
+
+    values = torch.rand(3, 2, 31, 40, generator=torch.Generator().manual_seed(size))
+    values = torch.where(values > 0.8, values, torch.zeros_like(values))  # sparse regions, as a floored gate
+    expected = kornia.morphology.dilation(values, torch.ones(size, size), border_type="constant", border_value=0.0)
+    assert torch.equal(G.grey_dilate(values, size), expected)
+
+
+def test_grey_dilate_refuses_an_even_square_and_negative_values():
+    with pytest.raises(ValueError, match="odd"):
+        G.grey_dilate(torch.zeros(1, 1, 5, 5), 4)
+    with pytest.raises(ValueError, match=">= 0"):
+        G.grey_dilate(-torch.ones(1, 1, 5, 5), 3)

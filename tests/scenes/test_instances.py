@@ -13,6 +13,8 @@ import pytest
 
 from mirage_gsd.scenes.annotations import AnnotationError, load_scene, load_scenes
 from mirage_gsd.scenes.instances import (
+    box_coverage,
+    boxes_covered,
     coverage,
     make_instances,
     read_manifest,
@@ -114,6 +116,23 @@ def test_coverage_excludes_the_hole(tmp_path):
     assert coverage(scene, [60, 70, 100, 110]) == pytest.approx(0.5)
     for box in ([60, 40, 200, 150], [0, 0, 128, 96], [100, 50, 250, 190]):
         assert coverage(scene, box) == pytest.approx(raster_coverage(polygons[:1], polygons[1:], size, box), abs=0.01)
+
+
+@pytest.mark.parametrize("name", ["hole_in_middle", "concave_c"])
+def test_the_bounds_prefilter_decides_as_the_exact_coverage(tmp_path, name):
+    """boxes_covered refuses boxes from the parts' bounds before intersecting: its answer must be the
+    exact coverage's, ties included (a box equal to a rectangle's bounds is covered exactly 1.0)."""
+    size, polygons = AWKWARD[name]
+    roi = load_scene(write_scene(tmp_path, name, size, polygons)).roi_geometry()
+    rng = np.random.default_rng(7)
+    corners = rng.uniform(0, [size[0], size[1], size[0], size[1]], (2000, 4))
+    boxes = np.column_stack([np.minimum(corners[:, 0], corners[:, 2]), np.minimum(corners[:, 1], corners[:, 3]),
+                             np.maximum(corners[:, 0], corners[:, 2]) + 1, np.maximum(corners[:, 1], corners[:, 3]) + 1])
+    boxes = np.vstack([boxes, [roi.bounds]])
+    for threshold in (0.05, 0.4, 0.9, 1.0):
+        exact = box_coverage(roi, boxes) >= threshold
+        assert exact.any() and not exact.all()
+        np.testing.assert_array_equal(boxes_covered(roi, boxes, threshold), exact)
 
 
 def test_determinism_per_scene(tmp_path):
