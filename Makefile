@@ -6,12 +6,23 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install demo test bench lint clean
 
+# pip's own wheel folders (its config's find-links): uv reads no pip config, so it is told them
+FIND_LINKS := $(shell $(PYTHON) -m pip config get global.find-links 2>/dev/null || echo "$$PIP_FIND_LINKS")
+UV := $(VENV)/bin/uv pip install --python $(PY) $(foreach d,$(FIND_LINKS),--find-links $(d))
+
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	# Keep a torch that is already there (a GPU user's CUDA build); otherwise take 2.13.0,
-	# which pip resolves to the CPU wheel on this machine's disk and to the stock wheel elsewhere.
-	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install "torch==2.13.0"
-	$(PY) -m pip install -e ".[dev]"
+	# Keep a torch that is already there (a GPU user's CUDA build); otherwise take 2.13.0, which
+	# resolves to the CPU wheel in this machine's wheel folder (2.13.0+cpu ranks above 2.13.0) and
+	# to the stock wheel elsewhere. uv installs in seconds what pip takes minutes for; where uv
+	# cannot be had (no registry), pip does it all.
+	if $(PY) -m pip install -q uv; then \
+	  $(PY) -c "import torch" 2>/dev/null || $(UV) "torch==2.13.0"; \
+	  $(UV) -e ".[dev]"; \
+	else \
+	  $(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install "torch==2.13.0"; \
+	  $(PY) -m pip install -e ".[dev]"; \
+	fi
 	touch $(STAMP)
 
 install: $(STAMP)
