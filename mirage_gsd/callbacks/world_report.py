@@ -53,8 +53,10 @@ class WorldGroundTruth(Callback):
             mask = load_mask_network(self.mask_source, option="WorldGroundTruth.mask").to(pl_module.device)
         datamodule = getattr(trainer, "datamodule", None)
         pictures: dict = {}
+        # the networks as the test loop called them: its answers on the test instances come back from their memos
+        networks = pl_module.evaluation_networks()
         report = evaluate_answers(
-            self.world, pl_module.teacher, pl_module.evaluated_student(), pl_module.student.output,
+            self.world, networks["teacher"], networks["student"], pl_module.student.output,
             test_view_size(trainer), datamodule.test_dataloader() if datamodule is not None else None,
             gate_map=None if mask is None else mask.gate_map, soften=None if mask is None else mask.gate.soften,
             threshold=0.5 if mask is None else mask.gate.threshold, keys=held_out_scene_keys(self.world)[: self.limit],

@@ -42,7 +42,7 @@ from mirage_gsd.gsd.mask.network import load_mask_network
 from mirage_gsd.gsd.paint_head import PaintProbe
 from mirage_gsd.gsd.selective import FeatureTap, feature_gap_hinge, feature_gap_stats
 from mirage_gsd.gsd.tables import TABLE_KEYS, paper_reference, print_table, what_was_scored
-from mirage_gsd.gsd.teacher_memo import TeacherMemo, teacher_is_constant
+from mirage_gsd.gsd.teacher_memo import MemoizedNetwork, TeacherMemo, teacher_is_constant
 from mirage_gsd.metrics.mask_quality import MaskQuality
 from mirage_gsd.metrics.mirage import DCSCCS, BackgroundPreservation
 from mirage_gsd.metrics.selectivity import SelectivityScore
@@ -93,6 +93,8 @@ class GSDModule(LightningModule):
             later validation rounds do not recompute them (:mod:`mirage_gsd.gsd.teacher_memo`; the same
             scores). ``None``: 1 GiB for CPU inputs, off on accelerators (where the exact key costs
             about a forward); 0 turns it off; off by itself for a LoRA teacher whose network has batch norm.
+            The same budget holds the student's predictions during one ``test`` run (its weights fixed
+            there), so a callback scoring the test instances again (:meth:`evaluation_networks`) reuses them.
         paper_rows: the paper's reported rows the test and validation tables print beside the measured
             ones, with measured / paper: ``{"teacher": "dav2l_teacher", "student": "dav2l_gsd"}``, names
             of the shipped paper tables (:mod:`mirage_gsd.paper`). Comparable only at the
@@ -158,6 +160,7 @@ class GSDModule(LightningModule):
         self.loss = loss or GSDLoss()
         self._set_selective_options(backbone, paint_probe, feature_gap, feature_gap_share)
         self._teacher_memo = TeacherMemo(teacher_memo_mb if teacher_is_constant(self.teacher, self.student) else 0.0)
+        self._test_student_memo = TeacherMemo(teacher_memo_mb)  # cleared at each test start: the weights are fixed there
         self.optimizer_factory = optimizer
         self.loss_space = loss_space
         self.results_dir = results_dir
@@ -382,7 +385,7 @@ class GSDModule(LightningModule):
         preds, raw = {}, {}
         # score in float64 as `score` does: float32 resampling moved a world teacher's CCS by 4%
         exact = torch.float32 if batch["crop"].device.type == "mps" else torch.float64
-        for who, net in self._eval_networks():
+        for who, net in self._eval_networks(stage):
             full = net(batch["full"]).to(exact)
             crop = net(batch["crop"]).to(exact)
             raw[who] = (full, crop)
@@ -403,13 +406,25 @@ class GSDModule(LightningModule):
         self._last_prediction_size = crop_size
         return preds
 
-    def _eval_networks(self) -> tuple:
+    def _eval_networks(self, stage: str = "val") -> tuple:
         """``(who, network)`` for evaluation: the student (gated by the mirage mask when there is one),
-        and the teacher through its memo (the same predictions; a repeated validation input is not recomputed)."""
-        def teacher(images: torch.Tensor) -> torch.Tensor:
-            return self._teacher_memo(self.teacher, images)
+        and the teacher through its memo (the same predictions; a repeated validation input is not
+        recomputed); in ``test`` the student through its own memo too (:meth:`evaluation_networks`)."""
+        networks = self.evaluation_networks() if stage == "test" else {
+            "student": self.evaluated_student(MemoizedNetwork(self.teacher, self._teacher_memo)),
+            "teacher": MemoizedNetwork(self.teacher, self._teacher_memo)}
+        return (("student", networks["student"]), ("teacher", networks["teacher"]))
 
-        return (("student", self.evaluated_student(teacher)), ("teacher", teacher))
+    def evaluation_networks(self) -> dict[str, torch.nn.Module]:
+        """``{"teacher", "student"}`` as the test loop calls them, each through a memo of its predictions
+        by exact input: a callback that scores the test instances again after the loop (the world
+        report) gets the loop's answers back instead of a second forward pass. The student's memo
+        lives for one ``test`` run, where its weights cannot change."""
+        teacher = MemoizedNetwork(self.teacher, self._teacher_memo)
+        return {"teacher": teacher, "student": MemoizedNetwork(self.evaluated_student(teacher), self._test_student_memo)}
+
+    def on_test_start(self) -> None:
+        self._test_student_memo.clear()
 
     def evaluated_student(self, teacher=None) -> torch.nn.Module:
         """What evaluation and predict call the student: the student itself, or with ``model.mask`` the
@@ -421,11 +436,13 @@ class GSDModule(LightningModule):
 
     def load_state_dict(self, *args, **kwargs):
         self._teacher_memo.clear()  # new weights may change the teacher's answers
+        self._test_student_memo.clear()
         return super().load_state_dict(*args, **kwargs)
 
     def _apply(self, fn, *args, **kwargs):
         if hasattr(self, "_teacher_memo"):  # a dtype change alters the teacher's answers
             self._teacher_memo.clear()
+            self._test_student_memo.clear()
         return super()._apply(fn, *args, **kwargs)
 
     @torch.no_grad()

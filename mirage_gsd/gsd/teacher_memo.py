@@ -82,3 +82,15 @@ class TeacherMemo:
     def clear(self) -> None:
         self._store.clear()
         self.held = 0
+
+
+class MemoizedNetwork(nn.Module):
+    """``network`` called through ``memo`` (a :class:`TeacherMemo`): the same answers, each input
+    computed once. Its parameters are the network's, so code that finds a model's device still does."""
+
+    def __init__(self, network: nn.Module, memo: TeacherMemo) -> None:
+        super().__init__()
+        self.network, self.memo = network, memo
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.memo(self.network, images)

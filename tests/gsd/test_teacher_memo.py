@@ -138,3 +138,33 @@ def test_a_lora_teacher_with_batch_norm_is_not_memoized():
     assert teacher_is_constant(LoRATeacher(), plain)
     assert not teacher_is_constant(LoRATeacher(), normed)  # the student's training forward moves the statistics
     assert teacher_is_constant(CopyTeacher(), normed)  # a frozen copy never trains
+
+
+def test_a_test_run_hands_its_answers_to_a_callback_and_a_new_run_forgets_them():
+    """evaluation_networks: after the test loop, a callback's second pass over the same instances is
+    answered from the memos (no forward), with the loop's own answers; the next test run recomputes."""
+    torch.manual_seed(0)
+    module = GSDModule(lora={"r": 4, "alpha": 8})
+    calls = {"n": 0}
+    hook = module.student.register_forward_hook(lambda *_: calls.__setitem__("n", calls["n"] + 1))
+    batch = _eval_batch()
+    module.eval()
+    module.on_test_start()
+    with torch.no_grad():
+        module._eval_step(batch, "test")
+        assert calls["n"] == 4  # student and (LoRA) teacher on both views
+        networks = module.evaluation_networks()
+        again = {who: networks[who](batch["full"]) for who in ("teacher", "student")}
+    assert calls["n"] == 4
+    with torch.no_grad():  # what a fresh pass gives
+        assert torch.equal(again["teacher"], module.teacher(batch["full"]))
+        assert torch.equal(again["student"], module.student(batch["full"]))
+    module.train()
+    _train_one_step(module)
+    module.eval()
+    module.on_test_start()  # new weights, a new run: the student's old answers are gone
+    with torch.no_grad():
+        fresh = module.evaluation_networks()["student"](batch["full"])
+        assert torch.equal(fresh, module.student(batch["full"]))
+    assert not torch.equal(fresh, again["student"])
+    hook.remove()

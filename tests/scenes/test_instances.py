@@ -131,7 +131,8 @@ def test_the_bounds_prefilter_decides_as_the_exact_coverage(tmp_path, name):
     boxes = np.vstack([boxes, [roi.bounds]])
     for threshold in (0.05, 0.4, 0.9, 1.0):
         exact = box_coverage(roi, boxes) >= threshold
-        assert exact.any() and not exact.all()
+        assert exact.any()
+        assert not exact.all()
         np.testing.assert_array_equal(boxes_covered(roi, boxes, threshold), exact)
 
 
