@@ -4,7 +4,9 @@ Prints, on a batch of 8 maps at 518x686, the best-of-N time of ``geometry.second
 (shifted slices) against ``kornia.filters.filter2d`` with the same [1, -2, 1] kernels and
 replicate border, in float32 and float64, and of ``geometry.binary_dilate`` (doubling-window OR)
 against a 15x15 max-pool and ``kornia.morphology.dilation``, with their ratios and the largest
-difference of the results (the protocol needs them equal).
+difference of the results (the protocol needs them equal); then ``geometry.grey_dilate`` (the mirage
+mask's gate: a sparse grey map, 16 maps at 96x128, a 31x31 square, one map at a time as the gate's
+region-relative margin does) against kornia's dilation with a zero border.
 Run: .venv/bin/python bench/kornia_ops.py [--repeats 5]  (one thread: OMP_NUM_THREADS=1)
 """
 
@@ -22,6 +24,7 @@ from mirage_gsd.threads import add_threads_argument, set_threads
 
 SHAPE = (8, 1, 518, 686)
 DILATION = 15
+GATE_DILATION = 31
 
 
 def best_of(function, repeats: int) -> float:
@@ -65,6 +68,18 @@ def main() -> None:
     same = bool(torch.equal(dilated > 0.5, G.binary_dilate(mask, DILATION)))
     print(f"dilation {DILATION}x{DILATION}: doubling OR {ours * 1e3:.1f} ms, max-pool {pooled:.2f} s "
           f"({pooled / ours:.0f}x), kornia.morphology.dilation {with_kornia:.2f} s ({with_kornia / ours:.0f}x); equal: {same}")
+    grey = torch.rand(16, 1, 96, 128, generator=torch.Generator().manual_seed(2))
+    grey = torch.where(grey > 0.7, grey, torch.zeros_like(grey))
+    square = torch.ones(GATE_DILATION, GATE_DILATION)
+
+    def kornia_grey():
+        return [kornia.morphology.dilation(g[None], square, border_type="constant", border_value=0.0) for g in grey]
+
+    ours = best_of(lambda: [G.grey_dilate(g[None], GATE_DILATION) for g in grey], args.repeats)
+    theirs = best_of(kornia_grey, max(1, args.repeats // 2))
+    same = all(torch.equal(a, G.grey_dilate(g[None], GATE_DILATION)) for a, g in zip(kornia_grey(), grey, strict=True))
+    print(f"grey dilation {GATE_DILATION}x{GATE_DILATION}, 16 maps of 96x128 one at a time: running max "
+          f"{ours * 1e3:.1f} ms, kornia {theirs * 1e3:.0f} ms ({theirs / ours:.0f}x); equal: {same}")
 
 
 if __name__ == "__main__":
