@@ -10,12 +10,12 @@ STAMP := $(VENV)/.installed
 FIND_LINKS := $(shell $(PYTHON) -m pip config get global.find-links 2>/dev/null || echo "$$PIP_FIND_LINKS")
 UV := $(VENV)/bin/uv pip install --python $(PY) $(foreach d,$(FIND_LINKS),--find-links $(d))
 
+# Keep a torch that is already there (a GPU user's CUDA build); otherwise take 2.13.0, which
+# resolves to the CPU wheel in this machine's wheel folder (2.13.0+cpu ranks above 2.13.0) and
+# to the stock wheel elsewhere. uv installs in seconds what pip takes minutes for; where uv
+# cannot be had (no registry), pip does it all.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	# Keep a torch that is already there (a GPU user's CUDA build); otherwise take 2.13.0, which
-	# resolves to the CPU wheel in this machine's wheel folder (2.13.0+cpu ranks above 2.13.0) and
-	# to the stock wheel elsewhere. uv installs in seconds what pip takes minutes for; where uv
-	# cannot be had (no registry), pip does it all.
 	if $(PY) -m pip install -q uv; then \
 	  $(PY) -c "import torch" 2>/dev/null || $(UV) "torch==2.13.0"; \
 	  $(UV) -e ".[dev]"; \
