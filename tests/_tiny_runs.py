@@ -78,21 +78,12 @@ def run_module(args: list[str], timeout: float = 300) -> subprocess.CompletedPro
 
 def start_module(args: list[str]) -> subprocess.Popen:
     """``python -m mirage_gsd ARGS`` started in a fresh process as :func:`run_module` runs it (``tests/``
-    importable, for the callbacks here), stdout dropped, stderr piped, and Ctrl-C not ignored even
-    where this process has it ignored (a suite started in the background): the child would inherit that."""
-    import signal
-
+    importable, for the callbacks here), stdout dropped, stderr piped; Ctrl-C reaches it live even in a
+    suite started in the background (``conftest.py`` turns an inherited ignored SIGINT back on)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), str(REPO / "tests"), env.get("PYTHONPATH", "")])
-    ignored = signal.getsignal(signal.SIGINT) == signal.SIG_IGN
-    if ignored:  # a handler (not SIG_IGN) is reset to the default in the child
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        return subprocess.Popen([sys.executable, "-m", "mirage_gsd", *args], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True, env=env, cwd=str(REPO))
-    finally:
-        if ignored:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return subprocess.Popen([sys.executable, "-m", "mirage_gsd", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=str(REPO))
 
 
 def trained_tensors(checkpoint: Path) -> dict[str, torch.Tensor]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import stat
 from pathlib import Path
 
@@ -26,6 +27,10 @@ def pytest_configure(config):
     import torch
 
     torch.set_num_threads(1)
+    # a suite started in the background by a script inherits Ctrl-C ignored, and the commands keep an
+    # ignored SIGINT ignored (as Python does): the tests that send one, in-process or to a child, need it live
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 IMAGE_MODES = ("rgb", "gray", "rgba", "16bit")
