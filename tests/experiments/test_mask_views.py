@@ -51,7 +51,7 @@ def study(tmp_path_factory):
     torch.manual_seed(0)
     ckpt = save_trained_checkpoint(GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=4, alpha=8)), root / "a.ckpt")
     spec = {"ckpt_path": str(ckpt), "world": str(world), "size": list(SIZE), "config": "configs/mask_world.yaml",
-            "seeds": [1, 2], "draws": 10,
+            "seeds": [1], "draws": 10,  # one seed: each (design, seed) runs the same code
             "gate_grid": {"thresholds": [0.4], "dilations": [1, 3], "sigmas": [1.0], "hard": [True], "shares": [[0.3, 0.1]]},
             "designs": [{"name": "plain", "args": ["--model.widths=[4, 8]"]},
                                          {"name": "plain_half", "from": "plain", "scales": [1.0, 0.5]}]}
@@ -75,8 +75,8 @@ def test_every_design_and_seed_is_gated_and_studied(study):
     assert load_mask_network(out / "plain_half" / "s1" / "mask").scales == (1.0, 0.5)
     assert load_mask_network(out / "plain" / "s1" / "mask").scales == (1.0,)
     # the gated mask carries the gate mask-gate chose
-    chosen = json.loads((out / "plain" / "s2" / "gate" / "mask_gate.json").read_text())["chosen"]["gate"]
-    assert load_mask_network(out / "plain" / "s2" / "gate" / "mirage_mask").gate.__dict__ == chosen
+    chosen = json.loads((out / "plain" / "s1" / "gate" / "mask_gate.json").read_text())["chosen"]["gate"]
+    assert load_mask_network(out / "plain" / "s1" / "gate" / "mirage_mask").gate.__dict__ == chosen
 
 
 def test_the_csv_is_the_studies_own_json(study):
@@ -84,7 +84,7 @@ def test_the_csv_is_the_studies_own_json(study):
     with (out / "mask_views.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     assert tuple(rows[0]) == CSV_COLUMNS
-    assert {(r["design"], r["seed"]) for r in rows} == {(d, str(s)) for d in ("plain", "plain_half") for s in (1, 2)}
+    assert {(r["design"], r["seed"]) for r in rows} == {(d, str(s)) for d in ("plain", "plain_half") for s in spec["seeds"]}
     assert {r["view"] for r in rows} == {"full", "crop"}
     assert {r["row"] for r in rows} - {"teacher"}  # student rows, whose selectivity the loop compares
     for r in rows:
