@@ -49,7 +49,9 @@ def test_metrics_synced_over_two_gloo_ranks_equal_one_process(tmp_path):
 
     out_file = tmp_path / "synced.pt"
     os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
-    mp.spawn(_worker, args=(2, str(tmp_path / "init"), str(out_file)), nprocs=2, join=True)
+    # forked ranks (as a DataLoader forks its workers): spawned ones would each import torch again, ~7 s of CPU
+    mp.start_processes(_worker, args=(2, str(tmp_path / "init"), str(out_file)), nprocs=2, join=True,
+                       start_method="fork")
     synced = torch.load(out_file)
     assert int(synced["n"]) == N - 1
     assert int(synced["skipped"]) == 1
