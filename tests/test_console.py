@@ -118,11 +118,32 @@ def test_verbose_keeps_everything(monkeypatch):
     assert len(caught) == 1
 
 
+# One fresh interpreter runs the piped commands one after another, each through the CLI's ``main`` as
+# ``python -m mirage_gsd`` does, a marker line between them: the import-time noise is that of a fresh
+# process (world and fit import the libraries first), and torch and Lightning load once, not thrice.
+PIPED_PROCESS = """
+import json, sys
+from mirage_gsd.cli import main
+for name, args in json.loads(sys.argv[1]):
+    print(f"@@@ {name}", flush=True)
+    code = 0
+    try:
+        main(args)
+    except SystemExit as done:
+        code = done.code
+    sys.stdout.flush()
+    sys.stderr.flush()
+    print(f"@@@ exit {code}", flush=True)
+"""
+
+
 @pytest.fixture(scope="module")
 def piped_runs(tmp_path_factory) -> dict:
-    """``python -m mirage_gsd`` as a job writing to a log (stdout a pipe, stderr into it, 80 columns,
-    a progress line at every step): ``world``, then ``fit`` of the tiny run with Lightning's default
-    logger on, then ``test`` of its ``last.ckpt``. Each output as its lines, and the run folder."""
+    """The CLI run as a job writing to a log (stdout a pipe, stderr into it, 80 columns, a progress
+    line at every step): ``world``, then ``fit`` of the tiny run with Lightning's default logger on,
+    then ``test`` of its ``last.ckpt``, in one fresh process. Each output as its lines, and the run folder."""
+    import json
+
     from _tiny_runs import make_run_folder
 
     root = tmp_path_factory.mktemp("piped")
@@ -130,20 +151,24 @@ def piped_runs(tmp_path_factory) -> dict:
            console.PROGRESS_SECONDS_ENV: "0",
            "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     env.pop("MIRAGE_VERBOSE", None)
-
-    def run(*args: str) -> list[str]:
-        done = subprocess.run([sys.executable, "-m", "mirage_gsd", *args], stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True, env=env, cwd=str(REPO), timeout=600)
-        assert done.returncode == 0, done.stdout[-2000:]
-        return done.stdout.splitlines()
-
     config = make_run_folder(root)
     runs = root / "runs"
-    return {"world": run("world", "--out", str(root / "world"), "--scenes", "3", "--size", "72", "96"),
-            "fit": run("fit", "--config", str(config), f"--trainer.default_root_dir={runs}", "--trainer.logger=true",
-                       "--val_images.count=0"),
-            "test": run("test", "--config", str(config), "--ckpt_path", str(runs / "checkpoints" / "last.ckpt")),
-            "runs": runs}
+    commands = [("world", ["world", "--out", str(root / "world"), "--scenes", "3", "--size", "72", "96"]),
+                ("fit", ["fit", "--config", str(config), f"--trainer.default_root_dir={runs}", "--trainer.logger=true",
+                         "--val_images.count=0"]),
+                ("test", ["test", "--config", str(config), "--ckpt_path", str(runs / "checkpoints" / "last.ckpt")])]
+    done = subprocess.run([sys.executable, "-c", PIPED_PROCESS, json.dumps(commands)], stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True, env=env, cwd=str(REPO), timeout=600)
+    assert done.returncode == 0, done.stdout[-2000:]
+    outputs = {}
+    for part in done.stdout.split("@@@ ")[1:]:
+        head, _, text = part.partition("\n")
+        if head.startswith("exit "):
+            assert head == "exit 0", done.stdout[-2000:]
+        else:
+            outputs[head] = text.splitlines()
+    assert list(outputs) == [name for name, _ in commands], done.stdout[-2000:]
+    return {**outputs, "runs": runs}
 
 
 @pytest.mark.slow
