@@ -219,19 +219,18 @@ def test_the_selective_study_validates_every_trained_step_and_its_overlays_reach
     base.write_text(yaml.safe_dump({"model": {"lora": {"r": 2, "alpha": 4}},
                                     "data": {"root": str(images), "manifest": str(manifest)},
                                     "trainer": {"accelerator": "cpu", "default_root_dir": str(tmp_path / "runs")}}))
-    selective = variants["difference_gap_selective"]
-    args = ["--config", str(base), *(a for c in selective["configs"] for a in ("--config", str(root / c))), *selective["args"]]
-    cli = MirageCLI(args=args, run=False)
-    assert cli.datamodule.paired_twins
-    assert cli.datamodule.val_twins
-    weights = cli.model.loss.weights
-    assert (weights.difference, weights.objects, cli.model.feature_gap_weight) == (3.0, 0.5, 1.0)
-    assert cli.config["checkpoint"]["monitor"] == "val/selective"
     # every variant's overlays and arguments parse and say what its note says
     built = {}
     for name, variant in variants.items():
         args = ["--config", str(base), *(a for c in variant["configs"] for a in ("--config", str(root / c))), *variant.get("args", [])]
         built[name] = MirageCLI(args=args, run=False)
+    assert variants["difference_gap_selective"]["args"]
+    cli = built["difference_gap_selective"]
+    assert cli.datamodule.paired_twins
+    assert cli.datamodule.val_twins
+    weights = cli.model.loss.weights
+    assert (weights.difference, weights.objects, cli.model.feature_gap_weight) == (3.0, 0.5, 1.0)
+    assert cli.config["checkpoint"]["monitor"] == "val/selective"
     for seed in (1, 2):  # a replicate draws the model's and the data's randomness anew
         replicate = built[f"difference_gap_seed{seed}"]
         assert replicate.config["seed_everything"] == seed
