@@ -1,6 +1,7 @@
 """DCS/CCS and BG R^2 synced over 2 CPU processes (gloo) equal the single-process values."""
 
 import os
+import time
 
 import pytest
 import torch
@@ -49,9 +50,17 @@ def test_metrics_synced_over_two_gloo_ranks_equal_one_process(tmp_path):
 
     out_file = tmp_path / "synced.pt"
     os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
-    # forked ranks (as a DataLoader forks its workers): spawned ones would each import torch again, ~7 s of CPU
-    mp.start_processes(_worker, args=(2, str(tmp_path / "init"), str(out_file)), nprocs=2, join=True,
-                       start_method="fork")
+    # forked ranks (as tests/_costs.py forks its measured calls): spawned ones would each import torch
+    # again, ~7 s of CPU; a rank that hangs fails the test instead of the suite
+    ranks = mp.start_processes(_worker, args=(2, str(tmp_path / "init"), str(out_file)), nprocs=2, join=False,
+                               start_method="fork")
+    deadline = time.monotonic() + 120
+    try:
+        while not ranks.join(timeout=1):
+            assert time.monotonic() < deadline, "the two ranks did not finish in 120 s"
+    finally:
+        for rank in ranks.processes:
+            rank.kill()
     synced = torch.load(out_file)
     assert int(synced["n"]) == N - 1
     assert int(synced["skipped"]) == 1
