@@ -107,10 +107,14 @@ def _mallopt(settings) -> bool:
 
 
 def aten_convolutions(function):
-    """Run ``function`` with oneDNN off on a CPU-only machine and restore the switch afterwards:
-    ATen's kernels are ~3x faster for the world models' narrow convolutions on small CPUs, and a
-    process-wide switch leaked into whatever ran next in the same process (tests compared numbers
-    across processes that did and did not flip it)."""
+    """Run ``function`` with oneDNN off on a CPU-only machine and restore the switch afterwards.
+
+    The world's published figures (the demo's table, the world study, the shipped mask's record)
+    were computed with ATen's convolution kernels, and oneDNN's round differently, so the world runs
+    keep ATen's to reproduce them digit for digit. It is not the faster choice everywhere: on this
+    project's 2-core machine oneDNN ran the quickstart's fit steps about 1.5x faster
+    (docs/measured.md). A process-wide switch leaked into whatever ran next in the same process
+    (tests compared numbers across processes that did and did not flip it), hence the restore."""
 
     @functools.wraps(function)
     def wrapper(*args, **kwargs):

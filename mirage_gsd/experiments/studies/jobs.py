@@ -1,8 +1,8 @@
 """Side-by-side worker processes for the studies (``world-study --jobs``, ``mask-views --jobs``).
 
 Each worker is a spawned process with ``threads`` intra-op threads that sleep when idle (this box is
-2 shared cores) and oneDNN off on a CPU build (the world models' narrow convolutions run faster on
-ATen's kernels; :func:`mirage_gsd.threads.aten_convolutions`). Between tasks a worker ignores Ctrl-C
+2 shared cores) and oneDNN off on a CPU build (ATen's kernels, as the demo, so a study's baseline
+reproduces the demo's student; :func:`mirage_gsd.threads.aten_convolutions`). Between tasks a worker ignores Ctrl-C
 and SIGTERM; inside one the signal stops it as it stops a command (a fit at a step's end, with its
 ``final.ckpt``), and the parent passes a stop on to its workers, cancels what has not started and
 waits for the running tasks' own stops. A task that fails is named and left out; the others go on.
