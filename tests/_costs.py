@@ -38,7 +38,8 @@ def finishes(call: Callable[[], Any], seconds: float = 10.0) -> Any:
 @dataclass
 class Cost:
     """``value``: what the call returned, or ``error``: ``"<Type>: <message>"`` of what it raised;
-    ``peak_bytes``: its resident memory at most, above the process at the fork; ``seconds`` of wall
+    ``peak_bytes``: the anonymous memory it allocated at most, above the process at the fork (library
+    code faulted in left out: :func:`_anonymous_peak`); ``seconds`` of wall
     time and ``cpu_seconds`` (user + system: what a loaded machine does not inflate much)."""
 
     value: Any
@@ -48,19 +49,29 @@ class Cost:
     cpu_seconds: float
 
 
-def _resident_bytes() -> int:
-    with open("/proc/self/statm") as statm:
-        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-
-def _peak_bytes() -> int:
-    """This process's resident peak since its last ``clear_refs`` reset (``VmHWM``): the rusage
-    maximum a parent reads keeps the peak from the fork on, pages the child handed back included."""
+def _status(*keys: str) -> dict[str, int]:
+    """Those ``/proc/self/status`` lines in bytes (``VmHWM``: the resident peak since the last
+    ``clear_refs`` reset; ``RssAnon``, ``RssFile``, ``RssShmem``: what is resident now, by kind)."""
+    found = {}
     with open("/proc/self/status") as status:
         for line in status:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) * 1024
-    raise OSError("/proc/self/status: no VmHWM line")
+            key, _, value = line.partition(":")
+            if key in keys:
+                found[key] = int(value.split()[0]) * 1024
+    missing = set(keys) - set(found)
+    if missing:
+        raise OSError(f"/proc/self/status: no {sorted(missing)} line")
+    return found
+
+
+def _anonymous_peak(start_anonymous: int) -> int:
+    """The call's own memory at its peak: the resident peak (``VmHWM``; the rusage maximum a parent
+    reads keeps the peak from the fork on) less the file-backed pages resident at the end. A fork
+    maps the parent's shared libraries lazily, so the code a call runs is faulted in as it runs
+    (18 MiB for a first photo load, more after some tests): file pages only grow, so what is
+    resident at the end bounds what was at the peak, and the rest is memory the call allocated."""
+    now = _status("VmHWM", "RssFile", "RssShmem")
+    return now["VmHWM"] - now["RssFile"] - now["RssShmem"] - start_anonymous
 
 
 def forked_cost(call: Callable[[], Any], timeout: float = 120.0) -> Cost:
@@ -77,11 +88,11 @@ def forked_cost(call: Callable[[], Any], timeout: float = 120.0) -> Cost:
             return_freed_memory()  # as a command that is no step loop runs (an earlier test may have run fit)
             with open("/proc/self/clear_refs", "w") as refs:
                 refs.write("5")  # the peak starts from here: what the parent kept and the child handed back is no peak
-            before = _resident_bytes()  # the child's own start: what it shares with the parent
+            before = _status("RssAnon")["RssAnon"]  # the child's own start: what it shares with the parent
             try:
-                outcome = (call(), None, before, _peak_bytes())
+                outcome = (call(), None, _anonymous_peak(before))
             except BaseException as err:  # noqa: BLE001 - reported to the parent
-                outcome = (None, f"{type(err).__name__}: {err}", before, _peak_bytes())
+                outcome = (None, f"{type(err).__name__}: {err}", _anonymous_peak(before))
             with os.fdopen(write_end, "wb") as pipe:
                 pipe.write(pickle.dumps(outcome))
         finally:
@@ -102,5 +113,5 @@ def forked_cost(call: Callable[[], Any], timeout: float = 120.0) -> Cost:
             data += chunk
     _, _, usage = os.wait4(pid, 0)
     seconds = time.perf_counter() - start
-    value, error, before, peak = pickle.loads(bytes(data))
-    return Cost(value, error, max(peak - before, 0), seconds, usage.ru_utime + usage.ru_stime)
+    value, error, peak = pickle.loads(bytes(data))
+    return Cost(value, error, max(peak, 0), seconds, usage.ru_utime + usage.ru_stime)

@@ -331,7 +331,8 @@ def test_a_16_bit_photo_costs_its_float32_pixels_once(tmp_path):
         return tuple(image.shape), float(image[0, 0, 0]), float(image[2, -1, 0]), str(image.dtype)
 
     # a small 16-bit photo loaded here first: what loading imports or sets up once is not the photo's cost
-    # (a test module that ran earlier in this worker decides whether that happened already)
+    # (a test module that ran earlier in this worker decides whether that happened already), as the
+    # writer's warm-up below
     (tmp_path / "warm").mkdir()
     assert cv2.imwrite(str(tmp_path / "warm" / "warm16.png"), stored[:64, :64])
     load(tmp_path / "warm" / "warm16.png")
@@ -339,10 +340,7 @@ def test_a_16_bit_photo_costs_its_float32_pixels_once(tmp_path):
     red, blue = (float(np.float32(value) / np.float32(65535)) for value in (stored[0, 0, 2], stored[-1, 0, 0]))
     assert loaded.error is None, loaded
     assert loaded.value == ((3, height, width), red, blue, "torch.float32"), loaded
-    # the decoded uint16 pixels and one float32 array are 1.5x the RGB (78 MiB measured alone); the four
-    # float32 copies this guards against are 4x. A fork of a suite worker also pays one-time costs that
-    # depend on the tests before it in that worker (up to 2.3x seen), so the line sits between the two
-    assert loaded.peak_bytes < 3.0 * rgb_bytes, f"{loaded.peak_bytes / 2**20:.0f} MiB for {rgb_bytes / 2**20:.0f} MiB of RGB"
+    assert loaded.peak_bytes < 1.75 * rgb_bytes, f"{loaded.peak_bytes / 2**20:.0f} MiB for {rgb_bytes / 2**20:.0f} MiB of RGB"
 
     writer = PredictionWriter(out=str(tmp_path / "out"))
     writer.out, writer.prediction_type = tmp_path / "out", "disparity"
