@@ -6,11 +6,12 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install demo test bench lint clean
 
-# pip's own wheel folders (its config's find-links): uv reads no pip config, so it is told them
-FIND_LINKS := $(shell $(PYTHON) -m pip config get global.find-links 2>/dev/null || echo "$$PIP_FIND_LINKS")
+# pip's own wheel folders (its config's find-links): uv reads no pip config, so it is told them;
+# `=`, not `:=`: pip is asked only when an install runs, not at every make test or make lint
+FIND_LINKS = $(shell $(PYTHON) -m pip config get global.find-links 2>/dev/null || echo "$$PIP_FIND_LINKS")
 # --compile-bytecode: pip compiles at install and uv does not; where PYTHONDONTWRITEBYTECODE is set
 # (this machine, CI) every later interpreter would otherwise compile torch and Lightning from source
-UV := $(VENV)/bin/uv pip install --compile-bytecode --python $(PY) $(foreach d,$(FIND_LINKS),--find-links $(d))
+UV = $(VENV)/bin/uv pip install --compile-bytecode --python $(PY) $(foreach d,$(FIND_LINKS),--find-links $(d))
 
 # Keep a torch that is already there (a GPU user's CUDA build); otherwise take 2.13.0, which
 # resolves to the CPU wheel in this machine's wheel folder (2.13.0+cpu ranks above 2.13.0) and

@@ -51,10 +51,11 @@ def binary_dilate(mask: torch.Tensor, size: int) -> torch.Tensor:
 
 
 def grey_dilate(values: torch.Tensor, size: int) -> torch.Tensor:
-    """Grey dilation of ``values`` (B, C, H, W) >= 0 by a flat ``size x size`` square, zero beyond the border.
+    """Grey dilation of ``values`` (B, C, H, W) by a flat ``size x size`` square, zero beyond the border.
 
     Equal to ``kornia.morphology.dilation`` with a ones kernel and ``border_type="constant",
-    border_value=0`` (a test checks it), as a row max then a column max over doubling windows: the
+    border_value=0`` (a test checks it, negative values included: the zero padding of each pass is
+    the 2-D zero border), as a row max then a column max over doubling windows: the
     mirage mask's gate widens each detected region by a share of its size, squares of 20-40 px at
     96x128, where kornia's unfolded windows cost seconds a batch. ``size`` is odd.
     """
@@ -63,8 +64,6 @@ def grey_dilate(values: torch.Tensor, size: int) -> torch.Tensor:
         raise ValueError(f"values must be a (B, C, H, W) tensor, got {shape}")
     if size % 2 != 1 or size < 1:
         raise ValueError(f"dilation size must be odd, got {size}")
-    if bool((values < 0).any()):
-        raise ValueError("grey dilation here pads with zeros: values must be >= 0")
     return _running_reduce(_running_reduce(values, size, -1, torch.maximum), size, -2, torch.maximum)
 
 

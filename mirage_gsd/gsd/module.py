@@ -410,18 +410,18 @@ class GSDModule(LightningModule):
         """``(who, network)`` for evaluation: the student (gated by the mirage mask when there is one),
         and the teacher through its memo (the same predictions; a repeated validation input is not
         recomputed); in ``test`` the student through its own memo too (:meth:`evaluation_networks`)."""
-        networks = self.evaluation_networks() if stage == "test" else {
-            "student": self.evaluated_student(MemoizedNetwork(self.teacher, self._teacher_memo)),
-            "teacher": MemoizedNetwork(self.teacher, self._teacher_memo)}
-        return (("student", networks["student"]), ("teacher", networks["teacher"]))
+        teacher = MemoizedNetwork(self.teacher, self._teacher_memo)
+        student = self.evaluated_student(teacher)
+        if stage == "test":
+            student = MemoizedNetwork(student, self._test_student_memo)
+        return (("student", student), ("teacher", teacher))
 
     def evaluation_networks(self) -> dict[str, torch.nn.Module]:
         """``{"teacher", "student"}`` as the test loop calls them, each through a memo of its predictions
         by exact input: a callback that scores the test instances again after the loop (the world
         report) gets the loop's answers back instead of a second forward pass. The student's memo
         lives for one ``test`` run, where its weights cannot change."""
-        teacher = MemoizedNetwork(self.teacher, self._teacher_memo)
-        return {"teacher": teacher, "student": MemoizedNetwork(self.evaluated_student(teacher), self._test_student_memo)}
+        return dict(self._eval_networks("test"))
 
     def on_test_start(self) -> None:
         self._test_student_memo.clear()

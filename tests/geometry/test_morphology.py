@@ -112,13 +112,13 @@ def test_grey_dilate_equals_kornia_with_a_zero_border(size):
     import kornia
 
     values = torch.rand(3, 2, 31, 40, generator=torch.Generator().manual_seed(size))
-    values = torch.where(values > 0.8, values, torch.zeros_like(values))  # sparse regions, as a floored gate
-    expected = kornia.morphology.dilation(values, torch.ones(size, size), border_type="constant", border_value=0.0)
-    assert torch.equal(G.grey_dilate(values, size), expected)
+    sparse = torch.where(values > 0.8, values, torch.zeros_like(values))  # sparse regions, as a floored gate
+    signed = values - 0.5  # below the zero border too: the border still wins where a window crosses it
+    for maps in (sparse, signed):
+        expected = kornia.morphology.dilation(maps, torch.ones(size, size), border_type="constant", border_value=0.0)
+        assert torch.equal(G.grey_dilate(maps, size), expected)
 
 
-def test_grey_dilate_refuses_an_even_square_and_negative_values():
+def test_grey_dilate_refuses_an_even_square():
     with pytest.raises(ValueError, match="odd"):
         G.grey_dilate(torch.zeros(1, 1, 5, 5), 4)
-    with pytest.raises(ValueError, match=">= 0"):
-        G.grey_dilate(-torch.ones(1, 1, 5, 5), 3)
