@@ -34,7 +34,7 @@ from mirage_gsd.world.layouts import (
 from mirage_gsd.world.materials import Solid
 from mirage_gsd.world.paint import Illusion, PaintCue, check_scene, compose, outline_polygons, painted_parts
 from mirage_gsd.world.primitives import Box, Cylinder, Frame
-from mirage_gsd.world.rendering import Render, render, tonemap
+from mirage_gsd.world.rendering import Render, render, render_without, tonemap
 
 GENERATOR_VERSION = "1.0"
 DEFAULT_SIZE = (144, 192)
@@ -269,8 +269,8 @@ def _attempt(rng, seed: int, index: int, size, cue: PaintCue, want_nested: bool,
 
     def views():
         track = painted_uids | {ill.nested_uid for ill in illusions if ill.nested_uid is not None}
-        twin = render(layout.prims(), layout.camera, layout.lighting, track=track)
-        flat = render(layout.prims(exclude=painted_uids), layout.camera, layout.lighting, track=track - painted_uids)
+        twin, flat = render_without(layout.prims(), layout.prims(exclude=painted_uids), painted_uids, layout.camera,
+                                    layout.lighting, track)
         return twin, flat, [painted_parts(layout, twin, flat, ill, cue) for ill in illusions]
 
     twin, flat, parts = views()
@@ -369,8 +369,8 @@ def render_view(scene: WorldScene, crop_box: Sequence[float], size: tuple[int, i
     view_layout = replace(layout, camera=camera)
     painted_uids = {ill.uid for ill in scene.illusions}
     track = painted_uids | {ill.nested_uid for ill in scene.illusions if ill.nested_uid is not None}
-    twin = render(layout.prims(), camera, layout.lighting, track=track)
-    flat = render(layout.prims(exclude=painted_uids), camera, layout.lighting, track=track - painted_uids)
+    twin, flat = render_without(layout.prims(), layout.prims(exclude=painted_uids), painted_uids, camera,
+                                layout.lighting, track)
     parts = [painted_parts(view_layout, twin, flat, ill, cue) for ill in scene.illusions]
     regions = [body | shadow for body, shadow in parts]
     color = compose(twin, flat, scene.illusions, parts, regions, cue, camera.fx / layout.camera.fx, None)
