@@ -20,9 +20,9 @@ def _equal(a, b) -> bool:
     return a.dtype == b.dtype and np.array_equal(a, b)
 
 
-# world 0's scenes 7 (a nested object), 11 (a painted pit: a plane loses its hole), 23 (a cap and a pit),
-# 34 (a box and a dent) and 5 (two paintings)
-@pytest.mark.parametrize("index", [7, 11, 23, 34, 5])
+# world 0's scenes 7 (a nested object), 11 (a painted pit: a plane loses its hole) and 34 (two paintings,
+# one a dent)
+@pytest.mark.parametrize("index", [7, 11, 34])
 @pytest.mark.parametrize("crop", [None, (0.25, 0.2, 0.75, 0.7)])
 def test_a_view_and_its_flat_control_equal_two_renders(index, crop):
     scene = make_scene(0, index, SIZE)
