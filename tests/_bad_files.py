@@ -25,11 +25,22 @@ def bomb_png(width: int, height: int) -> bytes:
 
 
 def zeros_png(width: int, height: int) -> bytes:
-    """A valid grayscale PNG of zeros, compressed row by row (a few KB per megapixel)."""
+    """A valid grayscale PNG of zeros (a few KB per megapixel), its zlib stream built from one block of
+    rows compressed once and repeated (after a full flush every block compresses alike), as
+    :func:`zero_stream` does: compressing 169 MP row by row took over a second."""
     header = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    compressor = zlib.compressobj(9)
     row = bytes(width + 1)  # filter byte 0, then the row
-    data = b"".join(compressor.compress(row) for _ in range(height)) + compressor.flush()
+    per_block = max(1, (1 << 20) // len(row))
+    blocks, rest = divmod(height, per_block)
+    block, tail = row * per_block, row * rest
+    compressor = zlib.compressobj(9, zlib.DEFLATED, -15)
+    repeated = compressor.compress(block) + compressor.flush(zlib.Z_FULL_FLUSH)
+    ending = compressor.compress(tail) + compressor.flush()
+    adler = 1
+    for _ in range(blocks):
+        adler = zlib.adler32(block, adler)
+    adler = zlib.adler32(tail, adler)
+    data = b"\x78\xda" + repeated * blocks + ending + struct.pack(">I", adler)  # zlib header: deflate, level 9
     return PNG_SIGNATURE + _chunk(b"IHDR", header) + _chunk(b"IDAT", data) + _chunk(b"IEND", b"")
 
 
