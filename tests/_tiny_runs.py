@@ -159,7 +159,7 @@ def one_line_error(args: list[str], capsys) -> str:
 
 class StepMarks(Callback):
     """Writes ``<rank> <pid> <global step>`` lines to ``out`` (one file per rank: ``out.<rank>``): a
-    line at the training start and one after every step, then sleeps ``pause`` seconds after each
+    line at the training (or test) start and one after every step, then sleeps ``pause`` seconds after each
     step from ``slow_from`` on, so that a signal sent once ``out`` shows that step lands mid-run."""
 
     def __init__(self, out: str, slow_from: int = 2, pause: float = 0.5):
@@ -171,6 +171,9 @@ class StepMarks(Callback):
 
     def on_train_start(self, trainer, pl_module) -> None:
         self._mark(trainer)
+
+    def on_test_start(self, trainer, pl_module) -> None:
+        self._mark(trainer)  # which processes ran the ranks
 
     def on_train_batch_end(self, trainer, *args) -> None:
         self._mark(trainer)
