@@ -160,7 +160,8 @@ def one_line_error(args: list[str], capsys) -> str:
 class StepMarks(Callback):
     """Writes ``<rank> <pid> <global step>`` lines to ``out`` (one file per rank: ``out.<rank>``): a
     line at the training (or test) start and one after every step, then sleeps ``pause`` seconds after each
-    step from ``slow_from`` on, so that a signal sent once ``out`` shows that step lands mid-run."""
+    step from ``slow_from`` on, so that a signal sent once ``out`` shows that step lands mid-run. A fit
+    resumed from a checkpoint (``--ckpt_path``) is sent no signal: it marks its steps without pausing."""
 
     def __init__(self, out: str, slow_from: int = 2, pause: float = 0.5):
         self.out, self.slow_from, self.pause = out, slow_from, pause
@@ -177,7 +178,7 @@ class StepMarks(Callback):
 
     def on_train_batch_end(self, trainer, *args) -> None:
         self._mark(trainer)
-        if trainer.global_step >= self.slow_from:
+        if trainer.global_step >= self.slow_from and trainer.ckpt_path is None:
             import time
 
             time.sleep(self.pause)

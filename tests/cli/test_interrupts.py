@@ -241,8 +241,8 @@ def test_a_finished_demo_fit_is_replaced_by_the_next_demo(tmp_path):
 
 # --- a fit in a fresh process ----------------------------------------------------------------------
 
-# three epochs of 4 steps; after step 2 each step takes 0.3 s more, so the signal lands mid-run
-THREE_EPOCHS = ["--trainer.max_epochs=3", "--checkpoint.monitor=null", "--checkpoint.save_top_k=0"]
+# two epochs of 4 steps; after step 2 each step takes 0.3 s more, so the signal lands mid-run
+TWO_EPOCHS = ["--trainer.max_epochs=2", "--checkpoint.monitor=null", "--checkpoint.save_top_k=0"]
 
 
 @pytest.fixture(scope="module")
@@ -266,7 +266,7 @@ def test_sigterm_stops_a_fresh_fit_mid_run_and_its_resume_line_continues_it(conf
     root, marks = tmp_path / "stopped", tmp_path / "marks"
     mark = ('--trainer.callbacks+={"class_path": "_tiny_runs.StepMarks", "init_args": '
             f'{{"out": "{marks}", "slow_from": 2, "pause": 0.3}}}}')
-    args = ["fit", "--config", str(config), *THREE_EPOCHS, f"--trainer.default_root_dir={root}", mark]
+    args = ["fit", "--config", str(config), *TWO_EPOCHS, f"--trainer.default_root_dir={root}", mark]
     fit = start_module(args)
     try:
         deadline = time.monotonic() + 300
@@ -282,7 +282,7 @@ def test_sigterm_stops_a_fresh_fit_mid_run_and_its_resume_line_continues_it(conf
     final = root / "checkpoints" / "final.ckpt"
     checkpoint = torch.load(final, map_location="cpu", weights_only=True)
     step = checkpoint["global_step"]
-    assert 2 <= step < 12
+    assert 2 <= step < 8
     assert checkpoint["callbacks"]["FinalCheckpoint"] == {"ended": "SIGTERM"}
     resume = shlex.join(["python", "-m", "mirage_gsd", *args, "--ckpt_path", str(final)])
     said = [line for line in err.splitlines() if line.startswith("interrupted")]
@@ -298,7 +298,7 @@ def test_sigterm_stops_a_fresh_fit_mid_run_and_its_resume_line_continues_it(conf
     run_cli(shlex.split(resume)[3:])
     resumed = read_marks(marks)[before:]
     assert resumed[0][2] == step  # the resumed fit started where the stopped one ended, not at 0
-    assert [s for _, _, s in resumed[1:]] == list(range(step + 1, 13))
+    assert [s for _, _, s in resumed[1:]] == list(range(step + 1, 9))
     finished = torch.load(final, map_location="cpu", weights_only=True)
-    assert finished["global_step"] == 12
+    assert finished["global_step"] == 8
     assert finished["callbacks"]["FinalCheckpoint"] == {"ended": "finished"}
