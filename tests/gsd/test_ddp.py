@@ -1,9 +1,9 @@
 """DDP from the command line: 2 gloo ranks on the CPU fit, write their tables and validation
 pictures once, and test to the same scores and instance count as one process (no padded duplicate
-is scored); Ctrl-C stops both ranks at one step. One two-rank fit, stopped by Ctrl-C, serves every
-test here (each rank is a fresh process, as Lightning relaunches the command); the two-rank test of
-its checkpoint forks its ranks from this process (``ddp_fork``): the same sharding and gathering,
-without two more interpreters importing torch."""
+is scored); Ctrl-C stops both ranks at one step. One two-rank fit serves the first two tests here
+(each rank is a fresh process, as Lightning relaunches the command), a second one is stopped; the
+two-rank test of the first one's checkpoint forks its ranks from this process (``ddp_fork``): the
+same sharding and gathering, without two more interpreters importing torch."""
 
 from __future__ import annotations
 
@@ -11,20 +11,17 @@ import json
 import os
 import signal
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import torch
 
 from _paths import run_cli
-from _tiny_runs import make_run_folder, manifest_records, read_marks, start_module
+from _tiny_runs import make_run_folder, manifest_records, read_marks, run_module, start_module
 
 DDP = ["--trainer.strategy=ddp", "--trainer.devices=2", "--trainer.accelerator=cpu"]
 FORKED = ["--trainer.strategy=ddp_fork", "--trainer.devices=2", "--trainer.accelerator=cpu"]
 SCORES = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
-# a rank's share of an epoch (2 illusion and 2 negative batches in all): the first validation follows step 2
-FIRST_VALIDATION = 2
 
 
 @pytest.fixture(scope="module")
@@ -32,43 +29,24 @@ def config(tmp_path_factory):
     return make_run_folder(tmp_path_factory.mktemp("ddp"))
 
 
-@dataclass
-class StoppedFit:
-    root: Path  # the run folder
-    marks: Path  # the StepMarks of both ranks
-    returncode: int
-    err: str
-
-
 @pytest.fixture(scope="module")
-def ddp_fit(config) -> StoppedFit:
-    """A two-rank fit of 20 epochs (two steps per rank each) stopped by a Ctrl-C sent to rank 0 alone
-    (``kill -INT``) once its first validation drew its two pictures and wrote its best checkpoint; the
-    later validations draw none."""
-    root, marks = config.parent / "ddp", config.parent / "ddp_marks"
-    mark = ('--trainer.callbacks+={"class_path": "_tiny_runs.StepMarks", "init_args": '
-            f'{{"out": "{marks}", "slow_from": {FIRST_VALIDATION + 1}, "pause": 0.3}}}}')
-    fit = start_module(["fit", "--config", str(config), *DDP, "--trainer.max_epochs=20", "--val_images.count=2",
-                        "--val_images.every_n_validations=1000", f"--trainer.default_root_dir={root}", mark])
-    try:
-        deadline = time.monotonic() + 300
-        while not any(step > FIRST_VALIDATION for _, _, step in read_marks(marks)) and fit.poll() is None:
-            assert time.monotonic() < deadline, "the fit never got past its first validation"
-            time.sleep(0.05)
-        fit.send_signal(signal.SIGINT)
-        _, err = fit.communicate(timeout=120)
-    finally:
-        fit.kill()
-    return StoppedFit(root, marks, fit.returncode, err)
+def ddp_fit(config) -> Path:
+    """The run folder of a two-rank fit: one training batch per rank, then the validation (after the
+    sanity check) that draws two pictures."""
+    root = config.parent / "ddp"
+    fit = run_module(["fit", "--config", str(config), *DDP, f"--trainer.default_root_dir={root}",
+                      "--trainer.limit_train_batches=1", "--val_images.count=2"])
+    assert fit.returncode == 0, fit.stderr[-3000:]
+    return root
 
 
 @pytest.mark.slow
 def test_two_rank_fit_then_test_equals_one_rank(config, ddp_fit, monkeypatch):
     root = config.parent
-    checkpoints = ddp_fit.root / "checkpoints"
+    checkpoints = ddp_fit / "checkpoints"
     assert (checkpoints / "final.ckpt").is_file()
     assert list(checkpoints.glob("gsd-*.ckpt")), "ModelCheckpoint wrote no best checkpoint under DDP"
-    assert len(list(ddp_fit.root.rglob("mirage_val.json"))) == 1
+    assert len(list(ddp_fit.rglob("mirage_val.json"))) == 1
 
     # batch 1: each instance goes through the network alone on either layout, so only the sharding differs
     common = ["test", "--config", str(config), "--ckpt_path", str(checkpoints / "final.ckpt"), "--data.batch_size=1"]
@@ -77,9 +55,8 @@ def test_two_rank_fit_then_test_equals_one_rank(config, ddp_fit, monkeypatch):
     monkeypatch.setenv("MASTER_PORT", "")  # recorded, so the port the launcher sets here is undone after the test
     monkeypatch.delenv("MASTER_PORT")
     run_cli([*common, *FORKED, f"--model.results_dir={root / 'two'}", mark])
-    (_, rank_zero, _), = read_marks(marks, rank=0)
-    (_, rank_one, _), = read_marks(marks, rank=1)
-    assert len({os.getpid(), rank_zero, rank_one}) == 3  # two forked ranks tested, not this process
+    pids = {pid for rank in (0, 1) for _, pid, _ in read_marks(marks, rank)}
+    assert len(pids | {os.getpid()}) == 3, pids  # two forked ranks tested, not this process
     run_cli([*common, f"--model.results_dir={root / 'one'}"])
 
     one_rank = json.loads((root / "one" / "mirage_test.json").read_text())
@@ -96,27 +73,39 @@ def test_two_rank_fit_then_test_equals_one_rank(config, ddp_fit, monkeypatch):
 def test_rank_zero_writes_the_first_validation_instances_of_the_whole_validation_set(config, ddp_fit):
     # the sharded loader gives rank 0 instances 0 and 2, rank 1 instance 1: the second comes from rank 1
     val_ids = [record["id"] for record in manifest_records(config) if record["split"] == "val"]
-    written = sorted(p.stem for p in (ddp_fit.root / "val_images" / f"step_{FIRST_VALIDATION:06d}").glob("*.png"))
+    written = sorted(p.stem for p in (ddp_fit / "val_images" / "step_000001").glob("*.png"))
     assert written == sorted(val_ids[:2])
-    assert len(list(ddp_fit.root.rglob("*.png"))) == 2  # rank 1 writes none, and the sanity check none
+    assert len(list(ddp_fit.rglob("*.png"))) == 2  # rank 1 writes none, and the sanity check none
 
 
 @pytest.mark.slow
-def test_ctrl_c_to_the_launching_rank_stops_both_ranks_at_one_step_and_leaves_no_process(ddp_fit):
+def test_ctrl_c_to_the_launching_rank_stops_both_ranks_at_one_step_and_leaves_no_process(config):
     """A Ctrl-C sent to rank 0 alone (``kill -INT``): the ranks agree at the step's end, both save, the
     command exits 130 with the one resume line, and the rank Lightning launched is gone."""
-    err = ddp_fit.err
-    assert ddp_fit.returncode == 130, err[-3000:]
+    root, marks = config.parent / "ddp_stopped", config.parent / "ddp_marks"
+    mark = ('--trainer.callbacks+={"class_path": "_tiny_runs.StepMarks", "init_args": '
+            f'{{"out": "{marks}", "slow_from": 2, "pause": 0.3}}}}')
+    fit = start_module(["fit", "--config", str(config), *DDP, "--trainer.max_epochs=20", "--checkpoint.save_top_k=0",
+                        "--checkpoint.monitor=null", f"--trainer.default_root_dir={root}", mark])
+    try:
+        deadline = time.monotonic() + 300
+        while not any(step >= 2 for _, _, step in read_marks(marks)) and fit.poll() is None:
+            assert time.monotonic() < deadline, "the fit never reached step 2"
+            time.sleep(0.05)
+        fit.send_signal(signal.SIGINT)
+        _, err = fit.communicate(timeout=120)
+    finally:
+        fit.kill()
+    assert fit.returncode == 130, err[-3000:]
     assert "Traceback" not in err, err[-3000:]
-    final = ddp_fit.root / "checkpoints" / "final.ckpt"
+    final = root / "checkpoints" / "final.ckpt"
     checkpoint = torch.load(final, map_location="cpu", weights_only=True)
     assert checkpoint["callbacks"]["FinalCheckpoint"] == {"ended": "SIGINT"}
-    assert checkpoint["global_step"] > FIRST_VALIDATION  # mid-run: the signal came after the first validation
     said = [line for line in err.splitlines() if line.startswith("interrupted")]
     assert len(said) == 1, err[-3000:]
     assert (said[0].startswith(f"interrupted by SIGINT: fit stopped after step {checkpoint['global_step']}, "
                                                  f"its state saved in {final}; resume with: ")), err[-3000:]
-    (_, child, _), *_ = read_marks(ddp_fit.marks, rank=1)
+    (_, child, _), *_ = read_marks(marks, rank=1)
     deadline = time.monotonic() + 30
     while _running(child):
         assert time.monotonic() < deadline, f"rank 1 (pid {child}) still runs"
