@@ -1,11 +1,14 @@
 """DDP from the command line: 2 gloo ranks on the CPU fit, write their tables and validation
 pictures once, and test to the same scores and instance count as one process (no padded duplicate
 is scored); Ctrl-C stops both ranks at one step. One two-rank fit serves the first two tests here
-(each rank is a fresh process), a second one is stopped."""
+(each rank is a fresh process, as Lightning relaunches the command), a second one is stopped; the
+two-rank test of the first one's checkpoint forks its ranks from this process (``ddp_fork``): the
+same sharding and gathering, without two more interpreters importing torch."""
 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import time
 from pathlib import Path
@@ -17,6 +20,7 @@ from _paths import run_cli
 from _tiny_runs import make_run_folder, manifest_records, read_marks, run_module, start_module
 
 DDP = ["--trainer.strategy=ddp", "--trainer.devices=2", "--trainer.accelerator=cpu"]
+FORKED = ["--trainer.strategy=ddp_fork", "--trainer.devices=2", "--trainer.accelerator=cpu"]
 SCORES = ("d_cluster", "d_avg", "dcs", "D_cluster", "D_avg", "ccs", "bg_r2")
 
 
@@ -37,7 +41,7 @@ def ddp_fit(config) -> Path:
 
 
 @pytest.mark.slow
-def test_two_rank_fit_then_test_equals_one_rank(config, ddp_fit):
+def test_two_rank_fit_then_test_equals_one_rank(config, ddp_fit, monkeypatch):
     root = config.parent
     checkpoints = ddp_fit / "checkpoints"
     assert (checkpoints / "final.ckpt").is_file()
@@ -46,8 +50,13 @@ def test_two_rank_fit_then_test_equals_one_rank(config, ddp_fit):
 
     # batch 1: each instance goes through the network alone on either layout, so only the sharding differs
     common = ["test", "--config", str(config), "--ckpt_path", str(checkpoints / "final.ckpt"), "--data.batch_size=1"]
-    two = run_module([*common, *DDP, f"--model.results_dir={root / 'two'}"])
-    assert two.returncode == 0, two.stderr[-3000:]
+    marks = root / "test_marks"
+    mark = f'--trainer.callbacks+={{"class_path": "_tiny_runs.StepMarks", "init_args": {{"out": "{marks}"}}}}'
+    monkeypatch.setenv("MASTER_PORT", "")  # recorded, so the port the launcher sets here is undone after the test
+    monkeypatch.delenv("MASTER_PORT")
+    run_cli([*common, *FORKED, f"--model.results_dir={root / 'two'}", mark])
+    pids = {pid for rank in (0, 1) for _, pid, _ in read_marks(marks, rank)}
+    assert len(pids | {os.getpid()}) == 3, pids  # two forked ranks tested, not this process
     run_cli([*common, f"--model.results_dir={root / 'one'}"])
 
     one_rank = json.loads((root / "one" / "mirage_test.json").read_text())
