@@ -6,6 +6,7 @@ hub ids are only checked for form, and any socket connection fails the test."""
 from __future__ import annotations
 
 import contextlib
+import copy
 import csv
 import inspect
 import io
@@ -30,16 +31,19 @@ TRANSFER_CONFIGS = {"zoedepth": CONFIGS / "zoedepth_gsd.yaml", "unet_diffusion":
 PAPER_RECIPE = CONFIGS / "dav2_large_gsd.yaml"
 
 
-@pytest.fixture
-def no_network(monkeypatch):
-    """Any socket connection or base-model resolution fails the test."""
-
+def _refuse_network(patch: pytest.MonkeyPatch) -> None:
     def refuse(*args, **kwargs):
         raise AssertionError(f"network access attempted: {args[1:] or kwargs}")
 
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
-    monkeypatch.setattr(registry, "resolve_pretrained", refuse)
+    patch.setattr(socket.socket, "connect", refuse)
+    patch.setattr(socket, "create_connection", refuse)
+    patch.setattr(registry, "resolve_pretrained", refuse)
+
+
+@pytest.fixture
+def no_network(monkeypatch):
+    """Any socket connection or base-model resolution fails the test."""
+    _refuse_network(monkeypatch)
 
 
 # --- configs/probe_paper.yaml ----------------------------------------------------------------
@@ -121,11 +125,20 @@ def _print_config(path: Path) -> dict:
     return yaml.safe_load(printed.getvalue())
 
 
+@pytest.fixture(scope="module")
+def printed() -> dict[Path, dict]:
+    """``_print_config`` of each recipe, printed once for the tests below and offline as they are
+    (the printing is LightningCLI's whole parse: a second or more each); tests get copies to edit."""
+    with pytest.MonkeyPatch.context() as patch:
+        _refuse_network(patch)
+        return {path: _print_config(path) for path in (PAPER_RECIPE, *TRANSFER_CONFIGS.values())}
+
+
 @pytest.mark.parametrize("backbone", sorted(TRANSFER_CONFIGS))
-def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, no_network):
+def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(printed, backbone, no_network):
     from mirage_gsd.gsd.checkpoint_format import check_backbone_args
 
-    config = _print_config(TRANSFER_CONFIGS[backbone])
+    config = copy.deepcopy(printed[TRANSFER_CONFIGS[backbone]])
     assert config["model"]["class_path"] == "mirage_gsd.gsd.module.GSDModule"  # a config without class_path is GSD
     model = config["model"]["init_args"]
     assert model["backbone"] == backbone
@@ -137,7 +150,7 @@ def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, n
     assert lora["target_modules"] is None
     assert not lora["include_attention"]
     # everything but the backbone, its loss space, the paper rows it compares with and the run folder is the DAv2-L recipe
-    recipe = _print_config(PAPER_RECIPE)
+    recipe = copy.deepcopy(printed[PAPER_RECIPE])
     for section in (config, recipe):
         section["trainer"].pop("default_root_dir")
         for key in ("backbone", "backbone_args", "loss_space", "paper_rows"):
@@ -145,10 +158,10 @@ def test_transfer_config_resolves_offline_and_keeps_the_paper_recipe(backbone, n
     assert config == recipe
 
 
-def test_each_recipe_names_the_paper_rows_it_reproduces(no_network):
+def test_each_recipe_names_the_paper_rows_it_reproduces(printed, no_network):
     from mirage_gsd.paper import paper_row
 
-    rows = {name: _print_config(path)["model"]["init_args"]["paper_rows"]
+    rows = {name: printed[path]["model"]["init_args"]["paper_rows"]
             for name, path in {"dpt_dinov2": PAPER_RECIPE, **TRANSFER_CONFIGS}.items()}
     assert rows == {"dpt_dinov2": {"teacher": "dav2l_teacher", "student": "dav2l_gsd"},
                     "zoedepth": {"teacher": "zoedepth_teacher", "student": "zoedepth_gsd"},
