@@ -173,7 +173,9 @@ def test_rerun_resumes_from_the_cache(probed, monkeypatch):
     first_scores = json.loads((out / "scores.json").read_text())
     counter = LoadCounter(probe.load_model)
     monkeypatch.setattr(probe_runner, "load_model", counter)
-    assert run(probed["args"]) == 0
+    rerun = list(probed["args"])
+    rerun[rerun.index("--panels") + 1] = 0  # the panels are the first run's (and not in the cache's record)
+    assert run(rerun) == 0
     assert counter.calls == []  # a complete cache: the model is not even loaded
     assert {p: p.stat().st_mtime_ns for p in cache.rglob("*.npy")} == before
     # an interrupted run: two crops missing; only they are recomputed, with the same values
@@ -182,7 +184,7 @@ def test_rerun_resumes_from_the_cache(probed, monkeypatch):
     values = {p: np.load(p) for p in lost}
     for path in lost:
         path.unlink()
-    assert run(probed["args"]) == 0
+    assert run(rerun) == 0
     assert counter.calls == ["tiny"]
     assert all(p.stat().st_mtime_ns == m for p, m in kept.items())
     for path in lost:
