@@ -53,12 +53,25 @@ def trained(tmp_path_factory):
     config = root / "predict.yaml"
     config.write_text(yaml.safe_dump({"model": {"backbone": "dpt_dinov2"}, "trainer": {"accelerator": "cpu",
                                       "default_root_dir": str(root / "runs")}}))
+    (root / "photos").mkdir()
     photos = {
         # 90 x 150 (3:5) and a phone JPEG stored 150 wide x 90 high, shown upright (90 wide x 150 high)
-        "wide": save_jpeg(root / "wide.jpg", photo_pixels(90, 150, seed=0)),
-        "rotated": save_jpeg(root / "rotated.jpg", photo_pixels(90, 150, seed=1), orientation=6),
+        "wide": save_jpeg(root / "photos" / "wide.jpg", photo_pixels(90, 150, seed=0)),
+        "rotated": save_jpeg(root / "photos" / "rotated.jpg", photo_pixels(90, 150, seed=1), orientation=6),
     }
     return root, ckpt, export, config, photos, module.eval()
+
+
+@pytest.fixture(scope="module")
+def predict_out(trained) -> Path:
+    """``predict``'s output folder for both photos: one command for the two (each photo is its own
+    batch at its own size), not one each."""
+    root, ckpt, _, config, photos, _ = trained
+    out = root / "predicted"
+    run_cli(["predict", "--config", str(config), "--ckpt_path", str(ckpt), "--data.predict_root",
+             str(photos["wide"].parent), "--writer.out", str(out)])
+    assert sorted(p.name for p in (out / "raw").iterdir()) == sorted(f"{photo.stem}.npy" for photo in photos.values())
+    return out
 
 
 @pytest.mark.parametrize("orientation", range(1, 9))
@@ -77,15 +90,12 @@ def test_load_photo_turns_every_exif_orientation_like_pil(tmp_path, orientation)
 
 
 @pytest.mark.parametrize("name", ["wide", "rotated"])
-def test_predict_api_and_transformers_pipeline_agree(trained, name):
+def test_predict_api_and_transformers_pipeline_agree(trained, predict_out, name):
     from transformers import pipeline
 
-    root, ckpt, export, config, photos, _ = trained
+    _, ckpt, export, _, photos, _ = trained
     photo = photos[name]
-    out = root / f"predict_{name}"
-    run_cli(["predict", "--config", str(config), "--ckpt_path", str(ckpt), "--data.predict_root", str(photo),
-             "--writer.out", str(out)])
-    predicted = np.load(out / "raw" / f"{photo.stem}.npy")
+    predicted = np.load(predict_out / "raw" / f"{photo.stem}.npy")
     upright = np.asarray(ImageOps.exif_transpose(Image.open(photo)))
     assert predicted.shape == upright.shape[:2]  # at the photo's resolution, as a viewer shows it
 
