@@ -5,6 +5,8 @@ progress bar follows Lightning's flag."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import shutil
 from pathlib import Path
@@ -41,10 +43,21 @@ def _fit(config: Path, runs: Path, *extra: str) -> int:
     return _exit(["fit", "--config", str(config), f"--trainer.default_root_dir={runs}", *FIT, *extra])
 
 
-def test_a_model_card_quotes_only_its_own_checkpoints_scores(folder, capsys):
+@pytest.fixture(scope="module")
+def no_bar_run(folder) -> tuple[Path, int, str]:
+    """(run folder, exit code, stdout) of a fast_dev_run fit with Lightning's progress bar flag off:
+    the bar's test reads its output, the card's test uses it as a first run (the flag changes no weight)."""
     root, config = folder
-    first, other = root / "card_first", root / "card_other"
-    assert _fit(config, first) == 0
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):  # where capsys would read it: the bar writes to sys.stdout
+        code = _fit(config, root / "no_bar", "--trainer.enable_progress_bar=false")
+    return root / "no_bar", code, printed.getvalue()
+
+
+def test_a_model_card_quotes_only_its_own_checkpoints_scores(folder, no_bar_run, capsys):
+    root, config = folder
+    first, other = no_bar_run[0], root / "card_other"
+    assert no_bar_run[1] == 0
     assert _fit(config, other, "--seed_everything=11") == 0
     mine, theirs = other / "checkpoints" / "final.ckpt", first / "checkpoints" / "final.ckpt"
     # the trap a newcomer following the docs fell into: the first run's checkpoint tested into the other run's folder
@@ -182,11 +195,11 @@ def test_validate_prints_its_table_and_where_it_went(folder, capsys):
     assert (root / "validated" / "mirage_val.json").is_file()
 
 
-def test_fit_with_lightnings_progress_bar_flag_off(folder, capsys):
-    root, config = folder
-    assert _fit(config, root / "no_bar", "--trainer.enable_progress_bar=false") == 0
-    assert (root / "no_bar" / "checkpoints" / "final.ckpt").is_file()
-    assert "Epoch 1" not in capsys.readouterr().out
+def test_fit_with_lightnings_progress_bar_flag_off(no_bar_run):
+    runs, code, printed = no_bar_run
+    assert code == 0
+    assert (runs / "checkpoints" / "final.ckpt").is_file()
+    assert "Epoch 1" not in printed
 
 
 def test_a_budget_that_ends_before_the_first_validation_writes_no_unscored_best(folder, caplog):
