@@ -136,10 +136,17 @@ def _fit(config: Path, runs: Path, *extra: str) -> int:
     return _exit(["fit", "--config", str(config), f"--trainer.default_root_dir={runs}", *extra])
 
 
-def test_another_runs_checkpoint_never_replaces_a_finished_runs_final(folder, capsys):
+@pytest.fixture(scope="module")
+def finished_run(folder) -> Path:
+    """A trained (not fast_dev_run) run folder, fitted once for the tests that guard one."""
     root, config = folder
-    mine, other = root / "mine", root / "other"
-    assert _fit(config, mine, *SHORT_FIT) == 0
+    assert _fit(config, root / "mine", *SHORT_FIT) == 0
+    return root / "mine"
+
+
+def test_another_runs_checkpoint_never_replaces_a_finished_runs_final(folder, finished_run, capsys):
+    root, config = folder
+    mine, other = finished_run, root / "other"
     assert _fit(config, other, *SHORT_FIT, "--seed_everything=11") == 0
     final = mine / "checkpoints" / "final.ckpt"
     before = _sha256(final)
@@ -153,7 +160,7 @@ def test_another_runs_checkpoint_never_replaces_a_finished_runs_final(folder, ca
     assert _fit(config, mine, *SHORT_FIT, f"--ckpt_path={mine / 'checkpoints' / 'last.ckpt'}") == 0
 
 
-def test_a_fast_dev_run_try_out_can_be_repeated(folder, capsys):
+def test_a_fast_dev_run_try_out_can_be_repeated(folder, finished_run, capsys):
     """docs/plugins.md's plugin try-out, twice: fast_dev_run's final.ckpt is a smoke test, marked as one,
     which the next fit replaces; a trained run stays protected from a try-out."""
     root, config = folder
@@ -164,8 +171,7 @@ def test_a_fast_dev_run_try_out_can_be_repeated(folder, capsys):
     names = sorted(p.name for p in (try_out / "checkpoints").glob("*.ckpt"))
     assert "final.ckpt" in names, names
     assert not [n for n in names if "-v" in n], names  # the try-out's files replaced
-    trained = root / "trained"
-    assert _fit(config, trained, *SHORT_FIT) == 0
+    trained = finished_run
     final = trained / "checkpoints" / "final.ckpt"
     before = _sha256(final)
     capsys.readouterr()
