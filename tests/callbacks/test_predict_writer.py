@@ -5,6 +5,7 @@ checked before the model loads, no log folders."""
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import cv2
@@ -252,39 +253,61 @@ def _two_good_photos(tmp_path):
     return photos
 
 
-def test_an_undecodable_photo_is_skipped_and_named(setup, tmp_path, caplog):
-    root, config, _, _ = setup
-    photos = _two_good_photos(tmp_path)
-    (photos / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 cut short")
-    with caplog.at_level("INFO"):
-        out = run_predict(config, tmp_path / "out", "--writer.who", "teacher", images=photos)
-    assert sorted(p.name for p in (out / "raw").iterdir()) == ["good_a.npy", "good_b.npy"]
-    assert any("broken.jpg" in record.getMessage() for record in caplog.records)
+class _Messages(logging.Handler):
+    """The messages logged while it is attached, as ``caplog`` keeps them for one test."""
+
+    def __init__(self):
+        super().__init__(logging.INFO)
+        self.said: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.said.append(record.getMessage())
 
 
-def test_bombs_among_photos_are_refused_from_their_headers_and_named(setup, tmp_path, caplog):
+@pytest.fixture(scope="module")
+def bad_photos(setup, tmp_path_factory) -> tuple[Path, list[str], int]:
+    """``predict --writer.who teacher`` once on two good photos among bad files (a cut-short JPEG, a
+    bomb's header, a valid 169-MP photo, a text file named like a photo), the whole command under
+    tracemalloc: (output folder, what it logged, the peak of its Python allocations)."""
     import tracemalloc
 
     from _bad_files import bomb_png, zeros_png
 
     root, config, _, _ = setup
-    photos = _two_good_photos(tmp_path)
+    folder = tmp_path_factory.mktemp("bad_photos")
+    photos = _two_good_photos(folder)
+    (photos / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 cut short")
     (photos / "bomb.png").write_bytes(bomb_png(30000, 30000))  # header only: PIL calls it a bomb
     (photos / "big.png").write_bytes(zeros_png(13000, 13000))  # a valid 169-MP photo of ~170 KB
     (photos / "notes.png").write_text("a text file named like a photo")
+    messages, logger = _Messages(), logging.getLogger()
+    level = logger.level
+    logger.addHandler(messages)
+    logger.setLevel(logging.INFO)
     tracemalloc.start()
     try:
-        with caplog.at_level("INFO"):
-            out = run_predict(config, tmp_path / "out", "--writer.who", "teacher", images=photos)
+        out = run_predict(config, folder / "out", "--writer.who", "teacher", images=photos)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
+        logger.removeHandler(messages)
+        logger.setLevel(level)
+    return out, messages.said, peak
+
+
+def test_an_undecodable_photo_is_skipped_and_named(bad_photos):
+    out, said, _ = bad_photos
     assert sorted(p.name for p in (out / "raw").iterdir()) == ["good_a.npy", "good_b.npy"]
-    said = [record.getMessage() for record in caplog.records]
+    assert any("skipped broken.jpg: " in line for line in said), said
+
+
+def test_bombs_among_photos_are_refused_from_their_headers_and_named(bad_photos):
+    out, said, peak = bad_photos
+    assert sorted(p.name for p in (out / "raw").iterdir()) == ["good_a.npy", "good_b.npy"]
     for name, reason in (("bomb.png", "decompression bomb"), ("big.png", "13000x13000 = 169.0 MP is over the pixel budget"),
                          ("notes.png", "not an image")):
         assert any(f"skipped {name}: " in line and reason in line for line in said), (name, said)
-    assert any("2 depth maps" in line and "3 skipped" in line for line in said), said
+    assert any("2 depth maps" in line and "4 skipped" in line for line in said), said  # the cut-short JPEG too
     assert peak < 200 << 20, peak  # decoding big.png alone would take 169 MB as uint8, 2 GB as float RGB
 
 
