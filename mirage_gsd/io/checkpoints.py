@@ -179,6 +179,28 @@ def read_checkpoint(path: PathLike, option: str | None = None, trust: bool | Non
     return checkpoint
 
 
+def read_state_dict(path: PathLike, option: str | None = None) -> dict:
+    """A bare ``state_dict`` file (names to tensors, no Lightning wrapper) as a dict on the CPU, read
+    with ``weights_only`` always, its structure bounded as :func:`read_checkpoint`'s; a ``ValueError``
+    naming the file otherwise. Lightning's fork and spawn launchers hand rank 0's weights back to the
+    launching process in such a file."""
+    import torch
+
+    path = Path(path)
+    where = f"{option}: {path}" if option else str(path)
+    if not path.is_file():
+        raise ValueError(f"{where}: no such weights file")
+    try:
+        state_dict = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - any failure to unpickle means "not a weights file"
+        if refused_type(error) is not None:
+            raise unsafe_checkpoint(where, error) from None
+        raise ValueError(f"{where}: not a readable weights file ({_load_failure(error)[:120]})") from None
+    check_structure(state_dict, where)
+    _check_state_dict(state_dict, where)
+    return state_dict
+
+
 def plain_values(value):
     """``value`` as plain Python (dicts, lists, str, numbers, bool, None): dataclasses and
     namespaces (anything with ``as_dict``) become dicts, paths strings, tuples lists. What the

@@ -120,3 +120,32 @@ def test_todays_checkpoints_load_weights_only(tmp_path):
     from mirage_gsd.inference.api import load_model
 
     assert load_model(ckpt).output == module.student.output
+
+
+def test_the_weights_a_fork_launcher_hands_back_are_read_as_data_even_when_trusted(tmp_path, monkeypatch):
+    """``ddp_fork`` / ``ddp_spawn`` rank 0 writes its final weights to ``.temp.ckpt`` for the launching
+    process: a bare state dict, read through the checked IO without a Lightning wrapper, never unpickled."""
+    from mirage_gsd.experiments.lightning.restore import LAUNCHER_WEIGHTS, CheckedCheckpointIO
+
+    weights = {"student.layer.weight": torch.arange(6.0).reshape(2, 3), "teacher.bias": torch.ones(2)}
+    good = tmp_path / "good" / LAUNCHER_WEIGHTS
+    good.parent.mkdir()
+    torch.save(weights, good)
+    loaded = CheckedCheckpointIO().load_checkpoint(good)
+    assert loaded.keys() == weights.keys()
+    assert all(torch.equal(loaded[k], weights[k]) for k in weights)
+
+    marker = tmp_path / "MARKER"
+    hostile = tmp_path / "hostile" / LAUNCHER_WEIGHTS
+    hostile.parent.mkdir()
+    torch.save({"student.layer.weight": torch.ones(1), "note": _Payload(marker)}, hostile)
+    monkeypatch.setenv(TRUST_ENV, "1")  # the user's trust is for their own files, not this hand-off
+    with pytest.raises(UnsafeCheckpoint, match="posix.system"):
+        CheckedCheckpointIO().load_checkpoint(hostile)
+    assert not marker.exists()
+
+    not_tensors = tmp_path / "odd" / LAUNCHER_WEIGHTS
+    not_tensors.parent.mkdir()
+    torch.save({"student.layer.weight": [1.0, 2.0]}, not_tensors)
+    with pytest.raises(ValueError, match=r"odd/\.temp\.ckpt: state_dict\['student.layer.weight'\] is a list"):
+        CheckedCheckpointIO().load_checkpoint(not_tensors)

@@ -117,3 +117,17 @@ def _running(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"  # a zombie has ended
     except FileNotFoundError:
         return False
+
+
+@pytest.mark.slow
+def test_a_forked_two_rank_fit_finishes_and_hands_its_weights_back(config, monkeypatch):
+    """``ddp_fork`` (as ``ddp_spawn`` and notebooks) ends a fit with rank 0's weights handed back to the
+    launching process in a bare state dict, which the checked checkpoint reader must take."""
+    root = config.parent / "forked_fit"
+    monkeypatch.setenv("MASTER_PORT", "")  # recorded, so the port the launcher sets here is undone after the test
+    monkeypatch.delenv("MASTER_PORT")
+    run_cli(["fit", "--config", str(config), *FORKED, f"--trainer.default_root_dir={root}",
+             "--trainer.limit_train_batches=1", "--trainer.num_sanity_val_steps=0"])
+    final = torch.load(root / "checkpoints" / "final.ckpt", map_location="cpu", weights_only=True)
+    assert final["callbacks"]["FinalCheckpoint"] == {"ended": "finished"}
+    assert final["global_step"] == 1

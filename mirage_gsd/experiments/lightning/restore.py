@@ -5,20 +5,30 @@ and whatever the restore meets in a malformed file said in one line naming it
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from mirage_gsd import interrupts
 from mirage_gsd.gsd.checkpoint_format import read_task_hparams
 
+#: the file Lightning's fork and spawn launchers (``ddp_fork``, ``ddp_spawn``, ``ddp_notebook``) write
+#: rank 0's final weights to, a bare state dict, for the launching process to load after the fit
+LAUNCHER_WEIGHTS = ".temp.ckpt"
+
 
 class CheckedCheckpointIO(TorchCheckpointIO):
     """Lightning's own ``--ckpt_path`` restore reads the file as every other reader does: through
     :func:`mirage_gsd.io.read_checkpoint` (``weights_only`` unless trusted, the structure budget, one
-    line for a bad file) and :func:`~mirage_gsd.gsd.checkpoint_format.read_hparams`."""
+    line for a bad file) and :func:`~mirage_gsd.gsd.checkpoint_format.read_hparams`. The weights a
+    fork or spawn launcher hands back (:data:`LAUNCHER_WEIGHTS`) are a bare state dict, read as data
+    through :func:`mirage_gsd.io.read_state_dict`."""
 
     def load_checkpoint(self, path, map_location=None, weights_only=None) -> dict:
         from mirage_gsd import io
 
+        if Path(path).name == LAUNCHER_WEIGHTS:  # tensors only, written by this run's rank 0 a moment ago
+            return io.read_state_dict(path, option="the fork/spawn launcher's weights")
         checkpoint = io.read_checkpoint(path, option="ckpt_path", trust=None if weights_only is None else not weights_only)
         read_task_hparams(checkpoint, f"ckpt_path: {path}")
         return checkpoint
