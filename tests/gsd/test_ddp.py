@@ -1,9 +1,9 @@
 """DDP from the command line: 2 gloo ranks on the CPU fit, write their tables and validation
 pictures once, and test to the same scores and instance count as one process (no padded duplicate
-is scored); Ctrl-C stops both ranks at one step. One two-rank fit serves the first two tests here
-(each rank is a fresh process, as Lightning relaunches the command), a second one is stopped; the
-two-rank test of the first one's checkpoint forks its ranks from this process (``ddp_fork``): the
-same sharding and gathering, without two more interpreters importing torch."""
+is scored); Ctrl-C stops both ranks at one step. One two-rank fit serves the first two tests here,
+its ranks forked from this process (``ddp_fork``: the same sharding, gathering and agreement at the
+training's end, and rank 0's weights handed back), and so does its two-rank test; the Ctrl-C test's
+fit is the ``ddp`` relaunch users get, each rank a fresh ``python -m mirage_gsd``."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from _paths import run_cli
-from _tiny_runs import make_run_folder, manifest_records, read_marks, run_module, start_module
+from _tiny_runs import make_run_folder, manifest_records, read_marks, start_module
 
 DDP = ["--trainer.strategy=ddp", "--trainer.devices=2", "--trainer.accelerator=cpu"]
 FORKED = ["--trainer.strategy=ddp_fork", "--trainer.devices=2", "--trainer.accelerator=cpu"]
@@ -31,12 +31,17 @@ def config(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ddp_fit(config) -> Path:
-    """The run folder of a two-rank fit: one training batch per rank, then the validation (after the
-    sanity check) that draws two pictures."""
+    """The run folder of a two-rank fit with its ranks forked from this process (``ddp_fork``, as
+    ``ddp_spawn`` and notebooks run them): one training batch per rank, then the validation (after the
+    sanity check) that draws two pictures, and rank 0's weights handed back to this process in a bare
+    state dict, which the checked checkpoint reader must take. The relaunch users get from ``ddp``
+    (each rank a fresh ``python -m mirage_gsd``) is the Ctrl-C test's below."""
     root = config.parent / "ddp"
-    fit = run_module(["fit", "--config", str(config), *DDP, f"--trainer.default_root_dir={root}",
-                      "--trainer.limit_train_batches=1", "--val_images.count=2"])
-    assert fit.returncode == 0, fit.stderr[-3000:]
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("MASTER_PORT", "")  # recorded, so the port the launcher sets here is undone after the fit
+        patch.delenv("MASTER_PORT")
+        run_cli(["fit", "--config", str(config), *FORKED, f"--trainer.default_root_dir={root}",
+                 "--trainer.limit_train_batches=1", "--val_images.count=2"])
     return root
 
 
@@ -44,7 +49,8 @@ def ddp_fit(config) -> Path:
 def test_two_rank_fit_then_test_equals_one_rank(config, ddp_fit, monkeypatch):
     root = config.parent
     checkpoints = ddp_fit / "checkpoints"
-    assert (checkpoints / "final.ckpt").is_file()
+    final = torch.load(checkpoints / "final.ckpt", map_location="cpu", weights_only=True)
+    assert final["callbacks"]["FinalCheckpoint"] == {"ended": "finished"}
     assert list(checkpoints.glob("gsd-*.ckpt")), "ModelCheckpoint wrote no best checkpoint under DDP"
     assert len(list(ddp_fit.rglob("mirage_val.json"))) == 1
 
@@ -118,16 +124,3 @@ def _running(pid: int) -> bool:
     except FileNotFoundError:
         return False
 
-
-@pytest.mark.slow
-def test_a_forked_two_rank_fit_finishes_and_hands_its_weights_back(config, monkeypatch):
-    """``ddp_fork`` (as ``ddp_spawn`` and notebooks) ends a fit with rank 0's weights handed back to the
-    launching process in a bare state dict, which the checked checkpoint reader must take."""
-    root = config.parent / "forked_fit"
-    monkeypatch.setenv("MASTER_PORT", "")  # recorded, so the port the launcher sets here is undone after the test
-    monkeypatch.delenv("MASTER_PORT")
-    run_cli(["fit", "--config", str(config), *FORKED, f"--trainer.default_root_dir={root}",
-             "--trainer.limit_train_batches=1", "--trainer.num_sanity_val_steps=0"])
-    final = torch.load(root / "checkpoints" / "final.ckpt", map_location="cpu", weights_only=True)
-    assert final["callbacks"]["FinalCheckpoint"] == {"ended": "finished"}
-    assert final["global_step"] == 1
