@@ -6,6 +6,8 @@ reproduces the demo's student; :func:`mirage_gsd.threads.aten_convolutions`). Be
 and SIGTERM; inside one the signal stops it as it stops a command (a fit at a step's end, with its
 ``final.ckpt``), and the parent passes a stop on to its workers, cancels what has not started and
 waits for the running tasks' own stops. A task that fails is named and left out; the others go on.
+A study's phases (mask-views: the base designs, then those reusing their fits) share one pool, each
+handed over once the one before has ended: one worker start per study, not per phase.
 """
 
 from __future__ import annotations
@@ -55,12 +57,13 @@ def stop_workers(signum: int) -> None:
             os.kill(child.pid, signum)
 
 
-def run_in_workers(tasks: dict[str, tuple[Callable, tuple]], jobs: int, log: Callable[[str], None],
+def run_in_workers(phases: list[dict[str, tuple[Callable, tuple]]], jobs: int, log: Callable[[str], None],
                    where: Callable[[str], str] = lambda name: "") -> list[str]:
-    """Run ``tasks`` (name -> ``(job, args)``, ``job`` picklable) in ``jobs`` spawned workers; returns the
+    """Run each phase's tasks (name -> ``(job, args)``, ``job`` picklable) in ``jobs`` spawned workers, a phase
+    only once the one before it has ended, all in one pool (a worker's start is seconds of imports); returns the
     names that failed (each logged, with ``where(name)`` pointing at its log)."""
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import ProcessPoolExecutor
 
     threads = max(1, (os.cpu_count() or 1) // max(1, jobs))
     context = multiprocessing.get_context("spawn")
@@ -68,23 +71,34 @@ def run_in_workers(tasks: dict[str, tuple[Callable, tuple]], jobs: int, log: Cal
     start = time.perf_counter()
     failed: list[str] = []
     with ProcessPoolExecutor(jobs, mp_context=context, initializer=init_worker, initargs=(threads, stopping)) as pool:
-        futures = {pool.submit(interruptible, job, *args): name for name, (job, args) in tasks.items()}
-        log(f"{len(tasks)} tasks in {jobs} processes x {threads} thread(s)")
         try:
-            for k, future in enumerate(as_completed(futures), 1):
-                name = futures[future]
-                try:
-                    future.result()
-                except Exception as err:  # the others go on; a rerun resumes this one
-                    failed.append(name)
-                    log(f"[{k}/{len(tasks)}] {name}: FAILED ({err}){where(name)}")
-                    continue
-                log(f"[{k}/{len(tasks)}] {name}: done ({time.perf_counter() - start:.0f} s so far)")
+            for tasks in filter(None, phases):
+                failed += _run_phase(pool, tasks, f"{jobs} processes x {threads} thread(s)", start, log, where)
         except KeyboardInterrupt as stop:
             stopping.set()
             stop_workers(getattr(stop, "signum", signal.SIGINT))
             pool.shutdown(cancel_futures=True)  # waits for the running tasks' own stops, starts no other
             raise
+    return failed
+
+
+def _run_phase(pool, tasks: dict[str, tuple[Callable, tuple]], workers: str, start: float,
+               log: Callable[[str], None], where: Callable[[str], str]) -> list[str]:
+    """``tasks`` handed to ``pool`` and waited for; returns the names that failed."""
+    from concurrent.futures import as_completed
+
+    futures = {pool.submit(interruptible, job, *args): name for name, (job, args) in tasks.items()}
+    log(f"{len(tasks)} tasks in {workers}")
+    failed = []
+    for k, future in enumerate(as_completed(futures), 1):
+        name = futures[future]
+        try:
+            future.result()
+        except Exception as err:  # the others go on; a rerun resumes this one
+            failed.append(name)
+            log(f"[{k}/{len(tasks)}] {name}: FAILED ({err}){where(name)}")
+            continue
+        log(f"[{k}/{len(tasks)}] {name}: done ({time.perf_counter() - start:.0f} s so far)")
     return failed
 
 

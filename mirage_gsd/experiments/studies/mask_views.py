@@ -177,13 +177,10 @@ def _run_all(study: dict, out: Path, jobs: int) -> list[str]:
     before the ones that reuse their fits; returns what failed."""
     from mirage_gsd.experiments.studies.jobs import run_in_workers
 
-    failed: list[str] = []
-    for phase in ([d for d in study["designs"] if not d.get("from")], [d for d in study["designs"] if d.get("from")]):
-        tasks = {f"{d['name']} s{s}": (_job, (study, d, s, out)) for d in phase for s in design_seeds(study, d)}
-        if tasks:
-            failed += run_in_workers(tasks, max(1, jobs), _log, where=lambda name: f"; see {out}/"
-                                     f"{name.replace(' s', '/s')}/job.log")
-    return failed
+    phases = ([d for d in study["designs"] if not d.get("from")], [d for d in study["designs"] if d.get("from")])
+    tasks = [{f"{d['name']} s{s}": (_job, (study, d, s, out)) for d in phase for s in design_seeds(study, d)}
+             for phase in phases]
+    return run_in_workers(tasks, max(1, jobs), _log, where=lambda name: f"; see {out}/{name.replace(' s', '/s')}/job.log")
 
 
 # --- the tables and the shipped mask -----------------------------------------------------------------

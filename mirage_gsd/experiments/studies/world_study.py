@@ -192,7 +192,7 @@ def run_variants_in_parallel(todo: list[dict], study: dict, options, paths: list
     from mirage_gsd.experiments.studies.jobs import run_in_workers
 
     _log(f"logs in {options.out / 'variants'}")
-    return run_in_workers({v["name"]: (job, (v, study, options, paths)) for v in todo}, jobs, _log,
+    return run_in_workers([{v["name"]: (job, (v, study, options, paths)) for v in todo}], jobs, _log,
                           where=lambda name: f"; see {options.out / 'variants' / (name + '.log')}")
 
 
