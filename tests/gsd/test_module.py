@@ -44,11 +44,20 @@ def tiny_setup(tmp_path_factory):
     return root, path
 
 
-def test_fit_fast_dev_run_then_test_from_its_checkpoint(tiny_setup):
+@pytest.fixture(scope="module")
+def fitted_and_tested(tiny_setup):
+    """A fast_dev_run fit, then a test from its checkpoint, both through the CLI; the checkpoint."""
     root, config = tiny_setup
     run_cli(["fit", "--config", str(config), "--trainer.fast_dev_run=true"])
     final = root / "runs" / "checkpoints" / "final.ckpt"
     assert final.exists()
+    run_cli(["test", "--config", str(config), "--ckpt_path", str(final)])
+    return final
+
+
+def test_fit_fast_dev_run_then_test_from_its_checkpoint(tiny_setup, fitted_and_tested):
+    root, _ = tiny_setup
+    final = fitted_and_tested
     checkpoint = torch.load(final, map_location="cpu", weights_only=True)
     keys = list(checkpoint["state_dict"])
     assert keys
@@ -56,7 +65,6 @@ def test_fit_fast_dev_run_then_test_from_its_checkpoint(tiny_setup):
     assert any(k.startswith("loss.gate.") for k in keys)
     assert any(is_lora_parameter(k) for k in keys)
 
-    run_cli(["test", "--config", str(config), "--ckpt_path", str(final)])
     tables = sorted((root / "runs").rglob("mirage_test.json"))
     assert tables, "the test loop wrote no table"
     table = json.loads(tables[-1].read_text())
@@ -146,17 +154,14 @@ def test_gradients_reach_only_what_the_mode_trains(finetune):
     assert not any(n.startswith("teacher.") for n in trained)
 
 
-def test_the_test_loop_and_probe_of_saved_predictions_agree(tiny_setup, tmp_path):
+def test_the_test_loop_and_probe_of_saved_predictions_agree(tiny_setup, fitted_and_tested, tmp_path):
     """The Lightning test loop and `probe` (predictions saved, then scored like `score`) give one number."""
     from mirage_gsd.benchmark.probe import run_probe
     from mirage_gsd.inference.probe_loader import probe_network
 
-    root, config = tiny_setup
-    final = root / "runs" / "checkpoints" / "final.ckpt"
-    if not final.exists():
-        run_cli(["fit", "--config", str(config), "--trainer.fast_dev_run=true"])
-    run_cli(["test", "--config", str(config), "--ckpt_path", str(final)])
-    newest = max((root / "runs").rglob("mirage_test.json"), key=lambda p: p.stat().st_mtime)
+    root, _ = tiny_setup
+    final = fitted_and_tested
+    (newest,) = (root / "runs").rglob("mirage_test.json")  # the one test of the checkpoint
     table = json.loads(newest.read_text())
     models = tmp_path / "models.yaml"
     models.write_text(yaml.safe_dump([
