@@ -22,8 +22,8 @@ from _paths import split_benchmark
 BACKBONES = ("dpt_dinov2", "zoedepth", "unet_diffusion")
 # what each precision must make the student's layers compute in
 LAYER_DTYPE = {"32": torch.float32, "bf16-mixed": torch.bfloat16, "16-mixed": torch.float16}
-# the U-Net's autocast path at a quarter of its tiny default's 64 px (CPU half precision is slow)
-SMALL_INPUT = {"unet_diffusion": {"processing_resolution": 32}}
+# the U-Net's autocast path at 16 px, a quarter of its tiny default's 64 px a side (CPU half precision is slow)
+SMALL_INPUT = {"unet_diffusion": {"processing_resolution": 16}}
 
 
 @pytest.fixture(scope="module")
