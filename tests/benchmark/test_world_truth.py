@@ -25,11 +25,15 @@ from mirage_gsd.experiments.pipelines.demo import ensure_manifest
 from mirage_gsd.metrics.functional.selectivity import roi_energy
 from mirage_gsd.world import generate_world
 
+VIEW = (48, 64)  # half the native 96x128 of ``crop_world``: views cut from a render twice their size
+
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("world")
-    generate_world(out, scenes=20, seed=3, size=(64, 80), progress=False)
+def crop_world(tmp_path_factory) -> Path:
+    """Big enough for crop boxes (at 64x80 the crop rule finds none in most scenes); 16 scenes of seed 1
+    hold two test scenes with crops, as 30 of seed 3 did, in half the render time."""
+    out = tmp_path_factory.mktemp("crop_world")
+    generate_world(out, scenes=16, seed=1, size=(96, 128), progress=False)
     return out
 
 
@@ -46,8 +50,8 @@ def test_roi_energy_is_zero_for_a_plane_and_grows_with_a_bump():
     torch.testing.assert_close(roi_energy(4.0 * bump + 1.0, roi), roi_energy(bump, roi), rtol=1e-4, atol=1e-7)
 
 
-def test_ground_truth_report_of_a_perfect_model(world):
-    data = load_world_views(world)
+def test_ground_truth_report_of_a_perfect_model(crop_world):
+    data = load_world_views(crop_world, size=VIEW)
 
     class GroundTruth(torch.nn.Module):
         """Looks its images up and answers the true disparity: paint is flat, twins are real."""
@@ -78,17 +82,6 @@ def test_selectivity_is_the_difference_of_the_two_drops():
     assert result["twin_energy_drop_pct"] == pytest.approx(25.0)
     assert result["selectivity_pp"] == pytest.approx(50.0)
     assert result["twin_energy_change_pct"] == pytest.approx(-25.0)  # two-sided: a rise would be positive
-
-
-VIEW = (48, 64)  # half the native 96x128 of ``crop_world``: views cut from a render twice their size
-
-
-@pytest.fixture(scope="module")
-def crop_world(tmp_path_factory) -> Path:
-    """Big enough for crop boxes (at 64x80 the crop rule finds none in most scenes)."""
-    out = tmp_path_factory.mktemp("crop_world")
-    generate_world(out, scenes=30, seed=3, size=(96, 128), progress=False)
-    return out
 
 
 @pytest.fixture(scope="module")
