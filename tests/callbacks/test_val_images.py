@@ -68,11 +68,29 @@ def test_a_fit_writes_the_fixed_instances_every_nth_validation(config, tmp_path)
     assert np.array_equal(tiles(earlier)[:, 0], tiles(later)[:, 0])  # the same instance: the same image tiles
 
 
+def validate(config: Path, root: Path, callback: ValidationImages, logger=False) -> None:
+    """One validation of the tiny run's module with ``callback``, in-process (the CLI's flags are the fits' test)."""
+    import yaml
+    from lightning.pytorch import Trainer
+
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
+    from mirage_gsd.gsd.module import GSDModule
+
+    data = yaml.safe_load(config.read_text())["data"]
+    module = GSDModule(backbone="dpt_dinov2", lora={"r": 4, "alpha": 8})
+    trainer = Trainer(accelerator="cpu", logger=logger, default_root_dir=root, enable_progress_bar=False,
+                      enable_model_summary=False, callbacks=[callback], inference_mode=False)
+    trainer.validate(module, datamodule=MirageDataModule(**data), verbose=False)
+
+
 def test_count_zero_writes_nothing(config, tmp_path):
-    root = fit(config, tmp_path / "off", "--val_images.count=0")
-    assert (root / "checkpoints" / "final.ckpt").is_file()
+    root = tmp_path / "off"
+    validate(config, root, ValidationImages(count=0))
+    assert root.is_dir()  # the validation ran there
     assert not list(root.rglob("val_images"))
     assert not list(root.rglob("*.png"))
+    validate(config, tmp_path / "on", ValidationImages(count=1))  # the same run with a count draws
+    assert len(list((tmp_path / "on").rglob("*.png"))) == 1
 
 
 def test_under_bf16_autocast_a_csv_run_writes_pngs_beside_metrics_csv(config, tmp_path):
@@ -93,8 +111,8 @@ def test_a_folder_that_refuses_the_pictures_is_a_warning_not_a_failed_run(config
     root.mkdir()
     (root / "val_images").write_text("a file where the folder would go")
     with pytest.warns(UserWarning, match="val_images: pictures not written"):
-        fit(config, root)
-    assert (root / "checkpoints" / "final.ckpt").is_file()
+        validate(config, root, ValidationImages(count=2))  # returns: the validation goes on
+    assert (root / "val_images").read_text() == "a file where the folder would go"
 
 
 class _Board:
@@ -110,12 +128,9 @@ class _Board:
 def test_the_tensorboard_branch_sends_each_panel_to_the_board(config, tmp_path, monkeypatch):
     """The TensorBoard path without tensorboard installed: a logger the callback takes for a
     TensorBoardLogger gets one image per fixed instance, tagged, at the global step, and no PNG."""
-    from lightning.pytorch import Trainer
     from lightning.pytorch.loggers import Logger
 
     from mirage_gsd.callbacks import val_images
-    from mirage_gsd.gsd.data.datamodule import MirageDataModule
-    from mirage_gsd.gsd.module import GSDModule
 
     class BoardLogger(Logger):
         board = _Board()
@@ -132,13 +147,7 @@ def test_the_tensorboard_branch_sends_each_panel_to_the_board(config, tmp_path, 
             pass
 
     monkeypatch.setattr(val_images, "TensorBoardLogger", BoardLogger)
-    import yaml
-
-    data = yaml.safe_load(config.read_text())["data"]
-    module = GSDModule(backbone="dpt_dinov2", lora={"r": 4, "alpha": 8})
-    trainer = Trainer(accelerator="cpu", logger=BoardLogger(), default_root_dir=tmp_path, enable_progress_bar=False,
-                      enable_model_summary=False, callbacks=[ValidationImages(count=2)], inference_mode=False)
-    trainer.validate(module, datamodule=MirageDataModule(**data), verbose=False)
+    validate(config, tmp_path, ValidationImages(count=2), logger=BoardLogger())
     tags = [tag for tag, *_ in BoardLogger.board.images]
     assert sorted(tags) == sorted(f"val_images/{i}" for i in val_ids(config)[:2])
     for _, image, step, layout in BoardLogger.board.images:
