@@ -127,20 +127,30 @@ def test_predict_writes_the_mask_and_shades_the_preview(trained, tmp_path):
     assert sidecar["gate_threshold"] == pytest.approx(0.3)
 
 
+def _tested(ckpt, config, results, mask=None) -> dict:
+    """The test loop's table of ``ckpt`` on the tiny run's test split, gated by ``mask``, in-process
+    (the CLI's ``--model.mask`` is the repair's and the gated variant's test)."""
+    from lightning.pytorch import Trainer
+
+    from mirage_gsd.gsd.data.datamodule import MirageDataModule
+
+    module = GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=4, alpha=8), mask=None if mask is None else str(mask),
+                       results_dir=str(results))
+    trainer = Trainer(accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
+                      default_root_dir=str(results))
+    data = MirageDataModule(**yaml.safe_load(config.read_text())["data"])
+    trainer.test(module, datamodule=data, ckpt_path=str(ckpt), weights_only=True, verbose=False)
+    return json.loads((results / "mirage_test.json").read_text())
+
+
 def test_the_test_loop_scores_the_gated_student(trained, tmp_path):
     from _tiny_runs import make_run_folder
 
     _, ckpt, _ = trained
     config = make_run_folder(tmp_path, crops=1)
-    results = {}
-    for name, mask in (("closed", _mask(bias=-30.0)), ("open", _mask(bias=30.0))):
-        folder = save_mask(mask, tmp_path / f"mask_{name}")
-        run_cli(["test", "--config", str(config), "--ckpt_path", str(ckpt), "--model.mask", str(folder),
-                 "--model.backbone_args", "{}", "--model.lora", "{r: 4, alpha: 8}",
-                 "--model.results_dir", str(tmp_path / name)])
-        results[name] = json.loads((tmp_path / name / "mirage_test.json").read_text())
-    run_cli(["test", "--config", str(config), "--ckpt_path", str(ckpt), "--model.results_dir", str(tmp_path / "plain")])
-    plain = json.loads((tmp_path / "plain" / "mirage_test.json").read_text())
+    results = {name: _tested(ckpt, config, tmp_path / name, save_mask(mask, tmp_path / f"mask_{name}"))
+               for name, mask in (("closed", _mask(bias=-30.0)), ("open", _mask(bias=30.0)))}
+    plain = _tested(ckpt, config, tmp_path / "plain")
     # a closed gate scores the teacher as the student; an open one the plain student
     assert results["closed"]["student"]["dcs"] == pytest.approx(results["closed"]["teacher"]["dcs"], rel=1e-9)
     assert results["open"]["student"]["dcs"] == pytest.approx(plain["student"]["dcs"], rel=1e-6)
