@@ -47,7 +47,7 @@ def _fitted(folder, seed):
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     root = tmp_path_factory.mktemp("mask_views")
-    world = world_with_validation(root)
+    world = world_with_validation(root, scenes=10)  # 3 validation scenes and a test one: what the gate and the study read
     torch.manual_seed(0)
     ckpt = save_trained_checkpoint(GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=4, alpha=8)), root / "a.ckpt")
     spec = {"ckpt_path": str(ckpt), "world": str(world), "size": list(SIZE), "config": "configs/mask_world.yaml",
