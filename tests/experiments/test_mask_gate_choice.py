@@ -27,7 +27,7 @@ SIZE = (48, 64)
 @pytest.fixture(scope="module")
 def setting(tmp_path_factory):
     root = tmp_path_factory.mktemp("mask_gate")
-    world = world_with_validation(root)
+    world = world_with_validation(root, scenes=10)  # 3 validation scenes and a test one: every split the gate reads
     torch.manual_seed(0)
     module = GSDModule(backbone="dpt_dinov2", lora=LoRASettings(r=4, alpha=8))
     ckpt = save_trained_checkpoint(module, root / "a.ckpt")  # its LoRA B random: a student unlike its teacher
