@@ -18,6 +18,8 @@ from rich.console import Console
 from mirage_gsd import console
 from mirage_gsd.gsd.tables import TABLE_KEYS, teacher_student_table
 
+from _logs import LogMessages
+
 REPO = Path(__file__).resolve().parents[1]
 # what must never reach a default run's console (the noise docs/usage.md's console section lists)
 NOISE = ("No seed found", "Tip:", "tensorboardX", "LeafSpec", "dirpath has changed", "weights_only",
@@ -74,18 +76,9 @@ def quiet(monkeypatch):
                 handler.removeFilter(console._DROP_NOISE)
 
 
-class Collect(logging.Handler):
-    def __init__(self):
-        super().__init__(logging.INFO)
-        self.lines: list[str] = []
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.lines.append(record.getMessage())
-
-
 def test_known_noise_is_filtered_by_message_and_the_rest_still_shows(quiet):
     # a handler on Lightning's package logger, as Lightning installs one: child records reach it directly
-    collect = Collect()
+    collect = LogMessages()
     package = logging.getLogger("lightning.pytorch")
     package.addHandler(collect)
     level, package.level = package.level, logging.INFO
@@ -106,7 +99,7 @@ def test_known_noise_is_filtered_by_message_and_the_rest_still_shows(quiet):
         package.removeHandler(collect)
         package.level = level
     assert [str(w.message) for w in caught] == ["something the user must see"]
-    assert collect.lines == ["saved runs/checkpoints/final.ckpt"]
+    assert collect.said == ["saved runs/checkpoints/final.ckpt"]
 
 
 def test_verbose_keeps_everything(monkeypatch):
@@ -205,7 +198,7 @@ def test_score_prints_ccs_x1e4_and_keeps_full_precision_in_json(tmp_path, capsys
 
 
 def test_the_torchvision_fallback_note_of_an_export_is_filtered(quiet, tmp_path):
-    collect = Collect()
+    collect = LogMessages()
     source = logging.getLogger("transformers.utils.import_utils")
     source.addHandler(collect)
     try:
@@ -215,7 +208,7 @@ def test_the_torchvision_fallback_note_of_an_export_is_filtered(quiet, tmp_path)
     finally:
         source.removeHandler(collect)
         source.removeFilter(console._DROP_NOISE)
-    assert collect.lines == ["a transformers warning that matters"]
+    assert collect.said == ["a transformers warning that matters"]
 
 
 @pytest.mark.parametrize(("value", "expected"), [("1", True), ("TRUE", True), (" on ", True), ("yes", True),

@@ -23,6 +23,7 @@ from mirage_gsd.gsd.module import GSDModule
 from mirage_gsd.inference.export import export_checkpoint
 from mirage_gsd.io import load_photo, resolve_images
 
+from _logs import LogMessages
 from _paths import save_trained_checkpoint
 
 FULL_SIZE = (48, 64)
@@ -253,17 +254,6 @@ def _two_good_photos(tmp_path):
     return photos
 
 
-class _Messages(logging.Handler):
-    """The messages logged while it is attached, as ``caplog`` keeps them for one test."""
-
-    def __init__(self):
-        super().__init__(logging.INFO)
-        self.said: list[str] = []
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.said.append(record.getMessage())
-
-
 @pytest.fixture(scope="module")
 def bad_photos(setup, tmp_path_factory) -> tuple[Path, list[str], int]:
     """``predict --writer.who teacher`` once on two good photos among bad files (a cut-short JPEG, a
@@ -280,7 +270,7 @@ def bad_photos(setup, tmp_path_factory) -> tuple[Path, list[str], int]:
     (photos / "bomb.png").write_bytes(bomb_png(30000, 30000))  # header only: PIL calls it a bomb
     (photos / "big.png").write_bytes(zeros_png(13000, 13000))  # a valid 169-MP photo of ~170 KB
     (photos / "notes.png").write_text("a text file named like a photo")
-    messages, logger = _Messages(), logging.getLogger()
+    messages, logger = LogMessages(), logging.getLogger()
     level = logger.level
     logger.addHandler(messages)
     logger.setLevel(logging.INFO)
