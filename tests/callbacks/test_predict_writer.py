@@ -52,6 +52,7 @@ def setup(tmp_path_factory):
     shapes = [{"label": "illu", "points": POLYGON, "shape_type": "polygon"}]
     (labelme / "a_rgb.json").write_text(json.dumps({"shapes": shapes, "imageWidth": 70, "imageHeight": 50}))
 
+    torch.manual_seed(0)  # LoRA's A matrices come from the global generator: the same model whatever ran before
     module = tiny_module()
     ckpt = save_trained_checkpoint(module, root / "adapter.ckpt")
 
