@@ -142,6 +142,19 @@ def _check_state_dict(state_dict, where: str) -> None:
             raise ValueError(f"{where}: state_dict[{key!r}] is a {type(tensor).__name__}, not a tensor")
 
 
+def _load(path: Path, where: str, kind: str, trusted: bool):
+    """``torch.load`` of ``path`` on the CPU (``weights_only`` unless ``trusted``), or one line naming
+    ``where`` and why it is not a readable ``kind``."""
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=not trusted)
+    except Exception as error:  # noqa: BLE001 - any failure to unpickle means "not a checkpoint"
+        if not trusted and refused_type(error) is not None:
+            raise unsafe_checkpoint(where, error) from None
+        raise ValueError(f"{where}: not a readable {kind} ({_load_failure(error)[:120]})") from None
+
+
 def read_checkpoint(path: PathLike, option: str | None = None, trust: bool | None = None) -> dict:
     """A Lightning checkpoint as a dict (on the CPU), or a ``ValueError`` naming the file.
 
@@ -159,19 +172,11 @@ def read_checkpoint(path: PathLike, option: str | None = None, trust: bool | Non
     names to tensors. What the values mean (hyper-parameters, tensor shapes) is checked by the
     GSD checkpoint format, :mod:`mirage_gsd.gsd.hparams`.
     """
-    import torch
-
     path = Path(path)
     where = f"{option}: {path}" if option else str(path)
     if not path.is_file():
         raise ValueError(f"{where}: no such checkpoint file")
-    trusted = trust_checkpoints() if trust is None else trust
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=not trusted)
-    except Exception as error:  # noqa: BLE001 - any failure to unpickle means "not a checkpoint"
-        if not trusted and refused_type(error) is not None:
-            raise unsafe_checkpoint(where, error) from None
-        raise ValueError(f"{where}: not a readable checkpoint ({_load_failure(error)[:120]})") from None
+    checkpoint = _load(path, where, "checkpoint", trust_checkpoints() if trust is None else trust)
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise ValueError(f"{where}: not a Lightning checkpoint (no 'state_dict')")
     check_structure(checkpoint, where)  # before anything walks it
@@ -184,18 +189,11 @@ def read_state_dict(path: PathLike, option: str | None = None) -> dict:
     with ``weights_only`` always, its structure bounded as :func:`read_checkpoint`'s; a ``ValueError``
     naming the file otherwise. Lightning's fork and spawn launchers hand rank 0's weights back to the
     launching process in such a file."""
-    import torch
-
     path = Path(path)
     where = f"{option}: {path}" if option else str(path)
     if not path.is_file():
         raise ValueError(f"{where}: no such weights file")
-    try:
-        state_dict = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001 - any failure to unpickle means "not a weights file"
-        if refused_type(error) is not None:
-            raise unsafe_checkpoint(where, error) from None
-        raise ValueError(f"{where}: not a readable weights file ({_load_failure(error)[:120]})") from None
+    state_dict = _load(path, where, "weights file", trusted=False)
     check_structure(state_dict, where)
     _check_state_dict(state_dict, where)
     return state_dict
