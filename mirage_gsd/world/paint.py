@@ -73,7 +73,7 @@ def _shadow_from(prims: Sequence[Primitive], view: Render, mask: np.ndarray, sun
     if rows.size == 0:
         return out
     points, normals = view.points.reshape(-1, 3)[rows], view.normals.reshape(-1, 3)[rows]
-    blocked, _ = shadow_tests(prims, points, normals, sun, set())
+    blocked, _, _ = shadow_tests(prims, points, normals, sun, set())
     out.ravel()[rows] = blocked
     return out
 

@@ -59,9 +59,9 @@ def _sun_basis(sun: np.ndarray) -> np.ndarray:
 
 
 def shadow_tests(prims, points, normals, sun, track: set[int], apart: set[int] = frozenset()):
-    """Which points (N, 3) some primitive hides from the sun; per-uid masks for ``track``. With
-    ``apart``, a third result: which points the primitives of other uids hide (the shadows of a
-    view without ``apart``, on the points that view shares)."""
+    """``(blocked, by_uid, others)``: which points (N, 3) some primitive hides from the sun, per-uid masks
+    for ``track``, and which points the primitives of uids not in ``apart`` hide (the shadows of a view
+    without ``apart``, on the points that view shares; ``blocked`` when ``apart`` is empty)."""
     n = len(points)
     blocked = np.zeros(n, dtype=bool)
     others = np.zeros(n, dtype=bool)
@@ -95,7 +95,7 @@ def shadow_tests(prims, points, normals, sun, track: set[int], apart: set[int] =
                 others[hidden] = True
     for uid in track:
         by_uid.setdefault(uid, np.zeros(n, dtype=bool))
-    return (blocked, by_uid, others) if apart else (blocked, by_uid)
+    return blocked, by_uid, others
 
 
 def tonemap(color: np.ndarray, exposure: float) -> np.ndarray:
@@ -109,6 +109,7 @@ class _Surface:
     origins: np.ndarray
     dirs: np.ndarray
     t: np.ndarray  # 1e3 where nothing was hit
+    points: np.ndarray
     normals: np.ndarray
     faces: np.ndarray
     uids: np.ndarray  # uid hit (0: none)
@@ -117,9 +118,15 @@ class _Surface:
     structure: np.ndarray
 
 
-def _surface(prims: Sequence[Primitive], camera: Camera, origins, dirs, rows: np.ndarray | None = None) -> _Surface:
-    """Cast the rays ``rows`` (all: None) of ``camera`` at ``prims`` and read their materials there."""
-    candidates = screen_candidates(prims, camera)
+#: the per-ray fields of a :class:`_Surface` that a view shares with another
+_PER_RAY = ("t", "points", "normals", "faces", "uids", "missed", "albedo", "structure")
+
+
+def _surface(prims: Sequence[Primitive], camera: Camera, origins, dirs, rows: np.ndarray | None = None,
+             candidates: list[np.ndarray | None] | None = None) -> _Surface:
+    """Cast the rays ``rows`` (all: None) of ``camera`` at ``prims`` and read their materials there;
+    ``candidates``: ``screen_candidates(prims, camera)`` when the caller has them."""
+    candidates = screen_candidates(prims, camera) if candidates is None else candidates
     if rows is not None:
         origins, dirs = origins[rows], dirs[rows]
         # the candidate pixels among ``rows``, as positions in it: the same rays meet the same primitives
@@ -139,7 +146,7 @@ def _surface(prims: Sequence[Primitive], camera: Camera, origins, dirs, rows: np
         albedo[hit] = prim.material.albedo(points[hit], normals[hit], footprint[hit])
         if prim.structure:
             structure[hit] = ~np.isin(faces[hit], prim.flat_faces)
-    return _Surface(origins, dirs, t, normals, faces, uid_of[which], missed, albedo, structure)
+    return _Surface(origins, dirs, t, points, normals, faces, uid_of[which], missed, albedo, structure)
 
 
 def _lit(surface: _Surface, camera: Camera, lighting: Lighting, blocked: np.ndarray,
@@ -153,13 +160,12 @@ def _lit(surface: _Surface, camera: Camera, lighting: Lighting, blocked: np.ndar
     color = np.clip(surface.albedo, 0, 1) * light
     color[surface.missed] = [0.6, 0.7, 0.9]
     shape3 = (height, width, 3)
-    points = surface.origins + surface.t[:, None] * surface.dirs
     return Render(
         color=color.reshape(shape3), albedo=surface.albedo.reshape(shape3), light=light.reshape(shape3),
         lit=lit.reshape(shape3), sky=sky.reshape(shape3), depth=surface.t.reshape(height, width).astype(np.float32),
         uid=surface.uids.reshape(height, width).astype(np.int32),
         surface=(surface.uids * FACES + surface.faces).reshape(height, width),
-        structure=surface.structure.reshape(height, width), points=points.reshape(shape3),
+        structure=surface.structure.reshape(height, width), points=surface.points.reshape(shape3),
         normals=normals.reshape(shape3), shadow_by={uid: mask.reshape(height, width) for uid, mask in by_uid.items()},
         shadow_any=blocked.reshape(height, width),
     )
@@ -169,8 +175,7 @@ def render(prims: Sequence[Primitive], camera: Camera, lighting: Lighting, track
     """Ray cast ``prims`` from ``camera``; ``track`` names the uids whose shadows are reported apart."""
     origins, dirs = camera.rays()
     surface = _surface(prims, camera, origins, dirs)
-    points = surface.origins + surface.t[:, None] * surface.dirs
-    blocked, by_uid = shadow_tests(prims, points, surface.normals, lighting.sun, set(track))
+    blocked, by_uid, _ = shadow_tests(prims, surface.points, surface.normals, lighting.sun, set(track))
     return _lit(surface, camera, lighting, blocked, by_uid)
 
 
@@ -186,20 +191,18 @@ def render_without(prims: Sequence[Primitive], kept: Sequence[Primitive], remove
     with it. ``track`` as in :func:`render`; the second view tracks ``track - removed``."""
     track = set(track)
     origins, dirs = camera.rays()
-    bounds = [c for p, c in zip(prims, screen_candidates(prims, camera), strict=True) if p.uid in removed]
+    candidates = screen_candidates(prims, camera)
+    bounds = [c for p, c in zip(prims, candidates, strict=True) if p.uid in removed]
     if any(c is None for c in bounds):
         return render(prims, camera, lighting, track), render(kept, camera, lighting, track - removed)
-    surface = _surface(prims, camera, origins, dirs)
-    points = surface.origins + surface.t[:, None] * surface.dirs
-    blocked, by_uid, others = shadow_tests(prims, points, surface.normals, lighting.sun, track, apart=set(removed))
+    surface = _surface(prims, camera, origins, dirs, candidates=candidates)
+    blocked, by_uid, others = shadow_tests(prims, surface.points, surface.normals, lighting.sun, track, apart=set(removed))
     full = _lit(surface, camera, lighting, blocked, by_uid)
     rows = np.unique(np.concatenate([np.zeros(0, dtype=np.int64), *bounds]))
     near = _surface(kept, camera, origins, dirs, rows)
-    near_points = near.origins + near.t[:, None] * near.dirs
-    near_blocked, near_by_uid = shadow_tests(kept, near_points, near.normals, lighting.sun, track - removed)
-    shared = _Surface(origins, dirs, *(getattr(surface, f).copy() for f in
-                                       ("t", "normals", "faces", "uids", "missed", "albedo", "structure")))
-    for name in ("t", "normals", "faces", "uids", "missed", "albedo", "structure"):
+    near_blocked, near_by_uid, _ = shadow_tests(kept, near.points, near.normals, lighting.sun, track - removed)
+    shared = _Surface(origins, dirs, *(getattr(surface, name).copy() for name in _PER_RAY))
+    for name in _PER_RAY:
         getattr(shared, name)[rows] = getattr(near, name)
     others[rows] = near_blocked
     kept_by_uid = {}
